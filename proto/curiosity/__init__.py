@@ -1,0 +1,1 @@
+"""Generated gRPC code for the curiosity wire protocol (sources in proto/)."""

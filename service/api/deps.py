@@ -1,0 +1,46 @@
+"""Dependencies: the deployment's parts, a session per request, and the caller's scopes."""
+
+from collections.abc import Iterator
+from typing import Annotated
+
+from fastapi import Depends, Header, Request
+from sqlalchemy.orm import Session
+
+from service.blobs import BlobStore
+from service.config import Settings
+from service.db import Database
+from service.keys import Principal, authenticate
+
+
+def get_db(request: Request) -> Database:
+    return request.app.state.db
+
+
+def get_session(request: Request) -> Iterator[Session]:
+    with request.app.state.db.session() as session:
+        yield session
+
+
+def get_blobs(request: Request) -> BlobStore:
+    return request.app.state.blobs
+
+
+def get_settings_dep(request: Request) -> Settings:
+    return request.app.state.settings
+
+
+SessionDep = Annotated[Session, Depends(get_session)]
+BlobsDep = Annotated[BlobStore, Depends(get_blobs)]
+SettingsDep = Annotated[Settings, Depends(get_settings_dep)]
+DatabaseDep = Annotated[Database, Depends(get_db)]
+
+
+def require(scope: str):
+    """A dependency that lets through a key with `scope` (or admin): 401 without one, 403 without it."""
+
+    def check(request: Request, authorization: Annotated[str | None, Header()] = None) -> Principal:
+        with request.app.state.db.session() as session:
+            principal = authenticate(session, authorization, request.app.state.settings.admin_key)
+        return principal.require(scope)
+
+    return Depends(check)

@@ -1,0 +1,110 @@
+"""POST and GET /interactions, GET /blobs/{sha256}, GET /stats."""
+
+from datetime import datetime
+from typing import Annotated
+
+from fastapi import APIRouter, Query, Request, Response
+from fastapi.responses import JSONResponse
+from starlette.concurrency import run_in_threadpool
+from starlette.datastructures import UploadFile
+
+from service import ingest as ingest_domain
+from service import interactions
+from service.api.deps import BlobsDep, DatabaseDep, SessionDep, SettingsDep, require
+from service.errors import Conflict, InvalidInput, ProblemError, UnsupportedMediaType
+from service.ingest import ImagePart, Submission
+from service.records import loads_strict, parse_record
+
+router = APIRouter(tags=["interactions"])
+
+INGEST_EXAMPLE = (
+    'multipart/form-data: part `record` (JSON, see DESIGN.md) and the image parts it names: `image` '
+    '(grasp, poke), `image_before` and `image_after` (push), `view` two or more times (views).'
+)
+
+
+async def read_submission(request: Request, max_images: int) -> Submission:
+    """The multipart body as a submission: the record part parsed, image parts read."""
+    content_type = request.headers.get("content-type", "")
+    if not content_type.startswith("multipart/form-data"):
+        raise UnsupportedMediaType("POST /interactions takes multipart/form-data: " + INGEST_EXAMPLE)
+    form = await request.form(max_files=max_images + 1, max_fields=4, max_part_size=1024 * 1024)
+    try:
+        raw = None
+        images: list[ImagePart] = []
+        for name, value in form.multi_items():
+            if name == "record":
+                if raw is not None:
+                    raise InvalidInput("record: exactly one 'record' part is required", field="record")
+                raw = await value.read() if isinstance(value, UploadFile) else value
+            elif isinstance(value, UploadFile):
+                images.append(ImagePart(role=name, data=await value.read()))
+            else:
+                raise InvalidInput(f"{name}: unexpected form field (images are file parts)", field=name)
+        if raw is None:
+            raise InvalidInput("record: the 'record' part is missing", field="record")
+        return Submission(record=parse_record(loads_strict(raw)), images=images)
+    finally:
+        await form.close()
+
+
+@router.post(
+    "/interactions",
+    status_code=201,
+    dependencies=[require("ingest")],
+    summary="Store one interaction record with its images",
+    description=INGEST_EXAMPLE + " 201 for a new record, 200 for an exact replay, 409 for the same id with other content.",
+    responses={200: {"description": "replay of a stored record"}, 409: {"description": "same id, other content"}},
+)
+async def post_interaction(request: Request, db: DatabaseDep, blobs: BlobsDep, settings: SettingsDep):
+    submission = await read_submission(request, settings.max_images_per_record)
+
+    def store():
+        with db.session() as session:
+            return ingest_domain.ingest(session, blobs, [submission])[0]
+
+    outcome = await run_in_threadpool(store)
+    if outcome.status == ingest_domain.INVALID:
+        raise outcome.error
+    if outcome.status == ingest_domain.CONFLICT:
+        raise Conflict(f"id: interaction {outcome.id} was stored before with other content", field="id")
+    status = 201 if outcome.status == ingest_domain.CREATED else 200
+    return JSONResponse({"id": outcome.id, "status": outcome.status}, status_code=status)
+
+
+@router.get("/interactions", dependencies=[require("ingest")])
+def get_interactions(
+    session: SessionDep,
+    settings: SettingsDep,
+    kind: str | None = None,
+    robot_id: str | None = None,
+    object_id: str | None = None,
+    since: datetime | None = None,
+    until: datetime | None = None,
+    cursor: str | None = None,
+    limit: Annotated[int, Query(ge=1)] = 100,
+):
+    if limit > settings.max_page_size:
+        raise InvalidInput(f"limit: at most {settings.max_page_size}", field="limit")
+    return interactions.list_interactions(
+        session, kind=kind, robot_id=robot_id, object_id=object_id, since=since, until=until, cursor=cursor, limit=limit
+    )
+
+
+@router.get("/interactions/{interaction_id}", dependencies=[require("ingest")])
+def get_interaction(session: SessionDep, interaction_id: str):
+    return interactions.get_interaction(session, interaction_id)
+
+
+@router.get("/blobs/{sha256}", dependencies=[require("ingest")], response_class=Response)
+def get_blob(session: SessionDep, blobs: BlobsDep, sha256: str):
+    data, content_type = interactions.read_blob(session, blobs, sha256)
+    return Response(data, media_type=content_type, headers={"Cache-Control": "public, max-age=31536000, immutable"})
+
+
+@router.get("/stats", dependencies=[require("ingest")])
+def get_stats(session: SessionDep):
+    return interactions.stats(session)
+
+
+__all__ = ["router", "ProblemError"]

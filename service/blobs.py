@@ -1,0 +1,176 @@
+"""The blob store: create-once writes of bytes under their sha256, on a directory or on S3."""
+
+import hashlib
+import os
+import tempfile
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Protocol
+from urllib.parse import urlparse
+
+from service.config import Settings
+
+
+def sha256_hex(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+class BlobStore(Protocol):
+    def put(self, key: str, data: bytes) -> bool:
+        """Store `data` under `key` unless it is there already; True if this call wrote it."""
+
+    def get(self, key: str) -> bytes:
+        """The bytes under `key`; KeyError if none."""
+
+    def exists(self, key: str) -> bool: ...
+
+    def delete(self, key: str) -> None: ...
+
+    def keys(self, older_than_s: float = 0.0) -> Iterator[str]:
+        """Every key, or those last written more than `older_than_s` seconds ago."""
+
+    def ping(self) -> None:
+        """Raise if the store cannot be reached."""
+
+
+class LocalBlobStore:
+    """A directory: `ab/cd/abcd...`. A write goes to a temporary file, then is linked into place,
+    so a reader never sees a partial blob and a second writer of the same key does nothing."""
+
+    def __init__(self, root: Path, fsync: bool = True):
+        self.root = Path(root)
+        self.root.mkdir(parents=True, exist_ok=True)
+        self.tmp = self.root / ".tmp"
+        self.tmp.mkdir(exist_ok=True)
+        self.fsync = fsync
+
+    def _path(self, key: str) -> Path:
+        if len(key) < 8 or not all(c in "0123456789abcdef" for c in key):
+            raise KeyError(key)  # keys are our hashes, never client paths
+        return self.root / key[:2] / key[2:4] / key
+
+    def put(self, key: str, data: bytes) -> bool:
+        path = self._path(key)
+        if path.exists():
+            return False
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=self.tmp)
+        try:
+            with os.fdopen(fd, "wb") as f:
+                f.write(data)
+                if self.fsync:
+                    f.flush()
+                    os.fsync(f.fileno())
+            try:
+                os.link(tmp, path)
+            except FileExistsError:
+                return False
+            if self.fsync:
+                dir_fd = os.open(path.parent, os.O_RDONLY)
+                try:
+                    os.fsync(dir_fd)
+                finally:
+                    os.close(dir_fd)
+            return True
+        finally:
+            os.unlink(tmp)
+
+    def get(self, key: str) -> bytes:
+        try:
+            return self._path(key).read_bytes()
+        except FileNotFoundError:
+            raise KeyError(key) from None
+
+    def exists(self, key: str) -> bool:
+        return self._path(key).exists()
+
+    def delete(self, key: str) -> None:
+        self._path(key).unlink(missing_ok=True)
+
+    def keys(self, older_than_s: float = 0.0) -> Iterator[str]:
+        cutoff = time.time() - older_than_s
+        for path in self.root.glob("??/??/*"):
+            if path.stat().st_mtime <= cutoff:
+                yield path.name
+
+    def ping(self) -> None:
+        if not os.access(self.root, os.W_OK):
+            raise OSError(f"blob directory {self.root} is not writable")
+
+
+class S3BlobStore:
+    """An S3-compatible bucket (S3, MinIO, SeaweedFS). Create-once by a conditional put."""
+
+    def __init__(self, bucket: str, prefix: str = "", endpoint_url: str | None = None, region: str = "us-east-1"):
+        import boto3
+        from botocore.config import Config
+
+        self.bucket = bucket
+        self.prefix = prefix.strip("/") + "/" if prefix.strip("/") else ""
+        self.client = boto3.client(
+            "s3",
+            endpoint_url=endpoint_url,
+            region_name=region,
+            config=Config(retries={"max_attempts": 5, "mode": "standard"}, max_pool_connections=32),
+        )
+
+    def _key(self, key: str) -> str:
+        return self.prefix + key
+
+    def put(self, key: str, data: bytes) -> bool:
+        from botocore.exceptions import ClientError
+
+        if self.exists(key):
+            return False
+        try:
+            self.client.put_object(Bucket=self.bucket, Key=self._key(key), Body=data, IfNoneMatch="*")
+        except ClientError as e:
+            if e.response.get("Error", {}).get("Code") in ("PreconditionFailed", "ConditionalRequestConflict"):
+                return False
+            raise
+        return True
+
+    def get(self, key: str) -> bytes:
+        from botocore.exceptions import ClientError
+
+        try:
+            return self.client.get_object(Bucket=self.bucket, Key=self._key(key))["Body"].read()
+        except ClientError as e:
+            if e.response.get("Error", {}).get("Code") in ("NoSuchKey", "404"):
+                raise KeyError(key) from None
+            raise
+
+    def exists(self, key: str) -> bool:
+        from botocore.exceptions import ClientError
+
+        try:
+            self.client.head_object(Bucket=self.bucket, Key=self._key(key))
+            return True
+        except ClientError as e:
+            if e.response.get("Error", {}).get("Code") in ("404", "NoSuchKey", "NotFound"):
+                return False
+            raise
+
+    def delete(self, key: str) -> None:
+        self.client.delete_object(Bucket=self.bucket, Key=self._key(key))
+
+    def keys(self, older_than_s: float = 0.0) -> Iterator[str]:
+        cutoff = time.time() - older_than_s
+        pages = self.client.get_paginator("list_objects_v2").paginate(Bucket=self.bucket, Prefix=self.prefix)
+        for page in pages:
+            for obj in page.get("Contents", []):
+                if obj["LastModified"].timestamp() <= cutoff:
+                    yield obj["Key"][len(self.prefix) :]
+
+    def ping(self) -> None:
+        self.client.head_bucket(Bucket=self.bucket)
+
+
+def make_blob_store(settings: Settings) -> BlobStore:
+    url = urlparse(settings.resolved_blob_url())
+    if url.scheme == "file":
+        return LocalBlobStore(Path(url.path), fsync=settings.blob_fsync)
+    if url.scheme == "s3":
+        return S3BlobStore(url.netloc, url.path, endpoint_url=settings.s3_endpoint_url, region=settings.s3_region)
+    raise ValueError(f"blob_url: unsupported scheme {url.scheme!r} (use file:// or s3://)")

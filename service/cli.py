@@ -1,0 +1,120 @@
+"""The `curiosity` command line."""
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from service.config import Settings, get_settings
+from service.db import Database
+
+app = typer.Typer(help="Curiosity: robots' interactions in, a learned visual representation out.",
+                  no_args_is_help=True)
+keys_app = typer.Typer(help="Create, list and revoke API keys.", no_args_is_help=True)
+db_app = typer.Typer(help="Database schema migrations.", no_args_is_help=True)
+blobs_app = typer.Typer(help="Blob store maintenance.", no_args_is_help=True)
+app.add_typer(keys_app, name="keys")
+app.add_typer(db_app, name="db")
+app.add_typer(blobs_app, name="blobs")
+
+DataDir = Annotated[Optional[Path], typer.Option("--data-dir", help="Data directory (embedded default)")]
+
+
+def settings_with(data_dir: Path | None = None, **overrides) -> Settings:
+    """Put what the command line names into the environment, so that these settings reach every
+    module and every child process (workers) alike."""
+    import os
+
+    if data_dir is not None:
+        overrides["data_dir"] = data_dir
+    for name, value in overrides.items():
+        if value is not None:
+            os.environ[f"CURIOSITY_{name.upper()}"] = str(value)
+    get_settings.cache_clear()
+    return get_settings()
+
+
+@app.command()
+def serve(
+    data_dir: DataDir = None,
+    host: Annotated[Optional[str], typer.Option(help="Address to bind")] = None,
+    port: Annotated[Optional[int], typer.Option(help="REST port")] = None,
+    grpc_port: Annotated[Optional[int], typer.Option("--grpc-port", help="gRPC port")] = None,
+):
+    """Serve REST and gRPC together (the embedded default needs no other server)."""
+    import asyncio
+
+    from service.serve import serve as run
+
+    settings = settings_with(data_dir, host=host, port=port, grpc_port=grpc_port)
+    asyncio.run(run(settings))
+
+
+@db_app.command("upgrade")
+def db_upgrade(data_dir: DataDir = None, revision: str = "head"):
+    """Apply migrations up to REVISION (production runs this once per release)."""
+    from service.db import upgrade
+
+    settings = settings_with(data_dir)
+    upgrade(settings.resolved_database_url(), revision)
+    typer.echo(f"database at {revision}")
+
+
+def _database(data_dir) -> Database:
+    return Database(settings_with(data_dir))
+
+
+@keys_app.command("create")
+def keys_create(
+    scopes: Annotated[str, typer.Option(help="Comma-separated: ingest, train, infer, admin")],
+    name: Annotated[str, typer.Option(help="Who or what the key is for")] = "",
+    data_dir: DataDir = None,
+):
+    """Create a key; the secret is printed once, as the last line."""
+    from service import keys
+
+    with _database(data_dir).session() as session:
+        row, secret = keys.create_key(session, scopes=scopes.split(","), name=name)
+        typer.echo(f"key {row.id} ({row.prefix}) scopes={row.scopes} name={row.name!r}", err=True)
+    typer.echo(secret)
+
+
+@keys_app.command("list")
+def keys_list(data_dir: DataDir = None):
+    """Every key: id, prefix, scopes, name, created, revoked."""
+    from service import keys
+
+    with _database(data_dir).session() as session:
+        for row in keys.list_keys(session):
+            revoked = row.revoked_at.isoformat() if row.revoked_at else "-"
+            typer.echo(f"{row.id}\t{row.prefix}\t{row.scopes}\t{row.name}\t{row.created_at.isoformat()}\t{revoked}")
+
+
+@keys_app.command("revoke")
+def keys_revoke(key_id: int, data_dir: DataDir = None):
+    """Revoke a key by id: it is refused from the next request on."""
+    from service import keys
+
+    with _database(data_dir).session() as session:
+        row = keys.revoke_key(session, key_id=key_id)
+        typer.echo(f"key {row.id} revoked")
+
+
+@blobs_app.command("sweep")
+def blobs_sweep(
+    data_dir: DataDir = None,
+    grace_s: Annotated[float, typer.Option(help="Leave blobs younger than this: their record may be committing")] = 3600,
+    dry_run: bool = False,
+):
+    """Delete blobs that no stored record refers to (left by a crash between blob and commit)."""
+    from service.blobs import make_blob_store
+    from service.sweep import sweep_orphans
+
+    settings = settings_with(data_dir)
+    with _database(data_dir).session() as session:
+        removed = sweep_orphans(session, make_blob_store(settings), grace_s=grace_s, dry_run=dry_run)
+    typer.echo(f"{'would remove' if dry_run else 'removed'} {len(removed)} orphan blob(s)")
+
+
+if __name__ == "__main__":
+    app()

@@ -1,0 +1,55 @@
+"""One typed settings class; every `CURIOSITY_` variable is a field here."""
+
+from functools import lru_cache
+from pathlib import Path
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="CURIOSITY_", extra="ignore")
+
+    data_dir: Path = Field(Path("./curiosity-data"), description="Embedded default: database, blobs, broker")
+    database_url: str | None = Field(None, description="SQLAlchemy URL; default sqlite under data_dir")
+    blob_url: str | None = Field(
+        None, description="file:///path or s3://bucket[/prefix]; default a directory under data_dir"
+    )
+    s3_endpoint_url: str | None = Field(None, description="S3-compatible endpoint (MinIO, SeaweedFS, moto)")
+    s3_region: str = "us-east-1"
+    blob_fsync: bool = Field(True, description="fsync each new local blob before its record commits")
+    admin_key: str | None = Field(None, description="Accepted as a key with the admin scope when set")
+    auto_migrate: bool | None = Field(None, description="Apply migrations at start; default on for SQLite")
+
+    host: str = "127.0.0.1"
+    port: int = 8000
+    grpc_port: int = 50051
+
+    # bounds on input
+    max_body_bytes: int = 32 * 1024 * 1024
+    max_image_bytes: int = 8 * 1024 * 1024
+    max_image_pixels: int = 4096 * 4096
+    max_images_per_record: int = 32
+    max_meta_bytes: int = 8 * 1024
+    min_poke_points: int = 3
+    max_poke_points: int = 10_000
+    max_page_size: int = 500
+    grpc_max_message_bytes: int = 16 * 1024 * 1024
+    grpc_max_stream_bytes: int = 8 * 1024 * 1024 * 1024
+    grpc_batch_records: int = Field(64, description="Records the gRPC ingest stream commits together")
+
+    def resolved_database_url(self) -> str:
+        return self.database_url or f"sqlite:///{(self.data_dir / 'curiosity.db').resolve()}"
+
+    def resolved_blob_url(self) -> str:
+        return self.blob_url or f"file://{(self.data_dir / 'blobs').resolve()}"
+
+    def should_migrate(self) -> bool:
+        if self.auto_migrate is not None:
+            return self.auto_migrate
+        return self.resolved_database_url().startswith("sqlite")
+
+
+@lru_cache
+def get_settings() -> Settings:
+    return Settings()

@@ -1,0 +1,53 @@
+"""Domain errors. Each names the problem (and the field, where there is one); REST turns them into
+application/problem+json with their status, gRPC into a status code or a per-record ack."""
+
+
+class ProblemError(Exception):
+    status = 400
+    title = "Bad request"
+
+    def __init__(self, detail: str, *, field: str | None = None, errors: list[dict] | None = None):
+        super().__init__(detail)
+        self.detail = detail
+        self.field = field
+        self.errors = errors or ([{"field": field, "message": detail}] if field else [])
+
+
+class InvalidInput(ProblemError):
+    status = 422
+    title = "Invalid input"
+
+
+class NotFound(ProblemError):
+    status = 404
+    title = "Not found"
+
+
+class Conflict(ProblemError):
+    status = 409
+    title = "Conflict"
+
+
+class PayloadTooLarge(ProblemError):
+    status = 413
+    title = "Payload too large"
+
+
+class UnsupportedMediaType(ProblemError):
+    status = 415
+    title = "Unsupported media type"
+
+
+class Unauthorized(ProblemError):
+    status = 401
+    title = "Unauthorized"
+
+
+class Forbidden(ProblemError):
+    status = 403
+    title = "Forbidden"
+
+
+class Unavailable(ProblemError):
+    status = 503
+    title = "Service unavailable"

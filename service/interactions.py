@@ -1,0 +1,109 @@
+"""Reading stored interactions: listing with filters and a cursor, one record whole, counts."""
+
+from datetime import datetime
+
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from service.blobs import BlobStore
+from service.errors import InvalidInput, NotFound
+from service.models import Blob, Interaction
+from service.records import KINDS, utc
+
+
+def to_dict(row: Interaction, with_images: bool = True) -> dict:
+    out = {
+        "id": row.id,
+        "kind": row.kind,
+        "robot_id": row.robot_id,
+        "object_id": row.object_id,
+        "captured_at": utc(row.captured_at).isoformat().replace("+00:00", "Z"),
+        "received_at": utc(row.received_at).isoformat().replace("+00:00", "Z"),
+        "meta": row.meta,
+    }
+    if row.kind == "grasp":
+        out["grasp"] = {"u": row.u, "v": row.v, "theta_deg": row.theta_deg, "success": row.success,
+                        "angle_bin": row.angle_bin}
+    elif row.kind == "push":
+        out["push"] = {k: getattr(row, k) for k in ("x_start", "y_start", "x_final", "y_final", "z_height")}
+    elif row.kind == "poke":
+        out["poke"] = {"series": row.poke_series, "slope": row.poke_slope, "intercept": row.poke_intercept}
+    if with_images:
+        out["images"] = [
+            {"role": link.role, "sha256": link.sha256, "width": link.blob.width, "height": link.blob.height,
+             "content_type": link.blob.content_type}
+            for link in row.images
+        ]
+    return out
+
+
+def _as_utc(dt: datetime | None) -> datetime | None:
+    if dt is None:
+        return None
+    if dt.tzinfo is None:
+        raise InvalidInput("a time filter needs a time zone (for example 2026-12-12T10:00:00Z)")
+    return utc(dt)
+
+
+def list_interactions(
+    session: Session,
+    *,
+    kind: str | None = None,
+    robot_id: str | None = None,
+    object_id: str | None = None,
+    since: datetime | None = None,
+    until: datetime | None = None,
+    cursor: str | None = None,
+    limit: int = 100,
+) -> dict:
+    """A page of records in arrival order; `next_cursor` fetches the next page (None at the end)."""
+    if kind is not None and kind not in KINDS:
+        raise InvalidInput(f"kind: unknown kind {kind!r} (one of {', '.join(KINDS)})", field="kind")
+    query = select(Interaction).order_by(Interaction.seq).limit(limit + 1)
+    if cursor:
+        try:
+            after = int(cursor)
+        except ValueError:
+            raise InvalidInput("cursor: not a cursor this server gave", field="cursor") from None
+        query = query.where(Interaction.seq > after)
+    for column, value in ((Interaction.kind, kind), (Interaction.robot_id, robot_id), (Interaction.object_id, object_id)):
+        if value is not None:
+            query = query.where(column == value)
+    if (since := _as_utc(since)) is not None:
+        query = query.where(Interaction.captured_at >= since)
+    if (until := _as_utc(until)) is not None:
+        query = query.where(Interaction.captured_at < until)
+    rows = session.scalars(query).all()
+    page = rows[:limit]
+    return {
+        "items": [to_dict(r) for r in page],
+        "next_cursor": str(page[-1].seq) if len(rows) > limit else None,
+    }
+
+
+def get_interaction(session: Session, interaction_id: str) -> dict:
+    row = session.scalar(select(Interaction).where(Interaction.id == interaction_id))
+    if row is None:
+        raise NotFound(f"no interaction with id {interaction_id}", field="id")
+    return to_dict(row)
+
+
+def stats(session: Session) -> dict:
+    def grouped(column):
+        return {k: n for k, n in session.execute(select(column, func.count()).group_by(column)).all() if k is not None}
+
+    counts = {kind: 0 for kind in KINDS} | grouped(Interaction.kind)
+    return {
+        "counts": counts,
+        "total": sum(counts.values()),
+        "robots": grouped(Interaction.robot_id),
+        "objects": grouped(Interaction.object_id),
+        "blobs": session.scalar(select(func.count()).select_from(Blob)),
+    }
+
+
+def read_blob(session: Session, blobs: BlobStore, sha256: str) -> tuple[bytes, str]:
+    row = session.get(Blob, sha256.lower())
+    if row is None:
+        raise NotFound(f"no blob with sha256 {sha256}", field="sha256")
+    return blobs.get(row.sha256), row.content_type

@@ -1,0 +1,77 @@
+"""API keys: created with scopes, stored as hashes, checked on every request, revoked by id."""
+
+import hashlib
+import hmac
+import secrets
+from dataclasses import dataclass
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from service.errors import Forbidden, InvalidInput, NotFound, Unauthorized
+from service.models import ApiKey, utcnow
+
+SCOPES = ("ingest", "train", "infer", "admin")
+
+
+@dataclass(frozen=True)
+class Principal:
+    key_id: int | None  # None for the settings' admin key
+    scopes: frozenset[str]
+
+    def require(self, scope: str) -> "Principal":
+        if scope not in self.scopes and "admin" not in self.scopes:
+            raise Forbidden(f"this key lacks the '{scope}' scope")
+        return self
+
+
+def _hash(secret: str) -> str:
+    # keys are 256 random bits: a plain hash is enough, no slow KDF is needed
+    return hashlib.sha256(secret.encode()).hexdigest()
+
+
+def parse_scopes(text: str) -> list[str]:
+    scopes = sorted({s.strip() for s in text.split(",") if s.strip()})
+    unknown = [s for s in scopes if s not in SCOPES]
+    if unknown or not scopes:
+        raise InvalidInput(f"scopes: {', '.join(unknown) or 'none given'}; choose from {', '.join(SCOPES)}", field="scopes")
+    return scopes
+
+
+def create_key(session: Session, *, scopes: list[str], name: str = "") -> tuple[ApiKey, str]:
+    """A new key; the secret is returned once and only its hash is kept."""
+    prefix = secrets.token_hex(4)
+    secret = f"cur_{prefix}_{secrets.token_urlsafe(32)}"
+    row = ApiKey(prefix=prefix, secret_hash=_hash(secret), scopes=",".join(parse_scopes(",".join(scopes))), name=name)
+    session.add(row)
+    session.commit()
+    return row, secret
+
+
+def list_keys(session: Session) -> list[ApiKey]:
+    return list(session.scalars(select(ApiKey).order_by(ApiKey.id)))
+
+
+def revoke_key(session: Session, *, key_id: int) -> ApiKey:
+    row = session.get(ApiKey, key_id)
+    if row is None:
+        raise NotFound(f"no key with id {key_id}")
+    row.revoked_at = row.revoked_at or utcnow()
+    session.commit()
+    return row
+
+
+def authenticate(session: Session, authorization: str | None, admin_key: str | None) -> Principal:
+    """The principal behind an `Authorization: Bearer <key>` value; Unauthorized if none."""
+    if not authorization:
+        raise Unauthorized("an API key is required: send 'Authorization: Bearer <key>'")
+    scheme, _, token = authorization.partition(" ")
+    token = token.strip()
+    if scheme.lower() != "bearer" or not token:
+        raise Unauthorized("the Authorization header must be 'Bearer <key>'")
+    if admin_key and hmac.compare_digest(token.encode(), admin_key.encode()):
+        return Principal(None, frozenset({"admin"}))
+    row = session.scalar(select(ApiKey).where(ApiKey.secret_hash == _hash(token)))
+    if row is None or row.revoked_at is not None:
+        raise Unauthorized("unknown or revoked API key")
+    return Principal(row.id, frozenset(row.scopes.split(",")))

@@ -1,0 +1,138 @@
+"""The database schema: SQLAlchemy 2 models. Alembic revisions under migrations/ follow these."""
+
+from datetime import datetime, timezone
+
+from sqlalchemy import (
+    JSON,
+    BigInteger,
+    Boolean,
+    DateTime,
+    Float,
+    ForeignKey,
+    Index,
+    Integer,
+    MetaData,
+    String,
+    Text,
+)
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
+
+# Stable constraint names so that migrations generated on SQLite and PostgreSQL agree.
+NAMING = {
+    "ix": "ix_%(column_0_label)s",
+    "uq": "uq_%(table_name)s_%(column_0_name)s",
+    "ck": "ck_%(table_name)s_%(constraint_name)s",
+    "fk": "fk_%(table_name)s_%(column_0_name)s_%(referred_table_name)s",
+    "pk": "pk_%(table_name)s",
+}
+
+
+# 64-bit on PostgreSQL; SQLite autoincrements only an INTEGER primary key
+SeqInt = BigInteger().with_variant(Integer, "sqlite")
+
+
+def utcnow() -> datetime:
+    return datetime.now(timezone.utc)
+
+
+class Base(DeclarativeBase):
+    metadata = MetaData(naming_convention=NAMING)
+
+
+class Robot(Base):
+    __tablename__ = "robots"
+
+    id: Mapped[str] = mapped_column(String(128), primary_key=True)
+    first_seen: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+class Object(Base):
+    __tablename__ = "objects"
+
+    id: Mapped[str] = mapped_column(String(128), primary_key=True)
+    first_seen: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+class Blob(Base):
+    """An image in the blob store, keyed by the sha256 of its bytes (computed by the server)."""
+
+    __tablename__ = "blobs"
+
+    sha256: Mapped[str] = mapped_column(String(64), primary_key=True)
+    size: Mapped[int] = mapped_column(Integer)
+    content_type: Mapped[str] = mapped_column(String(32))
+    width: Mapped[int] = mapped_column(Integer)
+    height: Mapped[int] = mapped_column(Integer)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+class Interaction(Base):
+    """One interaction record. Kind-specific fields are typed columns, null for other kinds."""
+
+    __tablename__ = "interactions"
+    __table_args__ = (
+        Index("ix_interactions_kind_seq", "kind", "seq"),
+        Index("ix_interactions_robot_seq", "robot_id", "seq"),
+        Index("ix_interactions_object_seq", "object_id", "seq"),
+        Index("ix_interactions_captured_at", "captured_at"),
+    )
+
+    # `seq` orders records by arrival and is the pagination cursor; `id` is the client's UUID.
+    seq: Mapped[int] = mapped_column(SeqInt, primary_key=True, autoincrement=True)
+    id: Mapped[str] = mapped_column(String(36), unique=True)
+    kind: Mapped[str] = mapped_column(String(8))
+    robot_id: Mapped[str] = mapped_column(ForeignKey("robots.id"))
+    object_id: Mapped[str | None] = mapped_column(ForeignKey("objects.id"))
+    captured_at: Mapped[datetime] = mapped_column(DateTime(timezone=True))
+    received_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    meta: Mapped[dict] = mapped_column(JSON, default=dict)
+    # sha256 of the canonical record and its image hashes: a replay matches it, a conflict does not
+    content_hash: Mapped[str] = mapped_column(String(64))
+
+    # grasp
+    u: Mapped[float | None] = mapped_column(Float)
+    v: Mapped[float | None] = mapped_column(Float)
+    theta_deg: Mapped[float | None] = mapped_column(Float)
+    success: Mapped[bool | None] = mapped_column(Boolean)
+    angle_bin: Mapped[int | None] = mapped_column(Integer)
+    # push
+    x_start: Mapped[float | None] = mapped_column(Float)
+    y_start: Mapped[float | None] = mapped_column(Float)
+    x_final: Mapped[float | None] = mapped_column(Float)
+    y_final: Mapped[float | None] = mapped_column(Float)
+    z_height: Mapped[float | None] = mapped_column(Float)
+    # poke: the raw series and the line the server fits to it
+    poke_series: Mapped[list | None] = mapped_column(JSON)
+    poke_slope: Mapped[float | None] = mapped_column(Float)
+    poke_intercept: Mapped[float | None] = mapped_column(Float)
+
+    images: Mapped[list["InteractionImage"]] = relationship(
+        order_by="InteractionImage.position", cascade="all, delete-orphan", lazy="selectin"
+    )
+
+
+class InteractionImage(Base):
+    """Links an interaction to its images, in order, each with its role."""
+
+    __tablename__ = "interaction_images"
+
+    interaction_seq: Mapped[int] = mapped_column(SeqInt, ForeignKey("interactions.seq"), primary_key=True)
+    position: Mapped[int] = mapped_column(Integer, primary_key=True)
+    role: Mapped[str] = mapped_column(String(16))
+    sha256: Mapped[str] = mapped_column(ForeignKey("blobs.sha256"), index=True)
+
+    blob: Mapped[Blob] = relationship(lazy="joined")
+
+
+class ApiKey(Base):
+    """An API key, stored as the sha256 of its secret; `prefix` identifies it to people."""
+
+    __tablename__ = "api_keys"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    prefix: Mapped[str] = mapped_column(String(16), index=True)
+    secret_hash: Mapped[str] = mapped_column(String(64), unique=True)
+    scopes: Mapped[str] = mapped_column(Text)  # comma-separated
+    name: Mapped[str] = mapped_column(String(128), default="")
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    revoked_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))

@@ -1,0 +1,167 @@
+"""The in-memory data interface between the record store and training/evaluation (no DB here).
+
+The caller (the Celery job) turns a dataset snapshot into these arrays with service/preprocess.py:
+grasp patches with `crop_patch(img, u, v, cfg["grasp_patch_px"], cfg["input_size"])`, whole
+images with `to_input(img, cfg["input_size"])`, angle bins with `angle_bin(theta_deg)`.
+Every image array is RGB uint8 (N, S, S, 3) with S = cfg["input_size"].
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import numpy as np
+import torch
+
+from service import preprocess
+
+
+@dataclass
+class TrainingData:
+    grasp_patches: np.ndarray | None = None  # (N, S, S, 3) uint8, centred on the grasp point
+    grasp_bins: np.ndarray | None = None  # (N,) int, executed angle's bin in [0, 18)
+    grasp_success: np.ndarray | None = None  # (N,) bool / 0-1
+    push_before: np.ndarray | None = None  # (N, S, S, 3) uint8
+    push_after: np.ndarray | None = None  # (N, S, S, 3) uint8
+    push_actions: np.ndarray | None = None  # (N, 5) x_start, y_start, x_final, y_final, z_height
+    poke_images: np.ndarray | None = None  # (N, S, S, 3) uint8
+    poke_targets: np.ndarray | None = None  # (N, 2) slope, intercept of the tactile line fit
+    identity_images: np.ndarray | None = None  # (M, S, S, 3) uint8: views and push before/after
+    identity_groups: np.ndarray | None = None  # (M,) int: same value = same interaction (positives)
+    ae_images: np.ndarray | None = None  # (K, S, S, 3) auto-encoder baseline; None: all images above
+
+    def counts(self) -> dict[str, int]:
+        """Usable examples per task (identity: images in groups of two or more)."""
+        n = lambda a: 0 if a is None else len(a)  # noqa: E731
+        ident = 0
+        if self.identity_groups is not None and len(self.identity_groups):
+            _, inverse, sizes = np.unique(self.identity_groups, return_inverse=True, return_counts=True)
+            ident = int((sizes[inverse] >= 2).sum()) if len(sizes) >= 2 else 0
+        return {
+            "grasp": n(self.grasp_patches),
+            "push": n(self.push_before),
+            "poke": n(self.poke_images),
+            "identity": ident,
+            "autoencoder": n(self.ae_images) if self.ae_images is not None else len(self.all_images()),
+        }
+
+    def all_images(self) -> np.ndarray:
+        parts = [a for a in (self.grasp_patches, self.push_before, self.push_after, self.poke_images,
+                             self.identity_images) if a is not None and len(a)]
+        return np.concatenate(parts) if parts else np.zeros((0, 1, 1, 3), np.uint8)
+
+    def validate(self, input_size: int) -> None:
+        """Shapes and dtypes agree; raises ValueError naming the field."""
+        pairs = {"grasp_patches": ("grasp_bins", "grasp_success"), "push_before": ("push_after", "push_actions"),
+                 "poke_images": ("poke_targets",), "identity_images": ("identity_groups",)}
+        for f in fields(self):
+            a = getattr(self, f.name)
+            if a is None:
+                continue
+            if a.ndim == 4 and (a.dtype != np.uint8 or a.shape[1:] != (input_size, input_size, 3)):
+                raise ValueError(f"{f.name}: want uint8 (N, {input_size}, {input_size}, 3), got {a.dtype} {a.shape}")
+            if a.dtype.kind == "f" and not np.isfinite(a).all():
+                raise ValueError(f"{f.name}: non-finite values")
+        for main, rest in pairs.items():
+            a = getattr(self, main)
+            for r in rest:
+                b = getattr(self, r)
+                if (a is None) != (b is None) or (a is not None and len(a) != len(b)):
+                    raise ValueError(f"{r}: must be given with {main} and have the same length")
+        if self.grasp_bins is not None and len(self.grasp_bins) and not (
+            (self.grasp_bins >= 0).all() and (self.grasp_bins < preprocess.ANGLE_BINS).all()
+        ):
+            raise ValueError("grasp_bins: outside [0, 18)")
+
+
+@dataclass
+class EvalData:
+    """Held-out objects. Retrieval queries are images with view == query_view, the gallery the rest."""
+
+    images: np.ndarray  # (N, S, S, 3) uint8
+    object_ids: np.ndarray  # (N,) int instance label
+    categories: np.ndarray  # (N,) int category label
+    views: np.ndarray  # (N,) int view index within the object's images
+    tasks: TrainingData | None = None  # held-out grasps / pushes / pokes for head metrics
+    query_view: int = 0
+
+
+def target_stats(data: TrainingData) -> dict[str, list[float]]:
+    """Per-dimension mean/std of push and poke targets (std 1 where constant): stored with the model."""
+    stats = {}
+    for name, arr in (("push", data.push_actions), ("poke", data.poke_targets)):
+        if arr is not None and len(arr):
+            std = arr.std(0)
+            stats[f"{name}_mean"] = arr.mean(0).astype(float).tolist()
+            stats[f"{name}_std"] = np.where(std > 1e-8, std, 1.0).astype(float).tolist()
+    return stats
+
+
+def standardise(arr: np.ndarray, stats: dict, name: str) -> np.ndarray:
+    return ((arr - np.asarray(stats[f"{name}_mean"])) / np.asarray(stats[f"{name}_std"])).astype(np.float32)
+
+
+def to_tensor(images: np.ndarray) -> torch.Tensor:
+    """uint8 NHWC -> normalised float NCHW through the shared preprocessing module."""
+    return torch.from_numpy(preprocess.normalize(images))
+
+
+class Sampler:
+    """Random batches per task from a numpy Generator (its state goes into checkpoints)."""
+
+    def __init__(self, data: TrainingData, stats: dict, batch_size: int, seed: int):
+        self.d, self.stats, self.bs = data, stats, batch_size
+        self.rng = np.random.default_rng(seed)
+        self.ae = data.ae_images if data.ae_images is not None else None
+        if data.identity_groups is not None and len(data.identity_groups):
+            groups = np.asarray(data.identity_groups)
+            order = np.argsort(groups, kind="stable")
+            _, starts, sizes = np.unique(groups[order], return_index=True, return_counts=True)
+            self.groups = [order[s : s + n] for s, n in zip(starts, sizes) if n >= 2]
+            self.group_of = groups
+
+    def _idx(self, n: int) -> np.ndarray:
+        return self.rng.integers(0, n, size=self.bs)  # with replacement: any dataset size works
+
+    def batch(self, task: str) -> dict[str, torch.Tensor]:
+        d = self.d
+        if task == "grasp":
+            i = self._idx(len(d.grasp_patches))
+            return {"x": to_tensor(d.grasp_patches[i]), "bin": torch.from_numpy(d.grasp_bins[i].astype(np.int64)),
+                    "success": torch.from_numpy(d.grasp_success[i].astype(np.int64))}
+        if task == "push":
+            i = self._idx(len(d.push_before))
+            return {"x": to_tensor(d.push_before[i]), "x2": to_tensor(d.push_after[i]),
+                    "y": torch.from_numpy(standardise(d.push_actions[i], self.stats, "push"))}
+        if task == "poke":
+            i = self._idx(len(d.poke_images))
+            return {"x": to_tensor(d.poke_images[i]),
+                    "y": torch.from_numpy(standardise(d.poke_targets[i], self.stats, "poke"))}
+        if task == "identity":
+            a, b, y = self.identity_pairs(self.bs)
+            return {"x": to_tensor(d.identity_images[a]), "x2": to_tensor(d.identity_images[b]),
+                    "y": torch.from_numpy(y)}
+        if task == "autoencoder":
+            pool = self.ae if self.ae is not None else d.all_images()
+            if self.ae is None:
+                self.ae = pool  # concatenate once
+            return {"x": to_tensor(pool[self._idx(len(pool))])}
+        raise ValueError(f"tasks: unknown task {task!r}")
+
+    def identity_pairs(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Half positives (two images of one interaction), half negatives (different interactions)."""
+        n_pos = n // 2
+        g = self.rng.integers(0, len(self.groups), size=n_pos)
+        a, b = [], []
+        for k in g:
+            i, j = self.rng.choice(self.groups[k], size=2, replace=False)
+            a.append(i)
+            b.append(j)
+        m = len(self.group_of)
+        na, nb = self.rng.integers(0, m, size=n - n_pos), self.rng.integers(0, m, size=n - n_pos)
+        same = self.group_of[na] == self.group_of[nb]
+        while same.any():  # redraw collisions; groups are many, so this ends quickly
+            nb[same] = self.rng.integers(0, m, size=int(same.sum()))
+            same = self.group_of[na] == self.group_of[nb]
+        y = np.concatenate([np.ones(n_pos), -np.ones(n - n_pos)]).astype(np.float32)
+        return np.concatenate([a, na]).astype(np.int64), np.concatenate([b, nb]).astype(np.int64), y

@@ -1,0 +1,200 @@
+"""The Curious Robot's shared ConvNet (paper Section 3.5, DESIGN.md "Network"), in one file.
+
+root:  conv1 96x11x11/s  ReLU LRN pool3/2 -> conv2 256x5x5 ReLU LRN pool3/2 -> conv3 384x3x3 ReLU
+       -> conv4 384x3x3 ReLU -> conv5 256x3x3 ReLU pool3/2 -> fc6 4096 ReLU -> fc7 4096 ReLU
+heads: grasp (conv4): conv 256x3x3 ReLU pool3/2 -> fc 4096 -> fc 1024 -> fc 18x2
+       push (conv3 of both images): conv 48x3x3 each, concat 96 -> fc 1024 -> fc 5
+       poke (fc6): fc 512 -> fc 2
+       identity: no parameters; cosine embedding loss on fc7 of two images
+       autoencoder (baseline only, fc7): fc -> 3 x ae_size x ae_size thumbnail
+
+Every convolution is unpadded ("valid") so the grasp head, whose fully connected layers are
+stored as convolutions, evaluated over a whole image equals patch-by-patch evaluation
+(`grasp_map`; stride and offset in `grasp_geometry`). Widths scale with cfg["width"].
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+DEPTH = {"conv3": 0, "conv4": 1, "fc6": 2, "fc7": 3}
+NEEDS = {"grasp": "conv4", "push": "conv3", "poke": "fc6", "identity": "fc7", "autoencoder": "fc7"}
+
+
+def _w(n: int, width: float) -> int:
+    return max(1, int(round(n * width)))
+
+
+def _pool_out(n: int) -> int:
+    return (n - 3) // 2 + 1
+
+
+def spatial_sizes(input_size: int, conv1_stride: int) -> dict[str, int]:
+    """Side of each map for a square input; raises ValueError if the input is too small."""
+    s = {"conv1": (input_size - 11) // conv1_stride + 1}
+    s["pool1"] = _pool_out(s["conv1"])
+    s["conv2"] = s["pool1"] - 4
+    s["pool2"] = _pool_out(s["conv2"])
+    s["conv3"] = s["pool2"] - 2
+    s["conv4"] = s["conv3"] - 2
+    s["conv5"] = s["conv4"] - 2
+    s["pool5"] = _pool_out(s["conv5"])
+    s["gr_conv1"] = s["conv4"] - 2
+    s["gr_pool"] = _pool_out(s["gr_conv1"])
+    s["pu_conv1"] = s["conv3"] - 2
+    if min(s.values()) < 1:
+        raise ValueError(f"input_size: {input_size} too small for conv1 stride {conv1_stride}: {s}")
+    return s
+
+
+class Root(nn.Module):
+    def __init__(self, cfg: dict):
+        super().__init__()
+        w, s = cfg["width"], spatial_sizes(cfg["input_size"], cfg["conv1_stride"])
+        c1, c2, c3, c4, c5, fc = (_w(n, w) for n in (96, 256, 384, 384, 256, 4096))
+        self.conv1 = nn.Conv2d(3, c1, 11, stride=cfg["conv1_stride"])
+        self.conv2 = nn.Conv2d(c1, c2, 5)
+        self.conv3 = nn.Conv2d(c2, c3, 3)
+        self.conv4 = nn.Conv2d(c3, c4, 3)
+        self.conv5 = nn.Conv2d(c4, c5, 3)
+        self.fc6 = nn.Linear(c5 * s["pool5"] ** 2, fc)
+        self.fc7 = nn.Linear(fc, fc)
+        self.lrn = nn.LocalResponseNorm(5, alpha=1e-4, beta=0.75, k=2.0)  # AlexNet's constants
+        self.dims = {"conv3": c3, "conv4": c4, "fc6": fc, "fc7": fc}
+
+    def forward(self, x: torch.Tensor, upto: str = "fc7") -> dict[str, torch.Tensor]:
+        out = {}
+        x = F.max_pool2d(self.lrn(F.relu(self.conv1(x))), 3, 2)
+        x = F.max_pool2d(self.lrn(F.relu(self.conv2(x))), 3, 2)
+        out["conv3"] = x = F.relu(self.conv3(x))
+        if DEPTH[upto] >= 1:
+            out["conv4"] = x = F.relu(self.conv4(x))
+        if DEPTH[upto] >= 2:
+            x = F.max_pool2d(F.relu(self.conv5(x)), 3, 2)
+            out["fc6"] = x = F.relu(self.fc6(x.flatten(1)))
+        if DEPTH[upto] >= 3:
+            out["fc7"] = F.relu(self.fc7(x))
+        return out
+
+
+class GraspHead(nn.Module):
+    """fc layers as convolutions: on a patch the output is 1x1, on a larger image a dense map."""
+
+    def __init__(self, cfg: dict, c_in: int):
+        super().__init__()
+        w, s = cfg["width"], spatial_sizes(cfg["input_size"], cfg["conv1_stride"])
+        self.conv1 = nn.Conv2d(c_in, _w(256, w), 3)
+        self.fc1 = nn.Conv2d(_w(256, w), _w(4096, w), s["gr_pool"])
+        self.fc2 = nn.Conv2d(_w(4096, w), _w(1024, w), 1)
+        self.fc3 = nn.Conv2d(_w(1024, w), 18 * 2, 1)
+
+    def forward(self, conv4: torch.Tensor) -> torch.Tensor:
+        """conv4 (B, C, H, W) -> logits (B, 18, 2, H', W'); 1x1 spatial for a patch."""
+        x = F.max_pool2d(F.relu(self.conv1(conv4)), 3, 2)
+        x = self.fc3(F.relu(self.fc2(F.relu(self.fc1(x)))))
+        return x.unflatten(1, (18, 2))
+
+
+class PushHead(nn.Module):
+    def __init__(self, cfg: dict, c_in: int):
+        super().__init__()
+        w, s = cfg["width"], spatial_sizes(cfg["input_size"], cfg["conv1_stride"])
+        self.conv1 = nn.Conv2d(c_in, _w(48, w), 3)  # one weight set applied to both images
+        self.fc1 = nn.Linear(2 * _w(48, w) * s["pu_conv1"] ** 2, _w(1024, w))
+        self.fc2 = nn.Linear(_w(1024, w), 5)
+
+    def forward(self, conv3_a: torch.Tensor, conv3_b: torch.Tensor) -> torch.Tensor:
+        x = torch.cat([F.relu(self.conv1(conv3_a)), F.relu(self.conv1(conv3_b))], 1)
+        return self.fc2(F.relu(self.fc1(x.flatten(1))))
+
+
+class PokeHead(nn.Module):
+    def __init__(self, cfg: dict, c_in: int):
+        super().__init__()
+        self.fc1 = nn.Linear(c_in, _w(512, cfg["width"]))
+        self.fc2 = nn.Linear(_w(512, cfg["width"]), 2)
+
+    def forward(self, fc6: torch.Tensor) -> torch.Tensor:
+        return self.fc2(F.relu(self.fc1(fc6)))
+
+
+class Decoder(nn.Module):
+    """Auto-encoder baseline: fc7 -> a normalised ae_size x ae_size thumbnail of the input."""
+
+    def __init__(self, cfg: dict, c_in: int):
+        super().__init__()
+        self.size = cfg["ae_size"]
+        self.fc1 = nn.Linear(c_in, 3 * self.size**2)
+
+    def forward(self, fc7: torch.Tensor) -> torch.Tensor:
+        return self.fc1(fc7).unflatten(1, (3, self.size, self.size))
+
+
+class CuriousNet(nn.Module):
+    def __init__(self, cfg: dict):
+        super().__init__()
+        self.cfg = dict(cfg)
+        self.root = Root(cfg)
+        d = self.root.dims
+        self.heads = nn.ModuleDict(
+            {
+                "grasp": GraspHead(cfg, d["conv4"]),
+                "push": PushHead(cfg, d["conv3"]),
+                "poke": PokeHead(cfg, d["fc6"]),
+                "autoencoder": Decoder(cfg, d["fc7"]),
+            }
+        )
+
+    def forward(self, x: torch.Tensor, x2: torch.Tensor | None = None, task: str = "embed") -> dict:
+        """Root features of x (and of x2 through the shared-weight twin) up to what `task` needs,
+        plus the head's output under the task's name. task "embed" returns fc7 only."""
+        upto = NEEDS.get(task, "fc7")
+        out = self.root(x, upto)
+        out2 = self.root(x2, upto) if x2 is not None else None
+        if task == "grasp":
+            out["grasp"] = self.heads["grasp"](out["conv4"]).flatten(3).squeeze(3)  # (B, 18, 2)
+        elif task == "push":
+            out["push"] = self.heads["push"](out["conv3"], out2["conv3"])
+        elif task == "poke":
+            out["poke"] = self.heads["poke"](out["fc6"])
+        elif task == "autoencoder":
+            out["autoencoder"] = self.heads["autoencoder"](out["fc7"])
+        if out2 is not None:
+            out.update({f"{k}_2": v for k, v in out2.items()})
+        return out
+
+    def grasp_map(self, image: torch.Tensor) -> torch.Tensor:
+        """(B, 3, H, W) at network scale, H, W >= input_size -> success probability (B, 18, H', W')."""
+        logits = self.heads["grasp"](self.root(image, "conv4")["conv4"])
+        return torch.softmax(logits, dim=2)[:, :, 1]
+
+
+def grasp_geometry(cfg: dict) -> dict[str, int]:
+    """Dense grasp map cell (i, j) == the patch whose top-left pixel is (stride*j, stride*i), i.e.
+    centred at (offset + stride*j, offset + stride*i) in network-scale pixels (see crop_patch)."""
+    stride = cfg["conv1_stride"] * 2 * 2 * 2  # conv1, pool1, pool2, grasp pool
+    return {"stride": stride, "offset": (cfg["input_size"] - 1) / 2, "patch": cfg["input_size"]}
+
+
+def init_gaussian(model: nn.Module, std: float | None = None) -> None:
+    """Gaussian init (paper): N(0, std^2), or with std=None N(0, 2/fan_in) so a ReLU stack keeps its
+    signal at any width (a fixed 0.01 vanishes through eight layers). Biases zero."""
+    for m in model.modules():
+        if isinstance(m, (nn.Conv2d, nn.Linear)):
+            fan_in = m.weight[0].numel()
+            nn.init.normal_(m.weight, 0.0, std if std is not None else math.sqrt(2.0 / fan_in))
+            nn.init.zeros_(m.bias)
+
+
+def build_model(cfg: dict, seed: int | None = None) -> CuriousNet:
+    """The network for a config (presets.make_config), Gaussian-initialised from cfg seed."""
+    gen_state = torch.random.get_rng_state()
+    torch.manual_seed(cfg.get("seed", 0) if seed is None else seed)
+    model = CuriousNet(cfg)
+    init_gaussian(model, cfg.get("init_std"))
+    torch.random.set_rng_state(gen_state)  # building a model must not disturb the caller's RNG
+    return model
