@@ -35,25 +35,50 @@ def _png_size(data: bytes) -> tuple[int, int]:
 
 
 def _jpeg_size(data: bytes) -> tuple[int, int]:
-    i = 2
-    while i + 4 <= len(data):
+    """Walk every marker segment and the entropy-coded data to the end-of-image marker.
+
+    libjpeg decodes a damaged stream with a warning that OpenCV drops, so the structure is checked
+    here: truncation and broken markers are refused. (JPEG has no checksum: damage that keeps the
+    structure intact cannot be told from a valid image by anyone.)"""
+    size = None
+    i, n = 2, len(data)
+    while True:
+        if i + 2 > n:
+            raise ValueError("truncated (no end-of-image marker)")
         if data[i] != 0xFF:
-            raise ValueError("JPEG marker expected")
+            raise ValueError(f"corrupt: marker expected at byte {i}")
         marker = data[i + 1]
         if marker == 0xFF:  # fill byte
             i += 1
             continue
-        if marker in (0x01, *range(0xD0, 0xD8)):  # markers without a length
+        if marker == 0xD9:  # end of image
+            if size is None:
+                raise ValueError("corrupt: no frame header")
+            return size
+        if marker == 0x01 or 0xD0 <= marker <= 0xD7:  # markers without a length
             i += 2
             continue
+        if marker < 0xC0:
+            raise ValueError(f"corrupt: invalid marker 0x{marker:02X} at byte {i}")
+        if i + 4 > n:
+            raise ValueError("truncated")
         (length,) = struct.unpack(">H", data[i + 2 : i + 4])
         if marker in JPEG_SOF:
-            if i + 9 > len(data):
-                break
+            if i + 9 > n:
+                raise ValueError("truncated")
             height, width = struct.unpack(">HH", data[i + 5 : i + 9])
-            return width, height
+            size = (width, height)
         i += 2 + length
-    raise ValueError("JPEG has no frame header")
+        if marker == 0xDA:  # start of scan: entropy-coded data runs to the next real marker
+            while True:
+                i = data.find(b"\xff", i)
+                if i < 0 or i + 1 >= n:
+                    raise ValueError("truncated (scan data ends without a marker)")
+                following = data[i + 1]
+                if following == 0x00 or 0xD0 <= following <= 0xD7:  # stuffed byte, restart marker
+                    i += 2
+                    continue
+                break
 
 
 def inspect_image(data: bytes, field: str = "image") -> ImageInfo:
@@ -66,13 +91,13 @@ def inspect_image(data: bytes, field: str = "image") -> ImageInfo:
     if data.startswith(PNG_MAGIC):
         content_type, read_size, complete = "image/png", _png_size, data.endswith(PNG_IEND)
     elif data.startswith(JPEG_MAGIC):
-        content_type, read_size, complete = "image/jpeg", _jpeg_size, data.rstrip(b"\x00").endswith(b"\xff\xd9")
+        content_type, read_size, complete = "image/jpeg", _jpeg_size, True  # the walk checks the end
     else:
         raise InvalidInput(f"{field}: not a PNG or JPEG image", field=field)
     try:
         width, height = read_size(data)
     except (ValueError, struct.error) as e:
-        raise InvalidInput(f"{field}: corrupt {content_type} header ({e})", field=field) from None
+        raise InvalidInput(f"{field}: {content_type} is {e}", field=field) from None
     if width == 0 or height == 0:
         raise InvalidInput(f"{field}: image has no pixels", field=field)
     if width * height > settings.max_image_pixels:

@@ -16,7 +16,7 @@ from service.errors import InvalidInput, PayloadTooLarge
 KINDS = ("grasp", "push", "poke", "views")
 ANGLE_BINS = 18
 
-Name = Annotated[str, StringConstraints(min_length=1, max_length=128, pattern=r"^[A-Za-z0-9._:/-]+$")]
+Name = Annotated[str, StringConstraints(min_length=1, max_length=128, pattern=r"^[A-Za-z0-9][A-Za-z0-9._:-]*$")]
 
 
 class Strict(BaseModel):

@@ -1,0 +1,105 @@
+"""Fixtures: the two backends (SQLite + a directory; PostgreSQL + a real S3 server on loopback),
+each made fresh with a unique name and removed after."""
+
+import os
+import shutil
+import subprocess
+import sys
+import time
+import uuid
+
+import httpx
+import psycopg
+import pytest
+
+from tests.support import Server, free_port
+
+PG_ADMIN_URL = os.environ.get("CURIOSITY_TEST_POSTGRES_URL", "postgresql://postgres@127.0.0.1:5432/test")
+S3_ENV = {"AWS_ACCESS_KEY_ID": "test", "AWS_SECRET_ACCESS_KEY": "test", "AWS_DEFAULT_REGION": "us-east-1"}
+
+
+@pytest.fixture(scope="session")
+def s3_endpoint(tmp_path_factory):
+    """moto's S3-compatible server as a real process on a loopback port."""
+    exe = shutil.which("moto_server")
+    if exe is None:
+        pytest.fail("moto_server is not installed (pip install 'moto[server]')")
+    port = free_port()
+    proc = subprocess.Popen([exe, "-H", "127.0.0.1", "-p", str(port)], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    url = f"http://127.0.0.1:{port}"
+    for _ in range(200):
+        try:
+            httpx.get(url, timeout=1)
+            break
+        except httpx.HTTPError:
+            time.sleep(0.1)
+    os.environ.update(S3_ENV)
+    yield url
+    proc.terminate()
+    proc.wait()
+
+
+@pytest.fixture(scope="module")
+def pg_database():
+    """A new PostgreSQL database with a unique name; dropped after."""
+    name = f"curiosity_test_{uuid.uuid4().hex[:12]}"
+    with psycopg.connect(PG_ADMIN_URL, autocommit=True) as conn:
+        conn.execute(f'CREATE DATABASE "{name}"')
+    base = PG_ADMIN_URL.rsplit("/", 1)[0]
+    yield f"{base}/{name}"
+    with psycopg.connect(PG_ADMIN_URL, autocommit=True) as conn:
+        conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+
+
+@pytest.fixture(scope="module")
+def s3_bucket(s3_endpoint):
+    import boto3
+
+    name = f"curiosity-test-{uuid.uuid4().hex[:12]}"
+    client = boto3.client("s3", endpoint_url=s3_endpoint, region_name="us-east-1")
+    client.create_bucket(Bucket=name)
+    yield name
+    for page in client.get_paginator("list_objects_v2").paginate(Bucket=name):
+        for obj in page.get("Contents", []):
+            client.delete_object(Bucket=name, Key=obj["Key"])
+    client.delete_bucket(Bucket=name)
+
+
+@pytest.fixture(scope="module", params=["sqlite-local", "postgres-s3"])
+def backend_env(request) -> dict:
+    """Settings (as CURIOSITY_ variables) for one backend; the embedded default needs none.
+    PostgreSQL is migrated by `curiosity db upgrade`, as in production."""
+    if request.param == "sqlite-local":
+        return {}
+    url = request.getfixturevalue("pg_database")
+    bucket = request.getfixturevalue("s3_bucket")
+    endpoint = request.getfixturevalue("s3_endpoint")
+    env = {"CURIOSITY_DATABASE_URL": url, "CURIOSITY_BLOB_URL": f"s3://{bucket}/blobs",
+           "CURIOSITY_S3_ENDPOINT_URL": endpoint, **S3_ENV}
+    subprocess.run([sys.executable, "-m", "service.cli", "db", "upgrade"], env={**os.environ, **env}, check=True,
+                   capture_output=True)
+    return env
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory, backend_env):
+    """A live `curiosity serve` on the backend, with small limits so that limit tests stay quick.
+    Shared by a module's tests: each makes records with fresh ids and compares counts."""
+    env = {"CURIOSITY_MAX_BODY_BYTES": str(4 << 20), "CURIOSITY_MAX_IMAGE_BYTES": str(2 << 20),
+           "CURIOSITY_GRPC_MAX_MESSAGE_BYTES": str(4 << 20), **backend_env}
+    srv = Server(tmp_path_factory.mktemp("serve"), env).start()
+    yield srv
+    srv.stop()
+
+
+@pytest.fixture(scope="module")
+def blob_store(server):
+    """The server's blob store, opened from the test process to look inside it."""
+    from service.blobs import LocalBlobStore, S3BlobStore
+
+    url = server.env.get("CURIOSITY_BLOB_URL")
+    if url is None:
+        return LocalBlobStore(server.data_dir / "blobs", fsync=False)
+    bucket, _, prefix = url.removeprefix("s3://").partition("/")
+    return S3BlobStore(bucket, prefix, endpoint_url=server.env["CURIOSITY_S3_ENDPOINT_URL"])

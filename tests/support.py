@@ -1,0 +1,169 @@
+"""Test helpers: images, record factories, a live `curiosity serve` process, and the two transports."""
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import uuid
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+
+import cv2
+import grpc
+import httpx
+import numpy as np
+from google.protobuf.timestamp_pb2 import Timestamp
+
+from curiosity.v1 import ingest_pb2 as pb
+from curiosity.v1 import ingest_pb2_grpc as pbg
+
+ADMIN_KEY = "test-admin-key"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def png(width: int = 64, height: int = 48, seed: int = 0) -> bytes:
+    rng = np.random.default_rng(seed)
+    return cv2.imencode(".png", rng.integers(0, 255, (height, width, 3), dtype=np.uint8))[1].tobytes()
+
+
+def jpeg(width: int = 64, height: int = 48, seed: int = 0) -> bytes:
+    rng = np.random.default_rng(seed)
+    return cv2.imencode(".jpg", rng.integers(0, 255, (height, width, 3), dtype=np.uint8))[1].tobytes()
+
+
+def record(kind: str = "grasp", seed: int = 0, **body) -> tuple[dict, list[tuple[str, bytes]]]:
+    """A valid record of `kind` and its image parts; `body` overrides the kind's fields."""
+    rec = {
+        "id": str(uuid.UUID(int=uuid.uuid4().int)),
+        "kind": kind,
+        "robot_id": "sim-1",
+        "object_id": f"obj-{seed % 7:03d}",
+        "captured_at": "2026-12-12T10:00:00Z",
+        "meta": {"episode": seed},
+    }
+    if kind == "grasp":
+        rec["grasp"] = {"u": 32, "v": 24, "theta_deg": 30.0, "success": True} | body
+        images = [("image", png(seed=seed))]
+    elif kind == "push":
+        rec["push"] = {"x_start": 0.1, "y_start": -0.05, "x_final": 0.0, "y_final": 0.0, "z_height": 0.02} | body
+        images = [("image_before", png(seed=seed)), ("image_after", png(seed=seed + 10_000))]
+    elif kind == "poke":
+        rec["poke"] = {"series": [[0.0, 0.1], [0.001, 2.1], [0.002, 4.1], [0.003, 6.1]]} | body
+        images = [("image", png(seed=seed))]
+    else:
+        images = [("view", png(seed=seed + k)) for k in range(3)]
+    return rec, images
+
+
+# --- REST ---------------------------------------------------------------------------------------
+
+
+def multipart(rec: dict | str, images: list[tuple[str, bytes]]):
+    body = rec if isinstance(rec, str) else json.dumps(rec)
+    return [("record", (None, body, "application/json"))] + [
+        (role, (f"{role}.png", data, "image/png")) for role, data in images
+    ]
+
+
+def rest_post(client: httpx.Client, rec, images, key: str = ADMIN_KEY) -> httpx.Response:
+    return client.post("/interactions", files=multipart(rec, images), headers={"Authorization": f"Bearer {key}"})
+
+
+# --- gRPC ---------------------------------------------------------------------------------------
+
+
+def to_proto(rec: dict, images: list[tuple[str, bytes]]) -> pb.Record:
+    msg = pb.Record(id=rec["id"], robot_id=rec["robot_id"], meta_json=json.dumps(rec.get("meta", {})))
+    if rec.get("object_id") is not None:
+        msg.object_id = rec["object_id"]
+    ts = Timestamp()
+    ts.FromDatetime(datetime.fromisoformat(rec["captured_at"].replace("Z", "+00:00")).astimezone(timezone.utc))
+    msg.captured_at.CopyFrom(ts)
+    kind = rec["kind"]
+    if kind == "grasp":
+        msg.grasp.CopyFrom(pb.Grasp(**rec["grasp"]))
+    elif kind == "push":
+        msg.push.CopyFrom(pb.Push(**rec["push"]))
+    elif kind == "poke":
+        msg.poke.CopyFrom(pb.Poke(series=[pb.PokePoint(t=t, reading=r) for t, r in rec["poke"]["series"]]))
+    elif kind == "views":
+        msg.views.CopyFrom(pb.Views())
+    msg.images.extend(pb.Image(role=role, data=data) for role, data in images)
+    return msg
+
+
+ACK_STATUS = {pb.Ack.CREATED: "created", pb.Ack.DUPLICATE: "duplicate", pb.Ack.CONFLICT: "conflict",
+              pb.Ack.INVALID: "invalid"}
+
+
+def grpc_stream(target: str, messages, key: str = ADMIN_KEY) -> list[pb.Ack]:
+    with grpc.insecure_channel(target, options=[("grpc.max_send_message_length", 64 << 20)]) as channel:
+        stub = pbg.IngestServiceStub(channel)
+        return list(stub.Ingest(iter(messages), metadata=[("authorization", f"Bearer {key}")], timeout=120))
+
+
+# --- a live server ------------------------------------------------------------------------------
+
+
+@dataclass
+class Server:
+    """`curiosity serve` as a real process on loopback ports, with settings from `env`."""
+
+    data_dir: Path
+    env: dict = field(default_factory=dict)
+    port: int = field(default_factory=free_port)
+    grpc_port: int = field(default_factory=free_port)
+    proc: subprocess.Popen | None = None
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    @property
+    def grpc_target(self) -> str:
+        return f"127.0.0.1:{self.grpc_port}"
+
+    def start(self, timeout: float = 60) -> "Server":
+        env = {**os.environ, "CURIOSITY_ADMIN_KEY": ADMIN_KEY, **self.env}
+        self.log = open(self.data_dir / f"serve-{self.port}.log", "ab")
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "service.cli", "serve", "--data-dir", str(self.data_dir),
+             "--port", str(self.port), "--grpc-port", str(self.grpc_port)],
+            env=env, stdout=self.log, stderr=subprocess.STDOUT,
+        )
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"server exited: {(self.data_dir / f'serve-{self.port}.log').read_text()[-3000:]}")
+            try:
+                if httpx.get(self.url + "/healthz", timeout=1).status_code == 200:
+                    return self
+            except httpx.HTTPError:
+                time.sleep(0.1)
+        raise TimeoutError("server did not start")
+
+    def kill(self) -> None:
+        if self.proc and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGKILL)
+            self.proc.wait()
+
+    def stop(self) -> None:
+        if self.proc and self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self.kill()
+        self.log.close()
+
+    def client(self) -> httpx.Client:
+        return httpx.Client(base_url=self.url, timeout=60)

@@ -1,0 +1,25 @@
+import numpy as np
+import pytest
+import torch
+
+from workers import synthetic
+from workers.presets import make_config
+
+TINY = dict(input_size=57, conv1_stride=1, width=1 / 32, batch_size=8, stage1_iters=3, stage2_cycles=3,
+            checkpoint_every=1, threads=1, lr=1e-3, seed=0)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    torch.set_num_threads(1)  # the test machine is shared
+
+
+@pytest.fixture
+def tiny_cfg():
+    return make_config("cpu", **TINY)
+
+
+@pytest.fixture(scope="session")
+def tiny_data():
+    objs = synthetic.make_objects(12, np.random.default_rng(0))
+    return synthetic.make_training_data(objs, 48, TINY["input_size"], seed=0)
