@@ -36,7 +36,8 @@ class Settings(BaseSettings):
     max_page_size: int = 500
     grpc_max_message_bytes: int = 16 * 1024 * 1024
     grpc_max_stream_bytes: int = 8 * 1024 * 1024 * 1024
-    grpc_batch_records: int = Field(64, description="Records the gRPC ingest stream commits together")
+    grpc_stream_window: int = Field(256, description="Records of one gRPC stream in flight before acks")
+    ingest_batch_records: int = Field(64, description="Most records the writer commits together")
 
     def resolved_database_url(self) -> str:
         return self.database_url or f"sqlite:///{(self.data_dir / 'curiosity.db').resolve()}"

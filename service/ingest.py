@@ -1,9 +1,9 @@
 """Storing interaction records, exactly once and whole: the domain function both transports call.
 
-Order of work for a batch: validate everything, write the blobs (create-once, content-addressed),
-then one transaction in which each record is a savepoint: its robot, object, blob rows, the record
-and its image links. A record is committed whole or not at all; a crash before the commit leaves
-only unreferenced blobs, which `curiosity blobs sweep` removes."""
+For a batch: check every record and image, write the new blobs (create-once, content-addressed)
+and make them durable with one barrier, then one transaction for the records and their links.
+A record is committed whole or not at all; a crash before the commit leaves only unreferenced
+blobs, which `curiosity blobs sweep` removes. Replays are answered without writing anything."""
 
 from dataclasses import dataclass, field
 
@@ -38,6 +38,11 @@ class Submission:
     record: RecordIn | None
     images: list[ImagePart] = field(default_factory=list)
     error: ProblemError | None = None
+    digest: str = ""  # set by prepare(): what a replay must match
+
+    @property
+    def id(self) -> str:
+        return str(self.record.id) if self.record else ""
 
 
 @dataclass
@@ -47,10 +52,11 @@ class Outcome:
     error: ProblemError | None = None
 
 
-def _prepare(sub: Submission) -> None:
-    """Check a submission's images; sets `error` instead of raising, so a batch goes on."""
-    if sub.error is not None:
-        return
+def prepare(sub: Submission) -> Submission:
+    """Check the images against the record and hash everything (CPU work: callers run it in
+    parallel before the serial write). Sets `error` instead of raising, so a batch goes on."""
+    if sub.error is not None or sub.digest:
+        return sub
     try:
         check_images(sub.record, [p.role for p in sub.images])
         counts: dict[str, int] = {}
@@ -58,26 +64,26 @@ def _prepare(sub: Submission) -> None:
             n = counts[part.role] = counts.get(part.role, 0) + 1
             part.info = inspect_image(part.data, part.role if n == 1 else f"{part.role}[{n - 1}]")
             part.sha256 = sha256_hex(part.data)
+        sub.digest = content_hash(sub.record, [(p.role, p.sha256) for p in sub.images])
     except ProblemError as e:
         sub.error = e
+    return sub
 
 
 def _insert_ignore(session: Session, table: Table, rows: list[dict]) -> None:
-    if not rows:
-        return
-    dialect = postgresql if session.get_bind().dialect.name == "postgresql" else sqlite
-    session.execute(dialect.insert(table).values(rows).on_conflict_do_nothing())
+    if rows:
+        dialect = postgresql if session.get_bind().dialect.name == "postgresql" else sqlite
+        session.execute(dialect.insert(table).on_conflict_do_nothing(), rows)
 
 
 def _interaction_row(record: RecordIn, digest: str) -> dict:
-    row = dict(
-        id=str(record.id),
-        kind=record.kind,
-        robot_id=record.robot_id,
-        object_id=record.object_id,
-        captured_at=utc(record.captured_at),
-        meta=record.meta,
-        content_hash=digest,
+    row = dict.fromkeys(
+        ["u", "v", "theta_deg", "success", "angle_bin", "x_start", "y_start", "x_final", "y_final", "z_height",
+         "poke_series", "poke_slope", "poke_intercept"]
+    )
+    row.update(
+        id=str(record.id), kind=record.kind, robot_id=record.robot_id, object_id=record.object_id,
+        captured_at=utc(record.captured_at), meta=record.meta, content_hash=digest,
     )
     if record.grasp:
         row.update(record.grasp.model_dump(), angle_bin=angle_bin(record.grasp.theta_deg))
@@ -89,81 +95,88 @@ def _interaction_row(record: RecordIn, digest: str) -> dict:
     return row
 
 
-def _existing(session: Session, ids: list[str]) -> dict[str, str]:
+def _stored_hashes(session: Session, ids: list[str]) -> dict[str, str]:
     if not ids:
         return {}
-    rows = session.execute(select(Interaction.id, Interaction.content_hash).where(Interaction.id.in_(ids)))
-    return dict(rows.all())
+    return dict(session.execute(select(Interaction.id, Interaction.content_hash).where(Interaction.id.in_(ids))).all())
 
 
-def _replay_status(stored_hash: str, digest: str) -> str:
-    return DUPLICATE if stored_hash == digest else CONFLICT
+def _replay(stored_hash: str, sub: Submission) -> Outcome:
+    return Outcome(sub.id, DUPLICATE if stored_hash == sub.digest else CONFLICT)
 
 
 def ingest(session: Session, blobs: BlobStore, submissions: list[Submission]) -> list[Outcome]:
     """Store each valid, new submission; one outcome each, in order. Commits its own transaction."""
-    for sub in submissions:
-        _prepare(sub)
-    pending: list[tuple[int, Submission, str]] = []
-    outcomes: list[Outcome | None] = [None] * len(submissions)
-    for i, sub in enumerate(submissions):
+    outcomes: dict[int, Outcome] = {}
+    valid = []
+    for i, sub in enumerate(map(prepare, submissions)):
         if sub.error is not None:
-            rid = str(sub.record.id) if sub.record else ""
-            outcomes[i] = Outcome(rid, INVALID, sub.error)
+            outcomes[i] = Outcome(sub.id, INVALID, sub.error)
         else:
-            digest = content_hash(sub.record, [(p.role, p.sha256) for p in sub.images])
-            pending.append((i, sub, digest))
+            valid.append((i, sub))
 
-    # Replays answer without touching the blob store. A read transaction of its own: SQLite's
-    # write lock is then taken by the first write below and waited for, not refused.
-    stored = _existing(session, [str(sub.record.id) for _, sub, _ in pending])
+    # A read transaction of its own: SQLite's write lock is then taken by the first write below
+    # (and waited for), never refused as a read lock's upgrade would be.
+    stored = _stored_hashes(session, [sub.id for _, sub in valid])
     session.rollback()
-    fresh = []
-    for i, sub, digest in pending:
-        rid = str(sub.record.id)
-        if rid in stored:
-            outcomes[i] = Outcome(rid, _replay_status(stored[rid], digest))
+    fresh, seen = [], set()
+    for i, sub in valid:
+        if sub.id in stored:
+            outcomes[i] = _replay(stored[sub.id], sub)
+        elif sub.id in seen:  # the same id twice in one batch: the later one is a replay of the first
+            first = next(s for _, s in fresh if s.id == sub.id)
+            outcomes[i] = _replay(first.digest, sub)
         else:
-            fresh.append((i, sub, digest))
-
-    for _, sub, _ in fresh:
-        for part in sub.images:
-            blobs.put(part.sha256, part.data)
+            seen.add(sub.id)
+            fresh.append((i, sub))
 
     if fresh:
-        for i, sub, digest in fresh:
-            outcomes[i] = _store_one(session, sub, digest)
+        blobs.put_many({p.sha256: p.data for _, sub in fresh for p in sub.images})
+        outcomes |= _store(session, fresh)
         session.commit()
-    for sub, outcome in zip(submissions, outcomes):
+    result = [outcomes[i] for i in range(len(submissions))]
+    for sub, outcome in zip(submissions, result):
         metrics.RECORDS.labels(kind=sub.record.kind if sub.record else "unknown", status=outcome.status).inc()
-    return outcomes
+    return result
 
 
-def _store_one(session: Session, sub: Submission, digest: str) -> Outcome:
-    record = sub.record
-    rid = str(record.id)
-    _insert_ignore(session, Robot.__table__, [{"id": record.robot_id}])
-    if record.object_id:
-        _insert_ignore(session, Object.__table__, [{"id": record.object_id}])
+def _store(session: Session, fresh: list[tuple[int, Submission]]) -> dict[int, Outcome]:
+    """Insert the batch's rows in a few statements; if an id was committed meanwhile by another
+    writer, fall back to one savepoint per record so that only that record becomes a replay."""
+    subs = [sub for _, sub in fresh]
+    _insert_ignore(session, Robot.__table__, [{"id": r} for r in sorted({s.record.robot_id for s in subs})])
+    _insert_ignore(session, Object.__table__,
+                   [{"id": o} for o in sorted({s.record.object_id for s in subs if s.record.object_id})])
     blob_rows = {
         p.sha256: dict(sha256=p.sha256, size=len(p.data), content_type=p.info.content_type,
                        width=p.info.width, height=p.info.height)
-        for p in sub.images
+        for s in subs for p in s.images
     }
-    _insert_ignore(session, Blob.__table__, list(blob_rows.values()))
-    savepoint = session.begin_nested()
+    _insert_ignore(session, Blob.__table__, [blob_rows[k] for k in sorted(blob_rows)])
     try:
-        seq = session.execute(
-            Interaction.__table__.insert().values(_interaction_row(record, digest)).returning(Interaction.seq)
-        ).scalar_one()
+        with session.begin_nested():
+            _insert_records(session, subs)
+        return {i: Outcome(sub.id, CREATED) for i, sub in fresh}
     except IntegrityError:
-        # the same id arrived concurrently (or earlier in this batch): it is a replay or a conflict
-        savepoint.rollback()
-        stored = _existing(session, [rid])[rid]
-        return Outcome(rid, _replay_status(stored, digest))
-    session.execute(
-        InteractionImage.__table__.insert(),
-        [dict(interaction_seq=seq, position=n, role=p.role, sha256=p.sha256) for n, p in enumerate(sub.images)],
-    )
-    savepoint.commit()
-    return Outcome(rid, CREATED)
+        pass
+    outcomes = {}
+    for i, sub in fresh:
+        try:
+            with session.begin_nested():
+                _insert_records(session, [sub])
+            outcomes[i] = Outcome(sub.id, CREATED)
+        except IntegrityError:
+            outcomes[i] = _replay(_stored_hashes(session, [sub.id])[sub.id], sub)
+    return outcomes
+
+
+def _insert_records(session: Session, subs: list[Submission]) -> None:
+    rows = [_interaction_row(s.record, s.digest) for s in subs]
+    insert = Interaction.__table__.insert().returning(Interaction.seq, sort_by_parameter_order=True)
+    seqs = session.execute(insert, rows).scalars().all()
+    links = [
+        dict(interaction_seq=seq, position=n, role=p.role, sha256=p.sha256)
+        for seq, sub in zip(seqs, subs)
+        for n, p in enumerate(sub.images)
+    ]
+    session.execute(InteractionImage.__table__.insert(), links)

@@ -8,6 +8,8 @@ process imports this module.
 
 from __future__ import annotations
 
+import math
+
 import cv2
 import numpy as np
 
@@ -39,8 +41,8 @@ def crop_patch(img: np.ndarray, u: float, v: float, patch_px: int, out_size: int
     """Square patch of patch_px pixels centred on (u, v) (column, row), edge-replicated past borders,
     resized to out_size. Centre convention: pixel (u, v) lands at index (patch_px - 1) / 2, the same
     convention as the dense grasp map's offset (export.py)."""
-    x0 = int(round(u - (patch_px - 1) / 2))
-    y0 = int(round(v - (patch_px - 1) / 2))
+    x0 = math.floor(u - (patch_px - 1) / 2 + 0.5)
+    y0 = math.floor(v - (patch_px - 1) / 2 + 0.5)
     pad = max(0, -x0, -y0, x0 + patch_px - img.shape[1], y0 + patch_px - img.shape[0])
     if pad:
         img = cv2.copyMakeBorder(img, pad, pad, pad, pad, cv2.BORDER_REPLICATE)
@@ -50,8 +52,9 @@ def crop_patch(img: np.ndarray, u: float, v: float, patch_px: int, out_size: int
 
 
 def angle_bin(theta_deg: float) -> int:
-    """DESIGN.md: bin = round(theta / 10) mod 18."""
-    return int(round(theta_deg / 10.0)) % ANGLE_BINS
+    """DESIGN.md: bin = round(theta / 10) mod 18, halves rounded up (5 deg -> bin 1; Python's round
+    would send 5 to 0 and 15 to 2)."""
+    return math.floor(theta_deg / 10.0 + 0.5) % ANGLE_BINS
 
 
 def normalize(images: np.ndarray) -> np.ndarray:

@@ -15,7 +15,7 @@ log = logging.getLogger("curiosity.serve")
 async def serve(settings: Settings) -> None:
     app = create_app(settings)
     state = app.state
-    grpc_server, grpc_port = build_server(state.db, state.blobs, settings, settings.host, settings.grpc_port)
+    grpc_server, grpc_port = build_server(state.db, state.writer, settings, settings.host, settings.grpc_port)
     config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level="warning", lifespan="off")
     rest = uvicorn.Server(config)
     await grpc_server.start()
@@ -26,4 +26,5 @@ async def serve(settings: Settings) -> None:
         await rest.serve()  # returns on SIGINT/SIGTERM
     finally:
         await grpc_server.stop(grace=5)
+        state.writer.close()
         state.db.dispose()

@@ -10,6 +10,7 @@ from service.blobs import BlobStore
 from service.config import Settings
 from service.db import Database
 from service.keys import Principal, authenticate
+from service.writer import Writer
 
 
 def get_db(request: Request) -> Database:
@@ -25,6 +26,10 @@ def get_blobs(request: Request) -> BlobStore:
     return request.app.state.blobs
 
 
+def get_writer(request: Request) -> Writer:
+    return request.app.state.writer
+
+
 def get_settings_dep(request: Request) -> Settings:
     return request.app.state.settings
 
@@ -33,6 +38,7 @@ SessionDep = Annotated[Session, Depends(get_session)]
 BlobsDep = Annotated[BlobStore, Depends(get_blobs)]
 SettingsDep = Annotated[Settings, Depends(get_settings_dep)]
 DatabaseDep = Annotated[Database, Depends(get_db)]
+WriterDep = Annotated[Writer, Depends(get_writer)]
 
 
 def require(scope: str):

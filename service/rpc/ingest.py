@@ -1,8 +1,9 @@
-"""IngestService: a bidirectional stream of records in and one ack per record out.
+"""IngestService: a bidirectional stream of records in and one ack per record out, in order.
 
-Records that arrive together are stored together (one transaction, a savepoint each, through the
-same domain function as POST /interactions), so a stream pays one commit per batch, not per record.
-An ack is sent only after its record is committed."""
+Records are checked in parallel as they arrive and stored through the same writer as
+POST /interactions, so a stream's records share commits. An ack is sent only once its record is
+committed; a client that reconnects resends what was not acked and gets `duplicate` for any
+record that was committed before its ack was lost."""
 
 import asyncio
 from datetime import timezone
@@ -51,18 +52,22 @@ def to_submission(msg: pb.Record) -> Submission:
         return Submission(record=None, images=images, error=e)
 
 
-class IngestServicer(pbg.IngestServiceServicer):
-    def __init__(self, db, blobs, settings):
-        self.db, self.blobs, self.settings = db, blobs, settings
+def _prepared(msg: pb.Record) -> Submission:
+    return ingest.prepare(to_submission(msg))
 
-    def _store(self, submissions: list[Submission]) -> list[ingest.Outcome]:
-        with self.db.session() as session:
-            return ingest.ingest(session, self.blobs, submissions)
+
+class IngestServicer(pbg.IngestServiceServicer):
+    def __init__(self, db, writer, settings):
+        self.db, self.writer, self.settings = db, writer, settings
+
+    async def _store(self, msg: pb.Record) -> ingest.Outcome:
+        submission = await asyncio.get_running_loop().run_in_executor(None, _prepared, msg)
+        return await asyncio.wrap_future(self.writer.submit(submission))
 
     async def Ingest(self, request_iterator, context):
         await authorize(context, self.db, self.settings, "ingest")
         budget = self.settings.grpc_max_stream_bytes
-        queue: asyncio.Queue = asyncio.Queue(maxsize=4 * self.settings.grpc_batch_records)
+        in_flight: asyncio.Queue = asyncio.Queue(maxsize=self.settings.grpc_stream_window)
 
         async def read():
             used = 0
@@ -70,36 +75,24 @@ class IngestServicer(pbg.IngestServiceServicer):
                 async for msg in request_iterator:
                     used += msg.ByteSize()
                     if used > budget:
-                        await queue.put(grpc.StatusCode.RESOURCE_EXHAUSTED)
+                        await in_flight.put(grpc.StatusCode.RESOURCE_EXHAUSTED)
                         return
-                    await queue.put(msg)
+                    await in_flight.put((msg.id, asyncio.ensure_future(self._store(msg))))
             finally:
-                await queue.put(_END)
+                await in_flight.put(_END)
 
         reader = asyncio.create_task(read())
         index = 0
         try:
-            while True:
-                item = await queue.get()
-                batch = []
-                while item is not _END and not isinstance(item, grpc.StatusCode):
-                    batch.append(item)
-                    if len(batch) >= self.settings.grpc_batch_records or queue.empty():
-                        break
-                    item = queue.get_nowait()
-                if batch:
-                    outcomes = await asyncio.to_thread(self._store, [to_submission(m) for m in batch])
-                    for msg, outcome in zip(batch, outcomes):
-                        reason = outcome.error.detail if outcome.error else ""
-                        if outcome.status == ingest.CONFLICT:
-                            reason = f"id: interaction {msg.id} was stored before with other content"
-                        yield pb.Ack(id=msg.id, status=STATUS[outcome.status], reason=reason, index=index)
-                        index += 1
-                if item is _END:
-                    return
+            while (item := await in_flight.get()) is not _END:
                 if isinstance(item, grpc.StatusCode):
-                    await context.abort(
-                        item, f"stream is over its budget of {budget} bytes: open a new stream for the rest"
-                    )
+                    await context.abort(item, f"stream is over its budget of {budget} bytes: open a new stream for the rest")
+                record_id, task = item
+                outcome = await task
+                reason = outcome.error.detail if outcome.error else ""
+                if outcome.status == ingest.CONFLICT:
+                    reason = f"id: interaction {record_id} was stored before with other content"
+                yield pb.Ack(id=record_id, status=STATUS[outcome.status], reason=reason, index=index)
+                index += 1
         finally:
             reader.cancel()

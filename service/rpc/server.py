@@ -9,7 +9,7 @@ from curiosity.v1 import ingest_pb2, ingest_pb2_grpc
 from service.rpc.ingest import IngestServicer
 
 
-def build_server(db, blobs, settings, host: str, port: int) -> tuple[grpc.aio.Server, int]:
+def build_server(db, writer, settings, host: str, port: int) -> tuple[grpc.aio.Server, int]:
     """A started-to-be server bound to host:port (0 picks a free port); returns it and its port."""
     server = grpc.aio.server(
         options=[
@@ -17,7 +17,7 @@ def build_server(db, blobs, settings, host: str, port: int) -> tuple[grpc.aio.Se
             ("grpc.max_send_message_length", settings.grpc_max_message_bytes),
         ]
     )
-    ingest_pb2_grpc.add_IngestServiceServicer_to_server(IngestServicer(db, blobs, settings), server)
+    ingest_pb2_grpc.add_IngestServiceServicer_to_server(IngestServicer(db, writer, settings), server)
     health = health_aio.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health, server)
     names = [ingest_pb2.DESCRIPTOR.services_by_name["IngestService"].full_name]

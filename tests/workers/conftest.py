@@ -5,8 +5,9 @@ import torch
 from workers import synthetic
 from workers.presets import make_config
 
-TINY = dict(input_size=57, conv1_stride=1, width=1 / 32, batch_size=8, stage1_iters=3, stage2_cycles=3,
-            checkpoint_every=1, threads=1, lr=1e-3, seed=0)
+# the smallest valid input at conv1 stride 1; 1/16 widths (6, 16, 24, 24, 16 maps; fc 256)
+TINY = {"input_size": 57, "conv1_stride": 1, "width": 1 / 16, "batch_size": 8, "stage1_iters": 3,
+        "stage2_cycles": 3, "checkpoint_every": 1, "threads": 1, "lr": 1e-3, "seed": 0}
 
 
 @pytest.fixture(autouse=True)

@@ -1,5 +1,6 @@
 """POST and GET /interactions, GET /blobs/{sha256}, GET /stats."""
 
+import asyncio
 from datetime import datetime
 from typing import Annotated
 
@@ -10,8 +11,8 @@ from starlette.datastructures import UploadFile
 
 from service import ingest as ingest_domain
 from service import interactions
-from service.api.deps import BlobsDep, DatabaseDep, SessionDep, SettingsDep, require
-from service.errors import Conflict, InvalidInput, ProblemError, UnsupportedMediaType
+from service.api.deps import BlobsDep, SessionDep, SettingsDep, WriterDep, require
+from service.errors import Conflict, InvalidInput, UnsupportedMediaType
 from service.ingest import ImagePart, Submission
 from service.records import loads_strict, parse_record
 
@@ -56,14 +57,10 @@ async def read_submission(request: Request, max_images: int) -> Submission:
     description=INGEST_EXAMPLE + " 201 for a new record, 200 for an exact replay, 409 for the same id with other content.",
     responses={200: {"description": "replay of a stored record"}, 409: {"description": "same id, other content"}},
 )
-async def post_interaction(request: Request, db: DatabaseDep, blobs: BlobsDep, settings: SettingsDep):
+async def post_interaction(request: Request, writer: WriterDep, settings: SettingsDep):
     submission = await read_submission(request, settings.max_images_per_record)
-
-    def store():
-        with db.session() as session:
-            return ingest_domain.ingest(session, blobs, [submission])[0]
-
-    outcome = await run_in_threadpool(store)
+    await run_in_threadpool(ingest_domain.prepare, submission)
+    outcome = await asyncio.wrap_future(writer.submit(submission))
     if outcome.status == ingest_domain.INVALID:
         raise outcome.error
     if outcome.status == ingest_domain.CONFLICT:
@@ -106,5 +103,3 @@ def get_blob(session: SessionDep, blobs: BlobsDep, sha256: str):
 def get_stats(session: SessionDep):
     return interactions.stats(session)
 
-
-__all__ = ["router", "ProblemError"]

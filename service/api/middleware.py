@@ -1,11 +1,16 @@
-"""A bound on request bodies, counted as they stream (chunked bodies too): Starlette has none."""
+"""ASGI middleware: a bound on request bodies, and request timing."""
+
+import time
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from service import metrics
 from service.errors import PayloadTooLarge
 
 
 class BodyLimit:
+    """Counted as the body streams (chunked bodies too): Starlette and FastAPI have no such bound."""
+
     def __init__(self, app: ASGIApp, max_bytes: int):
         self.app = app
         self.max_bytes = max_bytes
@@ -33,3 +38,29 @@ class BodyLimit:
             return message
 
         await self.app(scope, counting_receive, send)
+
+
+class RequestTimer:
+    """Request latency by route and status into Prometheus (plain ASGI: BaseHTTPMiddleware would
+    wrap `receive` in a task group and turn the body limit's error into an exception group)."""
+
+    def __init__(self, app: ASGIApp):
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        start = time.perf_counter()
+        status = 500
+
+        async def send_status(message: Message) -> None:
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = message["status"]
+            await send(message)
+
+        try:
+            await self.app(scope, receive, send_status)
+        finally:
+            route = getattr(scope.get("route"), "path", "unmatched")
+            metrics.REQUESTS.labels(scope["method"], route, str(status)).observe(time.perf_counter() - start)

@@ -1,0 +1,85 @@
+"""Faults lose nothing and store nothing twice: a server killed mid-stream, orphan blobs."""
+
+import os
+import subprocess
+import sys
+import time
+
+import grpc
+import httpx
+
+from curiosity.v1 import ingest_pb2_grpc as pbg
+from tests.support import ACK_STATUS, ADMIN_KEY, Server, png, to_proto
+
+N = 5000
+
+
+def tiny_grasp(k: int):
+    rec = {"id": f"00000000-0000-4000-8000-{k:012d}", "kind": "grasp", "robot_id": "sim-kill",
+           "object_id": f"obj-{k % 50}", "captured_at": "2026-12-12T10:00:00Z", "meta": {},
+           "grasp": {"u": 8, "v": 8, "theta_deg": float(k % 180), "success": k % 3 == 0}}
+    return to_proto(rec, [("image", png(16, 16, seed=k))])
+
+
+def stream_until_broken(target: str, messages, acked: set[str], on_ack=None) -> bool:
+    """Stream `messages`, recording each ack; False if the connection broke first."""
+    with grpc.insecure_channel(target) as channel:
+        stub = pbg.IngestServiceStub(channel)
+        try:
+            for ack in stub.Ingest(iter(messages), metadata=[("authorization", f"Bearer {ADMIN_KEY}")], timeout=300):
+                assert ACK_STATUS[ack.status] in ("created", "duplicate"), ack.reason
+                acked.add(ack.id)
+                if on_ack:
+                    on_ack(len(acked))
+            return True
+        except grpc.RpcError:
+            return False
+
+
+def test_kill_9_mid_stream_loses_nothing_and_stores_nothing_twice(tmp_path):
+    messages = [tiny_grasp(k) for k in range(N)]
+    srv = Server(tmp_path).start()
+    acked: set[str] = set()
+    killed_at = []
+
+    def kill_midway(count):
+        if count >= N // 3 and not killed_at:
+            killed_at.append(count)
+            srv.kill()
+
+    completed = stream_until_broken(srv.grpc_target, messages, acked, kill_midway)
+    assert not completed and N // 3 <= len(acked) < N
+    srv = Server(tmp_path, port=srv.port, grpc_port=srv.grpc_port).start()
+    try:
+        # the client resends exactly what was not acked; some of it may have been committed unacked
+        rest = [m for m in messages if m.id not in acked]
+        assert stream_until_broken(srv.grpc_target, rest, acked)
+        assert len(acked) == N
+        stats = httpx.get(srv.url + "/stats", headers={"Authorization": f"Bearer {ADMIN_KEY}"}).json()
+        assert stats["counts"]["grasp"] == N and stats["robots"] == {"sim-kill": N}
+    finally:
+        srv.stop()
+
+
+def test_sweep_removes_only_orphan_blobs(tmp_path):
+    from service.blobs import LocalBlobStore, sha256_hex
+
+    srv = Server(tmp_path).start()
+    try:
+        rec_msg = tiny_grasp(1)
+        assert stream_until_broken(srv.grpc_target, [rec_msg], set())
+    finally:
+        srv.stop()
+    store = LocalBlobStore(tmp_path / "blobs")
+    orphan = png(16, 16, seed=999)
+    store.put(sha256_hex(orphan), orphan)  # as if the server died between blob and commit
+    kept = sha256_hex(rec_msg.images[0].data)
+    past = time.time() - 7200
+    for key in (sha256_hex(orphan), kept):
+        os.utime(store._path(key), (past, past))
+
+    run = lambda *a: subprocess.run([sys.executable, "-m", "service.cli", "blobs", "sweep", "--data-dir", str(tmp_path), *a],  # noqa: E731
+                                    capture_output=True, text=True, check=True).stdout
+    assert "would remove 1" in run("--dry-run") and store.exists(sha256_hex(orphan))
+    assert "removed 1" in run()
+    assert not store.exists(sha256_hex(orphan)) and store.exists(kept)

@@ -1,0 +1,64 @@
+"""gRPC beyond the shared contract: keys, message and stream limits, health and reflection."""
+
+import grpc
+import pytest
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
+
+from tests.support import ACK_STATUS, Server, grpc_stream, png, record, to_proto
+
+
+def test_keys(server):
+    msg = to_proto(*record("grasp", seed=11))
+    with pytest.raises(grpc.RpcError) as e:
+        grpc_stream(server.grpc_target, [msg], key="wrong")
+    assert e.value.code() == grpc.StatusCode.UNAUTHENTICATED
+    with grpc.insecure_channel(server.grpc_target) as channel:
+        from curiosity.v1 import ingest_pb2_grpc
+
+        with pytest.raises(grpc.RpcError) as e:
+            list(ingest_pb2_grpc.IngestServiceStub(channel).Ingest(iter([msg]), timeout=10))
+    assert e.value.code() == grpc.StatusCode.UNAUTHENTICATED and "Bearer" in e.value.details()
+
+
+def test_message_over_the_limit_is_resource_exhausted(server):
+    rec, _ = record("views", seed=12)
+    big = [("view", png(1024, 1024, seed=s)) for s in range(3)]  # ~9 MB, over the 4 MB message limit
+    with pytest.raises(grpc.RpcError) as e:
+        grpc_stream(server.grpc_target, [to_proto(rec, big)])
+    assert e.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+
+
+def test_stream_over_its_byte_budget(tmp_path):
+    srv = Server(tmp_path, {"CURIOSITY_GRPC_MAX_STREAM_BYTES": str(200_000)}).start()
+    try:
+        messages = [to_proto(*record("grasp", seed=100 + k)) for k in range(40)]  # ~10 KB each
+        acks = []
+        with grpc.insecure_channel(srv.grpc_target) as channel:
+            from curiosity.v1 import ingest_pb2_grpc
+
+            stream = ingest_pb2_grpc.IngestServiceStub(channel).Ingest(
+                iter(messages), metadata=[("authorization", "Bearer test-admin-key")], timeout=60
+            )
+            with pytest.raises(grpc.RpcError) as e:
+                for ack in stream:
+                    acks.append(ack)
+        assert e.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED and "budget" in e.value.details()
+        assert 0 < len(acks) < 40 and all(ACK_STATUS[a.status] == "created" for a in acks)
+        # what was acked is stored; a new stream takes the rest
+        rest = grpc_stream(srv.grpc_target, messages[len(acks) : len(acks) + 10])
+        assert all(ACK_STATUS[a.status] == "created" for a in rest)
+    finally:
+        srv.stop()
+
+
+def test_health_and_reflection(server):
+    with grpc.insecure_channel(server.grpc_target) as channel:
+        health = health_pb2_grpc.HealthStub(channel)
+        for name in ["", "curiosity.v1.IngestService"]:
+            reply = health.Check(health_pb2.HealthCheckRequest(service=name), timeout=5)
+            assert reply.status == health_pb2.HealthCheckResponse.SERVING
+        reflect = reflection_pb2_grpc.ServerReflectionStub(channel)
+        (reply,) = reflect.ServerReflectionInfo(iter([reflection_pb2.ServerReflectionRequest(list_services="")]))
+        names = {s.name for s in reply.list_services_response.service}
+    assert {"curiosity.v1.IngestService", "grpc.health.v1.Health"} <= names

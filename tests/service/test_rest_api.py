@@ -1,0 +1,152 @@
+"""REST beyond the shared contract: limits on bodies, keys and scopes, listing, concurrency."""
+
+import os
+import subprocess
+import sys
+from concurrent.futures import ThreadPoolExecutor
+
+import httpx
+import pytest
+
+from tests.support import ADMIN_KEY, multipart, png, record, rest_post
+
+AUTH = {"Authorization": f"Bearer {ADMIN_KEY}"}
+
+
+def cli(server, *args) -> str:
+    env = {**os.environ, **server.env}
+    out = subprocess.run([sys.executable, "-m", "service.cli", *args, "--data-dir", str(server.data_dir)],
+                         env=env, capture_output=True, text=True, check=True)
+    return out.stdout.strip().splitlines()[-1] if out.stdout.strip() else ""
+
+
+def test_body_over_the_limit_is_413(server):
+    rec, _ = record("views", seed=1)
+    big = [("view", png(1024, 1024, seed=s)) for s in range(3)]  # ~9 MB of noise, over the 4 MB limit
+    before = server.client().get("/stats", headers=AUTH).json()
+    with server.client() as c:
+        r = rest_post(c, rec, big)
+    assert r.status_code == 413 and r.headers["content-type"] == "application/problem+json"
+    assert "limit" in r.json()["detail"]
+
+    encoded = httpx.Request("POST", "http://x", files=multipart(rec, big))
+    body = encoded.read()
+
+    def chunked():  # no content-length: the limit is counted as the body streams
+        for start in range(0, len(body), 65536):
+            yield body[start : start + 65536]
+
+    headers = {**AUTH, "content-type": encoded.headers["content-type"]}
+    with server.client() as c:
+        r = c.post("/interactions", content=chunked(), headers=headers)
+    assert r.status_code == 413 and "limit" in r.json()["detail"]
+    assert server.client().get("/stats", headers=AUTH).json() == before
+
+
+def test_not_multipart_is_415(server):
+    with server.client() as c:
+        r = c.post("/interactions", json={"id": "x"}, headers=AUTH)
+    assert r.status_code == 415 and "multipart/form-data" in r.json()["detail"]
+
+
+def test_record_part_missing(server):
+    with server.client() as c:
+        r = c.post("/interactions", files=[("image", ("a.png", png(), "image/png"))], headers=AUTH)
+    assert r.status_code == 422 and "record" in r.json()["detail"]
+
+
+def test_keys_and_scopes(server):
+    rec, images = record("grasp", seed=9001)
+    with server.client() as c:
+        assert rest_post(c, rec, images, key="x").status_code == 401
+        assert c.get("/stats", headers={"Authorization": "Basic abc"}).status_code == 401
+        r = c.post("/interactions", files=multipart(rec, images))
+        assert r.status_code == 401 and r.headers["www-authenticate"] == "Bearer"
+        assert c.get("/stats").status_code == 401
+        assert c.get("/stats", headers={"Authorization": "Bearer nope"}).status_code == 401
+
+        infer_only = cli(server, "keys", "create", "--scopes", "infer", "--name", "a viewer")
+        r = rest_post(c, rec, images, key=infer_only)
+        assert r.status_code == 403 and "ingest" in r.json()["detail"]
+
+        robot = cli(server, "keys", "create", "--scopes", "ingest", "--name", "robot 7")
+        assert rest_post(c, rec, images, key=robot).status_code == 201
+        listing = subprocess.run([sys.executable, "-m", "service.cli", "keys", "list", "--data-dir",
+                                  str(server.data_dir)], env={**os.environ, **server.env}, capture_output=True,
+                                 text=True, check=True).stdout
+        assert "robot 7" in listing and robot not in listing  # only hashes are kept
+        key_id = [line.split("\t")[0] for line in listing.splitlines() if "robot 7" in line][0]
+        cli(server, "keys", "revoke", key_id)
+        assert rest_post(c, record("grasp", seed=9002)[0], images, key=robot).status_code == 401
+
+        # health and metrics need no key
+        assert c.get("/healthz").status_code == 200
+        assert c.get("/readyz").json()["ready"] is True
+        metrics = c.get("/metrics").text
+        assert 'curiosity_records_total{kind="grasp",status="created"}' in metrics
+
+
+def test_listing_filters_and_cursor(server):
+    robot = f"lister-{os.getpid()}"
+    ids = []
+    with server.client() as c:
+        for k in range(7):
+            kind = ["grasp", "push"][k % 2]
+            rec, images = record(kind, seed=7000 + k)
+            rec["robot_id"], rec["object_id"] = robot, f"{robot}-obj-{k % 3}"
+            rec["captured_at"] = f"2026-12-0{k + 1}T00:00:00Z"
+            assert rest_post(c, rec, images).status_code == 201
+            ids.append(rec["id"])
+
+        seen, cursor = [], None
+        while True:
+            page = c.get("/interactions", params={"robot_id": robot, "limit": 3, **({"cursor": cursor} if cursor else {})},
+                         headers=AUTH).json()
+            seen += [item["id"] for item in page["items"]]
+            cursor = page["next_cursor"]
+            if cursor is None:
+                break
+        assert seen == ids
+
+        def ids_for(**params):
+            return [i["id"] for i in c.get("/interactions", params={"robot_id": robot, **params}, headers=AUTH).json()["items"]]
+
+        assert ids_for(kind="push") == ids[1::2]
+        assert ids_for(object_id=f"{robot}-obj-0") == ids[0::3]
+        assert ids_for(since="2026-12-03T00:00:00Z", until="2026-12-05T00:00:00Z") == ids[2:4]
+        assert c.get("/interactions", params={"kind": "lick"}, headers=AUTH).status_code == 422
+        assert c.get("/interactions", params={"limit": 0}, headers=AUTH).status_code == 422
+        assert c.get("/interactions", params={"limit": 100_000}, headers=AUTH).status_code == 422
+        assert c.get("/interactions", params={"cursor": "abc"}, headers=AUTH).status_code == 422
+        assert c.get("/interactions", params={"since": "yesterday"}, headers=AUTH).status_code == 422
+        assert c.get("/interactions/not-there", headers=AUTH).status_code == 404
+        assert c.get("/blobs/" + "0" * 64, headers=AUTH).status_code == 404
+
+        stats = c.get("/stats", headers=AUTH).json()
+        assert stats["robots"][robot] == 7 and stats["objects"][f"{robot}-obj-0"] == 3
+        assert set(stats["counts"]) == {"grasp", "push", "poke", "views"}
+
+
+def test_concurrent_identical_posts_make_one_record(server):
+    rec, images = record("views", seed=8000)
+    before = server.client().get("/stats", headers=AUTH).json()["counts"]["views"]
+
+    def post(_):
+        with server.client() as c:
+            return rest_post(c, rec, images).status_code
+
+    with ThreadPoolExecutor(8) as pool:
+        codes = list(pool.map(post, range(16)))
+    assert sorted(codes) == [200] * 15 + [201]
+    assert server.client().get("/stats", headers=AUTH).json()["counts"]["views"] == before + 1
+
+
+def test_openapi_documents_the_routes(server):
+    spec = server.client().get("/openapi.json").json()
+    assert {"/interactions", "/interactions/{interaction_id}", "/blobs/{sha256}", "/stats"} <= set(spec["paths"])
+
+
+@pytest.mark.parametrize("path", ["/nowhere"])
+def test_unknown_route_is_problem_json(server, path):
+    r = server.client().get(path)
+    assert r.status_code == 404 and r.headers["content-type"] == "application/problem+json"

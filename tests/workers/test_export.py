@@ -1,0 +1,68 @@
+import json
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import pytest
+import torch
+
+from service import preprocess
+from workers.export import ExportVerificationError, export_models
+from workers.network import build_model, grasp_geometry
+
+
+@pytest.fixture(scope="module")
+def exported():
+    from tests.workers.conftest import TINY
+    from workers.presets import make_config
+
+    cfg = make_config("cpu", **TINY)
+    model = build_model(cfg)
+    files, figures = export_models(model, cfg, {"model_id": "m-1", "job_id": "j-1", "dataset_snapshot": "s-1"})
+    return cfg, model, files, figures
+
+
+def test_export_verifies_parity(exported):
+    _cfg, _, files, fig = exported
+    assert fig["embed_ort_vs_torch"] <= 1e-4
+    assert fig["grasp_ort_vs_torch"] <= 1e-4 and fig["grasp_dense_vs_patches"] <= 1e-4
+    for blob in files.values():
+        onnx.checker.check_model(onnx.load_from_string(blob))
+
+
+def test_metadata(exported):
+    cfg, _, files, _ = exported
+    for blob in files.values():
+        meta = {p.key: p.value for p in onnx.load_from_string(blob).metadata_props}
+        assert meta["model_id"] == "m-1" and meta["preset"] == "cpu" and meta["dataset_snapshot"] == "s-1"
+        assert int(meta["input_size"]) == cfg["input_size"]
+        assert json.loads(meta["normalisation"])["mean"] == list(preprocess.MEAN)
+        assert int(meta["stride"]) == grasp_geometry(cfg)["stride"] == 8
+        assert float(meta["offset"]) == (cfg["input_size"] - 1) / 2
+
+
+def test_onnx_runs_at_other_sizes(exported):
+    cfg, _, files, _ = exported
+    S, st = cfg["input_size"], 8
+    embed = ort.InferenceSession(files["embed.onnx"], providers=["CPUExecutionProvider"])
+    x = preprocess.normalize(np.zeros((5, S, S, 3), np.uint8))
+    assert embed.run(None, {"images": x})[0].shape == (5, 256)
+    grasp = ort.InferenceSession(files["grasp.onnx"], providers=["CPUExecutionProvider"])
+    for h, w in [(S, S), (S + 40, S + 17), (120, 90)]:
+        p = grasp.run(None, {"image": preprocess.normalize(np.zeros((1, h, w, 3), np.uint8))})[0]
+        assert p.shape == (1, 18, (h - S) // st + 1, (w - S) // st + 1)
+        assert ((p >= 0) & (p <= 1)).all()
+
+
+class _ImageMeanNorm(torch.nn.Module):
+    def forward(self, x):
+        return x - x.mean((2, 3), keepdim=True)
+
+
+def test_non_local_network_fails_verification_with_figures(tiny_cfg):
+    model = build_model(tiny_cfg)
+    model.root.lrn = _ImageMeanNorm()  # depends on the whole image: the dense map != its patches
+    with pytest.raises(ExportVerificationError) as err:
+        export_models(model, tiny_cfg)
+    assert err.value.figures["grasp_dense_vs_patches"] > 1e-4
+    assert "grasp_dense_vs_patches" in str(err.value)

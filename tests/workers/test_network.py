@@ -1,0 +1,86 @@
+import numpy as np
+import pytest
+import torch
+from torch.testing import assert_close
+
+from workers.data import to_tensor
+from workers.network import build_model, grasp_geometry, spatial_sizes
+from workers.presets import make_config
+
+
+def _inputs():
+    return to_tensor(np.random.default_rng(0).integers(0, 256, (2, 57, 57, 3), dtype=np.uint8))
+
+
+def test_golden_forward(tiny_cfg):
+    """Values recorded from this implementation (seed 0); a change to layers, init or
+    preprocessing shows up here."""
+    m = build_model(tiny_cfg, seed=0).eval()
+    x = _inputs()
+    with torch.no_grad():
+        fc7 = m(x)["fc7"]
+        grasp = m(x, task="grasp")["grasp"]
+        push = m(x, x.flip(0), task="push")["push"]
+        poke = m(x, task="poke")["poke"]
+    assert fc7.shape == (2, 256) and grasp.shape == (2, 18, 2)
+    assert_close(fc7[:, :6], torch.tensor([[5.933060646057129, 0.0, 0.0, 0.0, 0.0, 3.5238077640533447],
+                                          [6.09224796295166, 0.0, 0.0, 0.0, 0.0, 3.74346923828125]]))
+    assert_close(fc7.sum(1), torch.tensor([564.7578125, 549.8565063476562]))
+    assert_close(grasp[:, :3], torch.tensor(
+        [[[-5.503320217132568, -2.772690773010254], [-4.690468788146973, -0.42392635345458984],
+          [-2.823875904083252, -0.9916812181472778]],
+         [[-5.731410026550293, -3.2223081588745117], [-4.645637035369873, -0.49137628078460693],
+          [-3.020026683807373, -1.0381224155426025]]]))
+    assert_close(push, torch.tensor(
+        [[-0.9119176268577576, -0.14129036664962769, 0.3661179542541504, -0.8244069814682007, 0.22428196668624878],
+         [-1.207714319229126, 0.29619669914245605, 0.7448437213897705, -0.43839484453201294, -0.04544898867607117]]))
+    assert_close(poke, torch.tensor([[5.9456400871276855, 5.881411552429199], [5.821768283843994, 5.657626628875732]]))
+
+
+def test_build_is_seeded_and_leaves_global_rng_alone(tiny_cfg):
+    torch.manual_seed(123)
+    before = torch.get_rng_state()
+    a, b = build_model(tiny_cfg, seed=5), build_model(tiny_cfg, seed=5)
+    assert torch.equal(torch.get_rng_state(), before)
+    assert all(torch.equal(p, q) for p, q in zip(a.parameters(), b.parameters()))
+    assert not torch.equal(a.root.conv1.weight, build_model(tiny_cfg, seed=6).root.conv1.weight)
+
+
+def test_paper_preset_is_designs_network():
+    cfg = make_config("paper")
+    s = spatial_sizes(227, 4)
+    assert (s["conv4"], s["pool5"], s["conv3"]) == (7, 2, 9)  # DESIGN.md: conv4 7x7, 2x2 into fc6
+    m = build_model(cfg)
+    r = m.root
+    assert [c.out_channels for c in (r.conv1, r.conv2, r.conv3, r.conv4, r.conv5)] == [96, 256, 384, 384, 256]
+    assert [c.kernel_size[0] for c in (r.conv1, r.conv2, r.conv3, r.conv4, r.conv5)] == [11, 5, 3, 3, 3]
+    assert r.conv1.stride == (4, 4) and all(c.padding == (0, 0) for c in (r.conv1, r.conv2, r.conv3))
+    assert (r.fc6.in_features, r.fc6.out_features, r.fc7.out_features) == (256 * 2 * 2, 4096, 4096)
+    g = m.heads["grasp"]
+    assert (g.conv1.out_channels, g.fc1.out_channels, g.fc2.out_channels, g.fc3.out_channels) == (256, 4096, 1024, 36)
+    p = m.heads["push"]
+    assert (p.conv1.out_channels, p.fc1.in_features, p.fc1.out_features, p.fc2.out_features) == (48, 96 * 7 * 7, 1024, 5)
+    k = m.heads["poke"]
+    assert (k.fc1.in_features, k.fc1.out_features, k.fc2.out_features) == (4096, 512, 2)
+    assert grasp_geometry(cfg) == {"stride": 32, "offset": 113.0, "patch": 227}
+    assert make_config("paper")["batch_size"] == 128 and make_config("paper")["stage1_iters"] == 20_000
+
+
+def test_too_small_input_is_rejected():
+    with pytest.raises(ValueError, match="input_size"):
+        spatial_sizes(100, 2)
+
+
+def test_dense_grasp_map_equals_patches(tiny_cfg):
+    m = build_model(tiny_cfg).eval()
+    g = grasp_geometry(tiny_cfg)
+    st, P = g["stride"], g["patch"]
+    img = torch.randn(1, 3, P + 2 * st + 3, P + st)
+    with torch.no_grad():
+        dense = m.grasp_map(img)
+        assert dense.shape == (1, 18, 3, 2)
+        for i in range(3):
+            for j in range(2):
+                patch = img[:, :, st * i : st * i + P, st * j : st * j + P]
+                p = torch.softmax(m(patch, task="grasp")["grasp"], 2)[:, :, 1]
+                assert_close(dense[:, :, i, j], p, atol=1e-5, rtol=0)

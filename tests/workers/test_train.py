@@ -1,0 +1,125 @@
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+from torch.optim.optimizer import register_optimizer_step_post_hook
+
+from workers.data import Sampler, target_stats
+from workers.network import build_model
+from workers.presets import make_config
+from workers.train import TrainingCancelled, load_model, task_loss, train
+
+TASKS = ["grasp", "push", "poke", "identity"]
+
+
+def _cfg(tiny_cfg, **kw):
+    return {**tiny_cfg, **kw}
+
+
+def test_stage2_root_steps_once_on_the_mean_of_the_task_gradients(tiny_cfg, tiny_data):
+    eps = 1e-3  # comparable to the gradients, so a sum instead of a mean would show in the step
+    cfg = _cfg(tiny_cfg, tasks=TASKS, stage1_iters=0, stage2_cycles=1, weight_decay=0.0, rmsprop_eps=eps)
+    lr, alpha = cfg["lr"], cfg["rmsprop_alpha"]
+    # Reproduce the cycle's batches and each task's gradient independently.
+    m0 = build_model(cfg)
+    sampler = Sampler(tiny_data, target_stats(tiny_data), cfg["batch_size"], cfg["seed"])
+    root = list(m0.root.parameters())
+    per_task = {}
+    for t in TASKS:
+        head = list(m0.heads[t].parameters()) if t in m0.heads else []
+        g = torch.autograd.grad(task_loss(m0, t, sampler.batch(t), cfg), root + head, allow_unused=True)
+        g = [torch.zeros_like(p) if x is None else x for p, x in zip(root + head, g)]
+        per_task[t] = (g[: len(root)], g[len(root) :])
+    mean = [sum(per_task[t][0][i] for t in TASKS) / len(TASKS) for i in range(len(root))]
+
+    def rms_step(p, g):  # torch.optim.RMSprop's first step, written out
+        return p - lr * g / ((1 - alpha) * g * g).sqrt().add(eps)
+
+    res = train(tiny_data, cfg)
+    got_root = list(res.model.root.parameters())
+    for p0, g, p, pg in zip(root, mean, got_root, (q.grad for q in got_root)):
+        torch.testing.assert_close(pg, g, rtol=1e-4, atol=1e-7)  # the accumulated grad is the mean
+        torch.testing.assert_close(p, rms_step(p0.detach(), g), rtol=1e-5, atol=1e-6)
+    # the test can fail: stepping on the sum of the four would land elsewhere
+    summed = rms_step(root[0].detach(), mean[0] * len(TASKS))
+    assert (summed - got_root[0]).abs().max() > 1e-4
+    for t in ("grasp", "push", "poke"):  # each head: one step on its own task's gradient only
+        for p0, g, p in zip(m0.heads[t].parameters(), per_task[t][1], res.model.heads[t].parameters()):
+            torch.testing.assert_close(p, rms_step(p0.detach(), g), rtol=1e-5, atol=1e-6)
+
+
+def test_stage2_each_head_steps_once_per_cycle_then_the_root(tiny_cfg, tiny_data):
+    cfg = _cfg(tiny_cfg, tasks=TASKS, stage1_iters=2, stage2_cycles=2)
+    seen = []
+    handle = register_optimizer_step_post_hook(lambda opt, args, kw: seen.append(opt))
+    try:
+        res = train(tiny_data, cfg)
+    finally:
+        handle.remove()
+    owner = {id(p): name for name, mod in [("root", res.model.root), *res.model.heads.items()] for p in mod.parameters()}
+    names = [owner[id(o.param_groups[0]["params"][0])] for o in seen]
+    stage1, stage2 = names[:2], names[2:]
+    assert stage1 == ["root", "root"]  # stage 1: one optimiser over conv1-4 + grasp head
+    assert len(seen[0].param_groups[0]["params"]) == 8 + 8  # conv1-4 and the grasp head's 4 layers
+    assert stage2 == ["grasp", "push", "poke", "root"] * 2
+    assert len({id(o) for o in seen[2:]}) == 4
+
+
+def test_task_without_data_is_skipped_and_recorded(tiny_cfg, tiny_data):
+    data = dataclasses.replace(tiny_data, poke_images=None, poke_targets=None)
+    res = train(data, _cfg(tiny_cfg, tasks=TASKS))
+    assert res.skipped == ["poke"]
+    s2 = [h["losses"] for h in res.history if h["stage"] == 2]
+    assert len(s2) == 3 and all(set(h) == {"grasp", "push", "identity"} for h in s2)
+
+
+def test_without_grasp_there_is_no_stage1(tiny_cfg, tiny_data):
+    res = train(tiny_data, _cfg(tiny_cfg, tasks=["identity"]))
+    assert {h["stage"] for h in res.history} == {2}
+
+
+def test_no_data_for_any_task_is_an_error(tiny_cfg, tiny_data):
+    data = dataclasses.replace(tiny_data, poke_images=None, poke_targets=None)
+    with pytest.raises(ValueError, match="tasks"):
+        train(data, _cfg(tiny_cfg, tasks=["poke"]))
+
+
+def test_bad_config_names_the_field():
+    with pytest.raises(ValueError, match="tasks"):
+        make_config("cpu", tasks=["grasp", "juggle"])
+    with pytest.raises(ValueError, match="stage2_cycles"):
+        make_config("cpu", stage2_cycles=-1)
+    with pytest.raises(ValueError, match="bogus"):
+        make_config("cpu", bogus=1)
+
+
+@pytest.mark.parametrize("task", ["grasp", "poke", "push", "identity", "autoencoder"])
+def test_loss_goes_down(tiny_cfg, tiny_data, task):
+    n1, n2 = (40, 0) if task == "grasp" else (0, 40)
+    res = train(tiny_data, _cfg(tiny_cfg, tasks=[task], stage1_iters=n1, stage2_cycles=n2, batch_size=16))
+    losses = [h["losses"][task] for h in res.history]
+    assert np.mean(losses[-8:]) < 0.8 * np.mean(losses[:8]), losses
+
+
+def test_cancel_then_resume_equals_an_uninterrupted_run(tiny_cfg, tiny_data):
+    cfg = _cfg(tiny_cfg, tasks=TASKS)
+    full = train(tiny_data, cfg)
+    ckpts, progress = [], []
+    stop_at = {"stage": 2, "step": 1}
+
+    def cancel():
+        return progress[-1]["stage"] == stop_at["stage"] and progress[-1]["step"] == stop_at["step"]
+
+    with pytest.raises(TrainingCancelled):
+        train(tiny_data, cfg, on_progress=progress.append, should_cancel=cancel,
+              on_checkpoint=lambda b, info: ckpts.append((b, info)))
+    assert [(i["stage"], i["step"]) for _, i in ckpts] == [(1, 1), (1, 2), (1, 3), (2, 1)]
+    for blob, _ in (ckpts[-1], ckpts[1]):  # resume mid stage 2 and mid stage 1
+        resumed = train(tiny_data, cfg, resume=blob)
+        for (n, a), b in zip(full.model.state_dict().items(), resumed.model.state_dict().values()):
+            assert torch.equal(a, b), n
+        assert [h["losses"] for h in resumed.history] == [h["losses"] for h in full.history]
+    model, cfg2, stats = load_model(full.checkpoint)
+    assert cfg2 == cfg and stats == full.stats and set(stats) == {"push_mean", "push_std", "poke_mean", "poke_std"}
+    assert all(torch.equal(a, b) for a, b in zip(model.parameters(), full.model.parameters()))
