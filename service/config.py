@@ -17,7 +17,7 @@ class Settings(BaseSettings):
     )
     s3_endpoint_url: str | None = Field(None, description="S3-compatible endpoint (MinIO, SeaweedFS, moto)")
     s3_region: str = "us-east-1"
-    blob_fsync: bool = Field(True, description="fsync each new local blob before its record commits")
+    blob_fsync: bool = Field(True, description="Make new local blobs durable (one syncfs a batch) before their records commit")
     admin_key: str | None = Field(None, description="Accepted as a key with the admin scope when set")
     auto_migrate: bool | None = Field(None, description="Apply migrations at start; default on for SQLite")
 

@@ -119,7 +119,7 @@ def decode(data: bytes, field: str = "image") -> np.ndarray:
     try:
         image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     except cv2.error as e:
-        raise InvalidInput(f"{field}: image cannot be decoded ({str(e).strip().splitlines()[-1]})", field=field)
+        raise InvalidInput(f"{field}: image cannot be decoded ({str(e).strip().splitlines()[-1]})", field=field) from None
     if image is None:
         raise InvalidInput(f"{field}: corrupt image (it does not decode)", field=field)
     return image

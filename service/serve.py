@@ -1,6 +1,5 @@
 """`curiosity serve`: REST (uvicorn) and gRPC in one process, one event loop, one set of parts."""
 
-import asyncio
 import logging
 
 import uvicorn

@@ -9,7 +9,8 @@ from service.errors import PayloadTooLarge
 
 
 class BodyLimit:
-    """Counted as the body streams (chunked bodies too): Starlette and FastAPI have no such bound."""
+    """Counted as the body streams (chunked bodies too). FastAPI's own `max_body_size` answers a
+    declared over-long body in text/plain; every error here is problem+json."""
 
     def __init__(self, app: ASGIApp, max_bytes: int):
         self.app = app

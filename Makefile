@@ -1,0 +1,31 @@
+# One command each for a fresh machine: `make demo` runs the main job, `make test` runs the tests.
+# Both create .venv and install what they need first.
+VENV := .venv
+PY := $(VENV)/bin/python
+
+$(VENV)/.installed: pyproject.toml
+	python3 -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e '.[train,test]'
+	touch $@
+
+.PHONY: install demo serve test lint bench protos
+install: $(VENV)/.installed
+
+demo: install  ## the main job on the embedded default (until `curiosity demo` lands: the service)
+	$(VENV)/bin/curiosity serve
+
+serve: install
+	$(VENV)/bin/curiosity serve
+
+test: install
+	$(PY) -m pytest -q
+
+lint: install
+	$(VENV)/bin/ruff check service workers robot tests bench
+
+bench: install
+	$(PY) bench/ingest.py
+
+protos: install  ## after editing proto/**/*.proto
+	$(PY) proto/generate.py

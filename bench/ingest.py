@@ -1,0 +1,150 @@
+"""Ingest throughput with 224x224 images on the embedded default (SQLite + a blob directory).
+
+Baseline: the same records written straight through the storage layer in-process (the domain
+function, batches of 64). Then REST with concurrent clients and gRPC streams against a live
+`curiosity serve`. Client and server share this machine's cores, as they would on one box.
+
+    python bench/ingest.py [--records N]
+Prints a table, then one JSON object of the figures as the last line."""
+
+import argparse
+import json
+import shutil
+import sys
+import tempfile
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import cv2
+import httpx
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from tests.support import ADMIN_KEY, Server, grpc_stream, multipart, to_proto
+
+
+def scene(k: int, size: int = 224) -> bytes:
+    """A distinct tabletop-like image per record: smooth background, an object, sensor noise."""
+    rng = np.random.default_rng(k)
+    y, x = np.mgrid[0:size, 0:size]
+    img = np.stack([(x * 0.3 + 60), (y * 0.25 + 80), np.full_like(x, 120.0)], -1)
+    cx, cy, r = rng.integers(60, 164, 2).tolist() + [int(rng.integers(15, 40))]
+    cv2.rectangle(img, (cx - r, cy - r // 2), (cx + r, cy + r // 2), rng.integers(0, 255, 3).tolist(), -1)
+    img += rng.normal(0, 4, img.shape)
+    return cv2.imencode(".png", np.clip(img, 0, 255).astype(np.uint8))[1].tobytes()
+
+
+def records(n: int, offset: int) -> list[tuple[dict, list[tuple[str, bytes]]]]:
+    out = []
+    for k in range(offset, offset + n):
+        rec = {"id": str(uuid.UUID(int=k + 1)), "kind": "grasp", "robot_id": "bench", "object_id": f"obj-{k % 100}",
+               "captured_at": "2026-12-12T10:00:00Z", "meta": {},
+               "grasp": {"u": 112, "v": 112, "theta_deg": float(k % 180), "success": bool(k % 2)}}
+        out.append((rec, [("image", scene(k))]))
+    return out
+
+
+def megabytes(batch) -> float:
+    return sum(len(d) for _, imgs in batch for _, d in imgs) / 1e6
+
+
+def bench_storage(batch, data_dir: Path) -> float:
+    import os
+
+    os.environ["CURIOSITY_DATA_DIR"] = str(data_dir)
+    from service.blobs import make_blob_store
+    from service.config import get_settings
+    from service.db import Database
+    from service.ingest import ImagePart, Submission, ingest
+    from service.records import parse_record
+
+    settings = get_settings()
+    db, blobs = Database(settings), make_blob_store(settings)
+    start = time.perf_counter()
+    for i in range(0, len(batch), 64):
+        subs = [Submission(parse_record(r), [ImagePart(role, d) for role, d in imgs]) for r, imgs in batch[i : i + 64]]
+        with db.session() as session:
+            outcomes = ingest(session, blobs, subs)
+        assert all(o.status == "created" for o in outcomes)
+    elapsed = time.perf_counter() - start
+    db.dispose()
+    return elapsed
+
+
+def bench_rest(server: Server, batch, clients: int) -> float:
+    chunks = [batch[i::clients] for i in range(clients)]
+    errors = []
+
+    def run(chunk):
+        with httpx.Client(base_url=server.url, timeout=60) as c:
+            for rec, imgs in chunk:
+                r = c.post("/interactions", files=multipart(rec, imgs), headers={"Authorization": f"Bearer {ADMIN_KEY}"})
+                if r.status_code != 201:
+                    errors.append(r.text)
+
+    threads = [threading.Thread(target=run, args=(c,)) for c in chunks]
+    start = time.perf_counter()
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors, errors[:3]
+    return time.perf_counter() - start
+
+
+def bench_grpc(server: Server, batch, streams: int) -> float:
+    messages = [to_proto(r, imgs) for r, imgs in batch]
+    chunks = [messages[i::streams] for i in range(streams)]
+    results = []
+    threads = [threading.Thread(target=lambda c=c: results.append(grpc_stream(server.grpc_target, c))) for c in chunks]
+    start = time.perf_counter()
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    elapsed = time.perf_counter() - start
+    assert sum(len(r) for r in results) == len(messages) and all(a.status == 1 for r in results for a in r)
+    return elapsed
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--records", type=int, default=1200, help="records per measurement")
+    args = parser.parse_args()
+    n = args.records
+    work = Path(tempfile.mkdtemp(prefix="curiosity-bench-"))
+    print(f"preparing {6 * n} distinct records with 224x224 PNG images ...", file=sys.stderr)
+    sets = {name: records(n, i * n) for i, name in enumerate(["storage", "rest4", "rest16", "grpc1", "grpc2", "spare"])}
+    rows = []
+    try:
+        t = bench_storage(sets["storage"], work / "direct")
+        rows.append(("storage layer, in-process (baseline)", n / t, megabytes(sets["storage"]) / t))
+        server = Server(work / "served").start() if (work / "served").mkdir() is None else None
+        try:
+            for name, clients in (("rest4", 4), ("rest16", 16)):
+                t = bench_rest(server, sets[name], clients)
+                rows.append((f"REST, {clients} concurrent clients", n / t, megabytes(sets[name]) / t))
+            for name, streams in (("grpc1", 1), ("grpc2", 2)):
+                t = bench_grpc(server, sets[name], streams)
+                rows.append((f"gRPC, {streams} stream(s)", n / t, megabytes(sets[name]) / t))
+        finally:
+            server.stop()
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+    base = rows[0][1]
+    print(f"\n{'path':40} {'records/s':>10} {'MB/s':>8} {'x baseline':>11}")
+    for name, rps, mbs in rows:
+        print(f"{name:40} {rps:10.0f} {mbs:8.1f} {rps / base:11.2f}")
+    figures = {"records": n, "image": "224x224 png", "mean_image_kb": round(megabytes(sets["storage"]) * 1000 / n, 1)}
+    for (_, rps, mbs), key in zip(rows, ["storage", "rest_4", "rest_16", "grpc_1", "grpc_2"]):
+        figures[f"{key}_records_per_s"] = round(rps, 1)
+        figures[f"{key}_mb_per_s"] = round(mbs, 2)
+        figures[f"{key}_ratio"] = round(rps / base, 3)
+    print(json.dumps(figures))
+
+
+if __name__ == "__main__":
+    main()
