@@ -50,6 +50,19 @@ def serve(
     asyncio.run(run(settings))
 
 
+@app.command()
+def worker(
+    data_dir: DataDir = None,
+    concurrency: Annotated[int, typer.Option(help="Jobs run at once (each uses every core it is given)")] = 1,
+):
+    """Start one Celery worker that runs training and evaluation jobs."""
+    settings_with(data_dir)
+    from workers.app import app as celery
+
+    celery.worker_main(["worker", "--loglevel=INFO", f"--concurrency={concurrency}", "--pool=solo" if concurrency == 1
+                        else "--pool=prefork", "-Q", get_settings().worker_queue, "--without-gossip", "--without-mingle"])
+
+
 @db_app.command("upgrade")
 def db_upgrade(data_dir: DataDir = None, revision: str = "head"):
     """Apply migrations up to REVISION (production runs this once per release)."""

@@ -21,6 +21,16 @@ class Settings(BaseSettings):
     admin_key: str | None = Field(None, description="Accepted as a key with the admin scope when set")
     auto_migrate: bool | None = Field(None, description="Apply migrations at start; default on for SQLite")
 
+    broker_url: str | None = Field(
+        None, description="Celery broker: redis://host:6379/0 in production; default a folder under data_dir"
+    )
+    worker_queue: str = Field("curiosity", description="Celery queue the training jobs go to")
+    job_heartbeat_s: float = Field(5.0, description="How often a running job's worker renews its lease")
+    job_lease_s: float = Field(60.0, description="A running job whose heartbeat is older is re-queued")
+    job_resend_s: float = Field(300.0, description="A queued job unclaimed this long is sent to the broker again")
+    reaper_interval_s: float = Field(10.0, description="How often the reaper looks for stale jobs")
+    start_worker: bool = Field(True, description="`curiosity serve` starts one worker process beside the API")
+
     host: str = "127.0.0.1"
     port: int = 8000
     grpc_port: int = 50051
@@ -44,6 +54,12 @@ class Settings(BaseSettings):
 
     def resolved_blob_url(self) -> str:
         return self.blob_url or f"file://{(self.data_dir / 'blobs').resolve()}"
+
+    def resolved_broker_url(self) -> str:
+        return self.broker_url or "filesystem://"
+
+    def broker_folder(self):
+        return (self.data_dir / "broker").resolve()
 
     def should_migrate(self) -> bool:
         if self.auto_migrate is not None:

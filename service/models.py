@@ -136,3 +136,70 @@ class ApiKey(Base):
     name: Mapped[str] = mapped_column(String(128), default="")
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
     revoked_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+
+
+class Job(Base):
+    """A training or evaluation job. This row, not the broker, is the record of what must run:
+    a worker claims it by a conditional update, heartbeats while it runs, and checkpoints."""
+
+    __tablename__ = "jobs"
+    __table_args__ = (Index("ix_jobs_status_heartbeat", "status", "heartbeat_at"),)
+
+    id: Mapped[str] = mapped_column(String(36), primary_key=True)
+    kind: Mapped[str] = mapped_column(String(16))  # train | evaluate | study
+    status: Mapped[str] = mapped_column(String(16), default="queued")
+    config: Mapped[dict] = mapped_column(JSON)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    started_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    finished_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    sent_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))  # last handed to the broker
+    heartbeat_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    worker: Mapped[str | None] = mapped_column(String(128))  # who holds the lease
+    attempts: Mapped[int] = mapped_column(Integer, default=0)
+    cancel_requested: Mapped[bool] = mapped_column(Boolean, default=False)
+    progress: Mapped[float] = mapped_column(Float, default=0.0)
+    losses: Mapped[dict] = mapped_column(JSON, default=dict)  # latest loss of each task
+    snapshot: Mapped[dict] = mapped_column(JSON, default=dict)  # counts of the records it trains on
+    checkpoint: Mapped[str | None] = mapped_column(String(64))  # blob key of the latest checkpoint
+    model_id: Mapped[str | None] = mapped_column(String(36))
+    error: Mapped[str | None] = mapped_column(Text)
+
+
+class JobRecord(Base):
+    """The dataset snapshot: the records present when the job started, fixed for its life."""
+
+    __tablename__ = "job_records"
+
+    job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"), primary_key=True)
+    interaction_seq: Mapped[int] = mapped_column(SeqInt, ForeignKey("interactions.seq"), primary_key=True)
+
+
+class JobEvent(Base):
+    """What a job reported as it ran (progress, losses, stage changes): the server-sent events."""
+
+    __tablename__ = "job_events"
+
+    seq: Mapped[int] = mapped_column(SeqInt, primary_key=True, autoincrement=True)
+    job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"), index=True)
+    at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    type: Mapped[str] = mapped_column(String(16))  # status | progress | log
+    data: Mapped[dict] = mapped_column(JSON)
+
+
+class TrainedModel(Base):
+    """A trained network: its config, evaluation tables, checkpoint and exported artifacts."""
+
+    __tablename__ = "models"
+
+    id: Mapped[str] = mapped_column(String(36), primary_key=True)
+    job_id: Mapped[str | None] = mapped_column(ForeignKey("jobs.id"))
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    name: Mapped[str] = mapped_column(String(128), default="")  # e.g. "ours", "except grasp", "random init"
+    preset: Mapped[str] = mapped_column(String(32))
+    config: Mapped[dict] = mapped_column(JSON)
+    stats: Mapped[dict] = mapped_column(JSON, default=dict)  # target standardisation
+    metrics: Mapped[dict] = mapped_column(JSON, default=dict)  # the evaluation tables
+    checkpoint: Mapped[str | None] = mapped_column(String(64))  # blob key
+    artifacts: Mapped[dict] = mapped_column(JSON, default=dict)  # name -> blob key (embed.onnx, grasp.onnx)
+    verification: Mapped[dict] = mapped_column(JSON, default=dict)
+    promoted_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))

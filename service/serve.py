@@ -1,14 +1,63 @@
-"""`curiosity serve`: REST (uvicorn) and gRPC in one process, one event loop, one set of parts."""
+"""`curiosity serve`: REST (uvicorn) and gRPC in one process, one event loop, one set of parts;
+beside them the reaper, and one worker process (torch lives there, never in this process)."""
 
+import asyncio
 import logging
+import subprocess
+import sys
 
 import uvicorn
 
+from service import jobs
 from service.api.app import create_app
 from service.config import Settings
+from service.queue import send_job
 from service.rpc.server import build_server, mark_serving
 
 log = logging.getLogger("curiosity.serve")
+
+
+def reap_once(state, settings: Settings) -> list[str]:
+    with state.db.session() as session:
+        ids = jobs.reap(session, lease_s=settings.job_lease_s, resend_s=settings.job_resend_s)
+    for job_id in ids:
+        send_job(settings, job_id)
+    return ids
+
+
+async def reaper(state, settings: Settings, worker: "Supervised | None") -> None:
+    """Re-queue jobs whose worker died, and re-send queued jobs the broker may have lost; start
+    the worker process again if it died."""
+    while True:
+        if worker is not None:
+            worker.ensure_running()
+        try:
+            ids = await asyncio.to_thread(reap_once, state, settings)
+            if ids:
+                log.warning("reaper re-sent jobs %s", ids)
+        except Exception:
+            log.exception("reaper failed; trying again")
+        await asyncio.sleep(settings.reaper_interval_s)
+
+
+class Supervised:
+    """The worker process beside the API: started with it, started again if it dies."""
+
+    def __init__(self, settings: Settings):
+        self.args = [sys.executable, "-m", "service.cli", "worker", "--data-dir", str(settings.data_dir)]
+        self.proc = subprocess.Popen(self.args)
+
+    def ensure_running(self) -> None:
+        if self.proc.poll() is not None:
+            log.warning("worker exited with %s; starting another", self.proc.returncode)
+            self.proc = subprocess.Popen(self.args)
+
+    def stop(self) -> None:
+        self.proc.terminate()
+        try:
+            self.proc.wait(30)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
 
 
 async def serve(settings: Settings) -> None:
@@ -19,11 +68,16 @@ async def serve(settings: Settings) -> None:
     rest = uvicorn.Server(config)
     await grpc_server.start()
     await mark_serving(grpc_server)
+    worker = Supervised(settings) if settings.start_worker else None
+    reaping = asyncio.create_task(reaper(state, settings, worker))
     print(f"curiosity: REST on http://{settings.host}:{settings.port}  gRPC on {settings.host}:{grpc_port}  "
-          f"data in {settings.data_dir}", flush=True)
+          f"data in {settings.data_dir}" + (f"  worker pid {worker.proc.pid}" if worker else ""), flush=True)
     try:
         await rest.serve()  # returns on SIGINT/SIGTERM
     finally:
+        reaping.cancel()
         await grpc_server.stop(grace=5)
         state.writer.close()
+        if worker is not None:
+            worker.stop()
         state.db.dispose()

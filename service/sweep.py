@@ -5,13 +5,16 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from service.blobs import BlobStore
-from service.models import Blob, InteractionImage
+from service.models import Blob, InteractionImage, Job, TrainedModel
 
 
 def sweep_orphans(session: Session, blobs: BlobStore, *, grace_s: float = 3600, dry_run: bool = False) -> list[str]:
     """Remove blobs older than `grace_s` (a younger one's record may be committing) that no image
-    link refers to, with their rows; the keys removed."""
+    link, job checkpoint or model refers to, with their rows; the keys removed."""
     referenced = set(session.scalars(select(InteractionImage.sha256).distinct()))
+    referenced |= set(session.scalars(select(Job.checkpoint).where(Job.checkpoint.is_not(None))))
+    for checkpoint, artifacts in session.execute(select(TrainedModel.checkpoint, TrainedModel.artifacts)):
+        referenced |= {checkpoint, *artifacts.values()}
     orphans = [key for key in blobs.keys(older_than_s=grace_s) if key not in referenced]
     if not dry_run and orphans:
         for start in range(0, len(orphans), 500):

@@ -32,7 +32,7 @@ class TrainingData:
 
     def counts(self) -> dict[str, int]:
         """Usable examples per task (identity: images in groups of two or more)."""
-        n = lambda a: 0 if a is None else len(a)  # noqa: E731
+        n = lambda a: 0 if a is None else len(a)
         ident = 0
         if self.identity_groups is not None and len(self.identity_groups):
             _, inverse, sizes = np.unique(self.identity_groups, return_inverse=True, return_counts=True)

@@ -26,7 +26,7 @@ NEEDS = {"grasp": "conv4", "push": "conv3", "poke": "fc6", "identity": "fc7", "a
 
 
 def _w(n: int, width: float) -> int:
-    return max(1, int(round(n * width)))
+    return max(1, round(n * width))
 
 
 def _pool_out(n: int) -> int:

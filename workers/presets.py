@@ -2,7 +2,7 @@
 
 `paper` is DESIGN.md's network exactly. `cpu` keeps the layer sequence and where each head
 attaches; it changes only input size, conv1 stride and widths. Its values were chosen by
-measurement on 2 shared CPU cores (see docs/workers.md, "cpu preset").
+measurement on 2 shared CPU cores (workers/README.md, "The cpu preset").
 """
 
 from __future__ import annotations

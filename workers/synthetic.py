@@ -80,7 +80,7 @@ def make_training_data(objects: list[Obj], n: int, size: int, seed: int = 0) -> 
     """n examples per task (identity: n // 2 interactions of two views)."""
     rng = np.random.default_rng(seed)
     S, c = size, (size - 1) / 2
-    pick = lambda: objects[int(rng.integers(len(objects)))]  # noqa: E731
+    pick = lambda: objects[int(rng.integers(len(objects)))]
     g_img, g_bin, g_ok = [], [], []
     for _ in range(n):
         o, r, ang = pick(), S * rng.uniform(0.12, 0.2), rng.uniform(0, 180)

@@ -17,10 +17,9 @@ from __future__ import annotations
 
 import io
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -126,7 +125,8 @@ def train(
     on_checkpoint: Callable[[bytes, dict], None] | None = None,
     resume: bytes | None = None,
 ) -> TrainResult:
-    """Train per cfg; on_progress gets {"stage", "step", "steps", "progress", "losses", "skipped"}
+    """Train per cfg; on_progress gets {"stage", "step", "steps", "progress", "losses", "skipped",
+    "data_s" (seconds this step spent assembling batches)}
     after every step, on_checkpoint (bytes, same info) every cfg["checkpoint_every"] steps and at
     each stage end. should_cancel() is polled every step; True raises TrainingCancelled."""
     validate(cfg)
@@ -154,11 +154,20 @@ def train(
         sampler.rng.bit_generator.state = state["rng"]["numpy"]
         opt_state = state["optimisers"]
 
+    data_s = [0.0]  # time spent assembling batches since the last report
+
+    def next_batch(task):
+        t0 = time.perf_counter()
+        b = sampler.batch(task)
+        data_s[0] += time.perf_counter() - t0
+        return b
+
     def report(stage_, step_, losses, opts):
         done = (step_ if stage_ == 1 else n1 + step_) / max(1, n1 + n2)
         info = {"stage": stage_, "step": step_, "steps": n1 if stage_ == 1 else n2, "progress": done,
-                "losses": losses, "skipped": skipped}
-        history.append({"stage": stage_, "step": step_, "losses": losses, "time": time.time()})
+                "losses": losses, "skipped": skipped, "data_s": data_s[0]}
+        history.append({"stage": stage_, "step": step_, "losses": losses, "time": time.time(), "data_s": data_s[0]})
+        data_s[0] = 0.0
         if on_progress:
             on_progress(info)
         last = step_ == (n1 if stage_ == 1 else n2)
@@ -174,7 +183,7 @@ def train(
             opts["stage1"].load_state_dict(opt_state["stage1"])
         while step < n1:
             opts["stage1"].zero_grad(set_to_none=True)
-            loss = task_loss(model, "grasp", sampler.batch("grasp"), cfg)
+            loss = task_loss(model, "grasp", next_batch("grasp"), cfg)
             loss.backward()
             opts["stage1"].step()
             step += 1
@@ -193,7 +202,7 @@ def train(
         for task in tasks:
             if task in opts:
                 opts[task].zero_grad(set_to_none=True)
-            loss = task_loss(model, task, sampler.batch(task), cfg)
+            loss = task_loss(model, task, next_batch(task), cfg)
             loss.backward()  # root grads accumulate across tasks (and across siamese branches)
             if task in opts:
                 opts[task].step()

@@ -4,7 +4,7 @@ from fastapi import FastAPI
 
 from service.api import problems
 from service.api.middleware import BodyLimit, RequestTimer
-from service.api.routes import health, interactions
+from service.api.routes import health, interactions, jobs
 from service.blobs import BlobStore, make_blob_store
 from service.config import Settings, get_settings
 from service.db import Database
@@ -25,6 +25,7 @@ def create_app(settings: Settings | None = None, db: Database | None = None, blo
     problems.install(app)
     app.include_router(health.router)
     app.include_router(interactions.router)
+    app.include_router(jobs.router)
 
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
     app.add_middleware(RequestTimer)

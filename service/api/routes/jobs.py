@@ -1,0 +1,81 @@
+"""Jobs over REST: start training or evaluation, watch, cancel, stream events."""
+
+import asyncio
+import json
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Body, Query, Request
+from fastapi.responses import JSONResponse
+from sse_starlette.sse import EventSourceResponse
+from starlette.concurrency import run_in_threadpool
+
+from service import jobs
+from service.api.deps import SessionDep, SettingsDep, require
+from service.queue import send_job
+
+router = APIRouter(tags=["jobs"])
+
+TRAIN_EXAMPLE = {"preset": "cpu", "tasks": ["grasp", "push", "poke", "identity"], "stage1_iters": 300,
+                 "stage2_cycles": 150, "batch_size": 32, "seed": 0, "evaluate": True}
+
+
+def _start(session, settings, kind: str, config: dict) -> JSONResponse:
+    job = jobs.create_job(session, kind=kind, config=config)
+    send_job(settings, job.id)
+    return JSONResponse({"job_id": job.id, "status": job.status}, status_code=202,
+                        headers={"Location": f"/jobs/{job.id}"})
+
+
+@router.post("/jobs/train", status_code=202, dependencies=[require("train")],
+             summary="Train a model on the stored interactions (every field optional)")
+def post_train(session: SessionDep, settings: SettingsDep,
+               body: Annotated[dict[str, Any], Body(openapi_examples={"cpu": {"value": TRAIN_EXAMPLE}})] = None):
+    return _start(session, settings, "train", jobs.parse_train_config(session, body or {}))
+
+
+@router.post("/jobs/evaluate", status_code=202, dependencies=[require("train")],
+             summary="Evaluate a trained model on the held-out objects")
+def post_evaluate(session: SessionDep, settings: SettingsDep, body: jobs.EvaluateJobIn):
+    jobs.get_model(session, body.model_id)
+    return _start(session, settings, "evaluate", {"model_id": body.model_id})
+
+
+@router.get("/jobs", dependencies=[require("train")])
+def get_jobs(session: SessionDep, status: str | None = None, limit: Annotated[int, Query(ge=1, le=500)] = 50):
+    return {"items": jobs.list_jobs(session, status=status, limit=limit)}
+
+
+@router.get("/jobs/{job_id}", dependencies=[require("train")])
+def get_job(session: SessionDep, job_id: str):
+    return jobs.to_dict(jobs.get_job(session, job_id))
+
+
+@router.post("/jobs/{job_id}/cancel", dependencies=[require("train")])
+def post_cancel(session: SessionDep, job_id: str):
+    return jobs.to_dict(jobs.cancel(session, job_id))
+
+
+@router.get("/jobs/{job_id}/events", dependencies=[require("train")],
+            summary="Server-sent events: status changes, progress and per-task losses as they happen")
+async def get_events(request: Request, job_id: str, after: int = 0):
+    db = request.app.state.db
+
+    def poll(cursor: int):
+        with db.session() as session:
+            job = jobs.get_job(session, job_id)
+            return job.status, [(e.seq, e.type, e.data) for e in jobs.events_after(session, job_id, cursor)]
+
+    await run_in_threadpool(poll, after)  # 404 before the stream starts
+
+    async def stream():
+        cursor = after
+        while not await request.is_disconnected():
+            status, events = await run_in_threadpool(poll, cursor)
+            for seq, type_, data in events:
+                cursor = seq
+                yield {"id": str(seq), "event": type_, "data": json.dumps(data)}
+            if status in jobs.TERMINAL and not events:
+                return
+            await asyncio.sleep(0.5)
+
+    return EventSourceResponse(stream(), ping=15)

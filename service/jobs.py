@@ -1,0 +1,240 @@
+"""Jobs: created by the API, claimed and run by workers, watched by everyone.
+
+The job row is the record of what must run. A worker claims a queued job by a conditional update
+(so a second delivery of the same job does nothing), renews its lease with heartbeats, and the
+reaper puts a running job whose heartbeat went stale back in the queue. Cancel is a flag that the
+training loop reads."""
+
+import uuid
+from datetime import datetime, timedelta
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from sqlalchemy import func, insert, select, update
+from sqlalchemy.orm import Session
+
+from service.errors import Conflict, InvalidInput, NotFound
+from service.models import Interaction, Job, JobEvent, JobRecord, TrainedModel, utcnow
+from service.presets import PRESETS
+from service.records import utc
+
+QUEUED, RUNNING, SUCCEEDED, FAILED, CANCELED = "queued", "running", "succeeded", "failed", "canceled"
+TERMINAL = (SUCCEEDED, FAILED, CANCELED)
+Task = Literal["grasp", "push", "poke", "identity", "autoencoder"]
+
+
+class TrainJobIn(BaseModel):
+    """POST /jobs/train. Every field is optional; the preset gives the rest."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    preset: str = "cpu"
+    tasks: list[Task] | None = Field(None, min_length=1)
+    stage1_iters: int | None = Field(None, ge=0, le=1_000_000)
+    stage2_cycles: int | None = Field(None, ge=0, le=1_000_000)
+    batch_size: int | None = Field(None, ge=1, le=4096)
+    seed: int | None = Field(None, ge=0)
+    checkpoint_every: int | None = Field(None, ge=1, description="Steps between checkpoints")
+    evaluate: bool = True
+    name: str = Field("", max_length=128)
+
+
+class EvaluateJobIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    model_id: str
+
+
+# Which stored records feed each task (the eval split never trains).
+TASK_KINDS = {"grasp": ("grasp",), "push": ("push",), "poke": ("poke",), "identity": ("views", "push"),
+              "autoencoder": ("grasp", "push", "poke", "views")}
+
+
+def _is_eval():
+    """meta.split == "eval" (held-out objects), on SQLite and PostgreSQL alike."""
+    return func.coalesce(Interaction.meta["split"].as_string(), "") == "eval"
+
+
+def training_counts(session: Session) -> dict[str, int]:
+    """Records per kind that training may use (every split but eval)."""
+    rows = session.execute(
+        select(Interaction.kind, func.count()).where(~_is_eval()).group_by(Interaction.kind)
+    ).all()
+    return dict(rows)
+
+
+def parse_train_config(session: Session, body: dict[str, Any]) -> dict[str, Any]:
+    """The job config for a POST /jobs/train body: 422 naming the field for a bad one, or for a
+    task with no data to learn from."""
+    try:
+        spec = TrainJobIn.model_validate(body)
+    except ValidationError as e:
+        errors = [{"field": ".".join(map(str, err["loc"])) or "body", "message": err["msg"]} for err in e.errors()]
+        raise InvalidInput("; ".join(f"{x['field']}: {x['message']}" for x in errors), errors=errors) from None
+    if spec.preset not in PRESETS:
+        raise InvalidInput(f"preset: unknown preset {spec.preset!r} (one of {', '.join(PRESETS)})", field="preset")
+    tasks = spec.tasks or list(PRESETS[spec.preset]["tasks"])
+    counts = training_counts(session)
+    for task in tasks:
+        if sum(counts.get(kind, 0) for kind in TASK_KINDS[task]) == 0:
+            kinds = " or ".join(TASK_KINDS[task])
+            raise InvalidInput(f"tasks: no {kinds} records to train the {task} task on", field="tasks")
+    config = spec.model_dump(exclude_none=True)
+    config["tasks"] = tasks
+    return config
+
+
+def create_job(session: Session, *, kind: str, config: dict) -> Job:
+    job = Job(id=str(uuid.uuid4()), kind=kind, status=QUEUED, config=config, sent_at=utcnow())
+    session.add(job)
+    session.add(JobEvent(job_id=job.id, type="status", data={"status": QUEUED}))
+    session.commit()
+    return job
+
+
+def get_job(session: Session, job_id: str) -> Job:
+    job = session.get(Job, job_id)
+    if job is None:
+        raise NotFound(f"no job with id {job_id}", field="id")
+    return job
+
+
+def to_dict(job: Job) -> dict:
+    stamp = lambda dt: utc(dt).isoformat().replace("+00:00", "Z") if dt else None
+    return {
+        "id": job.id, "kind": job.kind, "status": job.status, "config": job.config,
+        "progress": job.progress, "losses": job.losses, "model_id": job.model_id, "error": job.error,
+        "snapshot": job.snapshot, "attempts": job.attempts, "cancel_requested": job.cancel_requested,
+        "created_at": stamp(job.created_at), "started_at": stamp(job.started_at),
+        "finished_at": stamp(job.finished_at), "heartbeat_at": stamp(job.heartbeat_at),
+    }
+
+
+def list_jobs(session: Session, *, status: str | None = None, limit: int = 50) -> list[dict]:
+    query = select(Job).order_by(Job.created_at.desc()).limit(limit)
+    if status:
+        query = query.where(Job.status == status)
+    return [to_dict(j) for j in session.scalars(query)]
+
+
+def cancel(session: Session, job_id: str) -> Job:
+    """A queued job ends now; a running one at its next check of the flag."""
+    job = get_job(session, job_id)
+    if job.status in TERMINAL:
+        raise Conflict(f"job {job_id} has already ended ({job.status})", field="id")
+    ended = session.execute(
+        update(Job).where(Job.id == job_id, Job.status == QUEUED)
+        .values(status=CANCELED, cancel_requested=True, finished_at=utcnow())
+    ).rowcount
+    if ended:
+        session.add(JobEvent(job_id=job_id, type="status", data={"status": CANCELED}))
+    else:
+        session.execute(update(Job).where(Job.id == job_id).values(cancel_requested=True))
+    session.commit()
+    session.refresh(job)
+    return job
+
+
+# --- the worker's side ----------------------------------------------------------------------------
+
+
+def claim(session: Session, job_id: str, worker: str) -> bool:
+    """Take the job's lease if it is queued; False if another worker has it or it has ended."""
+    now = utcnow()
+    claimed = session.execute(
+        update(Job)
+        .where(Job.id == job_id, Job.status == QUEUED, Job.cancel_requested.is_(False))
+        .values(status=RUNNING, worker=worker, heartbeat_at=now, started_at=func.coalesce(Job.started_at, now),
+                attempts=Job.attempts + 1)
+    ).rowcount
+    if claimed:
+        session.add(JobEvent(job_id=job_id, type="status", data={"status": RUNNING, "worker": worker}))
+    session.commit()
+    return bool(claimed)
+
+
+def take_snapshot(session: Session, job_id: str) -> dict:
+    """Fix the job's dataset as the training records present now, once: a resumed job keeps it."""
+    job = get_job(session, job_id)
+    if job.snapshot:
+        return job.snapshot
+    session.execute(
+        insert(JobRecord).from_select(
+            ["job_id", "interaction_seq"],
+            select(func.cast(job_id, JobRecord.job_id.type), Interaction.seq).where(~_is_eval()),
+        )
+    )
+    counts = dict(session.execute(
+        select(Interaction.kind, func.count()).join(JobRecord, JobRecord.interaction_seq == Interaction.seq)
+        .where(JobRecord.job_id == job_id).group_by(Interaction.kind)
+    ).all())
+    job.snapshot = {"counts": counts, "taken_at": utcnow().isoformat()}
+    session.commit()
+    return job.snapshot
+
+
+def heartbeat(session: Session, job_id: str, worker: str, **fields) -> Job | None:
+    """Renew the lease (and store progress); None if the lease is lost: the worker must stop."""
+    renewed = session.execute(
+        update(Job).where(Job.id == job_id, Job.worker == worker, Job.status == RUNNING)
+        .values(heartbeat_at=utcnow(), **fields)
+    ).rowcount
+    session.commit()
+    return session.get(Job, job_id) if renewed else None
+
+
+def add_event(session: Session, job_id: str, type_: str, data: dict) -> None:
+    session.add(JobEvent(job_id=job_id, type=type_, data=data))
+    session.commit()
+
+
+def finish(session: Session, job_id: str, worker: str, status: str, *, model_id: str | None = None,
+           error: str | None = None) -> bool:
+    values = dict(status=status, finished_at=utcnow(), error=error)
+    if status == SUCCEEDED:
+        values["progress"] = 1.0
+    if model_id:
+        values["model_id"] = model_id
+    done = session.execute(
+        update(Job).where(Job.id == job_id, Job.worker == worker, Job.status == RUNNING).values(**values)
+    ).rowcount
+    if done:
+        session.add(JobEvent(job_id=job_id, type="status", data={"status": status, "model_id": model_id, "error": error}))
+    session.commit()
+    return bool(done)
+
+
+def reap(session: Session, *, lease_s: float, resend_s: float, now: datetime | None = None) -> list[str]:
+    """Re-queue running jobs whose heartbeat is stale; the ids of jobs to (re)send to the broker."""
+    now = now or utcnow()
+    stale = list(session.scalars(
+        select(Job.id).where(Job.status == RUNNING, Job.heartbeat_at < now - timedelta(seconds=lease_s))
+    ))
+    for job_id in stale:
+        requeued = session.execute(
+            update(Job).where(Job.id == job_id, Job.status == RUNNING,
+                              Job.heartbeat_at < now - timedelta(seconds=lease_s))
+            .values(status=QUEUED, worker=None, sent_at=now)
+        ).rowcount
+        if requeued:
+            session.add(JobEvent(job_id=job_id, type="status", data={"status": QUEUED, "reason": "worker lost"}))
+    forgotten = list(session.scalars(
+        select(Job.id).where(Job.status == QUEUED, Job.sent_at < now - timedelta(seconds=resend_s))
+    ))
+    if forgotten:
+        session.execute(update(Job).where(Job.id.in_(forgotten)).values(sent_at=now))
+    session.commit()
+    return stale + forgotten
+
+
+def events_after(session: Session, job_id: str, after: int = 0, limit: int = 500) -> list[JobEvent]:
+    return list(session.scalars(
+        select(JobEvent).where(JobEvent.job_id == job_id, JobEvent.seq > after).order_by(JobEvent.seq).limit(limit)
+    ))
+
+
+def get_model(session: Session, model_id: str) -> TrainedModel:
+    model = session.get(TrainedModel, model_id)
+    if model is None:
+        raise NotFound(f"no model with id {model_id}", field="model_id")
+    return model

@@ -1,0 +1,89 @@
+"""Model and training presets as data. A job config is a preset plus overrides (`make_config`).
+
+`paper` is DESIGN.md's network exactly. `cpu` keeps the layer sequence and where each head
+attaches; it changes only input size, conv1 stride and widths. Its values were chosen by
+measurement on 2 shared CPU cores (workers/README.md, "The cpu preset").
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Any
+
+TASKS = ("grasp", "push", "poke", "identity", "autoencoder")
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {
+        # network
+        "input_size": 227,  # valid convs: conv4 7x7, 2x2 map into fc6
+        "conv1_stride": 4,
+        "width": 1.0,  # multiplies every conv/fc width (96, 256, 384, 384, 256, 4096, heads)
+        "init_std": None,  # None: Gaussian N(0, 2/fan_in); a float: N(0, std^2) everywhere
+        "identity_margin": 0.5,
+        "ae_size": 32,  # auto-encoder baseline target: the image resized to ae_size^2
+        # data
+        "grasp_patch_px": 227,  # patch cropped around (u, v) in source pixels, resized to input_size
+        # training
+        "tasks": ["grasp", "push", "poke", "identity"],
+        "batch_size": 128,
+        "stage1_iters": 20_000,
+        "stage2_cycles": 20_000,
+        "lr": 1e-3,
+        "rmsprop_alpha": 0.9,
+        "rmsprop_eps": 1e-6,
+        "weight_decay": 5e-4,
+        "checkpoint_every": 1000,
+        "seed": 0,
+        "threads": 0,  # 0: torch default
+    },
+    "cpu": {
+        "input_size": 107,  # stride-2 conv1: conv4 5x5, 1x1 map into fc6; the smallest valid size
+        "conv1_stride": 2,
+        "width": 0.25,
+        "init_std": None,
+        "identity_margin": 0.5,
+        "ae_size": 24,
+        "grasp_patch_px": 107,
+        "tasks": ["grasp", "push", "poke", "identity"],
+        "batch_size": 32,
+        "stage1_iters": 300,
+        "stage2_cycles": 150,
+        "lr": 3e-4,
+        "rmsprop_alpha": 0.9,
+        "rmsprop_eps": 1e-6,
+        "weight_decay": 0.0,
+        "checkpoint_every": 100,
+        "seed": 0,
+        "threads": 2,
+    },
+}
+
+
+def make_config(preset: str = "cpu", **overrides: Any) -> dict[str, Any]:
+    """Preset plus overrides; None overrides mean 'use the preset'. Raises ValueError naming the field."""
+    if preset not in PRESETS:
+        raise ValueError(f"preset: unknown preset {preset!r} (known: {sorted(PRESETS)})")
+    cfg = copy.deepcopy(PRESETS[preset])
+    cfg["preset"] = preset
+    for key, value in overrides.items():
+        if value is None:
+            continue
+        if key not in cfg:
+            raise ValueError(f"{key}: unknown config field")
+        cfg[key] = value
+    validate(cfg)
+    return cfg
+
+
+def validate(cfg: dict[str, Any]) -> None:
+    bad = [t for t in cfg["tasks"] if t not in TASKS]
+    if bad or not cfg["tasks"]:
+        raise ValueError(f"tasks: unknown or empty {bad or cfg['tasks']} (known: {list(TASKS)})")
+    for key in ("stage1_iters", "stage2_cycles"):
+        if int(cfg[key]) < 0:
+            raise ValueError(f"{key}: must be >= 0")
+    for key in ("batch_size", "input_size", "conv1_stride", "checkpoint_every"):
+        if int(cfg[key]) < 1:
+            raise ValueError(f"{key}: must be >= 1")
+    if not cfg["width"] > 0:
+        raise ValueError("width: must be > 0")

@@ -1,0 +1,111 @@
+"""From a job's dataset snapshot (the database and blob store) to the arrays training takes.
+
+Grasp patches are cropped around (u, v) with the executed angle's bin as the label; push actions
+and poke lines are the regression targets (standardised later, in training); identity positives
+are the views of one interaction and a push's before and after. Objects are split by a hash of
+their id into train and validation; the eval split (held-out objects) is never training data."""
+
+import zlib
+from collections import defaultdict
+
+import numpy as np
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from service import preprocess
+from service.blobs import BlobStore
+from service.models import Interaction, JobRecord
+from workers.data import EvalData, TrainingData
+
+VALIDATION_SHARE = 10  # one object in ten is held out of training for the heads' validation metrics
+
+
+def is_validation(object_id: str | None) -> bool:
+    return object_id is not None and zlib.crc32(object_id.encode()) % VALIDATION_SHARE == 0
+
+
+def _stack(images: list[np.ndarray]) -> np.ndarray | None:
+    return np.stack(images) if images else None
+
+
+class _Builder:
+    """Accumulates one split's arrays."""
+
+    def __init__(self, cfg: dict, blobs: BlobStore):
+        self.cfg, self.blobs, self.size = cfg, blobs, cfg["input_size"]
+        self.lists: dict[str, list] = defaultdict(list)
+        self.groups = 0
+
+    def image(self, sha: str) -> np.ndarray:
+        return preprocess.decode_image(self.blobs.get(sha))
+
+    def add(self, row: Interaction) -> None:
+        L, S, shas = self.lists, self.size, [link.sha256 for link in row.images]
+        if row.kind == "grasp":
+            L["grasp_patches"].append(preprocess.crop_patch(self.image(shas[0]), row.u, row.v, self.cfg["grasp_patch_px"], S))
+            L["grasp_bins"].append(row.angle_bin)
+            L["grasp_success"].append(bool(row.success))
+        elif row.kind == "push":
+            before, after = (preprocess.to_input(self.image(s), S) for s in shas)
+            L["push_before"].append(before)
+            L["push_after"].append(after)
+            L["push_actions"].append([row.x_start, row.y_start, row.x_final, row.y_final, row.z_height])
+            L["identity_images"] += [before, after]
+            L["identity_groups"] += [self.groups] * 2
+            self.groups += 1
+        elif row.kind == "poke":
+            L["poke_images"].append(preprocess.to_input(self.image(shas[0]), S))
+            L["poke_targets"].append([row.poke_slope, row.poke_intercept])
+        elif row.kind == "views":
+            L["identity_images"] += [preprocess.to_input(self.image(s), S) for s in shas]
+            L["identity_groups"] += [self.groups] * len(shas)
+            self.groups += 1
+
+    def build(self) -> TrainingData:
+        L = self.lists
+        arrays = {}
+        for name in ("grasp_patches", "push_before", "push_after", "poke_images", "identity_images"):
+            arrays[name] = _stack(L[name])
+        arrays["grasp_bins"] = np.array(L["grasp_bins"], np.int64) if L["grasp_bins"] else None
+        arrays["grasp_success"] = np.array(L["grasp_success"], bool) if L["grasp_success"] else None
+        arrays["push_actions"] = np.array(L["push_actions"], np.float32) if L["push_actions"] else None
+        arrays["poke_targets"] = np.array(L["poke_targets"], np.float32) if L["poke_targets"] else None
+        arrays["identity_groups"] = np.array(L["identity_groups"], np.int64) if L["identity_groups"] else None
+        return TrainingData(**arrays)
+
+
+def load_training_data(session: Session, blobs: BlobStore, job_id: str, cfg: dict) -> tuple[TrainingData, TrainingData]:
+    """(train, validation) from the records the job's snapshot holds."""
+    train, val = _Builder(cfg, blobs), _Builder(cfg, blobs)
+    rows = session.scalars(
+        select(Interaction).join(JobRecord, JobRecord.interaction_seq == Interaction.seq)
+        .where(JobRecord.job_id == job_id).order_by(Interaction.seq)
+    )
+    for row in rows:
+        (val if is_validation(row.object_id) else train).add(row)
+    return train.build(), val.build()
+
+
+def load_eval_data(session: Session, blobs: BlobStore, cfg: dict) -> EvalData | None:
+    """The held-out objects' views (meta.split == "eval"), each labelled by object and category."""
+    rows = session.scalars(
+        select(Interaction).where(Interaction.kind == "views", Interaction.meta["split"].as_string() == "eval")
+        .order_by(Interaction.seq)
+    ).all()
+    if not rows:
+        return None
+    images, objects, categories, views = [], [], [], []
+    object_index: dict[str, int] = {}
+    category_index: dict[str, int] = {}
+    per_object: dict[int, int] = defaultdict(int)
+    for row in rows:
+        obj = object_index.setdefault(row.object_id or row.id, len(object_index))
+        cat = category_index.setdefault(str(row.meta.get("category", "unknown")), len(category_index))
+        for link in row.images:
+            images.append(preprocess.to_input(preprocess.decode_image(blobs.get(link.sha256)), cfg["input_size"]))
+            objects.append(obj)
+            categories.append(cat)
+            views.append(per_object[obj])
+            per_object[obj] += 1
+    return EvalData(images=np.stack(images), object_ids=np.array(objects), categories=np.array(categories),
+                    views=np.array(views))

@@ -1,0 +1,133 @@
+"""Verified ONNX export: embed.onnx (images -> fc7) and grasp.onnx (image -> dense 18-angle map).
+
+    files, report = export_models(model, cfg, meta={"model_id": ..., "job_id": ..., "dataset_snapshot": ...})
+
+Both take float32 NCHW RGB normalised by service/preprocess.normalize ((x/255 - MEAN) / STD).
+- embed.onnx: input "images" (N, 3, S, S), S = input_size, dynamic N -> "fc7" (N, D), ReLU'd, not
+  L2-normalised (the API normalises on request).
+- grasp.onnx: input "image" (N, 3, H, W), any H, W >= S -> "probabilities" (N, 18, H', W') with
+  H' = (H - S) // stride + 1 (same for W): probability of success for angle bin a (a * 10
+  degrees) of the patch whose top-left is (x, y) = (stride * j, stride * i), i.e. centred at
+  (offset + stride * j, offset + stride * i), offset = (S - 1) / 2, in the input's pixels.
+  An image that is not a multiple of the stride past S simply leaves its last few rows/cols out.
+Verification at export (raises ExportVerificationError with the figures): ONNX Runtime vs torch
+within `tol`, and the dense map vs patch-by-patch torch evaluation at the same positions.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import torch
+from torch import nn
+
+from service import preprocess
+from workers.network import CuriousNet, grasp_geometry
+
+OPSET = 17
+
+
+class ExportVerificationError(RuntimeError):
+    def __init__(self, figures: dict, tol: float):
+        super().__init__(f"ONNX export verification failed (tolerance {tol}): {json.dumps(figures)}")
+        self.figures = figures
+
+
+class _Embed(nn.Module):
+    def __init__(self, model: CuriousNet):
+        super().__init__()
+        self.model = model
+
+    def forward(self, images):
+        return self.model(images)["fc7"]
+
+
+class _GraspMap(nn.Module):
+    def __init__(self, model: CuriousNet):
+        super().__init__()
+        self.model = model
+
+    def forward(self, image):
+        return self.model.grasp_map(image)
+
+
+def metadata(cfg: dict, meta: dict | None) -> dict[str, str]:
+    g = grasp_geometry(cfg)
+    base = {
+        "preset": cfg.get("preset", ""), "input_size": cfg["input_size"], "conv1_stride": cfg["conv1_stride"],
+        "width": cfg["width"], "normalisation": {"scale": 1 / 255, "mean": preprocess.MEAN, "std": preprocess.STD,
+                                                 "layout": "NCHW float32 RGB"},
+        "stride": g["stride"], "offset": g["offset"], "patch": g["patch"],
+        "angles_deg": [10 * a for a in range(preprocess.ANGLE_BINS)], "grasp_patch_px": cfg["grasp_patch_px"],
+    }
+    base.update(meta or {})
+    return {k: v if isinstance(v, str) else json.dumps(v) for k, v in base.items()}
+
+
+def _to_onnx(module: nn.Module, example: torch.Tensor, in_name: str, out_name: str, dyn_in: dict, dyn_out: dict,
+             meta: dict) -> bytes:
+    buf = io.BytesIO()
+    # dynamo=False: the TorchScript exporter needs no onnxscript and handles dynamic H, W here
+    torch.onnx.export(module.eval(), (example,), buf, input_names=[in_name], output_names=[out_name],
+                      dynamic_axes={in_name: dyn_in, out_name: dyn_out}, opset_version=OPSET, dynamo=False)
+    proto = onnx.load_from_string(buf.getvalue())
+    for k, v in meta.items():
+        proto.metadata_props.add(key=k, value=v)
+    onnx.checker.check_model(proto, full_check=True)
+    return proto.SerializeToString()
+
+
+def _session(blob: bytes) -> ort.InferenceSession:
+    return ort.InferenceSession(blob, providers=["CPUExecutionProvider"])
+
+
+@torch.no_grad()
+def verify(model: CuriousNet, cfg: dict, embed_blob: bytes, grasp_blob: bytes, seed: int = 0) -> dict:
+    """Figures: max abs differences (ORT vs torch; dense vs patch-by-patch)."""
+    model.eval()
+    S, g = cfg["input_size"], grasp_geometry(cfg)
+    rng = np.random.default_rng(seed)
+    imgs = rng.integers(0, 256, (3, S, S, 3), dtype=np.uint8)
+    x = preprocess.normalize(imgs)
+    ref = model(torch.from_numpy(x))["fc7"].numpy()
+    sess = _session(embed_blob)
+    got = np.concatenate([sess.run(None, {"images": x})[0], sess.run(None, {"images": x[:1]})[0]])
+    figures = {"embed_ort_vs_torch": float(np.abs(got - np.concatenate([ref, ref[:1]])).max())}
+    # a non-square image with a ragged edge (not a whole number of strides past S)
+    H, W = S + 2 * g["stride"] + 5, S + 3 * g["stride"] + 9
+    img = preprocess.normalize(rng.integers(0, 256, (H, W, 3), dtype=np.uint8))[None]
+    dense_t = model.grasp_map(torch.from_numpy(img)).numpy()
+    dense_o = _session(grasp_blob).run(None, {"image": img})[0]
+    st = g["stride"]
+    patches = np.stack([img[0, :, st * i : st * i + S, st * j : st * j + S]
+                        for i in range(dense_t.shape[2]) for j in range(dense_t.shape[3])])
+    p = torch.softmax(model(torch.from_numpy(patches), task="grasp")["grasp"], 2)[:, :, 1].numpy()
+    p = p.reshape(dense_t.shape[2], dense_t.shape[3], 18).transpose(2, 0, 1)[None]
+    figures.update({"grasp_ort_vs_torch": float(np.abs(dense_o - dense_t).max()),
+                    "grasp_dense_vs_patches": float(np.abs(dense_o - p).max()),
+                    "grasp_map_shape": list(dense_o.shape), "grasp_test_image": [H, W]})
+    if dense_o.shape[2:] != ((H - S) // st + 1, (W - S) // st + 1):
+        figures["grasp_shape_mismatch"] = True
+    return figures
+
+
+def export_models(model: CuriousNet, cfg: dict, meta: dict | None = None, tol: float = 1e-4
+                  ) -> tuple[dict[str, bytes], dict]:
+    """-> ({"embed.onnx": bytes, "grasp.onnx": bytes}, verification figures). Raises on failure."""
+    model = model.eval()
+    md = metadata(cfg, meta)
+    S = cfg["input_size"]
+    embed = _to_onnx(_Embed(model), torch.zeros(2, 3, S, S), "images", "fc7", {0: "batch"}, {0: "batch"},
+                     {**md, "output": "fc7", "embed_dim": str(model.root.dims["fc7"])})
+    grasp = _to_onnx(_GraspMap(model), torch.zeros(1, 3, S + 16, S + 32), "image", "probabilities",
+                     {0: "batch", 2: "height", 3: "width"}, {0: "batch", 2: "map_h", 3: "map_w"}, {**md, "output": "probabilities (N, 18, H', W')"})
+    figures = verify(model, cfg, embed, grasp)
+    worst = max(figures["embed_ort_vs_torch"], figures["grasp_ort_vs_torch"], figures["grasp_dense_vs_patches"])
+    if not worst <= tol or figures.get("grasp_shape_mismatch"):
+        raise ExportVerificationError(figures, tol)
+    figures["tolerance"] = tol
+    return {"embed.onnx": embed, "grasp.onnx": grasp}, figures
