@@ -124,7 +124,8 @@ def export_models(model: CuriousNet, cfg: dict, meta: dict | None = None, tol: f
     embed = _to_onnx(_Embed(model), torch.zeros(2, 3, S, S), "images", "fc7", {0: "batch"}, {0: "batch"},
                      {**md, "output": "fc7", "embed_dim": str(model.root.dims["fc7"])})
     grasp = _to_onnx(_GraspMap(model), torch.zeros(1, 3, S + 16, S + 32), "image", "probabilities",
-                     {0: "batch", 2: "height", 3: "width"}, {0: "batch", 2: "map_h", 3: "map_w"}, {**md, "output": "probabilities (N, 18, H', W')"})
+                     {0: "batch", 2: "height", 3: "width"}, {0: "batch", 2: "map_h", 3: "map_w"},
+                     {**md, "output": "probabilities (N, 18, H', W')"})
     figures = verify(model, cfg, embed, grasp)
     worst = max(figures["embed_ort_vs_torch"], figures["grasp_ort_vs_torch"], figures["grasp_dense_vs_patches"])
     if not worst <= tol or figures.get("grasp_shape_mismatch"):

@@ -51,6 +51,26 @@ def spatial_sizes(input_size: int, conv1_stride: int) -> dict[str, int]:
     return s
 
 
+class _LRNOp(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x, size, alpha, beta, k):
+        return F.local_response_norm(x, size, alpha, beta, k)
+
+    @staticmethod
+    def symbolic(g, x, size, alpha, beta, k):
+        return g.op("LRN", x, size_i=size, alpha_f=alpha, beta_f=beta, bias_f=k)
+
+
+class LRN(nn.LocalResponseNorm):
+    """Exports as ONNX's one LRN op (same formula and window) instead of torch's decomposition
+    into pad/pool/pow, which ONNX Runtime runs much slower."""
+
+    def forward(self, x):
+        if torch.onnx.is_in_onnx_export():
+            return _LRNOp.apply(x, self.size, self.alpha, self.beta, self.k)
+        return super().forward(x)
+
+
 class Root(nn.Module):
     def __init__(self, cfg: dict):
         super().__init__()
@@ -63,7 +83,7 @@ class Root(nn.Module):
         self.conv5 = nn.Conv2d(c4, c5, 3)
         self.fc6 = nn.Linear(c5 * s["pool5"] ** 2, fc)
         self.fc7 = nn.Linear(fc, fc)
-        self.lrn = nn.LocalResponseNorm(5, alpha=1e-4, beta=0.75, k=2.0)  # AlexNet's constants
+        self.lrn = LRN(5, alpha=1e-4, beta=0.75, k=2.0)  # AlexNet's constants
         self.dims = {"conv3": c3, "conv4": c4, "fc6": fc, "fc7": fc}
 
     def forward(self, x: torch.Tensor, upto: str = "fc7") -> dict[str, torch.Tensor]:

@@ -86,9 +86,9 @@ def stage2_optimisers(model: CuriousNet, tasks: list[str], cfg: dict) -> dict[st
     return opts
 
 
-def make_checkpoint(model, opts, cfg, stats, stage, step, sampler, skipped, history) -> bytes:
+def make_checkpoint(model, opts, cfg, stats, stage, step, sampler, skipped, history, counts) -> bytes:
     state = {
-        "format": CHECKPOINT_FORMAT, "config": cfg, "stats": stats, "stage": stage, "step": step,
+        "format": CHECKPOINT_FORMAT, "config": cfg, "stats": stats, "stage": stage, "step": step, "counts": counts,
         "model": model.state_dict(), "optimisers": {k: o.state_dict() for k, o in opts.items()},
         "rng": {"torch": torch.get_rng_state(), "numpy": sampler.rng.bit_generator.state},
         "skipped": skipped, "history": history,
@@ -147,6 +147,9 @@ def train(
 
     if resume is not None:
         state = load_checkpoint(resume)
+        same = lambda c: {k: v for k, v in c.items() if k != "threads"}  # noqa: E731
+        if same(state["config"]) != same(cfg) or state.get("counts") != counts:
+            raise ValueError("resume: the checkpoint was made with another config or dataset")
         model.load_state_dict(state["model"])
         stats, stage, step, history = state["stats"], state["stage"], state["step"], state["history"]
         sampler.stats = stats
@@ -172,7 +175,7 @@ def train(
             on_progress(info)
         last = step_ == (n1 if stage_ == 1 else n2)
         if on_checkpoint and (step_ % cfg["checkpoint_every"] == 0 or last):
-            on_checkpoint(make_checkpoint(model, opts, cfg, stats, stage_, step_, sampler, skipped, history), info)
+            on_checkpoint(make_checkpoint(model, opts, cfg, stats, stage_, step_, sampler, skipped, history, counts), info)
         if should_cancel and should_cancel() and not (stage_ == 2 and last):
             raise TrainingCancelled(stage_, step_)
 
@@ -215,5 +218,5 @@ def train(
         report(2, step, losses, opts)
 
     model.eval()
-    final = make_checkpoint(model, opts, cfg, stats, 2, n2, sampler, skipped, history)
+    final = make_checkpoint(model, opts, cfg, stats, 2, n2, sampler, skipped, history, counts)
     return TrainResult(model, cfg, stats, skipped, history, final)
