@@ -31,6 +31,14 @@ class Settings(BaseSettings):
     reaper_interval_s: float = Field(10.0, description="How often the reaper looks for stale jobs")
     start_worker: bool = Field(True, description="`curiosity serve` starts one worker process beside the API")
 
+    model_refresh_s: float = Field(2.0, description="How often an API process checks which model is promoted")
+    onnx_threads: int = Field(0, description="ONNX Runtime threads per session; 0: one per core")
+    embed_max_batch: int = Field(64, description="Most images one batched /embed call runs together")
+    embed_max_wait_ms: float = Field(3.0, description="Longest an /embed request waits for others to batch with")
+    max_k: int = Field(100, description="Largest k of /retrieve")
+    ann_threshold: int = Field(50_000, description="Galleries this large or larger use an IVF (approximate) index")
+    ann_nprobe: int = Field(16, description="IVF lists searched per query")
+
     host: str = "127.0.0.1"
     port: int = 8000
     grpc_port: int = 50051

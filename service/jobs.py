@@ -14,7 +14,7 @@ from sqlalchemy import func, insert, select, update
 from sqlalchemy.orm import Session
 
 from service.errors import Conflict, InvalidInput, NotFound
-from service.models import Interaction, Job, JobEvent, JobRecord, TrainedModel, utcnow
+from service.models import Interaction, Job, JobEvent, JobRecord, utcnow
 from service.presets import PRESETS
 from service.records import utc
 
@@ -227,14 +227,14 @@ def reap(session: Session, *, lease_s: float, resend_s: float, now: datetime | N
     return stale + forgotten
 
 
+def latest_for_model(session: Session, kind: str, model_id: str) -> Job | None:
+    candidates = session.scalars(select(Job).where(Job.kind == kind).order_by(Job.created_at.desc()).limit(50))
+    return next((j for j in candidates if j.config.get("model_id") == model_id), None)
+
+
 def events_after(session: Session, job_id: str, after: int = 0, limit: int = 500) -> list[JobEvent]:
     return list(session.scalars(
         select(JobEvent).where(JobEvent.job_id == job_id, JobEvent.seq > after).order_by(JobEvent.seq).limit(limit)
     ))
 
 
-def get_model(session: Session, model_id: str) -> TrainedModel:
-    model = session.get(TrainedModel, model_id)
-    if model is None:
-        raise NotFound(f"no model with id {model_id}", field="model_id")
-    return model

@@ -19,9 +19,9 @@ class Principal:
     key_id: int | None  # None for the settings' admin key
     scopes: frozenset[str]
 
-    def require(self, scope: str) -> "Principal":
-        if scope not in self.scopes and "admin" not in self.scopes:
-            raise Forbidden(f"this key lacks the '{scope}' scope")
+    def require(self, *scopes: str) -> "Principal":
+        if "admin" not in self.scopes and not self.scopes.intersection(scopes):
+            raise Forbidden(f"this key lacks the {' or '.join(repr(s) for s in scopes)} scope")
         return self
 
 

@@ -2,7 +2,9 @@
 beside them the reaper, and one worker process (torch lives there, never in this process)."""
 
 import asyncio
+import ctypes
 import logging
+import signal
 import subprocess
 import sys
 
@@ -40,24 +42,37 @@ async def reaper(state, settings: Settings, worker: "Supervised | None") -> None
         await asyncio.sleep(settings.reaper_interval_s)
 
 
+def _die_with_parent() -> None:
+    """In the child: be killed when the API process dies, however it dies (Linux)."""
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (AttributeError, OSError):
+        pass
+
+
 class Supervised:
-    """The worker process beside the API: started with it, started again if it dies."""
+    """The worker process beside the API: started with it, started again if it dies, and gone
+    with it (a job it was running is resumed from its checkpoint by the next worker)."""
 
     def __init__(self, settings: Settings):
         self.args = [sys.executable, "-m", "service.cli", "worker", "--data-dir", str(settings.data_dir)]
-        self.proc = subprocess.Popen(self.args)
+        self.proc = self._start()
+
+    def _start(self) -> subprocess.Popen:
+        return subprocess.Popen(self.args, preexec_fn=_die_with_parent)
 
     def ensure_running(self) -> None:
         if self.proc.poll() is not None:
             log.warning("worker exited with %s; starting another", self.proc.returncode)
-            self.proc = subprocess.Popen(self.args)
+            self.proc = self._start()
 
     def stop(self) -> None:
         self.proc.terminate()
         try:
-            self.proc.wait(30)
+            self.proc.wait(5)
         except subprocess.TimeoutExpired:
             self.proc.kill()
+            self.proc.wait()
 
 
 async def serve(settings: Settings) -> None:
@@ -70,12 +85,14 @@ async def serve(settings: Settings) -> None:
     await mark_serving(grpc_server)
     worker = Supervised(settings) if settings.start_worker else None
     reaping = asyncio.create_task(reaper(state, settings, worker))
+    serving = asyncio.create_task(state.models.run())
     print(f"curiosity: REST on http://{settings.host}:{settings.port}  gRPC on {settings.host}:{grpc_port}  "
           f"data in {settings.data_dir}" + (f"  worker pid {worker.proc.pid}" if worker else ""), flush=True)
     try:
         await rest.serve()  # returns on SIGINT/SIGTERM
     finally:
         reaping.cancel()
+        serving.cancel()
         await grpc_server.stop(grace=5)
         state.writer.close()
         if worker is not None:

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import io
 import json
+import warnings
 
 import numpy as np
 import onnx
@@ -68,12 +69,18 @@ def metadata(cfg: dict, meta: dict | None) -> dict[str, str]:
     return {k: v if isinstance(v, str) else json.dumps(v) for k, v in base.items()}
 
 
-def _to_onnx(module: nn.Module, example: torch.Tensor, in_name: str, out_name: str, dyn_in: dict, dyn_out: dict,
-             meta: dict) -> bytes:
-    buf = io.BytesIO()
+def _export(module, example, buf, in_name, out_name, dyn_in, dyn_out) -> None:
     # dynamo=False: the TorchScript exporter needs no onnxscript and handles dynamic H, W here
     torch.onnx.export(module.eval(), (example,), buf, input_names=[in_name], output_names=[out_name],
                       dynamic_axes={in_name: dyn_in, out_name: dyn_out}, opset_version=OPSET, dynamo=False)
+
+
+def _to_onnx(module: nn.Module, example: torch.Tensor, in_name: str, out_name: str, dyn_in: dict, dyn_out: dict,
+             meta: dict) -> bytes:
+    buf = io.BytesIO()
+    with warnings.catch_warnings():  # tracing chatter about Python-side checks in torch's own layers
+        warnings.simplefilter("ignore", torch.jit.TracerWarning)
+        _export(module, example, buf, in_name, out_name, dyn_in, dyn_out)
     proto = onnx.load_from_string(buf.getvalue())
     for k, v in meta.items():
         proto.metadata_props.add(key=k, value=v)

@@ -12,7 +12,7 @@ import time
 import traceback
 import uuid
 
-from service import jobs
+from service import jobs, registry
 from service.blobs import BlobStore, make_blob_store, sha256_hex
 from service.config import get_settings
 from service.db import Database
@@ -99,7 +99,8 @@ def run_job(job_id: str) -> str:
             if kind == "train":
                 model_id = _train(db, blobs, lease, job_id, config, checkpoint)
             else:
-                model_id = _evaluate(db, blobs, lease, job_id, config)
+                model_id = {"evaluate": _evaluate, "index": _index, "analysis": _analysis}[kind](
+                    db, blobs, lease, job_id, config)
             status, error = jobs.SUCCEEDED, None
         except LeaseLost:
             return "lost"
@@ -206,7 +207,7 @@ def _evaluate(db, blobs, lease, job_id: str, config: dict) -> str:
     from workers.train import load_model
 
     with db.session() as session:
-        model_row = jobs.get_model(session, config["model_id"])
+        model_row = registry.get_model(session, config["model_id"])
         model, cfg, stats = load_model(blobs.get(model_row.checkpoint))
         ev = load_eval_data(session, blobs, cfg)
         if ev is None:
@@ -215,6 +216,61 @@ def _evaluate(db, blobs, lease, job_id: str, config: dict) -> str:
         model_row.metrics = _jsonable(metrics)
         session.commit()
         return model_row.id
+
+
+def _index(db, blobs, lease, job_id: str, config: dict) -> str:
+    """The model's retrieval gallery: every stored image embedded with the model's own embed.onnx
+    (the very code that serves it), indexed, and persisted with the model."""
+    import numpy as np
+    from sqlalchemy import func, select
+
+    from service.gallery import Gallery, build_index, normalise
+    from service.inference import Engine, decode_rgb
+    from service.models import Interaction, InteractionImage
+
+    settings = get_settings()
+    with db.session() as session:
+        model = registry.get_model(session, config["model_id"])
+        engine = Engine.from_bytes(model.id, blobs.get(model.artifacts["embed.onnx"]),
+                                   blobs.get(model.artifacts["grasp.onnx"]))
+        last_seq = session.scalar(select(func.max(Interaction.seq))) or 0
+        rows = session.execute(
+            select(Interaction.id, Interaction.object_id, InteractionImage.sha256)
+            .join(InteractionImage, InteractionImage.interaction_seq == Interaction.seq)
+            .where(Interaction.seq <= last_seq).order_by(Interaction.seq, InteractionImage.position)
+        ).all()
+    vectors = np.zeros((len(rows), engine.dim), np.float32)
+    for start in range(0, len(rows), 64):
+        chunk = rows[start : start + 64]
+        inputs = np.stack([engine.prepare(decode_rgb(blobs.get(r.sha256))) for r in chunk])
+        vectors[start : start + len(chunk)] = engine.embed_inputs(inputs)
+        lease.update(progress=0.9 * (start + len(chunk)) / len(rows))
+        if lease.cancelled or lease.lost:
+            raise LeaseLost() if lease.lost else _cancelled()
+    gallery = Gallery(build_index(normalise(vectors), ann_threshold=settings.ann_threshold, nprobe=settings.ann_nprobe),
+                      [{"interaction_id": r.id, "object_id": r.object_id, "sha256": r.sha256} for r in rows], last_seq)
+    ref = gallery.save(blobs)
+    with db.session() as session:
+        registry.get_model(session, config["model_id"]).gallery = ref
+        session.commit()
+    return config["model_id"]
+
+
+def _cancelled():
+    from workers.train import TrainingCancelled
+
+    return TrainingCancelled(0, 0)
+
+
+def _analysis(db, blobs, lease, job_id: str, config: dict) -> str:
+    from workers.analysis import analyse
+
+    with db.session() as session:
+        model = registry.get_model(session, config["model_id"])
+        result = analyse(session, blobs, model, progress=lambda p: lease.update(progress=p))
+        model.analysis = _jsonable(result)
+        session.commit()
+    return config["model_id"]
 
 
 def _jsonable(value):

@@ -4,10 +4,11 @@ from fastapi import FastAPI
 
 from service.api import problems
 from service.api.middleware import BodyLimit, RequestTimer
-from service.api.routes import health, interactions, jobs
+from service.api.routes import health, inference, interactions, jobs, models
 from service.blobs import BlobStore, make_blob_store
 from service.config import Settings, get_settings
 from service.db import Database
+from service.serving import ModelServer
 from service.writer import Writer
 
 
@@ -22,10 +23,13 @@ def create_app(settings: Settings | None = None, db: Database | None = None, blo
     app.state.db = db or Database(settings)
     app.state.blobs = blobs or make_blob_store(settings)
     app.state.writer = Writer(app.state.db, app.state.blobs, settings.ingest_batch_records)
+    app.state.models = ModelServer(app.state.db, app.state.blobs, settings)
     problems.install(app)
     app.include_router(health.router)
     app.include_router(interactions.router)
     app.include_router(jobs.router)
+    app.include_router(models.router)
+    app.include_router(inference.router)
 
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
     app.add_middleware(RequestTimer)

@@ -41,12 +41,13 @@ DatabaseDep = Annotated[Database, Depends(get_db)]
 WriterDep = Annotated[Writer, Depends(get_writer)]
 
 
-def require(scope: str):
-    """A dependency that lets through a key with `scope` (or admin): 401 without one, 403 without it."""
+def require(*scopes: str):
+    """A dependency that lets through a key with one of `scopes` (or admin): 401 without a key,
+    403 without the scope."""
 
     def check(request: Request, authorization: Annotated[str | None, Header()] = None) -> Principal:
         with request.app.state.db.session() as session:
             principal = authenticate(session, authorization, request.app.state.settings.admin_key)
-        return principal.require(scope)
+        return principal.require(*scopes)
 
     return Depends(check)

@@ -35,6 +35,8 @@ def check_ready(state) -> dict[str, str]:
 async def readyz(request: Request):
     checks = await run_in_threadpool(check_ready, request.app.state)
     ready = all(v == "ok" for v in checks.values())
+    # serving is reported, not required: a fresh deployment must take records before any model exists
+    checks["model"] = request.app.state.models.status
     return JSONResponse({"ready": ready, "checks": checks}, status_code=200 if ready else 503)
 
 

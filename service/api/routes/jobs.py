@@ -9,7 +9,7 @@ from fastapi.responses import JSONResponse
 from sse_starlette.sse import EventSourceResponse
 from starlette.concurrency import run_in_threadpool
 
-from service import jobs
+from service import jobs, registry
 from service.api.deps import SessionDep, SettingsDep, require
 from service.queue import send_job
 
@@ -36,7 +36,7 @@ def post_train(session: SessionDep, settings: SettingsDep,
 @router.post("/jobs/evaluate", status_code=202, dependencies=[require("train")],
              summary="Evaluate a trained model on the held-out objects")
 def post_evaluate(session: SessionDep, settings: SettingsDep, body: jobs.EvaluateJobIn):
-    jobs.get_model(session, body.model_id)
+    registry.get_model(session, body.model_id)
     return _start(session, settings, "evaluate", {"model_id": body.model_id})
 
 

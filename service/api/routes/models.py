@@ -1,0 +1,63 @@
+"""The model registry over REST: tables, artifacts, promotion (serve it), analysis."""
+
+from fastapi import APIRouter, Request, Response
+from fastapi.responses import JSONResponse
+
+from service import jobs, registry
+from service.api.deps import BlobsDep, SessionDep, SettingsDep, require
+from service.queue import send_job
+
+router = APIRouter(tags=["models"])
+
+
+@router.get("/models", dependencies=[require("infer", "train")])
+def get_models(session: SessionDep):
+    return registry.list_models(session)
+
+
+@router.get("/models/{model_id}", dependencies=[require("infer", "train")])
+def get_model(session: SessionDep, model_id: str):
+    served = registry.promoted(session)
+    return registry.to_dict(registry.get_model(session, model_id), served.id if served else None, full=True)
+
+
+@router.get("/models/{model_id}/artifacts/{name}", dependencies=[require("infer", "train")], response_class=Response)
+def get_artifact(session: SessionDep, blobs: BlobsDep, model_id: str, name: str):
+    key = registry.artifact_key(registry.get_model(session, model_id), name)
+    return Response(blobs.get(key), media_type="application/octet-stream",
+                    headers={"Content-Disposition": f'attachment; filename="{name}"'})
+
+
+def _start_job(session, settings, kind: str, model_id: str):
+    job = jobs.create_job(session, kind=kind, config={"model_id": model_id})
+    send_job(settings, job.id)
+    return job
+
+
+@router.post("/models/{model_id}/promote", dependencies=[require("train")],
+             summary="Serve this model from every API process; its retrieval index is built by a worker")
+async def post_promote(request: Request, session: SessionDep, settings: SettingsDep, model_id: str):
+    model = registry.promote(session, model_id)
+    body = {"id": model.id, "promoted_at": registry.to_dict(model, model.id)["promoted_at"], "index_job_id": None}
+    if not model.gallery:
+        body["index_job_id"] = _start_job(session, settings, "index", model.id).id
+    request.app.state.models.wake()
+    return body
+
+
+@router.get("/models/{model_id}/analysis", dependencies=[require("infer", "train")])
+def get_analysis(session: SessionDep, model_id: str):
+    model = registry.get_model(session, model_id)
+    if model.analysis:
+        return {"status": "ready", **model.analysis}
+    running = jobs.latest_for_model(session, "analysis", model_id)
+    if running is not None and running.status in (jobs.QUEUED, jobs.RUNNING):
+        return {"status": "running", "job_id": running.id}
+    return {"status": "missing", "job_id": running.id if running else None}
+
+
+@router.post("/models/{model_id}/analysis", status_code=202, dependencies=[require("train")])
+def post_analysis(session: SessionDep, settings: SettingsDep, model_id: str):
+    registry.get_model(session, model_id)
+    job = _start_job(session, settings, "analysis", model_id)
+    return JSONResponse({"job_id": job.id}, status_code=202)

@@ -1,0 +1,84 @@
+"""The retrieval gallery: a FAISS index over one model's fc7 vectors of the stored images.
+
+Vectors are L2-normalised, so inner product is cosine similarity. Small galleries use an exact
+index; past `ann_threshold` vectors an IVF index (approximate, `nprobe` lists searched) answers
+in a fraction of the time. The index and its row -> image table persist in the blob store."""
+
+import json
+import threading
+from dataclasses import dataclass, field
+
+import faiss
+import numpy as np
+
+from service.blobs import BlobStore, sha256_hex
+
+
+def normalise(vectors: np.ndarray) -> np.ndarray:
+    v = np.ascontiguousarray(vectors, dtype=np.float32)
+    return v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-12)
+
+
+def build_index(vectors: np.ndarray, *, ann_threshold: int, nprobe: int) -> faiss.Index:
+    """An index over normalised `vectors`: exact below the threshold, IVF above it."""
+    n, dim = vectors.shape
+    if n < ann_threshold:
+        index = faiss.IndexFlatIP(dim)
+    else:
+        nlist = int(4 * np.sqrt(n))
+        index = faiss.IndexIVFFlat(faiss.IndexFlatIP(dim), dim, nlist, faiss.METRIC_INNER_PRODUCT)
+        rng = np.random.default_rng(0)
+        sample = vectors[rng.choice(n, size=min(n, 64 * nlist), replace=False)]
+        index.train(sample)
+        index.nprobe = nprobe
+    if n:
+        index.add(vectors)
+    return index
+
+
+@dataclass
+class Gallery:
+    """An index and, row by row, which stored image each vector is."""
+
+    index: faiss.Index
+    rows: list[dict] = field(default_factory=list)  # {"interaction_id", "object_id", "sha256"}
+    last_seq: int = 0  # the newest interaction whose images are in
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+
+    @property
+    def dim(self) -> int:
+        return self.index.d
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def add(self, vectors: np.ndarray, rows: list[dict], last_seq: int) -> None:
+        with self._lock:
+            if len(rows):
+                self.index.add(normalise(vectors))
+                self.rows.extend(rows)
+            self.last_seq = max(self.last_seq, last_seq)
+
+    def search(self, query: np.ndarray, k: int) -> list[dict]:
+        with self._lock:
+            if not self.rows:
+                return []
+            scores, ids = self.index.search(normalise(query[None]), min(k, len(self.rows)))
+            return [{**self.rows[i], "score": float(s)} for s, i in zip(scores[0], ids[0]) if i >= 0]
+
+    def save(self, blobs: BlobStore) -> dict:
+        """Persist; the reference a model row keeps."""
+        with self._lock:
+            index_bytes = faiss.serialize_index(self.index).tobytes()
+            rows_bytes = json.dumps({"rows": self.rows, "last_seq": self.last_seq}).encode()
+        ref = {"index": sha256_hex(index_bytes), "rows": sha256_hex(rows_bytes), "count": len(self.rows),
+               "last_seq": self.last_seq, "kind": type(self.index).__name__}
+        blobs.put_many({ref["index"]: index_bytes, ref["rows"]: rows_bytes})
+        return ref
+
+    @classmethod
+    def load(cls, blobs: BlobStore, ref: dict) -> "Gallery":
+        index = faiss.deserialize_index(np.frombuffer(blobs.get(ref["index"]), dtype=np.uint8))
+        table = json.loads(blobs.get(ref["rows"]))
+        return cls(index=index, rows=table["rows"], last_seq=table["last_seq"])
+

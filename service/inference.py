@@ -1,0 +1,126 @@
+"""Serving a trained model with ONNX Runtime: fc7 embeddings and dense grasp maps.
+
+The API process never imports torch: a model is its two verified ONNX files and their metadata.
+`Engine` is one loaded model; swapping the served model is replacing the engine a request takes
+at its start, so requests in flight finish on the model they began with."""
+
+import json
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import onnxruntime as ort
+
+from service import preprocess
+from service.errors import InvalidInput
+from service.images import decode as decode_bgr
+from service.images import inspect_image
+
+TOP_GRASPS = 5
+
+
+def _session(data: bytes, threads: int) -> ort.InferenceSession:
+    options = ort.SessionOptions()
+    if threads:
+        options.intra_op_num_threads = threads
+    return ort.InferenceSession(data, sess_options=options, providers=["CPUExecutionProvider"])
+
+
+def _meta(session: ort.InferenceSession) -> dict:
+    out = {}
+    for key, value in session.get_modelmeta().custom_metadata_map.items():
+        try:
+            out[key] = json.loads(value)
+        except ValueError:
+            out[key] = value
+    return out
+
+
+def decode_rgb(data: bytes, field: str = "image") -> np.ndarray:
+    """Checked like an ingested image (type, size, pixel limit), as RGB uint8."""
+    inspect_image(data, field)
+    return cv2.cvtColor(decode_bgr(data, field), cv2.COLOR_BGR2RGB)
+
+
+@dataclass
+class Engine:
+    model_id: str
+    embed_session: ort.InferenceSession
+    grasp_session: ort.InferenceSession
+    meta: dict
+
+    @classmethod
+    def from_bytes(cls, model_id: str, embed_onnx: bytes, grasp_onnx: bytes, threads: int = 0) -> "Engine":
+        embed = _session(embed_onnx, threads)
+        return cls(model_id, embed, _session(grasp_onnx, threads), _meta(embed))
+
+    @property
+    def input_size(self) -> int:
+        return int(self.meta["input_size"])
+
+    @property
+    def dim(self) -> int:
+        return int(self.meta["embed_dim"])
+
+    def prepare(self, image_rgb: np.ndarray) -> np.ndarray:
+        """One image -> the embed network's input (3, S, S) float32, as in training."""
+        return preprocess.normalize(preprocess.to_input(image_rgb, self.input_size))
+
+    def embed_inputs(self, inputs: np.ndarray) -> np.ndarray:
+        """(N, 3, S, S) -> (N, dim) fc7."""
+        return self.embed_session.run(None, {self.embed_session.get_inputs()[0].name: inputs})[0]
+
+    def graspmap(self, image_rgb: np.ndarray) -> dict:
+        """The 18-angle success map over the whole image, in the request image's pixels."""
+        patch_px, size = float(self.meta["grasp_patch_px"]), self.input_size
+        scale = size / patch_px  # training crops patch_px source pixels to `size`
+        h, w = image_rgb.shape[:2]
+        if min(h, w) < patch_px:
+            raise InvalidInput(f"image: {w}x{h} is smaller than one grasp patch ({int(patch_px)} px)", field="image")
+        scaled = preprocess.resize(image_rgb, (round(w * scale), round(h * scale)))
+        x = preprocess.normalize(scaled)[None]
+        probs = self.grasp_session.run(None, {self.grasp_session.get_inputs()[0].name: x})[0][0]  # (18, H', W')
+        stride, offset = float(self.meta["stride"]) / scale, float(self.meta["offset"]) / scale
+        angles = [float(a) for a in self.meta["angles_deg"]]
+        flat = np.argsort(-probs, axis=None)[:TOP_GRASPS]
+        top = []
+        for a, i, j in zip(*np.unravel_index(flat, probs.shape)):
+            top.append({"u": offset + stride * j, "v": offset + stride * i, "theta_deg": angles[a], "p": float(probs[a, i, j])})
+        return {"model_id": self.model_id, "angles_deg": angles, "stride": stride, "offset": offset,
+                "shape": list(probs.shape), "probabilities": probs, "best": top[0], "top": top}
+
+
+def overlay_png(image_rgb: np.ndarray, result: dict) -> bytes:
+    """The best angle's probability as a heatmap over the image, the best grasp drawn as a gripper."""
+    best = result["best"]
+    angle = result["angles_deg"].index(best["theta_deg"])
+    heat = np.asarray(result["probabilities"])[angle]
+    h, w = image_rgb.shape[:2]
+    # cell (i, j) stands for the point offset + stride * (j, i): place the map there, then fill out
+    stride, offset = result["stride"], result["offset"]
+    map_w, map_h = round(stride * heat.shape[1]), round(stride * heat.shape[0])
+    resized = cv2.resize((heat * 255).astype(np.uint8), (max(1, map_w), max(1, map_h)), interpolation=cv2.INTER_LINEAR)
+    canvas = np.zeros((h, w), np.uint8)
+    x0, y0 = max(0, round(offset - stride / 2)), max(0, round(offset - stride / 2))
+    region = resized[: h - y0, : w - x0]
+    canvas[y0 : y0 + region.shape[0], x0 : x0 + region.shape[1]] = region
+    colour = cv2.applyColorMap(canvas, cv2.COLORMAP_JET)
+    bgr = cv2.cvtColor(image_rgb, cv2.COLOR_RGB2BGR)
+    out = cv2.addWeighted(bgr, 0.6, colour, 0.4, 0)
+    _draw_gripper(out, best["u"], best["v"], best["theta_deg"], size=max(12, min(h, w) // 6))
+    ok, png = cv2.imencode(".png", out)
+    return png.tobytes()
+
+
+def _draw_gripper(img: np.ndarray, u: float, v: float, theta_deg: float, size: int) -> None:
+    """Two jaws across the grasp axis, joined through the grasp point."""
+    t = np.deg2rad(theta_deg)
+    axis, across = np.array([np.cos(t), np.sin(t)]), np.array([-np.sin(t), np.cos(t)])
+    centre = np.array([u, v])
+    for side in (-1, 1):
+        jaw = centre + side * axis * size / 2
+        a, b = jaw - across * size / 4, jaw + across * size / 4
+        cv2.line(img, tuple(np.round(a).astype(int)), tuple(np.round(b).astype(int)), (255, 255, 255), 3)
+    p, q = centre - axis * size / 2, centre + axis * size / 2
+    cv2.line(img, tuple(np.round(p).astype(int)), tuple(np.round(q).astype(int)), (255, 255, 255), 1)
+    cv2.circle(img, (round(u), round(v)), 3, (0, 0, 255), -1)

@@ -1,0 +1,63 @@
+"""The model registry: trained models, their tables and artifacts, and which one is served."""
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from service.errors import NotFound
+from service.models import TrainedModel, utcnow
+from service.records import utc
+
+
+def _stamp(dt):
+    return utc(dt).isoformat().replace("+00:00", "Z") if dt else None
+
+
+def promoted(session: Session) -> TrainedModel | None:
+    """The served model: the one promoted last."""
+    return session.scalar(
+        select(TrainedModel).where(TrainedModel.promoted_at.is_not(None)).order_by(TrainedModel.promoted_at.desc()).limit(1)
+    )
+
+
+def get_model(session: Session, model_id: str) -> TrainedModel:
+    model = session.get(TrainedModel, model_id)
+    if model is None:
+        raise NotFound(f"no model with id {model_id}", field="model_id")
+    return model
+
+
+def to_dict(model: TrainedModel, served_id: str | None, full: bool = False) -> dict:
+    out = {
+        "id": model.id, "job_id": model.job_id, "name": model.name, "preset": model.preset,
+        "created_at": _stamp(model.created_at), "promoted": model.id == served_id,
+        "promoted_at": _stamp(model.promoted_at), "metrics": model.metrics, "verification": model.verification,
+        "gallery": model.gallery or None,
+    }
+    if full:
+        out["config"] = model.config
+        out["stats"] = model.stats
+        out["artifacts"] = {name: {"sha256": key} for name, key in model.artifacts.items()}
+    return out
+
+
+def list_models(session: Session) -> dict:
+    served = promoted(session)
+    served_id = served.id if served else None
+    rows = session.scalars(select(TrainedModel).order_by(TrainedModel.created_at.desc()))
+    return {"items": [to_dict(m, served_id) for m in rows], "promoted": served_id}
+
+
+def promote(session: Session, model_id: str) -> TrainedModel:
+    model = get_model(session, model_id)
+    if not model.artifacts.get("embed.onnx") or not model.artifacts.get("grasp.onnx"):
+        raise NotFound(f"model {model_id} has no exported ONNX files to serve", field="model_id")
+    model.promoted_at = utcnow()
+    session.commit()
+    return model
+
+
+def artifact_key(model: TrainedModel, name: str) -> str:
+    key = model.artifacts.get(name) or ({"checkpoint.pt": model.checkpoint} if name == "checkpoint.pt" else {}).get(name)
+    if not key:
+        raise NotFound(f"model {model.id} has no artifact {name!r} (it has {', '.join(model.artifacts)})", field="name")
+    return key

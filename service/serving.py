@@ -1,0 +1,157 @@
+"""What an API process serves: the promoted model's engine, its gallery, and an embed batcher.
+
+Every process polls the registry, so a promotion reaches all of them without a restart; the new
+engine is loaded beside the old one and swapped in by one assignment. The gallery that a worker
+built for the model is loaded from the blob store and kept up to date with the records that
+arrived since, embedded here in small batches."""
+
+import asyncio
+import logging
+import threading
+import time
+
+import numpy as np
+from sqlalchemy import select
+
+from service import registry
+from service.blobs import BlobStore
+from service.config import Settings
+from service.errors import Unavailable
+from service.gallery import Gallery
+from service.inference import Engine, decode_rgb
+from service.models import Interaction, InteractionImage
+
+log = logging.getLogger("curiosity.serving")
+
+
+class ModelServer:
+    def __init__(self, db, blobs: BlobStore, settings: Settings):
+        self.db, self.blobs, self.settings = db, blobs, settings
+        self.engine: Engine | None = None
+        self.gallery: Gallery | None = None
+        self.status = "no model is promoted yet: POST /models/{id}/promote"
+        self._lock = threading.Lock()  # one refresh at a time
+        self.batcher = EmbedBatcher(settings.embed_max_batch, settings.embed_max_wait_ms / 1000)
+        self._wake: asyncio.Event | None = None
+
+    # --- what requests call ---------------------------------------------------------------------
+
+    def require_engine(self) -> Engine:
+        engine = self.engine
+        if engine is None:
+            raise Unavailable(self.status)
+        return engine
+
+    def require_gallery(self, engine: Engine) -> Gallery:
+        gallery = self.gallery
+        if gallery is None or self.engine is not engine:
+            raise Unavailable(f"the retrieval index of model {engine.model_id} is being built; try again shortly")
+        return gallery
+
+    # --- keeping up with the registry -----------------------------------------------------------
+
+    def refresh(self) -> None:
+        with self._lock:
+            with self.db.session() as session:
+                row = registry.promoted(session)
+                if row is None:
+                    return
+                model_id, artifacts, gallery_ref = row.id, dict(row.artifacts), row.gallery
+            if self.engine is None or self.engine.model_id != model_id:
+                engine = Engine.from_bytes(model_id, self.blobs.get(artifacts["embed.onnx"]),
+                                           self.blobs.get(artifacts["grasp.onnx"]), self.settings.onnx_threads)
+                self.engine, self.gallery = engine, None  # requests that hold the old engine finish on it
+                self.status = f"serving model {model_id}"
+                log.info("now serving model %s", model_id)
+            if self.gallery is None and gallery_ref:
+                self.gallery = Gallery.load(self.blobs, gallery_ref)
+            if self.gallery is not None:
+                self._catch_up(self.engine, self.gallery)
+
+    def _catch_up(self, engine: Engine, gallery: Gallery, limit: int = 256) -> None:
+        """Embed the images of records that arrived after the gallery was last extended."""
+        with self.db.session() as session:
+            rows = session.execute(
+                select(Interaction.seq, Interaction.id, Interaction.object_id, InteractionImage.sha256)
+                .join(InteractionImage, InteractionImage.interaction_seq == Interaction.seq)
+                .where(Interaction.seq > gallery.last_seq).order_by(Interaction.seq, InteractionImage.position)
+                .limit(limit)
+            ).all()
+        if not rows:
+            return
+        last = rows[-1].seq
+        rows = [r for r in rows if r.seq < last] or rows  # whole records only, unless one fills the batch
+        inputs = np.stack([engine.prepare(decode_rgb(self.blobs.get(r.sha256))) for r in rows])
+        gallery.add(engine.embed_inputs(inputs),
+                    [{"interaction_id": r.id, "object_id": r.object_id, "sha256": r.sha256} for r in rows],
+                    rows[-1].seq)
+
+    def wake(self) -> None:
+        """Refresh now rather than at the next poll (this process just promoted a model)."""
+        if self._wake is not None:
+            self._wake.set()
+
+    async def run(self) -> None:
+        """Poll the registry and extend the gallery, forever."""
+        self._wake = asyncio.Event()
+        while True:
+            try:
+                await asyncio.to_thread(self.refresh)
+            except Exception:
+                log.exception("model refresh failed; trying again")
+            try:
+                await asyncio.wait_for(self._wake.wait(), self.settings.model_refresh_s)
+            except TimeoutError:
+                pass
+            self._wake.clear()
+
+
+class EmbedBatcher:
+    """Concurrent /embed requests share one ONNX Runtime call: a batch closes at `max_batch`
+    images or `max_wait_s` after its first request, whichever comes first."""
+
+    def __init__(self, max_batch: int, max_wait_s: float):
+        self.max_batch, self.max_wait_s = max_batch, max_wait_s
+        self._queue: asyncio.Queue | None = None
+        self._task: asyncio.Task | None = None
+
+    async def embed(self, engine: Engine, inputs: np.ndarray) -> np.ndarray:
+        if self._queue is None:
+            self._queue = asyncio.Queue()
+            self._task = asyncio.create_task(self._run())
+        future = asyncio.get_running_loop().create_future()
+        await self._queue.put((engine, inputs, future))
+        return await future
+
+    async def _run(self) -> None:
+        held = None
+        while True:
+            first = held or await self._queue.get()
+            held = None
+            engine, batch, n = first[0], [first], len(first[1])
+            deadline = time.monotonic() + self.max_wait_s
+            while n < self.max_batch:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    break
+                try:
+                    item = await asyncio.wait_for(self._queue.get(), remaining)
+                except TimeoutError:
+                    break
+                if item[0] is not engine:  # another model: it starts the next batch
+                    held = item
+                    break
+                batch.append(item)
+                n += len(item[1])
+            try:
+                out = await asyncio.to_thread(engine.embed_inputs, np.concatenate([b[1] for b in batch]))
+            except Exception as e:
+                for *_, future in batch:
+                    if not future.done():
+                        future.set_exception(e)
+                continue
+            start = 0
+            for _, inputs, future in batch:
+                if not future.done():
+                    future.set_result(out[start : start + len(inputs)])
+                start += len(inputs)
