@@ -19,10 +19,11 @@ def make_celery(settings: Settings) -> Celery:
     if url.startswith("filesystem://"):
         # the embedded default: a folder that producers and consumers share, no server
         folder = settings.broker_folder()
-        for sub in ("queue", "processed"):
+        for sub in ("queue", "processed", "control"):
             (folder / sub).mkdir(parents=True, exist_ok=True)
         options = {"data_folder_in": str(folder / "queue"), "data_folder_out": str(folder / "queue"),
-                   "processed_folder": str(folder / "processed"), "store_processed": False}
+                   "processed_folder": str(folder / "processed"), "store_processed": False,
+                   "control_folder": str(folder / "control")}
     app.conf.update(
         broker_url=url,
         broker_transport_options=options,
