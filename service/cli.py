@@ -17,6 +17,18 @@ app.add_typer(keys_app, name="keys")
 app.add_typer(db_app, name="db")
 app.add_typer(blobs_app, name="blobs")
 
+
+@app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True,
+                               "help_option_names": []}, add_help_option=False)
+def robot(ctx: typer.Context):
+    """The simulated robot: collect grasps, pushes, pokes and views in PyBullet and send them
+    (`curiosity robot --help`). A client of the service: it talks to it over the wire only."""
+    try:
+        from robot.cli import robot_app  # imported on use: PyBullet is the `robot` extra
+    except ImportError as e:
+        raise typer.Exit(f"curiosity robot needs the robot extra (pip install 'curiosity[robot]'): {e}") from None
+    robot_app(args=ctx.args, prog_name="curiosity robot")
+
 DataDir = Annotated[Optional[Path], typer.Option("--data-dir", help="Data directory (embedded default)")]
 
 

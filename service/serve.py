@@ -78,7 +78,7 @@ class Supervised:
 async def serve(settings: Settings) -> None:
     app = create_app(settings)
     state = app.state
-    grpc_server, grpc_port = build_server(state.db, state.writer, settings, settings.host, settings.grpc_port)
+    grpc_server, grpc_port = build_server(state.db, state.writer, state.models, settings, settings.host, settings.grpc_port)
     config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level="warning", lifespan="off")
     rest = uvicorn.Server(config)
     await grpc_server.start()

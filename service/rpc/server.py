@@ -1,15 +1,16 @@
-"""The gRPC server: IngestService, the standard health service and server reflection."""
+"""The gRPC server: IngestService, InferenceService, the standard health service and reflection."""
 
 import grpc
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_health.v1.health import aio as health_aio
 from grpc_reflection.v1alpha import reflection
 
-from curiosity.v1 import ingest_pb2, ingest_pb2_grpc
+from curiosity.v1 import inference_pb2, inference_pb2_grpc, ingest_pb2, ingest_pb2_grpc
+from service.rpc.inference import InferenceServicer
 from service.rpc.ingest import IngestServicer
 
 
-def build_server(db, writer, settings, host: str, port: int) -> tuple[grpc.aio.Server, int]:
+def build_server(db, writer, models, settings, host: str, port: int) -> tuple[grpc.aio.Server, int]:
     """A started-to-be server bound to host:port (0 picks a free port); returns it and its port."""
     server = grpc.aio.server(
         options=[
@@ -18,9 +19,11 @@ def build_server(db, writer, settings, host: str, port: int) -> tuple[grpc.aio.S
         ]
     )
     ingest_pb2_grpc.add_IngestServiceServicer_to_server(IngestServicer(db, writer, settings), server)
+    inference_pb2_grpc.add_InferenceServiceServicer_to_server(InferenceServicer(db, models, settings), server)
     health = health_aio.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health, server)
-    names = [ingest_pb2.DESCRIPTOR.services_by_name["IngestService"].full_name]
+    names = [ingest_pb2.DESCRIPTOR.services_by_name["IngestService"].full_name,
+             inference_pb2.DESCRIPTOR.services_by_name["InferenceService"].full_name]
     server.health = health  # set SERVING once started
     server.service_names = names
     reflection.enable_server_reflection([*names, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name,

@@ -1,0 +1,96 @@
+"""Cameras and images: PyBullet's CPU renderer (ER_TINY_RENDERER), per-episode lighting, sensor noise, PNG.
+
+Top-down cameras look straight down with image +u along robot +x and image +v along robot -y (an
+ordinary, non-mirrored view from above), so an angle measured counterclockwise from +x in the robot
+frame is measured counterclockwise from +u as the image is seen on screen.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import pybullet as p
+
+
+@dataclass(frozen=True)
+class Lighting:
+    """What changes between episodes so that objects are not recognised by their pixels' colour alone."""
+
+    direction: tuple[float, float, float]
+    color: tuple[float, float, float]
+    ambient: float
+    diffuse: float
+    specular: float
+    shadow: bool
+    gain: float  # exposure
+    tint: tuple[float, float, float]  # white balance
+    noise: float  # sensor noise, grey levels (std)
+
+    @staticmethod
+    def sample(rng: np.random.Generator) -> Lighting:
+        az, el = rng.uniform(0, 2 * math.pi), rng.uniform(0.35, 1.4)
+        return Lighting(
+            direction=(math.cos(az) * math.cos(el), math.sin(az) * math.cos(el), math.sin(el)),
+            color=tuple(float(c) for c in rng.uniform(0.85, 1.0, 3)),
+            ambient=float(rng.uniform(0.35, 0.65)),
+            diffuse=float(rng.uniform(0.35, 0.7)),
+            specular=float(rng.uniform(0.0, 0.3)),
+            shadow=bool(rng.random() < 0.5),
+            gain=float(rng.uniform(0.8, 1.2)),
+            tint=tuple(float(c) for c in rng.uniform(0.9, 1.1, 3)),
+            noise=float(rng.uniform(0.5, 3.0)),
+        )
+
+
+@dataclass(frozen=True)
+class View:
+    eye: tuple[float, float, float]
+    target: tuple[float, float, float]
+    up: tuple[float, float, float]
+    fov_deg: float
+
+    @staticmethod
+    def top_down(x: float, y: float, span: float, height: float = 0.5) -> View:
+        """Looks down on (x, y) from `height` metres; the image spans `span` metres at table level."""
+        fov = math.degrees(2 * math.atan(span / 2 / height))
+        return View((x, y, height), (x, y, 0.0), (0.0, 1.0, 0.0), fov)
+
+    @staticmethod
+    def orbit(target: tuple[float, float, float], distance: float, azimuth: float, elevation: float,
+              fov_deg: float = 35.0) -> View:
+        """Looks at `target` from `distance` metres, azimuth and elevation in radians."""
+        ce = math.cos(elevation)
+        eye = (target[0] + distance * ce * math.cos(azimuth), target[1] + distance * ce * math.sin(azimuth),
+               target[2] + distance * math.sin(elevation))
+        return View(eye, target, (0.0, 0.0, 1.0), fov_deg)
+
+
+class Camera:
+    def __init__(self, client: int, width: int = 224, height: int = 224):
+        self.client, self.width, self.height = client, width, height
+
+    def render(self, view: View, light: Lighting, rng: np.random.Generator) -> np.ndarray:
+        """An RGB uint8 image (H x W x 3) with the lighting's exposure, white balance and noise."""
+        vm = p.computeViewMatrix(view.eye, view.target, view.up, physicsClientId=self.client)
+        pm = p.computeProjectionMatrixFOV(view.fov_deg, self.width / self.height, 0.05, 3.0,
+                                          physicsClientId=self.client)
+        _, _, rgba, _, _ = p.getCameraImage(
+            self.width, self.height, vm, pm, renderer=p.ER_TINY_RENDERER,
+            lightDirection=light.direction, lightColor=light.color, lightAmbientCoeff=light.ambient,
+            lightDiffuseCoeff=light.diffuse, lightSpecularCoeff=light.specular, shadow=int(light.shadow),
+            flags=p.ER_NO_SEGMENTATION_MASK, physicsClientId=self.client,
+        )
+        rgb = np.asarray(rgba, dtype=np.uint8).reshape(self.height, self.width, 4)[:, :, :3].astype(np.float32)
+        rgb *= np.asarray(light.tint, dtype=np.float32) * light.gain
+        rgb += rng.standard_normal(rgb.shape, dtype=np.float32) * np.float32(light.noise)
+        return np.clip(rgb + 0.5, 0, 255).astype(np.uint8)
+
+
+def png(rgb: np.ndarray) -> bytes:
+    ok, buf = cv2.imencode(".png", rgb[:, :, ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    if not ok:
+        raise RuntimeError("PNG encoding failed")
+    return buf.tobytes()

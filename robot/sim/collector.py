@@ -1,0 +1,166 @@
+"""Turns numbered tasks into finished records, in this process or in a pool of worker processes.
+
+A task is (kind, index). Everything about it comes from a random stream seeded by (seed, kind, index),
+and every episode starts from a reset world, so record i of a kind is the same whichever process
+builds it and whatever it built before. Its id is derived the same way, and its `captured_at` is a
+simulated clock (SIM_EPOCH + seed days + index seconds), so a re-collected record is byte-identical:
+a robot that restarts and collects again sends duplicates, never conflicts.
+
+Kinds: grasp, push, poke, views (training objects only) and eval (views of held-out objects).
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+from collections import deque
+from collections.abc import Iterable, Iterator
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import dataclass
+from datetime import datetime, timedelta, timezone
+
+import numpy as np
+
+from robot.records import Grasp, Image, Poke, Push, Record, stable_id
+from robot.sim.camera import png
+from robot.sim.grasp import grasp
+from robot.sim.objects import eval_objects, get_object, train_objects
+from robot.sim.poke import PokeDiscarded, poke
+from robot.sim.push import push
+from robot.sim.views import NotHeld, eval_views, held_views
+from robot.sim.world import World
+
+KIND_CODES = {"grasp": 1, "push": 2, "poke": 3, "views": 4, "eval": 5}
+SIM_EPOCH = datetime(2026, 1, 1, tzinfo=timezone.utc)
+POKES_PER_OBJECT = 3  # tries on one object before the robot moves on to another
+
+
+@dataclass(frozen=True)
+class Task:
+    kind: str
+    index: int
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    seed: int = 0
+    robot_id: str = "sim-1"
+    width: int = 224
+    height: int = 224
+    n_views: int = 5
+    n_eval_views: int = 10
+
+
+def task_rng(cfg: SimConfig, task: Task) -> np.random.Generator:
+    return np.random.default_rng([cfg.seed, KIND_CODES[task.kind], task.index])
+
+
+def record_id(cfg: SimConfig, task: Task) -> str:
+    return stable_id("sim", cfg.robot_id, cfg.seed, task.kind, task.index)
+
+
+def _captured_at(cfg: SimConfig, task: Task) -> datetime:
+    return SIM_EPOCH + timedelta(days=cfg.seed % 3650, seconds=task.index,
+                                 milliseconds=100 * KIND_CODES[task.kind])
+
+
+def collect(world: World, cfg: SimConfig, task: Task) -> Record:
+    """Runs episodes until one yields a record for the task (discarded pokes and dropped objects retry)."""
+    rng = task_rng(cfg, task)
+    world.camera.width, world.camera.height = cfg.width, cfg.height
+    train = train_objects()
+    if task.kind == "eval":
+        spec = get_object(eval_objects()[task.index % len(eval_objects())])
+        images = [Image("view", png(im)) for im in eval_views(world, spec, rng, cfg.n_eval_views)]
+        return _record(cfg, task, "views", spec, images, None,
+                       {"split": "eval", "category": spec.category, "material": spec.material.name})
+    for episode in range(1000):
+        spec = get_object(train[int(rng.integers(len(train)))])
+        meta = {"split": "train", "category": spec.category, "material": spec.material.name,
+                "seed": cfg.seed, "episode": episode}
+        if task.kind == "grasp":
+            g = grasp(world, spec, rng)
+            body = Grasp(u=g.u, v=g.v, theta_deg=g.theta_deg, success=g.success)
+            meta.update(x=round(g.x, 5), y=round(g.y, 5))
+            return _record(cfg, task, "grasp", spec, [Image("image", png(g.image))], body, meta)
+        if task.kind == "push":
+            r = push(world, spec, rng)
+            body = Push(x_start=round(r.x_start, 5), y_start=round(r.y_start, 5), x_final=round(r.x_final, 5),
+                        y_final=round(r.y_final, 5), z_height=round(r.z_height, 5))
+            images = [Image("image_before", png(r.before)), Image("image_after", png(r.after))]
+            return _record(cfg, task, "push", spec, images, body, meta)
+        if task.kind == "poke":
+            for attempt in range(POKES_PER_OBJECT):
+                try:
+                    r = poke(world, spec, rng)
+                except PokeDiscarded:
+                    continue
+                meta.update(series_units=["mm", "N"], discarded=attempt)
+                return _record(cfg, task, "poke", spec, [Image("image", png(r.image))], Poke(tuple(r.series)), meta)
+            continue
+        if task.kind == "views":
+            try:
+                v = held_views(world, spec, rng, cfg.n_views)
+            except NotHeld:
+                continue
+            meta.update(grasp_attempts=v.attempts)
+            return _record(cfg, task, "views", spec, [Image("view", png(im)) for im in v.images], None, meta)
+        raise ValueError(f"unknown task kind {task.kind!r}")
+    raise RuntimeError(f"{task}: no episode produced a record")
+
+
+def _record(cfg, task, kind, spec, images, body, meta) -> Record:
+    return Record(kind=kind, robot_id=cfg.robot_id, images=images, body=body, object_id=spec.object_id,
+                  meta=meta, captured_at=_captured_at(cfg, task), id=record_id(cfg, task)).validate()
+
+
+# -- worker processes --------------------------------------------------------------------------------
+_world: World | None = None
+_cfg: SimConfig | None = None
+
+
+def _init_worker(cfg: SimConfig) -> None:
+    global _world, _cfg
+    _world, _cfg = World(cfg.width, cfg.height), cfg
+
+
+def _run(task: Task) -> Record:
+    return collect(_world, _cfg, task)
+
+
+class Collector:
+    """Builds records for tasks with `workers` processes (1 = in this process, no pool)."""
+
+    def __init__(self, cfg: SimConfig, workers: int = 1):
+        self.cfg, self.workers = cfg, max(1, workers)
+        self._pool = None
+        self._world = None
+
+    def __enter__(self) -> Collector:
+        if self.workers > 1:
+            # spawn, not fork: the parent may already hold gRPC channels and sender threads
+            self._pool = ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"),
+                                             initializer=_init_worker, initargs=(self.cfg,))
+        else:
+            self._world = World(self.cfg.width, self.cfg.height)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+        if self._world is not None:
+            self._world.close()
+
+    def run(self, tasks: Iterable[Task]) -> Iterator[Record]:
+        """Records in completion order (not task order) when there are several workers."""
+        if self._pool is None:
+            for task in tasks:
+                yield collect(self._world, self.cfg, task)
+            return
+        todo, running = deque(tasks), set()
+        while todo or running:
+            # a few tasks ahead per worker: enough to keep them busy, few enough to stop promptly
+            while todo and len(running) < 3 * self.workers:
+                running.add(self._pool.submit(_run, todo.popleft()))
+            done, running = wait(running, return_when=FIRST_COMPLETED)
+            for fut in done:
+                yield fut.result()

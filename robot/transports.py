@@ -1,0 +1,133 @@
+"""The two ways a record reaches the server: REST (one multipart POST each) and a gRPC ingest stream.
+
+Both turn the server's answer into an `Ack` with a status: created, duplicate (delivered), conflict,
+invalid (refused for good). Faults worth retrying (connection errors, timeouts, 429, 5xx, gRPC
+UNAVAILABLE ...) raise `TransientError`; a bad key raises `AuthError`, which no retry can fix.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import grpc
+import httpx
+
+import curiosity.v1.ingest_pb2 as pb
+import curiosity.v1.ingest_pb2_grpc as pbg
+from robot.records import Record
+
+_PB_STATUS = {pb.Ack.CREATED: "created", pb.Ack.DUPLICATE: "duplicate", pb.Ack.CONFLICT: "conflict",
+              pb.Ack.INVALID: "invalid"}
+_RETRY_CODES = {grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED, grpc.StatusCode.RESOURCE_EXHAUSTED,
+                grpc.StatusCode.ABORTED, grpc.StatusCode.INTERNAL, grpc.StatusCode.UNKNOWN,
+                grpc.StatusCode.CANCELLED}
+_AUTH_CODES = {grpc.StatusCode.UNAUTHENTICATED, grpc.StatusCode.PERMISSION_DENIED}
+
+
+@dataclass(frozen=True)
+class Ack:
+    id: str
+    status: str  # created | duplicate | conflict | invalid
+    reason: str = ""
+
+    @property
+    def delivered(self) -> bool:
+        return self.status in ("created", "duplicate")
+
+
+class TransientError(Exception):
+    def __init__(self, message: str, retry_after: float | None = None):
+        super().__init__(message)
+        self.retry_after = retry_after
+
+
+class AuthError(Exception):
+    """The server refused the key (401/403, UNAUTHENTICATED/PERMISSION_DENIED)."""
+
+
+def _content_type(data: bytes) -> str:
+    return "image/jpeg" if data[:3] == b"\xff\xd8\xff" else "image/png"
+
+
+class RestTransport:
+    def __init__(self, url: str, key: str, timeout: float = 30.0):
+        self._http = httpx.Client(base_url=url.rstrip("/"), timeout=timeout,
+                                  headers={"Authorization": f"Bearer {key}"})
+
+    def close(self) -> None:
+        self._http.close()
+
+    def send(self, record: Record) -> Ack:
+        ext = {"image/png": "png", "image/jpeg": "jpg"}
+        files = [("record", ("record.json", record.json_bytes(), "application/json"))]
+        for n, im in enumerate(record.images):
+            ctype = _content_type(im.data)
+            files.append((im.role, (f"{im.role}-{n}.{ext[ctype]}", im.data, ctype)))
+        try:
+            r = self._http.post("/interactions", files=files)
+        except httpx.TransportError as e:  # connect, read, write, timeouts, protocol
+            raise TransientError(f"{type(e).__name__}: {e}") from e
+        if r.status_code in (200, 201):
+            status = r.json().get("status") or ("created" if r.status_code == 201 else "duplicate")
+            return Ack(record.id, status)
+        if r.status_code in (401, 403):
+            raise AuthError(f"{r.status_code}: {_detail(r)}")
+        if r.status_code == 429 or r.status_code >= 500:
+            raise TransientError(f"{r.status_code}: {_detail(r)}", _retry_after(r))
+        if r.status_code == 409:
+            return Ack(record.id, "conflict", _detail(r))
+        return Ack(record.id, "invalid", f"{r.status_code}: {_detail(r)}")
+
+
+def _detail(r: httpx.Response) -> str:
+    try:
+        body = r.json()
+        return str(body.get("detail") or body.get("title") or body)[:500]
+    except ValueError:
+        return r.text[:500]
+
+
+def _retry_after(r: httpx.Response) -> float | None:
+    try:
+        return float(r.headers["retry-after"])
+    except (KeyError, ValueError):
+        return None
+
+
+class GrpcTransport:
+    """One IngestService.Ingest stream per batch: all records written, the send side closed, one ack read
+    per record. A stream that breaks leaves the unacked rest to the caller's next attempt."""
+
+    def __init__(self, target: str, key: str, timeout: float = 120.0, max_message_bytes: int = 16 * 1024 * 1024):
+        self._channel = grpc.insecure_channel(target, options=[
+            ("grpc.max_send_message_length", max_message_bytes),
+            ("grpc.max_receive_message_length", max_message_bytes),
+        ])
+        self._stub = pbg.IngestServiceStub(self._channel)
+        self._metadata = (("authorization", f"Bearer {key}"),)
+        self._timeout = timeout
+
+    def close(self) -> None:
+        self._channel.close()
+
+    def send_batch(self, records: Sequence[Record], on_ack: Callable[[Ack], None]) -> None:
+        if not records:
+            return
+        by_index = [r.id for r in records]
+        try:
+            stream = self._stub.Ingest((r.to_proto() for r in records), metadata=self._metadata,
+                                       timeout=self._timeout)
+            for ack in stream:
+                rid = ack.id or (by_index[ack.index] if 0 <= ack.index < len(by_index) else "")
+                status = _PB_STATUS.get(ack.status)
+                if status is None or rid not in by_index:
+                    raise TransientError(f"unexpected ack {ack.status} for {rid!r}")
+                on_ack(Ack(rid, status, ack.reason))
+        except grpc.RpcError as e:
+            code = e.code() if hasattr(e, "code") else None
+            if code in _AUTH_CODES:
+                raise AuthError(f"{code.name}: {e.details()}") from e
+            if code in _RETRY_CODES or code is None:
+                raise TransientError(f"{code.name if code else 'RpcError'}: {e.details() if code else e}") from e
+            raise

@@ -1,0 +1,67 @@
+"""InferenceService: Embed, Retrieve and GraspMap over gRPC, through the same functions as REST."""
+
+import grpc
+import numpy as np
+
+from curiosity.v1 import inference_pb2 as pb
+from curiosity.v1 import inference_pb2_grpc as pbg
+from service import infer
+from service.errors import InvalidInput, ProblemError
+from service.rpc.auth import authorize
+
+CODES = {422: grpc.StatusCode.INVALID_ARGUMENT, 413: grpc.StatusCode.RESOURCE_EXHAUSTED,
+         404: grpc.StatusCode.NOT_FOUND, 503: grpc.StatusCode.UNAVAILABLE}
+
+
+def _grasp(g: dict) -> pb.Grasp2D:
+    return pb.Grasp2D(u=g["u"], v=g["v"], theta_deg=g["theta_deg"], p=g["p"])
+
+
+class InferenceServicer(pbg.InferenceServiceServicer):
+    def __init__(self, db, models, settings):
+        self.db, self.models, self.settings = db, models, settings
+
+    async def _call(self, context, fn):
+        await authorize(context, self.db, self.settings, "infer")
+        try:
+            return await fn()
+        except ProblemError as e:
+            await context.abort(CODES.get(e.status, grpc.StatusCode.INVALID_ARGUMENT), e.detail)
+
+    async def Embed(self, request, context):
+        async def run():
+            if not request.images:
+                raise InvalidInput("images: at least one image is required", field="images")
+            if len(request.images) > self.settings.embed_max_batch:
+                raise InvalidInput(f"images: at most {self.settings.embed_max_batch}", field="images")
+            out = await infer.embed(self.models, list(request.images), normalize=request.normalize)
+            return pb.EmbedResponse(model_id=out["model_id"], dim=out["dim"],
+                                    embeddings=[pb.Embedding(values=v) for v in out["embeddings"]])
+
+        return await self._call(context, run)
+
+    async def Retrieve(self, request, context):
+        async def run():
+            which = request.WhichOneof("query")
+            if which is None:
+                raise InvalidInput("query: send an image or an embedding", field="query")
+            query = {"image": request.image} if which == "image" else {"embedding": list(request.embedding.values)}
+            out = await infer.retrieve(self.models, **query, k=request.k or 10, max_k=self.settings.max_k)
+            return pb.RetrieveResponse(model_id=out["model_id"], neighbors=[
+                pb.Neighbor(interaction_id=n["interaction_id"], object_id=n["object_id"] or "", sha256=n["sha256"],
+                            score=n["score"]) for n in out["neighbors"]])
+
+        return await self._call(context, run)
+
+    async def GraspMap(self, request, context):
+        async def run():
+            if not request.image:
+                raise InvalidInput("image: required", field="image")
+            out = await infer.graspmap(self.models, request.image)
+            return pb.GraspMapResponse(
+                model_id=out["model_id"], angles_deg=out["angles_deg"], stride=out["stride"], offset=out["offset"],
+                shape=out["shape"], probabilities=np.asarray(out["probabilities"], np.float32).ravel().tolist(),
+                best=_grasp(out["best"]), top=[_grasp(g) for g in out["top"]])
+
+        return await self._call(context, run)
+

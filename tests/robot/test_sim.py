@@ -1,0 +1,155 @@
+"""The simulator's physics and data: grasp labels depend on the angle, pokes on the material, runs on the seed."""
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from robot.records import KINDS
+from robot.sim import objects
+from robot.sim.collector import SimConfig, Task, collect
+from robot.sim.grasp import grasp
+from robot.sim.materials import MATERIALS
+from robot.sim.poke import PokeDiscarded, fit_line, poke
+from robot.sim.world import World, narrowest_direction
+
+
+@pytest.fixture(scope="module")
+def world():
+    w = World()
+    yield w
+    w.close()
+
+
+def _narrowest(world, spec, seed):
+    """The footprint direction of the object as the grasp episode with this seed will place it."""
+    world.reset(np.random.default_rng(seed))
+    obj = world.spawn(spec)
+    return narrowest_direction(obj.world_points(world.client)[:, :2])
+
+
+def _success_rates(world, family, n, seed0=0):
+    ids = [i for i in objects.train_objects() if objects.get_object(i).category == family][:n]
+    near, far = [], []
+    pick = np.random.default_rng(seed0)
+    for k, oid in enumerate(ids):
+        spec = objects.get_object(oid)
+        narrow = _narrowest(world, spec, [seed0, k])
+        for offset, out in ((pick.uniform(-15, 15), near), (pick.choice([-1, 1]) * pick.uniform(75, 90), far)):
+            out.append(grasp(world, spec, np.random.default_rng([seed0, k]), theta_deg=(narrow + offset) % 180).success)
+    return float(np.mean(near)), float(np.mean(far))
+
+
+def test_grasp_success_depends_on_angle_for_elongated_boxes(world):
+    near, far = _success_rates(world, "bar", 12)
+    assert near >= 0.8 and far <= 0.25, (near, far)
+
+
+def test_grasp_success_depends_on_angle_for_random_urdfs(world):
+    near, far = _success_rates(world, objects.URDF_CATEGORY, 30)
+    assert near - far >= 0.15, (near, far)
+
+
+def test_poke_slopes_are_ordered_by_material(world):
+    medians = []
+    for material in MATERIALS:
+        ids = [i for i in objects.train_objects()
+               if i.startswith("box-") and objects.get_object(i).material == material][:4]
+        slopes = []
+        for k, oid in enumerate(ids):
+            try:
+                slopes.append(fit_line(poke(world, objects.get_object(oid), np.random.default_rng([7, k])).series)[0])
+            except PokeDiscarded:
+                pass
+        assert len(slopes) >= 2, material.name
+        medians.append(float(np.median(slopes)))
+    assert medians == sorted(medians) and medians[-1] > 5 * medians[0], medians
+
+
+def test_poke_series_rises_to_the_threshold(world):
+    r = poke(world, objects.get_object("box-001"), np.random.default_rng(3))
+    depth, force = np.asarray(r.series).T
+    assert np.all(np.diff(depth) > 0) and force[-1] >= 8.0 and len(r.series) >= 3
+
+
+def test_a_poke_in_which_the_object_moves_is_discarded(world, monkeypatch):
+    import robot.sim.poke as poke_module
+
+    spec = objects.get_object("box-001")
+    kept = poke(world, spec, np.random.default_rng(3))  # the same press, within the bounds
+    assert kept.series
+    # the object always shifts a little under a soft press: with no slack at all it must be discarded
+    monkeypatch.setattr(poke_module, "MAX_SLIP", 0.0)
+    monkeypatch.setattr(poke_module, "MAX_TILT_DEG", 0.0)
+    with pytest.raises(PokeDiscarded, match="slipped or tilted"):
+        poke(world, spec, np.random.default_rng(3))
+
+
+def test_record_is_deterministic_for_a_seed(world):
+    cfg = SimConfig(seed=11)
+    tasks = [Task("grasp", 2), Task("push", 1), Task("poke", 0), Task("views", 0)]
+    first = [collect(world, cfg, t) for t in tasks]
+    other = World()
+    try:
+        collect(other, cfg, Task("grasp", 5))  # a different history must not matter
+        again = [collect(other, cfg, t) for t in reversed(tasks)][::-1]
+    finally:
+        other.close()
+    for a, b in zip(first, again):
+        assert a.to_json() == b.to_json()
+        assert [im.data for im in a.images] == [im.data for im in b.images]
+    changed = collect(world, SimConfig(seed=12), tasks[0])
+    assert changed.id != first[0].id and changed.images[0].data != first[0].images[0].data
+
+
+def test_worker_processes_build_the_same_records():
+    from robot.sim.collector import Collector
+
+    cfg = SimConfig(seed=4, width=96, height=96)
+    tasks = [Task("grasp", 0), Task("poke", 1), Task("push", 2), Task("grasp", 3)]
+    with Collector(cfg, 1) as one:
+        here = {r.id: (r.to_json(), [im.data for im in r.images]) for r in one.run(tasks)}
+    with Collector(cfg, 2) as two:
+        there = {r.id: (r.to_json(), [im.data for im in r.images]) for r in two.run(tasks)}
+    assert here == there and len(here) == 4
+
+
+def test_split_keeps_eval_objects_out_of_training(world):
+    train, held = set(objects.train_objects()), set(objects.eval_objects())
+    assert not train & held and len(train) + len(held) == len(objects.all_object_ids())
+    assert 0.07 < len(held) / len(objects.all_object_ids()) < 0.13
+    # fixed by the id alone: the same today as when the data was collected
+    assert len(held) == 250 and objects.eval_objects()[:3] == ("box-024", "bar-017", "cylinder-029")
+    assert objects.split_of("urdf-000") == "eval" and objects.split_of("urdf-001") == "train"
+    assert {objects.get_object(i).category for i in objects.eval_objects()[:8]} == {*objects.FAMILIES, objects.URDF_CATEGORY}
+    cfg = SimConfig(seed=5)
+    for i in range(12):
+        r = collect(world, cfg, Task(KINDS[i % 3], i))  # grasp, push, poke
+        assert r.object_id in train and r.meta["split"] == "train"
+    ev = collect(world, SimConfig(seed=5, n_eval_views=4), Task("eval", 3))
+    assert ev.kind == "views" and ev.object_id in held and len(ev.images) == 4
+    assert ev.meta == {"split": "eval", "category": objects.get_object(ev.object_id).category,
+                       "material": objects.get_object(ev.object_id).material.name}
+
+
+@pytest.mark.parametrize("kind,roles", [("grasp", ["image"]), ("push", ["image_before", "image_after"]),
+                                        ("poke", ["image"]), ("views", ["view"] * 5), ("eval", ["view"] * 3)])
+def test_records_follow_the_wire_contract(world, kind, roles):
+    from service.records import check_images, parse_record  # the server's own schema
+
+    r = collect(world, SimConfig(seed=2, width=160, height=128, n_eval_views=3), Task(kind, 0))
+    doc = json.loads(r.json_bytes())
+    wire_kind = "views" if kind == "eval" else kind
+    body = {"views": set()}.get(wire_kind, {wire_kind})
+    assert set(doc) == {"id", "kind", "robot_id", "object_id", "captured_at", "meta"} | body
+    assert doc["kind"] == wire_kind and doc["captured_at"].endswith("Z")
+    assert [im.role for im in r.images] == roles
+    parsed = parse_record(doc)
+    check_images(parsed, [im.role for im in r.images])
+    for im in r.images:
+        img = cv2.imdecode(np.frombuffer(im.data, np.uint8), cv2.IMREAD_COLOR)
+        assert img.shape == (128, 160, 3) and im.data[:8] == b"\x89PNG\r\n\x1a\n"
+    if kind == "grasp":
+        assert (doc["grasp"]["u"], doc["grasp"]["v"]) == (80, 64) and 0 <= doc["grasp"]["theta_deg"] < 180
+    assert r.to_proto().WhichOneof("kind") == wire_kind
