@@ -4,7 +4,7 @@ from fastapi import FastAPI
 
 from service.api import problems
 from service.api.middleware import BodyLimit, RequestTimer
-from service.api.routes import health, inference, interactions, jobs, models
+from service.api.routes import dashboard, health, inference, interactions, jobs, models
 from service.blobs import BlobStore, make_blob_store
 from service.config import Settings, get_settings
 from service.db import Database
@@ -28,6 +28,7 @@ def create_app(settings: Settings | None = None, db: Database | None = None, blo
     app.include_router(health.router)
     app.include_router(interactions.router)
     app.include_router(jobs.router)
+    app.include_router(dashboard.router)  # the dashboard at / (static files, service/dashboard/)
     app.include_router(models.router)
     app.include_router(inference.router)
 

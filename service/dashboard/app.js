@@ -1,0 +1,790 @@
+/* The Curiosity dashboard: one page, five tabs, plain DOM. Every API call carries the key the
+   person typed (sessionStorage, this tab's session only); images are fetched with the key and
+   shown through object URLs; job events are server-sent events read with fetch() so that the
+   Authorization header goes with them. */
+"use strict";
+
+const KEY_STORE = "curiosity.key";
+const TERMINAL = new Set(["succeeded", "failed", "canceled"]);
+const KS = ["recall@1", "recall@5", "recall@10", "recall@20"];
+
+// --- small helpers ---------------------------------------------------------------------------
+
+const $ = (sel, root = document) => root.querySelector(sel);
+
+function h(tag, attrs = {}, ...children) {
+  const node = document.createElement(tag);
+  for (const [k, v] of Object.entries(attrs || {})) {
+    if (v === undefined || v === null || v === false) continue;
+    if (k === "class") node.className = v;
+    else if (k === "text") node.textContent = v;
+    else if (k.startsWith("on")) node.addEventListener(k.slice(2), v);
+    else if (k === "dataset") Object.assign(node.dataset, v);
+    else node.setAttribute(k, v === true ? "" : v);
+  }
+  for (const c of children.flat()) if (c !== null && c !== undefined && c !== false) node.append(c);
+  return node;
+}
+
+const short = id => (id ? String(id).slice(0, 8) : "");
+const pct = v => (typeof v === "number" && Number.isFinite(v) ? `${(v * 100).toFixed(1)}%` : "–");
+const num = v => (typeof v === "number" ? Charts.fmt(v) : v === undefined || v === null ? "–" : String(v));
+const when = s => (s ? new Date(s).toLocaleString() : "–");
+const label = name => name.replace(/_/g, " ");
+function bytes(n) {
+  if (typeof n !== "number") return "–";
+  const u = ["B", "KiB", "MiB", "GiB"];
+  let i = 0;
+  while (n >= 1024 && i < u.length - 1) { n /= 1024; i++; }
+  return `${n.toFixed(i ? 1 : 0)} ${u[i]}`;
+}
+
+// --- the API ---------------------------------------------------------------------------------
+
+class ApiError extends Error {
+  constructor(status, problem, path) {
+    const title = problem.title || `HTTP ${status}`;
+    super(`${status} ${title}: ${problem.detail || ""}`);
+    this.status = status;
+    this.title = title;
+    this.detail = problem.detail || "";
+    this.errors = Array.isArray(problem.errors) ? problem.errors : [];
+    this.path = path;
+  }
+}
+
+const key = () => sessionStorage.getItem(KEY_STORE);
+
+async function problemOf(response, path) {
+  let body = {};
+  try {
+    const type = response.headers.get("content-type") || "";
+    if (type.includes("json")) body = await response.json();
+    else body = { detail: (await response.text()).slice(0, 300) };
+  } catch (_) { /* an empty or broken body: the status says enough */ }
+  if (typeof body.detail !== "string") body.detail = body.detail ? JSON.stringify(body.detail) : "";
+  return new ApiError(response.status, body, path);
+}
+
+async function api(path, { method = "GET", json, form, raw = false, signal } = {}) {
+  const k = key();
+  if (!k) throw new ApiError(401, { title: "No key", detail: "enter an API key first" }, path);
+  const headers = { Authorization: `Bearer ${k}` };
+  let body;
+  if (json !== undefined) { headers["Content-Type"] = "application/json"; body = JSON.stringify(json); }
+  if (form) body = form;
+  let response;
+  try {
+    response = await fetch(path, { method, headers, body, signal });
+  } catch (e) {
+    if (e.name === "AbortError") throw e;
+    throw new ApiError(0, { title: "Network error", detail: `${method} ${path}: ${e.message}` }, path);
+  }
+  if (!response.ok) {
+    const err = await problemOf(response, path);
+    if (err.status === 401) keyRefused(err);
+    throw err;
+  }
+  if (raw) return response;
+  return response.status === 204 ? null : response.json();
+}
+
+const blobUrls = new Map(); // sha256 -> Promise<object URL>
+
+function blobUrl(sha) {
+  if (!blobUrls.has(sha)) {
+    const p = api(`/blobs/${sha}`, { raw: true }).then(r => r.blob()).then(b => URL.createObjectURL(b));
+    p.catch(() => blobUrls.delete(sha));
+    blobUrls.set(sha, p);
+  }
+  return blobUrls.get(sha);
+}
+
+function blobImg(sha, alt = "") {
+  const img = h("img", { alt, class: "loading", dataset: { sha256: sha } });
+  blobUrl(sha).then(url => { img.src = url; img.classList.remove("loading"); })
+    .catch(e => { img.classList.replace("loading", "broken"); img.title = e.message; });
+  return img;
+}
+
+function loadImage(url) {
+  return new Promise((resolve, reject) => {
+    const img = new Image();
+    img.onload = () => resolve(img);
+    img.onerror = () => reject(new Error("the image did not decode"));
+    img.src = url;
+  });
+}
+
+// --- errors shown to the person --------------------------------------------------------------
+
+function showError(err, context) {
+  if (err && err.name === "AbortError") return;
+  console.error(context, err);
+  const box = $("#error");
+  const isApi = err instanceof ApiError;
+  $("#error-title").textContent = `${context ? context + " — " : ""}${isApi ? (err.status ? err.status + " " : "") + err.title : "Error"}`;
+  $("#error-detail").textContent = isApi ? err.detail : String(err && err.message ? err.message : err);
+  const list = $("#error-fields");
+  list.replaceChildren(...(isApi ? err.errors : []).map(e => h("li", {}, h("code", { text: e.field || "" }), ` ${e.message || ""}`)));
+  box.dataset.status = isApi ? String(err.status) : "";
+  box.hidden = false;
+}
+
+function clearError() { $("#error").hidden = true; }
+
+function keyRefused(err) {
+  sessionStorage.removeItem(KEY_STORE);
+  route();
+  setTimeout(() => showError(err, "The API refused the key"), 0);
+}
+
+// --- pages and routing -----------------------------------------------------------------------
+
+const pages = {};
+let current = null;
+
+function route() {
+  const [name, arg] = (location.hash.replace(/^#/, "") || "overview").split("/");
+  const signedIn = !!key();
+  $("#tabs").hidden = !signedIn;
+  $("#session").hidden = !signedIn;
+  const target = signedIn ? (pages[name] ? name : "overview") : "login";
+  if (current && current !== target && pages[current] && pages[current].leave) pages[current].leave();
+  for (const section of document.querySelectorAll("main > .page")) section.hidden = section.id !== `page-${target}`;
+  for (const a of document.querySelectorAll("#tabs a")) a.classList.toggle("active", a.dataset.tab === target);
+  if (signedIn) $("#key-hint").textContent = `key ${key().slice(0, 8)}…`;
+  current = target;
+  if (target === "login") { $("#key-input").focus(); return; }
+  pages[target].enter(arg ? decodeURIComponent(arg) : undefined).catch(e => showError(e, `Loading ${target}`));
+}
+
+// --- overview --------------------------------------------------------------------------------
+
+pages.overview = {
+  async enter() {
+    const stats = await api("/stats");
+    const cards = $("#count-cards");
+    const card = (name, value, cls = "") => h("div", { class: `count ${cls}`, dataset: { kind: name } },
+      h("div", { class: "value", text: String(value) }), h("div", { class: "name", text: name }));
+    cards.replaceChildren(card("total", stats.total, "total"),
+      ...Object.entries(stats.counts).map(([kind, n]) => card(kind, n)), card("images", stats.blobs, "images"));
+    const robots = Object.entries(stats.robots).sort((a, b) => b[1] - a[1]);
+    if (robots.length) Charts.groupedBars($("#robots-chart"), robots.slice(0, 12).map(([r, n]) => ({ label: r, values: { records: n } })), ["records"]);
+    else $("#robots-chart").replaceChildren(h("p", { class: "muted", text: "No records yet." }));
+    const objects = Object.entries(stats.objects).sort((a, b) => b[1] - a[1]);
+    $("#objects-note").textContent = `${objects.length} objects`;
+    $("#objects-list").replaceChildren(...objects.slice(0, 60).map(([o, n]) => h("span", { class: "chip" }, o, h("b", { text: String(n) }))));
+    await this.timeline(stats.total);
+  },
+
+  async timeline(total) {
+    // per day from captured_at: the listing pages through the records (bounded: the newest
+    // 5,000 at most would need a counts route; here the first ones are drawn and the note says so)
+    const perDay = new Map(), items = [];
+    let cursor = null, pagesRead = 0;
+    do {
+      const q = new URLSearchParams({ limit: "500" });
+      if (cursor) q.set("cursor", cursor);
+      const page = await api(`/interactions?${q}`);
+      for (const it of page.items) {
+        const day = (it.captured_at || "").slice(0, 10);
+        const row = perDay.get(day) || {};
+        row[it.kind] = (row[it.kind] || 0) + 1;
+        perDay.set(day, row);
+      }
+      items.push(...page.items.slice(-40));
+      cursor = page.next_cursor;
+      pagesRead++;
+    } while (cursor && pagesRead < 10);
+    const counted = [...perDay.values()].reduce((a, r) => a + Object.values(r).reduce((x, y) => x + y, 0), 0);
+    $("#timeline-note").textContent = counted < total ? `(first ${counted} of ${total} records)` : "";
+    const days = [...perDay.keys()].sort();
+    if (days.length) Charts.stackedBars($("#timeline-chart"), days.map(d => ({ label: d, parts: perDay.get(d) })), ["grasp", "push", "poke", "views"]);
+    else $("#timeline-chart").replaceChildren(h("p", { class: "muted", text: "No records yet." }));
+    // sample images: the latest records read, one image each
+    const samples = items.slice(-12).reverse().filter(it => it.images && it.images.length);
+    $("#samples").replaceChildren(...samples.map(it => h("figure", { class: "thumb" },
+      blobImg(it.images[0].sha256, `${it.kind} ${it.object_id || ""}`),
+      h("figcaption", {}, h("b", { text: it.kind }), ` ${it.object_id || ""}`))));
+    if (!samples.length) $("#samples").append(h("p", { class: "muted", text: "No images yet." }));
+  },
+};
+
+// --- jobs ------------------------------------------------------------------------------------
+
+const jobsPage = {
+  selected: null, // job id
+  job: null,
+  stream: null, // AbortController of the event stream
+  timer: null,
+  losses: {}, // task -> [[x, loss], ...]
+  stage2At: null,
+  renderPending: false,
+
+  async enter(arg) {
+    if (arg && arg !== this.selected) this.select(arg);
+    await this.refresh();
+    clearInterval(this.timer);
+    this.timer = setInterval(() => this.refresh().catch(e => showError(e, "Refreshing jobs")), 2000);
+  },
+
+  leave() { clearInterval(this.timer); this.timer = null; },
+
+  async refresh() {
+    const { items } = await api("/jobs?limit=50");
+    const body = $("#jobs-table tbody");
+    body.replaceChildren(...items.map(job => this.row(job)));
+    if (!items.length) body.append(h("tr", {}, h("td", { colspan: 8, class: "muted", text: "No jobs yet: start one above." })));
+    const mine = items.find(j => j.id === this.selected);
+    if (mine) this.showJob(mine);
+  },
+
+  row(job) {
+    const latest = Object.entries(job.losses || {}).map(([t, v]) => `${t} ${num(v)}`).join(" · ");
+    const cancel = TERMINAL.has(job.status) ? "" :
+      h("button", { type: "button", class: "danger small", onclick: ev => { ev.stopPropagation(); this.cancel(job.id); } }, "Cancel");
+    return h("tr", { class: job.id === this.selected ? "selected clickable" : "clickable", dataset: { jobId: job.id, status: job.status },
+                     onclick: () => this.select(job.id) },
+      h("td", { class: "mono", text: short(job.id) }),
+      h("td", { text: (job.config && job.config.name) || job.kind }),
+      h("td", {}, h("span", { class: `badge ${job.status}`, text: job.status })),
+      h("td", {}, h("progress", { max: 1, value: job.progress || 0 }), h("span", { class: "mono small", text: ` ${Math.round((job.progress || 0) * 100)}%` })),
+      h("td", { class: "small", text: latest || "–" }),
+      h("td", { class: "small", text: when(job.created_at) }),
+      h("td", {}, job.model_id ? h("a", { href: `#models/${job.model_id}`, class: "mono", onclick: ev => ev.stopPropagation(), text: short(job.model_id) }) : "–"),
+      h("td", {}, cancel));
+  },
+
+  async submit(form) {
+    const fd = new FormData(form);
+    const body = { preset: fd.get("preset"), tasks: fd.getAll("task"), evaluate: form.elements.evaluate.checked };
+    for (const name of ["stage1_iters", "stage2_cycles", "batch_size", "seed"]) {
+      const v = String(fd.get(name) || "").trim();
+      if (v !== "") body[name] = Number(v);
+    }
+    const name = String(fd.get("name") || "").trim();
+    if (name) body.name = name;
+    const button = $("#train-submit");
+    button.disabled = true;
+    try {
+      const { job_id } = await api("/jobs/train", { method: "POST", json: body });
+      clearError();
+      this.select(job_id);
+      await this.refresh();
+    } finally {
+      button.disabled = false;
+    }
+  },
+
+  async cancel(id) {
+    try {
+      await api(`/jobs/${id}/cancel`, { method: "POST" });
+      await this.refresh();
+    } catch (e) { showError(e, `Canceling job ${short(id)}`); }
+  },
+
+  select(id) {
+    if (this.stream) this.stream.abort();
+    this.selected = id;
+    this.job = null;
+    this.losses = {};
+    this.stage2At = null;
+    $("#job-detail-id").textContent = id;
+    $("#job-detail-body").hidden = false;
+    $("#job-log").textContent = "";
+    $("#job-detail-stage").textContent = "";
+    $("#job-detail-progress").value = 0;
+    $("#job-detail-pct").textContent = "0%";
+    $("#loss-charts").replaceChildren(h("p", { class: "muted small", text: "No progress reported yet." }));
+    for (const tr of document.querySelectorAll("#jobs-table tbody tr")) tr.classList.toggle("selected", tr.dataset.jobId === id);
+    if (location.hash !== `#jobs/${id}`) history.replaceState(null, "", `#jobs/${id}`);
+    api(`/jobs/${id}`).then(job => this.showJob(job)).catch(e => showError(e, `Job ${short(id)}`));
+    this.follow(id);
+  },
+
+  showJob(job) {
+    if (job.id !== this.selected) return;
+    this.job = job;
+    const badge = $("#job-detail-status");
+    badge.textContent = job.status;
+    badge.className = `badge ${job.status}`;
+    this.setProgress(job.progress || 0, TERMINAL.has(job.status));
+    $("#job-detail-cancel").hidden = TERMINAL.has(job.status);
+    const error = $("#job-detail-error");
+    error.hidden = !job.error;
+    error.textContent = job.error ? `Error: ${job.error}` : "";
+    $("#job-detail-model").hidden = !job.model_id;
+    if (job.model_id) {
+      const a = $("#job-detail-model-link");
+      a.textContent = job.model_id;
+      a.href = `#models/${job.model_id}`;
+    }
+  },
+
+  setProgress(value, exact = false) {
+    const bar = $("#job-detail-progress");
+    const v = exact ? value : Math.max(Number(bar.value) || 0, value); // replayed events never move it back
+    bar.value = v;
+    $("#job-detail-pct").textContent = `${Math.round(v * 100)}%`;
+  },
+
+  async follow(id) {
+    const controller = new AbortController();
+    this.stream = controller;
+    let after = 0;
+    for (let attempt = 0; !controller.signal.aborted; attempt++) {
+      try {
+        await readEvents(`/jobs/${id}/events?after=${after}`, controller.signal, ev => {
+          if (ev.id) after = Number(ev.id) || after;
+          this.onEvent(ev);
+        });
+      } catch (e) {
+        if (e.name === "AbortError") return;
+        if (e instanceof ApiError && e.status >= 400 && e.status < 500) { showError(e, `Events of job ${short(id)}`); return; }
+      }
+      // the stream ends when the job has ended; otherwise it was cut: pick it up where it stopped
+      const job = await api(`/jobs/${id}`, { signal: controller.signal }).catch(() => null);
+      if (controller.signal.aborted) return;
+      if (job) this.showJob(job);
+      if (job && TERMINAL.has(job.status)) return;
+      await new Promise(r => setTimeout(r, Math.min(5000, 500 * (attempt + 1))));
+    }
+  },
+
+  onEvent(ev) {
+    let data = {};
+    try { data = JSON.parse(ev.data); } catch (_) { data = { message: ev.data }; }
+    if (ev.event === "progress") {
+      const x = data.progress;
+      if (data.stage === 2 && this.stage2At === null) this.stage2At = x;
+      for (const [task, value] of Object.entries(data.losses || {})) {
+        const series = this.losses[task] || (this.losses[task] = []);
+        while (series.length && series[series.length - 1][0] >= x) series.pop(); // a resumed attempt redoes steps
+        series.push([x, value]);
+      }
+      const evaluate = !(this.job && this.job.config && this.job.config.evaluate === false);
+      this.setProgress(x * (evaluate ? 0.9 : 1));
+      $("#job-detail-stage").textContent = `stage ${data.stage}: step ${data.step} of ${data.steps}`;
+      this.scheduleRender();
+    } else if (ev.event === "status") {
+      const badge = $("#job-detail-status");
+      badge.textContent = data.status;
+      badge.className = `badge ${data.status}`;
+      this.log(`status: ${data.status}${data.worker ? " (" + data.worker + ")" : ""}${data.error ? " — " + data.error : ""}`);
+      if (TERMINAL.has(data.status)) api(`/jobs/${this.selected}`).then(j => this.showJob(j)).catch(() => {});
+    } else {
+      this.log(data.message ? `${data.message}${data.traceback ? "\n" + data.traceback : ""}` : JSON.stringify(data));
+    }
+  },
+
+  log(line) {
+    const pre = $("#job-log");
+    pre.textContent += `${line}\n`;
+  },
+
+  scheduleRender() {
+    if (this.renderPending) return;
+    this.renderPending = true;
+    setTimeout(() => { this.renderPending = false; this.renderLosses(); }, 150);
+  },
+
+  renderLosses() {
+    const box = $("#loss-charts");
+    const tasks = Object.keys(this.losses);
+    if (!tasks.length) return;
+    const order = ["grasp", "push", "poke", "identity", "autoencoder"];
+    tasks.sort((a, b) => (order.indexOf(a) + 99) % 99 - (order.indexOf(b) + 99) % 99);
+    box.replaceChildren(...tasks.map((task, i) => {
+      const div = h("div", { class: "loss-chart", dataset: { task, points: String(this.losses[task].length) } });
+      Charts.lineChart(div, this.losses[task], {
+        title: `${task} loss`, xmin: 0, xmax: 1, xlabel: "training progress", colour: Charts.PALETTE[order.indexOf(task) >= 0 ? order.indexOf(task) : i],
+        marks: this.stage2At !== null ? [{ x: this.stage2At, label: "stage 2" }] : [],
+      });
+      return div;
+    }));
+  },
+};
+pages.jobs = jobsPage;
+
+/* Server-sent events over fetch(): EventSource cannot send an Authorization header. */
+async function readEvents(path, signal, onEvent) {
+  const response = await api(path, { raw: true, signal });
+  const reader = response.body.pipeThrough(new TextDecoderStream()).getReader();
+  let buffer = "", event = { event: "message", data: [], id: null };
+  const dispatch = () => {
+    if (event.data.length) onEvent({ event: event.event, data: event.data.join("\n"), id: event.id });
+    event = { event: "message", data: [], id: null };
+  };
+  const line = text => {
+    if (text === "") return dispatch();
+    if (text.startsWith(":")) return; // a comment: the server's keep-alive ping
+    const colon = text.indexOf(":");
+    const field = colon < 0 ? text : text.slice(0, colon);
+    let value = colon < 0 ? "" : text.slice(colon + 1);
+    if (value.startsWith(" ")) value = value.slice(1);
+    if (field === "event") event.event = value;
+    else if (field === "data") event.data.push(value);
+    else if (field === "id") event.id = value;
+  };
+  for (;;) {
+    const { value, done } = await reader.read();
+    if (done) break;
+    buffer += value;
+    let m;
+    // lines end in CRLF, LF or CR; a CR at the end of the buffer may be half of a CRLF
+    while ((m = /\r\n|\n|\r(?!$)/.exec(buffer))) {
+      line(buffer.slice(0, m.index));
+      buffer = buffer.slice(m.index + m[0].length);
+    }
+  }
+  if (buffer) line(buffer.replace(/\r$/, ""));
+  dispatch();
+}
+
+// --- models ----------------------------------------------------------------------------------
+
+function methodsOf(metrics) {
+  const names = Object.keys(metrics || {}).filter(k => metrics[k] && typeof metrics[k] === "object" && metrics[k].instance);
+  return names.sort((a, b) => (a === "ours" ? -1 : b === "ours" ? 1 : a.localeCompare(b)));
+}
+
+const modelsPage = {
+  selected: null,
+  items: [],
+
+  async enter(arg) {
+    const data = await api("/models");
+    this.items = data.items || [];
+    this.promoted = data.promoted;
+    if (arg) this.selected = arg;
+    if (!this.selected && this.items.length) this.selected = data.promoted || this.items[0].id;
+    this.renderTable();
+    if (this.selected) await this.show(this.selected);
+    else $("#model-detail").hidden = true;
+  },
+
+  renderTable() {
+    const body = $("#models-table tbody");
+    body.replaceChildren(...this.items.map(m => {
+      const ours = (m.metrics || {}).ours || {};
+      return h("tr", { class: `clickable${m.id === this.selected ? " selected" : ""}`, dataset: { modelId: m.id },
+                       onclick: () => { location.hash = `#models/${m.id}`; } },
+        h("td", { class: "mono", text: short(m.id) }),
+        h("td", { text: m.name || "–" }),
+        h("td", { text: m.preset || "–" }),
+        h("td", { class: "small", text: when(m.created_at) }),
+        h("td", { text: pct((ours.instance || {})["recall@1"]) }),
+        h("td", { text: pct((ours.category || {})["recall@1"]) }),
+        h("td", { text: pct(ours.linear_probe_accuracy) }),
+        h("td", {}, m.promoted ? h("span", { class: "badge succeeded", text: "promoted" }) : ""),
+        h("td", {}, h("a", { href: `#analysis/${m.id}`, class: "small", onclick: ev => ev.stopPropagation(), text: "analysis" })));
+    }));
+    if (!this.items.length) body.append(h("tr", {}, h("td", { colspan: 9, class: "muted", text: "No models yet: a training job that succeeds makes one." })));
+  },
+
+  async show(id) {
+    const m = await api(`/models/${id}`);
+    const promoted = m.promoted || this.promoted === m.id;
+    $("#model-detail").hidden = false;
+    $("#model-detail").dataset.modelId = m.id;
+    $("#model-detail-id").textContent = m.id;
+    $("#model-detail-badge").replaceChildren(promoted ? h("span", { class: "badge succeeded", id: "model-promoted-badge", text: "promoted" }) : "");
+    const promote = $("#model-promote");
+    promote.hidden = promoted;
+    promote.onclick = () => this.promote(m.id);
+    const skipped = (m.metrics || {}).skipped_tasks || [];
+    $("#model-detail-meta").textContent = [m.name && `name ${m.name}`, `preset ${m.preset}`, `created ${when(m.created_at)}`,
+      m.job_id && `job ${short(m.job_id)}`, skipped.length && `skipped tasks: ${skipped.join(", ")}`,
+      m.promoted_at && `served since ${when(m.promoted_at)}`].filter(Boolean).join(" · ");
+    this.renderMetrics(m.metrics || {});
+    this.renderVerification(m.verification || {});
+    this.renderHeads(m.metrics || {});
+    this.renderArtifacts(m.artifacts || {});
+  },
+
+  renderMetrics(metrics) {
+    const methods = methodsOf(metrics);
+    const box = $("#model-metrics");
+    if (!methods.length) {
+      box.replaceChildren(h("p", { class: "muted", text: "No evaluation: the job ran without held-out objects (views with meta split=eval) or with evaluate off." }));
+      $("#chart-instance").replaceChildren();
+      $("#chart-category").replaceChildren();
+      return;
+    }
+    const cols = [...KS.map(k => ["instance", k]), ...KS.map(k => ["category", k]), ["linear_probe_accuracy"]];
+    const value = (m, c) => (c.length === 1 ? metrics[m][c[0]] : (metrics[m][c[0]] || {})[c[1]]);
+    const best = cols.map(c => Math.max(...methods.map(m => (typeof value(m, c) === "number" ? value(m, c) : -Infinity))));
+    const table = h("table", { class: "table metrics", id: "metrics-table" },
+      h("thead", {},
+        h("tr", {}, h("th", { rowspan: 2, text: "features" }), h("th", { colspan: 4, text: "instance retrieval" }),
+          h("th", { colspan: 4, text: "category retrieval" }), h("th", { rowspan: 2, text: "linear probe" })),
+        h("tr", {}, ...[...KS, ...KS].map(k => h("th", { text: k.replace("recall", "R") })))),
+      h("tbody", {}, ...methods.map(m => h("tr", { class: m === "ours" ? "ours" : "", dataset: { method: m } },
+        h("th", { text: label(m) }),
+        ...cols.map((c, i) => h("td", { class: value(m, c) === best[i] && methods.length > 1 ? "best" : "", text: pct(value(m, c)) }))))));
+    box.replaceChildren(table);
+    for (const level of ["instance", "category"]) {
+      Charts.groupedBars($(`#chart-${level}`), KS.map(k => ({ label: k.replace("recall", "R"),
+        values: Object.fromEntries(methods.map(m => [label(m), (metrics[m][level] || {})[k]])) })),
+        methods.map(label), { percent: true, max: 1 });
+    }
+  },
+
+  renderVerification(v) {
+    const entries = Object.entries(v);
+    const box = $("#model-verification");
+    if (!entries.length) { box.replaceChildren(h("p", { class: "muted", text: "No verification figures." })); return; }
+    const tol = typeof v.tolerance === "number" ? v.tolerance : 1e-4;
+    box.replaceChildren(h("table", { class: "table small", id: "verification-table" },
+      h("tbody", {}, ...entries.map(([k, val]) => {
+        const check = typeof val === "number" && k.includes("_vs_");
+        return h("tr", {}, h("th", { text: label(k) }),
+          h("td", { class: "mono", text: typeof val === "number" ? (check ? val.toExponential(2) : num(val)) : JSON.stringify(val) }),
+          h("td", {}, check ? h("span", { class: val <= tol ? "ok" : "bad", text: val <= tol ? `✓ ≤ ${tol}` : `✗ > ${tol}` }) : ""));
+      }))));
+  },
+
+  renderHeads(metrics) {
+    const heads = metrics.validation_heads || (metrics.ours || {}).heads || {};
+    const entries = Object.entries(heads);
+    $("#model-heads").replaceChildren(entries.length ? h("table", { class: "table small" }, h("tbody", {},
+      ...entries.map(([k, v]) => h("tr", {}, h("th", { text: label(k) }),
+        h("td", { class: "mono", text: Array.isArray(v) ? v.map(num).join(", ") : k.includes("accuracy") || k.includes("baseline") ? pct(v) : num(v) })))))
+      : h("p", { class: "muted", text: "No validation figures." }));
+  },
+
+  renderArtifacts(artifacts) {
+    const entries = Object.entries(artifacts);
+    $("#model-artifacts").replaceChildren(entries.length ? h("table", { class: "table small" }, h("tbody", {},
+      ...entries.map(([name, a]) => h("tr", {}, h("th", { text: name }),
+        h("td", { class: "mono", title: typeof a === "object" ? a.sha256 : a, text: short(typeof a === "object" ? a.sha256 : a) }),
+        h("td", { text: typeof a === "object" ? bytes(a.size) : "" })))))
+      : h("p", { class: "muted", text: "No artifacts." }));
+  },
+
+  async promote(id) {
+    const button = $("#model-promote");
+    button.disabled = true;
+    try {
+      await api(`/models/${id}/promote`, { method: "POST" });
+      clearError();
+      this.selected = id;
+      await this.enter(id);
+    } catch (e) {
+      showError(e, `Promoting model ${short(id)}`);
+    } finally {
+      button.disabled = false;
+    }
+  },
+};
+pages.models = modelsPage;
+
+// --- try it ----------------------------------------------------------------------------------
+
+pages.try = {
+  async enter() {},
+
+  async submit() {
+    const file = $("#try-file").files[0];
+    if (!file) return;
+    const k = Math.max(1, Math.min(100, Number($("#try-k").value) || 8));
+    const form = () => { const fd = new FormData(); fd.append("image", file, file.name); return fd; };
+    const queryUrl = URL.createObjectURL(file);
+    $("#try-query").replaceChildren(h("img", { src: queryUrl, alt: "query image", id: "try-query-img" }));
+    $("#try-neighbors").replaceChildren(h("p", { class: "muted", text: "Retrieving…" }));
+    $("#try-overlay").replaceChildren(h("p", { class: "muted", text: "Mapping grasps…" }));
+    $("#try-best").textContent = "";
+    $("#try-top tbody").replaceChildren();
+    clearError();
+    const [retrieved, overlay, map] = await Promise.allSettled([
+      api(`/retrieve?k=${k}`, { method: "POST", form: form() }),
+      api("/graspmap?format=png", { method: "POST", form: form(), raw: true }).then(r => r.blob()),
+      api("/graspmap", { method: "POST", form: form() }),
+    ]);
+    const errors = [];
+    if (retrieved.status === "fulfilled") {
+      const r = retrieved.value;
+      $("#try-model").textContent = `model ${short(r.model_id)}`;
+      $("#try-neighbors").replaceChildren(...r.neighbors.map((n, i) => h("figure", { class: "thumb", dataset: { score: String(n.score) } },
+        blobImg(n.sha256, `neighbour ${i + 1}`),
+        h("figcaption", {}, h("b", { text: n.score.toFixed(3) }), ` ${n.object_id || ""}`,
+          h("span", { class: "muted mono", text: ` ${short(n.interaction_id)}` })))));
+      if (!r.neighbors.length) $("#try-neighbors").append(h("p", { class: "muted", text: "The gallery is empty." }));
+    } else {
+      $("#try-neighbors").replaceChildren(h("p", { class: "error-text", text: retrieved.reason.message }));
+      errors.push(["Retrieving", retrieved.reason]);
+    }
+    if (overlay.status === "fulfilled") {
+      $("#try-overlay").replaceChildren(h("img", { src: URL.createObjectURL(overlay.value), alt: "graspmap overlay", id: "try-overlay-img" }));
+    } else {
+      $("#try-overlay").replaceChildren(h("p", { class: "error-text", text: overlay.reason.message }));
+      errors.push(["The grasp map overlay", overlay.reason]);
+    }
+    if (map.status === "fulfilled") {
+      const b = map.value.best;
+      $("#try-best").textContent = `Best grasp: u = ${b.u}, v = ${b.v}, θ = ${b.theta_deg}°, p = ${b.p.toFixed(3)}` +
+        `  (map ${map.value.shape ? map.value.shape.join("×") : "?"}, stride ${map.value.stride} px)`;
+      $("#try-top tbody").replaceChildren(...(map.value.top || []).slice(0, 5).map((t, i) =>
+        h("tr", {}, h("td", { text: String(i + 1) }), h("td", { text: String(t.u) }), h("td", { text: String(t.v) }),
+          h("td", { text: `${t.theta_deg}°` }), h("td", { text: t.p.toFixed(3) }))));
+    } else {
+      errors.push(["Mapping grasps", map.reason]);
+    }
+    if (errors.length) showError(errors[0][1], errors[0][0]);
+  },
+};
+
+// --- analysis --------------------------------------------------------------------------------
+
+const analysisPage = {
+  model: null,
+  timer: null,
+  jobId: null,
+
+  async enter(arg) {
+    const data = await api("/models");
+    const select = $("#analysis-model");
+    const items = data.items || [];
+    select.replaceChildren(...items.map(m => h("option", { value: m.id, text: `${short(m.id)} ${m.name || ""}${m.promoted ? " (promoted)" : ""}` })));
+    if (!items.length) {
+      $("#analysis-body").replaceChildren(h("p", { class: "muted", text: "No models yet." }));
+      return;
+    }
+    this.model = arg || (items.some(m => m.id === this.model) ? this.model : data.promoted || items[0].id);
+    select.value = this.model;
+    await this.load();
+  },
+
+  leave() { clearTimeout(this.timer); this.timer = null; },
+
+  setStatus(status) {
+    const badge = $("#analysis-status");
+    badge.textContent = status;
+    badge.className = `badge ${status === "ready" ? "succeeded" : status === "running" ? "running" : status === "failed" ? "failed" : "queued"}`;
+    badge.dataset.status = status;
+  },
+
+  async load() {
+    clearTimeout(this.timer);
+    const id = this.model;
+    const a = await api(`/models/${id}/analysis`);
+    if (id !== this.model) return;
+    this.setStatus(a.status);
+    $("#analysis-compute").textContent = a.status === "ready" ? "Compute again" : "Compute analysis";
+    $("#analysis-compute").disabled = a.status === "running";
+    const jobId = a.job_id || this.jobId;
+    if (a.status === "running" || (this.jobId && a.status !== "ready")) {
+      let jobText = "";
+      if (jobId) {
+        const job = await api(`/jobs/${jobId}`).catch(() => null);
+        if (job) {
+          jobText = `job ${short(job.id)}: ${job.status} ${Math.round((job.progress || 0) * 100)}%`;
+          if (job.status === "failed") { this.jobId = null; this.setStatus("failed"); $("#analysis-compute").disabled = false; jobText += ` — ${job.error || ""}`; }
+          else if (TERMINAL.has(job.status) && a.status !== "ready") { this.jobId = null; }
+        }
+      }
+      $("#analysis-job").textContent = jobText;
+      if (this.jobId || a.status === "running") this.timer = setTimeout(() => this.load().catch(e => showError(e, "Analysis")), 1500);
+    } else {
+      $("#analysis-job").textContent = jobId ? `computed by job ${short(jobId)}` : "";
+    }
+    if (a.status === "ready") { this.jobId = null; this.render(a); }
+    else if (a.status === "missing") $("#analysis-body").replaceChildren(h("p", { class: "muted", text: "Not computed for this model yet: press “Compute analysis”." }));
+  },
+
+  async compute() {
+    const r = await api(`/models/${this.model}/analysis`, { method: "POST" });
+    this.jobId = r.job_id;
+    clearError();
+    this.setStatus("running");
+    $("#analysis-job").textContent = `job ${short(r.job_id)}: queued`;
+    await this.load();
+  },
+
+  render(a) {
+    const body = $("#analysis-body");
+    const layers = {};
+    for (const u of a.units || []) (layers[u.layer] = layers[u.layer] || []).push(u);
+    const sections = Object.keys(layers).sort().map(layer => h("div", { class: "card", dataset: { layer } },
+      h("h2", { text: `${layer}: top-activating images per unit` }),
+      h("div", { class: "units" }, ...layers[layer].map(u => h("div", { class: "unit", dataset: { layer, unit: String(u.unit) } },
+        h("h3", {}, `unit ${u.unit}`, h("span", { class: "muted small", text: ` receptive field ${u.receptive_field} px` })),
+        h("div", { class: "unit-grid" }, ...(u.top || []).map(t => cropTile(t)))))))));
+    const neighbors = (a.neighbors || []).map(q => h("div", { class: "nn-row" },
+      h("figure", { class: "thumb query" }, blobImg(q.query_sha256, "query"), h("figcaption", { text: "query" })),
+      ...(q.neighbors || []).map(n => h("figure", { class: "thumb" }, blobImg(n.sha256, "neighbour"),
+        h("figcaption", { text: typeof n.score === "number" ? n.score.toFixed(3) : "" })))));
+    body.replaceChildren(...sections,
+      h("div", { class: "card", id: "analysis-neighbors" }, h("h2", { text: "conv5 nearest neighbours" }),
+        neighbors.length ? h("div", {}, ...neighbors) : h("p", { class: "muted", text: "No neighbour queries stored." })));
+  },
+};
+pages.analysis = analysisPage;
+
+/* A tile: the image region around a unit's receptive field, the field outlined. */
+function cropTile(t, size = 96) {
+  const canvas = h("canvas", { width: size, height: size, class: "tile", title: `activation ${num(t.activation)}`,
+                               dataset: { sha256: t.sha256, box: JSON.stringify(t.box) } });
+  const fig = h("figure", { class: "crop" }, canvas, h("figcaption", { class: "mono", text: num(t.activation) }));
+  blobUrl(t.sha256).then(loadImage).then(img => {
+    const [x0, y0, x1, y1] = t.box;
+    const bw = Math.max(1, x1 - x0), bh = Math.max(1, y1 - y0);
+    const side = Math.min(Math.max(img.width, img.height), Math.max(bw, bh) * 1.5);
+    let sx = (x0 + x1) / 2 - side / 2, sy = (y0 + y1) / 2 - side / 2;
+    sx = Math.max(0, Math.min(sx, img.width - side));
+    sy = Math.max(0, Math.min(sy, img.height - side));
+    const ctx = canvas.getContext("2d");
+    ctx.fillStyle = "#111";
+    ctx.fillRect(0, 0, size, size);
+    const scale = size / side;
+    ctx.drawImage(img, sx, sy, side, side, 0, 0, size, size);
+    ctx.strokeStyle = "#facc15";
+    ctx.lineWidth = 2;
+    ctx.strokeRect((x0 - sx) * scale + 1, (y0 - sy) * scale + 1, bw * scale - 2, bh * scale - 2);
+    canvas.dataset.drawn = "1";
+  }).catch(e => { canvas.classList.add("broken"); canvas.title = e.message; });
+  return fig;
+}
+
+// --- wiring ----------------------------------------------------------------------------------
+
+document.addEventListener("DOMContentLoaded", () => {
+  $("#login-form").addEventListener("submit", async ev => {
+    ev.preventDefault();
+    const value = $("#key-input").value.trim();
+    if (!value) return;
+    sessionStorage.setItem(KEY_STORE, value);
+    $("#key-input").value = "";
+    clearError();
+    if (!location.hash || location.hash === "#login") location.hash = "#overview";
+    else route();
+  });
+  $("#sign-out").addEventListener("click", () => {
+    sessionStorage.removeItem(KEY_STORE);
+    for (const p of blobUrls.values()) p.then(u => URL.revokeObjectURL(u)).catch(() => {});
+    blobUrls.clear();
+    clearError();
+    route();
+  });
+  $("#error-close").addEventListener("click", clearError);
+  $("#train-form").addEventListener("submit", ev => {
+    ev.preventDefault();
+    jobsPage.submit(ev.target).catch(e => showError(e, "Starting the job"));
+  });
+  $("#job-detail-cancel").addEventListener("click", () => jobsPage.selected && jobsPage.cancel(jobsPage.selected));
+  $("#jobs-refresh").addEventListener("click", () => jobsPage.refresh().catch(e => showError(e, "Refreshing jobs")));
+  $("#try-form").addEventListener("submit", ev => {
+    ev.preventDefault();
+    pages.try.submit().catch(e => showError(e, "Try it"));
+  });
+  $("#analysis-model").addEventListener("change", ev => {
+    analysisPage.model = ev.target.value;
+    analysisPage.jobId = null;
+    history.replaceState(null, "", `#analysis/${ev.target.value}`);
+    analysisPage.load().catch(e => showError(e, "Analysis"));
+  });
+  $("#analysis-compute").addEventListener("click", () => analysisPage.compute().catch(e => showError(e, "Computing the analysis")));
+  window.addEventListener("hashchange", route);
+  route();
+});

@@ -1,0 +1,240 @@
+"""Serving the promoted model: /embed, /retrieve, /graspmap over REST and gRPC, promotion while
+requests are in flight, batching, the gallery, bad input, and no torch in the API process."""
+
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+import cv2
+import grpc
+import numpy as np
+import pytest
+
+from curiosity.v1 import inference_pb2 as pb
+from curiosity.v1 import inference_pb2_grpc as pbg
+from tests.jobs.test_jobs import FAST_LEASE, wait_for
+from tests.support import ADMIN_KEY, Server, png, record, rest_post
+from workers import synthetic
+
+AUTH = {"Authorization": f"Bearer {ADMIN_KEY}"}
+TINY = {"stage1_iters": 3, "stage2_cycles": 2, "batch_size": 4, "evaluate": False}
+
+
+def view_png(obj, seed: int, size: int = 160) -> bytes:
+    rng = np.random.default_rng(seed)
+    img = synthetic.render(obj, size, (size / 2 + rng.uniform(-8, 8), size / 2 + rng.uniform(-8, 8)),
+                           float(rng.uniform(0, 180)), size / 4, rng)
+    return cv2.imencode(".png", img)[1].tobytes()
+
+
+def images(*datas):
+    return [("image", (f"{i}.png", d, "image/png")) for i, d in enumerate(datas)]
+
+
+@pytest.fixture(scope="module")
+def served(tmp_path_factory):
+    srv = Server(tmp_path_factory.mktemp("infer"), FAST_LEASE | {"CURIOSITY_MODEL_REFRESH_S": "0.5"}).start()
+    objects = synthetic.make_objects(6, np.random.default_rng(0))
+    with srv.client() as c:
+        for k in range(12):
+            rec, imgs = record(["grasp", "push", "poke"][k % 3], seed=k)
+            assert rest_post(c, rec, imgs).status_code == 201
+        for n, obj in enumerate(objects):  # four views of each object
+            rec, _ = record("views", seed=100 + n)
+            rec["object_id"] = f"shape-{n}"
+            assert rest_post(c, rec, [("view", view_png(obj, 10 * n + v)) for v in range(4)]).status_code == 201
+        assert c.post("/embed", files=images(png()), headers=AUTH).status_code == 503  # nothing promoted yet
+        assert "no model is promoted" in c.get("/readyz").json()["checks"]["model"]
+        model_ids = []
+        for seed in (0, 1):
+            job = wait_for(c, c.post("/jobs/train", json=TINY | {"seed": seed}, headers=AUTH).json()["job_id"])
+            assert job["status"] == "succeeded", job["error"]
+            model_ids.append(job["model_id"])
+        promote(c, model_ids[0])
+        yield srv, c, model_ids, objects
+    srv.stop()
+
+
+def promote(c, model_id):
+    r = c.post(f"/models/{model_id}/promote", headers=AUTH)
+    assert r.status_code == 200
+    if r.json()["index_job_id"]:
+        assert wait_for(c, r.json()["index_job_id"])["status"] == "succeeded"
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:
+        r = c.post("/retrieve", files=images(png()), headers=AUTH)
+        if r.status_code == 200 and r.json()["model_id"] == model_id:
+            return
+        time.sleep(0.2)
+    raise TimeoutError(r.text)
+
+
+def test_registry_lists_models_with_their_verification(served):
+    srv, c, (a, b), _ = served
+    listing = c.get("/models", headers=AUTH).json()
+    assert listing["promoted"] == a and {m["id"] for m in listing["items"]} == {a, b}
+    model = c.get(f"/models/{a}", headers=AUTH).json()
+    v = model["verification"]
+    assert v["embed_ort_vs_torch"] <= 1e-4 and v["grasp_ort_vs_torch"] <= 1e-4 and v["grasp_dense_vs_patches"] <= 1e-4
+    assert set(model["artifacts"]) == {"embed.onnx", "grasp.onnx"}
+    onnx_bytes = c.get(f"/models/{a}/artifacts/embed.onnx", headers=AUTH).content
+    import onnx
+
+    meta = {p.key: p.value for p in onnx.load_from_string(onnx_bytes).metadata_props}
+    assert meta["model_id"] == a and meta["preset"] == "cpu" and "normalisation" in meta
+    assert c.get(f"/models/{a}/artifacts/nope", headers=AUTH).status_code == 404
+
+
+def test_embed_batches_and_returns_each_caller_its_own_vectors(served):
+    srv, c, _, objects = served
+    datas = [view_png(objects[i % 6], 1000 + i) for i in range(12)]
+    alone = [np.array(c.post("/embed", files=images(d), headers=AUTH).json()["embeddings"][0]) for d in datas]
+
+    def call(d):
+        with srv.client() as client:
+            return np.array(client.post("/embed", files=images(d), headers=AUTH).json()["embeddings"][0])
+
+    with ThreadPoolExecutor(12) as pool:
+        together = list(pool.map(call, datas))
+    for x, y in zip(alone, together):
+        np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-5)
+    out = c.post("/embed?normalize=true", files=images(*datas[:3]), headers=AUTH).json()
+    assert len(out["embeddings"]) == 3 and len(out["embeddings"][0]) == out["dim"]
+    np.testing.assert_allclose(np.linalg.norm(out["embeddings"], axis=1), 1.0, rtol=1e-5)
+
+
+def test_retrieval_finds_the_other_views_of_the_object(served):
+    srv, c, _, objects = served
+    hits = 0
+    for n, obj in enumerate(objects):
+        neighbors = c.post("/retrieve?k=4", files=images(view_png(obj, 5000 + n)), headers=AUTH).json()["neighbors"]
+        assert len(neighbors) == 4 and neighbors[0]["score"] >= neighbors[-1]["score"]
+        hits += sum(nb["object_id"] == f"shape-{n}" for nb in neighbors)
+    assert hits >= 0.6 * 4 * len(objects)  # most of each object's four stored views come back
+
+
+def test_gallery_keeps_up_with_new_records(served):
+    srv, c, _, objects = served
+    fresh = png(90, 90, seed=424242)
+    rec, _ = record("grasp", seed=424242)
+    assert rest_post(c, rec, [("image", fresh)]).status_code == 201
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline:
+        top = c.post("/retrieve?k=1", files=images(fresh), headers=AUTH).json()["neighbors"][0]
+        if top["interaction_id"] == rec["id"]:
+            assert top["score"] == pytest.approx(1.0, abs=1e-4)
+            return
+        time.sleep(0.3)
+    raise AssertionError("a new record never reached the gallery")
+
+
+def test_graspmap_json_and_overlay(served):
+    srv, c, _, objects = served
+    scene = view_png(objects[3], 77, size=240)
+    out = c.post("/graspmap", files=images(scene), headers=AUTH).json()
+    assert out["shape"][0] == 18 and out["angles_deg"] == [10.0 * a for a in range(18)]
+    probs = np.array(out["probabilities"])
+    assert probs.shape == tuple(out["shape"]) and ((0 <= probs) & (probs <= 1)).all()
+    a, i, j = np.unravel_index(probs.argmax(), probs.shape)
+    assert out["best"]["p"] == pytest.approx(probs.max(), abs=1e-4)
+    assert out["best"]["u"] == pytest.approx(out["offset"] + out["stride"] * j)
+    assert out["best"]["v"] == pytest.approx(out["offset"] + out["stride"] * i)
+    assert out["best"]["theta_deg"] == out["angles_deg"][a]
+
+    r = c.post("/graspmap?format=png", files=images(scene), headers=AUTH)
+    assert r.status_code == 200 and r.headers["content-type"] == "image/png"
+    overlay = cv2.imdecode(np.frombuffer(r.content, np.uint8), cv2.IMREAD_COLOR)
+    assert overlay.shape == (240, 240, 3)
+
+
+@pytest.mark.parametrize("call,word", [
+    (lambda c: c.post("/embed", files=images(b"not an image at all"), headers=AUTH), "PNG or JPEG"),
+    (lambda c: c.post("/graspmap", files=images(png(64, 48)), headers=AUTH), "smaller than one grasp patch"),
+    (lambda c: c.post("/retrieve?k=0", files=images(png()), headers=AUTH), "k"),
+    (lambda c: c.post("/retrieve?k=5000", files=images(png()), headers=AUTH), "k"),
+    (lambda c: c.post("/retrieve", json={"embedding": [0.5] * 7}, headers=AUTH), "embedding"),
+    (lambda c: c.post("/retrieve", json={"embedding": "x"}, headers=AUTH), "embedding"),
+    (lambda c: c.post("/graspmap?format=gif", files=images(png()), headers=AUTH), "format"),
+    (lambda c: c.post("/embed", files=[("picture", ("a.png", png(), "image/png"))], headers=AUTH), "picture"),
+])
+def test_bad_input_is_a_named_4xx(served, call, word):
+    r = call(served[1])
+    assert 400 <= r.status_code < 500 and r.headers["content-type"] == "application/problem+json"
+    assert word in r.json()["detail"], r.text
+
+
+def test_retrieve_by_embedding_matches_retrieve_by_image(served):
+    srv, c, _, objects = served
+    data = view_png(objects[0], 9000)
+    vector = c.post("/embed", files=images(data), headers=AUTH).json()["embeddings"][0]
+    by_image = c.post("/retrieve?k=5", files=images(data), headers=AUTH).json()["neighbors"]
+    by_vector = c.post("/retrieve", json={"embedding": vector, "k": 5}, headers=AUTH).json()["neighbors"]
+    assert [n["sha256"] for n in by_image] == [n["sha256"] for n in by_vector]
+
+
+def test_rest_and_grpc_give_the_same_answers(served):
+    srv, c, (a, _), objects = served
+    data = view_png(objects[1], 31337, size=200)
+    with grpc.insecure_channel(srv.grpc_target) as channel:
+        stub = pbg.InferenceServiceStub(channel)
+        md = [("authorization", f"Bearer {ADMIN_KEY}")]
+        g_embed = stub.Embed(pb.EmbedRequest(images=[data]), metadata=md, timeout=30)
+        g_near = stub.Retrieve(pb.RetrieveRequest(image=data, k=5), metadata=md, timeout=30)
+        g_map = stub.GraspMap(pb.GraspMapRequest(image=data), metadata=md, timeout=30)
+        with pytest.raises(grpc.RpcError) as e:
+            stub.Retrieve(pb.RetrieveRequest(embedding=pb.Embedding(values=[1.0, 2.0])), metadata=md, timeout=30)
+        assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "embedding" in e.value.details()
+        with pytest.raises(grpc.RpcError) as e:
+            stub.Embed(pb.EmbedRequest(images=[data]), timeout=30)
+        assert e.value.code() == grpc.StatusCode.UNAUTHENTICATED
+    r_embed = c.post("/embed", files=images(data), headers=AUTH).json()
+    r_near = c.post("/retrieve?k=5", files=images(data), headers=AUTH).json()
+    r_map = c.post("/graspmap", files=images(data), headers=AUTH).json()
+    assert g_embed.model_id == r_embed["model_id"] == a and g_embed.dim == r_embed["dim"]
+    np.testing.assert_allclose(g_embed.embeddings[0].values, r_embed["embeddings"][0], rtol=1e-5, atol=1e-6)
+    assert [n.sha256 for n in g_near.neighbors] == [n["sha256"] for n in r_near["neighbors"]]
+    assert list(g_map.shape) == r_map["shape"]
+    np.testing.assert_allclose(np.array(g_map.probabilities), np.ravel(r_map["probabilities"]), atol=1e-4)
+    best = r_map["best"]
+    assert (g_map.best.u, g_map.best.v, g_map.best.theta_deg) == (best["u"], best["v"], best["theta_deg"])
+
+
+def test_promote_while_requests_are_in_flight(served):
+    srv, c, (a, b), _ = served
+    stop, results = threading.Event(), []
+
+    def hammer():
+        with srv.client() as client:
+            while not stop.is_set():
+                r = client.post("/embed", files=images(png(seed=7)), headers=AUTH)
+                results.append((r.status_code, r.json().get("model_id")))
+
+    threads = [threading.Thread(target=hammer) for _ in range(4)]
+    for t in threads:
+        t.start()
+    try:
+        while len(results) < 8:
+            time.sleep(0.05)
+        promote(c, b)
+        time.sleep(1.0)
+    finally:
+        stop.set()
+        for t in threads:
+            t.join()
+    assert results and all(code == 200 for code, _ in results), {code for code, _ in results}
+    served_models = [m for _, m in results]
+    assert served_models[0] == a and served_models[-1] == b
+    assert c.get("/readyz").json()["checks"]["model"] == f"serving model {b}"
+    promote(c, a)
+
+
+def test_the_api_process_never_loads_torch(served):
+    srv = served[0]
+    maps = open(f"/proc/{srv.proc.pid}/maps").read()
+    assert "onnxruntime" in maps  # it did serve
+    assert "libtorch" not in maps and "torch/lib" not in maps
+
+
+def test_keys_need_the_infer_scope(served):
+    c = served[1]
+    assert c.post("/embed", files=images(png())).status_code == 401
