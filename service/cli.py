@@ -63,6 +63,72 @@ def serve(
 
 
 @app.command()
+def demo(
+    data_dir: Annotated[Path, typer.Option("--data-dir", help="Where the demo keeps everything")] = Path("./curiosity-demo"),
+    keep_serving: Annotated[bool, typer.Option("--keep-serving", help="Leave the service running afterwards")] = False,
+    port: int = 8000,
+    grpc_port: Annotated[int, typer.Option("--grpc-port")] = 50051,
+    scale: Annotated[float, typer.Option(help="Multiply the robot's record counts (1.0: the full demo)")] = 1.0,
+    stage1_iters: Annotated[Optional[int], typer.Option(help="Override the cpu preset")] = None,
+    stage2_cycles: Annotated[Optional[int], typer.Option(help="Override the cpu preset")] = None,
+):
+    """The whole loop on one machine: serve, robot, train, evaluate, export, promote, index, query."""
+    from service.demo import run_demo
+
+    train = {k: v for k, v in {"stage1_iters": stage1_iters, "stage2_cycles": stage2_cycles}.items() if v is not None}
+    raise typer.Exit(run_demo(data_dir, keep_serving=keep_serving, port=port, grpc_port=grpc_port, scale=scale,
+                              train=train))
+
+
+@app.command()
+def study(
+    server: Annotated[str, typer.Option(help="API base URL")] = "http://127.0.0.1:8000",
+    key: Annotated[str, typer.Option(envvar="CURIOSITY_KEY", help="API key with the train scope")] = "",
+    preset: str = "cpu",
+    stage1_iters: Annotated[Optional[int], typer.Option()] = None,
+    stage2_cycles: Annotated[Optional[int], typer.Option()] = None,
+    batch_size: Annotated[Optional[int], typer.Option()] = None,
+    seed: Annotated[Optional[int], typer.Option()] = None,
+    variants: Annotated[Optional[str], typer.Option(help="Comma-separated; default all (see service/studies.py)")] = None,
+    out: Annotated[Path, typer.Option(help="Where study.md and study.csv are written")] = Path("."),
+):
+    """Run the paper's comparison (POST /jobs/study) and write its table as Markdown and CSV."""
+    import time
+
+    import httpx
+    from rich.console import Console
+    from rich.progress import Progress
+
+    body = {k: v for k, v in {"preset": preset, "stage1_iters": stage1_iters, "stage2_cycles": stage2_cycles,
+                              "batch_size": batch_size, "seed": seed}.items() if v is not None}
+    if variants:
+        body["variants"] = variants.split(",")
+    console = Console(stderr=True)
+    with httpx.Client(base_url=server, headers={"Authorization": f"Bearer {key}"}, timeout=60) as c:
+        r = c.post("/jobs/study", json=body)
+        if r.status_code != 202:
+            raise typer.Exit(f"POST /jobs/study: {r.status_code} {r.text}")
+        study_id = r.json()["study_id"]
+        with Progress(console=console) as bars:
+            tasks = {}
+            while True:
+                state = c.get(f"/studies/{study_id}").json()
+                for variant, job in state["jobs"].items():
+                    if variant not in tasks:
+                        tasks[variant] = bars.add_task(variant, total=1.0)
+                    bars.update(tasks[variant], completed=job["progress"], description=f"{variant} ({job['status']})")
+                if state["status"] == "done":
+                    break
+                time.sleep(1)
+        markdown = c.get(f"/studies/{study_id}/table", params={"format": "md"}).text
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "study.md").write_text(markdown)
+        (out / "study.csv").write_text(c.get(f"/studies/{study_id}/table", params={"format": "csv"}).text)
+    typer.echo(markdown)
+    console.print(f"study {study_id}: {out / 'study.md'}, {out / 'study.csv'}")
+
+
+@app.command()
 def worker(
     data_dir: DataDir = None,
     concurrency: Annotated[int, typer.Option(help="Jobs run at once (each uses every core it is given)")] = 1,

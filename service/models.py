@@ -205,3 +205,18 @@ class TrainedModel(Base):
     gallery: Mapped[dict | None] = mapped_column(JSON)  # the persisted retrieval index (service.gallery)
     analysis: Mapped[dict | None] = mapped_column(JSON)  # top units and neighbours (dashboard)
     promoted_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+
+
+class Study(Base):
+    """The paper's comparison as one request: a training job per variant (all tasks, identity only,
+    auto-encoder, each "except one task" ablation) on the same data, compiled into one table."""
+
+    __tablename__ = "studies"
+
+    id: Mapped[str] = mapped_column(String(36), primary_key=True)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    config: Mapped[dict] = mapped_column(JSON)
+    jobs: Mapped[dict] = mapped_column(JSON)  # variant -> job id
+    table: Mapped[dict | None] = mapped_column(JSON)  # the compiled comparison, once every job has ended
+    markdown: Mapped[str | None] = mapped_column(Text)
+    csv: Mapped[str | None] = mapped_column(Text)

@@ -12,7 +12,7 @@ import time
 import traceback
 import uuid
 
-from service import jobs, registry
+from service import jobs, registry, studies
 from service.blobs import BlobStore, make_blob_store, sha256_hex
 from service.config import get_settings
 from service.db import Database
@@ -118,6 +118,8 @@ def run_job(job_id: str) -> str:
         return "lost"
     with db.session() as session:
         jobs.finish(session, job_id, worker, status, model_id=model_id, error=error)
+        if config.get("study_id"):  # the last job of a study to end writes its table
+            studies.compile_if_complete(session, config["study_id"])
     return status
 
 

@@ -710,7 +710,7 @@ const analysisPage = {
       h("h2", { text: `${layer}: top-activating images per unit` }),
       h("div", { class: "units" }, ...layers[layer].map(u => h("div", { class: "unit", dataset: { layer, unit: String(u.unit) } },
         h("h3", {}, `unit ${u.unit}`, h("span", { class: "muted small", text: ` receptive field ${u.receptive_field} px` })),
-        h("div", { class: "unit-grid" }, ...(u.top || []).map(t => cropTile(t)))))))));
+        h("div", { class: "unit-grid" }, ...(u.top || []).map(t => cropTile(t))))))));
     const neighbors = (a.neighbors || []).map(q => h("div", { class: "nn-row" },
       h("figure", { class: "thumb query" }, blobImg(q.query_sha256, "query"), h("figcaption", { text: "query" })),
       ...(q.neighbors || []).map(n => h("figure", { class: "thumb" }, blobImg(n.sha256, "neighbour"),
@@ -741,7 +741,9 @@ function cropTile(t, size = 96) {
     ctx.drawImage(img, sx, sy, side, side, 0, 0, size, size);
     ctx.strokeStyle = "#facc15";
     ctx.lineWidth = 2;
-    ctx.strokeRect((x0 - sx) * scale + 1, (y0 - sy) * scale + 1, bw * scale - 2, bh * scale - 2);
+    const rect = [(x0 - sx) * scale + 1, (y0 - sy) * scale + 1, bw * scale - 2, bh * scale - 2];
+    ctx.strokeRect(...rect);
+    canvas.dataset.rect = JSON.stringify(rect.map(v => Math.round(v)));
     canvas.dataset.drawn = "1";
   }).catch(e => { canvas.classList.add("broken"); canvas.title = e.message; });
   return fig;

@@ -98,7 +98,8 @@ const Charts = (() => {
         if (!v) return;
         const h = ((H - T - B) * v) / max;
         y -= h;
-        const r = svg("rect", { x: L + i * bw + bw * 0.1, y, width: bw * 0.8, height: h, fill: PALETTE[si % PALETTE.length],
+        const w = Math.min(bw * 0.8, 56);
+        const r = svg("rect", { x: L + i * bw + (bw - w) / 2, y, width: w, height: h, fill: PALETTE[si % PALETTE.length],
                                 class: "bar", "data-series": s, "data-group": b.label });
         r.appendChild(svg("title", {}, `${b.label} ${s}: ${v}`));
         root.appendChild(r);
@@ -118,7 +119,9 @@ const Charts = (() => {
     let lo = Math.min(...ys), hi = Math.max(...ys);
     if (!ys.length) { lo = 0; hi = 1; }
     if (hi - lo < 1e-9) { hi += Math.abs(hi) * 0.1 + 1e-3; lo -= Math.abs(lo) * 0.1 + 1e-3; }
-    const pad = (hi - lo) * 0.08; lo -= pad; hi += pad;
+    const pad = (hi - lo) * 0.08, nonNegative = lo >= 0;
+    lo -= pad; hi += pad;
+    if (nonNegative) lo = Math.max(0, lo); // losses: the axis never shows negative values
     const xmin = opts.xmin ?? Math.min(...points.map(p => p[0])), xmax = opts.xmax ?? Math.max(...points.map(p => p[0]));
     const sx = x => L + ((W - L - R) * (x - xmin)) / Math.max(1e-9, xmax - xmin);
     const sy = y => H - B - ((H - T - B) * (y - lo)) / (hi - lo);

@@ -5,11 +5,12 @@ import json
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Body, Query, Request
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, PlainTextResponse
 from sse_starlette.sse import EventSourceResponse
 from starlette.concurrency import run_in_threadpool
 
-from service import jobs, registry
+from service import jobs, registry, studies
+from service.errors import Conflict
 from service.api.deps import SessionDep, SettingsDep, require
 from service.queue import send_job
 
@@ -31,6 +32,33 @@ def _start(session, settings, kind: str, config: dict) -> JSONResponse:
 def post_train(session: SessionDep, settings: SettingsDep,
                body: Annotated[dict[str, Any], Body(openapi_examples={"cpu": {"value": TRAIN_EXAMPLE}})] = None):
     return _start(session, settings, "train", jobs.parse_train_config(session, body or {}))
+
+
+@router.post("/jobs/study", status_code=202, dependencies=[require("train")],
+             summary="The paper's comparison: one training job per variant (all tasks, identity only, "
+                     "auto-encoder, each 'except one task'), compiled into one table when the last ends")
+def post_study(session: SessionDep, settings: SettingsDep, body: Annotated[dict[str, Any], Body()] = None):
+    study, created = studies.create_study(session, body or {})
+    for job in created:
+        send_job(settings, job.id)
+    return JSONResponse({"study_id": study.id, "jobs": study.jobs}, status_code=202,
+                        headers={"Location": f"/studies/{study.id}"})
+
+
+@router.get("/studies/{study_id}", dependencies=[require("train")])
+def get_study(session: SessionDep, study_id: str):
+    return studies.to_dict(session, studies.get_study(session, study_id))
+
+
+@router.get("/studies/{study_id}/table", dependencies=[require("train")],
+            summary="The compiled comparison as Markdown (?format=md) or CSV (?format=csv)")
+def get_study_table(session: SessionDep, study_id: str, format: Annotated[str, Query(pattern="^(md|csv)$")] = "md"):
+    study = studies.get_study(session, study_id)
+    if not study.table:
+        raise Conflict(f"study {study_id} is still running", field="id")
+    if format == "csv":
+        return PlainTextResponse(study.csv, media_type="text/csv")
+    return PlainTextResponse(study.markdown, media_type="text/markdown")
 
 
 @router.post("/jobs/evaluate", status_code=202, dependencies=[require("train")],

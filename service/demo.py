@@ -1,0 +1,319 @@
+"""`curiosity demo`: the whole loop on one machine, on the embedded default, as a user would run it.
+
+Start the service; the simulated robot collects on training objects and on held-out evaluation
+objects and sends everything over the wire; train the `cpu` preset with evaluation against the
+random-init and colour-histogram baselines; promote (the worker exports, verifies and indexes);
+then call /retrieve and /graspmap as any client would. A results table at the end and an HTML
+report in the data directory. Every step goes through the public API."""
+
+import base64
+import html
+import json
+import os
+import secrets
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import httpx
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+console = Console(stderr=True)
+
+
+class DemoFailed(Exception):
+    pass
+
+
+@dataclass
+class Demo:
+    data_dir: Path
+    port: int = 8000
+    grpc_port: int = 50051
+    grasps: int = 600
+    pushes: int = 300
+    pokes: int = 300
+    views: int = 200
+    eval_objects: int = 40
+    workers: int = 2
+    train: dict = field(default_factory=dict)  # overrides of the cpu preset
+    key: str = field(default_factory=lambda: "demo-" + secrets.token_urlsafe(16))
+    timings: list[tuple[str, float]] = field(default_factory=list)
+    proc: subprocess.Popen | None = None
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    def step(self, name: str):
+        demo = self
+
+        class _Step:
+            def __enter__(self):
+                console.rule(f"[bold]{name}")
+                self.start = time.perf_counter()
+
+            def __exit__(self, exc_type, exc, tb):
+                elapsed = time.perf_counter() - self.start
+                demo.timings.append((name + ("" if exc_type is None else " (failed)"), elapsed))
+                console.print(f"[dim]{name}: {elapsed:.1f} s[/dim]")
+
+        return _Step()
+
+    # --- the steps ----------------------------------------------------------------------------------
+
+    def start_service(self) -> None:
+        self.data_dir.mkdir(parents=True, exist_ok=True)
+        env = {**os.environ, "CURIOSITY_ADMIN_KEY": self.key, "CURIOSITY_DATA_DIR": str(self.data_dir)}
+        log = open(self.data_dir / "serve.log", "ab")
+        self.proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--port", str(self.port),
+                                      "--grpc-port", str(self.grpc_port)], env=env, stdout=log, stderr=subprocess.STDOUT)
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise DemoFailed(f"the service exited ({self.proc.returncode}); see {self.data_dir / 'serve.log'}")
+            try:
+                if httpx.get(self.url + "/readyz", timeout=2).status_code == 200:
+                    console.print(f"service up at {self.url} (gRPC 127.0.0.1:{self.grpc_port}), data in {self.data_dir}")
+                    return
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.3)
+        raise DemoFailed("the service did not become ready in 90 s")
+
+    def client(self) -> httpx.Client:
+        return httpx.Client(base_url=self.url, headers={"Authorization": f"Bearer {self.key}"}, timeout=120)
+
+    def collect(self) -> dict:
+        from robot.cli import run_robot
+
+        summary = run_robot(self.url, self.key, grasps=self.grasps, pushes=self.pushes, pokes=self.pokes,
+                            views=self.views, eval_objects=self.eval_objects, workers=self.workers, seed=0,
+                            spool_dir=self.data_dir / "robot-spool", samples_dir=self.data_dir / "samples",
+                            console=console, check=False)
+        if not summary.ok:
+            raise DemoFailed(f"the robot did not deliver everything: {summary.error or summary.undelivered}")
+        with self.client() as c:
+            return c.get("/stats").json()
+
+    def wait_job(self, c: httpx.Client, job_id: str, label: str) -> dict:
+        columns = [TextColumn(f"{label:12}"), BarColumn(), TextColumn("{task.percentage:>5.1f}%"),
+                   TextColumn("{task.fields[losses]}"), TimeElapsedColumn()]
+        with Progress(*columns, console=console) as bar:
+            task = bar.add_task(label, total=1.0, losses="")
+            while True:
+                job = c.get(f"/jobs/{job_id}").json()
+                losses = " ".join(f"{k} {v:.3f}" for k, v in (job.get("losses") or {}).items())
+                bar.update(task, completed=job["progress"], losses=losses)
+                if job["status"] in ("succeeded", "failed", "canceled"):
+                    break
+                time.sleep(0.5)
+        if job["status"] != "succeeded":
+            raise DemoFailed(f"{label} job {job_id} {job['status']}: {job['error']}")
+        return job
+
+    def train_model(self, c: httpx.Client) -> tuple[dict, dict]:
+        r = c.post("/jobs/train", json={"preset": "cpu", "evaluate": True, "name": "demo", **self.train})
+        if r.status_code != 202:
+            raise DemoFailed(f"POST /jobs/train: {r.status_code} {r.text}")
+        job = self.wait_job(c, r.json()["job_id"], "training")
+        model = c.get(f"/models/{job['model_id']}").json()
+        return job, model
+
+    def promote(self, c: httpx.Client, model_id: str) -> None:
+        r = c.post(f"/models/{model_id}/promote")
+        if r.status_code != 200:
+            raise DemoFailed(f"promote: {r.status_code} {r.text}")
+        if r.json()["index_job_id"]:
+            self.wait_job(c, r.json()["index_job_id"], "indexing")
+        deadline = time.monotonic() + 60
+        while c.get("/readyz").json()["checks"]["model"] != f"serving model {model_id}":
+            if time.monotonic() > deadline:
+                raise DemoFailed("the API did not start serving the promoted model")
+            time.sleep(0.3)
+
+    def query(self, c: httpx.Client) -> dict:
+        """What a client does: retrieve with a held-out view, a grasp map of a grasp image."""
+        eval_views = c.get("/interactions", params={"kind": "views", "limit": 500}).json()["items"]
+        held_out = [r for r in eval_views if r["meta"].get("split") == "eval"]
+        if not held_out:
+            raise DemoFailed("no held-out views were stored")
+        query = held_out[0]
+        query_sha = query["images"][0]["sha256"]
+        image = c.get(f"/blobs/{query_sha}").content
+        r = c.post("/retrieve", params={"k": 9}, files=[("image", ("query.png", image, "image/png"))])
+        if r.status_code != 200:
+            raise DemoFailed(f"/retrieve: {r.status_code} {r.text}")
+        neighbors = r.json()["neighbors"]
+        grasp = c.get("/interactions", params={"kind": "grasp", "limit": 1}).json()["items"][0]
+        grasp_image = c.get(f"/blobs/{grasp['images'][0]['sha256']}").content
+        files = [("image", ("grasp.png", grasp_image, "image/png"))]
+        gmap = c.post("/graspmap", files=files)
+        overlay = c.post("/graspmap", params={"format": "png"}, files=files)
+        if gmap.status_code != 200 or overlay.status_code != 200:
+            raise DemoFailed(f"/graspmap: {gmap.status_code} {gmap.text[:300]}")
+        thumbs = {n["sha256"]: c.get(f"/blobs/{n['sha256']}").content for n in neighbors}
+        return {"query": query, "query_image": image, "neighbors": neighbors, "thumbs": thumbs,
+                "grasp": grasp, "graspmap": {k: v for k, v in gmap.json().items() if k != "probabilities"},
+                "overlay": overlay.content}
+
+    def stop(self) -> None:
+        if self.proc and self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(30)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+
+
+def run_demo(data_dir: Path, *, keep_serving: bool = False, port: int = 8000, grpc_port: int = 50051,
+             scale: float = 1.0, train: dict | None = None) -> int:
+    demo = Demo(Path(data_dir).resolve(), port=port, grpc_port=grpc_port, train=train or {})
+    for name in ("grasps", "pushes", "pokes", "views", "eval_objects"):
+        setattr(demo, name, max(2, int(getattr(demo, name) * scale)))
+    started = time.perf_counter()
+    ok = False
+    try:
+        with demo.step("start the service"):
+            demo.start_service()
+        with demo.step("robot: collect and send"):
+            stats = demo.collect()
+            console.print(f"stored: {stats['counts']}")
+        with demo.client() as c:
+            with demo.step("train (cpu preset) and evaluate"):
+                job, model = demo.train_model(c)
+            with demo.step("promote, export check, index"):
+                demo.promote(c, model["id"])
+            with demo.step("retrieve and graspmap as a client"):
+                result = demo.query(c)
+            events = c.get(f"/jobs/{job['id']}/events", timeout=60).text
+        with demo.step("report"):
+            report = write_report(demo.data_dir / "report.html", stats, job, model, result, events, demo.timings)
+        print_results(model, result, demo.timings, time.perf_counter() - started, report)
+        ok = True
+    except DemoFailed as e:
+        console.print(f"[red bold]demo failed:[/] {e}")
+    except Exception as e:  # the demo reports any failure and exits non-zero
+        console.print_exception()
+        console.print(f"[red bold]demo failed:[/] {type(e).__name__}: {e}")
+    if keep_serving and ok:
+        console.print(f"\nserving at {demo.url} (dashboard at {demo.url}/), admin key: [bold]{demo.key}[/]; Ctrl-C stops")
+        try:
+            demo.proc.wait()
+        except KeyboardInterrupt:
+            pass
+    demo.stop()
+    return 0 if ok else 1
+
+
+# --- output ------------------------------------------------------------------------------------------
+
+METHODS = (("ours", "ours (all tasks)"), ("random_init", "random-init root"), ("colour_histogram", "colour histogram"))
+
+
+def print_results(model: dict, result: dict, timings, total: float, report: Path) -> None:
+    metrics = model["metrics"]
+    table = Table(title="held-out objects: retrieval and linear probe")
+    for col in ("method", "inst R@1", "inst R@5", "inst R@10", "inst R@20", "cat R@1", "cat R@5", "probe acc"):
+        table.add_column(col, justify="right")
+    for key, label in METHODS:
+        m = metrics.get(key)
+        if m:
+            table.add_row(label, *(f"{m['instance'][f'recall@{k}']:.3f}" for k in (1, 5, 10, 20)),
+                          *(f"{m['category'][f'recall@{k}']:.3f}" for k in (1, 5)), f"{m['linear_probe_accuracy']:.3f}")
+    console.print(table)
+    heads = metrics.get("validation_heads", {})
+    if heads:
+        console.print("validation heads: " + ", ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}"
+                                                       for k, v in heads.items()))
+    v = model["verification"]
+    console.print(f"export verified: embed ORT vs torch {v.get('embed_ort_vs_torch', 0):.1e}, grasp ORT vs torch "
+                  f"{v.get('grasp_ort_vs_torch', 0):.1e}, dense map vs patches {v.get('grasp_dense_vs_patches', 0):.1e}")
+    best = result["graspmap"]["best"]
+    console.print(f"graspmap best grasp: u={best['u']:.0f} v={best['v']:.0f} theta={best['theta_deg']:.0f} p={best['p']:.2f}")
+    same = sum(n["object_id"] == result["query"]["object_id"] for n in result["neighbors"])
+    console.print(f"retrieval: {same} of the top {len(result['neighbors'])} are the query's object")
+    times = Table(title=f"wall time: {total:.0f} s")
+    times.add_column("step")
+    times.add_column("seconds", justify="right")
+    for name, seconds in timings:
+        times.add_row(name, f"{seconds:.1f}")
+    console.print(times)
+    console.print(f"report: {report}")
+
+
+def _img(data: bytes, width: int = 112) -> str:
+    return f'<img width="{width}" src="data:image/png;base64,{base64.b64encode(data).decode()}">'
+
+
+def _loss_svg(events: str) -> str:
+    series: dict[str, list[tuple[float, float]]] = {}
+    for block in events.split("\n\n"):
+        lines = dict(line.split(": ", 1) for line in block.splitlines() if ": " in line)
+        if lines.get("event") == "progress":
+            point = json.loads(lines["data"])
+            for task, value in point["losses"].items():
+                series.setdefault(task, []).append((point["progress"], value))
+    if not series:
+        return "<p>no loss points</p>"
+    top = max(v for pts in series.values() for _, v in pts) or 1.0
+    colours = ["#d62728", "#1f77b4", "#2ca02c", "#9467bd", "#ff7f0e"]
+    lines = []
+    for (task, pts), colour in zip(sorted(series.items()), colours):
+        path = " ".join(f"{40 + 560 * x:.1f},{220 - 200 * v / top:.1f}" for x, v in pts)
+        lines.append(f'<polyline fill="none" stroke="{colour}" stroke-width="1.5" points="{path}"/>'
+                     f'<text x="610" y="{30 + 16 * len(lines)}" fill="{colour}">{html.escape(task)}</text>')
+    return (f'<svg width="700" height="240" style="background:#fafafa"><line x1="40" y1="220" x2="600" y2="220" '
+            f'stroke="#999"/><line x1="40" y1="20" x2="40" y2="220" stroke="#999"/><text x="2" y="24">{top:.2f}</text>'
+            f'<text x="540" y="236">progress</text>{"".join(lines)}</svg>')
+
+
+def _recall_svg(metrics: dict) -> str:
+    bars, x = [], 50
+    for key, label in METHODS:
+        if key not in metrics:
+            continue
+        for i, k in enumerate((1, 5, 10, 20)):
+            value = metrics[key]["instance"][f"recall@{k}"]
+            bars.append(f'<rect x="{x + 22 * i}" y="{210 - 190 * value:.1f}" width="18" height="{190 * value:.1f}" '
+                        f'fill="{["#1f77b4", "#aec7e8", "#ff7f0e", "#ffbb78"][i]}"><title>{label} R@{k} {value:.3f}</title></rect>')
+        bars.append(f'<text x="{x}" y="228" font-size="12">{html.escape(label)}</text>')
+        x += 160
+    return f'<svg width="540" height="240" style="background:#fafafa">{"".join(bars)}</svg><p>bars: R@1, R@5, R@10, R@20</p>'
+
+
+def write_report(path: Path, stats, job, model, result, events: str, timings) -> Path:
+    metrics = model["metrics"]
+    rows = "".join(
+        f"<tr><td>{label}</td>" + "".join(f"<td>{metrics[key]['instance'][f'recall@{k}']:.3f}</td>" for k in (1, 5, 10, 20))
+        + "".join(f"<td>{metrics[key]['category'][f'recall@{k}']:.3f}</td>" for k in (1, 5))
+        + f"<td>{metrics[key]['linear_probe_accuracy']:.3f}</td></tr>"
+        for key, label in METHODS if key in metrics
+    )
+    grid = "".join(
+        f'<figure>{_img(result["thumbs"][n["sha256"]])}<figcaption>{html.escape(str(n["object_id"]))}<br>'
+        f'{n["score"]:.3f}</figcaption></figure>' for n in result["neighbors"]
+    )
+    best = result["graspmap"]["best"]
+    timing_rows = "".join(f"<tr><td>{html.escape(n)}</td><td>{s:.1f}</td></tr>" for n, s in timings)
+    page = f"""<!doctype html><html><head><meta charset="utf-8"><title>Curiosity demo report</title>
+<style>body{{font-family:sans-serif;max-width:980px;margin:2em auto}}table{{border-collapse:collapse}}
+td,th{{border:1px solid #ccc;padding:4px 8px;text-align:right}}figure{{display:inline-block;margin:4px;text-align:center}}</style>
+</head><body><h1>Curiosity demo</h1>
+<p>Records stored: {html.escape(json.dumps(stats["counts"]))}; training snapshot {html.escape(json.dumps(job["snapshot"].get("counts", {})))}.
+Model <code>{model["id"]}</code> (preset {model["preset"]}).</p>
+<h2>Training losses</h2>{_loss_svg(events)}
+<h2>Held-out objects: recall@k against the baselines</h2>
+<table><tr><th>method</th><th>inst R@1</th><th>R@5</th><th>R@10</th><th>R@20</th><th>cat R@1</th><th>R@5</th><th>linear probe</th></tr>{rows}</table>
+{_recall_svg(metrics)}
+<h2>Retrieval</h2><p>Query (held-out object {html.escape(str(result["query"]["object_id"]))}):</p>{_img(result["query_image"], 160)}
+<p>Nearest stored images (object, cosine):</p>{grid}
+<h2>Grasp map</h2><p>Best grasp u={best["u"]:.0f}, v={best["v"]:.0f}, theta={best["theta_deg"]:.0f}°, p={best["p"]:.2f}</p>
+{_img(result["overlay"], 320)}
+<h2>Wall time</h2><table>{timing_rows}</table></body></html>"""
+    path.write_text(page)
+    return path
