@@ -131,9 +131,13 @@ class Demo:
         if r.json()["index_job_id"]:
             self.wait_job(c, r.json()["index_job_id"], "indexing")
         deadline = time.monotonic() + 60
-        while c.get("/readyz").json()["checks"]["model"] != f"serving model {model_id}":
+        while True:
+            checks = c.get("/readyz").json()["checks"]
+            if checks["model"] == f"serving model {model_id}" and checks["retrieval"].startswith("ready"):
+                console.print(f"serving model {model_id}; retrieval {checks['retrieval']}")
+                return
             if time.monotonic() > deadline:
-                raise DemoFailed("the API did not start serving the promoted model")
+                raise DemoFailed(f"the API did not start serving the promoted model: {checks}")
             time.sleep(0.3)
 
     def query(self, c: httpx.Client) -> dict:
@@ -224,7 +228,7 @@ def print_results(model: dict, result: dict, timings, total: float, report: Path
         m = metrics.get(key)
         if m:
             table.add_row(label, *(f"{m['instance'][f'recall@{k}']:.3f}" for k in (1, 5, 10, 20)),
-                          *(f"{m['category'][f'recall@{k}']:.3f}" for k in (1, 5)), f"{m['linear_probe_accuracy']:.3f}")
+                          *(f"{m['category'][f'recall@{k}']:.3f}" for k in (1, 5)), _fmt(m["linear_probe_accuracy"]))
     console.print(table)
     heads = metrics.get("validation_heads", {})
     if heads:
@@ -244,6 +248,10 @@ def print_results(model: dict, result: dict, timings, total: float, report: Path
         times.add_row(name, f"{seconds:.1f}")
     console.print(times)
     console.print(f"report: {report}")
+
+
+def _fmt(value) -> str:
+    return "n/a" if value is None else f"{value:.3f}"
 
 
 def _img(data: bytes, width: int = 112) -> str:
@@ -291,7 +299,7 @@ def write_report(path: Path, stats, job, model, result, events: str, timings) ->
     rows = "".join(
         f"<tr><td>{label}</td>" + "".join(f"<td>{metrics[key]['instance'][f'recall@{k}']:.3f}</td>" for k in (1, 5, 10, 20))
         + "".join(f"<td>{metrics[key]['category'][f'recall@{k}']:.3f}</td>" for k in (1, 5))
-        + f"<td>{metrics[key]['linear_probe_accuracy']:.3f}</td></tr>"
+        + f"<td>{_fmt(metrics[key]['linear_probe_accuracy'])}</td></tr>"
         for key, label in METHODS if key in metrics
     )
     grid = "".join(

@@ -36,6 +36,15 @@ class ModelServer:
 
     # --- what requests call ---------------------------------------------------------------------
 
+    @property
+    def retrieval_status(self) -> str:
+        engine, gallery = self.engine, self.gallery
+        if engine is None:
+            return "no model is served"
+        if gallery is None:
+            return f"the index of model {engine.model_id} is being built"
+        return f"ready: {len(gallery)} images"
+
     def require_engine(self) -> Engine:
         engine = self.engine
         if engine is None:

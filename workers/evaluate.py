@@ -57,12 +57,23 @@ def linear_probe(features: np.ndarray, categories: np.ndarray, groups: np.ndarra
     return float(np.mean(accs))
 
 
+def _probe(features: np.ndarray, ev: EvalData) -> float | None:
+    """The linear probe over the categories it can be measured on (two or more held-out objects);
+    None when fewer than two such categories exist (a small evaluation set)."""
+    cats, objs = ev.categories, ev.object_ids
+    keep = [c for c in np.unique(cats) if len(np.unique(objs[cats == c])) >= 2]
+    if len(keep) < 2:
+        return None
+    mask = np.isin(cats, keep)
+    return linear_probe(features[mask], cats[mask], objs[mask])
+
+
 def evaluate_features(features: np.ndarray, ev: EvalData) -> dict:
     query = ev.views == ev.query_view
     return {
         "instance": recall_at_k(features, ev.object_ids, query),
         "category": recall_at_k(features, ev.categories, query),
-        "linear_probe_accuracy": linear_probe(features, ev.categories, ev.object_ids),
+        "linear_probe_accuracy": _probe(features, ev),
     }
 
 

@@ -126,7 +126,9 @@ function showError(err, context) {
   $("#error-title").textContent = `${context ? context + " — " : ""}${isApi ? (err.status ? err.status + " " : "") + err.title : "Error"}`;
   $("#error-detail").textContent = isApi ? err.detail : String(err && err.message ? err.message : err);
   const list = $("#error-fields");
-  list.replaceChildren(...(isApi ? err.errors : []).map(e => h("li", {}, h("code", { text: e.field || "" }), ` ${e.message || ""}`)));
+  // the field list adds to the detail only when it says more than the detail already does
+  const fields = isApi && !(err.errors.length === 1 && err.detail.includes(err.errors[0].message || "")) ? err.errors : [];
+  list.replaceChildren(...fields.map(e => h("li", {}, h("code", { text: e.field || "" }), ` ${e.message || ""}`)));
   box.dataset.status = isApi ? String(err.status) : "";
   box.hidden = false;
 }
@@ -567,10 +569,14 @@ const modelsPage = {
     const button = $("#model-promote");
     button.disabled = true;
     try {
-      await api(`/models/${id}/promote`, { method: "POST" });
+      const r = await api(`/models/${id}/promote`, { method: "POST" });
       clearError();
       this.selected = id;
       await this.enter(id);
+      if (r && r.index_job_id) {
+        $("#model-detail-meta").append(" · the retrieval index is being built by job ",
+          h("a", { href: `#jobs/${r.index_job_id}`, class: "mono", text: short(r.index_job_id) }));
+      }
     } catch (e) {
       showError(e, `Promoting model ${short(id)}`);
     } finally {
@@ -596,6 +602,7 @@ pages.try = {
     $("#try-overlay").replaceChildren(h("p", { class: "muted", text: "Mapping grasps…" }));
     $("#try-best").textContent = "";
     $("#try-top tbody").replaceChildren();
+    $("#try-top").hidden = true;
     clearError();
     const [retrieved, overlay, map] = await Promise.allSettled([
       api(`/retrieve?k=${k}`, { method: "POST", form: form() }),
@@ -625,6 +632,7 @@ pages.try = {
       const b = map.value.best;
       $("#try-best").textContent = `Best grasp: u = ${b.u}, v = ${b.v}, θ = ${b.theta_deg}°, p = ${b.p.toFixed(3)}` +
         `  (map ${map.value.shape ? map.value.shape.join("×") : "?"}, stride ${map.value.stride} px)`;
+      $("#try-top").hidden = !(map.value.top || []).length;
       $("#try-top tbody").replaceChildren(...(map.value.top || []).slice(0, 5).map((t, i) =>
         h("tr", {}, h("td", { text: String(i + 1) }), h("td", { text: String(t.u) }), h("td", { text: String(t.v) }),
           h("td", { text: `${t.theta_deg}°` }), h("td", { text: t.p.toFixed(3) }))));
@@ -670,27 +678,35 @@ const analysisPage = {
     const id = this.model;
     const a = await api(`/models/${id}/analysis`);
     if (id !== this.model) return;
-    this.setStatus(a.status);
-    $("#analysis-compute").textContent = a.status === "ready" ? "Compute again" : "Compute analysis";
-    $("#analysis-compute").disabled = a.status === "running";
     const jobId = a.job_id || this.jobId;
-    if (a.status === "running" || (this.jobId && a.status !== "ready")) {
-      let jobText = "";
-      if (jobId) {
-        const job = await api(`/jobs/${jobId}`).catch(() => null);
-        if (job) {
-          jobText = `job ${short(job.id)}: ${job.status} ${Math.round((job.progress || 0) * 100)}%`;
-          if (job.status === "failed") { this.jobId = null; this.setStatus("failed"); $("#analysis-compute").disabled = false; jobText += ` — ${job.error || ""}`; }
-          else if (TERMINAL.has(job.status) && a.status !== "ready") { this.jobId = null; }
-        }
-      }
-      $("#analysis-job").textContent = jobText;
-      if (this.jobId || a.status === "running") this.timer = setTimeout(() => this.load().catch(e => showError(e, "Analysis")), 1500);
-    } else {
-      $("#analysis-job").textContent = jobId ? `computed by job ${short(jobId)}` : "";
+    const job = jobId && a.status !== "ready" ? await api(`/jobs/${jobId}`).catch(() => null) : null;
+    if (id !== this.model) return;
+    let status = a.status;
+    if (status !== "ready" && job && !TERMINAL.has(job.status)) status = "running";
+    else if (status !== "ready" && job && job.status === "failed") status = "failed";
+    this.setStatus(status);
+    const compute = $("#analysis-compute");
+    compute.textContent = status === "ready" ? "Compute again" : "Compute analysis";
+    compute.disabled = status === "running";
+    const jobText = $("#analysis-job");
+    const body = $("#analysis-body");
+    if (status === "running") {
+      jobText.textContent = job ? `job ${short(job.id)}: ${job.status} ${Math.round((job.progress || 0) * 100)}%` : "";
+      if (!body.querySelector(".unit")) body.replaceChildren(h("p", { class: "muted", text: "A worker is computing the analysis…" }));
+      this.timer = setTimeout(() => this.load().catch(e => showError(e, "Analysis")), 1500);
+      return;
     }
-    if (a.status === "ready") { this.jobId = null; this.render(a); }
-    else if (a.status === "missing") $("#analysis-body").replaceChildren(h("p", { class: "muted", text: "Not computed for this model yet: press “Compute analysis”." }));
+    this.jobId = null;
+    if (status === "ready") {
+      jobText.textContent = a.job_id ? `computed by job ${short(a.job_id)}` : "";
+      this.render(a);
+    } else if (status === "failed") {
+      jobText.textContent = `job ${short(job.id)} failed`;
+      body.replaceChildren(h("p", { class: "error-text", text: `The analysis job failed: ${job.error || "no error was recorded"}` }));
+    } else {
+      jobText.textContent = "";
+      body.replaceChildren(h("p", { class: "muted", text: "Not computed for this model yet: press “Compute analysis”." }));
+    }
   },
 
   async compute() {

@@ -37,6 +37,7 @@ async def readyz(request: Request):
     ready = all(v == "ok" for v in checks.values())
     # serving is reported, not required: a fresh deployment must take records before any model exists
     checks["model"] = request.app.state.models.status
+    checks["retrieval"] = request.app.state.models.retrieval_status
     return JSONResponse({"ready": ready, "checks": checks}, status_code=200 if ready else 503)
 
 
