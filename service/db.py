@@ -12,7 +12,10 @@ from service.config import Settings
 MIGRATIONS_DIR = Path(__file__).resolve().parent.parent / "migrations"
 
 
-def make_engine(url: str) -> Engine:
+def make_engine(url: str, *, immediate: bool = False) -> Engine:
+    """An engine for `url`. On SQLite, `immediate` engines start every transaction by taking the
+    write lock (BEGIN IMMEDIATE): a transaction that reads and then writes would otherwise be
+    refused at once, not queued, whenever another connection committed in between."""
     if url.startswith("sqlite"):
         path = url.split("///", 1)[-1]
         if path and path != ":memory:":
@@ -32,7 +35,7 @@ def make_engine(url: str) -> Engine:
 
         @event.listens_for(engine, "begin")
         def _begin(conn):
-            conn.exec_driver_sql("BEGIN")
+            conn.exec_driver_sql("BEGIN IMMEDIATE" if immediate else "BEGIN")
 
         return engine
     if url.startswith("postgresql://"):
@@ -60,19 +63,30 @@ def upgrade(url: str, revision: str = "head") -> None:
 
 
 class Database:
-    """The engine and session factory of one deployment, built from settings."""
+    """The engines and session factories of one deployment, built from settings.
+
+    `session()` is for work that may write; `read()` for reads alone (on SQLite these do not wait
+    for writers; on PostgreSQL the two are the same)."""
 
     def __init__(self, settings: Settings):
         self.url = settings.resolved_database_url()
         if settings.should_migrate():
             upgrade(self.url)
-        self.engine = make_engine(self.url)
+        self.engine = make_engine(self.url, immediate=True)
+        self.read_engine = make_engine(self.url) if self.url.startswith("sqlite") else self.engine
         self.sessions = make_sessionmaker(self.engine)
+        self.read_sessions = make_sessionmaker(self.read_engine)
 
     @contextmanager
     def session(self) -> Iterator[Session]:
         with self.sessions() as session:
             yield session
 
+    @contextmanager
+    def read(self) -> Iterator[Session]:
+        with self.read_sessions() as session:
+            yield session
+
     def dispose(self) -> None:
         self.engine.dispose()
+        self.read_engine.dispose()

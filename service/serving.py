@@ -61,7 +61,7 @@ class ModelServer:
 
     def refresh(self) -> None:
         with self._lock:
-            with self.db.session() as session:
+            with self.db.read() as session:
                 row = registry.promoted(session)
                 if row is None:
                     return
@@ -79,7 +79,7 @@ class ModelServer:
 
     def _catch_up(self, engine: Engine, gallery: Gallery, limit: int = 256) -> None:
         """Embed the images of records that arrived after the gallery was last extended."""
-        with self.db.session() as session:
+        with self.db.read() as session:
             rows = session.execute(
                 select(Interaction.seq, Interaction.id, Interaction.object_id, InteractionImage.sha256)
                 .join(InteractionImage, InteractionImage.interaction_seq == Interaction.seq)

@@ -22,6 +22,11 @@ def get_session(request: Request) -> Iterator[Session]:
         yield session
 
 
+def get_read_session(request: Request) -> Iterator[Session]:
+    with request.app.state.db.read() as session:
+        yield session
+
+
 def get_blobs(request: Request) -> BlobStore:
     return request.app.state.blobs
 
@@ -34,7 +39,8 @@ def get_settings_dep(request: Request) -> Settings:
     return request.app.state.settings
 
 
-SessionDep = Annotated[Session, Depends(get_session)]
+SessionDep = Annotated[Session, Depends(get_session)]  # for routes that write
+ReadSessionDep = Annotated[Session, Depends(get_read_session)]
 BlobsDep = Annotated[BlobStore, Depends(get_blobs)]
 SettingsDep = Annotated[Settings, Depends(get_settings_dep)]
 DatabaseDep = Annotated[Database, Depends(get_db)]
@@ -46,7 +52,7 @@ def require(*scopes: str):
     403 without the scope."""
 
     def check(request: Request, authorization: Annotated[str | None, Header()] = None) -> Principal:
-        with request.app.state.db.session() as session:
+        with request.app.state.db.read() as session:
             principal = authenticate(session, authorization, request.app.state.settings.admin_key)
         return principal.require(*scopes)
 

@@ -12,7 +12,7 @@ async def authorize(context: grpc.aio.ServicerContext, db, settings, scope: str)
     metadata = dict(context.invocation_metadata() or ())
 
     def check() -> Principal:
-        with db.session() as session:
+        with db.read() as session:
             return authenticate(session, metadata.get("authorization"), settings.admin_key).require(scope)
 
     try:

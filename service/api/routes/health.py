@@ -18,7 +18,7 @@ def healthz():
 def check_ready(state) -> dict[str, str]:
     checks = {}
     try:
-        with state.db.session() as session:
+        with state.db.read() as session:
             session.execute(text("SELECT 1"))
         checks["database"] = "ok"
     except Exception as e:  # readiness reports any failure, whatever its kind

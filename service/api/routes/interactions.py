@@ -11,7 +11,7 @@ from starlette.datastructures import UploadFile
 
 from service import ingest as ingest_domain
 from service import interactions
-from service.api.deps import BlobsDep, SessionDep, SettingsDep, WriterDep, require
+from service.api.deps import ReadSessionDep, BlobsDep, SettingsDep, WriterDep, require
 from service.errors import Conflict, InvalidInput, UnsupportedMediaType
 from service.ingest import ImagePart, Submission
 from service.records import loads_strict, parse_record
@@ -71,7 +71,7 @@ async def post_interaction(request: Request, writer: WriterDep, settings: Settin
 
 @router.get("/interactions", dependencies=[require("ingest")])
 def get_interactions(
-    session: SessionDep,
+    session: ReadSessionDep,
     settings: SettingsDep,
     kind: str | None = None,
     robot_id: str | None = None,
@@ -89,17 +89,17 @@ def get_interactions(
 
 
 @router.get("/interactions/{interaction_id}", dependencies=[require("ingest")])
-def get_interaction(session: SessionDep, interaction_id: str):
+def get_interaction(session: ReadSessionDep, interaction_id: str):
     return interactions.get_interaction(session, interaction_id)
 
 
 @router.get("/blobs/{sha256}", dependencies=[require("ingest")], response_class=Response)
-def get_blob(session: SessionDep, blobs: BlobsDep, sha256: str):
+def get_blob(session: ReadSessionDep, blobs: BlobsDep, sha256: str):
     data, content_type = interactions.read_blob(session, blobs, sha256)
     return Response(data, media_type=content_type, headers={"Cache-Control": "public, max-age=31536000, immutable"})
 
 
 @router.get("/stats", dependencies=[require("ingest")])
-def get_stats(session: SessionDep):
+def get_stats(session: ReadSessionDep):
     return interactions.stats(session)
 

@@ -11,7 +11,7 @@ from starlette.concurrency import run_in_threadpool
 
 from service import jobs, registry, studies
 from service.errors import Conflict
-from service.api.deps import SessionDep, SettingsDep, require
+from service.api.deps import ReadSessionDep, SessionDep, SettingsDep, require
 from service.queue import send_job
 
 router = APIRouter(tags=["jobs"])
@@ -46,13 +46,13 @@ def post_study(session: SessionDep, settings: SettingsDep, body: Annotated[dict[
 
 
 @router.get("/studies/{study_id}", dependencies=[require("train")])
-def get_study(session: SessionDep, study_id: str):
+def get_study(session: ReadSessionDep, study_id: str):
     return studies.to_dict(session, studies.get_study(session, study_id))
 
 
 @router.get("/studies/{study_id}/table", dependencies=[require("train")],
             summary="The compiled comparison as Markdown (?format=md) or CSV (?format=csv)")
-def get_study_table(session: SessionDep, study_id: str, format: Annotated[str, Query(pattern="^(md|csv)$")] = "md"):
+def get_study_table(session: ReadSessionDep, study_id: str, format: Annotated[str, Query(pattern="^(md|csv)$")] = "md"):
     study = studies.get_study(session, study_id)
     if not study.table:
         raise Conflict(f"study {study_id} is still running", field="id")
@@ -69,12 +69,12 @@ def post_evaluate(session: SessionDep, settings: SettingsDep, body: jobs.Evaluat
 
 
 @router.get("/jobs", dependencies=[require("train")])
-def get_jobs(session: SessionDep, status: str | None = None, limit: Annotated[int, Query(ge=1, le=500)] = 50):
+def get_jobs(session: ReadSessionDep, status: str | None = None, limit: Annotated[int, Query(ge=1, le=500)] = 50):
     return {"items": jobs.list_jobs(session, status=status, limit=limit)}
 
 
 @router.get("/jobs/{job_id}", dependencies=[require("train")])
-def get_job(session: SessionDep, job_id: str):
+def get_job(session: ReadSessionDep, job_id: str):
     return jobs.to_dict(jobs.get_job(session, job_id))
 
 
@@ -89,7 +89,7 @@ async def get_events(request: Request, job_id: str, after: int = 0):
     db = request.app.state.db
 
     def poll(cursor: int):
-        with db.session() as session:
+        with db.read() as session:
             job = jobs.get_job(session, job_id)
             return job.status, [(e.seq, e.type, e.data) for e in jobs.events_after(session, job_id, cursor)]
 

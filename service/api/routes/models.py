@@ -4,25 +4,25 @@ from fastapi import APIRouter, Request, Response
 from fastapi.responses import JSONResponse
 
 from service import jobs, registry
-from service.api.deps import BlobsDep, SessionDep, SettingsDep, require
+from service.api.deps import ReadSessionDep, BlobsDep, SessionDep, SettingsDep, require
 from service.queue import send_job
 
 router = APIRouter(tags=["models"])
 
 
 @router.get("/models", dependencies=[require("infer", "train")])
-def get_models(session: SessionDep):
+def get_models(session: ReadSessionDep):
     return registry.list_models(session)
 
 
 @router.get("/models/{model_id}", dependencies=[require("infer", "train")])
-def get_model(session: SessionDep, model_id: str):
+def get_model(session: ReadSessionDep, model_id: str):
     served = registry.promoted(session)
     return registry.to_dict(registry.get_model(session, model_id), served.id if served else None, full=True)
 
 
 @router.get("/models/{model_id}/artifacts/{name}", dependencies=[require("infer", "train")], response_class=Response)
-def get_artifact(session: SessionDep, blobs: BlobsDep, model_id: str, name: str):
+def get_artifact(session: ReadSessionDep, blobs: BlobsDep, model_id: str, name: str):
     key = registry.artifact_key(registry.get_model(session, model_id), name)
     return Response(blobs.get(key), media_type="application/octet-stream",
                     headers={"Content-Disposition": f'attachment; filename="{name}"'})
@@ -46,7 +46,7 @@ async def post_promote(request: Request, session: SessionDep, settings: Settings
 
 
 @router.get("/models/{model_id}/analysis", dependencies=[require("infer", "train")])
-def get_analysis(session: SessionDep, model_id: str):
+def get_analysis(session: ReadSessionDep, model_id: str):
     model = registry.get_model(session, model_id)
     if model.analysis:
         return {"status": "ready", **model.analysis}
