@@ -12,8 +12,8 @@ $(VENV)/.installed: pyproject.toml
 .PHONY: install demo serve test lint bench protos
 install: $(VENV)/.installed
 
-demo: install  ## the main job on the embedded default (until `curiosity demo` lands: the service)
-	$(VENV)/bin/curiosity serve
+demo: install  ## the main job: the whole loop on the embedded default, with a report
+	$(VENV)/bin/curiosity demo --data-dir curiosity-demo
 
 serve: install
 	$(VENV)/bin/curiosity serve
