@@ -12,7 +12,7 @@ import httpx
 import psycopg
 import pytest
 
-from tests.support import Server, free_port
+from tests.support import NO_WORKER, Server, free_port
 
 PG_ADMIN_URL = os.environ.get("CURIOSITY_TEST_POSTGRES_URL", "postgresql://postgres@127.0.0.1:5432/test")
 S3_ENV = {"AWS_ACCESS_KEY_ID": "test", "AWS_SECRET_ACCESS_KEY": "test", "AWS_DEFAULT_REGION": "us-east-1"}
@@ -87,7 +87,7 @@ def server(tmp_path_factory, backend_env):
     """A live `curiosity serve` on the backend, with small limits so that limit tests stay quick.
     Shared by a module's tests: each makes records with fresh ids and compares counts."""
     env = {"CURIOSITY_MAX_BODY_BYTES": str(4 << 20), "CURIOSITY_MAX_IMAGE_BYTES": str(2 << 20),
-           "CURIOSITY_GRPC_MAX_MESSAGE_BYTES": str(4 << 20), **backend_env}
+           "CURIOSITY_GRPC_MAX_MESSAGE_BYTES": str(4 << 20), **NO_WORKER, **backend_env}
     srv = Server(tmp_path_factory.mktemp("serve"), env).start()
     yield srv
     srv.stop()

@@ -22,6 +22,7 @@ from curiosity.v1 import ingest_pb2 as pb
 from curiosity.v1 import ingest_pb2_grpc as pbg
 
 ADMIN_KEY = "test-admin-key"
+NO_WORKER = {"CURIOSITY_START_WORKER": "false"}  # for servers whose tests run no jobs
 
 
 def free_port() -> int:

@@ -14,12 +14,12 @@ import pytest
 from robot.cli import run_robot
 from robot.client import AuthError, Client
 from robot.records import Grasp, Image, Record
-from tests.support import ADMIN_KEY, Server, png
+from tests.support import ADMIN_KEY, NO_WORKER, Server, png
 
 
 @pytest.fixture(scope="module")
 def live(tmp_path_factory):
-    srv = Server(tmp_path_factory.mktemp("robot-serve")).start()
+    srv = Server(tmp_path_factory.mktemp("robot-serve"), NO_WORKER).start()
     yield srv
     srv.stop()
 
@@ -85,7 +85,7 @@ def test_robot_delivers_every_kind(live, transport, tmp_path):
 
 
 def test_server_down_while_collecting_then_every_record_arrives_once(tmp_path):
-    srv = Server(tmp_path / "late")
+    srv = Server(tmp_path / "late", NO_WORKER)
     (tmp_path / "late").mkdir()
     result = {}
 

@@ -9,7 +9,7 @@ import grpc
 import httpx
 
 from curiosity.v1 import ingest_pb2_grpc as pbg
-from tests.support import ACK_STATUS, ADMIN_KEY, Server, png, to_proto
+from tests.support import ACK_STATUS, ADMIN_KEY, NO_WORKER, Server, png, to_proto
 
 N = 5000
 
@@ -38,7 +38,7 @@ def stream_until_broken(target: str, messages, acked: set[str], on_ack=None) -> 
 
 def test_kill_9_mid_stream_loses_nothing_and_stores_nothing_twice(tmp_path):
     messages = [tiny_grasp(k) for k in range(N)]
-    srv = Server(tmp_path).start()
+    srv = Server(tmp_path, NO_WORKER).start()
     acked: set[str] = set()
     killed_at = []
 
@@ -49,7 +49,7 @@ def test_kill_9_mid_stream_loses_nothing_and_stores_nothing_twice(tmp_path):
 
     completed = stream_until_broken(srv.grpc_target, messages, acked, kill_midway)
     assert not completed and N // 3 <= len(acked) < N
-    srv = Server(tmp_path, port=srv.port, grpc_port=srv.grpc_port).start()
+    srv = Server(tmp_path, NO_WORKER, port=srv.port, grpc_port=srv.grpc_port).start()
     try:
         # the client resends exactly what was not acked; some of it may have been committed unacked
         rest = [m for m in messages if m.id not in acked]
@@ -64,7 +64,7 @@ def test_kill_9_mid_stream_loses_nothing_and_stores_nothing_twice(tmp_path):
 def test_sweep_removes_only_orphan_blobs(tmp_path):
     from service.blobs import LocalBlobStore, sha256_hex
 
-    srv = Server(tmp_path).start()
+    srv = Server(tmp_path, NO_WORKER).start()
     try:
         rec_msg = tiny_grasp(1)
         assert stream_until_broken(srv.grpc_target, [rec_msg], set())

@@ -5,7 +5,7 @@ import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 
-from tests.support import ACK_STATUS, Server, grpc_stream, png, record, to_proto
+from tests.support import ACK_STATUS, NO_WORKER, Server, grpc_stream, png, record, to_proto
 
 
 def test_keys(server):
@@ -30,7 +30,7 @@ def test_message_over_the_limit_is_resource_exhausted(server):
 
 
 def test_stream_over_its_byte_budget(tmp_path):
-    srv = Server(tmp_path, {"CURIOSITY_GRPC_MAX_STREAM_BYTES": str(200_000)}).start()
+    srv = Server(tmp_path, {"CURIOSITY_GRPC_MAX_STREAM_BYTES": str(200_000), **NO_WORKER}).start()
     try:
         messages = [to_proto(*record("grasp", seed=100 + k)) for k in range(40)]  # ~10 KB each
         acks = []

@@ -15,9 +15,9 @@ def _one_thread():
     torch.set_num_threads(1)  # the test machine is shared
 
 
-@pytest.fixture
+@pytest.fixture(scope="session")
 def tiny_cfg():
-    return make_config("cpu", **TINY)
+    return make_config("cpu", **TINY)  # tests copy it ({**tiny_cfg, ...}), never mutate it
 
 
 @pytest.fixture(scope="session")

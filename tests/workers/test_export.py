@@ -12,11 +12,8 @@ from workers.network import build_model, grasp_geometry
 
 
 @pytest.fixture(scope="module")
-def exported():
-    from tests.workers.conftest import TINY
-    from workers.presets import make_config
-
-    cfg = make_config("cpu", **TINY)
+def exported(tiny_cfg):
+    cfg = tiny_cfg
     model = build_model(cfg)
     files, figures = export_models(model, cfg, {"model_id": "m-1", "job_id": "j-1", "dataset_snapshot": "s-1"})
     return cfg, model, files, figures

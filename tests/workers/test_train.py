@@ -120,6 +120,8 @@ def test_cancel_then_resume_equals_an_uninterrupted_run(tiny_cfg, tiny_data):
         for (n, a), b in zip(full.model.state_dict().items(), resumed.model.state_dict().values()):
             assert torch.equal(a, b), n
         assert [h["losses"] for h in resumed.history] == [h["losses"] for h in full.history]
+    with pytest.raises(ValueError, match="resume"):
+        train(tiny_data, {**cfg, "lr": 0.5}, resume=ckpts[-1][0])
     model, cfg2, stats = load_model(full.checkpoint)
     assert cfg2 == cfg and stats == full.stats and set(stats) == {"push_mean", "push_std", "poke_mean", "poke_std"}
     assert all(torch.equal(a, b) for a, b in zip(model.parameters(), full.model.parameters()))

@@ -1,0 +1,87 @@
+"""The jobs page in a real browser: start a job from the form, watch its progress bar move and its
+loss curves grow from the server-sent events, see a bad config's problem, cancel a running job."""
+
+from tests.dashboard.conftest import AUTH, shot, sign_in
+
+RECORD_PROGRESS = """() => { window.__seen = [];
+  const bar = document.querySelector('#job-detail-progress');
+  window.__timer = setInterval(() => {
+    const v = Number(bar.value);
+    if (window.__seen[window.__seen.length - 1] !== v) window.__seen.push(v);
+  }, 25); }"""
+
+
+def fill_form(page, **fields):
+    for name, value in fields.items():
+        page.fill(f"#train-form input[name={name}]", str(value))
+
+
+def test_start_a_job_from_the_form_and_watch_it(page, server, api):
+    sign_in(page, server, hash_="#jobs")
+    page.wait_for_selector("#page-jobs:not([hidden])")
+    fill_form(page, stage1_iters=8, stage2_cycles=8, batch_size=4, seed=3, name="from the form")
+    page.evaluate(RECORD_PROGRESS)
+    page.click("#train-submit")
+    page.wait_for_selector("#job-detail-body:not([hidden])")
+    job_id = page.inner_text("#job-detail-id").strip()
+    # the job the server holds is the one the form described
+    job = api.get(f"/jobs/{job_id}", headers=AUTH).json()
+    assert job["config"]["stage1_iters"] == 8 and job["config"]["stage2_cycles"] == 8
+    assert job["config"]["batch_size"] == 4 and job["config"]["seed"] == 3 and job["config"]["name"] == "from the form"
+    assert sorted(job["config"]["tasks"]) == ["grasp", "identity", "poke", "push"] and job["config"]["evaluate"] is True
+
+    # a loss curve appears while it runs (stage 1 trains the grasp task alone)
+    page.wait_for_selector(".loss-chart[data-task=grasp] polyline", timeout=120_000)
+    shot(page, "jobs-running")
+    page.wait_for_selector("#job-detail-status.succeeded", timeout=150_000)
+    page.wait_for_function("document.querySelector('#job-detail-progress').value === 1")
+    seen = page.evaluate("clearInterval(window.__timer), window.__seen")
+    assert seen[0] == 0 and seen[-1] == 1 and seen == sorted(seen), seen
+    assert any(0 < v < 1 for v in seen), f"the bar jumped from 0 to 1: {seen}"
+
+    # every task has its curve, with as many points as the events it got
+    for task in ("grasp", "push", "poke", "identity"):
+        chart = page.locator(f".loss-chart[data-task={task}]")
+        assert chart.count() == 1, task
+        assert int(chart.get_attribute("data-points")) >= 1
+    assert int(page.get_attribute(".loss-chart[data-task=grasp]", "data-points")) >= 2
+    assert page.locator(".loss-chart[data-task=grasp] polyline").get_attribute("points").count(",") >= 2
+    job = api.get(f"/jobs/{job_id}", headers=AUTH).json()
+    assert page.inner_text("#job-detail-model-link") == job["model_id"]
+    row = page.locator(f"#jobs-table tr[data-job-id='{job_id}'][data-status=succeeded]")
+    row.wait_for(timeout=5_000)  # the list follows the stream's status event at once, not at its next poll
+    assert "100%" in row.inner_text()
+    assert "dataset loaded" in page.text_content("#job-log")
+    shot(page, "jobs-succeeded")
+
+
+def test_a_bad_config_shows_the_problem_and_names_the_field(page, server, api):
+    before = len(api.get("/jobs", headers=AUTH).json()["items"])
+    sign_in(page, server, hash_="#jobs")
+    page.wait_for_selector("#page-jobs:not([hidden])")
+    for box in page.locator("#train-form input[name=task]").all():
+        box.uncheck()
+    page.click("#train-submit")
+    page.wait_for_selector("#error:not([hidden])")
+    assert "Starting the job" in page.inner_text("#error-title") and "422" in page.inner_text("#error-title")
+    assert page.inner_text("#error-detail").startswith("tasks: ")  # the problem's detail, naming the field
+    shot(page, "jobs-422")
+    assert len(api.get("/jobs", headers=AUTH).json()["items"]) == before
+
+
+def test_cancel_a_running_job(page, server, api):
+    sign_in(page, server, hash_="#jobs")
+    page.wait_for_selector("#page-jobs:not([hidden])")
+    fill_form(page, stage1_iters=100000, batch_size=4)
+    page.uncheck("#train-form input[name=evaluate]")
+    page.click("#train-submit")
+    page.wait_for_selector("#job-detail-status.running", timeout=60_000)
+    page.wait_for_selector(".loss-chart[data-task=grasp]", timeout=60_000)
+    job_id = page.inner_text("#job-detail-id").strip()
+    page.click("#job-detail-cancel")
+    page.wait_for_selector("#job-detail-status.canceled", timeout=60_000)
+    job = api.get(f"/jobs/{job_id}", headers=AUTH).json()
+    assert job["status"] == "canceled" and job["model_id"] is None and job["config"]["evaluate"] is False
+    page.locator(f"#jobs-table tr[data-job-id='{job_id}'][data-status=canceled]").wait_for()
+    assert page.is_hidden("#job-detail-cancel")
+    shot(page, "jobs-canceled")

@@ -1,0 +1,131 @@
+"""Models, try-it and analysis pages in a real browser, over one trained model: its tables and
+charts, promotion, retrieval thumbnails and the grasp-map overlay, and its unit grids."""
+
+import time
+
+import pytest
+
+from tests.dashboard.conftest import AUTH, TINY, shape_png, shot, sign_in, wait_job
+
+
+@pytest.fixture(scope="module")
+def model_id(server, api):
+    r = api.post("/jobs/train", json=TINY | {"name": "ours"}, headers=AUTH)
+    assert r.status_code == 202, r.text
+    job = wait_job(api, r.json()["job_id"])
+    assert job["status"] == "succeeded", job["error"]
+    return job["model_id"]
+
+
+@pytest.fixture(scope="module")
+def served(server, api, model_id):
+    """The model promoted and its retrieval index built (by the UI's promote test, or here)."""
+    listing = api.get("/models", headers=AUTH).json()
+    if listing["promoted"] != model_id:
+        r = api.post(f"/models/{model_id}/promote", headers=AUTH)
+        assert r.status_code == 200, r.text
+    for job in api.get("/jobs", headers=AUTH).json()["items"]:
+        if job["kind"] == "index":
+            assert wait_job(api, job["id"])["status"] == "succeeded", job
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        r = api.post("/retrieve?k=3", files=[("image", ("q.png", shape_png(6, 1), "image/png"))], headers=AUTH)
+        if r.status_code == 200 and r.json()["model_id"] == model_id:
+            return model_id
+        time.sleep(0.3)
+    raise TimeoutError(r.text)
+
+
+def test_models_page_shows_the_tables_and_charts_and_promotes(page, server, api, model_id):
+    model = api.get(f"/models/{model_id}", headers=AUTH).json()
+    metrics = model["metrics"]
+    assert {"ours", "random_init", "colour_histogram"} <= set(metrics)
+    sign_in(page, server, hash_="#models")
+    page.locator(f"#models-table tr[data-model-id='{model_id}']").wait_for()
+    page.wait_for_selector(f"#model-detail[data-model-id='{model_id}']:not([hidden])")
+    # the table: a row per features (ours first), values as the API has them
+    rows = page.locator("#metrics-table tbody tr")
+    methods = [rows.nth(i).get_attribute("data-method") for i in range(rows.count())]
+    assert methods[0] == "ours" and set(methods) == {k for k, v in metrics.items() if isinstance(v, dict) and "instance" in v}
+    ours = page.locator("#metrics-table tr[data-method=ours] td")
+    assert ours.count() == 9
+    assert ours.nth(0).inner_text() == f"{metrics['ours']['instance']['recall@1'] * 100:.1f}%"
+    assert ours.nth(4).inner_text() == f"{metrics['ours']['category']['recall@1'] * 100:.1f}%"
+    assert ours.nth(8).inner_text() == f"{metrics['ours']['linear_probe_accuracy'] * 100:.1f}%"
+    # recall@k against the baselines as bar charts: 4 k values x each method
+    for level in ("instance", "category"):
+        assert page.locator(f"#chart-{level} rect.bar").count() == 4 * len(methods)
+    # the verification figures, each within the export tolerance
+    verification = page.inner_text("#verification-table")
+    for figure in ("embed ort vs torch", "grasp ort vs torch", "grasp dense vs patches"):
+        assert figure in verification
+    assert page.locator("#verification-table .ok").count() >= 3 and page.locator("#verification-table .bad").count() == 0
+    assert "embed.onnx" in page.inner_text("#model-artifacts") and "grasp.onnx" in page.inner_text("#model-artifacts")
+    shot(page, "models")
+
+    assert api.get("/models", headers=AUTH).json()["promoted"] is None
+    page.click("#model-promote")
+    page.wait_for_selector("#model-promoted-badge")
+    assert page.is_hidden("#model-promote")
+    assert api.get("/models", headers=AUTH).json()["promoted"] == model_id
+    assert "promoted" in page.inner_text(f"#models-table tr[data-model-id='{model_id}']")
+    shot(page, "models-promoted")
+
+
+def test_try_it_shows_neighbours_and_the_grasp_overlay(page, server, api, served, tmp_path):
+    query = tmp_path / "query.png"
+    query.write_bytes(shape_png(6, 7, size=160))  # larger than one grasp patch: a map of several positions
+    expected = api.post("/retrieve?k=6", files=[("image", ("q.png", query.read_bytes(), "image/png"))], headers=AUTH).json()
+    grasp = api.post("/graspmap", files=[("image", ("q.png", query.read_bytes(), "image/png"))], headers=AUTH).json()
+    sign_in(page, server, hash_="#try")
+    page.wait_for_selector("#page-try:not([hidden])")
+    page.set_input_files("#try-file", str(query))
+    page.fill("#try-k", "6")
+    page.click("#try-form button[type=submit]")
+    page.wait_for_selector("#try-overlay-img")
+    page.wait_for_function("""() => { const imgs = [...document.querySelectorAll('#try-neighbors img')];
+        return imgs.length > 0 && imgs.every(i => i.complete && i.naturalWidth > 0); }""")
+    shas = page.eval_on_selector_all("#try-neighbors img", "imgs => imgs.map(i => i.dataset.sha256)")
+    assert shas == [n["sha256"] for n in expected["neighbors"]] and 1 <= len(shas) <= 6
+    scores = page.eval_on_selector_all("#try-neighbors figure", "fs => fs.map(f => Number(f.dataset.score))")
+    assert scores == sorted(scores, reverse=True)
+    assert page.eval_on_selector("#try-overlay-img", "i => i.complete && i.naturalWidth") > 0
+    best = page.inner_text("#try-best")
+    b = grasp["best"]
+    assert f"u = {b['u']:g}, v = {b['v']:g}, θ = {b['theta_deg']:g}°, p = {b['p']:.3f}" in best
+    assert served[:8] in page.inner_text("#try-model")
+    shot(page, "try-it")
+
+
+def test_analysis_is_computed_by_a_job_and_shows_unit_grids(page, server, api, model_id):
+    sign_in(page, server, hash_=f"#analysis/{model_id}")
+    page.wait_for_selector("#analysis-status[data-status]")
+    assert page.get_attribute("#analysis-status", "data-status") in ("missing", "ready")
+    page.click("#analysis-compute")
+    page.wait_for_selector("#analysis-status:is([data-status=ready], [data-status=failed])", timeout=150_000)
+    analysis = api.get(f"/models/{model_id}/analysis", headers=AUTH).json()
+    assert page.get_attribute("#analysis-status", "data-status") == "ready", page.inner_text("#analysis-job")
+    assert analysis["status"] == "ready"
+    for layer in ("conv4", "conv5"):
+        units = [u for u in analysis["units"] if u["layer"] == layer]
+        assert units, layer
+        assert page.locator(f".unit[data-layer={layer}]").count() == len(units)
+        first = units[0]
+        unit = page.locator(f".unit[data-layer={layer}][data-unit='{first['unit']}']")
+        assert unit.locator("canvas.tile").count() == len(first["top"])
+        assert f"receptive field {first['receptive_field']} px" in unit.inner_text()
+    # every crop drawn from its image, with its receptive field outlined
+    page.wait_for_function("""() => { const c = [...document.querySelectorAll('canvas.tile')];
+        return c.length > 0 && c.every(x => x.dataset.drawn === '1'); }""")
+    # the receptive field is outlined in yellow: the pixels along the top edge of its rectangle
+    yellow = page.evaluate("""() => [...document.querySelectorAll('canvas.tile')].map(c => {
+        const [x, y, w] = JSON.parse(c.dataset.rect), ctx = c.getContext('2d');
+        const xs = [...Array(Math.max(1, w - 4)).keys()].map(i => x + 2 + i).filter(v => v >= 0 && v < c.width);
+        const hits = xs.filter(v => { const [r, g, b] = ctx.getImageData(v, Math.max(0, y), 1, 1).data;
+                                       return r > 200 && g > 160 && b < 90; });
+        return xs.length ? hits.length / xs.length : 0; })""")
+    assert yellow and min(yellow) > 0.8, yellow
+    assert page.locator("#analysis-neighbors .nn-row").count() == len(analysis["neighbors"]) > 0
+    page.wait_for_function("""() => [...document.querySelectorAll('#analysis-neighbors img')]
+        .every(i => i.complete && i.naturalWidth > 0)""")
+    shot(page, "analysis")
