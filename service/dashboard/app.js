@@ -374,7 +374,7 @@ const jobsPage = {
       badge.textContent = data.status;
       badge.className = `badge ${data.status}`;
       this.log(`status: ${data.status}${data.worker ? " (" + data.worker + ")" : ""}${data.error ? " — " + data.error : ""}`);
-      if (TERMINAL.has(data.status)) api(`/jobs/${this.selected}`).then(j => this.showJob(j)).catch(() => {});
+      if (TERMINAL.has(data.status)) this.refresh().catch(e => showError(e, "Refreshing jobs")); // the list shows it too
     } else {
       this.log(data.message ? `${data.message}${data.traceback ? "\n" + data.traceback : ""}` : JSON.stringify(data));
     }
