@@ -117,7 +117,7 @@ def test_killed_worker_resumes_from_its_checkpoint_and_finishes_once(tmp_path):
     try:
         with srv.client() as client:
             seed_records(client)
-            body = {"stage1_iters": 60, "stage2_cycles": 30, "batch_size": 4, "checkpoint_every": 10, "evaluate": False}
+            body = {"stage1_iters": 40, "stage2_cycles": 16, "batch_size": 4, "checkpoint_every": 5, "evaluate": False}
             job_id = client.post("/jobs/train", json=body, headers=AUTH).json()["job_id"]
             job = wait_for(client, job_id, lambda j: j["status"] == "running" and j["progress"] > 0.15)
             assert job["status"] == "running"
