@@ -60,6 +60,9 @@ class Gallery:
             self.last_seq = max(self.last_seq, last_seq)
 
     def search(self, query: np.ndarray, k: int) -> list[dict]:
+        # one query at a time gains nothing from OpenMP threads; measured 4x slower with two on a
+        # busy machine (the setting is per calling thread, so it is made here, on the search thread)
+        faiss.omp_set_num_threads(1)
         with self._lock:
             if not self.rows:
                 return []

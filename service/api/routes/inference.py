@@ -1,5 +1,7 @@
 """/embed, /retrieve and /graspmap: the promoted model, over REST (gRPC twins in service/rpc)."""
 
+import asyncio
+import json
 from typing import Annotated
 
 from fastapi import APIRouter, Query, Request
@@ -11,6 +13,12 @@ from service.api.deps import SettingsDep, require
 from service.errors import InvalidInput, UnsupportedMediaType
 
 router = APIRouter(tags=["inference"])
+
+
+async def json_response(content: dict) -> Response:
+    """Serialise in a worker thread: a grasp map is ~15K floats, and FastAPI's encoder would turn
+    them one by one on the event loop (measured: 66 ms that block every other request)."""
+    return Response(await asyncio.to_thread(json.dumps, content), media_type="application/json")
 
 
 async def read_images(request: Request, most: int) -> list[bytes]:
@@ -34,7 +42,7 @@ async def read_images(request: Request, most: int) -> list[bytes]:
 @router.post("/embed", dependencies=[require("infer")], summary="Images -> fc7 embeddings of the promoted model")
 async def post_embed(request: Request, settings: SettingsDep, normalize: bool = False):
     images = await read_images(request, settings.embed_max_batch)
-    return await infer.embed(request.app.state.models, images, normalize=normalize)
+    return await json_response(await infer.embed(request.app.state.models, images, normalize=normalize))
 
 
 @router.post("/retrieve", dependencies=[require("infer")],
@@ -52,7 +60,8 @@ async def post_retrieve(request: Request, settings: SettingsDep, k: Annotated[in
     else:
         (image,) = await read_images(request, 1)
         query = {"image": image}
-    return await infer.retrieve(request.app.state.models, **query, k=10 if k is None else k, max_k=settings.max_k)
+    result = await infer.retrieve(request.app.state.models, **query, k=10 if k is None else k, max_k=settings.max_k)
+    return await json_response(result)
 
 
 @router.post("/graspmap", dependencies=[require("infer")],
@@ -62,4 +71,4 @@ async def post_graspmap(request: Request, format: Annotated[str, Query(pattern="
     result = await infer.graspmap(request.app.state.models, image, png=format == "png")
     if format == "png":
         return Response(result, media_type="image/png")
-    return result
+    return await json_response(result)

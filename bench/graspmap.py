@@ -1,0 +1,138 @@
+"""The dense grasp map against the patch-by-patch loop at the same positions, on a 640x480 image.
+
+Per preset: a randomly initialised network (workers.network.build_model) exported and verified by
+workers.export.export_models (the path every training job takes). Dense: the service's
+Engine.graspmap (resize to network scale, normalise, one grasp.onnx run, the top grasps).
+Patch loop: the same image normalised once, the patch at every map position cropped and run in
+batches of `--patch-batch` (as a fair loop would), once with ONNX Runtime (grasp.onnx on
+patch-sized inputs: a 1x1 map each) and once with torch eager (the training graph's grasp head).
+The speedup is against the faster loop. Phases alternate over `--rounds`; medians count.
+
+    python bench/graspmap.py                     # cpu preset (stride 16 px)
+    python bench/graspmap.py --presets cpu,paper # also the paper preset (stride 32 px)
+Prints a table, then one JSON object of the figures as the last line."""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import onnxruntime as ort
+import torch
+
+from common import emit, fmt_table, median, scene  # noqa: E402  (puts the repo on sys.path)
+from service import preprocess
+from service.config import Settings
+from service.inference import Engine
+from service.presets import make_config
+from workers.export import export_models
+from workers.network import build_model
+
+
+def timed(fn, min_s: float, min_calls: int = 2, warm: bool = True) -> tuple[float, object]:
+    """Median seconds per call over at least `min_calls` calls and about `min_s` seconds."""
+    out = fn() if warm else None
+    times, t_start = [], time.perf_counter()
+    while len(times) < min_calls or time.perf_counter() - t_start < min_s:
+        t0 = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t0)
+    return median(times), out
+
+
+def run_preset(preset: str, a, settings: Settings) -> dict:
+    cfg = make_config(preset)
+    model = build_model(cfg, seed=a.seed).eval()
+    t0 = time.perf_counter()
+    files, verification = export_models(model, cfg, {"model_id": f"bench-{preset}"})
+    export_s = time.perf_counter() - t0
+    engine = Engine.from_bytes(f"bench-{preset}", files["embed.onnx"], files["grasp.onnx"], settings.onnx_threads)
+    S, patch_px = cfg["input_size"], cfg["grasp_patch_px"]
+    st = int(engine.meta["stride"])
+    rgb = scene(a.seed, a.width, a.height)
+    scale = S / patch_px
+    net = preprocess.resize(rgb, (round(a.width * scale), round(a.height * scale)))  # as Engine.graspmap does
+    x = preprocess.normalize(net)
+    H, W = (x.shape[1] - S) // st + 1, (x.shape[2] - S) // st + 1
+    positions = [(i, j) for i in range(H) for j in range(W)]
+    sess, in_name = engine.grasp_session, engine.grasp_session.get_inputs()[0].name
+
+    def dense():
+        return engine.graspmap(rgb)["probabilities"]
+
+    def patch_batches():
+        for s in range(0, len(positions), a.patch_batch):
+            chunk = positions[s : s + a.patch_batch]
+            yield np.stack([x[:, st * i : st * i + S, st * j : st * j + S] for i, j in chunk])
+
+    def loop_ort():
+        out = np.concatenate([sess.run(None, {in_name: p})[0][:, :, 0, 0] for p in patch_batches()])  # (P, 18)
+        return out.reshape(H, W, 18).transpose(2, 0, 1)
+
+    def loop_torch():
+        with torch.inference_mode():
+            out = np.concatenate([torch.softmax(model(torch.from_numpy(p), task="grasp")["grasp"], 2)[:, :, 1].numpy()
+                                  for p in patch_batches()])
+        return out.reshape(H, W, 18).transpose(2, 0, 1)
+
+    def dense_torch():
+        with torch.inference_mode():
+            return model.grasp_map(torch.from_numpy(x[None]))[0].numpy()
+
+    phases = {"dense_ort": dense, "loop_ort": loop_ort, "loop_torch": loop_torch, "dense_torch": dense_torch}
+    times: dict[str, list[float]] = {k: [] for k in phases}
+    outs = {}
+    for r in range(a.rounds):
+        for k, fn in phases.items():
+            t, outs[k] = timed(fn, a.min_seconds, warm=r == 0)
+            times[k].append(t)
+            time.sleep(0.3)  # the previous runtime's spinning threads go idle
+    t = {k: median(v) for k, v in times.items()}
+    dense_map = outs["dense_ort"]
+    assert dense_map.shape == (18, H, W), (dense_map.shape, H, W)
+    diff = {f"dense_vs_{k}": float(np.abs(dense_map - outs[k]).max()) for k in ("loop_ort", "loop_torch", "dense_torch")}
+    best_loop = min(t["loop_ort"], t["loop_torch"])
+    speedup = best_loop / t["dense_ort"]
+    worst = max(diff["dense_vs_loop_ort"], diff["dense_vs_loop_torch"])
+    return {
+        "preset": preset, "input_size": S, "stride_px": st, "image": [a.width, a.height], "map_shape": [18, H, W],
+        "patches": len(positions), "patch_batch": a.patch_batch, "export_s": round(export_s, 1),
+        "export_verification": verification,
+        "ms": {k: round(v * 1e3, 2) for k, v in t.items()}, "max_abs_diff": diff,
+        "speedup_vs_best_loop": round(speedup, 2),
+        "speedup_vs_loop_ort": round(t["loop_ort"] / t["dense_ort"], 2),
+        "speedup_vs_loop_torch": round(t["loop_torch"] / t["dense_ort"], 2),
+        "targets_met": {"equal_within_1e-4": worst <= 1e-4, "speedup_ge_10x": speedup >= 10},
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--presets", default="cpu")
+    ap.add_argument("--width", type=int, default=640)
+    ap.add_argument("--height", type=int, default=480)
+    ap.add_argument("--patch-batch", type=int, default=64)
+    ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--min-seconds", type=float, default=1.0, help="per phase per round")
+    ap.add_argument("--seed", type=int, default=0)
+    a = ap.parse_args()
+    settings = Settings()
+    results = []
+    for preset in a.presets.split(","):
+        r = run_preset(preset, a, settings)
+        results.append(r)
+        print(f"# {preset}: dense {r['ms']['dense_ort']} ms, speedup {r['speedup_vs_best_loop']}x", flush=True)
+    rows = [[r["preset"], r["stride_px"], "x".join(map(str, r["map_shape"][1:])), r["patches"], r["ms"]["dense_ort"],
+             r["ms"]["loop_ort"], r["ms"]["loop_torch"], r["ms"]["dense_torch"], r["speedup_vs_best_loop"],
+             f"{max(r['max_abs_diff']['dense_vs_loop_ort'], r['max_abs_diff']['dense_vs_loop_torch']):.2e}"]
+            for r in results]
+    print(fmt_table(["preset", "stride", "map", "patches", "dense ORT ms", "loop ORT ms", "loop torch ms",
+                     "dense torch ms", "speedup", "max |diff|"], rows))
+    emit({"bench": "graspmap", "ort": ort.__version__, "torch": torch.__version__,
+          "torch_threads": torch.get_num_threads(), "onnx_threads": settings.onnx_threads, "results": results,
+          "targets_met": all(all(r["targets_met"].values()) for r in results)})
+
+
+if __name__ == "__main__":
+    main()
