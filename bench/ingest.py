@@ -8,6 +8,7 @@ function, batches of 64). Then REST with concurrent clients and gRPC streams aga
 Prints a table, then one JSON object of the figures as the last line."""
 
 import argparse
+import asyncio
 import json
 import shutil
 import sys
@@ -18,11 +19,10 @@ import uuid
 from pathlib import Path
 
 import cv2
-import httpx
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from tests.support import ADMIN_KEY, Server, grpc_stream, multipart, to_proto
+from tests.support import ADMIN_KEY, NO_WORKER, Server, grpc_stream, to_proto  # noqa: E402
 
 
 def scene(k: int, size: int = 224) -> bytes:
@@ -73,24 +73,46 @@ def bench_storage(batch, data_dir: Path) -> float:
     return elapsed
 
 
+BOUNDARY = "curiositybench"
+
+
+def raw_post(rec: dict, images: list[tuple[str, bytes]]) -> bytes:
+    """A whole POST /interactions request, built before the clock starts."""
+    parts = [f'--{BOUNDARY}\r\nContent-Disposition: form-data; name="record"\r\n'
+             f"Content-Type: application/json\r\n\r\n{json.dumps(rec)}\r\n".encode()]
+    for role, data in images:
+        parts.append(f'--{BOUNDARY}\r\nContent-Disposition: form-data; name="{role}"; filename="{role}.png"\r\n'
+                     f"Content-Type: image/png\r\n\r\n".encode() + data + b"\r\n")
+    body = b"".join(parts) + f"--{BOUNDARY}--\r\n".encode()
+    head = (f"POST /interactions HTTP/1.1\r\nHost: 127.0.0.1\r\nAuthorization: Bearer {ADMIN_KEY}\r\n"
+            f"Content-Type: multipart/form-data; boundary={BOUNDARY}\r\nContent-Length: {len(body)}\r\n\r\n")
+    return head.encode() + body
+
+
 def bench_rest(server: Server, batch, clients: int) -> float:
-    chunks = [batch[i::clients] for i in range(clients)]
-    errors = []
+    """Concurrent keep-alive clients on one event loop, each sending its share of the records: a
+    lean client, so that the 2 cores measure the server rather than an HTTP library."""
+    requests = [raw_post(rec, imgs) for rec, imgs in batch]
 
-    def run(chunk):
-        with httpx.Client(base_url=server.url, timeout=60) as c:
-            for rec, imgs in chunk:
-                r = c.post("/interactions", files=multipart(rec, imgs), headers={"Authorization": f"Bearer {ADMIN_KEY}"})
-                if r.status_code != 201:
-                    errors.append(r.text)
+    async def client(chunk: list[bytes]) -> None:
+        reader, writer = await asyncio.open_connection("127.0.0.1", server.port)
+        try:
+            for request in chunk:
+                writer.write(request)
+                head = await reader.readuntil(b"\r\n\r\n")
+                length = next(int(line.split(b":", 1)[1]) for line in head.split(b"\r\n")
+                              if line.lower().startswith(b"content-length:"))
+                body = await reader.readexactly(length)
+                if not head.startswith(b"HTTP/1.1 201"):
+                    raise RuntimeError(f"POST /interactions: {head[:40]!r} {body[:200]!r}")
+        finally:
+            writer.close()
 
-    threads = [threading.Thread(target=run, args=(c,)) for c in chunks]
+    async def run():
+        await asyncio.gather(*(client(requests[i::clients]) for i in range(clients)))
+
     start = time.perf_counter()
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
-    assert not errors, errors[:3]
+    asyncio.run(run())
     return time.perf_counter() - start
 
 
@@ -121,7 +143,8 @@ def main() -> None:
     try:
         t = bench_storage(sets["storage"], work / "direct")
         rows.append(("storage layer, in-process (baseline)", n / t, megabytes(sets["storage"]) / t))
-        server = Server(work / "served").start() if (work / "served").mkdir() is None else None
+        (work / "served").mkdir()
+        server = Server(work / "served", NO_WORKER).start()
         try:
             for name, clients in (("rest4", 4), ("rest16", 16)):
                 t = bench_rest(server, sets[name], clients)
