@@ -17,7 +17,8 @@ from service.blobs import BlobStore, sha256_hex
 from service.errors import ProblemError
 from service.images import ImageInfo, inspect_image
 from service.models import Blob, Interaction, InteractionImage, Object, Robot
-from service.records import RecordIn, angle_bin, check_images, content_hash, fit_poke_line, utc
+from service.preprocess import angle_bin
+from service.records import RecordIn, check_images, content_hash, fit_poke_line, utc
 
 CREATED, DUPLICATE, CONFLICT, INVALID = "created", "duplicate", "conflict", "invalid"
 

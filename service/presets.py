@@ -39,15 +39,15 @@ PRESETS: dict[str, dict[str, Any]] = {
     "cpu": {
         "input_size": 107,  # stride-2 conv1: conv4 5x5, 1x1 map into fc6; the smallest valid size
         "conv1_stride": 2,
-        "width": 0.25,
+        "width": 0.5,  # beat 0.25 with twice the steps at equal time (workers/README.md)
         "init_std": None,
         "identity_margin": 0.5,
         "ae_size": 24,
         "grasp_patch_px": 107,
         "tasks": ["grasp", "push", "poke", "identity"],
         "batch_size": 32,
-        "stage1_iters": 300,
-        "stage2_cycles": 150,
+        "stage1_iters": 250,
+        "stage2_cycles": 125,  # one cycle = 4 task batches, 6 x 32 images
         "lr": 3e-4,
         "rmsprop_alpha": 0.9,
         "rmsprop_eps": 1e-6,

@@ -14,7 +14,6 @@ from service.config import get_settings
 from service.errors import InvalidInput, PayloadTooLarge
 
 KINDS = ("grasp", "push", "poke", "views")
-ANGLE_BINS = 18
 
 Name = Annotated[str, StringConstraints(min_length=1, max_length=128, pattern=r"^[A-Za-z0-9][A-Za-z0-9._:-]*$")]
 
@@ -147,11 +146,6 @@ def check_images(record: RecordIn, roles: list[str]) -> None:
             raise InvalidInput(f"{role}: a {record.kind} record needs {fewest} '{role}' image part(s), got {count}", field=role)
         if count > most:
             raise InvalidInput(f"{role}: at most {most} '{role}' image part(s), got {count}", field=role)
-
-
-def angle_bin(theta_deg: float) -> int:
-    """The paper's 18 bins of 10 degrees: round(theta / 10) mod 18."""
-    return int(round(theta_deg / 10.0)) % ANGLE_BINS
 
 
 def fit_poke_line(series: list[tuple[float, float]]) -> tuple[float, float]:

@@ -71,6 +71,8 @@ class _Builder:
         arrays["push_actions"] = np.array(L["push_actions"], np.float32) if L["push_actions"] else None
         arrays["poke_targets"] = np.array(L["poke_targets"], np.float32) if L["poke_targets"] else None
         arrays["identity_groups"] = np.array(L["identity_groups"], np.int64) if L["identity_groups"] else None
+        # the auto-encoder baseline sees every stored image once (push images are in identity_images)
+        arrays["ae_images"] = _stack(L["grasp_patches"] + L["poke_images"] + L["identity_images"])
         return TrainingData(**arrays)
 
 

@@ -25,7 +25,7 @@ import torch.nn.functional as F
 
 from workers.data import Sampler, TrainingData, target_stats
 from workers.network import CuriousNet, build_model
-from workers.presets import validate
+from service.presets import validate
 
 HEADED = ("grasp", "push", "poke", "autoencoder")  # identity's loss sits on the root's fc7
 CHECKPOINT_FORMAT = 1
