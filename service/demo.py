@@ -149,10 +149,11 @@ class Demo:
         query = held_out[0]
         query_sha = query["images"][0]["sha256"]
         image = c.get(f"/blobs/{query_sha}").content
-        r = c.post("/retrieve", params={"k": 9}, files=[("image", ("query.png", image, "image/png"))])
+        r = c.post("/retrieve", params={"k": 10}, files=[("image", ("query.png", image, "image/png"))])
         if r.status_code != 200:
             raise DemoFailed(f"/retrieve: {r.status_code} {r.text}")
-        neighbors = r.json()["neighbors"]
+        # the query is a stored image too: show what else the gallery holds
+        neighbors = [n for n in r.json()["neighbors"] if n["sha256"] != query_sha][:9]
         grasp = c.get("/interactions", params={"kind": "grasp", "limit": 1}).json()["items"][0]
         grasp_image = c.get(f"/blobs/{grasp['images'][0]['sha256']}").content
         files = [("image", ("grasp.png", grasp_image, "image/png"))]
@@ -260,7 +261,7 @@ def _img(data: bytes, width: int = 112) -> str:
 
 def _loss_svg(events: str) -> str:
     series: dict[str, list[tuple[float, float]]] = {}
-    for block in events.split("\n\n"):
+    for block in events.replace("\r\n", "\n").split("\n\n"):  # SSE lines may end in CRLF
         lines = dict(line.split(": ", 1) for line in block.splitlines() if ": " in line)
         if lines.get("event") == "progress":
             point = json.loads(lines["data"])

@@ -15,6 +15,6 @@ def test_demo_runs_end_to_end(tmp_path):
     assert out.returncode == 0, out.stderr[-4000:]
     report = (tmp_path / "report.html").read_text()
     for part in ("Training losses", "recall@k against the baselines", "random-init root", "colour histogram",
-                 "Nearest stored images", "Grasp map", "data:image/png;base64"):
+                 "Nearest stored images", "Grasp map", "data:image/png;base64", "<polyline"):
         assert part in report
     assert "held-out objects: retrieval and linear probe" in out.stderr and "wall time" in out.stderr
