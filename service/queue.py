@@ -42,6 +42,8 @@ def make_celery(settings: Settings) -> Celery:
 
 @lru_cache
 def _client(url: str, folder: str, queue: str) -> Celery:
+    """One Celery client per broker for the life of the process (keyed by value: Settings are
+    not hashable); it connects lazily and is reused by every send."""
     return make_celery(Settings(broker_url=url, worker_queue=queue, data_dir=folder))
 
 
