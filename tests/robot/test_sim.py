@@ -134,7 +134,7 @@ def test_split_keeps_eval_objects_out_of_training(world):
 
 
 @pytest.mark.parametrize("kind,roles", [("grasp", ["image"]), ("push", ["image_before", "image_after"]),
-                                        ("poke", ["image"]), ("views", ["view"] * 5), ("eval", ["view"] * 3)])
+                                        ("poke", ["image"]), ("views", ["view"] * 8), ("eval", ["view"] * 3)])
 def test_records_follow_the_wire_contract(world, kind, roles):
     from service.records import check_images, parse_record  # the server's own schema
 
