@@ -8,7 +8,7 @@ from sqlalchemy.orm import Session
 from service.blobs import BlobStore
 from service.errors import InvalidInput, NotFound
 from service.models import Blob, Interaction
-from service.records import KINDS, utc
+from service.records import KINDS, iso, utc
 
 
 def to_dict(row: Interaction, with_images: bool = True) -> dict:
@@ -17,8 +17,8 @@ def to_dict(row: Interaction, with_images: bool = True) -> dict:
         "kind": row.kind,
         "robot_id": row.robot_id,
         "object_id": row.object_id,
-        "captured_at": utc(row.captured_at).isoformat().replace("+00:00", "Z"),
-        "received_at": utc(row.received_at).isoformat().replace("+00:00", "Z"),
+        "captured_at": iso(row.captured_at),
+        "received_at": iso(row.received_at),
         "meta": row.meta,
     }
     if row.kind == "grasp":

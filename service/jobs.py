@@ -16,7 +16,7 @@ from sqlalchemy.orm import Session
 from service.errors import Conflict, InvalidInput, NotFound
 from service.models import Interaction, Job, JobEvent, JobRecord, utcnow
 from service.presets import PRESETS
-from service.records import utc
+from service.records import invalid, iso
 
 QUEUED, RUNNING, SUCCEEDED, FAILED, CANCELED = "queued", "running", "succeeded", "failed", "canceled"
 TERMINAL = (SUCCEEDED, FAILED, CANCELED)
@@ -69,8 +69,7 @@ def parse_train_config(session: Session, body: dict[str, Any]) -> dict[str, Any]
     try:
         spec = TrainJobIn.model_validate(body)
     except ValidationError as e:
-        errors = [{"field": ".".join(map(str, err["loc"])) or "body", "message": err["msg"]} for err in e.errors()]
-        raise InvalidInput("; ".join(f"{x['field']}: {x['message']}" for x in errors), errors=errors) from None
+        raise invalid(e, "body") from None
     if spec.preset not in PRESETS:
         raise InvalidInput(f"preset: unknown preset {spec.preset!r} (one of {', '.join(PRESETS)})", field="preset")
     tasks = spec.tasks or list(PRESETS[spec.preset]["tasks"])
@@ -100,13 +99,12 @@ def get_job(session: Session, job_id: str) -> Job:
 
 
 def to_dict(job: Job) -> dict:
-    stamp = lambda dt: utc(dt).isoformat().replace("+00:00", "Z") if dt else None
     return {
         "id": job.id, "kind": job.kind, "status": job.status, "config": job.config,
         "progress": job.progress, "losses": job.losses, "model_id": job.model_id, "error": job.error,
         "snapshot": job.snapshot, "attempts": job.attempts, "cancel_requested": job.cancel_requested,
-        "created_at": stamp(job.created_at), "started_at": stamp(job.started_at),
-        "finished_at": stamp(job.finished_at), "heartbeat_at": stamp(job.heartbeat_at),
+        "created_at": iso(job.created_at), "started_at": iso(job.started_at),
+        "finished_at": iso(job.finished_at), "heartbeat_at": iso(job.heartbeat_at),
     }
 
 

@@ -104,9 +104,7 @@ def parse_record(data: Any) -> RecordIn:
     try:
         record = RecordIn.model_validate(data)
     except ValidationError as e:
-        errors = [{"field": _field_name(err["loc"]), "message": err["msg"]} for err in e.errors()]
-        detail = "; ".join(f"{err['field']}: {err['message']}" for err in errors)
-        raise InvalidInput(detail, field=errors[0]["field"], errors=errors) from None
+        raise invalid(e) from None
     _check_limits(record)
     return record
 
@@ -161,6 +159,19 @@ def content_hash(record: RecordIn, image_hashes: list[tuple[str, str]]) -> str:
     body["captured_at"] = record.captured_at.astimezone(timezone.utc).isoformat()
     canonical = json.dumps({"record": body, "images": image_hashes}, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(canonical.encode()).hexdigest()
+
+
+def iso(dt: datetime | None) -> str | None:
+    """How every answer writes a time: RFC 3339 in UTC with a Z."""
+    return utc(dt).isoformat().replace("+00:00", "Z") if dt else None
+
+
+def invalid(e: ValidationError, default_field: str = "record") -> InvalidInput:
+    """A pydantic error as InvalidInput naming each bad field (the input is never echoed)."""
+    errors = [{"field": _field_name(err["loc"]) if err["loc"] else default_field, "message": err["msg"]}
+              for err in e.errors()]
+    detail = "; ".join(f"{err['field']}: {err['message']}" for err in errors)
+    return InvalidInput(detail, field=errors[0]["field"], errors=errors)
 
 
 def utc(dt: datetime) -> datetime:

@@ -5,11 +5,7 @@ from sqlalchemy.orm import Session
 
 from service.errors import NotFound
 from service.models import TrainedModel, utcnow
-from service.records import utc
-
-
-def _stamp(dt):
-    return utc(dt).isoformat().replace("+00:00", "Z") if dt else None
+from service.records import iso
 
 
 def promoted(session: Session) -> TrainedModel | None:
@@ -29,8 +25,8 @@ def get_model(session: Session, model_id: str) -> TrainedModel:
 def to_dict(model: TrainedModel, served_id: str | None, full: bool = False) -> dict:
     out = {
         "id": model.id, "job_id": model.job_id, "name": model.name, "preset": model.preset,
-        "created_at": _stamp(model.created_at), "promoted": model.id == served_id,
-        "promoted_at": _stamp(model.promoted_at), "metrics": model.metrics, "verification": model.verification,
+        "created_at": iso(model.created_at), "promoted": model.id == served_id,
+        "promoted_at": iso(model.promoted_at), "metrics": model.metrics, "verification": model.verification,
         "gallery": model.gallery or None,
     }
     if full:
