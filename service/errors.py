@@ -12,6 +12,13 @@ class ProblemError(Exception):
         self.field = field
         self.errors = errors or ([{"field": field, "message": detail}] if field else [])
 
+    def __reduce__(self):  # whole across processes (store processes send refusals back)
+        return _rebuild, (type(self), self.detail, self.field, self.errors)
+
+
+def _rebuild(cls, detail, field, errors):
+    return cls(detail, field=field, errors=errors)
+
 
 class InvalidInput(ProblemError):
     status = 422

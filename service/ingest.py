@@ -12,7 +12,6 @@ from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from service import metrics
 from service.blobs import BlobStore, sha256_hex
 from service.errors import ProblemError
 from service.images import ImageInfo, inspect_image
@@ -40,10 +39,11 @@ class Submission:
     images: list[ImagePart] = field(default_factory=list)
     error: ProblemError | None = None
     digest: str = ""  # set by prepare(): what a replay must match
+    claimed_id: str = ""  # the id as sent, for answering a record that did not parse
 
     @property
     def id(self) -> str:
-        return str(self.record.id) if self.record else ""
+        return str(self.record.id) if self.record else self.claimed_id
 
 
 @dataclass
@@ -51,6 +51,7 @@ class Outcome:
     id: str
     status: str
     error: ProblemError | None = None
+    kind: str = "unknown"
 
 
 def prepare(sub: Submission) -> Submission:
@@ -137,7 +138,7 @@ def ingest(session: Session, blobs: BlobStore, submissions: list[Submission]) ->
         session.commit()
     result = [outcomes[i] for i in range(len(submissions))]
     for sub, outcome in zip(submissions, result):
-        metrics.RECORDS.labels(kind=sub.record.kind if sub.record else "unknown", status=outcome.status).inc()
+        outcome.kind = sub.record.kind if sub.record else "unknown"
     return result
 
 

@@ -1,5 +1,6 @@
 """`curiosity serve`: REST (uvicorn) and gRPC in one process, one event loop, one set of parts;
-beside them the reaper, and one worker process (torch lives there, never in this process)."""
+beside them the reaper, the store processes of gRPC streams (service.store_pool) and one worker
+process (torch lives there, never in this process)."""
 
 import asyncio
 import ctypes
@@ -78,7 +79,7 @@ class Supervised:
 async def serve(settings: Settings) -> None:
     app = create_app(settings)
     state = app.state
-    grpc_server, grpc_port = build_server(state.db, state.writer, state.models, settings, settings.host, settings.grpc_port)
+    grpc_server, grpc_port = build_server(state.db, state.store, state.models, settings, settings.host, settings.grpc_port)
     config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level="warning", lifespan="off")
     rest = uvicorn.Server(config)
     await grpc_server.start()
@@ -94,7 +95,7 @@ async def serve(settings: Settings) -> None:
         reaping.cancel()
         serving.cancel()
         await grpc_server.stop(grace=5)
-        state.writer.close()
+        state.store.close()
         if worker is not None:
             worker.stop()
         state.db.dispose()

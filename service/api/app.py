@@ -9,7 +9,7 @@ from service.blobs import BlobStore, make_blob_store
 from service.config import Settings, get_settings
 from service.db import Database
 from service.serving import ModelServer
-from service.writer import Writer
+from service.store_pool import StorePool
 
 
 def create_app(settings: Settings | None = None, db: Database | None = None, blobs: BlobStore | None = None) -> FastAPI:
@@ -22,7 +22,7 @@ def create_app(settings: Settings | None = None, db: Database | None = None, blo
     app.state.settings = settings
     app.state.db = db or Database(settings)
     app.state.blobs = blobs or make_blob_store(settings)
-    app.state.writer = Writer(app.state.db, app.state.blobs, settings.ingest_batch_records)
+    app.state.store = StorePool(settings, app.state.db, app.state.blobs)
     app.state.models = ModelServer(app.state.db, app.state.blobs, settings)
     problems.install(app)
     app.include_router(health.router)

@@ -10,7 +10,7 @@ from service.blobs import BlobStore
 from service.config import Settings
 from service.db import Database
 from service.keys import Principal, authenticate
-from service.writer import Writer
+from service.store_pool import StorePool
 
 
 def get_db(request: Request) -> Database:
@@ -31,8 +31,8 @@ def get_blobs(request: Request) -> BlobStore:
     return request.app.state.blobs
 
 
-def get_writer(request: Request) -> Writer:
-    return request.app.state.writer
+def get_store(request: Request) -> StorePool:
+    return request.app.state.store
 
 
 def get_settings_dep(request: Request) -> Settings:
@@ -44,7 +44,7 @@ ReadSessionDep = Annotated[Session, Depends(get_read_session)]
 BlobsDep = Annotated[BlobStore, Depends(get_blobs)]
 SettingsDep = Annotated[Settings, Depends(get_settings_dep)]
 DatabaseDep = Annotated[Database, Depends(get_db)]
-WriterDep = Annotated[Writer, Depends(get_writer)]
+StoreDep = Annotated[StorePool, Depends(get_store)]
 
 
 def require(*scopes: str):

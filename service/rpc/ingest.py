@@ -1,7 +1,8 @@
 """IngestService: a bidirectional stream of records in and one ack per record out, in order.
 
-Records are checked in parallel as they arrive and stored through the same writer as
-POST /interactions, so a stream's records share commits. An ack is sent only once its record is
+The API process does not parse the records: it hands the bytes to the store processes
+(service.store_pool), which check and store them in chunks shared with every other stream and
+REST request. An ack is sent only once its record is
 committed; a client that reconnects resends what was not acked and gets `duplicate` for any
 record that was committed before its ack was lost."""
 
@@ -10,8 +11,9 @@ from datetime import timezone
 
 import grpc
 
+from google.protobuf.message import DecodeError
+
 from curiosity.v1 import ingest_pb2 as pb
-from curiosity.v1 import ingest_pb2_grpc as pbg
 from service import ingest
 from service.errors import InvalidInput, ProblemError
 from service.ingest import ImagePart, Submission
@@ -52,47 +54,57 @@ def to_submission(msg: pb.Record) -> Submission:
         return Submission(record=None, images=images, error=e)
 
 
-def _prepared(msg: pb.Record) -> Submission:
-    return ingest.prepare(to_submission(msg))
+def from_wire(raw: bytes) -> Submission:
+    try:
+        msg = pb.Record.FromString(raw)
+    except DecodeError:
+        return Submission(record=None, error=InvalidInput("record: not a curiosity.v1.Record message", field="record"))
+    submission = to_submission(msg)
+    submission.claimed_id = msg.id
+    return submission
 
 
-class IngestServicer(pbg.IngestServiceServicer):
-    def __init__(self, db, writer, settings):
-        self.db, self.writer, self.settings = db, writer, settings
+class IngestServicer:
+    """`Ingest` takes serialised records (bytes): see `handler()`."""
 
-    async def _store(self, msg: pb.Record) -> ingest.Outcome:
-        submission = await asyncio.get_running_loop().run_in_executor(None, _prepared, msg)
-        return await asyncio.wrap_future(self.writer.submit(submission))
+    def __init__(self, db, store_pool, settings):
+        self.db, self.pool, self.settings = db, store_pool, settings
+
+    def handler(self) -> grpc.GenericRpcHandler:
+        method = grpc.stream_stream_rpc_method_handler(self.Ingest, response_serializer=pb.Ack.SerializeToString)
+        return grpc.method_handlers_generic_handler("curiosity.v1.IngestService", {"Ingest": method})
 
     async def Ingest(self, request_iterator, context):
         await authorize(context, self.db, self.settings, "ingest")
         budget = self.settings.grpc_max_stream_bytes
-        in_flight: asyncio.Queue = asyncio.Queue(maxsize=self.settings.grpc_stream_window)
+        window = asyncio.Semaphore(self.settings.grpc_stream_window)  # records read but not yet acked
+        pending: asyncio.Queue = asyncio.Queue()  # (id, future) in order; then _END or a status
 
-        async def read():
+        async def read() -> None:
             used = 0
             try:
-                async for msg in request_iterator:
-                    used += msg.ByteSize()
+                async for raw in request_iterator:
+                    used += len(raw)
                     if used > budget:
-                        await in_flight.put(grpc.StatusCode.RESOURCE_EXHAUSTED)
+                        pending.put_nowait(grpc.StatusCode.RESOURCE_EXHAUSTED)
                         return
-                    await in_flight.put((msg.id, asyncio.ensure_future(self._store(msg))))
+                    await window.acquire()
+                    pending.put_nowait(self.pool.submit(raw))
             finally:
-                await in_flight.put(_END)
+                pending.put_nowait(_END)
 
         reader = asyncio.create_task(read())
         index = 0
         try:
-            while (item := await in_flight.get()) is not _END:
+            while (item := await pending.get()) is not _END:
                 if isinstance(item, grpc.StatusCode):
                     await context.abort(item, f"stream is over its budget of {budget} bytes: open a new stream for the rest")
-                record_id, task = item
-                outcome = await task
+                outcome = await item
                 reason = outcome.error.detail if outcome.error else ""
                 if outcome.status == ingest.CONFLICT:
-                    reason = f"id: interaction {record_id} was stored before with other content"
-                yield pb.Ack(id=record_id, status=STATUS[outcome.status], reason=reason, index=index)
+                    reason = f"id: interaction {outcome.id} was stored before with other content"
+                yield pb.Ack(id=outcome.id, status=STATUS[outcome.status], reason=reason, index=index)
                 index += 1
+                window.release()
         finally:
             reader.cancel()

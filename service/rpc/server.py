@@ -5,12 +5,12 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_health.v1.health import aio as health_aio
 from grpc_reflection.v1alpha import reflection
 
-from curiosity.v1 import inference_pb2, inference_pb2_grpc, ingest_pb2, ingest_pb2_grpc
+from curiosity.v1 import inference_pb2, inference_pb2_grpc, ingest_pb2
 from service.rpc.inference import InferenceServicer
 from service.rpc.ingest import IngestServicer
 
 
-def build_server(db, writer, models, settings, host: str, port: int) -> tuple[grpc.aio.Server, int]:
+def build_server(db, store_pool, models, settings, host: str, port: int) -> tuple[grpc.aio.Server, int]:
     """A started-to-be server bound to host:port (0 picks a free port); returns it and its port."""
     server = grpc.aio.server(
         options=[
@@ -18,7 +18,7 @@ def build_server(db, writer, models, settings, host: str, port: int) -> tuple[gr
             ("grpc.max_send_message_length", settings.grpc_max_message_bytes),
         ]
     )
-    ingest_pb2_grpc.add_IngestServiceServicer_to_server(IngestServicer(db, writer, settings), server)
+    server.add_generic_rpc_handlers([IngestServicer(db, store_pool, settings).handler()])
     inference_pb2_grpc.add_InferenceServiceServicer_to_server(InferenceServicer(db, models, settings), server)
     health = health_aio.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health, server)

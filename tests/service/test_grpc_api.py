@@ -1,11 +1,13 @@
 """gRPC beyond the shared contract: keys, message and stream limits, health and reflection."""
 
 import grpc
+import httpx
 import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 
-from tests.support import ACK_STATUS, NO_WORKER, Server, grpc_stream, png, record, to_proto
+from curiosity.v1 import ingest_pb2 as pb
+from tests.support import ACK_STATUS, ADMIN_KEY, NO_WORKER, Server, grpc_stream, png, record, to_proto
 
 
 def test_keys(server):
@@ -48,6 +50,40 @@ def test_stream_over_its_byte_budget(tmp_path):
         # what was acked is stored; a new stream takes the rest
         rest = grpc_stream(srv.grpc_target, messages[len(acks) : len(acks) + 10])
         assert all(ACK_STATUS[a.status] == "created" for a in rest)
+    finally:
+        srv.stop()
+
+
+def test_bytes_that_are_no_record_are_acked_invalid(server):
+    """The API process hands records on unparsed: one that is not a Record is refused alone."""
+    good = to_proto(*record("grasp", seed=13))
+    with grpc.insecure_channel(server.grpc_target) as channel:
+        ingest = channel.stream_stream("/curiosity.v1.IngestService/Ingest", request_serializer=None,
+                                       response_deserializer=pb.Ack.FromString)
+        acks = list(ingest(iter([b"\xff\xffnot a record", good.SerializeToString()]),
+                           metadata=[("authorization", f"Bearer {ADMIN_KEY}")], timeout=30))
+    assert [ACK_STATUS[a.status] for a in acks] == ["invalid", "created"]
+    assert "not a curiosity.v1.Record" in acks[0].reason and acks[1].id == good.id
+
+
+@pytest.mark.parametrize("processes", ["0", "2"])
+def test_stream_outcomes_and_metrics_with_and_without_store_processes(tmp_path, processes):
+    srv = Server(tmp_path, {"CURIOSITY_INGEST_PROCESSES": processes, **NO_WORKER}).start()
+    try:
+        messages = [to_proto(*record("push", seed=300 + k)) for k in range(150)]
+        twin = pb.Record()
+        twin.CopyFrom(messages[3])
+        twin.push.z_height = 0.5  # the same id with other content
+        bad = to_proto(*record("grasp", seed=299, theta_deg=200.0))
+        acks = grpc_stream(srv.grpc_target, messages + [messages[0], twin, bad])
+        assert [a.index for a in acks] == list(range(153)) and [a.id for a in acks[:150]] == [m.id for m in messages]
+        assert [ACK_STATUS[a.status] for a in acks[-4:]] == ["created", "duplicate", "conflict", "invalid"]
+        assert "theta_deg" in acks[-1].reason
+        with httpx.Client(base_url=srv.url, headers={"Authorization": f"Bearer {ADMIN_KEY}"}) as http:
+            assert http.get("/stats").json()["counts"]["push"] == 150
+            metrics = http.get("/metrics").text
+        assert 'curiosity_records_total{kind="push",status="created"} 150.0' in metrics
+        assert 'curiosity_records_total{kind="push",status="conflict"} 1.0' in metrics
     finally:
         srv.stop()
 

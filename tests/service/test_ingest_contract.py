@@ -4,6 +4,7 @@ what a robot may send, what it gets back, and that bad input leaves nothing stor
 import hashlib
 import json
 import struct
+import uuid
 import zlib
 
 import pytest
@@ -111,7 +112,7 @@ BAD_INPUT = [
     ("theta negative", "grasp", lambda r, i: ({**r, "grasp": {**r["grasp"], "theta_deg": -1.0}}, i), "theta_deg"),
     ("missing image", "grasp", lambda r, i: (r, []), "image"),
     ("one view", "views", lambda r, i: (r, i[:1]), "view"),
-    ("extra image part", "grasp", lambda r, i: (r, i + [("image_after", png(seed=77))]), "image_after"),
+    ("extra image part", "grasp", lambda r, i: (r, i + [("image_after", png(seed=uuid.uuid4().int % 2**32))]), "image_after"),
     ("push without after", "push", lambda r, i: (r, i[:1]), "image_after"),
     ("bad uuid", "grasp", lambda r, i: ({**r, "id": "not-a-uuid"}, i), "id"),
     ("series too short", "poke", lambda r, i: ({**r, "poke": {"series": [[0, 1], [1, 2]]}}, i), "poke.series"),

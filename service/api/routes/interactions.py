@@ -1,17 +1,15 @@
 """POST and GET /interactions, GET /blobs/{sha256}, GET /stats."""
 
-import asyncio
 from datetime import datetime
 from typing import Annotated
 
 from fastapi import APIRouter, Query, Request, Response
 from fastapi.responses import JSONResponse
-from starlette.concurrency import run_in_threadpool
 from starlette.datastructures import UploadFile
 
 from service import ingest as ingest_domain
 from service import interactions
-from service.api.deps import ReadSessionDep, BlobsDep, SettingsDep, WriterDep, require
+from service.api.deps import BlobsDep, ReadSessionDep, SettingsDep, StoreDep, require
 from service.errors import Conflict, InvalidInput, UnsupportedMediaType
 from service.ingest import ImagePart, Submission
 from service.records import loads_strict, parse_record
@@ -57,10 +55,9 @@ async def read_submission(request: Request, max_images: int) -> Submission:
     description=INGEST_EXAMPLE + " 201 for a new record, 200 for an exact replay, 409 for the same id with other content.",
     responses={200: {"description": "replay of a stored record"}, 409: {"description": "same id, other content"}},
 )
-async def post_interaction(request: Request, writer: WriterDep, settings: SettingsDep):
+async def post_interaction(request: Request, store: StoreDep, settings: SettingsDep):
     submission = await read_submission(request, settings.max_images_per_record)
-    await run_in_threadpool(ingest_domain.prepare, submission)
-    outcome = await asyncio.wrap_future(writer.submit(submission))
+    outcome = await store.submit(submission)  # checked and stored in a store process
     if outcome.status == ingest_domain.INVALID:
         raise outcome.error
     if outcome.status == ingest_domain.CONFLICT:

@@ -1,0 +1,109 @@
+"""Group commit in store processes: where every transport's records are checked and stored.
+
+Each durable commit costs two flushes (SQLite's WAL with full sync, the blobs' barrier), and
+checking the images, hashing and the inserts take most of a record's CPU: in the API process
+they would share one interpreter lock with the event loop, and every transport would then use
+about one core however many the machine has. So records are gathered, from concurrent REST
+requests and gRPC streams alike, into chunks that store processes take in turn: each process
+opens its own engine and blob store and stores a chunk with `service.ingest.ingest()` in one
+transaction. While the processes are busy the next chunk gathers, so a busy service commits up
+to `ingest_batch_records` records at a time and a quiet one each record at once. With
+`ingest_processes = 0` threads of the API process do the same (for a machine with one core)."""
+
+import asyncio
+import ctypes
+import multiprocessing
+import signal
+from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor
+
+from service import metrics
+from service.config import Settings, get_settings
+from service.ingest import Outcome, Submission, ingest
+
+_parts = None  # (Database, BlobStore) that this process stores with
+
+
+def _start() -> None:
+    """In a store process: its own parts, and gone with the API process however that dies."""
+    global _parts
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG (Linux)
+    except (AttributeError, OSError):
+        pass
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the API process decides when to stop
+    from service.blobs import make_blob_store
+    from service.db import Database
+    from service.rpc import ingest as _rpc  # noqa: F401  (imported now, not by the first chunk)
+
+    settings = get_settings().model_copy(update={"auto_migrate": False})  # the API process migrated
+    _parts = (Database(settings), make_blob_store(settings))
+
+
+def store_chunk(items: list[Submission | bytes]) -> list[Outcome]:
+    """Check and store submissions and serialised `curiosity.v1.Record`s; an outcome each."""
+    from service.rpc.ingest import from_wire
+
+    db, blobs = _parts
+    submissions = [from_wire(item) if isinstance(item, bytes) else item for item in items]
+    with db.session() as session:
+        return ingest(session, blobs, submissions)
+
+
+def _ready() -> bool:
+    return _parts is not None
+
+
+class StorePool:
+    def __init__(self, settings: Settings, db, blobs):
+        global _parts
+        self.processes, self.chunk_records = settings.ingest_processes, settings.ingest_batch_records
+        self.parallel = max(1, self.processes)  # chunks being stored at once
+        self._executor: Executor
+        if self.processes == 0:
+            _parts = (db, blobs)
+            self._executor = ThreadPoolExecutor(1, thread_name_prefix="store")
+        else:  # spawn, not fork: this process runs gRPC's and the event loop's threads
+            context = multiprocessing.get_context("spawn")
+            self._executor = ProcessPoolExecutor(self.processes, mp_context=context, initializer=_start)
+            for _ in range(self.processes):  # start them now, not on the first record
+                self._executor.submit(_ready)
+        self._gathering: list[tuple[Submission | bytes, asyncio.Future]] = []
+        self._storing = 0
+
+    def submit(self, item: Submission | bytes) -> "asyncio.Future[Outcome]":
+        """Queue a record (from the event loop); the future completes once it is committed or
+        refused. If the chunk fails (the database is down), its futures raise: nothing of it
+        was committed, and its callers answer 5xx or drop the stream, so that robots resend."""
+        future = asyncio.get_running_loop().create_future()
+        self._gathering.append((item, future))
+        if self._storing < self.parallel or len(self._gathering) >= self.chunk_records:
+            self._send()
+        return future
+
+    def _send(self) -> None:
+        if not self._gathering:
+            return
+        chunk, self._gathering = self._gathering[: self.chunk_records], self._gathering[self.chunk_records :]
+        self._storing += 1
+        done = asyncio.wrap_future(self._executor.submit(store_chunk, [item for item, _ in chunk]))
+        done.add_done_callback(lambda d: self._stored(d, [f for _, f in chunk]))
+
+    def _stored(self, done: "asyncio.Future[list[Outcome]]", futures: list[asyncio.Future]) -> None:
+        self._storing -= 1
+        error = done.exception() if not done.cancelled() else asyncio.CancelledError()
+        if error is None:
+            outcomes = done.result()
+            metrics.count_records((o.kind, o.status) for o in outcomes)
+        for n, future in enumerate(futures):
+            if future.done():  # its caller went away
+                continue
+            if error is None:
+                future.set_result(outcomes[n])
+            else:
+                future.set_exception(error)
+        while self._gathering and self._storing < self.parallel:
+            self._send()
+
+    def close(self) -> None:
+        self._executor.shutdown(wait=True)
+
