@@ -67,8 +67,7 @@ def bench_storage(batch, data_dir: Path) -> float:
     start = time.perf_counter()
     for i in range(0, len(batch), 64):
         subs = [Submission(parse_record(r), [ImagePart(role, d) for role, d in imgs]) for r, imgs in batch[i : i + 64]]
-        with db.session() as session:
-            outcomes = ingest(session, blobs, subs)
+        outcomes = ingest(db, blobs, subs)
         assert all(o.status == "created" for o in outcomes)
     elapsed = time.perf_counter() - start
     db.dispose()
@@ -148,8 +147,9 @@ def main() -> None:
     args = parser.parse_args()
     n = args.records
     work = Path(tempfile.mkdtemp(prefix="curiosity-bench-"))
-    print(f"preparing {6 * n} distinct records with 224x224 PNG images ...", file=sys.stderr)
-    sets = {name: records(n, i * n) for i, name in enumerate(["storage", "rest4", "rest16", "grpc1", "grpc2", "spare"])}
+    names = ["storage", "rest4", "rest16", "rest64", "grpc1", "grpc2"]
+    print(f"preparing {len(names) * n} distinct records with 224x224 PNG images ...", file=sys.stderr)
+    sets = {name: records(n, i * n) for i, name in enumerate(names)}
     rows = []
     try:
         t = bench_storage(sets["storage"], work / "direct")
@@ -157,7 +157,7 @@ def main() -> None:
         (work / "served").mkdir()
         server = Server(work / "served", NO_WORKER).start()
         try:
-            for name, clients in (("rest4", 4), ("rest16", 16)):
+            for name, clients in (("rest4", 4), ("rest16", 16), ("rest64", 64)):
                 t = bench_rest(server, sets[name], clients)
                 rows.append((f"REST, {clients} concurrent clients", n / t, megabytes(sets[name]) / t))
             for name, streams in (("grpc1", 1), ("grpc2", 2)):
@@ -173,7 +173,7 @@ def main() -> None:
     for name, rps, mbs in rows:
         print(f"{name:40} {rps:10.0f} {mbs:8.1f} {rps / base:11.2f}")
     figures = {"records": n, "image": "224x224 png", "mean_image_kb": round(megabytes(sets["storage"]) * 1000 / n, 1)}
-    for (_, rps, mbs), key in zip(rows, ["storage", "rest_4", "rest_16", "grpc_1", "grpc_2"]):
+    for (_, rps, mbs), key in zip(rows, ["storage", "rest_4", "rest_16", "rest_64", "grpc_1", "grpc_2"]):
         figures[f"{key}_records_per_s"] = round(rps, 1)
         figures[f"{key}_mb_per_s"] = round(mbs, 2)
         figures[f"{key}_ratio"] = round(rps / base, 3)

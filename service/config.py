@@ -56,6 +56,7 @@ class Settings(BaseSettings):
     grpc_max_stream_bytes: int = 8 * 1024 * 1024 * 1024
     grpc_stream_window: int = Field(256, description="Records of one gRPC stream in flight before acks")
     ingest_batch_records: int = Field(64, description="Most records committed together")
+    ingest_linger_ms: float = Field(2.0, description="How long a free store process waits for more records to commit with")
     ingest_processes: int = Field(2, description="Store processes that check and commit records (store_pool.py); 0: a thread")
 
     def resolved_database_url(self) -> str:

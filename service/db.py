@@ -1,7 +1,7 @@
 """Engine and sessions. SQLite (the embedded default) runs in WAL mode with full sync."""
 
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from pathlib import Path
 
 from sqlalchemy import Engine, create_engine, event
@@ -68,8 +68,11 @@ class Database:
     `session()` is for work that may write; `read()` for reads alone (on SQLite these do not wait
     for writers; on PostgreSQL the two are the same)."""
 
-    def __init__(self, settings: Settings):
+    def __init__(self, settings: Settings, write_lock=None):
         self.url = settings.resolved_database_url()
+        # SQLite has one writer at a time and makes the others poll (sleeping 1, 2, 5, 10 ms ...):
+        # processes that write often (the store processes) hand the turn over by a lock instead
+        self.write_lock = write_lock if write_lock is not None and self.url.startswith("sqlite") else nullcontext()
         if settings.should_migrate():
             upgrade(self.url)
         self.engine = make_engine(self.url, immediate=True)
@@ -79,7 +82,7 @@ class Database:
 
     @contextmanager
     def session(self) -> Iterator[Session]:
-        with self.sessions() as session:
+        with self.write_lock, self.sessions() as session:
             yield session
 
     @contextmanager

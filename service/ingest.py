@@ -13,6 +13,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from service.blobs import BlobStore, sha256_hex
+from service.db import Database
 from service.errors import ProblemError
 from service.images import ImageInfo, inspect_image
 from service.models import Blob, Interaction, InteractionImage, Object, Robot
@@ -20,6 +21,9 @@ from service.preprocess import angle_bin
 from service.records import RecordIn, check_images, content_hash, fit_poke_line, utc
 
 CREATED, DUPLICATE, CONFLICT, INVALID = "created", "duplicate", "conflict", "invalid"
+# robot and object ids known to be stored, per database (they are never deleted): a batch from
+# known robots and objects skips their two inserts
+_KNOWN: dict[str, set[tuple[str, str]]] = {}
 
 
 @dataclass
@@ -107,7 +111,7 @@ def _replay(stored_hash: str, sub: Submission) -> Outcome:
     return Outcome(sub.id, DUPLICATE if stored_hash == sub.digest else CONFLICT)
 
 
-def ingest(session: Session, blobs: BlobStore, submissions: list[Submission]) -> list[Outcome]:
+def ingest(db: Database, blobs: BlobStore, submissions: list[Submission]) -> list[Outcome]:
     """Store each valid, new submission; one outcome each, in order. Commits its own transaction."""
     outcomes: dict[int, Outcome] = {}
     valid = []
@@ -117,38 +121,41 @@ def ingest(session: Session, blobs: BlobStore, submissions: list[Submission]) ->
         else:
             valid.append((i, sub))
 
-    # A read transaction of its own: SQLite's write lock is then taken by the first write below
-    # (and waited for), never refused as a read lock's upgrade would be.
-    stored = _stored_hashes(session, [sub.id for _, sub in valid])
-    session.rollback()
-    fresh, seen = [], set()
-    for i, sub in valid:
-        if sub.id in stored:
-            outcomes[i] = _replay(stored[sub.id], sub)
-        elif sub.id in seen:  # the same id twice in one batch: the later one is a replay of the first
-            first = next(s for _, s in fresh if s.id == sub.id)
-            outcomes[i] = _replay(first.digest, sub)
-        else:
-            seen.add(sub.id)
-            fresh.append((i, sub))
-
-    if fresh:
-        blobs.put_many({p.sha256: p.data for _, sub in fresh for p in sub.images})
-        outcomes |= _store(session, fresh)
-        session.commit()
+    # Blobs first (create-once: a replay's are there already), then one transaction that tells
+    # replays from new records and inserts the new ones.
+    blobs.put_many({p.sha256: p.data for _, sub in valid for p in sub.images})
+    with db.session() as session:
+        stored = _stored_hashes(session, [sub.id for _, sub in valid])
+        fresh, seen = [], set()
+        for i, sub in valid:
+            if sub.id in stored:
+                outcomes[i] = _replay(stored[sub.id], sub)
+            elif sub.id in seen:  # the same id twice in one batch: the later one is a replay of the first
+                first = next(s for _, s in fresh if s.id == sub.id)
+                outcomes[i] = _replay(first.digest, sub)
+            else:
+                seen.add(sub.id)
+                fresh.append((i, sub))
+        if fresh:
+            known = _KNOWN.setdefault(db.url, set())
+            outcomes |= _store(session, fresh, known)
+            session.commit()
+            known.update(("robot", sub.record.robot_id) for _, sub in fresh)
+            known.update(("object", sub.record.object_id) for _, sub in fresh if sub.record.object_id)
     result = [outcomes[i] for i in range(len(submissions))]
     for sub, outcome in zip(submissions, result):
         outcome.kind = sub.record.kind if sub.record else "unknown"
     return result
 
 
-def _store(session: Session, fresh: list[tuple[int, Submission]]) -> dict[int, Outcome]:
+def _store(session: Session, fresh: list[tuple[int, Submission]], known: set[tuple[str, str]]) -> dict[int, Outcome]:
     """Insert the batch's rows in a few statements; if an id was committed meanwhile by another
     writer, fall back to one savepoint per record so that only that record becomes a replay."""
     subs = [sub for _, sub in fresh]
-    _insert_ignore(session, Robot.__table__, [{"id": r} for r in sorted({s.record.robot_id for s in subs})])
-    _insert_ignore(session, Object.__table__,
-                   [{"id": o} for o in sorted({s.record.object_id for s in subs if s.record.object_id})])
+    robots = {("robot", s.record.robot_id) for s in subs} - known
+    objects = {("object", s.record.object_id) for s in subs if s.record.object_id} - known
+    _insert_ignore(session, Robot.__table__, [{"id": r} for _, r in sorted(robots)])
+    _insert_ignore(session, Object.__table__, [{"id": o} for _, o in sorted(objects)])
     blob_rows = {
         p.sha256: dict(sha256=p.sha256, size=len(p.data), content_type=p.info.content_type,
                        width=p.info.width, height=p.info.height)

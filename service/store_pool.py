@@ -23,7 +23,7 @@ from service.ingest import Outcome, Submission, ingest
 _parts = None  # (Database, BlobStore) that this process stores with
 
 
-def _start() -> None:
+def _start(write_lock) -> None:
     """In a store process: its own parts, and gone with the API process however that dies."""
     global _parts
     try:
@@ -36,7 +36,7 @@ def _start() -> None:
     from service.rpc import ingest as _rpc  # noqa: F401  (imported now, not by the first chunk)
 
     settings = get_settings().model_copy(update={"auto_migrate": False})  # the API process migrated
-    _parts = (Database(settings), make_blob_store(settings))
+    _parts = (Database(settings, write_lock), make_blob_store(settings))
 
 
 def store_chunk(items: list[Submission | bytes]) -> list[Outcome]:
@@ -44,9 +44,7 @@ def store_chunk(items: list[Submission | bytes]) -> list[Outcome]:
     from service.rpc.ingest import from_wire
 
     db, blobs = _parts
-    submissions = [from_wire(item) if isinstance(item, bytes) else item for item in items]
-    with db.session() as session:
-        return ingest(session, blobs, submissions)
+    return ingest(db, blobs, [from_wire(item) if isinstance(item, bytes) else item for item in items])
 
 
 def _ready() -> bool:
@@ -64,11 +62,14 @@ class StorePool:
             self._executor = ThreadPoolExecutor(1, thread_name_prefix="store")
         else:  # spawn, not fork: this process runs gRPC's and the event loop's threads
             context = multiprocessing.get_context("spawn")
-            self._executor = ProcessPoolExecutor(self.processes, mp_context=context, initializer=_start)
+            self._executor = ProcessPoolExecutor(self.processes, mp_context=context, initializer=_start,
+                                                 initargs=(context.Lock(),))
             for _ in range(self.processes):  # start them now, not on the first record
                 self._executor.submit(_ready)
+        self.linger_s = settings.ingest_linger_ms / 1000
         self._gathering: list[tuple[Submission | bytes, asyncio.Future]] = []
         self._storing = 0
+        self._timer: asyncio.TimerHandle | None = None
 
     def submit(self, item: Submission | bytes) -> "asyncio.Future[Outcome]":
         """Queue a record (from the event loop); the future completes once it is committed or
@@ -76,13 +77,23 @@ class StorePool:
         was committed, and its callers answer 5xx or drop the stream, so that robots resend."""
         future = asyncio.get_running_loop().create_future()
         self._gathering.append((item, future))
-        if self._storing < self.parallel or len(self._gathering) >= self.chunk_records:
-            self._send()
+        self._schedule()
         return future
 
+    def _schedule(self) -> None:
+        """A full chunk goes at once; otherwise a free process waits `linger` for more records:
+        records that arrive while a chunk commits would else go one by one, a commit each."""
+        while len(self._gathering) >= self.chunk_records:
+            self._send()
+        if self._gathering and self._storing < self.parallel and self._timer is None:
+            self._timer = asyncio.get_running_loop().call_later(self.linger_s, self._flush)
+
+    def _flush(self) -> None:
+        self._timer = None
+        while self._gathering and self._storing < self.parallel:
+            self._send()
+
     def _send(self) -> None:
-        if not self._gathering:
-            return
         chunk, self._gathering = self._gathering[: self.chunk_records], self._gathering[self.chunk_records :]
         self._storing += 1
         done = asyncio.wrap_future(self._executor.submit(store_chunk, [item for item, _ in chunk]))
@@ -101,8 +112,7 @@ class StorePool:
                 future.set_result(outcomes[n])
             else:
                 future.set_exception(error)
-        while self._gathering and self._storing < self.parallel:
-            self._send()
+        self._schedule()
 
     def close(self) -> None:
         self._executor.shutdown(wait=True)

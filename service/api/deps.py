@@ -1,4 +1,7 @@
-"""Dependencies: the deployment's parts, a session per request, and the caller's scopes."""
+"""Dependencies: the deployment's parts, a session per request, and the caller's scopes.
+
+The parts are `async def`: FastAPI runs a plain `def` dependency in its thread pool, a hop that
+costs more than looking the part up."""
 
 from collections.abc import Iterator
 from typing import Annotated
@@ -13,7 +16,7 @@ from service.keys import Principal, authenticate
 from service.store_pool import StorePool
 
 
-def get_db(request: Request) -> Database:
+async def get_db(request: Request) -> Database:
     return request.app.state.db
 
 
@@ -27,15 +30,15 @@ def get_read_session(request: Request) -> Iterator[Session]:
         yield session
 
 
-def get_blobs(request: Request) -> BlobStore:
+async def get_blobs(request: Request) -> BlobStore:
     return request.app.state.blobs
 
 
-def get_store(request: Request) -> StorePool:
+async def get_store(request: Request) -> StorePool:
     return request.app.state.store
 
 
-def get_settings_dep(request: Request) -> Settings:
+async def get_settings_dep(request: Request) -> Settings:
     return request.app.state.settings
 
 
