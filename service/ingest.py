@@ -18,7 +18,7 @@ from service.errors import ProblemError
 from service.images import ImageInfo, inspect_image
 from service.models import Blob, Interaction, InteractionImage, Object, Robot
 from service.preprocess import angle_bin
-from service.records import RecordIn, check_images, content_hash, fit_poke_line, utc
+from service.records import RecordIn, check_images, content_hash, fit_poke_line, loads_strict, parse_record, utc
 
 CREATED, DUPLICATE, CONFLICT, INVALID = "created", "duplicate", "conflict", "invalid"
 # robot and object ids known to be stored, per database (they are never deleted): a batch from
@@ -36,14 +36,15 @@ class ImagePart:
 
 @dataclass
 class Submission:
-    """One record as a transport received it: the parsed record (or the error that parsing raised)
-    and its image parts."""
+    """One record as a transport received it: the parsed record (or the error that parsing raised,
+    or the JSON text still to be parsed) and its image parts."""
 
     record: RecordIn | None
     images: list[ImagePart] = field(default_factory=list)
     error: ProblemError | None = None
     digest: str = ""  # set by prepare(): what a replay must match
     claimed_id: str = ""  # the id as sent, for answering a record that did not parse
+    record_json: str | bytes = ""  # the record as sent, when `record` is None: parsed by prepare()
 
     @property
     def id(self) -> str:
@@ -64,6 +65,8 @@ def prepare(sub: Submission) -> Submission:
     if sub.error is not None or sub.digest:
         return sub
     try:
+        if sub.record is None:
+            sub.record = parse_record(loads_strict(sub.record_json))
         check_images(sub.record, [p.role for p in sub.images])
         counts: dict[str, int] = {}
         for part in sub.images:

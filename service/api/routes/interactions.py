@@ -12,7 +12,6 @@ from service import interactions
 from service.api.deps import BlobsDep, ReadSessionDep, SettingsDep, StoreDep, require
 from service.errors import Conflict, InvalidInput, UnsupportedMediaType
 from service.ingest import ImagePart, Submission
-from service.records import loads_strict, parse_record
 
 router = APIRouter(tags=["interactions"])
 
@@ -23,7 +22,8 @@ INGEST_EXAMPLE = (
 
 
 async def read_submission(request: Request, max_images: int) -> Submission:
-    """The multipart body as a submission: the record part parsed, image parts read."""
+    """The multipart body as a submission: the record part as sent (a store process parses it),
+    image parts read."""
     content_type = request.headers.get("content-type", "")
     if not content_type.startswith("multipart/form-data"):
         raise UnsupportedMediaType("POST /interactions takes multipart/form-data: " + INGEST_EXAMPLE)
@@ -42,7 +42,7 @@ async def read_submission(request: Request, max_images: int) -> Submission:
                 raise InvalidInput(f"{name}: unexpected form field (images are file parts)", field=name)
         if raw is None:
             raise InvalidInput("record: the 'record' part is missing", field="record")
-        return Submission(record=parse_record(loads_strict(raw)), images=images)
+        return Submission(record=None, record_json=raw, images=images)
     finally:
         await form.close()
 
