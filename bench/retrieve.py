@@ -6,7 +6,9 @@ noise per dimension, L2-normalised (spread 1: a member's cosine to another membe
 ~0.5, to other clusters ~0 +- 1/sqrt(dim)). Queries are fresh draws from the same distribution,
 not in the gallery. Exact answers come from the flat index. Latency is per single query (what
 /retrieve does), median over the queries; brute force on fewer queries (it is slow). Settings
-(threshold, nprobe) are the service's defaults unless overridden.
+(threshold, nprobe, recall) are the service's defaults unless overridden: by default nprobe is
+tuned at build on the gallery's own vectors (service.gallery.tune_nprobe), so the recall
+reported here, on fresh queries, checks that tuning too.
 
     python bench/retrieve.py                   # 1M x 512 and 100K x 1024 (cpu preset fc7)
     python bench/retrieve.py --paper           # also 100K x 4096 (paper preset fc7)
@@ -75,6 +77,7 @@ def run_case(n: int, dim: int, a, settings: Settings) -> dict:
     queries = clustered(a.queries, dim, centres, a.spread, a.seed + 2)
     gen_s = time.perf_counter() - t0
     threshold, nprobe = a.ann_threshold or settings.ann_threshold, a.nprobe or settings.ann_nprobe
+    target = a.recall or settings.ann_recall
     if n < threshold:
         raise SystemExit(f"{n} vectors is below ann_threshold {threshold}: build_index would not build an IVF")
 
@@ -99,7 +102,7 @@ def run_case(n: int, dim: int, a, settings: Settings) -> dict:
     # the ANN index
     base_rss = rss_gb()
     t0, c0 = time.perf_counter(), time.process_time()
-    ivf = build_index(x, ann_threshold=threshold, nprobe=nprobe)
+    ivf = build_index(x, ann_threshold=threshold, nprobe=nprobe, recall=target)
     ivf_build_s, ivf_build_cpu = time.perf_counter() - t0, time.process_time() - c0
     ivf_mem = rss_gb() - base_rss
     ivf_kind = type(ivf).__name__
@@ -109,7 +112,7 @@ def run_case(n: int, dim: int, a, settings: Settings) -> dict:
     ivf.search(queries, a.k)
     ann_batch_s = time.perf_counter() - t0
     index_gb = (ivf.ntotal * (dim * 4 + 8) + ivf.nlist * dim * 4) / 1e9
-    nlist = ivf.nlist
+    nlist, tuned_nprobe = ivf.nlist, ivf.nprobe
     del ivf, x
     gc.collect()
 
@@ -119,7 +122,8 @@ def run_case(n: int, dim: int, a, settings: Settings) -> dict:
     recall = recall_at_k(ann_ids, exact)
     return {
         "n": n, "dim": dim, "clusters": clusters, "spread": a.spread, "k": a.k, "queries": a.queries,
-        "brute_queries": a.brute_queries, "index": ivf_kind, "nlist": nlist, "nprobe": nprobe,
+        "brute_queries": a.brute_queries, "index": ivf_kind, "nlist": nlist, "nprobe": tuned_nprobe,
+        "nprobe_tuned": not nprobe, "recall_target": target,
         "brute_ms": round(bf_best, 3), "ann_ms": round(ann_best, 4), "speedup": round(bf_best / ann_best, 1),
         "brute_ms_by_omp_threads": {t: round(v, 3) for t, v in bf_ms.items()},
         "ann_ms_by_omp_threads": {t: round(v, 4) for t, v in ann_ms.items()},
@@ -144,7 +148,8 @@ def main() -> None:
     ap.add_argument("--brute-queries", type=int, default=20, help="single brute-force queries timed")
     ap.add_argument("--clusters", type=int, default=0, help="0: n / 100")
     ap.add_argument("--spread", type=float, default=1.0, help="per-dimension noise around a centre")
-    ap.add_argument("--nprobe", type=int, default=0, help="0: the service setting")
+    ap.add_argument("--nprobe", type=int, default=0, help="0: the service setting (0 there: tuned at build)")
+    ap.add_argument("--recall", type=float, default=0.0, help="recall the tuning aims at; 0: the service setting")
     ap.add_argument("--ann-threshold", type=int, default=0, help="0: the service setting")
     ap.add_argument("--seed", type=int, default=0)
     a = ap.parse_args()

@@ -37,7 +37,8 @@ class Settings(BaseSettings):
     embed_max_wait_ms: float = Field(3.0, description="Longest an /embed request waits for others to batch with")
     max_k: int = Field(100, description="Largest k of /retrieve")
     ann_threshold: int = Field(50_000, description="Galleries this large or larger use an IVF (approximate) index")
-    ann_nprobe: int = Field(16, description="IVF lists searched per query")
+    ann_nprobe: int = Field(0, description="IVF lists searched per query; 0: tuned at build for ann_recall")
+    ann_recall: float = Field(0.95, description="Recall@10 the tuned nprobe reaches on the gallery's own vectors")
 
     host: str = "127.0.0.1"
     port: int = 8000

@@ -1,8 +1,11 @@
 """The retrieval gallery: a FAISS index over one model's fc7 vectors of the stored images.
 
 Vectors are L2-normalised, so inner product is cosine similarity. Small galleries use an exact
-index; past `ann_threshold` vectors an IVF index (approximate, `nprobe` lists searched) answers
-in a fraction of the time. The index and its row -> image table persist in the blob store."""
+index; past `ann_threshold` vectors an IVF index (approximate: `nprobe` of its lists searched)
+answers in a fraction of the time. How many lists a query must search for a given recall depends
+on how the vectors are spread, so unless `nprobe` is fixed it is tuned when the index is built:
+the fewest lists for which the gallery's own vectors, as queries, find `recall` of their exact
+top 10. The index and its row -> image table persist in the blob store."""
 
 import json
 import threading
@@ -19,21 +22,44 @@ def normalise(vectors: np.ndarray) -> np.ndarray:
     return v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-12)
 
 
-def build_index(vectors: np.ndarray, *, ann_threshold: int, nprobe: int) -> faiss.Index:
-    """An index over normalised `vectors`: exact below the threshold, IVF above it."""
+def build_index(vectors: np.ndarray, *, ann_threshold: int, nprobe: int = 0, recall: float = 0.95) -> faiss.Index:
+    """An index over normalised `vectors`: exact below the threshold, IVF above it, searching
+    `nprobe` lists (0: tuned for `recall`, see tune_nprobe)."""
     n, dim = vectors.shape
     if n < ann_threshold:
         index = faiss.IndexFlatIP(dim)
-    else:
-        nlist = int(4 * np.sqrt(n))
-        index = faiss.IndexIVFFlat(faiss.IndexFlatIP(dim), dim, nlist, faiss.METRIC_INNER_PRODUCT)
-        rng = np.random.default_rng(0)
-        sample = vectors[rng.choice(n, size=min(n, 64 * nlist), replace=False)]
-        index.train(sample)
-        index.nprobe = nprobe
-    if n:
-        index.add(vectors)
+        if n:
+            index.add(vectors)
+        return index
+    nlist = int(4 * np.sqrt(n))
+    index = faiss.IndexIVFFlat(faiss.IndexFlatIP(dim), dim, nlist, faiss.METRIC_INNER_PRODUCT)
+    rng = np.random.default_rng(0)
+    index.train(vectors[rng.choice(n, size=min(n, 64 * nlist), replace=False)])
+    index.add(vectors)
+    index.nprobe = nprobe or tune_nprobe(index, vectors, recall)[0]
     return index
+
+
+def tune_nprobe(index: faiss.IndexIVF, vectors: np.ndarray, recall: float, k: int = 10,
+                queries: int = 200) -> tuple[int, float]:
+    """The fewest lists (a power of two) for which `queries` of the indexed vectors find `recall`
+    of their exact top `k` (each query's own row left out), and the recall reached."""
+    n = len(vectors)
+    picks = np.random.default_rng(1).choice(n, size=min(queries, n), replace=False)
+    q = vectors[picks]
+
+    def others(ids: np.ndarray) -> list[set]:
+        return [set(row[(row != own) & (row >= 0)][:k].tolist()) for row, own in zip(ids, picks)]
+
+    exact = others(faiss.knn(q, vectors, k + 1, metric=faiss.METRIC_INNER_PRODUCT)[1])
+    nprobe = 1
+    while True:
+        index.nprobe = nprobe
+        found = others(index.search(q, k + 1)[1])
+        reached = float(np.mean([len(f & e) / max(1, len(e)) for f, e in zip(found, exact)]))
+        if reached >= recall or nprobe >= index.nlist:
+            return nprobe, reached
+        nprobe = min(2 * nprobe, index.nlist)
 
 
 @dataclass
@@ -76,6 +102,8 @@ class Gallery:
             rows_bytes = json.dumps({"rows": self.rows, "last_seq": self.last_seq}).encode()
         ref = {"index": sha256_hex(index_bytes), "rows": sha256_hex(rows_bytes), "count": len(self.rows),
                "last_seq": self.last_seq, "kind": type(self.index).__name__}
+        if isinstance(self.index, faiss.IndexIVF):
+            ref |= {"nlist": self.index.nlist, "nprobe": self.index.nprobe}
         blobs.put_many({ref["index"]: index_bytes, ref["rows"]: rows_bytes})
         return ref
 

@@ -249,7 +249,9 @@ def _index(db, blobs, lease, job_id: str, config: dict) -> str:
         lease.update(progress=0.9 * (start + len(chunk)) / len(rows))
         if lease.cancelled or lease.lost:
             raise LeaseLost() if lease.lost else _cancelled()
-    gallery = Gallery(build_index(normalise(vectors), ann_threshold=settings.ann_threshold, nprobe=settings.ann_nprobe),
+    index = build_index(normalise(vectors), ann_threshold=settings.ann_threshold, nprobe=settings.ann_nprobe,
+                        recall=settings.ann_recall)
+    gallery = Gallery(index,
                       [{"interaction_id": r.id, "object_id": r.object_id, "sha256": r.sha256} for r in rows], last_seq)
     ref = gallery.save(blobs)
     with db.session() as session:
