@@ -25,6 +25,7 @@ def normalise(vectors: np.ndarray) -> np.ndarray:
 def build_index(vectors: np.ndarray, *, ann_threshold: int, nprobe: int = 0, recall: float = 0.95) -> faiss.Index:
     """An index over normalised `vectors`: exact below the threshold, IVF above it, searching
     `nprobe` lists (0: tuned for `recall`, see tune_nprobe)."""
+    vectors = np.ascontiguousarray(vectors, dtype=np.float32)
     n, dim = vectors.shape
     if n < ann_threshold:
         index = faiss.IndexFlatIP(dim)
@@ -32,10 +33,18 @@ def build_index(vectors: np.ndarray, *, ann_threshold: int, nprobe: int = 0, rec
             index.add(vectors)
         return index
     nlist = int(4 * np.sqrt(n))
-    index = faiss.IndexIVFFlat(faiss.IndexFlatIP(dim), dim, nlist, faiss.METRIC_INNER_PRODUCT)
+    # The list centres are kept in float16: finding a query's lists scans all of them, most of a
+    # query's time at fc7 sizes, and half the bytes made it 2-3x faster (100K x 4096).
+    quantizer = faiss.IndexScalarQuantizer(dim, faiss.ScalarQuantizer.QT_fp16, faiss.METRIC_INNER_PRODUCT)
+    index = faiss.IndexIVFFlat(quantizer, dim, nlist, faiss.METRIC_INNER_PRODUCT)
+    index.clustering_index = faiss.IndexFlatIP(dim)  # k-means itself in float32
     rng = np.random.default_rng(0)
     index.train(vectors[rng.choice(n, size=min(n, 64 * nlist), replace=False)])
-    index.add(vectors)
+    # the first assignment in one matrix product against the centres (a batch scan of float16
+    # codes is slower); later additions go through the quantizer
+    centres = quantizer.reconstruct_n(0, nlist)
+    lists = faiss.knn(vectors, centres, 1, metric=faiss.METRIC_INNER_PRODUCT)[1][:, 0].astype(np.int64)
+    index.add_core(n, faiss.swig_ptr(vectors), None, faiss.swig_ptr(lists))
     index.nprobe = nprobe or tune_nprobe(index, vectors, recall)[0]
     return index
 

@@ -54,3 +54,7 @@ def test_the_tuned_nprobe_persists(tmp_path):
     assert ref["nprobe"] == index.nprobe and ref["nlist"] == index.nlist
     loaded = Gallery.load(LocalBlobStore(tmp_path), ref)
     assert loaded.index.nprobe == index.nprobe and len(loaded) == len(x) and loaded.last_seq == 7
+    # records that arrive later are added to the loaded index and found
+    new = clustered(3, 16, 100, 0.5, 6)
+    loaded.add(new, [{"interaction_id": f"new-{i}", "object_id": "o", "sha256": "s"} for i in range(3)], 8)
+    assert [loaded.search(v, 1)[0]["interaction_id"] for v in new] == ["new-0", "new-1", "new-2"]
