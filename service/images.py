@@ -8,7 +8,6 @@ cost of decoding it (ISA-L's inflate). A JPEG has no checksum, so it is walked a
 
 import os
 import struct
-import zlib
 from dataclasses import dataclass
 
 from isal import isal_zlib
@@ -62,6 +61,7 @@ def _png_rows(width: int, height: int, depth: int, colour: int, interlaced: bool
 def _check_png(data: bytes) -> None:
     """Raise ValueError naming what is wrong unless `data` is a PNG that decodes (size checked)."""
     i, n, idat, seen = 8, len(data), [], []
+    view = memoryview(data)  # chunks are checked and joined without copying them first
     while True:
         if i + 12 > n:
             raise ValueError("truncated (no IEND chunk)")
@@ -70,12 +70,12 @@ def _check_png(data: bytes) -> None:
         end = i + 8 + length
         if end + 4 > n:
             raise ValueError(f"truncated (in its {kind.decode('latin-1')!r} chunk)")
-        if zlib.crc32(data[i + 4 : end]) != struct.unpack_from(">I", data, end)[0]:
+        if isal_zlib.crc32(view[i + 4 : end]) != struct.unpack_from(">I", data, end)[0]:
             raise ValueError(f"corrupt (CRC mismatch in its {kind.decode('latin-1')!r} chunk)")
         if kind == b"IDAT":
             if seen and seen[-1] != b"IDAT" and b"IDAT" in seen:
                 raise ValueError("corrupt (IDAT chunks are not consecutive)")
-            idat.append(data[i + 8 : end])
+            idat.append(view[i + 8 : end])
         elif kind == b"IEND":
             break
         seen.append(kind)
