@@ -65,6 +65,7 @@ class LocalBlobStore:
         self.tmp = self.root / ".tmp"
         self.tmp.mkdir(exist_ok=True)
         self.fsync = fsync
+        self._folders: set[Path] = set()  # made already (never removed): no mkdir a write
 
     def _path(self, key: str) -> Path:
         if len(key) < 8 or not all(c in "0123456789abcdef" for c in key):
@@ -75,7 +76,9 @@ class LocalBlobStore:
         path = self._path(key)
         if path.exists():
             return None
-        path.parent.mkdir(parents=True, exist_ok=True)
+        if path.parent not in self._folders:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            self._folders.add(path.parent)
         fd, tmp = tempfile.mkstemp(dir=self.tmp)
         try:
             with os.fdopen(fd, "wb") as f:

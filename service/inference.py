@@ -23,6 +23,9 @@ def _session(data: bytes, threads: int) -> ort.InferenceSession:
     options = ort.SessionOptions()
     if threads:
         options.intra_op_num_threads = threads
+    # Idle runtime threads sleep instead of spinning: in a server, requests (decoding, HTTP)
+    # need the cores between runs, and spinning threads took them
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
     return ort.InferenceSession(data, sess_options=options, providers=["CPUExecutionProvider"])
 
 

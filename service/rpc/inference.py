@@ -32,8 +32,8 @@ class InferenceServicer(pbg.InferenceServiceServicer):
         async def run():
             if not request.images:
                 raise InvalidInput("images: at least one image is required", field="images")
-            if len(request.images) > self.settings.embed_max_batch:
-                raise InvalidInput(f"images: at most {self.settings.embed_max_batch}", field="images")
+            if len(request.images) > self.settings.embed_max_images:
+                raise InvalidInput(f"images: at most {self.settings.embed_max_images}", field="images")
             out = await infer.embed(self.models, list(request.images), normalize=request.normalize)
             return pb.EmbedResponse(model_id=out["model_id"], dim=out["dim"],
                                     embeddings=[pb.Embedding(values=v) for v in out["embeddings"]])
