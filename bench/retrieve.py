@@ -10,7 +10,7 @@ not in the gallery. Exact answers come from the flat index. Latency is per singl
 tuned at build on the gallery's own vectors (service.gallery.tune_nprobe), so the recall
 reported here, on fresh queries, checks that tuning too.
 
-    python bench/retrieve.py                   # 1M x 512 and 100K x 1024 (cpu preset fc7)
+    python bench/retrieve.py                   # 1M x 512 and 100K x 2048 (cpu preset fc7)
     python bench/retrieve.py --paper           # also 100K x 4096 (paper preset fc7)
     python bench/retrieve.py --cases 200000x512 --nprobe 8
 Prints a table, then one JSON object of the figures as the last line."""
@@ -141,7 +141,7 @@ def run_case(n: int, dim: int, a, settings: Settings) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--cases", default="1000000x512,100000x1024", help="comma-separated NxDIM")
+    ap.add_argument("--cases", default="1000000x512,100000x2048", help="comma-separated NxDIM")
     ap.add_argument("--paper", action="store_true", help="add 100000x4096 (paper fc7)")
     ap.add_argument("--k", type=int, default=10)
     ap.add_argument("--queries", type=int, default=200, help="ANN queries (recall, latency)")
