@@ -3,7 +3,8 @@
 For a batch: check every record and image, write the new blobs (create-once, content-addressed)
 and make them durable with one barrier, then one transaction for the records and their links.
 A record is committed whole or not at all; a crash before the commit leaves only unreferenced
-blobs, which `curiosity blobs sweep` removes. Replays are answered without writing anything."""
+blobs, which `curiosity blobs sweep` removes (as it does the images of a conflicting resend).
+An exact replay writes nothing: its blobs are there already and its row is found."""
 
 from dataclasses import dataclass, field
 
