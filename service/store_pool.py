@@ -15,9 +15,11 @@ import ctypes
 import multiprocessing
 import signal
 from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 
 from service import metrics
 from service.config import Settings, get_settings
+from service.errors import Unavailable
 from service.ingest import Outcome, Submission, ingest
 
 _parts = None  # (Database, BlobStore) that this process stores with
@@ -56,20 +58,25 @@ class StorePool:
         global _parts
         self.processes, self.chunk_records = settings.ingest_processes, settings.ingest_batch_records
         self.parallel = max(1, self.processes)  # chunks being stored at once
-        self._executor: Executor
         if self.processes == 0:
             _parts = (db, blobs)
-            self._executor = ThreadPoolExecutor(1, thread_name_prefix="store")
-        else:  # spawn, not fork: this process runs gRPC's and the event loop's threads
-            context = multiprocessing.get_context("spawn")
-            self._executor = ProcessPoolExecutor(self.processes, mp_context=context, initializer=_start,
-                                                 initargs=(context.Lock(),))
-            for _ in range(self.processes):  # start them now, not on the first record
-                self._executor.submit(_ready)
+        self._executor = self._start_executor()
         self.linger_s = settings.ingest_linger_ms / 1000
         self._gathering: list[tuple[Submission | bytes, asyncio.Future]] = []
         self._storing = 0
         self._timer: asyncio.TimerHandle | None = None
+
+    def _start_executor(self) -> Executor:
+        if self.processes == 0:
+            return ThreadPoolExecutor(1, thread_name_prefix="store")
+        # spawn, not fork: this process runs gRPC's and the event loop's threads. A lock of their
+        # own: one that a killed process held would stay taken
+        context = multiprocessing.get_context("spawn")
+        executor = ProcessPoolExecutor(self.processes, mp_context=context, initializer=_start,
+                                       initargs=(context.Lock(),))
+        for _ in range(self.processes):  # start them now, not on the first record
+            executor.submit(_ready)
+        return executor
 
     def submit(self, item: Submission | bytes) -> "asyncio.Future[Outcome]":
         """Queue a record (from the event loop); the future completes once it is committed or
@@ -96,12 +103,21 @@ class StorePool:
     def _send(self) -> None:
         chunk, self._gathering = self._gathering[: self.chunk_records], self._gathering[self.chunk_records :]
         self._storing += 1
-        done = asyncio.wrap_future(self._executor.submit(store_chunk, [item for item, _ in chunk]))
+        try:
+            sent = self._executor.submit(store_chunk, [item for item, _ in chunk])
+        except BrokenProcessPool:  # a store process died since the last chunk came back
+            self._executor = self._start_executor()
+            sent = self._executor.submit(store_chunk, [item for item, _ in chunk])
+        done = asyncio.wrap_future(sent)
         done.add_done_callback(lambda d: self._stored(d, [f for _, f in chunk]))
 
     def _stored(self, done: "asyncio.Future[list[Outcome]]", futures: list[asyncio.Future]) -> None:
         self._storing -= 1
         error = done.exception() if not done.cancelled() else asyncio.CancelledError()
+        if isinstance(error, BrokenProcessPool):
+            # killed mid-chunk: its records may or may not be committed, and a resend is answered
+            # either way (201, or 200 for a replay); the next chunk starts new processes
+            error = Unavailable("a store process died while storing this record: send it again")
         if error is None:
             outcomes = done.result()
             metrics.count_records((o.kind, o.status) for o in outcomes)

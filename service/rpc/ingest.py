@@ -15,7 +15,7 @@ from google.protobuf.message import DecodeError
 
 from curiosity.v1 import ingest_pb2 as pb
 from service import ingest
-from service.errors import InvalidInput, ProblemError
+from service.errors import InvalidInput, ProblemError, Unavailable
 from service.ingest import ImagePart, Submission
 from service.records import loads_strict, parse_record
 from service.rpc.auth import authorize
@@ -99,7 +99,10 @@ class IngestServicer:
             while (item := await pending.get()) is not _END:
                 if isinstance(item, grpc.StatusCode):
                     await context.abort(item, f"stream is over its budget of {budget} bytes: open a new stream for the rest")
-                outcome = await item
+                try:
+                    outcome = await item
+                except Unavailable as e:  # the client resends what was not acked
+                    await context.abort(grpc.StatusCode.UNAVAILABLE, e.detail)
                 reason = outcome.error.detail if outcome.error else ""
                 if outcome.status == ingest.CONFLICT:
                     reason = f"id: interaction {outcome.id} was stored before with other content"

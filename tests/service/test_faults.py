@@ -7,9 +7,10 @@ import time
 
 import grpc
 import httpx
+import psutil
 
 from curiosity.v1 import ingest_pb2_grpc as pbg
-from tests.support import ACK_STATUS, ADMIN_KEY, NO_WORKER, Server, png, to_proto
+from tests.support import ACK_STATUS, ADMIN_KEY, NO_WORKER, Server, png, record, rest_post, to_proto
 
 N = 5000
 
@@ -57,6 +58,41 @@ def test_kill_9_mid_stream_loses_nothing_and_stores_nothing_twice(tmp_path):
         assert len(acked) == N
         stats = httpx.get(srv.url + "/stats", headers={"Authorization": f"Bearer {ADMIN_KEY}"}).json()
         assert stats["counts"]["grasp"] == N and stats["robots"] == {"sim-kill": N}
+    finally:
+        srv.stop()
+
+
+def store_processes(srv: Server) -> list[psutil.Process]:
+    return [p for p in psutil.Process(srv.proc.pid).children() if "spawn_main" in " ".join(p.cmdline())]
+
+
+def test_a_killed_store_process_is_replaced_and_loses_nothing(tmp_path):
+    n = 1500
+    messages = [tiny_grasp(100_000 + k) for k in range(n)]
+    srv = Server(tmp_path, NO_WORKER).start()
+    try:
+        acked: set[str] = set()
+        killed: list[int] = []
+
+        def kill_a_store_process(count):
+            if count >= n // 3 and not killed:
+                victim = store_processes(srv)[0]
+                killed.append(victim.pid)
+                victim.kill()
+
+        assert not stream_until_broken(srv.grpc_target, messages, acked, kill_a_store_process)  # UNAVAILABLE
+        assert killed and n // 3 <= len(acked) < n
+        for _ in range(3):  # the client resends what was not acked, on a new stream
+            if len(acked) == n:
+                break
+            stream_until_broken(srv.grpc_target, [m for m in messages if m.id not in acked], acked)
+        assert len(acked) == n
+        with httpx.Client(base_url=srv.url, headers={"Authorization": f"Bearer {ADMIN_KEY}"}) as http:
+            assert http.get("/stats").json()["counts"]["grasp"] == n
+            rec, images = record("grasp", seed=4242)
+            assert rest_post(http, rec, images).status_code == 201  # REST goes on too
+        replacements = [p.pid for p in store_processes(srv)]
+        assert len(replacements) == 2 and killed[0] not in replacements
     finally:
         srv.stop()
 
