@@ -19,12 +19,10 @@ import uuid
 from pathlib import Path
 
 import cv2
-import grpc
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from curiosity.v1 import ingest_pb2 as pb  # noqa: E402
-from tests.support import ADMIN_KEY, NO_WORKER, Server, to_proto  # noqa: E402
+from tests.support import ADMIN_KEY, NO_WORKER, Server, grpc_raw_stream, to_proto  # noqa: E402
 
 
 def scene(k: int, size: int = 224) -> bytes:
@@ -115,14 +113,6 @@ def bench_rest(server: Server, batch, clients: int) -> float:
     start = time.perf_counter()
     asyncio.run(run())
     return time.perf_counter() - start
-
-
-def grpc_raw_stream(target: str, messages: list[bytes]) -> list[pb.Ack]:
-    """One stream of records serialised before the clock starts (the REST client's lean twin)."""
-    with grpc.insecure_channel(target, options=[("grpc.max_send_message_length", 64 << 20)]) as channel:
-        ingest = channel.stream_stream("/curiosity.v1.IngestService/Ingest", request_serializer=None,
-                                       response_deserializer=pb.Ack.FromString)
-        return list(ingest(iter(messages), metadata=[("authorization", f"Bearer {ADMIN_KEY}")], timeout=300))
 
 
 def bench_grpc(server: Server, batch, streams: int) -> float:

@@ -112,6 +112,14 @@ def grpc_stream(target: str, messages, key: str = ADMIN_KEY) -> list[pb.Ack]:
         return list(stub.Ingest(iter(messages), metadata=[("authorization", f"Bearer {key}")], timeout=120))
 
 
+def grpc_raw_stream(target: str, messages: list[bytes], key: str = ADMIN_KEY, timeout: float = 300) -> list[pb.Ack]:
+    """One ingest stream of records serialised beforehand (or of bytes that are no record)."""
+    with grpc.insecure_channel(target, options=[("grpc.max_send_message_length", 64 << 20)]) as channel:
+        ingest = channel.stream_stream("/curiosity.v1.IngestService/Ingest", request_serializer=None,
+                                       response_deserializer=pb.Ack.FromString)
+        return list(ingest(iter(messages), metadata=[("authorization", f"Bearer {key}")], timeout=timeout))
+
+
 # --- a live server ------------------------------------------------------------------------------
 
 

@@ -7,7 +7,7 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 
 from curiosity.v1 import ingest_pb2 as pb
-from tests.support import ACK_STATUS, ADMIN_KEY, NO_WORKER, Server, grpc_stream, png, record, to_proto
+from tests.support import ACK_STATUS, ADMIN_KEY, NO_WORKER, Server, grpc_raw_stream, grpc_stream, png, record, to_proto
 
 
 def test_keys(server):
@@ -57,11 +57,7 @@ def test_stream_over_its_byte_budget(tmp_path):
 def test_bytes_that_are_no_record_are_acked_invalid(server):
     """The API process hands records on unparsed: one that is not a Record is refused alone."""
     good = to_proto(*record("grasp", seed=13))
-    with grpc.insecure_channel(server.grpc_target) as channel:
-        ingest = channel.stream_stream("/curiosity.v1.IngestService/Ingest", request_serializer=None,
-                                       response_deserializer=pb.Ack.FromString)
-        acks = list(ingest(iter([b"\xff\xffnot a record", good.SerializeToString()]),
-                           metadata=[("authorization", f"Bearer {ADMIN_KEY}")], timeout=30))
+    acks = grpc_raw_stream(server.grpc_target, [b"\xff\xffnot a record", good.SerializeToString()], timeout=30)
     assert [ACK_STATUS[a.status] for a in acks] == ["invalid", "created"]
     assert "not a curiosity.v1.Record" in acks[0].reason and acks[1].id == good.id
 

@@ -15,7 +15,7 @@ from service.errors import InvalidInput, UnsupportedMediaType
 router = APIRouter(tags=["inference"])
 
 
-async def json_response(content: dict) -> Response:
+def json_response(content: dict) -> Response:
     """With orjson: an fc7 vector of 2,048 floats takes 0.04 ms instead of json's 1.2 ms (a grasp
     map's ~15K floats took FastAPI's own encoder 66 ms that blocked every other request)."""
     return Response(orjson.dumps(content, option=orjson.OPT_SERIALIZE_NUMPY), media_type="application/json")
@@ -42,7 +42,7 @@ async def read_images(request: Request, most: int) -> list[bytes]:
 @router.post("/embed", dependencies=[require("infer")], summary="Images -> fc7 embeddings of the promoted model")
 async def post_embed(request: Request, settings: SettingsDep, normalize: bool = False):
     images = await read_images(request, settings.embed_max_images)
-    return await json_response(await infer.embed(request.app.state.models, images, normalize=normalize))
+    return json_response(await infer.embed(request.app.state.models, images, normalize=normalize))
 
 
 @router.post("/retrieve", dependencies=[require("infer")],
@@ -61,7 +61,7 @@ async def post_retrieve(request: Request, settings: SettingsDep, k: Annotated[in
         (image,) = await read_images(request, 1)
         query = {"image": image}
     result = await infer.retrieve(request.app.state.models, **query, k=10 if k is None else k, max_k=settings.max_k)
-    return await json_response(result)
+    return json_response(result)
 
 
 @router.post("/graspmap", dependencies=[require("infer")],
@@ -71,4 +71,4 @@ async def post_graspmap(request: Request, format: Annotated[str, Query(pattern="
     result = await infer.graspmap(request.app.state.models, image, png=format == "png")
     if format == "png":
         return Response(result, media_type="image/png")
-    return await json_response(result)
+    return json_response(result)
