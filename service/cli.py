@@ -88,7 +88,7 @@ def study(
     stage1_iters: Annotated[Optional[int], typer.Option()] = None,
     stage2_cycles: Annotated[Optional[int], typer.Option()] = None,
     batch_size: Annotated[Optional[int], typer.Option()] = None,
-    seed: Annotated[Optional[int], typer.Option()] = None,
+    seeds: Annotated[str, typer.Option(help="Training seeds, comma-separated: every variant trains once per seed")] = "0,1,2",
     variants: Annotated[Optional[str], typer.Option(help="Comma-separated; default all (see service/studies.py)")] = None,
     out: Annotated[Path, typer.Option(help="Where study.md and study.csv are written")] = Path("."),
 ):
@@ -100,7 +100,11 @@ def study(
     from rich.progress import Progress
 
     body = {k: v for k, v in {"preset": preset, "stage1_iters": stage1_iters, "stage2_cycles": stage2_cycles,
-                              "batch_size": batch_size, "seed": seed}.items() if v is not None}
+                              "batch_size": batch_size}.items() if v is not None}
+    try:
+        body["seeds"] = [int(s) for s in seeds.split(",")]
+    except ValueError:
+        raise typer.BadParameter(f"not a list of integers: {seeds!r}", param_hint="--seeds") from None
     if variants:
         body["variants"] = variants.split(",")
     console = Console(stderr=True)

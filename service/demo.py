@@ -22,7 +22,8 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-console = Console(stderr=True)
+# a log file is as wide as a wide terminal: tables and verdicts are not cut at 80 columns
+console = Console(stderr=True, width=None if sys.stderr.isatty() else 200)
 
 
 class DemoFailed(Exception):
@@ -38,7 +39,7 @@ class Demo:
     pushes: int = 300
     pokes: int = 300
     views: int = 200
-    eval_objects: int = 40
+    eval_objects: int = 250  # every held-out object: fewer cannot tell a model from a baseline
     workers: int = 2
     train: dict = field(default_factory=dict)  # overrides of the cpu preset
     key: str = field(default_factory=lambda: "demo-" + secrets.token_urlsafe(16))
@@ -217,24 +218,57 @@ def run_demo(data_dir: Path, *, keep_serving: bool = False, port: int = 8000, gr
 
 # --- output ------------------------------------------------------------------------------------------
 
-METHODS = (("ours", "ours (all tasks)"), ("random_init", "random-init root"), ("colour_histogram", "colour histogram"))
+METHODS = (("ours", "ours (all tasks)"), ("random_init", "random-init root"), ("colour_histogram", "colour histogram"),
+           ("thumbnail", "8x8 thumbnail"))
+FIGURES = (("instance", "recall@1", "inst R@1"), ("instance", "recall@5", "inst R@5"), ("instance", "mAP", "inst mAP"),
+           ("category", "recall@1", "cat R@1"), ("category", "mAP", "cat mAP"))
+
+
+def _with_interval(m: dict, level: str, metric: str) -> str:
+    lo, hi = m["intervals"][level][metric]
+    return f"{m[level][metric]:.3f} [{lo:.3f}, {hi:.3f}]"
+
+
+def verdict_lines(metrics: dict) -> list[str]:
+    """The comparisons in words, loudest first: a loss or a draw is said as plainly as a win."""
+    lines = []
+    for name, c in metrics.get("comparisons", {}).items():
+        label = dict(METHODS).get(name, name)
+        for level, metric in (("instance", "recall@1"), ("instance", "mAP"), ("category", "mAP")):
+            d = c[level][metric]
+            word = {"beats": "BEATS", "loses": "LOSES TO", "inside the noise": "is NOT distinguishable from"}[d["verdict"]]
+            lines.append(f"ours {word} {label} on {level} {metric}: {d['diff']:+.3f} "
+                         f"[{d['low']:+.3f}, {d['high']:+.3f}] (paired, 95%)")
+    return lines
+
+
+def grasp_line(metrics: dict) -> str | None:
+    h = metrics.get("validation_heads", {})
+    if h.get("grasp_balanced_accuracy") is None:
+        return None
+    word = "above" if h["grasp_balanced_accuracy"] > 0.5 else "NOT above"
+    return (f"grasp head on validation objects ({h['grasp_n']} grasps, {h['grasp_success_rate']:.0%} succeeded): "
+            f"balanced accuracy {h['grasp_balanced_accuracy']:.3f} ({word} 0.5, the majority class), "
+            f"AUC {h['grasp_auc']:.3f}, accuracy {h['grasp_accuracy']:.3f} vs majority {h['grasp_majority_baseline']:.3f}")
 
 
 def print_results(model: dict, result: dict, timings, total: float, report: Path) -> None:
     metrics = model["metrics"]
-    table = Table(title="held-out objects: retrieval and linear probe")
-    for col in ("method", "inst R@1", "inst R@5", "inst R@10", "inst R@20", "cat R@1", "cat R@5", "probe acc"):
-        table.add_column(col, justify="right")
+    ours = metrics.get("ours", {})
+    title = (f"held-out objects: {ours.get('n_objects')} objects, {ours.get('n_queries')} queries (every view); "
+             "95% intervals resample objects")
+    table = Table(title=title)
+    for col in ("method", *(f[2] for f in FIGURES), "probe acc"):
+        table.add_column(col, justify="right", no_wrap=True)
     for key, label in METHODS:
         m = metrics.get(key)
         if m:
-            table.add_row(label, *(f"{m['instance'][f'recall@{k}']:.3f}" for k in (1, 5, 10, 20)),
-                          *(f"{m['category'][f'recall@{k}']:.3f}" for k in (1, 5)), _fmt(m["linear_probe_accuracy"]))
+            table.add_row(label, *(_with_interval(m, lv, mt) for lv, mt, _ in FIGURES), _fmt(m["linear_probe_accuracy"]))
     console.print(table)
-    heads = metrics.get("validation_heads", {})
-    if heads:
-        console.print("validation heads: " + ", ".join(f"{k} {v:.3f}" if isinstance(v, float) else f"{k} {v}"
-                                                       for k, v in heads.items()))
+    for line in verdict_lines(metrics):
+        console.print(line, soft_wrap=True)
+    if (line := grasp_line(metrics)) is not None:
+        console.print(line, soft_wrap=True)
     v = model["verification"]
     console.print(f"export verified: embed ORT vs torch {v.get('embed_ort_vs_torch', 0):.1e}, grasp ORT vs torch "
                   f"{v.get('grasp_ort_vs_torch', 0):.1e}, dense map vs patches {v.get('grasp_dense_vs_patches', 0):.1e}")
@@ -298,11 +332,13 @@ def _recall_svg(metrics: dict) -> str:
 def write_report(path: Path, stats, job, model, result, events: str, timings) -> Path:
     metrics = model["metrics"]
     rows = "".join(
-        f"<tr><td>{label}</td>" + "".join(f"<td>{metrics[key]['instance'][f'recall@{k}']:.3f}</td>" for k in (1, 5, 10, 20))
-        + "".join(f"<td>{metrics[key]['category'][f'recall@{k}']:.3f}</td>" for k in (1, 5))
+        f"<tr><td>{label}</td>" + "".join(f"<td>{_with_interval(metrics[key], lv, mt)}</td>" for lv, mt, _ in FIGURES)
         + f"<td>{_fmt(metrics[key]['linear_probe_accuracy'])}</td></tr>"
         for key, label in METHODS if key in metrics
     )
+    ours = metrics.get("ours", {})
+    verdicts = "".join(f"<li>{html.escape(line)}</li>" for line in verdict_lines(metrics))
+    grasp = html.escape(grasp_line(metrics) or "no validation grasps")
     grid = "".join(
         f'<figure>{_img(result["thumbs"][n["sha256"]])}<figcaption>{html.escape(str(n["object_id"]))}<br>'
         f'{n["score"]:.3f}</figcaption></figure>' for n in result["neighbors"]
@@ -317,7 +353,11 @@ td,th{{border:1px solid #ccc;padding:4px 8px;text-align:right}}figure{{display:i
 Model <code>{model["id"]}</code> (preset {model["preset"]}).</p>
 <h2>Training losses</h2>{_loss_svg(events)}
 <h2>Held-out objects: recall@k against the baselines</h2>
-<table><tr><th>method</th><th>inst R@1</th><th>R@5</th><th>R@10</th><th>R@20</th><th>cat R@1</th><th>R@5</th><th>linear probe</th></tr>{rows}</table>
+<p>{ours.get("n_objects")} held-out objects, {ours.get("n_queries")} queries (every view against all other images);
+[low, high] = 95% interval resampling whole objects. The random-init root is the mean of several inits.</p>
+<table><tr><th>method</th>{"".join(f"<th>{f[2]}</th>" for f in FIGURES)}<th>linear probe</th></tr>{rows}</table>
+<h3>Does it beat the baselines? (paired differences on the same images)</h3><ul>{verdicts}</ul>
+<p>{grasp}</p>
 {_recall_svg(metrics)}
 <h2>Retrieval</h2><p>Query (held-out object {html.escape(str(result["query"]["object_id"]))}):</p>{_img(result["query_image"], 160)}
 <p>Nearest stored images (object, cosine):</p>{grid}

@@ -20,6 +20,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "width": 1.0,  # multiplies every conv/fc width (96, 256, 384, 384, 256, 4096, heads)
         "init_std": None,  # None: Gaussian N(0, 2/fan_in); a float: N(0, std^2) everywhere
         "identity_margin": 0.5,
+        "augment": [],  # tasks whose images are augmented in training (workers.data.augment)
         "ae_size": 32,  # auto-encoder baseline target: the image resized to ae_size^2
         # data
         "grasp_patch_px": 227,  # patch cropped around (u, v) in source pixels, resized to input_size
@@ -42,6 +43,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "width": 0.5,  # beat 0.25 with twice the steps at equal time (workers/README.md)
         "init_std": None,
         "identity_margin": 0.5,
+        "augment": [],
         "ae_size": 24,
         "grasp_patch_px": 107,
         "tasks": ["grasp", "push", "poke", "identity"],
@@ -79,6 +81,10 @@ def validate(cfg: dict[str, Any]) -> None:
     bad = [t for t in cfg["tasks"] if t not in TASKS]
     if bad or not cfg["tasks"]:
         raise ValueError(f"tasks: unknown or empty {bad or cfg['tasks']} (known: {list(TASKS)})")
+    bad = [t for t in cfg.get("augment", []) if t not in ("identity", "poke", "autoencoder")]
+    if bad:
+        raise ValueError(f"augment: {bad} cannot be augmented (their labels change with the image); "
+                         "choose from identity, poke, autoencoder")
     for key in ("stage1_iters", "stage2_cycles"):
         if int(cfg[key]) < 0:
             raise ValueError(f"{key}: must be >= 0")

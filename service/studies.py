@@ -1,7 +1,8 @@
 """Studies: the paper's Tables 1-3 as one request. Each variant is an ordinary training job on the
-same stored records; when the last of them ends, its worker compiles the comparison (every
-variant's retrieval and probe figures, plus the random-init and colour-histogram baselines) into
-the study and into each of its models, as a table, Markdown and CSV."""
+same stored records, once per training seed (`seeds`, default three: no claim rests on one run);
+when the last of them ends, its worker compiles the comparison (workers/study.py: every variant's
+figures with intervals, paired comparisons with the baselines, in words) into the study and into
+each of its models, as a table, Markdown and CSV."""
 
 import csv
 import io
@@ -11,7 +12,7 @@ from sqlalchemy.orm import Session
 
 from service import jobs
 from service.errors import InvalidInput, NotFound
-from service.models import Job, Study, TrainedModel
+from service.models import Job, Study
 
 ALL = ["grasp", "push", "poke", "identity"]
 VARIANTS = {
@@ -20,8 +21,8 @@ VARIANTS = {
     "autoencoder": ["autoencoder"],
     **{f"except_{t}": [x for x in ALL if x != t] for t in ALL},
 }
-BASELINES = {"random_init": "random-init root", "colour_histogram": "colour histogram"}
-COLUMNS = [("instance", k) for k in (1, 5, 10, 20)] + [("category", k) for k in (1, 5, 10, 20)]
+DEFAULT_SEEDS = [0, 1, 2]
+MAX_SEEDS = 10
 
 
 def create_study(session: Session, body: dict) -> tuple[Study, list[Job]]:
@@ -33,11 +34,19 @@ def create_study(session: Session, body: dict) -> tuple[Study, list[Job]]:
         raise InvalidInput(f"variants: unknown {unknown} (known: {', '.join(VARIANTS)})", field="variants")
     if "tasks" in body:
         raise InvalidInput("tasks: a study chooses each variant's tasks; choose `variants` instead", field="tasks")
+    if "seed" in body:
+        raise InvalidInput("seed: a study trains every variant once per seed; give `seeds` instead", field="seed")
+    seeds = body.pop("seeds", None) or DEFAULT_SEEDS
+    if (not isinstance(seeds, list) or not 1 <= len(seeds) <= MAX_SEEDS or len(set(seeds)) != len(seeds)
+            or not all(type(s) is int and 0 <= s < 2**31 for s in seeds)):
+        raise InvalidInput(f"seeds: 1 to {MAX_SEEDS} distinct integers in [0, 2^31)", field="seeds")
     study_id = str(uuid.uuid4())
-    configs = {v: jobs.parse_train_config(session, {**body, "tasks": VARIANTS[v], "name": v, "evaluate": True})
-               for v in variants}
+    configs = {job_key(v, s): jobs.parse_train_config(session, {**body, "tasks": VARIANTS[v], "name": job_key(v, s),
+                                                                 "seed": s, "evaluate": True})
+               for v in variants for s in seeds}
     created = [jobs.create_job(session, kind="train", config={**cfg, "study_id": study_id}) for cfg in configs.values()]
-    study = Study(id=study_id, config={**body, "variants": variants}, jobs={v: j.id for v, j in zip(configs, created)})
+    study = Study(id=study_id, config={**body, "variants": variants, "seeds": seeds},
+                  jobs={k: j.id for k, j in zip(configs, created)})
     session.add(study)
     session.commit()
     return study, created
@@ -58,45 +67,12 @@ def to_dict(session: Session, study: Study) -> dict:
             "status": "done" if study.table else "running", "table": study.table}
 
 
-def _row(label: str, m: dict) -> dict:
-    row = {"method": label}
-    for level, k in COLUMNS:
-        row[f"{level[:4]}_R@{k}"] = m[level][f"recall@{k}"]
-    row["linear_probe"] = m.get("linear_probe_accuracy")
-    return row
+def job_key(variant: str, seed: int) -> str:
+    return f"{variant}/seed{seed}"
 
 
-def compile_if_complete(session: Session, study_id: str) -> bool:
-    """Called by each study job as it ends: the last one writes the table. Idempotent."""
-    study = session.get(Study, study_id)
-    if study is None:
-        return False
-    rows = {v: session.get(Job, job_id) for v, job_id in study.jobs.items()}
-    if any(j.status not in jobs.TERMINAL for j in rows.values()):
-        return False
-    table, baselines_from = [], None
-    for variant, job in rows.items():
-        model = session.get(TrainedModel, job.model_id) if job.model_id else None
-        ours = model.metrics.get("ours") if model else None
-        if ours:
-            row = _row(variant, ours)
-            row["grasp_accuracy"] = model.metrics.get("validation_heads", {}).get("grasp_accuracy")
-            table.append(row)
-            baselines_from = baselines_from or model
-        else:
-            table.append({"method": variant, "status": job.status, "error": job.error})
-    if baselines_from is not None:
-        for key, label in BASELINES.items():
-            if key in baselines_from.metrics:
-                table.append(_row(label, baselines_from.metrics[key]))
-    study.table = {"rows": table}
-    study.markdown, study.csv = to_markdown(table), to_csv(table)
-    for job in rows.values():
-        model = session.get(TrainedModel, job.model_id) if job.model_id else None
-        if model is not None:
-            model.metrics = {**model.metrics, "study": {"id": study.id, "rows": table}}
-    session.commit()
-    return True
+def variant_of(key: str) -> str:
+    return key.split("/", 1)[0]
 
 
 def _fields(table: list[dict]) -> list[str]:
@@ -110,10 +86,16 @@ def _cell(value) -> str:
     return f"{value:.3f}" if isinstance(value, float) else ("" if value is None else str(value))
 
 
-def to_markdown(table: list[dict]) -> str:
-    names = _fields(table)
+def to_markdown(table: dict) -> str:
+    """The rows as a Markdown table, then the paired comparisons in words."""
+    rows = table["rows"]
+    names = _fields(rows)
     lines = ["| " + " | ".join(names) + " |", "|" + "---|" * len(names)]
-    lines += ["| " + " | ".join(_cell(row.get(n)) for n in names) + " |" for row in table]
+    lines += ["| " + " | ".join(_cell(row.get(n)) for n in names) + " |" for row in rows]
+    if table.get("n_objects"):
+        lines += ["", f"{table['n_objects']} held-out objects, {table['n_queries']} queries (every view of each); "
+                      "intervals: 95%, resampling objects; [low, high] of a paired difference above 0 = beats."]
+    lines += [""] + [f"- {c}" for c in table.get("comparisons", [])]
     return "\n".join(lines) + "\n"
 
 

@@ -15,6 +15,10 @@ def test_demo_runs_end_to_end(tmp_path):
     assert out.returncode == 0, out.stderr[-4000:]
     report = (tmp_path / "report.html").read_text()
     for part in ("Training losses", "recall@k against the baselines", "random-init root", "colour histogram",
-                 "Nearest stored images", "Grasp map", "data:image/png;base64", "<polyline"):
+                 "8x8 thumbnail", "Does it beat the baselines?", "(paired, 95%)", "Nearest stored images", "Grasp map",
+                 "data:image/png;base64", "<polyline"):
         assert part in report
-    assert "held-out objects: retrieval and linear probe" in out.stderr and "wall time" in out.stderr
+    assert "95% intervals resample objects" in out.stderr and "wall time" in out.stderr
+    # a verdict in words for every baseline, whichever way it goes
+    for baseline in ("random-init root", "colour histogram", "8x8 thumbnail"):
+        assert any(w + " " + baseline in out.stderr for w in ("BEATS", "LOSES TO", "NOT distinguishable from")), baseline

@@ -106,11 +106,32 @@ def to_tensor(images: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(preprocess.normalize(images))
 
 
-class Sampler:
-    """Random batches per task from a numpy Generator (its state goes into checkpoints)."""
+def augment(images: np.ndarray, rng: np.random.Generator, min_scale: float = 0.75) -> np.ndarray:
+    """Label-preserving changes for tasks whose label is the object itself (identity, poke): a random
+    crop of at least `min_scale` of each side resized back, a horizontal flip, and a small change of
+    brightness and contrast (colour itself is kept: it is part of what an object looks like)."""
+    n, h, w, _ = images.shape
+    out = np.empty_like(images)
+    for i in range(n):
+        s = rng.uniform(min_scale, 1.0)
+        ch, cw = max(8, int(h * s)), max(8, int(w * s))
+        y, x = int(rng.integers(0, h - ch + 1)), int(rng.integers(0, w - cw + 1))
+        crop = preprocess.resize(images[i, y : y + ch, x : x + cw], (w, h)) if s < 1.0 else images[i]
+        if rng.random() < 0.5:
+            crop = crop[:, ::-1]
+        gain, bias = rng.uniform(0.8, 1.2), rng.uniform(-20, 20)
+        out[i] = np.clip(crop.astype(np.float32) * gain + bias, 0, 255).astype(np.uint8)
+    return out
 
-    def __init__(self, data: TrainingData, stats: dict, batch_size: int, seed: int):
+
+class Sampler:
+    """Random batches per task from a numpy Generator (its state goes into checkpoints).
+    `augment_tasks`: tasks whose images are augmented (workers.data.augment)."""
+
+    def __init__(self, data: TrainingData, stats: dict, batch_size: int, seed: int,
+                 augment_tasks: tuple[str, ...] = ()):
         self.d, self.stats, self.bs = data, stats, batch_size
+        self.augment_tasks = tuple(augment_tasks)
         self.rng = np.random.default_rng(seed)
         self.ae = data.ae_images if data.ae_images is not None else None
         if data.identity_groups is not None and len(data.identity_groups):
@@ -135,18 +156,21 @@ class Sampler:
                     "y": torch.from_numpy(standardise(d.push_actions[i], self.stats, "push"))}
         if task == "poke":
             i = self._idx(len(d.poke_images))
-            return {"x": to_tensor(d.poke_images[i]),
+            return {"x": to_tensor(self._maybe_augment(task, d.poke_images[i])),
                     "y": torch.from_numpy(standardise(d.poke_targets[i], self.stats, "poke"))}
         if task == "identity":
             a, b, y = self.identity_pairs(self.bs)
-            return {"x": to_tensor(d.identity_images[a]), "x2": to_tensor(d.identity_images[b]),
-                    "y": torch.from_numpy(y)}
+            return {"x": to_tensor(self._maybe_augment(task, d.identity_images[a])),
+                    "x2": to_tensor(self._maybe_augment(task, d.identity_images[b])), "y": torch.from_numpy(y)}
         if task == "autoencoder":
             pool = self.ae if self.ae is not None else d.all_images()
             if self.ae is None:
                 self.ae = pool  # concatenate once
-            return {"x": to_tensor(pool[self._idx(len(pool))])}
+            return {"x": to_tensor(self._maybe_augment(task, pool[self._idx(len(pool))]))}
         raise ValueError(f"tasks: unknown task {task!r}")
+
+    def _maybe_augment(self, task: str, images: np.ndarray) -> np.ndarray:
+        return augment(images, self.rng) if task in self.augment_tasks else images
 
     def identity_pairs(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Half positives (two images of one interaction), half negatives (different interactions)."""

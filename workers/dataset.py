@@ -2,8 +2,13 @@
 
 Grasp patches are cropped around (u, v) with the executed angle's bin as the label; push actions
 and poke lines are the regression targets (standardised later, in training); identity positives
-are the views of one interaction and a push's before and after. Objects are split by a hash of
-their id into train and validation; the eval split (held-out objects) is never training data."""
+are the views of one interaction (a push's before and after are not: the same camera, light and
+table a few pixels apart teach near-duplicate matching, not retrieval). Objects are split by a hash
+of their id into train and validation; the eval split (held-out objects) is never training data.
+
+`training_data` and `eval_data` take any rows with the Interaction fields and a `get(sha)` for
+image bytes, so an experiment can build the very same arrays without a database
+(bench/representation.py)."""
 
 import zlib
 from collections import defaultdict
@@ -50,9 +55,6 @@ class _Builder:
             L["push_before"].append(before)
             L["push_after"].append(after)
             L["push_actions"].append([row.x_start, row.y_start, row.x_final, row.y_final, row.z_height])
-            L["identity_images"] += [before, after]
-            L["identity_groups"] += [self.groups] * 2
-            self.groups += 1
         elif row.kind == "poke":
             L["poke_images"].append(preprocess.to_input(self.image(shas[0]), S))
             L["poke_targets"].append([row.poke_slope, row.poke_intercept])
@@ -71,21 +73,27 @@ class _Builder:
         arrays["push_actions"] = np.array(L["push_actions"], np.float32) if L["push_actions"] else None
         arrays["poke_targets"] = np.array(L["poke_targets"], np.float32) if L["poke_targets"] else None
         arrays["identity_groups"] = np.array(L["identity_groups"], np.int64) if L["identity_groups"] else None
-        # the auto-encoder baseline sees every stored image once (push images are in identity_images)
-        arrays["ae_images"] = _stack(L["grasp_patches"] + L["poke_images"] + L["identity_images"])
+        # the auto-encoder baseline sees every stored image once
+        arrays["ae_images"] = _stack(L["grasp_patches"] + L["push_before"] + L["push_after"] + L["poke_images"]
+                                     + L["identity_images"])
         return TrainingData(**arrays)
+
+
+def training_data(rows, blobs, cfg: dict) -> tuple[TrainingData, TrainingData]:
+    """(train, validation) from training records, split by object."""
+    train, val = _Builder(cfg, blobs), _Builder(cfg, blobs)
+    for row in rows:
+        (val if is_validation(row.object_id) else train).add(row)
+    return train.build(), val.build()
 
 
 def load_training_data(session: Session, blobs: BlobStore, job_id: str, cfg: dict) -> tuple[TrainingData, TrainingData]:
     """(train, validation) from the records the job's snapshot holds."""
-    train, val = _Builder(cfg, blobs), _Builder(cfg, blobs)
     rows = session.scalars(
         select(Interaction).join(JobRecord, JobRecord.interaction_seq == Interaction.seq)
         .where(JobRecord.job_id == job_id).order_by(Interaction.seq)
     )
-    for row in rows:
-        (val if is_validation(row.object_id) else train).add(row)
-    return train.build(), val.build()
+    return training_data(rows, blobs, cfg)
 
 
 def load_eval_data(session: Session, blobs: BlobStore, cfg: dict) -> EvalData | None:
@@ -94,6 +102,11 @@ def load_eval_data(session: Session, blobs: BlobStore, cfg: dict) -> EvalData | 
         select(Interaction).where(Interaction.kind == "views", Interaction.meta["split"].as_string() == "eval")
         .order_by(Interaction.seq)
     ).all()
+    return eval_data(rows, blobs, cfg)
+
+
+def eval_data(rows, blobs, cfg: dict) -> EvalData | None:
+    """Views records as a retrieval set: every image labelled by its object and category (None: no rows)."""
     if not rows:
         return None
     images, objects, categories, views = [], [], [], []

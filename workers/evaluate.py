@@ -1,21 +1,30 @@
-"""Evaluation as in paper Section 4, on held-out objects (workers.data.EvalData).
+"""Evaluation as in paper Section 4, on held-out objects (workers.data.EvalData), built to decide.
 
-- retrieval: fc7 + cosine; queries are the images with view == query_view, the gallery every other
-  image; instance recall@k = a top-k gallery image shows the query's object, category recall@k
-  = one shows its category.
-- linear probe: logistic regression on frozen, standardised features predicting the category,
-  cross-validated with whole objects held out (StratifiedGroupKFold), so it measures categories
-  of unseen instances (the UW RGB-D leave-instance-out protocol in spirit).
-- heads: held-out grasp accuracy (p(success) > 0.5 at the executed bin) and push/poke MSE in
-  standardised units plus RMSE in the targets' own units.
-- baselines the same way: random-init root (`build_model` untrained) and a colour histogram.
+- Retrieval with fc7 and cosine: every image is a query against every other image. Instance
+  level: the other views of the query's object are the positives. Category level: the query's own
+  object is taken out of the gallery and images of other objects of its category are the positives
+  (so it measures categories of unseen instances, not the instance again). Per query: hit@k for
+  k in KS and average precision; per object: the mean over its queries; a figure: the mean over
+  objects.
+- Intervals: 95% percentile bootstrap that resamples whole objects (views of one object are not
+  independent). Comparisons are paired: the per-object difference between two methods on the same
+  images, bootstrapped the same way. A method "beats" a baseline only when the paired interval
+  lies above 0, "loses" when it lies below, and is "inside the noise" otherwise.
+- Linear probe on categories: logistic regression on frozen features, cross-validated with whole
+  objects held out; its per-object accuracy is bootstrapped like the rest.
+- Heads: held-out grasp accuracy, balanced accuracy and AUC at the executed bin, push/poke MSE in
+  standardised units and RMSE in the targets' own units.
+- Baselines, evaluated the same way: the random-init root (RANDOM_SEEDS networks; their per-object
+  scores are averaged, so one lucky init does not decide), a colour histogram and an 8x8 thumbnail.
 """
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import torch
 from sklearn.linear_model import LogisticRegression
+from sklearn.metrics import roc_auc_score
 from sklearn.model_selection import StratifiedGroupKFold
 from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import StandardScaler
@@ -24,57 +33,206 @@ from workers.data import EvalData, TrainingData, standardise, to_tensor
 from workers.network import CuriousNet, build_model
 
 KS = (1, 5, 10, 20)
+LEVELS = ("instance", "category")
+HEADLINE = (("instance", "recall@1"), ("instance", "mAP"), ("category", "mAP"))  # what a verdict is about
+RANDOM_SEEDS = (1000, 1001, 1002)  # random-init baselines: never a training seed
+BOOTSTRAP = 2000
+CONFIDENCE = 0.95
 
 
 @torch.no_grad()
-def embed(model: CuriousNet, images: np.ndarray, batch: int = 64) -> np.ndarray:
+def embed(model: CuriousNet, images: np.ndarray, batch: int = 64, layer: str = "fc7") -> np.ndarray:
     model.eval()
-    return np.concatenate([model(to_tensor(images[i : i + batch]))["fc7"].numpy()
+    return np.concatenate([model(to_tensor(images[i : i + batch]))[layer].numpy()
                            for i in range(0, len(images), batch)])
 
 
-def recall_at_k(features: np.ndarray, labels: np.ndarray, query: np.ndarray, ks=KS) -> dict[str, float]:
-    """Cosine retrieval: queries = features[query], gallery = features[~query]; a hit at k when one
-    of the k nearest gallery items has the query's label."""
-    f = features / np.maximum(np.linalg.norm(features, axis=1, keepdims=True), 1e-12)
-    q, g = f[query], f[~query]
-    order = np.argsort(-(q @ g.T), axis=1, kind="stable")
-    match = labels[~query][order] == labels[query][:, None]
-    return {f"recall@{k}": float(match[:, :k].any(1).mean()) for k in ks}
+# ---------------------------------------------------------------- per-query scores
 
 
-def linear_probe(features: np.ndarray, categories: np.ndarray, groups: np.ndarray, seed: int = 0) -> float:
-    """Mean accuracy over folds that hold out whole objects."""
+def query_scores(features: np.ndarray, object_ids: np.ndarray, categories: np.ndarray, ks=KS) -> dict:
+    """{level: {"recall@k": (N,) 0/1, "mAP": (N,) AP}} with every image a query against the others.
+    A query with no positive (an object seen once; a category of one object) scores NaN."""
+    f = features.astype(np.float64)
+    f /= np.maximum(np.linalg.norm(f, axis=1, keepdims=True), 1e-12)
+    sim = f @ f.T
+    same_obj = object_ids[:, None] == object_ids[None, :]
+    same_cat = categories[:, None] == categories[None, :]
+    out = {}
+    for level, positive, excluded in (("instance", same_obj, np.eye(len(f), dtype=bool)),
+                                      ("category", same_cat & ~same_obj, same_obj)):
+        s = np.where(excluded, -np.inf, sim)
+        order = np.argsort(-s, axis=1, kind="stable")
+        match = np.take_along_axis(positive & ~excluded, order, axis=1)
+        n_pos = match.sum(1)
+        hits = np.cumsum(match, axis=1)
+        ap = (match * hits / np.arange(1, match.shape[1] + 1)).sum(1) / np.maximum(n_pos, 1)
+        none = n_pos == 0
+        scores = {f"recall@{k}": np.where(none, np.nan, match[:, :k].any(1).astype(float)) for k in ks}
+        scores["mAP"] = np.where(none, np.nan, ap)
+        out[level] = scores
+    return out
+
+
+def per_object(values: np.ndarray, object_ids: np.ndarray, objects: np.ndarray) -> np.ndarray:
+    """Mean of each object's queries (NaN where it has none that count)."""
+    out = np.full(len(objects), np.nan)
+    for i, o in enumerate(objects):
+        v = values[object_ids == o]
+        v = v[~np.isnan(v)]
+        if len(v):
+            out[i] = v.mean()
+    return out
+
+
+# ---------------------------------------------------------------- intervals
+
+
+def bootstrap_mean(values: np.ndarray, seed: int = 0, n: int = BOOTSTRAP) -> tuple[float, float, float]:
+    """(mean, low, high): the mean of per-object values and its percentile interval, resampling objects."""
+    v = values[~np.isnan(values)]
+    if not len(v):
+        return float("nan"), float("nan"), float("nan")
+    rng = np.random.default_rng(seed)
+    means = v[rng.integers(0, len(v), size=(n, len(v)))].mean(1)
+    a = (1 - CONFIDENCE) / 2
+    return float(v.mean()), float(np.quantile(means, a)), float(np.quantile(means, 1 - a))
+
+
+def verdict(low: float, high: float) -> str:
+    if low > 0:
+        return "beats"
+    if high < 0:
+        return "loses"
+    return "inside the noise"
+
+
+def compare(a: dict, b: dict) -> dict:
+    """Paired differences a - b over the objects both scored: {level: {metric: {diff, low, high, verdict}}}."""
+    out = {}
+    for level in LEVELS:
+        out[level] = {}
+        for metric, va in a["per_object"][level].items():
+            d = np.asarray(va, float) - np.asarray(b["per_object"][level][metric], float)
+            mean, lo, hi = bootstrap_mean(d)
+            out[level][metric] = {"diff": mean, "low": lo, "high": hi, "verdict": verdict(lo, hi)}
+    return out
+
+
+def summarise(per_query: dict, object_ids: np.ndarray, probe_correct: np.ndarray | None) -> dict:
+    """Figures with intervals from per-query scores; the per-object scores are kept for comparisons."""
+    objects = np.unique(object_ids)
+    res: dict = {"n_objects": int(len(objects)), "n_queries": int(len(object_ids)), "per_object": {}, "intervals": {}}
+    for level in LEVELS:
+        res[level], res["intervals"][level], res["per_object"][level] = {}, {}, {}
+        for metric, values in per_query[level].items():
+            po = per_object(values, object_ids, objects)
+            mean, lo, hi = bootstrap_mean(po)
+            res[level][metric] = mean
+            res["intervals"][level][metric] = [lo, hi]
+            res["per_object"][level][metric] = po.tolist()
+    if probe_correct is None:
+        res["linear_probe_accuracy"] = None
+    else:
+        mean, lo, hi = bootstrap_mean(per_object(probe_correct, object_ids, objects))
+        res["linear_probe_accuracy"] = mean
+        res["intervals"]["linear_probe_accuracy"] = [lo, hi]
+    return res
+
+
+# ---------------------------------------------------------------- linear probe
+
+
+def probe_predictions(features: np.ndarray, categories: np.ndarray, groups: np.ndarray, seed: int = 0) -> np.ndarray:
+    """Out-of-fold category predictions, folds holding out whole objects."""
     per_cat = [len(np.unique(groups[categories == c])) for c in np.unique(categories)]
     n_splits = min(5, min(per_cat))
     if n_splits < 2:
         raise ValueError("eval data: linear probe needs >= 2 objects per category")
-    accs = []
+    pred = np.empty_like(categories)
     for tr, te in StratifiedGroupKFold(n_splits, shuffle=True, random_state=seed).split(features, categories, groups):
-        clf = make_pipeline(StandardScaler(), LogisticRegression(max_iter=2000, C=0.1))
+        clf = make_pipeline(StandardScaler(), LogisticRegression(max_iter=1000, C=0.1))
         clf.fit(features[tr], categories[tr])
-        accs.append(float((clf.predict(features[te]) == categories[te]).mean()))
-    return float(np.mean(accs))
+        pred[te] = clf.predict(features[te])
+    return pred
 
 
-def _probe(features: np.ndarray, ev: EvalData) -> float | None:
-    """The linear probe over the categories it can be measured on (two or more held-out objects);
-    None when fewer than two such categories exist (a small evaluation set)."""
+def linear_probe(features: np.ndarray, categories: np.ndarray, groups: np.ndarray, seed: int = 0) -> float:
+    return float((probe_predictions(features, categories, groups, seed) == categories).mean())
+
+
+def _probe_correct(features: np.ndarray, ev: EvalData) -> np.ndarray | None:
+    """Per image 1/0 (NaN outside the categories with two or more held-out objects); None when
+    fewer than two such categories exist (a small evaluation set)."""
     cats, objs = ev.categories, ev.object_ids
     keep = [c for c in np.unique(cats) if len(np.unique(objs[cats == c])) >= 2]
     if len(keep) < 2:
         return None
     mask = np.isin(cats, keep)
-    return linear_probe(features[mask], cats[mask], objs[mask])
+    correct = np.full(len(cats), np.nan)
+    correct[mask] = probe_predictions(features[mask], cats[mask], objs[mask]) == cats[mask]
+    return correct
 
 
-def evaluate_features(features: np.ndarray, ev: EvalData) -> dict:
-    query = ev.views == ev.query_view
-    return {
-        "instance": recall_at_k(features, ev.object_ids, query),
-        "category": recall_at_k(features, ev.categories, query),
-        "linear_probe_accuracy": _probe(features, ev),
-    }
+def evaluate_features(features: np.ndarray, ev: EvalData, probe: bool = True) -> dict:
+    scores = query_scores(features, ev.object_ids, ev.categories)
+    return summarise(scores, ev.object_ids, _probe_correct(features, ev) if probe else None)
+
+
+def average_methods(results: list[dict]) -> dict:
+    """Several runs of one method (random-init seeds, training seeds) as one: per-object scores
+    averaged, then summarised with intervals like a single method; the spread of the runs' own
+    figures is kept under "runs"."""
+    objects_n = results[0]["n_objects"]
+    po = {level: {m: np.nanmean([r["per_object"][level][m] for r in results], axis=0)
+                  for m in results[0]["per_object"][level]} for level in LEVELS}
+    res: dict = {"n_objects": objects_n, "n_queries": results[0]["n_queries"], "n_runs": len(results),
+                 "per_object": {}, "intervals": {}}
+    for level in LEVELS:
+        res[level], res["intervals"][level], res["per_object"][level] = {}, {}, {}
+        for m, v in po[level].items():
+            mean, lo, hi = bootstrap_mean(v)
+            res[level][m], res["intervals"][level][m], res["per_object"][level][m] = mean, [lo, hi], v.tolist()
+    probes = [r["linear_probe_accuracy"] for r in results if r.get("linear_probe_accuracy") is not None]
+    res["linear_probe_accuracy"] = float(np.mean(probes)) if probes else None
+    res["runs"] = [{level: {m: r[level][m] for m in r[level]} for level in LEVELS} for r in results]
+    return res
+
+
+def validation_retrieval(model: CuriousNet, validation: TrainingData) -> dict:
+    """Instance retrieval on the validation objects' views (training-split objects held out of
+    training; each views interaction is one instance): what recipes and checkpoints are chosen on."""
+    if validation.identity_images is None or len(np.unique(validation.identity_groups)) < 2:
+        return {}
+    groups = validation.identity_groups
+    scores = query_scores(embed(model, validation.identity_images), groups, np.zeros_like(groups), ks=(1,))
+    inst = scores["instance"]
+    return {"instance_recall@1": float(np.nanmean(per_object(inst["recall@1"], groups, np.unique(groups)))),
+            "instance_mAP": float(np.nanmean(per_object(inst["mAP"], groups, np.unique(groups))))}
+
+
+# ---------------------------------------------------------------- heads
+
+
+@torch.no_grad()
+def grasp_probabilities(model: CuriousNet, patches: np.ndarray, batch: int = 64) -> np.ndarray:
+    """(N, 18) p(success) per angle bin."""
+    model.eval()
+    return np.concatenate([torch.softmax(model(to_tensor(patches[i : i + batch]), task="grasp")["grasp"], 2)[:, :, 1]
+                           .numpy() for i in range(0, len(patches), batch)])
+
+
+def grasp_metrics(p_executed: np.ndarray, success: np.ndarray) -> dict:
+    y = success.astype(bool)
+    pred = p_executed > 0.5
+    out = {"grasp_accuracy": float((pred == y).mean()), "grasp_majority_baseline": float(max(y.mean(), 1 - y.mean())),
+           "grasp_n": int(len(y)), "grasp_success_rate": float(y.mean())}
+    if y.all() or not y.any():
+        out["grasp_balanced_accuracy"] = out["grasp_auc"] = None
+        return out
+    out["grasp_balanced_accuracy"] = float((pred[y].mean() + (~pred[~y]).mean()) / 2)
+    out["grasp_auc"] = float(roc_auc_score(y, p_executed))
+    return out
 
 
 @torch.no_grad()
@@ -82,12 +240,8 @@ def head_metrics(model: CuriousNet, tasks: TrainingData, stats: dict, batch: int
     model.eval()
     out = {}
     if tasks.grasp_patches is not None and len(tasks.grasp_patches):
-        p = np.concatenate([torch.softmax(model(to_tensor(tasks.grasp_patches[i : i + batch]), task="grasp")["grasp"],
-                                          2)[:, :, 1].numpy() for i in range(0, len(tasks.grasp_patches), batch)])
-        pred = p[np.arange(len(p)), tasks.grasp_bins] > 0.5
-        y = tasks.grasp_success.astype(bool)
-        out["grasp_accuracy"] = float((pred == y).mean())
-        out["grasp_majority_baseline"] = float(max(y.mean(), 1 - y.mean()))
+        p = grasp_probabilities(model, tasks.grasp_patches, batch)
+        out.update(grasp_metrics(p[np.arange(len(p)), tasks.grasp_bins], tasks.grasp_success))
     for name, imgs, imgs2, target in (("push", tasks.push_before, tasks.push_after, tasks.push_actions),
                                       ("poke", tasks.poke_images, None, tasks.poke_targets)):
         if imgs is None or not len(imgs) or f"{name}_mean" not in stats:
@@ -102,12 +256,26 @@ def head_metrics(model: CuriousNet, tasks: TrainingData, stats: dict, batch: int
     return out
 
 
+# ---------------------------------------------------------------- descriptors without learning
+
+
 def colour_histogram(images: np.ndarray, bins: int = 8) -> np.ndarray:
     """Joint RGB histogram (bins^3), L1-normalised, square-rooted (Hellinger, so cosine is fair)."""
     q = (images.reshape(len(images), -1, 3).astype(np.int64) * bins) // 256
     codes = q[..., 0] * bins * bins + q[..., 1] * bins + q[..., 2]
     h = np.stack([np.bincount(c, minlength=bins**3) for c in codes]).astype(np.float64)
     return np.sqrt(h / h.sum(1, keepdims=True))
+
+
+def thumbnail(images: np.ndarray, size: int = 8) -> np.ndarray:
+    """The image shrunk to size x size RGB, centred per image: what a network that only sees layout
+    and colour would give."""
+    t = np.stack([cv2.resize(im, (size, size), interpolation=cv2.INTER_AREA) for im in images]).astype(np.float64)
+    t = t.reshape(len(images), -1)
+    return t - t.mean(1, keepdims=True)
+
+
+# ---------------------------------------------------------------- whole evaluations
 
 
 def evaluate_model(model: CuriousNet, ev: EvalData, stats: dict | None = None) -> dict:
@@ -118,6 +286,49 @@ def evaluate_model(model: CuriousNet, ev: EvalData, stats: dict | None = None) -
 
 
 def evaluate_baselines(cfg: dict, ev: EvalData) -> dict:
-    """Random-init root (same config, untrained) and the colour-histogram descriptor."""
-    return {"random_init": evaluate_features(embed(build_model(cfg), ev.images), ev),
-            "colour_histogram": evaluate_features(colour_histogram(ev.images), ev)}
+    """The random-init root (RANDOM_SEEDS inits of the same config, averaged), the colour histogram
+    and the 8x8 thumbnail."""
+    randoms = [evaluate_features(embed(build_model(cfg, seed=s), ev.images), ev) for s in RANDOM_SEEDS]
+    return {"random_init": average_methods(randoms),
+            "colour_histogram": evaluate_features(colour_histogram(ev.images), ev),
+            "thumbnail": evaluate_features(thumbnail(ev.images), ev)}
+
+
+def comparisons(metrics: dict, method: str = "ours") -> dict:
+    """Paired comparisons of `method` against every other method in `metrics` that has per-object scores."""
+    ours = metrics[method]
+    return {name: compare(ours, other) for name, other in metrics.items()
+            if name != method and isinstance(other, dict) and "per_object" in other}
+
+
+def headline(comparison: dict, baseline_label: str) -> str:
+    """One sentence per baseline, in words: beats / loses / inside the noise, with the figures."""
+    parts = []
+    for level, metric in HEADLINE:
+        c = comparison[level][metric]
+        parts.append(f"{level} {metric} {c['diff']:+.3f} [{c['low']:+.3f}, {c['high']:+.3f}]: {c['verdict']}")
+    return f"against {baseline_label}: " + "; ".join(parts)
+
+
+def model_metrics(model: CuriousNet, cfg: dict, stats: dict, ev: EvalData | None,
+                  validation: TrainingData | None = None) -> dict:
+    """Everything a model row stores: ours and the baselines on the held-out objects with intervals,
+    the paired comparisons and their verdicts in words, validation retrieval and heads."""
+    metrics: dict = {}
+    if ev is not None:
+        metrics["ours"] = evaluate_model(model, ev, stats)
+        metrics.update(evaluate_baselines(cfg, ev))
+        metrics["comparisons"] = comparisons(metrics)
+        metrics["verdicts"] = {name: headline(c, BASELINE_LABELS.get(name, name))
+                               for name, c in metrics["comparisons"].items()}
+    if validation is not None:
+        counts = validation.counts()
+        if counts["identity"]:
+            metrics["validation_retrieval"] = validation_retrieval(model, validation)
+        if counts["grasp"] or counts["push"] or counts["poke"]:
+            metrics["validation_heads"] = head_metrics(model, validation, stats)
+    return metrics
+
+
+BASELINE_LABELS = {"random_init": "the random-init root", "colour_histogram": "a colour histogram",
+                   "thumbnail": "an 8x8 thumbnail"}

@@ -12,7 +12,7 @@ import time
 import traceback
 import uuid
 
-from service import jobs, registry, studies
+from service import jobs, registry
 from service.blobs import BlobStore, make_blob_store, sha256_hex
 from service.config import get_settings
 from service.db import Database
@@ -119,7 +119,9 @@ def run_job(job_id: str) -> str:
     with db.session() as session:
         jobs.finish(session, job_id, worker, status, model_id=model_id, error=error)
         if config.get("study_id"):  # the last job of a study to end writes its table
-            studies.compile_if_complete(session, config["study_id"])
+            from workers.study import compile_if_complete
+
+            compile_if_complete(session, config["study_id"])
     return status
 
 
@@ -167,7 +169,7 @@ def _train(db: Database, blobs: BlobStore, lease: Lease, job_id: str, config: di
 
 def _record_model(db, blobs, lease, job_id, config, cfg, result, validation) -> str:
     from workers.dataset import load_eval_data
-    from workers.evaluate import evaluate_baselines, evaluate_model, head_metrics
+    from workers.evaluate import model_metrics
     from workers.export import export_models
 
     # one model per job, whatever happens: a job resumed after its model was stored finds it
@@ -179,11 +181,7 @@ def _record_model(db, blobs, lease, job_id, config, cfg, result, validation) -> 
     if config.get("evaluate", True):
         with db.session() as session:
             ev = load_eval_data(session, blobs, cfg)
-        if ev is not None:
-            metrics["ours"] = evaluate_model(result.model, ev, result.stats)
-            metrics.update(evaluate_baselines(cfg, ev))
-        if validation.counts()["grasp"] or validation.counts()["push"] or validation.counts()["poke"]:
-            metrics["validation_heads"] = head_metrics(result.model, validation, result.stats)
+        metrics.update(model_metrics(result.model, cfg, result.stats, ev, validation))
         lease.update(progress=0.95)
     files, verification = export_models(result.model, cfg, {"model_id": model_id, "job_id": job_id})
     artifacts = {}
@@ -205,7 +203,7 @@ def _record_model(db, blobs, lease, job_id, config, cfg, result, validation) -> 
 
 def _evaluate(db, blobs, lease, job_id: str, config: dict) -> str:
     from workers.dataset import load_eval_data
-    from workers.evaluate import evaluate_baselines, evaluate_model
+    from workers.evaluate import model_metrics
     from workers.train import load_model
 
     with db.session() as session:
@@ -214,7 +212,7 @@ def _evaluate(db, blobs, lease, job_id: str, config: dict) -> str:
         ev = load_eval_data(session, blobs, cfg)
         if ev is None:
             raise ValueError("no held-out objects to evaluate on: send views with meta.split = 'eval'")
-        metrics = {**model_row.metrics, "ours": evaluate_model(model, ev, stats), **evaluate_baselines(cfg, ev)}
+        metrics = {**model_row.metrics, **model_metrics(model, cfg, stats, ev)}
         model_row.metrics = _jsonable(metrics)
         session.commit()
         return model_row.id
@@ -278,15 +276,22 @@ def _analysis(db, blobs, lease, job_id: str, config: dict) -> str:
 
 
 def _jsonable(value):
-    """numpy scalars and arrays inside metrics -> plain JSON values."""
+    """numpy scalars and arrays inside metrics -> plain JSON values; NaN (a figure with nothing to
+    measure, e.g. an object seen once) -> null, which every JSON column accepts."""
+    import math
+
     import numpy as np
 
-    def default(o):
+    def plain(o):
+        if isinstance(o, dict):
+            return {k: plain(v) for k, v in o.items()}
+        if isinstance(o, (list, tuple, np.ndarray)):
+            return [plain(v) for v in o]
         if isinstance(o, np.generic):
-            return o.item()
-        if isinstance(o, np.ndarray):
-            return o.tolist()
-        raise TypeError(type(o).__name__)
+            o = o.item()
+        if isinstance(o, float) and not math.isfinite(o):
+            return None
+        return o
 
-    return json.loads(json.dumps(value, default=default))
+    return json.loads(json.dumps(plain(value)))
 

@@ -139,7 +139,7 @@ def train(
     if not tasks:
         raise ValueError(f"tasks: no data for any of {cfg['tasks']}")
     stats = target_stats(data)
-    sampler = Sampler(data, stats, cfg["batch_size"], cfg["seed"])
+    sampler = Sampler(data, stats, cfg["batch_size"], cfg["seed"], augment_tasks=tuple(cfg.get("augment", ())))
     model = build_model(cfg).train()
     n1 = cfg["stage1_iters"] if "grasp" in tasks else 0
     n2 = cfg["stage2_cycles"]

@@ -26,7 +26,7 @@ from robot.sim.grasp import grasp
 from robot.sim.objects import eval_objects, get_object, train_objects
 from robot.sim.poke import PokeDiscarded, poke
 from robot.sim.push import push
-from robot.sim.views import NotHeld, eval_views, held_views
+from robot.sim.views import eval_views, table_views
 from robot.sim.world import World
 
 KIND_CODES = {"grasp": 1, "push": 2, "poke": 3, "views": 4, "eval": 5}
@@ -46,7 +46,7 @@ class SimConfig:
     robot_id: str = "sim-1"
     width: int = 224
     height: int = 224
-    n_views: int = 5
+    n_views: int = 6
     n_eval_views: int = 10
 
 
@@ -98,12 +98,8 @@ def collect(world: World, cfg: SimConfig, task: Task) -> Record:
                 return _record(cfg, task, "poke", spec, [Image("image", png(r.image))], Poke(tuple(r.series)), meta)
             continue
         if task.kind == "views":
-            try:
-                v = held_views(world, spec, rng, cfg.n_views)
-            except NotHeld:
-                continue
-            meta.update(grasp_attempts=v.attempts)
-            return _record(cfg, task, "views", spec, [Image("view", png(im)) for im in v.images], None, meta)
+            images = [Image("view", png(im)) for im in table_views(world, spec, rng, cfg.n_views)]
+            return _record(cfg, task, "views", spec, images, None, meta)
         raise ValueError(f"unknown task kind {task.kind!r}")
     raise RuntimeError(f"{task}: no episode produced a record")
 

@@ -9,6 +9,7 @@ Success = the object is lifted clear of the table and both fingers still touch i
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -43,13 +44,14 @@ def object_centre(world: World, obj: Placed) -> np.ndarray:
 
 
 def grasp(world: World, spec: ObjectSpec, rng: np.random.Generator, theta_deg: float | None = None,
-          offset_std: float = 0.01, theta_std_around_narrowest: float | None = None, render: bool = True,
-          lift_speed: float = 0.3) -> GraspResult:
+          offset_std: float = 0.015, theta_std_around_narrowest: float | None = None, render: bool = True,
+          lift_speed: float = 0.3, choose_theta: Callable[[np.ndarray], float] | None = None) -> GraspResult:
     """One grasp episode. Default: theta uniform, grasp point near the object's centre.
 
     `theta_std_around_narrowest`: aim theta at the object's narrowest direction (with this spread in
-    degrees) instead, as a robot does when it wants the object in hand (views episodes), which also
-    need no grasp image (`render=False`).
+    degrees) instead, as a robot does when it wants the object in hand, which needs no grasp image
+    (`render=False`). `choose_theta(image)`: a policy (e.g. a trained grasp head) picks the angle
+    from the grasp image, which is taken first.
     """
     world.reset(rng)
     obj = world.spawn(spec)
@@ -61,8 +63,10 @@ def grasp(world: World, spec: ObjectSpec, rng: np.random.Generator, theta_deg: f
         theta_deg = narrow + rng.normal(0, theta_std_around_narrowest)
     elif theta_deg is None:
         theta_deg = rng.uniform(0.0, 180.0)
+    image = world.render(View.top_down(float(x), float(y), GRASP_SPAN)) if render or choose_theta else None
+    if choose_theta is not None:
+        theta_deg = choose_theta(image)
     theta_deg = round(float(theta_deg) % 180.0, 3) % 180.0  # rounding 179.9996 gives 180: wrap again
-    image = world.render(View.top_down(float(x), float(y), GRASP_SPAN)) if render else None
 
     gripper = Gripper(c)
     top = float(obj.aabb(c)[1][2])

@@ -6,8 +6,10 @@ Two sources:
 - procedural families (ids `<family>-000` .. `<family>-199`): boxes, bars (elongated boxes),
   cylinders, spheres, L and T shapes and mugs, built from primitives; the family is the category.
 
-Everything about an object (shape, size, material, base colour, split) is a pure function of its id,
-so every process and every run agrees on it.
+Everything about an object (shape, size, material, look, split) is a pure function of its id, so
+every process and every run agrees on it. The look follows the material (robot.sim.looks), so what
+a poke feels is visible; sizes are drawn so that many objects fit the 8 cm jaw only across their
+narrow side (a grasp's angle matters) and some not at all (a robot's first attempts mostly fail).
 
 The split is fixed by the id alone: an object is held out for evaluation when the first 8 hex digits
 of sha256(object_id) are 0 modulo 10 (about 10% of each family). Training episodes only ever draw
@@ -25,6 +27,7 @@ from pathlib import Path
 import numpy as np
 import pybullet_data
 
+from robot.sim.looks import PALETTE, Look
 from robot.sim.materials import MATERIALS, Material
 
 N_RANDOM_URDFS = 1000
@@ -33,11 +36,6 @@ FAMILIES = ("box", "bar", "cylinder", "sphere", "lshape", "tshape", "mug")
 URDF_CATEGORY = "random_urdf"
 URDF_SCALE = 0.015  # the scale every random_urdfs file applies to its mesh
 
-# Base colours shared by many objects, so that colour alone does not tell objects apart.
-PALETTE = (
-    (0.80, 0.15, 0.12), (0.15, 0.55, 0.20), (0.15, 0.30, 0.75), (0.90, 0.80, 0.15),
-    (0.90, 0.45, 0.10), (0.50, 0.20, 0.60), (0.85, 0.85, 0.80), (0.45, 0.32, 0.20),
-)
 
 
 def digest(text: str) -> int:
@@ -65,6 +63,7 @@ class ObjectSpec:
     category: str
     material: Material
     color: tuple[float, float, float]
+    look: Look
     mass: float
     urdf: str | None = None  # for random_urdfs
     parts: tuple[Part, ...] = field(default=())  # for procedural objects
@@ -86,14 +85,14 @@ def _rng_for(object_id: str) -> np.random.Generator:
 
 def _make_family(family: str, rng: np.random.Generator) -> tuple[Part, ...]:
     u = rng.uniform
-    if family == "box":
-        return (Part("box", (u(0.015, 0.03), u(0.015, 0.03), u(0.015, 0.035))),)
+    if family == "box":  # often wider than the jaw one way: the angle decides
+        return (Part("box", (u(0.02, 0.06), u(0.012, 0.032), u(0.015, 0.03))),)
     if family == "bar":  # longer than the 8 cm jaw opens, narrower than it
-        return (Part("box", (u(0.05, 0.08), u(0.012, 0.022), u(0.012, 0.025))),)
-    if family == "cylinder":
-        return (Part("cylinder", (u(0.015, 0.032), u(0.04, 0.10))),)
+        return (Part("box", (u(0.05, 0.08), u(0.012, 0.03), u(0.012, 0.025))),)
+    if family == "cylinder":  # round: the radius decides, not the angle
+        return (Part("cylinder", (u(0.018, 0.055), u(0.04, 0.10))),)
     if family == "sphere":
-        return (Part("sphere", (u(0.02, 0.034),)),)
+        return (Part("sphere", (u(0.02, 0.06),)),)
     if family in ("lshape", "tshape"):
         h, w = u(0.012, 0.025), u(0.012, 0.02)
         a, b = u(0.045, 0.065), u(0.03, 0.05)  # half length of the bar, length of the stem
@@ -121,23 +120,42 @@ def get_object(object_id: str) -> ObjectSpec:
     family, _, num = object_id.rpartition("-")
     if not num.isdigit():
         raise KeyError(object_id)
-    h = digest("look:" + object_id)
     material = MATERIALS[digest("material:" + object_id) % len(MATERIALS)]
-    rng = np.random.default_rng(h)
-    base = np.array(PALETTE[h % len(PALETTE)]) + rng.normal(0.0, 0.04, 3)
-    color = tuple(float(c) for c in np.clip(base, 0.02, 0.98))
+    look = _look(object_id, material)
+    color = look.color
     if family == "urdf":
         i = int(num)
         if not 0 <= i < N_RANDOM_URDFS:
             raise KeyError(object_id)
-        return ObjectSpec(object_id, URDF_CATEGORY, material, color, 0.1,
+        return ObjectSpec(object_id, URDF_CATEGORY, material, color, look, 0.1,
                           urdf=f"random_urdfs/{i:03d}/{i:03d}.urdf")
     if family not in FAMILIES or not 0 <= int(num) < FAMILY_SIZE:
         raise KeyError(object_id)
     parts = _make_family(family, _rng_for(object_id))
     volume = sum(_volume(p) for p in parts)
     mass = float(np.clip(volume * 600.0, 0.03, 0.4))  # a light-wood density, bounded
-    return ObjectSpec(object_id, family, material, color, mass, parts=parts)
+    return ObjectSpec(object_id, family, material, color, look, mass, parts=parts)
+
+
+# what each material looks like: pattern, where its colours come from, pattern scale
+_MATERIAL_LOOKS = {
+    "foam": ("speckle", range(8), (1, 1)),
+    "rubber": ("matte", (2, 5, 7, 1), (3, 7)),
+    "cardboard": ("flutes", (7, 4, 6), (6, 14)),
+    "plastic": ("plain", range(8), (1, 1)),
+    "wood": ("grain", (7, 4, 3), (2, 6)),
+}
+
+
+def _look(object_id: str, material: Material) -> Look:
+    h = digest("look:" + object_id)
+    rng = np.random.default_rng(h)
+    pattern, colours, (lo, hi) = _MATERIAL_LOOKS[material.name]
+    colours = tuple(colours)
+    base = np.array(PALETTE[colours[h % len(colours)]]) + rng.normal(0.0, 0.04, 3)
+    second = base * rng.uniform(0.45, 0.7) if pattern != "speckle" else np.array(PALETTE[int(rng.integers(8))])
+    clip = lambda c: tuple(float(v) for v in np.clip(c, 0.02, 0.98))  # noqa: E731
+    return Look(pattern, clip(base), clip(second), float(rng.uniform(lo, hi)), float(rng.uniform(0, 180)), h)
 
 
 def all_object_ids() -> list[str]:

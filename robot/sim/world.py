@@ -1,4 +1,4 @@
-"""The tabletop: one PyBullet client (DIRECT mode), a table, and one object per episode.
+"""The tabletop: one PyBullet client (DIRECT mode), a textured table, and the episode's objects.
 
 Every episode starts from `resetSimulation`, so an episode depends only on its own random stream and
 not on what the process simulated before: that is what makes a run deterministic for a seed whatever
@@ -17,11 +17,11 @@ import pybullet as p
 import pybullet_data
 
 from robot.sim.camera import Camera, Lighting
+from robot.sim.looks import Textures, table_style
 from robot.sim.objects import ObjectSpec, Part
 
 DT = 1.0 / 240.0
 WORKSPACE_RADIUS = 0.12  # objects are placed this close to the centre
-TABLE_COLORS = ((0.62, 0.48, 0.34), (0.55, 0.55, 0.55), (0.35, 0.40, 0.45), (0.70, 0.66, 0.58))
 
 
 @dataclass
@@ -59,17 +59,12 @@ def narrowest_direction(points_xy: np.ndarray) -> float:
     return float(angles[int(np.argmin(widths))])
 
 
-def angle_diff(a: float, b: float) -> float:
-    """Distance between two undirected angles in degrees (0..90)."""
-    d = abs(a - b) % 180.0
-    return min(d, 180.0 - d)
-
-
 class World:
     def __init__(self, width: int = 224, height: int = 224):
         self.client = p.connect(p.DIRECT)
         p.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=self.client)
         self.camera = Camera(self.client, width, height)
+        self.textures = Textures(self.client)
         self.light: Lighting | None = None
         self.rng: np.random.Generator | None = None
         self.table = -1
@@ -86,17 +81,22 @@ class World:
     def reset(self, rng: np.random.Generator) -> None:
         c = self.client
         p.resetSimulation(physicsClientId=c)
+        self.textures.clear()
         p.setGravity(0, 0, -9.81, physicsClientId=c)
         p.setPhysicsEngineParameter(fixedTimeStep=DT, numSolverIterations=50, physicsClientId=c)
         self.rng = rng
         self.light = Lighting.sample(rng)
-        base = np.asarray(TABLE_COLORS[int(rng.integers(len(TABLE_COLORS)))])
-        color = np.clip(base + rng.normal(0, 0.04, 3), 0, 1)
         col = p.createCollisionShape(p.GEOM_BOX, halfExtents=[0.6, 0.6, 0.02], physicsClientId=c)
-        vis = p.createVisualShape(p.GEOM_BOX, halfExtents=[0.6, 0.6, 0.02], rgbaColor=[*color, 1],
-                                  physicsClientId=c)
+        vis = p.createVisualShape(p.GEOM_BOX, halfExtents=[0.6, 0.6, 0.02], physicsClientId=c)
         self.table = p.createMultiBody(0, col, vis, [0, 0, -0.02], physicsClientId=c)
         p.changeDynamics(self.table, -1, lateralFriction=0.6, physicsClientId=c)
+        self.restyle_table(rng)
+
+    def restyle_table(self, rng: np.random.Generator) -> None:
+        """Another table top (texture and colour): between views, so that only the object recurs."""
+        index, rgba = table_style(rng)
+        p.changeVisualShape(self.table, -1, textureUniqueId=self.textures.table(index), rgbaColor=rgba,
+                            physicsClientId=self.client)
 
     def spawn(self, spec: ObjectSpec, xy: tuple[float, float] | None = None, yaw: float | None = None,
               settle: bool = True) -> Placed:
@@ -109,12 +109,16 @@ class World:
         orn = p.getQuaternionFromEuler([0, 0, yaw])
         z = -float(spec.local_points()[:, 2].min()) + 0.002
         jitter = np.clip(rng.normal(0, 0.03, 3), -0.06, 0.06)
-        color = [*np.clip(np.asarray(spec.color) + jitter, 0, 1), 1.0]
-        if spec.urdf is not None:
+        if spec.urdf is not None:  # meshes without texture coordinates: the look's colour
             body = p.loadURDF(spec.urdf, [xy[0], xy[1], z], orn, physicsClientId=c)
-            p.changeVisualShape(body, -1, rgbaColor=color, physicsClientId=c)
-        else:
-            body = self._build(spec.parts, spec.mass, color, [xy[0], xy[1], z], orn)
+            p.changeVisualShape(body, -1, rgbaColor=[*np.clip(np.asarray(spec.color) + jitter, 0, 1), 1.0],
+                                physicsClientId=c)
+        else:  # the texture carries the colours; the tint varies a little between episodes
+            tint = [*np.clip(1.0 + jitter, 0, 1), 1.0]
+            body = self._build(spec.parts, spec.mass, tint, [xy[0], xy[1], z], orn)
+            tex = self.textures.look(spec.object_id, spec.look)
+            for shape in range(len(spec.parts)):
+                p.changeVisualShape(body, -1, shapeIndex=shape, textureUniqueId=tex, physicsClientId=c)
         m = spec.material
         p.changeDynamics(body, -1, lateralFriction=m.friction, spinningFriction=0.001, rollingFriction=0.0005,
                          contactStiffness=m.stiffness, contactDamping=m.damping, physicsClientId=c)

@@ -514,23 +514,54 @@ const modelsPage = {
       $("#chart-category").replaceChildren();
       return;
     }
-    const cols = [...KS.map(k => ["instance", k]), ...KS.map(k => ["category", k]), ["linear_probe_accuracy"]];
+    const levelCols = [...KS, "mAP"];
+    const cols = [...levelCols.map(k => ["instance", k]), ...levelCols.map(k => ["category", k]), ["linear_probe_accuracy"]];
     const value = (m, c) => (c.length === 1 ? metrics[m][c[0]] : (metrics[m][c[0]] || {})[c[1]]);
+    const interval = (m, c) => {
+      const iv = metrics[m].intervals || {};
+      const r = c.length === 1 ? iv[c[0]] : (iv[c[0]] || {})[c[1]];
+      return Array.isArray(r) && r.every(x => typeof x === "number") ? `95% interval ${pct(r[0])} to ${pct(r[1])}` : "";
+    };
     const best = cols.map(c => Math.max(...methods.map(m => (typeof value(m, c) === "number" ? value(m, c) : -Infinity))));
+    const ours = metrics.ours || {};
     const table = h("table", { class: "table metrics", id: "metrics-table" },
       h("thead", {},
-        h("tr", {}, h("th", { rowspan: 2, text: "features" }), h("th", { colspan: 4, text: "instance retrieval" }),
-          h("th", { colspan: 4, text: "category retrieval" }), h("th", { rowspan: 2, text: "linear probe" })),
-        h("tr", {}, ...[...KS, ...KS].map(k => h("th", { text: k.replace("recall", "R") })))),
+        h("tr", {}, h("th", { rowspan: 2, text: "features" }), h("th", { colspan: 5, text: "instance retrieval" }),
+          h("th", { colspan: 5, text: "category retrieval" }), h("th", { rowspan: 2, text: "linear probe" })),
+        h("tr", {}, ...[...levelCols, ...levelCols].map(k => h("th", { text: k.replace("recall", "R") })))),
       h("tbody", {}, ...methods.map(m => h("tr", { class: m === "ours" ? "ours" : "", dataset: { method: m } },
-        h("th", { text: label(m) }),
-        ...cols.map((c, i) => h("td", { class: value(m, c) === best[i] && methods.length > 1 ? "best" : "", text: pct(value(m, c)) }))))));
-    box.replaceChildren(table);
+        h("th", { text: label(m) + (metrics[m].n_runs ? ` (${metrics[m].n_runs} inits)` : "") }),
+        ...cols.map((c, i) => h("td", { class: value(m, c) === best[i] && methods.length > 1 ? "best" : "",
+                                       title: interval(m, c), text: pct(value(m, c)) }))))));
+    const note = h("p", { class: "muted small", id: "metrics-note",
+      text: `${ours.n_objects ?? "?"} held-out objects, ${ours.n_queries ?? "?"} queries (every view against all other images). ` +
+            "Hover a figure for its 95% interval (resampling whole objects)." });
+    box.replaceChildren(table, note, this.verdicts(metrics));
     for (const level of ["instance", "category"]) {
       Charts.groupedBars($(`#chart-${level}`), KS.map(k => ({ label: k.replace("recall", "R"),
         values: Object.fromEntries(methods.map(m => [label(m), (metrics[m][level] || {})[k]])) })),
         methods.map(label), { percent: true, max: 1 });
     }
+  },
+
+  verdicts(metrics) {
+    // the paired comparisons, in words: a loss or a draw is shown as plainly as a win
+    const comparisons = metrics.comparisons || {};
+    const figures = [["instance", "recall@1"], ["instance", "mAP"], ["category", "mAP"]];
+    const items = [];
+    for (const [baseline, c] of Object.entries(comparisons)) {
+      for (const [level, metric] of figures) {
+        const d = (c[level] || {})[metric];
+        if (!d || typeof d.diff !== "number") continue;
+        const word = { beats: "beats", loses: "loses to", "inside the noise": "is not distinguishable from" }[d.verdict] || d.verdict;
+        const cls = { beats: "ok", loses: "bad", "inside the noise": "warn" }[d.verdict] || "";
+        const sign = x => (x >= 0 ? "+" : "") + (x * 100).toFixed(1);
+        items.push(h("li", { class: cls, dataset: { baseline, verdict: d.verdict },
+          text: `ours ${word} ${label(baseline)} on ${level} ${metric}: ${sign(d.diff)} points [${sign(d.low)}, ${sign(d.high)}]` }));
+      }
+    }
+    if (!items.length) return h("p", { class: "muted", id: "model-verdicts", text: "No paired comparisons for this model (evaluated before they existed)." });
+    return h("div", {}, h("h3", { text: "Does it beat the baselines? (paired, 95%)" }), h("ul", { id: "model-verdicts" }, ...items));
   },
 
   renderVerification(v) {

@@ -48,10 +48,22 @@ def test_models_page_shows_the_tables_and_charts_and_promotes(page, server, api,
     methods = [rows.nth(i).get_attribute("data-method") for i in range(rows.count())]
     assert methods[0] == "ours" and set(methods) == {k for k, v in metrics.items() if isinstance(v, dict) and "instance" in v}
     ours = page.locator("#metrics-table tr[data-method=ours] td")
-    assert ours.count() == 9
+    assert ours.count() == 11  # R@1, 5, 10, 20, mAP per level, then the probe
     assert ours.nth(0).inner_text() == f"{metrics['ours']['instance']['recall@1'] * 100:.1f}%"
-    assert ours.nth(4).inner_text() == f"{metrics['ours']['category']['recall@1'] * 100:.1f}%"
-    assert ours.nth(8).inner_text() == f"{metrics['ours']['linear_probe_accuracy'] * 100:.1f}%"
+    assert ours.nth(4).inner_text() == f"{metrics['ours']['instance']['mAP'] * 100:.1f}%"
+    assert ours.nth(5).inner_text() == f"{metrics['ours']['category']['recall@1'] * 100:.1f}%"
+    lo, hi = metrics["ours"]["intervals"]["instance"]["recall@1"]
+    assert ours.nth(0).get_attribute("title") == f"95% interval {lo * 100:.1f}% to {hi * 100:.1f}%"
+    probe = metrics["ours"]["linear_probe_accuracy"]
+    assert ours.nth(10).inner_text() == ("–" if probe is None else f"{probe * 100:.1f}%")
+    # the comparisons in words, one per baseline and headline figure, whichever way they go
+    verdicts = page.locator("#model-verdicts li")
+    assert verdicts.count() == 3 * len(metrics["comparisons"])
+    first = metrics["comparisons"]["random_init"]["instance"]["recall@1"]
+    item = page.locator("#model-verdicts li[data-baseline=random_init]").first
+    assert item.get_attribute("data-verdict") == first["verdict"]
+    assert item.inner_text().startswith("ours " + {"beats": "beats", "loses": "loses to",
+                                                   "inside the noise": "is not distinguishable from"}[first["verdict"]])
     # recall@k against the baselines as bar charts: 4 k values x each method
     for level in ("instance", "category"):
         assert page.locator(f"#chart-{level} rect.bar").count() == 4 * len(methods)

@@ -134,7 +134,7 @@ def test_split_keeps_eval_objects_out_of_training(world):
 
 
 @pytest.mark.parametrize("kind,roles", [("grasp", ["image"]), ("push", ["image_before", "image_after"]),
-                                        ("poke", ["image"]), ("views", ["view"] * 8), ("eval", ["view"] * 3)])
+                                        ("poke", ["image"]), ("views", ["view"] * 6), ("eval", ["view"] * 3)])
 def test_records_follow_the_wire_contract(world, kind, roles):
     from service.records import check_images, parse_record  # the server's own schema
 
@@ -153,3 +153,34 @@ def test_records_follow_the_wire_contract(world, kind, roles):
     if kind == "grasp":
         assert (doc["grasp"]["u"], doc["grasp"]["v"]) == (80, 64) and 0 <= doc["grasp"]["theta_deg"] < 180
     assert r.to_proto().WhichOneof("kind") == wire_kind
+
+
+def test_grasp_success_depends_on_angle_for_boxes(world):
+    near, far = _success_rates(world, "box", 12)
+    assert near - far >= 0.25, (near, far)
+
+
+def test_an_objects_look_tells_its_material_but_not_the_instance():
+    from robot.sim.looks import render_look
+
+    specs = [objects.get_object(i) for i in objects.all_object_ids()[::7]]
+    pattern_of = {}
+    for s in specs:
+        pattern_of.setdefault(s.material.name, set()).add(s.look.pattern)
+    assert all(len(p) == 1 for p in pattern_of.values()) and len({p.pop() for p in pattern_of.values()}) == len(MATERIALS)
+    # colours are shared: many objects of a material have the same base colour
+    colours = [np.argmin(np.abs(np.asarray(objects.PALETTE) - s.look.color).sum(1)) for s in specs]
+    assert max(np.bincount(colours)) > len(specs) / 12
+    tex = render_look(objects.get_object("box-001").look)
+    assert tex.shape == (128, 128, 3) and 0 <= tex.min() and tex.max() <= 1
+
+
+def test_views_share_the_object_and_nothing_else(world):
+    """Between two looks the table top, the light and the viewpoint change: a thumbnail of the
+    background does not match two views of one object."""
+    from robot.sim.views import table_views
+
+    ims = table_views(world, objects.get_object("box-001"), np.random.default_rng(0), 6)
+    corners = np.array([np.concatenate([im[:12, :12].mean((0, 1)), im[-12:, -12:].mean((0, 1))]) for im in ims])
+    spread = np.abs(corners[:, None] - corners[None]).mean(-1)[np.triu_indices(6, 1)]
+    assert np.median(spread) > 15, spread  # grey levels: the tables differ

@@ -20,16 +20,39 @@ def _retrieval_case():
     return feats, objs, np.array([0, 0, 1])[objs], np.array([k[1] for k in keys])
 
 
-def test_recall_on_hand_made_embeddings():
-    feats, objs, cats, views = _retrieval_case()
-    q = views == 0
-    # q0's nearest is object 1's view 1, its own view 1 second; q1 and q2 find their own first.
-    inst = evaluate.recall_at_k(feats, objs, q, ks=(1, 2, 5))
-    assert inst == pytest.approx({"recall@1": 2 / 3, "recall@2": 1.0, "recall@5": 1.0})
-    assert evaluate.recall_at_k(feats, cats, q, ks=(1,)) == {"recall@1": 1.0}
-    # cosine: scale of a vector does not matter
-    scaled = feats * np.arange(1, 10)[:, None]
-    assert evaluate.recall_at_k(scaled, objs, q, ks=(1, 2)) == pytest.approx({"recall@1": 2 / 3, "recall@2": 1.0})
+def test_every_image_is_a_query_against_all_the_others():
+    feats, objs, cats, _ = _retrieval_case()
+    s = evaluate.query_scores(feats, objs, cats, ks=(1, 2))
+    inst = s["instance"]
+    # (0, 0) and (0, 1) both find (1, 1) first; (1, 1) finds object 0's views first
+    assert inst["recall@1"].tolist() == [0, 0, 1, 1, 0, 1, 1, 1, 1]
+    assert inst["recall@2"][:2].tolist() == [1, 1]
+    # AP of (0, 0): ranking (1, 1), (0, 1), (2, 2), then (0, 2) first of the ties at 0: (1/2 + 2/4) / 2
+    assert inst["mAP"][0] == pytest.approx((1 / 2 + 2 / 4) / 2)
+    # category level leaves the query's own object out: (2, *) is the only object of its category
+    cat = s["category"]
+    assert np.isnan(cat["mAP"][6:]).all() and cat["recall@1"][3] == 1  # (1, 0)'s nearest other is (0, 0)
+    # cosine: the scale of a vector does not matter
+    noisy = feats + np.random.default_rng(0).normal(0, 0.01, feats.shape)  # no ties
+    np.testing.assert_allclose(evaluate.query_scores(noisy * np.arange(1, 10)[:, None], objs, cats)["instance"]["mAP"],
+                               evaluate.query_scores(noisy, objs, cats)["instance"]["mAP"])
+
+
+def test_intervals_resample_objects_and_paired_differences_decide():
+    rng = np.random.default_rng(0)
+    good = rng.uniform(0.6, 0.9, 200)
+    mean, lo, hi = evaluate.bootstrap_mean(good)
+    assert lo < mean < hi and hi - lo < 0.05 and mean == pytest.approx(good.mean())
+    assert evaluate.bootstrap_mean(np.array([np.nan, 1.0, 1.0]))[0] == 1.0  # objects without a score drop out
+
+    def method(per_obj):
+        return {"per_object": {level: {"mAP": per_obj} for level in evaluate.LEVELS}}
+
+    better, noisy = good + 0.05, good + rng.normal(0, 0.3, 200)
+    assert evaluate.compare(method(better), method(good))["instance"]["mAP"]["verdict"] == "beats"
+    assert evaluate.compare(method(good), method(better))["instance"]["mAP"]["verdict"] == "loses"
+    c = evaluate.compare(method(noisy), method(good))["instance"]["mAP"]
+    assert c["verdict"] == "inside the noise" and c["low"] < 0 < c["high"]
 
 
 def test_linear_probe_separable_vs_noise():
@@ -74,16 +97,42 @@ def test_head_metrics_known_answers(tiny_cfg, tiny_data):
     np.testing.assert_allclose(out["poke_rmse"], tiny_data.poke_targets.std(0), rtol=1e-5)
 
 
+def test_grasp_metrics_balanced_accuracy_and_auc():
+    y = np.array([1, 1, 0, 0, 0, 0, 0, 0])
+    p = np.array([0.9, 0.4, 0.6, 0.1, 0.2, 0.3, 0.1, 0.2])
+    m = evaluate.grasp_metrics(p, y)
+    assert m["grasp_accuracy"] == 0.75 and m["grasp_majority_baseline"] == 0.75
+    assert m["grasp_balanced_accuracy"] == pytest.approx((1 / 2 + 5 / 6) / 2)
+    assert m["grasp_auc"] == pytest.approx(11 / 12)  # one of 12 (positive, negative) pairs is out of order
+    assert evaluate.grasp_metrics(p, np.ones(8))["grasp_auc"] is None  # one class: no AUC
+
+
+def test_thumbnail_ignores_brightness_offsets():
+    img = np.random.default_rng(0).integers(0, 200, (1, 16, 16, 3)).astype(np.uint8)
+    t = evaluate.thumbnail(np.concatenate([img, img + 40]))
+    assert t.shape == (2, 192)
+    np.testing.assert_allclose(t[0], t[1], atol=1.0)
+
+
 def test_evaluate_model_and_baselines_same_protocol(tiny_cfg):
     from workers import synthetic
 
     objs = synthetic.make_objects(12, np.random.default_rng(3))
     ev = synthetic.make_eval_data(objs, 3, tiny_cfg["input_size"], seed=2)
-    assert isinstance(ev, EvalData) and (ev.views == 0).sum() == 12
+    assert isinstance(ev, EvalData) and len(ev.images) == 36
     res = evaluate.evaluate_baselines(tiny_cfg, ev)
+    assert set(res) == {"random_init", "colour_histogram", "thumbnail"}
+    assert res["random_init"]["n_runs"] == len(evaluate.RANDOM_SEEDS)
     for r in res.values():
-        assert set(r) == {"instance", "category", "linear_probe_accuracy"}
-        assert list(r["instance"]) == ["recall@1", "recall@5", "recall@10", "recall@20"]
-        v = list(r["instance"].values())
-        assert v == sorted(v) and 0 <= v[0] and v[-1] <= 1
-        assert all(r["category"][k] >= r["instance"][k] for k in r["instance"])
+        assert r["n_objects"] == 12 and r["n_queries"] == 36
+        for level in evaluate.LEVELS:
+            assert list(r[level]) == ["recall@1", "recall@5", "recall@10", "recall@20", "mAP"]
+            v = [r[level][f"recall@{k}"] for k in evaluate.KS]
+            assert v == sorted(v) and 0 <= v[0] and v[-1] <= 1
+            lo, hi = r["intervals"][level]["recall@1"]
+            assert lo <= r[level]["recall@1"] <= hi
+            assert len(r["per_object"][level]["mAP"]) == 12
+    ours = evaluate.evaluate_features(evaluate.embed(build_model(tiny_cfg), ev.images), ev)
+    c = evaluate.comparisons({"ours": ours, **res})
+    assert set(c) == set(res) and c["random_init"]["instance"]["mAP"]["verdict"] in ("beats", "loses", "inside the noise")
+    assert evaluate.headline(c["random_init"], "random init").startswith("against random init: instance recall@1 ")

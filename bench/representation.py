@@ -1,0 +1,196 @@
+"""Does robot training beat random weights? Trains recipes with several seeds and measures them on the
+held-out objects, with intervals, the way the product does (workers/evaluate.py), without a server.
+
+    python bench/representation.py --variants all,identity,random --seeds 0,1,2 [--cache DIR]
+
+Data: the simulated robot (robot.sim) builds records in this process's pool; they become arrays
+through the job's own code (workers.dataset.training_data / eval_data), so the figures are those a
+training job would produce from the same records. Collected records are cached (--cache) so that
+variants and seeds share one data set.
+
+Choosing (recipes, checkpoints) happens on the validation objects (views of training-split objects
+held out of training); the held-out (eval) objects are only reported. The table prints both, and the
+last line is one JSON object of the figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import pickle
+import sys
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from robot.sim.collector import Collector, SimConfig, Task  # noqa: E402
+from service import preprocess  # noqa: E402
+from service.presets import make_config  # noqa: E402
+from service.records import fit_poke_line  # noqa: E402
+
+VARIANTS = {  # name -> config overrides (tasks); "random" is the untrained network
+    "all": {"tasks": ["grasp", "push", "poke", "identity"]},
+    "identity": {"tasks": ["identity"]},
+    "autoencoder": {"tasks": ["autoencoder"]},
+    "no_grasp": {"tasks": ["push", "poke", "identity"]},
+    "no_push": {"tasks": ["grasp", "poke", "identity"]},
+    "no_poke": {"tasks": ["grasp", "push", "identity"]},
+    "no_identity": {"tasks": ["grasp", "push", "poke"]},
+}
+
+
+def _row(record) -> tuple[SimpleNamespace, dict[str, bytes]]:
+    """A robot record as the Interaction row the server would store (derived fields included)."""
+    blobs = {hashlib.sha256(im.data).hexdigest(): im.data for im in record.images}
+    row = SimpleNamespace(id=record.id, kind=record.kind, object_id=record.object_id, meta=record.meta,
+                          images=[SimpleNamespace(sha256=hashlib.sha256(im.data).hexdigest()) for im in record.images])
+    b = record.body
+    if record.kind == "grasp":
+        row.u, row.v, row.success, row.angle_bin = b.u, b.v, b.success, preprocess.angle_bin(b.theta_deg)
+    elif record.kind == "push":
+        row.x_start, row.y_start, row.x_final, row.y_final, row.z_height = (
+            b.x_start, b.y_start, b.x_final, b.y_final, b.z_height)
+    elif record.kind == "poke":
+        row.poke_slope, row.poke_intercept = fit_poke_line(list(b.series))
+    return row, blobs
+
+
+def collect(counts: dict[str, int], seed: int, workers: int, cache: Path | None):
+    key = f"records-{seed}-" + "-".join(f"{k}{v}" for k, v in sorted(counts.items())) + ".pkl"
+    if cache is not None and (cache / key).exists():
+        return pickle.loads((cache / key).read_bytes())
+    tasks = [Task(kind, i) for kind, n in counts.items() for i in range(n)]
+    rows, blobs = [], {}
+    with Collector(SimConfig(seed=seed), workers) as c:
+        for record in c.run(tasks):
+            row, b = _row(record)
+            rows.append(row)
+            blobs.update(b)
+    rows.sort(key=lambda r: r.id)
+    if cache is not None:
+        cache.mkdir(parents=True, exist_ok=True)
+        (cache / key).write_bytes(pickle.dumps((rows, blobs)))
+    return rows, blobs
+
+
+def grasp_trial(model, cfg: dict, n_objects: int, seed: int = 0) -> dict:
+    """On held-out objects, the same episode twice (same pose, same grasp point): once at a random
+    angle, once at the angle the grasp head likes best. Success rates of each."""
+    import torch
+
+    from robot.sim.grasp import grasp
+    from robot.sim.objects import eval_objects, get_object
+    from robot.sim.world import World
+    from workers.evaluate import grasp_probabilities
+
+    def best_angle(image: np.ndarray) -> float:
+        h, w = image.shape[:2]
+        patch = preprocess.crop_patch(image, w / 2, h / 2, cfg["grasp_patch_px"], cfg["input_size"])
+        with torch.no_grad():
+            p = grasp_probabilities(model, patch[None])[0]
+        return float(np.argmax(p)) * 180.0 / preprocess.ANGLE_BINS
+
+    world = World()
+    random_ok, chosen_ok = [], []
+    try:
+        for i, oid in enumerate(eval_objects()[:n_objects]):
+            spec = get_object(oid)
+            random_ok.append(grasp(world, spec, np.random.default_rng([seed, i])).success)
+            chosen_ok.append(grasp(world, spec, np.random.default_rng([seed, i]), choose_theta=best_angle).success)
+    finally:
+        world.close()
+    r, c = float(np.mean(random_ok)), float(np.mean(chosen_ok))
+    return {"objects": len(random_ok), "random_angle_success": r, "head_angle_success": c,
+            "ratio": c / r if r else float("inf")}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--variants", default="all,identity,random")
+    ap.add_argument("--seeds", default="0,1,2")
+    ap.add_argument("--preset", default="cpu")
+    ap.add_argument("--set", action="append", default=[], help="config override key=json, e.g. stage2_cycles=200")
+    ap.add_argument("--grasps", type=int, default=600)
+    ap.add_argument("--pushes", type=int, default=300)
+    ap.add_argument("--pokes", type=int, default=300)
+    ap.add_argument("--views", type=int, default=200)
+    ap.add_argument("--eval-objects", type=int, default=250)
+    ap.add_argument("--data-seed", type=int, default=0)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--cache", type=Path, default=None)
+    ap.add_argument("--grasp-trials", type=int, default=0, help="held-out objects for the grasp-choice trial")
+    a = ap.parse_args()
+
+    from workers.dataset import eval_data, training_data
+    from workers.evaluate import (average_methods, compare, evaluate_baselines, evaluate_features, embed,
+                                  head_metrics, validation_retrieval)
+    from workers.train import train
+
+    overrides = {k: json.loads(v) for k, v in (s.split("=", 1) for s in a.set)}
+    cfg0 = make_config(a.preset, **overrides)
+    t0 = time.perf_counter()
+    counts = {"grasp": a.grasps, "push": a.pushes, "poke": a.pokes, "views": a.views, "eval": a.eval_objects}
+    rows, blobs = collect(counts, a.data_seed, a.workers, a.cache)
+    store = blobs  # a dict has the blob store's get(sha)
+    held = [r for r in rows if r.meta.get("split") == "eval"]
+    train_rows = [r for r in rows if r.meta.get("split") != "eval"]
+    data, validation = training_data(train_rows, store, cfg0)
+    ev = eval_data(held, store, cfg0)
+    print(f"data: {data.counts()} validation: {validation.counts()} held-out images {len(ev.images)} "
+          f"({time.perf_counter() - t0:.0f} s)", flush=True)
+
+    results: dict[str, dict] = {}
+    runs: dict[str, list] = {}
+    for variant in a.variants.split(","):
+        if variant == "random":
+            continue
+        for seed in (int(s) for s in a.seeds.split(",")):
+            cfg = make_config(a.preset, **{**overrides, **VARIANTS[variant], "seed": seed})
+            t = time.perf_counter()
+            res = train(data, cfg)
+            r = evaluate_features(embed(res.model, ev.images), ev)
+            r["validation"] = validation_retrieval(res.model, validation)
+            r["heads"] = head_metrics(res.model, validation, res.stats)
+            if a.grasp_trials and "grasp" in cfg["tasks"]:
+                r["heads"].update({f"trial_{k}": v for k, v in grasp_trial(res.model, cfg, a.grasp_trials, seed).items()})
+            r["train_s"] = time.perf_counter() - t
+            runs.setdefault(variant, []).append(r)
+            print(f"{variant} seed {seed}: held-out inst R@1 {r['instance']['recall@1']:.3f} mAP "
+                  f"{r['instance']['mAP']:.3f} | validation {r['validation']} | {r['train_s']:.0f} s", flush=True)
+        results[variant] = average_methods(runs[variant])
+        results[variant]["validation"] = {k: float(np.mean([r["validation"][k] for r in runs[variant]]))
+                                          for k in runs[variant][0]["validation"]}
+        results[variant]["heads"] = {k: float(np.mean([r["heads"][k] for r in runs[variant]]))
+                                     for k in runs[variant][0]["heads"] if isinstance(runs[variant][0]["heads"][k], float)}
+    base = evaluate_baselines(cfg0, ev)
+    results.update(base)
+    print(f"\n{'method':14} {'inst R@1':>22} {'inst mAP':>22} {'cat mAP':>22} {'probe':>6}  vs random: inst R@1 / mAP")
+    for name, r in results.items():
+        cells = [f"{r[lv][m]:.3f} [{r['intervals'][lv][m][0]:.3f},{r['intervals'][lv][m][1]:.3f}]"
+                 for lv, m in (("instance", "recall@1"), ("instance", "mAP"), ("category", "mAP"))]
+        probe = "-" if r.get("linear_probe_accuracy") is None else f"{r['linear_probe_accuracy']:.3f}"
+        vs = ""
+        if name != "random_init":
+            c = compare(r, results["random_init"])
+            vs = "  ".join(f"{c['instance'][m]['diff']:+.3f} [{c['instance'][m]['low']:+.3f},{c['instance'][m]['high']:+.3f}] "
+                           f"{c['instance'][m]['verdict']}" for m in ("recall@1", "mAP"))
+        print(f"{name:14} {cells[0]:>22} {cells[1]:>22} {cells[2]:>22} {probe:>6}  {vs}")
+        for extra in ("validation", "heads"):
+            if extra in r:
+                print(f"{'':14} {extra}: " + " ".join(f"{k} {v:.3f}" for k, v in r[extra].items()))
+    summary = {name: {"instance_R@1": r["instance"]["recall@1"], "instance_mAP": r["instance"]["mAP"],
+                      "category_mAP": r["category"]["mAP"], "intervals": r["intervals"],
+                      **({"validation": r["validation"]} if "validation" in r else {}),
+                      **({"heads": r["heads"]} if "heads" in r else {})} for name, r in results.items()}
+    summary["config"] = {k: cfg0[k] for k in ("preset", "stage1_iters", "stage2_cycles", "batch_size", "lr", "width")}
+    summary["comparisons"] = {n: compare(r, results["random_init"]) for n, r in results.items() if n != "random_init"}
+    print(json.dumps(summary, default=float))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,78 @@
+"""From stored records to training arrays: what becomes a positive pair, what is held out."""
+
+import hashlib
+from types import SimpleNamespace
+
+import cv2
+import numpy as np
+
+from workers.data import Sampler, augment
+from workers.dataset import eval_data, is_validation, training_data
+
+CFG = {"input_size": 57, "grasp_patch_px": 57}
+
+
+def _png(seed: int) -> tuple[str, bytes]:
+    img = np.random.default_rng(seed).integers(0, 255, (64, 64, 3), dtype=np.uint8)
+    data = cv2.imencode(".png", img)[1].tobytes()
+    return hashlib.sha256(data).hexdigest(), data
+
+
+def _records(object_ids):
+    """A push, a views record of 4 images and a grasp per object; blobs as a dict (it has .get)."""
+    rows, blobs, n = [], {}, 0
+
+    def images(k):
+        nonlocal n
+        out = []
+        for _ in range(k):
+            sha, data = _png(n)
+            blobs[sha] = data
+            out.append(SimpleNamespace(sha256=sha))
+            n += 1
+        return out
+
+    for oid in object_ids:
+        meta = {"category": oid.split("-")[0]}
+        rows.append(SimpleNamespace(id=f"p-{oid}", kind="push", object_id=oid, meta=meta, images=images(2),
+                                    x_start=0.0, y_start=0.1, x_final=0.2, y_final=0.1, z_height=0.01))
+        rows.append(SimpleNamespace(id=f"v-{oid}", kind="views", object_id=oid, meta=meta, images=images(4)))
+        rows.append(SimpleNamespace(id=f"g-{oid}", kind="grasp", object_id=oid, meta=meta, images=images(1),
+                                    u=32, v=32, angle_bin=3, success=True))
+    return rows, blobs
+
+
+def test_identity_positives_are_views_of_one_interaction_only():
+    objects = [f"box-{i:03d}" for i in range(12)]
+    rows, blobs = _records(objects)
+    train, val = training_data(rows, blobs, CFG)
+    n_val = sum(map(is_validation, objects))
+    assert 0 < n_val < len(objects)  # crc32 puts about one object in ten in validation
+    # push before/after are push examples, never identity positives: only views make groups
+    assert len(train.push_before) == len(objects) - n_val
+    assert len(train.identity_images) == 4 * (len(objects) - n_val)
+    assert np.bincount(train.identity_groups).tolist() == [4] * (len(objects) - n_val)
+    assert train.counts()["identity"] == 4 * (len(objects) - n_val)
+    # the auto-encoder sees every stored image once
+    assert len(train.ae_images) == 7 * (len(objects) - n_val)
+    # a sampled pair: half positives (same views record), half negatives (different records)
+    sampler = Sampler(train, {}, 16, seed=0)
+    a, b, y = sampler.identity_pairs(16)
+    same = train.identity_groups[a] == train.identity_groups[b]
+    assert (same == (y == 1)).all() and y.sum() == 0 and (a != b).all()
+
+
+def test_eval_data_labels_every_view_by_object_and_category():
+    rows, blobs = _records(["box-001", "box-002", "mug-001"])
+    ev = eval_data([r for r in rows if r.kind == "views"], blobs, CFG)
+    assert ev.images.shape == (12, 57, 57, 3)
+    assert ev.object_ids.tolist() == [0] * 4 + [1] * 4 + [2] * 4 and ev.categories.tolist() == [0] * 8 + [1] * 4
+    assert eval_data([], blobs, CFG) is None
+
+
+def test_augment_keeps_shape_and_type_and_changes_pixels():
+    imgs = np.random.default_rng(0).integers(0, 255, (8, 57, 57, 3), dtype=np.uint8)
+    out = augment(imgs, np.random.default_rng(1))
+    assert out.shape == imgs.shape and out.dtype == np.uint8 and not np.array_equal(out, imgs)
+    again = augment(imgs, np.random.default_rng(1))
+    assert np.array_equal(out, again)  # the sampler's generator decides: resumed runs stay identical
