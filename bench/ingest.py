@@ -54,9 +54,9 @@ def bench_storage(batch, data_dir: Path) -> float:
     import os
 
     os.environ["CURIOSITY_DATA_DIR"] = str(data_dir)
-    from service.blobs import make_blob_store
+    from service.storage.blobs import make_blob_store
     from service.config import get_settings
-    from service.db import Database
+    from service.storage.db import Database
     from service.ingest import ImagePart, Submission, ingest
     from service.records import parse_record
 

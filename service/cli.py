@@ -6,7 +6,7 @@ from typing import Annotated, Optional
 import typer
 
 from service.config import Settings, get_settings
-from service.db import Database
+from service.storage.db import Database
 
 app = typer.Typer(help="Curiosity: robots' interactions in, a learned visual representation out.",
                   no_args_is_help=True)
@@ -144,7 +144,7 @@ def worker(
 @db_app.command("upgrade")
 def db_upgrade(data_dir: DataDir = None, revision: str = "head"):
     """Apply migrations up to REVISION (production runs this once per release)."""
-    from service.db import upgrade
+    from service.storage.db import upgrade
 
     settings = settings_with(data_dir)
     upgrade(settings.resolved_database_url(), revision)
@@ -198,8 +198,8 @@ def blobs_sweep(
     dry_run: bool = False,
 ):
     """Delete blobs that no stored record refers to (left by a crash between blob and commit)."""
-    from service.blobs import make_blob_store
-    from service.sweep import sweep_orphans
+    from service.storage.blobs import make_blob_store
+    from service.storage.sweep import sweep_orphans
 
     settings = settings_with(data_dir)
     with _database(data_dir).session() as session:

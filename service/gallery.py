@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import faiss
 import numpy as np
 
-from service.blobs import BlobStore, sha256_hex
+from service.storage.blobs import BlobStore, sha256_hex
 
 
 def normalise(vectors: np.ndarray) -> np.ndarray:

@@ -13,11 +13,11 @@ from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from service.blobs import BlobStore, sha256_hex
-from service.db import Database
+from service.storage.blobs import BlobStore, sha256_hex
+from service.storage.db import Database
 from service.errors import ProblemError
 from service.images import ImageInfo, inspect_image
-from service.models import Blob, Interaction, InteractionImage, Object, Robot
+from service.storage.tables import Blob, Interaction, InteractionImage, Object, Robot
 from service.preprocess import angle_bin
 from service.records import RecordIn, check_images, content_hash, fit_poke_line, loads_strict, parse_record, utc
 

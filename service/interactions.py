@@ -5,9 +5,9 @@ from datetime import datetime
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from service.blobs import BlobStore
+from service.storage.blobs import BlobStore
 from service.errors import InvalidInput, NotFound
-from service.models import Blob, Interaction
+from service.storage.tables import Blob, Interaction
 from service.records import KINDS, iso, utc
 
 

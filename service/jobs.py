@@ -14,7 +14,7 @@ from sqlalchemy import func, insert, select, update
 from sqlalchemy.orm import Session
 
 from service.errors import Conflict, InvalidInput, NotFound
-from service.models import Interaction, Job, JobEvent, JobRecord, utcnow
+from service.storage.tables import Interaction, Job, JobEvent, JobRecord, utcnow
 from service.presets import PRESETS
 from service.records import invalid, iso
 

@@ -9,7 +9,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from service.errors import Forbidden, InvalidInput, NotFound, Unauthorized
-from service.models import ApiKey, utcnow
+from service.storage.tables import ApiKey, utcnow
 
 SCOPES = ("ingest", "train", "infer", "admin")
 

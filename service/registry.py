@@ -4,7 +4,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from service.errors import NotFound
-from service.models import TrainedModel, utcnow
+from service.storage.tables import TrainedModel, utcnow
 from service.records import iso
 
 

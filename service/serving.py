@@ -14,12 +14,12 @@ import numpy as np
 from sqlalchemy import select
 
 from service import registry
-from service.blobs import BlobStore
+from service.storage.blobs import BlobStore
 from service.config import Settings
 from service.errors import Unavailable
 from service.gallery import Gallery
 from service.inference import Engine, decode_rgb
-from service.models import Interaction, InteractionImage
+from service.storage.tables import Interaction, InteractionImage
 
 log = logging.getLogger("curiosity.serving")
 

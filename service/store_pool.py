@@ -33,8 +33,8 @@ def _start(write_lock) -> None:
     except (AttributeError, OSError):
         pass
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the API process decides when to stop
-    from service.blobs import make_blob_store
-    from service.db import Database
+    from service.storage.blobs import make_blob_store
+    from service.storage.db import Database
     from service.rpc import ingest as _rpc  # noqa: F401  (imported now, not by the first chunk)
 
     settings = get_settings().model_copy(update={"auto_migrate": False})  # the API process migrated

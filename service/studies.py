@@ -11,7 +11,7 @@ from sqlalchemy.orm import Session
 
 from service import jobs
 from service.errors import InvalidInput, NotFound
-from service.models import Job, Study, TrainedModel
+from service.storage.tables import Job, Study, TrainedModel
 
 ALL = ["grasp", "push", "poke", "identity"]
 VARIANTS = {

@@ -96,7 +96,7 @@ def server(tmp_path_factory, backend_env):
 @pytest.fixture(scope="module")
 def blob_store(server):
     """The server's blob store, opened from the test process to look inside it."""
-    from service.blobs import LocalBlobStore, S3BlobStore
+    from service.storage.blobs import LocalBlobStore, S3BlobStore
 
     url = server.env.get("CURIOSITY_BLOB_URL")
     if url is None:

@@ -9,8 +9,8 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from service import preprocess
-from service.blobs import BlobStore
-from service.models import Interaction, InteractionImage, TrainedModel
+from service.storage.blobs import BlobStore
+from service.storage.tables import Interaction, InteractionImage, TrainedModel
 from workers.train import load_model
 
 UNITS_PER_LAYER = 6

@@ -13,8 +13,8 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from service import preprocess
-from service.blobs import BlobStore
-from service.models import Interaction, JobRecord
+from service.storage.blobs import BlobStore
+from service.storage.tables import Interaction, JobRecord
 from workers.data import EvalData, TrainingData
 
 VALIDATION_SHARE = 10  # one object in ten is held out of training for the heads' validation metrics

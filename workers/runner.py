@@ -13,10 +13,10 @@ import traceback
 import uuid
 
 from service import jobs, registry, studies
-from service.blobs import BlobStore, make_blob_store, sha256_hex
+from service.storage.blobs import BlobStore, make_blob_store, sha256_hex
 from service.config import get_settings
-from service.db import Database
-from service.models import TrainedModel
+from service.storage.db import Database
+from service.storage.tables import TrainedModel
 from service.presets import make_config
 
 log = logging.getLogger("curiosity.worker")
@@ -228,7 +228,7 @@ def _index(db, blobs, lease, job_id: str, config: dict) -> str:
 
     from service.gallery import Gallery, build_index, normalise
     from service.inference import Engine, decode_rgb
-    from service.models import Interaction, InteractionImage
+    from service.storage.tables import Interaction, InteractionImage
 
     settings = get_settings()
     with db.session() as session:

@@ -5,9 +5,9 @@ from fastapi import FastAPI
 from service.api import problems
 from service.api.middleware import BodyLimit, RequestTimer
 from service.api.routes import dashboard, health, inference, interactions, jobs, models
-from service.blobs import BlobStore, make_blob_store
+from service.storage.blobs import BlobStore, make_blob_store
 from service.config import Settings, get_settings
-from service.db import Database
+from service.storage.db import Database
 from service.serving import ModelServer
 from service.store_pool import StorePool
 

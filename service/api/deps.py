@@ -9,9 +9,9 @@ from typing import Annotated
 from fastapi import Depends, Header, Request
 from sqlalchemy.orm import Session
 
-from service.blobs import BlobStore
+from service.storage.blobs import BlobStore
 from service.config import Settings
-from service.db import Database
+from service.storage.db import Database
 from service.keys import Principal, authenticate
 from service.store_pool import StorePool
 

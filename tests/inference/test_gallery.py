@@ -45,7 +45,7 @@ def test_harder_data_gets_more_lists():
 
 
 def test_the_tuned_nprobe_persists(tmp_path):
-    from service.blobs import LocalBlobStore
+    from service.storage.blobs import LocalBlobStore
 
     x = clustered(12_000, 16, 100, 0.5, 5)
     index = build_index(x, ann_threshold=10_000)

@@ -2,7 +2,7 @@
 
 import pytest
 
-from service.blobs import LocalBlobStore, S3BlobStore, sha256_hex
+from service.storage.blobs import LocalBlobStore, S3BlobStore, sha256_hex
 
 
 @pytest.fixture(params=["local", "s3"])

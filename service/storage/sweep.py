@@ -4,8 +4,8 @@ lost in a race). Content addressing makes them harmless; this reclaims their spa
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from service.blobs import BlobStore
-from service.models import Blob, InteractionImage, Job, TrainedModel
+from service.storage.blobs import BlobStore
+from service.storage.tables import Blob, InteractionImage, Job, TrainedModel
 
 
 def sweep_orphans(session: Session, blobs: BlobStore, *, grace_s: float = 3600, dry_run: bool = False) -> list[str]:
