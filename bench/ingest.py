@@ -57,8 +57,8 @@ def bench_storage(batch, data_dir: Path) -> float:
     from service.storage.blobs import make_blob_store
     from service.config import get_settings
     from service.storage.db import Database
-    from service.ingest import ImagePart, Submission, ingest
-    from service.records import parse_record
+    from service.interactions.ingest import ImagePart, Submission, ingest
+    from service.interactions.schema import parse_record
 
     settings = get_settings()
     db, blobs = Database(settings), make_blob_store(settings)

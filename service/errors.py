@@ -1,6 +1,8 @@
 """Domain errors. Each names the problem (and the field, where there is one); REST turns them into
 application/problem+json with their status, gRPC into a status code or a per-record ack."""
 
+from pydantic import ValidationError
+
 
 class ProblemError(Exception):
     status = 400
@@ -58,3 +60,15 @@ class Forbidden(ProblemError):
 class Unavailable(ProblemError):
     status = 503
     title = "Service unavailable"
+
+
+def _field_name(loc: tuple) -> str:
+    return ".".join(str(p) for p in loc) or "record"
+
+
+def invalid(e: ValidationError, default_field: str = "record") -> InvalidInput:
+    """A pydantic error as InvalidInput naming each bad field (the input is never echoed)."""
+    errors = [{"field": _field_name(err["loc"]) if err["loc"] else default_field, "message": err["msg"]}
+              for err in e.errors()]
+    detail = "; ".join(f"{err['field']}: {err['message']}" for err in errors)
+    return InvalidInput(detail, field=errors[0]["field"], errors=errors)

@@ -13,8 +13,6 @@ import onnxruntime as ort
 
 from service import preprocess
 from service.errors import InvalidInput
-from service.images import decode as decode_bgr
-from service.images import inspect_image
 
 TOP_GRASPS = 5
 
@@ -37,12 +35,6 @@ def _meta(session: ort.InferenceSession) -> dict:
         except ValueError:
             out[key] = value
     return out
-
-
-def decode_rgb(data: bytes, field: str = "image") -> np.ndarray:
-    """Checked like an ingested image (type, size, pixel limit), as RGB uint8."""
-    inspect_image(data, field)
-    return cv2.cvtColor(decode_bgr(data, field), cv2.COLOR_BGR2RGB)
 
 
 @dataclass

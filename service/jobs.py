@@ -14,9 +14,10 @@ from sqlalchemy import func, insert, select, update
 from sqlalchemy.orm import Session
 
 from service.errors import Conflict, InvalidInput, NotFound
-from service.storage.tables import Interaction, Job, JobEvent, JobRecord, utcnow
+from service.storage.tables import Interaction, Job, JobEvent, JobRecord
+from service.timestamps import iso, utcnow
 from service.presets import PRESETS
-from service.records import invalid, iso
+from service.errors import invalid
 
 QUEUED, RUNNING, SUCCEEDED, FAILED, CANCELED = "queued", "running", "succeeded", "failed", "canceled"
 TERMINAL = (SUCCEEDED, FAILED, CANCELED)

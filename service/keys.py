@@ -9,7 +9,8 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from service.errors import Forbidden, InvalidInput, NotFound, Unauthorized
-from service.storage.tables import ApiKey, utcnow
+from service.storage.tables import ApiKey
+from service.timestamps import utcnow
 
 SCOPES = ("ingest", "train", "infer", "admin")
 

@@ -1,9 +1,9 @@
 """Image preprocessing shared by training (workers) and inference (the API): numpy + cv2 only.
 
-Training and serving must see pixels the same way, so decode, resize, crop and normalise live
-here once. Images are RGB uint8 HxWx3 everywhere; network input is float32 NCHW, normalised
-with the constants below (they travel in the ONNX metadata too). No torch import: the API
-process imports this module.
+Training and serving must see pixels the same way, so resize, crop and normalize live here once
+(decoding lives once too, in service/interactions/images.py: `decode`). Images are RGB uint8
+HxWx3 everywhere; network input is float32 NCHW, normalized with the constants below (they
+travel in the ONNX metadata too). No torch import: the API process imports this module.
 """
 
 from __future__ import annotations
@@ -13,19 +13,10 @@ import math
 import cv2
 import numpy as np
 
-# ImageNet channel statistics (RGB, on 0..1 pixels): a fixed, documented normalisation.
+# ImageNet channel statistics (RGB, on 0..1 pixels): a fixed, documented normalization.
 MEAN = (0.485, 0.456, 0.406)
 STD = (0.229, 0.224, 0.225)
 ANGLE_BINS = 18  # grasp angles in 10-degree bins over [0, 180)
-
-
-def decode_image(data: bytes) -> np.ndarray:
-    """Encoded bytes (PNG, JPEG, ...) -> RGB uint8 HxWx3. Raises ValueError if not an image."""
-    buf = np.frombuffer(data, dtype=np.uint8)
-    img = cv2.imdecode(buf, cv2.IMREAD_COLOR) if buf.size else None
-    if img is None:
-        raise ValueError("not a decodable image")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
 def resize(img: np.ndarray, size: int | tuple[int, int]) -> np.ndarray:

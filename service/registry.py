@@ -4,8 +4,8 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from service.errors import NotFound
-from service.storage.tables import TrainedModel, utcnow
-from service.records import iso
+from service.storage.tables import TrainedModel
+from service.timestamps import iso, utcnow
 
 
 def promoted(session: Session) -> TrainedModel | None:

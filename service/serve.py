@@ -1,5 +1,5 @@
 """`curiosity serve`: REST (uvicorn) and gRPC in one process, one event loop, one set of parts;
-beside them the reaper, the store processes of gRPC streams (service.store_pool) and one worker
+beside them the reaper, the store processes of gRPC streams (service.interactions.group_commit) and one worker
 process (torch lives there, never in this process)."""
 
 import asyncio

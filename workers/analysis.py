@@ -9,6 +9,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from service import preprocess
+from service.interactions.images import decode
 from service.storage.blobs import BlobStore
 from service.storage.tables import Interaction, InteractionImage, TrainedModel
 from workers.train import load_model
@@ -51,7 +52,7 @@ def analyse(session: Session, blobs: BlobStore, row: TrainedModel, limit: int = 
     if not images:
         raise ValueError("no stored images to analyse")
     shas = [r.sha256 for r in images]
-    originals = [preprocess.decode_image(blobs.get(s)) for s in shas]
+    originals = [decode(blobs.get(s), stored=True) for s in shas]
     batch = torch.from_numpy(preprocess.normalize(np.stack([preprocess.to_input(im, size) for im in originals])))
     maps = {"conv4": [], "conv5": []}
     for start in range(0, len(batch), 32):

@@ -13,6 +13,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from service import preprocess
+from service.interactions.images import decode
 from service.storage.blobs import BlobStore
 from service.storage.tables import Interaction, JobRecord
 from workers.data import EvalData, TrainingData
@@ -37,7 +38,7 @@ class _Builder:
         self.groups = 0
 
     def image(self, sha: str) -> np.ndarray:
-        return preprocess.decode_image(self.blobs.get(sha))
+        return decode(self.blobs.get(sha), stored=True)
 
     def add(self, row: Interaction) -> None:
         L, S, shas = self.lists, self.size, [link.sha256 for link in row.images]
@@ -104,7 +105,7 @@ def load_eval_data(session: Session, blobs: BlobStore, cfg: dict) -> EvalData | 
         obj = object_index.setdefault(row.object_id or row.id, len(object_index))
         cat = category_index.setdefault(str(row.meta.get("category", "unknown")), len(category_index))
         for link in row.images:
-            images.append(preprocess.to_input(preprocess.decode_image(blobs.get(link.sha256)), cfg["input_size"]))
+            images.append(preprocess.to_input(decode(blobs.get(link.sha256), stored=True), cfg["input_size"]))
             objects.append(obj)
             categories.append(cat)
             views.append(per_object[obj])

@@ -9,7 +9,7 @@ from service.storage.blobs import BlobStore, make_blob_store
 from service.config import Settings, get_settings
 from service.storage.db import Database
 from service.serving import ModelServer
-from service.store_pool import StorePool
+from service.interactions.group_commit import StorePool
 
 
 def create_app(settings: Settings | None = None, db: Database | None = None, blobs: BlobStore | None = None) -> FastAPI:

@@ -13,7 +13,7 @@ from service.storage.blobs import BlobStore
 from service.config import Settings
 from service.storage.db import Database
 from service.keys import Principal, authenticate
-from service.store_pool import StorePool
+from service.interactions.group_commit import StorePool
 
 
 async def get_db(request: Request) -> Database:

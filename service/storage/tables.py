@@ -1,6 +1,6 @@
 """The database schema: SQLAlchemy 2 models. Alembic revisions under migrations/ follow these."""
 
-from datetime import datetime, timezone
+from datetime import datetime
 
 from sqlalchemy import (
     JSON,
@@ -17,6 +17,8 @@ from sqlalchemy import (
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
+from service.timestamps import utcnow
+
 # Stable constraint names so that migrations generated on SQLite and PostgreSQL agree.
 NAMING = {
     "ix": "ix_%(column_0_label)s",
@@ -29,10 +31,6 @@ NAMING = {
 
 # 64-bit on PostgreSQL; SQLite autoincrements only an INTEGER primary key
 SeqInt = BigInteger().with_variant(Integer, "sqlite")
-
-
-def utcnow() -> datetime:
-    return datetime.now(timezone.utc)
 
 
 class Base(DeclarativeBase):

@@ -136,7 +136,7 @@ def test_split_keeps_eval_objects_out_of_training(world):
 @pytest.mark.parametrize("kind,roles", [("grasp", ["image"]), ("push", ["image_before", "image_after"]),
                                         ("poke", ["image"]), ("views", ["view"] * 8), ("eval", ["view"] * 3)])
 def test_records_follow_the_wire_contract(world, kind, roles):
-    from service.records import check_images, parse_record  # the server's own schema
+    from service.interactions.schema import check_images, parse_record  # the server's own schema
 
     r = collect(world, SimConfig(seed=2, width=160, height=128, n_eval_views=3), Task(kind, 0))
     doc = json.loads(r.json_bytes())

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from service.errors import InvalidInput
-from service.images import inspect_image
+from service.interactions.images import inspect_image
 
 from tests.support import png
 

@@ -50,7 +50,7 @@ async def post_embed(request: Request, settings: SettingsDep, normalize: bool = 
 async def post_retrieve(request: Request, settings: SettingsDep, k: Annotated[int | None, Query()] = None):
     content_type = request.headers.get("content-type", "")
     if content_type.startswith("application/json"):
-        from service.records import loads_strict
+        from service.interactions.schema import loads_strict
 
         body = loads_strict(await request.body(), "body")
         if not isinstance(body, dict) or "embedding" not in body:

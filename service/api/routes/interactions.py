@@ -7,11 +7,11 @@ from fastapi import APIRouter, Query, Request, Response
 from fastapi.responses import JSONResponse
 from starlette.datastructures import UploadFile
 
-from service import ingest as ingest_domain
-from service import interactions
+from service.interactions import ingest as ingest_domain
+from service.interactions import queries
 from service.api.deps import BlobsDep, ReadSessionDep, SettingsDep, StoreDep, require
-from service.errors import Conflict, InvalidInput, UnsupportedMediaType
-from service.ingest import ImagePart, Submission
+from service.errors import InvalidInput, UnsupportedMediaType
+from service.interactions.ingest import ImagePart, Submission
 
 router = APIRouter(tags=["interactions"])
 
@@ -58,10 +58,8 @@ async def read_submission(request: Request, max_images: int) -> Submission:
 async def post_interaction(request: Request, store: StoreDep, settings: SettingsDep):
     submission = await read_submission(request, settings.max_images_per_record)
     outcome = await store.submit(submission)  # checked and stored in a store process
-    if outcome.status == ingest_domain.INVALID:
+    if outcome.error is not None:  # invalid (4xx naming the field) or a conflict (409)
         raise outcome.error
-    if outcome.status == ingest_domain.CONFLICT:
-        raise Conflict(f"id: interaction {outcome.id} was stored before with other content", field="id")
     status = 201 if outcome.status == ingest_domain.CREATED else 200
     return JSONResponse({"id": outcome.id, "status": outcome.status}, status_code=status)
 
@@ -80,23 +78,23 @@ def get_interactions(
 ):
     if limit > settings.max_page_size:
         raise InvalidInput(f"limit: at most {settings.max_page_size}", field="limit")
-    return interactions.list_interactions(
+    return queries.list_interactions(
         session, kind=kind, robot_id=robot_id, object_id=object_id, since=since, until=until, cursor=cursor, limit=limit
     )
 
 
 @router.get("/interactions/{interaction_id}", dependencies=[require("ingest")])
 def get_interaction(session: ReadSessionDep, interaction_id: str):
-    return interactions.get_interaction(session, interaction_id)
+    return queries.get_interaction(session, interaction_id)
 
 
 @router.get("/blobs/{sha256}", dependencies=[require("ingest")], response_class=Response)
 def get_blob(session: ReadSessionDep, blobs: BlobsDep, sha256: str):
-    data, content_type = interactions.read_blob(session, blobs, sha256)
+    data, content_type = queries.read_blob(session, blobs, sha256)
     return Response(data, media_type=content_type, headers={"Cache-Control": "public, max-age=31536000, immutable"})
 
 
 @router.get("/stats", dependencies=[require("ingest")])
 def get_stats(session: ReadSessionDep):
-    return interactions.stats(session)
+    return queries.stats(session)
 

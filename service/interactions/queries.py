@@ -8,7 +8,8 @@ from sqlalchemy.orm import Session
 from service.storage.blobs import BlobStore
 from service.errors import InvalidInput, NotFound
 from service.storage.tables import Blob, Interaction
-from service.records import KINDS, iso, utc
+from service.interactions.schema import KINDS
+from service.timestamps import iso, utc
 
 
 def to_dict(row: Interaction, with_images: bool = True) -> dict:

@@ -15,11 +15,12 @@ from sqlalchemy.orm import Session
 
 from service.storage.blobs import BlobStore, sha256_hex
 from service.storage.db import Database
-from service.errors import ProblemError
-from service.images import ImageInfo, inspect_image
+from service.errors import Conflict, ProblemError
+from service.interactions.images import ImageInfo, inspect_image
 from service.storage.tables import Blob, Interaction, InteractionImage, Object, Robot
 from service.preprocess import angle_bin
-from service.records import RecordIn, check_images, content_hash, fit_poke_line, loads_strict, parse_record, utc
+from service.interactions.schema import RecordIn, check_images, content_hash, fit_poke_line, loads_strict, parse_record
+from service.timestamps import utc
 
 CREATED, DUPLICATE, CONFLICT, INVALID = "created", "duplicate", "conflict", "invalid"
 # robot and object ids known to be stored, per database (they are never deleted): a batch from
@@ -112,7 +113,11 @@ def _stored_hashes(session: Session, ids: list[str]) -> dict[str, str]:
 
 
 def _replay(stored_hash: str, sub: Submission) -> Outcome:
-    return Outcome(sub.id, DUPLICATE if stored_hash == sub.digest else CONFLICT)
+    """An id stored before: a duplicate if the content matches, else a conflict (409 / CONFLICT),
+    with the one text both transports answer."""
+    if stored_hash == sub.digest:
+        return Outcome(sub.id, DUPLICATE)
+    return Outcome(sub.id, CONFLICT, Conflict(f"id: interaction {sub.id} was stored before with other content", field="id"))
 
 
 def ingest(db: Database, blobs: BlobStore, submissions: list[Submission]) -> list[Outcome]:

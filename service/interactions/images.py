@@ -185,14 +185,14 @@ def inspect_image(data: bytes, field: str = "image") -> ImageInfo:
         except (ValueError, struct.error) as e:
             raise InvalidInput(f"{field}: {content_type} is {e}", field=field) from None
     else:
-        decoded = decode(data, field)
+        decoded = _imdecode(data, field)
         if decoded.shape[1] != width or decoded.shape[0] != height:
             raise InvalidInput(f"{field}: corrupt image (header and pixels disagree)", field=field)
     return ImageInfo(content_type, width, height)
 
 
-def decode(data: bytes, field: str = "image") -> np.ndarray:
-    """Decode to an HxWx3 BGR uint8 array (OpenCV's order)."""
+def _imdecode(data: bytes, field: str) -> np.ndarray:
+    """OpenCV's decode, HxWx3 BGR uint8; InvalidInput if the bytes do not decode."""
     try:
         image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     except cv2.error as e:
@@ -200,3 +200,12 @@ def decode(data: bytes, field: str = "image") -> np.ndarray:
     if image is None:
         raise InvalidInput(f"{field}: corrupt image (it does not decode)", field=field)
     return image
+
+
+def decode(data: bytes, field: str = "image", *, stored: bool = False) -> np.ndarray:
+    """The one image decoder of training, serving and the index job: PNG or JPEG bytes -> RGB uint8
+    HxWx3 (the order the network sees). Checked first as an ingested image is (type, size, pixel
+    limit) unless `stored`: blobs were checked whole when they were ingested."""
+    if not stored:
+        inspect_image(data, field)
+    return cv2.cvtColor(_imdecode(data, field), cv2.COLOR_BGR2RGB)

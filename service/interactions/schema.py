@@ -3,7 +3,7 @@
 import hashlib
 import json
 import math
-from datetime import datetime, timezone
+from datetime import timezone
 from typing import Annotated, Any, Literal
 from uuid import UUID
 
@@ -11,7 +11,7 @@ import numpy as np
 from pydantic import AwareDatetime, BaseModel, ConfigDict, Field, StringConstraints, ValidationError, model_validator
 
 from service.config import get_settings
-from service.errors import InvalidInput, PayloadTooLarge
+from service.errors import InvalidInput, PayloadTooLarge, invalid
 
 KINDS = ("grasp", "push", "poke", "views")
 
@@ -91,10 +91,6 @@ def loads_strict(text: str | bytes, field: str = "record") -> Any:
         raise InvalidInput(f"{field}: not valid JSON ({e})", field=field) from None
 
 
-def _field_name(loc: tuple) -> str:
-    return ".".join(str(p) for p in loc) or "record"
-
-
 def parse_record(data: Any) -> RecordIn:
     """Validate a decoded record; InvalidInput naming each bad field (the input is never echoed)."""
     if not isinstance(data, dict):
@@ -159,21 +155,3 @@ def content_hash(record: RecordIn, image_hashes: list[tuple[str, str]]) -> str:
     body["captured_at"] = record.captured_at.astimezone(timezone.utc).isoformat()
     canonical = json.dumps({"record": body, "images": image_hashes}, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(canonical.encode()).hexdigest()
-
-
-def iso(dt: datetime | None) -> str | None:
-    """How every answer writes a time: RFC 3339 in UTC with a Z."""
-    return utc(dt).isoformat().replace("+00:00", "Z") if dt else None
-
-
-def invalid(e: ValidationError, default_field: str = "record") -> InvalidInput:
-    """A pydantic error as InvalidInput naming each bad field (the input is never echoed)."""
-    errors = [{"field": _field_name(err["loc"]) if err["loc"] else default_field, "message": err["msg"]}
-              for err in e.errors()]
-    detail = "; ".join(f"{err['field']}: {err['message']}" for err in errors)
-    return InvalidInput(detail, field=errors[0]["field"], errors=errors)
-
-
-def utc(dt: datetime) -> datetime:
-    """Aware UTC; a naive value (SQLite returns them) is taken as UTC already."""
-    return dt.replace(tzinfo=timezone.utc) if dt.tzinfo is None else dt.astimezone(timezone.utc)

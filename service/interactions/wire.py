@@ -1,0 +1,47 @@
+"""The gRPC form of a record (`curiosity.v1.Record`) as a submission: the same dict the REST record
+part holds, checked by the same code. Store processes call `from_wire` on the bytes a stream sent,
+so the API process never parses them (and group commit never imports a transport)."""
+
+from datetime import timezone
+
+from google.protobuf.message import DecodeError
+
+from curiosity.v1 import ingest_pb2 as pb
+from service.errors import InvalidInput, ProblemError
+from service.interactions.ingest import ImagePart, Submission
+from service.interactions.schema import loads_strict, parse_record
+
+
+def to_submission(msg: pb.Record) -> Submission:
+    """The proto record as the same dict the REST record part holds, checked by the same code."""
+    images = [ImagePart(role=img.role, data=img.data) for img in msg.images]
+    try:
+        kind = msg.WhichOneof("kind")
+        if kind is None:
+            raise InvalidInput("kind: the record sets none of grasp, push, poke, views", field="kind")
+        data = {"id": msg.id, "kind": kind, "robot_id": msg.robot_id, "meta": loads_strict(msg.meta_json or "{}", "meta_json")}
+        if msg.HasField("object_id"):
+            data["object_id"] = msg.object_id
+        if msg.HasField("captured_at"):
+            data["captured_at"] = msg.captured_at.ToDatetime(tzinfo=timezone.utc)
+        if kind == "grasp":
+            g = msg.grasp
+            data["grasp"] = {"u": g.u, "v": g.v, "theta_deg": g.theta_deg, "success": g.success}
+        elif kind == "push":
+            p = msg.push
+            data["push"] = {k: getattr(p, k) for k in ("x_start", "y_start", "x_final", "y_final", "z_height")}
+        elif kind == "poke":
+            data["poke"] = {"series": [(pt.t, pt.reading) for pt in msg.poke.series]}
+        return Submission(record=parse_record(data), images=images)
+    except ProblemError as e:
+        return Submission(record=None, images=images, error=e)
+
+
+def from_wire(raw: bytes) -> Submission:
+    try:
+        msg = pb.Record.FromString(raw)
+    except DecodeError:
+        return Submission(record=None, error=InvalidInput("record: not a curiosity.v1.Record message", field="record"))
+    submission = to_submission(msg)
+    submission.claimed_id = msg.id
+    return submission

@@ -1,0 +1,17 @@
+"""Times as the service stores and writes them: aware UTC, RFC 3339 with a Z."""
+
+from datetime import datetime, timezone
+
+
+def utcnow() -> datetime:
+    return datetime.now(timezone.utc)
+
+
+def utc(dt: datetime) -> datetime:
+    """Aware UTC; a naive value (SQLite returns them) is taken as UTC already."""
+    return dt.replace(tzinfo=timezone.utc) if dt.tzinfo is None else dt.astimezone(timezone.utc)
+
+
+def iso(dt: datetime | None) -> str | None:
+    """How every answer writes a time: RFC 3339 in UTC with a Z."""
+    return utc(dt).isoformat().replace("+00:00", "Z") if dt else None
