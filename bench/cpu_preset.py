@@ -13,7 +13,7 @@ import time
 import numpy as np
 
 from workers import evaluate, synthetic
-from service.presets import make_config
+from service.jobs.presets import make_config
 from workers.train import train
 
 

@@ -25,7 +25,7 @@ from common import emit, fmt_table, median, scene  # noqa: E402  (puts the repo 
 from service import preprocess
 from service.config import Settings
 from service.inference import Engine
-from service.presets import make_config
+from service.jobs.presets import make_config
 from workers.export import export_models
 from workers.network import build_model
 

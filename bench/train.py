@@ -23,7 +23,7 @@ import torch
 from workers import synthetic
 from workers.data import standardise, target_stats, to_tensor
 from workers.network import build_model
-from service.presets import make_config
+from service.jobs.presets import make_config
 from workers.train import HEADED, rmsprop, stage1_params, task_loss, train
 
 TASKS = ["grasp", "push", "poke", "identity"]

@@ -89,7 +89,7 @@ def study(
     stage2_cycles: Annotated[Optional[int], typer.Option()] = None,
     batch_size: Annotated[Optional[int], typer.Option()] = None,
     seed: Annotated[Optional[int], typer.Option()] = None,
-    variants: Annotated[Optional[str], typer.Option(help="Comma-separated; default all (see service/studies.py)")] = None,
+    variants: Annotated[Optional[str], typer.Option(help="Comma-separated; default all (see service/jobs/studies.py)")] = None,
     out: Annotated[Path, typer.Option(help="Where study.md and study.csv are written")] = Path("."),
 ):
     """Run the paper's comparison (POST /jobs/study) and write its table as Markdown and CSV."""

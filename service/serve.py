@@ -11,10 +11,10 @@ import sys
 
 import uvicorn
 
-from service import jobs
+from service.jobs import lifecycle as jobs
 from service.api.app import create_app
 from service.config import Settings
-from service.queue import send_job
+from service.jobs.broker import send_job
 from service.rpc.server import build_server, mark_serving
 
 log = logging.getLogger("curiosity.serve")

@@ -1,5 +1,5 @@
 """Running one job: claim it, keep its lease, train (resuming from its checkpoint), evaluate,
-export, and record the model. Every write goes through service.jobs, so the job row always says
+export, and record the model. Every write goes through service.jobs.lifecycle, so the job row always says
 where the job stands."""
 
 import json
@@ -12,12 +12,14 @@ import time
 import traceback
 import uuid
 
-from service import jobs, registry, studies
+from service import registry
+from service.jobs import lifecycle as jobs
+from service.jobs import studies
 from service.storage.blobs import BlobStore, make_blob_store, sha256_hex
 from service.config import get_settings
 from service.storage.db import Database
 from service.storage.tables import TrainedModel
-from service.presets import make_config
+from service.jobs.presets import make_config
 
 log = logging.getLogger("curiosity.worker")
 

@@ -1,6 +1,6 @@
 """Celery tasks: thin, ids in, the work in workers.runner."""
 
-from service.queue import RUN_JOB
+from service.jobs.broker import RUN_JOB
 from workers.app import app
 
 

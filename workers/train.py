@@ -25,7 +25,7 @@ import torch.nn.functional as F
 
 from workers.data import Sampler, TrainingData, target_stats
 from workers.network import CuriousNet, build_model
-from service.presets import validate
+from service.jobs.presets import validate
 
 HEADED = ("grasp", "push", "poke", "autoencoder")  # identity's loss sits on the root's fc7
 CHECKPOINT_FORMAT = 1

@@ -137,14 +137,14 @@ class ApiKey(Base):
 
 
 class Job(Base):
-    """A training or evaluation job. This row, not the broker, is the record of what must run:
+    """A job a worker runs (training, evaluation, indexing, analysis). This row, not the broker, is the record of what must run:
     a worker claims it by a conditional update, heartbeats while it runs, and checkpoints."""
 
     __tablename__ = "jobs"
     __table_args__ = (Index("ix_jobs_status_heartbeat", "status", "heartbeat_at"),)
 
     id: Mapped[str] = mapped_column(String(36), primary_key=True)
-    kind: Mapped[str] = mapped_column(String(16))  # train | evaluate | study
+    kind: Mapped[str] = mapped_column(String(16))  # train | evaluate | index | analysis (jobs.lifecycle.KINDS)
     status: Mapped[str] = mapped_column(String(16), default="queued")
     config: Mapped[dict] = mapped_column(JSON)
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)

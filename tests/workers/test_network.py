@@ -5,7 +5,7 @@ from torch.testing import assert_close
 
 from workers.data import to_tensor
 from workers.network import build_model, grasp_geometry, spatial_sizes
-from service.presets import make_config
+from service.jobs.presets import make_config
 
 
 def _inputs():

@@ -7,7 +7,7 @@ from torch.optim.optimizer import register_optimizer_step_post_hook
 
 from workers.data import Sampler, target_stats
 from workers.network import build_model
-from service.presets import make_config
+from service.jobs.presets import make_config
 from workers.train import TrainingCancelled, load_model, task_loss, train
 
 TASKS = ["grasp", "push", "poke", "identity"]

@@ -9,20 +9,20 @@ from fastapi.responses import JSONResponse, PlainTextResponse
 from sse_starlette.sse import EventSourceResponse
 from starlette.concurrency import run_in_threadpool
 
-from service import jobs, registry, studies
-from service.errors import Conflict
+from service import registry
 from service.api.deps import ReadSessionDep, SessionDep, SettingsDep, require
-from service.queue import send_job
+from service.errors import Conflict
+from service.jobs import lifecycle as jobs
+from service.jobs import studies
+from service.jobs.presets import PAPER_TASKS
 
 router = APIRouter(tags=["jobs"])
 
-TRAIN_EXAMPLE = {"preset": "cpu", "tasks": ["grasp", "push", "poke", "identity"], "stage1_iters": 300,
+TRAIN_EXAMPLE = {"preset": "cpu", "tasks": list(PAPER_TASKS), "stage1_iters": 300,
                  "stage2_cycles": 150, "batch_size": 32, "seed": 0, "evaluate": True}
 
 
-def _start(session, settings, kind: str, config: dict) -> JSONResponse:
-    job = jobs.create_job(session, kind=kind, config=config)
-    send_job(settings, job.id)
+def _accepted(job) -> JSONResponse:
     return JSONResponse({"job_id": job.id, "status": job.status}, status_code=202,
                         headers={"Location": f"/jobs/{job.id}"})
 
@@ -31,16 +31,14 @@ def _start(session, settings, kind: str, config: dict) -> JSONResponse:
              summary="Train a model on the stored interactions (every field optional)")
 def post_train(session: SessionDep, settings: SettingsDep,
                body: Annotated[dict[str, Any], Body(openapi_examples={"cpu": {"value": TRAIN_EXAMPLE}})] = None):
-    return _start(session, settings, "train", jobs.parse_train_config(session, body or {}))
+    return _accepted(jobs.start_job(session, settings, kind="train", config=jobs.parse_train_config(session, body or {})))
 
 
 @router.post("/jobs/study", status_code=202, dependencies=[require("train")],
              summary="The paper's comparison: one training job per variant (all tasks, identity only, "
                      "auto-encoder, each 'except one task'), compiled into one table when the last ends")
 def post_study(session: SessionDep, settings: SettingsDep, body: Annotated[dict[str, Any], Body()] = None):
-    study, created = studies.create_study(session, body or {})
-    for job in created:
-        send_job(settings, job.id)
+    study = studies.start_study(session, settings, body or {})
     return JSONResponse({"study_id": study.id, "jobs": study.jobs}, status_code=202,
                         headers={"Location": f"/studies/{study.id}"})
 
@@ -65,7 +63,7 @@ def get_study_table(session: ReadSessionDep, study_id: str, format: Annotated[st
              summary="Evaluate a trained model on the held-out objects")
 def post_evaluate(session: SessionDep, settings: SettingsDep, body: jobs.EvaluateJobIn):
     registry.get_model(session, body.model_id)
-    return _start(session, settings, "evaluate", {"model_id": body.model_id})
+    return _accepted(jobs.start_job(session, settings, kind="evaluate", config={"model_id": body.model_id}))
 
 
 @router.get("/jobs", dependencies=[require("train")])

@@ -3,9 +3,9 @@
 from fastapi import APIRouter, Request, Response
 from fastapi.responses import JSONResponse
 
-from service import jobs, registry
-from service.api.deps import ReadSessionDep, BlobsDep, SessionDep, SettingsDep, require
-from service.queue import send_job
+from service import registry
+from service.api.deps import BlobsDep, ReadSessionDep, SessionDep, SettingsDep, require
+from service.jobs import lifecycle as jobs
 
 router = APIRouter(tags=["models"])
 
@@ -28,19 +28,13 @@ def get_artifact(session: ReadSessionDep, blobs: BlobsDep, model_id: str, name: 
                     headers={"Content-Disposition": f'attachment; filename="{name}"'})
 
 
-def _start_job(session, settings, kind: str, model_id: str):
-    job = jobs.create_job(session, kind=kind, config={"model_id": model_id})
-    send_job(settings, job.id)
-    return job
-
-
 @router.post("/models/{model_id}/promote", dependencies=[require("train")],
              summary="Serve this model from every API process; its retrieval index is built by a worker")
 async def post_promote(request: Request, session: SessionDep, settings: SettingsDep, model_id: str):
     model = registry.promote(session, model_id)
     body = {"id": model.id, "promoted_at": registry.to_dict(model, model.id)["promoted_at"], "index_job_id": None}
     if not model.gallery:
-        body["index_job_id"] = _start_job(session, settings, "index", model.id).id
+        body["index_job_id"] = jobs.start_job(session, settings, kind="index", config={"model_id": model.id}).id
     request.app.state.models.wake()
     return body
 
@@ -59,5 +53,5 @@ def get_analysis(session: ReadSessionDep, model_id: str):
 @router.post("/models/{model_id}/analysis", status_code=202, dependencies=[require("train")])
 def post_analysis(session: SessionDep, settings: SettingsDep, model_id: str):
     registry.get_model(session, model_id)
-    job = _start_job(session, settings, "analysis", model_id)
+    job = jobs.start_job(session, settings, kind="analysis", config={"model_id": model_id})
     return JSONResponse({"job_id": job.id}, status_code=202)

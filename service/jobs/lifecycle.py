@@ -16,12 +16,15 @@ from sqlalchemy.orm import Session
 from service.errors import Conflict, InvalidInput, NotFound
 from service.storage.tables import Interaction, Job, JobEvent, JobRecord
 from service.timestamps import iso, utcnow
-from service.presets import PRESETS
+from service.config import Settings
+from service.jobs.broker import send_job
+from service.jobs.presets import PRESETS, TASK_KINDS, TASKS
 from service.errors import invalid
 
 QUEUED, RUNNING, SUCCEEDED, FAILED, CANCELED = "queued", "running", "succeeded", "failed", "canceled"
 TERMINAL = (SUCCEEDED, FAILED, CANCELED)
-Task = Literal["grasp", "push", "poke", "identity", "autoencoder"]
+KINDS = ("train", "evaluate", "index", "analysis")  # what a job does (workers/runner.py runs each)
+Task = Literal[TASKS]
 
 
 class TrainJobIn(BaseModel):
@@ -44,11 +47,6 @@ class EvaluateJobIn(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     model_id: str
-
-
-# Which stored records feed each task (the eval split never trains).
-TASK_KINDS = {"grasp": ("grasp",), "push": ("push",), "poke": ("poke",), "identity": ("views", "push"),
-              "autoencoder": ("grasp", "push", "poke", "views")}
 
 
 def _is_eval():
@@ -89,6 +87,14 @@ def create_job(session: Session, *, kind: str, config: dict) -> Job:
     session.add(job)
     session.add(JobEvent(job_id=job.id, type="status", data={"status": QUEUED}))
     session.commit()
+    return job
+
+
+def start_job(session: Session, settings: Settings, *, kind: str, config: dict) -> Job:
+    """Create the job and hand it to the workers: what every route that starts work calls. (If the
+    send is lost, the reaper sends it again: the row is the record of what must run.)"""
+    job = create_job(session, kind=kind, config=config)
+    send_job(settings, job.id)
     return job
 
 

@@ -10,7 +10,14 @@ from __future__ import annotations
 import copy
 from typing import Any
 
-TASKS = ("grasp", "push", "poke", "identity", "autoencoder")
+from service.interactions.schema import KINDS
+
+# The task vocabulary, here once. The paper's four tasks train the shared root; the auto-encoder
+# is a baseline of the study. Which stored record kinds feed each task (the eval split never trains):
+PAPER_TASKS = ("grasp", "push", "poke", "identity")
+TASKS = (*PAPER_TASKS, "autoencoder")
+TASK_KINDS = {"grasp": ("grasp",), "push": ("push",), "poke": ("poke",), "identity": ("views", "push"),
+              "autoencoder": KINDS}
 
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {
@@ -24,7 +31,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         # data
         "grasp_patch_px": 227,  # patch cropped around (u, v) in source pixels, resized to input_size
         # training
-        "tasks": ["grasp", "push", "poke", "identity"],
+        "tasks": list(PAPER_TASKS),
         "batch_size": 128,
         "stage1_iters": 20_000,
         "stage2_cycles": 20_000,
@@ -44,7 +51,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "identity_margin": 0.5,
         "ae_size": 24,
         "grasp_patch_px": 107,
-        "tasks": ["grasp", "push", "poke", "identity"],
+        "tasks": list(PAPER_TASKS),
         "batch_size": 32,
         "stage1_iters": 250,
         "stage2_cycles": 125,  # one cycle = 4 task batches, 6 x 32 images

@@ -9,23 +9,26 @@ import uuid
 
 from sqlalchemy.orm import Session
 
-from service import jobs
+from service.config import Settings
+from service.jobs import lifecycle as jobs
+from service.jobs.broker import send_job
+from service.jobs.presets import PAPER_TASKS
 from service.errors import InvalidInput, NotFound
 from service.storage.tables import Job, Study, TrainedModel
 
-ALL = ["grasp", "push", "poke", "identity"]
 VARIANTS = {
-    "all_tasks": ALL,
+    "all_tasks": list(PAPER_TASKS),
     "identity_only": ["identity"],
     "autoencoder": ["autoencoder"],
-    **{f"except_{t}": [x for x in ALL if x != t] for t in ALL},
+    **{f"except_{t}": [x for x in PAPER_TASKS if x != t] for t in PAPER_TASKS},
 }
 BASELINES = {"random_init": "random-init root", "colour_histogram": "colour histogram"}
 COLUMNS = [("instance", k) for k in (1, 5, 10, 20)] + [("category", k) for k in (1, 5, 10, 20)]
 
 
-def create_study(session: Session, body: dict) -> tuple[Study, list[Job]]:
-    """Validate as POST /jobs/train does (per variant), then queue one training job per variant."""
+def start_study(session: Session, settings: Settings, body: dict) -> Study:
+    """Validate as POST /jobs/train does (per variant), then queue one training job per variant and
+    hand them to the workers once the study that compiles them is stored."""
     body = dict(body or {})
     variants = body.pop("variants", None) or list(VARIANTS)
     unknown = [v for v in variants if v not in VARIANTS] if isinstance(variants, list) else [variants]
@@ -40,7 +43,9 @@ def create_study(session: Session, body: dict) -> tuple[Study, list[Job]]:
     study = Study(id=study_id, config={**body, "variants": variants}, jobs={v: j.id for v, j in zip(configs, created)})
     session.add(study)
     session.commit()
-    return study, created
+    for job in created:
+        send_job(settings, job.id)
+    return study
 
 
 def get_study(session: Session, study_id: str) -> Study:
