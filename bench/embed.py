@@ -31,7 +31,8 @@ import psutil
 
 from common import AUTH_KEY, ServedModel, emit, encode_png, fmt_table, median, scene  # noqa: E402
 from service.config import Settings
-from service.inference import Engine, decode_rgb
+from service.interactions.images import decode
+from service.serving.onnx_engine import Engine
 
 BOUNDARY = "benchboundary7f3a"
 
@@ -119,7 +120,7 @@ def main() -> None:
         sess = engine.embed_session  # the service's own session options (threads = settings.onnx_threads)
         name = sess.get_inputs()[0].name
         model, cfg, _ = load_model(sm.files["checkpoint.pt"])
-        inputs = np.stack([engine.prepare(decode_rgb(p)) for p in pngs])
+        inputs = np.stack([engine.prepare(decode(p)) for p in pngs])
         B = a.batch
         batches = [inputs[i : i + B] for i in range(0, len(inputs) - B + 1, B)] or [inputs[:B]]
         with torch.inference_mode():
@@ -134,15 +135,15 @@ def main() -> None:
 
         def bare_e2e_single():
             p = pngs[nxt() % len(pngs)]
-            sess.run(None, {name: engine.prepare(decode_rgb(p))[None]})
+            sess.run(None, {name: engine.prepare(decode(p))[None]})
 
         def bare_e2e_batched():
             k = nxt()
             chunk = [pngs[(k * B + j) % len(pngs)] for j in range(B)]
-            sess.run(None, {name: np.stack([engine.prepare(decode_rgb(p)) for p in chunk])})
+            sess.run(None, {name: np.stack([engine.prepare(decode(p)) for p in chunk])})
 
         def decode_only():
-            engine.prepare(decode_rgb(pngs[nxt() % len(pngs)]))
+            engine.prepare(decode(pngs[nxt() % len(pngs)]))
 
         def ort_single():
             i = nxt() % len(inputs)

@@ -24,7 +24,7 @@ import torch
 from common import emit, fmt_table, median, scene  # noqa: E402  (puts the repo on sys.path)
 from service import preprocess
 from service.config import Settings
-from service.inference import Engine
+from service.serving.onnx_engine import Engine
 from service.jobs.presets import make_config
 from workers.export import export_models
 from workers.network import build_model

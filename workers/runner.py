@@ -1,25 +1,26 @@
-"""Running one job: claim it, keep its lease, train (resuming from its checkpoint), evaluate,
-export, and record the model. Every write goes through service.jobs.lifecycle, so the job row always says
-where the job stands."""
+"""Running one job: claim it, keep its lease, run its kind (train, evaluate, index, analysis), and
+finish it. Job rows are written through service.jobs.lifecycle, so the job row always says where
+the job stands; model rows through service.serving.registry."""
 
 import json
 import logging
-from functools import lru_cache
 import os
 import socket
 import threading
 import time
 import traceback
 import uuid
+from dataclasses import dataclass
+from functools import lru_cache
 
-from service import registry
+from service.config import get_settings
 from service.jobs import lifecycle as jobs
 from service.jobs import studies
+from service.jobs.presets import make_config
+from service.serving import registry
 from service.storage.blobs import BlobStore, make_blob_store, sha256_hex
-from service.config import get_settings
 from service.storage.db import Database
 from service.storage.tables import TrainedModel
-from service.jobs.presets import make_config
 
 log = logging.getLogger("curiosity.worker")
 
@@ -29,11 +30,11 @@ class LeaseLost(Exception):
 
 
 class Lease:
-    """Heartbeats in a thread; the training loop reads `cancelled` and `lost` (cheap, no I/O)."""
+    """Heartbeats in a thread; the training loop reads `canceled` and `lost` (cheap, no I/O)."""
 
     def __init__(self, db: Database, job_id: str, worker: str, interval_s: float):
         self.db, self.job_id, self.worker, self.interval_s = db, job_id, worker, interval_s
-        self.cancelled = self.lost = False
+        self.canceled = self.lost = False
         self.pending: dict = {}  # fields for the next heartbeat (progress, losses, checkpoint)
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -61,7 +62,7 @@ class Lease:
         if job is None:
             self.lost = True
         else:
-            self.cancelled = job.cancel_requested
+            self.canceled = job.cancel_requested
 
     def _run(self) -> None:
         while not self._stop.wait(self.interval_s):
@@ -78,6 +79,28 @@ def _parts() -> tuple[Database, BlobStore]:
     """One database engine and blob store per worker process (migrations run once, at the first job)."""
     settings = get_settings()
     return Database(settings), make_blob_store(settings)
+
+
+@dataclass
+class JobRun:
+    """What one run of a job works with: every kind's function takes this one argument."""
+
+    db: Database
+    blobs: BlobStore
+    lease: Lease
+    job_id: str
+    config: dict
+    checkpoint: str | None  # blob key of the job's latest checkpoint (a resumed training job)
+
+    def event(self, type_: str, data: dict) -> None:
+        with self.db.session() as session:
+            jobs.add_event(session, self.job_id, type_, data)
+
+    def put(self, blob: bytes) -> str:
+        """Store bytes in the blob store under their hash; the key."""
+        key = sha256_hex(blob)
+        self.blobs.put(key, blob)
+        return key
 
 
 def _worker_name() -> str:
@@ -97,12 +120,9 @@ def run_job(job_id: str) -> str:
         job = jobs.get_job(session, job_id)
         kind, config, checkpoint = job.kind, dict(job.config), job.checkpoint
     with Lease(db, job_id, worker, settings.job_heartbeat_s) as lease:
+        run = JobRun(db, blobs, lease, job_id, config, checkpoint)
         try:
-            if kind == "train":
-                model_id = _train(db, blobs, lease, job_id, config, checkpoint)
-            else:
-                model_id = {"evaluate": _evaluate, "index": _index, "analysis": _analysis}[kind](
-                    db, blobs, lease, job_id, config)
+            model_id = RUNS[kind](run)
             status, error = jobs.SUCCEEDED, None
         except LeaseLost:
             return "lost"
@@ -114,8 +134,7 @@ def run_job(job_id: str) -> str:
             else:
                 log.exception("job %s failed", job_id)
                 status, error, model_id = jobs.FAILED, f"{type(e).__name__}: {e}", None
-                with db.session() as session:
-                    jobs.add_event(session, job_id, "log", {"traceback": traceback.format_exc()[-4000:]})
+                run.event("log", {"traceback": traceback.format_exc()[-4000:]})
     if lease.lost:
         return "lost"
     with db.session() as session:
@@ -125,22 +144,21 @@ def run_job(job_id: str) -> str:
     return status
 
 
-def _train(db: Database, blobs: BlobStore, lease: Lease, job_id: str, config: dict, checkpoint: str | None) -> str:
+def _train(run: JobRun) -> str:
     from workers.dataset import load_training_data
     from workers.train import train
 
+    config, lease = run.config, run.lease
     cfg = make_config(config.get("preset", "cpu"), tasks=config.get("tasks"), stage1_iters=config.get("stage1_iters"),
                       stage2_cycles=config.get("stage2_cycles"), batch_size=config.get("batch_size"),
                       seed=config.get("seed"), checkpoint_every=config.get("checkpoint_every"))
-    with db.session() as session:
-        snapshot = jobs.take_snapshot(session, job_id)
-        data, validation = load_training_data(session, blobs, job_id, cfg)
-        jobs.add_event(session, job_id, "log", {"message": "dataset loaded", "counts": data.counts(),
-                                                "snapshot": snapshot.get("counts", {})})
-    resume = blobs.get(checkpoint) if checkpoint else None
+    with run.db.session() as session:
+        snapshot = jobs.take_snapshot(session, run.job_id)
+        data, validation = load_training_data(session, run.blobs, run.job_id, cfg)
+    run.event("log", {"message": "dataset loaded", "counts": data.counts(), "snapshot": snapshot.get("counts", {})})
+    resume = run.blobs.get(run.checkpoint) if run.checkpoint else None
     if resume is not None:
-        with db.session() as session:
-            jobs.add_event(session, job_id, "log", {"message": "resuming from the last checkpoint", "checkpoint": checkpoint})
+        run.event("log", {"message": "resuming from the last checkpoint", "checkpoint": run.checkpoint})
     last_event = [0.0]
 
     def on_progress(info: dict) -> None:
@@ -150,133 +168,116 @@ def _train(db: Database, blobs: BlobStore, lease: Lease, job_id: str, config: di
         now = time.monotonic()
         if now - last_event[0] >= 0.5:  # a point of the live loss curves, at most twice a second
             last_event[0] = now
-            with db.session() as session:
-                point = {k: info[k] for k in ("stage", "step", "steps", "progress", "losses")}
-                jobs.add_event(session, job_id, "progress", point)
+            run.event("progress", {k: info[k] for k in ("stage", "step", "steps", "progress", "losses")})
 
     def on_checkpoint(blob: bytes, info: dict) -> None:
-        key = sha256_hex(blob)
-        blobs.put(key, blob)
-        lease.update(checkpoint=key)
+        lease.update(checkpoint=run.put(blob))
         lease.beat()  # the checkpoint is the job's from now on, even if the worker dies next
 
-    result = train(data, cfg, on_progress=on_progress, should_cancel=lambda: lease.cancelled or lease.lost,
+    result = train(data, cfg, on_progress=on_progress, should_cancel=lambda: lease.canceled or lease.lost,
                    on_checkpoint=on_checkpoint, resume=resume)
     if lease.lost:
         raise LeaseLost()
-    return _record_model(db, blobs, lease, job_id, config, cfg, result, validation)
+    return _record_model(run, cfg, result, validation)
 
 
-def _record_model(db, blobs, lease, job_id, config, cfg, result, validation) -> str:
+def _record_model(run: JobRun, cfg: dict, result, validation) -> str:
+    """Evaluate (unless the job said not to), export and verify, and store the model row."""
     from workers.dataset import load_eval_data
     from workers.evaluate import evaluate_baselines, evaluate_model, head_metrics
     from workers.export import export_models
 
-    # one model per job, whatever happens: a job resumed after its model was stored finds it
-    model_id = str(uuid.uuid5(uuid.NAMESPACE_URL, f"curiosity:job:{job_id}"))
-    with db.session() as session:
+    model_id = registry.model_id_for_job(run.job_id)
+    with run.db.session() as session:
         if session.get(TrainedModel, model_id) is not None:
             return model_id
     metrics: dict = {"skipped_tasks": result.skipped}
-    if config.get("evaluate", True):
-        with db.session() as session:
-            ev = load_eval_data(session, blobs, cfg)
+    if run.config.get("evaluate", True):
+        with run.db.session() as session:
+            ev = load_eval_data(session, run.blobs, cfg)
         if ev is not None:
             metrics["ours"] = evaluate_model(result.model, ev, result.stats)
             metrics.update(evaluate_baselines(cfg, ev))
         if validation.counts()["grasp"] or validation.counts()["push"] or validation.counts()["poke"]:
             metrics["validation_heads"] = head_metrics(result.model, validation, result.stats)
-        lease.update(progress=0.95)
-    files, verification = export_models(result.model, cfg, {"model_id": model_id, "job_id": job_id})
-    artifacts = {}
-    for name, blob in files.items():
-        key = sha256_hex(blob)
-        blobs.put(key, blob)
-        artifacts[name] = key
-    checkpoint_key = sha256_hex(result.checkpoint)
-    blobs.put(checkpoint_key, result.checkpoint)
-    with db.session() as session:
-        session.add(TrainedModel(
-            id=model_id, job_id=job_id, name=config.get("name", ""), preset=cfg["preset"], config=cfg,
-            stats=_jsonable(result.stats), metrics=_jsonable(metrics), checkpoint=checkpoint_key,
+        run.lease.update(progress=0.95)
+    files, verification = export_models(result.model, cfg, {"model_id": model_id, "job_id": run.job_id})
+    artifacts = {name: run.put(blob) for name, blob in files.items()}
+    with run.db.session() as session:
+        registry.add_model(
+            session, id=model_id, job_id=run.job_id, name=run.config.get("name", ""), preset=cfg["preset"], config=cfg,
+            stats=_jsonable(result.stats), metrics=_jsonable(metrics), checkpoint=run.put(result.checkpoint),
             artifacts=artifacts, verification=_jsonable(verification),
-        ))
-        session.commit()
+        )
     return model_id
 
 
-def _evaluate(db, blobs, lease, job_id: str, config: dict) -> str:
+def _evaluate(run: JobRun) -> str:
     from workers.dataset import load_eval_data
     from workers.evaluate import evaluate_baselines, evaluate_model
     from workers.train import load_model
 
-    with db.session() as session:
-        model_row = registry.get_model(session, config["model_id"])
-        model, cfg, stats = load_model(blobs.get(model_row.checkpoint))
-        ev = load_eval_data(session, blobs, cfg)
+    with run.db.session() as session:
+        model_row = registry.get_model(session, run.config["model_id"])
+        model, cfg, stats = load_model(run.blobs.get(model_row.checkpoint))
+        ev = load_eval_data(session, run.blobs, cfg)
         if ev is None:
             raise ValueError("no held-out objects to evaluate on: send views with meta.split = 'eval'")
         metrics = {**model_row.metrics, "ours": evaluate_model(model, ev, stats), **evaluate_baselines(cfg, ev)}
-        model_row.metrics = _jsonable(metrics)
-        session.commit()
+        registry.update_model(session, model_row.id, metrics=_jsonable(metrics))
         return model_row.id
 
 
-def _index(db, blobs, lease, job_id: str, config: dict) -> str:
+def _index(run: JobRun) -> str:
     """The model's retrieval gallery: every stored image embedded with the model's own embed.onnx
-    (the very code that serves it), indexed, and persisted with the model."""
-    import numpy as np
+    (the very code that serves it, and that keeps it current in each API process), indexed, and
+    persisted with the model."""
     from sqlalchemy import func, select
 
-    from service.gallery import Gallery, build_index, normalise
-    from service.inference import Engine, decode_rgb
-    from service.storage.tables import Interaction, InteractionImage
+    from service.serving.gallery import Gallery, build_index, embed_images, l2_normalize, stored_images
+    from service.serving.onnx_engine import Engine
+    from service.storage.tables import Interaction
 
-    settings = get_settings()
-    with db.session() as session:
-        model = registry.get_model(session, config["model_id"])
-        engine = Engine.from_bytes(model.id, blobs.get(model.artifacts["embed.onnx"]),
-                                   blobs.get(model.artifacts["grasp.onnx"]))
+    settings, lease = get_settings(), run.lease
+    with run.db.session() as session:
+        model = registry.get_model(session, run.config["model_id"])
+        engine = Engine.from_bytes(model.id, run.blobs.get(model.artifacts["embed.onnx"]),
+                                   run.blobs.get(model.artifacts["grasp.onnx"]))
         last_seq = session.scalar(select(func.max(Interaction.seq))) or 0
-        rows = session.execute(
-            select(Interaction.id, Interaction.object_id, InteractionImage.sha256)
-            .join(InteractionImage, InteractionImage.interaction_seq == Interaction.seq)
-            .where(Interaction.seq <= last_seq).order_by(Interaction.seq, InteractionImage.position)
-        ).all()
-    vectors = np.zeros((len(rows), engine.dim), np.float32)
-    for start in range(0, len(rows), 64):
-        chunk = rows[start : start + 64]
-        inputs = np.stack([engine.prepare(decode_rgb(blobs.get(r.sha256))) for r in chunk])
-        vectors[start : start + len(chunk)] = engine.embed_inputs(inputs)
-        lease.update(progress=0.9 * (start + len(chunk)) / len(rows))
-        if lease.cancelled or lease.lost:
-            raise LeaseLost() if lease.lost else _cancelled()
-    index = build_index(normalise(vectors), ann_threshold=settings.ann_threshold, nprobe=settings.ann_nprobe,
+        rows = stored_images(session, up_to_seq=last_seq)
+
+    def on_batch(done: int) -> None:
+        lease.update(progress=0.9 * done / len(rows))
+        if lease.canceled or lease.lost:
+            raise LeaseLost() if lease.lost else _canceled()
+
+    vectors, gallery_rows = embed_images(engine, run.blobs, rows, on_batch=on_batch)
+    index = build_index(l2_normalize(vectors), ann_threshold=settings.ann_threshold, nprobe=settings.ann_nprobe,
                         recall=settings.ann_recall)
-    gallery = Gallery(index,
-                      [{"interaction_id": r.id, "object_id": r.object_id, "sha256": r.sha256} for r in rows], last_seq)
-    ref = gallery.save(blobs)
-    with db.session() as session:
-        registry.get_model(session, config["model_id"]).gallery = ref
-        session.commit()
-    return config["model_id"]
+    ref = Gallery(index, gallery_rows, last_seq).save(run.blobs)
+    with run.db.session() as session:
+        registry.update_model(session, run.config["model_id"], gallery=ref)
+    return run.config["model_id"]
 
 
-def _cancelled():
+def _canceled():
     from workers.train import TrainingCancelled
 
     return TrainingCancelled(0, 0)
 
 
-def _analysis(db, blobs, lease, job_id: str, config: dict) -> str:
+def _analysis(run: JobRun) -> str:
     from workers.analysis import analyse
 
-    with db.session() as session:
-        model = registry.get_model(session, config["model_id"])
-        result = analyse(session, blobs, model, progress=lambda p: lease.update(progress=p))
-        model.analysis = _jsonable(result)
-        session.commit()
-    return config["model_id"]
+    with run.db.session() as session:
+        model = registry.get_model(session, run.config["model_id"])
+        result = analyse(session, run.blobs, model, progress=lambda p: run.lease.update(progress=p))
+        registry.update_model(session, model.id, analysis=_jsonable(result))
+    return run.config["model_id"]
+
+
+# every job kind (service.jobs.lifecycle.KINDS) and what runs it
+RUNS = {"train": _train, "evaluate": _evaluate, "index": _index, "analysis": _analysis}
 
 
 def _jsonable(value):
@@ -291,4 +292,3 @@ def _jsonable(value):
         raise TypeError(type(o).__name__)
 
     return json.loads(json.dumps(value, default=default))
-

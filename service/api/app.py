@@ -8,7 +8,7 @@ from service.api.routes import dashboard, health, inference, interactions, jobs,
 from service.storage.blobs import BlobStore, make_blob_store
 from service.config import Settings, get_settings
 from service.storage.db import Database
-from service.serving import ModelServer
+from service.serving.model_server import ModelServer
 from service.interactions.group_commit import StorePool
 
 

@@ -5,7 +5,7 @@ import numpy as np
 
 from curiosity.v1 import inference_pb2 as pb
 from curiosity.v1 import inference_pb2_grpc as pbg
-from service import infer
+from service.serving import inference
 from service.errors import InvalidInput, ProblemError
 from service.rpc.auth import authorize
 
@@ -34,7 +34,7 @@ class InferenceServicer(pbg.InferenceServiceServicer):
                 raise InvalidInput("images: at least one image is required", field="images")
             if len(request.images) > self.settings.embed_max_images:
                 raise InvalidInput(f"images: at most {self.settings.embed_max_images}", field="images")
-            out = await infer.embed(self.models, list(request.images), normalize=request.normalize)
+            out = await inference.embed(self.models, list(request.images), normalize=request.normalize)
             return pb.EmbedResponse(model_id=out["model_id"], dim=out["dim"],
                                     embeddings=[pb.Embedding(values=v) for v in out["embeddings"]])
 
@@ -46,7 +46,7 @@ class InferenceServicer(pbg.InferenceServiceServicer):
             if which is None:
                 raise InvalidInput("query: send an image or an embedding", field="query")
             query = {"image": request.image} if which == "image" else {"embedding": list(request.embedding.values)}
-            out = await infer.retrieve(self.models, **query, k=request.k or 10, max_k=self.settings.max_k)
+            out = await inference.retrieve(self.models, **query, k=request.k or 10, max_k=self.settings.max_k)
             return pb.RetrieveResponse(model_id=out["model_id"], neighbors=[
                 pb.Neighbor(interaction_id=n["interaction_id"], object_id=n["object_id"] or "", sha256=n["sha256"],
                             score=n["score"]) for n in out["neighbors"]])
@@ -57,7 +57,7 @@ class InferenceServicer(pbg.InferenceServiceServicer):
         async def run():
             if not request.image:
                 raise InvalidInput("image: required", field="image")
-            out = await infer.graspmap(self.models, request.image)
+            out = await inference.graspmap(self.models, request.image)
             return pb.GraspMapResponse(
                 model_id=out["model_id"], angles_deg=out["angles_deg"], stride=out["stride"], offset=out["offset"],
                 shape=out["shape"], probabilities=np.asarray(out["probabilities"], np.float32).ravel().tolist(),

@@ -200,7 +200,7 @@ class TrainedModel(Base):
     checkpoint: Mapped[str | None] = mapped_column(String(64))  # blob key
     artifacts: Mapped[dict] = mapped_column(JSON, default=dict)  # name -> blob key (embed.onnx, grasp.onnx)
     verification: Mapped[dict] = mapped_column(JSON, default=dict)
-    gallery: Mapped[dict | None] = mapped_column(JSON)  # the persisted retrieval index (service.gallery)
+    gallery: Mapped[dict | None] = mapped_column(JSON)  # the persisted retrieval index (service.serving.gallery)
     analysis: Mapped[dict | None] = mapped_column(JSON)  # top units and neighbours (dashboard)
     promoted_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
 

@@ -3,13 +3,13 @@
 import faiss
 import numpy as np
 
-from service.gallery import Gallery, build_index, normalise, tune_nprobe
+from service.serving.gallery import Gallery, build_index, l2_normalize, tune_nprobe
 
 
 def clustered(n: int, dim: int, clusters: int, spread: float, seed: int) -> np.ndarray:
     rng = np.random.default_rng(seed)
     centres = np.random.default_rng(99).standard_normal((clusters, dim)).astype(np.float32)
-    return normalise(centres[rng.integers(0, clusters, n)] + spread * rng.standard_normal((n, dim)).astype(np.float32))
+    return l2_normalize(centres[rng.integers(0, clusters, n)] + spread * rng.standard_normal((n, dim)).astype(np.float32))
 
 
 def recall(index, queries, base, k=10) -> float:

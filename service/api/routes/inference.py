@@ -8,7 +8,7 @@ from fastapi import APIRouter, Query, Request
 from fastapi.responses import Response
 from starlette.datastructures import UploadFile
 
-from service import infer
+from service.serving import inference
 from service.api.deps import SettingsDep, require
 from service.errors import InvalidInput, UnsupportedMediaType
 
@@ -42,7 +42,7 @@ async def read_images(request: Request, most: int) -> list[bytes]:
 @router.post("/embed", dependencies=[require("infer")], summary="Images -> fc7 embeddings of the promoted model")
 async def post_embed(request: Request, settings: SettingsDep, normalize: bool = False):
     images = await read_images(request, settings.embed_max_images)
-    return json_response(await infer.embed(request.app.state.models, images, normalize=normalize))
+    return json_response(await inference.embed(request.app.state.models, images, normalize=normalize))
 
 
 @router.post("/retrieve", dependencies=[require("infer")],
@@ -60,7 +60,7 @@ async def post_retrieve(request: Request, settings: SettingsDep, k: Annotated[in
     else:
         (image,) = await read_images(request, 1)
         query = {"image": image}
-    result = await infer.retrieve(request.app.state.models, **query, k=10 if k is None else k, max_k=settings.max_k)
+    result = await inference.retrieve(request.app.state.models, **query, k=10 if k is None else k, max_k=settings.max_k)
     return json_response(result)
 
 
@@ -68,7 +68,7 @@ async def post_retrieve(request: Request, settings: SettingsDep, k: Annotated[in
              summary="An image -> the 18-angle graspability map and the best grasp; ?format=png for an overlay")
 async def post_graspmap(request: Request, format: Annotated[str, Query(pattern="^(json|png)$")] = "json"):
     (image,) = await read_images(request, 1)
-    result = await infer.graspmap(request.app.state.models, image, png=format == "png")
+    result = await inference.graspmap(request.app.state.models, image, png=format == "png")
     if format == "png":
         return Response(result, media_type="image/png")
     return json_response(result)

@@ -9,7 +9,7 @@ from fastapi.responses import JSONResponse, PlainTextResponse
 from sse_starlette.sse import EventSourceResponse
 from starlette.concurrency import run_in_threadpool
 
-from service import registry
+from service.serving import registry
 from service.api.deps import ReadSessionDep, SessionDep, SettingsDep, require
 from service.errors import Conflict
 from service.jobs import lifecycle as jobs

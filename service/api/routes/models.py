@@ -3,7 +3,7 @@
 from fastapi import APIRouter, Request, Response
 from fastapi.responses import JSONResponse
 
-from service import registry
+from service.serving import registry
 from service.api.deps import BlobsDep, ReadSessionDep, SessionDep, SettingsDep, require
 from service.jobs import lifecycle as jobs
 

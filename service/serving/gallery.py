@@ -1,29 +1,45 @@
 """The retrieval gallery: a FAISS index over one model's fc7 vectors of the stored images.
 
-Vectors are L2-normalised, so inner product is cosine similarity. Small galleries use an exact
+Vectors are L2-normalized, so inner product is cosine similarity. Small galleries use an exact
 index; past `ann_threshold` vectors an IVF index (approximate: `nprobe` of its lists searched)
 answers in a fraction of the time. How many lists a query must search for a given recall depends
 on how the vectors are spread, so unless `nprobe` is fixed it is tuned when the index is built:
 the fewest lists for which the gallery's own vectors, as queries, find `recall` of their exact
-top 10. The index and its row -> image table persist in the blob store."""
+top 10. The index and its row -> image table persist in the blob store.
+
+What goes in is the same everywhere: `stored_images` lists the stored images in arrival order and
+`embed_images` embeds them with the served model's own engine (the index job builds a gallery from
+all of them, an API process extends it with those that arrived since)."""
+
+from __future__ import annotations
 
 import json
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import faiss
 import numpy as np
+from sqlalchemy import select
+from sqlalchemy.orm import Session
 
+from service.interactions.images import decode
 from service.storage.blobs import BlobStore, sha256_hex
+from service.storage.tables import Interaction, InteractionImage
+
+if TYPE_CHECKING:
+    from service.serving.onnx_engine import Engine
 
 
-def normalise(vectors: np.ndarray) -> np.ndarray:
+def l2_normalize(vectors: np.ndarray) -> np.ndarray:
+    """Each row scaled to unit length (inner product = cosine similarity)."""
     v = np.ascontiguousarray(vectors, dtype=np.float32)
     return v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-12)
 
 
 def build_index(vectors: np.ndarray, *, ann_threshold: int, nprobe: int = 0, recall: float = 0.95) -> faiss.Index:
-    """An index over normalised `vectors`: exact below the threshold, IVF above it, searching
+    """An index over L2-normalized `vectors`: exact below the threshold, IVF above it, searching
     `nprobe` lists (0: tuned for `recall`, see tune_nprobe)."""
     vectors = np.ascontiguousarray(vectors, dtype=np.float32)
     n, dim = vectors.shape
@@ -90,7 +106,7 @@ class Gallery:
     def add(self, vectors: np.ndarray, rows: list[dict], last_seq: int) -> None:
         with self._lock:
             if len(rows):
-                self.index.add(normalise(vectors))
+                self.index.add(l2_normalize(vectors))
                 self.rows.extend(rows)
             self.last_seq = max(self.last_seq, last_seq)
 
@@ -101,7 +117,7 @@ class Gallery:
         with self._lock:
             if not self.rows:
                 return []
-            scores, ids = self.index.search(normalise(query[None]), min(k, len(self.rows)))
+            scores, ids = self.index.search(l2_normalize(query[None]), min(k, len(self.rows)))
             return [{**self.rows[i], "score": float(s)} for s, i in zip(scores[0], ids[0]) if i >= 0]
 
     def save(self, blobs: BlobStore) -> dict:
@@ -122,3 +138,30 @@ class Gallery:
         table = json.loads(blobs.get(ref["rows"]))
         return cls(index=index, rows=table["rows"], last_seq=table["last_seq"])
 
+
+def stored_images(session: Session, *, after_seq: int = 0, up_to_seq: int | None = None,
+                  limit: int | None = None) -> list:
+    """(seq, id, object_id, sha256) of every stored image of the records after `after_seq` (up to
+    `up_to_seq`), in arrival order and, within a record, in the order of its images."""
+    query = (select(Interaction.seq, Interaction.id, Interaction.object_id, InteractionImage.sha256)
+             .join(InteractionImage, InteractionImage.interaction_seq == Interaction.seq)
+             .where(Interaction.seq > after_seq).order_by(Interaction.seq, InteractionImage.position))
+    if up_to_seq is not None:
+        query = query.where(Interaction.seq <= up_to_seq)
+    if limit is not None:
+        query = query.limit(limit)
+    return list(session.execute(query).all())
+
+
+def embed_images(engine: Engine, blobs: BlobStore, rows: list, *, batch: int = 64,
+                 on_batch: Callable[[int], None] | None = None) -> tuple[np.ndarray, list[dict]]:
+    """fc7 of each row's image (decoded and prepared as in training, `batch` images an ONNX Runtime
+    call) and the gallery rows that name them; `on_batch(done)` after each batch."""
+    vectors = np.zeros((len(rows), engine.dim), np.float32)
+    for start in range(0, len(rows), batch):
+        chunk = rows[start : start + batch]
+        inputs = np.stack([engine.prepare(decode(blobs.get(r.sha256))) for r in chunk])
+        vectors[start : start + len(chunk)] = engine.embed_inputs(inputs)
+        if on_batch is not None:
+            on_batch(start + len(chunk))
+    return vectors, [{"interaction_id": r.id, "object_id": r.object_id, "sha256": r.sha256} for r in rows]

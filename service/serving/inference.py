@@ -7,14 +7,15 @@ import math
 import numpy as np
 
 from service.errors import InvalidInput
-from service.gallery import normalise
-from service.inference import decode_rgb, overlay_png
-from service.serving import ModelServer
+from service.interactions.images import decode
+from service.serving.gallery import l2_normalize
+from service.serving.model_server import ModelServer
+from service.serving.overlay import overlay_png
 
 
 def _decode_all(engine, images: list[bytes]) -> np.ndarray:
     fields = ["image"] if len(images) == 1 else [f"image[{i}]" for i in range(len(images))]
-    return np.stack([engine.prepare(decode_rgb(data, f)) for data, f in zip(images, fields)])
+    return np.stack([engine.prepare(decode(data, f)) for data, f in zip(images, fields)])
 
 
 async def embed(models: ModelServer, images: list[bytes], *, normalize: bool = False) -> dict:
@@ -22,7 +23,7 @@ async def embed(models: ModelServer, images: list[bytes], *, normalize: bool = F
     inputs = await asyncio.to_thread(_decode_all, engine, images)
     vectors = await models.batcher.embed(engine, inputs)
     if normalize:
-        vectors = normalise(vectors)
+        vectors = l2_normalize(vectors)
     return {"model_id": engine.model_id, "dim": engine.dim, "normalized": normalize, "embeddings": vectors.tolist()}
 
 
@@ -51,7 +52,7 @@ async def graspmap(models: ModelServer, image: bytes, *, png: bool = False):
     engine = models.require_engine()
 
     def run():
-        rgb = decode_rgb(image)
+        rgb = decode(image)
         result = engine.graspmap(rgb)
         if png:
             return overlay_png(rgb, result)

@@ -1,4 +1,7 @@
-"""The model registry: trained models, their tables and artifacts, and which one is served."""
+"""The model registry: trained models, their tables and artifacts, and which one is served. Every
+write of a model row goes through here (workers record models, galleries and analyses with it)."""
+
+import uuid
 
 from sqlalchemy import select
 from sqlalchemy.orm import Session
@@ -57,3 +60,25 @@ def artifact_key(model: TrainedModel, name: str) -> str:
     if not key:
         raise NotFound(f"model {model.id} has no artifact {name!r} (it has {', '.join(model.artifacts)})", field="name")
     return key
+
+
+def model_id_for_job(job_id: str) -> str:
+    """One model per training job, whatever happens: a job resumed after its model was stored
+    finds it under the same id."""
+    return str(uuid.uuid5(uuid.NAMESPACE_URL, f"curiosity:job:{job_id}"))
+
+
+def add_model(session: Session, **fields) -> TrainedModel:
+    model = TrainedModel(**fields)
+    session.add(model)
+    session.commit()
+    return model
+
+
+def update_model(session: Session, model_id: str, **fields) -> TrainedModel:
+    """Set fields of a stored model (its metrics, gallery or analysis) and commit."""
+    model = get_model(session, model_id)
+    for name, value in fields.items():
+        setattr(model, name, value)
+    session.commit()
+    return model

@@ -11,15 +11,13 @@ import threading
 import time
 
 import numpy as np
-from sqlalchemy import select
 
-from service import registry
-from service.storage.blobs import BlobStore
 from service.config import Settings
 from service.errors import Unavailable
-from service.gallery import Gallery
-from service.inference import Engine, decode_rgb
-from service.storage.tables import Interaction, InteractionImage
+from service.serving import registry
+from service.serving.gallery import Gallery, embed_images, stored_images
+from service.serving.onnx_engine import Engine
+from service.storage.blobs import BlobStore
 
 log = logging.getLogger("curiosity.serving")
 
@@ -80,20 +78,13 @@ class ModelServer:
     def _catch_up(self, engine: Engine, gallery: Gallery, limit: int = 256) -> None:
         """Embed the images of records that arrived after the gallery was last extended."""
         with self.db.read() as session:
-            rows = session.execute(
-                select(Interaction.seq, Interaction.id, Interaction.object_id, InteractionImage.sha256)
-                .join(InteractionImage, InteractionImage.interaction_seq == Interaction.seq)
-                .where(Interaction.seq > gallery.last_seq).order_by(Interaction.seq, InteractionImage.position)
-                .limit(limit)
-            ).all()
+            rows = stored_images(session, after_seq=gallery.last_seq, limit=limit)
         if not rows:
             return
         last = rows[-1].seq
         rows = [r for r in rows if r.seq < last] or rows  # whole records only, unless one fills the batch
-        inputs = np.stack([engine.prepare(decode_rgb(self.blobs.get(r.sha256))) for r in rows])
-        gallery.add(engine.embed_inputs(inputs),
-                    [{"interaction_id": r.id, "object_id": r.object_id, "sha256": r.sha256} for r in rows],
-                    rows[-1].seq)
+        vectors, gallery_rows = embed_images(engine, self.blobs, rows, batch=len(rows))  # one ONNX Runtime call
+        gallery.add(vectors, gallery_rows, rows[-1].seq)
 
     def wake(self) -> None:
         """Refresh now rather than at the next poll (this process just promoted a model)."""
