@@ -22,7 +22,7 @@ test: install
 	$(PY) -m pytest -q
 
 lint: install
-	$(VENV)/bin/ruff check service workers robot tests bench
+	$(VENV)/bin/ruff check cli service workers robot tests bench
 
 bench: install
 	$(PY) bench/ingest.py

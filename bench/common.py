@@ -23,7 +23,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-AUTH_KEY = "test-admin-key"  # tests.support.ADMIN_KEY; the server is started with it
+AUTH_KEY = "bench-admin-key"  # the server is started with it as its admin key
 TINY_TRAIN = {"stage1_iters": 3, "stage2_cycles": 2, "batch_size": 4, "evaluate": False}
 
 
@@ -74,29 +74,55 @@ def fmt_table(header: list[str], rows: list[list]) -> str:
 # --- a live server serving a promoted model --------------------------------------------------
 
 
+def sample_records(n: int) -> list:
+    """`n` valid records, the four kinds in turn, with small distinct images (robot SDK records)."""
+    from robot.records import KINDS, Grasp, Image, Poke, Push, Record
+
+    def image(k: int) -> bytes:
+        return encode_png(scene(k, 64))
+
+    out = []
+    for k in range(n):
+        kind = KINDS[k % len(KINDS)]
+        if kind == "grasp":
+            images, body = [Image("image", image(k))], Grasp(32, 24, 30.0, True)
+        elif kind == "push":
+            images = [Image("image_before", image(k)), Image("image_after", image(k + 10_000))]
+            body = Push(0.1, -0.05, 0.0, 0.0, 0.02)
+        elif kind == "poke":
+            images, body = [Image("image", image(k))], Poke(((0.0, 0.1), (0.001, 2.1), (0.002, 4.1)))
+        else:
+            images, body = [Image("view", image(k + j)) for j in range(3)], None
+        out.append(Record(kind, "bench", images, body, object_id=f"obj-{k % 7:03d}"))
+    return out
+
+
 class ServedModel:
     """`curiosity serve` in a temporary data dir, seeded with a few records, a tiny model trained
     through the API and promoted; `files` holds its embed.onnx, grasp.onnx and checkpoint.pt as
     served by GET /models/{id}/artifacts/{name}."""
 
     def __init__(self, data_dir: Path, env: dict | None = None, train: dict | None = None):
-        from tests.support import Server
+        from cli.local import LocalService
 
-        self.srv = Server(Path(data_dir), {"CURIOSITY_MODEL_REFRESH_S": "0.5", **(env or {})})
+        self.srv = LocalService(Path(data_dir), {"CURIOSITY_MODEL_REFRESH_S": "0.5", **(env or {})}, admin_key=AUTH_KEY)
         self.train_body = {**TINY_TRAIN, **(train or {})}
         self.auth = {"Authorization": f"Bearer {AUTH_KEY}"}
 
     def __enter__(self) -> "ServedModel":
         import httpx
 
-        from tests.support import record, rest_post
+        from robot.transports import RestTransport
 
         t0 = time.perf_counter()
         self.srv.start()
         self.client = httpx.Client(base_url=self.srv.url, timeout=120)
-        for k in range(8):
-            rec, images = record(["grasp", "push", "poke", "views"][k % 4], seed=k)
-            assert rest_post(self.client, rec, images).status_code == 201
+        rest = RestTransport(self.srv.url, AUTH_KEY)
+        try:
+            for k, rec in enumerate(sample_records(8)):
+                assert rest.send(rec).status == "created", k
+        finally:
+            rest.close()
         job_id = self.client.post("/jobs/train", json=self.train_body, headers=self.auth).json()["job_id"]
         job = self._wait(job_id)
         if job["status"] != "succeeded":
@@ -124,19 +150,15 @@ class ServedModel:
         """A real API key (`curiosity keys create`), as a client application would hold."""
         import subprocess
 
-        out = subprocess.run([sys.executable, "-m", "service.cli", "keys", "create", "--scopes", scopes, "--name", "bench",
+        out = subprocess.run([sys.executable, "-m", "cli", "keys", "create", "--scopes", scopes, "--name", "bench",
                               "--data-dir", str(self.srv.data_dir)], capture_output=True, text=True, check=True,
                              env={**os.environ, **self.srv.env}, cwd=ROOT)
         return out.stdout.strip().splitlines()[-1].strip()
 
     def _wait(self, job_id: str, timeout: float = 300) -> dict:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            job = self.client.get(f"/jobs/{job_id}", headers=self.auth).json()
-            if job["status"] in ("succeeded", "failed", "canceled"):
-                return job
-            time.sleep(0.3)
-        raise TimeoutError(f"job {job_id}: {job}")
+        from cli.polling import wait_job
+
+        return wait_job(self.client, job_id, timeout=timeout, interval=0.3, headers=self.auth)
 
     def __exit__(self, *exc) -> None:
         self.client.close()

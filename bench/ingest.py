@@ -22,7 +22,12 @@ import cv2
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from tests.support import ADMIN_KEY, NO_WORKER, Server, grpc_raw_stream, to_proto  # noqa: E402
+from cli.local import LocalService  # noqa: E402
+from robot.records import Record  # noqa: E402
+from robot.transports import raw_ingest  # noqa: E402
+
+ADMIN_KEY = "bench-admin-key"
+NO_WORKER = {"CURIOSITY_START_WORKER": "false"}  # these measurements run no jobs
 
 
 def scene(k: int, size: int = 224) -> bytes:
@@ -88,7 +93,7 @@ def raw_post(rec: dict, images: list[tuple[str, bytes]]) -> bytes:
     return head.encode() + body
 
 
-def bench_rest(server: Server, batch, clients: int) -> float:
+def bench_rest(server: LocalService, batch, clients: int) -> float:
     """Concurrent keep-alive clients on one event loop, each sending its share of the records: a
     lean client, so that the 2 cores measure the server rather than an HTTP library."""
     requests = [raw_post(rec, imgs) for rec, imgs in batch]
@@ -115,11 +120,11 @@ def bench_rest(server: Server, batch, clients: int) -> float:
     return time.perf_counter() - start
 
 
-def bench_grpc(server: Server, batch, streams: int) -> float:
-    messages = [to_proto(r, imgs).SerializeToString() for r, imgs in batch]
+def bench_grpc(server: LocalService, batch, streams: int) -> float:
+    messages = [Record.from_json(r, imgs).to_proto().SerializeToString() for r, imgs in batch]
     chunks = [messages[i::streams] for i in range(streams)]
     results = []
-    threads = [threading.Thread(target=lambda c=c: results.append(grpc_raw_stream(server.grpc_target, c)))
+    threads = [threading.Thread(target=lambda c=c: results.append(raw_ingest(server.grpc_target, c, ADMIN_KEY)))
                for c in chunks]
     start = time.perf_counter()
     for t in threads:
@@ -145,7 +150,7 @@ def main() -> None:
         t = bench_storage(sets["storage"], work / "direct")
         rows.append(("storage layer, in-process (baseline)", n / t, megabytes(sets["storage"]) / t))
         (work / "served").mkdir()
-        server = Server(work / "served", NO_WORKER).start()
+        server = LocalService(work / "served", NO_WORKER, admin_key=ADMIN_KEY).start()
         try:
             for name, clients in (("rest4", 4), ("rest16", 16), ("rest64", 64)):
                 t = bench_rest(server, sets[name], clients)

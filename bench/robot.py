@@ -26,8 +26,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-KINDS = ("grasp", "push", "poke", "views")
+from robot.records import KINDS  # noqa: E402
 
 
 def sim_rate(kind: str, n: int, workers: int, seed: int) -> tuple[float, float]:
@@ -66,10 +65,11 @@ def main() -> None:
 
     srv = None
     if args.server is None:
-        from tests.support import ADMIN_KEY, Server
+        from cli.local import LocalService
 
-        srv = Server(Path(tempfile.mkdtemp(prefix="bench-robot-"))).start()
-        args.server, args.key, args.grpc = srv.url, ADMIN_KEY, srv.grpc_target
+        key = "bench-admin-key"
+        srv = LocalService(Path(tempfile.mkdtemp(prefix="bench-robot-")), admin_key=key).start()
+        args.server, args.key, args.grpc = srv.url, key, srv.grpc_target
     try:
         rows = {}
         for kind in KINDS:

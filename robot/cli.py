@@ -22,11 +22,11 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from robot.client import Client, DeliveryError
+from robot.records import KINDS
 from robot.sim.collector import Collector, SimConfig, Task, record_id
 from robot.sim import objects as sim_objects
 from robot.transports import AuthError
 
-KINDS = ("grasp", "push", "poke", "views")
 SAMPLES_PER_KIND = 3
 
 
@@ -116,7 +116,7 @@ def _run(client: Client, cfg: SimConfig, counts, eval_n, workers, samples, summa
     todo = [t for t in all_tasks if record_id(cfg, t) not in known]
     kind_of = {i: ("views" if t.kind == "eval" else t.kind) for i, t in ids.items()}
     mine = set(ids)
-    delivered = {k: 0 for k in ("grasp", "push", "poke", "views")}
+    delivered = {k: 0 for k in KINDS}
     for rid in known:
         if client.spool.status(rid) in ("created", "duplicate"):
             delivered[kind_of[rid]] += 1

@@ -131,3 +131,12 @@ class GrpcTransport:
             if code in _RETRY_CODES or code is None:
                 raise TransientError(f"{code.name if code else 'RpcError'}: {e.details() if code else e}") from e
             raise
+
+
+def raw_ingest(target: str, messages: Sequence[bytes], key: str, timeout: float = 300) -> list[pb.Ack]:
+    """One ingest stream of records serialised beforehand (or of bytes that are no record), the
+    server's acks as they came: for load tests and protocol tests, which must send bytes as given."""
+    with grpc.insecure_channel(target, options=[("grpc.max_send_message_length", 64 << 20)]) as channel:
+        ingest = channel.stream_stream("/curiosity.v1.IngestService/Ingest", request_serializer=None,
+                                       response_deserializer=pb.Ack.FromString)
+        return list(ingest(iter(messages), metadata=[("authorization", f"Bearer {key}")], timeout=timeout))

@@ -56,7 +56,7 @@ class Supervised:
     with it (a job it was running is resumed from its checkpoint by the next worker)."""
 
     def __init__(self, settings: Settings):
-        self.args = [sys.executable, "-m", "service.cli", "worker", "--data-dir", str(settings.data_dir)]
+        self.args = [sys.executable, "-m", "cli", "worker", "--data-dir", str(settings.data_dir)]
         self.proc = self._start()
 
     def _start(self) -> subprocess.Popen:

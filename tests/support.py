@@ -1,16 +1,9 @@
 """Test helpers: images, record factories, a live `curiosity serve` process, and the two transports."""
 
 import json
-import os
-import signal
-import socket
-import subprocess
-import sys
-import time
 import uuid
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from datetime import datetime, timezone
-from pathlib import Path
 
 import cv2
 import grpc
@@ -18,17 +11,16 @@ import httpx
 import numpy as np
 from google.protobuf.timestamp_pb2 import Timestamp
 
+from cli.local import LocalService, free_port  # noqa: F401  (free_port: for the tests)
+from cli.polling import ended
+from cli.polling import wait_job as poll_job
 from curiosity.v1 import ingest_pb2 as pb
 from curiosity.v1 import ingest_pb2_grpc as pbg
+from robot.transports import raw_ingest
 
 ADMIN_KEY = "test-admin-key"
+AUTH = {"Authorization": f"Bearer {ADMIN_KEY}"}
 NO_WORKER = {"CURIOSITY_START_WORKER": "false"}  # for servers whose tests run no jobs
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def png(width: int = 64, height: int = 48, seed: int = 0) -> bytes:
@@ -114,65 +106,19 @@ def grpc_stream(target: str, messages, key: str = ADMIN_KEY) -> list[pb.Ack]:
 
 def grpc_raw_stream(target: str, messages: list[bytes], key: str = ADMIN_KEY, timeout: float = 300) -> list[pb.Ack]:
     """One ingest stream of records serialised beforehand (or of bytes that are no record)."""
-    with grpc.insecure_channel(target, options=[("grpc.max_send_message_length", 64 << 20)]) as channel:
-        ingest = channel.stream_stream("/curiosity.v1.IngestService/Ingest", request_serializer=None,
-                                       response_deserializer=pb.Ack.FromString)
-        return list(ingest(iter(messages), metadata=[("authorization", f"Bearer {key}")], timeout=timeout))
+    return raw_ingest(target, messages, key, timeout)
 
 
 # --- a live server ------------------------------------------------------------------------------
 
 
 @dataclass
-class Server:
-    """`curiosity serve` as a real process on loopback ports, with settings from `env`."""
+class Server(LocalService):
+    """`curiosity serve` as a real process on loopback ports, with the tests' admin key."""
 
-    data_dir: Path
-    env: dict = field(default_factory=dict)
-    port: int = field(default_factory=free_port)
-    grpc_port: int = field(default_factory=free_port)
-    proc: subprocess.Popen | None = None
+    admin_key: str | None = ADMIN_KEY
 
-    @property
-    def url(self) -> str:
-        return f"http://127.0.0.1:{self.port}"
 
-    @property
-    def grpc_target(self) -> str:
-        return f"127.0.0.1:{self.grpc_port}"
-
-    def start(self, timeout: float = 60) -> "Server":
-        env = {**os.environ, "CURIOSITY_ADMIN_KEY": ADMIN_KEY, **self.env}
-        self.log = open(self.data_dir / f"serve-{self.port}.log", "ab")
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "service.cli", "serve", "--data-dir", str(self.data_dir),
-             "--port", str(self.port), "--grpc-port", str(self.grpc_port)],
-            env=env, stdout=self.log, stderr=subprocess.STDOUT,
-        )
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"server exited: {(self.data_dir / f'serve-{self.port}.log').read_text()[-3000:]}")
-            try:
-                if httpx.get(self.url + "/healthz", timeout=1).status_code == 200:
-                    return self
-            except httpx.HTTPError:
-                time.sleep(0.1)
-        raise TimeoutError("server did not start")
-
-    def kill(self) -> None:
-        if self.proc and self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGKILL)
-            self.proc.wait()
-
-    def stop(self) -> None:
-        if self.proc and self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(10)
-            except subprocess.TimeoutExpired:
-                self.kill()
-        self.log.close()
-
-    def client(self) -> httpx.Client:
-        return httpx.Client(base_url=self.url, timeout=60)
+def wait_job(client: httpx.Client, job_id: str, done=ended, timeout: float = 240) -> dict:
+    """The job once `done` holds (by default: once it has ended), read with the admin key."""
+    return poll_job(client, job_id, done=done, timeout=timeout, interval=0.3, headers=AUTH)

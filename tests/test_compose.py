@@ -134,7 +134,7 @@ def test_the_dockerfile_and_the_commands_it_runs():
     # the commands the services run exist in the CLI and the Celery app is where they say
     import typer.main
 
-    from service.cli import app
+    from cli.main import app
 
     cli = typer.main.get_command(app)
     assert {"serve", "worker", "db"} <= set(cli.commands) and "upgrade" in cli.commands["db"].commands

@@ -8,7 +8,7 @@ from tests.support import free_port
 
 def test_demo_runs_end_to_end(tmp_path):
     out = subprocess.run(
-        [sys.executable, "-m", "service.cli", "demo", "--data-dir", str(tmp_path), "--port", str(free_port()),
+        [sys.executable, "-m", "cli", "demo", "--data-dir", str(tmp_path), "--port", str(free_port()),
          "--grpc-port", str(free_port()), "--scale", "0.05", "--stage1-iters", "10", "--stage2-cycles", "5"],
         capture_output=True, text=True, timeout=900,
     )

@@ -11,13 +11,8 @@ from sqlalchemy.orm import Session
 
 from service.storage.blobs import BlobStore
 from service.config import Settings
-from service.storage.db import Database
 from service.keys import Principal, authenticate
 from service.interactions.group_commit import StorePool
-
-
-async def get_db(request: Request) -> Database:
-    return request.app.state.db
 
 
 def get_session(request: Request) -> Iterator[Session]:
@@ -46,7 +41,6 @@ SessionDep = Annotated[Session, Depends(get_session)]  # for routes that write
 ReadSessionDep = Annotated[Session, Depends(get_read_session)]
 BlobsDep = Annotated[BlobStore, Depends(get_blobs)]
 SettingsDep = Annotated[Settings, Depends(get_settings_dep)]
-DatabaseDep = Annotated[Database, Depends(get_db)]
 StoreDep = Annotated[StorePool, Depends(get_store)]
 
 

@@ -13,7 +13,9 @@ from pydantic import AwareDatetime, BaseModel, ConfigDict, Field, StringConstrai
 from service.config import get_settings
 from service.errors import InvalidInput, PayloadTooLarge, invalid
 
+# The record kinds, here once; grasp, push and poke records carry a body object of that name.
 KINDS = ("grasp", "push", "poke", "views")
+BODY_KINDS = ("grasp", "push", "poke")
 
 Name = Annotated[str, StringConstraints(min_length=1, max_length=128, pattern=r"^[A-Za-z0-9][A-Za-z0-9._:-]*$")]
 
@@ -43,7 +45,7 @@ class PokeBody(Strict):
 
 class RecordIn(Strict):
     id: UUID
-    kind: Literal["grasp", "push", "poke", "views"]
+    kind: Literal[KINDS]
     robot_id: Name
     object_id: Name | None = None
     captured_at: AwareDatetime
@@ -54,7 +56,7 @@ class RecordIn(Strict):
 
     @model_validator(mode="after")
     def _body_matches_kind(self):
-        for kind in ("grasp", "push", "poke"):
+        for kind in BODY_KINDS:
             present = getattr(self, kind) is not None
             if kind == self.kind and not present:
                 raise ValueError(f"a {self.kind} record needs its '{kind}' object")

@@ -3,7 +3,6 @@ against a real `curiosity serve` (with its worker) on loopback. Screenshots go t
 test-artifacts/dashboard/."""
 
 import re
-import time
 from pathlib import Path
 
 import cv2
@@ -11,13 +10,12 @@ import httpx
 import numpy as np
 import pytest
 
-from tests.support import ADMIN_KEY, Server, record, rest_post
+from tests.support import ADMIN_KEY, AUTH, Server, record, rest_post, wait_job  # noqa: F401  (AUTH, wait_job: for the tests)
 
 CHROMIUM = "/usr/bin/chromium"
 ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
         "--disable-sync", "--no-first-run", "--disable-dev-shm-usage"]
 ARTIFACTS = Path(__file__).resolve().parents[2] / "test-artifacts" / "dashboard"
-AUTH = {"Authorization": f"Bearer {ADMIN_KEY}"}
 # a promoted model is picked up within half a second (the default job heartbeat stays: no test here kills a worker)
 SERVE_ENV = {"CURIOSITY_MODEL_REFRESH_S": "0.5"}
 TINY = {"stage1_iters": 3, "stage2_cycles": 3, "batch_size": 4}
@@ -56,16 +54,6 @@ def seed_records(client: httpx.Client, n: int = 24, eval_objects: int = 4) -> di
         assert rest_post(client, rec, [("view", shape_png(6 + k, v)) for v in range(3)]).status_code == 201
         counts["views"] += 1
     return counts
-
-
-def wait_job(client: httpx.Client, job_id: str, timeout: float = 150) -> dict:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        job = client.get(f"/jobs/{job_id}", headers=AUTH).json()
-        if job["status"] in ("succeeded", "failed", "canceled"):
-            return job
-        time.sleep(0.3)
-    raise TimeoutError(f"job {job_id}: {job}")
 
 
 @pytest.fixture(scope="session")

@@ -12,8 +12,8 @@ import pytest
 
 from curiosity.v1 import inference_pb2 as pb
 from curiosity.v1 import inference_pb2_grpc as pbg
-from tests.jobs.test_jobs import FAST_LEASE, wait_for
-from tests.support import ADMIN_KEY, Server, png, record, rest_post
+from tests.jobs.test_jobs import FAST_LEASE
+from tests.support import ADMIN_KEY, Server, png, record, rest_post, wait_job
 from workers import synthetic
 
 AUTH = {"Authorization": f"Bearer {ADMIN_KEY}"}
@@ -47,7 +47,7 @@ def served(tmp_path_factory):
         assert "no model is promoted" in c.get("/readyz").json()["checks"]["model"]
         model_ids = []
         for seed in (0, 1):
-            job = wait_for(c, c.post("/jobs/train", json=TINY | {"seed": seed}, headers=AUTH).json()["job_id"])
+            job = wait_job(c, c.post("/jobs/train", json=TINY | {"seed": seed}, headers=AUTH).json()["job_id"])
             assert job["status"] == "succeeded", job["error"]
             model_ids.append(job["model_id"])
         promote(c, model_ids[0])
@@ -59,7 +59,7 @@ def promote(c, model_id):
     r = c.post(f"/models/{model_id}/promote", headers=AUTH)
     assert r.status_code == 200
     if r.json()["index_job_id"]:
-        assert wait_for(c, r.json()["index_job_id"])["status"] == "succeeded"
+        assert wait_job(c, r.json()["index_job_id"])["status"] == "succeeded"
     deadline = time.monotonic() + 30
     while time.monotonic() < deadline:
         r = c.post("/retrieve", files=images(png()), headers=AUTH)

@@ -3,16 +3,14 @@ broker and on this machine's Redis; a worker killed mid-job; cancel; duplicate d
 
 import os
 import signal
-import time
 import uuid
 
 import httpx
 import psutil
 import pytest
 
-from tests.support import ADMIN_KEY, Server, record, rest_post
+from tests.support import AUTH, Server, record, rest_post, wait_job
 
-AUTH = {"Authorization": f"Bearer {ADMIN_KEY}"}
 TINY = {"stage1_iters": 3, "stage2_cycles": 2, "batch_size": 4}
 FAST_LEASE = {"CURIOSITY_JOB_HEARTBEAT_S": "0.5", "CURIOSITY_JOB_LEASE_S": "4", "CURIOSITY_REAPER_INTERVAL_S": "1"}
 
@@ -25,16 +23,6 @@ def seed_records(client: httpx.Client, n: int = 24, eval_objects: int = 4) -> No
         rec, images = record("views", seed=500 + k)
         rec["object_id"], rec["meta"] = f"eval-{k}", {"split": "eval", "category": "ab"[k % 2]}
         assert rest_post(client, rec, images).status_code == 201
-
-
-def wait_for(client, job_id, done=lambda j: j["status"] in ("succeeded", "failed", "canceled"), timeout=240):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        job = client.get(f"/jobs/{job_id}", headers=AUTH).json()
-        if done(job):
-            return job
-        time.sleep(0.3)
-    raise TimeoutError(f"job {job_id}: {job}")
 
 
 def worker_pids(server: Server) -> list[int]:
@@ -57,7 +45,7 @@ def test_train_job_end_to_end(served):
     srv, client = served
     r = client.post("/jobs/train", json=TINY, headers=AUTH)
     assert r.status_code == 202
-    job = wait_for(client, r.json()["job_id"])
+    job = wait_job(client, r.json()["job_id"])
     assert job["status"] == "succeeded", job["error"]
     assert job["progress"] == 1.0 and set(job["losses"]) == {"grasp", "push", "poke", "identity"}
     assert job["snapshot"]["counts"] == {"grasp": 6, "push": 6, "poke": 6, "views": 6}  # the eval split is not in it
@@ -103,9 +91,9 @@ def test_cancel_before_start_and_mid_run(tmp_path):
     try:
         with srv.client() as client:
             long = client.post("/jobs/train", json={"stage1_iters": 100_000, "batch_size": 4}, headers=AUTH).json()
-            wait_for(client, long["job_id"], lambda j: j["status"] == "running" and j["progress"] > 0)
+            wait_job(client, long["job_id"], lambda j: j["status"] == "running" and j["progress"] > 0)
             client.post(f"/jobs/{long['job_id']}/cancel", headers=AUTH)
-            job = wait_for(client, long["job_id"], timeout=60)
+            job = wait_job(client, long["job_id"], timeout=60)
             assert job["status"] == "canceled" and job["model_id"] is None
             assert client.get(f"/jobs/{queued}", headers=AUTH).json()["attempts"] == 0
     finally:
@@ -119,11 +107,11 @@ def test_killed_worker_resumes_from_its_checkpoint_and_finishes_once(tmp_path):
             seed_records(client)
             body = {"stage1_iters": 40, "stage2_cycles": 16, "batch_size": 4, "checkpoint_every": 5, "evaluate": False}
             job_id = client.post("/jobs/train", json=body, headers=AUTH).json()["job_id"]
-            job = wait_for(client, job_id, lambda j: j["status"] == "running" and j["progress"] > 0.15)
+            job = wait_job(client, job_id, lambda j: j["status"] == "running" and j["progress"] > 0.15)
             assert job["status"] == "running"
             for pid in worker_pids(srv):
                 os.kill(pid, signal.SIGKILL)
-            job = wait_for(client, job_id)
+            job = wait_job(client, job_id)
             assert job["status"] == "succeeded" and job["attempts"] == 2, job
             events = client.get(f"/jobs/{job_id}/events", headers=AUTH, timeout=30).text
             assert "worker lost" in events and "resuming from the last checkpoint" in events

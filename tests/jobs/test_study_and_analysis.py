@@ -2,7 +2,8 @@
 
 import time
 
-from tests.jobs.test_jobs import AUTH, FAST_LEASE, seed_records, wait_for
+from tests.jobs.test_jobs import FAST_LEASE, seed_records
+from tests.support import AUTH, wait_job
 from tests.support import Server
 
 
@@ -32,7 +33,7 @@ def test_study_compiles_the_comparison_and_analysis_finds_units(tmp_path):
 
             assert c.get(f"/models/{model_id}/analysis", headers=AUTH).json()["status"] == "missing"
             job_id = c.post(f"/models/{model_id}/analysis", headers=AUTH).json()["job_id"]
-            job = wait_for(c, job_id)
+            job = wait_job(c, job_id)
             assert job["status"] == "succeeded", job["error"]
             analysis = c.get(f"/models/{model_id}/analysis", headers=AUTH).json()
             assert analysis["status"] == "ready"

@@ -9,10 +9,7 @@ report in the data directory. Every step goes through the public API."""
 import base64
 import html
 import json
-import os
 import secrets
-import subprocess
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,6 +18,10 @@ import httpx
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
+
+from cli.local import LocalService
+from cli.polling import wait_job
+from service.jobs.lifecycle import SUCCEEDED
 
 console = Console(stderr=True)
 
@@ -43,7 +44,7 @@ class Demo:
     train: dict = field(default_factory=dict)  # overrides of the cpu preset
     key: str = field(default_factory=lambda: "demo-" + secrets.token_urlsafe(16))
     timings: list[tuple[str, float]] = field(default_factory=list)
-    proc: subprocess.Popen | None = None
+    service: LocalService | None = None
 
     @property
     def url(self) -> str:
@@ -67,23 +68,13 @@ class Demo:
     # --- the steps ----------------------------------------------------------------------------------
 
     def start_service(self) -> None:
-        self.data_dir.mkdir(parents=True, exist_ok=True)
-        env = {**os.environ, "CURIOSITY_ADMIN_KEY": self.key, "CURIOSITY_DATA_DIR": str(self.data_dir)}
-        log = open(self.data_dir / "serve.log", "ab")
-        self.proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--port", str(self.port),
-                                      "--grpc-port", str(self.grpc_port)], env=env, stdout=log, stderr=subprocess.STDOUT)
-        deadline = time.monotonic() + 90
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise DemoFailed(f"the service exited ({self.proc.returncode}); see {self.data_dir / 'serve.log'}")
-            try:
-                if httpx.get(self.url + "/readyz", timeout=2).status_code == 200:
-                    console.print(f"service up at {self.url} (gRPC 127.0.0.1:{self.grpc_port}), data in {self.data_dir}")
-                    return
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.3)
-        raise DemoFailed("the service did not become ready in 90 s")
+        self.service = LocalService(self.data_dir, port=self.port, grpc_port=self.grpc_port, admin_key=self.key,
+                                    log_name="serve.log")
+        try:
+            self.service.start(timeout=90, ready="/readyz")
+        except (RuntimeError, TimeoutError) as e:
+            raise DemoFailed(str(e)) from None
+        console.print(f"service up at {self.url} (gRPC 127.0.0.1:{self.grpc_port}), data in {self.data_dir}")
 
     def client(self) -> httpx.Client:
         return httpx.Client(base_url=self.url, headers={"Authorization": f"Bearer {self.key}"}, timeout=120)
@@ -105,14 +96,13 @@ class Demo:
                    TextColumn("{task.fields[losses]}"), TimeElapsedColumn()]
         with Progress(*columns, console=console) as bar:
             task = bar.add_task(label, total=1.0, losses="")
-            while True:
-                job = c.get(f"/jobs/{job_id}").json()
+
+            def show(job: dict) -> None:
                 losses = " ".join(f"{k} {v:.3f}" for k, v in (job.get("losses") or {}).items())
                 bar.update(task, completed=job["progress"], losses=losses)
-                if job["status"] in ("succeeded", "failed", "canceled"):
-                    break
-                time.sleep(0.5)
-        if job["status"] != "succeeded":
+
+            job = wait_job(c, job_id, on_poll=show)
+        if job["status"] != SUCCEEDED:
             raise DemoFailed(f"{label} job {job_id} {job['status']}: {job['error']}")
         return job
 
@@ -167,12 +157,8 @@ class Demo:
                 "overlay": overlay.content}
 
     def stop(self) -> None:
-        if self.proc and self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(30)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
+        if self.service is not None:
+            self.service.stop(grace=30)
 
 
 def run_demo(data_dir: Path, *, keep_serving: bool = False, port: int = 8000, grpc_port: int = 50051,
@@ -208,7 +194,7 @@ def run_demo(data_dir: Path, *, keep_serving: bool = False, port: int = 8000, gr
     if keep_serving and ok:
         console.print(f"\nserving at {demo.url} (dashboard at {demo.url}/), admin key: [bold]{demo.key}[/]; Ctrl-C stops")
         try:
-            demo.proc.wait()
+            demo.service.proc.wait()
         except KeyboardInterrupt:
             pass
     demo.stop()

@@ -1,4 +1,4 @@
-"""The `curiosity` command line."""
+"""The `curiosity` command line: serve, worker, robot, demo, study, keys, db and blobs."""
 
 from pathlib import Path
 from typing import Annotated, Optional
@@ -73,7 +73,7 @@ def demo(
     stage2_cycles: Annotated[Optional[int], typer.Option(help="Override the cpu preset")] = None,
 ):
     """The whole loop on one machine: serve, robot, train, evaluate, export, promote, index, query."""
-    from service.demo import run_demo
+    from cli.demo import run_demo
 
     train = {k: v for k, v in {"stage1_iters": stage1_iters, "stage2_cycles": stage2_cycles}.items() if v is not None}
     raise typer.Exit(run_demo(data_dir, keep_serving=keep_serving, port=port, grpc_port=grpc_port, scale=scale,
@@ -93,11 +93,11 @@ def study(
     out: Annotated[Path, typer.Option(help="Where study.md and study.csv are written")] = Path("."),
 ):
     """Run the paper's comparison (POST /jobs/study) and write its table as Markdown and CSV."""
-    import time
-
     import httpx
     from rich.console import Console
     from rich.progress import Progress
+
+    from cli.polling import wait_until
 
     body = {k: v for k, v in {"preset": preset, "stage1_iters": stage1_iters, "stage2_cycles": stage2_cycles,
                               "batch_size": batch_size, "seed": seed}.items() if v is not None}
@@ -111,15 +111,15 @@ def study(
         study_id = r.json()["study_id"]
         with Progress(console=console) as bars:
             tasks = {}
-            while True:
-                state = c.get(f"/studies/{study_id}").json()
+
+            def show(state: dict) -> None:
                 for variant, job in state["jobs"].items():
                     if variant not in tasks:
                         tasks[variant] = bars.add_task(variant, total=1.0)
                     bars.update(tasks[variant], completed=job["progress"], description=f"{variant} ({job['status']})")
-                if state["status"] == "done":
-                    break
-                time.sleep(1)
+
+            wait_until(lambda: c.get(f"/studies/{study_id}").json(), lambda state: state["status"] == "done",
+                       interval=1, on_poll=show)
         markdown = c.get(f"/studies/{study_id}/table", params={"format": "md"}).text
         out.mkdir(parents=True, exist_ok=True)
         (out / "study.md").write_text(markdown)

@@ -1,0 +1,86 @@
+"""`curiosity serve` as a process on this machine, on loopback ports: what the demo runs, and what
+the tests and benchmarks start to talk to over the wire."""
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import httpx
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@dataclass
+class LocalService:
+    """A `curiosity serve` child process with the settings in `env` (CURIOSITY_ variables), its
+    output in `data_dir/<log_name>`."""
+
+    data_dir: Path
+    env: dict = field(default_factory=dict)
+    port: int = field(default_factory=free_port)
+    grpc_port: int = field(default_factory=free_port)
+    admin_key: str | None = None  # CURIOSITY_ADMIN_KEY, when set
+    log_name: str = ""  # default serve-<port>.log
+    proc: subprocess.Popen | None = None
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    @property
+    def grpc_target(self) -> str:
+        return f"127.0.0.1:{self.grpc_port}"
+
+    @property
+    def log_path(self) -> Path:
+        return self.data_dir / (self.log_name or f"serve-{self.port}.log")
+
+    def start(self, timeout: float = 60, ready: str = "/healthz") -> "LocalService":
+        """Start it and wait until `ready` answers 200; RuntimeError (with the log's end) if it
+        exits first, TimeoutError if it does not answer in time."""
+        self.data_dir.mkdir(parents=True, exist_ok=True)
+        env = {**os.environ, **({"CURIOSITY_ADMIN_KEY": self.admin_key} if self.admin_key else {}), **self.env}
+        self.log = open(self.log_path, "ab")
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "cli", "serve", "--data-dir", str(self.data_dir),
+             "--port", str(self.port), "--grpc-port", str(self.grpc_port)],
+            env=env, stdout=self.log, stderr=subprocess.STDOUT,
+        )
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"the service exited ({self.proc.returncode}): {self.log_path.read_text()[-3000:]}")
+            try:
+                if httpx.get(self.url + ready, timeout=2).status_code == 200:
+                    return self
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.1)
+        raise TimeoutError(f"the service did not answer {ready} in {timeout} s; see {self.log_path}")
+
+    def kill(self) -> None:
+        if self.proc and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGKILL)
+            self.proc.wait()
+
+    def stop(self, grace: float = 10) -> None:
+        if self.proc and self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(grace)
+            except subprocess.TimeoutExpired:
+                self.kill()
+        if self.proc is not None:
+            self.log.close()
+
+    def client(self) -> httpx.Client:
+        return httpx.Client(base_url=self.url, timeout=60)
