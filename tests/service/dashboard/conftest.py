@@ -15,7 +15,7 @@ from tests.support import ADMIN_KEY, AUTH, Server, record, rest_post, wait_job  
 CHROMIUM = "/usr/bin/chromium"
 ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
         "--disable-sync", "--no-first-run", "--disable-dev-shm-usage"]
-ARTIFACTS = Path(__file__).resolve().parents[2] / "test-artifacts" / "dashboard"
+ARTIFACTS = Path(__file__).resolve().parents[3] / "test-artifacts" / "dashboard"
 # a promoted model is picked up within half a second (the default job heartbeat stays: no test here kills a worker)
 SERVE_ENV = {"CURIOSITY_MODEL_REFRESH_S": "0.5"}
 TINY = {"stage1_iters": 3, "stage2_cycles": 3, "batch_size": 4}

@@ -2,7 +2,7 @@
 
 import time
 
-from tests.jobs.test_jobs import FAST_LEASE, seed_records
+from tests.service.jobs.test_jobs import FAST_LEASE, seed_records
 from tests.support import AUTH, wait_job
 from tests.support import Server
 

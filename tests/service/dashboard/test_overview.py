@@ -2,7 +2,7 @@
 
 import httpx
 
-from tests.dashboard.conftest import shot, sign_in
+from tests.service.dashboard.conftest import shot, sign_in
 
 
 def test_static_files_are_served_without_a_key_and_nothing_else_is(server):

@@ -1,18 +1,8 @@
-import cv2
+"""Pixels as the network sees them: crops, angle bins, normalization (training and serving alike)."""
+
 import numpy as np
-import pytest
 
 from service import preprocess
-
-
-def test_decode_roundtrip_and_rejects_garbage():
-    img = np.random.default_rng(0).integers(0, 256, (12, 9, 3), dtype=np.uint8)
-    ok, png = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
-    assert ok
-    np.testing.assert_array_equal(preprocess.decode_image(png.tobytes()), img)
-    for bad in (b"", b"not an image", png.tobytes()[:20]):
-        with pytest.raises(ValueError):
-            preprocess.decode_image(bad)
 
 
 def test_crop_patch_centre_convention_and_borders():

@@ -1,7 +1,7 @@
 """The jobs page in a real browser: start a job from the form, watch its progress bar move and its
 loss curves grow from the server-sent events, see a bad config's problem, cancel a running job."""
 
-from tests.dashboard.conftest import AUTH, shot, sign_in
+from tests.service.dashboard.conftest import AUTH, shot, sign_in
 
 RECORD_PROGRESS = """() => { window.__seen = [];
   const bar = document.querySelector('#job-detail-progress');

@@ -13,7 +13,7 @@ from alembic.migration import MigrationContext
 from service.storage.db import make_engine, upgrade
 from service.storage.tables import Base
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[3]
 
 
 @pytest.mark.parametrize("dialect", ["sqlite", "postgresql"])

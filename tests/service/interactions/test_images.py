@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from service.errors import InvalidInput
-from service.interactions.images import inspect_image
+from service.interactions.images import decode, inspect_image
 
 from tests.support import png
 
@@ -121,3 +121,14 @@ def test_whatever_is_accepted_decodes():
         accepted += 1
         assert decodes(bytes(data)) == (info.width, info.height), f"trial {trial}: accepted but does not decode"
     assert refused > 300 and accepted > 0  # both sides of the property were exercised
+
+
+@pytest.mark.parametrize("stored", [False, True])
+def test_the_one_decoder_gives_rgb_and_refuses_garbage(stored):
+    img = np.random.default_rng(0).integers(0, 256, (12, 9, 3), dtype=np.uint8)
+    ok, data = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    assert ok
+    np.testing.assert_array_equal(decode(data.tobytes(), stored=stored), img)
+    for bad in (b"", b"not an image", data.tobytes()[:20]):
+        with pytest.raises(InvalidInput):
+            decode(bad, stored=stored)

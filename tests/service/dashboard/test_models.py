@@ -5,7 +5,7 @@ import time
 
 import pytest
 
-from tests.dashboard.conftest import AUTH, TINY, shape_png, shot, sign_in, wait_job
+from tests.service.dashboard.conftest import AUTH, TINY, shape_png, shot, sign_in, wait_job
 
 
 @pytest.fixture(scope="module")
