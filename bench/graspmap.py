@@ -2,8 +2,8 @@
 
 Per preset: a randomly initialised network (workers.network.build_model) exported and verified by
 workers.export.export_models (the path every training job takes). Dense: the service's
-Engine.graspmap (resize to network scale, normalise, one grasp.onnx run, the top grasps).
-Patch loop: the same image normalised once, the patch at every map position cropped and run in
+Engine.graspmap (resize to network scale, normalize, one grasp.onnx run, the top grasps).
+Patch loop: the same image normalized once, the patch at every map position cropped and run in
 batches of `--patch-batch` (as a fair loop would), once with ONNX Runtime (grasp.onnx on
 patch-sized inputs: a 1x1 map each) and once with torch eager (the training graph's grasp head).
 The speedup is against the faster loop. Phases alternate over `--rounds`; medians count.

@@ -2,7 +2,7 @@
 inner-product index it builds below `ann_threshold`), on synthetic clustered unit vectors.
 
 Data: `clusters` random centres (N(0, 1) per dimension); each vector is a centre plus N(0, spread^2)
-noise per dimension, L2-normalised (spread 1: a member's cosine to another member of its cluster
+noise per dimension, L2-normalized (spread 1: a member's cosine to another member of its cluster
 ~0.5, to other clusters ~0 +- 1/sqrt(dim)). Queries are fresh draws from the same distribution,
 not in the gallery. Exact answers come from the flat index. Latency is per single query (what
 /retrieve does), median over the queries; brute force on fewer queries (it is slow). Settings

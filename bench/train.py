@@ -1,7 +1,7 @@
 """Training-loop overhead: workers.train.train against a bare PyTorch loop over the same network,
 batch size and in-memory data, in one run, for stage 1 (grasp) and stage 2 (all four tasks).
 
-The bare loop is the least a hand-written loop must do: data pre-normalised as float tensors,
+The bare loop is the least a hand-written loop must do: data pre-normalized as float tensors,
 random indices, forward, loss, backward, step (stage 2: heads after their backward, the root
 once per cycle on the mean). Ours assembles batches from uint8 arrays through the shared
 preprocessing each step and does its bookkeeping (history, callbacks). Runs alternate

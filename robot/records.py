@@ -1,6 +1,6 @@
 """Interaction records as a robot builds them, and their two wire forms (REST JSON, gRPC message).
 
-The shapes follow DESIGN.md "Wire details": a record JSON with `id`, `kind`, `robot_id`, `object_id`,
+The shapes follow docs/design.md "Interaction records": a record JSON with `id`, `kind`, `robot_id`, `object_id`,
 `captured_at`, `meta` and the kind's body, plus images named by role. The client checks what it can
 before a record is spooled, so a record the server would reject never waits in the spool.
 """

@@ -43,7 +43,7 @@ def crop_patch(img: np.ndarray, u: float, v: float, patch_px: int, out_size: int
 
 
 def angle_bin(theta_deg: float) -> int:
-    """DESIGN.md: bin = round(theta / 10) mod 18, halves rounded up (5 deg -> bin 1; Python's round
+    """docs/design.md: bin = round(theta / 10) mod 18, halves rounded up (5 deg -> bin 1; Python's round
     would send 5 to 0 and 15 to 2)."""
     return math.floor(theta_deg / 10.0 + 0.5) % ANGLE_BINS
 

@@ -2,9 +2,9 @@
 
     files, report = export_models(model, cfg, meta={"model_id": ..., "job_id": ..., "dataset_snapshot": ...})
 
-Both take float32 NCHW RGB normalised by service/preprocess.normalize ((x/255 - MEAN) / STD).
+Both take float32 NCHW RGB normalized by service/preprocess.normalize ((x/255 - MEAN) / STD).
 - embed.onnx: input "images" (N, 3, S, S), S = input_size, dynamic N -> "fc7" (N, D), ReLU'd, not
-  L2-normalised (the API normalises on request).
+  L2-normalized (the API normalizes on request).
 - grasp.onnx: input "image" (N, 3, H, W), any H, W >= S -> "probabilities" (N, 18, H', W') with
   H' = (H - S) // stride + 1 (same for W): probability of success for angle bin a (a * 10
   degrees) of the patch whose top-left is (x, y) = (stride * j, stride * i), i.e. centred at

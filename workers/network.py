@@ -1,4 +1,4 @@
-"""The Curious Robot's shared ConvNet (paper Section 3.5, DESIGN.md "Network"), in one file.
+"""The Curious Robot's shared ConvNet (paper Section 3.5, docs/design.md "Network"), in one file.
 
 root:  conv1 96x11x11/s  ReLU LRN pool3/2 -> conv2 256x5x5 ReLU LRN pool3/2 -> conv3 384x3x3 ReLU
        -> conv4 384x3x3 ReLU -> conv5 256x3x3 ReLU pool3/2 -> fc6 4096 ReLU -> fc7 4096 ReLU
@@ -143,7 +143,7 @@ class PokeHead(nn.Module):
 
 
 class Decoder(nn.Module):
-    """Auto-encoder baseline: fc7 -> a normalised ae_size x ae_size thumbnail of the input."""
+    """Auto-encoder baseline: fc7 -> a normalized ae_size x ae_size thumbnail of the input."""
 
     def __init__(self, cfg: dict, c_in: int):
         super().__init__()

@@ -1,6 +1,6 @@
 """Model and training presets as data. A job config is a preset plus overrides (`make_config`).
 
-`paper` is DESIGN.md's network exactly. `cpu` keeps the layer sequence and where each head
+`paper` is the network of docs/design.md exactly. `cpu` keeps the layer sequence and where each head
 attaches; it changes only input size, conv1 stride and widths. Its values were chosen by
 measurement on 2 shared CPU cores (workers/README.md, "The cpu preset").
 """

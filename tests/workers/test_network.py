@@ -49,7 +49,7 @@ def test_build_is_seeded_and_leaves_global_rng_alone(tiny_cfg):
 def test_paper_preset_is_designs_network():
     cfg = make_config("paper")
     s = spatial_sizes(227, 4)
-    assert (s["conv4"], s["pool5"], s["conv3"]) == (7, 2, 9)  # DESIGN.md: conv4 7x7, 2x2 into fc6
+    assert (s["conv4"], s["pool5"], s["conv3"]) == (7, 2, 9)  # docs/design.md "Network": conv4 7x7, 2x2 into fc6
     m = build_model(cfg)
     r = m.root
     assert [c.out_channels for c in (r.conv1, r.conv2, r.conv3, r.conv4, r.conv5)] == [96, 256, 384, 384, 256]

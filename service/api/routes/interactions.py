@@ -16,7 +16,7 @@ from service.interactions.ingest import ImagePart, Submission
 router = APIRouter(tags=["interactions"])
 
 INGEST_EXAMPLE = (
-    'multipart/form-data: part `record` (JSON, see DESIGN.md) and the image parts it names: `image` '
+    'multipart/form-data: part `record` (JSON, see docs/design.md) and the image parts it names: `image` '
     '(grasp, poke), `image_before` and `image_after` (push), `view` two or more times (views).'
 )
 
