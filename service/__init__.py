@@ -1,4 +1,5 @@
-"""Curiosity's service: configuration, storage, the domain layer and its REST and gRPC transports.
+"""Curiosity's service: configuration, storage, interactions, jobs, serving, and the REST and gRPC
+transports over them.
 
-Never imports torch or `workers`: training runs elsewhere and is enqueued by task name.
-"""
+Never imports torch, `workers`, `robot` or `cli` (tests/test_layout.py checks): training runs in
+workers and is enqueued by task name."""
