@@ -59,7 +59,7 @@ class Settings(BaseSettings):
     grpc_stream_window: int = Field(256, description="Records of one gRPC stream in flight before acks")
     ingest_batch_records: int = Field(64, description="Most records committed together")
     ingest_linger_ms: float = Field(2.0, description="How long a free store process waits for more records to commit with")
-    ingest_processes: int = Field(2, description="Store processes that check and commit records (interactions/group_commit.py); 0: a thread")
+    ingest_processes: int = Field(2, description="Store processes that check and commit records (group_commit.py); 0: a thread")
 
     def resolved_database_url(self) -> str:
         return self.database_url or f"sqlite:///{(self.data_dir / 'curiosity.db').resolve()}"

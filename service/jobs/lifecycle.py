@@ -13,7 +13,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from sqlalchemy import func, insert, select, update
 from sqlalchemy.orm import Session
 
-from service.errors import Conflict, InvalidInput, NotFound
+from service.errors import Conflict, InvalidInput
+from service.storage.db import get_or_404
 from service.storage.tables import Interaction, Job, JobEvent, JobRecord
 from service.timestamps import iso, utcnow
 from service.config import Settings
@@ -99,10 +100,7 @@ def start_job(session: Session, settings: Settings, *, kind: str, config: dict) 
 
 
 def get_job(session: Session, job_id: str) -> Job:
-    job = session.get(Job, job_id)
-    if job is None:
-        raise NotFound(f"no job with id {job_id}", field="id")
-    return job
+    return get_or_404(session, Job, job_id, "job")
 
 
 def to_dict(job: Job) -> dict:

@@ -13,7 +13,8 @@ from service.config import Settings
 from service.jobs import lifecycle as jobs
 from service.jobs.broker import send_job
 from service.jobs.presets import PAPER_TASKS
-from service.errors import InvalidInput, NotFound
+from service.errors import InvalidInput
+from service.storage.db import get_or_404
 from service.storage.tables import Job, Study, TrainedModel
 
 VARIANTS = {
@@ -49,10 +50,7 @@ def start_study(session: Session, settings: Settings, body: dict) -> Study:
 
 
 def get_study(session: Session, study_id: str) -> Study:
-    study = session.get(Study, study_id)
-    if study is None:
-        raise NotFound(f"no study with id {study_id}", field="id")
-    return study
+    return get_or_404(session, Study, study_id, "study")
 
 
 def to_dict(session: Session, study: Study) -> dict:

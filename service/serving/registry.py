@@ -7,6 +7,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from service.errors import NotFound
+from service.storage.db import get_or_404
 from service.storage.tables import TrainedModel
 from service.timestamps import iso, utcnow
 
@@ -19,10 +20,7 @@ def promoted(session: Session) -> TrainedModel | None:
 
 
 def get_model(session: Session, model_id: str) -> TrainedModel:
-    model = session.get(TrainedModel, model_id)
-    if model is None:
-        raise NotFound(f"no model with id {model_id}", field="model_id")
-    return model
+    return get_or_404(session, TrainedModel, model_id, "model", field="model_id")
 
 
 def to_dict(model: TrainedModel, served_id: str | None, full: bool = False) -> dict:

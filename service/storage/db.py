@@ -3,11 +3,15 @@
 from collections.abc import Iterator
 from contextlib import contextmanager, nullcontext
 from pathlib import Path
+from typing import TypeVar
 
 from sqlalchemy import Engine, create_engine, event
 from sqlalchemy.orm import Session, sessionmaker
 
 from service.config import Settings
+from service.errors import NotFound
+
+T = TypeVar("T")
 
 MIGRATIONS_DIR = Path(__file__).resolve().parents[2] / "migrations"
 
@@ -41,6 +45,14 @@ def make_engine(url: str, *, immediate: bool = False) -> Engine:
     if url.startswith("postgresql://"):
         url = "postgresql+psycopg://" + url.removeprefix("postgresql://")
     return create_engine(url, pool_pre_ping=True, pool_size=10, max_overflow=20)
+
+
+def get_or_404(session: Session, table: type[T], key: str, what: str, field: str = "id") -> T:
+    """The row of `table` whose primary key is `key`; NotFound ("no <what> with id <key>") if none."""
+    row = session.get(table, key)
+    if row is None:
+        raise NotFound(f"no {what} with id {key}", field=field)
+    return row
 
 
 def make_sessionmaker(engine: Engine) -> sessionmaker[Session]:
