@@ -49,7 +49,7 @@ def test_start_a_job_from_the_form_and_watch_it(page, server, api):
     job = api.get(f"/jobs/{job_id}", headers=AUTH).json()
     assert page.inner_text("#job-detail-model-link") == job["model_id"]
     row = page.locator(f"#jobs-table tr[data-job-id='{job_id}'][data-status=succeeded]")
-    row.wait_job(timeout=5_000)  # the list follows the stream's status event at once, not at its next poll
+    row.wait_for(timeout=5_000)  # the list follows the stream's status event at once, not at its next poll
     assert "100%" in row.inner_text()
     assert "dataset loaded" in page.text_content("#job-log")
     shot(page, "jobs-succeeded")
@@ -82,6 +82,6 @@ def test_cancel_a_running_job(page, server, api):
     page.wait_for_selector("#job-detail-status.canceled", timeout=60_000)
     job = api.get(f"/jobs/{job_id}", headers=AUTH).json()
     assert job["status"] == "canceled" and job["model_id"] is None and job["config"]["evaluate"] is False
-    page.locator(f"#jobs-table tr[data-job-id='{job_id}'][data-status=canceled]").wait_job()
+    page.locator(f"#jobs-table tr[data-job-id='{job_id}'][data-status=canceled]").wait_for()
     assert page.is_hidden("#job-detail-cancel")
     shot(page, "jobs-canceled")
