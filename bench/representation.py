@@ -30,8 +30,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from robot.sim.collector import Collector, SimConfig, Task  # noqa: E402
 from service import preprocess  # noqa: E402
-from service.presets import make_config  # noqa: E402
-from service.records import fit_poke_line  # noqa: E402
+from service.jobs.presets import make_config  # noqa: E402
+from service.interactions.schema import fit_poke_line  # noqa: E402
 
 VARIANTS = {  # name -> config overrides (tasks); "random" is the untrained network
     "all": {"tasks": ["grasp", "push", "poke", "identity"]},

@@ -1,5 +1,5 @@
 """`curiosity serve`: REST (uvicorn) and gRPC in one process, one event loop, one set of parts;
-beside them the reaper, the store processes of gRPC streams (service.store_pool) and one worker
+beside them the reaper, the store processes of gRPC streams (service.interactions.group_commit) and one worker
 process (torch lives there, never in this process)."""
 
 import asyncio
@@ -11,10 +11,10 @@ import sys
 
 import uvicorn
 
-from service import jobs
+from service.jobs import lifecycle as jobs
 from service.api.app import create_app
 from service.config import Settings
-from service.queue import send_job
+from service.jobs.broker import send_job
 from service.rpc.server import build_server, mark_serving
 
 log = logging.getLogger("curiosity.serve")
@@ -56,7 +56,7 @@ class Supervised:
     with it (a job it was running is resumed from its checkpoint by the next worker)."""
 
     def __init__(self, settings: Settings):
-        self.args = [sys.executable, "-m", "service.cli", "worker", "--data-dir", str(settings.data_dir)]
+        self.args = [sys.executable, "-m", "cli", "worker", "--data-dir", str(settings.data_dir)]
         self.proc = self._start()
 
     def _start(self) -> subprocess.Popen:

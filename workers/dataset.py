@@ -18,8 +18,9 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from service import preprocess
-from service.blobs import BlobStore
-from service.models import Interaction, JobRecord
+from service.interactions.images import decode
+from service.storage.blobs import BlobStore
+from service.storage.tables import Interaction, JobRecord
 from workers.data import EvalData, TrainingData
 
 VALIDATION_SHARE = 10  # one object in ten is held out of training for the heads' validation metrics
@@ -42,7 +43,7 @@ class _Builder:
         self.groups = 0
 
     def image(self, sha: str) -> np.ndarray:
-        return preprocess.decode_image(self.blobs.get(sha))
+        return decode(self.blobs.get(sha), stored=True)
 
     def add(self, row: Interaction) -> None:
         L, S, shas = self.lists, self.size, [link.sha256 for link in row.images]
@@ -117,7 +118,7 @@ def eval_data(rows, blobs, cfg: dict) -> EvalData | None:
         obj = object_index.setdefault(row.object_id or row.id, len(object_index))
         cat = category_index.setdefault(str(row.meta.get("category", "unknown")), len(category_index))
         for link in row.images:
-            images.append(preprocess.to_input(preprocess.decode_image(blobs.get(link.sha256)), cfg["input_size"]))
+            images.append(preprocess.to_input(decode(blobs.get(link.sha256), stored=True), cfg["input_size"]))
             objects.append(obj)
             categories.append(cat)
             views.append(per_object[obj])

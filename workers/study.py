@@ -13,8 +13,9 @@ from __future__ import annotations
 import numpy as np
 from sqlalchemy.orm import Session
 
-from service import jobs, studies
-from service.models import Job, Study, TrainedModel
+from service.jobs import lifecycle as jobs
+from service.jobs import studies
+from service.storage.tables import Job, Study, TrainedModel
 from workers.evaluate import HEADLINE, average_methods, compare
 
 BASELINES = {"random_init": "random-init root", "colour_histogram": "colour histogram", "thumbnail": "8x8 thumbnail"}

@@ -1,0 +1,354 @@
+"""`curiosity demo`: the whole loop on one machine, on the embedded default, as a user would run it.
+
+Start the service; the simulated robot collects on training objects and on held-out evaluation
+objects and sends everything over the wire; train the `cpu` preset with evaluation against the
+random-init and colour-histogram baselines; promote (the worker exports, verifies and indexes);
+then call /retrieve and /graspmap as any client would. A results table at the end and an HTML
+report in the data directory. Every step goes through the public API."""
+
+import base64
+import html
+import json
+import secrets
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import httpx
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from cli.local import LocalService
+from cli.polling import wait_job
+from service.jobs.lifecycle import SUCCEEDED
+
+# a log file is as wide as a wide terminal: tables and verdicts are not cut at 80 columns
+console = Console(stderr=True, width=None if sys.stderr.isatty() else 200)
+
+
+class DemoFailed(Exception):
+    pass
+
+
+@dataclass
+class Demo:
+    data_dir: Path
+    port: int = 8000
+    grpc_port: int = 50051
+    grasps: int = 600
+    pushes: int = 300
+    pokes: int = 300
+    views: int = 200
+    eval_objects: int = 250  # every held-out object: fewer cannot tell a model from a baseline
+    workers: int = 2
+    train: dict = field(default_factory=dict)  # overrides of the cpu preset
+    key: str = field(default_factory=lambda: "demo-" + secrets.token_urlsafe(16))
+    timings: list[tuple[str, float]] = field(default_factory=list)
+    service: LocalService | None = None
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    def step(self, name: str):
+        demo = self
+
+        class _Step:
+            def __enter__(self):
+                console.rule(f"[bold]{name}")
+                self.start = time.perf_counter()
+
+            def __exit__(self, exc_type, exc, tb):
+                elapsed = time.perf_counter() - self.start
+                demo.timings.append((name + ("" if exc_type is None else " (failed)"), elapsed))
+                console.print(f"[dim]{name}: {elapsed:.1f} s[/dim]")
+
+        return _Step()
+
+    # --- the steps ----------------------------------------------------------------------------------
+
+    def start_service(self) -> None:
+        self.service = LocalService(self.data_dir, port=self.port, grpc_port=self.grpc_port, admin_key=self.key,
+                                    log_name="serve.log")
+        try:
+            self.service.start(timeout=90, ready="/readyz")
+        except (RuntimeError, TimeoutError) as e:
+            raise DemoFailed(str(e)) from None
+        console.print(f"service up at {self.url} (gRPC 127.0.0.1:{self.grpc_port}), data in {self.data_dir}")
+
+    def client(self) -> httpx.Client:
+        return httpx.Client(base_url=self.url, headers={"Authorization": f"Bearer {self.key}"}, timeout=120)
+
+    def collect(self) -> dict:
+        from robot.cli import run_robot
+
+        summary = run_robot(self.url, self.key, grasps=self.grasps, pushes=self.pushes, pokes=self.pokes,
+                            views=self.views, eval_objects=self.eval_objects, workers=self.workers, seed=0,
+                            spool_dir=self.data_dir / "robot-spool", samples_dir=self.data_dir / "samples",
+                            console=console, check=False)
+        if not summary.ok:
+            raise DemoFailed(f"the robot did not deliver everything: {summary.error or summary.undelivered}")
+        with self.client() as c:
+            return c.get("/stats").json()
+
+    def wait_job(self, c: httpx.Client, job_id: str, label: str) -> dict:
+        columns = [TextColumn(f"{label:12}"), BarColumn(), TextColumn("{task.percentage:>5.1f}%"),
+                   TextColumn("{task.fields[losses]}"), TimeElapsedColumn()]
+        with Progress(*columns, console=console) as bar:
+            task = bar.add_task(label, total=1.0, losses="")
+
+            def show(job: dict) -> None:
+                losses = " ".join(f"{k} {v:.3f}" for k, v in (job.get("losses") or {}).items())
+                bar.update(task, completed=job["progress"], losses=losses)
+
+            job = wait_job(c, job_id, on_poll=show)
+        if job["status"] != SUCCEEDED:
+            raise DemoFailed(f"{label} job {job_id} {job['status']}: {job['error']}")
+        return job
+
+    def train_model(self, c: httpx.Client) -> tuple[dict, dict]:
+        r = c.post("/jobs/train", json={"preset": "cpu", "evaluate": True, "name": "demo", **self.train})
+        if r.status_code != 202:
+            raise DemoFailed(f"POST /jobs/train: {r.status_code} {r.text}")
+        job = self.wait_job(c, r.json()["job_id"], "training")
+        model = c.get(f"/models/{job['model_id']}").json()
+        return job, model
+
+    def promote(self, c: httpx.Client, model_id: str) -> None:
+        r = c.post(f"/models/{model_id}/promote")
+        if r.status_code != 200:
+            raise DemoFailed(f"promote: {r.status_code} {r.text}")
+        if r.json()["index_job_id"]:
+            self.wait_job(c, r.json()["index_job_id"], "indexing")
+        deadline = time.monotonic() + 60
+        while True:
+            checks = c.get("/readyz").json()["checks"]
+            if checks["model"] == f"serving model {model_id}" and checks["retrieval"].startswith("ready"):
+                console.print(f"serving model {model_id}; retrieval {checks['retrieval']}")
+                return
+            if time.monotonic() > deadline:
+                raise DemoFailed(f"the API did not start serving the promoted model: {checks}")
+            time.sleep(0.3)
+
+    def query(self, c: httpx.Client) -> dict:
+        """What a client does: retrieve with a held-out view, a grasp map of a grasp image."""
+        eval_views = c.get("/interactions", params={"kind": "views", "limit": 500}).json()["items"]
+        held_out = [r for r in eval_views if r["meta"].get("split") == "eval"]
+        if not held_out:
+            raise DemoFailed("no held-out views were stored")
+        query = held_out[0]
+        query_sha = query["images"][0]["sha256"]
+        image = c.get(f"/blobs/{query_sha}").content
+        r = c.post("/retrieve", params={"k": 10}, files=[("image", ("query.png", image, "image/png"))])
+        if r.status_code != 200:
+            raise DemoFailed(f"/retrieve: {r.status_code} {r.text}")
+        # the query is a stored image too: show what else the gallery holds
+        neighbors = [n for n in r.json()["neighbors"] if n["sha256"] != query_sha][:9]
+        grasp = c.get("/interactions", params={"kind": "grasp", "limit": 1}).json()["items"][0]
+        grasp_image = c.get(f"/blobs/{grasp['images'][0]['sha256']}").content
+        files = [("image", ("grasp.png", grasp_image, "image/png"))]
+        gmap = c.post("/graspmap", files=files)
+        overlay = c.post("/graspmap", params={"format": "png"}, files=files)
+        if gmap.status_code != 200 or overlay.status_code != 200:
+            raise DemoFailed(f"/graspmap: {gmap.status_code} {gmap.text[:300]}")
+        thumbs = {n["sha256"]: c.get(f"/blobs/{n['sha256']}").content for n in neighbors}
+        return {"query": query, "query_image": image, "neighbors": neighbors, "thumbs": thumbs,
+                "grasp": grasp, "graspmap": {k: v for k, v in gmap.json().items() if k != "probabilities"},
+                "overlay": overlay.content}
+
+    def stop(self) -> None:
+        if self.service is not None:
+            self.service.stop(grace=30)
+
+
+def run_demo(data_dir: Path, *, keep_serving: bool = False, port: int = 8000, grpc_port: int = 50051,
+             scale: float = 1.0, train: dict | None = None) -> int:
+    demo = Demo(Path(data_dir).resolve(), port=port, grpc_port=grpc_port, train=train or {})
+    for name in ("grasps", "pushes", "pokes", "views", "eval_objects"):
+        setattr(demo, name, max(2, int(getattr(demo, name) * scale)))
+    started = time.perf_counter()
+    ok = False
+    try:
+        with demo.step("start the service"):
+            demo.start_service()
+        with demo.step("robot: collect and send"):
+            stats = demo.collect()
+            console.print(f"stored: {stats['counts']}")
+        with demo.client() as c:
+            with demo.step("train (cpu preset) and evaluate"):
+                job, model = demo.train_model(c)
+            with demo.step("promote, export check, index"):
+                demo.promote(c, model["id"])
+            with demo.step("retrieve and graspmap as a client"):
+                result = demo.query(c)
+            events = c.get(f"/jobs/{job['id']}/events", timeout=60).text
+        with demo.step("report"):
+            report = write_report(demo.data_dir / "report.html", stats, job, model, result, events, demo.timings)
+        print_results(model, result, demo.timings, time.perf_counter() - started, report)
+        ok = True
+    except DemoFailed as e:
+        console.print(f"[red bold]demo failed:[/] {e}")
+    except Exception as e:  # the demo reports any failure and exits non-zero
+        console.print_exception()
+        console.print(f"[red bold]demo failed:[/] {type(e).__name__}: {e}")
+    if keep_serving and ok:
+        console.print(f"\nserving at {demo.url} (dashboard at {demo.url}/), admin key: [bold]{demo.key}[/]; Ctrl-C stops")
+        try:
+            demo.service.proc.wait()
+        except KeyboardInterrupt:
+            pass
+    demo.stop()
+    return 0 if ok else 1
+
+
+# --- output ------------------------------------------------------------------------------------------
+
+METHODS = (("ours", "ours (all tasks)"), ("random_init", "random-init root"), ("colour_histogram", "colour histogram"),
+           ("thumbnail", "8x8 thumbnail"))
+FIGURES = (("instance", "recall@1", "inst R@1"), ("instance", "recall@5", "inst R@5"), ("instance", "mAP", "inst mAP"),
+           ("category", "recall@1", "cat R@1"), ("category", "mAP", "cat mAP"))
+
+
+def _with_interval(m: dict, level: str, metric: str) -> str:
+    lo, hi = m["intervals"][level][metric]
+    return f"{m[level][metric]:.3f} [{lo:.3f}, {hi:.3f}]"
+
+
+def verdict_lines(metrics: dict) -> list[str]:
+    """The comparisons in words, loudest first: a loss or a draw is said as plainly as a win."""
+    lines = []
+    for name, c in metrics.get("comparisons", {}).items():
+        label = dict(METHODS).get(name, name)
+        for level, metric in (("instance", "recall@1"), ("instance", "mAP"), ("category", "mAP")):
+            d = c[level][metric]
+            word = {"beats": "BEATS", "loses": "LOSES TO", "inside the noise": "is NOT distinguishable from"}[d["verdict"]]
+            lines.append(f"ours {word} {label} on {level} {metric}: {d['diff']:+.3f} "
+                         f"[{d['low']:+.3f}, {d['high']:+.3f}] (paired, 95%)")
+    return lines
+
+
+def grasp_line(metrics: dict) -> str | None:
+    h = metrics.get("validation_heads", {})
+    if h.get("grasp_balanced_accuracy") is None:
+        return None
+    word = "above" if h["grasp_balanced_accuracy"] > 0.5 else "NOT above"
+    return (f"grasp head on validation objects ({h['grasp_n']} grasps, {h['grasp_success_rate']:.0%} succeeded): "
+            f"balanced accuracy {h['grasp_balanced_accuracy']:.3f} ({word} 0.5, the majority class), "
+            f"AUC {h['grasp_auc']:.3f}, accuracy {h['grasp_accuracy']:.3f} vs majority {h['grasp_majority_baseline']:.3f}")
+
+
+def print_results(model: dict, result: dict, timings, total: float, report: Path) -> None:
+    metrics = model["metrics"]
+    ours = metrics.get("ours", {})
+    title = (f"held-out objects: {ours.get('n_objects')} objects, {ours.get('n_queries')} queries (every view); "
+             "95% intervals resample objects")
+    table = Table(title=title)
+    for col in ("method", *(f[2] for f in FIGURES), "probe acc"):
+        table.add_column(col, justify="right", no_wrap=True)
+    for key, label in METHODS:
+        m = metrics.get(key)
+        if m:
+            table.add_row(label, *(_with_interval(m, lv, mt) for lv, mt, _ in FIGURES), _fmt(m["linear_probe_accuracy"]))
+    console.print(table)
+    for line in verdict_lines(metrics):
+        console.print(line, soft_wrap=True)
+    if (line := grasp_line(metrics)) is not None:
+        console.print(line, soft_wrap=True)
+    v = model["verification"]
+    console.print(f"export verified: embed ORT vs torch {v.get('embed_ort_vs_torch', 0):.1e}, grasp ORT vs torch "
+                  f"{v.get('grasp_ort_vs_torch', 0):.1e}, dense map vs patches {v.get('grasp_dense_vs_patches', 0):.1e}")
+    best = result["graspmap"]["best"]
+    console.print(f"graspmap best grasp: u={best['u']:.0f} v={best['v']:.0f} theta={best['theta_deg']:.0f} p={best['p']:.2f}")
+    same = sum(n["object_id"] == result["query"]["object_id"] for n in result["neighbors"])
+    console.print(f"retrieval: {same} of the top {len(result['neighbors'])} are the query's object")
+    times = Table(title=f"wall time: {total:.0f} s")
+    times.add_column("step")
+    times.add_column("seconds", justify="right")
+    for name, seconds in timings:
+        times.add_row(name, f"{seconds:.1f}")
+    console.print(times)
+    console.print(f"report: {report}")
+
+
+def _fmt(value) -> str:
+    return "n/a" if value is None else f"{value:.3f}"
+
+
+def _img(data: bytes, width: int = 112) -> str:
+    return f'<img width="{width}" src="data:image/png;base64,{base64.b64encode(data).decode()}">'
+
+
+def _loss_svg(events: str) -> str:
+    series: dict[str, list[tuple[float, float]]] = {}
+    for block in events.replace("\r\n", "\n").split("\n\n"):  # SSE lines may end in CRLF
+        lines = dict(line.split(": ", 1) for line in block.splitlines() if ": " in line)
+        if lines.get("event") == "progress":
+            point = json.loads(lines["data"])
+            for task, value in point["losses"].items():
+                series.setdefault(task, []).append((point["progress"], value))
+    if not series:
+        return "<p>no loss points</p>"
+    top = max(v for pts in series.values() for _, v in pts) or 1.0
+    colours = ["#d62728", "#1f77b4", "#2ca02c", "#9467bd", "#ff7f0e"]
+    lines = []
+    for (task, pts), colour in zip(sorted(series.items()), colours):
+        path = " ".join(f"{40 + 560 * x:.1f},{220 - 200 * v / top:.1f}" for x, v in pts)
+        lines.append(f'<polyline fill="none" stroke="{colour}" stroke-width="1.5" points="{path}"/>'
+                     f'<text x="610" y="{30 + 16 * len(lines)}" fill="{colour}">{html.escape(task)}</text>')
+    return (f'<svg width="700" height="240" style="background:#fafafa"><line x1="40" y1="220" x2="600" y2="220" '
+            f'stroke="#999"/><line x1="40" y1="20" x2="40" y2="220" stroke="#999"/><text x="2" y="24">{top:.2f}</text>'
+            f'<text x="540" y="236">progress</text>{"".join(lines)}</svg>')
+
+
+def _recall_svg(metrics: dict) -> str:
+    bars, x = [], 50
+    for key, label in METHODS:
+        if key not in metrics:
+            continue
+        for i, k in enumerate((1, 5, 10, 20)):
+            value = metrics[key]["instance"][f"recall@{k}"]
+            bars.append(f'<rect x="{x + 22 * i}" y="{210 - 190 * value:.1f}" width="18" height="{190 * value:.1f}" '
+                        f'fill="{["#1f77b4", "#aec7e8", "#ff7f0e", "#ffbb78"][i]}"><title>{label} R@{k} {value:.3f}</title></rect>')
+        bars.append(f'<text x="{x}" y="228" font-size="12">{html.escape(label)}</text>')
+        x += 160
+    return f'<svg width="540" height="240" style="background:#fafafa">{"".join(bars)}</svg><p>bars: R@1, R@5, R@10, R@20</p>'
+
+
+def write_report(path: Path, stats, job, model, result, events: str, timings) -> Path:
+    metrics = model["metrics"]
+    rows = "".join(
+        f"<tr><td>{label}</td>" + "".join(f"<td>{_with_interval(metrics[key], lv, mt)}</td>" for lv, mt, _ in FIGURES)
+        + f"<td>{_fmt(metrics[key]['linear_probe_accuracy'])}</td></tr>"
+        for key, label in METHODS if key in metrics
+    )
+    ours = metrics.get("ours", {})
+    verdicts = "".join(f"<li>{html.escape(line)}</li>" for line in verdict_lines(metrics))
+    grasp = html.escape(grasp_line(metrics) or "no validation grasps")
+    grid = "".join(
+        f'<figure>{_img(result["thumbs"][n["sha256"]])}<figcaption>{html.escape(str(n["object_id"]))}<br>'
+        f'{n["score"]:.3f}</figcaption></figure>' for n in result["neighbors"]
+    )
+    best = result["graspmap"]["best"]
+    timing_rows = "".join(f"<tr><td>{html.escape(n)}</td><td>{s:.1f}</td></tr>" for n, s in timings)
+    page = f"""<!doctype html><html><head><meta charset="utf-8"><title>Curiosity demo report</title>
+<style>body{{font-family:sans-serif;max-width:980px;margin:2em auto}}table{{border-collapse:collapse}}
+td,th{{border:1px solid #ccc;padding:4px 8px;text-align:right}}figure{{display:inline-block;margin:4px;text-align:center}}</style>
+</head><body><h1>Curiosity demo</h1>
+<p>Records stored: {html.escape(json.dumps(stats["counts"]))}; training snapshot {html.escape(json.dumps(job["snapshot"].get("counts", {})))}.
+Model <code>{model["id"]}</code> (preset {model["preset"]}).</p>
+<h2>Training losses</h2>{_loss_svg(events)}
+<h2>Held-out objects: recall@k against the baselines</h2>
+<p>{ours.get("n_objects")} held-out objects, {ours.get("n_queries")} queries (every view against all other images);
+[low, high] = 95% interval resampling whole objects. The random-init root is the mean of several inits.</p>
+<table><tr><th>method</th>{"".join(f"<th>{f[2]}</th>" for f in FIGURES)}<th>linear probe</th></tr>{rows}</table>
+<h3>Does it beat the baselines? (paired differences on the same images)</h3><ul>{verdicts}</ul>
+<p>{grasp}</p>
+{_recall_svg(metrics)}
+<h2>Retrieval</h2><p>Query (held-out object {html.escape(str(result["query"]["object_id"]))}):</p>{_img(result["query_image"], 160)}
+<p>Nearest stored images (object, cosine):</p>{grid}
+<h2>Grasp map</h2><p>Best grasp u={best["u"]:.0f}, v={best["v"]:.0f}, theta={best["theta_deg"]:.0f}°, p={best["p"]:.2f}</p>
+{_img(result["overlay"], 320)}
+<h2>Wall time</h2><table>{timing_rows}</table></body></html>"""
+    path.write_text(page)
+    return path

@@ -1,0 +1,200 @@
+"""Storing interaction records, exactly once and whole: the domain function both transports call.
+
+For a batch: check every record and image, write the new blobs (create-once, content-addressed)
+and make them durable with one barrier, then one transaction for the records and their links.
+A record is committed whole or not at all; a crash before the commit leaves only unreferenced
+blobs, which `curiosity blobs sweep` removes (as it does the images of a conflicting resend).
+An exact replay writes nothing: its blobs are there already and its row is found."""
+
+from dataclasses import dataclass, field
+
+from sqlalchemy import Table, select
+from sqlalchemy.dialects import postgresql, sqlite
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from service.storage.blobs import BlobStore, sha256_hex
+from service.storage.db import Database
+from service.errors import Conflict, ProblemError
+from service.interactions.images import ImageInfo, inspect_image
+from service.storage.tables import Blob, Interaction, InteractionImage, Object, Robot
+from service.preprocess import angle_bin
+from service.interactions.schema import RecordIn, check_images, content_hash, fit_poke_line, loads_strict, parse_record
+from service.timestamps import utc
+
+CREATED, DUPLICATE, CONFLICT, INVALID = "created", "duplicate", "conflict", "invalid"
+# robot and object ids known to be stored, per database (they are never deleted): a batch from
+# known robots and objects skips their two inserts
+_KNOWN: dict[str, set[tuple[str, str]]] = {}
+
+
+@dataclass
+class ImagePart:
+    role: str
+    data: bytes
+    info: ImageInfo | None = None
+    sha256: str = ""
+
+
+@dataclass
+class Submission:
+    """One record as a transport received it: the parsed record (or the error that parsing raised,
+    or the JSON text still to be parsed) and its image parts."""
+
+    record: RecordIn | None
+    images: list[ImagePart] = field(default_factory=list)
+    error: ProblemError | None = None
+    digest: str = ""  # set by prepare(): what a replay must match
+    claimed_id: str = ""  # the id as sent, for answering a record that did not parse
+    record_json: str | bytes = ""  # the record as sent, when `record` is None: parsed by prepare()
+
+    @property
+    def id(self) -> str:
+        return str(self.record.id) if self.record else self.claimed_id
+
+
+@dataclass
+class Outcome:
+    id: str
+    status: str
+    error: ProblemError | None = None
+    kind: str = "unknown"
+
+
+def prepare(sub: Submission) -> Submission:
+    """Check the images against the record and hash everything (CPU work: callers run it in
+    parallel before the serial write). Sets `error` instead of raising, so a batch goes on."""
+    if sub.error is not None or sub.digest:
+        return sub
+    try:
+        if sub.record is None:
+            sub.record = parse_record(loads_strict(sub.record_json))
+        check_images(sub.record, [p.role for p in sub.images])
+        counts: dict[str, int] = {}
+        for part in sub.images:
+            n = counts[part.role] = counts.get(part.role, 0) + 1
+            part.info = inspect_image(part.data, part.role if n == 1 else f"{part.role}[{n - 1}]")
+            part.sha256 = sha256_hex(part.data)
+        sub.digest = content_hash(sub.record, [(p.role, p.sha256) for p in sub.images])
+    except ProblemError as e:
+        sub.error = e
+    return sub
+
+
+def _insert_ignore(session: Session, table: Table, rows: list[dict]) -> None:
+    if rows:
+        dialect = postgresql if session.get_bind().dialect.name == "postgresql" else sqlite
+        session.execute(dialect.insert(table).on_conflict_do_nothing(), rows)
+
+
+def _interaction_row(record: RecordIn, digest: str) -> dict:
+    row = dict.fromkeys(
+        ["u", "v", "theta_deg", "success", "angle_bin", "x_start", "y_start", "x_final", "y_final", "z_height",
+         "poke_series", "poke_slope", "poke_intercept"]
+    )
+    row.update(
+        id=str(record.id), kind=record.kind, robot_id=record.robot_id, object_id=record.object_id,
+        captured_at=utc(record.captured_at), meta=record.meta, content_hash=digest,
+    )
+    if record.grasp:
+        row.update(record.grasp.model_dump(), angle_bin=angle_bin(record.grasp.theta_deg))
+    if record.push:
+        row.update(record.push.model_dump())
+    if record.poke:
+        slope, intercept = fit_poke_line(record.poke.series)
+        row.update(poke_series=[list(p) for p in record.poke.series], poke_slope=slope, poke_intercept=intercept)
+    return row
+
+
+def _stored_hashes(session: Session, ids: list[str]) -> dict[str, str]:
+    if not ids:
+        return {}
+    return dict(session.execute(select(Interaction.id, Interaction.content_hash).where(Interaction.id.in_(ids))).all())
+
+
+def _replay(stored_hash: str, sub: Submission) -> Outcome:
+    """An id stored before: a duplicate if the content matches, else a conflict (409 / CONFLICT),
+    with the one text both transports answer."""
+    if stored_hash == sub.digest:
+        return Outcome(sub.id, DUPLICATE)
+    return Outcome(sub.id, CONFLICT, Conflict(f"id: interaction {sub.id} was stored before with other content", field="id"))
+
+
+def ingest(db: Database, blobs: BlobStore, submissions: list[Submission]) -> list[Outcome]:
+    """Store each valid, new submission; one outcome each, in order. Commits its own transaction."""
+    outcomes: dict[int, Outcome] = {}
+    valid = []
+    for i, sub in enumerate(map(prepare, submissions)):
+        if sub.error is not None:
+            outcomes[i] = Outcome(sub.id, INVALID, sub.error)
+        else:
+            valid.append((i, sub))
+
+    # Blobs first (create-once: a replay's are there already), then one transaction that tells
+    # replays from new records and inserts the new ones.
+    blobs.put_many({p.sha256: p.data for _, sub in valid for p in sub.images})
+    with db.session() as session:
+        stored = _stored_hashes(session, [sub.id for _, sub in valid])
+        fresh, seen = [], set()
+        for i, sub in valid:
+            if sub.id in stored:
+                outcomes[i] = _replay(stored[sub.id], sub)
+            elif sub.id in seen:  # the same id twice in one batch: the later one is a replay of the first
+                first = next(s for _, s in fresh if s.id == sub.id)
+                outcomes[i] = _replay(first.digest, sub)
+            else:
+                seen.add(sub.id)
+                fresh.append((i, sub))
+        if fresh:
+            known = _KNOWN.setdefault(db.url, set())
+            outcomes |= _store(session, fresh, known)
+            session.commit()
+            known.update(("robot", sub.record.robot_id) for _, sub in fresh)
+            known.update(("object", sub.record.object_id) for _, sub in fresh if sub.record.object_id)
+    result = [outcomes[i] for i in range(len(submissions))]
+    for sub, outcome in zip(submissions, result):
+        outcome.kind = sub.record.kind if sub.record else "unknown"
+    return result
+
+
+def _store(session: Session, fresh: list[tuple[int, Submission]], known: set[tuple[str, str]]) -> dict[int, Outcome]:
+    """Insert the batch's rows in a few statements; if an id was committed meanwhile by another
+    writer, fall back to one savepoint per record so that only that record becomes a replay."""
+    subs = [sub for _, sub in fresh]
+    robots = {("robot", s.record.robot_id) for s in subs} - known
+    objects = {("object", s.record.object_id) for s in subs if s.record.object_id} - known
+    _insert_ignore(session, Robot.__table__, [{"id": r} for _, r in sorted(robots)])
+    _insert_ignore(session, Object.__table__, [{"id": o} for _, o in sorted(objects)])
+    blob_rows = {
+        p.sha256: dict(sha256=p.sha256, size=len(p.data), content_type=p.info.content_type,
+                       width=p.info.width, height=p.info.height)
+        for s in subs for p in s.images
+    }
+    _insert_ignore(session, Blob.__table__, [blob_rows[k] for k in sorted(blob_rows)])
+    try:
+        with session.begin_nested():
+            _insert_records(session, subs)
+        return {i: Outcome(sub.id, CREATED) for i, sub in fresh}
+    except IntegrityError:
+        pass
+    outcomes = {}
+    for i, sub in fresh:
+        try:
+            with session.begin_nested():
+                _insert_records(session, [sub])
+            outcomes[i] = Outcome(sub.id, CREATED)
+        except IntegrityError:
+            outcomes[i] = _replay(_stored_hashes(session, [sub.id])[sub.id], sub)
+    return outcomes
+
+
+def _insert_records(session: Session, subs: list[Submission]) -> None:
+    rows = [_interaction_row(s.record, s.digest) for s in subs]
+    insert = Interaction.__table__.insert().returning(Interaction.seq, sort_by_parameter_order=True)
+    seqs = session.execute(insert, rows).scalars().all()
+    links = [
+        dict(interaction_seq=seq, position=n, role=p.role, sha256=p.sha256)
+        for seq, sub in zip(seqs, subs)
+        for n, p in enumerate(sub.images)
+    ]
+    session.execute(InteractionImage.__table__.insert(), links)

@@ -1,0 +1,167 @@
+"""The retrieval gallery: a FAISS index over one model's fc7 vectors of the stored images.
+
+Vectors are L2-normalized, so inner product is cosine similarity. Small galleries use an exact
+index; past `ann_threshold` vectors an IVF index (approximate: `nprobe` of its lists searched)
+answers in a fraction of the time. How many lists a query must search for a given recall depends
+on how the vectors are spread, so unless `nprobe` is fixed it is tuned when the index is built:
+the fewest lists for which the gallery's own vectors, as queries, find `recall` of their exact
+top 10. The index and its row -> image table persist in the blob store.
+
+What goes in is the same everywhere: `stored_images` lists the stored images in arrival order and
+`embed_images` embeds them with the served model's own engine (the index job builds a gallery from
+all of them, an API process extends it with those that arrived since)."""
+
+from __future__ import annotations
+
+import json
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import faiss
+import numpy as np
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from service.interactions.images import decode
+from service.storage.blobs import BlobStore, sha256_hex
+from service.storage.tables import Interaction, InteractionImage
+
+if TYPE_CHECKING:
+    from service.serving.onnx_engine import Engine
+
+
+def l2_normalize(vectors: np.ndarray) -> np.ndarray:
+    """Each row scaled to unit length (inner product = cosine similarity)."""
+    v = np.ascontiguousarray(vectors, dtype=np.float32)
+    return v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-12)
+
+
+def build_index(vectors: np.ndarray, *, ann_threshold: int, nprobe: int = 0, recall: float = 0.95) -> faiss.Index:
+    """An index over L2-normalized `vectors`: exact below the threshold, IVF above it, searching
+    `nprobe` lists (0: tuned for `recall`, see tune_nprobe)."""
+    vectors = np.ascontiguousarray(vectors, dtype=np.float32)
+    n, dim = vectors.shape
+    if n < ann_threshold:
+        index = faiss.IndexFlatIP(dim)
+        if n:
+            index.add(vectors)
+        return index
+    nlist = int(4 * np.sqrt(n))
+    # The list centres are kept in float16: finding a query's lists scans all of them, most of a
+    # query's time at fc7 sizes, and half the bytes made it 2-3x faster (100K x 4096).
+    quantizer = faiss.IndexScalarQuantizer(dim, faiss.ScalarQuantizer.QT_fp16, faiss.METRIC_INNER_PRODUCT)
+    index = faiss.IndexIVFFlat(quantizer, dim, nlist, faiss.METRIC_INNER_PRODUCT)
+    index.clustering_index = faiss.IndexFlatIP(dim)  # k-means itself in float32
+    rng = np.random.default_rng(0)
+    index.train(vectors[rng.choice(n, size=min(n, 64 * nlist), replace=False)])
+    # the first assignment in one matrix product against the centres (a batch scan of float16
+    # codes is slower); later additions go through the quantizer
+    centres = quantizer.reconstruct_n(0, nlist)
+    lists = faiss.knn(vectors, centres, 1, metric=faiss.METRIC_INNER_PRODUCT)[1][:, 0].astype(np.int64)
+    index.add_core(n, faiss.swig_ptr(vectors), None, faiss.swig_ptr(lists))
+    index.nprobe = nprobe or tune_nprobe(index, vectors, recall)[0]
+    return index
+
+
+def tune_nprobe(index: faiss.IndexIVF, vectors: np.ndarray, recall: float, k: int = 10,
+                queries: int = 200) -> tuple[int, float]:
+    """The fewest lists (a power of two) for which `queries` of the indexed vectors find `recall`
+    of their exact top `k` (each query's own row left out), and the recall reached."""
+    n = len(vectors)
+    picks = np.random.default_rng(1).choice(n, size=min(queries, n), replace=False)
+    q = vectors[picks]
+
+    def others(ids: np.ndarray) -> list[set]:
+        return [set(row[(row != own) & (row >= 0)][:k].tolist()) for row, own in zip(ids, picks)]
+
+    exact = others(faiss.knn(q, vectors, k + 1, metric=faiss.METRIC_INNER_PRODUCT)[1])
+    nprobe = 1
+    while True:
+        index.nprobe = nprobe
+        found = others(index.search(q, k + 1)[1])
+        reached = float(np.mean([len(f & e) / max(1, len(e)) for f, e in zip(found, exact)]))
+        if reached >= recall or nprobe >= index.nlist:
+            return nprobe, reached
+        nprobe = min(2 * nprobe, index.nlist)
+
+
+@dataclass
+class Gallery:
+    """An index and, row by row, which stored image each vector is."""
+
+    index: faiss.Index
+    rows: list[dict] = field(default_factory=list)  # {"interaction_id", "object_id", "sha256"}
+    last_seq: int = 0  # the newest interaction whose images are in
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+
+    @property
+    def dim(self) -> int:
+        return self.index.d
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def add(self, vectors: np.ndarray, rows: list[dict], last_seq: int) -> None:
+        with self._lock:
+            if len(rows):
+                self.index.add(l2_normalize(vectors))
+                self.rows.extend(rows)
+            self.last_seq = max(self.last_seq, last_seq)
+
+    def search(self, query: np.ndarray, k: int) -> list[dict]:
+        # one query at a time gains nothing from OpenMP threads; measured 4x slower with two on a
+        # busy machine (the setting is per calling thread, so it is made here, on the search thread)
+        faiss.omp_set_num_threads(1)
+        with self._lock:
+            if not self.rows:
+                return []
+            scores, ids = self.index.search(l2_normalize(query[None]), min(k, len(self.rows)))
+            return [{**self.rows[i], "score": float(s)} for s, i in zip(scores[0], ids[0]) if i >= 0]
+
+    def save(self, blobs: BlobStore) -> dict:
+        """Persist; the reference a model row keeps."""
+        with self._lock:
+            index_bytes = faiss.serialize_index(self.index).tobytes()
+            rows_bytes = json.dumps({"rows": self.rows, "last_seq": self.last_seq}).encode()
+        ref = {"index": sha256_hex(index_bytes), "rows": sha256_hex(rows_bytes), "count": len(self.rows),
+               "last_seq": self.last_seq, "kind": type(self.index).__name__}
+        if isinstance(self.index, faiss.IndexIVF):
+            ref |= {"nlist": self.index.nlist, "nprobe": self.index.nprobe}
+        blobs.put_many({ref["index"]: index_bytes, ref["rows"]: rows_bytes})
+        return ref
+
+    @classmethod
+    def load(cls, blobs: BlobStore, ref: dict) -> "Gallery":
+        index = faiss.deserialize_index(np.frombuffer(blobs.get(ref["index"]), dtype=np.uint8))
+        table = json.loads(blobs.get(ref["rows"]))
+        return cls(index=index, rows=table["rows"], last_seq=table["last_seq"])
+
+
+def stored_images(session: Session, *, after_seq: int = 0, up_to_seq: int | None = None,
+                  limit: int | None = None) -> list:
+    """(seq, id, object_id, sha256) of every stored image of the records after `after_seq` (up to
+    `up_to_seq`), in arrival order and, within a record, in the order of its images."""
+    query = (select(Interaction.seq, Interaction.id, Interaction.object_id, InteractionImage.sha256)
+             .join(InteractionImage, InteractionImage.interaction_seq == Interaction.seq)
+             .where(Interaction.seq > after_seq).order_by(Interaction.seq, InteractionImage.position))
+    if up_to_seq is not None:
+        query = query.where(Interaction.seq <= up_to_seq)
+    if limit is not None:
+        query = query.limit(limit)
+    return list(session.execute(query).all())
+
+
+def embed_images(engine: Engine, blobs: BlobStore, rows: list, *, batch: int = 64,
+                 on_batch: Callable[[int], None] | None = None) -> tuple[np.ndarray, list[dict]]:
+    """fc7 of each row's image (decoded and prepared as in training, `batch` images an ONNX Runtime
+    call) and the gallery rows that name them; `on_batch(done)` after each batch."""
+    vectors = np.zeros((len(rows), engine.dim), np.float32)
+    for start in range(0, len(rows), batch):
+        chunk = rows[start : start + batch]
+        inputs = np.stack([engine.prepare(decode(blobs.get(r.sha256))) for r in chunk])
+        vectors[start : start + len(chunk)] = engine.embed_inputs(inputs)
+        if on_batch is not None:
+            on_batch(start + len(chunk))
+    return vectors, [{"interaction_id": r.id, "object_id": r.object_id, "sha256": r.sha256} for r in rows]

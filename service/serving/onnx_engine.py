@@ -1,0 +1,84 @@
+"""Serving a trained model with ONNX Runtime: fc7 embeddings and dense grasp maps.
+
+The API process never imports torch: a model is its two verified ONNX files and their metadata.
+`Engine` is one loaded model; swapping the served model is replacing the engine a request takes
+at its start, so requests in flight finish on the model they began with."""
+
+import json
+from dataclasses import dataclass
+
+import numpy as np
+import onnxruntime as ort
+
+from service import preprocess
+from service.errors import InvalidInput
+
+TOP_GRASPS = 5
+
+
+def _session(data: bytes, threads: int) -> ort.InferenceSession:
+    options = ort.SessionOptions()
+    if threads:
+        options.intra_op_num_threads = threads
+    # Idle runtime threads sleep instead of spinning: in a server, requests (decoding, HTTP)
+    # need the cores between runs, and spinning threads took them
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    return ort.InferenceSession(data, sess_options=options, providers=["CPUExecutionProvider"])
+
+
+def _meta(session: ort.InferenceSession) -> dict:
+    out = {}
+    for key, value in session.get_modelmeta().custom_metadata_map.items():
+        try:
+            out[key] = json.loads(value)
+        except ValueError:
+            out[key] = value
+    return out
+
+
+@dataclass
+class Engine:
+    model_id: str
+    embed_session: ort.InferenceSession
+    grasp_session: ort.InferenceSession
+    meta: dict
+
+    @classmethod
+    def from_bytes(cls, model_id: str, embed_onnx: bytes, grasp_onnx: bytes, threads: int = 0) -> "Engine":
+        embed = _session(embed_onnx, threads)
+        return cls(model_id, embed, _session(grasp_onnx, threads), _meta(embed))
+
+    @property
+    def input_size(self) -> int:
+        return int(self.meta["input_size"])
+
+    @property
+    def dim(self) -> int:
+        return int(self.meta["embed_dim"])
+
+    def prepare(self, image_rgb: np.ndarray) -> np.ndarray:
+        """One image -> the embed network's input (3, S, S) float32, as in training."""
+        return preprocess.normalize(preprocess.to_input(image_rgb, self.input_size))
+
+    def embed_inputs(self, inputs: np.ndarray) -> np.ndarray:
+        """(N, 3, S, S) -> (N, dim) fc7."""
+        return self.embed_session.run(None, {self.embed_session.get_inputs()[0].name: inputs})[0]
+
+    def graspmap(self, image_rgb: np.ndarray) -> dict:
+        """The 18-angle success map over the whole image, in the request image's pixels."""
+        patch_px, size = float(self.meta["grasp_patch_px"]), self.input_size
+        scale = size / patch_px  # training crops patch_px source pixels to `size`
+        h, w = image_rgb.shape[:2]
+        if min(h, w) < patch_px:
+            raise InvalidInput(f"image: {w}x{h} is smaller than one grasp patch ({int(patch_px)} px)", field="image")
+        scaled = preprocess.resize(image_rgb, (round(w * scale), round(h * scale)))
+        x = preprocess.normalize(scaled)[None]
+        probs = self.grasp_session.run(None, {self.grasp_session.get_inputs()[0].name: x})[0][0]  # (18, H', W')
+        stride, offset = float(self.meta["stride"]) / scale, float(self.meta["offset"]) / scale
+        angles = [float(a) for a in self.meta["angles_deg"]]
+        flat = np.argsort(-probs, axis=None)[:TOP_GRASPS]
+        top = []
+        for a, i, j in zip(*np.unravel_index(flat, probs.shape)):
+            top.append({"u": offset + stride * j, "v": offset + stride * i, "theta_deg": angles[a], "p": float(probs[a, i, j])})
+        return {"model_id": self.model_id, "angles_deg": angles, "stride": stride, "offset": offset,
+                "shape": list(probs.shape), "probabilities": probs, "best": top[0], "top": top}
