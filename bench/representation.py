@@ -61,20 +61,33 @@ def _row(record) -> tuple[SimpleNamespace, dict[str, bytes]]:
 
 
 def collect(counts: dict[str, int], seed: int, workers: int, cache: Path | None):
-    key = f"records-{seed}-" + "-".join(f"{k}{v}" for k, v in sorted(counts.items())) + ".pkl"
-    if cache is not None and (cache / key).exists():
-        return pickle.loads((cache / key).read_bytes())
-    tasks = [Task(kind, i) for kind, n in counts.items() for i in range(n)]
+    """Rows and blobs for `counts` records per kind; each kind is cached apart, and a larger count
+    re-uses a smaller one's records (record i of a kind is the same for a seed whatever else)."""
     rows, blobs = [], {}
-    with Collector(SimConfig(seed=seed), workers) as c:
-        for record in c.run(tasks):
-            row, b = _row(record)
-            rows.append(row)
-            blobs.update(b)
+    for kind, n in counts.items():
+        have: list = []
+        if cache is not None:
+            done = sorted((int(p.stem.rsplit("-", 1)[1]), p) for p in cache.glob(f"{kind}-{seed}-*.pkl"))
+            usable = [(m, p) for m, p in done if m <= n]
+            if usable:
+                m, path = usable[-1]
+                have, b = pickle.loads(path.read_bytes())
+                blobs.update(b)
+        if len(have) < n:
+            tasks = [Task(kind, i) for i in range(len(have), n)]
+            new_blobs = {}
+            with Collector(SimConfig(seed=seed), workers) as c:
+                for record in c.run(tasks):
+                    row, b = _row(record)
+                    have.append(row)
+                    new_blobs.update(b)
+            blobs.update(new_blobs)
+            if cache is not None:
+                cache.mkdir(parents=True, exist_ok=True)
+                keep = {im.sha256 for r in have for im in r.images}
+                (cache / f"{kind}-{seed}-{n}.pkl").write_bytes(pickle.dumps((have, {k: blobs[k] for k in keep})))
+        rows += have[:n]
     rows.sort(key=lambda r: r.id)
-    if cache is not None:
-        cache.mkdir(parents=True, exist_ok=True)
-        (cache / key).write_bytes(pickle.dumps((rows, blobs)))
     return rows, blobs
 
 
@@ -123,13 +136,14 @@ def main() -> None:
     ap.add_argument("--data-seed", type=int, default=0)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--cache", type=Path, default=None)
+    ap.add_argument("--save", type=Path, default=None, help="keep each trained checkpoint here (reused when present)")
     ap.add_argument("--grasp-trials", type=int, default=0, help="held-out objects for the grasp-choice trial")
     a = ap.parse_args()
 
     from workers.dataset import eval_data, training_data
     from workers.evaluate import (average_methods, compare, evaluate_baselines, evaluate_features, embed,
                                   head_metrics, validation_retrieval)
-    from workers.train import train
+    from workers.train import load_model, train
 
     overrides = {k: json.loads(v) for k, v in (s.split("=", 1) for s in a.set)}
     cfg0 = make_config(a.preset, **overrides)
@@ -152,13 +166,23 @@ def main() -> None:
         for seed in (int(s) for s in a.seeds.split(",")):
             cfg = make_config(a.preset, **{**overrides, **VARIANTS[variant], "seed": seed})
             t = time.perf_counter()
-            res = train(data, cfg)
+            name = f"{variant}-seed{seed}-" + hashlib.sha256(json.dumps(cfg, sort_keys=True).encode()).hexdigest()[:10]
+            saved = a.save / f"{name}.pt" if a.save else None
+            if saved is not None and saved.exists():
+                model, _, stats = load_model(saved.read_bytes())
+                res = SimpleNamespace(model=model, stats=stats)
+            else:
+                res = train(data, cfg)
+                if saved is not None:
+                    saved.parent.mkdir(parents=True, exist_ok=True)
+                    saved.write_bytes(res.checkpoint)
+            train_s = time.perf_counter() - t
             r = evaluate_features(embed(res.model, ev.images), ev)
             r["validation"] = validation_retrieval(res.model, validation)
             r["heads"] = head_metrics(res.model, validation, res.stats)
             if a.grasp_trials and "grasp" in cfg["tasks"]:
                 r["heads"].update({f"trial_{k}": v for k, v in grasp_trial(res.model, cfg, a.grasp_trials, seed).items()})
-            r["train_s"] = time.perf_counter() - t
+            r["train_s"] = train_s
             runs.setdefault(variant, []).append(r)
             print(f"{variant} seed {seed}: held-out inst R@1 {r['instance']['recall@1']:.3f} mAP "
                   f"{r['instance']['mAP']:.3f} | validation {r['validation']} | {r['train_s']:.0f} s", flush=True)

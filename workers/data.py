@@ -129,9 +129,9 @@ class Sampler:
     `augment_tasks`: tasks whose images are augmented (workers.data.augment)."""
 
     def __init__(self, data: TrainingData, stats: dict, batch_size: int, seed: int,
-                 augment_tasks: tuple[str, ...] = ()):
+                 augment_tasks: tuple[str, ...] = (), contrastive: bool = False):
         self.d, self.stats, self.bs = data, stats, batch_size
-        self.augment_tasks = tuple(augment_tasks)
+        self.augment_tasks, self.contrastive = tuple(augment_tasks), contrastive
         self.rng = np.random.default_rng(seed)
         self.ae = data.ae_images if data.ae_images is not None else None
         if data.identity_groups is not None and len(data.identity_groups):
@@ -159,7 +159,8 @@ class Sampler:
             return {"x": to_tensor(self._maybe_augment(task, d.poke_images[i])),
                     "y": torch.from_numpy(standardise(d.poke_targets[i], self.stats, "poke"))}
         if task == "identity":
-            a, b, y = self.identity_pairs(self.bs)
+            # the contrastive variant takes every other pair of its batch as negatives: all positives here
+            a, b, y = self.identity_pairs(self.bs, positive_share=1.0 if self.contrastive else 0.5)
             return {"x": to_tensor(self._maybe_augment(task, d.identity_images[a])),
                     "x2": to_tensor(self._maybe_augment(task, d.identity_images[b])), "y": torch.from_numpy(y)}
         if task == "autoencoder":
@@ -172,9 +173,10 @@ class Sampler:
     def _maybe_augment(self, task: str, images: np.ndarray) -> np.ndarray:
         return augment(images, self.rng) if task in self.augment_tasks else images
 
-    def identity_pairs(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Half positives (two images of one interaction), half negatives (different interactions)."""
-        n_pos = n // 2
+    def identity_pairs(self, n: int, positive_share: float = 0.5) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Positives (two images of one interaction), then negatives (different interactions); half
+        and half by default (the paper's pairs)."""
+        n_pos = int(round(n * positive_share))
         g = self.rng.integers(0, len(self.groups), size=n_pos)
         a, b = [], []
         for k in g:

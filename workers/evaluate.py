@@ -10,8 +10,10 @@
   independent). Comparisons are paired: the per-object difference between two methods on the same
   images, bootstrapped the same way. A method "beats" a baseline only when the paired interval
   lies above 0, "loses" when it lies below, and is "inside the noise" otherwise.
-- Linear probe on categories: logistic regression on frozen features, cross-validated with whole
-  objects held out; its per-object accuracy is bootstrapped like the rest.
+- Linear probe on categories: logistic regression on frozen features (standardised, projected on
+  their first PROBE_DIMS principal components, which keeps it seconds, not minutes, on 2,500 images
+  of 2,048 features), cross-validated with whole objects held out; its per-object accuracy is
+  bootstrapped like the rest.
 - Heads: held-out grasp accuracy, balanced accuracy and AUC at the executed bin, push/poke MSE in
   standardised units and RMSE in the targets' own units.
 - Baselines, evaluated the same way: the random-init root (RANDOM_SEEDS networks; their per-object
@@ -23,6 +25,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import torch
+from sklearn.decomposition import PCA
 from sklearn.linear_model import LogisticRegression
 from sklearn.metrics import roc_auc_score
 from sklearn.model_selection import StratifiedGroupKFold
@@ -36,6 +39,7 @@ KS = (1, 5, 10, 20)
 LEVELS = ("instance", "category")
 HEADLINE = (("instance", "recall@1"), ("instance", "mAP"), ("category", "mAP"))  # what a verdict is about
 RANDOM_SEEDS = (1000, 1001, 1002)  # random-init baselines: never a training seed
+PROBE_DIMS = 128
 BOOTSTRAP = 2000
 CONFIDENCE = 0.95
 
@@ -151,7 +155,8 @@ def probe_predictions(features: np.ndarray, categories: np.ndarray, groups: np.n
         raise ValueError("eval data: linear probe needs >= 2 objects per category")
     pred = np.empty_like(categories)
     for tr, te in StratifiedGroupKFold(n_splits, shuffle=True, random_state=seed).split(features, categories, groups):
-        clf = make_pipeline(StandardScaler(), LogisticRegression(max_iter=1000, C=0.1))
+        dims = min(PROBE_DIMS, len(tr) - 1, features.shape[1])
+        clf = make_pipeline(StandardScaler(), PCA(dims, whiten=True, random_state=seed), LogisticRegression(max_iter=500, C=0.1))
         clf.fit(features[tr], categories[tr])
         pred[te] = clf.predict(features[te])
     return pred

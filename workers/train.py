@@ -58,7 +58,13 @@ def task_loss(model: CuriousNet, task: str, batch: dict, cfg: dict) -> torch.Ten
         return F.cross_entropy(logits, batch["success"])
     if task in ("push", "poke"):
         return F.mse_loss(out[task], batch["y"])
-    if task == "identity":
+    if task == "identity" and cfg.get("identity_loss", "cosine") == "contrastive":
+        # InfoNCE over the batch: each image must pick its own pair out of the batch's other images
+        a, b = F.normalize(out["fc7"], dim=1), F.normalize(out["fc7_2"], dim=1)
+        logits = a @ b.T / cfg["identity_temperature"]
+        target = torch.arange(len(a))
+        return (F.cross_entropy(logits, target) + F.cross_entropy(logits.T, target)) / 2
+    if task == "identity":  # the paper's loss
         return F.cosine_embedding_loss(out["fc7"], out["fc7_2"], batch["y"], margin=cfg["identity_margin"])
     if task == "autoencoder":
         target = F.adaptive_avg_pool2d(batch["x"], cfg["ae_size"])
@@ -139,7 +145,8 @@ def train(
     if not tasks:
         raise ValueError(f"tasks: no data for any of {cfg['tasks']}")
     stats = target_stats(data)
-    sampler = Sampler(data, stats, cfg["batch_size"], cfg["seed"], augment_tasks=tuple(cfg.get("augment", ())))
+    sampler = Sampler(data, stats, cfg["batch_size"], cfg["seed"], augment_tasks=tuple(cfg.get("augment", ())),
+                      contrastive=cfg.get("identity_loss", "cosine") == "contrastive")
     model = build_model(cfg).train()
     n1 = cfg["stage1_iters"] if "grasp" in tasks else 0
     n2 = cfg["stage2_cycles"]

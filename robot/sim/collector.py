@@ -47,7 +47,7 @@ class SimConfig:
     width: int = 224
     height: int = 224
     n_views: int = 6
-    n_eval_views: int = 10
+    n_eval_views: int = 6
 
 
 def task_rng(cfg: SimConfig, task: Task) -> np.random.Generator:

@@ -16,7 +16,7 @@ from service.interactions.schema import KINDS
 # is a baseline of the study. Which stored record kinds feed each task (the eval split never trains):
 PAPER_TASKS = ("grasp", "push", "poke", "identity")
 TASKS = (*PAPER_TASKS, "autoencoder")
-TASK_KINDS = {"grasp": ("grasp",), "push": ("push",), "poke": ("poke",), "identity": ("views", "push"),
+TASK_KINDS = {"grasp": ("grasp",), "push": ("push",), "poke": ("poke",), "identity": ("views",),
               "autoencoder": KINDS}
 
 PRESETS: dict[str, dict[str, Any]] = {
@@ -27,6 +27,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         "width": 1.0,  # multiplies every conv/fc width (96, 256, 384, 384, 256, 4096, heads)
         "init_std": None,  # None: Gaussian N(0, 2/fan_in); a float: N(0, std^2) everywhere
         "identity_margin": 0.5,
+        "identity_loss": "cosine",  # the paper's cosine embedding loss; "contrastive": InfoNCE over the batch
+        "identity_temperature": 0.1,  # of the contrastive variant
         "augment": [],  # tasks whose images are augmented in training (workers.data.augment)
         "ae_size": 32,  # auto-encoder baseline target: the image resized to ae_size^2
         # data
@@ -50,6 +52,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         "width": 0.5,  # beat 0.25 with twice the steps at equal time (workers/README.md)
         "init_std": None,
         "identity_margin": 0.5,
+        "identity_loss": "cosine",
+        "identity_temperature": 0.1,
         "augment": [],
         "ae_size": 24,
         "grasp_patch_px": 107,
@@ -88,6 +92,10 @@ def validate(cfg: dict[str, Any]) -> None:
     bad = [t for t in cfg["tasks"] if t not in TASKS]
     if bad or not cfg["tasks"]:
         raise ValueError(f"tasks: unknown or empty {bad or cfg['tasks']} (known: {list(TASKS)})")
+    if cfg["identity_loss"] not in ("cosine", "contrastive"):
+        raise ValueError(f"identity_loss: {cfg['identity_loss']!r} is not one of cosine, contrastive")
+    if not cfg["identity_temperature"] > 0:
+        raise ValueError("identity_temperature: must be > 0")
     bad = [t for t in cfg.get("augment", []) if t not in ("identity", "poke", "autoencoder")]
     if bad:
         raise ValueError(f"augment: {bad} cannot be augmented (their labels change with the image); "
