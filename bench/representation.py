@@ -184,8 +184,10 @@ def main() -> None:
                 r["heads"].update({f"trial_{k}": v for k, v in grasp_trial(res.model, cfg, a.grasp_trials, seed).items()})
             r["train_s"] = train_s
             runs.setdefault(variant, []).append(r)
+            heads = {k: round(v, 3) for k, v in r["heads"].items() if isinstance(v, float)}
             print(f"{variant} seed {seed}: held-out inst R@1 {r['instance']['recall@1']:.3f} mAP "
-                  f"{r['instance']['mAP']:.3f} | validation {r['validation']} | {r['train_s']:.0f} s", flush=True)
+                  f"{r['instance']['mAP']:.3f} | validation {r['validation']} | heads {heads} | {r['train_s']:.0f} s",
+                  flush=True)
         results[variant] = average_methods(runs[variant])
         results[variant]["validation"] = {k: float(np.mean([r["validation"][k] for r in runs[variant]]))
                                           for k in runs[variant][0]["validation"]}

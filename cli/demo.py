@@ -10,6 +10,7 @@ import base64
 import html
 import json
 import secrets
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path

@@ -72,6 +72,12 @@ def task_loss(model: CuriousNet, task: str, batch: dict, cfg: dict) -> torch.Ten
     raise ValueError(f"tasks: unknown task {task!r}")
 
 
+def make_sampler(data: TrainingData, stats: dict, cfg: dict) -> Sampler:
+    """The config's batches: its augmentation, and all-positive identity batches for the contrastive loss."""
+    return Sampler(data, stats, cfg["batch_size"], cfg["seed"], augment_tasks=tuple(cfg.get("augment", ())),
+                   contrastive=cfg.get("identity_loss", "cosine") == "contrastive")
+
+
 # ---------------------------------------------------------------- optimisers and checkpoints
 
 
@@ -145,8 +151,7 @@ def train(
     if not tasks:
         raise ValueError(f"tasks: no data for any of {cfg['tasks']}")
     stats = target_stats(data)
-    sampler = Sampler(data, stats, cfg["batch_size"], cfg["seed"], augment_tasks=tuple(cfg.get("augment", ())),
-                      contrastive=cfg.get("identity_loss", "cosine") == "contrastive")
+    sampler = make_sampler(data, stats, cfg)
     model = build_model(cfg).train()
     n1 = cfg["stage1_iters"] if "grasp" in tasks else 0
     n2 = cfg["stage2_cycles"]

@@ -500,6 +500,7 @@ const modelsPage = {
       m.job_id && `job ${short(m.job_id)}`, skipped.length && `skipped tasks: ${skipped.join(", ")}`,
       m.promoted_at && `served since ${when(m.promoted_at)}`].filter(Boolean).join(" · ");
     this.renderMetrics(m.metrics || {});
+    this.renderStudy((m.metrics || {}).study);
     this.renderVerification(m.verification || {});
     this.renderHeads(m.metrics || {});
     this.renderArtifacts(m.artifacts || {});
@@ -562,6 +563,20 @@ const modelsPage = {
     }
     if (!items.length) return h("p", { class: "muted", id: "model-verdicts", text: "No paired comparisons for this model (evaluated before they existed)." });
     return h("div", {}, h("h3", { text: "Does it beat the baselines? (paired, 95%)" }), h("ul", { id: "model-verdicts" }, ...items));
+  },
+
+  renderStudy(study) {
+    // the study this model belongs to: every variant's seeds averaged, the baselines, the verdicts
+    const box = $("#model-study");
+    if (!study || !(study.rows || []).length) { box.hidden = true; return; }
+    box.hidden = false;
+    const cols = [...new Set(study.rows.flatMap(r => Object.keys(r)))];
+    box.replaceChildren(
+      h("h3", { text: `Study ${short(study.id)}: the paper's Table 3 on this data` }),
+      h("table", { class: "table small", id: "study-table" },
+        h("thead", {}, h("tr", {}, ...cols.map(c => h("th", { text: label(c) })))),
+        h("tbody", {}, ...study.rows.map(r => h("tr", {}, ...cols.map(c => h("td", { text: r[c] == null ? "–" : String(r[c]) })))))),
+      h("ul", { id: "study-comparisons", class: "small" }, ...(study.comparisons || []).map(c => h("li", { text: c }))));
   },
 
   renderVerification(v) {

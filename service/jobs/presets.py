@@ -1,8 +1,10 @@
 """Model and training presets as data. A job config is a preset plus overrides (`make_config`).
 
-`paper` is the network of docs/design.md exactly. `cpu` keeps the layer sequence and where each head
-attaches; it changes only input size, conv1 stride and widths. Its values were chosen by
-measurement on 2 shared CPU cores (workers/README.md, "The cpu preset").
+`paper` is the network and recipe of docs/design.md exactly (the paper's cosine embedding loss).
+`cpu` keeps the layer sequence and where each head attaches; it changes input size, conv1 stride
+and widths, and trains identity with the contrastive variant on augmented pairs. Its values were
+chosen by measurement on 2 shared CPU cores, on validation objects (workers/README.md, "The cpu
+preset" and "What was tried").
 """
 
 from __future__ import annotations
@@ -52,9 +54,11 @@ PRESETS: dict[str, dict[str, Any]] = {
         "width": 0.5,  # beat 0.25 with twice the steps at equal time (workers/README.md)
         "init_std": None,
         "identity_margin": 0.5,
-        "identity_loss": "cosine",
+        # chosen on validation objects (workers/README.md, "What was tried"): InfoNCE with augmented
+        # pairs learns in minutes what the paper's cosine embedding loss does not
+        "identity_loss": "contrastive",
         "identity_temperature": 0.1,
-        "augment": [],
+        "augment": ["identity"],
         "ae_size": 24,
         "grasp_patch_px": 107,
         "tasks": list(PAPER_TASKS),

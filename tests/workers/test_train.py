@@ -5,10 +5,10 @@ import pytest
 import torch
 from torch.optim.optimizer import register_optimizer_step_post_hook
 
-from workers.data import Sampler, target_stats
+from workers.data import target_stats
 from workers.network import build_model
 from service.jobs.presets import make_config
-from workers.train import TrainingCancelled, load_model, task_loss, train
+from workers.train import TrainingCancelled, load_model, make_sampler, task_loss, train
 
 TASKS = ["grasp", "push", "poke", "identity"]
 
@@ -23,7 +23,7 @@ def test_stage2_root_steps_once_on_the_mean_of_the_task_gradients(tiny_cfg, tiny
     lr, alpha = cfg["lr"], cfg["rmsprop_alpha"]
     # Reproduce the cycle's batches and each task's gradient independently.
     m0 = build_model(cfg)
-    sampler = Sampler(tiny_data, target_stats(tiny_data), cfg["batch_size"], cfg["seed"])
+    sampler = make_sampler(tiny_data, target_stats(tiny_data), cfg)
     root = list(m0.root.parameters())
     per_task = {}
     for t in TASKS:
