@@ -40,7 +40,8 @@ def start_study(session: Session, settings: Settings, body: dict) -> Study:
         raise InvalidInput("tasks: a study chooses each variant's tasks; choose `variants` instead", field="tasks")
     if "seed" in body:
         raise InvalidInput("seed: a study trains every variant once per seed; give `seeds` instead", field="seed")
-    seeds = body.pop("seeds", None) or DEFAULT_SEEDS
+    seeds = body.pop("seeds", None)
+    seeds = DEFAULT_SEEDS if seeds is None else seeds
     if (not isinstance(seeds, list) or not 1 <= len(seeds) <= MAX_SEEDS or len(set(seeds)) != len(seeds)
             or not all(type(s) is int and 0 <= s < 2**31 for s in seeds)):
         raise InvalidInput(f"seeds: 1 to {MAX_SEEDS} distinct integers in [0, 2^31)", field="seeds")
