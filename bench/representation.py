@@ -91,35 +91,41 @@ def collect(counts: dict[str, int], seed: int, workers: int, cache: Path | None)
     return rows, blobs
 
 
-def grasp_trial(model, cfg: dict, n_objects: int, seed: int = 0) -> dict:
-    """On held-out objects, the same episode twice (same pose, same grasp point): once at a random
-    angle, once at the angle the grasp head likes best. Success rates of each."""
+def grasp_trial(model, cfg: dict, object_ids, seed: int = 0) -> dict:
+    """The same episode twice per object (same pose, same grasp point): once at a random angle,
+    once at the angle the grasp head likes best. Success rates of each, and the head's balanced
+    accuracy and AUC on the random-angle episodes (labelled by the physics, on these objects)."""
     import torch
 
     from robot.sim.grasp import grasp
-    from robot.sim.objects import eval_objects, get_object
+    from robot.sim.objects import get_object
     from robot.sim.world import World
-    from workers.evaluate import grasp_probabilities
+    from workers.evaluate import grasp_metrics, grasp_probabilities
 
-    def best_angle(image: np.ndarray) -> float:
+    def probabilities(image: np.ndarray) -> np.ndarray:
         h, w = image.shape[:2]
         patch = preprocess.crop_patch(image, w / 2, h / 2, cfg["grasp_patch_px"], cfg["input_size"])
         with torch.no_grad():
-            p = grasp_probabilities(model, patch[None])[0]
-        return float(np.argmax(p)) * 180.0 / preprocess.ANGLE_BINS
+            return grasp_probabilities(model, patch[None])[0]
+
+    def best_angle(image: np.ndarray) -> float:
+        return float(np.argmax(probabilities(image))) * 180.0 / preprocess.ANGLE_BINS
 
     world = World()
-    random_ok, chosen_ok = [], []
+    random_ok, chosen_ok, p_executed = [], [], []
     try:
-        for i, oid in enumerate(eval_objects()[:n_objects]):
+        for i, oid in enumerate(object_ids):
             spec = get_object(oid)
-            random_ok.append(grasp(world, spec, np.random.default_rng([seed, i])).success)
+            g = grasp(world, spec, np.random.default_rng([seed, i]))
+            random_ok.append(g.success)
+            p_executed.append(probabilities(g.image)[preprocess.angle_bin(g.theta_deg)])
             chosen_ok.append(grasp(world, spec, np.random.default_rng([seed, i]), choose_theta=best_angle).success)
     finally:
         world.close()
     r, c = float(np.mean(random_ok)), float(np.mean(chosen_ok))
+    m = grasp_metrics(np.array(p_executed), np.array(random_ok))
     return {"objects": len(random_ok), "random_angle_success": r, "head_angle_success": c,
-            "ratio": c / r if r else float("inf")}
+            "ratio": c / r if r else float("inf"), "balanced_accuracy": m["grasp_balanced_accuracy"], "auc": m["grasp_auc"]}
 
 
 def main() -> None:
@@ -181,7 +187,13 @@ def main() -> None:
             r["validation"] = validation_retrieval(res.model, validation)
             r["heads"] = head_metrics(res.model, validation, res.stats)
             if a.grasp_trials and "grasp" in cfg["tasks"]:
-                r["heads"].update({f"trial_{k}": v for k, v in grasp_trial(res.model, cfg, a.grasp_trials, seed).items()})
+                from robot.sim.objects import eval_objects, train_objects
+                from workers.dataset import is_validation
+
+                val_objects = [o for o in train_objects() if is_validation(o)][: a.grasp_trials]
+                r["heads"].update({f"val_trial_{k}": v for k, v in grasp_trial(res.model, cfg, val_objects, seed).items()})
+                r["heads"].update({f"heldout_trial_{k}": v for k, v in
+                                   grasp_trial(res.model, cfg, eval_objects()[: a.grasp_trials], seed).items()})
             r["train_s"] = train_s
             runs.setdefault(variant, []).append(r)
             heads = {k: round(v, 3) for k, v in r["heads"].items() if isinstance(v, float)}

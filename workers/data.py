@@ -124,6 +124,22 @@ def augment(images: np.ndarray, rng: np.random.Generator, min_scale: float = 0.7
     return out
 
 
+def turn_grasps(patches: np.ndarray, bins: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Grasp patches turned by a random multiple of 90 degrees and mirrored half the time, with the
+    angle label turned with them (the patch is centred on the grasp point, so the point stays):
+    a quarter turn counterclockwise adds 90 degrees (9 bins), a mirror image maps theta to 180 - theta."""
+    out, new = np.empty_like(patches), bins.copy()
+    half = preprocess.ANGLE_BINS // 2
+    for k in range(len(patches)):
+        turns, mirror = int(rng.integers(4)), bool(rng.random() < 0.5)
+        img = np.rot90(patches[k], turns)
+        b = (bins[k] + half * turns) % preprocess.ANGLE_BINS
+        if mirror:
+            img, b = img[:, ::-1], (-b) % preprocess.ANGLE_BINS
+        out[k], new[k] = img, b
+    return out, new
+
+
 class Sampler:
     """Random batches per task from a numpy Generator (its state goes into checkpoints).
     `augment_tasks`: tasks whose images are augmented (workers.data.augment)."""
@@ -148,7 +164,10 @@ class Sampler:
         d = self.d
         if task == "grasp":
             i = self._idx(len(d.grasp_patches))
-            return {"x": to_tensor(d.grasp_patches[i]), "bin": torch.from_numpy(d.grasp_bins[i].astype(np.int64)),
+            patches, bins = d.grasp_patches[i], d.grasp_bins[i].astype(np.int64)
+            if task in self.augment_tasks:
+                patches, bins = turn_grasps(patches, bins, self.rng)
+            return {"x": to_tensor(patches), "bin": torch.from_numpy(bins),
                     "success": torch.from_numpy(d.grasp_success[i].astype(np.int64))}
         if task == "push":
             i = self._idx(len(d.push_before))

@@ -100,10 +100,10 @@ def validate(cfg: dict[str, Any]) -> None:
         raise ValueError(f"identity_loss: {cfg['identity_loss']!r} is not one of cosine, contrastive")
     if not cfg["identity_temperature"] > 0:
         raise ValueError("identity_temperature: must be > 0")
-    bad = [t for t in cfg.get("augment", []) if t not in ("identity", "poke", "autoencoder")]
+    bad = [t for t in cfg.get("augment", []) if t not in ("grasp", "identity", "poke", "autoencoder")]
     if bad:
-        raise ValueError(f"augment: {bad} cannot be augmented (their labels change with the image); "
-                         "choose from identity, poke, autoencoder")
+        raise ValueError(f"augment: {bad} cannot be augmented (push actions are in the robot's frame); "
+                         "choose from grasp, identity, poke, autoencoder")
     for key in ("stage1_iters", "stage2_cycles"):
         if int(cfg[key]) < 0:
             raise ValueError(f"{key}: must be >= 0")

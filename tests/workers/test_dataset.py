@@ -76,3 +76,31 @@ def test_augment_keeps_shape_and_type_and_changes_pixels():
     assert out.shape == imgs.shape and out.dtype == np.uint8 and not np.array_equal(out, imgs)
     again = augment(imgs, np.random.default_rng(1))
     assert np.array_equal(out, again)  # the sampler's generator decides: resumed runs stay identical
+
+
+def _orientation_deg(img: np.ndarray) -> float:
+    """The direction of the bright line in an image, counterclockwise from +u as seen on screen."""
+    v, u = np.nonzero(img[..., 0] > 128)
+    x, y = u - u.mean(), -(v - v.mean())  # y up on screen
+    return float(np.degrees(0.5 * np.arctan2(2 * (x * y).mean(), (x * x).mean() - (y * y).mean())) % 180)
+
+
+def test_turned_grasp_patches_keep_their_angle_label_true():
+    from workers.data import turn_grasps
+
+    patches, bins = [], []
+    for theta in (0, 30, 60, 100, 150):
+        img = np.zeros((57, 57, 3), np.uint8)
+        r = np.radians(theta)
+        cv2.line(img, (int(28 - 25 * np.cos(r)), int(28 + 25 * np.sin(r))),
+                 (int(28 + 25 * np.cos(r)), int(28 - 25 * np.sin(r))), (255, 255, 255), 3)
+        patches.append(img)
+        bins.append(theta // 10)
+    patches, bins = np.stack(patches), np.array(bins)
+    assert [round(_orientation_deg(p)) % 180 for p in patches] == [0, 30, 60, 100, 150]
+    rng = np.random.default_rng(0)
+    for _ in range(4):
+        turned, new_bins = turn_grasps(patches, bins, rng)
+        for img, b in zip(turned, new_bins):
+            d = abs(_orientation_deg(img) - 10 * b) % 180
+            assert min(d, 180 - d) < 3, (b, _orientation_deg(img))
