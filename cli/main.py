@@ -1,21 +1,82 @@
-"""The `curiosity` command line: serve, worker, robot, demo, study, keys, db and blobs."""
+"""The `curiosity` command line: serve, worker, robot, demo, train, study, jobs, models, keys, db
+and blobs.
 
+An error is one line on stderr and an exit status, never a traceback: 1 when the server (or the
+local database) refused, 2 for a bad command line, 3 when the server cannot be reached
+(CURIOSITY_LOG_LEVEL=DEBUG shows the traceback of an unexpected error)."""
+
+import json
+import sys
 from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
+from typer.core import TyperGroup
+from typer.exceptions import TyperException
 
+from cli.api import SERVER, Api, ApiError, Key, Server, Unreachable
 from service.config import Settings, get_settings
+from service.errors import ProblemError
 from service.storage.db import Database
+from service.version import __version__
 
-app = typer.Typer(help="Curiosity: robots' interactions in, a learned visual representation out.",
-                  no_args_is_help=True)
-keys_app = typer.Typer(help="Create, list and revoke API keys.", no_args_is_help=True)
-db_app = typer.Typer(help="Database schema migrations.", no_args_is_help=True)
-blobs_app = typer.Typer(help="Blob store maintenance.", no_args_is_help=True)
+EXIT_REFUSED, EXIT_USAGE, EXIT_UNREACHABLE = 1, 2, 3
+
+
+class OneLineErrors(TyperGroup):
+    """Every command's errors as `curiosity: <what>` and an exit status."""
+
+    def invoke(self, ctx: typer.Context):
+        from service.serve import PortInUse
+
+        try:
+            return super().invoke(ctx)
+        except (typer.Exit, typer.Abort, TyperException):  # typer's own: usage errors print as such
+            raise
+        except (ApiError, ProblemError, PortInUse) as e:
+            fail(str(e) if not isinstance(e, ProblemError) else f"{e.title}: {e.detail}", EXIT_REFUSED)
+        except Unreachable as e:
+            fail(str(e), EXIT_UNREACHABLE)
+        except KeyboardInterrupt:
+            fail("interrupted", 130)
+        except Exception as e:
+            if get_settings().log_level.upper() == "DEBUG":
+                raise
+            fail(f"unexpected error: {type(e).__name__}: {e} (CURIOSITY_LOG_LEVEL=DEBUG shows where)", EXIT_REFUSED)
+
+
+def fail(message: str, code: int):
+    typer.echo(f"curiosity: {message}", err=True)
+    raise typer.Exit(code)
+
+
+def typer_app(help: str) -> typer.Typer:
+    return typer.Typer(help=help, no_args_is_help=True, cls=OneLineErrors, pretty_exceptions_enable=False)
+
+
+app = typer_app("Curiosity: robots' interactions in, a learned visual representation out.")
+keys_app = typer_app("Create, list and revoke API keys: on a running server (--server), or in a data directory.")
+jobs_app = typer_app("List, show, watch and cancel jobs on a running server.")
+models_app = typer_app("List, show and promote trained models on a running server.")
+db_app = typer_app("Database schema migrations.")
+blobs_app = typer_app("Blob store maintenance.")
 app.add_typer(keys_app, name="keys")
+app.add_typer(jobs_app, name="jobs")
+app.add_typer(models_app, name="models")
 app.add_typer(db_app, name="db")
 app.add_typer(blobs_app, name="blobs")
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"curiosity {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def main(version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True,
+                                               help="Print the version and exit")] = False):
+    """Curiosity: robots' interactions in, a learned visual representation out."""
 
 
 @app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True,
@@ -29,7 +90,8 @@ def robot(ctx: typer.Context):
         raise typer.Exit(f"curiosity robot needs the robot extra (pip install 'curiosity[robot]'): {e}") from None
     robot_app(args=ctx.args, prog_name="curiosity robot")
 
-DataDir = Annotated[Optional[Path], typer.Option("--data-dir", help="Data directory (embedded default)")]
+DataDir = Annotated[Optional[Path], typer.Option("--data-dir", envvar="CURIOSITY_DATA_DIR", show_default="./curiosity-data",
+                                                 help="Data directory (embedded default)")]
 
 
 def settings_with(data_dir: Path | None = None, **overrides) -> Settings:
@@ -49,11 +111,14 @@ def settings_with(data_dir: Path | None = None, **overrides) -> Settings:
 @app.command()
 def serve(
     data_dir: DataDir = None,
-    host: Annotated[Optional[str], typer.Option(help="Address to bind")] = None,
-    port: Annotated[Optional[int], typer.Option(help="REST port")] = None,
-    grpc_port: Annotated[Optional[int], typer.Option("--grpc-port", help="gRPC port")] = None,
+    host: Annotated[Optional[str], typer.Option(envvar="CURIOSITY_HOST", show_default="127.0.0.1",
+                                                help="Address to bind")] = None,
+    port: Annotated[Optional[int], typer.Option(envvar="CURIOSITY_PORT", show_default="8000", help="REST port")] = None,
+    grpc_port: Annotated[Optional[int], typer.Option("--grpc-port", envvar="CURIOSITY_GRPC_PORT", show_default="50051",
+                                                     help="gRPC port")] = None,
 ):
-    """Serve REST and gRPC together (the embedded default needs no other server)."""
+    """Serve REST and gRPC together (the embedded default needs no other server); every setting is
+    a CURIOSITY_ variable (README, "Settings")."""
     import asyncio
 
     from service.serve import serve as run
@@ -82,8 +147,8 @@ def demo(
 
 @app.command()
 def study(
-    server: Annotated[str, typer.Option(help="API base URL")] = "http://127.0.0.1:8000",
-    key: Annotated[str, typer.Option(envvar="CURIOSITY_KEY", help="API key with the train scope")] = "",
+    server: Server = SERVER,
+    key: Key = "",
     preset: str = "cpu",
     stage1_iters: Annotated[Optional[int], typer.Option()] = None,
     stage2_cycles: Annotated[Optional[int], typer.Option()] = None,
@@ -93,7 +158,6 @@ def study(
     out: Annotated[Path, typer.Option(help="Where study.md and study.csv are written")] = Path("."),
 ):
     """Run the paper's comparison (POST /jobs/study) and write its table as Markdown and CSV."""
-    import httpx
     from rich.console import Console
     from rich.progress import Progress
 
@@ -108,11 +172,8 @@ def study(
     if variants:
         body["variants"] = variants.split(",")
     console = Console(stderr=True)
-    with httpx.Client(base_url=server, headers={"Authorization": f"Bearer {key}"}, timeout=60) as c:
-        r = c.post("/jobs/study", json=body)
-        if r.status_code != 202:
-            raise typer.Exit(f"POST /jobs/study: {r.status_code} {r.text}")
-        study_id = r.json()["study_id"]
+    with Api(server, key) as c:
+        study_id = c.post("/jobs/study", json=body)["study_id"]
         with Progress(console=console) as bars:
             tasks = {}
 
@@ -122,12 +183,12 @@ def study(
                         tasks[variant] = bars.add_task(variant, total=1.0)
                     bars.update(tasks[variant], completed=job["progress"], description=f"{variant} ({job['status']})")
 
-            wait_until(lambda: c.get(f"/studies/{study_id}").json(), lambda state: state["status"] == "done",
+            wait_until(lambda: c.get(f"/studies/{study_id}"), lambda state: state["status"] == "done",
                        interval=1, on_poll=show)
-        markdown = c.get(f"/studies/{study_id}/table", params={"format": "md"}).text
+        markdown = c.request("GET", f"/studies/{study_id}/table", params={"format": "md"}).text
         out.mkdir(parents=True, exist_ok=True)
         (out / "study.md").write_text(markdown)
-        (out / "study.csv").write_text(c.get(f"/studies/{study_id}/table", params={"format": "csv"}).text)
+        (out / "study.csv").write_text(c.request("GET", f"/studies/{study_id}/table", params={"format": "csv"}).text)
     typer.echo(markdown)
     console.print(f"study {study_id}: {out / 'study.md'}, {out / 'study.csv'}")
 
@@ -159,40 +220,216 @@ def _database(data_dir) -> Database:
     return Database(settings_with(data_dir))
 
 
+def _where(settings: Settings) -> str:
+    """The database a local key command wrote to, in words (no password)."""
+    from sqlalchemy.engine import make_url
+
+    url = settings.resolved_database_url()
+    if url.startswith("sqlite"):
+        return f"the data directory {settings.data_dir.resolve()} (its database {url.removeprefix('sqlite:///')})"
+    return f"the database {make_url(url).render_as_string(hide_password=True)}"
+
+
+AdminKey = Annotated[str, typer.Option("--key", envvar=["CURIOSITY_KEY", "CURIOSITY_ADMIN_KEY"], show_default=False,
+                                       help="An admin key of that server (with --server)")]
+KeyServer = Annotated[Optional[str], typer.Option("--server", show_default=False,
+                                                  help="A running server's URL: the key is made there (POST /keys); "
+                                                       "without it, in the data directory's database (bootstrapping)")]
+
+
+def _key_line(row: dict) -> str:
+    return (f"{row['id']}\t{row['prefix']}\t{','.join(row['scopes'])}\t{row['name']}\t{row['created_at']}\t"
+            f"{row['revoked_at'] or '-'}")
+
+
 @keys_app.command("create")
 def keys_create(
     scopes: Annotated[str, typer.Option(help="Comma-separated: ingest, train, infer, admin")],
     name: Annotated[str, typer.Option(help="Who or what the key is for")] = "",
+    server: KeyServer = None,
+    key: AdminKey = "",
     data_dir: DataDir = None,
 ):
     """Create a key; the secret is printed once, as the last line."""
     from service import keys
 
+    wanted = keys.parse_scopes(scopes)  # a bad scope is refused here, before anything is written
+    if server:
+        with Api(server, key) as api:
+            row = api.post("/keys", json={"scopes": wanted, "name": name})
+        typer.echo(f"key {row['id']} ({row['prefix']}) scopes={','.join(row['scopes'])} name={row['name']!r} "
+                   f"on {server}", err=True)
+        typer.echo(row["secret"])
+        return
+    settings = settings_with(data_dir)
+    existed = settings.data_dir.exists()
     with _database(data_dir).session() as session:
-        row, secret = keys.create_key(session, scopes=scopes.split(","), name=name)
-        typer.echo(f"key {row.id} ({row.prefix}) scopes={row.scopes} name={row.name!r}", err=True)
+        row, secret = keys.create_key(session, scopes=wanted, name=name)
+        typer.echo(f"key {row.id} ({row.prefix}) scopes={row.scopes} name={row.name!r} written to {_where(settings)}"
+                   + ("" if existed else " (created now: was that the server's?)")
+                   + "; only a server using this database accepts it (--server URL makes it on a running one)",
+                   err=True)
     typer.echo(secret)
 
 
 @keys_app.command("list")
-def keys_list(data_dir: DataDir = None):
-    """Every key: id, prefix, scopes, name, created, revoked."""
+def keys_list(server: KeyServer = None, key: AdminKey = "", data_dir: DataDir = None):
+    """Every key: id, prefix, scopes, name, created, revoked (tab-separated)."""
     from service import keys
 
-    with _database(data_dir).session() as session:
-        for row in keys.list_keys(session):
-            revoked = row.revoked_at.isoformat() if row.revoked_at else "-"
-            typer.echo(f"{row.id}\t{row.prefix}\t{row.scopes}\t{row.name}\t{row.created_at.isoformat()}\t{revoked}")
+    if server:
+        with Api(server, key) as api:
+            rows = api.get("/keys")["items"]
+    else:
+        with _database(data_dir).session() as session:
+            rows = [keys.to_dict(row) for row in keys.list_keys(session)]
+    for row in rows:
+        typer.echo(_key_line(row))
 
 
 @keys_app.command("revoke")
-def keys_revoke(key_id: int, data_dir: DataDir = None):
+def keys_revoke(key_id: int, server: KeyServer = None, key: AdminKey = "", data_dir: DataDir = None):
     """Revoke a key by id: it is refused from the next request on."""
     from service import keys
 
-    with _database(data_dir).session() as session:
-        row = keys.revoke_key(session, key_id=key_id)
-        typer.echo(f"key {row.id} revoked")
+    if server:
+        with Api(server, key) as api:
+            api.delete(f"/keys/{key_id}")
+    else:
+        with _database(data_dir).session() as session:
+            keys.revoke_key(session, key_id=key_id)
+    typer.echo(f"key {key_id} revoked")
+
+
+# --- jobs, training and models on a running server -------------------------------------------------
+
+Json = Annotated[bool, typer.Option("--json", help="Print the server's JSON")]
+
+
+def _print_json(data) -> None:
+    typer.echo(json.dumps(data, indent=2))
+
+
+def _table(columns: list[str], rows: list[list]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(*columns, box=None, pad_edge=False)
+    for row in rows:
+        table.add_row(*["-" if v is None else str(v) for v in row])
+    Console(width=None if sys.stdout.isatty() else 200).print(table)
+
+
+def _stderr():
+    from rich.console import Console
+
+    return Console(stderr=True)
+
+
+def _watch(api: Api, job_id: str) -> dict:
+    from cli.watch import watch
+
+    job = watch(api, job_id, _stderr())
+    if job["status"] != "succeeded":
+        fail(f"job {job_id} {job['status']}" + (f": {job['error']}" if job.get("error") else ""), EXIT_REFUSED)
+    return job
+
+
+@jobs_app.command("list")
+def jobs_list(server: Server = SERVER, key: Key = "",
+              status: Annotated[Optional[str], typer.Option(help="queued, running, succeeded, failed or canceled")] = None,
+              limit: int = 50, as_json: Json = False):
+    """Jobs, newest first."""
+    with Api(server, key) as api:
+        items = api.get("/jobs", params={"limit": limit, **({"status": status} if status else {})})["items"]
+    if as_json:
+        return _print_json(items)
+    _table(["id", "kind", "status", "progress", "model", "created"],
+           [[j["id"], j["kind"], j["status"], f"{100 * j['progress']:.0f}%", j["model_id"], j["created_at"]] for j in items])
+
+
+@jobs_app.command("show")
+def jobs_show(job_id: str, server: Server = SERVER, key: Key = ""):
+    """One job as JSON: config, status, progress, per-task losses, its model."""
+    with Api(server, key) as api:
+        _print_json(api.get(f"/jobs/{job_id}"))
+
+
+@jobs_app.command("watch")
+def jobs_watch(job_id: str, server: Server = SERVER, key: Key = ""):
+    """Follow a job until it ends (exit status 0 only if it succeeded)."""
+    with Api(server, key, timeout=None) as api:
+        job = _watch(api, job_id)
+    typer.echo(job.get("model_id") or job["id"])
+
+
+@jobs_app.command("cancel")
+def jobs_cancel(job_id: str, server: Server = SERVER, key: Key = ""):
+    """Cancel a job: a queued one ends now, a running one at its next step."""
+    with Api(server, key) as api:
+        job = api.post(f"/jobs/{job_id}/cancel")
+    typer.echo(f"job {job_id} {job['status']}" + (" (cancel requested)" if job["status"] == "running" else ""))
+
+
+@app.command()
+def train(
+    server: Server = SERVER,
+    key: Key = "",
+    preset: str = "cpu",
+    tasks: Annotated[Optional[str], typer.Option(help="Comma-separated: grasp, push, poke, identity, autoencoder "
+                                                      "(default: the preset's)")] = None,
+    stage1_iters: Annotated[Optional[int], typer.Option(help="Stage 1 steps (default: the preset's)")] = None,
+    stage2_cycles: Annotated[Optional[int], typer.Option(help="Stage 2 cycles (default: the preset's)")] = None,
+    batch_size: Annotated[Optional[int], typer.Option(help="Default: the preset's")] = None,
+    seed: Annotated[Optional[int], typer.Option(help="Default: the preset's")] = None,
+    name: str = "",
+    evaluate: Annotated[bool, typer.Option(help="Evaluate on the held-out objects afterwards")] = True,
+    wait: Annotated[bool, typer.Option(help="Watch the job until it ends")] = True,
+):
+    """Train a model (POST /jobs/train) and watch it: progress and per-task losses. Prints the
+    model id (or, with --no-wait, the job id) as the last line."""
+    body = {k: v for k, v in {"preset": preset, "stage1_iters": stage1_iters, "stage2_cycles": stage2_cycles,
+                              "batch_size": batch_size, "seed": seed, "name": name or None}.items() if v is not None}
+    if tasks:
+        body["tasks"] = [t.strip() for t in tasks.split(",") if t.strip()]
+    body["evaluate"] = evaluate
+    with Api(server, key, timeout=None) as api:
+        job_id = api.post("/jobs/train", json=body)["job_id"]
+        _stderr().print(f"job {job_id} queued", highlight=False)
+        if not wait:
+            return typer.echo(job_id)
+        job = _watch(api, job_id)
+    typer.echo(job["model_id"])
+
+
+@models_app.command("list")
+def models_list(server: Server = SERVER, key: Key = "", as_json: Json = False):
+    """Trained models, newest first; `*` marks the served one."""
+    with Api(server, key) as api:
+        listing = api.get("/models")
+    if as_json:
+        return _print_json(listing)
+    _table(["", "id", "name", "preset", "created", "job"],
+           [["*" if m["promoted"] else "", m["id"], m["name"], m["preset"], m["created_at"], m["job_id"]]
+            for m in listing["items"]])
+
+
+@models_app.command("show")
+def models_show(model_id: str, server: Server = SERVER, key: Key = ""):
+    """One model as JSON: its evaluation against the baselines, verification, config, artifacts."""
+    with Api(server, key) as api:
+        _print_json(api.get(f"/models/{model_id}"))
+
+
+@models_app.command("promote")
+def models_promote(model_id: str, server: Server = SERVER, key: Key = "",
+                   wait: Annotated[bool, typer.Option(help="Wait for its retrieval index to be built")] = True):
+    """Serve this model from every API process (and build its retrieval index if it has none)."""
+    with Api(server, key, timeout=None) as api:
+        answer = api.post(f"/models/{model_id}/promote")
+        if answer["index_job_id"] and wait:
+            _watch(api, answer["index_job_id"])
+    typer.echo(f"model {model_id} promoted" + (f" (index job {answer['index_job_id']})" if answer["index_job_id"] else ""))
 
 
 @blobs_app.command("sweep")

@@ -45,6 +45,18 @@ class Settings(BaseSettings):
     port: int = 8000
     grpc_port: int = 50051
 
+    log_format: str = Field("text", pattern="^(text|json)$", description="text, or json: one JSON object a line")
+    log_level: str = Field("INFO", description="Level of the service's own loggers (libraries' chatter stays at WARNING)")
+    access_log: bool = Field(False, description="Log one line per HTTP request (method, path, status, time, request_id)")
+    worker_probe_file: Path | None = Field(
+        None, description="A worker touches this file every worker_probe_s, also while a job trains (health checks)")
+    worker_probe_s: float = Field(10.0, description="How often the worker touches worker_probe_file")
+
+    # what the command-line clients (`curiosity jobs`, `train`, `models`, `keys --server`, `study`,
+    # `robot`) talk to; the service itself reads neither
+    server: str = Field("http://127.0.0.1:8000", description="API base URL of the command-line clients")
+    key: str | None = Field(None, description="API key the command-line clients send")
+
     # bounds on input
     max_body_bytes: int = 32 * 1024 * 1024
     max_image_bytes: int = 8 * 1024 * 1024

@@ -10,7 +10,7 @@ from sqlalchemy.orm import Session
 
 from service.errors import Forbidden, InvalidInput, NotFound, Unauthorized
 from service.storage.tables import ApiKey
-from service.timestamps import utcnow
+from service.timestamps import iso, utcnow
 
 SCOPES = ("ingest", "train", "infer", "admin")
 
@@ -49,6 +49,11 @@ def create_key(session: Session, *, scopes: list[str], name: str = "") -> tuple[
     return row, secret
 
 
+def to_dict(row: ApiKey) -> dict:
+    return {"id": row.id, "prefix": row.prefix, "scopes": row.scopes.split(","), "name": row.name,
+            "created_at": iso(row.created_at), "revoked_at": iso(row.revoked_at)}
+
+
 def list_keys(session: Session) -> list[ApiKey]:
     return list(session.scalars(select(ApiKey).order_by(ApiKey.id)))
 
@@ -56,7 +61,7 @@ def list_keys(session: Session) -> list[ApiKey]:
 def revoke_key(session: Session, *, key_id: int) -> ApiKey:
     row = session.get(ApiKey, key_id)
     if row is None:
-        raise NotFound(f"no key with id {key_id}")
+        raise NotFound(f"no key with id {key_id}", field="key_id")
     row.revoked_at = row.revoked_at or utcnow()
     session.commit()
     return row

@@ -1,16 +1,85 @@
-"""Prometheus metrics, served at /metrics."""
+"""Prometheus metrics, served at /metrics.
 
-from prometheus_client import Counter, Histogram
+What an API process sees itself (requests, inference, batches, the gallery, gRPC codes, store
+processes, records) is counted where it happens. What workers do (jobs, their duration, training
+speed) is read from the job rows at scrape time (`JobCollector`): the rows are the record of every
+job whichever worker ran it, so any API process answers the same figures."""
+
+from prometheus_client import REGISTRY, Counter, Gauge, Histogram, Info
+from prometheus_client.core import GaugeMetricFamily, HistogramMetricFamily
+
+LATENCY = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10)
 
 RECORDS = Counter("curiosity_records_total", "Interaction records received", ["kind", "status"])
-REQUESTS = Histogram(
-    "curiosity_http_request_seconds", "HTTP request latency", ["method", "route", "status"],
-    buckets=(0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10),
-)
+INVALID_RECORDS = Counter("curiosity_invalid_records_total", "Records refused, by the part of the record at fault",
+                          ["reason"])
+REQUESTS = Histogram("curiosity_http_request_seconds", "HTTP request latency", ["method", "route", "status"],
+                     buckets=LATENCY)
+INFERENCE = Histogram("curiosity_inference_seconds", "Inference requests (REST and gRPC) and their latency",
+                      ["endpoint", "outcome"], buckets=LATENCY)
+EMBED_BATCH = Histogram("curiosity_embed_batch_images", "Images per batched ONNX Runtime call of /embed",
+                        buckets=(1, 2, 4, 8, 16, 32, 64, 128))
+GALLERY_IMAGES = Gauge("curiosity_gallery_images", "Images in the served retrieval gallery")
+SEARCH_SECONDS = Histogram("curiosity_gallery_search_seconds", "Gallery (FAISS) search latency", buckets=LATENCY)
+SERVED_MODEL = Info("curiosity_served_model", "The model this process serves")
+GRPC_REQUESTS = Counter("curiosity_grpc_requests_total", "gRPC calls by method and status code", ["method", "code"])
+STORE_RESTARTS = Counter("curiosity_store_process_restarts_total", "Store processes started again after one died")
+
+# the parts of a record an invalid one is counted by (anything else: "other"; never a client's text)
+REASONS = {"record", "id", "kind", "robot_id", "object_id", "captured_at", "meta", "grasp", "push", "poke", "views",
+           "image", "image_before", "image_after", "view", "images"}
+
+
+def reason_of(error) -> str:
+    field = (getattr(error, "field", None) or "record").split(".")[0].split("[")[0]
+    return field if field in REASONS else "other"
 
 
 def count_records(outcomes) -> None:
-    """Count (kind, status) pairs, where the API process learns them (not in store processes,
-    whose counters nobody reads)."""
-    for kind, status in outcomes:
-        RECORDS.labels(kind=kind, status=status).inc()
+    """Count each outcome by (kind, status), and invalid ones by reason, where the API process
+    learns them (not in store processes, whose counters nobody reads)."""
+    for o in outcomes:
+        RECORDS.labels(kind=o.kind, status=o.status).inc()
+        if o.status == "invalid":
+            INVALID_RECORDS.labels(reason=reason_of(o.error)).inc()
+
+
+class JobCollector:
+    """Jobs by kind and status, the duration of ended jobs, and the speed of running training jobs,
+    from the job rows."""
+
+    DURATION_BUCKETS = (1, 5, 15, 30, 60, 120, 300, 600, 1800, 3600, 4 * 3600, 12 * 3600, float("inf"))
+
+    def __init__(self):
+        self.db = None
+
+    def collect(self):
+        if self.db is None:
+            return []
+        from service.jobs import lifecycle  # here: metrics is imported by modules lifecycle imports
+
+        with self.db.read() as session:
+            counts, durations, speeds = lifecycle.job_figures(session)
+        jobs = GaugeMetricFamily("curiosity_jobs", "Jobs by kind and status", labels=["kind", "status"])
+        for (kind, status), n in sorted(counts.items()):
+            jobs.add_metric([kind, status], n)
+        duration = HistogramMetricFamily("curiosity_job_duration_seconds", "Wall time of ended jobs, start to end",
+                                         labels=["kind", "status"])
+        for (kind, status), seconds in sorted(durations.items()):
+            buckets = [[str(b), sum(1 for s in seconds if s <= b)] for b in self.DURATION_BUCKETS]
+            duration.add_metric([kind, status], buckets, sum(seconds))
+        steps = GaugeMetricFamily("curiosity_training_steps_per_second",
+                                  "Training steps a second of each running training job, since it started",
+                                  labels=["job_id"])
+        for job_id, rate in speeds.items():
+            steps.add_metric([job_id], rate)
+        return [jobs, duration, steps]
+
+
+JOBS = JobCollector()
+REGISTRY.register(JOBS)
+
+
+def watch_jobs(db) -> None:
+    """Read the job figures from this database (the API process's)."""
+    JOBS.db = db

@@ -4,18 +4,21 @@ process (torch lives there, never in this process)."""
 
 import asyncio
 import ctypes
+import errno
 import logging
 import signal
+import socket
 import subprocess
 import sys
 
 import uvicorn
 
+from service import logs
 from service.jobs import lifecycle as jobs
 from service.api.app import create_app
 from service.config import Settings
 from service.jobs.broker import send_job
-from service.rpc.server import build_server, mark_serving
+from service.rpc.server import build_server, follow_models, mark_serving
 
 log = logging.getLogger("curiosity.serve")
 
@@ -76,24 +79,79 @@ class Supervised:
             self.proc.wait()
 
 
+class PortInUse(Exception):
+    """A port to serve on is taken (the message says which and how to choose another)."""
+
+
+def bind_rest(host: str, port: int) -> socket.socket:
+    """The REST socket, bound before anything starts, so that a taken port is one clear error."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind((host, port))
+    except OSError as e:
+        sock.close()
+        if e.errno == errno.EADDRINUSE:
+            raise PortInUse(f"REST port {host}:{port} is in use (choose another with --port or CURIOSITY_PORT)") from None
+        raise
+    sock.set_inheritable(True)
+    return sock
+
+
+def check_free(host: str, port: int) -> None:
+    """PortInUse if the gRPC port is taken (looked at first: gRPC's own bind failure also logs a
+    line of C++ to stderr)."""
+    if port == 0:
+        return
+    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM) as probe:
+        try:
+            probe.bind((host, port))
+        except OSError as e:
+            if e.errno == errno.EADDRINUSE:
+                raise PortInUse(f"gRPC port {host}:{port} is in use (choose another with --grpc-port or "
+                                "CURIOSITY_GRPC_PORT)") from None
+            raise
+
+
 async def serve(settings: Settings) -> None:
+    logs.configure(settings.log_format, settings.log_level)
+    rest_socket = bind_rest(settings.host, settings.port)
+    try:
+        check_free(settings.host, settings.grpc_port)
+    except PortInUse:
+        rest_socket.close()
+        raise
     app = create_app(settings)
     state = app.state
-    grpc_server, grpc_port = build_server(state.db, state.store, state.models, settings, settings.host, settings.grpc_port)
-    config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level="warning", lifespan="off")
+    try:
+        grpc_server, grpc_port = build_server(state.db, state.store, state.models, settings, settings.host,
+                                              settings.grpc_port)
+    except RuntimeError as e:  # grpc: "Failed to bind to address ..."
+        rest_socket.close()
+        state.store.close()
+        raise PortInUse(f"gRPC port {settings.host}:{settings.grpc_port} is in use (choose another with --grpc-port "
+                        f"or CURIOSITY_GRPC_PORT): {e}") from None
+    config = uvicorn.Config(app, log_level="warning", lifespan="off", access_log=False, log_config=None)
     rest = uvicorn.Server(config)
     await grpc_server.start()
     await mark_serving(grpc_server)
     worker = Supervised(settings) if settings.start_worker else None
     reaping = asyncio.create_task(reaper(state, settings, worker))
     serving = asyncio.create_task(state.models.run())
-    print(f"curiosity: REST on http://{settings.host}:{settings.port}  gRPC on {settings.host}:{grpc_port}  "
-          f"data in {settings.data_dir}" + (f"  worker pid {worker.proc.pid}" if worker else ""), flush=True)
+    health = asyncio.create_task(follow_models(grpc_server, state.models, min(1.0, settings.model_refresh_s)))
+    rest_task = asyncio.create_task(rest.serve(sockets=[rest_socket]))  # returns on SIGINT/SIGTERM
     try:
-        await rest.serve()  # returns on SIGINT/SIGTERM
+        while not rest.started and not rest_task.done():
+            await asyncio.sleep(0.02)
+        if rest.started:  # both ports bound and answering
+            print(f"curiosity: REST on http://{settings.host}:{settings.port}  gRPC on {settings.host}:{grpc_port}  "
+                  f"data in {settings.data_dir.resolve()}" + (f"  worker pid {worker.proc.pid}" if worker else ""),
+                  flush=True)
+        await rest_task
     finally:
-        reaping.cancel()
-        serving.cancel()
+        for task in (reaping, serving, health):
+            task.cancel()
         await grpc_server.stop(grace=5)
         state.store.close()
         if worker is not None:

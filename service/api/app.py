@@ -1,23 +1,28 @@
 """The FastAPI application: routes, error handlers and limits over one deployment's parts."""
 
 from fastapi import FastAPI
+from fastapi.openapi.utils import get_openapi
 
-from service.api import problems
+from service import metrics
+from service.api import problems, schemas
 from service.api.middleware import BodyLimit, RequestTimer
-from service.api.routes import dashboard, health, inference, interactions, jobs, models
+from service.api.routes import dashboard, docs, health, inference, interactions, jobs, keys, models
 from service.storage.blobs import BlobStore, make_blob_store
 from service.config import Settings, get_settings
 from service.storage.db import Database
 from service.serving.model_server import ModelServer
 from service.interactions.group_commit import StorePool
+from service.version import __version__
 
 
 def create_app(settings: Settings | None = None, db: Database | None = None, blobs: BlobStore | None = None) -> FastAPI:
     settings = settings or get_settings()
     app = FastAPI(
         title="Curiosity",
-        version="0.1.0",
-        description="Robots' interactions in; a learned visual representation out (Pinto et al., ECCV 2016).",
+        version=__version__,
+        description=DESCRIPTION,
+        docs_url=None,  # served by routes.docs, with local assets
+        redoc_url=None,
     )
     app.state.settings = settings
     app.state.db = db or Database(settings)
@@ -31,7 +36,28 @@ def create_app(settings: Settings | None = None, db: Database | None = None, blo
     app.include_router(dashboard.router)  # the dashboard at / (static files, service/dashboard/)
     app.include_router(models.router)
     app.include_router(inference.router)
+    app.include_router(keys.router)
+    app.include_router(docs.router)
+    app.openapi = lambda: openapi(app)
+    metrics.watch_jobs(app.state.db)
 
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
-    app.add_middleware(RequestTimer)
+    app.add_middleware(RequestTimer, access_log=settings.access_log)
     return app
+
+
+DESCRIPTION = """Robots' interactions in; a learned visual representation out (Pinto et al., ECCV 2016).
+
+Every route but `/healthz`, `/readyz` and `/metrics` needs `Authorization: Bearer <key>` (the
+Authorize button). Every error is `application/problem+json`: `title`, `status`, `detail`, and
+`errors` naming each bad field. gRPC twins of ingest and inference: `proto/curiosity/v1/`."""
+
+
+def openapi(app: FastAPI) -> dict:
+    """FastAPI's document, with the schemas that routes name by reference (Problem, the bodies
+    they read themselves); built once."""
+    if app.openapi_schema is None:
+        spec = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
+        spec = problems.add_schemas(spec, schemas.Problem, schemas.StudyJobIn, schemas.RetrieveQuery)
+        app.openapi_schema = problems.problems_only(spec)
+    return app.openapi_schema

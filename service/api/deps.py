@@ -6,7 +6,8 @@ costs more than looking the part up."""
 from collections.abc import Iterator
 from typing import Annotated
 
-from fastapi import Depends, Header, Request
+from fastapi import Depends, Request, Security
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from sqlalchemy.orm import Session
 
 from service.storage.blobs import BlobStore
@@ -44,13 +45,19 @@ SettingsDep = Annotated[Settings, Depends(get_settings_dep)]
 StoreDep = Annotated[StorePool, Depends(get_store)]
 
 
+# the OpenAPI security scheme (the Authorize button of /docs); the header itself is read below, so
+# that a malformed one is answered with what is wrong with it
+bearer = HTTPBearer(auto_error=False, scheme_name="bearer",
+                    description="An API key: `curiosity keys create`, POST /keys, or CURIOSITY_ADMIN_KEY")
+
+
 def require(*scopes: str):
     """A dependency that lets through a key with one of `scopes` (or admin): 401 without a key,
     403 without the scope."""
 
-    def check(request: Request, authorization: Annotated[str | None, Header()] = None) -> Principal:
+    def check(request: Request, _: Annotated[HTTPAuthorizationCredentials | None, Security(bearer)]) -> Principal:
         with request.app.state.db.read() as session:
-            principal = authenticate(session, authorization, request.app.state.settings.admin_key)
+            principal = authenticate(session, request.headers.get("authorization"), request.app.state.settings.admin_key)
         return principal.require(*scopes)
 
     return Depends(check)

@@ -40,3 +40,54 @@ def install(app: FastAPI) -> None:
     async def _http(_: Request, exc: StarletteHTTPException):
         titles = {400: "Bad request", 404: "Not found", 405: "Method not allowed", 413: "Payload too large"}
         return problem(exc.status_code, titles.get(exc.status_code, "Error"), str(exc.detail), headers=exc.headers)
+
+
+# --- the OpenAPI side: which errors a route answers, documented as problem+json ---------------------
+
+WHY = {
+    401: "No key, or an unknown or revoked one (`Authorization: Bearer <key>`)",
+    403: "The key lacks the scope this route needs",
+    404: "No such resource",
+    409: "Conflicts with what is stored",
+    413: "The request body is over CURIOSITY_MAX_BODY_BYTES",
+    415: "Not multipart/form-data",
+    422: "Invalid input; `errors` names each bad field",
+    503: "Not available now (no model promoted, its index being built, or a store process lost): try again",
+}
+
+
+def errors(*statuses: int, **why: str) -> dict:
+    """`responses=` for a route: each status answered as problem+json, with its reason (`why`
+    overrides one, e.g. `s409="..."`)."""
+    ref = {"$ref": "#/components/schemas/Problem"}
+    return {s: {"description": why.get(f"s{s}", WHY[s]), "content": {PROBLEM: {"schema": ref}}} for s in statuses}
+
+
+AUTH = (401, 403)  # every route behind a key
+
+
+def add_schemas(spec: dict, *models) -> dict:
+    """Put pydantic models the routes name by reference (Problem, the multipart and JSON bodies
+    that routes read themselves) into the spec's components."""
+    schemas = spec.setdefault("components", {}).setdefault("schemas", {})
+    for model in models:
+        schema = model.model_json_schema(ref_template="#/components/schemas/{model}")
+        schemas.update(schema.pop("$defs", {}))
+        schemas[model.__name__] = schema
+    return spec
+
+
+def problems_only(spec: dict) -> dict:
+    """FastAPI documents its own 422 (HTTPValidationError) on every route with parameters; this
+    service answers every 422 as a Problem, so the document says that instead."""
+    problem = {PROBLEM: {"schema": {"$ref": "#/components/schemas/Problem"}}}
+    for operations in spec.get("paths", {}).values():
+        for operation in operations.values():
+            answer = operation.get("responses", {}).get("422")
+            if answer and "HTTPValidationError" in str(answer.get("content", {})):
+                answer["content"] = problem
+                answer["description"] = WHY[422]
+    schemas = spec.get("components", {}).get("schemas", {})
+    for name in ("HTTPValidationError", "ValidationError"):
+        schemas.pop(name, None)
+    return spec

@@ -107,6 +107,7 @@ class StorePool:
             sent = self._executor.submit(store_chunk, [item for item, _ in chunk])
         except BrokenProcessPool:  # a store process died since the last chunk came back
             self._executor = self._start_executor()
+            metrics.STORE_RESTARTS.inc()
             sent = self._executor.submit(store_chunk, [item for item, _ in chunk])
         done = asyncio.wrap_future(sent)
         done.add_done_callback(lambda d: self._stored(d, [f for _, f in chunk]))
@@ -120,7 +121,7 @@ class StorePool:
             error = Unavailable("a store process died while storing this record: send it again")
         if error is None:
             outcomes = done.result()
-            metrics.count_records((o.kind, o.status) for o in outcomes)
+            metrics.count_records(outcomes)
         for n, future in enumerate(futures):
             if future.done():  # its caller went away
                 continue

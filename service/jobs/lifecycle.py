@@ -241,3 +241,26 @@ def events_after(session: Session, job_id: str, after: int = 0, limit: int = 500
     ))
 
 
+
+
+def job_figures(session: Session, recent: int = 10_000) -> tuple[dict, dict, dict]:
+    """For /metrics: jobs per (kind, status); the durations in seconds of the `recent` last ended
+    jobs per (kind, status); each running training job's steps a second over its last two
+    progress reports of one stage."""
+    counts = {(k, s): n for k, s, n in session.execute(select(Job.kind, Job.status, func.count()).group_by(Job.kind, Job.status))}
+    durations: dict[tuple[str, str], list[float]] = {}
+    ended = session.execute(
+        select(Job.kind, Job.status, Job.started_at, Job.finished_at)
+        .where(Job.status.in_(TERMINAL), Job.started_at.is_not(None), Job.finished_at.is_not(None))
+        .order_by(Job.finished_at.desc()).limit(recent))
+    for kind, status, started, finished in ended:
+        durations.setdefault((kind, status), []).append(max(0.0, (finished - started).total_seconds()))
+    speeds = {}
+    for job_id in session.scalars(select(Job.id).where(Job.status == RUNNING, Job.kind == "train")):
+        last = list(session.scalars(select(JobEvent).where(JobEvent.job_id == job_id, JobEvent.type == "progress")
+                                    .order_by(JobEvent.seq.desc()).limit(2)))
+        if len(last) == 2 and last[0].data.get("stage") == last[1].data.get("stage"):
+            seconds = (last[0].at - last[1].at).total_seconds()
+            if seconds > 0:
+                speeds[job_id] = (last[0].data.get("step", 0) - last[1].data.get("step", 0)) / seconds
+    return counts, durations, speeds

@@ -1,4 +1,8 @@
-"""The gRPC server: IngestService, InferenceService, the standard health service and reflection."""
+"""The gRPC server: IngestService, InferenceService, the standard health service and reflection;
+every call counted by method and status code."""
+
+import asyncio
+import inspect
 
 import grpc
 from grpc_health.v1 import health_pb2, health_pb2_grpc
@@ -6,6 +10,7 @@ from grpc_health.v1.health import aio as health_aio
 from grpc_reflection.v1alpha import reflection
 
 from curiosity.v1 import inference_pb2, inference_pb2_grpc, ingest_pb2
+from service import metrics
 from service.rpc.inference import InferenceServicer
 from service.rpc.ingest import IngestServicer
 
@@ -13,9 +18,11 @@ from service.rpc.ingest import IngestServicer
 def build_server(db, store_pool, models, settings, host: str, port: int) -> tuple[grpc.aio.Server, int]:
     """A started-to-be server bound to host:port (0 picks a free port); returns it and its port."""
     server = grpc.aio.server(
+        interceptors=[Counted()],
         options=[
             ("grpc.max_receive_message_length", settings.grpc_max_message_bytes),
             ("grpc.max_send_message_length", settings.grpc_max_message_bytes),
+            ("grpc.so_reuseport", 0),  # a port in use is an error, not a second server sharing it
         ]
     )
     server.add_generic_rpc_handlers([IngestServicer(db, store_pool, settings).handler()])
@@ -32,6 +39,88 @@ def build_server(db, store_pool, models, settings, host: str, port: int) -> tupl
     return server, bound
 
 
+INFERENCE = "curiosity.v1.InferenceService"
+
+
 async def mark_serving(server: grpc.aio.Server) -> None:
+    """The server and IngestService serve once started; InferenceService only once a model is
+    promoted (`follow_models`), as /readyz reports it."""
     for name in ["", *server.service_names]:
-        await server.health.set(name, health_pb2.HealthCheckResponse.SERVING)
+        serving = name != INFERENCE
+        await server.health.set(name, health_pb2.HealthCheckResponse.SERVING if serving
+                                else health_pb2.HealthCheckResponse.NOT_SERVING)
+
+
+async def follow_models(server: grpc.aio.Server, models, interval_s: float) -> None:
+    """Keep InferenceService's health in step with whether this process serves a model."""
+    serving = None
+    while True:
+        now = models.engine is not None
+        if now != serving:
+            await server.health.set(INFERENCE, health_pb2.HealthCheckResponse.SERVING if now
+                                    else health_pb2.HealthCheckResponse.NOT_SERVING)
+            serving = now
+        await asyncio.sleep(interval_s)
+
+
+def _code(context, error: BaseException | None) -> str:
+    code = context.code()
+    if code is None:
+        code = grpc.StatusCode.OK if error is None else grpc.StatusCode.UNKNOWN
+    return code.name if isinstance(code, grpc.StatusCode) else str(code)
+
+
+class Counted(grpc.aio.ServerInterceptor):
+    """curiosity_grpc_requests_total{method, code} for every call (the health and reflection
+    services' too)."""
+
+    async def intercept_service(self, continuation, details):
+        handler = await continuation(details)
+        if handler is None:
+            return None
+        method = details.method
+        if handler.unary_unary is not None:
+            inner = handler.unary_unary
+
+            async def unary(request, context):
+                error = None
+                try:
+                    return await inner(request, context)
+                except BaseException as e:
+                    error = e
+                    raise
+                finally:
+                    metrics.GRPC_REQUESTS.labels(method, _code(context, error)).inc()
+
+            return handler._replace(unary_unary=unary)
+        if handler.stream_stream is not None and inspect.isasyncgenfunction(handler.stream_stream):
+            inner_stream = handler.stream_stream
+
+            async def stream(request_iterator, context):
+                error = None
+                try:
+                    async for response in inner_stream(request_iterator, context):
+                        yield response
+                except BaseException as e:
+                    error = e
+                    raise
+                finally:
+                    metrics.GRPC_REQUESTS.labels(method, _code(context, error)).inc()
+
+            return handler._replace(stream_stream=stream)
+        if handler.unary_stream is not None and inspect.isasyncgenfunction(handler.unary_stream):
+            inner_us = handler.unary_stream
+
+            async def unary_stream(request, context):
+                error = None
+                try:
+                    async for response in inner_us(request, context):
+                        yield response
+                except BaseException as e:
+                    error = e
+                    raise
+                finally:
+                    metrics.GRPC_REQUESTS.labels(method, _code(context, error)).inc()
+
+            return handler._replace(unary_stream=unary_stream)
+        return handler

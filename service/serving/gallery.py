@@ -87,14 +87,32 @@ def tune_nprobe(index: faiss.IndexIVF, vectors: np.ndarray, recall: float, k: in
         nprobe = min(2 * nprobe, index.nlist)
 
 
+# what a neighbour can be filtered by (a gallery row carries each; rows of galleries built before
+# the filters existed lack them, and match no filter on them)
+FILTERS = ("object_id", "kind", "robot_id", "split", "category")
+
+
 @dataclass
 class Gallery:
     """An index and, row by row, which stored image each vector is."""
 
     index: faiss.Index
-    rows: list[dict] = field(default_factory=list)  # {"interaction_id", "object_id", "sha256"}
+    rows: list[dict] = field(default_factory=list)  # {"interaction_id", "object_id", "sha256", "kind", ...}
     last_seq: int = 0  # the newest interaction whose images are in
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+    _by_sha: dict[str, set[str]] = field(default_factory=dict, repr=False)  # image -> the interactions holding it
+
+    def __post_init__(self) -> None:
+        self._index_rows(self.rows)
+
+    def _index_rows(self, rows: list[dict]) -> None:
+        for row in rows:
+            self._by_sha.setdefault(row["sha256"], set()).add(row["interaction_id"])
+
+    def interactions_with(self, sha256: str) -> set[str]:
+        """The stored interactions one of whose images has these bytes."""
+        with self._lock:
+            return set(self._by_sha.get(sha256, ()))
 
     @property
     def dim(self) -> int:
@@ -108,17 +126,35 @@ class Gallery:
             if len(rows):
                 self.index.add(l2_normalize(vectors))
                 self.rows.extend(rows)
+                self._index_rows(rows)
             self.last_seq = max(self.last_seq, last_seq)
 
-    def search(self, query: np.ndarray, k: int) -> list[dict]:
+    def search(self, query: np.ndarray, k: int, *, keep: Callable[[dict], bool] | None = None,
+               min_score: float | None = None) -> list[dict]:
+        """The `k` nearest rows, best first, each with its cosine `score`; only rows that `keep`
+        accepts and that score at least `min_score`. With a filter the index is searched for more
+        rows, doubling, until `k` pass or the whole gallery has been seen."""
         # one query at a time gains nothing from OpenMP threads; measured 4x slower with two on a
         # busy machine (the setting is per calling thread, so it is made here, on the search thread)
         faiss.omp_set_num_threads(1)
+        q = l2_normalize(query[None])
         with self._lock:
-            if not self.rows:
-                return []
-            scores, ids = self.index.search(l2_normalize(query[None]), min(k, len(self.rows)))
-            return [{**self.rows[i], "score": float(s)} for s, i in zip(scores[0], ids[0]) if i >= 0]
+            n = len(self.rows)
+            fetch = min(k, n)
+            while fetch:
+                scores, ids = self.index.search(q, fetch)
+                found = []
+                for s, i in zip(scores[0], ids[0]):
+                    if i < 0 or (min_score is not None and s < min_score):
+                        continue
+                    if keep is None or keep(self.rows[i]):
+                        found.append({**self.rows[i], "score": float(s)})
+                worst = scores[0][-1] if len(scores[0]) else -1.0
+                exhausted = fetch >= n or (min_score is not None and worst < min_score)
+                if len(found) >= k or exhausted:
+                    return found[:k]
+                fetch = min(2 * fetch, n)
+            return []
 
     def save(self, blobs: BlobStore) -> dict:
         """Persist; the reference a model row keeps."""
@@ -141,9 +177,11 @@ class Gallery:
 
 def stored_images(session: Session, *, after_seq: int = 0, up_to_seq: int | None = None,
                   limit: int | None = None) -> list:
-    """(seq, id, object_id, sha256) of every stored image of the records after `after_seq` (up to
-    `up_to_seq`), in arrival order and, within a record, in the order of its images."""
-    query = (select(Interaction.seq, Interaction.id, Interaction.object_id, InteractionImage.sha256)
+    """(seq, id, object_id, sha256, kind, robot_id, meta) of every stored image of the records
+    after `after_seq` (up to `up_to_seq`), in arrival order and, within a record, in the order of
+    its images."""
+    query = (select(Interaction.seq, Interaction.id, Interaction.object_id, InteractionImage.sha256,
+                    Interaction.kind, Interaction.robot_id, Interaction.meta)
              .join(InteractionImage, InteractionImage.interaction_seq == Interaction.seq)
              .where(Interaction.seq > after_seq).order_by(Interaction.seq, InteractionImage.position))
     if up_to_seq is not None:
@@ -164,4 +202,15 @@ def embed_images(engine: Engine, blobs: BlobStore, rows: list, *, batch: int = 6
         vectors[start : start + len(chunk)] = engine.embed_inputs(inputs)
         if on_batch is not None:
             on_batch(start + len(chunk))
-    return vectors, [{"interaction_id": r.id, "object_id": r.object_id, "sha256": r.sha256} for r in rows]
+    return vectors, [gallery_row(r) for r in rows]
+
+
+def gallery_row(r) -> dict:
+    """What a neighbour says about its image, and what it can be filtered by."""
+    meta = r.meta if isinstance(r.meta, dict) else {}
+    return {"interaction_id": r.id, "object_id": r.object_id, "sha256": r.sha256, "kind": r.kind,
+            "robot_id": r.robot_id, "split": _text(meta.get("split")), "category": _text(meta.get("category"))}
+
+
+def _text(value) -> str | None:
+    return None if value is None else str(value)

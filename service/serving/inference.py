@@ -2,15 +2,43 @@
 Each takes the process's ModelServer and raw image bytes, and answers plain data."""
 
 import asyncio
+import functools
 import math
+import time
 
 import numpy as np
 
-from service.errors import InvalidInput
+from service import metrics
+from service.errors import InvalidInput, ProblemError
 from service.interactions.images import decode
-from service.serving.gallery import l2_normalize
+from service.serving.gallery import FILTERS, l2_normalize
+from service.storage.blobs import sha256_hex
 from service.serving.model_server import ModelServer
 from service.serving.overlay import overlay_png
+
+
+def observed(endpoint: str):
+    """Count and time each call of an inference function by its endpoint and outcome (`ok`, or the
+    status of the error it answered), whichever transport called it."""
+
+    def wrap(fn):
+        @functools.wraps(fn)
+        async def timed(*args, **kwargs):
+            start, outcome = time.perf_counter(), "ok"
+            try:
+                return await fn(*args, **kwargs)
+            except ProblemError as e:
+                outcome = str(e.status)
+                raise
+            except Exception:
+                outcome = "500"
+                raise
+            finally:
+                metrics.INFERENCE.labels(endpoint, outcome).observe(time.perf_counter() - start)
+
+        return timed
+
+    return wrap
 
 
 def _decode_all(engine, images: list[bytes]) -> np.ndarray:
@@ -18,6 +46,7 @@ def _decode_all(engine, images: list[bytes]) -> np.ndarray:
     return np.stack([engine.prepare(decode(data, f)) for data, f in zip(images, fields)])
 
 
+@observed("embed")
 async def embed(models: ModelServer, images: list[bytes], *, normalize: bool = False) -> dict:
     engine = models.require_engine()
     inputs = await asyncio.to_thread(_decode_all, engine, images)
@@ -27,9 +56,36 @@ async def embed(models: ModelServer, images: list[bytes], *, normalize: bool = F
     return {"model_id": engine.model_id, "dim": engine.dim, "normalized": normalize, "embeddings": vectors.tolist()}
 
 
-async def retrieve(models: ModelServer, *, image: bytes | None = None, embedding=None, k: int = 10, max_k: int = 100) -> dict:
+def _filters(filters: dict | None, exclude: set[str]):
+    """A row test for Gallery.search: every given filter matches and the row's interaction is not
+    excluded; None when there is nothing to test."""
+    wanted = {name: value for name, value in (filters or {}).items() if value not in (None, "")}
+    unknown = set(wanted) - set(FILTERS)
+    if unknown:
+        raise InvalidInput(f"{sorted(unknown)[0]}: not a retrieval filter (one of {', '.join(FILTERS)})",
+                           field=sorted(unknown)[0])
+    if not wanted and not exclude:
+        return None
+    return lambda row: (row["interaction_id"] not in exclude
+                        and all(row.get(name) == value for name, value in wanted.items()))
+
+
+@observed("retrieve")
+async def retrieve(models: ModelServer, *, image: bytes | None = None, embedding=None, k: int = 10, max_k: int = 100,
+                   exclude_self: bool = False, exclude_interaction_id: str | None = None,
+                   min_score: float | None = None, filters: dict | None = None) -> dict:
+    """The `k` stored images nearest the query (an image or an fc7 vector), best first.
+    `exclude_self`: leave out the interactions that stored the query image itself;
+    `exclude_interaction_id`: leave out that interaction; `filters`: object_id, kind, robot_id,
+    split, category (meta) equal to these; `min_score`: no neighbour below this cosine."""
     if not isinstance(k, int) or isinstance(k, bool) or not 1 <= k <= max_k:
         raise InvalidInput(f"k: between 1 and {max_k}", field="k")
+    if min_score is not None and (not isinstance(min_score, (int, float)) or isinstance(min_score, bool)
+                                  or not -1.0 <= min_score <= 1.0):
+        raise InvalidInput("min_score: a cosine similarity in [-1, 1]", field="min_score")
+    if exclude_self and image is None:
+        raise InvalidInput("exclude_self: only for an image query (give exclude_interaction_id instead)",
+                           field="exclude_self")
     engine = models.require_engine()
     if embedding is not None:
         if not isinstance(embedding, list) or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in embedding):
@@ -44,10 +100,17 @@ async def retrieve(models: ModelServer, *, image: bytes | None = None, embedding
         inputs = await asyncio.to_thread(_decode_all, engine, [image])
         query = (await models.batcher.embed(engine, inputs))[0]
     gallery = models.require_gallery(engine)
-    neighbors = await asyncio.to_thread(gallery.search, query, k)
+    exclude = gallery.interactions_with(sha256_hex(image)) if exclude_self else set()
+    if exclude_interaction_id:
+        exclude.add(exclude_interaction_id)
+    keep = _filters(filters, exclude)
+    start = time.perf_counter()
+    neighbors = await asyncio.to_thread(gallery.search, query, k, keep=keep, min_score=min_score)
+    metrics.SEARCH_SECONDS.observe(time.perf_counter() - start)
     return {"model_id": engine.model_id, "neighbors": neighbors}
 
 
+@observed("graspmap")
 async def graspmap(models: ModelServer, image: bytes, *, png: bool = False):
     engine = models.require_engine()
 
@@ -56,6 +119,7 @@ async def graspmap(models: ModelServer, image: bytes, *, png: bool = False):
         result = engine.graspmap(rgb)
         if png:
             return overlay_png(rgb, result)
-        return {**result, "probabilities": np.round(result["probabilities"], 5).tolist()}
+        # flat, row-major over `shape`: the layout of gRPC's GraspMapResponse
+        return {**result, "probabilities": np.round(result["probabilities"], 5).ravel().tolist()}
 
     return await asyncio.to_thread(run)

@@ -12,6 +12,7 @@ import time
 
 import numpy as np
 
+from service import metrics
 from service.config import Settings
 from service.errors import Unavailable
 from service.serving import registry
@@ -69,11 +70,14 @@ class ModelServer:
                                            self.blobs.get(artifacts["grasp.onnx"]), self.settings.onnx_threads)
                 self.engine, self.gallery = engine, None  # requests that hold the old engine finish on it
                 self.status = f"serving model {model_id}"
-                log.info("now serving model %s", model_id)
+                metrics.SERVED_MODEL.info({"model_id": model_id})
+                metrics.GALLERY_IMAGES.set(0)
+                log.info("now serving model %s", model_id, extra={"model_id": model_id})
             if self.gallery is None and gallery_ref:
                 self.gallery = Gallery.load(self.blobs, gallery_ref)
             if self.gallery is not None:
                 self._catch_up(self.engine, self.gallery)
+                metrics.GALLERY_IMAGES.set(len(self.gallery))
 
     def _catch_up(self, engine: Engine, gallery: Gallery, limit: int = 256) -> None:
         """Embed the images of records that arrived after the gallery was last extended."""
@@ -143,6 +147,7 @@ class EmbedBatcher:
                     break
                 batch.append(item)
                 n += len(item[1])
+            metrics.EMBED_BATCH.observe(n)
             try:
                 out = await asyncio.to_thread(engine.embed_inputs, np.concatenate([b[1] for b in batch]))
             except Exception as e:

@@ -7,10 +7,12 @@ from sqlalchemy import text
 from starlette.concurrency import run_in_threadpool
 from starlette.responses import Response
 
+from service.api.schemas import Health, Readiness
+
 router = APIRouter(tags=["health"])
 
 
-@router.get("/healthz")
+@router.get("/healthz", response_model=Health, summary="Liveness: the process answers (no key needed)")
 def healthz():
     return {"status": "ok"}
 
@@ -31,7 +33,10 @@ def check_ready(state) -> dict[str, str]:
     return checks
 
 
-@router.get("/readyz")
+@router.get("/readyz", response_model=Readiness, summary="Readiness: the database and blob store answer (no key needed)",
+            description="503 with the same body when one does not. What is served (model, retrieval index) is "
+                        "reported, not required: a fresh deployment takes records before any model exists.",
+            responses={503: {"model": Readiness, "description": "The database or the blob store does not answer"}})
 async def readyz(request: Request):
     checks = await run_in_threadpool(check_ready, request.app.state)
     ready = all(v == "ok" for v in checks.values())

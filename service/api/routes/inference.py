@@ -10,6 +10,8 @@ from starlette.datastructures import UploadFile
 
 from service.serving import inference
 from service.api.deps import SettingsDep, require
+from service.api.problems import AUTH, errors
+from service.api.schemas import EmbedAnswer, GraspMapAnswer, RetrieveAnswer, RetrieveQuery
 from service.errors import InvalidInput, UnsupportedMediaType
 
 router = APIRouter(tags=["inference"])
@@ -39,15 +41,49 @@ async def read_images(request: Request, most: int) -> list[bytes]:
         await form.close()
 
 
-@router.post("/embed", dependencies=[require("infer")], summary="Images -> fc7 embeddings of the promoted model")
+def _images_body(many: bool, also_json: bool = False) -> dict:
+    one = {"type": "string", "format": "binary", "description": "PNG or JPEG"}
+    image = {"type": "array", "items": one, "description": "One or more images, in order"} if many else one
+    content = {"multipart/form-data": {"schema": {"type": "object", "required": ["image"], "properties": {"image": image}}}}
+    if also_json:
+        content["application/json"] = {"schema": {"$ref": "#/components/schemas/RetrieveQuery"}}
+    return {"requestBody": {"required": True, "content": content}}
+
+
+NOT_SERVED = "No model is promoted yet, or (retrieve) its index is being built"
+
+
+@router.post("/embed", dependencies=[require("infer")], response_model=EmbedAnswer,
+             summary="Images -> fc7 embeddings of the promoted model",
+             description="One vector per `image` part, in order; `normalize=true` scales each to unit length. "
+                         "Concurrent requests share ONNX Runtime calls.",
+             openapi_extra=_images_body(many=True), responses=errors(*AUTH, 413, 415, 422, 503, s503=NOT_SERVED))
 async def post_embed(request: Request, settings: SettingsDep, normalize: bool = False):
     images = await read_images(request, settings.embed_max_images)
     return json_response(await inference.embed(request.app.state.models, images, normalize=normalize))
 
 
-@router.post("/retrieve", dependencies=[require("infer")],
-             summary="An image part, or JSON {\"embedding\": [...], \"k\": n} -> the nearest stored images")
-async def post_retrieve(request: Request, settings: SettingsDep, k: Annotated[int | None, Query()] = None):
+@router.post("/retrieve", dependencies=[require("infer")], response_model=RetrieveAnswer,
+             summary="An image or an fc7 vector -> the nearest stored images",
+             description="Send one `image` part (multipart; options as query parameters), or JSON "
+                         "`{\"embedding\": [...], \"k\": n, ...}` with the same options as fields. Filters keep "
+                         "neighbours whose record has that object_id, kind, robot_id, or meta split / category; "
+                         "`exclude_self` leaves out the records that stored the query image itself; `min_score` "
+                         "drops neighbours below that cosine similarity (fewer than k may come back).",
+             openapi_extra=_images_body(many=False, also_json=True),
+             responses=errors(*AUTH, 413, 415, 422, 503, s503=NOT_SERVED))
+async def post_retrieve(
+    request: Request, settings: SettingsDep,
+    k: Annotated[int | None, Query(description="How many neighbours (default 10)")] = None,
+    exclude_self: Annotated[bool, Query(description="Leave out the records that stored this very image")] = False,
+    exclude_interaction_id: Annotated[str | None, Query(description="Leave out this record's images")] = None,
+    min_score: Annotated[float | None, Query(description="Lowest cosine similarity answered", ge=-1, le=1)] = None,
+    object_id: str | None = None, kind: str | None = None, robot_id: str | None = None,
+    split: Annotated[str | None, Query(description="meta.split of the neighbour's record")] = None,
+    category: Annotated[str | None, Query(description="meta.category of the neighbour's record")] = None,
+):
+    options = {"exclude_self": exclude_self, "exclude_interaction_id": exclude_interaction_id, "min_score": min_score}
+    filters = {"object_id": object_id, "kind": kind, "robot_id": robot_id, "split": split, "category": category}
     content_type = request.headers.get("content-type", "")
     if content_type.startswith("application/json"):
         from service.interactions.schema import loads_strict
@@ -55,17 +91,31 @@ async def post_retrieve(request: Request, settings: SettingsDep, k: Annotated[in
         body = loads_strict(await request.body(), "body")
         if not isinstance(body, dict) or "embedding" not in body:
             raise InvalidInput("embedding: a JSON body needs {\"embedding\": [...]}", field="embedding")
+        unknown = set(body) - set(RetrieveQuery.model_fields)
+        if unknown:
+            name = sorted(unknown)[0]
+            raise InvalidInput(f"{name}: unknown field (known: {', '.join(RetrieveQuery.model_fields)})", field=name)
         k = body.get("k", k)
+        options |= {name: body[name] for name in ("exclude_interaction_id", "min_score") if name in body}
+        filters |= {name: body[name] for name in filters if name in body}
         query = {"embedding": body["embedding"]}
     else:
         (image,) = await read_images(request, 1)
         query = {"image": image}
-    result = await inference.retrieve(request.app.state.models, **query, k=10 if k is None else k, max_k=settings.max_k)
+    result = await inference.retrieve(request.app.state.models, **query, k=10 if k is None else k, max_k=settings.max_k,
+                                      filters=filters, **options)
     return json_response(result)
 
 
-@router.post("/graspmap", dependencies=[require("infer")],
-             summary="An image -> the 18-angle graspability map and the best grasp; ?format=png for an overlay")
+@router.post("/graspmap", dependencies=[require("infer")], response_model=GraspMapAnswer,
+             summary="An image -> its 18-angle graspability map and the best grasps",
+             description="`probabilities` is flat, row-major over `shape` [angles, rows, cols] (as on gRPC); cell "
+                         "(i, j) is the pixel (offset + stride * j, offset + stride * i). `format=png`: the best "
+                         "angle's map drawn over the image, with the best grasp.",
+             openapi_extra=_images_body(many=False),
+             responses={200: {"content": {"image/png": {"schema": {"type": "string", "format": "binary"}}},
+                              "description": "The map (JSON), or the overlay (format=png)"},
+                        **errors(*AUTH, 413, 415, 422, 503, s503=NOT_SERVED)})
 async def post_graspmap(request: Request, format: Annotated[str, Query(pattern="^(json|png)$")] = "json"):
     (image,) = await read_images(request, 1)
     result = await inference.graspmap(request.app.state.models, image, png=format == "png")

@@ -10,6 +10,8 @@ from starlette.datastructures import UploadFile
 from service.interactions import ingest as ingest_domain
 from service.interactions import queries
 from service.api.deps import BlobsDep, ReadSessionDep, SettingsDep, StoreDep, require
+from service.api.problems import AUTH, errors
+from service.api.schemas import IngestAnswer, InteractionPage, InteractionRead, Stats
 from service.errors import InvalidInput, UnsupportedMediaType
 from service.interactions.ingest import ImagePart, Submission
 
@@ -47,13 +49,38 @@ async def read_submission(request: Request, max_images: int) -> Submission:
         await form.close()
 
 
+def _file(description: str, many: bool = False) -> dict:
+    one = {"type": "string", "format": "binary", "description": description}
+    return {"type": "array", "items": one, "description": description} if many else one
+
+
+# the body is read part by part (route above), so its schema is given here for /docs to send files
+INGEST_BODY = {"requestBody": {"required": True, "content": {"multipart/form-data": {
+    "schema": {"type": "object", "required": ["record"], "properties": {
+        "record": {"type": "string", "description": "The record as JSON (docs/design.md, 'Interaction records'), e.g. "
+                   '{"id": "7d0f4a4e-3c1e-4a6b-9a43-0c9a1f7f5b11", "kind": "grasp", "robot_id": "arm-1", '
+                   '"object_id": "obj-042", "captured_at": "2026-12-12T10:00:00Z", "meta": {}, '
+                   '"grasp": {"u": 112, "v": 112, "theta_deg": 30.0, "success": true}}'},
+        "image": _file("grasp, poke: the image (PNG or JPEG)"),
+        "image_before": _file("push: before"),
+        "image_after": _file("push: after"),
+        "view": _file("views: two or more", many=True),
+    }},
+    "encoding": {"record": {"contentType": "application/json"}},
+}}}}
+
+
 @router.post(
     "/interactions",
     status_code=201,
     dependencies=[require("ingest")],
+    response_model=IngestAnswer,
     summary="Store one interaction record with its images",
     description=INGEST_EXAMPLE + " 201 for a new record, 200 for an exact replay, 409 for the same id with other content.",
-    responses={200: {"description": "replay of a stored record"}, 409: {"description": "same id, other content"}},
+    openapi_extra=INGEST_BODY,
+    responses={200: {"model": IngestAnswer, "description": "An exact replay of a stored record: nothing written"},
+               **errors(*AUTH, 409, 413, 415, 422, 503, s409="The same id with other content",
+                        s503="A store process died holding this record: send it again")},
 )
 async def post_interaction(request: Request, store: StoreDep, settings: SettingsDep):
     submission = await read_submission(request, settings.max_images_per_record)
@@ -64,7 +91,9 @@ async def post_interaction(request: Request, store: StoreDep, settings: Settings
     return JSONResponse({"id": outcome.id, "status": outcome.status}, status_code=status)
 
 
-@router.get("/interactions", dependencies=[require("ingest")])
+@router.get("/interactions", dependencies=[require("ingest")], response_model=InteractionPage,
+            response_model_exclude_unset=True, summary="List records: filter by kind, robot, object, time; cursor pages",
+            responses=errors(*AUTH, 422))
 def get_interactions(
     session: ReadSessionDep,
     settings: SettingsDep,
@@ -83,18 +112,25 @@ def get_interactions(
     )
 
 
-@router.get("/interactions/{interaction_id}", dependencies=[require("ingest")])
+@router.get("/interactions/{interaction_id}", dependencies=[require("ingest")], response_model=InteractionRead,
+            response_model_exclude_unset=True, summary="One record with its derived fields and image links",
+            responses=errors(*AUTH, 404))
 def get_interaction(session: ReadSessionDep, interaction_id: str):
     return queries.get_interaction(session, interaction_id)
 
 
-@router.get("/blobs/{sha256}", dependencies=[require("ingest")], response_class=Response)
+@router.get("/blobs/{sha256}", dependencies=[require("ingest")], response_class=Response,
+            summary="A stored image, by its sha256",
+            responses={200: {"content": {"image/png": {"schema": {"type": "string", "format": "binary"}},
+                                         "image/jpeg": {"schema": {"type": "string", "format": "binary"}}},
+                             "description": "The image as it was sent"}, **errors(*AUTH, 404)})
 def get_blob(session: ReadSessionDep, blobs: BlobsDep, sha256: str):
     data, content_type = queries.read_blob(session, blobs, sha256)
     return Response(data, media_type=content_type, headers={"Cache-Control": "public, max-age=31536000, immutable"})
 
 
-@router.get("/stats", dependencies=[require("ingest")])
+@router.get("/stats", dependencies=[require("ingest")], response_model=Stats,
+            summary="Counts of records per kind, robot and object", responses=errors(*AUTH))
 def get_stats(session: ReadSessionDep):
     return queries.stats(session)
 

@@ -11,6 +11,8 @@ from starlette.concurrency import run_in_threadpool
 
 from service.serving import registry
 from service.api.deps import ReadSessionDep, SessionDep, SettingsDep, require
+from service.api.problems import AUTH, errors
+from service.api.schemas import JobAccepted, JobList, JobRead, StudyAccepted, StudyRead
 from service.errors import Conflict
 from service.jobs import lifecycle as jobs
 from service.jobs import studies
@@ -27,29 +29,45 @@ def _accepted(job) -> JSONResponse:
                         headers={"Location": f"/jobs/{job.id}"})
 
 
-@router.post("/jobs/train", status_code=202, dependencies=[require("train")],
-             summary="Train a model on the stored interactions (every field optional)")
+@router.post("/jobs/train", status_code=202, dependencies=[require("train")], response_model=JobAccepted,
+             summary="Train a model on the stored interactions",
+             description="Every field is optional: the preset gives the rest. 422 names the field, or the task "
+                         "that has no records to learn from. Watch the job with GET /jobs/{id} or its events.",
+             responses=errors(*AUTH, 413, 422))
 def post_train(session: SessionDep, settings: SettingsDep,
-               body: Annotated[dict[str, Any], Body(openapi_examples={"cpu": {"value": TRAIN_EXAMPLE}})] = None):
-    return _accepted(jobs.start_job(session, settings, kind="train", config=jobs.parse_train_config(session, body or {})))
+               body: Annotated[jobs.TrainJobIn, Body(openapi_examples={"cpu": {"value": TRAIN_EXAMPLE}})] = None):
+    config = jobs.parse_train_config(session, body.model_dump(exclude_unset=True) if body else {})
+    return _accepted(jobs.start_job(session, settings, kind="train", config=config))
 
 
-@router.post("/jobs/study", status_code=202, dependencies=[require("train")],
-             summary="The paper's comparison: one training job per variant (all tasks, identity only, "
-                     "auto-encoder, each 'except one task'), compiled into one table when the last ends")
-def post_study(session: SessionDep, settings: SettingsDep, body: Annotated[dict[str, Any], Body()] = None):
+# the body is checked by service.jobs.studies (per variant, as POST /jobs/train checks it)
+STUDY_BODY = {"requestBody": {"required": False, "content": {"application/json": {
+    "schema": {"$ref": "#/components/schemas/StudyJobIn"}}}}}
+
+
+@router.post("/jobs/study", status_code=202, dependencies=[require("train")], response_model=StudyAccepted,
+             summary="Run the paper's comparison",
+             description="One training job per variant (all tasks, identity only, auto-encoder, each 'except one "
+                         "task') and seed, compiled into one table when the last ends (GET /studies/{id}/table).",
+             openapi_extra=STUDY_BODY, responses=errors(*AUTH, 413, 422))
+def post_study(session: SessionDep, settings: SettingsDep,
+               body: Annotated[dict[str, Any] | None, Body(include_in_schema=False)] = None):
     study = studies.start_study(session, settings, body or {})
     return JSONResponse({"study_id": study.id, "jobs": study.jobs}, status_code=202,
                         headers={"Location": f"/studies/{study.id}"})
 
 
-@router.get("/studies/{study_id}", dependencies=[require("train")])
+@router.get("/studies/{study_id}", dependencies=[require("train")], response_model=StudyRead,
+            summary="A study: its jobs and, once they have ended, its table", responses=errors(*AUTH, 404))
 def get_study(session: ReadSessionDep, study_id: str):
     return studies.to_dict(session, studies.get_study(session, study_id))
 
 
-@router.get("/studies/{study_id}/table", dependencies=[require("train")],
-            summary="The compiled comparison as Markdown (?format=md) or CSV (?format=csv)")
+@router.get("/studies/{study_id}/table", dependencies=[require("train")], response_class=PlainTextResponse,
+            summary="A study's table as Markdown (?format=md) or CSV (?format=csv)",
+            responses={200: {"description": "The compiled comparison", "content": {
+                "text/markdown": {"schema": {"type": "string"}}, "text/csv": {"schema": {"type": "string"}}}},
+                **errors(*AUTH, 404, 409, 422, s409="The study is still running")})
 def get_study_table(session: ReadSessionDep, study_id: str, format: Annotated[str, Query(pattern="^(md|csv)$")] = "md"):
     study = studies.get_study(session, study_id)
     if not study.table:
@@ -59,30 +77,38 @@ def get_study_table(session: ReadSessionDep, study_id: str, format: Annotated[st
     return PlainTextResponse(study.markdown, media_type="text/markdown")
 
 
-@router.post("/jobs/evaluate", status_code=202, dependencies=[require("train")],
-             summary="Evaluate a trained model on the held-out objects")
+@router.post("/jobs/evaluate", status_code=202, dependencies=[require("train")], response_model=JobAccepted,
+             summary="Evaluate a trained model on the held-out objects", responses=errors(*AUTH, 404, 413, 422))
 def post_evaluate(session: SessionDep, settings: SettingsDep, body: jobs.EvaluateJobIn):
     registry.get_model(session, body.model_id)
     return _accepted(jobs.start_job(session, settings, kind="evaluate", config={"model_id": body.model_id}))
 
 
-@router.get("/jobs", dependencies=[require("train")])
+@router.get("/jobs", dependencies=[require("train")], response_model=JobList,
+            summary="Jobs, newest first (filter by status)", responses=errors(*AUTH, 422))
 def get_jobs(session: ReadSessionDep, status: str | None = None, limit: Annotated[int, Query(ge=1, le=500)] = 50):
     return {"items": jobs.list_jobs(session, status=status, limit=limit)}
 
 
-@router.get("/jobs/{job_id}", dependencies=[require("train")])
+@router.get("/jobs/{job_id}", dependencies=[require("train")], response_model=JobRead,
+            summary="A job: status, progress, per-task losses, its model", responses=errors(*AUTH, 404))
 def get_job(session: ReadSessionDep, job_id: str):
     return jobs.to_dict(jobs.get_job(session, job_id))
 
 
-@router.post("/jobs/{job_id}/cancel", dependencies=[require("train")])
+@router.post("/jobs/{job_id}/cancel", dependencies=[require("train")], response_model=JobRead,
+             summary="Cancel a job: a queued one ends now, a running one at its next step",
+             responses=errors(*AUTH, 404, 409, s409="The job has already ended"))
 def post_cancel(session: SessionDep, job_id: str):
     return jobs.to_dict(jobs.cancel(session, job_id))
 
 
-@router.get("/jobs/{job_id}/events", dependencies=[require("train")],
-            summary="Server-sent events: status changes, progress and per-task losses as they happen")
+@router.get("/jobs/{job_id}/events", dependencies=[require("train")], response_class=EventSourceResponse,
+            summary="A job's live events (server-sent events)",
+            description="Status changes, progress, per-task losses and log lines as they happen; `after` resumes "
+                        "after an event id. The stream ends when the job has ended.",
+            responses={200: {"description": "An event stream", "content": {"text/event-stream": {
+                "schema": {"type": "string"}}}}, **errors(*AUTH, 404)})
 async def get_events(request: Request, job_id: str, after: int = 0):
     db = request.app.state.db
 

@@ -5,31 +5,44 @@ from fastapi.responses import JSONResponse
 
 from service.serving import registry
 from service.api.deps import BlobsDep, ReadSessionDep, SessionDep, SettingsDep, require
+from service.api.problems import AUTH, errors
+from service.api.schemas import Analysis, JobAccepted, ModelList, ModelRead, Promoted
 from service.jobs import lifecycle as jobs
 
 router = APIRouter(tags=["models"])
 
 
-@router.get("/models", dependencies=[require("infer", "train")])
+@router.get("/models", dependencies=[require("infer", "train")], response_model=ModelList,
+            response_model_exclude_unset=True, summary="Trained models, newest first, and which one is served",
+            responses=errors(*AUTH))
 def get_models(session: ReadSessionDep):
     return registry.list_models(session)
 
 
-@router.get("/models/{model_id}", dependencies=[require("infer", "train")])
+@router.get("/models/{model_id}", dependencies=[require("infer", "train")], response_model=ModelRead,
+            response_model_exclude_unset=True,
+            summary="A model: its evaluation against the baselines, its verification, config and artifacts",
+            responses=errors(*AUTH, 404))
 def get_model(session: ReadSessionDep, model_id: str):
     served = registry.promoted(session)
     return registry.to_dict(registry.get_model(session, model_id), served.id if served else None, full=True)
 
 
-@router.get("/models/{model_id}/artifacts/{name}", dependencies=[require("infer", "train")], response_class=Response)
+@router.get("/models/{model_id}/artifacts/{name}", dependencies=[require("infer", "train")], response_class=Response,
+            summary="A model's file: embed.onnx, grasp.onnx or checkpoint.pt",
+            responses={200: {"description": "The file", "content": {"application/octet-stream": {
+                "schema": {"type": "string", "format": "binary"}}}}, **errors(*AUTH, 404)})
 def get_artifact(session: ReadSessionDep, blobs: BlobsDep, model_id: str, name: str):
     key = registry.artifact_key(registry.get_model(session, model_id), name)
     return Response(blobs.get(key), media_type="application/octet-stream",
                     headers={"Content-Disposition": f'attachment; filename="{name}"'})
 
 
-@router.post("/models/{model_id}/promote", dependencies=[require("train")],
-             summary="Serve this model from every API process; its retrieval index is built by a worker")
+@router.post("/models/{model_id}/promote", dependencies=[require("train")], response_model=Promoted,
+             summary="Serve this model from every API process",
+             description="Every API process serves it within CURIOSITY_MODEL_REFRESH_S; if it has no retrieval "
+                         "index yet, a worker builds one (`index_job_id`) and /retrieve answers 503 until then.",
+             responses=errors(*AUTH, 404, s404="No such model, or it has no exported ONNX files"))
 async def post_promote(request: Request, session: SessionDep, settings: SettingsDep, model_id: str):
     model = registry.promote(session, model_id)
     body = {"id": model.id, "promoted_at": registry.to_dict(model, model.id)["promoted_at"], "index_job_id": None}
@@ -39,7 +52,9 @@ async def post_promote(request: Request, session: SessionDep, settings: Settings
     return body
 
 
-@router.get("/models/{model_id}/analysis", dependencies=[require("infer", "train")])
+@router.get("/models/{model_id}/analysis", dependencies=[require("infer", "train")], response_model=Analysis,
+            summary="A model's analysis: top-activating units and conv5 neighbours, once computed",
+            responses=errors(*AUTH, 404))
 def get_analysis(session: ReadSessionDep, model_id: str):
     model = registry.get_model(session, model_id)
     if model.analysis:
@@ -50,8 +65,10 @@ def get_analysis(session: ReadSessionDep, model_id: str):
     return {"status": "missing", "job_id": running.id if running else None}
 
 
-@router.post("/models/{model_id}/analysis", status_code=202, dependencies=[require("train")])
+@router.post("/models/{model_id}/analysis", status_code=202, dependencies=[require("train")],
+             response_model=JobAccepted, summary="Compute a model's analysis (a worker job)",
+             responses=errors(*AUTH, 404))
 def post_analysis(session: SessionDep, settings: SettingsDep, model_id: str):
     registry.get_model(session, model_id)
     job = jobs.start_job(session, settings, kind="analysis", config={"model_id": model_id})
-    return JSONResponse({"job_id": job.id}, status_code=202)
+    return JSONResponse({"job_id": job.id, "status": job.status}, status_code=202)

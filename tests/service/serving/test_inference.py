@@ -133,8 +133,8 @@ def test_graspmap_json_and_overlay(served):
     scene = view_png(objects[3], 77, size=240)
     out = c.post("/graspmap", files=images(scene), headers=AUTH).json()
     assert out["shape"][0] == 18 and out["angles_deg"] == [10.0 * a for a in range(18)]
-    probs = np.array(out["probabilities"])
-    assert probs.shape == tuple(out["shape"]) and ((0 <= probs) & (probs <= 1)).all()
+    probs = np.array(out["probabilities"]).reshape(out["shape"])  # flat, row-major over shape (as on gRPC)
+    assert probs.size == np.prod(out["shape"]) and ((0 <= probs) & (probs <= 1)).all()
     a, i, j = np.unravel_index(probs.argmax(), probs.shape)
     assert out["best"]["p"] == pytest.approx(probs.max(), abs=1e-4)
     assert out["best"]["u"] == pytest.approx(out["offset"] + out["stride"] * j)
@@ -194,7 +194,8 @@ def test_rest_and_grpc_give_the_same_answers(served):
     np.testing.assert_allclose(g_embed.embeddings[0].values, r_embed["embeddings"][0], rtol=1e-5, atol=1e-6)
     assert [n.sha256 for n in g_near.neighbors] == [n["sha256"] for n in r_near["neighbors"]]
     assert list(g_map.shape) == r_map["shape"]
-    np.testing.assert_allclose(np.array(g_map.probabilities), np.ravel(r_map["probabilities"]), atol=1e-4)
+    assert list(g_map.shape) == r_map["shape"] and len(g_map.probabilities) == len(r_map["probabilities"])
+    np.testing.assert_allclose(np.array(g_map.probabilities), np.array(r_map["probabilities"]), atol=1e-4)
     best = r_map["best"]
     assert (g_map.best.u, g_map.best.v, g_map.best.theta_deg) == (best["u"], best["v"], best["theta_deg"])
 

@@ -1,0 +1,30 @@
+"""API keys over REST (admin scope): what `curiosity keys create|list|revoke --server URL` calls, so
+that keys are made by the server that checks them."""
+
+from fastapi import APIRouter
+
+from service import keys
+from service.api.deps import ReadSessionDep, SessionDep, require
+from service.api.problems import AUTH, errors
+from service.api.schemas import KeyCreated, KeyIn, KeyList, KeyRead
+
+router = APIRouter(tags=["keys"], dependencies=[require("admin")])
+
+
+@router.post("/keys", status_code=201, response_model=KeyCreated, summary="Create a key (its secret is answered once)",
+             responses=errors(*AUTH, 422))
+def post_key(session: SessionDep, body: KeyIn):
+    row, secret = keys.create_key(session, scopes=list(body.scopes), name=body.name)
+    return {**keys.to_dict(row), "secret": secret}
+
+
+@router.get("/keys", response_model=KeyList, summary="Every key: id, prefix, scopes, name, created, revoked",
+            responses=errors(*AUTH))
+def get_keys(session: ReadSessionDep):
+    return {"items": [keys.to_dict(row) for row in keys.list_keys(session)]}
+
+
+@router.delete("/keys/{key_id}", response_model=KeyRead, summary="Revoke a key: refused from the next request on",
+               responses=errors(*AUTH, 404, 422))
+def delete_key(session: SessionDep, key_id: int):
+    return keys.to_dict(keys.revoke_key(session, key_id=key_id))

@@ -1,0 +1,295 @@
+"""What the REST routes answer, as pydantic models: each route declares one (`response_model=`), so
+the OpenAPI document at /openapi.json is the contract and /docs tells the truth.
+
+The domain functions answer plain dicts; a route's model checks and documents them. `Read` keeps
+any field the model does not name (a figure added to a model's metrics, say) rather than dropping
+it, and routes answer with `exclude_unset`, so a dict goes out with exactly its own keys."""
+
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+Timestamp = Annotated[str, Field(json_schema_extra={"format": "date-time"}, description="ISO 8601, UTC")]
+
+
+class Read(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+
+# --- errors ---------------------------------------------------------------------------------------
+
+
+class ProblemField(BaseModel):
+    field: str = Field(description="The input that is wrong: a form part, a query parameter, `record.grasp.u`")
+    message: str
+
+
+class Problem(BaseModel):
+    """Every error, as application/problem+json (RFC 9457)."""
+
+    type: str = "about:blank"
+    title: str = Field(examples=["Invalid input"])
+    status: int = Field(examples=[422])
+    detail: str = Field(examples=["record.grasp.theta_deg: must be in [0, 180)"])
+    errors: list[ProblemField] | None = Field(None, description="One entry per bad field, where there are fields")
+
+
+# --- health ---------------------------------------------------------------------------------------
+
+
+class Health(Read):
+    status: Literal["ok"]
+
+
+class Readiness(Read):
+    ready: bool = Field(description="The database and the blob store answer")
+    checks: dict[str, str] = Field(description="database, blobs: `ok` or why not; model, retrieval: what is served")
+
+
+# --- interactions ---------------------------------------------------------------------------------
+
+
+class IngestAnswer(Read):
+    id: str
+    status: Literal["created", "duplicate"]
+
+
+class GraspRead(Read):
+    u: float
+    v: float
+    theta_deg: float
+    success: bool
+    angle_bin: int = Field(description="round(theta / 10) mod 18, derived by the server")
+
+
+class PushRead(Read):
+    x_start: float
+    y_start: float
+    x_final: float
+    y_final: float
+    z_height: float
+
+
+class PokeRead(Read):
+    series: list[list[float]] = Field(description="[t, reading] pairs, t increasing")
+    slope: float | None = Field(description="Least-squares line through the series, derived by the server")
+    intercept: float | None
+
+
+class ImageRead(Read):
+    role: str = Field(description="image, image_before, image_after or view")
+    sha256: str = Field(description="GET /blobs/{sha256} answers the bytes")
+    width: int
+    height: int
+    content_type: str
+
+
+class InteractionRead(Read):
+    id: str
+    kind: Literal["grasp", "push", "poke", "views"]
+    robot_id: str
+    object_id: str | None
+    captured_at: Timestamp
+    received_at: Timestamp
+    meta: dict[str, Any]
+    grasp: GraspRead | None = None
+    push: PushRead | None = None
+    poke: PokeRead | None = None
+    images: list[ImageRead] = []
+
+
+class InteractionPage(Read):
+    items: list[InteractionRead]
+    next_cursor: str | None = Field(description="Pass as `cursor` for the next page; null on the last")
+
+
+class Stats(Read):
+    counts: dict[str, int] = Field(description="Records per kind")
+    total: int
+    robots: dict[str, int] = Field(description="Records per robot_id")
+    objects: dict[str, int] = Field(description="Records per object_id")
+    blobs: int = Field(description="Stored images")
+
+
+# --- jobs and studies -----------------------------------------------------------------------------
+
+JobStatus = Literal["queued", "running", "succeeded", "failed", "canceled"]
+
+
+class JobAccepted(Read):
+    job_id: str
+    status: JobStatus = "queued"
+
+
+class JobRead(Read):
+    id: str
+    kind: Literal["train", "evaluate", "index", "analysis"]
+    status: JobStatus
+    config: dict[str, Any]
+    progress: float = Field(description="0 to 1")
+    losses: dict[str, Any] = Field(description="Per task: the latest loss and its history")
+    model_id: str | None
+    error: str | None
+    snapshot: dict[str, Any] | None = Field(description="The records the job trains on, fixed when it starts")
+    attempts: int
+    cancel_requested: bool
+    created_at: Timestamp | None
+    started_at: Timestamp | None
+    finished_at: Timestamp | None
+    heartbeat_at: Timestamp | None
+
+
+class JobList(Read):
+    items: list[JobRead]
+
+
+class StudyJobIn(BaseModel):
+    """POST /jobs/study: the training fields of POST /jobs/train (but `tasks` and `seed`), plus
+    which variants and seeds to run."""
+
+    preset: str = "cpu"
+    variants: list[str] | None = Field(None, description="Default all: all_tasks, identity_only, autoencoder, "
+                                                         "except_grasp, except_push, except_poke, except_identity")
+    seeds: list[int] | None = Field(None, description="Training seeds; every variant trains once per seed (default 0, 1, 2)")
+    stage1_iters: int | None = None
+    stage2_cycles: int | None = None
+    batch_size: int | None = None
+
+
+class StudyAccepted(Read):
+    study_id: str
+    jobs: dict[str, str] = Field(description="variant/seed -> job id")
+
+
+class StudyJob(Read):
+    id: str
+    status: JobStatus
+    progress: float
+    model_id: str | None
+
+
+class StudyRead(Read):
+    id: str
+    config: dict[str, Any]
+    jobs: dict[str, StudyJob]
+    status: Literal["running", "done"]
+    table: dict[str, Any] | None = Field(description="The compiled comparison, once the last job has ended")
+
+
+# --- models ---------------------------------------------------------------------------------------
+
+
+class ModelRead(Read):
+    id: str
+    job_id: str | None
+    name: str | None
+    preset: str | None
+    created_at: Timestamp | None
+    promoted: bool = Field(description="This is the model being served")
+    promoted_at: Timestamp | None
+    metrics: dict[str, Any] | None = Field(description="Evaluation on held-out objects, against the baselines")
+    verification: dict[str, Any] | None = Field(description="ONNX against torch and against patch-by-patch evaluation")
+    gallery: dict[str, Any] | None = Field(description="The retrieval index, once built")
+    config: dict[str, Any] | None = Field(None, description="GET /models/{id} only")
+    stats: dict[str, Any] | None = Field(None, description="GET /models/{id} only")
+    artifacts: dict[str, dict[str, str]] | None = Field(None, description="GET /models/{id} only: name -> sha256")
+
+
+class ModelList(Read):
+    items: list[ModelRead]
+    promoted: str | None = Field(description="The id of the served model")
+
+
+class Promoted(Read):
+    id: str
+    promoted_at: Timestamp
+    index_job_id: str | None = Field(description="The job that builds this model's retrieval index, if it had none")
+
+
+class Analysis(Read):
+    status: Literal["ready", "running", "missing"]
+    job_id: str | None = None
+
+
+# --- inference ------------------------------------------------------------------------------------
+
+
+class EmbedAnswer(Read):
+    model_id: str
+    dim: int
+    normalized: bool
+    embeddings: list[list[float]] = Field(description="One fc7 vector per image part, in order")
+
+
+class RetrieveQuery(BaseModel):
+    """POST /retrieve with a JSON body: search by a vector rather than an image."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    embedding: list[float] = Field(description="An fc7 vector (POST /embed), of the served model's length")
+    k: int | None = Field(None, description="How many neighbours (default 10)")
+    exclude_interaction_id: str | None = Field(None, description="Leave out this interaction's images")
+    min_score: float | None = Field(None, description="Leave out neighbours with a lower cosine similarity")
+    object_id: str | None = None
+    kind: str | None = None
+    robot_id: str | None = None
+    split: str | None = Field(None, description="meta.split of the neighbour's record")
+    category: str | None = Field(None, description="meta.category of the neighbour's record")
+
+
+class Neighbor(Read):
+    interaction_id: str
+    object_id: str | None
+    sha256: str = Field(description="GET /blobs/{sha256} answers the image")
+    score: float = Field(description="Cosine similarity to the query")
+
+
+class RetrieveAnswer(Read):
+    model_id: str
+    neighbors: list[Neighbor] = Field(description="Best first")
+
+
+class Grasp2D(Read):
+    u: float = Field(description="Pixels of the request image")
+    v: float
+    theta_deg: float
+    p: float = Field(description="Success probability")
+
+
+class GraspMapAnswer(Read):
+    model_id: str
+    angles_deg: list[float]
+    stride: float = Field(description="Pixels of the request image between map cells")
+    offset: float = Field(description="Pixel position of cell (0, 0)")
+    shape: list[int] = Field(description="[angles, rows, cols]")
+    probabilities: list[float] = Field(description="Success probability of each angle at each cell, row-major over "
+                                                   "`shape` (the same layout as gRPC's GraspMapResponse)")
+    best: Grasp2D
+    top: list[Grasp2D]
+
+
+# --- keys -----------------------------------------------------------------------------------------
+
+
+class KeyIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    scopes: list[Literal["ingest", "train", "infer", "admin"]] = Field(min_length=1)
+    name: str = Field("", max_length=128, description="Who or what the key is for")
+
+
+class KeyRead(Read):
+    id: int
+    prefix: str = Field(description="The key's first characters after `cur_`, to tell keys apart")
+    scopes: list[str]
+    name: str
+    created_at: Timestamp
+    revoked_at: Timestamp | None
+
+
+class KeyCreated(KeyRead):
+    secret: str = Field(description="The key itself: shown once, only its hash is kept")
+
+
+class KeyList(Read):
+    items: list[KeyRead]
