@@ -131,6 +131,7 @@ services:
     restart: unless-stopped
     environment:
       <<: *curiosity-env
+      CURIOSITY_WORKER_PROBE_FILE: /tmp/curiosity-worker.alive
     depends_on:
       migrate:
         condition: service_completed_successfully
@@ -139,9 +140,11 @@ services:
       redis:
         condition: service_healthy
     healthcheck:
-      test: ["CMD-SHELL", "celery -A workers.app inspect ping -d celery@$${HOSTNAME} --timeout 10"]
+      # the worker touches its probe file every CURIOSITY_WORKER_PROBE_S, also while a job trains
+      # (`celery inspect ping` gets no answer then: the solo pool's thread is training)
+      test: ["CMD", "python", "-c", "import os, sys, time; sys.exit(time.time() - os.path.getmtime('/tmp/curiosity-worker.alive') > 60)"]
       interval: 30s
-      timeout: 20s
+      timeout: 10s
       start_period: 60s
       retries: 3
 

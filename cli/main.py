@@ -198,9 +198,19 @@ def worker(
     data_dir: DataDir = None,
     concurrency: Annotated[int, typer.Option(help="Jobs run at once (each uses every core it is given)")] = 1,
 ):
-    """Start one Celery worker that runs training and evaluation jobs."""
-    settings_with(data_dir)
+    """Start one Celery worker that runs training and evaluation jobs (CURIOSITY_WORKER_PROBE_FILE:
+    touched every CURIOSITY_WORKER_PROBE_S, for health checks)."""
+    settings = settings_with(data_dir)
+    from service import logs
+
+    logs.configure(settings.log_format, settings.log_level)
+    if settings.worker_probe_file is not None:
+        from workers.probe import start_probe
+
+        start_probe(settings.worker_probe_file, settings.worker_probe_s)
     from workers.app import app as celery
+
+    celery.conf.worker_hijack_root_logger = False  # keep this process's format (CURIOSITY_LOG_FORMAT)
 
     celery.worker_main(["worker", "--loglevel=INFO", f"--concurrency={concurrency}", "--pool=solo" if concurrency == 1
                         else "--pool=prefork", "-Q", get_settings().worker_queue, "--without-gossip", "--without-mingle"])

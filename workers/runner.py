@@ -17,6 +17,7 @@ from service.config import get_settings
 from service.jobs import lifecycle as jobs
 from service.jobs.presets import make_config
 from service.serving import registry
+from service import logs
 from service.storage.blobs import BlobStore, make_blob_store, sha256_hex
 from service.storage.db import Database
 from service.storage.tables import TrainedModel
@@ -108,7 +109,15 @@ def _worker_name() -> str:
 
 def run_job(job_id: str) -> str:
     """Run the job if it is queued; what became of it. A second delivery of a job that another
-    worker holds (or that has ended) does nothing."""
+    worker holds (or that has ended) does nothing. Every log line meanwhile carries its job_id."""
+    token = logs.job_id.set(job_id)
+    try:
+        return _run_job(job_id)
+    finally:
+        logs.job_id.reset(token)
+
+
+def _run_job(job_id: str) -> str:
     settings = get_settings()
     db, blobs = _parts()
     worker = _worker_name()

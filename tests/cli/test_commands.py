@@ -1,0 +1,148 @@
+"""The `curiosity` command line as a person uses it, through typer's runner against a live server:
+train and watch, jobs, models, keys made by the server, one-line errors with exit statuses."""
+
+import json
+import os
+import socket
+import subprocess
+import sys
+
+import pytest
+from typer.testing import CliRunner
+
+from cli.main import EXIT_REFUSED, EXIT_UNREACHABLE, app
+from service.version import __version__
+from tests.service.jobs.test_jobs import FAST_LEASE, TINY, seed_records
+from tests.support import ADMIN_KEY, Server, free_port
+
+runner = CliRunner()
+
+
+@pytest.fixture(autouse=True)
+def _own_environment(monkeypatch):
+    """Commands put their --data-dir and ports into the environment (for child processes): keep
+    that from reaching the next test."""
+    from service.config import get_settings
+
+    for name in [n for n in os.environ if n.startswith("CURIOSITY_")]:
+        monkeypatch.delenv(name)
+    yield
+    for name in [n for n in os.environ if n.startswith("CURIOSITY_")]:
+        del os.environ[name]  # what the commands set; monkeypatch then puts back what was there before
+    get_settings.cache_clear()
+
+
+@pytest.fixture(scope="module")
+def live(tmp_path_factory):
+    srv = Server(tmp_path_factory.mktemp("cli"), dict(FAST_LEASE)).start()
+    with srv.client() as c:
+        seed_records(c)
+    yield srv
+    srv.stop()
+
+
+def run(*args: str, env: dict | None = None):
+    return runner.invoke(app, list(args), env=env)
+
+
+def as_client(srv: Server, key: str = ADMIN_KEY) -> dict:
+    return {"CURIOSITY_SERVER": srv.url, "CURIOSITY_KEY": key}
+
+
+def one_line_error(result) -> str:
+    lines = result.output.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("curiosity: ") and "Traceback" not in result.output, result.output
+    return lines[0]
+
+
+def test_version():
+    result = run("--version")
+    assert result.exit_code == 0 and result.output.strip() == f"curiosity {__version__}"
+
+
+def test_train_watches_the_job_then_models_list_show_and_promote(live):
+    env = as_client(live)
+    result = run("train", "--stage1-iters", str(TINY["stage1_iters"]), "--stage2-cycles", str(TINY["stage2_cycles"]),
+                 "--batch-size", str(TINY["batch_size"]), "--no-evaluate", "--name", "from-the-cli", env=env)
+    assert result.exit_code == 0, result.output
+    model_id = result.output.strip().splitlines()[-1]
+    # not a terminal: progress comes as lines, the last one the job's end with its per-task losses
+    assert "succeeded 100%" in result.output and "grasp " in result.output and "identity " in result.output
+
+    listing = run("jobs", "list", "--json", env=env)
+    job = next(j for j in json.loads(listing.output) if j["model_id"] == model_id)
+    assert job["status"] == "succeeded" and job["config"]["name"] == "from-the-cli"
+    assert job["id"] in run("jobs", "list", env=env).output
+    shown = run("jobs", "show", job["id"], env=env)
+    assert shown.exit_code == 0 and f'"model_id": "{model_id}"' in shown.output
+    watched = run("jobs", "watch", job["id"], env=env)
+    assert watched.exit_code == 0 and watched.output.strip().splitlines()[-1] == model_id
+    assert "has already ended" in one_line_error(cancel := run("jobs", "cancel", job["id"], env=env))
+    assert cancel.exit_code == EXIT_REFUSED
+
+    assert model_id in run("models", "list", env=env).output
+    assert f'"id": "{model_id}"' in run("models", "show", model_id, env=env).output
+    promoted = run("models", "promote", model_id, env=env)
+    assert promoted.exit_code == 0 and f"model {model_id} promoted" in promoted.output
+    assert "* " in [line for line in run("models", "list", env=env).output.splitlines() if model_id in line][0]
+
+
+def test_keys_are_made_by_the_server(live):
+    env = as_client(live)
+    made = run("keys", "create", "--scopes", "infer", "--name", "viewer", "--server", live.url, env=env)
+    assert made.exit_code == 0, made.output
+    secret = made.output.strip().splitlines()[-1]
+    with live.client() as c:
+        assert c.get("/models", headers={"Authorization": f"Bearer {secret}"}).status_code == 200
+        line = [row for row in run("keys", "list", "--server", live.url, env=env).output.splitlines() if "viewer" in row][0]
+        key_id = line.split("\t")[0]
+        assert secret not in line and line.split("\t")[2] == "infer"
+        assert run("keys", "revoke", key_id, "--server", live.url, env=env).exit_code == 0
+        assert c.get("/models", headers={"Authorization": f"Bearer {secret}"}).status_code == 401
+    # a key without the admin scope may not make keys
+    refused = run("keys", "create", "--scopes", "admin", "--server", live.url, env=as_client(live, secret))
+    assert refused.exit_code == EXIT_REFUSED and "401" in one_line_error(refused)
+
+
+def test_the_local_form_names_the_data_directory(tmp_path):
+    result = run("keys", "create", "--scopes", "ingest", "--data-dir", str(tmp_path / "elsewhere"))
+    assert result.exit_code == 0
+    assert str((tmp_path / "elsewhere").resolve()) in result.output and "created now" in result.output
+
+
+@pytest.mark.parametrize("args, words", [
+    (["keys", "revoke", "999"], "no key with id 999"),
+    (["keys", "create", "--scopes", "bogus"], "bogus"),
+])
+def test_local_errors_are_one_line(tmp_path, args, words):
+    result = run(*args, "--data-dir", str(tmp_path))
+    assert result.exit_code == EXIT_REFUSED and words in one_line_error(result)
+
+
+def test_server_errors_are_one_line(live):
+    result = run("study", "--server", live.url, "--key", "not-a-key")
+    assert result.exit_code == EXIT_REFUSED and "401" in one_line_error(result)
+    result = run("jobs", "show", "nope", env=as_client(live))
+    assert result.exit_code == EXIT_REFUSED and "no job" in one_line_error(result)
+    result = run("jobs", "list", "--server", f"http://127.0.0.1:{free_port()}", "--key", "k")
+    assert result.exit_code == EXIT_UNREACHABLE and "cannot reach" in one_line_error(result)
+
+
+def test_help_shows_defaults_and_environment_variables():
+    out = runner.invoke(app, ["serve", "--help"], env={"COLUMNS": "200"}).output
+    assert "CURIOSITY_PORT" in out and "8000" in out and "CURIOSITY_DATA_DIR" in out
+    out = runner.invoke(app, ["train", "--help"], env={"COLUMNS": "200"}).output
+    assert "CURIOSITY_KEY" in out and "CURIOSITY_SERVER" in out and "http://127.0.0.1:8000" in out
+
+
+def test_serve_on_a_port_in_use_is_one_line(tmp_path):
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        out = subprocess.run([sys.executable, "-m", "cli", "serve", "--data-dir", str(tmp_path), "--port", str(port),
+                              "--grpc-port", str(free_port())], capture_output=True, text=True, timeout=60,
+                             env={**os.environ, "CURIOSITY_START_WORKER": "false"})
+    assert out.returncode == EXIT_REFUSED and out.stdout == ""
+    assert out.stderr.strip().splitlines() == [f"curiosity: REST port 127.0.0.1:{port} is in use (choose another with "
+                                               "--port or CURIOSITY_PORT)"]
