@@ -63,7 +63,11 @@ def get_study(session: ReadSessionDep, study_id: str):
     return studies.to_dict(session, studies.get_study(session, study_id))
 
 
-@router.get("/studies/{study_id}/table", dependencies=[require("train")], response_class=PlainTextResponse,
+class MarkdownResponse(PlainTextResponse):
+    media_type = "text/markdown"
+
+
+@router.get("/studies/{study_id}/table", dependencies=[require("train")], response_class=MarkdownResponse,
             summary="A study's table as Markdown (?format=md) or CSV (?format=csv)",
             responses={200: {"description": "The compiled comparison", "content": {
                 "text/markdown": {"schema": {"type": "string"}}, "text/csv": {"schema": {"type": "string"}}}},
