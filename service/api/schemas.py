@@ -242,6 +242,10 @@ class Neighbor(Read):
     object_id: str | None
     sha256: str = Field(description="GET /blobs/{sha256} answers the image")
     score: float = Field(description="Cosine similarity to the query")
+    kind: str | None = None
+    robot_id: str | None = None
+    split: str | None = Field(None, description="meta.split of its record")
+    category: str | None = Field(None, description="meta.category of its record")
 
 
 class RetrieveAnswer(Read):

@@ -46,10 +46,18 @@ class InferenceServicer(pbg.InferenceServiceServicer):
             if which is None:
                 raise InvalidInput("query: send an image or an embedding", field="query")
             query = {"image": request.image} if which == "image" else {"embedding": list(request.embedding.values)}
-            out = await inference.retrieve(self.models, **query, k=request.k or 10, max_k=self.settings.max_k)
+            f = request.filter
+            out = await inference.retrieve(
+                self.models, **query, k=request.k or 10, max_k=self.settings.max_k, exclude_self=request.exclude_self,
+                exclude_interaction_id=request.exclude_interaction_id or None,
+                min_score=request.min_score if request.HasField("min_score") else None,
+                filters={"object_id": f.object_id, "kind": f.kind, "robot_id": f.robot_id, "split": f.split,
+                         "category": f.category})
             return pb.RetrieveResponse(model_id=out["model_id"], neighbors=[
                 pb.Neighbor(interaction_id=n["interaction_id"], object_id=n["object_id"] or "", sha256=n["sha256"],
-                            score=n["score"]) for n in out["neighbors"]])
+                            score=n["score"], kind=n.get("kind") or "", robot_id=n.get("robot_id") or "",
+                            split=n.get("split") or "", category=n.get("category") or "")
+                for n in out["neighbors"]])
 
         return await self._call(context, run)
 

@@ -24,7 +24,7 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1c\x63uriosity/v1/inference.proto\x12\x0c\x63uriosity.v1\"1\n\x0c\x45mbedRequest\x12\x0e\n\x06images\x18\x01 \x03(\x0c\x12\x11\n\tnormalize\x18\x02 \x01(\x08\"\x1b\n\tEmbedding\x12\x0e\n\x06values\x18\x01 \x03(\x02\"[\n\rEmbedResponse\x12\x10\n\x08model_id\x18\x01 \x01(\t\x12\x0b\n\x03\x64im\x18\x02 \x01(\x05\x12+\n\nembeddings\x18\x03 \x03(\x0b\x32\x17.curiosity.v1.Embedding\"d\n\x0fRetrieveRequest\x12\x0f\n\x05image\x18\x01 \x01(\x0cH\x00\x12,\n\tembedding\x18\x02 \x01(\x0b\x32\x17.curiosity.v1.EmbeddingH\x00\x12\t\n\x01k\x18\x03 \x01(\x05\x42\x07\n\x05query\"T\n\x08Neighbor\x12\x16\n\x0einteraction_id\x18\x01 \x01(\t\x12\x11\n\tobject_id\x18\x02 \x01(\t\x12\x0e\n\x06sha256\x18\x03 \x01(\t\x12\r\n\x05score\x18\x04 \x01(\x02\"O\n\x10RetrieveResponse\x12\x10\n\x08model_id\x18\x01 \x01(\t\x12)\n\tneighbors\x18\x02 \x03(\x0b\x32\x16.curiosity.v1.Neighbor\" \n\x0fGraspMapRequest\x12\r\n\x05image\x18\x01 \x01(\x0c\"=\n\x07Grasp2D\x12\t\n\x01u\x18\x01 \x01(\x02\x12\t\n\x01v\x18\x02 \x01(\x02\x12\x11\n\ttheta_deg\x18\x03 \x01(\x02\x12\t\n\x01p\x18\x04 \x01(\x02\"\xc7\x01\n\x10GraspMapResponse\x12\x10\n\x08model_id\x18\x01 \x01(\t\x12\x12\n\nangles_deg\x18\x02 \x03(\x02\x12\x0e\n\x06stride\x18\x03 \x01(\x02\x12\x0e\n\x06offset\x18\x04 \x01(\x02\x12\r\n\x05shape\x18\x05 \x03(\x05\x12\x15\n\rprobabilities\x18\x06 \x03(\x02\x12#\n\x04\x62\x65st\x18\x07 \x01(\x0b\x32\x15.curiosity.v1.Grasp2D\x12\"\n\x03top\x18\x08 \x03(\x0b\x32\x15.curiosity.v1.Grasp2D2\xea\x01\n\x10InferenceService\x12@\n\x05\x45mbed\x12\x1a.curiosity.v1.EmbedRequest\x1a\x1b.curiosity.v1.EmbedResponse\x12I\n\x08Retrieve\x12\x1d.curiosity.v1.RetrieveRequest\x1a\x1e.curiosity.v1.RetrieveResponse\x12I\n\x08GraspMap\x12\x1d.curiosity.v1.GraspMapRequest\x1a\x1e.curiosity.v1.GraspMapResponseb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1c\x63uriosity/v1/inference.proto\x12\x0c\x63uriosity.v1\"1\n\x0c\x45mbedRequest\x12\x0e\n\x06images\x18\x01 \x03(\x0c\x12\x11\n\tnormalize\x18\x02 \x01(\x08\"\x1b\n\tEmbedding\x12\x0e\n\x06values\x18\x01 \x03(\x02\"[\n\rEmbedResponse\x12\x10\n\x08model_id\x18\x01 \x01(\t\x12\x0b\n\x03\x64im\x18\x02 \x01(\x05\x12+\n\nembeddings\x18\x03 \x03(\x0b\x32\x17.curiosity.v1.Embedding\"\xee\x01\n\x0fRetrieveRequest\x12\x0f\n\x05image\x18\x01 \x01(\x0cH\x00\x12,\n\tembedding\x18\x02 \x01(\x0b\x32\x17.curiosity.v1.EmbeddingH\x00\x12\t\n\x01k\x18\x03 \x01(\x05\x12\x14\n\x0c\x65xclude_self\x18\x04 \x01(\x08\x12\x1e\n\x16\x65xclude_interaction_id\x18\x05 \x01(\t\x12\x16\n\tmin_score\x18\x06 \x01(\x02H\x01\x88\x01\x01\x12,\n\x06\x66ilter\x18\x07 \x01(\x0b\x32\x1c.curiosity.v1.RetrieveFilterB\x07\n\x05queryB\x0c\n\n_min_score\"d\n\x0eRetrieveFilter\x12\x11\n\tobject_id\x18\x01 \x01(\t\x12\x0c\n\x04kind\x18\x02 \x01(\t\x12\x10\n\x08robot_id\x18\x03 \x01(\t\x12\r\n\x05split\x18\x04 \x01(\t\x12\x10\n\x08\x63\x61tegory\x18\x05 \x01(\t\"\x95\x01\n\x08Neighbor\x12\x16\n\x0einteraction_id\x18\x01 \x01(\t\x12\x11\n\tobject_id\x18\x02 \x01(\t\x12\x0e\n\x06sha256\x18\x03 \x01(\t\x12\r\n\x05score\x18\x04 \x01(\x02\x12\x0c\n\x04kind\x18\x05 \x01(\t\x12\x10\n\x08robot_id\x18\x06 \x01(\t\x12\r\n\x05split\x18\x07 \x01(\t\x12\x10\n\x08\x63\x61tegory\x18\x08 \x01(\t\"O\n\x10RetrieveResponse\x12\x10\n\x08model_id\x18\x01 \x01(\t\x12)\n\tneighbors\x18\x02 \x03(\x0b\x32\x16.curiosity.v1.Neighbor\" \n\x0fGraspMapRequest\x12\r\n\x05image\x18\x01 \x01(\x0c\"=\n\x07Grasp2D\x12\t\n\x01u\x18\x01 \x01(\x02\x12\t\n\x01v\x18\x02 \x01(\x02\x12\x11\n\ttheta_deg\x18\x03 \x01(\x02\x12\t\n\x01p\x18\x04 \x01(\x02\"\xc7\x01\n\x10GraspMapResponse\x12\x10\n\x08model_id\x18\x01 \x01(\t\x12\x12\n\nangles_deg\x18\x02 \x03(\x02\x12\x0e\n\x06stride\x18\x03 \x01(\x02\x12\x0e\n\x06offset\x18\x04 \x01(\x02\x12\r\n\x05shape\x18\x05 \x03(\x05\x12\x15\n\rprobabilities\x18\x06 \x03(\x02\x12#\n\x04\x62\x65st\x18\x07 \x01(\x0b\x32\x15.curiosity.v1.Grasp2D\x12\"\n\x03top\x18\x08 \x03(\x0b\x32\x15.curiosity.v1.Grasp2D2\xea\x01\n\x10InferenceService\x12@\n\x05\x45mbed\x12\x1a.curiosity.v1.EmbedRequest\x1a\x1b.curiosity.v1.EmbedResponse\x12I\n\x08Retrieve\x12\x1d.curiosity.v1.RetrieveRequest\x1a\x1e.curiosity.v1.RetrieveResponse\x12I\n\x08GraspMap\x12\x1d.curiosity.v1.GraspMapRequest\x1a\x1e.curiosity.v1.GraspMapResponseb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -37,18 +37,20 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_EMBEDDING']._serialized_end=124
   _globals['_EMBEDRESPONSE']._serialized_start=126
   _globals['_EMBEDRESPONSE']._serialized_end=217
-  _globals['_RETRIEVEREQUEST']._serialized_start=219
-  _globals['_RETRIEVEREQUEST']._serialized_end=319
-  _globals['_NEIGHBOR']._serialized_start=321
-  _globals['_NEIGHBOR']._serialized_end=405
-  _globals['_RETRIEVERESPONSE']._serialized_start=407
-  _globals['_RETRIEVERESPONSE']._serialized_end=486
-  _globals['_GRASPMAPREQUEST']._serialized_start=488
-  _globals['_GRASPMAPREQUEST']._serialized_end=520
-  _globals['_GRASP2D']._serialized_start=522
-  _globals['_GRASP2D']._serialized_end=583
-  _globals['_GRASPMAPRESPONSE']._serialized_start=586
-  _globals['_GRASPMAPRESPONSE']._serialized_end=785
-  _globals['_INFERENCESERVICE']._serialized_start=788
-  _globals['_INFERENCESERVICE']._serialized_end=1022
+  _globals['_RETRIEVEREQUEST']._serialized_start=220
+  _globals['_RETRIEVEREQUEST']._serialized_end=458
+  _globals['_RETRIEVEFILTER']._serialized_start=460
+  _globals['_RETRIEVEFILTER']._serialized_end=560
+  _globals['_NEIGHBOR']._serialized_start=563
+  _globals['_NEIGHBOR']._serialized_end=712
+  _globals['_RETRIEVERESPONSE']._serialized_start=714
+  _globals['_RETRIEVERESPONSE']._serialized_end=793
+  _globals['_GRASPMAPREQUEST']._serialized_start=795
+  _globals['_GRASPMAPREQUEST']._serialized_end=827
+  _globals['_GRASP2D']._serialized_start=829
+  _globals['_GRASP2D']._serialized_end=890
+  _globals['_GRASPMAPRESPONSE']._serialized_start=893
+  _globals['_GRASPMAPRESPONSE']._serialized_end=1092
+  _globals['_INFERENCESERVICE']._serialized_start=1095
+  _globals['_INFERENCESERVICE']._serialized_end=1329
 # @@protoc_insertion_point(module_scope)

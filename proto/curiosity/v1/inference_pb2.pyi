@@ -31,26 +31,56 @@ class EmbedResponse(_message.Message):
     def __init__(self, model_id: _Optional[str] = ..., dim: _Optional[int] = ..., embeddings: _Optional[_Iterable[_Union[Embedding, _Mapping]]] = ...) -> None: ...
 
 class RetrieveRequest(_message.Message):
-    __slots__ = ("image", "embedding", "k")
+    __slots__ = ("image", "embedding", "k", "exclude_self", "exclude_interaction_id", "min_score", "filter")
     IMAGE_FIELD_NUMBER: _ClassVar[int]
     EMBEDDING_FIELD_NUMBER: _ClassVar[int]
     K_FIELD_NUMBER: _ClassVar[int]
+    EXCLUDE_SELF_FIELD_NUMBER: _ClassVar[int]
+    EXCLUDE_INTERACTION_ID_FIELD_NUMBER: _ClassVar[int]
+    MIN_SCORE_FIELD_NUMBER: _ClassVar[int]
+    FILTER_FIELD_NUMBER: _ClassVar[int]
     image: bytes
     embedding: Embedding
     k: int
-    def __init__(self, image: _Optional[bytes] = ..., embedding: _Optional[_Union[Embedding, _Mapping]] = ..., k: _Optional[int] = ...) -> None: ...
+    exclude_self: bool
+    exclude_interaction_id: str
+    min_score: float
+    filter: RetrieveFilter
+    def __init__(self, image: _Optional[bytes] = ..., embedding: _Optional[_Union[Embedding, _Mapping]] = ..., k: _Optional[int] = ..., exclude_self: _Optional[bool] = ..., exclude_interaction_id: _Optional[str] = ..., min_score: _Optional[float] = ..., filter: _Optional[_Union[RetrieveFilter, _Mapping]] = ...) -> None: ...
+
+class RetrieveFilter(_message.Message):
+    __slots__ = ("object_id", "kind", "robot_id", "split", "category")
+    OBJECT_ID_FIELD_NUMBER: _ClassVar[int]
+    KIND_FIELD_NUMBER: _ClassVar[int]
+    ROBOT_ID_FIELD_NUMBER: _ClassVar[int]
+    SPLIT_FIELD_NUMBER: _ClassVar[int]
+    CATEGORY_FIELD_NUMBER: _ClassVar[int]
+    object_id: str
+    kind: str
+    robot_id: str
+    split: str
+    category: str
+    def __init__(self, object_id: _Optional[str] = ..., kind: _Optional[str] = ..., robot_id: _Optional[str] = ..., split: _Optional[str] = ..., category: _Optional[str] = ...) -> None: ...
 
 class Neighbor(_message.Message):
-    __slots__ = ("interaction_id", "object_id", "sha256", "score")
+    __slots__ = ("interaction_id", "object_id", "sha256", "score", "kind", "robot_id", "split", "category")
     INTERACTION_ID_FIELD_NUMBER: _ClassVar[int]
     OBJECT_ID_FIELD_NUMBER: _ClassVar[int]
     SHA256_FIELD_NUMBER: _ClassVar[int]
     SCORE_FIELD_NUMBER: _ClassVar[int]
+    KIND_FIELD_NUMBER: _ClassVar[int]
+    ROBOT_ID_FIELD_NUMBER: _ClassVar[int]
+    SPLIT_FIELD_NUMBER: _ClassVar[int]
+    CATEGORY_FIELD_NUMBER: _ClassVar[int]
     interaction_id: str
     object_id: str
     sha256: str
     score: float
-    def __init__(self, interaction_id: _Optional[str] = ..., object_id: _Optional[str] = ..., sha256: _Optional[str] = ..., score: _Optional[float] = ...) -> None: ...
+    kind: str
+    robot_id: str
+    split: str
+    category: str
+    def __init__(self, interaction_id: _Optional[str] = ..., object_id: _Optional[str] = ..., sha256: _Optional[str] = ..., score: _Optional[float] = ..., kind: _Optional[str] = ..., robot_id: _Optional[str] = ..., split: _Optional[str] = ..., category: _Optional[str] = ...) -> None: ...
 
 class RetrieveResponse(_message.Message):
     __slots__ = ("model_id", "neighbors")

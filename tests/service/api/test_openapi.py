@@ -37,8 +37,8 @@ def ref_name(schema: dict) -> str:
 
 
 def test_every_route_behind_a_key_uses_the_bearer_scheme(spec):
-    assert spec["components"]["securitySchemes"] == {
-        "bearer": {"type": "http", "scheme": "bearer", "description": spec["components"]["securitySchemes"]["bearer"]["description"]}}
+    (name, scheme), = spec["components"]["securitySchemes"].items()
+    assert name == "bearer" and scheme["type"] == "http" and scheme["scheme"] == "bearer"
     for path, method, op in operations(spec):
         headers = [p["name"].lower() for p in op.get("parameters", []) if p["in"] == "header"]
         assert "authorization" not in headers, (method, path)

@@ -42,9 +42,11 @@ def served(tmp_path_factory):
         for n, obj in enumerate(objects):  # four views of each object
             rec, _ = record("views", seed=100 + n)
             rec["object_id"] = f"shape-{n}"
+            rec["meta"] |= {"category": "odd" if n % 2 else "even", **({"split": "eval"} if n >= 4 else {})}
             assert rest_post(c, rec, [("view", view_png(obj, 10 * n + v)) for v in range(4)]).status_code == 201
         assert c.post("/embed", files=images(png()), headers=AUTH).status_code == 503  # nothing promoted yet
         assert "no model is promoted" in c.get("/readyz").json()["checks"]["model"]
+        assert inference_health(srv) == "NOT_SERVING"  # as /readyz says
         model_ids = []
         for seed in (0, 1):
             job = wait_job(c, c.post("/jobs/train", json=TINY | {"seed": seed}, headers=AUTH).json()["job_id"])
@@ -53,6 +55,15 @@ def served(tmp_path_factory):
         promote(c, model_ids[0])
         yield srv, c, model_ids, objects
     srv.stop()
+
+
+def inference_health(srv) -> str:
+    from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+    with grpc.insecure_channel(srv.grpc_target) as channel:
+        answer = health_pb2_grpc.HealthStub(channel).Check(
+            health_pb2.HealthCheckRequest(service="curiosity.v1.InferenceService"), timeout=10)
+    return health_pb2.HealthCheckResponse.ServingStatus.Name(answer.status)
 
 
 def promote(c, model_id):
@@ -239,3 +250,76 @@ def test_the_api_process_never_loads_torch(served):
 def test_keys_need_the_infer_scope(served):
     c = served[1]
     assert c.post("/embed", files=images(png())).status_code == 401
+
+
+def test_grpc_health_serves_inference_once_a_model_is_promoted(served):
+    srv, *_ = served
+    deadline = time.monotonic() + 10
+    while inference_health(srv) != "SERVING":
+        assert time.monotonic() < deadline, "InferenceService never became SERVING"
+        time.sleep(0.2)
+
+
+def test_retrieval_options_exclude_self_filters_and_a_threshold(served):
+    srv, c, _, objects = served
+    stored = c.get("/interactions", params={"object_id": "shape-2"}, headers=AUTH).json()["items"][0]
+    own = stored["images"][0]["sha256"]
+    image = c.get(f"/blobs/{own}", headers=AUTH).content
+    retrieve = lambda **params: c.post("/retrieve", params={"k": 8, **params}, files=images(image),  # noqa: E731
+                                       headers=AUTH).json()["neighbors"]
+    assert retrieve()[0]["sha256"] == own and retrieve()[0]["interaction_id"] == stored["id"]
+    others = retrieve(exclude_self="true")
+    assert others and all(n["interaction_id"] != stored["id"] for n in others)
+
+    assert {n["object_id"] for n in retrieve(object_id="shape-3")} == {"shape-3"}
+    assert {n["kind"] for n in retrieve(kind="views")} == {"views"}
+    assert {n["category"] for n in retrieve(category="odd")} == {"odd"}
+    evals = retrieve(split="eval", k=20)
+    assert len(evals) == 8 and {n["object_id"] for n in evals} == {"shape-4", "shape-5"}  # 2 objects x 4 views
+    assert retrieve(robot_id="nobody") == []
+    scores = [n["score"] for n in retrieve(k=20)]
+    cut = sorted(scores)[len(scores) // 2]
+    assert [n["score"] for n in retrieve(k=20, min_score=cut)] == [s for s in scores if s >= cut]
+
+    vector = c.post("/embed", files=images(image), headers=AUTH).json()["embeddings"][0]
+    by_vector = c.post("/retrieve", json={"embedding": vector, "k": 5, "exclude_interaction_id": stored["id"],
+                                          "kind": "views"}, headers=AUTH).json()["neighbors"]
+    assert by_vector and all(n["interaction_id"] != stored["id"] and n["kind"] == "views" for n in by_vector)
+    bad = c.post("/retrieve", json={"embedding": vector, "colour": "red"}, headers=AUTH)
+    assert bad.status_code == 422 and "colour" in bad.json()["detail"]
+
+    with grpc.insecure_channel(srv.grpc_target) as channel:
+        stub = pbg.InferenceServiceStub(channel)
+        md = [("authorization", f"Bearer {ADMIN_KEY}")]
+        g = stub.Retrieve(pb.RetrieveRequest(image=image, k=8, exclude_self=True,
+                                             filter=pb.RetrieveFilter(category="even")), metadata=md, timeout=30)
+    rest = retrieve(exclude_self="true", category="even")
+    assert [n.sha256 for n in g.neighbors] == [n["sha256"] for n in rest] and rest
+    assert {n.category for n in g.neighbors} == {"even"} and {n.kind for n in g.neighbors} == {"views"}
+
+
+def test_metrics_after_jobs_and_requests(served):
+    srv, c, _, objects = served
+    served_id = c.get("/models", headers=AUTH).json()["promoted"]
+    assert c.post("/embed", files=images(view_png(objects[0], 99), view_png(objects[1], 98)), headers=AUTH).status_code == 200
+    with grpc.insecure_channel(srv.grpc_target) as channel:
+        pbg.InferenceServiceStub(channel).Embed(pb.EmbedRequest(images=[view_png(objects[0], 97)]),
+                                                metadata=[("authorization", f"Bearer {ADMIN_KEY}")], timeout=30)
+    text = c.get("/metrics").text
+
+    def value(line_start: str) -> float:
+        lines = [line for line in text.splitlines() if line.startswith(line_start)]
+        assert lines, f"no {line_start} in /metrics"
+        return float(lines[0].rsplit(" ", 1)[1])
+
+    assert value('curiosity_jobs{kind="train",status="succeeded"}') == 2
+    assert value('curiosity_job_duration_seconds_count{kind="train",status="succeeded"}') == 2
+    assert value('curiosity_job_duration_seconds_sum{kind="train",status="succeeded"}') > 0
+    assert value('curiosity_jobs{kind="index",status="succeeded"}') >= 1
+    assert value('curiosity_inference_seconds_count{endpoint="embed",outcome="ok"}') >= 2  # REST and gRPC
+    assert value('curiosity_inference_seconds_count{endpoint="retrieve",outcome="ok"}') >= 1
+    assert value("curiosity_embed_batch_images_count") >= 1 and value("curiosity_embed_batch_images_sum") >= 3
+    assert value("curiosity_gallery_images") > 0 and value("curiosity_gallery_search_seconds_count") >= 1
+    assert value(f'curiosity_served_model_info{{model_id="{served_id}"}}') == 1
+    assert value('curiosity_grpc_requests_total{code="OK",method="/curiosity.v1.InferenceService/Embed"}') >= 1
+    assert 'curiosity_training_steps_per_second' in text and "curiosity_store_process_restarts_total" in text
