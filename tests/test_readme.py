@@ -7,6 +7,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from tests.support import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -32,6 +34,7 @@ def test_the_tour_has_blocks_of_both_kinds():
     assert "sh" in kinds and "python" in kinds
 
 
+@pytest.mark.timeout(1500)
 def test_the_tour_runs(tmp_path):
     (tmp_path / "docs").symlink_to(ROOT / "docs")  # the example images, where the tour names them
     script = as_script(tour_blocks(), free_port(), free_port())
