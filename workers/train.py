@@ -1,4 +1,4 @@
-"""Two-stage multi-task training (paper "Training details", DESIGN.md "Training semantics").
+"""Two-stage multi-task training (paper "Training details", docs/design.md "Training semantics").
 
     result = train(data, make_config("cpu", tasks=[...]), on_progress=..., should_cancel=...,
                    on_checkpoint=..., resume=checkpoint_bytes_or_None)
