@@ -153,8 +153,11 @@ def _train(run: JobRun) -> str:
     cfg = make_config(config.get("preset", "cpu"), tasks=config.get("tasks"), stage1_iters=config.get("stage1_iters"),
                       stage2_cycles=config.get("stage2_cycles"), batch_size=config.get("batch_size"),
                       seed=config.get("seed"), checkpoint_every=config.get("checkpoint_every"))
+    # the snapshot is one short write transaction; the dataset is read in a read transaction, so
+    # that ingest (which needs the write lock on SQLite) goes on while the job loads
     with run.db.session() as session:
         snapshot = jobs.take_snapshot(session, run.job_id)
+    with run.db.read() as session:
         data, validation = load_training_data(session, run.blobs, run.job_id, cfg)
     run.event("log", {"message": "dataset loaded", "counts": data.counts(), "snapshot": snapshot.get("counts", {})})
     resume = run.blobs.get(run.checkpoint) if run.checkpoint else None
@@ -194,7 +197,7 @@ def _record_model(run: JobRun, cfg: dict, result, validation) -> str:
             return model_id
     metrics: dict = {"skipped_tasks": result.skipped}
     if run.config.get("evaluate", True):
-        with run.db.session() as session:
+        with run.db.read() as session:
             ev = load_eval_data(session, run.blobs, cfg)
         metrics.update(model_metrics(result.model, cfg, result.stats, ev, validation))
         run.lease.update(progress=0.95)
@@ -214,15 +217,16 @@ def _evaluate(run: JobRun) -> str:
     from workers.evaluate import model_metrics
     from workers.train import load_model
 
-    with run.db.session() as session:
+    with run.db.read() as session:  # reads never hold the write lock
         model_row = registry.get_model(session, run.config["model_id"])
         model, cfg, stats = load_model(run.blobs.get(model_row.checkpoint))
         ev = load_eval_data(session, run.blobs, cfg)
-        if ev is None:
-            raise ValueError("no held-out objects to evaluate on: send views with meta.split = 'eval'")
-        metrics = {**model_row.metrics, **model_metrics(model, cfg, stats, ev)}
+    if ev is None:
+        raise ValueError("no held-out objects to evaluate on: send views with meta.split = 'eval'")
+    metrics = {**model_row.metrics, **model_metrics(model, cfg, stats, ev)}
+    with run.db.session() as session:
         registry.update_model(session, model_row.id, metrics=_jsonable(metrics))
-        return model_row.id
+    return model_row.id
 
 
 def _index(run: JobRun) -> str:
@@ -236,7 +240,7 @@ def _index(run: JobRun) -> str:
     from service.storage.tables import Interaction
 
     settings, lease = get_settings(), run.lease
-    with run.db.session() as session:
+    with run.db.read() as session:
         model = registry.get_model(session, run.config["model_id"])
         engine = Engine.from_bytes(model.id, run.blobs.get(model.artifacts["embed.onnx"]),
                                    run.blobs.get(model.artifacts["grasp.onnx"]))
@@ -266,9 +270,10 @@ def _canceled():
 def _analysis(run: JobRun) -> str:
     from workers.analysis import analyse
 
-    with run.db.session() as session:
+    with run.db.read() as session:
         model = registry.get_model(session, run.config["model_id"])
         result = analyse(session, run.blobs, model, progress=lambda p: run.lease.update(progress=p))
+    with run.db.session() as session:
         registry.update_model(session, model.id, analysis=_jsonable(result))
     return run.config["model_id"]
 
