@@ -51,6 +51,7 @@ class Settings(BaseSettings):
     max_image_pixels: int = 4096 * 4096
     max_images_per_record: int = 32
     max_meta_bytes: int = 8 * 1024
+    max_meta_depth: int = Field(16, description="Deepest nesting of objects and arrays in `meta`")
     min_poke_points: int = 3
     max_poke_points: int = 10_000
     max_page_size: int = 500
@@ -60,6 +61,14 @@ class Settings(BaseSettings):
     ingest_batch_records: int = Field(64, description="Most records committed together")
     ingest_linger_ms: float = Field(2.0, description="How long a free store process waits for more records to commit with")
     ingest_processes: int = Field(2, description="Store processes that check and commit records (group_commit.py); 0: a thread")
+    max_inference_pixels: int = Field(
+        1920 * 1080, description="Most pixels in an /embed, /retrieve or /graspmap image (413 before decoding)")
+    max_queued_jobs_per_key: int = Field(4, description="Jobs a key may have queued or running at once (429 past it)")
+    header_timeout_s: float = Field(10.0, description="A connection that takes longer to send a request's headers is closed")
+    body_timeout_s: float = Field(60.0, description="A request whose body takes longer to arrive is answered 408 and closed")
+    min_free_bytes: int = Field(
+        256 * 1024 * 1024, description="/readyz is not ready when the data dir's file system has less free space")
+    metrics_require_key: bool = Field(False, description="GET /metrics needs a key (any scope) when set")
 
     def resolved_database_url(self) -> str:
         return self.database_url or f"sqlite:///{(self.data_dir / 'curiosity.db').resolve()}"

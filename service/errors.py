@@ -57,9 +57,33 @@ class Forbidden(ProblemError):
     title = "Forbidden"
 
 
+class RequestTimeout(ProblemError):
+    status = 408
+    title = "Request timeout"
+
+
+class TooManyRequests(ProblemError):
+    status = 429
+    title = "Too many requests"
+    retry_after_s = 30  # the Retry-After header of the answer
+
+
+class InternalError(ProblemError):
+    """Something this service did not foresee, answered for one record or request alone; the
+    cause is in the server's log, never in the answer."""
+
+    status = 500
+    title = "Internal error"
+
+
 class Unavailable(ProblemError):
     status = 503
     title = "Service unavailable"
+
+
+class InsufficientStorage(ProblemError):
+    status = 507
+    title = "Insufficient storage"
 
 
 def _field_name(loc: tuple) -> str:

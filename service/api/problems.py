@@ -5,7 +5,8 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from service.errors import ProblemError
+from service.errors import InternalError, ProblemError, TooManyRequests
+from service.storage.faults import storage_problem
 
 PROBLEM = "application/problem+json"
 
@@ -26,8 +27,20 @@ def _field(loc) -> str:
 def install(app: FastAPI) -> None:
     @app.exception_handler(ProblemError)
     async def _problem(_: Request, exc: ProblemError):
-        headers = {"WWW-Authenticate": "Bearer"} if exc.status == 401 else None
+        headers = None
+        if exc.status == 401:
+            headers = {"WWW-Authenticate": "Bearer"}
+        elif isinstance(exc, TooManyRequests):
+            headers = {"Retry-After": str(exc.retry_after_s)}
+        elif exc.status == 408:
+            headers = {"Connection": "close"}
         return problem(exc.status, exc.title, exc.detail, exc.errors, headers)
+
+    @app.exception_handler(Exception)
+    async def _unexpected(_: Request, exc: Exception):
+        # a storage fault is a 507 or a 503 by name; anything else a 500 problem, its cause in the log
+        named = storage_problem(exc) or InternalError("an internal error (logged)")
+        return problem(named.status, named.title, named.detail)
 
     @app.exception_handler(RequestValidationError)
     async def _validation(_: Request, exc: RequestValidationError):

@@ -12,6 +12,7 @@ to `ingest_batch_records` records at a time and a quiet one each record at once.
 
 import asyncio
 import ctypes
+import logging
 import multiprocessing
 import signal
 from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor
@@ -21,6 +22,7 @@ from service import metrics
 from service.config import Settings, get_settings
 from service.errors import Unavailable
 from service.interactions.ingest import Outcome, Submission, ingest
+from service.storage.faults import storage_problem
 
 _parts = None  # (Database, BlobStore) that this process stores with
 
@@ -46,7 +48,15 @@ def store_chunk(items: list[Submission | bytes]) -> list[Outcome]:
     from service.interactions.wire import from_wire
 
     db, blobs = _parts
-    return ingest(db, blobs, [from_wire(item) if isinstance(item, bytes) else item for item in items])
+    submissions = [from_wire(item) if isinstance(item, bytes) else item for item in items]
+    try:
+        return ingest(db, blobs, submissions)
+    except Exception as e:  # noqa: BLE001  (a failure of the chunk, not of a record: named, without its text)
+        problem = storage_problem(e, "the record")
+        if problem is None:
+            logging.getLogger("curiosity.ingest").exception("a chunk of %d records failed", len(items))
+            problem = Unavailable("the record could not be stored (an internal error, logged): send it again")
+        raise problem from None
 
 
 def _ready() -> bool:

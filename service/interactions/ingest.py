@@ -6,6 +6,7 @@ A record is committed whole or not at all; a crash before the commit leaves only
 blobs, which `curiosity blobs sweep` removes (as it does the images of a conflicting resend).
 An exact replay writes nothing: its blobs are there already and its row is found."""
 
+import logging
 from dataclasses import dataclass, field
 
 from sqlalchemy import Table, select
@@ -15,12 +16,23 @@ from sqlalchemy.orm import Session
 
 from service.storage.blobs import BlobStore, sha256_hex
 from service.storage.db import Database
-from service.errors import Conflict, ProblemError
+from service.errors import Conflict, InternalError, ProblemError
+from service.storage.faults import is_storage_fault
 from service.interactions.images import ImageInfo, inspect_image
 from service.storage.tables import Blob, Interaction, InteractionImage, Object, Robot
 from service.preprocess import angle_bin
-from service.interactions.schema import RecordIn, check_images, content_hash, fit_poke_line, loads_strict, parse_record
+from service.interactions.schema import (
+    RecordIn,
+    check_grasp_point,
+    check_images,
+    content_hash,
+    fit_poke_line,
+    loads_strict,
+    parse_record,
+)
 from service.timestamps import utc
+
+log = logging.getLogger("curiosity.ingest")
 
 CREATED, DUPLICATE, CONFLICT, INVALID = "created", "duplicate", "conflict", "invalid"
 # robot and object ids known to be stored, per database (they are never deleted): a batch from
@@ -45,6 +57,7 @@ class Submission:
     images: list[ImagePart] = field(default_factory=list)
     error: ProblemError | None = None
     digest: str = ""  # set by prepare(): what a replay must match
+    row: dict | None = None  # set by prepare(): the interactions row, derived fields included
     claimed_id: str = ""  # the id as sent, for answering a record that did not parse
     record_json: str | bytes = ""  # the record as sent, when `record` is None: parsed by prepare()
 
@@ -61,9 +74,18 @@ class Outcome:
     kind: str = "unknown"
 
 
+def record_failed(sub: "Submission", exc: BaseException) -> InternalError:
+    """The answer for a record whose checks or insert raised what no check names: a 500 for that
+    record alone (its chunk-mates go on); the cause goes to the log, never to the client."""
+    log.error("record %s failed: %s", sub.id or "(no id)", type(exc).__name__, exc_info=exc)
+    return InternalError("record: it could not be stored (an internal error, logged); nothing of it was stored",
+                         field="record")
+
+
 def prepare(sub: Submission) -> Submission:
-    """Check the images against the record and hash everything (CPU work: callers run it in
-    parallel before the serial write). Sets `error` instead of raising, so a batch goes on."""
+    """Check the images against the record, hash everything and derive the row (CPU work: callers
+    run it in parallel before the serial write). Sets `error` instead of raising, whatever the
+    record holds, so a batch goes on."""
     if sub.error is not None or sub.digest:
         return sub
     try:
@@ -75,9 +97,14 @@ def prepare(sub: Submission) -> Submission:
             n = counts[part.role] = counts.get(part.role, 0) + 1
             part.info = inspect_image(part.data, part.role if n == 1 else f"{part.role}[{n - 1}]")
             part.sha256 = sha256_hex(part.data)
+        if sub.record.grasp is not None:
+            check_grasp_point(sub.record, sub.images[0].info.width, sub.images[0].info.height)
         sub.digest = content_hash(sub.record, [(p.role, p.sha256) for p in sub.images])
+        sub.row = _interaction_row(sub.record, sub.digest)
     except ProblemError as e:
         sub.error = e
+    except Exception as e:  # noqa: BLE001  (one record's failure is that record's answer)
+        sub.error, sub.digest = record_failed(sub, e), ""
     return sub
 
 
@@ -147,10 +174,12 @@ def ingest(db: Database, blobs: BlobStore, submissions: list[Submission]) -> lis
                 fresh.append((i, sub))
         if fresh:
             known = _KNOWN.setdefault(db.url, set())
-            outcomes |= _store(session, fresh, known)
+            stored_now = _store(session, fresh, known)
+            outcomes |= stored_now
             session.commit()
-            known.update(("robot", sub.record.robot_id) for _, sub in fresh)
-            known.update(("object", sub.record.object_id) for _, sub in fresh if sub.record.object_id)
+            created = [sub for i, sub in fresh if stored_now[i].status == CREATED]
+            known.update(("robot", sub.record.robot_id) for sub in created)
+            known.update(("object", sub.record.object_id) for sub in created if sub.record.object_id)
     result = [outcomes[i] for i in range(len(submissions))]
     for sub, outcome in zip(submissions, result):
         outcome.kind = sub.record.kind if sub.record else "unknown"
@@ -158,9 +187,35 @@ def ingest(db: Database, blobs: BlobStore, submissions: list[Submission]) -> lis
 
 
 def _store(session: Session, fresh: list[tuple[int, Submission]], known: set[tuple[str, str]]) -> dict[int, Outcome]:
-    """Insert the batch's rows in a few statements; if an id was committed meanwhile by another
-    writer, fall back to one savepoint per record so that only that record becomes a replay."""
-    subs = [sub for _, sub in fresh]
+    """Insert the batch's rows in a few statements. If that fails for a reason of its records (an
+    id committed meanwhile by another writer, a value the database refuses), fall back to one
+    savepoint per record: a raced id becomes a replay, a refused record fails alone, and its
+    chunk-mates commit as if it were not there. A storage fault fails the chunk (it is raised)."""
+    try:
+        with session.begin_nested():
+            _insert_all(session, [sub for _, sub in fresh], known)
+        return {i: Outcome(sub.id, CREATED) for i, sub in fresh}
+    except Exception as e:  # noqa: BLE001
+        if is_storage_fault(e):
+            raise
+    outcomes = {}
+    for i, sub in fresh:
+        try:
+            with session.begin_nested():
+                _insert_all(session, [sub], known)
+            outcomes[i] = Outcome(sub.id, CREATED)
+        except IntegrityError as e:
+            stored = _stored_hashes(session, [sub.id]).get(sub.id)
+            outcomes[i] = _replay(stored, sub) if stored else Outcome(sub.id, INVALID, record_failed(sub, e))
+        except Exception as e:  # noqa: BLE001
+            if is_storage_fault(e):
+                raise
+            outcomes[i] = Outcome(sub.id, INVALID, record_failed(sub, e))
+    return outcomes
+
+
+def _insert_all(session: Session, subs: list[Submission], known: set[tuple[str, str]]) -> None:
+    """The robot, object and blob rows the records need (unless known), then the records."""
     robots = {("robot", s.record.robot_id) for s in subs} - known
     objects = {("object", s.record.object_id) for s in subs if s.record.object_id} - known
     _insert_ignore(session, Robot.__table__, [{"id": r} for _, r in sorted(robots)])
@@ -171,25 +226,11 @@ def _store(session: Session, fresh: list[tuple[int, Submission]], known: set[tup
         for s in subs for p in s.images
     }
     _insert_ignore(session, Blob.__table__, [blob_rows[k] for k in sorted(blob_rows)])
-    try:
-        with session.begin_nested():
-            _insert_records(session, subs)
-        return {i: Outcome(sub.id, CREATED) for i, sub in fresh}
-    except IntegrityError:
-        pass
-    outcomes = {}
-    for i, sub in fresh:
-        try:
-            with session.begin_nested():
-                _insert_records(session, [sub])
-            outcomes[i] = Outcome(sub.id, CREATED)
-        except IntegrityError:
-            outcomes[i] = _replay(_stored_hashes(session, [sub.id])[sub.id], sub)
-    return outcomes
+    _insert_records(session, subs)
 
 
 def _insert_records(session: Session, subs: list[Submission]) -> None:
-    rows = [_interaction_row(s.record, s.digest) for s in subs]
+    rows = [s.row if s.row is not None else _interaction_row(s.record, s.digest) for s in subs]
     insert = Interaction.__table__.insert().returning(Interaction.seq, sort_by_parameter_order=True)
     seqs = session.execute(insert, rows).scalars().all()
     links = [

@@ -8,8 +8,10 @@ from sqlalchemy.orm import Session
 from service.storage.blobs import BlobStore
 from service.errors import InvalidInput, NotFound
 from service.storage.tables import Blob, Interaction
-from service.interactions.schema import KINDS
-from service.timestamps import iso, utc
+from service.interactions.schema import KINDS, as_utc
+from service.timestamps import iso
+
+SEQ_MAX = 2**63 - 1  # the largest seq (and cursor) the database stores
 
 
 def to_dict(row: Interaction, with_images: bool = True) -> dict:
@@ -38,12 +40,15 @@ def to_dict(row: Interaction, with_images: bool = True) -> dict:
     return out
 
 
-def _as_utc(dt: datetime | None) -> datetime | None:
+def _as_utc(dt: datetime | None, field: str) -> datetime | None:
     if dt is None:
         return None
     if dt.tzinfo is None:
-        raise InvalidInput("a time filter needs a time zone (for example 2026-12-12T10:00:00Z)")
-    return utc(dt)
+        raise InvalidInput(f"{field}: a time filter needs a time zone (for example 2026-12-12T10:00:00Z)", field=field)
+    try:
+        return as_utc(dt, field)
+    except ValueError as e:
+        raise InvalidInput(str(e), field=field) from None
 
 
 def list_interactions(
@@ -62,17 +67,16 @@ def list_interactions(
         raise InvalidInput(f"kind: unknown kind {kind!r} (one of {', '.join(KINDS)})", field="kind")
     query = select(Interaction).order_by(Interaction.seq).limit(limit + 1)
     if cursor:
-        try:
-            after = int(cursor)
-        except ValueError:
-            raise InvalidInput("cursor: not a cursor this server gave", field="cursor") from None
+        if not (cursor.isascii() and cursor.isdigit() and len(cursor) <= 19 and int(cursor) <= SEQ_MAX):
+            raise InvalidInput("cursor: not a cursor this server gave", field="cursor")
+        after = int(cursor)
         query = query.where(Interaction.seq > after)
     for column, value in ((Interaction.kind, kind), (Interaction.robot_id, robot_id), (Interaction.object_id, object_id)):
         if value is not None:
             query = query.where(column == value)
-    if (since := _as_utc(since)) is not None:
+    if (since := _as_utc(since, "since")) is not None:
         query = query.where(Interaction.captured_at >= since)
-    if (until := _as_utc(until)) is not None:
+    if (until := _as_utc(until, "until")) is not None:
         query = query.where(Interaction.captured_at < until)
     rows = session.scalars(query).all()
     page = rows[:limit]

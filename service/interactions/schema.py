@@ -3,12 +3,23 @@
 import hashlib
 import json
 import math
-from datetime import timezone
+import warnings
+from datetime import datetime, timezone
 from typing import Annotated, Any, Literal
 from uuid import UUID
 
 import numpy as np
-from pydantic import AwareDatetime, BaseModel, ConfigDict, Field, StringConstraints, ValidationError, model_validator
+from pydantic import (
+    AwareDatetime,
+    BaseModel,
+    ConfigDict,
+    Field,
+    Strict,
+    StringConstraints,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 from service.config import get_settings
 from service.errors import InvalidInput, PayloadTooLarge, invalid
@@ -20,30 +31,61 @@ BODY_KINDS = ("grasp", "push", "poke")
 Name = Annotated[str, StringConstraints(min_length=1, max_length=128, pattern=r"^[A-Za-z0-9][A-Za-z0-9._:-]*$")]
 
 
-class Strict(BaseModel):
+# Physical ranges of every number a record carries (README and proto/curiosity/v1/ingest.proto say
+# the same). Numbers are JSON numbers: a boolean or a string is refused, not converted.
+PIXELS_MAX = 65_535  # grasp u, v: pixels, and inside the image (checked against its size)
+METRES_MAX = 10.0  # push coordinates and height: metres in the robot frame, within +-10 m
+POKE_T_MAX = 1e6  # poke t (time s or depth mm) and reading: within +-1e6
+POKE_READING_MAX = 1e6
+POKE_T_STEP_MIN = 1e-6  # consecutive poke times at least this far apart
+POKE_LINE_MAX = 1e15  # the fitted slope and intercept
+CAPTURED_MIN = datetime(1970, 1, 1, tzinfo=timezone.utc)  # captured_at in [1970, 2200), any valid offset
+CAPTURED_MAX = datetime(2200, 1, 1, tzinfo=timezone.utc)
+
+
+def Number(ge: float, le: float | None = None, lt: float | None = None):
+    return Annotated[float, Strict(), Field(ge=ge, le=le, lt=lt)]
+
+
+class StrictModel(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
 
 
-class GraspBody(Strict):
-    u: float = Field(ge=0)
-    v: float = Field(ge=0)
-    theta_deg: float = Field(ge=0, lt=180)
-    success: bool
+class GraspBody(StrictModel):
+    u: Number(0, PIXELS_MAX)
+    v: Number(0, PIXELS_MAX)
+    theta_deg: Number(0, lt=180)
+    success: Annotated[bool, Strict()]
 
 
-class PushBody(Strict):
-    x_start: float
-    y_start: float
-    x_final: float
-    y_final: float
-    z_height: float
+Metres = Number(-METRES_MAX, METRES_MAX)
 
 
-class PokeBody(Strict):
-    series: list[tuple[float, float]]
+class PushBody(StrictModel):
+    x_start: Metres
+    y_start: Metres
+    x_final: Metres
+    y_final: Metres
+    z_height: Metres
 
 
-class RecordIn(Strict):
+class PokeBody(StrictModel):
+    series: list[tuple[Number(-POKE_T_MAX, POKE_T_MAX), Number(-POKE_READING_MAX, POKE_READING_MAX)]]
+
+
+def as_utc(value: datetime, field: str) -> datetime:
+    """An aware time in UTC within [CAPTURED_MIN, CAPTURED_MAX); ValueError naming `field` if its
+    offset takes it past what a datetime holds, or it is out of that range."""
+    try:
+        converted = value.astimezone(timezone.utc)
+    except OverflowError:
+        raise ValueError(f"{field}: out of range (between {CAPTURED_MIN:%Y} and {CAPTURED_MAX:%Y})") from None
+    if not CAPTURED_MIN <= converted < CAPTURED_MAX:
+        raise ValueError(f"{field}: out of range (between {CAPTURED_MIN:%Y} and {CAPTURED_MAX:%Y})")
+    return converted
+
+
+class RecordIn(StrictModel):
     id: UUID
     kind: Literal[KINDS]
     robot_id: Name
@@ -53,6 +95,19 @@ class RecordIn(Strict):
     grasp: GraspBody | None = None
     push: PushBody | None = None
     poke: PokeBody | None = None
+
+    @field_validator("captured_at", mode="before")
+    @classmethod
+    def _time_text(cls, value):
+        if not isinstance(value, (str, datetime)):
+            raise ValueError("an RFC 3339 time with a time zone is required (for example 2026-12-12T10:00:00Z)")
+        return value
+
+    @field_validator("captured_at")
+    @classmethod
+    def _time_range(cls, value: datetime) -> datetime:
+        as_utc(value, "captured_at")
+        return value
 
     @model_validator(mode="after")
     def _body_matches_kind(self):
@@ -91,6 +146,21 @@ def loads_strict(text: str | bytes, field: str = "record") -> Any:
         return json.loads(text, parse_constant=_reject_constant, parse_float=_finite_float)
     except (ValueError, UnicodeDecodeError) as e:
         raise InvalidInput(f"{field}: not valid JSON ({e})", field=field) from None
+    except RecursionError:
+        raise InvalidInput(f"{field}: JSON nested too deeply", field=field) from None
+
+
+def json_depth(value: Any) -> int:
+    """How deeply objects and arrays nest in `value` (a scalar: 0), without recursion."""
+    depth, level = 0, [(value, 1)]
+    while level:
+        item, d = level.pop()
+        if isinstance(item, dict):
+            item = list(item.values())
+        if isinstance(item, (list, tuple)):
+            depth = max(depth, d)
+            level.extend((child, d + 1) for child in item)
+    return depth
 
 
 def parse_record(data: Any) -> RecordIn:
@@ -109,6 +179,9 @@ def parse_record(data: Any) -> RecordIn:
 
 def _check_limits(record: RecordIn) -> None:
     settings = get_settings()
+    depth = json_depth(record.meta)
+    if depth > settings.max_meta_depth:
+        raise InvalidInput(f"meta: nested {depth} deep, over the limit of {settings.max_meta_depth}", field="meta")
     meta_bytes = len(json.dumps(record.meta, separators=(",", ":")))
     if meta_bytes > settings.max_meta_bytes:
         raise PayloadTooLarge(f"meta: {meta_bytes} bytes, over the limit of {settings.max_meta_bytes}", field="meta")
@@ -123,6 +196,19 @@ def _check_limits(record: RecordIn) -> None:
         times = [t for t, _ in series]
         if any(b <= a for a, b in zip(times, times[1:])):
             raise InvalidInput("poke.series: times (the first of each pair) must increase", field="poke.series")
+        if any(b - a < POKE_T_STEP_MIN for a, b in zip(times, times[1:])):
+            raise InvalidInput(f"poke.series: times must be at least {POKE_T_STEP_MIN:g} apart", field="poke.series")
+        slope, intercept = fit_poke_line(series)
+        if not all(math.isfinite(x) and abs(x) <= POKE_LINE_MAX for x in (slope, intercept)):
+            raise InvalidInput(f"poke.series: its fitted line is out of range (slope and intercept within "
+                               f"+-{POKE_LINE_MAX:g})", field="poke.series")
+
+
+def check_grasp_point(record: RecordIn, width: int, height: int) -> None:
+    """A grasp's (u, v) is a pixel of its image."""
+    g = record.grasp
+    if g is not None and not (g.u < width and g.v < height):
+        raise InvalidInput(f"grasp.u, grasp.v: ({g.u:g}, {g.v:g}) is outside the {width}x{height} image", field="grasp")
 
 
 def check_images(record: RecordIn, roles: list[str]) -> None:
@@ -147,7 +233,9 @@ def check_images(record: RecordIn, roles: list[str]) -> None:
 def fit_poke_line(series: list[tuple[float, float]]) -> tuple[float, float]:
     """Least-squares line through (time or depth, reading): the slope and intercept to regress."""
     t, reading = np.asarray(series, dtype=np.float64).T
-    slope, intercept = np.polyfit(t, reading, 1)
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", np.exceptions.RankWarning)
+        slope, intercept = np.polyfit(t, reading, 1)
     return float(slope), float(intercept)
 
 

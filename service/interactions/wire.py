@@ -7,9 +7,13 @@ from datetime import timezone
 from google.protobuf.message import DecodeError
 
 from curiosity.v1 import ingest_pb2 as pb
+from service.interactions.schema import CAPTURED_MAX, CAPTURED_MIN
 from service.errors import InvalidInput, ProblemError
-from service.interactions.ingest import ImagePart, Submission
+from service.interactions.ingest import ImagePart, Submission, record_failed
 from service.interactions.schema import loads_strict, parse_record
+
+
+MIN_SECONDS, MAX_SECONDS = int(CAPTURED_MIN.timestamp()), int(CAPTURED_MAX.timestamp())
 
 
 def to_submission(msg: pb.Record) -> Submission:
@@ -23,7 +27,11 @@ def to_submission(msg: pb.Record) -> Submission:
         if msg.HasField("object_id"):
             data["object_id"] = msg.object_id
         if msg.HasField("captured_at"):
-            data["captured_at"] = msg.captured_at.ToDatetime(tzinfo=timezone.utc)
+            ts = msg.captured_at
+            if not (MIN_SECONDS <= ts.seconds < MAX_SECONDS and 0 <= ts.nanos < 1_000_000_000):
+                raise InvalidInput("captured_at: out of range (seconds between 1970 and 2200, nanos in [0, 1e9))",
+                                   field="captured_at")
+            data["captured_at"] = ts.ToDatetime(tzinfo=timezone.utc)
         if kind == "grasp":
             g = msg.grasp
             data["grasp"] = {"u": g.u, "v": g.v, "theta_deg": g.theta_deg, "success": g.success}
@@ -35,6 +43,10 @@ def to_submission(msg: pb.Record) -> Submission:
         return Submission(record=parse_record(data), images=images)
     except ProblemError as e:
         return Submission(record=None, images=images, error=e)
+    except Exception as e:  # noqa: BLE001  (one record's failure is that record's answer)
+        sub = Submission(record=None, images=images, claimed_id=msg.id)
+        sub.error = record_failed(sub, e)
+        return sub
 
 
 def from_wire(raw: bytes) -> Submission:

@@ -11,7 +11,7 @@ import asyncio
 import grpc
 
 from curiosity.v1 import ingest_pb2 as pb
-from service.errors import Unavailable
+from service.errors import ProblemError
 from service.interactions import ingest
 from service.rpc.auth import authorize
 
@@ -61,8 +61,9 @@ class IngestServicer:
                     await context.abort(item, f"stream is over its budget of {budget} bytes: open a new stream for the rest")
                 try:
                     outcome = await item
-                except Unavailable as e:  # the client resends what was not acked
-                    await context.abort(grpc.StatusCode.UNAVAILABLE, e.detail)
+                except ProblemError as e:  # storage full or unavailable: the client resends what was not acked
+                    code = grpc.StatusCode.RESOURCE_EXHAUSTED if e.status == 507 else grpc.StatusCode.UNAVAILABLE
+                    await context.abort(code, e.detail)
                 reason = outcome.error.detail if outcome.error else ""
                 yield pb.Ack(id=outcome.id, status=STATUS[outcome.status], reason=reason, index=index)
                 index += 1

@@ -123,7 +123,27 @@ BAD_INPUT = [
     ("oversize meta", "grasp", lambda r, i: ({**r, "meta": {"notes": "x" * 9000}}, i), "meta"),
     ("bad robot id", "grasp", lambda r, i: ({**r, "robot_id": "../etc/passwd"}, i), "robot_id"),
     ("meta not json object", "views", lambda r, i: ({**r, "meta": [1, 2]}, i), "meta"),
+    # issue 11: finite but extreme, and nested, input has a named bound on both transports
+    ("meta nested 40 deep", "grasp", lambda r, i: ({**r, "meta": _nested(40)}, i), "meta"),
+    ("captured before 1970", "grasp", lambda r, i: ({**r, "captured_at": "1969-12-31T23:59:59Z"}, i), "captured_at"),
+    ("push 1e200 m", "push", lambda r, i: ({**r, "push": {**r["push"], "x_start": 1e200}}, i), "push.x_start"),
+    ("push 11 m", "push", lambda r, i: ({**r, "push": {**r["push"], "z_height": -11.0}}, i), "push.z_height"),
+    ("grasp u 1e300", "grasp", lambda r, i: ({**r, "grasp": {**r["grasp"], "u": 1e300}}, i), "grasp.u"),
+    ("grasp outside image", "grasp", lambda r, i: ({**r, "grasp": {**r["grasp"], "u": 64.0}}, i), "outside"),
+    ("poke reading 1e300", "poke", lambda r, i: ({**r, "poke": {"series": [[0, 1], [1, 1e300], [2, 3]]}}, i),
+     "poke.series"),
+    ("poke line 1e18", "poke", lambda r, i: ({**r, "poke": {"series": [[999_999.0, -1e6], [999_999.000001, 0.0],
+                                                                          [999_999.000002, 1e6]]}}, i), "fitted line"),
+    ("poke denormal times", "poke", lambda r, i: ({**r, "poke": {"series": [[0, 1], [5e-324, 2], [1e-323, 3]]}}, i),
+     "poke.series"),
 ]
+
+
+def _nested(depth: int) -> dict:
+    meta: dict = {}
+    for _ in range(depth):
+        meta = {"a": meta}
+    return meta
 
 
 @pytest.mark.parametrize("name,kind,mutate,word", BAD_INPUT, ids=[c[0] for c in BAD_INPUT])
@@ -148,6 +168,16 @@ RAW_JSON = [
     ("unknown kind", lambda text: text.replace('"kind": "grasp"', '"kind": "lick"'), "kind"),
     ("not json", lambda text: text[:-3], "JSON"),
     ("naive time", lambda text: text.replace("10:00:00Z", "10:00:00"), "captured_at"),
+    ("boolean as a number", lambda text: text.replace('"u": 32', '"u": true'), "grasp.u"),
+    ("string as a number", lambda text: text.replace('"v": 24', '"v": "24"'), "grasp.v"),
+    ("number as a boolean", lambda text: text.replace('"success": true', '"success": 1'), "grasp.success"),
+    ("number as a time", lambda text: text.replace('"2026-12-12T10:00:00Z"', "1e300"), "captured_at"),
+    ("time overflows at year 1", lambda text: text.replace("2026-12-12T10:00:00Z", "0001-01-01T00:00:00+01:00"),
+     "captured_at"),
+    ("time overflows at year 9999", lambda text: text.replace("2026-12-12T10:00:00Z", "9999-12-31T23:59:59-01:00"),
+     "captured_at"),
+    ("JSON nested 5000 deep", lambda text: text.replace('{"episode": 1}', '{"x": ' + "[" * 5000 + "]" * 5000 + "}"),
+     "nested too deeply"),
 ]
 
 
@@ -171,6 +201,11 @@ GRPC_ONLY = [
     ("no kind", lambda m: m.ClearField("grasp"), "kind"),
     ("meta NaN", lambda m: setattr(m, "meta_json", '{"x": NaN}'), "meta_json"),
     ("no time", lambda m: m.ClearField("captured_at"), "captured_at"),
+    ("seconds past year 9999", lambda m: setattr(m.captured_at, "seconds", 2**62), "captured_at"),
+    ("seconds before year 1", lambda m: setattr(m.captured_at, "seconds", -(2**40)), "captured_at"),
+    ("nanos out of range", lambda m: setattr(m.captured_at, "nanos", -1), "captured_at"),
+    ("meta_json nested 5000 deep", lambda m: setattr(m, "meta_json", '{"x": ' + "[" * 5000 + "]" * 5000 + "}"),
+     "meta_json"),
 ]
 
 
@@ -193,11 +228,18 @@ def test_grpc_poke_series_not_finite(server):
     assert ACK_STATUS[ack.status] == "invalid" and "poke.series" in ack.reason
 
 
-def test_one_bad_record_does_not_spoil_its_stream(server):
-    good = [record("grasp", seed=5200 + k) for k in range(5)]
-    bad = record("grasp", seed=5300, theta_deg=200.0)
-    messages = [to_proto(*r) for r in good[:2]] + [to_proto(*bad)] + [to_proto(*r) for r in good[2:]]
+@pytest.mark.parametrize("poison", ["theta 200", "seconds past year 9999", "nanos out of range"])
+def test_one_bad_record_does_not_spoil_its_stream(server, poison):
+    good = [record("grasp", seed=5200 + k + 10 * len(poison)) for k in range(5)]
+    bad = to_proto(*record("grasp", seed=5300 + len(poison), theta_deg=200.0))
+    if poison != "theta 200":  # these raised in the store process and aborted the stream (UNKNOWN)
+        bad.grasp.theta_deg = 10.0
+        dict(GRPC_ONLY_EDITS)[poison](bad)
+    messages = [to_proto(*r) for r in good[:2]] + [bad] + [to_proto(*r) for r in good[2:]]
     acks = grpc_stream(server.grpc_target, messages)
     assert [ACK_STATUS[a.status] for a in acks] == ["created"] * 2 + ["invalid"] + ["created"] * 3
     assert [a.index for a in acks] == list(range(6))
     assert [a.id for a in acks] == [m.id for m in messages]
+
+
+GRPC_ONLY_EDITS = [(name, edit) for name, edit, _ in GRPC_ONLY]

@@ -1,0 +1,60 @@
+"""Storage faults by name: a full disk (507, gRPC RESOURCE_EXHAUSTED) and any other failure of the
+database or the blob store (503, gRPC UNAVAILABLE). Answers never carry the exception's text or a
+path: those go to the log."""
+
+import errno
+import logging
+
+from service.errors import InsufficientStorage, ProblemError, Unavailable
+
+log = logging.getLogger("curiosity.storage")
+
+FULL_ERRNOS = {errno.ENOSPC, errno.EDQUOT}
+PG_DISK_FULL = "53100"  # insufficient_resources / disk_full
+
+
+def _chain(exc: BaseException):
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        seen.add(id(exc))
+        yield exc
+        exc = getattr(exc, "orig", None) or exc.__cause__ or exc.__context__
+
+
+def is_full(exc: BaseException) -> bool:
+    for e in _chain(exc):
+        if isinstance(e, OSError) and e.errno in FULL_ERRNOS:
+            return True
+        if getattr(e, "sqlstate", None) == PG_DISK_FULL:
+            return True
+        if type(e).__name__ == "OperationalError" and "disk is full" in str(e):  # SQLITE_FULL
+            return True
+    return False
+
+
+def is_storage_fault(exc: BaseException) -> bool:
+    """The database or blob store failed (not the input): connection lost, locked, read-only,
+    permission denied, the S3 endpoint down."""
+    from sqlalchemy.exc import DBAPIError, DataError, IntegrityError
+
+    for e in _chain(exc):
+        if isinstance(e, (IntegrityError, DataError)):
+            return False
+        if isinstance(e, (OSError, DBAPIError)) or type(e).__module__.startswith(("botocore", "boto3")):
+            return True
+        if type(e).__name__ == "OperationalError":  # sqlite3 / psycopg, unwrapped
+            return True
+    return False
+
+
+def storage_problem(exc: BaseException, what: str = "the request") -> ProblemError | None:
+    """The named 507/503 for a storage fault (logged with its cause); None if `exc` is not one."""
+    if isinstance(exc, ProblemError):
+        return exc
+    if is_full(exc):
+        log.error("storage is full: %s: %s", type(exc).__name__, exc)
+        return InsufficientStorage(f"storage is full: {what} was not stored; send it again later")
+    if is_storage_fault(exc):
+        log.error("storage failed: %s: %s", type(exc).__name__, exc)
+        return Unavailable(f"storage is unavailable: {what} was not stored; send it again later")
+    return None
