@@ -1,4 +1,4 @@
-"""The `curiosity` command line: serve, worker, robot, demo, study, keys, db and blobs."""
+"""The `curiosity` command line: serve, worker, robot, demo, study, keys, db, blobs and records."""
 
 from pathlib import Path
 from typing import Annotated, Optional
@@ -13,9 +13,11 @@ app = typer.Typer(help="Curiosity: robots' interactions in, a learned visual rep
 keys_app = typer.Typer(help="Create, list and revoke API keys.", no_args_is_help=True)
 db_app = typer.Typer(help="Database schema migrations.", no_args_is_help=True)
 blobs_app = typer.Typer(help="Blob store maintenance.", no_args_is_help=True)
+records_app = typer.Typer(help="Put stored records right: quarantine or delete one (as an admin).", no_args_is_help=True)
 app.add_typer(keys_app, name="keys")
 app.add_typer(db_app, name="db")
 app.add_typer(blobs_app, name="blobs")
+app.add_typer(records_app, name="records")
 
 
 @app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True,
@@ -193,6 +195,35 @@ def keys_revoke(key_id: int, data_dir: DataDir = None):
     with _database(data_dir).session() as session:
         row = keys.revoke_key(session, key_id=key_id)
         typer.echo(f"key {row.id} revoked")
+
+
+@records_app.command("quarantine")
+def records_quarantine(interaction_id: str, reason: Annotated[str, typer.Option(help="Why, for the record")] = "",
+                       data_dir: DataDir = None):
+    """Keep a record out of every later training snapshot."""
+    from service.errors import NotFound
+    from service.interactions.curation import quarantine
+
+    try:
+        with _database(data_dir).session() as session:
+            out = quarantine(session, interaction_id, reason=reason)
+    except NotFound as e:
+        raise typer.Exit(f"curiosity: {e.detail}") from None
+    typer.echo(f"quarantined {out['id']} at {out['quarantined_at']}")
+
+
+@records_app.command("delete")
+def records_delete(interaction_id: str, data_dir: DataDir = None):
+    """Delete a record and its image links; `curiosity blobs sweep` then removes images nothing else uses."""
+    from service.errors import NotFound
+    from service.interactions.curation import delete_record
+
+    try:
+        with _database(data_dir).session() as session:
+            out = delete_record(session, interaction_id)
+    except NotFound as e:
+        raise typer.Exit(f"curiosity: {e.detail}") from None
+    typer.echo(f"deleted {out['id']} ({len(out['images'])} image links; run `curiosity blobs sweep` to reclaim them)")
 
 
 @blobs_app.command("sweep")

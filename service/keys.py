@@ -20,6 +20,11 @@ class Principal:
     key_id: int | None  # None for the settings' admin key
     scopes: frozenset[str]
 
+    @property
+    def owner(self) -> str:
+        """Who this is, as a job's owner: "key:<id>", or "admin" for the settings' key."""
+        return "admin" if self.key_id is None else f"key:{self.key_id}"
+
     def require(self, *scopes: str) -> "Principal":
         if "admin" not in self.scopes and not self.scopes.intersection(scopes):
             raise Forbidden(f"this key lacks the {' or '.join(repr(s) for s in scopes)} scope")

@@ -13,6 +13,7 @@ import uvicorn
 
 from service.jobs import lifecycle as jobs
 from service.api.app import create_app
+from service.api.protocol import timed_protocol
 from service.config import Settings
 from service.jobs.broker import send_job
 from service.rpc.server import build_server, mark_serving
@@ -80,7 +81,8 @@ async def serve(settings: Settings) -> None:
     app = create_app(settings)
     state = app.state
     grpc_server, grpc_port = build_server(state.db, state.store, state.models, settings, settings.host, settings.grpc_port)
-    config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level="warning", lifespan="off")
+    config = uvicorn.Config(app, host=settings.host, port=settings.port, log_level="warning", lifespan="off",
+                            http=timed_protocol(settings.header_timeout_s))
     rest = uvicorn.Server(config)
     await grpc_server.start()
     await mark_serving(grpc_server)

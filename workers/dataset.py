@@ -22,6 +22,7 @@ from service.interactions.images import decode
 from service.storage.blobs import BlobStore
 from service.storage.tables import Interaction, JobRecord
 from workers.data import EvalData, TrainingData
+from workers.usable import add_or_skip
 
 VALIDATION_SHARE = 10  # one object in ten is held out of training for the heads' validation metrics
 
@@ -80,21 +81,24 @@ class _Builder:
         return TrainingData(**arrays)
 
 
-def training_data(rows, blobs, cfg: dict) -> tuple[TrainingData, TrainingData]:
-    """(train, validation) from training records, split by object."""
+def training_data(rows, blobs, cfg: dict, skipped: list | None = None) -> tuple[TrainingData, TrainingData]:
+    """(train, validation) from training records, split by object; records that cannot train are
+    left out and noted in `skipped` (workers/usable.py)."""
     train, val = _Builder(cfg, blobs), _Builder(cfg, blobs)
     for row in rows:
-        (val if is_validation(row.object_id) else train).add(row)
+        # issue 11: an unusable record is skipped and reported, never fatal
+        add_or_skip(val if is_validation(row.object_id) else train, row, [] if skipped is None else skipped)
     return train.build(), val.build()
 
 
-def load_training_data(session: Session, blobs: BlobStore, job_id: str, cfg: dict) -> tuple[TrainingData, TrainingData]:
+def load_training_data(session: Session, blobs: BlobStore, job_id: str, cfg: dict,
+                       skipped: list | None = None) -> tuple[TrainingData, TrainingData]:
     """(train, validation) from the records the job's snapshot holds."""
     rows = session.scalars(
         select(Interaction).join(JobRecord, JobRecord.interaction_seq == Interaction.seq)
         .where(JobRecord.job_id == job_id).order_by(Interaction.seq)
     )
-    return training_data(rows, blobs, cfg)
+    return training_data(rows, blobs, cfg, skipped)
 
 
 def load_eval_data(session: Session, blobs: BlobStore, cfg: dict) -> EvalData | None:

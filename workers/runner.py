@@ -157,9 +157,15 @@ def _train(run: JobRun) -> str:
     # that ingest (which needs the write lock on SQLite) goes on while the job loads
     with run.db.session() as session:
         snapshot = jobs.take_snapshot(session, run.job_id)
+    skipped: list[dict] = []  # records whose derived values or images cannot train (workers/usable.py)
     with run.db.read() as session:
-        data, validation = load_training_data(session, run.blobs, run.job_id, cfg)
-    run.event("log", {"message": "dataset loaded", "counts": data.counts(), "snapshot": snapshot.get("counts", {})})
+        data, validation = load_training_data(session, run.blobs, run.job_id, cfg, skipped)
+    run.event("log", {"message": "dataset loaded", "counts": data.counts(), "snapshot": snapshot.get("counts", {}),
+                      "skipped": len(skipped)})
+    if skipped:
+        run.event("log", {"message": f"skipped {len(skipped)} unusable records: " + "; ".join(
+            f"{s['id']} ({s['kind']}: {s['reason']})" for s in skipped[:20]) + (" ..." if len(skipped) > 20 else ""),
+            "skipped": skipped[:1000]})
     resume = run.blobs.get(run.checkpoint) if run.checkpoint else None
     if resume is not None:
         run.event("log", {"message": "resuming from the last checkpoint", "checkpoint": run.checkpoint})

@@ -3,7 +3,7 @@
 from fastapi import FastAPI
 
 from service.api import problems
-from service.api.middleware import BodyLimit, RequestTimer
+from service.api.middleware import AuthFirst, BodyLimit, BodyTimeout, RequestTimer, SecurityHeaders
 from service.api.routes import dashboard, health, inference, interactions, jobs, models
 from service.storage.blobs import BlobStore, make_blob_store
 from service.config import Settings, get_settings
@@ -32,6 +32,10 @@ def create_app(settings: Settings | None = None, db: Database | None = None, blo
     app.include_router(models.router)
     app.include_router(inference.router)
 
+    # outermost last: timing and headers see every answer; a key is checked before any body is read
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
+    app.add_middleware(BodyTimeout, timeout_s=settings.body_timeout_s)
+    app.add_middleware(AuthFirst, db=app.state.db, admin_key=settings.admin_key)
+    app.add_middleware(SecurityHeaders)
     app.add_middleware(RequestTimer)
     return app

@@ -49,8 +49,10 @@ def require(*scopes: str):
     403 without the scope."""
 
     def check(request: Request, authorization: Annotated[str | None, Header()] = None) -> Principal:
-        with request.app.state.db.read() as session:
-            principal = authenticate(session, authorization, request.app.state.settings.admin_key)
+        principal = getattr(request.state, "principal", None)  # found before the body was read (AuthFirst)
+        if principal is None:
+            with request.app.state.db.read() as session:
+                principal = authenticate(session, authorization, request.app.state.settings.admin_key)
         return principal.require(*scopes)
 
     return Depends(check)

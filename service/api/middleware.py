@@ -1,11 +1,109 @@
-"""ASGI middleware: a bound on request bodies, and request timing."""
+"""ASGI middleware: who is calling (before any body is read), bounds on request bodies (size and
+time), security headers, and request timing."""
 
+import asyncio
 import time
 
+from starlette.concurrency import run_in_threadpool
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service import metrics
-from service.errors import PayloadTooLarge
+from service.errors import PayloadTooLarge, RequestTimeout, Unauthorized
+from service.keys import authenticate
+
+# paths any caller may send a body to without a key (none of them reads one)
+PUBLIC_PATHS = ("/healthz", "/readyz", "/metrics", "/docs", "/redoc", "/openapi.json")
+
+
+def _has_body(headers: dict) -> bool:
+    length = headers.get(b"content-length")
+    return b"transfer-encoding" in headers or (length is not None and length != b"0")
+
+
+class AuthFirst:
+    """An unauthenticated request with a body is answered 401 before one byte of its body is read
+    (FastAPI reads and parses a route's body before its dependencies run). The principal found is
+    kept in the request's state, so the route's scope check does not look the key up again."""
+
+    def __init__(self, app: ASGIApp, db, admin_key: str | None):
+        self.app, self.db, self.admin_key = app, db, admin_key
+
+    def _authenticate(self, authorization: str | None):
+        with self.db.read() as session:
+            return authenticate(session, authorization, self.admin_key)
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] == "http" and not scope["path"].startswith(PUBLIC_PATHS):
+            headers = dict(scope["headers"])
+            if _has_body(headers):
+                value = headers.get(b"authorization")
+                try:
+                    principal = await run_in_threadpool(self._authenticate, value.decode("latin-1") if value else None)
+                except Unauthorized as e:
+                    from service.api.problems import problem
+
+                    response = problem(401, e.title, e.detail, headers={"WWW-Authenticate": "Bearer", "Connection": "close"})
+                    return await response(scope, receive, send)
+                scope.setdefault("state", {})["principal"] = principal
+        await self.app(scope, receive, send)
+
+
+class BodyTimeout:
+    """A request's body must arrive within `timeout_s` of the request's start: a client that sends
+    it slowly (or stops) is answered 408 and the connection closed, so none is held forever."""
+
+    def __init__(self, app: ASGIApp, timeout_s: float):
+        self.app, self.timeout_s = app, timeout_s
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or not _has_body(dict(scope["headers"])):
+            return await self.app(scope, receive, send)
+        loop = asyncio.get_running_loop()
+        deadline, complete = loop.time() + self.timeout_s, False
+
+        async def timed_receive() -> Message:
+            nonlocal complete
+            if complete:
+                return await receive()
+            try:
+                message = await asyncio.wait_for(receive(), max(0.0, deadline - loop.time()))
+            except TimeoutError:
+                raise RequestTimeout(f"the request body did not arrive within {self.timeout_s:g} s") from None
+            complete = message["type"] != "http.request" or not message.get("more_body", False)
+            return message
+
+        await self.app(scope, timed_receive, send)
+
+
+# The dashboard's page and scripts: only its own files, no inline script or style, never framed.
+DASHBOARD_CSP = ("default-src 'self'; script-src 'self'; style-src 'self'; img-src 'self' blob: data:; "
+                 "connect-src 'self'; object-src 'none'; base-uri 'none'; form-action 'self'; frame-ancestors 'none'")
+COMMON_HEADERS = [(b"x-frame-options", b"DENY"), (b"referrer-policy", b"no-referrer"),
+                  (b"x-content-type-options", b"nosniff")]
+
+
+class SecurityHeaders:
+    """Every answer: not to be framed, no referrer, no type sniffing; the dashboard's also its
+    Content-Security-Policy (/docs loads Swagger UI from a CDN with an inline script, so not there)."""
+
+    def __init__(self, app: ASGIApp):
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        path = scope["path"]
+        extra = list(COMMON_HEADERS)
+        if path == "/" or path.startswith("/dashboard"):
+            extra.append((b"content-security-policy", DASHBOARD_CSP.encode()))
+
+        async def with_headers(message: Message) -> None:
+            if message["type"] == "http.response.start":
+                present = {name.lower() for name, _ in message.get("headers", [])}
+                message["headers"] = list(message.get("headers", [])) + [h for h in extra if h[0] not in present]
+            await send(message)
+
+        await self.app(scope, receive, with_headers)
 
 
 class BodyLimit:

@@ -154,6 +154,21 @@ def _jpeg_size(data: bytes) -> tuple[int, int]:
                 break
 
 
+def check_pixels(data: bytes, field: str, max_pixels: int) -> None:
+    """PayloadTooLarge (413) if the header says the image has more than `max_pixels` pixels: read
+    from the header alone, before anything is decoded (the rest is checked by `decode`)."""
+    read_size = _png_size if data.startswith(PNG_MAGIC) else _jpeg_size if data.startswith(JPEG_MAGIC) else None
+    if read_size is None:
+        raise InvalidInput(f"{field}: not a PNG or JPEG image", field=field)
+    try:
+        width, height = read_size(data)
+    except (ValueError, struct.error) as e:
+        raise InvalidInput(f"{field}: image is {e}", field=field) from None
+    if width * height > max_pixels:
+        raise PayloadTooLarge(f"{field}: {width}x{height} = {width * height} pixels, over the limit of {max_pixels} "
+                              "for inference", field=field)
+
+
 def inspect_image(data: bytes, field: str = "image") -> ImageInfo:
     """Check that `data` is a whole PNG or JPEG within the limits; its type and size."""
     settings = get_settings()

@@ -24,6 +24,8 @@ def to_dict(row: Interaction, with_images: bool = True) -> dict:
         "received_at": iso(row.received_at),
         "meta": row.meta,
     }
+    if row.quarantined_at is not None:
+        out["quarantined_at"] = iso(row.quarantined_at)
     if row.kind == "grasp":
         out["grasp"] = {"u": row.u, "v": row.v, "theta_deg": row.theta_deg, "success": row.success,
                         "angle_bin": row.angle_bin}

@@ -13,7 +13,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from sqlalchemy import func, insert, select, update
 from sqlalchemy.orm import Session
 
-from service.errors import Conflict, InvalidInput
+from service.errors import Conflict, InvalidInput, TooManyRequests
 from service.storage.db import get_or_404
 from service.storage.tables import Interaction, Job, JobEvent, JobRecord
 from service.timestamps import iso, utcnow
@@ -29,25 +29,38 @@ Task = Literal[TASKS]
 
 
 class TrainJobIn(BaseModel):
-    """POST /jobs/train. Every field is optional; the preset gives the rest."""
+    """POST /jobs/train. Every field is optional; the preset gives the rest. Strict: an integer is
+    a JSON integer (not "300", not 3e2, not true). The bounds are a few times the paper's own
+    (20K iterations a stage, batch 128), so that no request can hold a worker for days."""
 
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, strict=True)
 
-    preset: str = "cpu"
-    tasks: list[Task] | None = Field(None, min_length=1)
-    stage1_iters: int | None = Field(None, ge=0, le=1_000_000)
-    stage2_cycles: int | None = Field(None, ge=0, le=1_000_000)
-    batch_size: int | None = Field(None, ge=1, le=4096)
-    seed: int | None = Field(None, ge=0)
-    checkpoint_every: int | None = Field(None, ge=1, description="Steps between checkpoints")
+    preset: str = Field("cpu", max_length=32)
+    tasks: list[Task] | None = Field(None, min_length=1, max_length=len(TASKS))
+    stage1_iters: int | None = Field(None, ge=0, le=100_000)
+    stage2_cycles: int | None = Field(None, ge=0, le=100_000)
+    batch_size: int | None = Field(None, ge=1, le=512)
+    seed: int | None = Field(None, ge=0, le=2**32 - 1)
+    checkpoint_every: int | None = Field(None, ge=1, le=100_000, description="Steps between checkpoints")
     evaluate: bool = True
     name: str = Field("", max_length=128)
 
 
 class EvaluateJobIn(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)
 
-    model_id: str
+    model_id: str = Field(max_length=36)
+
+
+ACTIVE = (QUEUED, RUNNING)
+
+
+def check_queue_room(session: Session, owner: str, limit: int) -> None:
+    """429 (with Retry-After) when `owner` already has `limit` jobs queued or running."""
+    active = session.scalar(select(func.count()).select_from(Job).where(Job.owner == owner, Job.status.in_(ACTIVE)))
+    if active >= limit:
+        raise TooManyRequests(f"this key has {active} jobs queued or running, the most it may have: "
+                              "wait for one to end (or cancel one)")
 
 
 def _is_eval():
@@ -55,10 +68,15 @@ def _is_eval():
     return func.coalesce(Interaction.meta["split"].as_string(), "") == "eval"
 
 
+def _trainable():
+    """Records training may use: every split but eval, and none an admin quarantined."""
+    return ~_is_eval() & Interaction.quarantined_at.is_(None)
+
+
 def training_counts(session: Session) -> dict[str, int]:
-    """Records per kind that training may use (every split but eval)."""
+    """Records per kind that training may use (every split but eval, none quarantined)."""
     rows = session.execute(
-        select(Interaction.kind, func.count()).where(~_is_eval()).group_by(Interaction.kind)
+        select(Interaction.kind, func.count()).where(_trainable()).group_by(Interaction.kind)
     ).all()
     return dict(rows)
 
@@ -83,18 +101,21 @@ def parse_train_config(session: Session, body: dict[str, Any]) -> dict[str, Any]
     return config
 
 
-def create_job(session: Session, *, kind: str, config: dict) -> Job:
-    job = Job(id=str(uuid.uuid4()), kind=kind, status=QUEUED, config=config, sent_at=utcnow())
+def create_job(session: Session, *, kind: str, config: dict, owner: str | None = None) -> Job:
+    job = Job(id=str(uuid.uuid4()), kind=kind, status=QUEUED, config=config, sent_at=utcnow(), owner=owner)
     session.add(job)
     session.add(JobEvent(job_id=job.id, type="status", data={"status": QUEUED}))
     session.commit()
     return job
 
 
-def start_job(session: Session, settings: Settings, *, kind: str, config: dict) -> Job:
+def start_job(session: Session, settings: Settings, *, kind: str, config: dict, owner: str | None = None) -> Job:
     """Create the job and hand it to the workers: what every route that starts work calls. (If the
-    send is lost, the reaper sends it again: the row is the record of what must run.)"""
-    job = create_job(session, kind=kind, config=config)
+    send is lost, the reaper sends it again: the row is the record of what must run.) With an
+    `owner`, 429 first if that key has its most jobs queued or running."""
+    if owner is not None:
+        check_queue_room(session, owner, settings.max_queued_jobs_per_key)
+    job = create_job(session, kind=kind, config=config, owner=owner)
     send_job(settings, job.id)
     return job
 
@@ -157,14 +178,16 @@ def claim(session: Session, job_id: str, worker: str) -> bool:
 
 
 def take_snapshot(session: Session, job_id: str) -> dict:
-    """Fix the job's dataset as the training records present now, once: a resumed job keeps it."""
+    """Fix the job's dataset as the training records present now (none quarantined), once: a
+    resumed job keeps it. One short write transaction: the dataset is read afterwards, in a read
+    transaction (workers/runner.py), so that ingest is never held up by a loading job."""
     job = get_job(session, job_id)
     if job.snapshot:
         return job.snapshot
     session.execute(
         insert(JobRecord).from_select(
             ["job_id", "interaction_seq"],
-            select(func.cast(job_id, JobRecord.job_id.type), Interaction.seq).where(~_is_eval()),
+            select(func.cast(job_id, JobRecord.job_id.type), Interaction.seq).where(_trainable()),
         )
     )
     counts = dict(session.execute(

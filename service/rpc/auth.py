@@ -4,7 +4,8 @@ import asyncio
 
 import grpc
 
-from service.errors import Forbidden, Unauthorized
+from service.errors import Forbidden, Unauthorized, Unavailable
+from service.storage.faults import storage_problem
 from service.keys import Principal, authenticate
 
 
@@ -21,3 +22,7 @@ async def authorize(context: grpc.aio.ServicerContext, db, settings, scope: str)
         await context.abort(grpc.StatusCode.UNAUTHENTICATED, e.detail)
     except Forbidden as e:
         await context.abort(grpc.StatusCode.PERMISSION_DENIED, e.detail)
+    except Exception as e:  # noqa: BLE001  (the key store failed: named, without its text)
+        named = storage_problem(e) or Unavailable("keys cannot be checked now (an internal error, logged)")
+        code = grpc.StatusCode.RESOURCE_EXHAUSTED if named.status == 507 else grpc.StatusCode.UNAVAILABLE
+        await context.abort(code, named.detail)

@@ -1,16 +1,23 @@
 """InferenceService: Embed, Retrieve and GraspMap over gRPC, through the same functions as REST."""
 
+import logging
+
 import grpc
 import numpy as np
 
 from curiosity.v1 import inference_pb2 as pb
 from curiosity.v1 import inference_pb2_grpc as pbg
 from service.serving import inference
-from service.errors import InvalidInput, ProblemError
+from service.errors import InternalError, InvalidInput, ProblemError
+from service.storage.faults import storage_problem
 from service.rpc.auth import authorize
 
 CODES = {422: grpc.StatusCode.INVALID_ARGUMENT, 413: grpc.StatusCode.RESOURCE_EXHAUSTED,
-         404: grpc.StatusCode.NOT_FOUND, 503: grpc.StatusCode.UNAVAILABLE}
+         404: grpc.StatusCode.NOT_FOUND, 503: grpc.StatusCode.UNAVAILABLE, 507: grpc.StatusCode.RESOURCE_EXHAUSTED,
+         500: grpc.StatusCode.INTERNAL}
+
+
+log = logging.getLogger("curiosity.rpc")
 
 
 def _grasp(g: dict) -> pb.Grasp2D:
@@ -27,6 +34,11 @@ class InferenceServicer(pbg.InferenceServiceServicer):
             return await fn()
         except ProblemError as e:
             await context.abort(CODES.get(e.status, grpc.StatusCode.INVALID_ARGUMENT), e.detail)
+        except Exception as e:  # noqa: BLE001  (named, without its text: that goes to the log)
+            named = storage_problem(e) or InternalError("an internal error (logged)")
+            if named.status == 500:
+                log.exception("gRPC inference failed")
+            await context.abort(CODES[named.status], named.detail)
 
     async def Embed(self, request, context):
         async def run():

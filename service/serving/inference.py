@@ -7,18 +7,28 @@ import math
 import numpy as np
 
 from service.errors import InvalidInput
-from service.interactions.images import decode
+from service.interactions.images import check_pixels, decode
 from service.serving.gallery import l2_normalize
 from service.serving.model_server import ModelServer
 from service.serving.overlay import overlay_png
 
 
+def _fields(images: list[bytes]) -> list[str]:
+    return ["image"] if len(images) == 1 else [f"image[{i}]" for i in range(len(images))]
+
+
+def _check_sizes(models: ModelServer, images: list[bytes]) -> None:
+    """Every image within the inference pixel limit, from its header, before any is decoded."""
+    for data, field in zip(images, _fields(images)):
+        check_pixels(data, field, models.settings.max_inference_pixels)
+
+
 def _decode_all(engine, images: list[bytes]) -> np.ndarray:
-    fields = ["image"] if len(images) == 1 else [f"image[{i}]" for i in range(len(images))]
-    return np.stack([engine.prepare(decode(data, f)) for data, f in zip(images, fields)])
+    return np.stack([engine.prepare(decode(data, f)) for data, f in zip(images, _fields(images))])
 
 
 async def embed(models: ModelServer, images: list[bytes], *, normalize: bool = False) -> dict:
+    _check_sizes(models, images)
     engine = models.require_engine()
     inputs = await asyncio.to_thread(_decode_all, engine, images)
     vectors = await models.batcher.embed(engine, inputs)
@@ -41,6 +51,7 @@ async def retrieve(models: ModelServer, *, image: bytes | None = None, embedding
             raise InvalidInput("embedding: not finite", field="embedding")
         query = np.asarray(embedding, np.float32)
     else:
+        _check_sizes(models, [image])
         inputs = await asyncio.to_thread(_decode_all, engine, [image])
         query = (await models.batcher.embed(engine, inputs))[0]
     gallery = models.require_gallery(engine)
@@ -49,6 +60,7 @@ async def retrieve(models: ModelServer, *, image: bytes | None = None, embedding
 
 
 async def graspmap(models: ModelServer, image: bytes, *, png: bool = False):
+    _check_sizes(models, [image])
     engine = models.require_engine()
 
     def run():

@@ -103,6 +103,9 @@ class Interaction(Base):
     poke_series: Mapped[list | None] = mapped_column(JSON)
     poke_slope: Mapped[float | None] = mapped_column(Float)
     poke_intercept: Mapped[float | None] = mapped_column(Float)
+    # set by an admin (POST /interactions/{id}/quarantine): the record stays, but no later snapshot holds it
+    quarantined_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    quarantine_reason: Mapped[str | None] = mapped_column(String(256))
 
     images: Mapped[list["InteractionImage"]] = relationship(
         order_by="InteractionImage.position", cascade="all, delete-orphan", lazy="selectin"
@@ -161,6 +164,7 @@ class Job(Base):
     checkpoint: Mapped[str | None] = mapped_column(String(64))  # blob key of the latest checkpoint
     model_id: Mapped[str | None] = mapped_column(String(36))
     error: Mapped[str | None] = mapped_column(Text)
+    owner: Mapped[str | None] = mapped_column(String(32), index=True)  # the key that started it ("key:<id>", "admin")
 
 
 class JobRecord(Base):

@@ -1,11 +1,20 @@
 """Liveness, readiness and metrics: open to all, no key needed."""
 
-from fastapi import APIRouter, Request
+import logging
+import shutil
+from pathlib import Path
+from typing import Annotated
+
+from fastapi import APIRouter, Header, Request
 from fastapi.responses import JSONResponse
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from sqlalchemy import text
 from starlette.concurrency import run_in_threadpool
 from starlette.responses import Response
+
+from service.keys import authenticate
+
+log = logging.getLogger("curiosity.health")
 
 router = APIRouter(tags=["health"])
 
@@ -15,19 +24,41 @@ def healthz():
     return {"status": "ok"}
 
 
+def _local_paths(state) -> list[Path]:
+    """The folders on this machine that records are written to: the SQLite file's, the blob folder."""
+    paths = []
+    if state.db.url.startswith("sqlite:///"):
+        paths.append(Path(state.db.url.removeprefix("sqlite:///")).parent)
+    root = getattr(state.blobs, "root", None)
+    if root is not None:
+        paths.append(Path(root))
+    return paths
+
+
 def check_ready(state) -> dict[str, str]:
+    """Each part "ok" or what is wrong, in words that carry no path or exception text (those go to
+    the log)."""
     checks = {}
     try:
         with state.db.read() as session:
             session.execute(text("SELECT 1"))
         checks["database"] = "ok"
-    except Exception as e:  # readiness reports any failure, whatever its kind
-        checks["database"] = f"unreachable: {type(e).__name__}: {e}"[:300]
+    except Exception:  # readiness reports any failure, whatever its kind
+        log.exception("readiness: the database is unreachable")
+        checks["database"] = "unreachable"
     try:
         state.blobs.ping()
         checks["blobs"] = "ok"
-    except Exception as e:
-        checks["blobs"] = f"unreachable: {type(e).__name__}: {e}"[:300]
+    except Exception:
+        log.exception("readiness: the blob store is unreachable")
+        checks["blobs"] = "unreachable"
+    least = state.settings.min_free_bytes
+    try:
+        free = min((shutil.disk_usage(p).free for p in _local_paths(state)), default=None)
+    except OSError:
+        free = 0
+    if free is not None:
+        checks["disk"] = "ok" if free >= least else f"{free // 2**20} MiB free, under the {least // 2**20} MiB needed"
     return checks
 
 
@@ -42,5 +73,11 @@ async def readyz(request: Request):
 
 
 @router.get("/metrics", include_in_schema=False)
-def metrics():
+def metrics(request: Request, authorization: Annotated[str | None, Header()] = None):
+    """Open by default (a Prometheus scraper on a private network); any valid key when
+    CURIOSITY_METRICS_REQUIRE_KEY is set."""
+    state = request.app.state
+    if state.settings.metrics_require_key:
+        with state.db.read() as session:
+            authenticate(session, authorization, state.settings.admin_key)
     return Response(generate_latest(), media_type=CONTENT_TYPE_LATEST)

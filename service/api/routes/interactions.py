@@ -4,12 +4,13 @@ from datetime import datetime
 from typing import Annotated
 
 from fastapi import APIRouter, Query, Request, Response
+from pydantic import BaseModel, ConfigDict, Field
 from fastapi.responses import JSONResponse
 from starlette.datastructures import UploadFile
 
 from service.interactions import ingest as ingest_domain
-from service.interactions import queries
-from service.api.deps import BlobsDep, ReadSessionDep, SettingsDep, StoreDep, require
+from service.interactions import curation, queries
+from service.api.deps import BlobsDep, ReadSessionDep, SessionDep, SettingsDep, StoreDep, require
 from service.errors import InvalidInput, UnsupportedMediaType
 from service.interactions.ingest import ImagePart, Submission
 
@@ -88,10 +89,29 @@ def get_interaction(session: ReadSessionDep, interaction_id: str):
     return queries.get_interaction(session, interaction_id)
 
 
+class QuarantineIn(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    reason: str = Field("", max_length=256)
+
+
+@router.post("/interactions/{interaction_id}/quarantine", dependencies=[require("admin")],
+             summary="Keep a record out of every later training snapshot (admin)")
+def post_quarantine(session: SessionDep, interaction_id: str, body: QuarantineIn | None = None):
+    return curation.quarantine(session, interaction_id, reason=(body or QuarantineIn()).reason)
+
+
+@router.delete("/interactions/{interaction_id}", dependencies=[require("admin")],
+               summary="Delete a record and its image links (admin); `curiosity blobs sweep` then removes its images")
+def delete_interaction(session: SessionDep, interaction_id: str):
+    return curation.delete_record(session, interaction_id)
+
+
 @router.get("/blobs/{sha256}", dependencies=[require("ingest")], response_class=Response)
 def get_blob(session: ReadSessionDep, blobs: BlobsDep, sha256: str):
-    data, content_type = queries.read_blob(session, blobs, sha256)
-    return Response(data, media_type=content_type, headers={"Cache-Control": "public, max-age=31536000, immutable"})
+    data, content_type = queries.read_blob(session, blobs, sha256)  # the type found when it was ingested
+    return Response(data, media_type=content_type, headers={"Cache-Control": "public, max-age=31536000, immutable",
+                                                            "X-Content-Type-Options": "nosniff"})
 
 
 @router.get("/stats", dependencies=[require("ingest")])

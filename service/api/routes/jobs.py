@@ -12,6 +12,7 @@ from starlette.concurrency import run_in_threadpool
 from service.serving import registry
 from service.api.deps import ReadSessionDep, SessionDep, SettingsDep, require
 from service.errors import Conflict
+from service.keys import Principal
 from service.jobs import lifecycle as jobs
 from service.jobs import studies
 from service.jobs.presets import PAPER_TASKS
@@ -27,17 +28,22 @@ def _accepted(job) -> JSONResponse:
                         headers={"Location": f"/jobs/{job.id}"})
 
 
-@router.post("/jobs/train", status_code=202, dependencies=[require("train")],
+TrainKey = Annotated[Principal, require("train")]
+
+
+@router.post("/jobs/train", status_code=202, responses={429: {"description": "this key has its most jobs queued"}},
              summary="Train a model on the stored interactions (every field optional)")
-def post_train(session: SessionDep, settings: SettingsDep,
+def post_train(session: SessionDep, settings: SettingsDep, key: TrainKey,
                body: Annotated[dict[str, Any], Body(openapi_examples={"cpu": {"value": TRAIN_EXAMPLE}})] = None):
-    return _accepted(jobs.start_job(session, settings, kind="train", config=jobs.parse_train_config(session, body or {})))
+    config = jobs.parse_train_config(session, body or {})
+    return _accepted(jobs.start_job(session, settings, kind="train", config=config, owner=key.owner))
 
 
-@router.post("/jobs/study", status_code=202, dependencies=[require("train")],
+@router.post("/jobs/study", status_code=202, responses={429: {"description": "this key has its most jobs queued"}},
              summary="The paper's comparison: one training job per variant (all tasks, identity only, "
                      "auto-encoder, each 'except one task'), compiled into one table when the last ends")
-def post_study(session: SessionDep, settings: SettingsDep, body: Annotated[dict[str, Any], Body()] = None):
+def post_study(session: SessionDep, settings: SettingsDep, key: TrainKey, body: Annotated[dict[str, Any], Body()] = None):
+    jobs.check_queue_room(session, key.owner, settings.max_queued_jobs_per_key)
     study = studies.start_study(session, settings, body or {})
     return JSONResponse({"study_id": study.id, "jobs": study.jobs}, status_code=202,
                         headers={"Location": f"/studies/{study.id}"})
@@ -59,11 +65,12 @@ def get_study_table(session: ReadSessionDep, study_id: str, format: Annotated[st
     return PlainTextResponse(study.markdown, media_type="text/markdown")
 
 
-@router.post("/jobs/evaluate", status_code=202, dependencies=[require("train")],
+@router.post("/jobs/evaluate", status_code=202, responses={429: {"description": "this key has its most jobs queued"}},
              summary="Evaluate a trained model on the held-out objects")
-def post_evaluate(session: SessionDep, settings: SettingsDep, body: jobs.EvaluateJobIn):
+def post_evaluate(session: SessionDep, settings: SettingsDep, key: TrainKey, body: jobs.EvaluateJobIn):
     registry.get_model(session, body.model_id)
-    return _accepted(jobs.start_job(session, settings, kind="evaluate", config={"model_id": body.model_id}))
+    return _accepted(jobs.start_job(session, settings, kind="evaluate", config={"model_id": body.model_id},
+                                    owner=key.owner))
 
 
 @router.get("/jobs", dependencies=[require("train")])
@@ -83,7 +90,7 @@ def post_cancel(session: SessionDep, job_id: str):
 
 @router.get("/jobs/{job_id}/events", dependencies=[require("train")],
             summary="Server-sent events: status changes, progress and per-task losses as they happen")
-async def get_events(request: Request, job_id: str, after: int = 0):
+async def get_events(request: Request, job_id: str, after: Annotated[int, Query(ge=0, le=2**63 - 1)] = 0):
     db = request.app.state.db
 
     def poll(cursor: int):
