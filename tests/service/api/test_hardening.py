@@ -140,7 +140,7 @@ def test_slow_headers_and_slow_bodies_are_cut_off(hard):
     rec, images = record("grasp", seed=77)
     slow_body.sendall(f"POST /interactions HTTP/1.1\r\nhost: x\r\nauthorization: Bearer {ADMIN_KEY}\r\n"
                       "content-type: multipart/form-data; boundary=b\r\ncontent-length: 5000\r\n\r\n".encode() + b"--b\r\n")
-    for s, limit, status in ((slow_headers, 1, b"408"), (silent, 1, b"408"), (slow_body, 2, b"408")):
+    for s, limit in ((slow_headers, 1), (silent, 1), (slow_body, 2)):
         took, answer = _closed_within(s, limit + 5)
         assert took < limit + 3 and answer.split(b"\r\n")[0].endswith(b"408 Request Timeout"), answer[:200]
         s.close()
@@ -162,7 +162,8 @@ def test_inference_images_over_the_pixel_limit_are_413_before_decoding(hard):
         assert time.monotonic() - start < 5
     with grpc.insecure_channel(hard.grpc_target) as channel:
         with pytest.raises(grpc.RpcError) as e:
-            ipbg.InferenceServiceStub(channel).GraspMap(ipb.GraspMapRequest(image=huge), metadata=[("authorization", f"Bearer {ADMIN_KEY}")])
+            ipbg.InferenceServiceStub(channel).GraspMap(ipb.GraspMapRequest(image=huge),
+                                                        metadata=[("authorization", f"Bearer {ADMIN_KEY}")])
         assert e.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED and "pixels" in e.value.details()
 
 
