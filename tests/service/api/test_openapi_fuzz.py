@@ -46,11 +46,11 @@ def test_no_answer_is_a_server_error(live, mode):
             calls += 1
             start = time.monotonic()
             response = case.call(base_url=live.url, headers=AUTH, timeout=15)
-            slow.append((time.monotonic() - start, operation.label, response.status_code))
+            slow.append((time.monotonic() - start, case.operation.label, response.status_code))
             try:
                 case.validate_response(response, checks=[not_a_server_error, response_schema_conformance])
             except Exception as e:  # noqa: BLE001  (collected: one report of every operation that fails)
-                failures.append(f"{operation.label}: {response.status_code} {str(e)[:300]}")
+                failures.append(f"{case.operation.label}: {response.status_code} {str(e)[:300]}")
 
         try:
             run()
