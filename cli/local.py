@@ -65,6 +65,7 @@ class LocalService:
             except httpx.HTTPError:
                 pass
             time.sleep(0.1)
+        self.stop()  # not left running behind the error
         raise TimeoutError(f"the service did not answer {ready} in {timeout} s; see {self.log_path}")
 
     def kill(self) -> None:
