@@ -103,7 +103,7 @@ def main() -> None:
         env = {"CURIOSITY_START_WORKER": "false"}
         if args.database_url:
             env["CURIOSITY_DATABASE_URL"] = args.database_url
-        server = LocalService(Path(tmp), env, admin_key=ADMIN_KEY).start()
+        server = LocalService(Path(tmp), env, admin_key=ADMIN_KEY).start(timeout=300)
         try:
             warm = make_record("warm-up", 0)  # the store processes are started (and imported) before the clock
             httpx.post(server.url + "/interactions", headers={"Authorization": f"Bearer {ADMIN_KEY}"}, timeout=120,

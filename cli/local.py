@@ -44,7 +44,7 @@ class LocalService:
     def log_path(self) -> Path:
         return self.data_dir / (self.log_name or f"serve-{self.port}.log")
 
-    def start(self, timeout: float = 60, ready: str = "/healthz") -> "LocalService":
+    def start(self, timeout: float = 180, ready: str = "/healthz") -> "LocalService":
         """Start it and wait until `ready` answers 200; RuntimeError (with the log's end) if it
         exits first, TimeoutError if it does not answer in time."""
         self.data_dir.mkdir(parents=True, exist_ok=True)
