@@ -1,5 +1,5 @@
-"""The `curiosity` command line: serve, worker, robot, demo, train, study, jobs, models, keys, db
-and blobs.
+"""The `curiosity` command line: serve, worker, robot, demo, train, study, jobs, models, keys, db,
+blobs and records.
 
 An error is one line on stderr and an exit status, never a traceback: 1 when the server (or the
 local database) refused, 2 for a bad command line, 3 when the server cannot be reached
@@ -60,11 +60,13 @@ jobs_app = typer_app("List, show, watch and cancel jobs on a running server.")
 models_app = typer_app("List, show and promote trained models on a running server.")
 db_app = typer_app("Database schema migrations.")
 blobs_app = typer_app("Blob store maintenance.")
+records_app = typer_app("Put stored records right: quarantine or delete one (as an admin).")
 app.add_typer(keys_app, name="keys")
 app.add_typer(jobs_app, name="jobs")
 app.add_typer(models_app, name="models")
 app.add_typer(db_app, name="db")
 app.add_typer(blobs_app, name="blobs")
+app.add_typer(records_app, name="records")
 
 
 def _version(value: bool) -> None:
@@ -440,6 +442,35 @@ def models_promote(model_id: str, server: Server = SERVER, key: Key = "",
         if answer["index_job_id"] and wait:
             _watch(api, answer["index_job_id"])
     typer.echo(f"model {model_id} promoted" + (f" (index job {answer['index_job_id']})" if answer["index_job_id"] else ""))
+
+
+@records_app.command("quarantine")
+def records_quarantine(interaction_id: str, reason: Annotated[str, typer.Option(help="Why, for the record")] = "",
+                       data_dir: DataDir = None):
+    """Keep a record out of every later training snapshot."""
+    from service.errors import NotFound
+    from service.interactions.curation import quarantine
+
+    try:
+        with _database(data_dir).session() as session:
+            out = quarantine(session, interaction_id, reason=reason)
+    except NotFound as e:
+        raise typer.Exit(f"curiosity: {e.detail}") from None
+    typer.echo(f"quarantined {out['id']} at {out['quarantined_at']}")
+
+
+@records_app.command("delete")
+def records_delete(interaction_id: str, data_dir: DataDir = None):
+    """Delete a record and its image links; `curiosity blobs sweep` then removes images nothing else uses."""
+    from service.errors import NotFound
+    from service.interactions.curation import delete_record
+
+    try:
+        with _database(data_dir).session() as session:
+            out = delete_record(session, interaction_id)
+    except NotFound as e:
+        raise typer.Exit(f"curiosity: {e.detail}") from None
+    typer.echo(f"deleted {out['id']} ({len(out['images'])} image links; run `curiosity blobs sweep` to reclaim them)")
 
 
 @blobs_app.command("sweep")

@@ -16,6 +16,7 @@ import uvicorn
 from service import logs
 from service.jobs import lifecycle as jobs
 from service.api.app import create_app
+from service.api.protocol import timed_protocol
 from service.config import Settings
 from service.jobs.broker import send_job
 from service.rpc.server import build_server, follow_models, mark_serving
@@ -132,7 +133,8 @@ async def serve(settings: Settings) -> None:
         state.store.close()
         raise PortInUse(f"gRPC port {settings.host}:{settings.grpc_port} is in use (choose another with --grpc-port "
                         f"or CURIOSITY_GRPC_PORT): {e}") from None
-    config = uvicorn.Config(app, log_level="warning", lifespan="off", access_log=False, log_config=None)
+    config = uvicorn.Config(app, log_level="warning", lifespan="off", access_log=False, log_config=None,
+                            http=timed_protocol(settings.header_timeout_s))
     rest = uvicorn.Server(config)
     await grpc_server.start()
     await mark_serving(grpc_server)

@@ -5,7 +5,7 @@ from fastapi.openapi.utils import get_openapi
 
 from service import metrics
 from service.api import problems, schemas
-from service.api.middleware import BodyLimit, RequestTimer
+from service.api.middleware import AuthFirst, BodyLimit, BodyTimeout, RequestTimer, SecurityHeaders
 from service.api.routes import dashboard, docs, health, inference, interactions, jobs, keys, models
 from service.storage.blobs import BlobStore, make_blob_store
 from service.config import Settings, get_settings
@@ -41,7 +41,11 @@ def create_app(settings: Settings | None = None, db: Database | None = None, blo
     app.openapi = lambda: openapi(app)
     metrics.watch_jobs(app.state.db)
 
+    # outermost last: timing and headers see every answer; a key is checked before any body is read
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
+    app.add_middleware(BodyTimeout, timeout_s=settings.body_timeout_s)
+    app.add_middleware(AuthFirst, db=app.state.db, admin_key=settings.admin_key)
+    app.add_middleware(SecurityHeaders)
     app.add_middleware(RequestTimer, access_log=settings.access_log)
     return app
 

@@ -56,8 +56,11 @@ def require(*scopes: str):
     403 without the scope."""
 
     def check(request: Request, _: Annotated[HTTPAuthorizationCredentials | None, Security(bearer)]) -> Principal:
-        with request.app.state.db.read() as session:
-            principal = authenticate(session, request.headers.get("authorization"), request.app.state.settings.admin_key)
+        principal = getattr(request.state, "principal", None)  # found before the body was read (AuthFirst)
+        if principal is None:
+            with request.app.state.db.read() as session:
+                principal = authenticate(session, request.headers.get("authorization"),
+                                         request.app.state.settings.admin_key)
         return principal.require(*scopes)
 
     return Depends(check)

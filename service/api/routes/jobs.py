@@ -14,6 +14,7 @@ from service.api.deps import ReadSessionDep, SessionDep, SettingsDep, require
 from service.api.problems import AUTH, errors
 from service.api.schemas import JobAccepted, JobList, JobRead, StudyAccepted, StudyRead
 from service.errors import Conflict
+from service.keys import Principal
 from service.jobs import lifecycle as jobs
 from service.jobs import studies
 from service.jobs.presets import PAPER_TASKS
@@ -29,15 +30,18 @@ def _accepted(job) -> JSONResponse:
                         headers={"Location": f"/jobs/{job.id}"})
 
 
-@router.post("/jobs/train", status_code=202, dependencies=[require("train")], response_model=JobAccepted,
+TrainKey = Annotated[Principal, require("train")]
+
+
+@router.post("/jobs/train", status_code=202, response_model=JobAccepted,
              summary="Train a model on the stored interactions",
              description="Every field is optional: the preset gives the rest. 422 names the field, or the task "
                          "that has no records to learn from. Watch the job with GET /jobs/{id} or its events.",
-             responses=errors(*AUTH, 413, 422))
-def post_train(session: SessionDep, settings: SettingsDep,
+             responses=errors(*AUTH, 413, 422, 429))
+def post_train(session: SessionDep, settings: SettingsDep, key: TrainKey,
                body: Annotated[jobs.TrainJobIn, Body(openapi_examples={"cpu": {"value": TRAIN_EXAMPLE}})] = None):
     config = jobs.parse_train_config(session, body.model_dump(exclude_unset=True) if body else {})
-    return _accepted(jobs.start_job(session, settings, kind="train", config=config))
+    return _accepted(jobs.start_job(session, settings, kind="train", config=config, owner=key.owner))
 
 
 # the body is checked by service.jobs.studies (per variant, as POST /jobs/train checks it)
@@ -45,13 +49,14 @@ STUDY_BODY = {"requestBody": {"required": False, "content": {"application/json":
     "schema": {"$ref": "#/components/schemas/StudyJobIn"}}}}}
 
 
-@router.post("/jobs/study", status_code=202, dependencies=[require("train")], response_model=StudyAccepted,
+@router.post("/jobs/study", status_code=202, response_model=StudyAccepted,
              summary="Run the paper's comparison",
              description="One training job per variant (all tasks, identity only, auto-encoder, each 'except one "
                          "task') and seed, compiled into one table when the last ends (GET /studies/{id}/table).",
-             openapi_extra=STUDY_BODY, responses=errors(*AUTH, 413, 422))
-def post_study(session: SessionDep, settings: SettingsDep,
+             openapi_extra=STUDY_BODY, responses=errors(*AUTH, 413, 422, 429))
+def post_study(session: SessionDep, settings: SettingsDep, key: TrainKey,
                body: Annotated[dict[str, Any] | None, Body(include_in_schema=False)] = None):
+    jobs.check_queue_room(session, key.owner, settings.max_queued_jobs_per_key)
     study = studies.start_study(session, settings, body or {})
     return JSONResponse({"study_id": study.id, "jobs": study.jobs}, status_code=202,
                         headers={"Location": f"/studies/{study.id}"})
@@ -81,11 +86,12 @@ def get_study_table(session: ReadSessionDep, study_id: str, format: Annotated[st
     return PlainTextResponse(study.markdown, media_type="text/markdown")
 
 
-@router.post("/jobs/evaluate", status_code=202, dependencies=[require("train")], response_model=JobAccepted,
-             summary="Evaluate a trained model on the held-out objects", responses=errors(*AUTH, 404, 413, 422))
-def post_evaluate(session: SessionDep, settings: SettingsDep, body: jobs.EvaluateJobIn):
+@router.post("/jobs/evaluate", status_code=202, response_model=JobAccepted,
+             summary="Evaluate a trained model on the held-out objects", responses=errors(*AUTH, 404, 413, 422, 429))
+def post_evaluate(session: SessionDep, settings: SettingsDep, key: TrainKey, body: jobs.EvaluateJobIn):
     registry.get_model(session, body.model_id)
-    return _accepted(jobs.start_job(session, settings, kind="evaluate", config={"model_id": body.model_id}))
+    return _accepted(jobs.start_job(session, settings, kind="evaluate", config={"model_id": body.model_id},
+                                    owner=key.owner))
 
 
 @router.get("/jobs", dependencies=[require("train")], response_model=JobList,
@@ -113,7 +119,7 @@ def post_cancel(session: SessionDep, job_id: str):
                         "after an event id. The stream ends when the job has ended.",
             responses={200: {"description": "An event stream", "content": {"text/event-stream": {
                 "schema": {"type": "string"}}}}, **errors(*AUTH, 404)})
-async def get_events(request: Request, job_id: str, after: int = 0):
+async def get_events(request: Request, job_id: str, after: Annotated[int, Query(ge=0, le=2**63 - 1)] = 0):
     db = request.app.state.db
 
     def poll(cursor: int):
