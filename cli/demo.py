@@ -99,9 +99,15 @@ class Demo:
         with Progress(*columns, console=console) as bar:
             task = bar.add_task(label, total=1.0, losses="")
 
+            last_line = [0.0]
+
             def show(job: dict) -> None:
                 losses = " ".join(f"{k} {v:.3f}" for k, v in (job.get("losses") or {}).items())
                 bar.update(task, completed=job["progress"], losses=losses)
+                # a log file sees no bar: a plain progress line every 15 s instead
+                if not console.is_terminal and time.monotonic() - last_line[0] >= 15:
+                    last_line[0] = time.monotonic()
+                    console.print(f"{label}: {job['status']} {100 * job['progress']:.0f}% {losses}", soft_wrap=True)
 
             job = wait_job(c, job_id, on_poll=show)
         if job["status"] != SUCCEEDED:

@@ -44,7 +44,8 @@ def test_the_tour_runs(tmp_path):
     out = subprocess.run(["bash", "-c", script], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=1200)
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
     assert '"status":"created"' in out.stdout.replace(" ", "")
-    assert '"embeddings"' in out.stdout and '"neighbors"' in out.stdout and '"best"' in out.stdout
+    for answer in ('"embeddings"', '"neighbors"', '"best"'):
+        assert answer in out.stdout, (answer, out.stdout[-6000:])
     assert "Problem" not in out.stdout and '"status":4' not in out.stdout.replace(" ", "")  # no error answered
     assert (tmp_path / "overlay.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert any((tmp_path / "samples").iterdir())

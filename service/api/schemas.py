@@ -297,3 +297,19 @@ class KeyCreated(KeyRead):
 
 class KeyList(Read):
     items: list[KeyRead]
+
+
+class QuarantineRead(Read):
+    """A quarantined record: kept, but in no later training snapshot."""
+
+    id: str
+    quarantined_at: str | None
+    reason: str
+
+
+class DeletedRead(Read):
+    """A deleted record; `images` are the blobs it linked (`curiosity blobs sweep` removes unreferenced ones)."""
+
+    id: str
+    deleted: bool
+    images: list[str]

@@ -1,5 +1,6 @@
 """`curiosity demo` runs the whole loop and leaves a report (small counts, a short training)."""
 
+import re
 import subprocess
 import sys
 
@@ -19,6 +20,8 @@ def test_demo_runs_end_to_end(tmp_path):
                  "data:image/png;base64", "<polyline"):
         assert part in report
     assert "95% intervals resample objects" in out.stderr and "wall time" in out.stderr
+    # progress lines in a log, where no bar shows
+    assert re.search(r"training: (queued|running|succeeded) \d+%", out.stderr), out.stderr[-2000:]
     # a verdict in words for every baseline, whichever way it goes
     for baseline in ("random-init root", "colour histogram", "8x8 thumbnail"):
         assert any(w + " " + baseline in out.stderr for w in ("BEATS", "LOSES TO", "NOT distinguishable from")), baseline

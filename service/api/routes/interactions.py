@@ -12,7 +12,7 @@ from service.interactions import ingest as ingest_domain
 from service.interactions import curation, queries
 from service.api.deps import BlobsDep, ReadSessionDep, SessionDep, SettingsDep, StoreDep, require
 from service.api.problems import AUTH, errors
-from service.api.schemas import IngestAnswer, InteractionPage, InteractionRead, Stats
+from service.api.schemas import DeletedRead, IngestAnswer, InteractionPage, InteractionRead, QuarantineRead, Stats
 from service.errors import InvalidInput, UnsupportedMediaType
 from service.interactions.ingest import ImagePart, Submission
 
@@ -127,13 +127,15 @@ class QuarantineIn(BaseModel):
 
 
 @router.post("/interactions/{interaction_id}/quarantine", dependencies=[require("admin")],
-             summary="Keep a record out of every later training snapshot (admin)")
+             response_model=QuarantineRead, summary="Keep a record out of every later training snapshot (admin)",
+             responses=errors(*AUTH, 404, 422))
 def post_quarantine(session: SessionDep, interaction_id: str, body: QuarantineIn | None = None):
     return curation.quarantine(session, interaction_id, reason=(body or QuarantineIn()).reason)
 
 
-@router.delete("/interactions/{interaction_id}", dependencies=[require("admin")],
-               summary="Delete a record and its image links (admin); `curiosity blobs sweep` then removes its images")
+@router.delete("/interactions/{interaction_id}", dependencies=[require("admin")], response_model=DeletedRead,
+               summary="Remove a record and its image links (admin); `curiosity blobs sweep` then removes its images",
+               responses=errors(*AUTH, 404, 422))
 def delete_interaction(session: SessionDep, interaction_id: str):
     return curation.delete_record(session, interaction_id)
 

@@ -47,8 +47,11 @@ def test_no_answer_is_a_server_error(live, mode):
             start = time.monotonic()
             response = case.call(base_url=live.url, headers=AUTH, timeout=15)
             slow.append((time.monotonic() - start, case.operation.label, response.status_code))
+            # this server has no promoted model (no worker): inference answering that 503 is right
+            unpromoted = response.status_code == 503 and "no model is promoted" in response.text
+            checks = [response_schema_conformance] if unpromoted else [not_a_server_error, response_schema_conformance]
             try:
-                case.validate_response(response, checks=[not_a_server_error, response_schema_conformance])
+                case.validate_response(response, checks=checks)
             except Exception as e:  # noqa: BLE001  (collected: one report of every operation that fails)
                 failures.append(f"{case.operation.label}: {response.status_code} {str(e)[:300]}")
 
