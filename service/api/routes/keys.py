@@ -1,7 +1,9 @@
 """API keys over REST (admin scope): what `curiosity keys create|list|revoke --server URL` calls, so
 that keys are made by the server that checks them."""
 
-from fastapi import APIRouter
+from typing import Annotated
+
+from fastapi import APIRouter, Path
 
 from service import keys
 from service.api.deps import ReadSessionDep, SessionDep, require
@@ -26,5 +28,5 @@ def get_keys(session: ReadSessionDep):
 
 @router.delete("/keys/{key_id}", response_model=KeyRead, summary="Revoke a key: refused from the next request on",
                responses=errors(*AUTH, 404, 422))
-def delete_key(session: SessionDep, key_id: int):
+def delete_key(session: SessionDep, key_id: Annotated[int, Path(ge=1, le=2**63 - 1)]):  # what the database stores
     return keys.to_dict(keys.revoke_key(session, key_id=key_id))
