@@ -441,6 +441,13 @@ def models_promote(model_id: str, server: Server = SERVER, key: Key = "",
         answer = api.post(f"/models/{model_id}/promote")
         if answer["index_job_id"] and wait:
             _watch(api, answer["index_job_id"])
+        if wait:  # and until this API process serves it, its retrieval index loaded (/readyz says so)
+            from cli.polling import wait_until
+
+            def serving(checks: dict) -> bool:
+                return checks.get("model") == f"serving model {model_id}" and str(checks.get("retrieval")).startswith("ready")
+
+            wait_until(lambda: api.http.get("/readyz").json().get("checks", {}), serving, timeout=300, interval=0.5)
     typer.echo(f"model {model_id} promoted" + (f" (index job {answer['index_job_id']})" if answer["index_job_id"] else ""))
 
 
