@@ -93,13 +93,15 @@ class Counted(grpc.aio.ServerInterceptor):
                     metrics.GRPC_REQUESTS.labels(method, _code(context, error)).inc()
 
             return handler._replace(unary_unary=unary)
-        if handler.stream_stream is not None and inspect.isasyncgenfunction(handler.stream_stream):
-            inner_stream = handler.stream_stream
+        for kind in ("stream_stream", "unary_stream"):  # both answer with a stream: one wrapper
+            inner_stream = getattr(handler, kind)
+            if inner_stream is None or not inspect.isasyncgenfunction(inner_stream):
+                continue
 
-            async def stream(request_iterator, context):
+            async def stream(request_or_iterator, context, inner_stream=inner_stream):
                 error = None
                 try:
-                    async for response in inner_stream(request_iterator, context):
+                    async for response in inner_stream(request_or_iterator, context):
                         yield response
                 except BaseException as e:
                     error = e
@@ -107,20 +109,5 @@ class Counted(grpc.aio.ServerInterceptor):
                 finally:
                     metrics.GRPC_REQUESTS.labels(method, _code(context, error)).inc()
 
-            return handler._replace(stream_stream=stream)
-        if handler.unary_stream is not None and inspect.isasyncgenfunction(handler.unary_stream):
-            inner_us = handler.unary_stream
-
-            async def unary_stream(request, context):
-                error = None
-                try:
-                    async for response in inner_us(request, context):
-                        yield response
-                except BaseException as e:
-                    error = e
-                    raise
-                finally:
-                    metrics.GRPC_REQUESTS.labels(method, _code(context, error)).inc()
-
-            return handler._replace(unary_stream=unary_stream)
+            return handler._replace(**{kind: stream})
         return handler
