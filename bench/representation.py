@@ -41,6 +41,9 @@ VARIANTS = {  # name -> config overrides (tasks); "random" is the untrained netw
     "no_push": {"tasks": ["grasp", "poke", "identity"]},
     "no_poke": {"tasks": ["grasp", "push", "identity"]},
     "no_identity": {"tasks": ["grasp", "push", "poke"]},
+    # recipe variants: all tasks, one training choice changed (chosen on the validation objects)
+    "all_grasp_augment": {"tasks": ["grasp", "push", "poke", "identity"], "augment": ["identity", "grasp"]},
+    "all_identity_augment": {"tasks": ["grasp", "push", "poke", "identity"], "augment": ["identity"]},
 }
 
 
