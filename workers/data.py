@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, fields
 
+import cv2
 import numpy as np
 import torch
 
@@ -124,16 +125,25 @@ def augment(images: np.ndarray, rng: np.random.Generator, min_scale: float = 0.7
     return out
 
 
-def turn_grasps(patches: np.ndarray, bins: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """Grasp patches turned by a random multiple of 90 degrees and mirrored half the time, with the
+def turn_grasps(patches: np.ndarray, bins: np.ndarray, rng: np.random.Generator,
+                step_deg: int = 90) -> tuple[np.ndarray, np.ndarray]:
+    """Grasp patches turned by a random multiple of `step_deg` and mirrored half the time, with the
     angle label turned with them (the patch is centred on the grasp point, so the point stays):
-    a quarter turn counterclockwise adds 90 degrees (9 bins), a mirror image maps theta to 180 - theta."""
+    turning counterclockwise on screen by d degrees adds d / 10 bins, a mirror image maps theta to
+    180 - theta. Quarter turns are exact; other steps rotate about the patch centre and fill the
+    corners by reflection. A step of 10 (one bin) lets every grasp teach every angle bin."""
     out, new = np.empty_like(patches), bins.copy()
-    half = preprocess.ANGLE_BINS // 2
+    per_bin = 180 // preprocess.ANGLE_BINS
     for k in range(len(patches)):
-        turns, mirror = int(rng.integers(4)), bool(rng.random() < 0.5)
-        img = np.rot90(patches[k], turns)
-        b = (bins[k] + half * turns) % preprocess.ANGLE_BINS
+        deg, mirror = int(rng.integers(360 // step_deg)) * step_deg, bool(rng.random() < 0.5)
+        img = patches[k]
+        if deg % 90 == 0:
+            img = np.rot90(img, deg // 90)
+        else:
+            h, w = img.shape[:2]
+            m = cv2.getRotationMatrix2D(((w - 1) / 2, (h - 1) / 2), deg, 1.0)  # positive: counterclockwise
+            img = cv2.warpAffine(img, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT_101)
+        b = (bins[k] + deg // per_bin) % preprocess.ANGLE_BINS
         if mirror:
             img, b = img[:, ::-1], (-b) % preprocess.ANGLE_BINS
         out[k], new[k] = img, b
@@ -145,9 +155,10 @@ class Sampler:
     `augment_tasks`: tasks whose images are augmented (workers.data.augment)."""
 
     def __init__(self, data: TrainingData, stats: dict, batch_size: int, seed: int,
-                 augment_tasks: tuple[str, ...] = (), contrastive: bool = False):
+                 augment_tasks: tuple[str, ...] = (), contrastive: bool = False, grasp_turn_deg: int = 90):
         self.d, self.stats, self.bs = data, stats, batch_size
         self.augment_tasks, self.contrastive = tuple(augment_tasks), contrastive
+        self.grasp_turn_deg = grasp_turn_deg
         self.rng = np.random.default_rng(seed)
         self.ae = data.ae_images if data.ae_images is not None else None
         if data.identity_groups is not None and len(data.identity_groups):
@@ -166,7 +177,7 @@ class Sampler:
             i = self._idx(len(d.grasp_patches))
             patches, bins = d.grasp_patches[i], d.grasp_bins[i].astype(np.int64)
             if task in self.augment_tasks:
-                patches, bins = turn_grasps(patches, bins, self.rng)
+                patches, bins = turn_grasps(patches, bins, self.rng, self.grasp_turn_deg)
             return {"x": to_tensor(patches), "bin": torch.from_numpy(bins),
                     "success": torch.from_numpy(d.grasp_success[i].astype(np.int64))}
         if task == "push":

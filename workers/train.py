@@ -75,7 +75,8 @@ def task_loss(model: CuriousNet, task: str, batch: dict, cfg: dict) -> torch.Ten
 def make_sampler(data: TrainingData, stats: dict, cfg: dict) -> Sampler:
     """The config's batches: its augmentation, and all-positive identity batches for the contrastive loss."""
     return Sampler(data, stats, cfg["batch_size"], cfg["seed"], augment_tasks=tuple(cfg.get("augment", ())),
-                   contrastive=cfg.get("identity_loss", "cosine") == "contrastive")
+                   contrastive=cfg.get("identity_loss", "cosine") == "contrastive",
+                   grasp_turn_deg=cfg.get("grasp_turn_deg", 90))
 
 
 # ---------------------------------------------------------------- optimisers and checkpoints

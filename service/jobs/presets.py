@@ -32,6 +32,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "identity_loss": "cosine",  # the paper's cosine embedding loss; "contrastive": InfoNCE over the batch
         "identity_temperature": 0.1,  # of the contrastive variant
         "augment": [],  # tasks whose images are augmented in training (workers.data.augment)
+        "grasp_turn_deg": 90,  # augmented grasp patches turn by multiples of this (10: every angle bin)
         "ae_size": 32,  # auto-encoder baseline target: the image resized to ae_size^2
         # data
         "grasp_patch_px": 227,  # patch cropped around (u, v) in source pixels, resized to input_size
@@ -59,6 +60,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "identity_loss": "contrastive",
         "identity_temperature": 0.1,
         "augment": ["identity"],
+        "grasp_turn_deg": 90,
         "ae_size": 24,
         "grasp_patch_px": 107,
         "tasks": list(PAPER_TASKS),
@@ -104,6 +106,9 @@ def validate(cfg: dict[str, Any]) -> None:
     if bad:
         raise ValueError(f"augment: {bad} cannot be augmented (push actions are in the robot's frame); "
                          "choose from grasp, identity, poke, autoencoder")
+    if int(cfg["grasp_turn_deg"]) not in (10, 20, 30, 60, 90, 180):
+        raise ValueError("grasp_turn_deg: must turn the label by whole 10-degree bins and divide 360: "
+                         "one of 10, 20, 30, 60, 90, 180")
     for key in ("stage1_iters", "stage2_cycles"):
         if int(cfg[key]) < 0:
             raise ValueError(f"{key}: must be >= 0")

@@ -5,6 +5,7 @@ from types import SimpleNamespace
 
 import cv2
 import numpy as np
+import pytest
 
 from workers.data import Sampler, augment
 from workers.dataset import eval_data, is_validation, training_data
@@ -85,22 +86,27 @@ def _orientation_deg(img: np.ndarray) -> float:
     return float(np.degrees(0.5 * np.arctan2(2 * (x * y).mean(), (x * x).mean() - (y * y).mean())) % 180)
 
 
-def test_turned_grasp_patches_keep_their_angle_label_true():
+@pytest.mark.parametrize("step_deg", [90, 10])
+def test_turned_grasp_patches_keep_their_angle_label_true(step_deg):
     from workers.data import turn_grasps
 
     patches, bins = [], []
     for theta in (0, 30, 60, 100, 150):
         img = np.zeros((57, 57, 3), np.uint8)
         r = np.radians(theta)
-        cv2.line(img, (int(28 - 25 * np.cos(r)), int(28 + 25 * np.sin(r))),
-                 (int(28 + 25 * np.cos(r)), int(28 - 25 * np.sin(r))), (255, 255, 255), 3)
+        # inside the circle that turns never reflect into the corners (radius < 57 / 2 * (2 - sqrt 2))
+        cv2.line(img, (int(28 - 15 * np.cos(r)), int(28 + 15 * np.sin(r))),
+                 (int(28 + 15 * np.cos(r)), int(28 - 15 * np.sin(r))), (255, 255, 255), 3)
         patches.append(img)
         bins.append(theta // 10)
     patches, bins = np.stack(patches), np.array(bins)
-    assert [round(_orientation_deg(p)) % 180 for p in patches] == [0, 30, 60, 100, 150]
+    assert np.allclose([_orientation_deg(p) for p in patches], [0, 30, 60, 100, 150], atol=1.5)
     rng = np.random.default_rng(0)
-    for _ in range(4):
-        turned, new_bins = turn_grasps(patches, bins, rng)
+    seen = set()
+    for _ in range(8):
+        turned, new_bins = turn_grasps(patches, bins, rng, step_deg)
+        seen.update((new_bins - bins) % 18)
         for img, b in zip(turned, new_bins):
             d = abs(_orientation_deg(img) - 10 * b) % 180
             assert min(d, 180 - d) < 3, (b, _orientation_deg(img))
+    assert len(seen) > (2 if step_deg == 90 else 9)  # the label moves by every step the turns allow
