@@ -6,9 +6,6 @@ random-init and colour-histogram baselines; promote (the worker exports, verifie
 then call /retrieve and /graspmap as any client would. A results table at the end and an HTML
 report in the data directory. Every step goes through the public API."""
 
-import base64
-import html
-import json
 import secrets
 import sys
 import time
@@ -22,6 +19,7 @@ from rich.table import Table
 
 from cli.local import LocalService
 from cli.polling import wait_job
+from cli.report import FIGURES, METHODS, sig, with_interval, write_report
 from service.jobs.lifecycle import SUCCEEDED
 
 # a log file is as wide as a wide terminal: tables and verdicts are not cut at 80 columns
@@ -191,7 +189,8 @@ def run_demo(data_dir: Path, *, keep_serving: bool = False, port: int = 8000, gr
                 result = demo.query(c)
             events = c.get(f"/jobs/{job['id']}/events", timeout=60).text
         with demo.step("report"):
-            report = write_report(demo.data_dir / "report.html", stats, job, model, result, events, demo.timings)
+            report = write_report(demo.data_dir / "report.html", stats, job, model, result, events, demo.timings,
+                                  verdicts=verdict_lines(model["metrics"]), grasp=grasp_line(model["metrics"]))
         print_results(model, result, demo.timings, time.perf_counter() - started, report)
         ok = True
     except DemoFailed as e:
@@ -210,16 +209,6 @@ def run_demo(data_dir: Path, *, keep_serving: bool = False, port: int = 8000, gr
 
 
 # --- output ------------------------------------------------------------------------------------------
-
-METHODS = (("ours", "ours (all tasks)"), ("random_init", "random-init root"), ("colour_histogram", "colour histogram"),
-           ("thumbnail", "8x8 thumbnail"))
-FIGURES = (("instance", "recall@1", "inst R@1"), ("instance", "recall@5", "inst R@5"), ("instance", "mAP", "inst mAP"),
-           ("category", "recall@1", "cat R@1"), ("category", "mAP", "cat mAP"))
-
-
-def _with_interval(m: dict, level: str, metric: str) -> str:
-    lo, hi = m["intervals"][level][metric]
-    return f"{m[level][metric]:.3f} [{lo:.3f}, {hi:.3f}]"
 
 
 def verdict_lines(metrics: dict) -> list[str]:
@@ -256,7 +245,7 @@ def print_results(model: dict, result: dict, timings, total: float, report: Path
     for key, label in METHODS:
         m = metrics.get(key)
         if m:
-            table.add_row(label, *(_with_interval(m, lv, mt) for lv, mt, _ in FIGURES), _fmt(m["linear_probe_accuracy"]))
+            table.add_row(label, *(with_interval(m, lv, mt) for lv, mt, _ in FIGURES), sig(m["linear_probe_accuracy"]))
     console.print(table)
     for line in verdict_lines(metrics):
         console.print(line, soft_wrap=True)
@@ -276,86 +265,3 @@ def print_results(model: dict, result: dict, timings, total: float, report: Path
         times.add_row(name, f"{seconds:.1f}")
     console.print(times)
     console.print(f"report: {report}")
-
-
-def _fmt(value) -> str:
-    return "n/a" if value is None else f"{value:.3f}"
-
-
-def _img(data: bytes, width: int = 112) -> str:
-    return f'<img width="{width}" src="data:image/png;base64,{base64.b64encode(data).decode()}">'
-
-
-def _loss_svg(events: str) -> str:
-    series: dict[str, list[tuple[float, float]]] = {}
-    for block in events.replace("\r\n", "\n").split("\n\n"):  # SSE lines may end in CRLF
-        lines = dict(line.split(": ", 1) for line in block.splitlines() if ": " in line)
-        if lines.get("event") == "progress":
-            point = json.loads(lines["data"])
-            for task, value in point["losses"].items():
-                series.setdefault(task, []).append((point["progress"], value))
-    if not series:
-        return "<p>no loss points</p>"
-    top = max(v for pts in series.values() for _, v in pts) or 1.0
-    colours = ["#d62728", "#1f77b4", "#2ca02c", "#9467bd", "#ff7f0e"]
-    lines = []
-    for (task, pts), colour in zip(sorted(series.items()), colours):
-        path = " ".join(f"{40 + 560 * x:.1f},{220 - 200 * v / top:.1f}" for x, v in pts)
-        lines.append(f'<polyline fill="none" stroke="{colour}" stroke-width="1.5" points="{path}"/>'
-                     f'<text x="610" y="{30 + 16 * len(lines)}" fill="{colour}">{html.escape(task)}</text>')
-    return (f'<svg width="700" height="240" style="background:#fafafa"><line x1="40" y1="220" x2="600" y2="220" '
-            f'stroke="#999"/><line x1="40" y1="20" x2="40" y2="220" stroke="#999"/><text x="2" y="24">{top:.2f}</text>'
-            f'<text x="540" y="236">progress</text>{"".join(lines)}</svg>')
-
-
-def _recall_svg(metrics: dict) -> str:
-    bars, x = [], 50
-    for key, label in METHODS:
-        if key not in metrics:
-            continue
-        for i, k in enumerate((1, 5, 10, 20)):
-            value = metrics[key]["instance"][f"recall@{k}"]
-            bars.append(f'<rect x="{x + 22 * i}" y="{210 - 190 * value:.1f}" width="18" height="{190 * value:.1f}" '
-                        f'fill="{["#1f77b4", "#aec7e8", "#ff7f0e", "#ffbb78"][i]}"><title>{label} R@{k} {value:.3f}</title></rect>')
-        bars.append(f'<text x="{x}" y="228" font-size="12">{html.escape(label)}</text>')
-        x += 160
-    return f'<svg width="540" height="240" style="background:#fafafa">{"".join(bars)}</svg><p>bars: R@1, R@5, R@10, R@20</p>'
-
-
-def write_report(path: Path, stats, job, model, result, events: str, timings) -> Path:
-    metrics = model["metrics"]
-    rows = "".join(
-        f"<tr><td>{label}</td>" + "".join(f"<td>{_with_interval(metrics[key], lv, mt)}</td>" for lv, mt, _ in FIGURES)
-        + f"<td>{_fmt(metrics[key]['linear_probe_accuracy'])}</td></tr>"
-        for key, label in METHODS if key in metrics
-    )
-    ours = metrics.get("ours", {})
-    verdicts = "".join(f"<li>{html.escape(line)}</li>" for line in verdict_lines(metrics))
-    grasp = html.escape(grasp_line(metrics) or "no validation grasps")
-    grid = "".join(
-        f'<figure>{_img(result["thumbs"][n["sha256"]])}<figcaption>{html.escape(str(n["object_id"]))}<br>'
-        f'{n["score"]:.3f}</figcaption></figure>' for n in result["neighbors"]
-    )
-    best = result["graspmap"]["best"]
-    timing_rows = "".join(f"<tr><td>{html.escape(n)}</td><td>{s:.1f}</td></tr>" for n, s in timings)
-    page = f"""<!doctype html><html><head><meta charset="utf-8"><title>Curiosity demo report</title>
-<style>body{{font-family:sans-serif;max-width:980px;margin:2em auto}}table{{border-collapse:collapse}}
-td,th{{border:1px solid #ccc;padding:4px 8px;text-align:right}}figure{{display:inline-block;margin:4px;text-align:center}}</style>
-</head><body><h1>Curiosity demo</h1>
-<p>Records stored: {html.escape(json.dumps(stats["counts"]))}; training snapshot {html.escape(json.dumps(job["snapshot"].get("counts", {})))}.
-Model <code>{model["id"]}</code> (preset {model["preset"]}).</p>
-<h2>Training losses</h2>{_loss_svg(events)}
-<h2>Held-out objects: recall@k against the baselines</h2>
-<p>{ours.get("n_objects")} held-out objects, {ours.get("n_queries")} queries (every view against all other images);
-[low, high] = 95% interval resampling whole objects. The random-init root is the mean of several inits.</p>
-<table><tr><th>method</th>{"".join(f"<th>{f[2]}</th>" for f in FIGURES)}<th>linear probe</th></tr>{rows}</table>
-<h3>Does it beat the baselines? (paired differences on the same images)</h3><ul>{verdicts}</ul>
-<p>{grasp}</p>
-{_recall_svg(metrics)}
-<h2>Retrieval</h2><p>Query (held-out object {html.escape(str(result["query"]["object_id"]))}):</p>{_img(result["query_image"], 160)}
-<p>Nearest stored images (object, cosine):</p>{grid}
-<h2>Grasp map</h2><p>Best grasp u={best["u"]:.0f}, v={best["v"]:.0f}, theta={best["theta_deg"]:.0f}°, p={best["p"]:.2f}</p>
-{_img(result["overlay"], 320)}
-<h2>Wall time</h2><table>{timing_rows}</table></body></html>"""
-    path.write_text(page)
-    return path

@@ -7,6 +7,7 @@
 const KEY_STORE = "curiosity.key";
 const TERMINAL = new Set(["succeeded", "failed", "canceled"]);
 const KS = ["recall@1", "recall@5", "recall@10", "recall@20"];
+const TASKS = ["grasp", "push", "poke", "identity", "autoencoder"];
 
 // --- small helpers ---------------------------------------------------------------------------
 
@@ -27,12 +28,12 @@ function h(tag, attrs = {}, ...children) {
 }
 
 const short = id => (id ? String(id).slice(0, 8) : "");
-const pct = v => (typeof v === "number" && Number.isFinite(v) ? `${(v * 100).toFixed(1)}%` : "–");
-const num = v => (typeof v === "number" ? Charts.fmt(v) : v === undefined || v === null ? "–" : String(v));
-const when = s => (s ? new Date(s).toLocaleString() : "–");
+const pct = v => Format.pct(v);
+const num = v => (typeof v === "number" ? Format.sig(v) : v === undefined || v === null ? Format.MISSING : String(v));
+const when = s => (s ? new Date(s).toLocaleString() : Format.MISSING);
 const label = name => name.replace(/_/g, " ");
 function bytes(n) {
-  if (typeof n !== "number") return "–";
+  if (typeof n !== "number") return Format.MISSING;
   const u = ["B", "KiB", "MiB", "GiB"];
   let i = 0;
   while (n >= 1024 && i < u.length - 1) { n /= 1024; i++; }
@@ -172,7 +173,8 @@ pages.overview = {
     cards.replaceChildren(card("total", stats.total, "total"),
       ...Object.entries(stats.counts).map(([kind, n]) => card(kind, n)), card("images", stats.blobs, "images"));
     const robots = Object.entries(stats.robots).sort((a, b) => b[1] - a[1]);
-    if (robots.length) Charts.groupedBars($("#robots-chart"), robots.slice(0, 12).map(([r, n]) => ({ label: r, values: { records: n } })), ["records"]);
+    if (robots.length) Charts.groupedBars($("#robots-chart"), robots.slice(0, 12).map(([r, n]) => ({ label: r, values: { records: n } })), ["records"],
+      { ylabel: "records", xlabel: "robot", valueText: String, title: "records per robot" });
     else $("#robots-chart").replaceChildren(h("p", { class: "muted", text: "No records yet." }));
     const objects = Object.entries(stats.objects).sort((a, b) => b[1] - a[1]);
     $("#objects-note").textContent = `${objects.length} objects`;
@@ -202,7 +204,8 @@ pages.overview = {
     const counted = [...perDay.values()].reduce((a, r) => a + Object.values(r).reduce((x, y) => x + y, 0), 0);
     $("#timeline-note").textContent = counted < total ? `(first ${counted} of ${total} records)` : "";
     const days = [...perDay.keys()].sort();
-    if (days.length) Charts.stackedBars($("#timeline-chart"), days.map(d => ({ label: d, parts: perDay.get(d) })), ["grasp", "push", "poke", "views"]);
+    if (days.length) Charts.stackedBars($("#timeline-chart"), days.map(d => ({ label: d, parts: perDay.get(d) })), ["grasp", "push", "poke", "views"],
+      { ylabel: "records", xlabel: "day captured (UTC)", title: "records per day and kind" });
     else $("#timeline-chart").replaceChildren(h("p", { class: "muted", text: "No records yet." }));
     // sample images: the latest records read, one image each
     const samples = items.slice(-12).reverse().filter(it => it.images && it.images.length);
@@ -252,9 +255,9 @@ const jobsPage = {
       h("td", { text: (job.config && job.config.name) || job.kind }),
       h("td", {}, h("span", { class: `badge ${job.status}`, text: job.status })),
       h("td", {}, h("progress", { max: 1, value: job.progress || 0 }), h("span", { class: "mono small", text: ` ${Math.round((job.progress || 0) * 100)}%` })),
-      h("td", { class: "small", text: latest || "–" }),
+      h("td", { class: "small", text: latest || Format.MISSING }),
       h("td", { class: "small", text: when(job.created_at) }),
-      h("td", {}, job.model_id ? h("a", { href: `#models/${job.model_id}`, class: "mono", onclick: ev => ev.stopPropagation(), text: short(job.model_id) }) : "–"),
+      h("td", {}, job.model_id ? h("a", { href: `#models/${job.model_id}`, class: "mono", onclick: ev => ev.stopPropagation(), text: short(job.model_id) }) : Format.MISSING),
       h("td", {}, cancel));
   },
 
@@ -392,19 +395,19 @@ const jobsPage = {
   },
 
   renderLosses() {
+    // one chart, one line per task (each task keeps its colour), log-scaled when losses span a decade
     const box = $("#loss-charts");
     const tasks = Object.keys(this.losses);
     if (!tasks.length) return;
-    const order = ["grasp", "push", "poke", "identity", "autoencoder"];
-    tasks.sort((a, b) => (order.indexOf(a) + 99) % 99 - (order.indexOf(b) + 99) % 99);
-    box.replaceChildren(...tasks.map((task, i) => {
-      const div = h("div", { class: "loss-chart", dataset: { task, points: String(this.losses[task].length) } });
-      Charts.lineChart(div, this.losses[task], {
-        title: `${task} loss`, xmin: 0, xmax: 1, xlabel: "training progress", colour: Charts.PALETTE[order.indexOf(task) >= 0 ? order.indexOf(task) : i],
-        marks: this.stage2At !== null ? [{ x: this.stage2At, label: "stage 2" }] : [],
-      });
-      return div;
-    }));
+    const rank = t => (TASKS.includes(t) ? TASKS.indexOf(t) : TASKS.length);
+    tasks.sort((a, b) => rank(a) - rank(b) || a.localeCompare(b));
+    const div = h("div", { class: "loss-chart", dataset: { tasks: tasks.join(" ") } });
+    box.replaceChildren(div);
+    Charts.lossChart(div, Object.fromEntries(tasks.map(t => [t, this.losses[t]])), {
+      title: "training loss per task", xlabel: "training progress (share of all iterations: stage 1, then stage 2)",
+      colours: Object.fromEntries(tasks.map(t => [t, Charts.PALETTE[rank(t) % Charts.PALETTE.length]])),
+      marks: this.stage2At !== null ? [{ x: this.stage2At, label: "stage 2" }] : [],
+    });
   },
 };
 pages.jobs = jobsPage;
@@ -470,15 +473,18 @@ const modelsPage = {
     const body = $("#models-table tbody");
     body.replaceChildren(...this.items.map(m => {
       const ours = (m.metrics || {}).ours || {};
+      const evaluated = !!(m.metrics || {}).ours;
+      const figure = (v, key) => h("td", { text: pct(v), title: Format.finite(v) ? undefined
+        : evaluated ? Format.why(key) : "not evaluated: the job ran without held-out objects or with evaluate off" });
       return h("tr", { class: `clickable${m.id === this.selected ? " selected" : ""}`, dataset: { modelId: m.id },
                        onclick: () => { location.hash = `#models/${m.id}`; } },
         h("td", { class: "mono", text: short(m.id) }),
-        h("td", { text: m.name || "–" }),
-        h("td", { text: m.preset || "–" }),
+        h("td", { text: m.name || Format.MISSING }),
+        h("td", { text: m.preset || Format.MISSING }),
         h("td", { class: "small", text: when(m.created_at) }),
-        h("td", { text: pct((ours.instance || {})["recall@1"]) }),
-        h("td", { text: pct((ours.category || {})["recall@1"]) }),
-        h("td", { text: pct(ours.linear_probe_accuracy) }),
+        figure((ours.instance || {})["recall@1"], "instance recall@1"),
+        figure((ours.category || {})["recall@1"], "category recall@1"),
+        figure(ours.linear_probe_accuracy, "linear_probe_accuracy"),
         h("td", {}, m.promoted ? h("span", { class: "badge succeeded", text: "promoted" }) : ""),
         h("td", {}, h("a", { href: `#analysis/${m.id}`, class: "small", onclick: ev => ev.stopPropagation(), text: "analysis" })));
     }));
@@ -518,10 +524,15 @@ const modelsPage = {
     const levelCols = [...KS, "mAP"];
     const cols = [...levelCols.map(k => ["instance", k]), ...levelCols.map(k => ["category", k]), ["linear_probe_accuracy"]];
     const value = (m, c) => (c.length === 1 ? metrics[m][c[0]] : (metrics[m][c[0]] || {})[c[1]]);
-    const interval = (m, c) => {
+    const intervalOf = (m, c) => {
       const iv = metrics[m].intervals || {};
       const r = c.length === 1 ? iv[c[0]] : (iv[c[0]] || {})[c[1]];
-      return Array.isArray(r) && r.every(x => typeof x === "number") ? `95% interval ${pct(r[0])} to ${pct(r[1])}` : "";
+      return Array.isArray(r) && r.every(Format.finite) ? r : null;
+    };
+    const interval = (m, c) => {
+      if (!Format.finite(value(m, c))) return Format.why(c.join(" "));
+      const r = intervalOf(m, c);
+      return r ? `95% interval ${pct(r[0])} to ${pct(r[1])}` : "";
     };
     const best = cols.map(c => Math.max(...methods.map(m => (typeof value(m, c) === "number" ? value(m, c) : -Infinity))));
     const ours = metrics.ours || {};
@@ -540,8 +551,10 @@ const modelsPage = {
     box.replaceChildren(table, note, this.verdicts(metrics));
     for (const level of ["instance", "category"]) {
       Charts.groupedBars($(`#chart-${level}`), KS.map(k => ({ label: k.replace("recall", "R"),
-        values: Object.fromEntries(methods.map(m => [label(m), (metrics[m][level] || {})[k]])) })),
-        methods.map(label), { percent: true, max: 1 });
+        values: Object.fromEntries(methods.map(m => [label(m), (metrics[m][level] || {})[k]])),
+        intervals: Object.fromEntries(methods.map(m => [label(m), intervalOf(m, [level, k])])) })),
+        methods.map(label), { percent: true, max: 1, ylabel: `${level} recall@k (%)`, title: `${level} recall@k against the baselines`,
+                              xlabel: "k (bars: value in %, whiskers: 95% interval over objects)" });
     }
   },
 
@@ -575,7 +588,9 @@ const modelsPage = {
       h("h3", { text: `Study ${short(study.id)}: the paper's Table 3 on this data` }),
       h("table", { class: "table small", id: "study-table" },
         h("thead", {}, h("tr", {}, ...cols.map(c => h("th", { text: label(c) })))),
-        h("tbody", {}, ...study.rows.map(r => h("tr", {}, ...cols.map(c => h("td", { text: r[c] == null ? "–" : String(r[c]) })))))),
+        h("tbody", {}, ...study.rows.map(r => h("tr", {}, ...cols.map(c => r[c] == null
+          ? h("td", { class: "missing", text: Format.MISSING, title: Format.why(c === "linear_probe" ? "linear_probe_accuracy" : c) })
+          : h("td", { text: typeof r[c] === "number" ? num(r[c]) : String(r[c]) })))))),
       h("ul", { id: "study-comparisons", class: "small" }, ...(study.comparisons || []).map(c => h("li", { text: c }))));
   },
 
@@ -594,11 +609,15 @@ const modelsPage = {
   },
 
   renderHeads(metrics) {
+    // every figure with its unit and sensible digits; a missing one is "—" with the reason as its title
     const heads = metrics.validation_heads || (metrics.ours || {}).heads || {};
-    const entries = Object.entries(heads);
-    $("#model-heads").replaceChildren(entries.length ? h("table", { class: "table small" }, h("tbody", {},
-      ...entries.map(([k, v]) => h("tr", {}, h("th", { text: label(k) }),
-        h("td", { class: "mono", text: Array.isArray(v) ? v.map(num).join(", ") : k.includes("accuracy") || k.includes("baseline") ? pct(v) : num(v) })))))
+    const entries = [...Object.entries(heads), ...Object.entries(metrics.validation_retrieval || {}).map(([k, v]) => [`validation_${k}`, v])];
+    $("#model-heads").replaceChildren(entries.length ? h("table", { class: "table small", id: "heads-table" }, h("tbody", {},
+      ...entries.map(([k, v]) => {
+        const f = Format.head(k, v);
+        return h("tr", { dataset: { figure: k } }, h("th", { text: label(k) }),
+          h("td", { class: f.text === Format.MISSING ? "mono missing" : "mono", title: f.title || undefined, text: f.text }));
+      })))
       : h("p", { class: "muted", text: "No validation figures." }));
   },
 
@@ -669,18 +688,22 @@ pages.try = {
       errors.push(["Retrieving", retrieved.reason]);
     }
     if (overlay.status === "fulfilled") {
-      $("#try-overlay").replaceChildren(h("img", { src: URL.createObjectURL(overlay.value), alt: "graspmap overlay", id: "try-overlay-img" }));
+      $("#try-overlay").replaceChildren(h("img", { src: URL.createObjectURL(overlay.value), alt: "graspmap overlay", id: "try-overlay-img" }),
+        h("p", { class: "muted small", id: "try-overlay-key", text: "Colour: the probability that a grasp at the best angle succeeds " +
+          "there (the colour bar's scale, 0 to 1). Hatched grey inside the frame's border: the margin the map does not cover " +
+          "(a grasp centred there would need pixels outside the image)." }));
     } else {
       $("#try-overlay").replaceChildren(h("p", { class: "error-text", text: overlay.reason.message }));
       errors.push(["The grasp map overlay", overlay.reason]);
     }
     if (map.status === "fulfilled") {
       const b = map.value.best;
-      $("#try-best").textContent = `Best grasp: u = ${b.u}, v = ${b.v}, θ = ${b.theta_deg}°, p = ${b.p.toFixed(3)}` +
-        `  (map ${map.value.shape ? map.value.shape.join("×") : "?"}, stride ${map.value.stride} px)`;
+      const px = v => `${Number(v).toFixed(1)} px`;
+      $("#try-best").textContent = `Best grasp: u = ${px(b.u)}, v = ${px(b.v)}, θ = ${b.theta_deg}°, p = ${b.p.toFixed(3)}` +
+        `  (map ${map.value.shape ? map.value.shape.join("×") : "?"}, stride ${Format.sig(map.value.stride)} px)`;
       $("#try-top").hidden = !(map.value.top || []).length;
       $("#try-top tbody").replaceChildren(...(map.value.top || []).slice(0, 5).map((t, i) =>
-        h("tr", {}, h("td", { text: String(i + 1) }), h("td", { text: String(t.u) }), h("td", { text: String(t.v) }),
+        h("tr", {}, h("td", { text: String(i + 1) }), h("td", { text: t.u.toFixed(1) }), h("td", { text: t.v.toFixed(1) }),
           h("td", { text: `${t.theta_deg}°` }), h("td", { text: t.p.toFixed(3) }))));
     } else {
       errors.push(["Mapping grasps", map.reason]);

@@ -111,7 +111,9 @@ async def post_retrieve(
              summary="An image -> its 18-angle graspability map and the best grasps",
              description="`probabilities` is flat, row-major over `shape` [angles, rows, cols] (as on gRPC); cell "
                          "(i, j) is the pixel (offset + stride * j, offset + stride * i). `format=png`: the best "
-                         "angle's map drawn over the image, with the best grasp.",
+                         "angle's map drawn over the image, with the best grasp, a colour bar (0 to 1) and the "
+                         "margin the map does not cover hatched; small images are drawn at an integer multiple of "
+                         "their size.",
              openapi_extra=_images_body(many=False),
              responses={200: {"content": {"image/png": {"schema": {"type": "string", "format": "binary"}}},
                               "description": "The map (JSON), or the overlay (format=png)"},

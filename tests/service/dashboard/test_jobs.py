@@ -31,7 +31,7 @@ def test_start_a_job_from_the_form_and_watch_it(page, server, api):
     assert sorted(job["config"]["tasks"]) == ["grasp", "identity", "poke", "push"] and job["config"]["evaluate"] is True
 
     # a loss curve appears while it runs (stage 1 trains the grasp task alone)
-    page.wait_for_selector(".loss-chart[data-task=grasp] polyline", timeout=120_000)
+    page.wait_for_selector(".loss-chart polyline[data-task=grasp]", timeout=120_000)
     shot(page, "jobs-running")
     page.wait_for_selector("#job-detail-status.succeeded", timeout=150_000)
     page.wait_for_function("document.querySelector('#job-detail-progress').value === 1")
@@ -39,13 +39,31 @@ def test_start_a_job_from_the_form_and_watch_it(page, server, api):
     assert seen[0] == 0 and seen[-1] == 1 and seen == sorted(seen), seen
     assert any(0 < v < 1 for v in seen), f"the bar jumped from 0 to 1: {seen}"
 
-    # every task has its curve, with as many points as the events it got
-    for task in ("grasp", "push", "poke", "identity"):
-        chart = page.locator(f".loss-chart[data-task={task}]")
-        assert chart.count() == 1, task
-        assert int(chart.get_attribute("data-points")) >= 1
-    assert int(page.get_attribute(".loss-chart[data-task=grasp]", "data-points")) >= 2
-    assert page.locator(".loss-chart[data-task=grasp] polyline").get_attribute("points").count(",") >= 2
+    # one chart, every task its line (with as many points as the events it got) and its legend entry
+    tasks = ("grasp", "push", "poke", "identity")
+    assert page.locator(".loss-chart svg").count() == 1 and page.locator(".loss-chart svg").is_visible()
+    for task in tasks:
+        line = page.locator(f".loss-chart polyline[data-task={task}]")
+        assert line.count() == 1, task
+        assert int(line.get_attribute("data-points")) >= 1
+    assert int(page.get_attribute(".loss-chart polyline[data-task=grasp]", "data-points")) >= 2
+    assert page.locator(".loss-chart polyline[data-task=grasp]").get_attribute("points").count(",") >= 2
+    assert page.locator(".loss-chart polyline[data-task=grasp]").is_visible()
+    legend = page.eval_on_selector_all(".loss-chart .legend-entry", "gs => gs.map(g => g.dataset.name)")
+    assert legend == list(tasks)
+    # labelled axes with values on their ticks; the loss axis logarithmic exactly when it says so
+    scale = page.get_attribute(".loss-chart svg", "data-scale")
+    y_label = page.inner_text(".loss-chart .y-label")
+    assert y_label == ("loss (log scale)" if scale == "log" else "loss")
+    assert page.inner_text(".loss-chart .x-label").startswith("training progress")
+    assert page.eval_on_selector_all(".loss-chart .x-tick", "ns => ns.map(n => n.textContent)") == ["0%", "25%", "50%", "75%", "100%"]
+    ticks = page.eval_on_selector_all(".loss-chart .y-tick", "ns => ns.map(n => Number(n.dataset.value))")
+    assert len(ticks) >= 3 and ticks == sorted(ticks)
+    losses = [v for pts in page.evaluate("jobsPage.losses").values() for _, v in pts]
+    assert ticks[0] <= min(losses) and max(losses) <= ticks[-1]  # the axis covers every loss drawn
+    if scale == "log":
+        assert max(losses) / min(losses) >= 10
+    assert page.locator(".loss-chart .y-tick").first.is_visible()
     job = api.get(f"/jobs/{job_id}", headers=AUTH).json()
     assert page.inner_text("#job-detail-model-link") == job["model_id"]
     row = page.locator(f"#jobs-table tr[data-job-id='{job_id}'][data-status=succeeded]")
@@ -76,7 +94,7 @@ def test_cancel_a_running_job(page, server, api):
     page.uncheck("#train-form input[name=evaluate]")
     page.click("#train-submit")
     page.wait_for_selector("#job-detail-status.running", timeout=60_000)
-    page.wait_for_selector(".loss-chart[data-task=grasp]", timeout=60_000)
+    page.wait_for_selector(".loss-chart polyline[data-task=grasp]", timeout=60_000)
     job_id = page.inner_text("#job-detail-id").strip()
     page.click("#job-detail-cancel")
     page.wait_for_selector("#job-detail-status.canceled", timeout=60_000)

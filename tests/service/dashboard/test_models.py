@@ -1,6 +1,8 @@
 """Models, try-it and analysis pages in a real browser, over one trained model: its tables and
 charts, promotion, retrieval thumbnails and the grasp-map overlay, and its unit grids."""
 
+import math
+import re
 import time
 
 import pytest
@@ -55,7 +57,9 @@ def test_models_page_shows_the_tables_and_charts_and_promotes(page, server, api,
     lo, hi = metrics["ours"]["intervals"]["instance"]["recall@1"]
     assert ours.nth(0).get_attribute("title") == f"95% interval {lo * 100:.1f}% to {hi * 100:.1f}%"
     probe = metrics["ours"]["linear_probe_accuracy"]
-    assert ours.nth(10).inner_text() == ("–" if probe is None else f"{probe * 100:.1f}%")
+    assert ours.nth(10).inner_text() == ("—" if probe is None else f"{probe * 100:.1f}%")
+    if probe is None:  # a dash that says why
+        assert "no linear probe" in ours.nth(10).get_attribute("title")
     # the comparisons in words, one per baseline and headline figure, whichever way they go
     verdicts = page.locator("#model-verdicts li")
     assert verdicts.count() == 3 * len(metrics["comparisons"])
@@ -64,9 +68,41 @@ def test_models_page_shows_the_tables_and_charts_and_promotes(page, server, api,
     assert item.get_attribute("data-verdict") == first["verdict"]
     assert item.inner_text().startswith("ours " + {"beats": "beats", "loses": "loses to",
                                                    "inside the noise": "is not distinguishable from"}[first["verdict"]])
-    # recall@k against the baselines as bar charts: 4 k values x each method
+    # recall@k against the baselines as bar charts: 4 k values x each method, each bar with its value
+    # printed above it and its 95% interval as a whisker, labelled axes, a legend of the methods
+    names = [m.replace("_", " ") for m in methods]
     for level in ("instance", "category"):
-        assert page.locator(f"#chart-{level} rect.bar").count() == 4 * len(methods)
+        chart = f"#chart-{level}"
+        assert page.locator(f"{chart} svg").is_visible()
+        assert page.locator(f"{chart} rect.bar").count() == 4 * len(methods)
+        assert page.inner_text(f"{chart} .y-label") == f"{level} recall@k (%)"
+        assert page.inner_text(f"{chart} .x-label").startswith("k ")
+        ticks = page.eval_on_selector_all(f"{chart} .y-tick", "ns => ns.map(n => n.textContent)")
+        assert ticks == ["0%", "20%", "40%", "60%", "80%", "100%"]
+        assert page.eval_on_selector_all(f"{chart} .x-tick", "ns => ns.map(n => n.textContent)") == ["R@1", "R@5", "R@10", "R@20"]
+        assert page.eval_on_selector_all(f"{chart} .legend-entry", "gs => gs.map(g => g.dataset.name)") == names
+        for m, name in zip(methods, names):
+            for k in (1, 5, 10, 20):
+                sel = f"[data-series='{name}'][data-group='R@{k}']"
+                value = metrics[m][level][f"recall@{k}"]
+                assert page.inner_text(f"{chart} text.value{sel}") == str(math.floor(value * 100 + 0.5))
+                lo, hi = metrics[m]["intervals"][level][f"recall@{k}"]
+                whisker = page.locator(f"{chart} path.errorbar{sel}")
+                assert whisker.count() == 1
+                assert float(whisker.get_attribute("data-low")) == pytest.approx(lo)
+                assert float(whisker.get_attribute("data-high")) == pytest.approx(hi)
+        assert page.locator(f"{chart} text.value").first.is_visible()
+    # the heads' figures with their units and sensible digits, no raw floats
+    heads = metrics.get("validation_heads", {})
+    if heads.get("push_rmse"):
+        parts = page.inner_text("#heads-table tr[data-figure=push_rmse] td").split(", ")
+        assert len(parts) == 5 and all(re.fullmatch(r"[xyz] (start|final|height) -?[\d.]+(e-?\d+)? (mm|m)", p) for p in parts), parts
+    for key, value in heads.items():
+        cell = page.locator(f"#heads-table tr[data-figure={key}] td")
+        if value is None:
+            assert cell.inner_text() == "—" and cell.get_attribute("title"), key
+        elif isinstance(value, float):
+            assert repr(value) not in cell.inner_text(), key
     # the verification figures, each within the export tolerance
     verification = page.inner_text("#verification-table")
     for figure in ("embed ort vs torch", "grasp ort vs torch", "grasp dense vs patches"):
@@ -101,10 +137,14 @@ def test_try_it_shows_neighbours_and_the_grasp_overlay(page, server, api, served
     assert shas == [n["sha256"] for n in expected["neighbors"]] and 1 <= len(shas) <= 6
     scores = page.eval_on_selector_all("#try-neighbors figure", "fs => fs.map(f => Number(f.dataset.score))")
     assert scores == sorted(scores, reverse=True)
-    assert page.eval_on_selector("#try-overlay-img", "i => i.complete && i.naturalWidth") > 0
+    # the overlay: drawn at least at twice the query's 160 px, with its colour bar beside the image
+    size = page.eval_on_selector("#try-overlay-img", "i => i.complete && [i.naturalWidth, i.naturalHeight]")
+    assert size[1] == 2 * 160 and size[0] > 2 * 160, size
+    assert page.locator("#try-overlay-img").is_visible()
+    assert "colour bar" in page.inner_text("#try-overlay-key") and "not cover" in page.inner_text("#try-overlay-key")
     best = page.inner_text("#try-best")
     b = grasp["best"]
-    assert f"u = {b['u']:g}, v = {b['v']:g}, θ = {b['theta_deg']:g}°, p = {b['p']:.3f}" in best
+    assert f"u = {b['u']:.1f} px, v = {b['v']:.1f} px, θ = {b['theta_deg']:g}°, p = {b['p']:.3f}" in best
     assert served[:8] in page.inner_text("#try-model")
     shot(page, "try-it")
 

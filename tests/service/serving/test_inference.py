@@ -155,7 +155,8 @@ def test_graspmap_json_and_overlay(served):
     r = c.post("/graspmap?format=png", files=images(scene), headers=AUTH)
     assert r.status_code == 200 and r.headers["content-type"] == "image/png"
     overlay = cv2.imdecode(np.frombuffer(r.content, np.uint8), cv2.IMREAD_COLOR)
-    assert overlay.shape == (240, 240, 3)
+    # drawn at twice its size (the short side at least overlay.MIN_SIDE), its colour bar beside it
+    assert overlay.shape[0] == 480 and overlay.shape[1] > 480 and overlay.shape[2] == 3
 
 
 @pytest.mark.parametrize("call,word", [
