@@ -173,7 +173,7 @@ def el(tag: str, attrs: dict, text: str | None = None, children: str = "") -> st
     return f"<{tag}{a}>{inner}</{tag}>"
 
 
-STYLE = ("<style>.tick{font-size:11px;fill:#4b5563}.axis-label{font-size:12px;fill:#1f2937}"
+STYLE = ("<style>text{font-family:sans-serif}.tick{font-size:11px;fill:#4b5563}.axis-label{font-size:12px;fill:#1f2937}"
          ".legend{font-size:12px;fill:#1f2937}.value{font-size:10px;fill:#1f2937}.grid{stroke:#e5e7eb}"
          ".frame{stroke:#6b7280;fill:none}.mark{stroke:#9ca3af;stroke-dasharray:4 3}.errorbar{stroke:#111827}"
          ".title{font-size:13px;font-weight:600;fill:#1f2937}</style>")

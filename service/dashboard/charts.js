@@ -176,7 +176,7 @@ const Charts = (() => {
   /* series: {name: [[x, y], ...] in x order}, x in [0, 1] (training progress). One line per name,
      a legend, the y axis logarithmic when the values span a decade (opts.log forces either way). */
   function lossChart(el, series, opts = {}) {
-    const W = opts.width || 640, H = opts.height || 290, L = 58, R = 12, T = 32, B = 42;
+    const W = opts.width || 640, H = opts.height || 290, L = 58, R = 20, T = 32, B = 42;
     const names = Object.keys(series);
     const all = names.flatMap(n => series[n].map(p => p[1])).filter(Number.isFinite);
     const ys = axis(all, H - B, T, { log: opts.log });
