@@ -35,7 +35,8 @@ def texts(pg, selector: str) -> list[str]:
 
 def y_ticks(pg) -> dict[str, float]:
     """tick label -> the y of its grid line."""
-    return dict(pg.eval_on_selector_all("#c text.y-tick", "ns => ns.map(n => [n.textContent, Number(n.getAttribute('y')) - 3.5])"))
+    return dict(pg.eval_on_selector_all("#c text.y-tick",
+                                        "ns => ns.map(n => [n.textContent, Number(n.getAttribute('y')) - 3.5])"))
 
 
 def test_loss_chart_is_one_chart_with_a_line_per_task_on_a_log_axis(blank):

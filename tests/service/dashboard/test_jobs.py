@@ -56,7 +56,8 @@ def test_start_a_job_from_the_form_and_watch_it(page, server, api):
     y_label = page.inner_text(".loss-chart .y-label")
     assert y_label == ("loss (log scale)" if scale == "log" else "loss")
     assert page.inner_text(".loss-chart .x-label").startswith("training progress")
-    assert page.eval_on_selector_all(".loss-chart .x-tick", "ns => ns.map(n => n.textContent)") == ["0%", "25%", "50%", "75%", "100%"]
+    x_ticks = page.eval_on_selector_all(".loss-chart .x-tick", "ns => ns.map(n => n.textContent)")
+    assert x_ticks == ["0%", "25%", "50%", "75%", "100%"]
     ticks = page.eval_on_selector_all(".loss-chart .y-tick", "ns => ns.map(n => Number(n.dataset.value))")
     assert len(ticks) >= 3 and ticks == sorted(ticks)
     losses = [v for pts in page.evaluate("jobsPage.losses").values() for _, v in pts]

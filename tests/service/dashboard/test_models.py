@@ -79,7 +79,8 @@ def test_models_page_shows_the_tables_and_charts_and_promotes(page, server, api,
         assert page.inner_text(f"{chart} .x-label").startswith("k ")
         ticks = page.eval_on_selector_all(f"{chart} .y-tick", "ns => ns.map(n => n.textContent)")
         assert ticks == ["0%", "20%", "40%", "60%", "80%", "100%"]
-        assert page.eval_on_selector_all(f"{chart} .x-tick", "ns => ns.map(n => n.textContent)") == ["R@1", "R@5", "R@10", "R@20"]
+        x_ticks = page.eval_on_selector_all(f"{chart} .x-tick", "ns => ns.map(n => n.textContent)")
+        assert x_ticks == ["R@1", "R@5", "R@10", "R@20"]
         assert page.eval_on_selector_all(f"{chart} .legend-entry", "gs => gs.map(g => g.dataset.name)") == names
         for m, name in zip(methods, names):
             for k in (1, 5, 10, 20):
@@ -96,7 +97,8 @@ def test_models_page_shows_the_tables_and_charts_and_promotes(page, server, api,
     heads = metrics.get("validation_heads", {})
     if heads.get("push_rmse"):
         parts = page.inner_text("#heads-table tr[data-figure=push_rmse] td").split(", ")
-        assert len(parts) == 5 and all(re.fullmatch(r"[xyz] (start|final|height) -?[\d.]+(e-?\d+)? (mm|m)", p) for p in parts), parts
+        figure = r"[xyz] (start|final|height) -?[\d.]+(e-?\d+)? (mm|m)"  # a coordinate, 3 figures, its unit
+        assert len(parts) == 5 and all(re.fullmatch(figure, p) for p in parts), parts
     for key, value in heads.items():
         cell = page.locator(f"#heads-table tr[data-figure={key}] td")
         if value is None:

@@ -69,7 +69,7 @@ def test_the_colour_bar_has_its_tick_labels_drawn(drawn):
     x0, y0, x1, y1 = legend.bar
     ys = [origin[1] for _, _, origin in legend.ticks]
     assert ys == sorted(ys, reverse=True) and ys[0] > ys[-1] + 100  # 0 at the bottom, 1 at the top
-    for p, label, (x, y) in legend.ticks:
+    for _, label, (x, y) in legend.ticks:
         (tw, th), base = cv2.getTextSize(label, overlay.FONT, legend.font_scale, legend.thickness)
         box = out[y - th - 1 : y + base, x : x + tw + 1]
         # the label's own glyphs, drawn on white where the panel has them
