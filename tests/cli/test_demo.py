@@ -19,6 +19,12 @@ def test_demo_runs_end_to_end(tmp_path):
                  "8x8 thumbnail", "Does it beat the baselines?", "(paired, 95%)", "Nearest stored images", "Grasp map",
                  "data:image/png;base64", "<polyline"):
         assert part in report
+    # plots a person can read: labelled axes, a legend, bar values and intervals (tests/cli/test_report.py has the rest)
+    for part in ("training progress", 'class="legend-entry" data-name="grasp"', "instance recall@k (%)",
+                 "category recall@k (%)", 'class="value"', 'class="errorbar"', "Heads on validation objects", "not cover"):
+        assert part in report, part
+    text = re.sub(r"data:image/png;base64,[A-Za-z0-9+/=]+", "", report)  # the images' bytes aside
+    assert not re.search(r"\b(None|nan|NaN)\b", text)
     assert "95% intervals resample objects" in out.stderr and "wall time" in out.stderr
     # progress lines in a log, where no bar shows
     assert re.search(r"training: (queued|running|succeeded) \d+%", out.stderr), out.stderr[-2000:]
