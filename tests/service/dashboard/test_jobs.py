@@ -53,9 +53,9 @@ def test_start_a_job_from_the_form_and_watch_it(page, server, api):
     assert legend == list(tasks)
     # labelled axes with values on their ticks; the loss axis logarithmic exactly when it says so
     scale = page.get_attribute(".loss-chart svg", "data-scale")
-    y_label = page.inner_text(".loss-chart .y-label")
+    y_label = page.text_content(".loss-chart .y-label")
     assert y_label == ("loss (log scale)" if scale == "log" else "loss")
-    assert page.inner_text(".loss-chart .x-label").startswith("training progress")
+    assert page.text_content(".loss-chart .x-label").startswith("training progress")
     x_ticks = page.eval_on_selector_all(".loss-chart .x-tick", "ns => ns.map(n => n.textContent)")
     assert x_ticks == ["0%", "25%", "50%", "75%", "100%"]
     ticks = page.eval_on_selector_all(".loss-chart .y-tick", "ns => ns.map(n => Number(n.dataset.value))")

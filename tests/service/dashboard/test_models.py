@@ -75,8 +75,8 @@ def test_models_page_shows_the_tables_and_charts_and_promotes(page, server, api,
         chart = f"#chart-{level}"
         assert page.locator(f"{chart} svg").is_visible()
         assert page.locator(f"{chart} rect.bar").count() == 4 * len(methods)
-        assert page.inner_text(f"{chart} .y-label") == f"{level} recall@k (%)"
-        assert page.inner_text(f"{chart} .x-label").startswith("k ")
+        assert page.text_content(f"{chart} .y-label") == f"{level} recall@k (%)"
+        assert page.text_content(f"{chart} .x-label").startswith("k ")
         ticks = page.eval_on_selector_all(f"{chart} .y-tick", "ns => ns.map(n => n.textContent)")
         assert ticks == ["0%", "20%", "40%", "60%", "80%", "100%"]
         x_ticks = page.eval_on_selector_all(f"{chart} .x-tick", "ns => ns.map(n => n.textContent)")
@@ -86,7 +86,7 @@ def test_models_page_shows_the_tables_and_charts_and_promotes(page, server, api,
             for k in (1, 5, 10, 20):
                 sel = f"[data-series='{name}'][data-group='R@{k}']"
                 value = metrics[m][level][f"recall@{k}"]
-                assert page.inner_text(f"{chart} text.value{sel}") == str(math.floor(value * 100 + 0.5))
+                assert page.text_content(f"{chart} text.value{sel}") == str(math.floor(value * 100 + 0.5))
                 lo, hi = metrics[m]["intervals"][level][f"recall@{k}"]
                 whisker = page.locator(f"{chart} path.errorbar{sel}")
                 assert whisker.count() == 1
