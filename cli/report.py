@@ -74,6 +74,14 @@ WHY = {
 }
 
 
+NAMES = {
+    "grasp_n": "validation grasps", "grasp_success_rate": "grasps that succeeded", "grasp_accuracy": "grasp accuracy (p > 0.5)",
+    "grasp_majority_baseline": "majority-class accuracy", "grasp_balanced_accuracy": "grasp balanced accuracy",
+    "grasp_auc": "grasp AUC", "push_mse_std": "push MSE (standardised)", "push_rmse": "push RMSE",
+    "poke_mse_std": "poke MSE (standardised)", "poke_rmse": "poke line RMSE",
+}
+
+
 def why_missing(key: str) -> str:
     return WHY.get(key, f"{key.replace('_', ' ')}: not computed for this model")
 
@@ -322,7 +330,7 @@ def heads_table(metrics: dict) -> str:
     heads = metrics.get("validation_heads") or {}
     if not heads:
         return "<p>No validation figures for the heads.</p>"
-    rows = "".join(f"<tr><th>{html.escape(key.replace('_', ' '))}</th>{_cell(*head_figure(key, value))}</tr>"
+    rows = "".join(f"<tr><th>{html.escape(NAMES.get(key, key.replace('_', ' ')))}</th>{_cell(*head_figure(key, value))}</tr>"
                    for key, value in heads.items())
     return f'<table class="heads">{rows}</table>'
 

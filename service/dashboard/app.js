@@ -615,7 +615,7 @@ const modelsPage = {
     $("#model-heads").replaceChildren(entries.length ? h("table", { class: "table small", id: "heads-table" }, h("tbody", {},
       ...entries.map(([k, v]) => {
         const f = Format.head(k, v);
-        return h("tr", { dataset: { figure: k } }, h("th", { text: label(k) }),
+        return h("tr", { dataset: { figure: k } }, h("th", { text: Format.name(k) }),
           h("td", { class: f.text === Format.MISSING ? "mono missing" : "mono", title: f.title || undefined, text: f.text }));
       })))
       : h("p", { class: "muted", text: "No validation figures." }));

@@ -91,7 +91,7 @@ const Charts = (() => {
                          : svg("rect", { x: cx, y: y - 9, width: 10, height: 10, rx: 2, fill: colour }));
       g.appendChild(svg("text", { x: cx + (line ? 20 : 14), y, class: "legend" }, name));
       root.appendChild(g);
-      cx += (line ? 28 : 22) + name.length * 6.3;
+      cx += (line ? 28 : 22) + name.length * 7;
     });
   }
 

@@ -41,6 +41,16 @@ const Format = (() => {
   };
   const why = key => WHY[key] || `${String(key).replace(/_/g, " ")}: not computed for this model`;
 
+  const NAMES = {
+    grasp_n: "validation grasps", grasp_success_rate: "grasps that succeeded", grasp_accuracy: "grasp accuracy (p > 0.5)",
+    grasp_majority_baseline: "majority-class accuracy", grasp_balanced_accuracy: "grasp balanced accuracy", grasp_auc: "grasp AUC",
+    push_mse_std: "push MSE (standardised)", push_rmse: "push RMSE", poke_mse_std: "poke MSE (standardised)",
+    poke_rmse: "poke line RMSE", "validation_instance_recall@1": "instance R@1 (validation views)",
+    validation_instance_mAP: "instance mAP (validation views)",
+  };
+  /* What a figure is called on the page. */
+  const name = key => NAMES[key] || String(key).replace(/_/g, " ");
+
   const PUSH = ["x start", "y start", "x final", "y final", "z height"];
   const POKE = ["slope", "intercept"];
   const PERCENT = new Set(["grasp_accuracy", "grasp_balanced_accuracy", "grasp_majority_baseline", "grasp_success_rate"]);
@@ -61,5 +71,5 @@ const Format = (() => {
     return { text: sig(v), title: "" };
   }
 
-  return { MISSING, finite, sig, tick, pct, length, why, head };
+  return { MISSING, finite, sig, tick, pct, length, why, head, name };
 })();
