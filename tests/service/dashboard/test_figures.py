@@ -125,7 +125,8 @@ def test_the_models_page_bars_and_figures_are_readable(offline):
         assert pg.text_content(f"{chart} text.value{sel}") == str(round(r1 * 100))
         whisker = pg.locator(f"{chart} path.errorbar{sel}")
         assert whisker.is_visible()
-        assert [float(whisker.get_attribute(a)) for a in ("data-low", "data-high")] == METRICS["ours"]["intervals"][level]["recall@1"]
+        interval = [float(whisker.get_attribute(a)) for a in ("data-low", "data-high")]
+        assert interval == METRICS["ours"]["intervals"][level]["recall@1"]
         assert pg.locator(f"{chart} text.value").count() == pg.locator(f"{chart} rect.bar").count() == 12
         assert pg.locator(f"{chart} text.value").first.is_visible()
     # the table: percentages to one decimal, a missing probe a dash that says why
