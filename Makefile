@@ -9,7 +9,7 @@ $(VENV)/.installed: pyproject.toml
 	$(PY) -m pip install -q -e '.[train,robot,test]'
 	touch $@
 
-.PHONY: install demo serve test lint bench protos
+.PHONY: install demo serve test topology lint bench protos
 install: $(VENV)/.installed
 
 demo: install  ## the main job: the whole loop on the embedded default, with a report
@@ -21,8 +21,11 @@ serve: install
 test: install
 	$(PY) -m pytest -q
 
+topology: install  ## the production topology on this machine (also a test: pytest -m topology)
+	$(PY) scripts/topology.py
+
 lint: install
-	$(VENV)/bin/ruff check cli service workers robot tests bench
+	$(VENV)/bin/ruff check cli service workers robot tests bench scripts
 
 bench: install
 	$(PY) bench/ingest.py

@@ -1,11 +1,14 @@
-# Curiosity in production: PostgreSQL, Redis, MinIO (S3), a one-shot migration, the API (REST and
-# gRPC), workers and Flower. The same code as the embedded default; only the settings differ.
+# Curiosity in production: PostgreSQL, Redis, MinIO (S3), a one-shot migration, two API processes
+# (REST and gRPC, each on its own ports), two workers and Flower. The same code as the embedded
+# default; only the settings differ.
 #
 #   export CURIOSITY_ADMIN_KEY=... POSTGRES_PASSWORD=... MINIO_ROOT_PASSWORD=...   # or put them in .env
-#   docker compose up -d --scale worker=3
+#   docker compose up -d                     # --scale worker=N for more workers
 #   open http://localhost:8000/ (the dashboard: paste CURIOSITY_ADMIN_KEY), http://localhost:5555/ (Flower)
 #
-# Every CURIOSITY_ variable is a field of service/config.py (tests/test_compose.py checks that).
+# Every CURIOSITY_ variable is a field of service/config.py, and scripts/topology.py runs this
+# topology as processes on one machine with the same services and settings (tests/test_compose.py
+# checks both).
 
 name: curiosity
 
@@ -15,6 +18,7 @@ x-curiosity-env: &curiosity-env
   CURIOSITY_S3_ENDPOINT_URL: http://minio:9000
   CURIOSITY_S3_REGION: us-east-1
   CURIOSITY_BROKER_URL: redis://redis:6379/0
+  CURIOSITY_WORKER_QUEUE: ${CURIOSITY_WORKER_QUEUE:-curiosity}  # the Celery queue of the jobs
   CURIOSITY_ADMIN_KEY: ${CURIOSITY_ADMIN_KEY:?set CURIOSITY_ADMIN_KEY to the admin API key}
   CURIOSITY_AUTO_MIGRATE: "false"  # the migrate service below applies them, once per release
   CURIOSITY_DATA_DIR: /data
@@ -25,6 +29,32 @@ x-curiosity-env: &curiosity-env
 x-curiosity-image: &curiosity-image
   image: curiosity:${IMAGE_TAG:-latest}
   build: .
+
+# an API process: REST and gRPC, no worker beside it (the worker service runs the jobs); stateless,
+# so any number can serve one deployment (the retrieval gallery persists in the database and S3)
+x-api: &api
+  <<: *curiosity-image
+  command: ["curiosity", "serve"]
+  restart: unless-stopped
+  depends_on:
+    migrate:
+      condition: service_completed_successfully
+    createbucket:
+      condition: service_completed_successfully
+    redis:
+      condition: service_healthy
+  environment:
+    <<: *curiosity-env
+    CURIOSITY_HOST: 0.0.0.0
+    CURIOSITY_PORT: "8000"
+    CURIOSITY_GRPC_PORT: "50051"
+    CURIOSITY_START_WORKER: "false"  # the worker service runs the jobs
+  healthcheck:
+    test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=3)"]
+    interval: 10s
+    timeout: 5s
+    start_period: 30s
+    retries: 5
 
 services:
   postgres:
@@ -98,37 +128,25 @@ services:
     restart: "no"
 
   api:
-    <<: *curiosity-image
-    command: ["curiosity", "serve"]
-    restart: unless-stopped
-    environment:
-      <<: *curiosity-env
-      CURIOSITY_HOST: 0.0.0.0
-      CURIOSITY_PORT: "8000"
-      CURIOSITY_GRPC_PORT: "50051"
-      CURIOSITY_START_WORKER: "false"  # the worker service runs the jobs
+    <<: *api
     ports:
       - "8000:8000"    # REST, OpenAPI at /docs, the dashboard at /
       - "50051:50051"  # gRPC
-    depends_on:
-      migrate:
-        condition: service_completed_successfully
-      createbucket:
-        condition: service_completed_successfully
-      redis:
-        condition: service_healthy
-    healthcheck:
-      test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=3)"]
-      interval: 10s
-      timeout: 5s
-      start_period: 30s
-      retries: 5
 
-  # scale out: docker compose up -d --scale worker=N (no fixed name, no host port)
+  # the second API process, on its own host ports (a load balancer in front would take both)
+  api-2:
+    <<: *api
+    ports:
+      - "8001:8000"
+      - "50052:50051"
+
+  # two by default; scale out: docker compose up -d --scale worker=N (no fixed name, no host port)
   worker:
     <<: *curiosity-image
     command: ["curiosity", "worker"]
     restart: unless-stopped
+    deploy:
+      replicas: 2
     environment:
       <<: *curiosity-env
       CURIOSITY_WORKER_PROBE_FILE: /tmp/curiosity-worker.alive

@@ -199,6 +199,8 @@ def study(
 def worker(
     data_dir: DataDir = None,
     concurrency: Annotated[int, typer.Option(help="Jobs run at once (each uses every core it is given)")] = 1,
+    hostname: Annotated[Optional[str], typer.Option(
+        help="Celery node name (default celery@<host>): give each worker on one machine its own")] = None,
 ):
     """Start one Celery worker that runs training and evaluation jobs (CURIOSITY_WORKER_PROBE_FILE:
     touched every CURIOSITY_WORKER_PROBE_S, for health checks)."""
@@ -215,7 +217,8 @@ def worker(
     celery.conf.worker_hijack_root_logger = False  # keep this process's format (CURIOSITY_LOG_FORMAT)
 
     celery.worker_main(["worker", "--loglevel=INFO", f"--concurrency={concurrency}", "--pool=solo" if concurrency == 1
-                        else "--pool=prefork", "-Q", get_settings().worker_queue, "--without-gossip", "--without-mingle"])
+                        else "--pool=prefork", "-Q", get_settings().worker_queue, "--without-gossip", "--without-mingle",
+                        *(["--hostname", hostname] if hostname else [])])
 
 
 @db_app.command("upgrade")

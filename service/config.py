@@ -40,6 +40,8 @@ class Settings(BaseSettings):
     ann_threshold: int = Field(50_000, description="Galleries this large or larger use an IVF (approximate) index")
     ann_nprobe: int = Field(0, description="IVF lists searched per query; 0: tuned at build for ann_recall")
     ann_recall: float = Field(0.95, description="Recall@10 the tuned nprobe reaches on the gallery's own vectors")
+    gallery_settle_s: float = Field(
+        2.0, description="The gallery takes in records received at least this long ago (one that commits late is not skipped)")
 
     host: str = "127.0.0.1"
     port: int = 8000

@@ -20,6 +20,8 @@ INFERENCE = Histogram("curiosity_inference_seconds", "Inference requests (REST a
 EMBED_BATCH = Histogram("curiosity_embed_batch_images", "Images per batched ONNX Runtime call of /embed",
                         buckets=(1, 2, 4, 8, 16, 32, 64, 128))
 GALLERY_IMAGES = Gauge("curiosity_gallery_images", "Images in the served retrieval gallery")
+GALLERY_ADDED = Counter("curiosity_gallery_added_images", "Images added to the served gallery since its index was built, "
+                        "by where their vectors came from: embedded here, or persisted by an API process", ["source"])
 SEARCH_SECONDS = Histogram("curiosity_gallery_search_seconds", "Gallery (FAISS) search latency", buckets=LATENCY)
 SERVED_MODEL = Info("curiosity_served_model", "The model this process serves")
 GRPC_REQUESTS = Counter("curiosity_grpc_requests_total", "gRPC calls by method and status code", ["method", "code"])

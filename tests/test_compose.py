@@ -1,6 +1,7 @@
 """docker-compose.yml and the Dockerfile, checked without a Docker engine: `docker compose config`
-resolves the file, every CURIOSITY_ variable in it is a setting, and the services are wired as
-production needs them (health checks, one-shots first, a scalable worker, named volumes)."""
+resolves the file, every CURIOSITY_ variable in it is a setting, the services are wired as
+production needs them (health checks, one-shots first, a scalable worker, named volumes), and they
+are the topology that scripts/topology.py runs on one machine (same services, commands, settings)."""
 
 import json
 import os
@@ -74,25 +75,27 @@ def test_every_curiosity_variable_is_a_setting(config):
 
 def test_the_services_and_how_they_wait_for_each_other(config):
     services = config["services"]
-    assert {"postgres", "redis", "minio", "createbucket", "migrate", "api", "worker", "flower"} <= set(services)
-    for name in ("postgres", "redis", "minio", "api", "worker", "flower"):  # long-running: each says when it is healthy
+    assert {"postgres", "redis", "minio", "createbucket", "migrate", "api", "api-2", "worker", "flower"} <= set(services)
+    for name in ("postgres", "redis", "minio", "api", "api-2", "worker", "flower"):  # long-running: each says when it is healthy
         assert services[name].get("healthcheck", {}).get("test"), name
     waits = lambda name: {dep: spec["condition"] for dep, spec in services[name].get("depends_on", {}).items()}
     assert waits("migrate") == {"postgres": "service_healthy"}
     assert waits("createbucket") == {"minio": "service_healthy"}
-    for name in ("api", "worker"):
+    for name in ("api", "api-2", "worker"):
         assert waits(name) == {"migrate": "service_completed_successfully",
                                "createbucket": "service_completed_successfully", "redis": "service_healthy"}, name
     assert waits("flower") == {"redis": "service_healthy"}
 
     assert services["migrate"]["command"] == ["curiosity", "db", "upgrade"]
-    assert services["api"]["command"] == ["curiosity", "serve"]
+    assert services["api"]["command"] == services["api-2"]["command"] == ["curiosity", "serve"]
     assert services["worker"]["command"] == ["curiosity", "worker"]
     assert services["flower"]["command"][:4] == ["celery", "-A", "workers.app", "flower"]
-    ports = {(p["target"], p.get("published")) for p in services["api"]["ports"]}
-    assert ports == {(8000, "8000"), (50051, "50051")}
-    # --scale worker=N: no fixed container name, no host port that two copies would fight over
+    ports = lambda name: {(p["target"], p.get("published")) for p in services[name]["ports"]}
+    assert ports("api") == {(8000, "8000"), (50051, "50051")} and ports("api-2") == {(8000, "8001"), (50051, "50052")}
+    assert services["api"]["environment"] == services["api-2"]["environment"]
+    # --scale worker=N: no fixed container name, no host port that two copies would fight over; two by default
     assert "container_name" not in services["worker"] and not services["worker"].get("ports")
+    assert services["worker"]["deploy"]["replicas"] == 2
     assert services["worker"]["environment"]["CURIOSITY_BROKER_URL"] == "redis://redis:6379/0"
 
     volumes = {v["source"] for s in services.values() for v in s.get("volumes", []) if v["type"] == "volume"}
@@ -112,10 +115,58 @@ def test_the_services_agree_on_credentials_and_the_bucket(config):
     bucket = env["CURIOSITY_BLOB_URL"].removeprefix("s3://").split("/")[0]
     assert services["createbucket"]["environment"]["BUCKET"] == bucket
     assert env["CURIOSITY_ADMIN_KEY"] == SECRETS["CURIOSITY_ADMIN_KEY"]
-    for name in ("migrate", "worker", "flower"):  # one set of settings for every process
+    for name in ("migrate", "api-2", "worker", "flower"):  # one set of settings for every process
         for k, v in env.items():
             if k.startswith(("CURIOSITY_D", "CURIOSITY_B", "CURIOSITY_S3", "AWS_")):
                 assert services[name]["environment"][k] == v, (name, k)
+
+
+# what scripts/topology.py gives otherwise than compose, being on one machine: where each server is
+# (loopback, free ports), this run's own database, bucket, queue and key, each process's own directory
+MACHINE = {"CURIOSITY_DATABASE_URL", "CURIOSITY_BLOB_URL", "CURIOSITY_S3_ENDPOINT_URL", "CURIOSITY_BROKER_URL",
+           "CURIOSITY_WORKER_QUEUE", "CURIOSITY_ADMIN_KEY", "CURIOSITY_DATA_DIR", "CURIOSITY_HOST", "CURIOSITY_PORT",
+           "CURIOSITY_GRPC_PORT", "CURIOSITY_WORKER_PROBE_FILE", "AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY",
+           "FLOWER_BASIC_AUTH"}
+
+
+def _local_args(command: list[str]) -> list[str]:
+    """A command without what says where it listens or what its node is called."""
+    out, skip = [], False
+    for arg in command:
+        if skip:
+            skip = False
+        elif arg == "--hostname":
+            skip = True
+        elif not arg.startswith(("--port=", "--address=")):
+            out.append(arg)
+    return out
+
+
+def test_the_topology_script_runs_these_services_with_these_settings(config, tmp_path):
+    """scripts/topology.py (the production topology as processes on one machine, which the tests
+    run) starts what this file declares: the same services, as many of each, the same commands,
+    the same settings by name, and the same values wherever a value is not about the machine."""
+    from scripts.topology import INFRASTRUCTURE, Topology
+
+    topology = Topology(tmp_path, flower=True)  # the plan only: nothing is started
+    services = config["services"]
+    assert set(services) == set(INFRASTRUCTURE) | {p.service for p in topology.processes}
+    for name in {p.service for p in topology.processes}:
+        assert len(topology.of(name)) == (services[name].get("deploy") or {}).get("replicas", 1), name
+    for p in topology.processes:
+        spec = services[p.service]
+        assert _local_args(p.command) == _local_args(spec["command"]), p.name
+        env = {k: str(v) for k, v in spec["environment"].items()}
+        assert set(p.env) == set(env), (p.name, set(p.env) ^ set(env))
+        assert {k: v for k, v in p.env.items() if k not in MACHINE} == {k: v for k, v in env.items() if k not in MACHINE}
+        # and the values that differ differ only in where
+        if "CURIOSITY_BLOB_URL" in env:
+            bucket = lambda url: url.removeprefix("s3://").partition("/")
+            assert bucket(p.env["CURIOSITY_BLOB_URL"])[2] == bucket(env["CURIOSITY_BLOB_URL"])[2]
+            assert p.env["CURIOSITY_DATABASE_URL"].startswith("postgresql://")
+            assert p.env["CURIOSITY_BROKER_URL"].startswith("redis://") and p.env["CURIOSITY_S3_ENDPOINT_URL"].startswith("http")
+        if "FLOWER_BASIC_AUTH" in env:
+            assert p.env["FLOWER_BASIC_AUTH"] == f"admin:{p.env['CURIOSITY_ADMIN_KEY']}"
 
 
 def test_secrets_must_be_given(docker_env):

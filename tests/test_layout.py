@@ -45,6 +45,8 @@ RULES = [
     ("workers/**/*.py", ("service.api", "service.rpc", "cli")),
     # benchmarks stand on the product, not on the tests' helpers
     ("bench/**/*.py", ("tests",)),
+    # so do the scripts (the tests use them, not the other way round)
+    ("scripts/**/*.py", ("tests",)),
 ]
 
 

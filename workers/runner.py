@@ -248,18 +248,15 @@ def _index(run: JobRun) -> str:
     """The model's retrieval gallery: every stored image embedded with the model's own embed.onnx
     (the very code that serves it, and that keeps it current in each API process), indexed, and
     persisted with the model."""
-    from sqlalchemy import func, select
-
-    from service.serving.gallery import Gallery, build_index, embed_images, l2_normalize, stored_images
+    from service.serving.gallery import Gallery, build_index, embed_images, l2_normalize, settled_seq, stored_images
     from service.serving.onnx_engine import Engine
-    from service.storage.tables import Interaction
 
     settings, lease = get_settings(), run.lease
     with run.db.read() as session:
         model = registry.get_model(session, run.config["model_id"])
         engine = Engine.from_bytes(model.id, run.blobs.get(model.artifacts["embed.onnx"]),
                                    run.blobs.get(model.artifacts["grasp.onnx"]))
-        last_seq = session.scalar(select(func.max(Interaction.seq))) or 0
+        last_seq = settled_seq(session, settle_s=settings.gallery_settle_s)  # the API processes add the rest
         rows = stored_images(session, up_to_seq=last_seq)
 
     def on_batch(done: int) -> None:

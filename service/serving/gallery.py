@@ -9,7 +9,16 @@ top 10. The index and its row -> image table persist in the blob store.
 
 What goes in is the same everywhere: `stored_images` lists the stored images in arrival order and
 `embed_images` embeds them with the served model's own engine (the index job builds a gallery from
-all of them, an API process extends it with those that arrived since)."""
+all of them, an API process extends it with those that arrived since).
+
+What an API process adds after the index was built persists too, as a chain of additions (a table
+row each, `GalleryAddition`, with its vectors and rows in the blob store): every process applies
+the chain before it embeds anything itself, and adds a link only where none starts yet (the unique
+constraint decides between two processes that embedded the same records at once; the loser applies
+the winner's). So all API processes, and one started later, hold the same vectors in the same
+order and answer the same neighbours, and none embeds what another already did. Records are taken
+in once they are `settle_s` old (`settled_seq`): on PostgreSQL a record's seq is drawn before its
+transaction commits, so a younger, higher one can be visible while a lower one is not yet."""
 
 from __future__ import annotations
 
@@ -17,16 +26,19 @@ import json
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from datetime import timedelta
 from typing import TYPE_CHECKING
 
 import faiss
 import numpy as np
-from sqlalchemy import select
+from sqlalchemy import func, select
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from service.interactions.images import decode
 from service.storage.blobs import BlobStore, sha256_hex
-from service.storage.tables import Interaction, InteractionImage
+from service.storage.tables import GalleryAddition, Interaction, InteractionImage
+from service.timestamps import utcnow
 
 if TYPE_CHECKING:
     from service.serving.onnx_engine import Engine
@@ -175,6 +187,17 @@ class Gallery:
         return cls(index=index, rows=table["rows"], last_seq=table["last_seq"])
 
 
+def settled_seq(session: Session, *, settle_s: float, after_seq: int = 0) -> int:
+    """The newest seq up to which every visible record after `after_seq` was received at least
+    `settle_s` ago: what a gallery may take in now without skipping a record that commits late."""
+    cutoff = utcnow() - timedelta(seconds=settle_s)
+    young = session.scalar(select(func.min(Interaction.seq))
+                           .where(Interaction.seq > after_seq, Interaction.received_at > cutoff))
+    if young is not None:
+        return young - 1
+    return session.scalar(select(func.max(Interaction.seq))) or 0
+
+
 def stored_images(session: Session, *, after_seq: int = 0, up_to_seq: int | None = None,
                   limit: int | None = None) -> list:
     """(seq, id, object_id, sha256, kind, robot_id, meta) of every stored image of the records
@@ -214,3 +237,49 @@ def gallery_row(r) -> dict:
 
 def _text(value) -> str | None:
     return None if value is None else str(value)
+
+
+# --- additions since the index was built: persisted, chained, shared by every API process ----------
+
+
+def put_addition(blobs: BlobStore, vectors: np.ndarray, rows: list[dict]) -> dict:
+    """Store an addition's vectors (float32, as embedded) and rows; their blob keys and count."""
+    vector_bytes = np.ascontiguousarray(vectors, dtype="<f4").tobytes()
+    rows_bytes = json.dumps(rows).encode()
+    keys = {"vectors": sha256_hex(vector_bytes), "rows": sha256_hex(rows_bytes), "count": len(rows)}
+    blobs.put_many({keys["vectors"]: vector_bytes, keys["rows"]: rows_bytes})
+    return keys
+
+
+def get_addition(blobs: BlobStore, addition: GalleryAddition) -> tuple[np.ndarray, list[dict]]:
+    rows = json.loads(blobs.get(addition.rows))
+    vectors = np.frombuffer(blobs.get(addition.vectors), dtype="<f4").reshape(addition.count, -1)
+    return vectors, rows
+
+
+def chained_additions(session: Session, model_id: str, last_seq: int) -> list[GalleryAddition]:
+    """The additions that continue a gallery of `model_id` holding the records up to `last_seq`,
+    in order: the one starting there, the one starting where that one ends, and so on."""
+    found = session.scalars(select(GalleryAddition).where(GalleryAddition.model_id == model_id,
+                                                          GalleryAddition.after_seq >= last_seq)
+                            .order_by(GalleryAddition.after_seq)).all()
+    chain = []
+    for addition in found:
+        if addition.after_seq == last_seq:
+            chain.append(addition)
+            last_seq = addition.last_seq
+    return chain
+
+
+def record_addition(session: Session, model_id: str, *, after_seq: int, last_seq: int, keys: dict) -> bool:
+    """Link an addition into the model's chain; False when another process linked one starting at
+    `after_seq` first (then that one is what every process applies)."""
+    session.add(GalleryAddition(model_id=model_id, after_seq=after_seq, last_seq=last_seq, count=keys["count"],
+                                vectors=keys["vectors"], rows=keys["rows"]))
+    try:
+        session.commit()
+    except IntegrityError:
+        session.rollback()
+        return False
+    return True
+

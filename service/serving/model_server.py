@@ -3,7 +3,9 @@
 Every process polls the registry, so a promotion reaches all of them without a restart; the new
 engine is loaded beside the old one and swapped in by one assignment. The gallery that a worker
 built for the model is loaded from the blob store and kept up to date with the records that
-arrived since, embedded here in small batches."""
+arrived since: first the additions any API process persisted (applied, not embedded again), then
+the records none has taken in yet, embedded here in small batches and persisted for the others
+(service/serving/gallery.py)."""
 
 import asyncio
 import logging
@@ -16,7 +18,8 @@ from service import metrics
 from service.config import Settings
 from service.errors import Unavailable
 from service.serving import registry
-from service.serving.gallery import Gallery, embed_images, stored_images
+from service.serving.gallery import (Gallery, chained_additions, embed_images, get_addition, put_addition,
+                                     record_addition, settled_seq, stored_images)
 from service.serving.onnx_engine import Engine
 from service.storage.blobs import BlobStore
 
@@ -80,15 +83,32 @@ class ModelServer:
                 metrics.GALLERY_IMAGES.set(len(self.gallery))
 
     def _catch_up(self, engine: Engine, gallery: Gallery, limit: int = 256) -> None:
-        """Embed the images of records that arrived after the gallery was last extended."""
+        """Apply the additions persisted since the gallery was last extended, then embed the images
+        of records that arrived after them and persist those as the next addition."""
         with self.db.read() as session:
-            rows = stored_images(session, after_seq=gallery.last_seq, limit=limit)
+            chain = chained_additions(session, engine.model_id, gallery.last_seq)
+        for addition in chain:
+            vectors, rows = get_addition(self.blobs, addition)
+            gallery.add(vectors, rows, addition.last_seq)
+            metrics.GALLERY_ADDED.labels("persisted").inc(len(rows))
+        after = gallery.last_seq
+        with self.db.read() as session:
+            horizon = settled_seq(session, settle_s=self.settings.gallery_settle_s, after_seq=after)
+            rows = stored_images(session, after_seq=after, up_to_seq=horizon, limit=limit) if horizon > after else []
         if not rows:
             return
-        last = rows[-1].seq
-        rows = [r for r in rows if r.seq < last] or rows  # whole records only, unless one fills the batch
+        if len(rows) == limit:  # whole records only, unless one fills the batch
+            rows = [r for r in rows if r.seq < rows[-1].seq] or rows
         vectors, gallery_rows = embed_images(engine, self.blobs, rows, batch=len(rows))  # one ONNX Runtime call
-        gallery.add(vectors, gallery_rows, rows[-1].seq)
+        keys = put_addition(self.blobs, vectors, gallery_rows)
+        with self.db.session() as session:
+            linked = record_addition(session, engine.model_id, after_seq=after, last_seq=rows[-1].seq, keys=keys)
+        if linked:
+            gallery.add(vectors, gallery_rows, rows[-1].seq)
+            metrics.GALLERY_ADDED.labels("embedded").inc(len(gallery_rows))
+        else:  # another process took in the same records first: its addition is applied next time
+            log.info("gallery addition after seq %d was linked by another process", after,
+                     extra={"model_id": engine.model_id})
 
     def wake(self) -> None:
         """Refresh now rather than at the next poll (this process just promoted a model)."""

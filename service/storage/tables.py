@@ -14,6 +14,7 @@ from sqlalchemy import (
     MetaData,
     String,
     Text,
+    UniqueConstraint,
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
@@ -207,6 +208,26 @@ class TrainedModel(Base):
     gallery: Mapped[dict | None] = mapped_column(JSON)  # the persisted retrieval index (service.serving.gallery)
     analysis: Mapped[dict | None] = mapped_column(JSON)  # top units and neighbours (dashboard)
     promoted_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+
+
+class GalleryAddition(Base):
+    """Images embedded into a model's retrieval gallery after its index was built (by an API
+    process keeping it current): the records in (after_seq, last_seq], their vectors and gallery
+    rows in the blob store. Additions chain (each starts where the one before ended; one per start,
+    by the unique constraint), so every API process, and one started later, applies the same
+    vectors in the same order instead of embedding them again (service.serving.gallery)."""
+
+    __tablename__ = "gallery_additions"
+    __table_args__ = (UniqueConstraint("model_id", "after_seq"),)
+
+    id: Mapped[int] = mapped_column(SeqInt, primary_key=True, autoincrement=True)
+    model_id: Mapped[str] = mapped_column(ForeignKey("models.id", ondelete="CASCADE"))
+    after_seq: Mapped[int] = mapped_column(BigInteger)
+    last_seq: Mapped[int] = mapped_column(BigInteger)
+    count: Mapped[int] = mapped_column(Integer)
+    vectors: Mapped[str] = mapped_column(String(64))  # blob key: float32, count x dim, as embedded
+    rows: Mapped[str] = mapped_column(String(64))  # blob key: the gallery rows, JSON
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
 
 
 class Study(Base):

@@ -1,7 +1,11 @@
-"""The gallery's index: exact when small, IVF past the threshold with nprobe tuned for a recall."""
+"""The gallery's index: exact when small, IVF past the threshold with nprobe tuned for a recall; and
+what API processes add to it after it was built, persisted so that every process holds the same."""
+
+import json
 
 import faiss
 import numpy as np
+import pytest
 
 from service.serving.gallery import Gallery, build_index, l2_normalize, tune_nprobe
 
@@ -58,3 +62,146 @@ def test_the_tuned_nprobe_persists(tmp_path):
     new = clustered(3, 16, 100, 0.5, 6)
     loaded.add(new, [{"interaction_id": f"new-{i}", "object_id": "o", "sha256": "s"} for i in range(3)], 8)
     assert [loaded.search(v, 1)[0]["interaction_id"] for v in new] == ["new-0", "new-1", "new-2"]
+
+
+# --- additions since the index was built: persisted, so that every API process holds the same ------
+
+
+class CountingEngine:
+    """Stands in for the ONNX engine: a 4x4 thumbnail as the vector; counts what it embeds."""
+
+    dim = 48
+
+    def __init__(self, model_id: str):
+        self.model_id, self.embedded = model_id, 0
+
+    def prepare(self, rgb):
+        import cv2
+
+        return cv2.resize(rgb, (4, 4), interpolation=cv2.INTER_AREA).astype(np.float32).ravel()
+
+    def embed_inputs(self, inputs):
+        self.embedded += len(inputs)
+        return inputs + 1.0
+
+
+@pytest.fixture(params=["sqlite", "postgres"])
+def store(request, tmp_path):
+    from service.config import Settings
+    from service.storage.blobs import make_blob_store
+    from service.storage.db import Database
+    from service.storage.tables import TrainedModel
+
+    url = f"sqlite:///{tmp_path}/curiosity.db" if request.param == "sqlite" else request.getfixturevalue("pg_database")
+    settings = Settings(data_dir=tmp_path, database_url=url, auto_migrate=True, blob_url=f"file://{tmp_path}/blobs",
+                        gallery_settle_s=0)
+    db = Database(settings)
+    with db.session() as session:
+        session.add(TrainedModel(id=f"model-{tmp_path.name}", preset="cpu", config={}))
+        session.commit()
+    yield db, make_blob_store(settings), settings, f"model-{tmp_path.name}"
+    db.dispose()
+
+
+def send(db, blobs, seeds) -> None:
+    from service.interactions.ingest import CREATED, ImagePart, Submission, ingest
+    from tests.support import record
+
+    subs = []
+    for seed in seeds:
+        rec, images = record(["grasp", "views", "push", "poke"][seed % 4], seed=seed)
+        subs.append(Submission(record=None, record_json=json.dumps(rec), images=[ImagePart(r, d) for r, d in images]))
+    assert {o.status for o in ingest(db, blobs, subs)} == {CREATED}
+
+
+def index_now(db, blobs, engine) -> dict:
+    """What the index job does: every stored image, embedded, indexed and saved."""
+    from service.serving.gallery import embed_images, settled_seq, stored_images
+
+    with db.read() as session:
+        last = settled_seq(session, settle_s=0)
+        rows = stored_images(session, up_to_seq=last)
+    vectors, gallery_rows = embed_images(engine, blobs, rows)
+    return Gallery(build_index(l2_normalize(vectors), ann_threshold=10_000), gallery_rows, last).save(blobs)
+
+
+def process(db, blobs, settings, model_id, ref):
+    """An API process's serving state: its own engine and the gallery loaded from the index."""
+    from service.serving.model_server import ModelServer
+
+    return ModelServer(db, blobs, settings), CountingEngine(model_id), Gallery.load(blobs, ref)
+
+
+def answers(gallery: Gallery, queries: np.ndarray) -> list:
+    return [[(n["interaction_id"], n["sha256"], round(n["score"], 6)) for n in gallery.search(q, 5)] for q in queries]
+
+
+def test_what_one_process_adds_every_other_applies_without_embedding(store):
+    db, blobs, settings, model_id = store
+    send(db, blobs, range(6))
+    ref = index_now(db, blobs, CountingEngine(model_id))
+    send(db, blobs, range(100, 105))  # after the index: 1 + 3 + 2 + 1 + 1 images
+
+    server_a, engine_a, gallery_a = process(db, blobs, settings, model_id, ref)
+    server_a._catch_up(engine_a, gallery_a)
+    assert engine_a.embedded == 8 and len(gallery_a) == ref["count"] + 8
+    server_b, engine_b, gallery_b = process(db, blobs, settings, model_id, ref)
+    server_b._catch_up(engine_b, gallery_b)
+    assert engine_b.embedded == 0 and gallery_b.rows == gallery_a.rows and gallery_b.last_seq == gallery_a.last_seq
+
+    send(db, blobs, range(200, 203))  # 6 images; now the other one takes them in first
+    server_b._catch_up(engine_b, gallery_b)
+    server_a._catch_up(engine_a, gallery_a)
+    assert (engine_a.embedded, engine_b.embedded) == (8, 6) and gallery_a.rows == gallery_b.rows
+
+    # one started later holds the same from the chain, having embedded nothing
+    server_c, engine_c, gallery_c = process(db, blobs, settings, model_id, ref)
+    server_c._catch_up(engine_c, gallery_c)
+    assert engine_c.embedded == 0 and gallery_c.rows == gallery_a.rows
+    queries = np.random.default_rng(0).standard_normal((6, CountingEngine.dim)).astype(np.float32)
+    assert answers(gallery_c, queries) == answers(gallery_a, queries) == answers(gallery_b, queries)
+    np.testing.assert_array_equal(gallery_c.index.reconstruct_n(0, len(gallery_c)),
+                                  gallery_a.index.reconstruct_n(0, len(gallery_a)))
+
+
+def test_two_processes_embedding_the_same_records_at_once_end_alike(store, monkeypatch):
+    """Both embedded the records before either linked its addition: the second to link loses, adds
+    nothing, and applies the winner's at its next refresh."""
+    from service.serving import model_server
+
+    db, blobs, settings, model_id = store
+    send(db, blobs, range(4))
+    ref = index_now(db, blobs, CountingEngine(model_id))
+    send(db, blobs, range(10, 13))  # 4 images
+    server_a, engine_a, gallery_a = process(db, blobs, settings, model_id, ref)
+    server_b, engine_b, gallery_b = process(db, blobs, settings, model_id, ref)
+    with monkeypatch.context() as m:  # b read the chain before a linked: it saw nothing there
+        m.setattr(model_server, "chained_additions", lambda *a: [])
+        server_a._catch_up(engine_a, gallery_a)
+        before = list(gallery_b.rows)
+        server_b._catch_up(engine_b, gallery_b)
+    assert engine_b.embedded == engine_a.embedded == 4 and gallery_b.rows == before  # lost: nothing added
+    server_b._catch_up(engine_b, gallery_b)
+    assert engine_b.embedded == 4 and gallery_b.rows == gallery_a.rows
+
+
+def test_records_are_taken_in_once_settled(store):
+    """A record whose seq is lower than a visible one's may still be committing (PostgreSQL draws
+    seqs before commit): the gallery stops before any record received less than settle_s ago."""
+    from sqlalchemy import select, update
+
+    from service.serving.gallery import settled_seq
+    from service.storage.tables import Interaction
+    from service.timestamps import utcnow
+
+    db, blobs, _, _ = store
+    send(db, blobs, range(3))
+    with db.session() as session:
+        seqs = list(session.scalars(select(Interaction.seq).order_by(Interaction.seq)))
+        session.execute(update(Interaction).values(received_at=utcnow().replace(year=2020)))
+        session.execute(update(Interaction).where(Interaction.seq == seqs[1]).values(received_at=utcnow()))
+        session.commit()
+    with db.read() as session:
+        assert settled_seq(session, settle_s=60) == seqs[0]  # not past the young one, though the third is old
+        assert settled_seq(session, settle_s=60, after_seq=seqs[1]) == seqs[2]
+        assert settled_seq(session, settle_s=0) == seqs[2]

@@ -1,0 +1,1 @@
+"""Scripts that people run and the tests use: `python scripts/<name>.py`."""

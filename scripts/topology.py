@@ -1,0 +1,637 @@
+"""The production topology on this machine, on loopback: the services of docker-compose.yml as
+processes, the demo's loop against them as a client, then everything stopped and removed.
+
+    python scripts/topology.py           # or: make topology (prints each step's wall time)
+    python scripts/topology.py --keep    # leave it up after the loop; Ctrl-C stops it and cleans up
+
+| docker-compose.yml | here |
+|---|---|
+| postgres | a new database on the machine's PostgreSQL server (`--postgres`), dropped at the end |
+| redis | the machine's Redis (`--redis`), with this run's own queue (CURIOSITY_WORKER_QUEUE), its keys deleted at the end |
+| minio | `moto_server` (the moto[server] package): an S3 server on a free port |
+| createbucket | a new bucket, emptied and removed at the end |
+| migrate | `curiosity db upgrade`, once, before any API process or worker starts |
+| api, api-2 | `curiosity serve` twice, each on its own REST and gRPC ports, no worker beside it |
+| worker | `curiosity worker` twice (compose: `deploy.replicas: 2`) |
+| flower | `celery -A workers.app flower` |
+
+Every process gets the settings that docker-compose.yml gives its service, under the same names
+(tests/test_compose.py holds the two equal); only the values differ: loopback addresses, free
+ports, this run's database, bucket and queue.
+
+The loop (`run_loop`): two simulated robots, one over REST to `api` and one over a gRPC stream to
+`api-2`; a training job (the cpu preset, a few steps, evaluated); promote; the index job;
+/retrieve and /graspmap from both API processes, which must answer alike; more records, which
+both galleries take in (each embedded once, by one of them); then a third API process, started
+after all that, which must answer alike too, from the persisted gallery, having embedded nothing.
+The training job runs on one worker: a 2-rank job waits for data-parallel training (issue 14).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import os
+import re
+import secrets
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import httpx
+
+PG_ADMIN_URL = os.environ.get("CURIOSITY_TEST_POSTGRES_URL", "postgresql://postgres@127.0.0.1:5432/test")
+REDIS_URL = os.environ.get("CURIOSITY_TEST_REDIS_URL", "redis://127.0.0.1:6379/0")
+
+# the services of docker-compose.yml that are not a Curiosity process, and what stands for each here
+INFRASTRUCTURE = {
+    "postgres": "a new database on the machine's PostgreSQL server",
+    "redis": "the machine's Redis, with this run's own queue",
+    "minio": "moto_server, an S3 server on a free loopback port",
+    "createbucket": "a new bucket on it",
+}
+# what a small run sends: each robot's counts (the cpu preset needs some of every kind and a few
+# held-out objects to evaluate on) and the training job
+ROBOT = {"grasps": 12, "pushes": 6, "pokes": 6, "views": 6}
+EVAL_OBJECTS = 4
+LATE = {"grasps": 3, "views": 2}  # sent after the index was built: what the galleries add
+TRAIN = {"preset": "cpu", "stage1_iters": 10, "stage2_cycles": 5, "batch_size": 8, "evaluate": True,
+         "name": "topology"}
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def executable(name: str) -> str:
+    """A command of this environment (the virtual environment's bin beside this Python first)."""
+    beside = Path(sys.executable).parent / name
+    found = str(beside) if beside.exists() else shutil.which(name)
+    if found is None:
+        raise RuntimeError(f"{name} is not installed (make install)")
+    return found
+
+
+class TopologyError(RuntimeError):
+    pass
+
+
+@dataclass
+class Process:
+    """One process of the topology: the docker-compose.yml service it stands for, its command as
+    compose writes it (`curiosity ...`), and the environment compose gives that service."""
+
+    name: str  # its own: api, api-2, worker-1, ...
+    service: str  # the docker-compose.yml service
+    command: list[str]
+    env: dict[str, str]
+    oneshot: bool = False
+    log_path: Path | None = None
+    proc: subprocess.Popen | None = None
+
+    @property
+    def url(self) -> str:  # an API process's REST base URL
+        return f"http://127.0.0.1:{self.env['CURIOSITY_PORT']}"
+
+    @property
+    def grpc_target(self) -> str:
+        return f"127.0.0.1:{self.env['CURIOSITY_GRPC_PORT']}"
+
+    def start(self, root: Path) -> None:
+        self.log_path = root / "logs" / f"{self.name}.log"
+        self.log_path.parent.mkdir(parents=True, exist_ok=True)
+        Path(self.env.get("CURIOSITY_DATA_DIR", root)).mkdir(parents=True, exist_ok=True)
+        env = {k: v for k, v in os.environ.items() if not k.startswith(("CURIOSITY_", "AWS_", "FLOWER_"))}
+        with open(self.log_path, "ab") as log:
+            self.proc = subprocess.Popen([executable(self.command[0]), *self.command[1:]], env=env | self.env,
+                                         stdout=log, stderr=subprocess.STDOUT, cwd=root, start_new_session=True)
+
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def log_tail(self, chars: int = 3000) -> str:
+        return self.log_path.read_text(errors="replace")[-chars:] if self.log_path and self.log_path.exists() else ""
+
+    def stop(self, grace: float = 20) -> None:
+        if not self.alive():
+            return
+        self.proc.terminate()
+        try:
+            self.proc.wait(grace)
+        except subprocess.TimeoutExpired:
+            os.killpg(self.proc.pid, signal.SIGKILL)  # its session: the process and any child it left
+            self.proc.wait()
+
+
+@dataclass
+class Topology:
+    """The production topology on loopback: `start()`, then clients talk to `apis`; `stop()` ends
+    every process and removes the database, the bucket and the queue's keys. Nothing is started
+    before `start()`: `processes` is the plan (tests/test_compose.py reads it)."""
+
+    root: Path
+    postgres: str = PG_ADMIN_URL  # a URL on the server; this run's database is created beside its database
+    redis: str = REDIS_URL
+    apis: int = 2
+    workers: int = 2
+    flower: bool | None = None  # None: when the flower package is installed
+    settings: dict = field(default_factory=dict)  # more CURIOSITY_ settings for every Curiosity process
+    admin_key: str = field(default_factory=lambda: "topology-" + secrets.token_urlsafe(16))
+    run_id: str = field(default_factory=lambda: uuid.uuid4().hex[:10])
+
+    def __post_init__(self) -> None:
+        self.root = Path(self.root).resolve()
+        if self.flower is None:
+            self.flower = importlib.util.find_spec("flower") is not None
+        self.database = f"curiosity_topology_{self.run_id}"
+        self.bucket = f"curiosity-topology-{self.run_id}"
+        self.queue = f"curiosity-topology-{self.run_id}"
+        self.s3_port = free_port()
+        self.s3: subprocess.Popen | None = None
+        self.created: set[str] = set()  # what start() made and stop() must remove
+        self.processes = self.plan()
+        self.cleaned: dict[str, bool] = {}
+
+    # --- the plan -------------------------------------------------------------------------------
+
+    @property
+    def database_url(self) -> str:
+        return f"{self.postgres.rsplit('/', 1)[0]}/{self.database}"
+
+    @property
+    def s3_url(self) -> str:
+        return f"http://127.0.0.1:{self.s3_port}"
+
+    def common_env(self, name: str) -> dict[str, str]:
+        """What docker-compose.yml's x-curiosity-env gives every Curiosity process."""
+        return {
+            "CURIOSITY_DATABASE_URL": self.database_url,
+            "CURIOSITY_BLOB_URL": f"s3://{self.bucket}/blobs",
+            "CURIOSITY_S3_ENDPOINT_URL": self.s3_url,
+            "CURIOSITY_S3_REGION": "us-east-1",
+            "CURIOSITY_BROKER_URL": self.redis,
+            "CURIOSITY_WORKER_QUEUE": self.queue,
+            "CURIOSITY_ADMIN_KEY": self.admin_key,
+            "CURIOSITY_AUTO_MIGRATE": "false",
+            "CURIOSITY_DATA_DIR": str(self.root / name / "data"),
+            "AWS_ACCESS_KEY_ID": "topology",  # moto accepts any
+            "AWS_SECRET_ACCESS_KEY": "topology",
+            "AWS_DEFAULT_REGION": "us-east-1",
+        }
+
+    def curiosity_env(self, name: str, **more: str) -> dict[str, str]:
+        return self.common_env(name) | more | {k: str(v) for k, v in self.settings.items()}
+
+    def api_process(self, n: int) -> Process:
+        name = "api" if n == 1 else f"api-{n}"
+        return Process(name, "api" if n == 1 else "api-2", ["curiosity", "serve"], self.curiosity_env(
+            name, CURIOSITY_HOST="127.0.0.1", CURIOSITY_PORT=str(free_port()), CURIOSITY_GRPC_PORT=str(free_port()),
+            CURIOSITY_START_WORKER="false"))
+
+    def plan(self) -> list[Process]:
+        out = [Process("migrate", "migrate", ["curiosity", "db", "upgrade"], self.curiosity_env("migrate"), oneshot=True)]
+        for n in range(1, self.workers + 1):
+            name = f"worker-{n}"
+            out.append(Process(name, "worker", ["curiosity", "worker", "--hostname", f"{name}-{self.run_id}@%h"],
+                               self.curiosity_env(name, CURIOSITY_WORKER_PROBE_FILE=str(self.root / name / "alive"))))
+        out += [self.api_process(n) for n in range(1, self.apis + 1)]
+        if self.flower:
+            self.flower_port = free_port()
+            out.append(Process("flower", "flower", ["celery", "-A", "workers.app", "flower", f"--port={self.flower_port}",
+                                                    "--address=127.0.0.1"],
+                               self.common_env("flower") | {"FLOWER_BASIC_AUTH": f"admin:{self.admin_key}"}))
+        return out
+
+    def of(self, service: str) -> list[Process]:
+        return [p for p in self.processes if p.service == service]
+
+    @property
+    def api_processes(self) -> list[Process]:
+        return [p for p in self.processes if p.service in ("api", "api-2")]
+
+    # --- start and stop -------------------------------------------------------------------------
+
+    def __enter__(self) -> Topology:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    def start(self, timeout: float = 240) -> Topology:
+        self.root.mkdir(parents=True, exist_ok=True)
+        try:
+            self._create_database()
+            self._start_s3()
+            self._create_bucket()
+            self._check_redis()
+            migrate = self.processes[0]
+            migrate.start(self.root)
+            if migrate.proc.wait(timeout) != 0:
+                raise TopologyError(f"curiosity db upgrade failed: {migrate.log_tail()}")
+            for p in self.processes[1:]:
+                p.start(self.root)
+            deadline = time.monotonic() + timeout
+            for p in self.processes[1:]:
+                self.wait_ready(p, deadline)
+        except BaseException:
+            self.stop()
+            raise
+        return self
+
+    def add_api(self, timeout: float = 180) -> Process:
+        """Another API process, like the others (a new one, started late)."""
+        p = self.api_process(len(self.api_processes) + 1)
+        self.processes.append(p)
+        p.start(self.root)
+        self.wait_ready(p, time.monotonic() + timeout)
+        return p
+
+    def wait_ready(self, p: Process, deadline: float) -> None:
+        """Until the process answers as its compose health check asks (TopologyError if it exits or
+        the deadline passes)."""
+        while True:
+            if not p.alive():
+                raise TopologyError(f"{p.name} exited ({p.proc.returncode}): {p.log_tail()}")
+            if self._ready(p):
+                return
+            if time.monotonic() > deadline:
+                raise TopologyError(f"{p.name} was not ready in time: {p.log_tail()}")
+            time.sleep(0.2)
+
+    def _ready(self, p: Process) -> bool:
+        if p.service in ("api", "api-2"):
+            try:
+                return httpx.get(p.url + "/healthz", timeout=2).status_code == 200
+            except httpx.HTTPError:
+                return False
+        if p.service == "worker":  # the probe file, touched from a thread (as compose's check reads it)
+            probe = Path(p.env["CURIOSITY_WORKER_PROBE_FILE"])
+            return probe.exists() and time.time() - probe.stat().st_mtime < 60
+        if p.service == "flower":
+            try:
+                socket.create_connection(("127.0.0.1", self.flower_port), 1).close()
+                return True
+            except OSError:
+                return False
+        return True
+
+    def _create_database(self) -> None:
+        import psycopg
+
+        with psycopg.connect(self.postgres, autocommit=True, connect_timeout=10) as conn:
+            conn.execute(f'CREATE DATABASE "{self.database}"')
+        self.created.add("database")
+
+    def _start_s3(self) -> None:
+        self.s3 = subprocess.Popen([executable("moto_server"), "-H", "127.0.0.1", "-p", str(self.s3_port)],
+                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+        for _ in range(300):
+            try:
+                httpx.get(self.s3_url, timeout=1)
+                return
+            except httpx.HTTPError:
+                if self.s3.poll() is not None:
+                    raise TopologyError(f"moto_server exited ({self.s3.returncode})") from None
+                time.sleep(0.1)
+        raise TopologyError("moto_server did not answer")
+
+    def _s3_client(self):
+        import boto3
+
+        return boto3.client("s3", endpoint_url=self.s3_url, region_name="us-east-1", aws_access_key_id="topology",
+                            aws_secret_access_key="topology")
+
+    def _create_bucket(self) -> None:
+        self._s3_client().create_bucket(Bucket=self.bucket)
+        self.created.add("bucket")
+
+    def _redis(self):
+        import redis
+
+        return redis.Redis.from_url(self.redis, socket_timeout=5)
+
+    def _check_redis(self) -> None:
+        self._redis().ping()
+        self.created.add("queue")
+
+    def stop(self) -> None:
+        """Every process ended (API processes and Flower first, then workers), then the bucket, the
+        database and the queue's keys removed; what was removed is in `cleaned`."""
+        for p in sorted(self.processes, key=lambda p: p.service == "worker"):
+            p.stop()
+        if "bucket" in self.created:
+            self.cleaned["bucket"] = self._remove_bucket()
+        if self.s3 is not None and self.s3.poll() is None:
+            self.s3.terminate()
+            try:
+                self.s3.wait(10)
+            except subprocess.TimeoutExpired:
+                self.s3.kill()
+                self.s3.wait()
+        if "database" in self.created:
+            self.cleaned["database"] = self._drop_database()
+        if "queue" in self.created:
+            self.cleaned["queue"] = self._remove_queue()
+        self.created.clear()
+
+    def _remove_bucket(self) -> bool:
+        try:
+            client = self._s3_client()
+            for page in client.get_paginator("list_objects_v2").paginate(Bucket=self.bucket):
+                for obj in page.get("Contents", []):
+                    client.delete_object(Bucket=self.bucket, Key=obj["Key"])
+            client.delete_bucket(Bucket=self.bucket)
+            return True
+        except Exception as e:  # noqa: BLE001 - reported; the S3 server goes next anyway
+            print(f"topology: the bucket {self.bucket} was not removed: {e}", file=sys.stderr)
+            return False
+
+    def _drop_database(self) -> bool:
+        import psycopg
+
+        try:
+            with psycopg.connect(self.postgres, autocommit=True, connect_timeout=10) as conn:
+                conn.execute(f'DROP DATABASE IF EXISTS "{self.database}" WITH (FORCE)')
+            return True
+        except Exception as e:  # noqa: BLE001
+            print(f"topology: the database {self.database} was not dropped: {e}", file=sys.stderr)
+            return False
+
+    def _remove_queue(self) -> bool:
+        """The keys kombu made for this run's queue (the queue, its bindings, priority lists)."""
+        try:
+            r = self._redis()
+            keys = list(r.scan_iter(match=f"*{self.queue}*", count=1000))
+            if keys:
+                r.delete(*keys)
+            return True
+        except Exception as e:  # noqa: BLE001
+            print(f"topology: the queue {self.queue}'s keys were not removed: {e}", file=sys.stderr)
+            return False
+
+    def leftovers(self) -> dict[str, bool]:
+        """After stop(): whether anything of this run is still there (the test asserts none is)."""
+        import psycopg
+
+        with psycopg.connect(self.postgres, autocommit=True, connect_timeout=10) as conn:
+            database = conn.execute("SELECT 1 FROM pg_database WHERE datname = %s", (self.database,)).fetchone()
+        return {"database": database is not None,
+                "queue keys": bool(list(self._redis().scan_iter(match=f"*{self.queue}*", count=1000))),
+                "processes": any(p.alive() for p in self.processes) or (self.s3 is not None and self.s3.poll() is None)}
+
+
+# --- the loop, as a client ----------------------------------------------------------------------------
+
+
+class LoopFailed(AssertionError):
+    pass
+
+
+def check(condition, message: str) -> None:
+    if not condition:
+        raise LoopFailed(message)
+
+
+@dataclass
+class Loop:
+    topology: Topology
+    say: callable = print
+    timings: list[tuple[str, float]] = field(default_factory=list)
+    figures: dict = field(default_factory=dict)
+
+    def client(self, p: Process) -> httpx.Client:
+        return httpx.Client(base_url=p.url, headers={"Authorization": f"Bearer {self.topology.admin_key}"}, timeout=120)
+
+    def step(self, name: str):
+        loop = self
+
+        class _Step:
+            def __enter__(self):
+                self.start = time.perf_counter()
+                loop.say(f"-- {name}")
+
+            def __exit__(self, exc_type, *_):
+                elapsed = time.perf_counter() - self.start
+                loop.timings.append((name + ("" if exc_type is None else " (failed)"), elapsed))
+                loop.say(f"   {elapsed:.1f} s")
+
+        return _Step()
+
+
+def _robots(loop: Loop, a: Process, b: Process) -> None:
+    """Two robots at once: one over REST to `a`, one over a gRPC stream to `b`."""
+    from robot.cli import run_robot
+
+    key, results, errors = loop.topology.admin_key, {}, []
+
+    def robot(name, **kwargs):
+        try:
+            results[name] = run_robot(key=key, progress=False, check=False, image_size=128, **kwargs)
+        except Exception as e:  # noqa: BLE001 - reported below
+            errors.append(f"{name}: {type(e).__name__}: {e}")
+
+    threads = [threading.Thread(target=robot, args=("rest",), kwargs=dict(
+                   server=a.url, seed=0, robot_id="arm-rest", eval_objects=EVAL_OBJECTS, **ROBOT)),
+               threading.Thread(target=robot, args=("grpc",), kwargs=dict(
+                   server=b.url, grpc=b.grpc_target, seed=1, robot_id="arm-grpc", **ROBOT))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    check(not errors, f"a robot failed: {errors}")
+    for name, s in results.items():
+        check(s.ok, f"the {name} robot did not deliver everything: {s.error or s.undelivered} {s.rejected}")
+    loop.figures["robots"] = {name: {"delivered": s.delivered, "seconds": round(s.seconds, 1)}
+                              for name, s in results.items()}
+
+
+def _wait_job(c: httpx.Client, job_id: str, timeout: float = 600) -> dict:
+    from cli.polling import wait_job
+
+    job = wait_job(c, job_id, timeout=timeout, interval=0.5)
+    check(job["status"] == "succeeded", f"job {job_id} ({job.get('kind')}) {job['status']}: {job.get('error')}")
+    return job
+
+
+def _image_count(c: httpx.Client) -> int:
+    n, cursor = 0, None
+    while True:
+        page = c.get("/interactions", params={"limit": 500, **({"cursor": cursor} if cursor else {})}).json()
+        n += sum(len(r["images"]) for r in page["items"])
+        cursor = page.get("next_cursor")
+        if not cursor:
+            return n
+
+
+def _wait_serving(loop: Loop, apis: list[Process], model_id: str, images: int, timeout: float = 120) -> None:
+    """Until every API process serves the model with a gallery of `images` images."""
+    want = (f"serving model {model_id}", f"ready: {images} images")
+    deadline = time.monotonic() + timeout
+    for p in apis:
+        with loop.client(p) as c:
+            while True:
+                checks = c.get("/readyz").json()["checks"]
+                if (checks["model"], checks["retrieval"]) == want:
+                    break
+                check(time.monotonic() < deadline, f"{p.name} does not serve {want}: {checks}")
+                time.sleep(0.3)
+
+
+def _answers(loop: Loop, apis: list[Process], image: bytes, k: int = 10) -> list[dict]:
+    """/retrieve from each API process; LoopFailed unless they answer alike."""
+    files = [("image", ("query.png", image, "image/png"))]
+    answers = []
+    for p in apis:
+        with loop.client(p) as c:
+            r = c.post("/retrieve", params={"k": k}, files=files)
+            check(r.status_code == 200, f"/retrieve on {p.name}: {r.status_code} {r.text[:300]}")
+            answers.append(r.json())
+    first = answers[0]
+    for p, other in zip(apis[1:], answers[1:]):
+        same = (other["model_id"] == first["model_id"]
+                and [n["interaction_id"] for n in other["neighbors"]] == [n["interaction_id"] for n in first["neighbors"]]
+                and [n["sha256"] for n in other["neighbors"]] == [n["sha256"] for n in first["neighbors"]]
+                and all(abs(x["score"] - y["score"]) <= 1e-5 for x, y in zip(first["neighbors"], other["neighbors"])))
+        check(same, f"{p.name} answers /retrieve otherwise than {apis[0].name}: {other} != {first}")
+    return first["neighbors"]
+
+
+def _gallery_counts(loop: Loop, p: Process) -> dict[str, float]:
+    """curiosity_gallery_added_images_total by source, from the process's /metrics."""
+    with loop.client(p) as c:
+        text = c.get("/metrics").text
+    found = re.findall(r'^curiosity_gallery_added_images_total\{source="(\w+)"\} (\S+)$', text, re.M)
+    return {"embedded": 0.0, "persisted": 0.0} | {source: float(v) for source, v in found}
+
+
+def run_loop(topology: Topology, say=print) -> Loop:
+    """The demo's loop against a started topology, as a client; LoopFailed at the first thing that
+    is not as it must be. The Loop holds each step's wall time and the figures."""
+    loop = Loop(topology, say)
+    a, b = topology.api_processes[:2]
+    with loop.step("robots: REST to api, gRPC stream to api-2"):
+        _robots(loop, a, b)
+        with loop.client(a) as ca, loop.client(b) as cb:
+            stats = ca.get("/stats").json()["counts"]
+            check(cb.get("/stats").json()["counts"] == stats, "the API processes count the records otherwise")
+            images = _image_count(ca)
+        loop.figures["records"], loop.figures["images"] = stats, images
+    with loop.client(a) as ca, loop.client(b) as cb:
+        with loop.step("train (cpu preset, a few steps, evaluated) on one worker"):
+            r = ca.post("/jobs/train", json=TRAIN)
+            check(r.status_code == 202, f"POST /jobs/train: {r.status_code} {r.text}")
+            job = _wait_job(cb, r.json()["job_id"])  # the job row is the same seen from either process
+            model_id = job["model_id"]
+            loop.figures["model"] = model_id
+        with loop.step("promote on api-2, index, both API processes serve it"):
+            r = cb.post(f"/models/{model_id}/promote")
+            check(r.status_code == 200, f"promote: {r.status_code} {r.text}")
+            if r.json()["index_job_id"]:
+                _wait_job(ca, r.json()["index_job_id"])
+            _wait_serving(loop, [a, b], model_id, images)
+        with loop.step("/retrieve and /graspmap from both API processes"):
+            views = ca.get("/interactions", params={"kind": "views", "limit": 500}).json()["items"]
+            held_out = [v for v in views if v["meta"].get("split") == "eval"]
+            check(held_out, "no held-out views were stored")
+            query = ca.get(f"/blobs/{held_out[0]['images'][0]['sha256']}").content
+            neighbors = _answers(loop, [a, b], query)
+            check(len(neighbors) == 10, f"/retrieve answered {len(neighbors)} neighbours")
+            grasp = ca.get("/interactions", params={"kind": "grasp", "limit": 1}).json()["items"][0]
+            image = ca.get(f"/blobs/{grasp['images'][0]['sha256']}").content
+            maps = []
+            for c in (ca, cb):
+                r = c.post("/graspmap", files=[("image", ("grasp.png", image, "image/png"))])
+                check(r.status_code == 200, f"/graspmap: {r.status_code} {r.text[:300]}")
+                maps.append(r.json())
+            check(maps[0]["shape"] == maps[1]["shape"] and maps[0]["best"] == maps[1]["best"]
+                  and all(abs(x - y) <= 1e-5 for x, y in zip(maps[0]["probabilities"], maps[1]["probabilities"])),
+                  "the API processes answer /graspmap otherwise")
+            loop.figures["graspmap"] = {"shape": maps[0]["shape"], "best": maps[0]["best"]}
+        with loop.step("records after the index: both galleries take them in"):
+            from robot.cli import run_robot
+
+            late = run_robot(b.url, topology.admin_key, seed=2, robot_id="arm-late", image_size=128, progress=False,
+                             **LATE)
+            check(late.ok, f"the late robot did not deliver everything: {late.error}")
+            total = _image_count(ca)
+            _wait_serving(loop, [a, b], model_id, total)
+            added = total - images
+            new = ca.get("/interactions", params={"robot_id": "arm-late", "kind": "grasp", "limit": 1}).json()["items"][0]
+            new_image = ca.get(f"/blobs/{new['images'][0]['sha256']}").content
+            top = _answers(loop, [a, b], new_image)[0]
+            check(top["interaction_id"] == new["id"], f"a new record is not its own image's nearest: {top}")
+            counts = {p.name: _gallery_counts(loop, p) for p in (a, b)}
+            embedded = sum(c["embedded"] for c in counts.values())
+            check(embedded == added, f"{added} images arrived after the index; the API processes embedded {counts}")
+            loop.figures["added after the index"] = {"images": added, "by process": counts}
+    with loop.step("a third API process, started now, answers alike from the persisted gallery"):
+        c3 = topology.add_api()
+        _wait_serving(loop, [c3], model_id, total)
+        _answers(loop, [a, b, c3], query)
+        _answers(loop, [a, b, c3], new_image)
+        counts = _gallery_counts(loop, c3)
+        check(counts == {"embedded": 0.0, "persisted": float(added)},
+              f"the third API process embedded what was persisted: {counts}")
+        loop.figures["third API process"] = counts
+        c3.stop()
+    return loop
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--postgres", default=PG_ADMIN_URL, help="a URL on the PostgreSQL server (its database is "
+                                                                 "only connected to, to create and drop this run's)")
+    parser.add_argument("--redis", default=REDIS_URL, help="the Redis broker URL (this run uses its own queue)")
+    parser.add_argument("--dir", type=Path, help="where the processes' data and logs go (default: a temporary "
+                                                 "directory, removed after a run that passed)")
+    parser.add_argument("--keep", action="store_true", help="leave the topology up after the loop, until Ctrl-C")
+    args = parser.parse_args(argv)
+    root = args.dir or Path(tempfile.mkdtemp(prefix="curiosity-topology-"))
+    started = time.perf_counter()
+    topology = Topology(root, postgres=args.postgres, redis=args.redis)
+    ok = False
+    try:
+        t = time.perf_counter()
+        print(f"-- start: {', '.join(p.name for p in topology.processes)}; "
+              f"{', '.join(f'{k} ({v})' for k, v in INFRASTRUCTURE.items())}", flush=True)
+        topology.start()
+        start_s = time.perf_counter() - t
+        print(f"   {start_s:.1f} s", flush=True)
+        loop = run_loop(topology, say=lambda line: print(line, flush=True))
+        loop.timings.insert(0, ("start the topology", start_s))
+        for name, value in loop.figures.items():
+            print(f"{name}: {value}")
+        print("wall time of each step:")
+        for name, seconds in loop.timings:
+            print(f"  {seconds:7.1f} s  {name}")
+        ok = True
+        if args.keep:
+            print(f"\nup: {', '.join(f'{p.name} {p.url}' for p in topology.api_processes if p.alive())}; "
+                  f"admin key {topology.admin_key}; Ctrl-C stops it", flush=True)
+            try:
+                while True:
+                    time.sleep(3600)
+            except KeyboardInterrupt:
+                pass
+    except (TopologyError, LoopFailed) as e:
+        print(f"topology failed: {e}\nlogs in {root / 'logs'}", file=sys.stderr)
+    finally:
+        topology.stop()
+        print(f"stopped; removed: {topology.cleaned}; total {time.perf_counter() - started:.0f} s", flush=True)
+    if ok and args.dir is None:
+        shutil.rmtree(root, ignore_errors=True)
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
