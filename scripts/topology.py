@@ -40,13 +40,15 @@ import socket
 import subprocess
 import sys
 import tempfile
-import threading
 import time
+import traceback
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import httpx
+
+from service.jobs.lifecycle import TERMINAL
 
 PG_ADMIN_URL = os.environ.get("CURIOSITY_TEST_POSTGRES_URL", "postgresql://postgres@127.0.0.1:5432/test")
 REDIS_URL = os.environ.get("CURIOSITY_TEST_REDIS_URL", "redis://127.0.0.1:6379/0")
@@ -428,37 +430,46 @@ class Loop:
         return _Step()
 
 
-def _robots(loop: Loop, a: Process, b: Process) -> None:
-    """Two robots at once: one over REST to `a`, one over a gRPC stream to `b`."""
-    from robot.cli import run_robot
+def robot(topology: Topology, name: str, api: Process, *, seed: int, grpc: bool = False, **counts: int) -> subprocess.Popen:
+    """`curiosity robot` (the simulated robot and the SDK, a client of the wire only) sending to one
+    API process, over REST or a gRPC stream; its output in logs/<name>.log."""
+    args = [executable("curiosity"), "robot", "--server", api.url, "--robot-id", name, "--seed", str(seed),
+            "--spool", str(topology.root / name / "spool"), "--image-size", "128"]
+    args += ["--grpc", api.grpc_target] if grpc else []
+    for option, n in counts.items():
+        args += [f"--{option.replace('_', '-')}", str(n)]
+    log = topology.root / "logs" / f"{name}.log"
+    log.parent.mkdir(parents=True, exist_ok=True)
+    env = {k: v for k, v in os.environ.items() if not k.startswith("CURIOSITY_")} | {"CURIOSITY_KEY": topology.admin_key}
+    with open(log, "ab") as out:
+        return subprocess.Popen(args, env=env, stdout=out, stderr=subprocess.STDOUT, cwd=topology.root)
 
-    key, results, errors = loop.topology.admin_key, {}, []
 
-    def robot(name, **kwargs):
+def _robots(loop: Loop, *robots: tuple[str, subprocess.Popen]) -> None:
+    for name, proc in robots:
+        code = proc.wait(600)
+        log = (loop.topology.root / "logs" / f"{name}.log").read_text(errors="replace")
+        check(code == 0, f"the robot {name} did not deliver everything ({code}): {log[-2000:]}")
+
+
+def call(c: httpx.Client, method: str, path: str, tries: int = 4, **kwargs) -> httpx.Response:
+    """A request that only reads (GET, /retrieve, /graspmap), sent again when the connection failed
+    under it: a keep-alive connection the server closed as idle just as the client reused it (on a
+    busy machine the client can sleep past uvicorn's 5 s keep-alive)."""
+    for attempt in range(tries):
         try:
-            results[name] = run_robot(key=key, progress=False, check=False, image_size=128, **kwargs)
-        except Exception as e:  # noqa: BLE001 - reported below
-            errors.append(f"{name}: {type(e).__name__}: {e}")
-
-    threads = [threading.Thread(target=robot, args=("rest",), kwargs=dict(
-                   server=a.url, seed=0, robot_id="arm-rest", eval_objects=EVAL_OBJECTS, **ROBOT)),
-               threading.Thread(target=robot, args=("grpc",), kwargs=dict(
-                   server=b.url, grpc=b.grpc_target, seed=1, robot_id="arm-grpc", **ROBOT))]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
-    check(not errors, f"a robot failed: {errors}")
-    for name, s in results.items():
-        check(s.ok, f"the {name} robot did not deliver everything: {s.error or s.undelivered} {s.rejected}")
-    loop.figures["robots"] = {name: {"delivered": s.delivered, "seconds": round(s.seconds, 1)}
-                              for name, s in results.items()}
+            return c.request(method, path, **kwargs)
+        except (httpx.RemoteProtocolError, httpx.ReadError, httpx.ConnectError, httpx.WriteError):
+            if attempt == tries - 1:
+                raise
+            time.sleep(0.5)
 
 
-def _wait_job(c: httpx.Client, job_id: str, timeout: float = 600) -> dict:
-    from cli.polling import wait_job
+def _wait_job(c: httpx.Client, job_id: str, timeout: float = 900) -> dict:
+    from cli.polling import wait_until
 
-    job = wait_job(c, job_id, timeout=timeout, interval=0.5)
+    job = wait_until(lambda: call(c, "GET", f"/jobs/{job_id}").json(), lambda j: j["status"] in TERMINAL,
+                     timeout=timeout, interval=0.5)
     check(job["status"] == "succeeded", f"job {job_id} ({job.get('kind')}) {job['status']}: {job.get('error')}")
     return job
 
@@ -466,7 +477,7 @@ def _wait_job(c: httpx.Client, job_id: str, timeout: float = 600) -> dict:
 def _image_count(c: httpx.Client) -> int:
     n, cursor = 0, None
     while True:
-        page = c.get("/interactions", params={"limit": 500, **({"cursor": cursor} if cursor else {})}).json()
+        page = call(c, "GET", "/interactions", params={"limit": 500, **({"cursor": cursor} if cursor else {})}).json()
         n += sum(len(r["images"]) for r in page["items"])
         cursor = page.get("next_cursor")
         if not cursor:
@@ -480,7 +491,7 @@ def _wait_serving(loop: Loop, apis: list[Process], model_id: str, images: int, t
     for p in apis:
         with loop.client(p) as c:
             while True:
-                checks = c.get("/readyz").json()["checks"]
+                checks = call(c, "GET", "/readyz").json()["checks"]
                 if (checks["model"], checks["retrieval"]) == want:
                     break
                 check(time.monotonic() < deadline, f"{p.name} does not serve {want}: {checks}")
@@ -493,7 +504,7 @@ def _answers(loop: Loop, apis: list[Process], image: bytes, k: int = 10) -> list
     answers = []
     for p in apis:
         with loop.client(p) as c:
-            r = c.post("/retrieve", params={"k": k}, files=files)
+            r = call(c, "POST", "/retrieve", params={"k": k}, files=files)
             check(r.status_code == 200, f"/retrieve on {p.name}: {r.status_code} {r.text[:300]}")
             answers.append(r.json())
     first = answers[0]
@@ -509,7 +520,7 @@ def _answers(loop: Loop, apis: list[Process], image: bytes, k: int = 10) -> list
 def _gallery_counts(loop: Loop, p: Process) -> dict[str, float]:
     """curiosity_gallery_added_images_total by source, from the process's /metrics."""
     with loop.client(p) as c:
-        text = c.get("/metrics").text
+        text = call(c, "GET", "/metrics").text
     found = re.findall(r'^curiosity_gallery_added_images_total\{source="(\w+)"\} (\S+)$', text, re.M)
     return {"embedded": 0.0, "persisted": 0.0} | {source: float(v) for source, v in found}
 
@@ -519,11 +530,12 @@ def run_loop(topology: Topology, say=print) -> Loop:
     is not as it must be. The Loop holds each step's wall time and the figures."""
     loop = Loop(topology, say)
     a, b = topology.api_processes[:2]
-    with loop.step("robots: REST to api, gRPC stream to api-2"):
-        _robots(loop, a, b)
+    with loop.step("robots: one over REST to api, one over a gRPC stream to api-2, at once"):
+        _robots(loop, ("arm-rest", robot(topology, "arm-rest", a, seed=0, eval_objects=EVAL_OBJECTS, **ROBOT)),
+                ("arm-grpc", robot(topology, "arm-grpc", b, seed=1, grpc=True, **ROBOT)))
         with loop.client(a) as ca, loop.client(b) as cb:
-            stats = ca.get("/stats").json()["counts"]
-            check(cb.get("/stats").json()["counts"] == stats, "the API processes count the records otherwise")
+            stats = call(ca, "GET", "/stats").json()["counts"]
+            check(call(cb, "GET", "/stats").json()["counts"] == stats, "the API processes count the records otherwise")
             images = _image_count(ca)
         loop.figures["records"], loop.figures["images"] = stats, images
     with loop.client(a) as ca, loop.client(b) as cb:
@@ -540,17 +552,17 @@ def run_loop(topology: Topology, say=print) -> Loop:
                 _wait_job(ca, r.json()["index_job_id"])
             _wait_serving(loop, [a, b], model_id, images)
         with loop.step("/retrieve and /graspmap from both API processes"):
-            views = ca.get("/interactions", params={"kind": "views", "limit": 500}).json()["items"]
+            views = call(ca, "GET", "/interactions", params={"kind": "views", "limit": 500}).json()["items"]
             held_out = [v for v in views if v["meta"].get("split") == "eval"]
             check(held_out, "no held-out views were stored")
-            query = ca.get(f"/blobs/{held_out[0]['images'][0]['sha256']}").content
+            query = call(ca, "GET", f"/blobs/{held_out[0]['images'][0]['sha256']}").content
             neighbors = _answers(loop, [a, b], query)
             check(len(neighbors) == 10, f"/retrieve answered {len(neighbors)} neighbours")
-            grasp = ca.get("/interactions", params={"kind": "grasp", "limit": 1}).json()["items"][0]
-            image = ca.get(f"/blobs/{grasp['images'][0]['sha256']}").content
+            grasp = call(ca, "GET", "/interactions", params={"kind": "grasp", "limit": 1}).json()["items"][0]
+            image = call(ca, "GET", f"/blobs/{grasp['images'][0]['sha256']}").content
             maps = []
             for c in (ca, cb):
-                r = c.post("/graspmap", files=[("image", ("grasp.png", image, "image/png"))])
+                r = call(c, "POST", "/graspmap", files=[("image", ("grasp.png", image, "image/png"))])
                 check(r.status_code == 200, f"/graspmap: {r.status_code} {r.text[:300]}")
                 maps.append(r.json())
             check(maps[0]["shape"] == maps[1]["shape"] and maps[0]["best"] == maps[1]["best"]
@@ -558,16 +570,13 @@ def run_loop(topology: Topology, say=print) -> Loop:
                   "the API processes answer /graspmap otherwise")
             loop.figures["graspmap"] = {"shape": maps[0]["shape"], "best": maps[0]["best"]}
         with loop.step("records after the index: both galleries take them in"):
-            from robot.cli import run_robot
-
-            late = run_robot(b.url, topology.admin_key, seed=2, robot_id="arm-late", image_size=128, progress=False,
-                             **LATE)
-            check(late.ok, f"the late robot did not deliver everything: {late.error}")
+            _robots(loop, ("arm-late", robot(topology, "arm-late", b, seed=2, **LATE)))
             total = _image_count(ca)
             _wait_serving(loop, [a, b], model_id, total)
             added = total - images
-            new = ca.get("/interactions", params={"robot_id": "arm-late", "kind": "grasp", "limit": 1}).json()["items"][0]
-            new_image = ca.get(f"/blobs/{new['images'][0]['sha256']}").content
+            new = call(ca, "GET", "/interactions", params={"robot_id": "arm-late", "kind": "grasp", "limit": 1}).json()
+            new = new["items"][0]
+            new_image = call(ca, "GET", f"/blobs/{new['images'][0]['sha256']}").content
             top = _answers(loop, [a, b], new_image)[0]
             check(top["interaction_id"] == new["id"], f"a new record is not its own image's nearest: {top}")
             counts = {p.name: _gallery_counts(loop, p) for p in (a, b)}
@@ -625,6 +634,9 @@ def main(argv=None) -> int:
                 pass
     except (TopologyError, LoopFailed) as e:
         print(f"topology failed: {e}\nlogs in {root / 'logs'}", file=sys.stderr)
+    except Exception:  # noqa: BLE001 - said, and everything is still stopped and removed
+        traceback.print_exc()
+        print(f"topology failed; logs in {root / 'logs'}", file=sys.stderr)
     finally:
         topology.stop()
         print(f"stopped; removed: {topology.cleaned}; total {time.perf_counter() - started:.0f} s", flush=True)

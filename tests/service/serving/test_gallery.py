@@ -2,6 +2,7 @@
 what API processes add to it after it was built, persisted so that every process holds the same."""
 
 import json
+import uuid
 
 import faiss
 import numpy as np
@@ -92,15 +93,26 @@ def store(request, tmp_path):
     from service.storage.db import Database
     from service.storage.tables import TrainedModel
 
-    url = f"sqlite:///{tmp_path}/curiosity.db" if request.param == "sqlite" else request.getfixturevalue("pg_database")
+    import psycopg
+
+    from tests.conftest import PG_ADMIN_URL
+
+    name = f"curiosity_test_{uuid.uuid4().hex[:12]}"  # a database of this test's own (its blobs are too)
+    if request.param == "postgres":
+        with psycopg.connect(PG_ADMIN_URL, autocommit=True) as conn:
+            conn.execute(f'CREATE DATABASE "{name}"')
+    url = f"sqlite:///{tmp_path}/curiosity.db" if request.param == "sqlite" else f"{PG_ADMIN_URL.rsplit('/', 1)[0]}/{name}"
     settings = Settings(data_dir=tmp_path, database_url=url, auto_migrate=True, blob_url=f"file://{tmp_path}/blobs",
                         gallery_settle_s=0)
-    db = Database(settings)
+    db, model_id = Database(settings), str(uuid.uuid4())
     with db.session() as session:
-        session.add(TrainedModel(id=f"model-{tmp_path.name}", preset="cpu", config={}))
+        session.add(TrainedModel(id=model_id, preset="cpu", config={}))
         session.commit()
-    yield db, make_blob_store(settings), settings, f"model-{tmp_path.name}"
+    yield db, make_blob_store(settings), settings, model_id
     db.dispose()
+    if request.param == "postgres":
+        with psycopg.connect(PG_ADMIN_URL, autocommit=True) as conn:
+            conn.execute(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
 
 
 def send(db, blobs, seeds) -> None:
