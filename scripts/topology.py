@@ -20,7 +20,7 @@ Every process gets the settings that docker-compose.yml gives its service, under
 ports, this run's database, bucket and queue.
 
 The loop (`run_loop`): two simulated robots, one over REST to `api` and one over a gRPC stream to
-`api-2`; a training job (the cpu preset, a few steps, evaluated); promote; the index job;
+`api-2`; a training job (the cpu preset, a few steps; evaluation is the demo's to show); promote; the index job;
 /retrieve and /graspmap from both API processes, which must answer alike; more records, which
 both galleries take in (each embedded once, by one of them); then a third API process, started
 after all that, which must answer alike too, from the persisted gallery, having embedded nothing.
@@ -60,12 +60,12 @@ INFRASTRUCTURE = {
     "minio": "moto_server, an S3 server on a free loopback port",
     "createbucket": "a new bucket on it",
 }
-# what a small run sends: each robot's counts (the cpu preset needs some of every kind and a few
-# held-out objects to evaluate on) and the training job
+# what a small run sends: each robot's counts (some of every kind, and views of a few held-out
+# objects to query with) and the training job (not evaluated: the demo and its test show that)
 ROBOT = {"grasps": 12, "pushes": 6, "pokes": 6, "views": 6}
 EVAL_OBJECTS = 4
 LATE = {"grasps": 3, "views": 2}  # sent after the index was built: what the galleries add
-TRAIN = {"preset": "cpu", "stage1_iters": 10, "stage2_cycles": 5, "batch_size": 8, "evaluate": True,
+TRAIN = {"preset": "cpu", "stage1_iters": 10, "stage2_cycles": 5, "batch_size": 8, "evaluate": False,
          "name": "topology"}
 
 
@@ -539,7 +539,7 @@ def run_loop(topology: Topology, say=print) -> Loop:
             images = _image_count(ca)
         loop.figures["records"], loop.figures["images"] = stats, images
     with loop.client(a) as ca, loop.client(b) as cb:
-        with loop.step("train (cpu preset, a few steps, evaluated) on one worker"):
+        with loop.step("train (cpu preset, a few steps) on one worker"):
             r = ca.post("/jobs/train", json=TRAIN)
             check(r.status_code == 202, f"POST /jobs/train: {r.status_code} {r.text}")
             job = _wait_job(cb, r.json()["job_id"])  # the job row is the same seen from either process

@@ -217,3 +217,23 @@ def test_records_are_taken_in_once_settled(store):
         assert settled_seq(session, settle_s=60) == seqs[0]  # not past the young one, though the third is old
         assert settled_seq(session, settle_s=60, after_seq=seqs[1]) == seqs[2]
         assert settled_seq(session, settle_s=0) == seqs[2]
+
+
+def test_the_orphan_sweep_keeps_every_gallery_and_addition(store):
+    from service.serving import registry
+    from service.storage.sweep import sweep_orphans
+
+    db, blobs, settings, model_id = store
+    send(db, blobs, range(4))
+    ref = index_now(db, blobs, CountingEngine(model_id))
+    with db.session() as session:
+        registry.update_model(session, model_id, gallery=ref)
+    send(db, blobs, range(10, 13))
+    server, engine, gallery = process(db, blobs, settings, model_id, ref)
+    server._catch_up(engine, gallery)
+    orphan = blobs.put("ab" * 32, b"written before a record that never committed")
+    with db.session() as session:
+        assert sweep_orphans(session, blobs, grace_s=0) == ["ab" * 32] and orphan
+    server_b, engine_b, gallery_b = process(db, blobs, settings, model_id, ref)  # all of it still loads
+    server_b._catch_up(engine_b, gallery_b)
+    assert engine_b.embedded == 0 and gallery_b.rows == gallery.rows
