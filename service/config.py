@@ -75,7 +75,10 @@ class Settings(BaseSettings):
     ingest_processes: int = Field(2, description="Store processes that check and commit records (group_commit.py); 0: a thread")
     max_inference_pixels: int = Field(
         1920 * 1080, description="Most pixels in an /embed, /retrieve or /graspmap image (413 before decoding)")
-    max_queued_jobs_per_key: int = Field(4, description="Jobs a key may have queued or running at once (429 past it)")
+    max_request_pixels: int = Field(
+        16 * 1920 * 1080, description="Most pixels of all the images of one /embed request together (413 before decoding)")
+    max_queued_jobs_per_key: int = Field(
+        32, description="Jobs a key may have queued or running at once, a study's each (429 past it; a default study is 21)")
     header_timeout_s: float = Field(10.0, description="A connection that takes longer to send a request's headers is closed")
     body_timeout_s: float = Field(60.0, description="A request whose body takes longer to arrive is answered 408 and closed")
     min_free_bytes: int = Field(

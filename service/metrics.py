@@ -5,8 +5,12 @@ processes, records) is counted where it happens. What workers do (jobs, their du
 speed) is read from the job rows at scrape time (`JobCollector`): the rows are the record of every
 job whichever worker ran it, so any API process answers the same figures."""
 
+import logging
+
 from prometheus_client import REGISTRY, Counter, Gauge, Histogram, Info
 from prometheus_client.core import GaugeMetricFamily, HistogramMetricFamily
+
+log = logging.getLogger("curiosity.metrics")
 
 LATENCY = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10)
 
@@ -58,8 +62,12 @@ class JobCollector:
             return []
         from service.jobs import lifecycle  # here: metrics is imported by modules lifecycle imports
 
-        with self.db.read() as session:
-            counts, durations, speeds = lifecycle.job_figures(session)
+        try:
+            with self.db.read() as session:
+                counts, durations, speeds = lifecycle.job_figures(session)
+        except Exception:  # the database is down: the process's own figures are scraped all the same
+            log.warning("job figures left out of /metrics: the database did not answer", exc_info=True)
+            return []
         jobs = GaugeMetricFamily("curiosity_jobs", "Jobs by kind and status", labels=["kind", "status"])
         for (kind, status), n in sorted(counts.items()):
             jobs.add_metric([kind, status], n)

@@ -1,6 +1,9 @@
 """Test helpers: images, record factories, a live `curiosity serve` process, and the two transports."""
 
 import json
+import socket
+import struct
+import threading
 import uuid
 from dataclasses import dataclass
 from datetime import datetime, timezone
@@ -122,3 +125,85 @@ class Server(LocalService):
 def wait_job(client: httpx.Client, job_id: str, done=ended, timeout: float = 240) -> dict:
     """The job once `done` holds (by default: once it has ended), read with the admin key."""
     return poll_job(client, job_id, done=done, timeout=timeout, interval=0.3, headers=AUTH)
+
+
+# --- a network fault between the service and its database or blob store -----------------------
+
+
+class Proxy:
+    """A TCP proxy on a loopback port in front of `host:port` (PostgreSQL, the S3 server), so a test
+    can take that service away from the server under test without stopping it for anyone else:
+    `cut()` drops every connection through it and refuses new ones (reset as they are accepted);
+    `cut(silent=True)` drops them too but holds new ones open without a byte (a host that does not
+    answer); `restore()` lets connections through again."""
+
+    def __init__(self, host: str, port: int):
+        self.target = (host, port)
+        self.up = True
+        self.silent = False
+        self._held: list[socket.socket] = []
+        self._open: set[socket.socket] = set()
+        self._lock = threading.Lock()
+        self._listener = socket.create_server(("127.0.0.1", 0))
+        self.port = self._listener.getsockname()[1]
+        threading.Thread(target=self._accept, daemon=True).start()
+
+    def _accept(self) -> None:
+        while True:
+            try:
+                client, _ = self._listener.accept()
+            except OSError:  # closed
+                return
+            if not self.up and self.silent:
+                self._held.append(client)
+                continue
+            if not self.up:
+                client.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))  # a reset
+                client.close()
+                continue
+            try:
+                upstream = socket.create_connection(self.target, timeout=5)
+                upstream.settimeout(None)
+            except OSError:
+                client.close()
+                continue
+            with self._lock:
+                self._open |= {client, upstream}
+            for src, dst in ((client, upstream), (upstream, client)):
+                threading.Thread(target=self._pump, args=(src, dst), daemon=True).start()
+
+    def _pump(self, src: socket.socket, dst: socket.socket) -> None:
+        try:
+            while data := src.recv(65536):
+                dst.sendall(data)
+        except OSError:
+            pass
+        finally:
+            for s in (src, dst):
+                self._close(s)
+
+    def _close(self, s: socket.socket) -> None:
+        with self._lock:
+            self._open.discard(s)
+        try:
+            s.shutdown(socket.SHUT_RDWR)
+        except OSError:
+            pass
+        s.close()
+
+    def cut(self, silent: bool = False) -> None:
+        self.up, self.silent = False, silent
+        with self._lock:
+            now = list(self._open)
+        for s in now:
+            self._close(s)
+
+    def restore(self) -> None:
+        self.up = True
+        held, self._held = self._held, []
+        for s in held:
+            s.close()
+
+    def close(self) -> None:
+        self.cut()
+        self._listener.close()

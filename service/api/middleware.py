@@ -13,6 +13,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from service import logs, metrics
 from service.errors import PayloadTooLarge, RequestTimeout, Unauthorized
 from service.keys import authenticate
+from service.storage.faults import STORAGE_ERRORS, storage_problem
 
 # paths any caller may send a body to without a key (none of them reads one)
 PUBLIC_PATHS = ("/healthz", "/readyz", "/metrics", "/docs", "/redoc", "/openapi.json")
@@ -40,12 +41,18 @@ class AuthFirst:
             headers = dict(scope["headers"])
             if _has_body(headers):
                 value = headers.get(b"authorization")
+                from service.api.problems import problem
+
                 try:
                     principal = await run_in_threadpool(self._authenticate, value.decode("latin-1") if value else None)
                 except Unauthorized as e:
-                    from service.api.problems import problem
-
                     response = problem(401, e.title, e.detail, headers={"WWW-Authenticate": "Bearer", "Connection": "close"})
+                    return await response(scope, receive, send)
+                except STORAGE_ERRORS as e:  # the keys' database is down: 503 by name, the body unread
+                    named = storage_problem(e)
+                    if named is None:
+                        raise
+                    response = problem(named.status, named.title, named.detail, headers={"Connection": "close"})
                     return await response(scope, receive, send)
                 scope.setdefault("state", {})["principal"] = principal
         await self.app(scope, receive, send)

@@ -1,14 +1,17 @@
 """Every error as application/problem+json (RFC 9457), naming the problem and the field."""
 
+import logging
+
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from service.errors import InternalError, ProblemError, TooManyRequests
-from service.storage.faults import storage_problem
+from service.storage.faults import STORAGE_ERRORS, storage_problem
 
 PROBLEM = "application/problem+json"
+log = logging.getLogger("curiosity.api")
 
 
 def problem(status: int, title: str, detail: str, errors: list[dict] | None = None, headers=None) -> JSONResponse:
@@ -36,11 +39,19 @@ def install(app: FastAPI) -> None:
             headers = {"Connection": "close"}
         return problem(exc.status, exc.title, exc.detail, exc.errors, headers)
 
-    @app.exception_handler(Exception)
     async def _unexpected(_: Request, exc: Exception):
         # a storage fault is a 507 or a 503 by name; anything else a 500 problem, its cause in the log
-        named = storage_problem(exc) or InternalError("an internal error (logged)")
+        named = storage_problem(exc)
+        if named is None:
+            log.error("unexpected %s", type(exc).__name__, exc_info=exc)
+            named = InternalError("an internal error (logged)")
         return problem(named.status, named.title, named.detail)
+
+    # what the database and blob store raise, answered where the route raised it (Starlette's
+    # handler of last resort, for Exception, re-raises after answering, and the server then closes
+    # the connection: a client would lose its connection to a database outage)
+    for kind in (*STORAGE_ERRORS, Exception):
+        app.add_exception_handler(kind, _unexpected)
 
     @app.exception_handler(RequestValidationError)
     async def _validation(_: Request, exc: RequestValidationError):

@@ -154,9 +154,9 @@ def _jpeg_size(data: bytes) -> tuple[int, int]:
                 break
 
 
-def check_pixels(data: bytes, field: str, max_pixels: int) -> None:
-    """PayloadTooLarge (413) if the header says the image has more than `max_pixels` pixels: read
-    from the header alone, before anything is decoded (the rest is checked by `decode`)."""
+def check_pixels(data: bytes, field: str, max_pixels: int) -> int:
+    """The image's pixels, read from its header alone, before anything is decoded (the rest is
+    checked by `decode`); PayloadTooLarge (413) if they are more than `max_pixels`."""
     read_size = _png_size if data.startswith(PNG_MAGIC) else _jpeg_size if data.startswith(JPEG_MAGIC) else None
     if read_size is None:
         raise InvalidInput(f"{field}: not a PNG or JPEG image", field=field)
@@ -167,6 +167,7 @@ def check_pixels(data: bytes, field: str, max_pixels: int) -> None:
     if width * height > max_pixels:
         raise PayloadTooLarge(f"{field}: {width}x{height} = {width * height} pixels, over the limit of {max_pixels} "
                               "for inference", field=field)
+    return width * height
 
 
 def inspect_image(data: bytes, field: str = "image") -> ImageInfo:

@@ -10,7 +10,7 @@ from datetime import datetime, timedelta
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
-from sqlalchemy import func, insert, select, update
+from sqlalchemy import func, insert, select, text, update
 from sqlalchemy.orm import Session
 
 from service.errors import Conflict, InvalidInput, TooManyRequests
@@ -55,12 +55,21 @@ class EvaluateJobIn(BaseModel):
 ACTIVE = (QUEUED, RUNNING)
 
 
-def check_queue_room(session: Session, owner: str, limit: int) -> None:
-    """429 (with Retry-After) when `owner` already has `limit` jobs queued or running."""
+def check_queue_room(session: Session, owner: str, limit: int, adding: int = 1, what: str = "this job") -> None:
+    """429 (with Retry-After) when `owner` has so many jobs queued or running that `adding` more
+    would pass `limit`. Call it in the transaction that then creates the jobs: on PostgreSQL it
+    takes a lock per owner until that transaction ends (SQLite's write transactions are one at a
+    time already), so two requests at once cannot both take the last room."""
+    if session.get_bind().dialect.name == "postgresql":
+        session.execute(text("SELECT pg_advisory_xact_lock(hashtextextended(:owner, 0))"), {"owner": owner})
     active = session.scalar(select(func.count()).select_from(Job).where(Job.owner == owner, Job.status.in_(ACTIVE)))
-    if active >= limit:
-        raise TooManyRequests(f"this key has {active} jobs queued or running, the most it may have: "
-                              "wait for one to end (or cancel one)")
+    if adding > limit:
+        raise TooManyRequests(f"{what} needs {adding} jobs, more than a key may have queued or running at once "
+                              f"(the limit is {limit} jobs a key): ask for fewer")
+    if active + adding > limit:
+        needs = "" if adding == 1 else f" and {what} needs {adding}"
+        raise TooManyRequests(f"this key has {active} jobs queued or running{needs}; the limit is {limit} jobs a "
+                              "key: wait for one to end (or cancel one)")
 
 
 def _is_eval():
@@ -101,11 +110,14 @@ def parse_train_config(session: Session, body: dict[str, Any]) -> dict[str, Any]
     return config
 
 
-def create_job(session: Session, *, kind: str, config: dict, owner: str | None = None) -> Job:
+def create_job(session: Session, *, kind: str, config: dict, owner: str | None = None, commit: bool = True) -> Job:
+    """A queued job row and its first event; committed unless `commit` is False (a study creates
+    all its jobs in one transaction)."""
     job = Job(id=str(uuid.uuid4()), kind=kind, status=QUEUED, config=config, sent_at=utcnow(), owner=owner)
     session.add(job)
     session.add(JobEvent(job_id=job.id, type="status", data={"status": QUEUED}))
-    session.commit()
+    if commit:
+        session.commit()
     return job
 
 

@@ -28,9 +28,11 @@ DEFAULT_SEEDS = [0, 1, 2]
 MAX_SEEDS = 10
 
 
-def start_study(session: Session, settings: Settings, body: dict) -> Study:
+def start_study(session: Session, settings: Settings, body: dict, owner: str | None = None) -> Study:
     """Validate as POST /jobs/train does (per variant), then queue one training job per variant and
-    hand them to the workers once the study that compiles them is stored."""
+    seed, and hand them to the workers once the study that compiles them is stored. The jobs are
+    `owner`'s: they count toward its queue limit, so a study that would pass it is refused (429)
+    with nothing created; the study and all its jobs are stored in one transaction."""
     body = dict(body or {})
     variants = body.pop("variants", None) or list(VARIANTS)
     unknown = [v for v in variants if v not in VARIANTS] if isinstance(variants, list) else [variants]
@@ -49,7 +51,11 @@ def start_study(session: Session, settings: Settings, body: dict) -> Study:
     configs = {job_key(v, s): jobs.parse_train_config(session, {**body, "tasks": VARIANTS[v], "name": job_key(v, s),
                                                                  "seed": s, "evaluate": True})
                for v in variants for s in seeds}
-    created = [jobs.create_job(session, kind="train", config={**cfg, "study_id": study_id}) for cfg in configs.values()]
+    if owner is not None:
+        jobs.check_queue_room(session, owner, settings.max_queued_jobs_per_key, adding=len(configs),
+                              what="this study")
+    created = [jobs.create_job(session, kind="train", config={**cfg, "study_id": study_id}, owner=owner, commit=False)
+               for cfg in configs.values()]
     study = Study(id=study_id, config={**body, "variants": variants, "seeds": seeds},
                   jobs={k: j.id for k, j in zip(configs, created)})
     session.add(study)

@@ -9,7 +9,9 @@ top 10. The index and its row -> image table persist in the blob store.
 
 What goes in is the same everywhere: `stored_images` lists the stored images in arrival order and
 `embed_images` embeds them with the served model's own engine (the index job builds a gallery from
-all of them, an API process extends it with those that arrived since)."""
+all of them, an API process extends it with those that arrived since). What comes out is checked
+against the database: a record deleted or quarantined after its images went in is never answered
+(`gone` finds such rows among a search's answers; the gallery then skips them for good)."""
 
 from __future__ import annotations
 
@@ -101,6 +103,7 @@ class Gallery:
     last_seq: int = 0  # the newest interaction whose images are in
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
     _by_sha: dict[str, set[str]] = field(default_factory=dict, repr=False)  # image -> the interactions holding it
+    _gone: set[tuple] = field(default_factory=set, repr=False)  # row_key of rows whose record was deleted or quarantined
 
     def __post_init__(self) -> None:
         self._index_rows(self.rows)
@@ -121,6 +124,11 @@ class Gallery:
     def __len__(self) -> int:
         return len(self.rows)
 
+    def forget(self, keys: set[tuple]) -> None:
+        """Never answer these rows again (their records were deleted or quarantined)."""
+        with self._lock:
+            self._gone |= keys
+
     def add(self, vectors: np.ndarray, rows: list[dict], last_seq: int) -> None:
         with self._lock:
             if len(rows):
@@ -132,8 +140,9 @@ class Gallery:
     def search(self, query: np.ndarray, k: int, *, keep: Callable[[dict], bool] | None = None,
                min_score: float | None = None) -> list[dict]:
         """The `k` nearest rows, best first, each with its cosine `score`; only rows that `keep`
-        accepts and that score at least `min_score`. With a filter the index is searched for more
-        rows, doubling, until `k` pass or the whole gallery has been seen."""
+        accepts, that score at least `min_score`, and that were not forgotten. With a filter (or
+        forgotten rows) the index is searched for more rows, doubling, until `k` pass or the whole
+        gallery has been seen."""
         # one query at a time gains nothing from OpenMP threads; measured 4x slower with two on a
         # busy machine (the setting is per calling thread, so it is made here, on the search thread)
         faiss.omp_set_num_threads(1)
@@ -147,8 +156,9 @@ class Gallery:
                 for s, i in zip(scores[0], ids[0]):
                     if i < 0 or (min_score is not None and s < min_score):
                         continue
-                    if keep is None or keep(self.rows[i]):
-                        found.append({**self.rows[i], "score": float(s)})
+                    row = self.rows[i]
+                    if (keep is None or keep(row)) and (not self._gone or row_key(row) not in self._gone):
+                        found.append({**row, "score": float(s)})
                 worst = scores[0][-1] if len(scores[0]) else -1.0
                 exhausted = fetch >= n or (min_score is not None and worst < min_score)
                 if len(found) >= k or exhausted:
@@ -175,15 +185,36 @@ class Gallery:
         return cls(index=index, rows=table["rows"], last_seq=table["last_seq"])
 
 
+def row_key(row: dict) -> tuple:
+    """What tells one gallery row from every other, over deletions and resends of an id: its
+    record's id and seq (rows of galleries built before rows kept their seq have None) and image."""
+    return row["interaction_id"], row.get("seq"), row["sha256"]
+
+
+def gone(session: Session, rows: list[dict]) -> set[tuple]:
+    """row_key of each of `rows` whose record is deleted or quarantined (or whose id now names
+    another record: deleted and sent again): one query for all of them."""
+    ids = {row["interaction_id"] for row in rows}
+    if not ids:
+        return set()
+    live = session.execute(
+        select(Interaction.id, Interaction.seq, InteractionImage.sha256)
+        .join(InteractionImage, InteractionImage.interaction_seq == Interaction.seq)
+        .where(Interaction.id.in_(ids), Interaction.quarantined_at.is_(None))).all()
+    alive = {(i, seq, sha) for i, seq, sha in live} | {(i, None, sha) for i, _, sha in live}
+    return {row_key(row) for row in rows} - alive
+
+
 def stored_images(session: Session, *, after_seq: int = 0, up_to_seq: int | None = None,
                   limit: int | None = None) -> list:
     """(seq, id, object_id, sha256, kind, robot_id, meta) of every stored image of the records
-    after `after_seq` (up to `up_to_seq`), in arrival order and, within a record, in the order of
-    its images."""
+    after `after_seq` (up to `up_to_seq`) that no admin quarantined, in arrival order and, within
+    a record, in the order of its images."""
     query = (select(Interaction.seq, Interaction.id, Interaction.object_id, InteractionImage.sha256,
                     Interaction.kind, Interaction.robot_id, Interaction.meta)
              .join(InteractionImage, InteractionImage.interaction_seq == Interaction.seq)
-             .where(Interaction.seq > after_seq).order_by(Interaction.seq, InteractionImage.position))
+             .where(Interaction.seq > after_seq, Interaction.quarantined_at.is_(None))
+             .order_by(Interaction.seq, InteractionImage.position))
     if up_to_seq is not None:
         query = query.where(Interaction.seq <= up_to_seq)
     if limit is not None:
@@ -206,9 +237,10 @@ def embed_images(engine: Engine, blobs: BlobStore, rows: list, *, batch: int = 6
 
 
 def gallery_row(r) -> dict:
-    """What a neighbour says about its image, and what it can be filtered by."""
+    """What a neighbour says about its image, what it can be filtered by, and (`seq`, not
+    answered) which stored record it is."""
     meta = r.meta if isinstance(r.meta, dict) else {}
-    return {"interaction_id": r.id, "object_id": r.object_id, "sha256": r.sha256, "kind": r.kind,
+    return {"interaction_id": r.id, "seq": r.seq, "object_id": r.object_id, "sha256": r.sha256, "kind": r.kind,
             "robot_id": r.robot_id, "split": _text(meta.get("split")), "category": _text(meta.get("category"))}
 
 

@@ -9,9 +9,9 @@ import time
 import numpy as np
 
 from service import metrics
-from service.errors import InvalidInput, ProblemError
+from service.errors import InvalidInput, PayloadTooLarge, ProblemError
 from service.interactions.images import check_pixels, decode
-from service.serving.gallery import FILTERS, l2_normalize
+from service.serving.gallery import FILTERS, gone, l2_normalize
 from service.storage.blobs import sha256_hex
 from service.serving.model_server import ModelServer
 from service.serving.overlay import overlay_png
@@ -44,9 +44,14 @@ def _fields(images: list[bytes]) -> list[str]:
 
 
 def _check_sizes(models: ModelServer, images: list[bytes]) -> None:
-    """Every image within the inference pixel limit, from its header, before any is decoded."""
-    for data, field in zip(images, _fields(images)):
-        check_pixels(data, field, models.settings.max_inference_pixels)
+    """Every image within the inference pixel limit, and all of them together within the request's,
+    from their headers, before any is decoded."""
+    settings = models.settings
+    total = sum(check_pixels(data, field, settings.max_inference_pixels) for data, field in zip(images, _fields(images)))
+    if total > settings.max_request_pixels:
+        raise PayloadTooLarge(f"images: {len(images)} images of {total} pixels together, over the limit of "
+                              f"{settings.max_request_pixels} pixels a request: send them in several requests",
+                              field="images")
 
 
 def _decode_all(engine, images: list[bytes]) -> np.ndarray:
@@ -114,9 +119,26 @@ async def retrieve(models: ModelServer, *, image: bytes | None = None, embedding
         exclude.add(exclude_interaction_id)
     keep = _filters(filters, exclude)
     start = time.perf_counter()
-    neighbors = await asyncio.to_thread(gallery.search, query, k, keep=keep, min_score=min_score)
+    neighbors = await asyncio.to_thread(_search_live, models, gallery, query, k, keep, min_score)
     metrics.SEARCH_SECONDS.observe(time.perf_counter() - start)
-    return {"model_id": engine.model_id, "neighbors": neighbors}
+    return {"model_id": engine.model_id, "neighbors": [_answered(n) for n in neighbors]}
+
+
+def _search_live(models: ModelServer, gallery, query: np.ndarray, k: int, keep, min_score) -> list[dict]:
+    """The gallery's nearest rows whose records are still stored and not quarantined, checked in
+    the database: rows of records deleted or quarantined since they went in are forgotten by the
+    gallery and the search goes on past them (an index is never rebuilt for that)."""
+    while True:
+        found = gallery.search(query, k, keep=keep, min_score=min_score)
+        with models.db.read() as session:
+            dead = gone(session, found)
+        if not dead:
+            return found
+        gallery.forget(dead)
+
+
+def _answered(neighbor: dict) -> dict:
+    return {name: value for name, value in neighbor.items() if name != "seq"}
 
 
 @observed("graspmap")

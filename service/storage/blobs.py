@@ -142,8 +142,14 @@ class S3BlobStore:
             "s3",
             endpoint_url=endpoint_url,
             region_name=region,
-            config=Config(retries={"max_attempts": 5, "mode": "standard"}, max_pool_connections=32),
+            # an endpoint that does not answer at all fails a call in a minute or so, not in five
+            config=Config(retries={"max_attempts": 5, "mode": "standard"}, max_pool_connections=32,
+                          connect_timeout=5, read_timeout=30),
         )
+        # readiness asks once and soon: the retries above would make a probe of a store that is
+        # down take as long as a write's whole backoff (~15 s)
+        self._probe = boto3.client("s3", endpoint_url=endpoint_url, region_name=region, config=Config(
+            retries={"max_attempts": 1, "mode": "standard"}, connect_timeout=2, read_timeout=5))
 
     def _key(self, key: str) -> str:
         return self.prefix + key
@@ -201,7 +207,7 @@ class S3BlobStore:
                     yield obj["Key"][len(self.prefix) :]
 
     def ping(self) -> None:
-        self.client.head_bucket(Bucket=self.bucket)
+        self._probe.head_bucket(Bucket=self.bucket)
 
 
 def make_blob_store(settings: Settings) -> BlobStore:

@@ -44,7 +44,11 @@ def make_engine(url: str, *, immediate: bool = False) -> Engine:
         return engine
     if url.startswith("postgresql://"):
         url = "postgresql+psycopg://" + url.removeprefix("postgresql://")
-    return create_engine(url, pool_pre_ping=True, pool_size=10, max_overflow=20)
+    # a database host that does not answer fails a connection in seconds (libpq waits forever by
+    # default), and a connection whose peer went silently away is found by keepalives, not hung on
+    return create_engine(url, pool_pre_ping=True, pool_size=10, max_overflow=20, connect_args={
+        "connect_timeout": 10, "keepalives": 1, "keepalives_idle": 30, "keepalives_interval": 10,
+        "keepalives_count": 3})
 
 
 def get_or_404(session: Session, table: type[T], key: str, what: str, field: str = "id") -> T:

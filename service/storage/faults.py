@@ -47,14 +47,26 @@ def is_storage_fault(exc: BaseException) -> bool:
     return False
 
 
-def storage_problem(exc: BaseException, what: str = "the request") -> ProblemError | None:
-    """The named 507/503 for a storage fault (logged with its cause); None if `exc` is not one."""
+def _storage_errors() -> tuple[type[BaseException], ...]:
+    from botocore.exceptions import BotoCoreError, ClientError
+    from sqlalchemy.exc import DBAPIError
+
+    return OSError, DBAPIError, BotoCoreError, ClientError
+
+
+STORAGE_ERRORS = _storage_errors()  # the exception classes a storage fault comes as (and others too)
+
+
+def storage_problem(exc: BaseException, what: str | None = None) -> ProblemError | None:
+    """The named 507/503 for a storage fault (logged with its cause); None if `exc` is not one.
+    `what`: what was not stored ("the record"), for a write."""
     if isinstance(exc, ProblemError):
         return exc
+    then = f"{what} was not stored; send it again later" if what else "try again later"
     if is_full(exc):
         log.error("storage is full: %s: %s", type(exc).__name__, exc)
-        return InsufficientStorage(f"storage is full: {what} was not stored; send it again later")
+        return InsufficientStorage(f"storage is full: {then}")
     if is_storage_fault(exc):
         log.error("storage failed: %s: %s", type(exc).__name__, exc)
-        return Unavailable(f"storage is unavailable: {what} was not stored; send it again later")
+        return Unavailable(f"storage is unavailable: {then}")
     return None

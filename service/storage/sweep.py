@@ -10,11 +10,14 @@ from service.storage.tables import Blob, InteractionImage, Job, TrainedModel
 
 def sweep_orphans(session: Session, blobs: BlobStore, *, grace_s: float = 3600, dry_run: bool = False) -> list[str]:
     """Remove blobs older than `grace_s` (a younger one's record may be committing) that no image
-    link, job checkpoint or model refers to, with their rows; the keys removed."""
+    link, job checkpoint or model (its checkpoint, artifacts, retrieval index) refers to, with
+    their rows; the keys removed."""
     referenced = set(session.scalars(select(InteractionImage.sha256).distinct()))
     referenced |= set(session.scalars(select(Job.checkpoint).where(Job.checkpoint.is_not(None))))
-    for checkpoint, artifacts in session.execute(select(TrainedModel.checkpoint, TrainedModel.artifacts)):
-        referenced |= {checkpoint, *artifacts.values()}
+    models = session.execute(select(TrainedModel.checkpoint, TrainedModel.artifacts, TrainedModel.gallery))
+    for checkpoint, artifacts, gallery in models:
+        referenced |= {checkpoint, *(artifacts or {}).values()}
+        referenced |= {(gallery or {}).get("index"), (gallery or {}).get("rows")}
     orphans = [key for key in blobs.keys(older_than_s=grace_s) if key not in referenced]
     if not dry_run and orphans:
         for start in range(0, len(orphans), 500):

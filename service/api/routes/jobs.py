@@ -56,8 +56,7 @@ STUDY_BODY = {"requestBody": {"required": False, "content": {"application/json":
              openapi_extra=STUDY_BODY, responses=errors(*AUTH, 413, 422, 429))
 def post_study(session: SessionDep, settings: SettingsDep, key: TrainKey,
                body: Annotated[dict[str, Any] | None, Body(include_in_schema=False)] = None):
-    jobs.check_queue_room(session, key.owner, settings.max_queued_jobs_per_key)
-    study = studies.start_study(session, settings, body or {})
+    study = studies.start_study(session, settings, body or {}, owner=key.owner)
     return JSONResponse({"study_id": study.id, "jobs": study.jobs}, status_code=202,
                         headers={"Location": f"/studies/{study.id}"})
 

@@ -6,6 +6,7 @@ import socket
 import struct
 import time
 import zlib
+from concurrent.futures import ThreadPoolExecutor
 
 import grpc
 import httpx
@@ -28,9 +29,10 @@ def big_png(width: int, height: int) -> bytes:
 
 @pytest.fixture(scope="module")
 def hard(tmp_path_factory):
-    """A server with short client time limits and room for two queued jobs per key."""
+    """A server with short client time limits, room for two queued jobs per key and three camera
+    frames of pixels a request."""
     env = {**NO_WORKER, "CURIOSITY_HEADER_TIMEOUT_S": "1", "CURIOSITY_BODY_TIMEOUT_S": "2",
-           "CURIOSITY_MAX_QUEUED_JOBS_PER_KEY": "2"}
+           "CURIOSITY_MAX_QUEUED_JOBS_PER_KEY": "2", "CURIOSITY_MAX_REQUEST_PIXELS": str(3 * 1920 * 1080)}
     srv = Server(tmp_path_factory.mktemp("hard"), env).start()
     with srv.client() as client:
         for k in range(4):
@@ -92,10 +94,14 @@ def test_job_fields_are_bounded(hard, body, word):
         assert_problem(client.post("/jobs/train", json=body, headers=AUTH), 422, word)
 
 
+def cancel_queued(client: httpx.Client) -> None:
+    for job in client.get("/jobs?status=queued&limit=500", headers=AUTH).json()["items"]:
+        client.post(f"/jobs/{job['id']}/cancel", headers=AUTH)
+
+
 def test_a_key_may_queue_only_so_many_jobs(hard):
     with hard.client() as client:
-        for job in client.get("/jobs?status=queued", headers=AUTH).json()["items"]:
-            client.post(f"/jobs/{job['id']}/cancel", headers=AUTH)
+        cancel_queued(client)
         started = [client.post("/jobs/train", json={"stage1_iters": 1}, headers=AUTH) for _ in range(2)]
         assert [r.status_code for r in started] == [202, 202]
         r = client.post("/jobs/train", json={"stage1_iters": 1}, headers=AUTH)
@@ -103,8 +109,55 @@ def test_a_key_may_queue_only_so_many_jobs(hard):
         assert int(r.headers["retry-after"]) > 0
         client.post(f"/jobs/{started[0].json()['job_id']}/cancel", headers=AUTH)  # room again
         assert client.post("/jobs/train", json={"stage1_iters": 1}, headers=AUTH).status_code == 202
-        for job in client.get("/jobs?status=queued", headers=AUTH).json()["items"]:
-            client.post(f"/jobs/{job['id']}/cancel", headers=AUTH)
+        cancel_queued(client)
+
+
+def test_a_studys_jobs_count_toward_the_keys_limit(hard):
+    """A study queues one job per variant and seed, each counted: one that would pass the key's
+    limit is refused whole (no job, no study), and its jobs leave less room for others."""
+    with hard.client() as client:
+        cancel_queued(client)
+        jobs = lambda: {j["id"] for j in client.get("/jobs?limit=500", headers=AUTH).json()["items"]}  # noqa: E731
+        before = jobs()
+        study = {"variants": ["all_tasks", "identity_only"], "seeds": [0, 1], "stage1_iters": 1}
+        r = client.post("/jobs/study", json=study, headers=AUTH)  # 4 jobs, the limit is 2
+        assert_problem(r, 429, "the limit is 2 jobs a key")
+        assert "needs 4 jobs" in r.json()["detail"] and int(r.headers["retry-after"]) > 0
+        one = client.post("/jobs/train", json={"stage1_iters": 1}, headers=AUTH)
+        assert one.status_code == 202
+        r = client.post("/jobs/study", json=study | {"variants": ["identity_only"]}, headers=AUTH)  # 1 + 2 > 2
+        assert_problem(r, 429, "this key has 1 jobs queued or running and this study needs 2")
+        assert jobs() == before | {one.json()["job_id"]}  # nothing of either study was created
+        r = client.post("/jobs/study", json=study | {"variants": ["identity_only"], "seeds": [0]}, headers=AUTH)
+        assert r.status_code == 202, r.text
+        study_job = r.json()["jobs"]["identity_only/seed0"]
+        assert client.get(f"/jobs/{study_job}", headers=AUTH).json()["status"] == "queued"
+        assert_problem(client.post("/jobs/train", json={"stage1_iters": 1}, headers=AUTH), 429, "has 2 jobs")
+        client.post(f"/jobs/{study_job}/cancel", headers=AUTH)  # its room comes back
+        assert client.post("/jobs/train", json={"stage1_iters": 1}, headers=AUTH).status_code == 202
+        cancel_queued(client)
+
+
+def test_requests_at_once_cannot_pass_the_limit_together(tmp_path, backend_env):
+    """The count and the insert are one transaction, locked per key on PostgreSQL (SQLite's writes
+    are one at a time): of many requests at once, exactly the limit's worth is accepted."""
+    srv = Server(tmp_path, {**NO_WORKER, "CURIOSITY_MAX_QUEUED_JOBS_PER_KEY": "3", **backend_env}).start()
+    try:
+        with srv.client() as client:
+            assert rest_post(client, *record("grasp", seed=5)).status_code == 201
+            cancel_queued(client)
+
+            def start(_):
+                with srv.client() as c:
+                    return c.post("/jobs/train", json={"tasks": ["grasp"], "stage1_iters": 1}, headers=AUTH).status_code
+
+            with ThreadPoolExecutor(12) as pool:
+                statuses = sorted(pool.map(start, range(12)))
+            assert statuses == [202] * 3 + [429] * 9
+            assert len(client.get("/jobs?status=queued", headers=AUTH).json()["items"]) == 3
+            cancel_queued(client)
+    finally:
+        srv.stop()
 
 
 # --- point 5: auth before body, slow clients -----------------------------------------------------
@@ -165,6 +218,28 @@ def test_inference_images_over_the_pixel_limit_are_413_before_decoding(hard):
             ipbg.InferenceServiceStub(channel).GraspMap(ipb.GraspMapRequest(image=huge),
                                                         metadata=[("authorization", f"Bearer {ADMIN_KEY}")])
         assert e.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED and "pixels" in e.value.details()
+
+
+def test_embed_bounds_the_pixels_of_a_whole_request(hard):
+    """Each image within the per-image limit, but four camera frames where a request may have three:
+    413 naming the request's limit, before anything is decoded; three get as far as the model."""
+    frame = big_png(1920, 1080)
+    parts = lambda n: [("image", (f"{i}.png", frame, "image/png")) for i in range(n)]  # noqa: E731
+    with hard.client() as client:
+        r = client.post("/embed", files=parts(4), headers=AUTH)
+        assert_problem(r, 413, f"over the limit of {3 * 1920 * 1080} pixels a request")
+        assert r.json()["errors"][0]["field"] == "images"
+        assert_problem(client.post("/embed", files=parts(3), headers=AUTH), 503, "no model")  # no model promoted here
+    md = [("authorization", f"Bearer {ADMIN_KEY}")]
+    with grpc.insecure_channel(hard.grpc_target) as channel:
+        stub = ipbg.InferenceServiceStub(channel)
+        with pytest.raises(grpc.RpcError) as e:
+            stub.Embed(ipb.EmbedRequest(images=[frame] * 4), metadata=md, timeout=30)
+        assert e.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+        assert f"over the limit of {3 * 1920 * 1080} pixels a request" in e.value.details()
+        with pytest.raises(grpc.RpcError) as e:
+            stub.Embed(ipb.EmbedRequest(images=[frame] * 3), metadata=md, timeout=30)
+        assert e.value.code() == grpc.StatusCode.UNAVAILABLE
 
 
 # --- point 7: headers ----------------------------------------------------------------------------

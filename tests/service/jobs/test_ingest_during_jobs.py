@@ -1,6 +1,7 @@
 """A job must not stop ingest: on the embedded default (SQLite, one writer at a time) a training job
 takes its snapshot in one short write transaction and reads its dataset in a read transaction, so
-robots keep storing records while it loads. (PostgreSQL's readers never block its writers.)"""
+robots keep storing records while it loads. The same on PostgreSQL + S3, where nothing the job
+holds may block a writer either (its dataset's images then come from S3)."""
 
 import json
 import threading
@@ -13,7 +14,8 @@ import pytest
 from tests.support import AUTH, Server, grpc_raw_stream, png, record, rest_post, to_proto
 
 pytestmark = pytest.mark.timeout(600)
-SEED_RECORDS = 2000  # camera-sized images: loading the dataset takes seconds on 2 cores
+# camera-sized images: loading the dataset takes seconds on 2 cores (from S3 too, with fewer)
+SEED_RECORDS = {"sqlite-local": 2000, "postgres-s3": 1000}
 
 
 def camera_record(k: int) -> bytes:
@@ -44,11 +46,12 @@ def p99(latencies: list[float]) -> float:
     return float(np.percentile(latencies, 99))
 
 
-def test_ingest_goes_on_while_a_training_job_loads_its_dataset(tmp_path):
-    srv = Server(tmp_path, {}).start()
+def test_ingest_goes_on_while_a_training_job_loads_its_dataset(tmp_path, request, backend_env):
+    n_seed = SEED_RECORDS[request.node.callspec.params["backend_env"]]
+    srv = Server(tmp_path, backend_env).start()
     try:
-        seed = [camera_record(k) for k in range(SEED_RECORDS)]
-        assert len(grpc_raw_stream(srv.grpc_target, seed)) == SEED_RECORDS
+        seed = [camera_record(k) for k in range(n_seed)]
+        assert len(grpc_raw_stream(srv.grpc_target, seed)) == n_seed
         robots = [Ingest(srv, n) for n in range(8)]
         for robot in robots:
             robot.start()
@@ -73,7 +76,7 @@ def test_ingest_goes_on_while_a_training_job_loads_its_dataset(tmp_path):
     finally:
         srv.stop()
     calls = [c for robot in robots for c in robot.calls]
-    assert sum(counts.values()) > SEED_RECORDS / 2  # it did load the records
+    assert sum(counts.values()) > n_seed / 2  # it did load the records
     before = [end - start for start, end, _ in calls if end < posted]
     during = [end - start for start, end, _ in calls if start < loaded and end > started]  # claimed -> loaded
     assert [s for _, _, s in calls if s >= 500] == []

@@ -323,3 +323,80 @@ def test_metrics_after_jobs_and_requests(served):
     assert value(f'curiosity_served_model_info{{model_id="{served_id}"}}') == 1
     assert value('curiosity_grpc_requests_total{code="OK",method="/curiosity.v1.InferenceService/Embed"}') >= 1
     assert 'curiosity_training_steps_per_second' in text and "curiosity_store_process_restarts_total" in text
+
+
+def test_deleted_and_quarantined_records_are_never_retrieved(served):
+    """Records quarantined or deleted after their images went into the gallery (the index built at
+    promotion, or the images this process added since) are never answered again, by image, by
+    vector, with a filter, over REST and gRPC, and the index is not rebuilt for it."""
+    srv, c, _, objects = served
+    built = c.get("/interactions", params={"kind": "grasp", "limit": 2}, headers=AUTH).json()["items"]  # the first
+    added = []
+    for n in range(2):
+        rec, _ = record("grasp", seed=515_000 + n)
+        assert rest_post(c, rec, [("image", png(90, 90, seed=515_000 + n))]).status_code == 201
+        added.append(rec["id"])
+    records = [r["id"] for r in built] + added
+    image_of = {}
+    for rid in records:
+        sha = c.get(f"/interactions/{rid}", headers=AUTH).json()["images"][0]["sha256"]
+        image_of[rid] = c.get(f"/blobs/{sha}", headers=AUTH).content
+    deadline = time.monotonic() + 30
+    while True:  # every one of them is answered first for its own image (the two new ones once added)
+        tops = {rid: c.post("/retrieve?k=1", files=images(image_of[rid]), headers=AUTH).json()["neighbors"][0]
+                for rid in records}
+        if all(tops[rid]["interaction_id"] == rid for rid in records):
+            break
+        assert time.monotonic() < deadline, tops
+        time.sleep(0.3)
+    index_jobs = c.get("/jobs", params={"limit": 500}, headers=AUTH).json()["items"]
+    quarantined, deleted = {records[0], records[2]}, {records[1], records[3]}
+    for rid in quarantined:
+        assert c.post(f"/interactions/{rid}/quarantine", json={"reason": "test"}, headers=AUTH).status_code == 200
+    for rid in deleted:
+        assert c.delete(f"/interactions/{rid}", headers=AUTH).status_code == 200
+    md = [("authorization", f"Bearer {ADMIN_KEY}")]
+    with grpc.insecure_channel(srv.grpc_target) as channel:
+        stub = pbg.InferenceServiceStub(channel)
+        for rid in records:
+            data = image_of[rid]
+            by_image = c.post("/retrieve?k=10", files=images(data), headers=AUTH).json()["neighbors"]
+            by_kind = c.post("/retrieve?k=10&kind=grasp", files=images(data), headers=AUTH).json()["neighbors"]
+            vector = c.post("/embed", files=images(data), headers=AUTH).json()["embeddings"][0]
+            by_vector = c.post("/retrieve", json={"embedding": vector, "k": 10}, headers=AUTH).json()["neighbors"]
+            g = stub.Retrieve(pb.RetrieveRequest(image=data, k=10), metadata=md, timeout=30).neighbors
+            g_kind = stub.Retrieve(pb.RetrieveRequest(image=data, k=10, filter=pb.RetrieveFilter(kind="grasp")),
+                                   metadata=md, timeout=30).neighbors
+            gone = set(records)
+            for answer in (by_image, by_vector, g):
+                ids = [n["interaction_id"] if isinstance(n, dict) else n.interaction_id for n in answer]
+                assert len(ids) == 10 and not set(ids) & gone, (rid, ids)
+            for answer in (by_kind, g_kind):
+                ids = [n["interaction_id"] if isinstance(n, dict) else n.interaction_id for n in answer]
+                kinds = {n["kind"] if isinstance(n, dict) else n.kind for n in answer}
+                assert ids and kinds == {"grasp"} and not set(ids) & gone, (rid, ids)
+            assert all(set(n) <= {"interaction_id", "object_id", "sha256", "score", "kind", "robot_id", "split",
+                                  "category"} for n in by_image)  # nothing internal answered
+            assert [n["sha256"] for n in by_image] == [n.sha256 for n in g]
+    assert c.get("/jobs", params={"limit": 500}, headers=AUTH).json()["items"] == index_jobs  # no job rebuilt it
+
+
+def test_sweep_keeps_the_models_retrieval_index(served):
+    """The gallery's index and row table are blobs a model refers to: never orphans."""
+    from service.config import Settings
+    from service.storage.blobs import make_blob_store
+    from service.storage.db import Database
+    from service.storage.sweep import sweep_orphans
+
+    srv, c, _, _ = served
+    promoted = c.get("/models", headers=AUTH).json()["promoted"]
+    gallery = c.get(f"/models/{promoted}", headers=AUTH).json()["gallery"]
+    settings = Settings(data_dir=srv.data_dir, auto_migrate=False)
+    db = Database(settings)
+    try:
+        with db.session() as session:
+            would = sweep_orphans(session, make_blob_store(settings), grace_s=0, dry_run=True)
+    finally:
+        db.dispose()
+    assert gallery["index"] not in would and gallery["rows"] not in would
+    assert c.post("/retrieve?k=1", files=images(png()), headers=AUTH).status_code == 200
