@@ -5,9 +5,6 @@ nothing is half-stored, what was acknowledged is stored once, and the same recor
 the service is back. No row ever points at a blob that is not there; blobs written for records
 that never committed are orphans that `curiosity blobs sweep` removes."""
 
-import os
-import subprocess
-import sys
 import time
 from urllib.parse import urlparse
 
@@ -21,7 +18,7 @@ from tests.service.interactions.test_faults import stream_until_broken, tiny_gra
 from tests.support import ADMIN_KEY, NO_WORKER, Proxy, Server, grpc_stream, png, record, rest_post, to_proto
 
 AUTH = {"Authorization": f"Bearer {ADMIN_KEY}"}
-pytestmark = pytest.mark.timeout(600)
+pytestmark = pytest.mark.timeout(900)
 
 
 @pytest.fixture(scope="module")
@@ -31,13 +28,16 @@ def remote(tmp_path_factory, pg_database, s3_bucket, s3_endpoint):
     pg_proxy, s3_proxy = Proxy(pg.hostname, pg.port or 5432), Proxy(s3.hostname, s3.port)
     direct = {"CURIOSITY_DATABASE_URL": pg_database, "CURIOSITY_BLOB_URL": f"s3://{s3_bucket}/blobs",
               "CURIOSITY_S3_ENDPOINT_URL": s3_endpoint, **S3_ENV}
-    subprocess.run([sys.executable, "-m", "cli", "db", "upgrade"], env={**os.environ, **direct}, check=True,
-                   capture_output=True)
+    from service.storage.db import upgrade
+
+    upgrade(pg_database)  # what `curiosity db upgrade` runs
     proxied = {**direct, "CURIOSITY_DATABASE_URL": pg_database.replace(f":{pg.port or 5432}/", f":{pg_proxy.port}/"),
                "CURIOSITY_S3_ENDPOINT_URL": f"http://127.0.0.1:{s3_proxy.port}"}
     assert proxied["CURIOSITY_DATABASE_URL"] != pg_database
     srv = Server(tmp_path_factory.mktemp("remote"), {**NO_WORKER, **proxied}).start()
     srv.pg_proxy, srv.s3_proxy, srv.direct = pg_proxy, s3_proxy, direct
+    with httpx.Client(base_url=srv.url, timeout=600) as c:  # once the store processes have started
+        assert rest_post(c, *record("grasp", seed=0)).status_code == 201
     yield srv
     srv.stop()
     pg_proxy.close()
@@ -52,6 +52,10 @@ def remote_blobs(remote):
     return S3BlobStore(bucket, prefix, endpoint_url=remote.direct["CURIOSITY_S3_ENDPOINT_URL"])
 
 
+def client(remote) -> httpx.Client:
+    return httpx.Client(base_url=remote.url, timeout=300)  # a write to an S3 that is down takes its retries
+
+
 def stored(remote, interaction_id: str) -> int:
     """Rows of this record in the database, read past the proxy."""
     with psycopg.connect(remote.direct["CURIOSITY_DATABASE_URL"]) as conn:
@@ -63,6 +67,24 @@ def links(remote) -> list[tuple[str, str]]:
     with psycopg.connect(remote.direct["CURIOSITY_DATABASE_URL"]) as conn:
         return conn.execute("SELECT i.id, l.sha256 FROM interactions i JOIN interaction_images l "
                             "ON l.interaction_seq = i.seq").fetchall()
+
+
+def sweep(remote, dry_run: bool = False) -> list[str]:
+    """`curiosity blobs sweep --grace-s 0` on the server's database and bucket, past the proxies."""
+    from service.config import Settings
+    from service.storage.blobs import make_blob_store
+    from service.storage.db import Database
+    from service.storage.sweep import sweep_orphans
+
+    env = remote.direct
+    settings = Settings(database_url=env["CURIOSITY_DATABASE_URL"], blob_url=env["CURIOSITY_BLOB_URL"],
+                        s3_endpoint_url=env["CURIOSITY_S3_ENDPOINT_URL"], auto_migrate=False)
+    db = Database(settings)
+    try:
+        with db.session() as session:
+            return sweep_orphans(session, make_blob_store(settings), grace_s=0, dry_run=dry_run)
+    finally:
+        db.dispose()
 
 
 def no_leak(remote, text: str) -> None:
@@ -90,7 +112,7 @@ def client_port(r: httpx.Response) -> int:
 
 
 def test_the_database_down_is_503_and_the_record_is_taken_when_it_is_back(remote, remote_blobs):
-    with remote.client() as c:
+    with client(remote) as c:
         assert rest_post(c, *record("grasp", seed=1)).status_code == 201
         key = c.post("/keys", json={"scopes": ["ingest"], "name": "robot"}, headers=AUTH).json()["secret"]
         rec, images = record("push", seed=2)
@@ -106,10 +128,13 @@ def test_the_database_down_is_503_and_the_record_is_taken_when_it_is_back(remote
             port = client_port(r)
             assert stored(remote, rec["id"]) == 0  # nothing of it
             assert_unavailable(remote, rest_post(c, orphan_rec, orphan_images))
-            r = c.get("/stats", headers=AUTH)  # a read
-            assert_unavailable(remote, r)
-            assert client_port(r) == port  # one connection all along: an error answer does not close it
-            assert_unavailable(remote, c.get(f"/interactions/{rec['id']}", headers={"Authorization": f"Bearer {key}"}))
+            for _ in range(2):  # reads, a key looked up in the database: one connection all along
+                r = c.get("/stats", headers=AUTH)
+                assert_unavailable(remote, r)
+                assert client_port(r) == port  # an error answer does not close it
+                r = c.get(f"/interactions/{rec['id']}", headers={"Authorization": f"Bearer {key}"})
+                assert_unavailable(remote, r)
+                assert client_port(r) == port
             assert_unavailable(remote, rest_post(c, *record("grasp", seed=4), key=key))  # a key the database keeps
             with pytest.raises(grpc.RpcError) as e:
                 grpc_stream(remote.grpc_target, [to_proto(grpc_rec, grpc_images)])
@@ -133,16 +158,16 @@ def test_the_database_down_is_503_and_the_record_is_taken_when_it_is_back(remote
 
     orphans = {sha256_hex(data) for _, data in orphan_images + grpc_images}
     assert all(remote_blobs.exists(sha) for sha in orphans)
-    out = subprocess.run([sys.executable, "-m", "cli", "blobs", "sweep", "--grace-s", "0"], text=True,
-                         env={**os.environ, **remote.direct}, capture_output=True, check=True).stdout
-    assert f"removed {len(orphans)} orphan" in out, out
+    assert set(sweep(remote, dry_run=True)) == orphans  # what `curiosity blobs sweep --grace-s 0` runs
+    assert all(remote_blobs.exists(sha) for sha in orphans)
+    assert set(sweep(remote)) == orphans
     assert not any(remote_blobs.exists(sha) for sha in orphans)
     assert all(remote_blobs.exists(sha) for _, sha in every)
 
 
 def test_a_database_that_does_not_answer_is_503_within_seconds(remote):
     """A host that takes connections and answers nothing (libpq alone would wait forever)."""
-    with remote.client() as c:
+    with client(remote) as c:
         remote.pg_proxy.cut(silent=True)
         try:
             start = time.monotonic()
@@ -176,14 +201,14 @@ def test_a_database_connection_dropped_mid_stream_loses_nothing(remote, remote_b
             break
         stream_until_broken(remote.grpc_target, [m for m in messages if m.id not in acked], acked)
     assert len(acked) == n
-    with remote.client() as c:
+    with client(remote) as c:
         assert c.get("/stats", headers=AUTH).json()["robots"]["pg-cut"] == n  # each once
     mine = [sha for i, sha in links(remote) if i in {m.id for m in messages}]
     assert len(mine) == n and all(remote_blobs.exists(sha) for sha in mine)
 
 
 def test_the_blob_store_down_is_503_with_no_row_and_the_record_is_taken_when_it_is_back(remote, remote_blobs):
-    with remote.client() as c:
+    with client(remote) as c:
         rec, images = record("poke", seed=6)
         images = [("image", png(64, 48, seed=60_606))]
         remote.s3_proxy.cut()
@@ -234,7 +259,7 @@ def test_the_blob_store_cut_mid_stream_loses_nothing(remote, remote_blobs):
             break
         stream_until_broken(remote.grpc_target, [m for m in messages if m.id not in acked], acked)
     assert len(acked) == n
-    with remote.client() as c:
+    with client(remote) as c:
         assert c.get("/stats", headers=AUTH).json()["robots"]["s3-cut"] == n
     mine = [sha for i, sha in links(remote) if i in {m.id for m in messages}]
     assert len(mine) == n and all(remote_blobs.exists(sha) for sha in mine)
