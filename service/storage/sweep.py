@@ -16,7 +16,7 @@ def sweep_orphans(session: Session, blobs: BlobStore, *, grace_s: float = 3600, 
     referenced |= set(session.scalars(select(Job.checkpoint).where(Job.checkpoint.is_not(None))))
     for checkpoint, artifacts, gallery in session.execute(
             select(TrainedModel.checkpoint, TrainedModel.artifacts, TrainedModel.gallery)):
-        referenced |= {checkpoint, *artifacts.values()}
+        referenced |= {checkpoint, *(artifacts or {}).values()}
         if gallery:  # the retrieval index and its rows (service.serving.gallery)
             referenced |= {gallery.get("index"), gallery.get("rows")}
     for vectors, rows in session.execute(select(GalleryAddition.vectors, GalleryAddition.rows)):
