@@ -31,8 +31,8 @@ def main() -> None:
     objects = synthetic.make_objects(a.train_objects + a.eval_objects, rng)
     train_objs, eval_objs = objects[: a.train_objects], objects[a.train_objects :]  # eval: never trained on
     t0 = time.time()
-    data = synthetic.make_training_data(train_objs, a.n, cfg["input_size"], seed=0)
-    ev = synthetic.make_eval_data(eval_objs, 4, cfg["input_size"], seed=1, tasks_n=200)
+    data = synthetic.make_training_data(train_objs, a.n, cfg.input_size, seed=0)
+    ev = synthetic.make_eval_data(eval_objs, 4, cfg.input_size, seed=1, tasks_n=200)
     t_data = time.time() - t0
     t0, c0 = time.time(), time.process_time()
     res = train(data, cfg)
@@ -54,12 +54,12 @@ def main() -> None:
     s1 = [h["losses"]["grasp"] for h in res.history if h["stage"] == 1]
     print("stage-1 grasp loss first/last 20:", np.mean(s1[:20]) if s1 else None, np.mean(s1[-20:]) if s1 else None)
     s2 = [h["losses"] for h in res.history if h["stage"] == 2]
-    for t in res.config["tasks"]:
+    for t in res.config.tasks:
         v = [h[t] for h in s2 if t in h]
         if v:
             print(f"stage-2 {t} loss first/last 10: {np.mean(v[:10]):.4f} {np.mean(v[-10:]):.4f}")
     print(json.dumps({"preset": a.preset, "n_per_task": a.n, "train_objects": a.train_objects,
-                      "eval_objects": a.eval_objects, "config": {k: cfg[k] for k in ("input_size", "conv1_stride", "width",
+                      "eval_objects": a.eval_objects, "config": {k: getattr(cfg, k) for k in ("input_size", "conv1_stride", "width",
                       "batch_size", "stage1_iters", "stage2_cycles", "threads")},
                       "data_s": round(t_data, 1), "train_s": round(t_train, 1), "train_cpu_s": round(cpu_train, 1),
                       "eval_s": round(t_eval, 1),

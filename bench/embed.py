@@ -194,7 +194,7 @@ def main() -> None:
     }
     for k, v in ratios.items():
         print(f"{k}: {v:.3f}")
-    emit({"bench": "embed", "preset": cfg["preset"], "input_size": cfg["input_size"], "dim": runs[top][0]["dim"],
+    emit({"bench": "embed", "preset": cfg.preset, "input_size": cfg.input_size, "dim": runs[top][0]["dim"],
           "image_px": a.size, "batch": B, "key": a.key, "seconds": a.seconds, "rounds": a.rounds, "cores": psutil.cpu_count(),
           "onnx_threads": settings.onnx_threads, "embed_max_batch": settings.embed_max_batch,
           "embed_max_wait_ms": settings.embed_max_wait_ms, "torch_threads": torch.get_num_threads(),

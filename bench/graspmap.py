@@ -48,7 +48,7 @@ def run_preset(preset: str, a, settings: Settings) -> dict:
     files, verification = export_models(model, cfg, {"model_id": f"bench-{preset}"})
     export_s = time.perf_counter() - t0
     engine = Engine.from_bytes(f"bench-{preset}", files["embed.onnx"], files["grasp.onnx"], settings.onnx_threads)
-    S, patch_px = cfg["input_size"], cfg["grasp_patch_px"]
+    S, patch_px = cfg.input_size, cfg.grasp_patch_px
     st = int(engine.meta["stride"])
     rgb = scene(a.seed, a.width, a.height)
     scale = S / patch_px

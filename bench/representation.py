@@ -30,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from robot.sim.collector import Collector, SimConfig, Task  # noqa: E402
 from service import preprocess  # noqa: E402
-from service.jobs.presets import make_config  # noqa: E402
+from service.jobs.presets import TrainConfig, make_config  # noqa: E402
 from service.interactions.schema import fit_poke_line  # noqa: E402
 
 VARIANTS = {  # name -> config overrides (tasks); "random" is the untrained network
@@ -94,7 +94,7 @@ def collect(counts: dict[str, int], seed: int, workers: int, cache: Path | None)
     return rows, blobs
 
 
-def grasp_trial(model, cfg: dict, object_ids, seed: int = 0) -> dict:
+def grasp_trial(model, cfg: TrainConfig, object_ids, seed: int = 0) -> dict:
     """The same episode twice per object (same pose, same grasp point): once at a random angle,
     once at the angle the grasp head likes best. Success rates of each, and the head's balanced
     accuracy and AUC on the random-angle episodes (labelled by the physics, on these objects)."""
@@ -107,7 +107,7 @@ def grasp_trial(model, cfg: dict, object_ids, seed: int = 0) -> dict:
 
     def probabilities(image: np.ndarray) -> np.ndarray:
         h, w = image.shape[:2]
-        patch = preprocess.crop_patch(image, w / 2, h / 2, cfg["grasp_patch_px"], cfg["input_size"])
+        patch = preprocess.crop_patch(image, w / 2, h / 2, cfg.grasp_patch_px, cfg.input_size)
         with torch.no_grad():
             return grasp_probabilities(model, patch[None])[0]
 
@@ -175,7 +175,7 @@ def main() -> None:
         for seed in (int(s) for s in a.seeds.split(",")):
             cfg = make_config(a.preset, **{**overrides, **VARIANTS[variant], "seed": seed})
             t = time.perf_counter()
-            name = f"{variant}-seed{seed}-" + hashlib.sha256(json.dumps(cfg, sort_keys=True).encode()).hexdigest()[:10]
+            name = f"{variant}-seed{seed}-" + hashlib.sha256(json.dumps(cfg.to_dict(), sort_keys=True).encode()).hexdigest()[:10]
             saved = a.save / f"{name}.pt" if a.save else None
             if saved is not None and saved.exists():
                 model, _, stats = load_model(saved.read_bytes())
@@ -189,7 +189,7 @@ def main() -> None:
             r = evaluate_features(embed(res.model, ev.images), ev)
             r["validation"] = validation_retrieval(res.model, validation)
             r["heads"] = head_metrics(res.model, validation, res.stats)
-            if a.grasp_trials and "grasp" in cfg["tasks"]:
+            if a.grasp_trials and "grasp" in cfg.tasks:
                 from robot.sim.objects import eval_objects, train_objects
                 from workers.dataset import is_validation
 
@@ -228,7 +228,7 @@ def main() -> None:
                       "category_mAP": r["category"]["mAP"], "intervals": r["intervals"],
                       **({"validation": r["validation"]} if "validation" in r else {}),
                       **({"heads": r["heads"]} if "heads" in r else {})} for name, r in results.items()}
-    summary["config"] = {k: cfg0[k] for k in ("preset", "stage1_iters", "stage2_cycles", "batch_size", "lr", "width")}
+    summary["config"] = {k: getattr(cfg0, k) for k in ("preset", "stage1_iters", "stage2_cycles", "batch_size", "lr", "width")}
     summary["comparisons"] = {n: compare(r, results["random_init"]) for n, r in results.items() if n != "random_init"}
     for other in ("identity", "autoencoder"):  # the paper's ordering: all tasks above both
         if "all" in results and other in results:

@@ -34,7 +34,7 @@ def bare_loop(data, cfg, stage: int, steps: int) -> list[float]:
     """perf_counter at the end of each of `steps` iterations (stage 1) or cycles (stage 2)."""
     model = build_model(cfg).train()
     stats = target_stats(data)
-    B, g = cfg["batch_size"], torch.Generator().manual_seed(0)
+    B, g = cfg.batch_size, torch.Generator().manual_seed(0)
     t = {  # everything already a float tensor in memory
         "grasp": (to_tensor(data.grasp_patches), torch.from_numpy(data.grasp_bins).long(),
                   torch.from_numpy(data.grasp_success.astype(np.int64))),
@@ -91,8 +91,8 @@ def bare_loop(data, cfg, stage: int, steps: int) -> list[float]:
 def our_loop(data, cfg, stage: int, steps: int) -> tuple[list[float], float, float]:
     """(step end times, share of loop time assembling batches, whole call in seconds incl. setup and
     the final checkpoint) for the same work through workers.train.train."""
-    c = {**cfg, "tasks": TASKS if stage == 2 else ["grasp"], "stage1_iters": steps if stage == 1 else 0,
-         "stage2_cycles": steps if stage == 2 else 0}
+    c = cfg.replace(tasks=TASKS if stage == 2 else ["grasp"], stage1_iters=steps if stage == 1 else 0,
+                    stage2_cycles=steps if stage == 2 else 0)
     data_s, ends = [], []
 
     def progress(info):
@@ -112,10 +112,10 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     a = ap.parse_args()
     cfg = make_config(a.preset)
-    torch.set_num_threads(cfg["threads"] or torch.get_num_threads())
+    torch.set_num_threads(cfg.threads or torch.get_num_threads())
     data = synthetic.make_training_data(synthetic.make_objects(24, np.random.default_rng(0)), 256,
-                                        cfg["input_size"], seed=0)
-    B = cfg["batch_size"]
+                                        cfg.input_size, seed=0)
+    B = cfg.batch_size
     per_step = {1: B, 2: B * sum(IMAGES.values())}
     rows, out = [], {"preset": a.preset, "batch_size": B, "threads": torch.get_num_threads(), "steps": a.steps}
     for stage in (1, 2):

@@ -10,6 +10,7 @@ from sqlalchemy.orm import Session
 
 from service import preprocess
 from service.interactions.images import decode
+from service.jobs.presets import TrainConfig
 from service.storage.blobs import BlobStore
 from service.storage.tables import Interaction, InteractionImage, TrainedModel
 from workers.train import load_model
@@ -20,9 +21,9 @@ QUERIES = 6
 NEIGHBORS = 5
 
 
-def receptive_fields(cfg: dict) -> dict[str, tuple[int, int]]:
+def receptive_fields(cfg: TrainConfig) -> dict[str, tuple[int, int]]:
     """(receptive field side, stride) in input pixels of conv4 and conv5 (all convolutions valid)."""
-    rf, jump = 11, cfg["conv1_stride"]
+    rf, jump = 11, cfg.conv1_stride
     rf, jump = rf + 2 * jump, jump * 2  # pool1
     rf += 4 * jump  # conv2
     rf, jump = rf + 2 * jump, jump * 2  # pool2
@@ -43,7 +44,7 @@ def _maps(model, x: torch.Tensor) -> dict[str, torch.Tensor]:
 def analyse(session: Session, blobs: BlobStore, row: TrainedModel, limit: int = 400, progress=lambda p: None) -> dict:
     model, cfg, _ = load_model(blobs.get(row.checkpoint))
     model.eval()
-    size = cfg["input_size"]
+    size = cfg.input_size
     images = session.execute(
         select(InteractionImage.sha256, Interaction.meta)
         .join(Interaction, Interaction.seq == InteractionImage.interaction_seq)

@@ -1,9 +1,9 @@
 """The in-memory data interface between the record store and training/evaluation (no DB here).
 
 The caller (the Celery job) turns a dataset snapshot into these arrays with service/preprocess.py:
-grasp patches with `crop_patch(img, u, v, cfg["grasp_patch_px"], cfg["input_size"])`, whole
-images with `to_input(img, cfg["input_size"])`, angle bins with `angle_bin(theta_deg)`.
-Every image array is RGB uint8 (N, S, S, 3) with S = cfg["input_size"].
+grasp patches with `crop_patch(img, u, v, cfg.grasp_patch_px, cfg.input_size)`, whole
+images with `to_input(img, cfg.input_size)`, angle bins with `angle_bin(theta_deg)`.
+Every image array is RGB uint8 (N, S, S, 3) with S = cfg.input_size.
 """
 
 from __future__ import annotations

@@ -19,6 +19,7 @@ from sqlalchemy.orm import Session
 
 from service import preprocess
 from service.interactions.images import decode
+from service.jobs.presets import TrainConfig
 from service.storage.blobs import BlobStore
 from service.storage.tables import Interaction, JobRecord
 from workers.data import EvalData, TrainingData
@@ -38,8 +39,8 @@ def _stack(images: list[np.ndarray]) -> np.ndarray | None:
 class _Builder:
     """Accumulates one split's arrays."""
 
-    def __init__(self, cfg: dict, blobs: BlobStore):
-        self.cfg, self.blobs, self.size = cfg, blobs, cfg["input_size"]
+    def __init__(self, cfg: TrainConfig, blobs: BlobStore):
+        self.cfg, self.blobs, self.size = cfg, blobs, cfg.input_size
         self.lists: dict[str, list] = defaultdict(list)
         self.groups = 0
 
@@ -49,7 +50,7 @@ class _Builder:
     def add(self, row: Interaction) -> None:
         L, S, shas = self.lists, self.size, [link.sha256 for link in row.images]
         if row.kind == "grasp":
-            L["grasp_patches"].append(preprocess.crop_patch(self.image(shas[0]), row.u, row.v, self.cfg["grasp_patch_px"], S))
+            L["grasp_patches"].append(preprocess.crop_patch(self.image(shas[0]), row.u, row.v, self.cfg.grasp_patch_px, S))
             L["grasp_bins"].append(row.angle_bin)
             L["grasp_success"].append(bool(row.success))
         elif row.kind == "push":
@@ -81,7 +82,7 @@ class _Builder:
         return TrainingData(**arrays)
 
 
-def training_data(rows, blobs, cfg: dict, skipped: list | None = None) -> tuple[TrainingData, TrainingData]:
+def training_data(rows, blobs, cfg: TrainConfig, skipped: list | None = None) -> tuple[TrainingData, TrainingData]:
     """(train, validation) from training records, split by object; records that cannot train are
     left out and noted in `skipped` (workers/usable.py)."""
     train, val = _Builder(cfg, blobs), _Builder(cfg, blobs)
@@ -91,7 +92,7 @@ def training_data(rows, blobs, cfg: dict, skipped: list | None = None) -> tuple[
     return train.build(), val.build()
 
 
-def load_training_data(session: Session, blobs: BlobStore, job_id: str, cfg: dict,
+def load_training_data(session: Session, blobs: BlobStore, job_id: str, cfg: TrainConfig,
                        skipped: list | None = None) -> tuple[TrainingData, TrainingData]:
     """(train, validation) from the records the job's snapshot holds."""
     rows = session.scalars(
@@ -101,7 +102,7 @@ def load_training_data(session: Session, blobs: BlobStore, job_id: str, cfg: dic
     return training_data(rows, blobs, cfg, skipped)
 
 
-def load_eval_data(session: Session, blobs: BlobStore, cfg: dict) -> EvalData | None:
+def load_eval_data(session: Session, blobs: BlobStore, cfg: TrainConfig) -> EvalData | None:
     """The held-out objects' views (meta.split == "eval"), each labelled by object and category."""
     rows = session.scalars(
         select(Interaction).where(Interaction.kind == "views", Interaction.meta["split"].as_string() == "eval")
@@ -110,7 +111,7 @@ def load_eval_data(session: Session, blobs: BlobStore, cfg: dict) -> EvalData | 
     return eval_data(rows, blobs, cfg)
 
 
-def eval_data(rows, blobs, cfg: dict) -> EvalData | None:
+def eval_data(rows, blobs, cfg: TrainConfig) -> EvalData | None:
     """Views records as a retrieval set: every image labelled by its object and category (None: no rows)."""
     if not rows:
         return None
@@ -122,7 +123,7 @@ def eval_data(rows, blobs, cfg: dict) -> EvalData | None:
         obj = object_index.setdefault(row.object_id or row.id, len(object_index))
         cat = category_index.setdefault(str(row.meta.get("category", "unknown")), len(category_index))
         for link in row.images:
-            images.append(preprocess.to_input(decode(blobs.get(link.sha256), stored=True), cfg["input_size"]))
+            images.append(preprocess.to_input(decode(blobs.get(link.sha256), stored=True), cfg.input_size))
             objects.append(obj)
             categories.append(cat)
             views.append(per_object[obj])

@@ -32,6 +32,7 @@ from sklearn.model_selection import StratifiedGroupKFold
 from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import StandardScaler
 
+from service.jobs.presets import TrainConfig
 from workers.data import EvalData, TrainingData, standardise, to_tensor
 from workers.network import CuriousNet, build_model
 
@@ -290,7 +291,7 @@ def evaluate_model(model: CuriousNet, ev: EvalData, stats: dict | None = None) -
     return res
 
 
-def evaluate_baselines(cfg: dict, ev: EvalData) -> dict:
+def evaluate_baselines(cfg: TrainConfig, ev: EvalData) -> dict:
     """The random-init root (RANDOM_SEEDS inits of the same config, averaged), the colour histogram
     and the 8x8 thumbnail."""
     randoms = [evaluate_features(embed(build_model(cfg, seed=s), ev.images), ev) for s in RANDOM_SEEDS]
@@ -315,7 +316,7 @@ def headline(comparison: dict, baseline_label: str) -> str:
     return f"against {baseline_label}: " + "; ".join(parts)
 
 
-def model_metrics(model: CuriousNet, cfg: dict, stats: dict, ev: EvalData | None,
+def model_metrics(model: CuriousNet, cfg: TrainConfig, stats: dict, ev: EvalData | None,
                   validation: TrainingData | None = None) -> dict:
     """Everything a model row stores: ours and the baselines on the held-out objects with intervals,
     the paired comparisons and their verdicts in words, validation retrieval and heads."""

@@ -27,6 +27,7 @@ import torch
 from torch import nn
 
 from service import preprocess
+from service.jobs.presets import TrainConfig
 from workers.network import CuriousNet, grasp_geometry
 
 OPSET = 17
@@ -56,14 +57,14 @@ class _GraspMap(nn.Module):
         return self.model.grasp_map(image)
 
 
-def metadata(cfg: dict, meta: dict | None) -> dict[str, str]:
+def metadata(cfg: TrainConfig, meta: dict | None) -> dict[str, str]:
     g = grasp_geometry(cfg)
     base = {
-        "preset": cfg.get("preset", ""), "input_size": cfg["input_size"], "conv1_stride": cfg["conv1_stride"],
-        "width": cfg["width"], "normalisation": {"scale": 1 / 255, "mean": preprocess.MEAN, "std": preprocess.STD,
+        "preset": cfg.preset, "input_size": cfg.input_size, "conv1_stride": cfg.conv1_stride,
+        "width": cfg.width, "normalisation": {"scale": 1 / 255, "mean": preprocess.MEAN, "std": preprocess.STD,
                                                  "layout": "NCHW float32 RGB"},
         "stride": g["stride"], "offset": g["offset"], "patch": g["patch"],
-        "angles_deg": [10 * a for a in range(preprocess.ANGLE_BINS)], "grasp_patch_px": cfg["grasp_patch_px"],
+        "angles_deg": [10 * a for a in range(preprocess.ANGLE_BINS)], "grasp_patch_px": cfg.grasp_patch_px,
     }
     base.update(meta or {})
     return {k: v if isinstance(v, str) else json.dumps(v) for k, v in base.items()}
@@ -93,10 +94,10 @@ def _session(blob: bytes) -> ort.InferenceSession:
 
 
 @torch.no_grad()
-def verify(model: CuriousNet, cfg: dict, embed_blob: bytes, grasp_blob: bytes, seed: int = 0) -> dict:
+def verify(model: CuriousNet, cfg: TrainConfig, embed_blob: bytes, grasp_blob: bytes, seed: int = 0) -> dict:
     """Figures: max abs differences (ORT vs torch; dense vs patch-by-patch)."""
     model.eval()
-    S, g = cfg["input_size"], grasp_geometry(cfg)
+    S, g = cfg.input_size, grasp_geometry(cfg)
     rng = np.random.default_rng(seed)
     imgs = rng.integers(0, 256, (3, S, S, 3), dtype=np.uint8)
     x = preprocess.normalize(imgs)
@@ -122,12 +123,12 @@ def verify(model: CuriousNet, cfg: dict, embed_blob: bytes, grasp_blob: bytes, s
     return figures
 
 
-def export_models(model: CuriousNet, cfg: dict, meta: dict | None = None, tol: float = 1e-4
+def export_models(model: CuriousNet, cfg: TrainConfig, meta: dict | None = None, tol: float = 1e-4
                   ) -> tuple[dict[str, bytes], dict]:
     """-> ({"embed.onnx": bytes, "grasp.onnx": bytes}, verification figures). Raises on failure."""
     model = model.eval()
     md = metadata(cfg, meta)
-    S = cfg["input_size"]
+    S = cfg.input_size
     embed = _to_onnx(_Embed(model), torch.zeros(2, 3, S, S), "images", "fc7", {0: "batch"}, {0: "batch"},
                      {**md, "output": "fc7", "embed_dim": str(model.root.dims["fc7"])})
     grasp = _to_onnx(_GraspMap(model), torch.zeros(1, 3, S + 16, S + 32), "image", "probabilities",

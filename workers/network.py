@@ -10,7 +10,7 @@ heads: grasp (conv4): conv 256x3x3 ReLU pool3/2 -> fc 4096 -> fc 1024 -> fc 18x2
 
 Every convolution is unpadded ("valid") so the grasp head, whose fully connected layers are
 stored as convolutions, evaluated over a whole image equals patch-by-patch evaluation
-(`grasp_map`; stride and offset in `grasp_geometry`). Widths scale with cfg["width"].
+(`grasp_map`; stride and offset in `grasp_geometry`). Widths scale with cfg.width (cfg: a service.jobs.presets.TrainConfig).
 """
 
 from __future__ import annotations
@@ -20,6 +20,8 @@ import math
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from service.jobs.presets import TrainConfig
 
 DEPTH = {"conv3": 0, "conv4": 1, "fc6": 2, "fc7": 3}
 NEEDS = {"grasp": "conv4", "push": "conv3", "poke": "fc6", "identity": "fc7", "autoencoder": "fc7"}
@@ -72,11 +74,11 @@ class LRN(nn.LocalResponseNorm):
 
 
 class Root(nn.Module):
-    def __init__(self, cfg: dict):
+    def __init__(self, cfg: TrainConfig):
         super().__init__()
-        w, s = cfg["width"], spatial_sizes(cfg["input_size"], cfg["conv1_stride"])
+        w, s = cfg.width, spatial_sizes(cfg.input_size, cfg.conv1_stride)
         c1, c2, c3, c4, c5, fc = (_w(n, w) for n in (96, 256, 384, 384, 256, 4096))
-        self.conv1 = nn.Conv2d(3, c1, 11, stride=cfg["conv1_stride"])
+        self.conv1 = nn.Conv2d(3, c1, 11, stride=cfg.conv1_stride)
         self.conv2 = nn.Conv2d(c1, c2, 5)
         self.conv3 = nn.Conv2d(c2, c3, 3)
         self.conv4 = nn.Conv2d(c3, c4, 3)
@@ -104,9 +106,9 @@ class Root(nn.Module):
 class GraspHead(nn.Module):
     """fc layers as convolutions: on a patch the output is 1x1, on a larger image a dense map."""
 
-    def __init__(self, cfg: dict, c_in: int):
+    def __init__(self, cfg: TrainConfig, c_in: int):
         super().__init__()
-        w, s = cfg["width"], spatial_sizes(cfg["input_size"], cfg["conv1_stride"])
+        w, s = cfg.width, spatial_sizes(cfg.input_size, cfg.conv1_stride)
         self.conv1 = nn.Conv2d(c_in, _w(256, w), 3)
         self.fc1 = nn.Conv2d(_w(256, w), _w(4096, w), s["gr_pool"])
         self.fc2 = nn.Conv2d(_w(4096, w), _w(1024, w), 1)
@@ -120,9 +122,9 @@ class GraspHead(nn.Module):
 
 
 class PushHead(nn.Module):
-    def __init__(self, cfg: dict, c_in: int):
+    def __init__(self, cfg: TrainConfig, c_in: int):
         super().__init__()
-        w, s = cfg["width"], spatial_sizes(cfg["input_size"], cfg["conv1_stride"])
+        w, s = cfg.width, spatial_sizes(cfg.input_size, cfg.conv1_stride)
         self.conv1 = nn.Conv2d(c_in, _w(48, w), 3)  # one weight set applied to both images
         self.fc1 = nn.Linear(2 * _w(48, w) * s["pu_conv1"] ** 2, _w(1024, w))
         self.fc2 = nn.Linear(_w(1024, w), 5)
@@ -133,10 +135,10 @@ class PushHead(nn.Module):
 
 
 class PokeHead(nn.Module):
-    def __init__(self, cfg: dict, c_in: int):
+    def __init__(self, cfg: TrainConfig, c_in: int):
         super().__init__()
-        self.fc1 = nn.Linear(c_in, _w(512, cfg["width"]))
-        self.fc2 = nn.Linear(_w(512, cfg["width"]), 2)
+        self.fc1 = nn.Linear(c_in, _w(512, cfg.width))
+        self.fc2 = nn.Linear(_w(512, cfg.width), 2)
 
     def forward(self, fc6: torch.Tensor) -> torch.Tensor:
         return self.fc2(F.relu(self.fc1(fc6)))
@@ -145,9 +147,9 @@ class PokeHead(nn.Module):
 class Decoder(nn.Module):
     """Auto-encoder baseline: fc7 -> a normalized ae_size x ae_size thumbnail of the input."""
 
-    def __init__(self, cfg: dict, c_in: int):
+    def __init__(self, cfg: TrainConfig, c_in: int):
         super().__init__()
-        self.size = cfg["ae_size"]
+        self.size = cfg.ae_size
         self.fc1 = nn.Linear(c_in, 3 * self.size**2)
 
     def forward(self, fc7: torch.Tensor) -> torch.Tensor:
@@ -155,9 +157,9 @@ class Decoder(nn.Module):
 
 
 class CuriousNet(nn.Module):
-    def __init__(self, cfg: dict):
+    def __init__(self, cfg: TrainConfig):
         super().__init__()
-        self.cfg = dict(cfg)
+        self.cfg = cfg
         self.root = Root(cfg)
         d = self.root.dims
         self.heads = nn.ModuleDict(
@@ -193,11 +195,11 @@ class CuriousNet(nn.Module):
         return torch.softmax(logits, dim=2)[:, :, 1]
 
 
-def grasp_geometry(cfg: dict) -> dict[str, int]:
+def grasp_geometry(cfg: TrainConfig) -> dict[str, int]:
     """Dense grasp map cell (i, j) == the patch whose top-left pixel is (stride*j, stride*i), i.e.
     centred at (offset + stride*j, offset + stride*i) in network-scale pixels (see crop_patch)."""
-    stride = cfg["conv1_stride"] * 2 * 2 * 2  # conv1, pool1, pool2, grasp pool
-    return {"stride": stride, "offset": (cfg["input_size"] - 1) / 2, "patch": cfg["input_size"]}
+    stride = cfg.conv1_stride * 2 * 2 * 2  # conv1, pool1, pool2, grasp pool
+    return {"stride": stride, "offset": (cfg.input_size - 1) / 2, "patch": cfg.input_size}
 
 
 def init_gaussian(model: nn.Module, std: float | None = None) -> None:
@@ -210,11 +212,11 @@ def init_gaussian(model: nn.Module, std: float | None = None) -> None:
             nn.init.zeros_(m.bias)
 
 
-def build_model(cfg: dict, seed: int | None = None) -> CuriousNet:
+def build_model(cfg: TrainConfig, seed: int | None = None) -> CuriousNet:
     """The network for a config (presets.make_config), Gaussian-initialised from cfg seed."""
     gen_state = torch.random.get_rng_state()
-    torch.manual_seed(cfg.get("seed", 0) if seed is None else seed)
+    torch.manual_seed(cfg.seed if seed is None else seed)
     model = CuriousNet(cfg)
-    init_gaussian(model, cfg.get("init_std"))
+    init_gaussian(model, cfg.init_std)
     torch.random.set_rng_state(gen_state)  # building a model must not disturb the caller's RNG
     return model

@@ -15,7 +15,7 @@ from functools import lru_cache
 
 from service.config import get_settings
 from service.jobs import lifecycle as jobs
-from service.jobs.presets import make_config
+from service.jobs.presets import TrainConfig, make_config
 from service.serving import registry
 from service import logs
 from service.storage.blobs import BlobStore, make_blob_store, sha256_hex
@@ -200,7 +200,7 @@ def _train(run: JobRun) -> str:
     return _record_model(run, cfg, result, validation)
 
 
-def _record_model(run: JobRun, cfg: dict, result, validation) -> str:
+def _record_model(run: JobRun, cfg: TrainConfig, result, validation) -> str:
     """Evaluate (unless the job said not to), export and verify, and store the model row."""
     from workers.dataset import load_eval_data
     from workers.evaluate import model_metrics
@@ -220,7 +220,7 @@ def _record_model(run: JobRun, cfg: dict, result, validation) -> str:
     artifacts = {name: run.put(blob) for name, blob in files.items()}
     with run.db.session() as session:
         registry.add_model(
-            session, id=model_id, job_id=run.job_id, name=run.config.get("name", ""), preset=cfg["preset"], config=cfg,
+            session, id=model_id, job_id=run.job_id, name=run.config.get("name", ""), preset=cfg.preset, config=cfg.to_dict(),
             stats=_jsonable(result.stats), metrics=_jsonable(metrics), checkpoint=run.put(result.checkpoint),
             artifacts=artifacts, verification=_jsonable(verification),
         )

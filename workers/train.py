@@ -25,7 +25,7 @@ import torch.nn.functional as F
 
 from workers.data import Sampler, TrainingData, target_stats
 from workers.network import CuriousNet, build_model
-from service.jobs.presets import validate
+from service.jobs.presets import TrainConfig
 
 HEADED = ("grasp", "push", "poke", "autoencoder")  # identity's loss sits on the root's fc7
 CHECKPOINT_FORMAT = 1
@@ -40,7 +40,7 @@ class TrainingCancelled(Exception):
 @dataclass
 class TrainResult:
     model: CuriousNet
-    config: dict
+    config: TrainConfig
     stats: dict  # push/poke target standardisation, needed to read the heads' outputs
     skipped: list[str]  # tasks asked for that had no data
     history: list[dict] = field(default_factory=list)  # {"stage", "step", "losses", "time"} per step
@@ -50,7 +50,7 @@ class TrainResult:
 # ---------------------------------------------------------------- losses, one per task
 
 
-def task_loss(model: CuriousNet, task: str, batch: dict, cfg: dict) -> torch.Tensor:
+def task_loss(model: CuriousNet, task: str, batch: dict, cfg: TrainConfig) -> torch.Tensor:
     x2 = batch.get("x2")
     out = model(batch["x"], x2, task=task)
     if task == "grasp":  # 18 binary classifiers; only the executed angle's bin is supervised
@@ -58,32 +58,32 @@ def task_loss(model: CuriousNet, task: str, batch: dict, cfg: dict) -> torch.Ten
         return F.cross_entropy(logits, batch["success"])
     if task in ("push", "poke"):
         return F.mse_loss(out[task], batch["y"])
-    if task == "identity" and cfg.get("identity_loss", "cosine") == "contrastive":
+    if task == "identity" and cfg.identity_loss == "contrastive":
         # InfoNCE over the batch: each image must pick its own pair out of the batch's other images
         a, b = F.normalize(out["fc7"], dim=1), F.normalize(out["fc7_2"], dim=1)
-        logits = a @ b.T / cfg["identity_temperature"]
+        logits = a @ b.T / cfg.identity_temperature
         target = torch.arange(len(a))
         return (F.cross_entropy(logits, target) + F.cross_entropy(logits.T, target)) / 2
     if task == "identity":  # the paper's loss
-        return F.cosine_embedding_loss(out["fc7"], out["fc7_2"], batch["y"], margin=cfg["identity_margin"])
+        return F.cosine_embedding_loss(out["fc7"], out["fc7_2"], batch["y"], margin=cfg.identity_margin)
     if task == "autoencoder":
-        target = F.adaptive_avg_pool2d(batch["x"], cfg["ae_size"])
+        target = F.adaptive_avg_pool2d(batch["x"], cfg.ae_size)
         return F.mse_loss(out["autoencoder"], target)
     raise ValueError(f"tasks: unknown task {task!r}")
 
 
-def make_sampler(data: TrainingData, stats: dict, cfg: dict) -> Sampler:
+def make_sampler(data: TrainingData, stats: dict, cfg: TrainConfig) -> Sampler:
     """The config's batches: its augmentation, and all-positive identity batches for the contrastive loss."""
-    return Sampler(data, stats, cfg["batch_size"], cfg["seed"], augment_tasks=tuple(cfg.get("augment", ())),
-                   contrastive=cfg.get("identity_loss", "cosine") == "contrastive")
+    return Sampler(data, stats, cfg.batch_size, cfg.seed, augment_tasks=cfg.augment,
+                   contrastive=cfg.identity_loss == "contrastive")
 
 
 # ---------------------------------------------------------------- optimisers and checkpoints
 
 
-def rmsprop(params, cfg: dict) -> torch.optim.RMSprop:
-    return torch.optim.RMSprop(list(params), lr=cfg["lr"], alpha=cfg["rmsprop_alpha"], eps=cfg["rmsprop_eps"],
-                               weight_decay=cfg["weight_decay"])
+def rmsprop(params, cfg: TrainConfig) -> torch.optim.RMSprop:
+    return torch.optim.RMSprop(list(params), lr=cfg.lr, alpha=cfg.rmsprop_alpha, eps=cfg.rmsprop_eps,
+                               weight_decay=cfg.weight_decay)
 
 
 def stage1_params(model: CuriousNet):
@@ -92,7 +92,7 @@ def stage1_params(model: CuriousNet):
         yield from layer.parameters()
 
 
-def stage2_optimisers(model: CuriousNet, tasks: list[str], cfg: dict) -> dict[str, torch.optim.Optimizer]:
+def stage2_optimisers(model: CuriousNet, tasks: list[str], cfg: TrainConfig) -> dict[str, torch.optim.Optimizer]:
     opts = {"root": rmsprop(model.root.parameters(), cfg)}
     opts.update({t: rmsprop(model.heads[t].parameters(), cfg) for t in tasks if t in HEADED})
     return opts
@@ -100,7 +100,7 @@ def stage2_optimisers(model: CuriousNet, tasks: list[str], cfg: dict) -> dict[st
 
 def make_checkpoint(model, opts, cfg, stats, stage, step, sampler, skipped, history, counts) -> bytes:
     state = {
-        "format": CHECKPOINT_FORMAT, "config": cfg, "stats": stats, "stage": stage, "step": step, "counts": counts,
+        "format": CHECKPOINT_FORMAT, "config": cfg.to_dict(), "stats": stats, "stage": stage, "step": step, "counts": counts,
         "model": model.state_dict(), "optimisers": {k: o.state_dict() for k, o in opts.items()},
         "rng": {"torch": torch.get_rng_state(), "numpy": sampler.rng.bit_generator.state},
         "skipped": skipped, "history": history,
@@ -117,12 +117,13 @@ def load_checkpoint(blob: bytes) -> dict:
     return state
 
 
-def load_model(blob: bytes) -> tuple[CuriousNet, dict, dict]:
+def load_model(blob: bytes) -> tuple[CuriousNet, TrainConfig, dict]:
     """Checkpoint bytes -> (model in eval mode, config, stats)."""
     state = load_checkpoint(blob)
-    model = build_model(state["config"])
+    cfg = TrainConfig.from_dict(state["config"])
+    model = build_model(cfg)
     model.load_state_dict(state["model"])
-    return model.eval(), state["config"], state["stats"]
+    return model.eval(), cfg, state["stats"]
 
 
 # ---------------------------------------------------------------- the loop
@@ -130,7 +131,7 @@ def load_model(blob: bytes) -> tuple[CuriousNet, dict, dict]:
 
 def train(
     data: TrainingData,
-    cfg: dict,
+    cfg: TrainConfig,
     *,
     on_progress: Callable[[dict], None] | None = None,
     should_cancel: Callable[[], bool] | None = None,
@@ -139,28 +140,27 @@ def train(
 ) -> TrainResult:
     """Train per cfg; on_progress gets {"stage", "step", "steps", "progress", "losses", "skipped",
     "data_s" (seconds this step spent assembling batches)}
-    after every step, on_checkpoint (bytes, same info) every cfg["checkpoint_every"] steps and at
+    after every step, on_checkpoint (bytes, same info) every cfg.checkpoint_every steps and at
     each stage end. should_cancel() is polled every step; True raises TrainingCancelled."""
-    validate(cfg)
-    if cfg.get("threads"):
-        torch.set_num_threads(int(cfg["threads"]))
-    data.validate(cfg["input_size"])
+    if cfg.threads:
+        torch.set_num_threads(int(cfg.threads))
+    data.validate(cfg.input_size)
     counts = data.counts()
-    tasks = [t for t in cfg["tasks"] if counts[t] > 0]
-    skipped = [t for t in cfg["tasks"] if counts[t] == 0]
+    tasks = [t for t in cfg.tasks if counts[t] > 0]
+    skipped = [t for t in cfg.tasks if counts[t] == 0]
     if not tasks:
-        raise ValueError(f"tasks: no data for any of {cfg['tasks']}")
+        raise ValueError(f"tasks: no data for any of {list(cfg.tasks)}")
     stats = target_stats(data)
     sampler = make_sampler(data, stats, cfg)
     model = build_model(cfg).train()
-    n1 = cfg["stage1_iters"] if "grasp" in tasks else 0
-    n2 = cfg["stage2_cycles"]
+    n1 = cfg.stage1_iters if "grasp" in tasks else 0
+    n2 = cfg.stage2_cycles
     stage, step, history, opt_state = 1, 0, [], None
 
     if resume is not None:
         state = load_checkpoint(resume)
         same = lambda c: {k: v for k, v in c.items() if k != "threads"}  # noqa: E731
-        if same(state["config"]) != same(cfg) or state.get("counts") != counts:
+        if same(state["config"]) != same(cfg.to_dict()) or state.get("counts") != counts:
             raise ValueError("resume: the checkpoint was made with another config or dataset")
         model.load_state_dict(state["model"])
         stats, stage, step, history = state["stats"], state["stage"], state["step"], state["history"]
@@ -186,7 +186,7 @@ def train(
         if on_progress:
             on_progress(info)
         last = step_ == (n1 if stage_ == 1 else n2)
-        if on_checkpoint and (step_ % cfg["checkpoint_every"] == 0 or last):
+        if on_checkpoint and (step_ % cfg.checkpoint_every == 0 or last):
             on_checkpoint(make_checkpoint(model, opts, cfg, stats, stage_, step_, sampler, skipped, history, counts), info)
         if should_cancel and should_cancel() and not (stage_ == 2 and last):
             raise TrainingCancelled(stage_, step_)

@@ -90,7 +90,7 @@ def parse_train_config(session: Session, body: dict[str, Any]) -> dict[str, Any]
         raise invalid(e, "body") from None
     if spec.preset not in PRESETS:
         raise InvalidInput(f"preset: unknown preset {spec.preset!r} (one of {', '.join(PRESETS)})", field="preset")
-    tasks = spec.tasks or list(PRESETS[spec.preset]["tasks"])
+    tasks = spec.tasks or list(PRESETS[spec.preset].tasks)
     counts = training_counts(session)
     for task in tasks:
         if sum(counts.get(kind, 0) for kind in TASK_KINDS[task]) == 0:

@@ -1,15 +1,20 @@
-"""Model and training presets as data. A job config is a preset plus overrides (`make_config`).
+"""The training config, typed (`TrainConfig`), and its presets. A job config is a preset plus
+overrides (`make_config`).
 
 `paper` is the network and recipe of docs/design.md exactly (the paper's cosine embedding loss).
 `cpu` keeps the layer sequence and where each head attaches; it changes input size, conv1 stride
 and widths, and trains identity with the contrastive variant on augmented pairs. Its values were
 chosen by measurement on 2 shared CPU cores, on validation objects (workers/README.md, "The cpu
 preset" and "What was tried").
+
+A config is stored as JSON (in the model row and in every checkpoint) by `to_dict`, a dict of its
+fields, and read back by `from_dict`.
 """
 
 from __future__ import annotations
 
-import copy
+import dataclasses
+from dataclasses import dataclass
 from typing import Any
 
 from service.interactions.schema import KINDS
@@ -20,95 +25,126 @@ PAPER_TASKS = ("grasp", "push", "poke", "identity")
 TASKS = (*PAPER_TASKS, "autoencoder")
 TASK_KINDS = {"grasp": ("grasp",), "push": ("push",), "poke": ("poke",), "identity": ("views",),
               "autoencoder": KINDS}
-
-PRESETS: dict[str, dict[str, Any]] = {
-    "paper": {
-        # network
-        "input_size": 227,  # valid convs: conv4 7x7, 2x2 map into fc6
-        "conv1_stride": 4,
-        "width": 1.0,  # multiplies every conv/fc width (96, 256, 384, 384, 256, 4096, heads)
-        "init_std": None,  # None: Gaussian N(0, 2/fan_in); a float: N(0, std^2) everywhere
-        "identity_margin": 0.5,
-        "identity_loss": "cosine",  # the paper's cosine embedding loss; "contrastive": InfoNCE over the batch
-        "identity_temperature": 0.1,  # of the contrastive variant
-        "augment": [],  # tasks whose images are augmented in training (workers.data.augment)
-        "ae_size": 32,  # auto-encoder baseline target: the image resized to ae_size^2
-        # data
-        "grasp_patch_px": 227,  # patch cropped around (u, v) in source pixels, resized to input_size
-        # training
-        "tasks": list(PAPER_TASKS),
-        "batch_size": 128,
-        "stage1_iters": 20_000,
-        "stage2_cycles": 20_000,
-        "lr": 1e-3,
-        "rmsprop_alpha": 0.9,
-        "rmsprop_eps": 1e-6,
-        "weight_decay": 5e-4,
-        "checkpoint_every": 1000,
-        "seed": 0,
-        "threads": 0,  # 0: torch default
-    },
-    "cpu": {
-        "input_size": 107,  # stride-2 conv1: conv4 5x5, 1x1 map into fc6; the smallest valid size
-        "conv1_stride": 2,
-        "width": 0.5,  # beat 0.25 with twice the steps at equal time (workers/README.md)
-        "init_std": None,
-        "identity_margin": 0.5,
-        # chosen on validation objects (workers/README.md, "What was tried"): InfoNCE with augmented
-        # pairs learns in minutes what the paper's cosine embedding loss does not
-        "identity_loss": "contrastive",
-        "identity_temperature": 0.1,
-        "augment": ["identity"],
-        "ae_size": 24,
-        "grasp_patch_px": 107,
-        "tasks": list(PAPER_TASKS),
-        "batch_size": 32,
-        "stage1_iters": 250,
-        "stage2_cycles": 125,  # one cycle = 4 task batches, 6 x 32 images
-        "lr": 3e-4,
-        "rmsprop_alpha": 0.9,
-        "rmsprop_eps": 1e-6,
-        "weight_decay": 0.0,
-        "checkpoint_every": 100,
-        "seed": 0,
-        "threads": 2,
-    },
-}
+AUGMENTABLE = ("grasp", "identity", "poke", "autoencoder")  # push actions are in the robot's frame
 
 
-def make_config(preset: str = "cpu", **overrides: Any) -> dict[str, Any]:
-    """Preset plus overrides; None overrides mean 'use the preset'. Raises ValueError naming the field."""
-    if preset not in PRESETS:
-        raise ValueError(f"preset: unknown preset {preset!r} (known: {sorted(PRESETS)})")
-    cfg = copy.deepcopy(PRESETS[preset])
-    cfg["preset"] = preset
-    for key, value in overrides.items():
-        if value is None:
-            continue
-        if key not in cfg:
-            raise ValueError(f"{key}: unknown config field")
-        cfg[key] = value
-    validate(cfg)
-    return cfg
+@dataclass(frozen=True, kw_only=True)
+class TrainConfig:
+    """One training run's network, data and recipe: every field, its type and meaning, here once.
+
+    The defaults are the `paper` preset. A field added later defaults to what training did before
+    it existed (identity_loss, identity_temperature, augment), so that a config stored without it
+    (`from_dict`) means what it meant then. Built checked: a bad value raises ValueError naming the
+    field (`validate`); `replace` gives a changed copy, checked the same way."""
+
+    # network
+    input_size: int = 227  # side of the network's input in pixels; valid convs: conv4 7x7, 2x2 map into fc6
+    conv1_stride: int = 4
+    width: float = 1.0  # multiplies every conv/fc width (96, 256, 384, 384, 256, 4096, heads)
+    init_std: float | None = None  # None: Gaussian N(0, 2/fan_in); a float: N(0, std^2) everywhere
+    identity_margin: float = 0.5  # of the cosine embedding loss
+    identity_loss: str = "cosine"  # the paper's cosine embedding loss; "contrastive": InfoNCE over the batch
+    identity_temperature: float = 0.1  # of the contrastive variant
+    augment: tuple[str, ...] = ()  # tasks whose images are augmented in training (workers.data.augment)
+    ae_size: int = 32  # auto-encoder baseline target: the image resized to ae_size^2
+    # data
+    grasp_patch_px: int = 227  # patch cropped around (u, v) in source pixels, resized to input_size
+    # training
+    tasks: tuple[str, ...] = PAPER_TASKS  # trained in this order each stage-2 cycle (TASKS)
+    batch_size: int = 128
+    stage1_iters: int = 20_000  # grasp steps (stage 1 runs only when grasp is a task)
+    stage2_cycles: int = 20_000  # cycles of one batch of each task
+    lr: float = 1e-3  # RMSprop, every optimiser
+    rmsprop_alpha: float = 0.9
+    rmsprop_eps: float = 1e-6
+    weight_decay: float = 5e-4
+    checkpoint_every: int = 1000  # steps between checkpoints (and one at each stage's end)
+    seed: int = 0  # the network's init and the batch sampler
+    threads: int = 0  # torch threads; 0: torch default
+    preset: str = ""  # the preset it was made from ("" when built by hand)
+
+    def __post_init__(self) -> None:
+        # lists (JSON, callers) become tuples, so that a config never changes once built
+        for name in ("tasks", "augment"):
+            object.__setattr__(self, name, tuple(getattr(self, name)))
+        validate(self)
+
+    def replace(self, **changes: Any) -> TrainConfig:
+        """A copy with `changes`, checked."""
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The stored form (model rows, checkpoints): a dict of every field, lists for tuples."""
+        return {f.name: list(v) if isinstance(v := getattr(self, f.name), tuple) else v for f in dataclasses.fields(self)}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
+        """A stored config back; a field it lacks (stored before the field existed) takes its
+        default. Raises ValueError naming an unknown or bad field."""
+        unknown = next((k for k in data if k not in FIELDS), None)
+        if unknown is not None:
+            raise ValueError(f"{unknown}: unknown config field")
+        return cls(**data)
 
 
-def validate(cfg: dict[str, Any]) -> None:
-    bad = [t for t in cfg["tasks"] if t not in TASKS]
-    if bad or not cfg["tasks"]:
-        raise ValueError(f"tasks: unknown or empty {bad or cfg['tasks']} (known: {list(TASKS)})")
-    if cfg["identity_loss"] not in ("cosine", "contrastive"):
-        raise ValueError(f"identity_loss: {cfg['identity_loss']!r} is not one of cosine, contrastive")
-    if not cfg["identity_temperature"] > 0:
+FIELDS = tuple(f.name for f in dataclasses.fields(TrainConfig))
+
+def validate(cfg: TrainConfig) -> None:
+    """The checks every config passes when built; ValueError naming the field."""
+    bad = [t for t in cfg.tasks if t not in TASKS]
+    if bad or not cfg.tasks:
+        raise ValueError(f"tasks: unknown or empty {bad or list(cfg.tasks)} (known: {list(TASKS)})")
+    if cfg.identity_loss not in ("cosine", "contrastive"):
+        raise ValueError(f"identity_loss: {cfg.identity_loss!r} is not one of cosine, contrastive")
+    if not cfg.identity_temperature > 0:
         raise ValueError("identity_temperature: must be > 0")
-    bad = [t for t in cfg.get("augment", []) if t not in ("grasp", "identity", "poke", "autoencoder")]
+    bad = [t for t in cfg.augment if t not in AUGMENTABLE]
     if bad:
         raise ValueError(f"augment: {bad} cannot be augmented (push actions are in the robot's frame); "
                          "choose from grasp, identity, poke, autoencoder")
     for key in ("stage1_iters", "stage2_cycles"):
-        if int(cfg[key]) < 0:
+        if int(getattr(cfg, key)) < 0:
             raise ValueError(f"{key}: must be >= 0")
     for key in ("batch_size", "input_size", "conv1_stride", "checkpoint_every"):
-        if int(cfg[key]) < 1:
+        if int(getattr(cfg, key)) < 1:
             raise ValueError(f"{key}: must be >= 1")
-    if not cfg["width"] > 0:
+    if not cfg.width > 0:
         raise ValueError("width: must be > 0")
+
+
+PRESETS: dict[str, TrainConfig] = {
+    "paper": TrainConfig(preset="paper"),
+    "cpu": TrainConfig(
+        preset="cpu",
+        input_size=107,  # stride-2 conv1: conv4 5x5, 1x1 map into fc6; the smallest valid size
+        conv1_stride=2,
+        width=0.5,  # beat 0.25 with twice the steps at equal time (workers/README.md)
+        # chosen on validation objects (workers/README.md, "What was tried"): InfoNCE with augmented
+        # pairs learns in minutes what the paper's cosine embedding loss does not
+        identity_loss="contrastive",
+        augment=("identity",),
+        ae_size=24,
+        grasp_patch_px=107,
+        batch_size=32,
+        stage1_iters=250,
+        stage2_cycles=125,  # one cycle = 4 task batches, 6 x 32 images
+        lr=3e-4,
+        weight_decay=0.0,
+        checkpoint_every=100,
+        threads=2,
+    ),
+}
+
+
+def make_config(preset: str = "cpu", **overrides: Any) -> TrainConfig:
+    """Preset plus overrides; None overrides mean 'use the preset'. Raises ValueError naming the field."""
+    if preset not in PRESETS:
+        raise ValueError(f"preset: unknown preset {preset!r} (known: {sorted(PRESETS)})")
+    changes = {}
+    for key, value in overrides.items():
+        if value is None:
+            continue
+        if key not in FIELDS:
+            raise ValueError(f"{key}: unknown config field")
+        changes[key] = value
+    return PRESETS[preset].replace(**changes)

@@ -17,7 +17,7 @@ def _one_thread():
 
 @pytest.fixture(scope="session")
 def tiny_cfg():
-    return make_config("cpu", **TINY)  # tests copy it ({**tiny_cfg, ...}), never mutate it
+    return make_config("cpu", **TINY)  # frozen: tests change a copy (tiny_cfg.replace(...))
 
 
 @pytest.fixture(scope="session")

@@ -118,7 +118,7 @@ def test_evaluate_model_and_baselines_same_protocol(tiny_cfg):
     from workers import synthetic
 
     objs = synthetic.make_objects(12, np.random.default_rng(3))
-    ev = synthetic.make_eval_data(objs, 3, tiny_cfg["input_size"], seed=2)
+    ev = synthetic.make_eval_data(objs, 3, tiny_cfg.input_size, seed=2)
     assert isinstance(ev, EvalData) and len(ev.images) == 36
     res = evaluate.evaluate_baselines(tiny_cfg, ev)
     assert set(res) == {"random_init", "colour_histogram", "thumbnail"}

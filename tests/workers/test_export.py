@@ -32,15 +32,15 @@ def test_metadata(exported):
     for blob in files.values():
         meta = {p.key: p.value for p in onnx.load_from_string(blob).metadata_props}
         assert meta["model_id"] == "m-1" and meta["preset"] == "cpu" and meta["dataset_snapshot"] == "s-1"
-        assert int(meta["input_size"]) == cfg["input_size"]
+        assert int(meta["input_size"]) == cfg.input_size
         assert json.loads(meta["normalisation"])["mean"] == list(preprocess.MEAN)
         assert int(meta["stride"]) == grasp_geometry(cfg)["stride"] == 8
-        assert float(meta["offset"]) == (cfg["input_size"] - 1) / 2
+        assert float(meta["offset"]) == (cfg.input_size - 1) / 2
 
 
 def test_onnx_runs_at_other_sizes(exported):
     cfg, _, files, _ = exported
-    S, st = cfg["input_size"], 8
+    S, st = cfg.input_size, 8
     embed = ort.InferenceSession(files["embed.onnx"], providers=["CPUExecutionProvider"])
     x = preprocess.normalize(np.zeros((5, S, S, 3), np.uint8))
     assert embed.run(None, {"images": x})[0].shape == (5, 256)

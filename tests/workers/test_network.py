@@ -63,7 +63,7 @@ def test_paper_preset_is_designs_network():
     k = m.heads["poke"]
     assert (k.fc1.in_features, k.fc1.out_features, k.fc2.out_features) == (4096, 512, 2)
     assert grasp_geometry(cfg) == {"stride": 32, "offset": 113.0, "patch": 227}
-    assert make_config("paper")["batch_size"] == 128 and make_config("paper")["stage1_iters"] == 20_000
+    assert make_config("paper").batch_size == 128 and make_config("paper").stage1_iters == 20_000
 
 
 def test_too_small_input_is_rejected():

@@ -14,13 +14,13 @@ TASKS = ["grasp", "push", "poke", "identity"]
 
 
 def _cfg(tiny_cfg, **kw):
-    return {**tiny_cfg, **kw}
+    return tiny_cfg.replace(**kw)
 
 
 def test_stage2_root_steps_once_on_the_mean_of_the_task_gradients(tiny_cfg, tiny_data):
     eps = 1e-3  # comparable to the gradients, so a sum instead of a mean would show in the step
     cfg = _cfg(tiny_cfg, tasks=TASKS, stage1_iters=0, stage2_cycles=1, weight_decay=0.0, rmsprop_eps=eps)
-    lr, alpha = cfg["lr"], cfg["rmsprop_alpha"]
+    lr, alpha = cfg.lr, cfg.rmsprop_alpha
     # Reproduce the cycle's batches and each task's gradient independently.
     m0 = build_model(cfg)
     sampler = make_sampler(tiny_data, target_stats(tiny_data), cfg)
@@ -121,7 +121,7 @@ def test_cancel_then_resume_equals_an_uninterrupted_run(tiny_cfg, tiny_data):
             assert torch.equal(a, b), n
         assert [h["losses"] for h in resumed.history] == [h["losses"] for h in full.history]
     with pytest.raises(ValueError, match="resume"):
-        train(tiny_data, {**cfg, "lr": 0.5}, resume=ckpts[-1][0])
+        train(tiny_data, cfg.replace(lr=0.5), resume=ckpts[-1][0])
     model, cfg2, stats = load_model(full.checkpoint)
     assert cfg2 == cfg and stats == full.stats and set(stats) == {"push_mean", "push_std", "poke_mean", "poke_std"}
     assert all(torch.equal(a, b) for a, b in zip(model.parameters(), full.model.parameters()))
