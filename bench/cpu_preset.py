@@ -59,8 +59,8 @@ def main() -> None:
         if v:
             print(f"stage-2 {t} loss first/last 10: {np.mean(v[:10]):.4f} {np.mean(v[-10:]):.4f}")
     print(json.dumps({"preset": a.preset, "n_per_task": a.n, "train_objects": a.train_objects,
-                      "eval_objects": a.eval_objects, "config": {k: getattr(cfg, k) for k in ("input_size", "conv1_stride", "width",
-                      "batch_size", "stage1_iters", "stage2_cycles", "threads")},
+                      "eval_objects": a.eval_objects, "config": {k: cfg.to_dict()[k] for k in ("input_size", "conv1_stride",
+                      "width", "batch_size", "stage1_iters", "stage2_cycles", "threads")},
                       "data_s": round(t_data, 1), "train_s": round(t_train, 1), "train_cpu_s": round(cpu_train, 1),
                       "eval_s": round(t_eval, 1),
                       "ours": ours, "baselines": base}))

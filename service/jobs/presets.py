@@ -89,6 +89,7 @@ class TrainConfig:
 
 FIELDS = tuple(f.name for f in dataclasses.fields(TrainConfig))
 
+
 def validate(cfg: TrainConfig) -> None:
     """The checks every config passes when built; ValueError naming the field."""
     bad = [t for t in cfg.tasks if t not in TASKS]

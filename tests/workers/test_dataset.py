@@ -6,10 +6,11 @@ from types import SimpleNamespace
 import cv2
 import numpy as np
 
+from service.jobs.presets import TrainConfig
 from workers.data import Sampler, augment
 from workers.dataset import eval_data, is_validation, training_data
 
-CFG = {"input_size": 57, "grasp_patch_px": 57}
+CFG = TrainConfig(input_size=57, grasp_patch_px=57)  # the two fields the dataset reads
 
 
 def _png(seed: int) -> tuple[str, bytes]:
