@@ -11,7 +11,8 @@ from service.jobs.presets import FIELDS, PRESETS, TrainConfig, make_config
 # the stored form's keys, in order: a config stored by any version so far has these (less the
 # three added later, see below)
 STORED_KEYS = ["input_size", "conv1_stride", "width", "init_std", "identity_margin", "identity_loss",
-               "identity_temperature", "augment", "ae_size", "grasp_patch_px", "tasks", "batch_size", "stage1_iters",
+               "identity_temperature", "augment", "grasp_turn_deg", "ae_size", "grasp_patch_px", "tasks", "batch_size",
+               "stage1_iters",
                "stage2_cycles", "lr", "rmsprop_alpha", "rmsprop_eps", "weight_decay", "checkpoint_every", "seed",
                "threads", "preset"]
 
