@@ -30,6 +30,14 @@ class Settings(BaseSettings):
     job_resend_s: float = Field(300.0, description="A queued job unclaimed this long is sent to the broker again")
     reaper_interval_s: float = Field(10.0, description="How often the reaper looks for stale jobs")
     start_worker: bool = Field(True, description="`curiosity serve` starts one worker process beside the API")
+    local_workers: int = Field(1, ge=1, le=8, description="Worker processes `curiosity serve` starts (start_worker)")
+    loader_workers: int = Field(
+        1, ge=0, le=16, description="Processes that fetch and decode a training job's images (0: in the training process)")
+    loader_cache_mb: int = Field(256, ge=0, description="Decoded training images kept per job, across its loader processes")
+    loader_page: int = Field(1000, ge=1, description="Snapshot records read per query when a training job indexes its data")
+    rank_address: str | None = Field(
+        None, description="Address the other ranks of a data-parallel job reach this worker at (default: its host name)")
+    rank_wait_s: float = Field(120.0, description="How long rank 0 waits for every rank of a data-parallel job to join")
 
     model_refresh_s: float = Field(2.0, description="How often an API process checks which model is promoted")
     onnx_threads: int = Field(0, description="ONNX Runtime threads per session; 0: one per core")

@@ -17,8 +17,63 @@ import torch
 from service import preprocess
 
 
+IMAGE_FIELDS = ("grasp_patches", "push_before", "push_after", "poke_images", "identity_images")
+
+
+class Examples:
+    """What a Sampler draws from: the labels as small arrays in memory (grasp_bins, grasp_success,
+    push_actions, poke_targets, identity_groups; None where a task has no data) and the images by
+    index (`images(name, idx)`, RGB uint8 (len(idx), S, S, 3), name one of IMAGE_FIELDS or
+    "ae_images"). `TrainingData` holds the images as arrays; `workers.dataset.StreamingData` fetches
+    and decodes them from the blob store as they are asked for, so memory stays flat however large
+    the snapshot."""
+
+    grasp_bins = grasp_success = push_actions = poke_targets = identity_groups = None
+    ae_images = None
+
+    def n(self, name: str) -> int:
+        """How many images `name` holds."""
+        raise NotImplementedError
+
+    def images(self, name: str, idx: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def ae_parts(self) -> list[tuple[str, int]]:
+        """The auto-encoder's pool as (field, size) parts: ae_images when given, else every image."""
+        if self.n("ae_images"):
+            return [("ae_images", self.n("ae_images"))]
+        return [(name, self.n(name)) for name in IMAGE_FIELDS if self.n(name)]
+
+    def counts(self) -> dict[str, int]:
+        """Usable examples per task (identity: images in groups of two or more)."""
+        ident = 0
+        if self.identity_groups is not None and len(self.identity_groups):
+            _, inverse, sizes = np.unique(self.identity_groups, return_inverse=True, return_counts=True)
+            ident = int((sizes[inverse] >= 2).sum()) if len(sizes) >= 2 else 0
+        return {
+            "grasp": self.n("grasp_patches"),
+            "push": self.n("push_before"),
+            "poke": self.n("poke_images"),
+            "identity": ident,
+            "autoencoder": sum(n for _, n in self.ae_parts()),
+        }
+
+    def validate_labels(self) -> None:
+        """Labels are finite and in range; raises ValueError naming the field."""
+        for name in ("push_actions", "poke_targets"):
+            a = getattr(self, name)
+            if a is not None and not np.isfinite(a).all():
+                raise ValueError(f"{name}: non-finite values")
+        if self.grasp_bins is not None and len(self.grasp_bins) and not (
+            (self.grasp_bins >= 0).all() and (self.grasp_bins < preprocess.ANGLE_BINS).all()
+        ):
+            raise ValueError("grasp_bins: outside [0, 18)")
+
+
 @dataclass
-class TrainingData:
+class TrainingData(Examples):
+    """Examples held in memory as arrays: tests, benchmarks, experiments and the validation split."""
+
     grasp_patches: np.ndarray | None = None  # (N, S, S, 3) uint8, centred on the grasp point
     grasp_bins: np.ndarray | None = None  # (N,) int, executed angle's bin in [0, 18)
     grasp_success: np.ndarray | None = None  # (N,) bool / 0-1
@@ -31,20 +86,12 @@ class TrainingData:
     identity_groups: np.ndarray | None = None  # (M,) int: same value = same interaction (positives)
     ae_images: np.ndarray | None = None  # (K, S, S, 3) auto-encoder baseline; None: all images above
 
-    def counts(self) -> dict[str, int]:
-        """Usable examples per task (identity: images in groups of two or more)."""
-        n = lambda a: 0 if a is None else len(a)
-        ident = 0
-        if self.identity_groups is not None and len(self.identity_groups):
-            _, inverse, sizes = np.unique(self.identity_groups, return_inverse=True, return_counts=True)
-            ident = int((sizes[inverse] >= 2).sum()) if len(sizes) >= 2 else 0
-        return {
-            "grasp": n(self.grasp_patches),
-            "push": n(self.push_before),
-            "poke": n(self.poke_images),
-            "identity": ident,
-            "autoencoder": n(self.ae_images) if self.ae_images is not None else len(self.all_images()),
-        }
+    def n(self, name: str) -> int:
+        a = getattr(self, name)
+        return 0 if a is None else len(a)
+
+    def images(self, name: str, idx: np.ndarray) -> np.ndarray:
+        return getattr(self, name)[idx]
 
     def all_images(self) -> np.ndarray:
         parts = [a for a in (self.grasp_patches, self.push_before, self.push_after, self.poke_images,
@@ -69,10 +116,7 @@ class TrainingData:
                 b = getattr(self, r)
                 if (a is None) != (b is None) or (a is not None and len(a) != len(b)):
                     raise ValueError(f"{r}: must be given with {main} and have the same length")
-        if self.grasp_bins is not None and len(self.grasp_bins) and not (
-            (self.grasp_bins >= 0).all() and (self.grasp_bins < preprocess.ANGLE_BINS).all()
-        ):
-            raise ValueError("grasp_bins: outside [0, 18)")
+        self.validate_labels()
 
 
 @dataclass
@@ -151,73 +195,124 @@ def turn_grasps(patches: np.ndarray, bins: np.ndarray, rng: np.random.Generator,
 
 
 class Sampler:
-    """Random batches per task from a numpy Generator (its state goes into checkpoints).
+    """Each task's batches as a pure function of (seed, stage, task, step, rank), so that a resumed
+    run, and batches made ahead by loader processes, are exactly those of an uninterrupted run
+    without any sampler state in the checkpoint.
+
+    Which examples: every task walks through its examples in a fresh permutation each epoch,
+    drawn from (seed, stage, task, epoch). Step k of a stage takes the positions
+    [k * G, (k + 1) * G) of that walk, G = batch_size * world, and rank r the r-th slice of
+    batch_size of them: N ranks of batch B see exactly the examples of one rank of batch N * B.
+    Identity walks through its groups (each position is one positive pair from one views record).
+    Everything else random in a batch (which two views of a group, negative pairs, augmentation)
+    comes from a generator seeded by (seed, stage, task, step, rank).
     `augment_tasks`: tasks whose images are augmented (workers.data.augment)."""
 
-    def __init__(self, data: TrainingData, stats: dict, batch_size: int, seed: int,
-                 augment_tasks: tuple[str, ...] = (), contrastive: bool = False, grasp_turn_deg: int = 90):
-        self.d, self.stats, self.bs = data, stats, batch_size
+    def __init__(self, data: Examples, stats: dict, batch_size: int, seed: int,
+                 augment_tasks: tuple[str, ...] = (), contrastive: bool = False, grasp_turn_deg: int = 90,
+                 rank: int = 0, world: int = 1):
+        from service.jobs.presets import TASKS
+
+        self.d, self.stats, self.bs, self.seed = data, stats, batch_size, seed
         self.augment_tasks, self.contrastive = tuple(augment_tasks), contrastive
         self.grasp_turn_deg = grasp_turn_deg
-        self.rng = np.random.default_rng(seed)
-        self.ae = data.ae_images if data.ae_images is not None else None
+        self.rank, self.world = rank, world
+        self.task_no = {t: i for i, t in enumerate(TASKS)}
+        self._perms: dict = {}  # (what, stage) -> (epoch, permutation): the walk's current epoch
+        parts = data.ae_parts()
+        self.ae_names = [name for name, _ in parts]
+        self.ae_ends = np.cumsum([n for _, n in parts]) if parts else np.zeros(0, np.int64)
+        self.group_order = np.zeros(0, np.int64)
         if data.identity_groups is not None and len(data.identity_groups):
             groups = np.asarray(data.identity_groups)
             order = np.argsort(groups, kind="stable")
             _, starts, sizes = np.unique(groups[order], return_index=True, return_counts=True)
-            self.groups = [order[s : s + n] for s, n in zip(starts, sizes) if n >= 2]
+            keep = sizes >= 2  # a group of one view has no positive pair
+            # compact: three int arrays, however many groups
+            self.group_order, self.group_starts, self.group_sizes = order, starts[keep], sizes[keep]
             self.group_of = groups
 
-    def _idx(self, n: int) -> np.ndarray:
-        return self.rng.integers(0, n, size=self.bs)  # with replacement: any dataset size works
+    # --- which examples -------------------------------------------------------------------------
 
-    def batch(self, task: str) -> dict[str, torch.Tensor]:
-        d = self.d
+    def _perm(self, what: str, n: int, stage: int, epoch: int) -> np.ndarray:
+        cached = self._perms.get((what, stage))
+        if cached is None or cached[0] != epoch:
+            key = [self.seed, stage, self.task_no.get(what, len(self.task_no)), epoch]
+            cached = (epoch, np.random.default_rng(key).permutation(n))
+            self._perms[(what, stage)] = cached
+        return cached[1]
+
+    def walk(self, what: str, n: int, stage: int, step: int, per_rank: int) -> np.ndarray:
+        """This rank's `per_rank` examples of step `step`: indices into [0, n)."""
+        start = step * per_rank * self.world + self.rank * per_rank
+        epochs, offsets = np.divmod(np.arange(start, start + per_rank), n)
+        out = np.empty(per_rank, np.int64)
+        for e in np.unique(epochs):
+            m = epochs == e
+            out[m] = self._perm(what, n, stage, int(e))[offsets[m]]
+        return out
+
+    def rng(self, task: str, stage: int, step: int) -> np.random.Generator:
+        return np.random.default_rng([self.seed, stage, self.task_no[task], step, self.rank])
+
+    # --- batches --------------------------------------------------------------------------------
+
+    def batch(self, task: str, stage: int = 2, step: int = 0) -> dict[str, torch.Tensor]:
+        d, bs, rng = self.d, self.bs, self.rng(task, stage, step)
         if task == "grasp":
-            i = self._idx(len(d.grasp_patches))
-            patches, bins = d.grasp_patches[i], d.grasp_bins[i].astype(np.int64)
+            i = self.walk(task, d.n("grasp_patches"), stage, step, bs)
+            patches, bins = d.images("grasp_patches", i), d.grasp_bins[i].astype(np.int64)
             if task in self.augment_tasks:
-                patches, bins = turn_grasps(patches, bins, self.rng, self.grasp_turn_deg)
+                patches, bins = turn_grasps(patches, bins, rng, self.grasp_turn_deg)
             return {"x": to_tensor(patches), "bin": torch.from_numpy(bins),
-                    "success": torch.from_numpy(d.grasp_success[i].astype(np.int64))}
+                    "success": torch.from_numpy(np.asarray(d.grasp_success)[i].astype(np.int64))}
         if task == "push":
-            i = self._idx(len(d.push_before))
-            return {"x": to_tensor(d.push_before[i]), "x2": to_tensor(d.push_after[i]),
+            i = self.walk(task, d.n("push_before"), stage, step, bs)
+            return {"x": to_tensor(d.images("push_before", i)), "x2": to_tensor(d.images("push_after", i)),
                     "y": torch.from_numpy(standardise(d.push_actions[i], self.stats, "push"))}
         if task == "poke":
-            i = self._idx(len(d.poke_images))
-            return {"x": to_tensor(self._maybe_augment(task, d.poke_images[i])),
+            i = self.walk(task, d.n("poke_images"), stage, step, bs)
+            return {"x": to_tensor(self._maybe_augment(task, d.images("poke_images", i), rng)),
                     "y": torch.from_numpy(standardise(d.poke_targets[i], self.stats, "poke"))}
         if task == "identity":
             # the contrastive variant takes every other pair of its batch as negatives: all positives here
-            a, b, y = self.identity_pairs(self.bs, positive_share=1.0 if self.contrastive else 0.5)
-            return {"x": to_tensor(self._maybe_augment(task, d.identity_images[a])),
-                    "x2": to_tensor(self._maybe_augment(task, d.identity_images[b])), "y": torch.from_numpy(y)}
+            a, b, y = self.identity_pairs(bs, 1.0 if self.contrastive else 0.5, stage=stage, step=step, rng=rng)
+            return {"x": to_tensor(self._maybe_augment(task, d.images("identity_images", a), rng)),
+                    "x2": to_tensor(self._maybe_augment(task, d.images("identity_images", b), rng)),
+                    "y": torch.from_numpy(y)}
         if task == "autoencoder":
-            pool = self.ae if self.ae is not None else d.all_images()
-            if self.ae is None:
-                self.ae = pool  # concatenate once
-            return {"x": to_tensor(self._maybe_augment(task, pool[self._idx(len(pool))]))}
+            i = self.walk(task, int(self.ae_ends[-1]), stage, step, bs)
+            part = np.searchsorted(self.ae_ends, i, side="right")
+            local = i - np.concatenate([[0], self.ae_ends])[part]
+            images = np.empty((bs, *self._shape()), np.uint8)
+            for k in np.unique(part):
+                m = part == k
+                images[m] = d.images(self.ae_names[k], local[m])
+            return {"x": to_tensor(self._maybe_augment(task, images, rng))}
         raise ValueError(f"tasks: unknown task {task!r}")
 
-    def _maybe_augment(self, task: str, images: np.ndarray) -> np.ndarray:
-        return augment(images, self.rng) if task in self.augment_tasks else images
+    def _shape(self) -> tuple[int, ...]:
+        return self.d.images(self.ae_names[0], np.zeros(1, np.int64)).shape[1:]
 
-    def identity_pairs(self, n: int, positive_share: float = 0.5) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Positives (two images of one interaction), then negatives (different interactions); half
-        and half by default (the paper's pairs)."""
+    def _maybe_augment(self, task: str, images: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        return augment(images, rng) if task in self.augment_tasks else images
+
+    def identity_pairs(self, n: int, positive_share: float = 0.5, *, stage: int = 2, step: int = 0,
+                       rng: np.random.Generator | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Positives (two images of one interaction, its group from the walk), then negatives
+        (images of different interactions); half and half by default (the paper's pairs)."""
+        rng = rng or self.rng("identity", stage, step)
         n_pos = int(round(n * positive_share))
-        g = self.rng.integers(0, len(self.groups), size=n_pos)
-        a, b = [], []
-        for k in g:
-            i, j = self.rng.choice(self.groups[k], size=2, replace=False)
-            a.append(i)
-            b.append(j)
+        g = self.walk("identity", len(self.group_starts), stage, step, n_pos) if n_pos else np.zeros(0, np.int64)
+        sizes, starts = self.group_sizes[g], self.group_starts[g]
+        first = rng.integers(0, sizes) if n_pos else np.zeros(0, np.int64)
+        second = (first + 1 + rng.integers(0, sizes - 1)) % sizes if n_pos else first  # another member
+        a, b = self.group_order[starts + first], self.group_order[starts + second]
         m = len(self.group_of)
-        na, nb = self.rng.integers(0, m, size=n - n_pos), self.rng.integers(0, m, size=n - n_pos)
+        na, nb = rng.integers(0, m, size=n - n_pos), rng.integers(0, m, size=n - n_pos)
         same = self.group_of[na] == self.group_of[nb]
         while same.any():  # redraw collisions; groups are many, so this ends quickly
-            nb[same] = self.rng.integers(0, m, size=int(same.sum()))
+            nb[same] = rng.integers(0, m, size=int(same.sum()))
             same = self.group_of[na] == self.group_of[nb]
         y = np.concatenate([np.ones(n_pos), -np.ones(n - n_pos)]).astype(np.float32)
         return np.concatenate([a, na]).astype(np.int64), np.concatenate([b, nb]).astype(np.int64), y

@@ -8,10 +8,19 @@ of their id into train and validation; the eval split (held-out objects) is neve
 
 `training_data` and `eval_data` take any rows with the Interaction fields and a `get(sha)` for
 image bytes, so an experiment can build the very same arrays without a database
-(bench/representation.py)."""
+(bench/representation.py).
 
+A training job does not hold its images: `stream_training_data` reads the snapshot in pages
+(keyset by seq) into a compact index (labels and image hashes, numpy arrays, about 100 bytes a
+record) and gives a `StreamingData`, whose images are fetched from the blob store and decoded when
+a batch asks for them, in the loader processes (workers/train.py), with a bounded cache of decoded
+images. How a stored image becomes a network input is `prepare`, one function for both paths."""
+
+import logging
+import os
 import zlib
-from collections import defaultdict
+from collections import OrderedDict, defaultdict
+from collections.abc import Callable
 
 import numpy as np
 from sqlalchemy import select
@@ -22,10 +31,19 @@ from service.interactions.images import decode
 from service.jobs.presets import TrainConfig
 from service.storage.blobs import BlobStore
 from service.storage.tables import Interaction, JobRecord
-from workers.data import EvalData, TrainingData
-from workers.usable import add_or_skip
+from workers.data import EvalData, Examples, TrainingData
+from workers.usable import add_or_skip, unusable
 
+log = logging.getLogger("curiosity.worker")
 VALIDATION_SHARE = 10  # one object in ten is held out of training for the heads' validation metrics
+VALIDATION_MAX = 2000  # validation records per kind a streamed job keeps in memory (its heads' figures)
+
+
+def prepare(img: np.ndarray, cfg: TrainConfig, grasp_at: tuple[float, float] | None = None) -> np.ndarray:
+    """A decoded stored image as the network's input: the patch around a grasp point, or the whole image."""
+    if grasp_at is not None:
+        return preprocess.crop_patch(img, grasp_at[0], grasp_at[1], cfg.grasp_patch_px, cfg.input_size)
+    return preprocess.to_input(img, cfg.input_size)
 
 
 def is_validation(object_id: str | None) -> bool:
@@ -48,21 +66,22 @@ class _Builder:
         return decode(self.blobs.get(sha), stored=True)
 
     def add(self, row: Interaction) -> None:
-        L, S, shas = self.lists, self.size, [link.sha256 for link in row.images]
+        L, shas = self.lists, [link.sha256 for link in row.images]
+        cfg = self.cfg
         if row.kind == "grasp":
-            L["grasp_patches"].append(preprocess.crop_patch(self.image(shas[0]), row.u, row.v, self.cfg.grasp_patch_px, S))
+            L["grasp_patches"].append(prepare(self.image(shas[0]), cfg, (row.u, row.v)))
             L["grasp_bins"].append(row.angle_bin)
             L["grasp_success"].append(bool(row.success))
         elif row.kind == "push":
-            before, after = (preprocess.to_input(self.image(s), S) for s in shas)
+            before, after = (prepare(self.image(s), cfg) for s in shas)
             L["push_before"].append(before)
             L["push_after"].append(after)
             L["push_actions"].append([row.x_start, row.y_start, row.x_final, row.y_final, row.z_height])
         elif row.kind == "poke":
-            L["poke_images"].append(preprocess.to_input(self.image(shas[0]), S))
+            L["poke_images"].append(prepare(self.image(shas[0]), cfg))
             L["poke_targets"].append([row.poke_slope, row.poke_intercept])
         elif row.kind == "views":
-            L["identity_images"] += [preprocess.to_input(self.image(s), S) for s in shas]
+            L["identity_images"] += [prepare(self.image(s), cfg) for s in shas]
             L["identity_groups"] += [self.groups] * len(shas)
             self.groups += 1
 
@@ -102,6 +121,151 @@ def load_training_data(session: Session, blobs: BlobStore, job_id: str, cfg: Tra
     return training_data(rows, blobs, cfg, skipped)
 
 
+class StreamingData(Examples):
+    """A job's training examples as an index (labels and image hashes in memory); images fetched
+    and decoded per batch, kept in a bounded least-recently-used cache of decoded inputs.
+    `blob_store` makes this process's blob store: each loader process makes its own (an S3
+    client must not cross a fork)."""
+
+    def __init__(self, cfg: TrainConfig, blob_store: Callable[[], BlobStore], index: dict[str, np.ndarray],
+                 cache_bytes: int = 256 << 20):
+        self.cfg, self.blob_store, self.cache_bytes = cfg, blob_store, cache_bytes
+        self.keys = {name: index[name] for name in ("grasp_patches", "push_before", "push_after", "poke_images",
+                                                    "identity_images") if name in index}  # sha256, S64
+        self.grasp_at = index.get("grasp_at")  # (N, 2) float32 u, v
+        self.seqs = {name: index[f"{name}_seq"] for name in self.keys}  # the record of each image (logs)
+        self.grasp_bins, self.grasp_success = index.get("grasp_bins"), index.get("grasp_success")
+        self.push_actions, self.poke_targets = index.get("push_actions"), index.get("poke_targets")
+        self.identity_groups = index.get("identity_groups")
+        self._cache: OrderedDict = OrderedDict()
+        self._cached = 0
+        self._store, self._pid = None, None
+        self.fetched = 0  # images fetched and decoded in this process (not from the cache)
+
+    def n(self, name: str) -> int:
+        return len(self.keys[name]) if name in self.keys else 0
+
+    def validate(self, input_size: int) -> None:
+        if input_size != self.cfg.input_size:
+            raise ValueError(f"input_size: the index was made for {self.cfg.input_size}, not {input_size}")
+        self.validate_labels()
+
+    def worker_init(self, worker_id: int) -> None:
+        """In each loader process: its share of the cache; its own blob store at the first fetch."""
+        import torch
+
+        self.cache_bytes //= max(1, torch.utils.data.get_worker_info().num_workers)
+
+    def _blobs(self) -> BlobStore:
+        if self._pid != os.getpid():
+            self._store, self._pid = self.blob_store(), os.getpid()
+        return self._store
+
+    def images(self, name: str, idx: np.ndarray) -> np.ndarray:
+        S = self.cfg.input_size
+        out = np.empty((len(idx), S, S, 3), np.uint8)
+        for k, i in enumerate(np.asarray(idx).tolist()):
+            out[k] = self._image(name, i)
+        return out
+
+    def _image(self, name: str, i: int) -> np.ndarray:
+        hit = self._cache.get((name, i))
+        if hit is not None:
+            self._cache.move_to_end((name, i))
+            return hit
+        try:
+            img = decode(self._blobs().get(self.keys[name][i].decode()), stored=True)
+            x = prepare(img, self.cfg, tuple(self.grasp_at[i]) if name == "grasp_patches" else None)
+        except (KeyError, OSError, ValueError) as e:  # gone or no longer decoding since the index was made
+            # the index cannot lose it now (every batch is fixed ahead): a grey image, said in the log
+            log.warning("record seq %s: its image %s cannot be read (%s); trained as grey", self.seqs[name][i],
+                        name, type(e).__name__)
+            x = np.full((self.cfg.input_size,) * 2 + (3,), 128, np.uint8)
+        self.fetched += 1
+        if x.nbytes <= self.cache_bytes:
+            self._cache[(name, i)] = x
+            self._cached += x.nbytes
+            while self._cached > self.cache_bytes:
+                _, old = self._cache.popitem(last=False)
+                self._cached -= old.nbytes
+        return x
+
+
+class _Index:
+    """Accumulates the index of the training split, page by page, as small numpy chunks."""
+
+    def __init__(self):
+        self.chunks: dict[str, list] = defaultdict(list)
+        self.groups = 0
+
+    def add_page(self, rows: list) -> None:
+        cols: dict[str, list] = defaultdict(list)
+        for row in rows:
+            shas = [link.sha256.encode() for link in row.images]
+            if row.kind == "grasp":
+                cols["grasp_patches"].append(shas[0])
+                cols["grasp_patches_seq"].append(row.seq)
+                cols["grasp_at"].append((row.u, row.v))
+                cols["grasp_bins"].append(row.angle_bin)
+                cols["grasp_success"].append(bool(row.success))
+            elif row.kind == "push":
+                for name, sha in zip(("push_before", "push_after"), shas):
+                    cols[name].append(sha)
+                    cols[f"{name}_seq"].append(row.seq)
+                cols["push_actions"].append((row.x_start, row.y_start, row.x_final, row.y_final, row.z_height))
+            elif row.kind == "poke":
+                cols["poke_images"].append(shas[0])
+                cols["poke_images_seq"].append(row.seq)
+                cols["poke_targets"].append((row.poke_slope, row.poke_intercept))
+            elif row.kind == "views":
+                cols["identity_images"] += shas
+                cols["identity_images_seq"] += [row.seq] * len(shas)
+                cols["identity_groups"] += [self.groups] * len(shas)
+                self.groups += 1
+        types = {"grasp_at": np.float32, "grasp_bins": np.int64, "grasp_success": bool, "push_actions": np.float32,
+                 "poke_targets": np.float32, "identity_groups": np.int64}
+        for name, values in cols.items():
+            dtype = types.get(name, np.int64 if name.endswith("_seq") else "S64")
+            self.chunks[name].append(np.array(values, dtype))
+
+    def build(self) -> dict[str, np.ndarray]:
+        return {name: np.concatenate(parts) for name, parts in self.chunks.items()}
+
+
+def stream_training_data(session: Session, job_id: str, cfg: TrainConfig, blob_store: Callable[[], BlobStore],
+                         skipped: list | None = None, *, page: int = 1000,
+                         cache_bytes: int = 256 << 20) -> tuple[StreamingData, TrainingData]:
+    """(train, validation) from the job's snapshot, read `page` records at a time (keyset by seq,
+    each page's rows let go before the next): the training split as a StreamingData, the
+    validation split (one object in ten, at most VALIDATION_MAX records a kind) in memory.
+    Records whose derived values cannot train are left out and noted in `skipped`."""
+    skipped = [] if skipped is None else skipped
+    index, val = _Index(), _Builder(cfg, blob_store())
+    val_kinds: dict[str, int] = defaultdict(int)
+    last = -1
+    while True:
+        rows = session.scalars(
+            select(Interaction).join(JobRecord, JobRecord.interaction_seq == Interaction.seq)
+            .where(JobRecord.job_id == job_id, Interaction.seq > last).order_by(Interaction.seq).limit(page)
+        ).all()
+        if not rows:
+            break
+        last = rows[-1].seq
+        usable = []
+        for row in rows:
+            if is_validation(row.object_id):
+                if val_kinds[row.kind] < VALIDATION_MAX:
+                    val_kinds[row.kind] += 1
+                    add_or_skip(val, row, skipped)
+            elif (reason := unusable(row)) is not None:
+                skipped.append({"id": row.id, "kind": row.kind, "reason": reason})
+            else:
+                usable.append(row)
+        index.add_page(usable)
+        session.expunge_all()  # the page's rows go: memory stays flat however many pages
+    return StreamingData(cfg, blob_store, index.build(), cache_bytes), val.build()
+
+
 def load_eval_data(session: Session, blobs: BlobStore, cfg: TrainConfig) -> EvalData | None:
     """The held-out objects' views (meta.split == "eval"), each labelled by object and category."""
     rows = session.scalars(
@@ -123,7 +287,7 @@ def eval_data(rows, blobs, cfg: TrainConfig) -> EvalData | None:
         obj = object_index.setdefault(row.object_id or row.id, len(object_index))
         cat = category_index.setdefault(str(row.meta.get("category", "unknown")), len(category_index))
         for link in row.images:
-            images.append(preprocess.to_input(decode(blobs.get(link.sha256), stored=True), cfg.input_size))
+            images.append(prepare(decode(blobs.get(link.sha256), stored=True), cfg))
             objects.append(obj)
             categories.append(cat)
             views.append(per_object[obj])

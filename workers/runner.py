@@ -155,7 +155,9 @@ def _run_job(job_id: str) -> str:
 
 
 def _train(run: JobRun) -> str:
-    from workers.dataset import load_training_data
+    from functools import partial
+
+    from workers.dataset import stream_training_data
     from workers.train import train
 
     config, lease = run.config, run.lease
@@ -167,8 +169,10 @@ def _train(run: JobRun) -> str:
     with run.db.session() as session:
         snapshot = jobs.take_snapshot(session, run.job_id)
     skipped: list[dict] = []  # records whose derived values or images cannot train (workers/usable.py)
-    with run.db.read() as session:
-        data, validation = load_training_data(session, run.blobs, run.job_id, cfg, skipped)
+    settings = get_settings()
+    with run.db.read() as session:  # an index of the snapshot, read in pages; images come per batch
+        data, validation = stream_training_data(session, run.job_id, cfg, partial(make_blob_store, settings), skipped,
+                                                page=settings.loader_page, cache_bytes=settings.loader_cache_mb << 20)
     run.event("log", {"message": "dataset loaded", "counts": data.counts(), "snapshot": snapshot.get("counts", {}),
                       "skipped": len(skipped)})
     if skipped:
@@ -194,7 +198,7 @@ def _train(run: JobRun) -> str:
         lease.beat()  # the checkpoint is the job's from now on, even if the worker dies next
 
     result = train(data, cfg, on_progress=on_progress, should_cancel=lambda: lease.canceled or lease.lost,
-                   on_checkpoint=on_checkpoint, resume=resume)
+                   on_checkpoint=on_checkpoint, resume=resume, loader_workers=settings.loader_workers)
     if lease.lost:
         raise LeaseLost()
     return _record_model(run, cfg, result, validation)

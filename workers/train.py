@@ -11,6 +11,15 @@ write into the same shared weights) accumulate over the cycle, are divided by th
 tasks that ran, and the root takes one RMSprop step. A task with no data is skipped and recorded.
 Stage 1 runs only when "grasp" is a task, so ablations without grasp never see grasp data.
 Pure function of (data, config, resume): no DB, no files; checkpoints are bytes.
+
+Batches: the run's sequence of (stage, task, step) is known before step one, and every batch is a
+pure function of it (workers.data.Sampler), so a torch DataLoader makes them ahead, in
+`loader_workers` processes (0: in this process), in order; nothing about the loader is in a
+checkpoint. Data-parallel (`cfg.workers` ranks, a torch.distributed process group the caller
+initialised): each rank takes its slice of every global batch; gradients are averaged over the
+ranks by an explicit all_reduce where the single-rank loop steps (a head's after its task's
+backward, the root's once a cycle, after its mean over the tasks), so the two-stage semantics are
+those of one rank with N times the batch.
 """
 
 from __future__ import annotations
@@ -21,14 +30,19 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import torch
+import torch.distributed as dist
 import torch.nn.functional as F
 
-from workers.data import Sampler, TrainingData, target_stats
+from workers.data import Examples, Sampler, target_stats
 from workers.network import CuriousNet, build_model
 from service.jobs.presets import TrainConfig
 
 HEADED = ("grasp", "push", "poke", "autoencoder")  # identity's loss sits on the root's fc7
-CHECKPOINT_FORMAT = 1
+CHECKPOINT_FORMAT = 2  # 2: batches a function of (stage, step), no sampler state; 1 loads, cannot resume
+
+
+class RankLost(Exception):
+    """Another rank of a data-parallel run is gone (its process died or its connection broke)."""
 
 
 class TrainingCancelled(Exception):
@@ -72,10 +86,73 @@ def task_loss(model: CuriousNet, task: str, batch: dict, cfg: TrainConfig) -> to
     raise ValueError(f"tasks: unknown task {task!r}")
 
 
-def make_sampler(data: TrainingData, stats: dict, cfg: TrainConfig) -> Sampler:
-    """The config's batches: its augmentation, and all-positive identity batches for the contrastive loss."""
+def make_sampler(data: Examples, stats: dict, cfg: TrainConfig, rank: int = 0) -> Sampler:
+    """The config's batches: its augmentation, all-positive identity batches for the contrastive
+    loss, this rank's slice of each global batch."""
     return Sampler(data, stats, cfg.batch_size, cfg.seed, augment_tasks=cfg.augment,
-                   contrastive=cfg.identity_loss == "contrastive", grasp_turn_deg=cfg.grasp_turn_deg)
+                   contrastive=cfg.identity_loss == "contrastive", grasp_turn_deg=cfg.grasp_turn_deg,
+                   rank=rank, world=cfg.workers)
+
+
+class _Batches(torch.utils.data.Dataset):
+    """Item i: the batch of the run's i-th (stage, task, step), made wherever the loader runs it."""
+
+    def __init__(self, sampler: Sampler, plan: list[tuple[int, str, int]]):
+        self.sampler, self.plan = sampler, plan
+
+    def __len__(self) -> int:
+        return len(self.plan)
+
+    def __getitem__(self, i: int) -> dict:
+        stage, task, step = self.plan[i]
+        return self.sampler.batch(task, stage, step)
+
+
+def batches(sampler: Sampler, plan: list, start: int, loader_workers: int = 0):
+    """The plan's batches from item `start` on, in order; made ahead by `loader_workers` processes
+    (each prefetches two), or in this process when 0."""
+    extra = {"prefetch_factor": 2, "multiprocessing_context": "fork",
+             "worker_init_fn": getattr(sampler.d, "worker_init", None)} if loader_workers else {}
+    return torch.utils.data.DataLoader(_Batches(sampler, plan), batch_size=None, sampler=range(start, len(plan)),
+                                       num_workers=loader_workers, **extra)
+
+
+class _Ranks:
+    """The all_reduces of a data-parallel run (none with one rank); their time in `comm_s`."""
+
+    def __init__(self, world: int):
+        self.world, self.comm_s = world, 0.0
+
+    def mean_grads(self, params) -> None:
+        """Every rank's gradients replaced by their mean over the ranks (one flat all_reduce)."""
+        if self.world == 1:
+            return
+        grads = [p.grad for p in params if p.grad is not None]  # the same on every rank: same tasks
+        if not grads:
+            return
+        flat = torch.cat([g.reshape(-1) for g in grads])
+        self._all_reduce(flat)
+        flat /= self.world
+        at = 0
+        for g in grads:
+            g.copy_(flat[at: at + g.numel()].view_as(g))
+            at += g.numel()
+
+    def any(self, flag: bool) -> bool:
+        """True on every rank when it is True on any (cancel, a lost lease: all ranks stop together)."""
+        if self.world == 1:
+            return flag
+        t = torch.tensor([int(flag)])
+        self._all_reduce(t, dist.ReduceOp.MAX)
+        return bool(t.item())
+
+    def _all_reduce(self, t: torch.Tensor, op=dist.ReduceOp.SUM) -> None:
+        t0 = time.perf_counter()
+        try:
+            dist.all_reduce(t, op=op)
+        except RuntimeError as e:  # gloo/NCCL: a peer closed its connection or timed out
+            raise RankLost(f"a rank of this run is gone: {e}") from e
+        self.comm_s += time.perf_counter() - t0
 
 
 # ---------------------------------------------------------------- optimisers and checkpoints
@@ -98,11 +175,10 @@ def stage2_optimisers(model: CuriousNet, tasks: list[str], cfg: TrainConfig) -> 
     return opts
 
 
-def make_checkpoint(model, opts, cfg, stats, stage, step, sampler, skipped, history, counts) -> bytes:
+def make_checkpoint(model, opts, cfg, stats, stage, step, skipped, history, counts) -> bytes:
     state = {
         "format": CHECKPOINT_FORMAT, "config": cfg.to_dict(), "stats": stats, "stage": stage, "step": step, "counts": counts,
         "model": model.state_dict(), "optimisers": {k: o.state_dict() for k, o in opts.items()},
-        "rng": {"torch": torch.get_rng_state(), "numpy": sampler.rng.bit_generator.state},
         "skipped": skipped, "history": history,
     }
     buf = io.BytesIO()
@@ -112,7 +188,7 @@ def make_checkpoint(model, opts, cfg, stats, stage, step, sampler, skipped, hist
 
 def load_checkpoint(blob: bytes) -> dict:
     state = torch.load(io.BytesIO(blob), map_location="cpu", weights_only=True)  # blobs are data, not code
-    if state.get("format") != CHECKPOINT_FORMAT:
+    if state.get("format") not in (1, CHECKPOINT_FORMAT):  # format 1 (older models) still loads
         raise ValueError(f"checkpoint: unsupported format {state.get('format')!r}")
     return state
 
@@ -130,29 +206,35 @@ def load_model(blob: bytes) -> tuple[CuriousNet, TrainConfig, dict]:
 
 
 def train(
-    data: TrainingData,
+    data: Examples,
     cfg: TrainConfig,
     *,
     on_progress: Callable[[dict], None] | None = None,
     should_cancel: Callable[[], bool] | None = None,
     on_checkpoint: Callable[[bytes, dict], None] | None = None,
     resume: bytes | None = None,
+    rank: int = 0,
+    loader_workers: int = 0,
 ) -> TrainResult:
     """Train per cfg; on_progress gets {"stage", "step", "steps", "progress", "losses", "skipped",
-    "data_s" (seconds this step spent assembling batches)}
+    "data_s" (seconds this step waited for its batches), "comm_s" (seconds in all_reduce)}
     after every step, on_checkpoint (bytes, same info) every cfg.checkpoint_every steps and at
-    each stage end. should_cancel() is polled every step; True raises TrainingCancelled."""
+    each stage end (give it on one rank only). should_cancel() is polled every step; True (on any
+    rank) raises TrainingCancelled on every rank. With cfg.workers > 1 the default torch.distributed
+    process group must be initialised, `rank` this process's rank in it; RankLost when a peer goes."""
     if cfg.threads:
         torch.set_num_threads(int(cfg.threads))
     data.validate(cfg.input_size)
+    ranks = _Ranks(cfg.workers)
+    if cfg.workers > 1 and not (dist.is_initialized() and dist.get_world_size() == cfg.workers):
+        raise ValueError(f"workers: {cfg.workers} ranks need an initialised process group of that size")
     counts = data.counts()
     tasks = [t for t in cfg.tasks if counts[t] > 0]
     skipped = [t for t in cfg.tasks if counts[t] == 0]
     if not tasks:
         raise ValueError(f"tasks: no data for any of {list(cfg.tasks)}")
     stats = target_stats(data)
-    sampler = make_sampler(data, stats, cfg)
-    model = build_model(cfg).train()
+    model = build_model(cfg).train()  # the same init on every rank: it is seeded by cfg.seed
     n1 = cfg.stage1_iters if "grasp" in tasks else 0
     n2 = cfg.stage2_cycles
     stage, step, history, opt_state = 1, 0, [], None
@@ -160,75 +242,88 @@ def train(
     if resume is not None:
         state = load_checkpoint(resume)
         same = lambda c: {k: v for k, v in c.items() if k != "threads"}  # noqa: E731
+        if state["format"] != CHECKPOINT_FORMAT:
+            raise ValueError(f"resume: the checkpoint is of format {state['format']}, made by an older version")
         if same(state["config"]) != same(cfg.to_dict()) or state.get("counts") != counts:
             raise ValueError("resume: the checkpoint was made with another config or dataset")
         model.load_state_dict(state["model"])
         stats, stage, step, history = state["stats"], state["stage"], state["step"], state["history"]
-        sampler.stats = stats
-        torch.set_rng_state(state["rng"]["torch"])
-        sampler.rng.bit_generator.state = state["rng"]["numpy"]
         opt_state = state["optimisers"]
+    sampler = make_sampler(data, stats, cfg, rank)
+    # every batch of the run, in the order the loop takes them
+    plan = [(1, "grasp", k) for k in range(n1)] + [(2, t, k) for k in range(n2) for t in tasks]
+    start = step if stage == 1 else n1 + step * len(tasks)
+    loader = [iter(batches(sampler, plan, start, loader_workers))]
+    data_s = [0.0]  # time spent waiting for batches since the last report
+    comm_at = [0.0]
 
-    data_s = [0.0]  # time spent assembling batches since the last report
-
-    def next_batch(task):
+    def next_batch():
         t0 = time.perf_counter()
-        b = sampler.batch(task)
+        b = next(loader[0])
         data_s[0] += time.perf_counter() - t0
         return b
 
     def report(stage_, step_, losses, opts):
         done = (step_ if stage_ == 1 else n1 + step_) / max(1, n1 + n2)
+        comm = ranks.comm_s - comm_at[0]
+        comm_at[0] = ranks.comm_s
         info = {"stage": stage_, "step": step_, "steps": n1 if stage_ == 1 else n2, "progress": done,
-                "losses": losses, "skipped": skipped, "data_s": data_s[0]}
+                "losses": losses, "skipped": skipped, "data_s": data_s[0], "comm_s": comm}
         history.append({"stage": stage_, "step": step_, "losses": losses, "time": time.time(), "data_s": data_s[0]})
         data_s[0] = 0.0
         if on_progress:
             on_progress(info)
         last = step_ == (n1 if stage_ == 1 else n2)
         if on_checkpoint and (step_ % cfg.checkpoint_every == 0 or last):
-            on_checkpoint(make_checkpoint(model, opts, cfg, stats, stage_, step_, sampler, skipped, history, counts), info)
-        if should_cancel and should_cancel() and not (stage_ == 2 and last):
+            on_checkpoint(make_checkpoint(model, opts, cfg, stats, stage_, step_, skipped, history, counts), info)
+        if ranks.any(bool(should_cancel and should_cancel())) and not (stage_ == 2 and last):
             raise TrainingCancelled(stage_, step_)
 
-    # Stage 1: grasps only, conv1-conv4 + grasp head.
-    if stage == 1:
-        opts = {"stage1": rmsprop(stage1_params(model), cfg)}
-        if opt_state and "stage1" in opt_state:
-            opts["stage1"].load_state_dict(opt_state["stage1"])
-        while step < n1:
-            opts["stage1"].zero_grad(set_to_none=True)
-            loss = task_loss(model, "grasp", next_batch("grasp"), cfg)
-            loss.backward()
-            opts["stage1"].step()
-            step += 1
-            report(1, step, {"grasp": loss.item()}, opts)
-        stage, step, opt_state = 2, 0, None  # stage 2 starts with fresh optimisers
+    try:
+        # Stage 1: grasps only, conv1-conv4 + grasp head.
+        if stage == 1:
+            opts = {"stage1": rmsprop(stage1_params(model), cfg)}
+            if opt_state and "stage1" in opt_state:
+                opts["stage1"].load_state_dict(opt_state["stage1"])
+            params = list(stage1_params(model))
+            while step < n1:
+                opts["stage1"].zero_grad(set_to_none=True)
+                loss = task_loss(model, "grasp", next_batch(), cfg)
+                loss.backward()
+                ranks.mean_grads(params)
+                opts["stage1"].step()
+                step += 1
+                report(1, step, {"grasp": loss.item()}, opts)
+            stage, step, opt_state = 2, 0, None  # stage 2 starts with fresh optimisers
 
-    # Stage 2: one batch per task per cycle; heads step after their backward, the root once per cycle.
-    opts = stage2_optimisers(model, tasks, cfg)
-    if opt_state:
-        for k, o in opts.items():
-            o.load_state_dict(opt_state[k])
-    root_params = list(model.root.parameters())
-    while step < n2:
-        opts["root"].zero_grad(set_to_none=True)
-        losses = {}
-        for task in tasks:
-            if task in opts:
-                opts[task].zero_grad(set_to_none=True)
-            loss = task_loss(model, task, next_batch(task), cfg)
-            loss.backward()  # root grads accumulate across tasks (and across siamese branches)
-            if task in opts:
-                opts[task].step()
-            losses[task] = loss.item()
-        for p in root_params:
-            if p.grad is not None:
-                p.grad /= len(tasks)  # mean over the tasks of this cycle
-        opts["root"].step()
-        step += 1
-        report(2, step, losses, opts)
+        # Stage 2: one batch per task per cycle; heads step after their backward, the root once per cycle.
+        opts = stage2_optimisers(model, tasks, cfg)
+        if opt_state:
+            for k, o in opts.items():
+                o.load_state_dict(opt_state[k])
+        root_params = list(model.root.parameters())
+        while step < n2:
+            opts["root"].zero_grad(set_to_none=True)
+            losses = {}
+            for task in tasks:
+                if task in opts:
+                    opts[task].zero_grad(set_to_none=True)
+                loss = task_loss(model, task, next_batch(), cfg)
+                loss.backward()  # root grads accumulate across tasks (and across siamese branches)
+                if task in opts:
+                    ranks.mean_grads(model.heads[task].parameters())
+                    opts[task].step()
+                losses[task] = loss.item()
+            for p in root_params:
+                if p.grad is not None:
+                    p.grad /= len(tasks)  # mean over the tasks of this cycle
+            ranks.mean_grads(root_params)  # then over the ranks
+            opts["root"].step()
+            step += 1
+            report(2, step, losses, opts)
+    finally:
+        loader.clear()  # its loader processes end with it (also when cancelled or failed)
 
     model.eval()
-    final = make_checkpoint(model, opts, cfg, stats, 2, n2, sampler, skipped, history, counts)
+    final = make_checkpoint(model, opts, cfg, stats, 2, n2, skipped, history, counts)
     return TrainResult(model, cfg, stats, skipped, history, final)

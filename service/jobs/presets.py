@@ -62,6 +62,7 @@ class TrainConfig:
     checkpoint_every: int = 1000  # steps between checkpoints (and one at each stage's end)
     seed: int = 0  # the network's init and the batch sampler
     threads: int = 0  # torch threads; 0: torch default
+    workers: int = 1  # data-parallel ranks, each a worker process taking batch_size: the global batch is N x that
     preset: str = ""  # the preset it was made from ("" when built by hand)
 
     def __post_init__(self) -> None:
@@ -89,6 +90,7 @@ class TrainConfig:
 
 
 FIELDS = tuple(f.name for f in dataclasses.fields(TrainConfig))
+MAX_WORKERS = 8  # ranks of one data-parallel job
 
 
 def validate(cfg: TrainConfig) -> None:
@@ -115,6 +117,8 @@ def validate(cfg: TrainConfig) -> None:
             raise ValueError(f"{key}: must be >= 1")
     if not cfg.width > 0:
         raise ValueError("width: must be > 0")
+    if not 1 <= int(cfg.workers) <= MAX_WORKERS:
+        raise ValueError(f"workers: must be in [1, {MAX_WORKERS}] (one worker process a rank)")
 
 
 PRESETS: dict[str, TrainConfig] = {

@@ -59,7 +59,7 @@ def test_identity_positives_are_views_of_one_interaction_only():
     assert len(train.ae_images) == 7 * (len(objects) - n_val)
     # a sampled pair: half positives (same views record), half negatives (different records)
     sampler = Sampler(train, {}, 16, seed=0)
-    a, b, y = sampler.identity_pairs(16)
+    a, b, y = sampler.identity_pairs(16, stage=2, step=0)
     same = train.identity_groups[a] == train.identity_groups[b]
     assert (same == (y == 1)).all() and y.sum() == 0 and (a != b).all()
 

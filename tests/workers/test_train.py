@@ -28,7 +28,8 @@ def test_stage2_root_steps_once_on_the_mean_of_the_task_gradients(tiny_cfg, tiny
     per_task = {}
     for t in TASKS:
         head = list(m0.heads[t].parameters()) if t in m0.heads else []
-        g = torch.autograd.grad(task_loss(m0, t, sampler.batch(t), cfg), root + head, allow_unused=True)
+        batch = sampler.batch(t, stage=2, step=0)  # the batch the run's first cycle takes
+        g = torch.autograd.grad(task_loss(m0, t, batch, cfg), root + head, allow_unused=True)
         g = [torch.zeros_like(p) if x is None else x for p, x in zip(root + head, g)]
         per_task[t] = (g[: len(root)], g[len(root) :])
     mean = [sum(per_task[t][0][i] for t in TASKS) / len(TASKS) for i in range(len(root))]

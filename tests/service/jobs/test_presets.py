@@ -9,12 +9,12 @@ import pytest
 from service.jobs.presets import FIELDS, PRESETS, TrainConfig, make_config
 
 # the stored form's keys, in order: a config stored by any version so far has these (less the
-# three added later, see below)
+# four added later, see below)
 STORED_KEYS = ["input_size", "conv1_stride", "width", "init_std", "identity_margin", "identity_loss",
                "identity_temperature", "augment", "grasp_turn_deg", "ae_size", "grasp_patch_px", "tasks", "batch_size",
                "stage1_iters",
                "stage2_cycles", "lr", "rmsprop_alpha", "rmsprop_eps", "weight_decay", "checkpoint_every", "seed",
-               "threads", "preset"]
+               "threads", "workers", "preset"]
 
 
 def test_make_config_is_the_preset_plus_overrides():
@@ -31,7 +31,8 @@ def test_bad_values_are_refused_naming_the_field_however_the_config_is_built():
         for change, field in [({"tasks": ["grasp", "juggle"]}, "tasks"), ({"tasks": []}, "tasks"),
                               ({"stage1_iters": -1}, "stage1_iters"), ({"checkpoint_every": 0}, "checkpoint_every"),
                               ({"width": 0}, "width"), ({"identity_loss": "l2"}, "identity_loss"),
-                              ({"identity_temperature": 0}, "identity_temperature"), ({"augment": ["push"]}, "augment")]:
+                              ({"identity_temperature": 0}, "identity_temperature"), ({"augment": ["push"]}, "augment"),
+                              ({"workers": 0}, "workers"), ({"workers": 9}, "workers")]:
             with pytest.raises(ValueError, match=f"^{field}: "):
                 build(**change)
     with pytest.raises(ValueError, match="^colour: unknown config field"):
@@ -60,10 +61,11 @@ def test_the_stored_form_is_a_plain_dict_of_every_field_and_reads_back():
 
 
 def test_a_config_stored_before_a_field_existed_reads_as_it_trained():
-    """augment, identity_loss and identity_temperature came later: without them a run had no
+    """augment, identity_loss, identity_temperature and workers came later: without them a run had no
     augmentation and the paper's cosine loss, whatever its preset says now."""
     old = {k: v for k, v in make_config("cpu").to_dict().items()
-           if k not in ("augment", "identity_loss", "identity_temperature")}
+           if k not in ("augment", "identity_loss", "identity_temperature", "workers")}
     cfg = TrainConfig.from_dict(old)
     assert (cfg.augment, cfg.identity_loss, cfg.identity_temperature) == ((), "cosine", 0.1)
+    assert cfg.workers == 1  # one rank, as every job trained before data-parallel training
     assert cfg.preset == "cpu" and cfg.input_size == PRESETS["cpu"].input_size
