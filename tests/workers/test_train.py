@@ -1,4 +1,5 @@
 import dataclasses
+from datetime import timedelta
 
 import numpy as np
 import pytest
@@ -7,7 +8,8 @@ from torch.optim.optimizer import register_optimizer_step_post_hook
 
 from workers.data import target_stats
 from workers.network import build_model
-from service.jobs.presets import make_config
+from service.jobs.presets import TrainConfig, make_config
+from tests.support import free_port
 from workers.train import TrainingCancelled, load_model, make_sampler, task_loss, train
 
 TASKS = ["grasp", "push", "poke", "identity"]
@@ -48,6 +50,46 @@ def test_stage2_root_steps_once_on_the_mean_of_the_task_gradients(tiny_cfg, tiny
     for t in ("grasp", "push", "poke"):  # each head: one step on its own task's gradient only
         for p0, g, p in zip(m0.heads[t].parameters(), per_task[t][1], res.model.heads[t].parameters()):
             torch.testing.assert_close(p, rms_step(p0.detach(), g), rtol=1e-5, atol=1e-6)
+
+
+def _rank(rank: int, port: int, cfg: dict, data, out: str) -> None:
+    """One rank of a 2-rank run (a process of its own): gloo over a TCPStore on loopback."""
+    import torch.distributed as dist
+
+    torch.set_num_threads(1)
+    store = dist.TCPStore("127.0.0.1", port, 2, rank == 0, timeout=timedelta(seconds=60))
+    dist.init_process_group("gloo", store=store, rank=rank, world_size=2)
+    try:
+        res = train(data, TrainConfig.from_dict(cfg), rank=rank)
+        torch.save(res.model.state_dict(), f"{out}.{rank}")
+    finally:
+        dist.destroy_process_group()
+
+
+def test_two_ranks_of_batch_b_step_as_one_rank_of_batch_2b(tiny_cfg, tiny_data, tmp_path):
+    """Data-parallel training keeps the two-stage semantics: each rank takes its half of the
+    global batch, heads step on the mean of their task's gradient over the ranks, the root on the
+    mean over the tasks, then over the ranks. (Identity is left out: its negative pairs are drawn
+    per rank, and the contrastive loss's negatives are a rank's own batch.)"""
+    one = _cfg(tiny_cfg, tasks=["grasp", "push", "poke"], stage1_iters=2, stage2_cycles=2, batch_size=8,
+               weight_decay=0.0, augment=(),  # augmentation draws per rank
+               rmsprop_eps=1e-3)  # comparable to the gradients: RMSprop's steps on near-zero ones are not chaotic
+    two = one.replace(batch_size=4, workers=2)
+    single = train(tiny_data, one).model.state_dict()
+    ctx, port = torch.multiprocessing.get_context("fork"), free_port()
+    ranks = [ctx.Process(target=_rank, args=(r, port, two.to_dict(), tiny_data, str(tmp_path / "m"))) for r in (0, 1)]
+    for p in ranks:
+        p.start()
+    for p in ranks:
+        p.join(120)
+    assert [p.exitcode for p in ranks] == [0, 0]
+    rank0, rank1 = (torch.load(tmp_path / f"m.{r}", weights_only=True) for r in (0, 1))
+    for name, want in single.items():
+        assert torch.equal(rank0[name], rank1[name]), name  # the ranks stay identical
+        torch.testing.assert_close(rank0[name], want, rtol=1e-4, atol=1e-6, msg=name)
+    # the test can fail: one rank of batch 4 (half the examples) lands elsewhere
+    half = train(tiny_data, one.replace(batch_size=4)).model.state_dict()
+    assert max((half[n] - rank0[n]).abs().max().item() for n in single) > 1e-4
 
 
 def test_stage2_each_head_steps_once_per_cycle_then_the_root(tiny_cfg, tiny_data):
