@@ -6,6 +6,7 @@ import asyncio
 import ctypes
 import errno
 import logging
+import os
 import signal
 import socket
 import subprocess
@@ -32,16 +33,16 @@ def reap_once(state, settings: Settings) -> list[str]:
     return ids
 
 
-async def reaper(state, settings: Settings, worker: "Supervised | None") -> None:
+async def reaper(state, settings: Settings, workers: "list[Supervised]") -> None:
     """Re-queue jobs whose worker died, and re-send queued jobs the broker may have lost; start
-    the worker process again if it died."""
+    a worker process again if it died."""
     while True:
-        if worker is not None:
+        for worker in workers:
             worker.ensure_running()
         try:
             ids = await asyncio.to_thread(reap_once, state, settings)
             if ids:
-                log.warning("reaper re-sent jobs %s", ids)
+                log.warning("reaper re-sent jobs %s", sorted(set(ids)))
         except Exception:
             log.exception("reaper failed; trying again")
         await asyncio.sleep(settings.reaper_interval_s)
@@ -59,8 +60,10 @@ class Supervised:
     """The worker process beside the API: started with it, started again if it dies, and gone
     with it (a job it was running is resumed from its checkpoint by the next worker)."""
 
-    def __init__(self, settings: Settings):
-        self.args = [sys.executable, "-m", "cli", "worker", "--data-dir", str(settings.data_dir)]
+    def __init__(self, settings: Settings, n: int = 1):
+        # each its own Celery node name: CURIOSITY_LOCAL_WORKERS may start several
+        self.args = [sys.executable, "-m", "cli", "worker", "--data-dir", str(settings.data_dir),
+                     "--hostname", f"worker-{n}-{os.getpid()}@%h"]
         self.proc = self._start()
 
     def _start(self) -> subprocess.Popen:
@@ -138,8 +141,8 @@ async def serve(settings: Settings) -> None:
     rest = uvicorn.Server(config)
     await grpc_server.start()
     await mark_serving(grpc_server)
-    worker = Supervised(settings) if settings.start_worker else None
-    reaping = asyncio.create_task(reaper(state, settings, worker))
+    workers = [Supervised(settings, n) for n in range(1, settings.local_workers + 1)] if settings.start_worker else []
+    reaping = asyncio.create_task(reaper(state, settings, workers))
     serving = asyncio.create_task(state.models.run())
     health = asyncio.create_task(follow_models(grpc_server, state.models, min(1.0, settings.model_refresh_s)))
     rest_task = asyncio.create_task(rest.serve(sockets=[rest_socket]))  # returns on SIGINT/SIGTERM
@@ -148,7 +151,8 @@ async def serve(settings: Settings) -> None:
             await asyncio.sleep(0.02)
         if rest.started:  # both ports bound and answering
             print(f"curiosity: REST on http://{settings.host}:{settings.port}  gRPC on {settings.host}:{grpc_port}  "
-                  f"data in {settings.data_dir.resolve()}" + (f"  worker pid {worker.proc.pid}" if worker else ""),
+                  f"data in {settings.data_dir.resolve()}" + (
+                      f"  worker pid {', '.join(str(w.proc.pid) for w in workers)}" if workers else ""),
                   flush=True)
         await rest_task
     finally:
@@ -156,6 +160,6 @@ async def serve(settings: Settings) -> None:
             task.cancel()
         await grpc_server.stop(grace=5)
         state.store.close()
-        if worker is not None:
+        for worker in workers:
             worker.stop()
         state.db.dispose()

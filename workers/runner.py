@@ -15,6 +15,7 @@ from functools import lru_cache
 
 from service.config import get_settings
 from service.jobs import lifecycle as jobs
+from service.jobs.broker import send_job
 from service.jobs.presets import TrainConfig, make_config
 from service.serving import registry
 from service import logs
@@ -30,11 +31,13 @@ class LeaseLost(Exception):
 
 
 class Lease:
-    """Heartbeats in a thread; the training loop reads `canceled` and `lost` (cheap, no I/O)."""
+    """Heartbeats in a thread; the training loop reads `canceled` and `lost` (cheap, no I/O). Rank 0
+    of a job (every job has one) renews the job row's lease; rank r > 0 of a data-parallel job its
+    own row of job_ranks, which the last beat marks done when the rank ended well (`done`)."""
 
-    def __init__(self, db: Database, job_id: str, worker: str, interval_s: float):
-        self.db, self.job_id, self.worker, self.interval_s = db, job_id, worker, interval_s
-        self.canceled = self.lost = False
+    def __init__(self, db: Database, job_id: str, worker: str, interval_s: float, rank: int = 0):
+        self.db, self.job_id, self.worker, self.interval_s, self.rank = db, job_id, worker, interval_s, rank
+        self.canceled = self.lost = self.done = False
         self.pending: dict = {}  # fields for the next heartbeat (progress, losses, checkpoint)
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -58,7 +61,10 @@ class Lease:
         with self._lock:
             fields, self.pending = self.pending, {}
         with self.db.session() as session:
-            job = jobs.heartbeat(session, self.job_id, self.worker, **fields)
+            if self.rank == 0:
+                job = jobs.heartbeat(session, self.job_id, self.worker, **fields)
+            else:  # progress and checkpoints are rank 0's to write
+                job = jobs.rank_heartbeat(session, self.job_id, self.rank, self.worker, done=self.done)
         if job is None:
             self.lost = True
         else:
@@ -91,6 +97,7 @@ class JobRun:
     job_id: str
     config: dict
     checkpoint: str | None  # blob key of the job's latest checkpoint (a resumed training job)
+    rank: int = 0  # of a data-parallel training job (rank 0 writes checkpoints, events, the model row)
 
     def event(self, type_: str, data: dict) -> None:
         with self.db.session() as session:
@@ -122,29 +129,45 @@ def _run_job(job_id: str) -> str:
     db, blobs = _parts()
     worker = _worker_name()
     with db.session() as session:
-        if not jobs.claim(session, job_id, worker):
-            log.info("job %s is not queued: nothing to do", job_id)
+        # the first delivery to claim a queued job is its rank 0; a data-parallel job's other
+        # deliveries take its other ranks, one each
+        rank = 0 if jobs.claim(session, job_id, worker) else jobs.claim_rank(session, job_id, worker)
+        if rank is None:
+            log.info("job %s is not queued and has no free rank: nothing to do", job_id)
             return "skipped"
         job = jobs.get_job(session, job_id)
         kind, config, checkpoint = job.kind, dict(job.config), job.checkpoint
-    with Lease(db, job_id, worker, settings.job_heartbeat_s) as lease:
-        run = JobRun(db, blobs, lease, job_id, config, checkpoint)
+    with Lease(db, job_id, worker, settings.job_heartbeat_s, rank=rank) as lease:
+        run = JobRun(db, blobs, lease, job_id, config, checkpoint, rank)
         try:
             model_id = RUNS[kind](run)
             status, error = jobs.SUCCEEDED, None
+            lease.done = True
         except LeaseLost:
             return "lost"
         except Exception as e:
-            from workers.train import TrainingCancelled
+            from workers.train import RankLost, TrainingCancelled
 
+            if isinstance(e, RankLost):  # another rank died: all ranks again, from the last checkpoint
+                log.warning("job %s rank %s: %s", job_id, rank, e)
+                if rank == 0:
+                    with db.session() as session:
+                        if jobs.requeue(session, job_id, worker, f"a rank was lost ({e})"):
+                            send_job(settings, job_id, copies=jobs.ranks(jobs.get_job(session, job_id)))
+                return "lost"
             if isinstance(e, TrainingCancelled):
                 status, error, model_id = jobs.CANCELED, None, None
             else:
-                log.exception("job %s failed", job_id)
+                log.exception("job %s rank %s failed", job_id, rank)
                 status, error, model_id = jobs.FAILED, f"{type(e).__name__}: {e}", None
-                run.event("log", {"traceback": traceback.format_exc()[-4000:]})
+                run.event("log", {"traceback": traceback.format_exc()[-4000:], "rank": rank})
+                if rank > 0:
+                    with db.session() as session:
+                        jobs.fail(session, job_id, f"rank {rank}: {error}")
     if lease.lost:
         return "lost"
+    if rank > 0:  # rank 0 ends the job
+        return status
     with db.session() as session:
         jobs.finish(session, job_id, worker, status, model_id=model_id, error=error)
         if config.get("study_id"):  # the last job of a study to end writes its table
@@ -154,39 +177,105 @@ def _run_job(job_id: str) -> str:
     return status
 
 
-def _train(run: JobRun) -> str:
+def _train(run: JobRun) -> str | None:
+    """A training job, or one rank of it (rank 0 records the model; the others return None)."""
+    config = run.config
+    cfg = make_config(config.get("preset", "cpu"), tasks=config.get("tasks"), stage1_iters=config.get("stage1_iters"),
+                      stage2_cycles=config.get("stage2_cycles"), batch_size=config.get("batch_size"),
+                      seed=config.get("seed"), checkpoint_every=config.get("checkpoint_every"),
+                      workers=config.get("workers"))
+    # the snapshot is one short write transaction; the dataset is read in a read transaction, so
+    # that ingest (which needs the write lock on SQLite) goes on while the job loads
+    snapshot: dict = {}
+    if run.rank == 0:
+        with run.db.session() as session:
+            snapshot = jobs.take_snapshot(session, run.job_id)
+    if cfg.workers > 1:  # after the snapshot: the other ranks read it once rank 0 says where it is
+        _join(run, cfg.workers, get_settings())
+    try:
+        return _train_rank(run, cfg, snapshot)
+    finally:
+        if cfg.workers > 1:
+            import torch.distributed as dist
+
+            dist.destroy_process_group()
+
+
+def _join(run: JobRun, world: int, settings) -> None:
+    """The job's torch.distributed process group: rank 0 opens a TCPStore and writes its address
+    into the job row; the others wait for it there, connect, and read from the store which
+    checkpoint rank 0 resumes (so that every rank resumes the same one). Gloo: the loop runs on
+    the CPU. A rank missing after rank_wait_s fails the job saying so."""
+    from datetime import timedelta
+
+    import torch.distributed as dist
+
+    timeout = timedelta(seconds=settings.rank_wait_s)
+    if run.rank == 0:
+        host = settings.rank_address or _host_address()
+        store = dist.TCPStore(host, 0, world, True, timeout=timeout, wait_for_workers=False)
+        store.set("checkpoint", run.checkpoint or "")
+        with run.db.session() as session:
+            jobs.set_rendezvous(session, run.job_id, run.lease.worker, f"{host}:{store.port}")
+        run.event("log", {"message": f"rank 0 waits for {world - 1} more ranks at {host}:{store.port}"})
+    else:
+        deadline = time.monotonic() + settings.rank_wait_s
+        while True:
+            if run.lease.lost:
+                raise LeaseLost()
+            with run.db.read() as session:
+                address = jobs.get_job(session, run.job_id).rendezvous
+            if address:
+                break
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"rank {run.rank}: rank 0 gave no address within {settings.rank_wait_s:.0f} s")
+            time.sleep(0.2)
+        host, port = address.rsplit(":", 1)
+        store = dist.TCPStore(host, int(port), world, False, timeout=timeout)
+        run.checkpoint = store.get("checkpoint").decode() or None
+    try:
+        dist.init_process_group("gloo", store=store, rank=run.rank, world_size=world, timeout=timeout)
+    except RuntimeError as e:  # the store's barrier timed out
+        raise RuntimeError(f"workers: not all {world} ranks joined within {settings.rank_wait_s:.0f} s (a job of "
+                           f"{world} workers needs {world} worker processes free at once): {e}") from None
+
+
+def _host_address() -> str:
+    try:
+        return socket.gethostbyname(socket.gethostname())
+    except OSError:
+        return "127.0.0.1"
+
+
+def _train_rank(run: JobRun, cfg: TrainConfig, snapshot: dict) -> str | None:
     from functools import partial
 
     from workers.dataset import stream_training_data
     from workers.train import train
 
-    config, lease = run.config, run.lease
-    cfg = make_config(config.get("preset", "cpu"), tasks=config.get("tasks"), stage1_iters=config.get("stage1_iters"),
-                      stage2_cycles=config.get("stage2_cycles"), batch_size=config.get("batch_size"),
-                      seed=config.get("seed"), checkpoint_every=config.get("checkpoint_every"))
-    # the snapshot is one short write transaction; the dataset is read in a read transaction, so
-    # that ingest (which needs the write lock on SQLite) goes on while the job loads
-    with run.db.session() as session:
-        snapshot = jobs.take_snapshot(session, run.job_id)
+    config, lease, rank = run.config, run.lease, run.rank
     skipped: list[dict] = []  # records whose derived values or images cannot train (workers/usable.py)
     settings = get_settings()
+    log_ = run.event if rank == 0 else (lambda *a: None)  # events are rank 0's to write
     with run.db.read() as session:  # an index of the snapshot, read in pages; images come per batch
         data, validation = stream_training_data(session, run.job_id, cfg, partial(make_blob_store, settings), skipped,
                                                 page=settings.loader_page, cache_bytes=settings.loader_cache_mb << 20)
-    run.event("log", {"message": "dataset loaded", "counts": data.counts(), "snapshot": snapshot.get("counts", {}),
-                      "skipped": len(skipped)})
+    log_("log", {"message": "dataset loaded", "counts": data.counts(), "snapshot": snapshot.get("counts", {}),
+                 "skipped": len(skipped)})
     if skipped:
-        run.event("log", {"message": f"skipped {len(skipped)} unusable records: " + "; ".join(
+        log_("log", {"message": f"skipped {len(skipped)} unusable records: " + "; ".join(
             f"{s['id']} ({s['kind']}: {s['reason']})" for s in skipped[:20]) + (" ..." if len(skipped) > 20 else ""),
             "skipped": skipped[:1000]})
     resume = run.blobs.get(run.checkpoint) if run.checkpoint else None
     if resume is not None:
-        run.event("log", {"message": "resuming from the last checkpoint", "checkpoint": run.checkpoint})
+        log_("log", {"message": "resuming from the last checkpoint", "checkpoint": run.checkpoint})
     last_event = [0.0]
 
     def on_progress(info: dict) -> None:
         if lease.lost:
             raise LeaseLost()
+        if rank > 0:
+            return
         lease.update(progress=info["progress"] * (0.9 if config.get("evaluate", True) else 1.0), losses=info["losses"])
         now = time.monotonic()
         if now - last_event[0] >= 0.5:  # a point of the live loss curves, at most twice a second
@@ -198,10 +287,11 @@ def _train(run: JobRun) -> str:
         lease.beat()  # the checkpoint is the job's from now on, even if the worker dies next
 
     result = train(data, cfg, on_progress=on_progress, should_cancel=lambda: lease.canceled or lease.lost,
-                   on_checkpoint=on_checkpoint, resume=resume, loader_workers=settings.loader_workers)
+                   on_checkpoint=on_checkpoint if rank == 0 else None, resume=resume, rank=rank,
+                   loader_workers=settings.loader_workers)
     if lease.lost:
         raise LeaseLost()
-    return _record_model(run, cfg, result, validation)
+    return _record_model(run, cfg, result, validation) if rank == 0 else None
 
 
 def _record_model(run: JobRun, cfg: TrainConfig, result, validation) -> str:

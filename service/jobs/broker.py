@@ -47,6 +47,8 @@ def _client(url: str, folder: str, queue: str) -> Celery:
     return make_celery(Settings(broker_url=url, worker_queue=queue, data_dir=folder))
 
 
-def send_job(settings: Settings, job_id: str) -> None:
+def send_job(settings: Settings, job_id: str, copies: int = 1) -> None:
+    """The job's id to the workers, `copies` times (a data-parallel job: one message a rank)."""
     app = _client(settings.resolved_broker_url(), str(settings.data_dir), settings.worker_queue)
-    app.send_task(RUN_JOB, args=[job_id], queue=settings.worker_queue)
+    for _ in range(copies):
+        app.send_task(RUN_JOB, args=[job_id], queue=settings.worker_queue)

@@ -10,16 +10,16 @@ from datetime import datetime, timedelta
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
-from sqlalchemy import func, insert, select, text, update
+from sqlalchemy import delete, func, insert, select, text, true, update
 from sqlalchemy.orm import Session
 
 from service.errors import Conflict, InvalidInput, TooManyRequests
 from service.storage.db import get_or_404
-from service.storage.tables import Interaction, Job, JobEvent, JobRecord
+from service.storage.tables import Interaction, Job, JobEvent, JobRank, JobRecord
 from service.timestamps import iso, utcnow
 from service.config import Settings
 from service.jobs.broker import send_job
-from service.jobs.presets import PRESETS, TASK_KINDS, TASKS
+from service.jobs.presets import MAX_WORKERS, PRESETS, TASK_KINDS, TASKS
 from service.errors import invalid
 
 QUEUED, RUNNING, SUCCEEDED, FAILED, CANCELED = "queued", "running", "succeeded", "failed", "canceled"
@@ -42,6 +42,8 @@ class TrainJobIn(BaseModel):
     batch_size: int | None = Field(None, ge=1, le=512)
     seed: int | None = Field(None, ge=0, le=2**32 - 1)
     checkpoint_every: int | None = Field(None, ge=1, le=100_000, description="Steps between checkpoints")
+    workers: int | None = Field(None, ge=1, le=MAX_WORKERS, description="Data-parallel ranks, one worker process each; "
+                                "each takes batch_size, so the global batch is workers x batch_size")
     evaluate: bool = True
     name: str = Field("", max_length=128)
 
@@ -128,8 +130,13 @@ def start_job(session: Session, settings: Settings, *, kind: str, config: dict, 
     if owner is not None:
         check_queue_room(session, owner, settings.max_queued_jobs_per_key)
     job = create_job(session, kind=kind, config=config, owner=owner)
-    send_job(settings, job.id)
+    send_job(settings, job.id, copies=ranks(job))
     return job
+
+
+def ranks(job: Job) -> int:
+    """How many workers a job takes at once: its data-parallel ranks (1 for every other job)."""
+    return int((job.config or {}).get("workers") or 1) if job.kind == "train" else 1
 
 
 def get_job(session: Session, job_id: str) -> Job:
@@ -185,8 +192,73 @@ def claim(session: Session, job_id: str, worker: str) -> bool:
     ).rowcount
     if claimed:
         session.add(JobEvent(job_id=job_id, type="status", data={"status": RUNNING, "worker": worker}))
+        n = ranks(session.get(Job, job_id))
+        if n > 1:  # this worker is rank 0; ranks 1..n-1 are free for the job's other messages
+            session.execute(delete(JobRank).where(JobRank.job_id == job_id))
+            session.execute(update(Job).where(Job.id == job_id).values(rendezvous=None))
+            session.add_all(JobRank(job_id=job_id, rank=r, status="free") for r in range(1, n))
     session.commit()
     return bool(claimed)
+
+
+def claim_rank(session: Session, job_id: str, worker: str) -> int | None:
+    """A free rank (1..N-1) of a running data-parallel job, by a conditional update; None when
+    every rank is taken, the job is not running, or it has one rank."""
+    free = session.scalars(select(JobRank.rank).join(Job, Job.id == JobRank.job_id).where(
+        JobRank.job_id == job_id, JobRank.status == "free", Job.status == RUNNING).order_by(JobRank.rank))
+    for rank in list(free):
+        taken = session.execute(
+            update(JobRank).where(JobRank.job_id == job_id, JobRank.rank == rank, JobRank.status == "free")
+            .values(status=RUNNING, worker=worker, heartbeat_at=utcnow())
+        ).rowcount
+        if taken:
+            session.add(JobEvent(job_id=job_id, type="log", data={"message": f"rank {rank} joined", "worker": worker}))
+            session.commit()
+            return rank
+    session.commit()
+    return None
+
+
+def rank_heartbeat(session: Session, job_id: str, rank: int, worker: str, done: bool = False) -> Job | None:
+    """Renew a rank's lease (or end it: `done`); None if lost (the job was re-queued): stop."""
+    values = {"heartbeat_at": utcnow()} | ({"status": "done"} if done else {})
+    renewed = session.execute(
+        update(JobRank).where(JobRank.job_id == job_id, JobRank.rank == rank, JobRank.worker == worker,
+                              JobRank.status == RUNNING).values(**values)
+    ).rowcount
+    session.commit()
+    job = session.get(Job, job_id) if renewed else None
+    return job if job is not None and job.status == RUNNING else None
+
+
+def set_rendezvous(session: Session, job_id: str, worker: str, address: str) -> bool:
+    """Rank 0 says where the other ranks find it (host:port of its TCPStore)."""
+    done = session.execute(update(Job).where(Job.id == job_id, Job.worker == worker, Job.status == RUNNING)
+                           .values(rendezvous=address)).rowcount
+    session.commit()
+    return bool(done)
+
+
+def requeue(session: Session, job_id: str, worker: str, reason: str) -> bool:
+    """Rank 0 gives its job back (another rank is gone): queued again, for all its ranks, to resume
+    from the last checkpoint. The caller sends it again."""
+    done = session.execute(update(Job).where(Job.id == job_id, Job.worker == worker, Job.status == RUNNING)
+                           .values(status=QUEUED, worker=None, rendezvous=None, sent_at=utcnow())).rowcount
+    if done:
+        session.execute(delete(JobRank).where(JobRank.job_id == job_id))
+        session.add(JobEvent(job_id=job_id, type="status", data={"status": QUEUED, "reason": reason}))
+    session.commit()
+    return bool(done)
+
+
+def fail(session: Session, job_id: str, error: str) -> bool:
+    """A running job fails, whoever holds it (a rank other than 0 hit an error of its own)."""
+    done = session.execute(update(Job).where(Job.id == job_id, Job.status == RUNNING)
+                           .values(status=FAILED, finished_at=utcnow(), error=error)).rowcount
+    if done:
+        session.add(JobEvent(job_id=job_id, type="status", data={"status": FAILED, "error": error}))
+    session.commit()
+    return bool(done)
 
 
 def take_snapshot(session: Session, job_id: str) -> dict:
@@ -243,18 +315,25 @@ def finish(session: Session, job_id: str, worker: str, status: str, *, model_id:
 
 
 def reap(session: Session, *, lease_s: float, resend_s: float, now: datetime | None = None) -> list[str]:
-    """Re-queue running jobs whose heartbeat is stale; the ids of jobs to (re)send to the broker."""
+    """Re-queue running jobs whose heartbeat is stale, or one of whose ranks' is; the ids of jobs
+    to (re)send to the broker, each once per message to send (N for a job of N ranks)."""
     now = now or utcnow()
-    stale = list(session.scalars(
-        select(Job.id).where(Job.status == RUNNING, Job.heartbeat_at < now - timedelta(seconds=lease_s))
+    cutoff = now - timedelta(seconds=lease_s)
+    stale = list(session.scalars(select(Job.id).where(Job.status == RUNNING, Job.heartbeat_at < cutoff)))
+    stale_rank = list(session.scalars(
+        select(JobRank.job_id).join(Job, Job.id == JobRank.job_id)
+        .where(Job.status == RUNNING, JobRank.status == RUNNING, JobRank.heartbeat_at < cutoff).distinct()
     ))
+    stale = stale + [j for j in stale_rank if j not in stale]
     for job_id in stale:
+        lost_rank = job_id in stale_rank
         requeued = session.execute(
             update(Job).where(Job.id == job_id, Job.status == RUNNING,
-                              Job.heartbeat_at < now - timedelta(seconds=lease_s))
-            .values(status=QUEUED, worker=None, sent_at=now)
+                              true() if lost_rank else Job.heartbeat_at < cutoff)
+            .values(status=QUEUED, worker=None, rendezvous=None, sent_at=now)
         ).rowcount
         if requeued:
+            session.execute(delete(JobRank).where(JobRank.job_id == job_id))
             session.add(JobEvent(job_id=job_id, type="status", data={"status": QUEUED, "reason": "worker lost"}))
     forgotten = list(session.scalars(
         select(Job.id).where(Job.status == QUEUED, Job.sent_at < now - timedelta(seconds=resend_s))
@@ -262,7 +341,8 @@ def reap(session: Session, *, lease_s: float, resend_s: float, now: datetime | N
     if forgotten:
         session.execute(update(Job).where(Job.id.in_(forgotten)).values(sent_at=now))
     session.commit()
-    return stale + forgotten
+    return [job.id for job in session.scalars(select(Job).where(Job.id.in_(stale + forgotten)))
+            for _ in range(ranks(job))]
 
 
 def latest_for_model(session: Session, kind: str, model_id: str) -> Job | None:

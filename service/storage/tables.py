@@ -166,6 +166,21 @@ class Job(Base):
     model_id: Mapped[str | None] = mapped_column(String(36))
     error: Mapped[str | None] = mapped_column(Text)
     owner: Mapped[str | None] = mapped_column(String(32), index=True)  # the key that started it ("key:<id>", "admin")
+    rendezvous: Mapped[str | None] = mapped_column(String(128))  # host:port of rank 0's TCPStore (a data-parallel job)
+
+
+class JobRank(Base):
+    """Ranks 1..N-1 of a data-parallel job while it runs (rank 0 is the job row's own lease): each
+    claimed by one worker with a conditional update, heartbeating on its own. Made afresh by each
+    claim of rank 0, deleted when the job is re-queued."""
+
+    __tablename__ = "job_ranks"
+
+    job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"), primary_key=True)
+    rank: Mapped[int] = mapped_column(Integer, primary_key=True)
+    status: Mapped[str] = mapped_column(String(16), default="free")  # free | running | done
+    worker: Mapped[str | None] = mapped_column(String(128))
+    heartbeat_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
 
 
 class JobRecord(Base):

@@ -3,6 +3,7 @@ broker and on this machine's Redis; a worker killed mid-job; cancel; duplicate d
 
 import os
 import signal
+import sqlite3
 import uuid
 
 import httpx
@@ -64,7 +65,8 @@ def test_bad_configs_are_422_naming_the_field(tmp_path):
                 rest_post(client, rec, images)
             cases = [({"tasks": ["grasp", "lick"]}, "tasks"), ({"stage1_iters": -1}, "stage1_iters"),
                      ({"preset": "huge"}, "preset"), ({"tasks": ["push"]}, "push"), ({"colour": 1}, "colour"),
-                     ({"batch_size": 0}, "batch_size"), ({"tasks": []}, "tasks")]
+                     ({"batch_size": 0}, "batch_size"), ({"tasks": []}, "tasks"), ({"workers": 9}, "workers"),
+                     ({"workers": 0}, "workers"), ({"workers": "2"}, "workers")]
             for body, word in cases:
                 r = client.post("/jobs/train", json=body, headers=AUTH)
                 assert r.status_code == 422 and word in r.json()["detail"], (body, r.text)
@@ -140,4 +142,36 @@ def test_a_duplicate_delivery_runs_nothing(tmp_path, monkeypatch):
     finally:
         get_settings.cache_clear()
         runner._parts.cache_clear()
+        srv.stop()
+
+
+def test_a_two_rank_job_survives_a_killed_rank_and_records_one_model(tmp_path):
+    """workers: 2 over two worker processes (`curiosity serve` with CURIOSITY_LOCAL_WORKERS=2):
+    kill -9 the worker holding rank 1 mid-job; rank 0 sees its peer gone and gives the job back,
+    serve starts a worker again, both ranks join again and resume from the last checkpoint; one
+    model row, one success."""
+    env = FAST_LEASE | {"CURIOSITY_LOCAL_WORKERS": "2", "CURIOSITY_RANK_ADDRESS": "127.0.0.1",
+                        "CURIOSITY_LOADER_WORKERS": "0", "CURIOSITY_RANK_WAIT_S": "60"}
+    srv = Server(tmp_path, env).start()
+    try:
+        with srv.client() as client:
+            seed_records(client)
+            body = {"stage1_iters": 60, "stage2_cycles": 16, "batch_size": 4, "checkpoint_every": 5,
+                    "evaluate": False, "workers": 2}
+            job_id = client.post("/jobs/train", json=body, headers=AUTH).json()["job_id"]
+            job = wait_job(client, job_id, lambda j: j["status"] == "running" and j["progress"] > 0.1)
+            assert job["config"]["workers"] == 2
+            with sqlite3.connect(srv.data_dir / "curiosity.db") as db:  # who holds rank 1 (host:pid:tag)
+                holder = db.execute("SELECT worker FROM job_ranks WHERE job_id = ? AND rank = 1", (job_id,)).fetchone()
+            pid = int(holder[0].split(":")[1])
+            assert pid in worker_pids(srv)
+            os.kill(pid, signal.SIGKILL)
+            job = wait_job(client, job_id, timeout=200)
+            events = client.get(f"/jobs/{job_id}/events", headers=AUTH, timeout=30).text
+            assert job["status"] == "succeeded" and job["attempts"] == 2, events[-3000:]
+            assert "a rank was lost" in events and "resuming from the last checkpoint" in events
+            assert events.count("rank 1 joined") == 2 and events.count('"status": "succeeded"') == 1
+            models = client.get("/models", headers=AUTH).json()["items"]
+            assert [m["id"] for m in models if m["job_id"] == job_id] == [job["model_id"]]
+    finally:
         srv.stop()
