@@ -36,6 +36,7 @@ from service.interactions.schema import fit_poke_line  # noqa: E402
 VARIANTS = {  # name -> config overrides (tasks); "random" is the untrained network
     "all": {"tasks": ["grasp", "push", "poke", "identity"]},
     "identity": {"tasks": ["identity"]},
+    "grasp": {"tasks": ["grasp"]},  # the grasp head alone: what more grasps or steps buy it
     "autoencoder": {"tasks": ["autoencoder"]},
     "no_grasp": {"tasks": ["push", "poke", "identity"]},
     "no_push": {"tasks": ["grasp", "poke", "identity"]},
@@ -70,9 +71,10 @@ def collect(counts: dict[str, int], seed: int, workers: int, cache: Path | None)
         have: list = []
         if cache is not None:
             done = sorted((int(p.stem.rsplit("-", 1)[1]), p) for p in cache.glob(f"{kind}-{seed}-*.pkl"))
-            usable = [(m, p) for m, p in done if m <= n]
+            # the largest cache up to n, or failing that the smallest above it (its first n records)
+            usable = [(m, p) for m, p in done if m <= n][-1:] or [(m, p) for m, p in done if m > n][:1]
             if usable:
-                m, path = usable[-1]
+                m, path = usable[0]
                 have, b = pickle.loads(path.read_bytes())
                 blobs.update(b)
         if len(have) < n:
@@ -174,7 +176,8 @@ def main() -> None:
         for seed in (int(s) for s in a.seeds.split(",")):
             cfg = make_config(a.preset, **{**overrides, **VARIANTS[variant], "seed": seed})
             t = time.perf_counter()
-            name = f"{variant}-seed{seed}-" + hashlib.sha256(json.dumps(cfg.to_dict(), sort_keys=True).encode()).hexdigest()[:10]
+            key = json.dumps([cfg.to_dict(), counts, a.data_seed], sort_keys=True)  # other data: another model
+            name = f"{variant}-seed{seed}-" + hashlib.sha256(key.encode()).hexdigest()[:10]
             saved = a.save / f"{name}.pt" if a.save else None
             if saved is not None and saved.exists():
                 model, _, stats = load_model(saved.read_bytes())
