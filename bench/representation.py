@@ -132,6 +132,76 @@ def grasp_trial(model, cfg: TrainConfig, object_ids, seed: int = 0) -> dict:
             "ratio": c / r if r else float("inf"), "balanced_accuracy": m["grasp_balanced_accuracy"], "auc": m["grasp_auc"]}
 
 
+_world = None
+
+
+def _init_grasp_world() -> None:
+    global _world
+    from robot.sim.world import World
+
+    _world = World()
+
+
+def _grasp_episode(task: tuple[str, int, str, int]) -> tuple:
+    from robot.sim.grasp import grasp
+    from robot.sim.objects import get_object
+
+    split, i, object_id, seed = task
+    g = grasp(_world, get_object(object_id), np.random.default_rng([seed, 0 if split == "validation" else 1, i]))
+    return split, object_id, preprocess.angle_bin(g.theta_deg), bool(g.success), g.image
+
+
+def grasp_sets(n: int, seed: int, workers: int, cache: Path | None) -> dict[str, dict]:
+    """n fresh random-angle grasp episodes on validation objects and n on held-out objects, labelled
+    by the physics (the recorded validation grasps are too few to decide anything): per split the
+    grasp images (as stored, 224 px), angle bins, outcomes and object ids."""
+    import multiprocessing as mp
+
+    from robot.sim.objects import eval_objects, train_objects
+    from workers.dataset import is_validation
+
+    path = cache / f"graspset-{seed}-{n}.pkl" if cache is not None else None
+    if path is not None and path.exists():
+        return pickle.loads(path.read_bytes())
+    objects = {"validation": [o for o in train_objects() if is_validation(o)], "held_out": list(eval_objects())}
+    tasks = [(split, i, ids[i % len(ids)], seed) for split, ids in objects.items() for i in range(n)]
+    with mp.get_context("spawn").Pool(workers, initializer=_init_grasp_world) as pool:
+        episodes = pool.map(_grasp_episode, tasks, chunksize=8)
+    sets = {split: {"objects": np.array([e[1] for e in episodes if e[0] == split]),
+                    "bins": np.array([e[2] for e in episodes if e[0] == split]),
+                    "success": np.array([e[3] for e in episodes if e[0] == split]),
+                    "images": np.stack([e[4] for e in episodes if e[0] == split])} for split in objects}
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(pickle.dumps(sets))
+    return sets
+
+
+def score_grasp_sets(model, cfg: TrainConfig, sets: dict[str, dict], boot: int = 500) -> dict:
+    """The grasp head's AUC and balanced accuracy on each grasp set, with 95% intervals resampling
+    objects (grasps of one object are not independent)."""
+    from workers.evaluate import grasp_metrics, grasp_probabilities
+
+    out = {}
+    for split, g in sets.items():
+        h, w = g["images"].shape[1:3]
+        patches = np.stack([preprocess.crop_patch(im, w / 2, h / 2, cfg.grasp_patch_px, cfg.input_size) for im in g["images"]])
+        p = grasp_probabilities(model, patches)[np.arange(len(patches)), g["bins"]]
+        m = grasp_metrics(p, g["success"])
+        groups = [np.flatnonzero(g["objects"] == o) for o in np.unique(g["objects"])]
+        rng, draws = np.random.default_rng(0), []
+        for _ in range(boot):
+            idx = np.concatenate([groups[j] for j in rng.integers(0, len(groups), len(groups))])
+            d = grasp_metrics(p[idx], g["success"][idx])
+            draws.append((d["grasp_auc"], d["grasp_balanced_accuracy"]))
+        lo, hi = np.nanpercentile(np.array(draws, float), [2.5, 97.5], axis=0)  # a one-class draw: no AUC
+        out.update({f"{split}_grasp_auc": m["grasp_auc"], f"{split}_grasp_auc_low": float(lo[0]),
+                    f"{split}_grasp_auc_high": float(hi[0]), f"{split}_grasp_balanced": m["grasp_balanced_accuracy"],
+                    f"{split}_grasp_balanced_low": float(lo[1]), f"{split}_grasp_balanced_high": float(hi[1]),
+                    f"{split}_grasp_n": len(p)})
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--variants", default="all,identity,random")
@@ -148,6 +218,8 @@ def main() -> None:
     ap.add_argument("--cache", type=Path, default=None)
     ap.add_argument("--save", type=Path, default=None, help="keep each trained checkpoint here (reused when present)")
     ap.add_argument("--grasp-trials", type=int, default=0, help="held-out objects for the grasp-choice trial")
+    ap.add_argument("--grasp-set", type=int, default=0,
+                    help="score the grasp head on this many fresh labelled grasps on validation and on held-out objects")
     a = ap.parse_args()
 
     from workers.dataset import eval_data, training_data
@@ -199,6 +271,9 @@ def main() -> None:
                 r["heads"].update({f"val_trial_{k}": v for k, v in grasp_trial(res.model, cfg, val_objects, seed).items()})
                 r["heads"].update({f"heldout_trial_{k}": v for k, v in
                                    grasp_trial(res.model, cfg, eval_objects()[: a.grasp_trials], seed).items()})
+            if a.grasp_set and "grasp" in cfg.tasks:
+                sets = grasp_sets(a.grasp_set, a.data_seed + 99, a.workers, a.cache)
+                r["heads"].update(score_grasp_sets(res.model, cfg, sets))
             r["train_s"] = train_s
             runs.setdefault(variant, []).append(r)
             heads = {k: round(v, 3) for k, v in r["heads"].items() if isinstance(v, float)}
