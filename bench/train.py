@@ -9,13 +9,33 @@ preprocessing each step and does its bookkeeping (history, callbacks). Runs alte
 median step counts. Last line: one JSON object.
 
     python bench/train.py [--preset cpu] [--steps 8] [--repeats 3]
+
+With --workers N (N >= 2), data-parallel scaling instead: stage 2 (all four tasks) on 1 rank and
+on N ranks (processes, gloo on loopback, `--threads` each, `--batch` per rank), each from three
+sources: arrays in memory, the streaming loader (workers/dataset.py: StreamingData, what a job
+trains on) reading a local blob directory, and the same reading S3 (moto_server on loopback).
+Per run: the median step, scaling efficiency (N-rank images/s over N times the 1-rank images/s
+of the same source, measured in the same run), seconds in all_reduce per step (`comm_s`: it
+includes waiting for the slower rank) and the share of step time spent waiting for batches
+(`data_s`; target <= 5%). The loader's cache is off, so every image is fetched and decoded each
+time it is drawn. On a machine with fewer cores than N x threads + loader processes this
+measures overhead (communication, contention), not speed-up.
+
+    python bench/train.py --workers 2 [--steps 6] [--batch 8] [--repeats 2] [--threads 1] [--examples 256]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import shutil
+import subprocess
+import tempfile
 import time
+from datetime import timedelta
+from functools import partial
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -105,12 +125,208 @@ def our_loop(data, cfg, stage: int, steps: int) -> tuple[list[float], float, flo
     return ends, sum(data_s[1:]) / (ends[-1] - ends[0]), total
 
 
+# ---------------------------------------------------------------- --workers N: data-parallel scaling
+
+SKIP = 2  # steps left out of each run's figures: the loader's start, the first all_reduces' connections
+
+
+def stored_images(data, px: int, rng: np.random.Generator) -> tuple[dict, dict[str, bytes]]:
+    """The examples as a job's stored records would hold them: every image a PNG of `px` px with
+    sensor noise (robot-like: PNG of noise costs what a camera image costs to decode), grasps at
+    the image centre; (a StreamingData index, {sha256: png})."""
+    import cv2
+
+    from service.storage.blobs import sha256_hex
+
+    blobs: dict[str, bytes] = {}
+
+    def keys(images) -> np.ndarray:
+        out = []
+        for img in images:
+            big = cv2.resize(img, (px, px), interpolation=cv2.INTER_LINEAR).astype(np.float32)
+            big = np.clip(big + rng.normal(0, 4, big.shape), 0, 255).astype(np.uint8)
+            png = cv2.imencode(".png", cv2.cvtColor(big, cv2.COLOR_RGB2BGR))[1].tobytes()
+            sha = sha256_hex(png)
+            blobs[sha] = png
+            out.append(sha.encode())
+        return np.array(out, "S64")
+
+    index = {}
+    for name in ("grasp_patches", "push_before", "push_after", "poke_images", "identity_images"):
+        index[name] = keys(getattr(data, name))
+        index[f"{name}_seq"] = np.arange(len(index[name]), dtype=np.int64)
+    index["grasp_at"] = np.full((len(index["grasp_patches"]), 2), px / 2, np.float32)
+    for name in ("grasp_bins", "grasp_success", "push_actions", "poke_targets", "identity_groups"):
+        index[name] = getattr(data, name)
+    index["push_actions"] = index["push_actions"].astype(np.float32)
+    index["poke_targets"] = index["poke_targets"].astype(np.float32)
+    return index, blobs
+
+
+def _rank(rank: int, world: int, port: int, cfg_dict: dict, source, loader_workers: int, threads: int, out) -> None:
+    """One rank of a run, a process of its own: (rank, per-step [end time, data_s, comm_s]) on `out`."""
+    import torch.distributed as dist
+
+    from service.jobs.presets import TrainConfig
+    from workers.dataset import StreamingData
+
+    torch.set_num_threads(threads)
+    cfg = TrainConfig.from_dict(cfg_dict)
+    if world > 1:
+        store = dist.TCPStore("127.0.0.1", port, world, rank == 0, timeout=timedelta(seconds=120))
+        dist.init_process_group("gloo", store=store, rank=rank, world_size=world)
+    if isinstance(source, tuple):  # (blob store factory, index): streamed, cache off
+        data = StreamingData(cfg, source[0], source[1], cache_bytes=0)
+    else:
+        data = source
+    steps = []
+    try:
+        train(data, cfg, rank=rank, loader_workers=loader_workers,
+              on_progress=lambda i: steps.append((time.perf_counter(), i["data_s"], i["comm_s"])))
+    finally:
+        if world > 1:
+            dist.destroy_process_group()
+    out.put((rank, steps))
+
+
+def run_ranks(world: int, cfg, source, loader_workers: int, threads: int) -> list[list[tuple]]:
+    """One training run on `world` rank processes; each rank's per-step (end, data_s, comm_s)."""
+    from cli.local import free_port
+
+    ctx = torch.multiprocessing.get_context("fork")  # the data and index go by fork, not by pickle
+    out, port = ctx.Queue(), free_port()
+    procs = [ctx.Process(target=_rank, args=(r, world, port, cfg.replace(workers=world).to_dict(), source,
+                                             loader_workers, threads, out)) for r in range(world)]
+    for p in procs:
+        p.start()
+    got = dict(out.get(timeout=1800) for _ in procs)
+    for p in procs:
+        p.join(60)
+    if any(p.exitcode != 0 for p in procs):
+        raise RuntimeError(f"a rank failed: exit codes {[p.exitcode for p in procs]}")
+    return [got[r] for r in range(world)]
+
+
+def figures(ranks: list[list[tuple]]) -> dict:
+    """Median step (s), comm_s per step (median over steps, the slowest rank's) and the share of
+    step time spent waiting for batches (the worst rank's), over steps SKIP+1 on."""
+    step, comm, wait = [], [], []
+    for steps in ranks:
+        ends = np.array([s[0] for s in steps])
+        d = np.diff(ends)[SKIP - 1:]  # step k's duration: end k - end k-1, from step SKIP+1 on
+        data_s = np.array([s[1] for s in steps])[SKIP:]
+        step.append(float(np.median(d)))
+        comm.append(float(np.median([s[2] for s in steps][SKIP:])))
+        wait.append(float(data_s.sum() / d.sum()))
+    return {"step_s": max(step), "comm_s": max(comm), "data_wait_share": max(wait)}
+
+
+def start_s3(blobs: dict[str, bytes]):
+    """moto_server on a free loopback port (as tests/conftest.py's s3_endpoint), a bucket holding
+    the blobs; (process, bucket, endpoint)."""
+    import httpx
+
+    from service.storage.blobs import S3BlobStore
+    from cli.local import free_port
+
+    exe = shutil.which("moto_server") or str(Path(__import__("sys").executable).parent / "moto_server")
+    port = free_port()
+    proc = subprocess.Popen([exe, "-H", "127.0.0.1", "-p", str(port)], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    url = f"http://127.0.0.1:{port}"
+    for _ in range(300):
+        try:
+            httpx.get(url, timeout=1)
+            break
+        except httpx.HTTPError:
+            time.sleep(0.1)
+    os.environ.update({"AWS_ACCESS_KEY_ID": "bench", "AWS_SECRET_ACCESS_KEY": "bench", "AWS_DEFAULT_REGION": "us-east-1"})
+    store = S3BlobStore("bench", "blobs", endpoint_url=url)
+    store.client.create_bucket(Bucket="bench")
+    store.put_many(blobs)
+    return proc, "bench", url
+
+
+def scaling(a) -> None:
+    from service.storage.blobs import LocalBlobStore, S3BlobStore
+
+    N = a.workers
+    cfg = make_config(a.preset).replace(tasks=TASKS, stage1_iters=0, stage2_cycles=a.steps + SKIP,
+                                        batch_size=a.batch, checkpoint_every=10**6, threads=a.threads)
+    rng = np.random.default_rng(0)
+    data = synthetic.make_training_data(synthetic.make_objects(24, rng), a.examples, cfg.input_size, seed=0)
+    index, blobs = stored_images(data, a.stored_px, rng)
+    tmp = Path(tempfile.mkdtemp(prefix="bench-train-"))
+    LocalBlobStore(tmp / "blobs", fsync=False).put_many(blobs)
+    s3, bucket, endpoint = start_s3(blobs)
+    sources = {"memory": (data, 0),
+               "local": ((partial(LocalBlobStore, tmp / "blobs", fsync=False), index), a.loader_workers),
+               "s3": ((partial(S3BlobStore, bucket, "blobs", endpoint_url=endpoint), index), a.loader_workers)}
+    load = [round(x, 2) for x in os.getloadavg()]
+    runs: dict[tuple[str, int], list[dict]] = {}
+    t0 = time.perf_counter()
+    try:
+        # 1 rank and N ranks in turn, the order reversed every other repeat, so that load from other
+        # users of the machine (and the first run's cold start) hits both alike
+        order = [(name, world) for name in sources for world in (1, N)]
+        for k in range(a.repeats):
+            for name, world in order if k % 2 == 0 else order[::-1]:
+                source, lw = sources[name]
+                runs.setdefault((name, world), []).append(figures(run_ranks(world, cfg, source, lw, a.threads)))
+    finally:
+        s3.terminate()
+        s3.wait()
+        shutil.rmtree(tmp, ignore_errors=True)
+    per_step = a.batch * sum(IMAGES.values())  # images a rank's stage-2 cycle takes
+    out = {"workers": N, "preset": a.preset, "batch_per_rank": a.batch, "threads_per_rank": a.threads,
+           "loader_workers": a.loader_workers, "steps": a.steps, "repeats": a.repeats, "examples": a.examples,
+           "stored_px": a.stored_px, "cores": os.cpu_count(), "loadavg_before": load,
+           "runs_wall_s": round(time.perf_counter() - t0, 1), "sources": {}}
+    print(f"stage 2 (all four tasks), {a.preset} preset, batch {a.batch} per rank, {a.threads} thread(s) a rank, "
+          f"{a.loader_workers} loader process(es) a streamed rank, cache off; {os.cpu_count()} cores, "
+          f"load average {load[0]} at the start")
+    print(f"{'source':>7} {'ranks':>5} {'step s':>7} {'img/s':>7} {'efficiency':>10} {'comm s/step':>11} {'data wait':>9}")
+    for name in sources:
+        med = {w: {k: float(np.median([r[k] for r in runs[(name, w)]])) for k in runs[(name, w)][0]} for w in (1, N)}
+        ips = {w: w * per_step / med[w]["step_s"] for w in (1, N)}
+        eff = ips[N] / (N * ips[1])
+        out["sources"][name] = {"efficiency": round(eff, 3), **{
+            f"ranks{w}": {"step_s": round(med[w]["step_s"], 3), "img_s": round(ips[w], 1),
+                          "comm_s_per_step": round(med[w]["comm_s"], 4),
+                          "data_wait_share": round(med[w]["data_wait_share"], 4)} for w in (1, N)}}
+        for w in (1, N):
+            print(f"{name:>7} {w:>5} {med[w]['step_s']:>7.2f} {ips[w]:>7.1f} {'' if w == 1 else f'{eff:.0%}':>10} "
+                  f"{med[w]['comm_s']:>11.3f} {med[w]['data_wait_share']:>9.1%}")
+    wait_max = max(v[f"ranks{w}"]["data_wait_share"] for v in out["sources"].values() for w in (1, N))
+    out["data_wait_share_max"] = wait_max
+    out["data_wait_target_met"] = wait_max <= 0.05
+    if os.cpu_count() < N * (a.threads + a.loader_workers):
+        print(f"note: {N} ranks x ({a.threads} thread(s) + {a.loader_workers} loader process(es)) on {os.cpu_count()} "
+              "cores: the ranks share the cores, so this measures data-parallel overhead (communication, "
+              "contention), not speed-up")
+        out["measures"] = "overhead (fewer cores than the ranks use)"
+    else:
+        out["measures"] = "speed-up"
+    print(f"data wait share, worst run: {wait_max:.1%} (target <= 5%: {'met' if wait_max <= 0.05 else 'NOT met'})")
+    print(json.dumps(out))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--preset", default="cpu")
-    ap.add_argument("--steps", type=int, default=8)
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--steps", type=int, default=None, help="measured steps a run (default: 8; 6 with --workers)")
+    ap.add_argument("--repeats", type=int, default=None, help="default: 3 (2 with --workers)")
+    ap.add_argument("--workers", type=int, default=1, help=">= 2: data-parallel scaling against 1 rank")
+    ap.add_argument("--batch", type=int, default=8, help="--workers: batch per rank")
+    ap.add_argument("--threads", type=int, default=1, help="--workers: torch threads per rank")
+    ap.add_argument("--loader-workers", type=int, default=1, help="--workers: loader processes per streamed rank")
+    ap.add_argument("--examples", type=int, default=256, help="--workers: examples per task")
+    ap.add_argument("--stored-px", type=int, default=224, help="--workers: side of the stored PNGs")
     a = ap.parse_args()
+    if a.workers > 1:
+        a.repeats, a.steps = a.repeats or 2, a.steps or 6
+        return scaling(a)
+    a.repeats, a.steps = a.repeats or 3, a.steps or 8
     cfg = make_config(a.preset)
     torch.set_num_threads(cfg.threads or torch.get_num_threads())
     data = synthetic.make_training_data(synthetic.make_objects(24, np.random.default_rng(0)), 256,
