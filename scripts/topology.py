@@ -7,7 +7,7 @@ processes, the demo's loop against them as a client, then everything stopped and
 | docker-compose.yml | here |
 |---|---|
 | postgres | a new database on the machine's PostgreSQL server (`--postgres`), dropped at the end |
-| redis | the machine's Redis (`--redis`), with this run's own queue (CURIOSITY_WORKER_QUEUE), its keys deleted at the end |
+| redis | the machine's Redis (`--redis`), this run's own queue (CURIOSITY_WORKER_QUEUE); the run's traces deleted at the end |
 | minio | `moto_server` (the moto[server] package): an S3 server on a free port |
 | createbucket | a new bucket, emptied and removed at the end |
 | migrate | `curiosity db upgrade`, once, before any API process or worker starts |
@@ -24,7 +24,15 @@ The loop (`run_loop`): two simulated robots, one over REST to `api` and one over
 /retrieve and /graspmap from both API processes, which must answer alike; more records, which
 both galleries take in (each embedded once, by one of them); then a third API process, started
 after all that, which must answer alike too, from the persisted gallery, having embedded nothing.
-The training job runs on one worker: a 2-rank job waits for data-parallel training (issue 14).
+The training job is data-parallel over both workers (`workers: 2`: rank 0 on one, rank 1 on the
+other, gloo on loopback).
+
+What a run leaves in Redis (`redis_leftovers`): keys named after the run (its queue, the queue's
+binding tables, its workers' pidbox queues), members of kombu's global binding tables that name
+the run, and entries of kombu's global `unacked` hash (and `unacked_index`) whose routing key is
+the run's queue: a consumer killed between delivery and ack leaves its message there, under no key
+of the queue's name. Workers stop cold (SIGQUIT, then SIGKILL of their session): a warm shutdown
+would wait for a training job to end.
 """
 
 from __future__ import annotations
@@ -66,7 +74,7 @@ ROBOT = {"grasps": 12, "pushes": 6, "pokes": 6, "views": 6}
 EVAL_OBJECTS = 4
 LATE = {"grasps": 3, "views": 2}  # sent after the index was built: what the galleries add
 TRAIN = {"preset": "cpu", "stage1_iters": 10, "stage2_cycles": 5, "batch_size": 8, "evaluate": False,
-         "name": "topology"}
+         "name": "topology", "workers": 2}  # two ranks: one on each worker
 
 
 def free_port() -> int:
@@ -125,14 +133,21 @@ class Process:
         return self.log_path.read_text(errors="replace")[-chars:] if self.log_path and self.log_path.exists() else ""
 
     def stop(self, grace: float = 20) -> None:
-        if not self.alive():
+        """SIGTERM (a worker: SIGQUIT, Celery's cold shutdown, which does not wait for a running
+        job), then SIGKILL of its session (the process and any child it left: loader processes)."""
+        if self.proc is None:
             return
-        self.proc.terminate()
+        if self.alive():
+            self.proc.send_signal(signal.SIGQUIT if self.service == "worker" else signal.SIGTERM)
+            try:
+                self.proc.wait(grace)
+            except subprocess.TimeoutExpired:
+                pass
         try:
-            self.proc.wait(grace)
-        except subprocess.TimeoutExpired:
-            os.killpg(self.proc.pid, signal.SIGKILL)  # its session: the process and any child it left
-            self.proc.wait()
+            os.killpg(self.proc.pid, signal.SIGKILL)
+        except (ProcessLookupError, PermissionError):  # the session is gone already
+            pass
+        self.proc.wait()
 
 
 @dataclass
@@ -163,6 +178,7 @@ class Topology:
         self.created: set[str] = set()  # what start() made and stop() must remove
         self.processes = self.plan()
         self.cleaned: dict[str, bool] = {}
+        self.redis_removed: dict[str, int] = {}
 
     # --- the plan -------------------------------------------------------------------------------
 
@@ -328,9 +344,9 @@ class Topology:
 
     def stop(self) -> None:
         """Every process ended (API processes and Flower first, then workers), then the bucket, the
-        database and the queue's keys removed; what was removed is in `cleaned`."""
+        database and what of the run is in Redis removed; what was removed is in `cleaned`."""
         for p in sorted(self.processes, key=lambda p: p.service == "worker"):
-            p.stop()
+            p.stop(grace=10 if p.service == "worker" else 20)
         if "bucket" in self.created:
             self.cleaned["bucket"] = self._remove_bucket()
         if self.s3 is not None and self.s3.poll() is None:
@@ -369,16 +385,52 @@ class Topology:
             print(f"topology: the database {self.database} was not dropped: {e}", file=sys.stderr)
             return False
 
+    def redis_leftovers(self) -> dict[str, list]:
+        """What of this run is in Redis: "keys" named after it (the queue and its priority lists,
+        its binding tables, the workers' pidbox queues: their node names carry the run id),
+        "bindings" (members of kombu's global binding tables naming the run, e.g. the workers'
+        pidbox queues in _kombu.binding.celery.pidbox) and "unacked" (delivery tags in kombu's
+        global `unacked` hash or `unacked_index` whose message was routed to the run's queue)."""
+        import json
+
+        r = self._redis()
+        keys = [k.decode() for k in r.scan_iter(match=f"*{self.run_id}*", count=1000)]
+        bindings = []
+        for table in r.scan_iter(match="_kombu.binding*", count=1000):
+            if table.decode() in keys or r.type(table) not in (b"set", b"zset"):
+                continue
+            members = r.smembers(table) if r.type(table) == b"set" else r.zrange(table, 0, -1)
+            bindings += [(table.decode(), m.decode()) for m in members if self.run_id.encode() in m]
+        unacked = []
+        for tag, value in r.hscan_iter("unacked", count=1000):
+            try:  # kombu: [message, exchange, routing key]
+                _message, exchange, routing_key = json.loads(value)
+            except (ValueError, TypeError):
+                continue
+            if self.queue in (routing_key, exchange):
+                unacked.append(tag.decode())
+        ours = set(unacked)
+        # an index entry outlives its hash entry when a consumer died between the two writes
+        indexed = {t.decode() for t, _ in r.zscan_iter("unacked_index", count=1000)}
+        unacked += sorted(t for t in indexed - ours if self.run_id in t)
+        return {"keys": keys, "bindings": bindings, "unacked": unacked}
+
     def _remove_queue(self) -> bool:
-        """The keys kombu made for this run's queue (the queue, its bindings, priority lists)."""
+        """Everything `redis_leftovers` finds, deleted; nothing of another run or user touched."""
         try:
             r = self._redis()
-            keys = list(r.scan_iter(match=f"*{self.queue}*", count=1000))
-            if keys:
-                r.delete(*keys)
+            found = self.redis_leftovers()
+            self.redis_removed = {k: len(v) for k, v in found.items()}  # what there was, for the record
+            if found["keys"]:
+                r.delete(*found["keys"])
+            for table, member in found["bindings"]:
+                r.srem(table, member) if r.type(table) == b"set" else r.zrem(table, member)
+            for tag in found["unacked"]:
+                r.hdel("unacked", tag)
+                r.zrem("unacked_index", tag)
             return True
         except Exception as e:  # noqa: BLE001
-            print(f"topology: the queue {self.queue}'s keys were not removed: {e}", file=sys.stderr)
+            print(f"topology: what the run left in Redis was not removed: {e}", file=sys.stderr)
             return False
 
     def leftovers(self) -> dict[str, bool]:
@@ -388,7 +440,7 @@ class Topology:
         with psycopg.connect(self.postgres, autocommit=True, connect_timeout=10) as conn:
             database = conn.execute("SELECT 1 FROM pg_database WHERE datname = %s", (self.database,)).fetchone()
         return {"database": database is not None,
-                "queue keys": bool(list(self._redis().scan_iter(match=f"*{self.queue}*", count=1000))),
+                "redis": any(self.redis_leftovers().values()),
                 "processes": any(p.alive() for p in self.processes) or (self.s3 is not None and self.s3.poll() is None)}
 
 
@@ -474,6 +526,25 @@ def _wait_job(c: httpx.Client, job_id: str, timeout: float = 900) -> dict:
     return job
 
 
+def _rank_workers(loop: Loop, c: httpx.Client, job: dict) -> dict[int, str]:
+    """Which topology process ran each rank of a data-parallel job (from its events: rank 0's
+    status event and "rank r joined" name the worker, host:pid:tag); LoopFailed unless each rank
+    ran on a worker of its own, once."""
+    import json
+
+    events = [json.loads(line[len("data: "):]) for line in call(c, "GET", f"/jobs/{job['id']}/events").text.splitlines()
+              if line.startswith("data: ")]
+    held = [(0, e["worker"]) for e in events if e.get("status") == "running" and "worker" in e]
+    held += [(int(e["message"].split()[1]), e["worker"]) for e in events
+             if str(e.get("message", "")).startswith("rank ") and e["message"].endswith(" joined")]
+    by_pid = {p.proc.pid: p.name for p in loop.topology.of("worker")}
+    ranks = {rank: by_pid.get(int(worker.split(":")[1]), worker) for rank, worker in held}
+    want = TRAIN["workers"]
+    check(job["config"]["workers"] == want and len(held) == want and sorted(ranks) == list(range(want))
+          and set(ranks.values()) == set(by_pid.values()), f"the ranks did not run one on each worker: {held}")
+    return ranks
+
+
 def _image_count(c: httpx.Client) -> int:
     n, cursor = 0, None
     while True:
@@ -539,12 +610,13 @@ def run_loop(topology: Topology, say=print) -> Loop:
             images = _image_count(ca)
         loop.figures["records"], loop.figures["images"] = stats, images
     with loop.client(a) as ca, loop.client(b) as cb:
-        with loop.step("train (cpu preset, a few steps) on one worker"):
+        with loop.step("train (cpu preset, a few steps), 2 ranks: one on each worker"):
             r = ca.post("/jobs/train", json=TRAIN)
             check(r.status_code == 202, f"POST /jobs/train: {r.status_code} {r.text}")
             job = _wait_job(cb, r.json()["job_id"])  # the job row is the same seen from either process
             model_id = job["model_id"]
             loop.figures["model"] = model_id
+            loop.figures["ranks"] = _rank_workers(loop, cb, job)
         with loop.step("promote on api-2, index, both API processes serve it"):
             r = cb.post(f"/models/{model_id}/promote")
             check(r.status_code == 200, f"promote: {r.status_code} {r.text}")
@@ -639,7 +711,8 @@ def main(argv=None) -> int:
         print(f"topology failed; logs in {root / 'logs'}", file=sys.stderr)
     finally:
         topology.stop()
-        print(f"stopped; removed: {topology.cleaned}; total {time.perf_counter() - started:.0f} s", flush=True)
+        print(f"stopped; removed: {topology.cleaned} (from Redis: {topology.redis_removed}); "
+              f"total {time.perf_counter() - started:.0f} s", flush=True)
     if ok and args.dir is None:
         shutil.rmtree(root, ignore_errors=True)
     return 0 if ok else 1
