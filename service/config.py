@@ -38,6 +38,8 @@ class Settings(BaseSettings):
     rank_address: str | None = Field(
         None, description="Address the other ranks of a data-parallel job reach this worker at (default: its host name)")
     rank_wait_s: float = Field(120.0, description="How long rank 0 waits for every rank of a data-parallel job to join")
+    train_threads: int = Field(
+        0, ge=0, le=256, description="Torch threads a training job (each rank of one) uses; 0: its preset's")
 
     model_refresh_s: float = Field(2.0, description="How often an API process checks which model is promoted")
     onnx_threads: int = Field(0, description="ONNX Runtime threads per session; 0: one per core")

@@ -3,7 +3,7 @@ processes on this machine (a fresh PostgreSQL database, Redis with this run's ow
 server with a fresh bucket, two API processes, two workers, Flower), runs the demo's loop against
 it as a client (its training job on two ranks, one on each worker) and removes everything after.
 The loop is marked `topology` (`pytest -m topology` runs it alone, `-m "not topology"` leaves it
-out); about three minutes on 2 cores. The Redis clean-up is also tested alone, in seconds."""
+out); about two minutes on 2 cores. The Redis clean-up is also tested alone, in seconds."""
 
 import os
 import subprocess
