@@ -240,7 +240,8 @@ def stream_training_data(session: Session, job_id: str, cfg: TrainConfig, blob_s
     validation split (one object in ten, at most VALIDATION_MAX records a kind) in memory.
     Records whose derived values cannot train are left out and noted in `skipped`."""
     skipped = [] if skipped is None else skipped
-    index, val = _Index(), _Builder(cfg, blob_store())
+    store = blob_store()
+    index, val = _Index(), _Builder(cfg, store)
     val_kinds: dict[str, int] = defaultdict(int)
     last = -1
     while True:
@@ -259,6 +260,9 @@ def stream_training_data(session: Session, job_id: str, cfg: TrainConfig, blob_s
                     add_or_skip(val, row, skipped)
             elif (reason := unusable(row)) is not None:
                 skipped.append({"id": row.id, "kind": row.kind, "reason": reason})
+            elif not all(store.exists(link.sha256) for link in row.images):
+                # a blob gone since ingest: skipped here, like the arrays path, not trained as grey later
+                skipped.append({"id": row.id, "kind": row.kind, "reason": "its images cannot be read"})
             else:
                 usable.append(row)
         index.add_page(usable)

@@ -127,7 +127,8 @@ with db.read() as s:
     else:
         data, _ = load_training_data(s, store(), job_id, cfg)
 train(data, cfg, loader_workers=1 if mode == "stream" else 0)
-peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss << 10
+# this process's own high-water mark: ru_maxrss would keep the parent's (pytest's) across exec
+peak = next(int(l.split()[1]) << 10 for l in open("/proc/self/status") if l.startswith("VmHWM:"))
 child = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss << 10
 print(json.dumps({"training": peak, "loader": child}))
 """
