@@ -8,6 +8,7 @@ Every image array is RGB uint8 (N, S, S, 3) with S = cfg.input_size.
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from dataclasses import dataclass, fields
 
 import cv2
@@ -20,7 +21,7 @@ from service import preprocess
 IMAGE_FIELDS = ("grasp_patches", "push_before", "push_after", "poke_images", "identity_images")
 
 
-class Examples:
+class Examples(ABC):
     """What a Sampler draws from: the labels as small arrays in memory (grasp_bins, grasp_success,
     push_actions, poke_targets, identity_groups; None where a task has no data) and the images by
     index (`images(name, idx)`, RGB uint8 (len(idx), S, S, 3), name one of IMAGE_FIELDS or
@@ -31,12 +32,13 @@ class Examples:
     grasp_bins = grasp_success = push_actions = poke_targets = identity_groups = None
     ae_images = None
 
+    @abstractmethod
     def n(self, name: str) -> int:
         """How many images `name` holds."""
-        raise NotImplementedError
 
+    @abstractmethod
     def images(self, name: str, idx: np.ndarray) -> np.ndarray:
-        raise NotImplementedError
+        """The images of `name` at `idx`."""
 
     def ae_parts(self) -> list[tuple[str, int]]:
         """The auto-encoder's pool as (field, size) parts: ae_images when given, else every image."""
