@@ -30,7 +30,6 @@ import argparse
 import json
 import os
 import shutil
-import subprocess
 import tempfile
 import time
 from datetime import timedelta
@@ -222,24 +221,12 @@ def figures(ranks: list[list[tuple]]) -> dict:
 
 
 def start_s3(blobs: dict[str, bytes]):
-    """moto_server on a free loopback port (as tests/conftest.py's s3_endpoint), a bucket holding
+    """moto_server on a free loopback port (cli.local.start_s3_server, as the tests start it), a bucket holding
     the blobs; (process, bucket, endpoint)."""
-    import httpx
-
     from service.storage.blobs import S3BlobStore
-    from cli.local import free_port
+    from cli.local import start_s3_server
 
-    exe = shutil.which("moto_server") or str(Path(__import__("sys").executable).parent / "moto_server")
-    port = free_port()
-    proc = subprocess.Popen([exe, "-H", "127.0.0.1", "-p", str(port)], stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)
-    url = f"http://127.0.0.1:{port}"
-    for _ in range(300):
-        try:
-            httpx.get(url, timeout=1)
-            break
-        except httpx.HTTPError:
-            time.sleep(0.1)
+    proc, url = start_s3_server()
     os.environ.update({"AWS_ACCESS_KEY_ID": "bench", "AWS_SECRET_ACCESS_KEY": "bench", "AWS_DEFAULT_REGION": "us-east-1"})
     store = S3BlobStore("bench", "blobs", endpoint_url=url)
     store.client.create_bucket(Bucket="bench")

@@ -19,6 +19,24 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def start_s3_server() -> tuple[subprocess.Popen, str]:
+    """moto's S3-compatible server as a process on a free loopback port, once it answers: (process, url)."""
+    import shutil
+
+    exe = shutil.which("moto_server") or str(Path(sys.executable).parent / "moto_server")
+    port = free_port()
+    proc = subprocess.Popen([exe, "-H", "127.0.0.1", "-p", str(port)], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    url = f"http://127.0.0.1:{port}"
+    for _ in range(300):
+        try:
+            httpx.get(url, timeout=1)
+            break
+        except httpx.HTTPError:
+            time.sleep(0.1)
+    return proc, url
+
+
 @dataclass
 class LocalService:
     """A `curiosity serve` child process with the settings in `env` (CURIOSITY_ variables), its

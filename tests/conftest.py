@@ -5,14 +5,13 @@ import os
 import shutil
 import subprocess
 import sys
-import time
 import uuid
 
-import httpx
 import psycopg
 import pytest
 
-from tests.support import NO_WORKER, Server, free_port
+from cli.local import start_s3_server
+from tests.support import NO_WORKER, Server
 
 PG_ADMIN_URL = os.environ.get("CURIOSITY_TEST_POSTGRES_URL", "postgresql://postgres@127.0.0.1:5432/test")
 S3_ENV = {"AWS_ACCESS_KEY_ID": "test", "AWS_SECRET_ACCESS_KEY": "test", "AWS_DEFAULT_REGION": "us-east-1"}
@@ -24,16 +23,7 @@ def s3_endpoint(tmp_path_factory):
     exe = shutil.which("moto_server")
     if exe is None:
         pytest.fail("moto_server is not installed (pip install 'moto[server]')")
-    port = free_port()
-    proc = subprocess.Popen([exe, "-H", "127.0.0.1", "-p", str(port)], stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)
-    url = f"http://127.0.0.1:{port}"
-    for _ in range(200):
-        try:
-            httpx.get(url, timeout=1)
-            break
-        except httpx.HTTPError:
-            time.sleep(0.1)
+    proc, url = start_s3_server()
     os.environ.update(S3_ENV)
     yield url
     proc.terminate()
