@@ -307,11 +307,12 @@ def main() -> None:
                       **({"heads": r["heads"]} if "heads" in r else {})} for name, r in results.items()}
     summary["config"] = {k: getattr(cfg0, k) for k in ("preset", "stage1_iters", "stage2_cycles", "batch_size", "lr", "width")}
     summary["comparisons"] = {n: compare(r, results["random_init"]) for n, r in results.items() if n != "random_init"}
-    for other in ("identity", "autoencoder"):  # the paper's ordering: all tasks above both
-        if "all" in results and other in results:
-            c = compare(results["all"], results[other])
-            summary["comparisons"][f"all_vs_{other}"] = c
-            print(f"all vs {other}: " + "  ".join(
+    pairs = [(a, b) for a in results if a.startswith("all") for b in ("identity", "autoencoder", "all")
+             if b in results and a != b]  # the paper's ordering: all tasks above identity only and the AE
+    for one, other in pairs:
+        c = compare(results[one], results[other])
+        summary["comparisons"][f"{one}_vs_{other}"] = c
+        print(f"{one} vs {other}: " + "  ".join(
                 f"{lv} {m} {c[lv][m]['diff']:+.3f} [{c[lv][m]['low']:+.3f}, {c[lv][m]['high']:+.3f}] {c[lv][m]['verdict']}"
                 for lv, m in (("instance", "recall@1"), ("instance", "mAP"), ("category", "mAP"))))
     print(json.dumps(summary, default=float))
