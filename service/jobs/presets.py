@@ -145,8 +145,9 @@ PRESETS: dict[str, TrainConfig] = {
         threads=2,
     ),
 }
-# the figures' recipe: the cpu preset with 4x its steps (issue 10 asks <= 60 min a variant; by the
-# cpu preset's step times ~20-25 min for all tasks on a free 2-core machine; not yet measured)
+# the figures' recipe: the cpu preset with 4x its steps (issue 10 asks <= 60 min a variant): identity
+# only trains in 316-330 s on 2 cores; all tasks ~20-25 min by the cpu preset's step times (never
+# timed alone: its runs shared the cores; docs/benchmarks.md)
 PRESETS["study"] = PRESETS["cpu"].replace(preset="study", stage1_iters=1000, stage2_cycles=500, checkpoint_every=250)
 
 
