@@ -20,10 +20,13 @@ def free_port() -> int:
 
 
 def start_s3_server() -> tuple[subprocess.Popen, str]:
-    """moto's S3-compatible server as a process on a free loopback port, once it answers: (process, url)."""
+    """moto's S3-compatible server as a process on a free loopback port, once it answers: (process, url).
+    FileNotFoundError when moto_server is neither on PATH nor beside this Python."""
     import shutil
 
     exe = shutil.which("moto_server") or str(Path(sys.executable).parent / "moto_server")
+    if not Path(exe).exists():
+        raise FileNotFoundError("moto_server is not installed (pip install 'moto[server]')")
     port = free_port()
     proc = subprocess.Popen([exe, "-H", "127.0.0.1", "-p", str(port)], stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)

@@ -2,7 +2,6 @@
 each made fresh with a unique name and removed after."""
 
 import os
-import shutil
 import subprocess
 import sys
 import uuid
@@ -20,10 +19,10 @@ S3_ENV = {"AWS_ACCESS_KEY_ID": "test", "AWS_SECRET_ACCESS_KEY": "test", "AWS_DEF
 @pytest.fixture(scope="session")
 def s3_endpoint(tmp_path_factory):
     """moto's S3-compatible server as a real process on a loopback port."""
-    exe = shutil.which("moto_server")
-    if exe is None:
-        pytest.fail("moto_server is not installed (pip install 'moto[server]')")
-    proc, url = start_s3_server()
+    try:
+        proc, url = start_s3_server()
+    except FileNotFoundError as e:
+        pytest.fail(str(e))
     os.environ.update(S3_ENV)
     yield url
     proc.terminate()

@@ -32,7 +32,7 @@ from service.jobs.presets import TrainConfig
 from service.storage.blobs import BlobStore
 from service.storage.tables import Interaction, JobRecord
 from workers.data import EvalData, Examples, TrainingData
-from workers.usable import add_or_skip, unusable
+from workers.usable import UNREADABLE, add_or_skip, unusable
 
 log = logging.getLogger("curiosity.worker")
 VALIDATION_SHARE = 10  # one object in ten is held out of training for the heads' validation metrics
@@ -262,7 +262,7 @@ def stream_training_data(session: Session, job_id: str, cfg: TrainConfig, blob_s
                 skipped.append({"id": row.id, "kind": row.kind, "reason": reason})
             elif not all(store.exists(link.sha256) for link in row.images):
                 # a blob gone since ingest: skipped here, like the arrays path, not trained as grey later
-                skipped.append({"id": row.id, "kind": row.kind, "reason": "its images cannot be read"})
+                skipped.append({"id": row.id, "kind": row.kind, "reason": UNREADABLE})
             else:
                 usable.append(row)
         index.add_page(usable)

@@ -7,6 +7,7 @@ import math
 
 from service.interactions.schema import METRES_MAX, PIXELS_MAX, POKE_LINE_MAX
 
+UNREADABLE = "its images cannot be read"  # the reason a record whose image blobs are gone is skipped
 IMAGES = {"grasp": 1, "poke": 1, "push": 2, "views": 2}  # fewest image links a record of each kind has
 RANGES = {
     "grasp": {"u": (0, PIXELS_MAX), "v": (0, PIXELS_MAX), "angle_bin": (0, 17)},  # the fields training reads
@@ -48,5 +49,5 @@ def add_or_skip(builder, row, skipped: list) -> None:
                 del values[sizes.get(name, 0):]
             builder.groups = groups
             unreadable = isinstance(e, (KeyError, OSError))
-            reason = "its images cannot be read" if unreadable else f"it cannot be used ({type(e).__name__})"
+            reason = UNREADABLE if unreadable else f"it cannot be used ({type(e).__name__})"
     skipped.append({"id": row.id, "kind": row.kind, "reason": reason})
