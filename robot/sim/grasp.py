@@ -44,9 +44,11 @@ def object_centre(world: World, obj: Placed) -> np.ndarray:
 
 
 def grasp(world: World, spec: ObjectSpec, rng: np.random.Generator, theta_deg: float | None = None,
-          offset_std: float = 0.015, theta_std_around_narrowest: float | None = None, render: bool = True,
+          offset_std: float = 0.025, theta_std_around_narrowest: float | None = None, render: bool = True,
           lift_speed: float = 0.3, choose_theta: Callable[[np.ndarray], float] | None = None) -> GraspResult:
-    """One grasp episode. Default: theta uniform, grasp point near the object's centre.
+    """One grasp episode. Default: theta uniform, grasp point within a few centimetres of the
+    object's centre (sd `offset_std` per axis, cut at 2.5 sd), as a robot aims at a detected blob:
+    off-centre points that close on a chord or on nothing fail, which the grasp image shows.
 
     `theta_std_around_narrowest`: aim theta at the object's narrowest direction (with this spread in
     degrees) instead, as a robot does when it wants the object in hand, which needs no grasp image

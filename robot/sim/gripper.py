@@ -2,7 +2,8 @@
 
 No arm: an arm with IK costs about three times the simulation time and adds nothing to the data.
 The jaws close along the palm's local x axis, so a gripper with yaw theta closes along
-(cos theta, sin theta) in the robot frame. The jaw opens to 8 cm.
+(cos theta, sin theta) in the robot frame. The jaw opens to 6 cm: narrower than many objects are
+long, so that the angle decides whether they fit (robot/README.md, "Objects").
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import pybullet as p
 
 PALM_HALF = (0.065, 0.016, 0.012)
 FINGER_HALF = (0.006, 0.011, 0.03)  # thickness (closing axis), width, half length
-MAX_OPENING = 0.08
+MAX_OPENING = 0.06
 FINGER_REACH = PALM_HALF[2] + 2 * FINGER_HALF[2]  # palm centre to fingertip
 PARK = (0.0, 0.8, 0.6)  # out of every camera's view
 

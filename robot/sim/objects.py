@@ -2,13 +2,13 @@
 
 Two sources:
 - pybullet_data's `random_urdfs` (ids `urdf-000` .. `urdf-999`, category `random_urdf`): irregular
-  multi-part shapes sized for an 8 cm jaw; they have no categories, only instances.
+  multi-part shapes sized for a jaw of a few centimetres; they have no categories, only instances.
 - procedural families (ids `<family>-000` .. `<family>-199`): boxes, bars (elongated boxes),
   cylinders, spheres, L and T shapes and mugs, built from primitives; the family is the category.
 
 Everything about an object (shape, size, material, look, split) is a pure function of its id, so
 every process and every run agrees on it. The look follows the material (robot.sim.looks), so what
-a poke feels is visible; sizes are drawn so that many objects fit the 8 cm jaw only across their
+a poke feels is visible; sizes are drawn so that many objects fit the 6 cm jaw only across their
 narrow side (a grasp's angle matters) and some not at all (a robot's first attempts mostly fail).
 
 The split is fixed by the id alone: an object is held out for evaluation when the first 8 hex digits
@@ -87,7 +87,7 @@ def _make_family(family: str, rng: np.random.Generator) -> tuple[Part, ...]:
     u = rng.uniform
     if family == "box":  # often wider than the jaw one way: the angle decides
         return (Part("box", (u(0.02, 0.06), u(0.012, 0.032), u(0.015, 0.03))),)
-    if family == "bar":  # longer than the 8 cm jaw opens, narrower than it
+    if family == "bar":  # longer than the 6 cm jaw opens, mostly narrower than it
         return (Part("box", (u(0.05, 0.08), u(0.012, 0.03), u(0.012, 0.025))),)
     if family == "cylinder":  # round: the radius decides, not the angle
         return (Part("cylinder", (u(0.018, 0.055), u(0.04, 0.10))),)

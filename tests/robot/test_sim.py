@@ -42,8 +42,16 @@ def _success_rates(world, family, n, seed0=0):
 
 
 def test_grasp_success_depends_on_angle_for_elongated_boxes(world):
-    near, far = _success_rates(world, "bar", 12)
-    assert near >= 0.8 and far <= 0.25, (near, far)
+    near, far = _success_rates(world, "bar", 12)  # near ones can still fail: the point is off-centre
+    assert near - far >= 0.4 and far <= 0.25, (near, far)
+
+
+def test_most_random_grasps_fail_as_a_robots_first_attempts_do(world):
+    pool = objects.train_objects()
+    rng = np.random.default_rng(11)
+    ok = [grasp(world, objects.get_object(pool[int(rng.integers(len(pool)))]), np.random.default_rng([11, k]),
+                render=False).success for k in range(80)]
+    assert 0.2 <= np.mean(ok) <= 0.55, np.mean(ok)
 
 
 def test_grasp_success_depends_on_angle_for_random_urdfs(world):
