@@ -116,7 +116,7 @@ def main() -> None:
             model = HistGradientBoostingClassifier(max_iter=200, learning_rate=0.05, random_state=rep)
             p = model.fit(X[train], y[train]).predict_proba(X[test])[:, 1]
             aucs.append(roc_auc_score(y[test], p))
-            bals.append(balanced_accuracy_score(y[test], p > 0.5))
+            bals.append(balanced_accuracy_score(y[test], p > y[train].mean()))  # as the head is scored
         return {"features": which, "train_grasps": int(min(n_train, (~test).sum())),
                 "auc": float(np.mean(aucs)), "auc_sd": float(np.std(aucs)),
                 "balanced_accuracy": float(np.mean(bals)), "balanced_accuracy_sd": float(np.std(bals))}

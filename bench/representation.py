@@ -95,7 +95,7 @@ def collect(counts: dict[str, int], seed: int, workers: int, cache: Path | None)
     return rows, blobs
 
 
-def grasp_trial(model, cfg: TrainConfig, object_ids, seed: int = 0) -> dict:
+def grasp_trial(model, cfg: TrainConfig, object_ids, seed: int = 0, prior: float = 0.5) -> dict:
     """The same episode twice per object (same pose, same grasp point): once at a random angle,
     once at the angle the grasp head likes best. Success rates of each, and the head's balanced
     accuracy and AUC on the random-angle episodes (labelled by the physics, on these objects)."""
@@ -127,7 +127,7 @@ def grasp_trial(model, cfg: TrainConfig, object_ids, seed: int = 0) -> dict:
     finally:
         world.close()
     r, c = float(np.mean(random_ok)), float(np.mean(chosen_ok))
-    m = grasp_metrics(np.array(p_executed), np.array(random_ok))
+    m = grasp_metrics(np.array(p_executed), np.array(random_ok), prior)
     return {"objects": len(random_ok), "random_angle_success": r, "head_angle_success": c,
             "ratio": c / r if r else float("inf"), "balanced_accuracy": m["grasp_balanced_accuracy"], "auc": m["grasp_auc"]}
 
@@ -177,9 +177,10 @@ def grasp_sets(n: int, seed: int, workers: int, cache: Path | None) -> dict[str,
     return sets
 
 
-def score_grasp_sets(model, cfg: TrainConfig, sets: dict[str, dict], boot: int = 500) -> dict:
+def score_grasp_sets(model, cfg: TrainConfig, sets: dict[str, dict], prior: float = 0.5, boot: int = 500) -> dict:
     """The grasp head's AUC and balanced accuracy on each grasp set, with 95% intervals resampling
-    objects (grasps of one object are not independent)."""
+    objects (grasps of one object are not independent). `prior`: balanced accuracy's threshold
+    (workers.evaluate.grasp_metrics)."""
     from workers.evaluate import grasp_metrics, grasp_probabilities
 
     out = {}
@@ -187,12 +188,12 @@ def score_grasp_sets(model, cfg: TrainConfig, sets: dict[str, dict], boot: int =
         h, w = g["images"].shape[1:3]
         patches = np.stack([preprocess.crop_patch(im, w / 2, h / 2, cfg.grasp_patch_px, cfg.input_size) for im in g["images"]])
         p = grasp_probabilities(model, patches)[np.arange(len(patches)), g["bins"]]
-        m = grasp_metrics(p, g["success"])
+        m = grasp_metrics(p, g["success"], prior)
         groups = [np.flatnonzero(g["objects"] == o) for o in np.unique(g["objects"])]
         rng, draws = np.random.default_rng(0), []
         for _ in range(boot):
             idx = np.concatenate([groups[j] for j in rng.integers(0, len(groups), len(groups))])
-            d = grasp_metrics(p[idx], g["success"][idx])
+            d = grasp_metrics(p[idx], g["success"][idx], prior)
             draws.append((d["grasp_auc"], d["grasp_balanced_accuracy"]))
         lo, hi = np.nanpercentile(np.array(draws, float), [2.5, 97.5], axis=0)  # a one-class draw: no AUC
         out.update({f"{split}_grasp_auc": m["grasp_auc"], f"{split}_grasp_auc_low": float(lo[0]),
@@ -263,17 +264,18 @@ def main() -> None:
             r = evaluate_features(embed(res.model, ev.images), ev)
             r["validation"] = validation_retrieval(res.model, validation)
             r["heads"] = head_metrics(res.model, validation, res.stats)
+            prior = res.stats.get("grasp_success_rate", 0.5)
             if a.grasp_trials and "grasp" in cfg.tasks:
                 from robot.sim.objects import eval_objects, train_objects
                 from workers.dataset import is_validation
 
                 val_objects = [o for o in train_objects() if is_validation(o)][: a.grasp_trials]
-                r["heads"].update({f"val_trial_{k}": v for k, v in grasp_trial(res.model, cfg, val_objects, seed).items()})
+                r["heads"].update({f"val_trial_{k}": v for k, v in grasp_trial(res.model, cfg, val_objects, seed, prior).items()})
                 r["heads"].update({f"heldout_trial_{k}": v for k, v in
-                                   grasp_trial(res.model, cfg, eval_objects()[: a.grasp_trials], seed).items()})
+                                   grasp_trial(res.model, cfg, eval_objects()[: a.grasp_trials], seed, prior).items()})
             if a.grasp_set and "grasp" in cfg.tasks:
                 sets = grasp_sets(a.grasp_set, a.data_seed + 99, a.workers, a.cache)
-                r["heads"].update(score_grasp_sets(res.model, cfg, sets))
+                r["heads"].update(score_grasp_sets(res.model, cfg, sets, prior))
             r["train_s"] = train_s
             runs.setdefault(variant, []).append(r)
             heads = {k: round(v, 3) for k, v in r["heads"].items() if isinstance(v, float)}

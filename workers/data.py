@@ -133,9 +133,13 @@ class EvalData:
     query_view: int = 0
 
 
-def target_stats(data: TrainingData) -> dict[str, list[float]]:
-    """Per-dimension mean/std of push and poke targets (std 1 where constant): stored with the model."""
+def target_stats(data: TrainingData) -> dict:
+    """Per-dimension mean/std of push and poke targets (std 1 where constant), and the training
+    grasps' success rate (the grasp head's decision threshold, workers.evaluate.grasp_metrics):
+    stored with the model."""
     stats = {}
+    if data.grasp_success is not None and len(data.grasp_success):
+        stats["grasp_success_rate"] = float(np.mean(data.grasp_success))
     for name, arr in (("push", data.push_actions), ("poke", data.poke_targets)):
         if arr is not None and len(arr):
             std = arr.std(0)

@@ -228,7 +228,12 @@ def grasp_probabilities(model: CuriousNet, patches: np.ndarray, batch: int = 64)
                            .numpy() for i in range(0, len(patches), batch)])
 
 
-def grasp_metrics(p_executed: np.ndarray, success: np.ndarray) -> dict:
+def grasp_metrics(p_executed: np.ndarray, success: np.ndarray, prior: float = 0.5) -> dict:
+    """Accuracy says "success" where p > 0.5 (what maximises it, against the majority class);
+    balanced accuracy where p > `prior`, the training grasps' success rate: for a head that
+    estimates P(success), that is the rule that maximises balanced accuracy (both classes weighed
+    alike is the same as a 50% prior), and with most grasps failing 0.5 would call almost none a
+    success. AUC needs no threshold."""
     y = success.astype(bool)
     pred = p_executed > 0.5
     out = {"grasp_accuracy": float((pred == y).mean()), "grasp_majority_baseline": float(max(y.mean(), 1 - y.mean())),
@@ -236,7 +241,8 @@ def grasp_metrics(p_executed: np.ndarray, success: np.ndarray) -> dict:
     if y.all() or not y.any():
         out["grasp_balanced_accuracy"] = out["grasp_auc"] = None
         return out
-    out["grasp_balanced_accuracy"] = float((pred[y].mean() + (~pred[~y]).mean()) / 2)
+    called = p_executed > prior
+    out["grasp_balanced_accuracy"] = float((called[y].mean() + (~called[~y]).mean()) / 2)
     out["grasp_auc"] = float(roc_auc_score(y, p_executed))
     return out
 
@@ -247,7 +253,8 @@ def head_metrics(model: CuriousNet, tasks: TrainingData, stats: dict, batch: int
     out = {}
     if tasks.grasp_patches is not None and len(tasks.grasp_patches):
         p = grasp_probabilities(model, tasks.grasp_patches, batch)
-        out.update(grasp_metrics(p[np.arange(len(p)), tasks.grasp_bins], tasks.grasp_success))
+        out.update(grasp_metrics(p[np.arange(len(p)), tasks.grasp_bins], tasks.grasp_success,
+                                 stats.get("grasp_success_rate", 0.5)))  # older models: 0.5
     for name, imgs, imgs2, target in (("push", tasks.push_before, tasks.push_after, tasks.push_actions),
                                       ("poke", tasks.poke_images, None, tasks.poke_targets)):
         if imgs is None or not len(imgs) or f"{name}_mean" not in stats:

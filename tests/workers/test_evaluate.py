@@ -107,6 +107,15 @@ def test_grasp_metrics_balanced_accuracy_and_auc():
     assert evaluate.grasp_metrics(p, np.ones(8))["grasp_auc"] is None  # one class: no AUC
 
 
+def test_balanced_accuracy_calls_success_above_the_training_success_rate(tiny_data):
+    y = np.array([1, 1, 0, 0, 0, 0, 0, 0])
+    p = np.array([0.9, 0.4, 0.6, 0.1, 0.2, 0.3, 0.1, 0.2])
+    m = evaluate.grasp_metrics(p, y, prior=0.25)  # 0.4 is a success now, and so are 0.6 and 0.3
+    assert m["grasp_balanced_accuracy"] == pytest.approx((2 / 2 + 4 / 6) / 2)
+    assert m["grasp_accuracy"] == 0.75  # plain accuracy keeps 0.5, what maximises it
+    assert target_stats(tiny_data)["grasp_success_rate"] == pytest.approx(tiny_data.grasp_success.mean())
+
+
 def test_thumbnail_ignores_brightness_offsets():
     img = np.random.default_rng(0).integers(0, 200, (1, 16, 16, 3)).astype(np.uint8)
     t = evaluate.thumbnail(np.concatenate([img, img + 40]))
