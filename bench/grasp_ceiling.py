@@ -1,6 +1,6 @@
 """How predictable is a grasp's outcome in the simulated world at all? An upper bound for the grasp head.
 
-    python bench/grasp_ceiling.py [--grasps 2000] [--workers 2]
+    python bench/grasp_ceiling.py [--grasps 2000] [--angle-objects 96] [--workers 2]
 
 Runs random-angle grasp episodes on training objects (the robot's own distribution, no images) and
 records what a perfect perception would know: the footprint's width along the jaws' closing
@@ -9,7 +9,14 @@ lies from the footprint's centre, the object's mass, category and material. A gr
 classifier on those features, trained on some objects' grasps and tested on other objects'
 grasps, is the best a grasp head could hope for with that many grasps: the head has to see all of
 this in a 107-pixel patch. Rows: growing training sets (the demo has 534 training grasps), and
-feature subsets (angle alone, category alone). The last line is one JSON object of the figures.
+feature subsets (angle alone, category alone).
+
+What choosing the angle can buy (`--angle-objects`, held-out objects): each object's episode run at
+12 angles 15 degrees apart with the same pose and grasp point; a random angle succeeds as often as
+the mean over the 12, the footprint's narrowest direction as a geometric oracle does, and "the
+best of the 12" is the ceiling of any angle chooser at that point (a little flattered: one outcome
+per angle). The issue's best-angle target (1.5x a random angle) is read against these.
+The last line is one JSON object of the figures.
 """
 
 from __future__ import annotations
@@ -71,6 +78,22 @@ def _episode(args):
     return episode(*args)
 
 
+ANGLES = 12
+
+
+def angles_episode(args: tuple[int, str, int]) -> tuple[str, list[bool], bool]:
+    """One held-out object's episode at ANGLES angles and at its narrowest direction, same pose and point."""
+    from robot.sim.grasp import grasp
+    from robot.sim.objects import get_object
+
+    i, object_id, seed = args
+    spec = get_object(object_id)
+    at = [grasp(_world, spec, np.random.default_rng([seed, 2, i]), theta_deg=180.0 * k / ANGLES, render=False).success
+          for k in range(ANGLES)]
+    narrow = grasp(_world, spec, np.random.default_rng([seed, 2, i]), theta_std_around_narrowest=0.0, render=False)
+    return object_id, at, bool(narrow.success)
+
+
 def features(rows: list[dict], which: str) -> np.ndarray:
     cats = sorted({r["category"] for r in rows})
     mats = sorted({r["material"] for r in rows})
@@ -95,11 +118,16 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--repeats", type=int, default=5, help="random object splits per row")
+    ap.add_argument("--angle-objects", type=int, default=96, help="held-out objects for the angle-choice ceiling")
     a = ap.parse_args()
 
     t0 = time.perf_counter()
+    from robot.sim.objects import eval_objects
+
     with mp.get_context("spawn").Pool(a.workers, initializer=_init) as pool:
         rows = pool.map(_episode, [(i, a.seed) for i in range(a.grasps)], chunksize=8)
+        held = list(eval_objects())[: a.angle_objects]
+        angled = pool.map(angles_episode, [(i, o, a.seed) for i, o in enumerate(held)], chunksize=2)
     y = np.array([r["success"] for r in rows])
     objects = sorted({r["object"] for r in rows})
     obj_of = np.array([objects.index(r["object"]) for r in rows])
@@ -130,7 +158,15 @@ def main() -> None:
         print(f"{r['features']:36} {r['train_grasps']:>12} {r['auc']:>7.3f} ±{r['auc_sd']:.3f} "
               f"{r['balanced_accuracy']:>7.3f} ±{r['balanced_accuracy_sd']:.3f}")
     print("(test: grasps on a quarter of the objects, never trained on; ± is the sd over object splits)")
-    print(json.dumps({"grasps": len(rows), "objects": len(objects), "success_rate": float(y.mean()), "rows": table}))
+
+    at = np.array([r[1] for r in angled], float)
+    choice = {"objects": len(angled), "random_angle": float(at.mean()),
+              "narrowest": float(np.mean([r[2] for r in angled])), f"best_of_{ANGLES}": float(at.max(1).mean())}
+    print(f"\nthe same episode at {ANGLES} angles on {len(angled)} held-out objects: success rate (x a random angle)")
+    for k in ("random_angle", "narrowest", f"best_of_{ANGLES}"):
+        print(f"  {k:16} {choice[k]:.3f} ({choice[k] / choice['random_angle']:.2f}x)")
+    print(json.dumps({"grasps": len(rows), "objects": len(objects), "success_rate": float(y.mean()), "rows": table,
+                      "angle_choice": choice}))
 
 
 if __name__ == "__main__":
