@@ -121,17 +121,18 @@ def main() -> None:
     ap.add_argument("--angle-objects", type=int, default=96, help="held-out objects for the angle-choice ceiling")
     a = ap.parse_args()
 
-    t0 = time.perf_counter()
     from robot.sim.objects import eval_objects
 
+    t0 = time.perf_counter()
     with mp.get_context("spawn").Pool(a.workers, initializer=_init) as pool:
         rows = pool.map(_episode, [(i, a.seed) for i in range(a.grasps)], chunksize=8)
+        rows_s = time.perf_counter() - t0
         held = list(eval_objects())[: a.angle_objects]
         angled = pool.map(angles_episode, [(i, o, a.seed) for i, o in enumerate(held)], chunksize=2)
     y = np.array([r["success"] for r in rows])
     objects = sorted({r["object"] for r in rows})
     obj_of = np.array([objects.index(r["object"]) for r in rows])
-    print(f"{len(rows)} grasps on {len(objects)} objects in {time.perf_counter() - t0:.0f} s; "
+    print(f"{len(rows)} grasps on {len(objects)} objects in {rows_s:.0f} s; "
           f"{y.mean():.0%} succeed", flush=True)
 
     def score(which: str, n_train: int) -> dict:

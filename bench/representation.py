@@ -225,7 +225,7 @@ def main() -> None:
 
     from workers.dataset import eval_data, training_data
     from workers.evaluate import (average_methods, compare, evaluate_baselines, evaluate_features, embed,
-                                  head_metrics, validation_retrieval)
+                                  grasp_prior, head_metrics, validation_retrieval)
     from workers.train import load_model, train
 
     overrides = {k: json.loads(v) for k, v in (s.split("=", 1) for s in a.set)}
@@ -264,7 +264,7 @@ def main() -> None:
             r = evaluate_features(embed(res.model, ev.images), ev)
             r["validation"] = validation_retrieval(res.model, validation)
             r["heads"] = head_metrics(res.model, validation, res.stats)
-            prior = res.stats.get("grasp_success_rate", 0.5)
+            prior = grasp_prior(res.stats)
             if a.grasp_trials and "grasp" in cfg.tasks:
                 from robot.sim.objects import eval_objects, train_objects
                 from workers.dataset import is_validation

@@ -228,6 +228,12 @@ def grasp_probabilities(model: CuriousNet, patches: np.ndarray, batch: int = 64)
                            .numpy() for i in range(0, len(patches), batch)])
 
 
+def grasp_prior(stats: dict) -> float:
+    """The training grasps' success rate stored with a model (workers.data.target_stats); 0.5 for
+    models stored before it was."""
+    return float(stats.get("grasp_success_rate", 0.5))
+
+
 def grasp_metrics(p_executed: np.ndarray, success: np.ndarray, prior: float = 0.5) -> dict:
     """Accuracy says "success" where p > 0.5 (what maximises it, against the majority class);
     balanced accuracy where p > `prior`, the training grasps' success rate: for a head that
@@ -253,8 +259,7 @@ def head_metrics(model: CuriousNet, tasks: TrainingData, stats: dict, batch: int
     out = {}
     if tasks.grasp_patches is not None and len(tasks.grasp_patches):
         p = grasp_probabilities(model, tasks.grasp_patches, batch)
-        out.update(grasp_metrics(p[np.arange(len(p)), tasks.grasp_bins], tasks.grasp_success,
-                                 stats.get("grasp_success_rate", 0.5)))  # older models: 0.5
+        out.update(grasp_metrics(p[np.arange(len(p)), tasks.grasp_bins], tasks.grasp_success, grasp_prior(stats)))
     for name, imgs, imgs2, target in (("push", tasks.push_before, tasks.push_after, tasks.push_actions),
                                       ("poke", tasks.poke_images, None, tasks.poke_targets)):
         if imgs is None or not len(imgs) or f"{name}_mean" not in stats:
