@@ -44,7 +44,8 @@ def create_app(settings: Settings | None = None, db: Database | None = None, blo
     # outermost last: timing and headers see every answer; a key is checked before any body is read
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)
     app.add_middleware(BodyTimeout, timeout_s=settings.body_timeout_s)
-    app.add_middleware(AuthFirst, db=app.state.db, admin_key=settings.admin_key)
+    app.add_middleware(AuthFirst, db=app.state.db, admin_key=settings.admin_key,
+                       max_bytes=settings.max_body_bytes, timeout_s=settings.body_timeout_s)
     app.add_middleware(SecurityHeaders)
     app.add_middleware(RequestTimer, access_log=settings.access_log)
     return app

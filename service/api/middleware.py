@@ -24,13 +24,41 @@ def _has_body(headers: dict) -> bool:
     return b"transfer-encoding" in headers or (length is not None and length != b"0")
 
 
-class AuthFirst:
-    """An unauthenticated request with a body is answered 401 before one byte of its body is read
-    (FastAPI reads and parses a route's body before its dependencies run). The principal found is
-    kept in the request's state, so the route's scope check does not look the key up again."""
+async def _drain(headers: dict, receive: Receive, max_bytes: int, timeout_s: float) -> None:
+    """Read and drop a request's body, as far as the bounds on any body allow, before an early answer
+    (401, 503): a server that closes a socket with request bytes unread sends a TCP reset, which
+    can destroy the answer in the client's buffers before it is read (HTTP servers' "lingering
+    close"). A client that sent `Expect: 100-continue` has sent no body yet."""
+    declared = headers.get(b"content-length")
+    if headers.get(b"expect", b"").lower() == b"100-continue" or (
+            declared is not None and declared.isdigit() and int(declared) > max_bytes):
+        return
+    seen = 0
 
-    def __init__(self, app: ASGIApp, db, admin_key: str | None):
+    async def read() -> None:
+        nonlocal seen
+        while seen <= max_bytes:
+            message = await receive()
+            if message["type"] != "http.request" or not message.get("more_body", False):
+                return
+            seen += len(message.get("body", b""))
+
+    try:
+        await asyncio.wait_for(read(), timeout_s)
+    except TimeoutError:
+        pass
+
+
+class AuthFirst:
+    """An unauthenticated request with a body is answered 401 before its body is parsed or stored
+    (FastAPI reads and parses a route's body before its dependencies run); the body is read and
+    dropped first, within the bounds on any body (`max_bytes`, `timeout_s`), so that the answer
+    reaches the client. The principal found is kept in the request's state, so the route's scope
+    check does not look the key up again."""
+
+    def __init__(self, app: ASGIApp, db, admin_key: str | None, max_bytes: int, timeout_s: float):
         self.app, self.db, self.admin_key = app, db, admin_key
+        self.max_bytes, self.timeout_s = max_bytes, timeout_s
 
     def _authenticate(self, authorization: str | None):
         with self.db.read() as session:
@@ -47,14 +75,16 @@ class AuthFirst:
                     principal = await run_in_threadpool(self._authenticate, value.decode("latin-1") if value else None)
                 except Unauthorized as e:
                     response = problem(401, e.title, e.detail, headers={"WWW-Authenticate": "Bearer", "Connection": "close"})
-                    return await response(scope, receive, send)
-                except STORAGE_ERRORS as e:  # the keys' database is down: 503 by name, the body unread
+                except STORAGE_ERRORS as e:  # the keys' database is down: 503 by name, the body unused
                     named = storage_problem(e)
                     if named is None:
                         raise
                     response = problem(named.status, named.title, named.detail, headers={"Connection": "close"})
-                    return await response(scope, receive, send)
-                scope.setdefault("state", {})["principal"] = principal
+                else:
+                    scope.setdefault("state", {})["principal"] = principal
+                    return await self.app(scope, receive, send)
+                await _drain(headers, receive, self.max_bytes, self.timeout_s)
+                return await response(scope, receive, send)
         await self.app(scope, receive, send)
 
 

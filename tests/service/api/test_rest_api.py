@@ -55,6 +55,19 @@ def test_record_part_missing(server):
     assert r.status_code == 422 and "record" in r.json()["detail"]
 
 
+def test_an_upload_without_a_key_gets_its_401_whole(server):
+    # Answered before the upload is used, but not before it has arrived: a server that closes a
+    # socket with request bytes unread resets it, and the reset can eat the answer (seen in CI).
+    rec, _ = record("views", seed=2)
+    upload = multipart(rec, [("view", png(900, 600, seed=s)) for s in range(2)])  # ~3 MB, under the 4 MB limit
+    before = server.client().get("/stats", headers=AUTH).json()
+    for _ in range(15):
+        with server.client() as c:
+            r = c.post("/interactions", files=upload)
+        assert r.status_code == 401 and "key" in r.json()["detail"].lower()
+    assert server.client().get("/stats", headers=AUTH).json() == before
+
+
 def test_keys_and_scopes(server):
     rec, images = record("grasp", seed=9001)
     with server.client() as c:
