@@ -44,6 +44,8 @@ VARIANTS = {  # name -> config overrides (tasks); "random" is the untrained netw
     "no_identity": {"tasks": ["grasp", "push", "poke"]},
     # a recipe variant: all tasks without the preset's grasp augmentation (chosen on validation objects)
     "all_identity_augment": {"tasks": ["grasp", "push", "poke", "identity"], "augment": ["identity"]},
+    # all tasks, grasp patches turned by any multiple of 10 degrees: every grasp teaches every angle bin
+    "all_turn10": {"tasks": ["grasp", "push", "poke", "identity"], "grasp_turn_deg": 10},
 }
 
 

@@ -63,14 +63,50 @@ class _LRNOp(torch.autograd.Function):
         return g.op("LRN", x, size_i=size, alpha_f=alpha, beta_f=beta, bias_f=k)
 
 
+class _BandLRN(torch.autograd.Function):
+    """y = x * (k + band(x^2))^-beta, its gradient by hand: autograd's through pow and div costs
+    two more full-size pows and divisions."""
+
+    @staticmethod
+    def forward(ctx, x, band, k, beta):
+        d = F.conv2d(x * x, band).add_(k)
+        inv = d.pow(-beta)
+        ctx.save_for_backward(x, d, inv, band)
+        ctx.beta = beta
+        return x * inv
+
+    @staticmethod
+    def backward(ctx, gy):
+        x, d, inv, band = ctx.saved_tensors
+        gx = gy * inv
+        gd = (gx * x).div_(d).mul_(-ctx.beta)  # dL/dd
+        # d_i sums x_j^2 over j in i's window: dL/d(x_j^2) sums dL/dd_i over the i whose window holds j
+        gx.addcmul_(F.conv2d(gd, band.transpose(0, 1)), x, value=2.0)
+        return gx, None, None, None
+
+
 class LRN(nn.LocalResponseNorm):
-    """Exports as ONNX's one LRN op (same formula and window) instead of torch's decomposition
-    into pad/pool/pow, which ONNX Runtime runs much slower."""
+    """Local response normalisation across channels, torch's formula and window, with the window's
+    sum of squares as a 1x1 convolution by a banded matrix: torch's own (pad, avg_pool3d, pow) took
+    over half of a cpu-preset training step on CPU; this is several times faster and equal to float
+    rounding (tests/workers/test_network.py). Exports as ONNX's one LRN op instead of a
+    decomposition, which ONNX Runtime runs much slower."""
 
     def forward(self, x):
         if torch.onnx.is_in_onnx_export():
             return _LRNOp.apply(x, self.size, self.alpha, self.beta, self.k)
-        return super().forward(x)
+        return _BandLRN.apply(x, self._band(x), self.k, self.beta)
+
+    def _band(self, x: torch.Tensor) -> torch.Tensor:
+        """(C, C, 1, 1): alpha / size where input channel j lies in output channel i's window."""
+        key = (x.shape[1], x.dtype, x.device)
+        cache = self.__dict__.setdefault("_bands", {})  # not state: checkpoints stay as they were
+        if key not in cache:
+            i = torch.arange(x.shape[1], device=x.device)
+            lag = i[None, :] - i[:, None]  # window of i: i - size//2 .. i + (size-1)//2, as torch pads
+            inside = (lag >= -(self.size // 2)) & (lag <= (self.size - 1) // 2)
+            cache[key] = (inside.to(x.dtype) * (self.alpha / self.size))[:, :, None, None]
+        return cache[key]
 
 
 class Root(nn.Module):

@@ -4,12 +4,23 @@ import torch
 from torch.testing import assert_close
 
 from workers.data import to_tensor
-from workers.network import build_model, grasp_geometry, spatial_sizes
+from workers.network import LRN, build_model, grasp_geometry, spatial_sizes
 from service.jobs.presets import make_config
 
 
 def _inputs():
     return to_tensor(np.random.default_rng(0).integers(0, 256, (2, 57, 57, 3), dtype=np.uint8))
+
+
+@pytest.mark.parametrize("size", [5, 4])  # AlexNet's window, and one that is not centred
+def test_lrn_is_torchs_formula_and_gradient(size):
+    x = (3 * torch.randn(2, 11, 6, 6, dtype=torch.double)).requires_grad_()
+    ours, torchs = LRN(size, alpha=1e-4, beta=0.75, k=2.0), torch.nn.LocalResponseNorm(size, 1e-4, 0.75, 2.0)
+    g = torch.randn(2, 11, 6, 6, dtype=torch.double)
+    (want,) = torch.autograd.grad((torchs(x) * g).sum(), x)
+    (got,) = torch.autograd.grad((ours(x) * g).sum(), x)
+    assert_close(ours(x), torchs(x))
+    assert_close(got, want)
 
 
 def test_golden_forward(tiny_cfg):
