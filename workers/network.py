@@ -255,4 +255,6 @@ def build_model(cfg: TrainConfig, seed: int | None = None) -> CuriousNet:
     model = CuriousNet(cfg)
     init_gaussian(model, cfg.init_std)
     torch.random.set_rng_state(gen_state)  # building a model must not disturb the caller's RNG
-    return model
+    # conv weights stored channels-last: oneDNN's convolutions then run ~20% faster on CPU (inputs
+    # stay NCHW tensors; values and state dicts are the same, only the layout in memory differs)
+    return model.to(memory_format=torch.channels_last)

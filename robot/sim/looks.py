@@ -107,12 +107,13 @@ def _texture_dir() -> Path:
     return Path(tempfile.mkdtemp(prefix="curiosity-sim-textures-"))
 
 
-def texture_file(name: str, rgb: np.ndarray) -> str:
-    """Writes a texture once per process (pybullet loads textures from files)."""
+def texture_file(name: str, make) -> str:
+    """Makes (`make()`: RGB float 0..1) and writes a texture once per process (pybullet loads
+    textures from files; every episode's resetSimulation forgets them, the file stays)."""
     path = _texture_dir() / f"{name}.png"
     if not path.exists():
         tmp = path.with_suffix(".tmp.png")
-        cv2.imwrite(str(tmp), (rgb[:, :, ::-1] * 255).round().astype(np.uint8))
+        cv2.imwrite(str(tmp), (make()[:, :, ::-1] * 255).round().astype(np.uint8))
         tmp.replace(path)
     return str(path)
 
@@ -129,7 +130,7 @@ class Textures:
 
     def get(self, name: str, make) -> int:
         if name not in self.loaded:
-            self.loaded[name] = p.loadTexture(texture_file(name, make()), physicsClientId=self.client)
+            self.loaded[name] = p.loadTexture(texture_file(name, make), physicsClientId=self.client)
         return self.loaded[name]
 
     def table(self, index: int) -> int:
