@@ -1,8 +1,8 @@
 """`curiosity demo`: the whole loop on one machine, on the embedded default, as a user would run it.
 
 Start the service; the simulated robot collects on training objects and on held-out evaluation
-objects and sends everything over the wire; train the `cpu` preset with evaluation against the
-random-init and colour-histogram baselines; promote (the worker exports, verifies and indexes);
+objects and sends everything over the wire; train the `cpu` preset (at the demo's budget, DEMO_TRAIN)
+with evaluation against the random-init and colour-histogram baselines; promote (the worker exports, verifies and indexes);
 then call /retrieve and /graspmap as any client would. A results table at the end and an HTML
 report in the data directory. Every step goes through the public API."""
 
@@ -30,18 +30,24 @@ class DemoFailed(Exception):
     pass
 
 
+# The demo must finish within 10 minutes on 2 cores (a ~2.5x slower machine than the one the cpu
+# preset was sized on): 0.6 of the preset's records and 0.4-0.5 of its steps; the preset's own
+# figures are measured at its full budget (docs/benchmarks.md, "The demo").
+DEMO_TRAIN = {"stage1_iters": 100, "stage2_cycles": 60}
+
+
 @dataclass
 class Demo:
     data_dir: Path
     port: int = 8000
     grpc_port: int = 50051
-    grasps: int = 600
-    pushes: int = 300
-    pokes: int = 300
-    views: int = 200
+    grasps: int = 360
+    pushes: int = 180
+    pokes: int = 180
+    views: int = 120
     eval_objects: int = 250  # every held-out object: fewer cannot tell a model from a baseline
     workers: int = 2
-    train: dict = field(default_factory=dict)  # overrides of the cpu preset
+    train: dict = field(default_factory=lambda: dict(DEMO_TRAIN))  # overrides of the cpu preset
     key: str = field(default_factory=lambda: "demo-" + secrets.token_urlsafe(16))
     timings: list[tuple[str, float]] = field(default_factory=list)
     service: LocalService | None = None
@@ -169,7 +175,7 @@ class Demo:
 
 def run_demo(data_dir: Path, *, keep_serving: bool = False, port: int = 8000, grpc_port: int = 50051,
              scale: float = 1.0, train: dict | None = None) -> int:
-    demo = Demo(Path(data_dir).resolve(), port=port, grpc_port=grpc_port, train=train or {})
+    demo = Demo(Path(data_dir).resolve(), port=port, grpc_port=grpc_port, train={**DEMO_TRAIN, **(train or {})})
     for name in ("grasps", "pushes", "pokes", "views", "eval_objects"):
         setattr(demo, name, max(2, int(getattr(demo, name) * scale)))
     started = time.perf_counter()
@@ -181,7 +187,7 @@ def run_demo(data_dir: Path, *, keep_serving: bool = False, port: int = 8000, gr
             stats = demo.collect()
             console.print(f"stored: {stats['counts']}")
         with demo.client() as c:
-            with demo.step("train (cpu preset) and evaluate"):
+            with demo.step("train (cpu preset, the demo's budget) and evaluate"):
                 job, model = demo.train_model(c)
             with demo.step("promote, export check, index"):
                 demo.promote(c, model["id"])
