@@ -49,9 +49,9 @@ def s3_bucket(s3_endpoint):
     client = boto3.client("s3", endpoint_url=s3_endpoint, region_name="us-east-1")
     client.create_bucket(Bucket=name)
     yield name
-    for page in client.get_paginator("list_objects_v2").paginate(Bucket=name):
-        for obj in page.get("Contents", []):
-            client.delete_object(Bucket=name, Key=obj["Key"])
+    for page in client.get_paginator("list_objects_v2").paginate(Bucket=name):  # pages of <= 1000, one call each
+        if page.get("Contents"):
+            client.delete_objects(Bucket=name, Delete={"Objects": [{"Key": o["Key"]} for o in page["Contents"]]})
     client.delete_bucket(Bucket=name)
 
 
