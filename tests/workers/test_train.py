@@ -166,5 +166,6 @@ def test_cancel_then_resume_equals_an_uninterrupted_run(tiny_cfg, tiny_data):
     with pytest.raises(ValueError, match="resume"):
         train(tiny_data, cfg.replace(lr=0.5), resume=ckpts[-1][0])
     model, cfg2, stats = load_model(full.checkpoint)
-    assert cfg2 == cfg and stats == full.stats and set(stats) == {"grasp_success_rate", "push_mean", "push_std", "poke_mean", "poke_std"}
+    assert cfg2 == cfg and stats == full.stats
+    assert set(stats) == {"grasp_success_rate", "push_mean", "push_std", "poke_mean", "poke_std"}
     assert all(torch.equal(a, b) for a, b in zip(model.parameters(), full.model.parameters()))
