@@ -134,6 +134,9 @@ PRESETS: dict[str, TrainConfig] = {
         # grasps, with it it does not (both are near chance on validation grasps at this budget)
         identity_loss="contrastive",
         augment=("identity", "grasp"),
+        # turns by any multiple of 10 degrees: every grasp teaches every angle bin (session 8, 3 seeds
+        # at the demo's budget: validation grasp AUC 0.587 against 0.529 with quarter turns)
+        grasp_turn_deg=10,
         ae_size=24,
         grasp_patch_px=107,
         batch_size=32,

@@ -140,7 +140,9 @@ def test_bad_config_names_the_field():
 @pytest.mark.parametrize("task", ["grasp", "poke", "push", "identity", "autoencoder"])
 def test_loss_goes_down(tiny_cfg, tiny_data, task):
     n1, n2 = (40, 0) if task == "grasp" else (0, 40)
-    res = train(tiny_data, _cfg(tiny_cfg, tasks=[task], stage1_iters=n1, stage2_cycles=n2, batch_size=16))
+    # quarter turns: with the preset's 10-degree turns 40 steps on 12 toy objects are too few to fit
+    res = train(tiny_data, _cfg(tiny_cfg, tasks=[task], stage1_iters=n1, stage2_cycles=n2, batch_size=16,
+                                grasp_turn_deg=90))
     losses = [h["losses"][task] for h in res.history]
     assert np.mean(losses[-8:]) < 0.8 * np.mean(losses[:8]), losses
 
