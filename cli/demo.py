@@ -1,10 +1,10 @@
 """`curiosity demo`: the whole loop on one machine, on the embedded default, as a user would run it.
 
 Start the service; the simulated robot collects on training objects and on held-out evaluation
-objects and sends everything over the wire; train the `cpu` preset (at the demo's budget, DEMO_TRAIN)
-with evaluation against the random-init and colour-histogram baselines; promote (the worker exports, verifies and indexes);
-then call /retrieve and /graspmap as any client would. A results table at the end and an HTML
-report in the data directory. Every step goes through the public API."""
+objects and sends everything over the wire; train the `cpu` preset (at the demo's budget,
+DEMO_TRAIN) with evaluation against the random-init and colour-histogram baselines; promote (the
+worker exports, verifies and indexes); then call /retrieve and /graspmap as any client would. A
+results table at the end and an HTML report in the data directory. Every step goes through the public API."""
 
 import secrets
 import sys
@@ -47,7 +47,7 @@ class Demo:
     views: int = 120
     eval_objects: int = 250  # every held-out object: fewer cannot tell a model from a baseline
     workers: int = 2
-    train: dict = field(default_factory=lambda: dict(DEMO_TRAIN))  # overrides of the cpu preset
+    train: dict = field(default_factory=dict)  # overrides of the cpu preset, on top of DEMO_TRAIN
     key: str = field(default_factory=lambda: "demo-" + secrets.token_urlsafe(16))
     timings: list[tuple[str, float]] = field(default_factory=list)
     service: LocalService | None = None
@@ -119,7 +119,7 @@ class Demo:
         return job
 
     def train_model(self, c: httpx.Client) -> tuple[dict, dict]:
-        r = c.post("/jobs/train", json={"preset": "cpu", "evaluate": True, "name": "demo", **self.train})
+        r = c.post("/jobs/train", json={"preset": "cpu", "evaluate": True, "name": "demo", **DEMO_TRAIN, **self.train})
         if r.status_code != 202:
             raise DemoFailed(f"POST /jobs/train: {r.status_code} {r.text}")
         job = self.wait_job(c, r.json()["job_id"], "training")
@@ -175,7 +175,7 @@ class Demo:
 
 def run_demo(data_dir: Path, *, keep_serving: bool = False, port: int = 8000, grpc_port: int = 50051,
              scale: float = 1.0, train: dict | None = None) -> int:
-    demo = Demo(Path(data_dir).resolve(), port=port, grpc_port=grpc_port, train={**DEMO_TRAIN, **(train or {})})
+    demo = Demo(Path(data_dir).resolve(), port=port, grpc_port=grpc_port, train=train or {})
     for name in ("grasps", "pushes", "pokes", "views", "eval_objects"):
         setattr(demo, name, max(2, int(getattr(demo, name) * scale)))
     started = time.perf_counter()

@@ -136,8 +136,8 @@ def demo(
     port: int = 8000,
     grpc_port: Annotated[int, typer.Option("--grpc-port")] = 50051,
     scale: Annotated[float, typer.Option(help="Multiply the robot's record counts (1.0: the full demo)")] = 1.0,
-    stage1_iters: Annotated[Optional[int], typer.Option(help="Override the demo's budget (100; the cpu preset: 250)")] = None,
-    stage2_cycles: Annotated[Optional[int], typer.Option(help="Override the demo's budget (60; the cpu preset: 125)")] = None,
+    stage1_iters: Annotated[Optional[int], typer.Option(help="Override the demo's budget (cli/demo.py DEMO_TRAIN)")] = None,
+    stage2_cycles: Annotated[Optional[int], typer.Option(help="Override the demo's budget (cli/demo.py DEMO_TRAIN)")] = None,
 ):
     """The whole loop on one machine: serve, robot, train, evaluate, export, promote, index, query."""
     from cli.demo import run_demo

@@ -33,10 +33,8 @@ async def _drain(headers: dict, receive: Receive, max_bytes: int, timeout_s: flo
     if headers.get(b"expect", b"").lower() == b"100-continue" or (
             declared is not None and declared.isdigit() and int(declared) > max_bytes):
         return
-    seen = 0
-
     async def read() -> None:
-        nonlocal seen
+        seen = 0
         while seen <= max_bytes:
             message = await receive()
             if message["type"] != "http.request" or not message.get("more_body", False):
