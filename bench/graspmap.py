@@ -1,11 +1,13 @@
 """The dense grasp map against the patch-by-patch loop at the same positions, on a 640x480 image.
 
-Per preset: a randomly initialised network (workers.network.build_model) exported and verified by
-workers.export.export_models (the path every training job takes). Dense: the service's
-Engine.graspmap (resize to network scale, normalize, one grasp.onnx run, the top grasps).
+Per preset and grasp head (`--angles`: the paper's 18-bin head, a turned head: 18 turned passes,
+exact at bin 0 only, workers.network.CuriousNet.grasp_map): a randomly initialised network
+(workers.network.build_model) exported and verified by workers.export.export_models (the path
+every training job takes). Dense: the service's Engine.graspmap (resize to network scale,
+normalize, one grasp.onnx run, the top grasps).
 Patch loop: the same image normalized once, the patch at every map position cropped and run in
 batches of `--patch-batch` (as a fair loop would), once with ONNX Runtime (grasp.onnx on
-patch-sized inputs: a 1x1 map each) and once with torch eager (the training graph's grasp head).
+patch-sized inputs: a 1x1 map each) and once with torch eager (the network's own map of each patch).
 The speedup is against the faster loop. Phases alternate over `--rounds`; medians count.
 
     python bench/graspmap.py                     # cpu preset (stride 16 px)
@@ -41,8 +43,8 @@ def timed(fn, min_s: float, min_calls: int = 2, warm: bool = True) -> tuple[floa
     return median(times), out
 
 
-def run_preset(preset: str, a, settings: Settings) -> dict:
-    cfg = make_config(preset)
+def run_preset(preset: str, angles: str, a, settings: Settings) -> dict:
+    cfg = make_config(preset, grasp_angles=angles)
     model = build_model(cfg, seed=a.seed).eval()
     t0 = time.perf_counter()
     files, verification = export_models(model, cfg, {"model_id": f"bench-{preset}"})
@@ -72,8 +74,7 @@ def run_preset(preset: str, a, settings: Settings) -> dict:
 
     def loop_torch():
         with torch.inference_mode():
-            out = np.concatenate([torch.softmax(model(torch.from_numpy(p), task="grasp")["grasp"], 2)[:, :, 1].numpy()
-                                  for p in patch_batches()])
+            out = np.concatenate([model.grasp_map(torch.from_numpy(p))[:, :, 0, 0].numpy() for p in patch_batches()])
         return out.reshape(H, W, 18).transpose(2, 0, 1)
 
     def dense_torch():
@@ -91,15 +92,21 @@ def run_preset(preset: str, a, settings: Settings) -> dict:
     t = {k: median(v) for k, v in times.items()}
     dense_map = outs["dense_ort"]
     assert dense_map.shape == (18, H, W), (dense_map.shape, H, W)
-    diff = {f"dense_vs_{k}": float(np.abs(dense_map - outs[k]).max()) for k in ("loop_ort", "loop_torch", "dense_torch")}
+    # a turned head's map is exact at bin 0; its other bins are read between cells (workers.network)
+    exact = slice(None) if angles == "bins" else slice(0, 1)
+    diff = {f"dense_vs_{k}": float(np.abs(dense_map - outs[k])[exact].max())
+            for k in ("loop_ort", "loop_torch", "dense_torch")}
+    between = float(np.abs(dense_map - outs["loop_ort"])[1:].mean()) if angles == "turned" else 0.0
     best_loop = min(t["loop_ort"], t["loop_torch"])
     speedup = best_loop / t["dense_ort"]
     worst = max(diff["dense_vs_loop_ort"], diff["dense_vs_loop_torch"])
     return {
-        "preset": preset, "input_size": S, "stride_px": st, "image": [a.width, a.height], "map_shape": [18, H, W],
+        "preset": preset, "grasp_angles": angles, "input_size": S, "stride_px": st, "image": [a.width, a.height],
+        "map_shape": [18, H, W],
         "patches": len(positions), "patch_batch": a.patch_batch, "export_s": round(export_s, 1),
         "export_verification": verification,
         "ms": {k: round(v * 1e3, 2) for k, v in t.items()}, "max_abs_diff": diff,
+        "turned_bins_mean_abs_diff": between,
         "speedup_vs_best_loop": round(speedup, 2),
         "speedup_vs_loop_ort": round(t["loop_ort"] / t["dense_ort"], 2),
         "speedup_vs_loop_torch": round(t["loop_torch"] / t["dense_ort"], 2),
@@ -110,6 +117,7 @@ def run_preset(preset: str, a, settings: Settings) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--presets", default="cpu")
+    ap.add_argument("--angles", default="bins,turned", help="grasp heads (TrainConfig.grasp_angles) per preset")
     ap.add_argument("--width", type=int, default=640)
     ap.add_argument("--height", type=int, default=480)
     ap.add_argument("--patch-batch", type=int, default=64)
@@ -120,15 +128,24 @@ def main() -> None:
     settings = Settings()
     results = []
     for preset in a.presets.split(","):
-        r = run_preset(preset, a, settings)
-        results.append(r)
-        print(f"# {preset}: dense {r['ms']['dense_ort']} ms, speedup {r['speedup_vs_best_loop']}x", flush=True)
-    rows = [[r["preset"], r["stride_px"], "x".join(map(str, r["map_shape"][1:])), r["patches"], r["ms"]["dense_ort"],
+        for angles in a.angles.split(","):
+            r = run_preset(preset, angles, a, settings)
+            results.append(r)
+            print(f"# {preset} {angles}: dense {r['ms']['dense_ort']} ms, speedup {r['speedup_vs_best_loop']}x",
+                  flush=True)
+    rows = [[r["preset"], r["grasp_angles"], r["stride_px"], "x".join(map(str, r["map_shape"][1:])), r["patches"],
+             r["ms"]["dense_ort"],
              r["ms"]["loop_ort"], r["ms"]["loop_torch"], r["ms"]["dense_torch"], r["speedup_vs_best_loop"],
-             f"{max(r['max_abs_diff']['dense_vs_loop_ort'], r['max_abs_diff']['dense_vs_loop_torch']):.2e}"]
+             f"{max(r['max_abs_diff']['dense_vs_loop_ort'], r['max_abs_diff']['dense_vs_loop_torch']):.2e}",
+             f"{r['turned_bins_mean_abs_diff']:.3f}" if r["grasp_angles"] == "turned" else "-"]
             for r in results]
-    print(fmt_table(["preset", "stride", "map", "patches", "dense ORT ms", "loop ORT ms", "loop torch ms",
-                     "dense torch ms", "speedup", "max |diff|"], rows))
+    print(fmt_table(["preset", "head", "stride", "map", "patches", "dense ORT ms", "loop ORT ms", "loop torch ms",
+                     "dense torch ms", "speedup", "max |diff| (exact bins)", "mean |diff| (bins 1-17)"], rows))
+    by = {(r["preset"], r["grasp_angles"]): r["ms"]["dense_ort"] for r in results}
+    for preset in a.presets.split(","):
+        if (preset, "bins") in by and (preset, "turned") in by:
+            print(f"{preset}: a turned head's dense map takes {by[preset, 'turned'] / by[preset, 'bins']:.1f}x "
+                  "the 18-bin head's")
     emit({"bench": "graspmap", "ort": ort.__version__, "torch": torch.__version__,
           "torch_threads": torch.get_num_threads(), "onnx_threads": settings.onnx_threads, "results": results,
           "targets_met": all(all(r["targets_met"].values()) for r in results)})

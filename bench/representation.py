@@ -44,8 +44,9 @@ VARIANTS = {  # name -> config overrides (tasks); "random" is the untrained netw
     "no_identity": {"tasks": ["grasp", "push", "poke"]},
     # a recipe variant: all tasks without the preset's grasp augmentation (chosen on validation objects)
     "all_identity_augment": {"tasks": ["grasp", "push", "poke", "identity"], "augment": ["identity"]},
-    # all tasks, grasp patches turned by any multiple of 10 degrees: every grasp teaches every angle bin
-    "all_turn10": {"tasks": ["grasp", "push", "poke", "identity"], "grasp_turn_deg": 10},
+    # all tasks, the paper's 18-bin grasp head with patches turned by any multiple of 10 degrees
+    # (every grasp teaches every angle bin): the cpu preset's head before its turned one
+    "all_turn10": {"tasks": ["grasp", "push", "poke", "identity"], "grasp_angles": "bins", "grasp_turn_deg": 10},
 }
 
 
@@ -189,7 +190,7 @@ def score_grasp_sets(model, cfg: TrainConfig, sets: dict[str, dict], prior: floa
     for split, g in sets.items():
         h, w = g["images"].shape[1:3]
         patches = np.stack([preprocess.crop_patch(im, w / 2, h / 2, cfg.grasp_patch_px, cfg.input_size) for im in g["images"]])
-        p = grasp_probabilities(model, patches)[np.arange(len(patches)), g["bins"]]
+        p = grasp_probabilities(model, patches, g["bins"])
         m = grasp_metrics(p, g["success"], prior)
         groups = [np.flatnonzero(g["objects"] == o) for o in np.unique(g["objects"])]
         rng, draws = np.random.default_rng(0), []

@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from service import preprocess
+from workers.network import BIN_DEG, turn
 
 
 IMAGE_FIELDS = ("grasp_patches", "push_before", "push_after", "poke_images", "identity_images")
@@ -200,6 +201,21 @@ def turn_grasps(patches: np.ndarray, bins: np.ndarray, rng: np.random.Generator,
     return out, new
 
 
+def turn_to_bin0(x: torch.Tensor, bins: np.ndarray, rng: np.random.Generator | None = None) -> torch.Tensor:
+    """Grasp patches (B, 3, S, S) for a turned head (TrainConfig.grasp_angles): each turned so that
+    its jaws lie along bin 0, as the network turns an image to ask about an angle
+    (workers.network.turn); with `rng` (augmentation) also half-turned and mirrored at random,
+    which both keep bin 0."""
+    deg = -BIN_DEG * bins
+    if rng is not None:
+        deg = deg + 180.0 * rng.integers(2, size=len(bins))
+    x = turn(x, torch.from_numpy(deg.astype(np.float32)))
+    if rng is not None:
+        flip = torch.from_numpy(rng.random(len(bins)) < 0.5)
+        x[flip] = x[flip].flip(3)
+    return x
+
+
 class Sampler:
     """Each task's batches as a pure function of (seed, stage, task, step, rank), so that a resumed
     run, and batches made ahead by loader processes, are exactly those of an uninterrupted run
@@ -216,12 +232,12 @@ class Sampler:
 
     def __init__(self, data: Examples, stats: dict, batch_size: int, seed: int,
                  augment_tasks: tuple[str, ...] = (), contrastive: bool = False, grasp_turn_deg: int = 90,
-                 rank: int = 0, world: int = 1):
+                 grasp_turned: bool = False, rank: int = 0, world: int = 1):
         from service.jobs.presets import TASKS
 
         self.d, self.stats, self.bs, self.seed = data, stats, batch_size, seed
         self.augment_tasks, self.contrastive = tuple(augment_tasks), contrastive
-        self.grasp_turn_deg = grasp_turn_deg
+        self.grasp_turn_deg, self.grasp_turned = grasp_turn_deg, grasp_turned
         self.rank, self.world = rank, world
         self.task_no = {t: i for i, t in enumerate(TASKS)}
         self._perms: dict = {}  # (what, stage) -> (epoch, permutation): the walk's current epoch
@@ -268,9 +284,14 @@ class Sampler:
         if task == "grasp":
             i = self.walk(task, d.n("grasp_patches"), stage, step, bs)
             patches, bins = d.images("grasp_patches", i), d.grasp_bins[i].astype(np.int64)
-            if task in self.augment_tasks:
-                patches, bins = turn_grasps(patches, bins, rng, self.grasp_turn_deg)
-            return {"x": to_tensor(patches), "bin": torch.from_numpy(bins),
+            if self.grasp_turned:
+                augment = rng if task in self.augment_tasks else None
+                x, bins = turn_to_bin0(to_tensor(patches), bins, augment), np.zeros_like(bins)
+            else:
+                if task in self.augment_tasks:
+                    patches, bins = turn_grasps(patches, bins, rng, self.grasp_turn_deg)
+                x = to_tensor(patches)
+            return {"x": x, "bin": torch.from_numpy(bins),
                     "success": torch.from_numpy(np.asarray(d.grasp_success)[i].astype(np.int64))}
         if task == "push":
             i = self.walk(task, d.n("push_before"), stage, step, bs)

@@ -221,11 +221,19 @@ def validation_retrieval(model: CuriousNet, validation: TrainingData) -> dict:
 
 
 @torch.no_grad()
-def grasp_probabilities(model: CuriousNet, patches: np.ndarray, batch: int = 64) -> np.ndarray:
-    """(N, 18) p(success) per angle bin."""
+def grasp_probabilities(model: CuriousNet, patches: np.ndarray, bins: np.ndarray | None = None,
+                        batch: int = 64) -> np.ndarray:
+    """(N, 18) p(success) of each patch per angle bin, or (N,) at `bins` (one bin a patch: a turned
+    head then turns each patch once instead of 18 times)."""
     model.eval()
-    return np.concatenate([torch.softmax(model(to_tensor(patches[i : i + batch]), task="grasp")["grasp"], 2)[:, :, 1]
-                           .numpy() for i in range(0, len(patches), batch)])
+    out = []
+    for i in range(0, len(patches), batch):
+        x = to_tensor(patches[i : i + batch])
+        if bins is None:
+            out.append(model.grasp_map(x)[:, :, 0, 0].numpy())
+        else:
+            out.append(model.grasp_at(x, torch.from_numpy(np.asarray(bins[i : i + batch], np.int64))).numpy())
+    return np.concatenate(out)
 
 
 def grasp_prior(stats: dict) -> float:
@@ -258,8 +266,8 @@ def head_metrics(model: CuriousNet, tasks: TrainingData, stats: dict, batch: int
     model.eval()
     out = {}
     if tasks.grasp_patches is not None and len(tasks.grasp_patches):
-        p = grasp_probabilities(model, tasks.grasp_patches, batch)
-        out.update(grasp_metrics(p[np.arange(len(p)), tasks.grasp_bins], tasks.grasp_success, grasp_prior(stats)))
+        p = grasp_probabilities(model, tasks.grasp_patches, tasks.grasp_bins, batch)
+        out.update(grasp_metrics(p, tasks.grasp_success, grasp_prior(stats)))
     for name, imgs, imgs2, target in (("push", tasks.push_before, tasks.push_after, tasks.push_actions),
                                       ("poke", tasks.poke_images, None, tasks.poke_targets)):
         if imgs is None or not len(imgs) or f"{name}_mean" not in stats:

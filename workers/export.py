@@ -11,7 +11,9 @@ Both take float32 NCHW RGB normalized by service/preprocess.normalize ((x/255 - 
   (offset + stride * j, offset + stride * i), offset = (S - 1) / 2, in the input's pixels.
   An image that is not a multiple of the stride past S simply leaves its last few rows/cols out.
 Verification at export (raises ExportVerificationError with the figures): ONNX Runtime vs torch
-within `tol`, and the dense map vs patch-by-patch torch evaluation at the same positions.
+within `tol`, and the dense map vs patch-by-patch torch evaluation at the same positions (every bin
+of the paper's head; bin 0 of a turned head, whose other bins are read between cells of a turned
+image's map, workers.network.CuriousNet.grasp_map: their mean difference is reported, not gated).
 """
 
 from __future__ import annotations
@@ -65,6 +67,7 @@ def metadata(cfg: TrainConfig, meta: dict | None) -> dict[str, str]:
                                                  "layout": "NCHW float32 RGB"},
         "stride": g["stride"], "offset": g["offset"], "patch": g["patch"],
         "angles_deg": [10 * a for a in range(preprocess.ANGLE_BINS)], "grasp_patch_px": cfg.grasp_patch_px,
+        "grasp_angles": cfg.grasp_angles,
     }
     base.update(meta or {})
     return {k: v if isinstance(v, str) else json.dumps(v) for k, v in base.items()}
@@ -113,11 +116,14 @@ def verify(model: CuriousNet, cfg: TrainConfig, embed_blob: bytes, grasp_blob: b
     st = g["stride"]
     patches = np.stack([img[0, :, st * i : st * i + S, st * j : st * j + S]
                         for i in range(dense_t.shape[2]) for j in range(dense_t.shape[3])])
-    p = torch.softmax(model(torch.from_numpy(patches), task="grasp")["grasp"], 2)[:, :, 1].numpy()
+    p = model.grasp_map(torch.from_numpy(patches))[:, :, 0, 0].numpy()  # one patch at a time, every bin
     p = p.reshape(dense_t.shape[2], dense_t.shape[3], 18).transpose(2, 0, 1)[None]
+    exact = slice(None) if cfg.grasp_angles == "bins" else slice(0, 1)  # a turned head: bin 0 (network.grasp_map)
     figures.update({"grasp_ort_vs_torch": float(np.abs(dense_o - dense_t).max()),
-                    "grasp_dense_vs_patches": float(np.abs(dense_o - p).max()),
+                    "grasp_dense_vs_patches": float(np.abs(dense_o - p)[:, exact].max()),
                     "grasp_map_shape": list(dense_o.shape), "grasp_test_image": [H, W]})
+    if cfg.grasp_angles == "turned":  # read between cells, not gated; on this noise image, a worst case
+        figures["grasp_turned_bins_vs_patches_mean"] = float(np.abs(dense_o - p)[:, 1:].mean())
     if dense_o.shape[2:] != ((H - S) // st + 1, (W - S) // st + 1):
         figures["grasp_shape_mismatch"] = True
     return figures

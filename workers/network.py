@@ -2,7 +2,9 @@
 
 root:  conv1 96x11x11/s  ReLU LRN pool3/2 -> conv2 256x5x5 ReLU LRN pool3/2 -> conv3 384x3x3 ReLU
        -> conv4 384x3x3 ReLU -> conv5 256x3x3 ReLU pool3/2 -> fc6 4096 ReLU -> fc7 4096 ReLU
-heads: grasp (conv4): conv 256x3x3 ReLU pool3/2 -> fc 4096 -> fc 1024 -> fc 18x2
+heads: grasp (conv4): conv 256x3x3 ReLU pool3/2 -> fc 4096 -> fc 1024 -> fc 18x2 (cfg.grasp_angles
+       "bins": a classifier per angle bin) or fc 1x2 ("turned": one classifier for jaws along the
+       input's horizontal; an angle is asked about by turning the input, `turn`)
        push (conv3 of both images): conv 48x3x3 each, concat 96 -> fc 1024 -> fc 5
        poke (fc6): fc 512 -> fc 2
        identity: no parameters; cosine embedding loss on fc7 of two images
@@ -22,6 +24,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from service.jobs.presets import TrainConfig
+from service.preprocess import ANGLE_BINS
+
+BIN_DEG = 180 / ANGLE_BINS
 
 DEPTH = {"conv3": 0, "conv4": 1, "fc6": 2, "fc7": 3}
 NEEDS = {"grasp": "conv4", "push": "conv3", "poke": "fc6", "identity": "fc7", "autoencoder": "fc7"}
@@ -145,16 +150,18 @@ class GraspHead(nn.Module):
     def __init__(self, cfg: TrainConfig, c_in: int):
         super().__init__()
         w, s = cfg.width, spatial_sizes(cfg.input_size, cfg.conv1_stride)
+        self.angles = ANGLE_BINS if cfg.grasp_angles == "bins" else 1
         self.conv1 = nn.Conv2d(c_in, _w(256, w), 3)
         self.fc1 = nn.Conv2d(_w(256, w), _w(4096, w), s["gr_pool"])
         self.fc2 = nn.Conv2d(_w(4096, w), _w(1024, w), 1)
-        self.fc3 = nn.Conv2d(_w(1024, w), 18 * 2, 1)
+        self.fc3 = nn.Conv2d(_w(1024, w), self.angles * 2, 1)
 
     def forward(self, conv4: torch.Tensor) -> torch.Tensor:
-        """conv4 (B, C, H, W) -> logits (B, 18, 2, H', W'); 1x1 spatial for a patch."""
+        """conv4 (B, C, H, W) -> logits (B, A, 2, H', W'), A = 18 angle bins or 1 (turned); 1x1
+        spatial for a patch."""
         x = F.max_pool2d(F.relu(self.conv1(conv4)), 3, 2)
         x = self.fc3(F.relu(self.fc2(F.relu(self.fc1(x)))))
-        return x.unflatten(1, (18, 2))
+        return x.unflatten(1, (self.angles, 2))
 
 
 class PushHead(nn.Module):
@@ -214,7 +221,7 @@ class CuriousNet(nn.Module):
         out = self.root(x, upto)
         out2 = self.root(x2, upto) if x2 is not None else None
         if task == "grasp":
-            out["grasp"] = self.heads["grasp"](out["conv4"]).flatten(3).squeeze(3)  # (B, 18, 2)
+            out["grasp"] = self.heads["grasp"](out["conv4"]).flatten(3).squeeze(3)  # (B, 18 or 1, 2)
         elif task == "push":
             out["push"] = self.heads["push"](out["conv3"], out2["conv3"])
         elif task == "poke":
@@ -225,10 +232,74 @@ class CuriousNet(nn.Module):
             out.update({f"{k}_2": v for k, v in out2.items()})
         return out
 
+    def _grasp_p(self, image: torch.Tensor) -> torch.Tensor:
+        return torch.softmax(self.heads["grasp"](self.root(image, "conv4")["conv4"]), dim=2)[:, :, 1]
+
     def grasp_map(self, image: torch.Tensor) -> torch.Tensor:
-        """(B, 3, H, W) at network scale, H, W >= input_size -> success probability (B, 18, H', W')."""
-        logits = self.heads["grasp"](self.root(image, "conv4")["conv4"])
-        return torch.softmax(logits, dim=2)[:, :, 1]
+        """(B, 3, H, W) at network scale, H, W >= input_size -> success probability (B, 18, H', W')
+        of the patch at each cell (grasp_geometry) for each angle bin.
+
+        A turned head answers bin b by turning the image by -10b degrees about its centre (so that
+        bin b's jaws lie along bin 0's), taking bin 0's map of it, and reading that map, bilinearly,
+        where each cell's patch went: exact for bin 0 and on a patch (a 1x1 map); elsewhere within
+        a cell of it, and a turned patch's corners are the image's own pixels, not reflections."""
+        if self.heads["grasp"].angles == ANGLE_BINS:
+            return self._grasp_p(image)
+        # the 18 turns of each image as one batch (B x 18): one pass of the network, one small graph
+        degs = -BIN_DEG * torch.arange(ANGLE_BINS, dtype=image.dtype)
+        degs = (torch.zeros_like(image[:, 0, 0, :1]) + degs).flatten()  # (B x 18,), B kept dynamic
+        many = image[:, None].expand(-1, ANGLE_BINS, -1, -1, -1).flatten(0, 1)
+        turned = self._grasp_p(turn(many, degs))[:, 0]  # (B x 18, H', W')
+        return _sample_turned_map(turned, image, degs, grasp_geometry(self.cfg)).unflatten(0, (-1, ANGLE_BINS))
+
+    def grasp_at(self, patches: torch.Tensor, bins: torch.Tensor) -> torch.Tensor:
+        """(B, 3, S, S) patches, (B,) angle bins -> (B,) success probability of each at its bin."""
+        if self.heads["grasp"].angles == ANGLE_BINS:
+            return self._grasp_p(patches)[torch.arange(len(bins)), bins, 0, 0]
+        return self._grasp_p(turn(patches, -bins.to(patches.dtype) * BIN_DEG))[:, 0, 0, 0]
+
+
+def _pixel_grid(image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Column and row coordinates (W,), (H,) of an image's pixels, from its shape as tensors (so an
+    ONNX export keeps H and W dynamic)."""
+    xs = torch.cumsum(torch.ones_like(image[0, 0, 0]), 0) - 1
+    ys = torch.cumsum(torch.ones_like(image[0, 0, :, 0]), 0) - 1
+    return xs, ys
+
+
+def turn(images: torch.Tensor, deg: float | torch.Tensor) -> torch.Tensor:
+    """(B, C, H, W) turned counterclockwise on screen by `deg` (a number, or (B,) one per image)
+    about each image's centre, bilinear, reflected past the borders. Turning a grasp patch by d
+    degrees turns its jaws by d: a grasp at bin b, turned by -10b degrees, lies along bin 0."""
+    xs, ys = _pixel_grid(images)
+    cx, cy = xs[-1] / 2, ys[-1] / 2
+    rad = torch.as_tensor(deg, dtype=images.dtype).reshape(-1, 1, 1) * (math.pi / 180)
+    cos, sin = torch.cos(rad), torch.sin(rad)
+    dx, dy = (xs - cx)[None, None, :], (ys - cy)[None, :, None]
+    # the output pixel p' shows the input at c + R(-deg)(p' - c) (y points down on screen)
+    sx, sy = cx + cos * dx - sin * dy, cy + sin * dx + cos * dy
+    grid = torch.stack([(2 * sx + 1) / (xs[-1] + 1) - 1, (2 * sy + 1) / (ys[-1] + 1) - 1], -1)
+    grid = grid.expand(images.shape[0], -1, -1, -1)
+    return F.grid_sample(images, grid, mode="bilinear", padding_mode="reflection", align_corners=False)
+
+
+def _sample_turned_map(turned: torch.Tensor, image: torch.Tensor, deg: torch.Tensor, g: dict) -> torch.Tensor:
+    """Maps (N, H', W') of an image turned by `deg` (N,), each read at the unturned map's cells: the
+    patch centred at q went to c + R(deg)(q - c) in the turned image."""
+    xs, ys = _pixel_grid(image)
+    cx, cy = xs[-1] / 2, ys[-1] / 2
+    # the map's cells from the image's pixels (cell j: the patch ending at column S - 1 + stride j),
+    # not from the map's own shape, which an ONNX export would freeze at the example's
+    last = g["patch"] - 1
+    js, is_ = (xs[last :: g["stride"]] - last) / g["stride"], (ys[last :: g["stride"]] - last) / g["stride"]
+    qx = (g["offset"] + g["stride"] * js - cx)[None, None, :]
+    qy = (g["offset"] + g["stride"] * is_ - cy)[None, :, None]
+    rad = deg.reshape(-1, 1, 1) * (math.pi / 180)
+    px = cx + torch.cos(rad) * qx + torch.sin(rad) * qy  # where q's patch went, in turned pixels
+    py = cy - torch.sin(rad) * qx + torch.cos(rad) * qy
+    cj, ci = (px - g["offset"]) / g["stride"], (py - g["offset"]) / g["stride"]  # in turned map cells
+    grid = torch.stack([(2 * cj + 1) / (js[-1] + 1) - 1, (2 * ci + 1) / (is_[-1] + 1) - 1], -1)
+    return F.grid_sample(turned[:, None], grid, mode="bilinear", padding_mode="border", align_corners=False)[:, 0]
 
 
 def grasp_geometry(cfg: TrainConfig) -> dict[str, int]:

@@ -67,7 +67,7 @@ class TrainResult:
 def task_loss(model: CuriousNet, task: str, batch: dict, cfg: TrainConfig) -> torch.Tensor:
     x2 = batch.get("x2")
     out = model(batch["x"], x2, task=task)
-    if task == "grasp":  # 18 binary classifiers; only the executed angle's bin is supervised
+    if task == "grasp":  # 18 binary classifiers (or a turned head's one); only the executed angle's is supervised
         logits = out["grasp"][torch.arange(len(batch["bin"])), batch["bin"]]
         return F.cross_entropy(logits, batch["success"])
     if task in ("push", "poke"):
@@ -91,7 +91,7 @@ def make_sampler(data: Examples, stats: dict, cfg: TrainConfig, rank: int = 0) -
     loss, this rank's slice of each global batch."""
     return Sampler(data, stats, cfg.batch_size, cfg.seed, augment_tasks=cfg.augment,
                    contrastive=cfg.identity_loss == "contrastive", grasp_turn_deg=cfg.grasp_turn_deg,
-                   rank=rank, world=cfg.workers)
+                   grasp_turned=cfg.grasp_angles == "turned", rank=rank, world=cfg.workers)
 
 
 class _Batches(torch.utils.data.Dataset):

@@ -26,6 +26,7 @@ TASKS = (*PAPER_TASKS, "autoencoder")
 TASK_KINDS = {"grasp": ("grasp",), "push": ("push",), "poke": ("poke",), "identity": ("views",),
               "autoencoder": KINDS}
 AUGMENTABLE = ("grasp", "identity", "poke", "autoencoder")  # push actions are in the robot's frame
+GRASP_ANGLES = ("bins", "turned")  # how the grasp head answers for an angle (TrainConfig.grasp_angles)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -47,6 +48,10 @@ class TrainConfig:
     identity_temperature: float = 0.1  # of the contrastive variant
     augment: tuple[str, ...] = ()  # tasks whose images are augmented in training (workers.data.augment)
     grasp_turn_deg: int = 90  # augmented grasp patches turn by multiples of this (10: every angle bin)
+    # "bins": the paper's head, 18 classifiers, one per angle bin; "turned": one classifier for jaws
+    # along the patch's horizontal, trained on patches turned that way, asked about an angle by
+    # turning the input (docs/design.md, "Network")
+    grasp_angles: str = "bins"
     ae_size: int = 32  # auto-encoder baseline target: the image resized to ae_size^2
     # data
     grasp_patch_px: int = 227  # patch cropped around (u, v) in source pixels, resized to input_size
@@ -106,6 +111,8 @@ def validate(cfg: TrainConfig) -> None:
     if bad:
         raise ValueError(f"augment: {bad} cannot be augmented (push actions are in the robot's frame); "
                          "choose from grasp, identity, poke, autoencoder")
+    if cfg.grasp_angles not in GRASP_ANGLES:
+        raise ValueError(f"grasp_angles: {cfg.grasp_angles!r} is not one of {', '.join(GRASP_ANGLES)}")
     if int(cfg.grasp_turn_deg) not in (10, 20, 30, 60, 90, 180):
         raise ValueError("grasp_turn_deg: must turn the label by whole 10-degree bins and divide 360: "
                          "one of 10, 20, 30, 60, 90, 180")
@@ -134,8 +141,10 @@ PRESETS: dict[str, TrainConfig] = {
         # grasps, with it it does not (both are near chance on validation grasps at this budget)
         identity_loss="contrastive",
         augment=("identity", "grasp"),
-        # turns by any multiple of 10 degrees: every grasp teaches every angle bin (session 8, 3 seeds
-        # at the demo's budget: validation grasp AUC 0.587 against 0.529 with quarter turns)
+        # one classifier for every angle, the input turned to it: the 18-bin head learnt no angle at
+        # all here (bench/grasp_angles.py, 3 seeds, validation objects: angle AUC within objects 0.495
+        # with 10-degree turns against 0.595 turned, best angle 0.97x a random one against 1.20x)
+        grasp_angles="turned",
         grasp_turn_deg=10,
         ae_size=24,
         grasp_patch_px=107,

@@ -111,3 +111,24 @@ def test_turned_grasp_patches_keep_their_angle_label_true(step_deg):
             d = abs(_orientation_deg(img) - 10 * b) % 180
             assert min(d, 180 - d) < 3, (b, _orientation_deg(img))
     assert len(seen) > (2 if step_deg == 90 else 9)  # the label moves by every step the turns allow
+
+
+@pytest.mark.parametrize("augment", [False, True])
+def test_a_turned_heads_patches_all_lie_along_bin_0(augment):
+    """TrainConfig.grasp_angles "turned": each grasp patch is turned so that its jaws close along
+    bin 0 (a half turn and a mirror, the augmentation, keep them there), and its label is bin 0."""
+    from workers.data import to_tensor, turn_to_bin0
+
+    patches, bins = [], []
+    for theta in (0, 30, 60, 100, 150):
+        img = np.zeros((57, 57, 3), np.uint8)
+        r = np.radians(theta)
+        cv2.line(img, (int(28 - 15 * np.cos(r)), int(28 + 15 * np.sin(r))),
+                 (int(28 + 15 * np.cos(r)), int(28 - 15 * np.sin(r))), (255, 255, 255), 3)
+        patches.append(img)
+        bins.append(theta // 10)
+    x = turn_to_bin0(to_tensor(np.stack(patches)), np.array(bins), np.random.default_rng(0) if augment else None)
+    for img in x:
+        white = (img[0].numpy() > 0).astype(np.uint8)[..., None] * 255
+        d = _orientation_deg(np.repeat(white, 3, 2)) % 180
+        assert min(d, 180 - d) < 3

@@ -84,7 +84,7 @@ def test_head_metrics_known_answers(tiny_cfg, tiny_data):
     with torch.no_grad():  # grasp head says "success" for every angle; push/poke heads predict the mean
         fc3 = m.heads["grasp"].fc3
         fc3.weight.zero_()
-        fc3.bias.copy_(torch.tensor([0.0, 1.0]).repeat(18))
+        fc3.bias.copy_(torch.tensor([0.0, 1.0]).repeat(m.heads["grasp"].angles))
         for h in ("push", "poke"):
             m.heads[h].fc2.weight.zero_()
             m.heads[h].fc2.bias.zero_()

@@ -11,9 +11,9 @@ from workers.export import ExportVerificationError, export_models
 from workers.network import build_model, grasp_geometry
 
 
-@pytest.fixture(scope="module")
-def exported(tiny_cfg):
-    cfg = tiny_cfg
+@pytest.fixture(scope="module", params=["bins", "turned"])  # the paper's 18-bin head; one turned to each angle
+def exported(tiny_cfg, request):
+    cfg = tiny_cfg.replace(grasp_angles=request.param)
     model = build_model(cfg)
     files, figures = export_models(model, cfg, {"model_id": "m-1", "job_id": "j-1", "dataset_snapshot": "s-1"})
     return cfg, model, files, figures
@@ -36,6 +36,7 @@ def test_metadata(exported):
         assert json.loads(meta["normalisation"])["mean"] == list(preprocess.MEAN)
         assert int(meta["stride"]) == grasp_geometry(cfg)["stride"] == 8
         assert float(meta["offset"]) == (cfg.input_size - 1) / 2
+        assert meta["grasp_angles"] == cfg.grasp_angles
 
 
 def test_onnx_runs_at_other_sizes(exported):
@@ -45,10 +46,13 @@ def test_onnx_runs_at_other_sizes(exported):
     x = preprocess.normalize(np.zeros((5, S, S, 3), np.uint8))
     assert embed.run(None, {"images": x})[0].shape == (5, 256)
     grasp = ort.InferenceSession(files["grasp.onnx"], providers=["CPUExecutionProvider"])
-    for h, w in [(S, S), (S + 40, S + 17), (120, 90)]:
-        p = grasp.run(None, {"image": preprocess.normalize(np.zeros((1, h, w, 3), np.uint8))})[0]
-        assert p.shape == (1, 18, (h - S) // st + 1, (w - S) // st + 1)
+    rng = np.random.default_rng(0)
+    for n, h, w in [(1, S, S), (1, S + 40, S + 17), (2, 120, 90)]:
+        x = preprocess.normalize(rng.integers(0, 256, (n, h, w, 3), dtype=np.uint8))
+        p = grasp.run(None, {"image": x})[0]
+        assert p.shape == (n, 18, (h - S) // st + 1, (w - S) // st + 1)
         assert ((p >= 0) & (p <= 1)).all()
+        assert np.abs(p[-1] - grasp.run(None, {"image": x[-1:]})[0][0]).max() < 1e-5  # images do not mix
 
 
 class _ImageMeanNorm(torch.nn.Module):

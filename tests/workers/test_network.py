@@ -4,7 +4,7 @@ import torch
 from torch.testing import assert_close
 
 from workers.data import to_tensor
-from workers.network import LRN, build_model, grasp_geometry, spatial_sizes
+from workers.network import LRN, build_model, grasp_geometry, spatial_sizes, turn
 from service.jobs.presets import make_config
 
 
@@ -26,7 +26,7 @@ def test_lrn_is_torchs_formula_and_gradient(size):
 def test_golden_forward(tiny_cfg):
     """Values recorded from this implementation (seed 0); a change to layers, init or
     preprocessing shows up here."""
-    m = build_model(tiny_cfg, seed=0).eval()
+    m = build_model(tiny_cfg.replace(grasp_angles="bins"), seed=0).eval()
     x = _inputs()
     with torch.no_grad():
         fc7 = m(x)["fc7"]
@@ -82,16 +82,39 @@ def test_too_small_input_is_rejected():
         spatial_sizes(100, 2)
 
 
-def test_dense_grasp_map_equals_patches(tiny_cfg):
-    m = build_model(tiny_cfg).eval()
+@pytest.mark.parametrize("angles", ["bins", "turned"])
+def test_dense_grasp_map_equals_patches(tiny_cfg, angles):
+    """The paper's head: every bin of the map is the patch's answer. A turned head: bin 0 is, and on
+    a square image a whole number of strides past a patch so is bin 9 (a quarter turn about the
+    centre takes the map's cells onto cells); other bins are read between cells."""
+    m = build_model(tiny_cfg.replace(grasp_angles=angles)).eval()
     g = grasp_geometry(tiny_cfg)
     st, P = g["stride"], g["patch"]
-    img = torch.randn(1, 3, P + 2 * st + 3, P + st)
+    img = torch.randn(1, 3, P + 2 * st, P + 2 * st)
+    exact = list(range(18)) if angles == "bins" else [0, 9]
     with torch.no_grad():
         dense = m.grasp_map(img)
-        assert dense.shape == (1, 18, 3, 2)
+        assert dense.shape == (1, 18, 3, 3)
         for i in range(3):
-            for j in range(2):
+            for j in range(3):
                 patch = img[:, :, st * i : st * i + P, st * j : st * j + P]
-                p = torch.softmax(m(patch, task="grasp")["grasp"], 2)[:, :, 1]
-                assert_close(dense[:, :, i, j], p, atol=1e-5, rtol=0)
+                p = m.grasp_map(patch)[:, :, 0, 0]
+                assert_close(dense[:, exact, i, j], p[:, exact], atol=5e-5, rtol=0)  # turning by 0: float rounding
+        if angles == "bins":  # a patch's own map is the head's output
+            assert_close(m.grasp_map(patch)[:, :, 0, 0], torch.softmax(m(patch, task="grasp")["grasp"], 2)[:, :, 1])
+
+
+def test_a_turned_head_answers_an_angle_by_turning_the_patch(tiny_cfg):
+    """Bin b is bin 0 of the patch turned by -10b degrees: bin 9 is bin 0 of the patch turned a
+    quarter clockwise (np.rot90 turns counterclockwise: workers.data.turn_grasps' convention)."""
+    m = build_model(tiny_cfg.replace(grasp_angles="turned")).eval()
+    assert m.heads["grasp"].fc3.out_channels == 2
+    patches = torch.randn(2, 3, tiny_cfg.input_size, tiny_cfg.input_size)
+    with torch.no_grad():
+        every = m.grasp_map(patches)[:, :, 0, 0]
+        bin0 = lambda x: m.grasp_map(x)[:, 0, 0, 0]  # noqa: E731
+        assert_close(every[:, 9], bin0(torch.rot90(patches, -1, (2, 3))), atol=1e-5, rtol=0)
+        assert_close(every[:, 4], bin0(turn(patches, -40.0)), atol=1e-6, rtol=0)
+        bins = torch.tensor([4, 13])
+        assert_close(m.grasp_at(patches, bins), every[torch.arange(2), bins], atol=1e-6, rtol=0)
+    assert (every.std(1) > 0).all()  # the answers do depend on the angle

@@ -9,12 +9,11 @@ import pytest
 from service.jobs.presets import FIELDS, PRESETS, TrainConfig, make_config
 
 # the stored form's keys, in order: a config stored by any version so far has these (less the
-# four added later, see below)
+# fields added later, see below)
 STORED_KEYS = ["input_size", "conv1_stride", "width", "init_std", "identity_margin", "identity_loss",
-               "identity_temperature", "augment", "grasp_turn_deg", "ae_size", "grasp_patch_px", "tasks", "batch_size",
-               "stage1_iters",
-               "stage2_cycles", "lr", "rmsprop_alpha", "rmsprop_eps", "weight_decay", "checkpoint_every", "seed",
-               "threads", "workers", "preset"]
+               "identity_temperature", "augment", "grasp_turn_deg", "grasp_angles", "ae_size", "grasp_patch_px",
+               "tasks", "batch_size", "stage1_iters", "stage2_cycles", "lr", "rmsprop_alpha", "rmsprop_eps",
+               "weight_decay", "checkpoint_every", "seed", "threads", "workers", "preset"]
 
 
 def test_make_config_is_the_preset_plus_overrides():
@@ -61,11 +60,13 @@ def test_the_stored_form_is_a_plain_dict_of_every_field_and_reads_back():
 
 
 def test_a_config_stored_before_a_field_existed_reads_as_it_trained():
-    """augment, identity_loss, identity_temperature and workers came later: without them a run had no
-    augmentation and the paper's cosine loss, whatever its preset says now."""
+    """augment, identity_loss, identity_temperature, grasp_angles and workers came later: without them
+    a run had no augmentation, the paper's cosine loss and the paper's 18-bin grasp head, whatever its
+    preset says now."""
     old = {k: v for k, v in make_config("cpu").to_dict().items()
-           if k not in ("augment", "identity_loss", "identity_temperature", "workers")}
+           if k not in ("augment", "identity_loss", "identity_temperature", "grasp_angles", "workers")}
     cfg = TrainConfig.from_dict(old)
     assert (cfg.augment, cfg.identity_loss, cfg.identity_temperature) == ((), "cosine", 0.1)
+    assert cfg.grasp_angles == "bins" and make_config("cpu").grasp_angles == "turned"
     assert cfg.workers == 1  # one rank, as every job trained before data-parallel training
     assert cfg.preset == "cpu" and cfg.input_size == PRESETS["cpu"].input_size
