@@ -76,7 +76,7 @@ class Engine:
         probs = self.grasp_session.run(None, {self.grasp_session.get_inputs()[0].name: x})[0][0]  # (18, H', W')
         stride, offset = float(self.meta["stride"]) / scale, float(self.meta["offset"]) / scale
         angles = [float(a) for a in self.meta["angles_deg"]]
-        flat = np.argsort(-probs, axis=None)[:TOP_GRASPS]
+        flat = np.argsort(-probs, axis=None, kind="stable")[:TOP_GRASPS]  # ties: the first cell, as argmax
         top = []
         for a, i, j in zip(*np.unravel_index(flat, probs.shape)):
             top.append({"u": offset + stride * j, "v": offset + stride * i, "theta_deg": angles[a], "p": float(probs[a, i, j])})

@@ -146,11 +146,11 @@ def test_graspmap_json_and_overlay(served):
     assert out["shape"][0] == 18 and out["angles_deg"] == [10.0 * a for a in range(18)]
     probs = np.array(out["probabilities"]).reshape(out["shape"])  # flat, row-major over shape (as on gRPC)
     assert probs.size == np.prod(out["shape"]) and ((0 <= probs) & (probs <= 1)).all()
-    a, i, j = np.unravel_index(probs.argmax(), probs.shape)
     assert out["best"]["p"] == pytest.approx(probs.max(), abs=1e-4)
-    assert out["best"]["u"] == pytest.approx(out["offset"] + out["stride"] * j)
-    assert out["best"]["v"] == pytest.approx(out["offset"] + out["stride"] * i)
-    assert out["best"]["theta_deg"] == out["angles_deg"][a]
+    # the answer's probabilities are rounded to 5 decimals: the best grasp is one of the cells that round to the max
+    best = {(out["angles_deg"][a], out["offset"] + out["stride"] * j, out["offset"] + out["stride"] * i)
+            for a, i, j in zip(*np.nonzero(probs == probs.max()))}
+    assert (out["best"]["theta_deg"], out["best"]["u"], out["best"]["v"]) in best
 
     r = c.post("/graspmap?format=png", files=images(scene), headers=AUTH)
     assert r.status_code == 200 and r.headers["content-type"] == "image/png"
