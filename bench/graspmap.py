@@ -82,8 +82,11 @@ def run_preset(preset: str, angles: str, a, settings: Settings) -> dict:
             return model.grasp_map(torch.from_numpy(x[None]))[0].numpy()
 
     phases = {"dense_ort": dense, "loop_ort": loop_ort, "loop_torch": loop_torch, "dense_torch": dense_torch}
-    times: dict[str, list[float]] = {k: [] for k in phases}
     outs = {}
+    if angles == "turned":  # its loops run 18 turned passes a patch: once each, for the figures, untimed
+        outs = {"loop_ort": loop_ort(), "loop_torch": loop_torch()}
+        phases = {k: v for k, v in phases.items() if k.startswith("dense")}
+    times: dict[str, list[float]] = {k: [] for k in phases}
     for r in range(a.rounds):
         for k, fn in phases.items():
             t, outs[k] = timed(fn, a.min_seconds, warm=r == 0)
@@ -97,20 +100,21 @@ def run_preset(preset: str, angles: str, a, settings: Settings) -> dict:
     diff = {f"dense_vs_{k}": float(np.abs(dense_map - outs[k])[exact].max())
             for k in ("loop_ort", "loop_torch", "dense_torch")}
     between = float(np.abs(dense_map - outs["loop_ort"])[1:].mean()) if angles == "turned" else 0.0
-    best_loop = min(t["loop_ort"], t["loop_torch"])
-    speedup = best_loop / t["dense_ort"]
+    speedup = min(t["loop_ort"], t["loop_torch"]) / t["dense_ort"] if angles == "bins" else None
     worst = max(diff["dense_vs_loop_ort"], diff["dense_vs_loop_torch"])
     return {
         "preset": preset, "grasp_angles": angles, "input_size": S, "stride_px": st, "image": [a.width, a.height],
         "map_shape": [18, H, W],
         "patches": len(positions), "patch_batch": a.patch_batch, "export_s": round(export_s, 1),
         "export_verification": verification,
-        "ms": {k: round(v * 1e3, 2) for k, v in t.items()}, "max_abs_diff": diff,
+        "ms": {k: round(t[k] * 1e3, 2) if k in t else None for k in ("dense_ort", "loop_ort", "loop_torch", "dense_torch")},
+        "max_abs_diff": diff,
         "turned_bins_mean_abs_diff": between,
-        "speedup_vs_best_loop": round(speedup, 2),
-        "speedup_vs_loop_ort": round(t["loop_ort"] / t["dense_ort"], 2),
-        "speedup_vs_loop_torch": round(t["loop_torch"] / t["dense_ort"], 2),
-        "targets_met": {"equal_within_1e-4": worst <= 1e-4, "speedup_ge_10x": speedup >= 10},
+        "speedup_vs_best_loop": speedup and round(speedup, 2),
+        **({"speedup_vs_loop_ort": round(t["loop_ort"] / t["dense_ort"], 2),
+            "speedup_vs_loop_torch": round(t["loop_torch"] / t["dense_ort"], 2)} if speedup else {}),
+        "targets_met": {"equal_within_1e-4": worst <= 1e-4,
+                        **({"speedup_ge_10x": speedup >= 10} if angles == "bins" else {})},
     }
 
 
@@ -135,7 +139,8 @@ def main() -> None:
                   flush=True)
     rows = [[r["preset"], r["grasp_angles"], r["stride_px"], "x".join(map(str, r["map_shape"][1:])), r["patches"],
              r["ms"]["dense_ort"],
-             r["ms"]["loop_ort"], r["ms"]["loop_torch"], r["ms"]["dense_torch"], r["speedup_vs_best_loop"],
+             *("-" if v is None else v for v in (r["ms"]["loop_ort"], r["ms"]["loop_torch"], r["ms"]["dense_torch"],
+                                                  r["speedup_vs_best_loop"])),
              f"{max(r['max_abs_diff']['dense_vs_loop_ort'], r['max_abs_diff']['dense_vs_loop_torch']):.2e}",
              f"{r['turned_bins_mean_abs_diff']:.3f}" if r["grasp_angles"] == "turned" else "-"]
             for r in results]

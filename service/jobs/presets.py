@@ -47,7 +47,7 @@ class TrainConfig:
     identity_loss: str = "cosine"  # the paper's cosine embedding loss; "contrastive": InfoNCE over the batch
     identity_temperature: float = 0.1  # of the contrastive variant
     augment: tuple[str, ...] = ()  # tasks whose images are augmented in training (workers.data.augment)
-    grasp_turn_deg: int = 90  # augmented grasp patches turn by multiples of this (10: every angle bin)
+    grasp_turn_deg: int = 90  # a bins head's augmented patches turn by multiples of this (10: every angle bin)
     # "bins": the paper's head, 18 classifiers, one per angle bin; "turned": one classifier for jaws
     # along the patch's horizontal, trained on patches turned that way, asked about an angle by
     # turning the input (docs/design.md, "Network")
@@ -145,7 +145,7 @@ PRESETS: dict[str, TrainConfig] = {
         # all here (bench/grasp_angles.py, 3 seeds, validation objects: angle AUC within objects 0.495
         # with 10-degree turns against 0.595 turned, best angle 0.97x a random one against 1.20x)
         grasp_angles="turned",
-        grasp_turn_deg=10,
+        grasp_turn_deg=10,  # what a bins head trained from this preset turns by (session 8)
         ae_size=24,
         grasp_patch_px=107,
         batch_size=32,
