@@ -68,8 +68,10 @@ def run_preset(preset: str, angles: str, a, settings: Settings) -> dict:
             chunk = positions[s : s + a.patch_batch]
             yield np.stack([x[:, st * i : st * i + S, st * j : st * j + S] for i, j in chunk])
 
+    every = {"bins": np.arange(18)} if angles == "turned" else {}  # a turned head is asked which bins
+
     def loop_ort():
-        out = np.concatenate([sess.run(None, {in_name: p})[0][:, :, 0, 0] for p in patch_batches()])  # (P, 18)
+        out = np.concatenate([sess.run(None, {in_name: p, **every})[0][:, :, 0, 0] for p in patch_batches()])  # (P, 18)
         return out.reshape(H, W, 18).transpose(2, 0, 1)
 
     def loop_torch():

@@ -5,7 +5,8 @@
 Both take float32 NCHW RGB normalized by service/preprocess.normalize ((x/255 - MEAN) / STD).
 - embed.onnx: input "images" (N, 3, S, S), S = input_size, dynamic N -> "fc7" (N, D), ReLU'd, not
   L2-normalized (the API normalizes on request).
-- grasp.onnx: input "image" (N, 3, H, W), any H, W >= S -> "probabilities" (N, 18, H', W') with
+- grasp.onnx: input "image" (N, 3, H, W), any H, W >= S (a turned head's also "bins", (K,) int64:
+  which angle bins to answer) -> "probabilities" (N, 18 or K, H', W') with
   H' = (H - S) // stride + 1 (same for W): probability of success for angle bin a (a * 10
   degrees) of the patch whose top-left is (x, y) = (stride * j, stride * i), i.e. centred at
   (offset + stride * j, offset + stride * i), offset = (S - 1) / 2, in the input's pixels.
@@ -55,8 +56,8 @@ class _GraspMap(nn.Module):
         super().__init__()
         self.model = model
 
-    def forward(self, image):
-        return self.model.grasp_map(image)
+    def forward(self, image, bins=None):
+        return self.model.grasp_map(image, bins)
 
 
 def metadata(cfg: TrainConfig, meta: dict | None) -> dict[str, str]:
@@ -73,18 +74,18 @@ def metadata(cfg: TrainConfig, meta: dict | None) -> dict[str, str]:
     return {k: v if isinstance(v, str) else json.dumps(v) for k, v in base.items()}
 
 
-def _export(module, example, buf, in_name, out_name, dyn_in, dyn_out) -> None:
+def _export(module, examples: tuple, buf, in_names: list[str], out_name: str, dynamic: dict) -> None:
     # dynamo=False: the TorchScript exporter needs no onnxscript and handles dynamic H, W here
-    torch.onnx.export(module.eval(), (example,), buf, input_names=[in_name], output_names=[out_name],
-                      dynamic_axes={in_name: dyn_in, out_name: dyn_out}, opset_version=OPSET, dynamo=False)
+    torch.onnx.export(module.eval(), examples, buf, input_names=in_names, output_names=[out_name],
+                      dynamic_axes=dynamic, opset_version=OPSET, dynamo=False)
 
 
-def _to_onnx(module: nn.Module, example: torch.Tensor, in_name: str, out_name: str, dyn_in: dict, dyn_out: dict,
+def _to_onnx(module: nn.Module, examples: tuple, in_names: list[str], out_name: str, dynamic: dict,
              meta: dict) -> bytes:
     buf = io.BytesIO()
     with warnings.catch_warnings():  # tracing chatter about Python-side checks in torch's own layers
         warnings.simplefilter("ignore", torch.jit.TracerWarning)
-        _export(module, example, buf, in_name, out_name, dyn_in, dyn_out)
+        _export(module, examples, buf, in_names, out_name, dynamic)
     proto = onnx.load_from_string(buf.getvalue())
     for k, v in meta.items():
         proto.metadata_props.add(key=k, value=v)
@@ -112,7 +113,10 @@ def verify(model: CuriousNet, cfg: TrainConfig, embed_blob: bytes, grasp_blob: b
     H, W = S + 2 * g["stride"] + 5, S + 3 * g["stride"] + 9
     img = preprocess.normalize(rng.integers(0, 256, (H, W, 3), dtype=np.uint8))[None]
     dense_t = model.grasp_map(torch.from_numpy(img)).numpy()
-    dense_o = _session(grasp_blob).run(None, {"image": img})[0]
+    grasp_sess = _session(grasp_blob)
+    turned = cfg.grasp_angles == "turned"
+    every = {"bins": np.arange(preprocess.ANGLE_BINS, dtype=np.int64)} if turned else {}
+    dense_o = grasp_sess.run(None, {"image": img, **every})[0]
     st = g["stride"]
     patches = np.stack([img[0, :, st * i : st * i + S, st * j : st * j + S]
                         for i in range(dense_t.shape[2]) for j in range(dense_t.shape[3])])
@@ -122,8 +126,11 @@ def verify(model: CuriousNet, cfg: TrainConfig, embed_blob: bytes, grasp_blob: b
     figures.update({"grasp_ort_vs_torch": float(np.abs(dense_o - dense_t).max()),
                     "grasp_dense_vs_patches": float(np.abs(dense_o - p)[:, exact].max()),
                     "grasp_map_shape": list(dense_o.shape), "grasp_test_image": [H, W]})
-    if cfg.grasp_angles == "turned":  # read between cells, not gated; on this noise image, a worst case
+    if turned:  # read between cells, not gated; on this noise image, a worst case
         figures["grasp_turned_bins_vs_patches_mean"] = float(np.abs(dense_o - p)[:, 1:].mean())
+        some = np.array([5, 0], np.int64)  # a few bins at a time, as the engine asks on a large image
+        part = grasp_sess.run(None, {"image": img, "bins": some})[0]
+        figures["grasp_some_bins_vs_all"] = float(np.abs(part - dense_o[:, some]).max())
     if dense_o.shape[2:] != ((H - S) // st + 1, (W - S) // st + 1):
         figures["grasp_shape_mismatch"] = True
     return figures
@@ -135,13 +142,22 @@ def export_models(model: CuriousNet, cfg: TrainConfig, meta: dict | None = None,
     model = model.eval()
     md = metadata(cfg, meta)
     S = cfg.input_size
-    embed = _to_onnx(_Embed(model), torch.zeros(2, 3, S, S), "images", "fc7", {0: "batch"}, {0: "batch"},
+    embed = _to_onnx(_Embed(model), (torch.zeros(2, 3, S, S),), ["images"], "fc7",
+                     {"images": {0: "batch"}, "fc7": {0: "batch"}},
                      {**md, "output": "fc7", "embed_dim": str(model.root.dims["fc7"])})
-    grasp = _to_onnx(_GraspMap(model), torch.zeros(1, 3, S + 16, S + 32), "image", "probabilities",
-                     {0: "batch", 2: "height", 3: "width"}, {0: "batch", 2: "map_h", 3: "map_w"},
-                     {**md, "output": "probabilities (N, 18, H', W')"})
+    image = torch.zeros(1, 3, S + 16, S + 32)
+    dynamic = {"image": {0: "batch", 2: "height", 3: "width"}, "probabilities": {0: "batch", 2: "map_h", 3: "map_w"}}
+    if cfg.grasp_angles == "bins":
+        grasp = _to_onnx(_GraspMap(model), (image,), ["image"], "probabilities", dynamic,
+                         {**md, "output": "probabilities (N, 18, H', W')"})
+    else:  # which bins to answer: the engine asks for a few at a time on a large image (memory)
+        grasp = _to_onnx(_GraspMap(model), (image, torch.arange(preprocess.ANGLE_BINS)), ["image", "bins"],
+                         "probabilities", {**dynamic, "bins": {0: "angles"},
+                                           "probabilities": {**dynamic["probabilities"], 1: "angles"}},
+                         {**md, "output": "probabilities (N, K, H', W') for the K angle bins of `bins` (int64)"})
     figures = verify(model, cfg, embed, grasp)
-    worst = max(figures["embed_ort_vs_torch"], figures["grasp_ort_vs_torch"], figures["grasp_dense_vs_patches"])
+    worst = max(figures["embed_ort_vs_torch"], figures["grasp_ort_vs_torch"], figures["grasp_dense_vs_patches"],
+                figures.get("grasp_some_bins_vs_all", 0.0))
     if not worst <= tol or figures.get("grasp_shape_mismatch"):
         raise ExportVerificationError(figures, tol)
     figures["tolerance"] = tol

@@ -235,22 +235,27 @@ class CuriousNet(nn.Module):
     def _grasp_p(self, image: torch.Tensor) -> torch.Tensor:
         return torch.softmax(self.heads["grasp"](self.root(image, "conv4")["conv4"]), dim=2)[:, :, 1]
 
-    def grasp_map(self, image: torch.Tensor) -> torch.Tensor:
-        """(B, 3, H, W) at network scale, H, W >= input_size -> success probability (B, 18, H', W')
-        of the patch at each cell (grasp_geometry) for each angle bin.
+    def grasp_map(self, image: torch.Tensor, bins: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, 3, H, W) at network scale, H, W >= input_size -> success probability (B, K, H', W')
+        of the patch at each cell (grasp_geometry) for each angle bin of `bins` ((K,) int64; None:
+        all 18).
 
         A turned head answers bin b by turning the image by -10b degrees about its centre (so that
         bin b's jaws lie along bin 0's), taking bin 0's map of it, and reading that map, bilinearly,
         where each cell's patch went: exact for bin 0 and on a patch (a 1x1 map); elsewhere within
-        a cell of it, and a turned patch's corners are the image's own pixels, not reflections."""
+        a cell of it, and a turned patch's corners are the image's own pixels, not reflections. The
+        K turns of each image run as one batch: memory grows with K x H x W (the serving engine asks
+        for a few bins at a time on a large image)."""
         if self.heads["grasp"].angles == ANGLE_BINS:
-            return self._grasp_p(image)
-        # the 18 turns of each image as one batch (B x 18): one pass of the network, one small graph
-        degs = -BIN_DEG * torch.arange(ANGLE_BINS, dtype=image.dtype)
-        degs = (torch.zeros_like(image[:, 0, 0, :1]) + degs).flatten()  # (B x 18,), B kept dynamic
-        many = image[:, None].expand(-1, ANGLE_BINS, -1, -1, -1).flatten(0, 1)
-        turned = self._grasp_p(turn(many, degs))[:, 0]  # (B x 18, H', W')
-        return _sample_turned_map(turned, image, degs, grasp_geometry(self.cfg)).unflatten(0, (-1, ANGLE_BINS))
+            p = self._grasp_p(image)
+            return p if bins is None else p[:, bins]
+        if bins is None:
+            bins = torch.arange(ANGLE_BINS)
+        degs = (torch.zeros_like(image[:, 0, 0, :1]) - BIN_DEG * bins.to(image.dtype)).flatten()  # (B x K,)
+        many = image[:, None].expand(-1, bins.shape[0], -1, -1, -1).flatten(0, 1)
+        turned = self._grasp_p(turn(many, degs))[:, 0]  # (B x K, H', W')
+        maps = _sample_turned_map(turned, image, degs, grasp_geometry(self.cfg))
+        return maps.unflatten(0, (image.shape[0], -1))
 
     def grasp_at(self, patches: torch.Tensor, bins: torch.Tensor) -> torch.Tensor:
         """(B, 3, S, S) patches, (B,) angle bins -> (B,) success probability of each at its bin."""

@@ -11,9 +11,14 @@ import numpy as np
 import onnxruntime as ort
 
 from service import preprocess
+from service.preprocess import ANGLE_BINS
 from service.errors import InvalidInput
 
 TOP_GRASPS = 5
+# A turned grasp head (docs/design.md, "Network") runs one network pass per angle bin it is asked
+# for, all at once: memory grows with bins x pixels (7.8 GB for all 18 of a 1920x1080 image at the
+# cpu preset). So a large image is asked a few bins at a time, about this many pixels a run.
+TURNED_PIXELS_PER_RUN = 2_000_000
 
 
 def _session(data: bytes, threads: int) -> ort.InferenceSession:
@@ -64,6 +69,14 @@ class Engine:
         """(N, 3, S, S) -> (N, dim) fc7."""
         return self.embed_session.run(None, {self.embed_session.get_inputs()[0].name: inputs})[0]
 
+    def _grasp_probabilities(self, x: np.ndarray) -> np.ndarray:
+        """(1, 3, H, W) normalized at network scale -> (18, H', W')."""
+        if self.meta.get("grasp_angles", "bins") == "bins":
+            return self.grasp_session.run(None, {"image": x})[0][0]
+        per_run = max(1, min(ANGLE_BINS, TURNED_PIXELS_PER_RUN // (x.shape[2] * x.shape[3])))
+        runs = [np.arange(b, min(b + per_run, ANGLE_BINS)) for b in range(0, ANGLE_BINS, per_run)]
+        return np.concatenate([self.grasp_session.run(None, {"image": x, "bins": bins})[0][0] for bins in runs])
+
     def graspmap(self, image_rgb: np.ndarray) -> dict:
         """The 18-angle success map over the whole image, in the request image's pixels."""
         patch_px, size = float(self.meta["grasp_patch_px"]), self.input_size
@@ -73,7 +86,7 @@ class Engine:
             raise InvalidInput(f"image: {w}x{h} is smaller than one grasp patch ({int(patch_px)} px)", field="image")
         scaled = preprocess.resize(image_rgb, (round(w * scale), round(h * scale)))
         x = preprocess.normalize(scaled)[None]
-        probs = self.grasp_session.run(None, {self.grasp_session.get_inputs()[0].name: x})[0][0]  # (18, H', W')
+        probs = self._grasp_probabilities(x)  # (18, H', W')
         stride, offset = float(self.meta["stride"]) / scale, float(self.meta["offset"]) / scale
         angles = [float(a) for a in self.meta["angles_deg"]]
         flat = np.argsort(-probs, axis=None, kind="stable")[:TOP_GRASPS]  # ties: the first cell, as argmax

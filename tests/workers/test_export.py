@@ -47,12 +47,27 @@ def test_onnx_runs_at_other_sizes(exported):
     assert embed.run(None, {"images": x})[0].shape == (5, 256)
     grasp = ort.InferenceSession(files["grasp.onnx"], providers=["CPUExecutionProvider"])
     rng = np.random.default_rng(0)
+    every = {"bins": np.arange(18)} if cfg.grasp_angles == "turned" else {}  # a turned head is asked which bins
     for n, h, w in [(1, S, S), (1, S + 40, S + 17), (2, 120, 90)]:
         x = preprocess.normalize(rng.integers(0, 256, (n, h, w, 3), dtype=np.uint8))
-        p = grasp.run(None, {"image": x})[0]
+        p = grasp.run(None, {"image": x, **every})[0]
         assert p.shape == (n, 18, (h - S) // st + 1, (w - S) // st + 1)
         assert ((p >= 0) & (p <= 1)).all()
-        assert np.abs(p[-1] - grasp.run(None, {"image": x[-1:]})[0][0]).max() < 1e-5  # images do not mix
+        assert np.abs(p[-1] - grasp.run(None, {"image": x[-1:], **every})[0][0]).max() < 1e-5  # images do not mix
+
+
+def test_the_engine_asks_a_turned_head_a_few_bins_at_a_time_on_a_large_image(exported, monkeypatch):
+    from service.serving import onnx_engine
+
+    cfg, _, files, _ = exported
+    if cfg.grasp_angles != "turned":
+        pytest.skip("the paper's head answers every bin in one pass")
+    engine = onnx_engine.Engine.from_bytes("m-1", files["embed.onnx"], files["grasp.onnx"])
+    rgb = np.random.default_rng(1).integers(0, 256, (180, 240, 3), dtype=np.uint8)
+    whole = engine.graspmap(rgb)["probabilities"]
+    monkeypatch.setattr(onnx_engine, "TURNED_PIXELS_PER_RUN", 1)  # one bin a run: 18 runs
+    np.testing.assert_allclose(engine.graspmap(rgb)["probabilities"], whole, atol=1e-5)  # batching: float rounding
+    assert whole.shape[0] == 18
 
 
 class _ImageMeanNorm(torch.nn.Module):
