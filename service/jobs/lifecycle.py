@@ -19,7 +19,7 @@ from service.storage.tables import Interaction, Job, JobEvent, JobRank, JobRecor
 from service.timestamps import iso, utcnow
 from service.config import Settings
 from service.jobs.broker import send_job
-from service.jobs.presets import MAX_WORKERS, PRESETS, TASK_KINDS, TASKS
+from service.jobs.presets import GRASP_ANGLES, MAX_WORKERS, PRESETS, TASK_KINDS, TASKS
 from service.errors import invalid
 
 QUEUED, RUNNING, SUCCEEDED, FAILED, CANCELED = "queued", "running", "succeeded", "failed", "canceled"
@@ -44,6 +44,9 @@ class TrainJobIn(BaseModel):
     checkpoint_every: int | None = Field(None, ge=1, le=100_000, description="Steps between checkpoints")
     workers: int | None = Field(None, ge=1, le=MAX_WORKERS, description="Data-parallel ranks, one worker process each; "
                                 "each takes batch_size, so the global batch is workers x batch_size")
+    grasp_angles: Literal[GRASP_ANGLES] | None = Field(
+        None, description="The grasp head: 'bins', the paper's 18 classifiers (a dense map in one pass), or 'turned', "
+        "one classifier asked each angle by turning the image (learns the angle; 18 passes a map)")
     evaluate: bool = True
     name: str = Field("", max_length=128)
 

@@ -85,6 +85,7 @@ JOB_BODIES = [
     ({"evaluate": "yes"}, "evaluate"),
     ({"checkpoint_every": 10**9}, "checkpoint_every"),
     ({"name": "x" * 500}, "name"),
+    ({"grasp_angles": "both"}, "grasp_angles"),
 ]
 
 
