@@ -258,8 +258,10 @@ def print_results(model: dict, result: dict, timings, total: float, report: Path
     if (line := grasp_line(metrics)) is not None:
         console.print(line, soft_wrap=True)
     v = model["verification"]
+    turned = v.get("grasp_turned_bins_vs_patches_mean")  # a turned head: bin 0 exact, the rest read between cells
     console.print(f"export verified: embed ORT vs torch {v.get('embed_ort_vs_torch', 0):.1e}, grasp ORT vs torch "
-                  f"{v.get('grasp_ort_vs_torch', 0):.1e}, dense map vs patches {v.get('grasp_dense_vs_patches', 0):.1e}")
+                  f"{v.get('grasp_ort_vs_torch', 0):.1e}, dense map vs patches {v.get('grasp_dense_vs_patches', 0):.1e}"
+                  + ("" if turned is None else f" (bin 0; other bins, read between cells: mean {turned:.3f})"))
     best = result["graspmap"]["best"]
     console.print(f"graspmap best grasp: u={best['u']:.0f} v={best['v']:.0f} theta={best['theta_deg']:.0f} p={best['p']:.2f}")
     same = sum(n["object_id"] == result["query"]["object_id"] for n in result["neighbors"])
