@@ -87,10 +87,8 @@ def _orientation_deg(img: np.ndarray) -> float:
     return float(np.degrees(0.5 * np.arctan2(2 * (x * y).mean(), (x * x).mean() - (y * y).mean())) % 180)
 
 
-@pytest.mark.parametrize("step_deg", [90, 10])
-def test_turned_grasp_patches_keep_their_angle_label_true(step_deg):
-    from workers.data import turn_grasps
-
+def _line_patches() -> tuple[np.ndarray, np.ndarray]:
+    """57 px patches of a white bar at 0, 30, 60, 100 and 150 degrees, and their angle bins."""
     patches, bins = [], []
     for theta in (0, 30, 60, 100, 150):
         img = np.zeros((57, 57, 3), np.uint8)
@@ -100,7 +98,14 @@ def test_turned_grasp_patches_keep_their_angle_label_true(step_deg):
                  (int(28 + 15 * np.cos(r)), int(28 - 15 * np.sin(r))), (255, 255, 255), 3)
         patches.append(img)
         bins.append(theta // 10)
-    patches, bins = np.stack(patches), np.array(bins)
+    return np.stack(patches), np.array(bins)
+
+
+@pytest.mark.parametrize("step_deg", [90, 10])
+def test_turned_grasp_patches_keep_their_angle_label_true(step_deg):
+    from workers.data import turn_grasps
+
+    patches, bins = _line_patches()
     assert np.allclose([_orientation_deg(p) for p in patches], [0, 30, 60, 100, 150], atol=1.5)
     rng = np.random.default_rng(0)
     seen = set()
@@ -119,15 +124,8 @@ def test_a_turned_heads_patches_all_lie_along_bin_0(augment):
     bin 0 (a half turn and a mirror, the augmentation, keep them there), and its label is bin 0."""
     from workers.data import to_tensor, turn_to_bin0
 
-    patches, bins = [], []
-    for theta in (0, 30, 60, 100, 150):
-        img = np.zeros((57, 57, 3), np.uint8)
-        r = np.radians(theta)
-        cv2.line(img, (int(28 - 15 * np.cos(r)), int(28 + 15 * np.sin(r))),
-                 (int(28 + 15 * np.cos(r)), int(28 - 15 * np.sin(r))), (255, 255, 255), 3)
-        patches.append(img)
-        bins.append(theta // 10)
-    x = turn_to_bin0(to_tensor(np.stack(patches)), np.array(bins), np.random.default_rng(0) if augment else None)
+    patches, bins = _line_patches()
+    x = turn_to_bin0(to_tensor(patches), bins, np.random.default_rng(0) if augment else None)
     for img in x:
         white = (img[0].numpy() > 0).astype(np.uint8)[..., None] * 255
         d = _orientation_deg(np.repeat(white, 3, 2)) % 180

@@ -56,12 +56,11 @@ def test_onnx_runs_at_other_sizes(exported):
         assert np.abs(p[-1] - grasp.run(None, {"image": x[-1:], **every})[0][0]).max() < 1e-5  # images do not mix
 
 
-def test_the_engine_asks_a_turned_head_a_few_bins_at_a_time_on_a_large_image(exported, monkeypatch):
+def test_the_engine_asks_a_turned_head_a_few_bins_at_a_time_on_a_large_image(tiny_cfg, monkeypatch):
     from service.serving import onnx_engine
 
-    cfg, _, files, _ = exported
-    if cfg.grasp_angles != "turned":
-        pytest.skip("the paper's head answers every bin in one pass")
+    cfg = tiny_cfg.replace(grasp_angles="turned")  # the paper's head answers every bin in one pass
+    files, _ = export_models(build_model(cfg), cfg)
     engine = onnx_engine.Engine.from_bytes("m-1", files["embed.onnx"], files["grasp.onnx"])
     rgb = np.random.default_rng(1).integers(0, 256, (180, 240, 3), dtype=np.uint8)
     whole = engine.graspmap(rgb)["probabilities"]
