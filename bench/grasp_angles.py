@@ -2,6 +2,7 @@
 bins, same pose and grasp point, against the head's 18 outputs for that one image.
 
     python bench/grasp_angles.py [--grasps 600] [--variants bins,turned] [--seeds 0,1,2] [--objects 150]
+    python bench/grasp_angles.py --models NAME=a.pt,b.pt,c.pt [--models ...]   # score saved checkpoints
 
 The grasp image is taken before the jaws turn, so one image answers for all 18 angles; the physics
 labels each. What is measured, per model (training: grasp only, stage 1 of the preset, on the
@@ -18,7 +19,9 @@ robot's random-angle grasps; bench/representation.py's cached records):
   mean varies across images (near 0: the head scores the object, not the angle).
 Variants: `bins`, the paper's head (a classifier per bin; patches turned by 10-degree steps with
 their labels), and `turned`, one classifier for jaws along the patch's horizontal, asked about an
-angle by turning the patch (TrainConfig.grasp_angles).
+angle by turning the patch (TrainConfig.grasp_angles). `--models` scores checkpoints trained
+elsewhere instead (bench/representation.py --save: the grasp head a full run ships), one name per
+group of seeds; nothing is trained then.
 
 Intervals: 95% bootstrap over objects; several seeds are averaged. Last line: one JSON object.
 """
@@ -150,48 +153,57 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--cache", type=Path, default=None)
     ap.add_argument("--save", type=Path, default=None, help="keep each trained model here (reused when present)")
+    ap.add_argument("--models", action="append", default=[],
+                    help="NAME=ckpt.pt,ckpt.pt: score these checkpoints (one a seed) instead of training variants")
     a = ap.parse_args()
 
     t0 = time.perf_counter()
     overrides = {k: json.loads(v) for k, v in (s.split("=", 1) for s in a.set)}
-    rows, blobs = collect({"grasp": a.grasps}, 0, a.workers, a.cache)
+    if not a.models:
+        rows, blobs = collect({"grasp": a.grasps}, 0, a.workers, a.cache)
     sets = {split: angle_set(split, a.objects, 99, a.workers, a.cache) for split in SPLITS}
     for split, aset in sets.items():
         succ = aset["success"]
         print(f"{split}: {len(succ)} objects x {BINS} angles, {succ.mean():.0%} succeed, "
               f"{np.mean((succ.sum(1) > 0) & (succ.sum(1) < BINS)):.0%} of objects have both outcomes", flush=True)
-    print(f"{a.grasps} training grasps ({time.perf_counter() - t0:.0f} s)", flush=True)
+    print(f"angle sets ready ({time.perf_counter() - t0:.0f} s)", flush=True)
+
+    def trained(variant: str, seed: int):
+        cfg = make_config(a.preset, **{**overrides, **VARIANTS[variant], "tasks": ["grasp"], "stage2_cycles": 0,
+                                       "seed": seed})
+        saved = a.save / f"{variant}-{seed}-{a.grasps}-{cfg.stage1_iters}.pt" if a.save else None
+        if saved is not None and saved.exists():
+            return load_model(saved.read_bytes())[:2]
+        res = train(training_data(rows, blobs, cfg)[0], cfg)
+        if saved is not None:
+            saved.parent.mkdir(parents=True, exist_ok=True)
+            saved.write_bytes(res.checkpoint)
+        return res.model, cfg
+
+    if a.models:  # (name, seed index, loader)
+        jobs = [(name, i, lambda p=Path(p): load_model(p.read_bytes())[:2])
+                for name, paths in (m.split("=", 1) for m in a.models) for i, p in enumerate(paths.split(","))]
+    else:
+        jobs = [(v, int(s), lambda v=v, s=int(s): trained(v, s)) for v in a.variants.split(",") for s in a.seeds.split(",")]
 
     per_seed: dict[tuple, list] = {}  # (variant, split) -> one dict a seed
-    for variant in a.variants.split(","):
-        for seed in (int(s) for s in a.seeds.split(",")):
-            cfg = make_config(a.preset, **{**overrides, **VARIANTS[variant], "tasks": ["grasp"], "stage2_cycles": 0,
-                                           "seed": seed})
-            name = f"{variant}-{seed}-{a.grasps}-{cfg.stage1_iters}.pt"
-            saved = a.save / name if a.save else None
-            t = time.perf_counter()
-            if saved is not None and saved.exists():
-                model = load_model(saved.read_bytes())[0]
-            else:
-                res = train(training_data(rows, blobs, cfg)[0], cfg)
-                model = res.model
-                if saved is not None:
-                    saved.parent.mkdir(parents=True, exist_ok=True)
-                    saved.write_bytes(res.checkpoint)
-            for split, aset in sets.items():
-                h, w = aset["images"].shape[1:3]
-                patches = np.stack([preprocess.crop_patch(im, w / 2, h / 2, cfg.grasp_patch_px, cfg.input_size)
-                                    for im in aset["images"]])
-                logits, succ = head_logits(model, patches), aset["success"]
-                spread = float(np.mean(logits.std(1)) / max(logits.mean(1).std(), 1e-9))
-                per_seed.setdefault((variant, split), []).append(
-                    {"auc": float(roc_auc_score(succ.ravel(), logits.ravel())), "modulation": spread,
-                     **angle_scores(logits, succ, aset["narrowest"])})
-            print(f"{variant} seed {seed}: {time.perf_counter() - t:.0f} s", flush=True)
+    for variant, seed, get in jobs:
+        t = time.perf_counter()
+        model, cfg = get()
+        for split, aset in sets.items():
+            h, w = aset["images"].shape[1:3]
+            patches = np.stack([preprocess.crop_patch(im, w / 2, h / 2, cfg.grasp_patch_px, cfg.input_size)
+                                for im in aset["images"]])
+            logits, succ = head_logits(model, patches), aset["success"]
+            spread = float(np.mean(logits.std(1)) / max(logits.mean(1).std(), 1e-9))
+            per_seed.setdefault((variant, split), []).append(
+                {"auc": float(roc_auc_score(succ.ravel(), logits.ravel())), "modulation": spread,
+                 **angle_scores(logits, succ, aset["narrowest"])})
+        print(f"{variant} seed {seed}: {time.perf_counter() - t:.0f} s", flush=True)
 
     table = []
     for (variant, split), runs in per_seed.items():
-        within = np.nanmean([r["within"] for r in runs], axis=0)
+        within = np.mean([r["within"] for r in runs], axis=0)  # NaN (one outcome) on the same objects every seed
         best = np.mean([r["best"] for r in runs], axis=0)
         table.append({"variant": variant, "split": split,
                       "auc": float(np.mean([r["auc"] for r in runs])), "within_angle_auc": boot(within),
@@ -213,7 +225,7 @@ def main() -> None:
                   f"{fmt(r['best_vs_random']):>24} {r['modulation']:>10.2f}")
         print(f"{'narrowest oracle':18} {'-':>16} {fmt(oracle[split]['within_angle_auc']):>26} "
               f"{fmt(oracle[split]['best_vs_random']):>24}")
-    print(json.dumps({"grasps": a.grasps, "rows": table, "oracle": oracle,
+    print(json.dumps({"grasps": None if a.models else a.grasps, "models": a.models, "rows": table, "oracle": oracle,
                       "success_rate": {split: float(aset["success"].mean()) for split, aset in sets.items()}}))
 
 

@@ -143,7 +143,7 @@ PRESETS: dict[str, TrainConfig] = {
         augment=("identity", "grasp"),
         # one classifier for every angle, the input turned to it: the 18-bin head learnt no angle at
         # all here (bench/grasp_angles.py, 3 seeds, validation objects: angle AUC within objects 0.495
-        # with 10-degree turns against 0.595 turned, best angle 0.97x a random one against 1.20x)
+        # with 10-degree turns against 0.572 turned, best angle 0.97x a random one against 1.02x)
         grasp_angles="turned",
         grasp_turn_deg=10,  # what a bins head trained from this preset turns by (session 8)
         ae_size=24,
@@ -157,9 +157,8 @@ PRESETS: dict[str, TrainConfig] = {
         threads=2,
     ),
 }
-# the figures' recipe: the cpu preset with 4x its steps (issue 10 asks <= 60 min a variant): identity
-# only trains in 316-330 s on 2 cores; all tasks ~20-25 min by the cpu preset's step times (never
-# timed alone: its runs shared the cores; docs/benchmarks.md)
+# the figures' recipe: the cpu preset with 4x its steps (issue 10 asks <= 60 min a variant): on 2
+# cores, 3,000 grasps, all tasks trains in 857-907 s, identity only in 248-410 s (docs/benchmarks.md)
 PRESETS["study"] = PRESETS["cpu"].replace(preset="study", stage1_iters=1000, stage2_cycles=500, checkpoint_every=250)
 
 
