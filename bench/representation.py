@@ -183,14 +183,16 @@ def grasp_sets(n: int, seed: int, workers: int, cache: Path | None) -> dict[str,
 def score_grasp_sets(model, cfg: TrainConfig, sets: dict[str, dict], prior: float = 0.5, boot: int = 500) -> dict:
     """The grasp head's AUC and balanced accuracy on each grasp set, with 95% intervals resampling
     objects (grasps of one object are not independent). `prior`: balanced accuracy's threshold
-    (workers.evaluate.grasp_metrics)."""
+    (workers.evaluate.grasp_metrics). Also each set's mean p (against its success rate: the head's
+    calibration) and held-out balanced accuracy at the threshold that best splits the validation
+    set (chosen on validation objects only)."""
     from workers.evaluate import grasp_metrics, grasp_probabilities
 
-    out = {}
+    out, probs = {}, {}
     for split, g in sets.items():
         h, w = g["images"].shape[1:3]
         patches = np.stack([preprocess.crop_patch(im, w / 2, h / 2, cfg.grasp_patch_px, cfg.input_size) for im in g["images"]])
-        p = grasp_probabilities(model, patches, g["bins"])
+        p = probs[split] = grasp_probabilities(model, patches, g["bins"])
         m = grasp_metrics(p, g["success"], prior)
         groups = [np.flatnonzero(g["objects"] == o) for o in np.unique(g["objects"])]
         rng, draws = np.random.default_rng(0), []
@@ -202,7 +204,14 @@ def score_grasp_sets(model, cfg: TrainConfig, sets: dict[str, dict], prior: floa
         out.update({f"{split}_grasp_auc": m["grasp_auc"], f"{split}_grasp_auc_low": float(lo[0]),
                     f"{split}_grasp_auc_high": float(hi[0]), f"{split}_grasp_balanced": m["grasp_balanced_accuracy"],
                     f"{split}_grasp_balanced_low": float(lo[1]), f"{split}_grasp_balanced_high": float(hi[1]),
-                    f"{split}_grasp_n": len(p)})
+                    f"{split}_grasp_n": len(p), f"{split}_grasp_mean_p": float(p.mean())})
+    if "validation" in sets and "held_out" in sets:  # calibration aside: the threshold that validation grasps choose
+        y = sets["validation"]["success"].astype(bool)
+        grid = np.linspace(0.01, 0.99, 99)
+        t = float(grid[np.argmax([grasp_metrics(probs["validation"], y, float(c))["grasp_balanced_accuracy"] for c in grid])])
+        out["validation_threshold"] = t
+        out["held_out_grasp_balanced_at_validation_threshold"] = grasp_metrics(
+            probs["held_out"], sets["held_out"]["success"], t)["grasp_balanced_accuracy"]
     return out
 
 
