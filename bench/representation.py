@@ -321,8 +321,9 @@ def main() -> None:
                       **({"heads": r["heads"]} if "heads" in r else {})} for name, r in results.items()}
     summary["config"] = {k: getattr(cfg0, k) for k in ("preset", "stage1_iters", "stage2_cycles", "batch_size", "lr", "width")}
     summary["comparisons"] = {n: compare(r, results["random_init"]) for n, r in results.items() if n != "random_init"}
-    pairs = [(a, b) for a in results if a.startswith("all") for b in ("identity", "autoencoder", "all")
-             if b in results and a != b]  # the paper's ordering: all tasks above identity only and the AE
+    refs = ("all", "identity", "autoencoder")  # the paper's ordering, top first: each trained variant
+    pairs = [(a, b) for a in runs for b in refs  # against every reference below it (any other: all three)
+             if b in results and a != b and (a not in refs or refs.index(a) < refs.index(b))]
     for one, other in pairs:
         c = compare(results[one], results[other])
         summary["comparisons"][f"{one}_vs_{other}"] = c
