@@ -42,6 +42,10 @@ VARIANTS = {  # name -> config overrides (tasks); "random" is the untrained netw
     "no_push": {"tasks": ["grasp", "poke", "identity"]},
     "no_poke": {"tasks": ["grasp", "push", "identity"]},
     "no_identity": {"tasks": ["grasp", "push", "poke"]},
+    # all tasks, poke regressing the log of its line's slope alone, its images augmented
+    # (workers.data.poke_target): a poke target that the look of a material can tell
+    "all_log_poke": {"tasks": ["grasp", "push", "poke", "identity"], "poke_target": "log_slope",
+                     "augment": ["identity", "grasp", "poke"]},
     # a recipe variant: all tasks without the preset's grasp augmentation (chosen on validation objects)
     "all_identity_augment": {"tasks": ["grasp", "push", "poke", "identity"], "augment": ["identity"]},
     # all tasks, the paper's 18-bin grasp head with patches turned by any multiple of 10 degrees
@@ -64,6 +68,12 @@ def _row(record) -> tuple[SimpleNamespace, dict[str, bytes]]:
     elif record.kind == "poke":
         row.poke_slope, row.poke_intercept = fit_poke_line(list(b.series))
     return row, blobs
+
+
+def changed_fields(cfg) -> dict:
+    """The config's fields that differ from TrainConfig's defaults."""
+    default = TrainConfig().to_dict()
+    return {k: v for k, v in cfg.to_dict().items() if v != default[k]}
 
 
 def collect(counts: dict[str, int], seed: int, workers: int, cache: Path | None):
@@ -261,7 +271,9 @@ def main() -> None:
         for seed in (int(s) for s in a.seeds.split(",")):
             cfg = make_config(a.preset, **{**overrides, **VARIANTS[variant], "seed": seed})
             t = time.perf_counter()
-            key = json.dumps([cfg.to_dict(), counts, a.data_seed], sort_keys=True)  # other data: another model
+            # other config or data: another model; fields at their defaults are left out, so that a
+            # field added later does not orphan the models saved before it
+            key = json.dumps([changed_fields(cfg), counts, a.data_seed], sort_keys=True)
             name = f"{variant}-seed{seed}-" + hashlib.sha256(key.encode()).hexdigest()[:10]
             saved = a.save / f"{name}.pt" if a.save else None
             if saved is not None and saved.exists():

@@ -40,7 +40,7 @@ import numpy as np
 import torch
 
 from workers import synthetic
-from workers.data import standardise, target_stats, to_tensor
+from workers.data import poke_target, standardise, target_stats, to_tensor
 from workers.network import build_model
 from service.jobs.presets import make_config
 from workers.train import HEADED, rmsprop, stage1_params, task_loss, train
@@ -52,14 +52,15 @@ IMAGES = {"grasp": 1, "push": 2, "poke": 1, "identity": 2}  # images per example
 def bare_loop(data, cfg, stage: int, steps: int) -> list[float]:
     """perf_counter at the end of each of `steps` iterations (stage 1) or cycles (stage 2)."""
     model = build_model(cfg).train()
-    stats = target_stats(data)
+    stats = target_stats(data, cfg.poke_target)
     B, g = cfg.batch_size, torch.Generator().manual_seed(0)
     t = {  # everything already a float tensor in memory
         "grasp": (to_tensor(data.grasp_patches), torch.from_numpy(data.grasp_bins).long(),
                   torch.from_numpy(data.grasp_success.astype(np.int64))),
         "push": (to_tensor(data.push_before), to_tensor(data.push_after),
                  torch.from_numpy(standardise(data.push_actions, stats, "push"))),
-        "poke": (to_tensor(data.poke_images), torch.from_numpy(standardise(data.poke_targets, stats, "poke"))),
+        "poke": (to_tensor(data.poke_images),
+                 torch.from_numpy(standardise(poke_target(data.poke_targets, cfg.poke_target), stats, "poke"))),
         "identity": (to_tensor(data.identity_images),),
     }
     groups = data.identity_groups

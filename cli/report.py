@@ -79,6 +79,7 @@ NAMES = {
     "grasp_majority_baseline": "majority-class accuracy", "grasp_balanced_accuracy": "grasp balanced accuracy",
     "grasp_auc": "grasp AUC", "push_mse_std": "push MSE (standardised)", "push_rmse": "push RMSE",
     "poke_mse_std": "poke MSE (standardised)", "poke_rmse": "poke line RMSE",
+    "poke_log_slope_rmse": "poke log-slope RMSE",
 }
 
 

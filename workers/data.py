@@ -134,14 +134,29 @@ class EvalData:
     query_view: int = 0
 
 
-def target_stats(data: TrainingData) -> dict:
-    """Per-dimension mean/std of push and poke targets (std 1 where constant), and the training
-    grasps' success rate (the grasp head's decision threshold, workers.evaluate.grasp_metrics):
-    stored with the model."""
+MIN_POKE_SLOPE = 0.01  # N/mm, under the softest material's (foam, ~1.2): a noisy fit's floor before the log
+
+
+def poke_target(lines: np.ndarray, how: str) -> np.ndarray:
+    """What the poke head regresses, from stored poke lines (N, 2) of (slope, intercept): the lines
+    themselves ("line", the paper's target), or the log of the slope alone ("log_slope"). The slope
+    is what the material sets, over a 50x range from foam to wood, so its log spaces the materials
+    evenly; the intercept is where contact was first read, noise no image can predict (its spread
+    is the same for every material), which a head can only memorise (docs/design.md, "Training")."""
+    if how == "line":
+        return lines
+    return np.log(np.maximum(lines[:, :1], MIN_POKE_SLOPE)).astype(lines.dtype)
+
+
+def target_stats(data: TrainingData, poke: str = "line") -> dict:
+    """Per-dimension mean/std of push and poke targets (std 1 where constant; the poke target is
+    `poke_target(lines, poke)`), and the training grasps' success rate (the grasp head's decision
+    threshold, workers.evaluate.grasp_metrics): stored with the model."""
     stats = {}
     if data.grasp_success is not None and len(data.grasp_success):
         stats["grasp_success_rate"] = float(np.mean(data.grasp_success))
-    for name, arr in (("push", data.push_actions), ("poke", data.poke_targets)):
+    pokes = None if data.poke_targets is None else poke_target(np.asarray(data.poke_targets), poke)
+    for name, arr in (("push", data.push_actions), ("poke", pokes)):
         if arr is not None and len(arr):
             std = arr.std(0)
             stats[f"{name}_mean"] = arr.mean(0).astype(float).tolist()
@@ -232,12 +247,12 @@ class Sampler:
 
     def __init__(self, data: Examples, stats: dict, batch_size: int, seed: int,
                  augment_tasks: tuple[str, ...] = (), contrastive: bool = False, grasp_turn_deg: int = 90,
-                 grasp_turned: bool = False, rank: int = 0, world: int = 1):
+                 grasp_turned: bool = False, poke: str = "line", rank: int = 0, world: int = 1):
         from service.jobs.presets import TASKS
 
         self.d, self.stats, self.bs, self.seed = data, stats, batch_size, seed
         self.augment_tasks, self.contrastive = tuple(augment_tasks), contrastive
-        self.grasp_turn_deg, self.grasp_turned = grasp_turn_deg, grasp_turned
+        self.grasp_turn_deg, self.grasp_turned, self.poke = grasp_turn_deg, grasp_turned, poke
         self.rank, self.world = rank, world
         self.task_no = {t: i for i, t in enumerate(TASKS)}
         self._perms: dict = {}  # (what, stage) -> (epoch, permutation): the walk's current epoch
@@ -300,7 +315,7 @@ class Sampler:
         if task == "poke":
             i = self.walk(task, d.n("poke_images"), stage, step, bs)
             return {"x": to_tensor(self._maybe_augment(task, d.images("poke_images", i), rng)),
-                    "y": torch.from_numpy(standardise(d.poke_targets[i], self.stats, "poke"))}
+                    "y": torch.from_numpy(standardise(poke_target(d.poke_targets[i], self.poke), self.stats, "poke"))}
         if task == "identity":
             # the contrastive variant takes every other pair of its batch as negatives: all positives here
             a, b, y = self.identity_pairs(bs, 1.0 if self.contrastive else 0.5, stage=stage, step=step, rng=rng)

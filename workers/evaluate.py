@@ -33,7 +33,7 @@ from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import StandardScaler
 
 from service.jobs.presets import TrainConfig
-from workers.data import EvalData, TrainingData, standardise, to_tensor
+from workers.data import EvalData, TrainingData, poke_target, standardise, to_tensor
 from workers.network import CuriousNet, build_model
 
 KS = (1, 5, 10, 20)
@@ -268,8 +268,9 @@ def head_metrics(model: CuriousNet, tasks: TrainingData, stats: dict, batch: int
     if tasks.grasp_patches is not None and len(tasks.grasp_patches):
         p = grasp_probabilities(model, tasks.grasp_patches, tasks.grasp_bins, batch)
         out.update(grasp_metrics(p, tasks.grasp_success, grasp_prior(stats)))
+    pokes = None if tasks.poke_targets is None else poke_target(np.asarray(tasks.poke_targets), model.cfg.poke_target)
     for name, imgs, imgs2, target in (("push", tasks.push_before, tasks.push_after, tasks.push_actions),
-                                      ("poke", tasks.poke_images, None, tasks.poke_targets)):
+                                      ("poke", tasks.poke_images, None, pokes)):
         if imgs is None or not len(imgs) or f"{name}_mean" not in stats:
             continue
         pred = np.concatenate([model(to_tensor(imgs[i : i + batch]),
@@ -278,7 +279,11 @@ def head_metrics(model: CuriousNet, tasks: TrainingData, stats: dict, batch: int
         z = standardise(target, stats, name)
         out[f"{name}_mse_std"] = float(((pred - z) ** 2).mean())  # 1.0 = predicting the mean
         raw = pred * np.asarray(stats[f"{name}_std"]) + np.asarray(stats[f"{name}_mean"])
-        out[f"{name}_rmse"] = np.sqrt(((raw - target) ** 2).mean(0)).tolist()
+        rmse = np.sqrt(((raw - target) ** 2).mean(0)).tolist()
+        if name == "poke" and model.cfg.poke_target == "log_slope":
+            out["poke_log_slope_rmse"] = rmse[0]  # a factor of exp(rmse) on the stiffness
+        else:
+            out[f"{name}_rmse"] = rmse
     return out
 
 

@@ -6,7 +6,7 @@ heads: grasp (conv4): conv 256x3x3 ReLU pool3/2 -> fc 4096 -> fc 1024 -> fc 18x2
        "bins": a classifier per angle bin) or fc 1x2 ("turned": one classifier for jaws along the
        input's horizontal; an angle is asked about by turning the input, `turn`)
        push (conv3 of both images): conv 48x3x3 each, concat 96 -> fc 1024 -> fc 5
-       poke (fc6): fc 512 -> fc 2
+       poke (fc6): fc 512 -> fc 2 (cfg.poke_target "line": slope, intercept) or fc 1 ("log_slope")
        identity: no parameters; cosine embedding loss on fc7 of two images
        autoencoder (baseline only, fc7): fc -> 3 x ae_size x ae_size thumbnail
 
@@ -27,6 +27,7 @@ from service.jobs.presets import TrainConfig
 from service.preprocess import ANGLE_BINS
 
 BIN_DEG = 180 / ANGLE_BINS
+POKE_OUTPUTS = {"line": 2, "log_slope": 1}  # the poke head's outputs for each TrainConfig.poke_target (workers.data.poke_target)
 
 DEPTH = {"conv3": 0, "conv4": 1, "fc6": 2, "fc7": 3}
 NEEDS = {"grasp": "conv4", "push": "conv3", "poke": "fc6", "identity": "fc7", "autoencoder": "fc7"}
@@ -181,7 +182,7 @@ class PokeHead(nn.Module):
     def __init__(self, cfg: TrainConfig, c_in: int):
         super().__init__()
         self.fc1 = nn.Linear(c_in, _w(512, cfg.width))
-        self.fc2 = nn.Linear(_w(512, cfg.width), 2)
+        self.fc2 = nn.Linear(_w(512, cfg.width), POKE_OUTPUTS[cfg.poke_target])
 
     def forward(self, fc6: torch.Tensor) -> torch.Tensor:
         return self.fc2(F.relu(self.fc1(fc6)))

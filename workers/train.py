@@ -91,7 +91,7 @@ def make_sampler(data: Examples, stats: dict, cfg: TrainConfig, rank: int = 0) -
     loss, this rank's slice of each global batch."""
     return Sampler(data, stats, cfg.batch_size, cfg.seed, augment_tasks=cfg.augment,
                    contrastive=cfg.identity_loss == "contrastive", grasp_turn_deg=cfg.grasp_turn_deg,
-                   grasp_turned=cfg.grasp_angles == "turned", rank=rank, world=cfg.workers)
+                   grasp_turned=cfg.grasp_angles == "turned", poke=cfg.poke_target, rank=rank, world=cfg.workers)
 
 
 class _Batches(torch.utils.data.Dataset):
@@ -233,7 +233,7 @@ def train(
     skipped = [t for t in cfg.tasks if counts[t] == 0]
     if not tasks:
         raise ValueError(f"tasks: no data for any of {list(cfg.tasks)}")
-    stats = target_stats(data)
+    stats = target_stats(data, cfg.poke_target)
     model = build_model(cfg).train()  # the same init on every rank: it is seeded by cfg.seed
     n1 = cfg.stage1_iters if "grasp" in tasks else 0
     n2 = cfg.stage2_cycles

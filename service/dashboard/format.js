@@ -45,7 +45,7 @@ const Format = (() => {
     grasp_n: "validation grasps", grasp_success_rate: "grasps that succeeded", grasp_accuracy: "grasp accuracy (p > 0.5)",
     grasp_majority_baseline: "majority-class accuracy", grasp_balanced_accuracy: "grasp balanced accuracy", grasp_auc: "grasp AUC",
     push_mse_std: "push MSE (standardised)", push_rmse: "push RMSE", poke_mse_std: "poke MSE (standardised)",
-    poke_rmse: "poke line RMSE", "validation_instance_recall@1": "instance R@1 (validation views)",
+    poke_rmse: "poke line RMSE", poke_log_slope_rmse: "poke log-slope RMSE", "validation_instance_recall@1": "instance R@1 (validation views)",
     validation_instance_mAP: "instance mAP (validation views)",
   };
   /* What a figure is called on the page. */

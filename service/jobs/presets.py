@@ -27,6 +27,7 @@ TASK_KINDS = {"grasp": ("grasp",), "push": ("push",), "poke": ("poke",), "identi
               "autoencoder": KINDS}
 AUGMENTABLE = ("grasp", "identity", "poke", "autoencoder")  # push actions are in the robot's frame
 GRASP_ANGLES = ("bins", "turned")  # how the grasp head answers for an angle (TrainConfig.grasp_angles)
+POKE_TARGETS = ("line", "log_slope")  # what the poke head regresses (TrainConfig.poke_target)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -53,6 +54,9 @@ class TrainConfig:
     # turning the input (docs/design.md, "Network")
     grasp_angles: str = "bins"
     ae_size: int = 32  # auto-encoder baseline target: the image resized to ae_size^2
+    # from a poke's fitted line (workers.data.poke_target): "line", the paper's slope and intercept;
+    # "log_slope", the log of the slope alone, what the material sets (docs/design.md, "Training")
+    poke_target: str = "line"
     # data
     grasp_patch_px: int = 227  # patch cropped around (u, v) in source pixels, resized to input_size
     # training
@@ -113,6 +117,8 @@ def validate(cfg: TrainConfig) -> None:
                          "choose from grasp, identity, poke, autoencoder")
     if cfg.grasp_angles not in GRASP_ANGLES:
         raise ValueError(f"grasp_angles: {cfg.grasp_angles!r} is not one of {', '.join(GRASP_ANGLES)}")
+    if cfg.poke_target not in POKE_TARGETS:
+        raise ValueError(f"poke_target: {cfg.poke_target!r} is not one of {', '.join(POKE_TARGETS)}")
     if int(cfg.grasp_turn_deg) not in (10, 20, 30, 60, 90, 180):
         raise ValueError("grasp_turn_deg: must turn the label by whole 10-degree bins and divide 360: "
                          "one of 10, 20, 30, 60, 90, 180")

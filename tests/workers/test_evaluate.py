@@ -97,6 +97,21 @@ def test_head_metrics_known_answers(tiny_cfg, tiny_data):
     np.testing.assert_allclose(out["poke_rmse"], tiny_data.poke_targets.std(0), rtol=1e-5)
 
 
+def test_a_log_slope_poke_head_is_scored_on_the_log_of_the_slope(tiny_cfg, tiny_data):
+    cfg = tiny_cfg.replace(poke_target="log_slope")
+    m = build_model(cfg)
+    assert m.heads["poke"].fc2.out_features == 1
+    with torch.no_grad():  # predicts the mean log slope
+        m.heads["poke"].fc2.weight.zero_()
+        m.heads["poke"].fc2.bias.zero_()
+    stats = target_stats(tiny_data, "log_slope")
+    log_slope = np.log(tiny_data.poke_targets[:, 0])
+    assert stats["poke_mean"] == pytest.approx([log_slope.mean()]) and stats["poke_std"] == pytest.approx([log_slope.std()])
+    out = evaluate.head_metrics(m, tiny_data, stats)
+    assert out["poke_mse_std"] == pytest.approx(1.0)
+    assert out["poke_log_slope_rmse"] == pytest.approx(log_slope.std(), rel=1e-5) and "poke_rmse" not in out
+
+
 def test_grasp_metrics_balanced_accuracy_and_auc():
     y = np.array([1, 1, 0, 0, 0, 0, 0, 0])
     p = np.array([0.9, 0.4, 0.6, 0.1, 0.2, 0.3, 0.1, 0.2])

@@ -6,7 +6,7 @@ import pytest
 import torch
 from torch.optim.optimizer import register_optimizer_step_post_hook
 
-from workers.data import target_stats
+from workers.data import MIN_POKE_SLOPE, poke_target, target_stats
 from workers.network import build_model
 from service.jobs.presets import TrainConfig, make_config
 from tests.support import free_port
@@ -171,3 +171,15 @@ def test_cancel_then_resume_equals_an_uninterrupted_run(tiny_cfg, tiny_data):
     assert cfg2 == cfg and stats == full.stats
     assert set(stats) == {"grasp_success_rate", "push_mean", "push_std", "poke_mean", "poke_std"}
     assert all(torch.equal(a, b) for a, b in zip(model.parameters(), full.model.parameters()))
+
+
+def test_a_log_slope_poke_target_trains_on_the_log_of_the_slope_and_reloads(tiny_cfg, tiny_data):
+    cfg = tiny_cfg.replace(tasks=("poke",), poke_target="log_slope")
+    res = train(tiny_data, cfg)
+    model, cfg2, stats = load_model(res.checkpoint)
+    assert cfg2.poke_target == "log_slope" and len(stats["poke_mean"]) == len(stats["poke_std"]) == 1
+    batch = make_sampler(tiny_data, stats, cfg).batch("poke")
+    assert batch["y"].shape == (cfg.batch_size, 1) and model(batch["x"], task="poke")["poke"].shape == (cfg.batch_size, 1)
+    # a fit whose slope came out at or below zero (a noisy poke) is floored before the log
+    np.testing.assert_allclose(poke_target(np.array([[-0.5, 1.0], [2.0, 0.0]]), "log_slope"),
+                               [[np.log(MIN_POKE_SLOPE)], [np.log(2.0)]])
