@@ -33,24 +33,20 @@ from service import preprocess  # noqa: E402
 from service.jobs.presets import TrainConfig, make_config  # noqa: E402
 from service.interactions.schema import fit_poke_line  # noqa: E402
 
-VARIANTS = {  # name -> config overrides (tasks); "random" is the untrained network
-    "all": {"tasks": ["grasp", "push", "poke", "identity"]},
-    "identity": {"tasks": ["identity"]},
-    "grasp": {"tasks": ["grasp"]},  # the grasp head alone: what more grasps or steps buy it
-    "autoencoder": {"tasks": ["autoencoder"]},
-    "no_grasp": {"tasks": ["push", "poke", "identity"]},
-    "no_push": {"tasks": ["grasp", "poke", "identity"]},
-    "no_poke": {"tasks": ["grasp", "push", "identity"]},
-    "no_identity": {"tasks": ["grasp", "push", "poke"]},
-    # all tasks, poke regressing the log of its line's slope alone, its images augmented
-    # (workers.data.poke_target): a poke target that the look of a material can tell
-    "all_log_poke": {"tasks": ["grasp", "push", "poke", "identity"], "poke_target": "log_slope",
-                     "augment": ["identity", "grasp", "poke"]},
-    # a recipe variant: all tasks without the preset's grasp augmentation (chosen on validation objects)
-    "all_identity_augment": {"tasks": ["grasp", "push", "poke", "identity"], "augment": ["identity"]},
+ALL = ["grasp", "push", "poke", "identity"]
+VARIANTS = {  # name -> config overrides of the preset; "random" is the untrained network
+    "preset": {},  # the preset as it is (the cpu preset: poke trains its head only)
+    # the paper's rows: every task named trains the root
+    "all": {"tasks": ALL, "head_only": []},
+    "identity": {"tasks": ["identity"], "head_only": []},
+    "grasp": {"tasks": ["grasp"], "head_only": []},  # the grasp head alone: what more grasps or steps buy it
+    "autoencoder": {"tasks": ["autoencoder"], "head_only": []},
+    **{f"no_{t}": {"tasks": [x for x in ALL if x != t], "head_only": []} for t in ALL},
+    # the cpu preset's poke before session 11: the paper's line target, images not augmented
+    "all_line_poke": {"tasks": ALL, "head_only": [], "poke_target": "line", "augment": ["identity", "grasp"]},
     # all tasks, the paper's 18-bin grasp head with patches turned by any multiple of 10 degrees
     # (every grasp teaches every angle bin): the cpu preset's head before its turned one
-    "all_turn10": {"tasks": ["grasp", "push", "poke", "identity"], "grasp_angles": "bins", "grasp_turn_deg": 10},
+    "all_turn10": {"tasks": ALL, "head_only": [], "grasp_angles": "bins", "grasp_turn_deg": 10},
 }
 
 

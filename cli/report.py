@@ -13,7 +13,7 @@ import math
 from pathlib import Path
 
 MISSING = "—"
-METHODS = (("ours", "ours (all tasks)"), ("random_init", "random-init root"), ("colour_histogram", "colour histogram"),
+METHODS = (("ours", "ours (trained)"), ("random_init", "random-init root"), ("colour_histogram", "colour histogram"),
            ("thumbnail", "8x8 thumbnail"))
 FIGURES = (("instance", "recall@1", "inst R@1"), ("instance", "recall@5", "inst R@5"), ("instance", "mAP", "inst mAP"),
            ("category", "recall@1", "cat R@1"), ("category", "mAP", "cat mAP"))

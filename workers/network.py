@@ -215,12 +215,15 @@ class CuriousNet(nn.Module):
             }
         )
 
-    def forward(self, x: torch.Tensor, x2: torch.Tensor | None = None, task: str = "embed") -> dict:
+    def forward(self, x: torch.Tensor, x2: torch.Tensor | None = None, task: str = "embed",
+                train_root: bool = True) -> dict:
         """Root features of x (and of x2 through the shared-weight twin) up to what `task` needs,
-        plus the head's output under the task's name. task "embed" returns fc7 only."""
+        plus the head's output under the task's name. task "embed" returns fc7 only.
+        `train_root` False: the root's features carry no graph, so a loss trains the head alone."""
         upto = NEEDS.get(task, "fc7")
-        out = self.root(x, upto)
-        out2 = self.root(x2, upto) if x2 is not None else None
+        with torch.set_grad_enabled(train_root and torch.is_grad_enabled()):
+            out = self.root(x, upto)
+            out2 = self.root(x2, upto) if x2 is not None else None
         if task == "grasp":
             out["grasp"] = self.heads["grasp"](out["conv4"]).flatten(3).squeeze(3)  # (B, 18 or 1, 2)
         elif task == "push":

@@ -66,7 +66,7 @@ class TrainResult:
 
 def task_loss(model: CuriousNet, task: str, batch: dict, cfg: TrainConfig) -> torch.Tensor:
     x2 = batch.get("x2")
-    out = model(batch["x"], x2, task=task)
+    out = model(batch["x"], x2, task=task, train_root=task not in cfg.head_only)
     if task == "grasp":  # 18 binary classifiers (or a turned head's one); only the executed angle's is supervised
         logits = out["grasp"][torch.arange(len(batch["bin"])), batch["bin"]]
         return F.cross_entropy(logits, batch["success"])
@@ -302,6 +302,7 @@ def train(
             for k, o in opts.items():
                 o.load_state_dict(opt_state[k])
         root_params = list(model.root.parameters())
+        root_tasks = max(1, len([t for t in tasks if t not in cfg.head_only]))
         while step < n2:
             opts["root"].zero_grad(set_to_none=True)
             losses = {}
@@ -316,7 +317,7 @@ def train(
                 losses[task] = loss.item()
             for p in root_params:
                 if p.grad is not None:
-                    p.grad /= len(tasks)  # mean over the tasks of this cycle
+                    p.grad /= root_tasks  # mean over the tasks of this cycle that train the root
             ranks.mean_grads(root_params)  # then over the ranks
             opts["root"].step()
             step += 1

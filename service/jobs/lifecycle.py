@@ -19,7 +19,7 @@ from service.storage.tables import Interaction, Job, JobEvent, JobRank, JobRecor
 from service.timestamps import iso, utcnow
 from service.config import Settings
 from service.jobs.broker import send_job
-from service.jobs.presets import GRASP_ANGLES, MAX_WORKERS, PRESETS, TASK_KINDS, TASKS
+from service.jobs.presets import GRASP_ANGLES, HEAD_ONLY_ABLE, MAX_WORKERS, PRESETS, TASK_KINDS, TASKS
 from service.errors import invalid
 
 QUEUED, RUNNING, SUCCEEDED, FAILED, CANCELED = "queued", "running", "succeeded", "failed", "canceled"
@@ -37,6 +37,9 @@ class TrainJobIn(BaseModel):
 
     preset: str = Field("cpu", max_length=32)
     tasks: list[Task] | None = Field(None, min_length=1, max_length=len(TASKS))
+    head_only: list[Literal[HEAD_ONLY_ABLE]] | None = Field(
+        None, max_length=len(HEAD_ONLY_ABLE), description="Tasks that train their own head and send no gradient into "
+        "the shared root ([] : every task trains the root, as in the paper; the cpu preset's is ['poke'])")
     stage1_iters: int | None = Field(None, ge=0, le=100_000)
     stage2_cycles: int | None = Field(None, ge=0, le=100_000)
     batch_size: int | None = Field(None, ge=1, le=512)

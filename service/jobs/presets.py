@@ -3,7 +3,8 @@ overrides (`make_config`).
 
 `paper` is the network and recipe of docs/design.md exactly (the paper's cosine embedding loss).
 `cpu` keeps the layer sequence and where each head attaches; it changes input size, conv1 stride
-and widths, and trains identity with the contrastive variant on augmented pairs. Its values were
+and widths, trains identity with the contrastive variant on augmented pairs, and poke on its head
+alone (`head_only`), the log of the slope its target. Its values were
 chosen by measurement on 2 shared CPU cores, on validation objects (workers/README.md, "The cpu
 preset" and "What was tried").
 
@@ -26,6 +27,7 @@ TASKS = (*PAPER_TASKS, "autoencoder")
 TASK_KINDS = {"grasp": ("grasp",), "push": ("push",), "poke": ("poke",), "identity": ("views",),
               "autoencoder": KINDS}
 AUGMENTABLE = ("grasp", "identity", "poke", "autoencoder")  # push actions are in the robot's frame
+HEAD_ONLY_ABLE = ("push", "poke")  # stage-2 tasks with a head of their own (TrainConfig.head_only)
 GRASP_ANGLES = ("bins", "turned")  # how the grasp head answers for an angle (TrainConfig.grasp_angles)
 POKE_TARGETS = ("line", "log_slope")  # what the poke head regresses (TrainConfig.poke_target)
 
@@ -35,7 +37,7 @@ class TrainConfig:
     """One training run's network, data and recipe: every field, its type and meaning, here once.
 
     The defaults are the `paper` preset. A field added later defaults to what training did before
-    it existed (identity_loss, identity_temperature, augment), so that a config stored without it
+    it existed (identity_loss, augment, grasp_angles, poke_target, head_only, ...), so that a config stored without it
     (`from_dict`) means what it meant then. Built checked: a bad value raises ValueError naming the
     field (`validate`); `replace` gives a changed copy, checked the same way."""
 
@@ -61,6 +63,9 @@ class TrainConfig:
     grasp_patch_px: int = 227  # patch cropped around (u, v) in source pixels, resized to input_size
     # training
     tasks: tuple[str, ...] = PAPER_TASKS  # trained in this order each stage-2 cycle (TASKS)
+    # tasks of `tasks` that train their own head on the root's features and send no gradient into
+    # the root: the root learns from the others alone, exactly as if these were not tasks
+    head_only: tuple[str, ...] = ()
     batch_size: int = 128
     stage1_iters: int = 20_000  # grasp steps (stage 1 runs only when grasp is a task)
     stage2_cycles: int = 20_000  # cycles of one batch of each task
@@ -76,7 +81,7 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         # lists (JSON, callers) become tuples, so that a config never changes once built
-        for name in ("tasks", "augment"):
+        for name in ("tasks", "augment", "head_only"):
             object.__setattr__(self, name, tuple(getattr(self, name)))
         validate(self)
 
@@ -117,6 +122,9 @@ def validate(cfg: TrainConfig) -> None:
                          "choose from grasp, identity, poke, autoencoder")
     if cfg.grasp_angles not in GRASP_ANGLES:
         raise ValueError(f"grasp_angles: {cfg.grasp_angles!r} is not one of {', '.join(GRASP_ANGLES)}")
+    bad = [t for t in cfg.head_only if t not in HEAD_ONLY_ABLE]
+    if bad:
+        raise ValueError(f"head_only: {bad} cannot train their head alone; choose from {', '.join(HEAD_ONLY_ABLE)}")
     if cfg.poke_target not in POKE_TARGETS:
         raise ValueError(f"poke_target: {cfg.poke_target!r} is not one of {', '.join(POKE_TARGETS)}")
     if int(cfg.grasp_turn_deg) not in (10, 20, 30, 60, 90, 180):
@@ -146,12 +154,18 @@ PRESETS: dict[str, TrainConfig] = {
         # turned and mirrored with their label: without it the grasp head memorises its few hundred
         # grasps, with it it does not (both are near chance on validation grasps at this budget)
         identity_loss="contrastive",
-        augment=("identity", "grasp"),
+        augment=("identity", "grasp", "poke"),
         # one classifier for every angle, the input turned to it: the 18-bin head learnt no angle at
         # all here (bench/grasp_angles.py, 3 seeds, validation objects: angle AUC within objects 0.495
         # with 10-degree turns against 0.572 turned, best angle 0.97x a random one against 1.02x)
         grasp_angles="turned",
         grasp_turn_deg=10,  # what a bins head trained from this preset turns by (session 8)
+        # poke trains its own head, on the log of the slope, and not the root: in this world its
+        # gradient costs the representation (3 seeds, validation objects: R@1 0.667 without it
+        # against 0.637 with it at the study preset, 0.588 against 0.514-0.532 at the demo's budget;
+        # docs/benchmarks.md, "Poke trains its head only"); the intercept is noise (workers.data.poke_target)
+        head_only=("poke",),
+        poke_target="log_slope",
         ae_size=24,
         grasp_patch_px=107,
         batch_size=32,

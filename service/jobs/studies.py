@@ -40,6 +40,9 @@ def start_study(session: Session, settings: Settings, body: dict, owner: str | N
         raise InvalidInput(f"variants: unknown {unknown} (known: {', '.join(VARIANTS)})", field="variants")
     if "tasks" in body:
         raise InvalidInput("tasks: a study chooses each variant's tasks; choose `variants` instead", field="tasks")
+    if "head_only" in body:
+        raise InvalidInput("head_only: every task of a study's variant trains the root, as in the paper's table",
+                           field="head_only")
     if "seed" in body:
         raise InvalidInput("seed: a study trains every variant once per seed; give `seeds` instead", field="seed")
     seeds = body.pop("seeds", None)
@@ -48,7 +51,8 @@ def start_study(session: Session, settings: Settings, body: dict, owner: str | N
             or not all(type(s) is int and 0 <= s < 2**31 for s in seeds)):
         raise InvalidInput(f"seeds: 1 to {MAX_SEEDS} distinct integers in [0, 2^31)", field="seeds")
     study_id = str(uuid.uuid4())
-    configs = {job_key(v, s): jobs.parse_train_config(session, {**body, "tasks": VARIANTS[v], "name": job_key(v, s),
+    configs = {job_key(v, s): jobs.parse_train_config(session, {**body, "tasks": VARIANTS[v], "head_only": [],
+                                                                 "name": job_key(v, s),
                                                                  "seed": s, "evaluate": True})
                for v in variants for s in seeds}
     if owner is not None:

@@ -174,7 +174,7 @@ def test_a_method_without_a_level_is_left_out_and_nothing_says_none():
     metrics = {"ours": METRICS["ours"], "random_init": {"n_runs": 3}}
     svg = report.recall_svg(metrics, "category")
     root = parse(svg)
-    assert [g.get("data-name") for g in root.iterfind(".//s:g[@class='legend-entry']", NS)] == ["ours (all tasks)"]
+    assert [g.get("data-name") for g in root.iterfind(".//s:g[@class='legend-entry']", NS)] == ["ours (trained)"]
     assert "None" not in svg and "nan" not in svg.lower()
     assert "<svg" not in report.recall_svg({}, "instance")
 

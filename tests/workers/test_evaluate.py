@@ -80,7 +80,7 @@ def test_colour_histogram():
 
 
 def test_head_metrics_known_answers(tiny_cfg, tiny_data):
-    m = build_model(tiny_cfg)
+    m = build_model(tiny_cfg.replace(poke_target="line"))  # the paper's poke line, two outputs
     with torch.no_grad():  # grasp head says "success" for every angle; push/poke heads predict the mean
         fc3 = m.heads["grasp"].fc3
         fc3.weight.zero_()

@@ -26,7 +26,8 @@ def test_lrn_is_torchs_formula_and_gradient(size):
 def test_golden_forward(tiny_cfg):
     """Values recorded from this implementation (seed 0); a change to layers, init or
     preprocessing shows up here."""
-    m = build_model(tiny_cfg.replace(grasp_angles="bins"), seed=0).eval()
+    # recorded with the paper's heads: their shapes move the whole init stream (construction draws first)
+    m = build_model(tiny_cfg.replace(grasp_angles="bins", poke_target="line"), seed=0).eval()
     x = _inputs()
     with torch.no_grad():
         fc7 = m(x)["fc7"]

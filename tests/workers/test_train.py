@@ -21,7 +21,9 @@ def _cfg(tiny_cfg, **kw):
 
 def test_stage2_root_steps_once_on_the_mean_of_the_task_gradients(tiny_cfg, tiny_data):
     eps = 1e-3  # comparable to the gradients, so a sum instead of a mean would show in the step
-    cfg = _cfg(tiny_cfg, tasks=TASKS, stage1_iters=0, stage2_cycles=1, weight_decay=0.0, rmsprop_eps=eps)
+    # the paper's semantics: every task trains the root (the cpu preset trains poke head-only)
+    cfg = _cfg(tiny_cfg, tasks=TASKS, head_only=(), poke_target="line", stage1_iters=0, stage2_cycles=1,
+               weight_decay=0.0, rmsprop_eps=eps)
     lr, alpha = cfg.lr, cfg.rmsprop_alpha
     # Reproduce the cycle's batches and each task's gradient independently.
     m0 = build_model(cfg)
@@ -141,8 +143,8 @@ def test_bad_config_names_the_field():
 def test_loss_goes_down(tiny_cfg, tiny_data, task):
     n1, n2 = (40, 0) if task == "grasp" else (0, 40)
     # quarter turns: with the preset's 10-degree turns 40 steps on 12 toy objects are too few to fit
-    res = train(tiny_data, _cfg(tiny_cfg, tasks=[task], stage1_iters=n1, stage2_cycles=n2, batch_size=16,
-                                grasp_turn_deg=90))
+    res = train(tiny_data, _cfg(tiny_cfg, tasks=[task], head_only=(), stage1_iters=n1, stage2_cycles=n2,
+                                batch_size=16, grasp_turn_deg=90))
     losses = [h["losses"][task] for h in res.history]
     assert np.mean(losses[-8:]) < 0.8 * np.mean(losses[:8]), losses
 
@@ -183,3 +185,16 @@ def test_a_log_slope_poke_target_trains_on_the_log_of_the_slope_and_reloads(tiny
     # a fit whose slope came out at or below zero (a noisy poke) is floored before the log
     np.testing.assert_allclose(poke_target(np.array([[-0.5, 1.0], [2.0, 0.0]]), "log_slope"),
                                [[np.log(MIN_POKE_SLOPE)], [np.log(2.0)]])
+
+
+def test_a_head_only_task_trains_its_head_and_leaves_the_root_as_if_it_were_not_a_task(tiny_cfg, tiny_data):
+    without = train(tiny_data, tiny_cfg.replace(tasks=("grasp", "push", "identity")))
+    head_only = train(tiny_data, tiny_cfg.replace(tasks=("grasp", "push", "poke", "identity"), head_only=("poke",)))
+    for (name, a), b in zip(without.model.root.state_dict().items(), head_only.model.root.state_dict().values()):
+        assert torch.equal(a, b), name
+    assert torch.equal(without.model.heads["grasp"].fc3.weight, head_only.model.heads["grasp"].fc3.weight)
+    untrained = build_model(tiny_cfg).heads["poke"].fc2.weight
+    assert not torch.equal(head_only.model.heads["poke"].fc2.weight, untrained)  # the poke head did learn
+    assert [set(h["losses"]) for h in head_only.history if h["stage"] == 2][0] == {"grasp", "push", "poke", "identity"}
+    with pytest.raises(ValueError, match="^head_only: "):
+        tiny_cfg.replace(head_only=("identity",))  # identity has no head of its own

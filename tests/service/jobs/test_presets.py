@@ -12,7 +12,7 @@ from service.jobs.presets import FIELDS, PRESETS, TrainConfig, make_config
 # fields added later, see below)
 STORED_KEYS = ["input_size", "conv1_stride", "width", "init_std", "identity_margin", "identity_loss",
                "identity_temperature", "augment", "grasp_turn_deg", "grasp_angles", "ae_size", "poke_target", "grasp_patch_px",
-               "tasks", "batch_size", "stage1_iters", "stage2_cycles", "lr", "rmsprop_alpha", "rmsprop_eps",
+               "tasks", "head_only", "batch_size", "stage1_iters", "stage2_cycles", "lr", "rmsprop_alpha", "rmsprop_eps",
                "weight_decay", "checkpoint_every", "seed", "threads", "workers", "preset"]
 
 
@@ -32,7 +32,7 @@ def test_bad_values_are_refused_naming_the_field_however_the_config_is_built():
                               ({"width": 0}, "width"), ({"identity_loss": "l2"}, "identity_loss"),
                               ({"identity_temperature": 0}, "identity_temperature"), ({"augment": ["push"]}, "augment"),
                               ({"workers": 0}, "workers"), ({"workers": 9}, "workers"),
-                              ({"poke_target": "slope"}, "poke_target")]:
+                              ({"poke_target": "slope"}, "poke_target"), ({"head_only": ["identity"]}, "head_only")]:
             with pytest.raises(ValueError, match=f"^{field}: "):
                 build(**change)
     with pytest.raises(ValueError, match="^colour: unknown config field"):
@@ -47,7 +47,7 @@ def test_a_config_never_changes_once_built():
     cfg = make_config("cpu")
     with pytest.raises(dataclasses.FrozenInstanceError):
         cfg.lr = 1.0
-    assert isinstance(cfg.tasks, tuple) and isinstance(cfg.augment, tuple)
+    assert isinstance(cfg.tasks, tuple) and isinstance(cfg.augment, tuple) and isinstance(cfg.head_only, tuple)
     assert hash(cfg) == hash(make_config("cpu"))
 
 
@@ -61,14 +61,15 @@ def test_the_stored_form_is_a_plain_dict_of_every_field_and_reads_back():
 
 
 def test_a_config_stored_before_a_field_existed_reads_as_it_trained():
-    """augment, identity_loss, identity_temperature, grasp_angles, poke_target and workers came later:
+    """augment, identity_loss, identity_temperature, grasp_angles, poke_target, head_only and workers came later:
     without them a run had no augmentation, the paper's cosine loss, the paper's 18-bin grasp head
     and poke target, whatever its preset says now."""
     old = {k: v for k, v in make_config("cpu").to_dict().items()
-           if k not in ("augment", "identity_loss", "identity_temperature", "grasp_angles", "poke_target", "workers")}
+           if k not in ("augment", "identity_loss", "identity_temperature", "grasp_angles", "poke_target", "head_only",
+                        "workers")}
     cfg = TrainConfig.from_dict(old)
     assert (cfg.augment, cfg.identity_loss, cfg.identity_temperature) == ((), "cosine", 0.1)
     assert cfg.grasp_angles == "bins" and make_config("cpu").grasp_angles == "turned"
-    assert cfg.poke_target == "line"
+    assert cfg.poke_target == "line" and cfg.head_only == ()  # every task trained the root
     assert cfg.workers == 1  # one rank, as every job trained before data-parallel training
     assert cfg.preset == "cpu" and cfg.input_size == PRESETS["cpu"].input_size

@@ -40,7 +40,9 @@ def test_study_compiles_the_comparison_and_analysis_finds_units(tmp_path):
             model_id = state["jobs"]["all_tasks/seed1"]["model_id"]
             model = c.get(f"/models/{model_id}", headers=AUTH).json()
             assert model["metrics"]["study"]["id"] == study_id and model["name"] == "all_tasks/seed1"
-            assert model["config"]["seed"] == 1
+            assert model["config"]["seed"] == 1 and model["config"]["head_only"] == []  # the paper's rows
+            r = c.post("/jobs/study", json={"head_only": ["poke"]}, headers=AUTH)
+            assert r.status_code == 422 and "head_only" in r.text
 
             assert c.get(f"/models/{model_id}/analysis", headers=AUTH).json()["status"] == "missing"
             job_id = c.post(f"/models/{model_id}/analysis", headers=AUTH).json()["job_id"]
