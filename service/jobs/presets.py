@@ -178,7 +178,8 @@ PRESETS: dict[str, TrainConfig] = {
     ),
 }
 # the figures' recipe: the cpu preset with 4x its steps (issue 10 asks <= 60 min a variant): on 2
-# cores, 3,000 grasps, all tasks trains in 857-907 s, identity only in 248-410 s (docs/benchmarks.md)
+# cores, 3,000 grasps, the preset's tasks train in 918 s, all four into the root in 857-907 s,
+# identity only in 202-410 s (docs/benchmarks.md)
 PRESETS["study"] = PRESETS["cpu"].replace(preset="study", stage1_iters=1000, stage2_cycles=500, checkpoint_every=250)
 
 
