@@ -34,19 +34,25 @@ from service.jobs.presets import TrainConfig, make_config  # noqa: E402
 from service.interactions.schema import fit_poke_line  # noqa: E402
 
 ALL = ["grasp", "push", "poke", "identity"]
+
+
+def paper_row(tasks: list[str], **more) -> dict:
+    """A row as the paper trains it: every task named trains the root."""
+    return {"tasks": tasks, "head_only": [], **more}
+
+
 VARIANTS = {  # name -> config overrides of the preset; "random" is the untrained network
     "preset": {},  # the preset as it is (the cpu preset: poke trains its head only)
-    # the paper's rows: every task named trains the root
-    "all": {"tasks": ALL, "head_only": []},
-    "identity": {"tasks": ["identity"], "head_only": []},
-    "grasp": {"tasks": ["grasp"], "head_only": []},  # the grasp head alone: what more grasps or steps buy it
-    "autoencoder": {"tasks": ["autoencoder"], "head_only": []},
-    **{f"no_{t}": {"tasks": [x for x in ALL if x != t], "head_only": []} for t in ALL},
+    "all": paper_row(ALL),
+    "identity": paper_row(["identity"]),
+    "grasp": paper_row(["grasp"]),  # the grasp head alone: what more grasps or steps buy it
+    "autoencoder": paper_row(["autoencoder"]),
+    **{f"no_{t}": paper_row([x for x in ALL if x != t]) for t in ALL},
     # the cpu preset's poke before session 11: the paper's line target, images not augmented
-    "all_line_poke": {"tasks": ALL, "head_only": [], "poke_target": "line", "augment": ["identity", "grasp"]},
+    "all_line_poke": paper_row(ALL, poke_target="line", augment=["identity", "grasp"]),
     # all tasks, the paper's 18-bin grasp head with patches turned by any multiple of 10 degrees
     # (every grasp teaches every angle bin): the cpu preset's head before its turned one
-    "all_turn10": {"tasks": ALL, "head_only": [], "grasp_angles": "bins", "grasp_turn_deg": 10},
+    "all_turn10": paper_row(ALL, grasp_angles="bins", grasp_turn_deg=10),
 }
 
 
