@@ -42,7 +42,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.representation import collect  # noqa: E402
 from service import preprocess  # noqa: E402
-from service.jobs.presets import make_config  # noqa: E402
+from service.jobs.presets import ASKING_FIELDS, make_config  # noqa: E402
 
 BINS = preprocess.ANGLE_BINS
 SPLITS = ("validation", "held_out")  # choose on validation objects; held-out objects are only reported
@@ -147,7 +147,8 @@ def main() -> None:
     ap.add_argument("--variants", default="bins,turned")
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--preset", default="cpu")
-    ap.add_argument("--set", action="append", default=[], help="config override key=json for every variant")
+    ap.add_argument("--set", action="append", default=[],
+                    help="config override key=json for every variant (--models: how they are asked, grasp_symmetric=true)")
     ap.add_argument("--grasps", type=int, default=600)
     ap.add_argument("--objects", type=int, default=150, help="objects per split, each grasped at all 18 bins")
     ap.add_argument("--workers", type=int, default=2)
@@ -173,7 +174,9 @@ def main() -> None:
                                        "seed": seed})
         saved = a.save / f"{variant}-{seed}-{a.grasps}-{cfg.stage1_iters}.pt" if a.save else None
         if saved is not None and saved.exists():
-            return load_model(saved.read_bytes())[:2]
+            model = load_model(saved.read_bytes())[0]
+            model.cfg = cfg  # asked as this run's config says (ASKING_FIELDS)
+            return model, cfg
         res = train(training_data(rows, blobs, cfg)[0], cfg)
         if saved is not None:
             saved.parent.mkdir(parents=True, exist_ok=True)
@@ -181,7 +184,12 @@ def main() -> None:
         return res.model, cfg
 
     if a.models:  # (name, seed index, loader)
-        jobs = [(name, i, lambda p=Path(p): load_model(p.read_bytes())[:2])
+        def reasked(path: Path):  # a saved model, asked as --set says (only ASKING_FIELDS can change)
+            model, cfg = load_model(path.read_bytes())[:2]
+            model.cfg = cfg.replace(**{k: v for k, v in overrides.items() if k in ASKING_FIELDS})
+            return model, model.cfg
+
+        jobs = [(name, i, lambda p=Path(p): reasked(p))
                 for name, paths in (m.split("=", 1) for m in a.models) for i, p in enumerate(paths.split(","))]
     else:
         jobs = [(v, int(s), lambda v=v, s=int(s): trained(v, s)) for v in a.variants.split(",") for s in a.seeds.split(",")]

@@ -1,7 +1,8 @@
 """The dense grasp map against the patch-by-patch loop at the same positions, on a 640x480 image.
 
-Per preset and grasp head (`--angles`: the paper's 18-bin head, a turned head: 18 turned passes,
-exact at bin 0 only, workers.network.CuriousNet.grasp_map): a randomly initialised network
+Per preset and grasp head (`--heads`: `bins`, the paper's 18-bin head; `turned`: 18 turned passes,
+exact at bin 0 only, workers.network.CuriousNet.grasp_map; `symmetric`: that head asked as the mean
+over the jaws' four symmetries, 72 passes, the cpu preset's): a randomly initialised network
 (workers.network.build_model) exported and verified by workers.export.export_models (the path
 every training job takes). Dense: the service's Engine.graspmap (resize to network scale,
 normalize, one grasp.onnx run, the top grasps).
@@ -43,8 +44,14 @@ def timed(fn, min_s: float, min_calls: int = 2, warm: bool = True) -> tuple[floa
     return median(times), out
 
 
-def run_preset(preset: str, angles: str, a, settings: Settings) -> dict:
-    cfg = make_config(preset, grasp_angles=angles)
+HEADS = {"bins": {"grasp_angles": "bins", "grasp_symmetric": False},
+         "turned": {"grasp_angles": "turned", "grasp_symmetric": False},
+         "symmetric": {"grasp_angles": "turned", "grasp_symmetric": True}}
+
+
+def run_preset(preset: str, head: str, a, settings: Settings) -> dict:
+    cfg = make_config(preset, **HEADS[head])
+    angles = cfg.grasp_angles
     model = build_model(cfg, seed=a.seed).eval()
     t0 = time.perf_counter()
     files, verification = export_models(model, cfg, {"model_id": f"bench-{preset}"})
@@ -105,7 +112,8 @@ def run_preset(preset: str, angles: str, a, settings: Settings) -> dict:
     speedup = min(t["loop_ort"], t["loop_torch"]) / t["dense_ort"] if angles == "bins" else None
     worst = max(diff["dense_vs_loop_ort"], diff["dense_vs_loop_torch"])
     return {
-        "preset": preset, "grasp_angles": angles, "input_size": S, "stride_px": st, "image": [a.width, a.height],
+        "preset": preset, "head": head, "grasp_angles": angles, "grasp_symmetric": cfg.grasp_symmetric,
+        "input_size": S, "stride_px": st, "image": [a.width, a.height],
         "map_shape": [18, H, W],
         "patches": len(positions), "patch_batch": a.patch_batch, "export_s": round(export_s, 1),
         "export_verification": verification,
@@ -123,7 +131,7 @@ def run_preset(preset: str, angles: str, a, settings: Settings) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--presets", default="cpu")
-    ap.add_argument("--angles", default="bins,turned", help="grasp heads (TrainConfig.grasp_angles) per preset")
+    ap.add_argument("--heads", default="bins,turned,symmetric", help="grasp heads (HEADS) per preset")
     ap.add_argument("--width", type=int, default=640)
     ap.add_argument("--height", type=int, default=480)
     ap.add_argument("--patch-batch", type=int, default=64)
@@ -134,12 +142,12 @@ def main() -> None:
     settings = Settings()
     results = []
     for preset in a.presets.split(","):
-        for angles in a.angles.split(","):
-            r = run_preset(preset, angles, a, settings)
+        for head in a.heads.split(","):
+            r = run_preset(preset, head, a, settings)
             results.append(r)
-            print(f"# {preset} {angles}: dense {r['ms']['dense_ort']} ms, speedup {r['speedup_vs_best_loop']}x",
+            print(f"# {preset} {head}: dense {r['ms']['dense_ort']} ms, speedup {r['speedup_vs_best_loop']}x",
                   flush=True)
-    rows = [[r["preset"], r["grasp_angles"], r["stride_px"], "x".join(map(str, r["map_shape"][1:])), r["patches"],
+    rows = [[r["preset"], r["head"], r["stride_px"], "x".join(map(str, r["map_shape"][1:])), r["patches"],
              r["ms"]["dense_ort"],
              *("-" if v is None else v for v in (r["ms"]["loop_ort"], r["ms"]["loop_torch"], r["ms"]["dense_torch"],
                                                   r["speedup_vs_best_loop"])),
@@ -148,13 +156,18 @@ def main() -> None:
             for r in results]
     print(fmt_table(["preset", "head", "stride", "map", "patches", "dense ORT ms", "loop ORT ms", "loop torch ms",
                      "dense torch ms", "speedup", "max |diff| (exact bins)", "mean |diff| (bins 1-17)"], rows))
-    by = {(r["preset"], r["grasp_angles"]): r["ms"]["dense_ort"] for r in results}
+    by = {(r["preset"], r["head"]): r["ms"]["dense_ort"] for r in results}
+    ratios = {}
     for preset in a.presets.split(","):
-        if (preset, "bins") in by and (preset, "turned") in by:
-            print(f"{preset}: a turned head's dense map takes {by[preset, 'turned'] / by[preset, 'bins']:.1f}x "
-                  "the 18-bin head's")
+        for head in ("turned", "symmetric"):
+            if (preset, "bins") in by and (preset, head) in by:
+                ratios[f"{preset}_{head}_vs_bins"] = round(by[preset, head] / by[preset, "bins"], 2)
+                print(f"{preset}: the {head} head's dense map takes {ratios[f'{preset}_{head}_vs_bins']:.1f}x the 18-bin head's")
+        if (preset, "turned") in by and (preset, "symmetric") in by:
+            ratios[f"{preset}_symmetric_vs_turned"] = round(by[preset, "symmetric"] / by[preset, "turned"], 2)
+            print(f"{preset}: asked four ways, the turned head's map takes {ratios[f'{preset}_symmetric_vs_turned']:.1f}x")
     emit({"bench": "graspmap", "ort": ort.__version__, "torch": torch.__version__,
-          "torch_threads": torch.get_num_threads(), "onnx_threads": settings.onnx_threads, "results": results,
+          "torch_threads": torch.get_num_threads(), "onnx_threads": settings.onnx_threads, "results": results, "ratios": ratios,
           "targets_met": all(all(r["targets_met"].values()) for r in results)})
 
 

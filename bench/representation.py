@@ -30,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from robot.sim.collector import Collector, SimConfig, Task  # noqa: E402
 from service import preprocess  # noqa: E402
-from service.jobs.presets import TrainConfig, make_config  # noqa: E402
+from service.jobs.presets import ASKING_FIELDS, TrainConfig, make_config  # noqa: E402
 from service.interactions.schema import fit_poke_line  # noqa: E402
 
 ALL = ["grasp", "push", "poke", "identity"]
@@ -73,9 +73,10 @@ def _row(record) -> tuple[SimpleNamespace, dict[str, bytes]]:
 
 
 def changed_fields(cfg) -> dict:
-    """The config's fields that differ from TrainConfig's defaults."""
+    """The config's training fields that differ from TrainConfig's defaults (how a model is asked,
+    ASKING_FIELDS, does not make another model)."""
     default = TrainConfig().to_dict()
-    return {k: v for k, v in cfg.to_dict().items() if v != default[k]}
+    return {k: v for k, v in cfg.to_dict().items() if v != default[k] and k not in ASKING_FIELDS}
 
 
 def collect(counts: dict[str, int], seed: int, workers: int, cache: Path | None):
@@ -280,6 +281,7 @@ def main() -> None:
             saved = a.save / f"{name}.pt" if a.save else None
             if saved is not None and saved.exists():
                 model, _, stats = load_model(saved.read_bytes())
+                model.cfg = cfg  # the same training; asked as this run's config says (ASKING_FIELDS)
                 res = SimpleNamespace(model=model, stats=stats)
             else:
                 res = train(data, cfg)

@@ -244,28 +244,60 @@ class CuriousNet(nn.Module):
         of the patch at each cell (grasp_geometry) for each angle bin of `bins` ((K,) int64; None:
         all 18).
 
-        A turned head answers bin b by turning the image by -10b degrees about its centre (so that
-        bin b's jaws lie along bin 0's), taking bin 0's map of it, and reading that map, bilinearly,
-        where each cell's patch went: exact for bin 0 and on a patch (a 1x1 map); elsewhere within
-        a cell of it, and a turned patch's corners are the image's own pixels, not reflections. The
-        K turns of each image run as one batch: memory grows with K x H x W (the serving engine asks
-        for a few bins at a time on a large image)."""
+        A turned head answers bin b by turning the image by -10b degrees about the map's centre (so
+        that bin b's jaws lie along bin 0's), taking bin 0's map of it, and reading that map,
+        bilinearly, where each cell's patch went: exact for bin 0 and on a patch (a 1x1 map);
+        elsewhere within a cell of it, and a turned patch's corners are the image's own pixels, not
+        reflections. The K turns of each image run as one batch: memory grows with K x H x W (the
+        serving engine asks for a few bins at a time on a large image). `cfg.grasp_symmetric`: the
+        mean over the jaws' four symmetries (`grasp_at`), 4x the passes; a half turn or a mirror
+        image about the map's centre takes cells onto cells, so for the 18-bin head it is exact."""
         if self.heads["grasp"].angles == ANGLE_BINS:
-            p = self._grasp_p(image)
+            p = self._symmetric_bins_map(image) if self.cfg.grasp_symmetric else self._grasp_p(image)
             return p if bins is None else p[:, bins]
         if bins is None:
             bins = torch.arange(ANGLE_BINS)
         degs = (torch.zeros_like(image[:, 0, 0, :1]) - BIN_DEG * bins.to(image.dtype)).flatten()  # (B x K,)
         many = image[:, None].expand(-1, bins.shape[0], -1, -1, -1).flatten(0, 1)
-        turned = self._grasp_p(turn(many, degs))[:, 0]  # (B x K, H', W')
-        maps = _sample_turned_map(turned, image, degs, grasp_geometry(self.cfg))
+        g = grasp_geometry(self.cfg)
+        centre = _map_centre(image, g)
+        if not self.cfg.grasp_symmetric:
+            turned = self._grasp_p(turn(many, degs, centre))[:, 0]  # (B x K, H', W')
+            maps = _sample_turned_map(turned, image, degs, g)
+        else:  # the mean over the jaws' four symmetries (grasp_at), each map read where its patches went
+            many, degs = torch.cat([many, many]), torch.cat([degs, degs + 180])
+            maps = sum(_sample_turned_map(self._grasp_p(turn(many, degs, centre, mirror))[:, 0], image, degs, g, mirror)
+                       for mirror in (False, True))
+            maps = maps.unflatten(0, (2, -1)).sum(0) / 4
         return maps.unflatten(0, (image.shape[0], -1))
+
+    def _symmetric_bins_map(self, image: torch.Tensor) -> torch.Tensor:
+        """The 18-bin head's map, the mean over the image, its half turn and its two mirror images
+        (bin b of a mirror image is bin -b of the image), each map read back at the image's cells."""
+        g, n = grasp_geometry(self.cfg), image.shape[0]
+        centre, mirrored_bins = _map_centre(image, g), (-torch.arange(ANGLE_BINS)) % ANGLE_BINS
+        total = self._grasp_p(image)
+        for deg, mirror in ((180.0, False), (0.0, True), (180.0, True)):
+            degs = torch.zeros_like(image[:, 0, 0, 0]) + deg  # (B,)
+            p = self._grasp_p(turn(image, degs, centre, mirror))  # (B, 18, H', W')
+            p = _sample_turned_map(p.flatten(0, 1), image, degs[:, None].expand(-1, ANGLE_BINS).flatten(), g, mirror)
+            p = p.unflatten(0, (n, ANGLE_BINS))
+            total = total + (p[:, mirrored_bins] if mirror else p)
+        return total / 4
 
     def grasp_at(self, patches: torch.Tensor, bins: torch.Tensor) -> torch.Tensor:
         """(B, 3, S, S) patches, (B,) angle bins -> (B,) success probability of each at its bin."""
         if self.heads["grasp"].angles == ANGLE_BINS:
-            return self._grasp_p(patches)[torch.arange(len(bins)), bins, 0, 0]
-        return self._grasp_p(turn(patches, -bins.to(patches.dtype) * BIN_DEG))[:, 0, 0, 0]
+            return self.grasp_map(patches)[torch.arange(len(bins)), bins, 0, 0]
+        degs = -bins.to(patches.dtype) * BIN_DEG
+        if not self.cfg.grasp_symmetric:
+            return self._grasp_p(turn(patches, degs))[:, 0, 0, 0]
+        # parallel jaws grasp the same at theta and theta + 180, and a grasp's mirror image is the same
+        # grasp of the mirrored object: training shows the head all four (workers.data.turn_to_bin0,
+        # turn_grasps); asking all four and taking the mean evens out what it did not learn
+        twice, degs = torch.cat([patches, patches]), torch.cat([degs, degs + 180])
+        four = torch.cat([turn(twice, degs), turn(twice, degs, mirror=True)])
+        return self._grasp_p(four)[:, 0, 0, 0].unflatten(0, (4, -1)).mean(0)
 
 
 def _pixel_grid(image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -276,15 +308,19 @@ def _pixel_grid(image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return xs, ys
 
 
-def turn(images: torch.Tensor, deg: float | torch.Tensor) -> torch.Tensor:
+def turn(images: torch.Tensor, deg: float | torch.Tensor, centre: tuple | None = None,
+         mirror: bool = False) -> torch.Tensor:
     """(B, C, H, W) turned counterclockwise on screen by `deg` (a number, or (B,) one per image)
-    about each image's centre, bilinear, reflected past the borders. Turning a grasp patch by d
+    about `centre` ((x, y) pixels; None: each image's centre), bilinear, reflected past the borders;
+    `mirror`: then mirrored left to right about the centre's column. Turning a grasp patch by d
     degrees turns its jaws by d: a grasp at bin b, turned by -10b degrees, lies along bin 0."""
     xs, ys = _pixel_grid(images)
-    cx, cy = xs[-1] / 2, ys[-1] / 2
+    cx, cy = centre if centre is not None else (xs[-1] / 2, ys[-1] / 2)
     rad = torch.as_tensor(deg, dtype=images.dtype).reshape(-1, 1, 1) * (math.pi / 180)
     cos, sin = torch.cos(rad), torch.sin(rad)
     dx, dy = (xs - cx)[None, None, :], (ys - cy)[None, :, None]
+    if mirror:
+        dx = -dx
     # the output pixel p' shows the input at c + R(-deg)(p' - c) (y points down on screen)
     sx, sy = cx + cos * dx - sin * dy, cy + sin * dx + cos * dy
     grid = torch.stack([(2 * sx + 1) / (xs[-1] + 1) - 1, (2 * sy + 1) / (ys[-1] + 1) - 1], -1)
@@ -292,19 +328,35 @@ def turn(images: torch.Tensor, deg: float | torch.Tensor) -> torch.Tensor:
     return F.grid_sample(images, grid, mode="bilinear", padding_mode="reflection", align_corners=False)
 
 
-def _sample_turned_map(turned: torch.Tensor, image: torch.Tensor, deg: torch.Tensor, g: dict) -> torch.Tensor:
-    """Maps (N, H', W') of an image turned by `deg` (N,), each read at the unturned map's cells: the
-    patch centred at q went to c + R(deg)(q - c) in the turned image."""
+def _map_cells(image: torch.Tensor, g: dict) -> tuple[torch.Tensor, torch.Tensor]:
+    """The dense map's column and row indices (W',), (H',) from the image's pixels (cell j: the patch
+    ending at column S - 1 + stride j), not from the map's own shape, which an ONNX export would
+    freeze at the example's."""
     xs, ys = _pixel_grid(image)
-    cx, cy = xs[-1] / 2, ys[-1] / 2
-    # the map's cells from the image's pixels (cell j: the patch ending at column S - 1 + stride j),
-    # not from the map's own shape, which an ONNX export would freeze at the example's
     last = g["patch"] - 1
-    js, is_ = (xs[last :: g["stride"]] - last) / g["stride"], (ys[last :: g["stride"]] - last) / g["stride"]
+    return (xs[last :: g["stride"]] - last) / g["stride"], (ys[last :: g["stride"]] - last) / g["stride"]
+
+
+def _map_centre(image: torch.Tensor, g: dict) -> tuple[torch.Tensor, torch.Tensor]:
+    """The centre (x, y) of the patches the map covers (the image's, less the rows and columns past
+    the last whole stride): turned or mirrored about it, the map's cells fall on one another."""
+    js, is_ = _map_cells(image, g)
+    return g["offset"] + g["stride"] * js[-1] / 2, g["offset"] + g["stride"] * is_[-1] / 2
+
+
+def _sample_turned_map(turned: torch.Tensor, image: torch.Tensor, deg: torch.Tensor, g: dict,
+                       mirrored: bool = False) -> torch.Tensor:
+    """Maps (N, H', W') of an image turned by `deg` (N,) about the map's centre c (and `mirrored`,
+    `turn`), each read at the unturned map's cells: the patch centred at q went to c + R(deg)(q - c)
+    in the turned image (mirrored: column x of that to 2 cx - x)."""
+    js, is_ = _map_cells(image, g)
+    cx, cy = _map_centre(image, g)
     qx = (g["offset"] + g["stride"] * js - cx)[None, None, :]
     qy = (g["offset"] + g["stride"] * is_ - cy)[None, :, None]
     rad = deg.reshape(-1, 1, 1) * (math.pi / 180)
     px = cx + torch.cos(rad) * qx + torch.sin(rad) * qy  # where q's patch went, in turned pixels
+    if mirrored:
+        px = 2 * cx - px
     py = cy - torch.sin(rad) * qx + torch.cos(rad) * qy
     cj, ci = (px - g["offset"]) / g["stride"], (py - g["offset"]) / g["stride"]  # in turned map cells
     grid = torch.stack([(2 * cj + 1) / (js[-1] + 1) - 1, (2 * ci + 1) / (is_[-1] + 1) - 1], -1)

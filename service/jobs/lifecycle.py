@@ -50,6 +50,9 @@ class TrainJobIn(BaseModel):
     grasp_angles: Literal[GRASP_ANGLES] | None = Field(
         None, description="The grasp head: 'bins', the paper's 18 classifiers (a dense map in one pass), or 'turned', "
         "one classifier asked each angle by turning the image (learns the angle; 18 passes a map)")
+    grasp_symmetric: bool | None = Field(
+        None, description="Ask the grasp head as the mean over the parallel jaws' four symmetries (the patch, its half "
+        "turn, its two mirror images): 4x the passes a map; the cpu preset's is true")
     evaluate: bool = True
     name: str = Field("", max_length=128)
 

@@ -28,6 +28,9 @@ TASK_KINDS = {"grasp": ("grasp",), "push": ("push",), "poke": ("poke",), "identi
               "autoencoder": KINDS}
 AUGMENTABLE = ("grasp", "identity", "poke", "autoencoder")  # push actions are in the robot's frame
 HEAD_ONLY_ABLE = ("push", "poke")  # stage-2 tasks with a head of their own (TrainConfig.head_only)
+# fields that change how a trained model is asked, not what training does: a trained model may be
+# asked either way (a benchmark re-asks saved models with `TrainConfig.replace`)
+ASKING_FIELDS = ("grasp_symmetric",)
 GRASP_ANGLES = ("bins", "turned")  # how the grasp head answers for an angle (TrainConfig.grasp_angles)
 POKE_TARGETS = ("line", "log_slope")  # what the poke head regresses (TrainConfig.poke_target)
 
@@ -55,6 +58,9 @@ class TrainConfig:
     # along the patch's horizontal, trained on patches turned that way, asked about an angle by
     # turning the input (docs/design.md, "Network")
     grasp_angles: str = "bins"
+    # the grasp head asked as the mean over the parallel jaws' four symmetries (the patch, its half
+    # turn, its two mirror images): 4x the grasp passes (workers.network.CuriousNet.grasp_at)
+    grasp_symmetric: bool = False
     ae_size: int = 32  # auto-encoder baseline target: the image resized to ae_size^2
     # from a poke's fitted line (workers.data.poke_target): "line", the paper's slope and intercept;
     # "log_slope", the log of the slope alone, what the material sets (docs/design.md, "Training")
@@ -160,6 +166,9 @@ PRESETS: dict[str, TrainConfig] = {
         # with 10-degree turns against 0.572 turned, best angle 0.97x a random one against 1.02x)
         grasp_angles="turned",
         grasp_turn_deg=10,  # what a bins head trained from this preset turns by (session 8)
+        # asked as the mean over the jaws' symmetries (3 seeds at the study preset, validation objects:
+        # docs/benchmarks.md, "The grasp head asked four ways")
+        grasp_symmetric=True,
         # poke trains its own head, on the log of the slope, and not the root: in this world its
         # gradient costs the representation (3 seeds, validation objects: R@1 0.667 without it
         # against 0.637 with it at the study preset, 0.588 against 0.514-0.532 at the demo's budget;

@@ -83,12 +83,20 @@ def test_too_small_input_is_rejected():
         spatial_sizes(100, 2)
 
 
-@pytest.mark.parametrize("angles", ["bins", "turned"])
-def test_dense_grasp_map_equals_patches(tiny_cfg, angles):
+HEADS = {"bins": {"grasp_angles": "bins", "grasp_symmetric": False},
+         "turned": {"grasp_angles": "turned", "grasp_symmetric": False},
+         "symmetric": {"grasp_angles": "turned", "grasp_symmetric": True},
+         "bins_symmetric": {"grasp_angles": "bins", "grasp_symmetric": True}}
+
+
+@pytest.mark.parametrize("head", list(HEADS))
+def test_dense_grasp_map_equals_patches(tiny_cfg, head):
     """The paper's head: every bin of the map is the patch's answer. A turned head: bin 0 is, and on
     a square image a whole number of strides past a patch so is bin 9 (a quarter turn about the
-    centre takes the map's cells onto cells); other bins are read between cells."""
-    m = build_model(tiny_cfg.replace(grasp_angles=angles)).eval()
+    centre, and a half turn or a mirror image, take the map's cells onto cells); other bins are
+    read between cells."""
+    angles = HEADS[head]["grasp_angles"]
+    m = build_model(tiny_cfg.replace(**HEADS[head])).eval()
     g = grasp_geometry(tiny_cfg)
     st, P = g["stride"], g["patch"]
     img = torch.randn(1, 3, P + 2 * st, P + 2 * st)
@@ -101,14 +109,14 @@ def test_dense_grasp_map_equals_patches(tiny_cfg, angles):
                 patch = img[:, :, st * i : st * i + P, st * j : st * j + P]
                 p = m.grasp_map(patch)[:, :, 0, 0]
                 assert_close(dense[:, exact, i, j], p[:, exact], atol=5e-5, rtol=0)  # turning by 0: float rounding
-        if angles == "bins":  # a patch's own map is the head's output
+        if head == "bins":  # a patch's own map is the head's output
             assert_close(m.grasp_map(patch)[:, :, 0, 0], torch.softmax(m(patch, task="grasp")["grasp"], 2)[:, :, 1])
 
 
 def test_a_turned_head_answers_an_angle_by_turning_the_patch(tiny_cfg):
     """Bin b is bin 0 of the patch turned by -10b degrees: bin 9 is bin 0 of the patch turned a
     quarter clockwise (np.rot90 turns counterclockwise: workers.data.turn_grasps' convention)."""
-    m = build_model(tiny_cfg.replace(grasp_angles="turned")).eval()
+    m = build_model(tiny_cfg.replace(grasp_angles="turned", grasp_symmetric=False)).eval()
     assert m.heads["grasp"].fc3.out_channels == 2
     patches = torch.randn(2, 3, tiny_cfg.input_size, tiny_cfg.input_size)
     with torch.no_grad():
@@ -119,3 +127,23 @@ def test_a_turned_head_answers_an_angle_by_turning_the_patch(tiny_cfg):
         bins = torch.tensor([4, 13])
         assert_close(m.grasp_at(patches, bins), every[torch.arange(2), bins], atol=1e-6, rtol=0)
     assert (every.std(1) > 0).all()  # the answers do depend on the angle
+
+
+@pytest.mark.parametrize("angles", ["turned", "bins"])
+def test_a_symmetric_head_is_the_mean_over_the_jaws_symmetries(tiny_cfg, angles):
+    """Parallel jaws grasp the same at theta and theta + 180 degrees, and the mirror image of a grasp
+    is a grasp of the mirrored object: asked at bin b, the symmetric head answers the plain head's
+    mean over the patch and its half turn at bin b and its two mirror images at bin -b; so a half
+    turn or a mirror image of the patch changes nothing."""
+    plain = build_model(tiny_cfg.replace(grasp_angles=angles, grasp_symmetric=False)).eval()
+    sym = build_model(tiny_cfg.replace(grasp_angles=angles, grasp_symmetric=True)).eval()
+    sym.load_state_dict(plain.state_dict())
+    x = torch.randn(3, 3, tiny_cfg.input_size, tiny_cfg.input_size)
+    bins, mirrored = torch.tensor([0, 4, 13]), torch.tensor([0, 14, 5])  # -b mod 18
+    with torch.no_grad():
+        want = (plain.grasp_at(x, bins) + plain.grasp_at(x.rot90(2, (2, 3)), bins)
+                + plain.grasp_at(x.flip(3), mirrored) + plain.grasp_at(x.flip(2), mirrored)) / 4
+        assert_close(sym.grasp_at(x, bins), want, atol=1e-6, rtol=0)
+        assert_close(sym.grasp_at(x.rot90(2, (2, 3)), bins), want, atol=1e-6, rtol=0)
+        assert_close(sym.grasp_at(x.flip(3), mirrored), want, atol=1e-6, rtol=0)
+        assert not torch.allclose(plain.grasp_at(x, bins), want, atol=1e-4)  # the plain head is not symmetric

@@ -86,6 +86,7 @@ JOB_BODIES = [
     ({"checkpoint_every": 10**9}, "checkpoint_every"),
     ({"name": "x" * 500}, "name"),
     ({"grasp_angles": "both"}, "grasp_angles"),
+    ({"grasp_symmetric": "yes"}, "grasp_symmetric"),  # a JSON boolean, not a string
     ({"head_only": ["identity"]}, "head_only"),  # identity has no head of its own
 ]
 

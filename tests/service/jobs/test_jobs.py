@@ -58,13 +58,15 @@ def test_train_job_end_to_end(served):
     events = client.get(f"/jobs/{job['id']}/events", headers=AUTH, timeout=30).text
     assert "event: progress" in events and '"losses"' in events and '"status": "succeeded"' in events
     config = client.get(f"/models/{job['model_id']}", headers=AUTH).json()["config"]
-    assert (config["preset"], config["grasp_angles"], config["head_only"]) == ("cpu", "turned", ["poke"])
+    assert (config["preset"], config["grasp_angles"], config["grasp_symmetric"], config["head_only"]) == (
+        "cpu", "turned", True, ["poke"])
 
-    # what a job asks for is what trains: the paper's 18-bin head, every task into the root
-    r = client.post("/jobs/train", json={**TINY, "grasp_angles": "bins", "head_only": []}, headers=AUTH)
+    # what a job asks for is what trains: the paper's 18-bin head asked once, every task into the root
+    r = client.post("/jobs/train", json={**TINY, "grasp_angles": "bins", "grasp_symmetric": False, "head_only": []},
+                    headers=AUTH)
     job = wait_job(client, r.json()["job_id"])
     config = client.get(f"/models/{job['model_id']}", headers=AUTH).json()["config"]
-    assert (config["grasp_angles"], config["head_only"]) == ("bins", [])
+    assert (config["grasp_angles"], config["grasp_symmetric"], config["head_only"]) == ("bins", False, [])
 
 
 def test_bad_configs_are_422_naming_the_field(tmp_path):

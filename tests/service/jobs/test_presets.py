@@ -11,9 +11,9 @@ from service.jobs.presets import FIELDS, PRESETS, TrainConfig, make_config
 # the stored form's keys, in order: a config stored by any version so far has these (less the
 # fields added later, see below)
 STORED_KEYS = ["input_size", "conv1_stride", "width", "init_std", "identity_margin", "identity_loss",
-               "identity_temperature", "augment", "grasp_turn_deg", "grasp_angles", "ae_size", "poke_target", "grasp_patch_px",
-               "tasks", "head_only", "batch_size", "stage1_iters", "stage2_cycles", "lr", "rmsprop_alpha", "rmsprop_eps",
-               "weight_decay", "checkpoint_every", "seed", "threads", "workers", "preset"]
+               "identity_temperature", "augment", "grasp_turn_deg", "grasp_angles", "grasp_symmetric", "ae_size",
+               "poke_target", "grasp_patch_px", "tasks", "head_only", "batch_size", "stage1_iters", "stage2_cycles",
+               "lr", "rmsprop_alpha", "rmsprop_eps", "weight_decay", "checkpoint_every", "seed", "threads", "workers", "preset"]
 
 
 def test_make_config_is_the_preset_plus_overrides():
@@ -61,15 +61,16 @@ def test_the_stored_form_is_a_plain_dict_of_every_field_and_reads_back():
 
 
 def test_a_config_stored_before_a_field_existed_reads_as_it_trained():
-    """augment, identity_loss, identity_temperature, grasp_angles, poke_target, head_only and workers came later:
-    without them a run had no augmentation, the paper's cosine loss, the paper's 18-bin grasp head
-    and poke target, whatever its preset says now."""
+    """augment, identity_loss, identity_temperature, grasp_angles, grasp_symmetric, poke_target, head_only and
+    workers came later: without them a run had no augmentation, the paper's cosine loss, the paper's 18-bin grasp
+    head (asked once an angle) and poke target, whatever its preset says now."""
     old = {k: v for k, v in make_config("cpu").to_dict().items()
-           if k not in ("augment", "identity_loss", "identity_temperature", "grasp_angles", "poke_target", "head_only",
-                        "workers")}
+           if k not in ("augment", "identity_loss", "identity_temperature", "grasp_angles", "grasp_symmetric", "poke_target",
+                        "head_only", "workers")}
     cfg = TrainConfig.from_dict(old)
     assert (cfg.augment, cfg.identity_loss, cfg.identity_temperature) == ((), "cosine", 0.1)
     assert cfg.grasp_angles == "bins" and make_config("cpu").grasp_angles == "turned"
+    assert cfg.grasp_symmetric is False
     assert cfg.poke_target == "line" and cfg.head_only == ()  # every task trained the root
     assert cfg.workers == 1  # one rank, as every job trained before data-parallel training
     assert cfg.preset == "cpu" and cfg.input_size == PRESETS["cpu"].input_size
