@@ -68,7 +68,7 @@ def metadata(cfg: TrainConfig, meta: dict | None) -> dict[str, str]:
                                                  "layout": "NCHW float32 RGB"},
         "stride": g["stride"], "offset": g["offset"], "patch": g["patch"],
         "angles_deg": [10 * a for a in range(preprocess.ANGLE_BINS)], "grasp_patch_px": cfg.grasp_patch_px,
-        "grasp_angles": cfg.grasp_angles,
+        "grasp_angles": cfg.grasp_angles, "grasp_symmetric": cfg.grasp_symmetric,
     }
     base.update(meta or {})
     return {k: v if isinstance(v, str) else json.dumps(v) for k, v in base.items()}

@@ -17,7 +17,8 @@ from service.errors import InvalidInput
 TOP_GRASPS = 5
 # A turned grasp head (docs/design.md, "Network") runs one network pass per angle bin it is asked
 # for, all at once: memory grows with bins x pixels (7.8 GB for all 18 of a 1920x1080 image at the
-# cpu preset). So a large image is asked a few bins at a time, about this many pixels a run.
+# cpu preset). So a large image is asked a few bins at a time, about this many pixels a run (a
+# head asked four ways, `grasp_symmetric`, runs four passes a bin: a quarter of the bins a run).
 TURNED_PIXELS_PER_RUN = 2_000_000
 
 
@@ -73,7 +74,8 @@ class Engine:
         """(1, 3, H, W) normalized at network scale -> (18, H', W')."""
         if self.meta.get("grasp_angles", "bins") == "bins":
             return self.grasp_session.run(None, {"image": x})[0][0]
-        per_run = max(1, min(ANGLE_BINS, TURNED_PIXELS_PER_RUN // (x.shape[2] * x.shape[3])))
+        passes = 4 if self.meta.get("grasp_symmetric", False) else 1
+        per_run = max(1, min(ANGLE_BINS, TURNED_PIXELS_PER_RUN // (passes * x.shape[2] * x.shape[3])))
         runs = [np.arange(b, min(b + per_run, ANGLE_BINS)) for b in range(0, ANGLE_BINS, per_run)]
         return np.concatenate([self.grasp_session.run(None, {"image": x, "bins": bins})[0][0] for bins in runs])
 

@@ -42,7 +42,7 @@ def test_metadata(exported):
         assert json.loads(meta["normalisation"])["mean"] == list(preprocess.MEAN)
         assert int(meta["stride"]) == grasp_geometry(cfg)["stride"] == 8
         assert float(meta["offset"]) == (cfg.input_size - 1) / 2
-        assert meta["grasp_angles"] == cfg.grasp_angles
+        assert meta["grasp_angles"] == cfg.grasp_angles and json.loads(meta["grasp_symmetric"]) == cfg.grasp_symmetric
 
 
 def test_onnx_runs_at_other_sizes(exported):
