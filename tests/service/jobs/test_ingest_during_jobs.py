@@ -84,4 +84,7 @@ def test_ingest_goes_on_while_a_training_job_loads_its_dataset(tmp_path, request
     assert len(before) > 20 and len(during) >= 5, (len(before), len(during), loaded - posted)
     print(f"load {loaded - started:.1f} s; ingest p99 before {p99(before) * 1000:.0f} ms, "
           f"during {p99(during) * 1000:.0f} ms ({len(during)} requests)")
-    assert p99(during) <= 3 * p99(before), (p99(before), p99(during), loaded - posted)
+    # a writer the job blocked would wait for the whole load (seconds); sharing 2 cores with the
+    # job's decoding, and with whatever else runs, can triple a p99 of ~100 ms without any lock
+    # (sessions 11 and 12, under load: 387 ms against 101 during a 5.8 s load), so either bound will do
+    assert p99(during) <= max(3 * p99(before), 0.2 * (loaded - started)), (p99(before), p99(during), loaded - started)
