@@ -250,54 +250,43 @@ class CuriousNet(nn.Module):
         elsewhere within a cell of it, and a turned patch's corners are the image's own pixels, not
         reflections. The K turns of each image run as one batch: memory grows with K x H x W (the
         serving engine asks for a few bins at a time on a large image). `cfg.grasp_symmetric`: the
-        mean over the jaws' four symmetries (`grasp_at`), 4x the passes; a half turn or a mirror
+        mean over the jaws' four symmetries (`_turned_maps`), 4x the passes; a half turn or a mirror
         image about the map's centre takes cells onto cells, so for the 18-bin head it is exact."""
         if self.heads["grasp"].angles == ANGLE_BINS:
-            p = self._symmetric_bins_map(image) if self.cfg.grasp_symmetric else self._grasp_p(image)
+            p = self._turned_maps(image, torch.zeros_like(image[:, 0, 0, 0])) if self.cfg.grasp_symmetric \
+                else self._grasp_p(image)
             return p if bins is None else p[:, bins]
         if bins is None:
             bins = torch.arange(ANGLE_BINS)
         degs = (torch.zeros_like(image[:, 0, 0, :1]) - BIN_DEG * bins.to(image.dtype)).flatten()  # (B x K,)
         many = image[:, None].expand(-1, bins.shape[0], -1, -1, -1).flatten(0, 1)
-        g = grasp_geometry(self.cfg)
-        centre = _map_centre(image, g)
-        if not self.cfg.grasp_symmetric:
-            turned = self._grasp_p(turn(many, degs, centre))[:, 0]  # (B x K, H', W')
-            maps = _sample_turned_map(turned, image, degs, g)
-        else:  # the mean over the jaws' four symmetries (grasp_at), each map read where its patches went
-            many, degs = torch.cat([many, many]), torch.cat([degs, degs + 180])
-            maps = sum(_sample_turned_map(self._grasp_p(turn(many, degs, centre, mirror))[:, 0], image, degs, g, mirror)
-                       for mirror in (False, True))
-            maps = maps.unflatten(0, (2, -1)).sum(0) / 4
-        return maps.unflatten(0, (image.shape[0], -1))
-
-    def _symmetric_bins_map(self, image: torch.Tensor) -> torch.Tensor:
-        """The 18-bin head's map, the mean over the image, its half turn and its two mirror images
-        (bin b of a mirror image is bin -b of the image), each map read back at the image's cells."""
-        g, n = grasp_geometry(self.cfg), image.shape[0]
-        centre, mirrored_bins = _map_centre(image, g), (-torch.arange(ANGLE_BINS)) % ANGLE_BINS
-        total = self._grasp_p(image)
-        for deg, mirror in ((180.0, False), (0.0, True), (180.0, True)):
-            degs = torch.zeros_like(image[:, 0, 0, 0]) + deg  # (B,)
-            p = self._grasp_p(turn(image, degs, centre, mirror))  # (B, 18, H', W')
-            p = _sample_turned_map(p.flatten(0, 1), image, degs[:, None].expand(-1, ANGLE_BINS).flatten(), g, mirror)
-            p = p.unflatten(0, (n, ANGLE_BINS))
-            total = total + (p[:, mirrored_bins] if mirror else p)
-        return total / 4
+        return self._turned_maps(many, degs)[:, 0].unflatten(0, (image.shape[0], -1))
 
     def grasp_at(self, patches: torch.Tensor, bins: torch.Tensor) -> torch.Tensor:
         """(B, 3, S, S) patches, (B,) angle bins -> (B,) success probability of each at its bin."""
         if self.heads["grasp"].angles == ANGLE_BINS:
             return self.grasp_map(patches)[torch.arange(len(bins)), bins, 0, 0]
-        degs = -bins.to(patches.dtype) * BIN_DEG
-        if not self.cfg.grasp_symmetric:
-            return self._grasp_p(turn(patches, degs))[:, 0, 0, 0]
-        # parallel jaws grasp the same at theta and theta + 180, and a grasp's mirror image is the same
-        # grasp of the mirrored object: training shows the head all four (workers.data.turn_to_bin0,
-        # turn_grasps); asking all four and taking the mean evens out what it did not learn
-        twice, degs = torch.cat([patches, patches]), torch.cat([degs, degs + 180])
-        four = torch.cat([turn(twice, degs), turn(twice, degs, mirror=True)])
-        return self._grasp_p(four)[:, 0, 0, 0].unflatten(0, (4, -1)).mean(0)
+        return self._turned_maps(patches, -bins.to(patches.dtype) * BIN_DEG)[:, 0, 0, 0]
+
+    def _turned_maps(self, images: torch.Tensor, degs: torch.Tensor) -> torch.Tensor:
+        """The head's maps (N, A, H', W') of `images` (N, 3, H, W) turned by `degs` (N,) about the
+        map's centre, each read back at the unturned image's cells (`_sample_turned_map`).
+        `cfg.grasp_symmetric`: the mean over that and its half turn and two mirror images. Parallel
+        jaws grasp the same at theta and theta + 180, and a grasp's mirror image is the same grasp of
+        the mirrored object (bin b of a mirror image is bin -b); training shows the head all four
+        (workers.data.turn_to_bin0, turn_grasps), and asking all four evens out what it did not learn."""
+        g = grasp_geometry(self.cfg)
+        centre = _map_centre(images, g)
+        ways = ((0.0, False), (180.0, False), (0.0, True), (180.0, True)) if self.cfg.grasp_symmetric else ((0.0, False),)
+        total = 0
+        for extra, mirror in ways:
+            d = degs + extra
+            p = self._grasp_p(turn(images, d, centre, mirror))  # (N, A, H', W')
+            a = p.shape[1]
+            p = _sample_turned_map(p.flatten(0, 1), images, d[:, None].expand(-1, a).flatten(), g, mirror)
+            p = p.unflatten(0, (-1, a))
+            total = total + (p[:, (-torch.arange(a)) % a] if mirror else p)  # a turned head's one bin is bin 0
+        return total / len(ways)
 
 
 def _pixel_grid(image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -9,6 +9,13 @@ from service.jobs.presets import make_config
 TINY = {"input_size": 57, "conv1_stride": 1, "width": 1 / 16, "batch_size": 8, "stage1_iters": 3,
         "stage2_cycles": 3, "checkpoint_every": 1, "threads": 1, "lr": 1e-3, "seed": 0}
 
+# the grasp heads a test may run through: the paper's 18-bin head and the turned one, each asked
+# once an angle or as the mean over the jaws' four symmetries (the cpu preset's: turned, four ways)
+GRASP_HEADS = {"bins": {"grasp_angles": "bins", "grasp_symmetric": False},
+               "turned": {"grasp_angles": "turned", "grasp_symmetric": False},
+               "symmetric": {"grasp_angles": "turned", "grasp_symmetric": True},
+               "bins_symmetric": {"grasp_angles": "bins", "grasp_symmetric": True}}
+
 
 @pytest.fixture(autouse=True)
 def _one_thread():

@@ -9,17 +9,12 @@ import torch
 from service import preprocess
 from workers.export import ExportVerificationError, export_models
 from workers.network import build_model, grasp_geometry
+from tests.workers.conftest import GRASP_HEADS
 
 
-HEADS = {"bins": {"grasp_angles": "bins", "grasp_symmetric": False},  # the paper's 18-bin head
-         "turned": {"grasp_angles": "turned", "grasp_symmetric": False},  # one classifier, turned to each angle
-         "symmetric": {"grasp_angles": "turned", "grasp_symmetric": True},  # asked four ways (the cpu preset's)
-         "bins_symmetric": {"grasp_angles": "bins", "grasp_symmetric": True}}
-
-
-@pytest.fixture(scope="module", params=list(HEADS))
+@pytest.fixture(scope="module", params=list(GRASP_HEADS))
 def exported(tiny_cfg, request):
-    cfg = tiny_cfg.replace(**HEADS[request.param])
+    cfg = tiny_cfg.replace(**GRASP_HEADS[request.param])
     model = build_model(cfg)
     files, figures = export_models(model, cfg, {"model_id": "m-1", "job_id": "j-1", "dataset_snapshot": "s-1"})
     return cfg, model, files, figures

@@ -6,6 +6,7 @@ from torch.testing import assert_close
 from workers.data import to_tensor
 from workers.network import LRN, build_model, grasp_geometry, spatial_sizes, turn
 from service.jobs.presets import make_config
+from tests.workers.conftest import GRASP_HEADS
 
 
 def _inputs():
@@ -83,20 +84,14 @@ def test_too_small_input_is_rejected():
         spatial_sizes(100, 2)
 
 
-HEADS = {"bins": {"grasp_angles": "bins", "grasp_symmetric": False},
-         "turned": {"grasp_angles": "turned", "grasp_symmetric": False},
-         "symmetric": {"grasp_angles": "turned", "grasp_symmetric": True},
-         "bins_symmetric": {"grasp_angles": "bins", "grasp_symmetric": True}}
-
-
-@pytest.mark.parametrize("head", list(HEADS))
+@pytest.mark.parametrize("head", list(GRASP_HEADS))
 def test_dense_grasp_map_equals_patches(tiny_cfg, head):
     """The paper's head: every bin of the map is the patch's answer. A turned head: bin 0 is, and on
     a square image a whole number of strides past a patch so is bin 9 (a quarter turn about the
     centre, and a half turn or a mirror image, take the map's cells onto cells); other bins are
     read between cells."""
-    angles = HEADS[head]["grasp_angles"]
-    m = build_model(tiny_cfg.replace(**HEADS[head])).eval()
+    angles = GRASP_HEADS[head]["grasp_angles"]
+    m = build_model(tiny_cfg.replace(**GRASP_HEADS[head])).eval()
     g = grasp_geometry(tiny_cfg)
     st, P = g["stride"], g["patch"]
     img = torch.randn(1, 3, P + 2 * st, P + 2 * st)
