@@ -137,12 +137,9 @@ def serve(
 ):
     """Serve REST and gRPC together (the embedded default needs no other server); every setting is
     a CURIOSITY_ variable (README, "Settings")."""
-    import asyncio
+    from curiosity.service.serve import run
 
-    from curiosity.service.serve import serve as run
-
-    settings = settings_with(data_dir, host=host, port=port, grpc_port=grpc_port)
-    asyncio.run(run(settings))
+    run(settings_with(data_dir, host=host, port=port, grpc_port=grpc_port))
 
 
 @app.command()

@@ -80,8 +80,10 @@ def revoke_key(session: Session, *, key_id: int) -> ApiKey:
     return row
 
 
-def authenticate(session: Session, authorization: str | None, admin_key: str | None) -> Principal:
-    """The principal behind an `Authorization: Bearer <key>` value; Unauthorized if none."""
+def without_lookup(authorization: str | None, admin_key: str | None) -> Principal | None:
+    """What an Authorization value says without the database: the admin principal for the
+    settings' key, None for a key to look up; Unauthorized if the value is missing or malformed.
+    Pure CPU, so the event loop answers it without a thread."""
     if not authorization:
         raise Unauthorized("an API key is required: send 'Authorization: Bearer <key>'")
     scheme, _, token = authorization.partition(" ")
@@ -90,6 +92,15 @@ def authenticate(session: Session, authorization: str | None, admin_key: str | N
         raise Unauthorized("the Authorization header must be 'Bearer <key>'")
     if admin_key and hmac.compare_digest(token.encode(), admin_key.encode()):
         return Principal(None, frozenset({"admin"}))
+    return None
+
+
+def authenticate(session: Session, authorization: str | None, admin_key: str | None) -> Principal:
+    """The principal behind an `Authorization: Bearer <key>` value; Unauthorized if none."""
+    known = without_lookup(authorization, admin_key)
+    if known is not None:
+        return known
+    token = authorization.partition(" ")[2].strip()
     row = session.scalar(select(ApiKey).where(ApiKey.secret_hash == _hash(token)))
     if row is None or row.revoked_at is not None:
         raise Unauthorized("unknown or revoked API key")

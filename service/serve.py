@@ -146,6 +146,11 @@ async def serve(settings: Settings) -> None:
     reaping = asyncio.create_task(reaper(state, settings, workers))
     serving = asyncio.create_task(state.models.run())
     health = asyncio.create_task(follow_models(grpc_server, state.models, min(1.0, settings.model_refresh_s)))
+    # uvicorn answers SIGINT/SIGTERM by finishing the requests in flight, and then raises the
+    # signal again under the handler it found: with the default one the process would die there,
+    # before the cleanup below (store processes, workers, gRPC's grace). So it finds ours
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: setattr(rest, "should_exit", True))
     rest_task = asyncio.create_task(rest.serve(sockets=[rest_socket]))  # returns on SIGINT/SIGTERM
     try:
         while not rest.started and not rest_task.done():
@@ -164,3 +169,12 @@ async def serve(settings: Settings) -> None:
         for worker in workers:
             worker.stop()
         state.db.dispose()
+
+
+def run(settings: Settings) -> None:
+    """`serve` on uvloop, the event loop uvicorn itself picks when it is installed: the same
+    answers for less CPU a request than asyncio's own loop (docs/benchmarks.md, "Request paths")."""
+    import uvloop
+
+    with asyncio.Runner(loop_factory=uvloop.new_event_loop) as runner:
+        runner.run(serve(settings))

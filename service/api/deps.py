@@ -9,10 +9,11 @@ from typing import Annotated
 from fastapi import Depends, Request, Security
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from sqlalchemy.orm import Session
+from starlette.concurrency import run_in_threadpool
 
 from curiosity.service.config import Settings
 from curiosity.service.interactions.group_commit import StorePool
-from curiosity.service.keys import Principal, authenticate
+from curiosity.service.keys import Principal, authenticate, without_lookup
 from curiosity.service.storage.blobs import BlobStore
 
 
@@ -57,15 +58,20 @@ def read_principal(request: Request, session: Session) -> Principal:
     return authenticate(session, request.headers.get("authorization"), request.app.state.settings.admin_key)
 
 
+def _look_up(request: Request) -> Principal:
+    with request.app.state.db.read() as session:
+        return read_principal(request, session)
+
+
 def require(*scopes: str):
     """A dependency that lets through a key with one of `scopes` (or admin): 401 without a key,
     403 without the scope."""
 
-    def check(request: Request, _: Annotated[HTTPAuthorizationCredentials | None, Security(bearer)]) -> Principal:
-        principal = getattr(request.state, "principal", None)  # found before the body was read (AuthFirst)
-        if principal is None:
-            with request.app.state.db.read() as session:
-                principal = read_principal(request, session)
+    async def check(request: Request, _: Annotated[HTTPAuthorizationCredentials | None, Security(bearer)]) -> Principal:
+        # found before the body was read (AuthFirst), or from the header alone, or looked up (a thread)
+        principal = (getattr(request.state, "principal", None)
+                     or without_lookup(request.headers.get("authorization"), request.app.state.settings.admin_key)
+                     or await run_in_threadpool(_look_up, request))
         return principal.require(*scopes)
 
     return Depends(check)

@@ -12,7 +12,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from curiosity.service import logs, metrics
 from curiosity.service.errors import PayloadTooLarge, RequestTimeout, Unauthorized
-from curiosity.service.keys import authenticate
+from curiosity.service.keys import authenticate, without_lookup
 from curiosity.service.storage.faults import STORAGE_ERRORS, storage_problem
 
 # paths any caller may send a body to without a key (none of them reads one)
@@ -75,8 +75,10 @@ class AuthFirst:
                                headers={"Connection": "close"} if body else None)
         elif body and not scope["path"].startswith(PUBLIC_PATHS):
             value = headers.get(b"authorization")
-            try:
-                principal = await run_in_threadpool(self._authenticate, value.decode("latin-1") if value else None)
+            authorization = value.decode("latin-1") if value else None
+            try:  # a key to look up costs a thread (the database); the admin key or a bad header not
+                principal = without_lookup(authorization, self.admin_key) or await run_in_threadpool(
+                    self._authenticate, authorization)
             except Unauthorized as e:
                 response = problem(401, e.title, e.detail, headers={"WWW-Authenticate": "Bearer", "Connection": "close"})
             except STORAGE_ERRORS as e:  # the keys' database is down: 503 by name, the body unused

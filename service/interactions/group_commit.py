@@ -14,7 +14,10 @@ import asyncio
 import ctypes
 import logging
 import multiprocessing
+import os
 import signal
+import threading
+import time
 from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 
@@ -27,13 +30,22 @@ from curiosity.service.storage.faults import storage_problem
 _parts = None  # (Database, BlobStore) that this process stores with
 
 
-def _start(write_lock) -> None:
+def _watch_parent(parent: int) -> None:
+    while os.getppid() == parent:
+        time.sleep(1.0)
+    os._exit(0)
+
+
+def _start(write_lock, parent: int) -> None:
     """In a store process: its own parts, and gone with the API process however that dies."""
     global _parts
     try:
         ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG (Linux)
     except (AttributeError, OSError):
         pass
+    # PDEATHSIG follows the thread that started this process and misses a parent that died before
+    # the prctl; a process left waiting on its queue's lock would stay forever, so it also looks
+    threading.Thread(target=_watch_parent, args=(parent,), daemon=True, name="parent-watch").start()
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the API process decides when to stop
     from curiosity.service.interactions import wire  # noqa: F401  (imported now, not by the first chunk)
     from curiosity.service.storage.blobs import make_blob_store
@@ -83,7 +95,7 @@ class StorePool:
         # own: one that a killed process held would stay taken
         context = multiprocessing.get_context("spawn")
         executor = ProcessPoolExecutor(self.processes, mp_context=context, initializer=_start,
-                                       initargs=(context.Lock(),))
+                                       initargs=(context.Lock(), os.getpid()))
         for _ in range(self.processes):  # start them now, not on the first record
             executor.submit(_ready)
         return executor

@@ -224,9 +224,12 @@ def test_idle_connections_are_closed_by_their_timeouts_and_cost_bounded_memory(t
                 rest, raw_grpc, streams = rest.result(), raw_grpc.result(), streams.result()
             holding.set()
             sender.join()
-            assert all(t is not None and header_s <= t < header_s + 3 for t in rest), sorted(rest, key=str)[-5:]
+            # the event loop's timers keep milliseconds from a time read at the start of each turn:
+            # one may fire a few milliseconds before its delay is up as a client measures it
+            early = 0.05
+            assert all(t is not None and header_s - early <= t < header_s + 3 for t in rest), sorted(rest, key=str)
             assert all(t is not None and t < header_s + 3 for t in raw_grpc), sorted(raw_grpc, key=str)[-5:]
-            assert all(code == "DEADLINE_EXCEEDED" and idle_s <= t < idle_s + 3 for t, code in streams), streams[:5]
+            assert all(code == "DEADLINE_EXCEEDED" and idle_s - early <= t < idle_s + 3 for t, code in streams), streams[:5]
             assert peak[0] - before < 400 * (64 << 10), (before, peak[0])
             assert statuses and set(statuses) == {201}
             assert client.get("/stats", headers=AUTH).json()["total"] == 5 + len(statuses)
