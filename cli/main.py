@@ -257,6 +257,8 @@ def worker(
     concurrency: Annotated[int, typer.Option(help="Jobs run at once (each uses every core it is given)")] = 1,
     hostname: Annotated[Optional[str], typer.Option(
         help="Celery node name (default celery@<host>): give each worker on one machine its own")] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", help="No start-up banner and no warning about running as "
+                                        "root (the worker `serve` starts beside it)")] = False,
 ):
     """Start one Celery worker that runs training and evaluation jobs (CURIOSITY_WORKER_PROBE_FILE:
     touched every CURIOSITY_WORKER_PROBE_S, for health checks)."""
@@ -272,8 +274,15 @@ def worker(
 
     celery.conf.worker_hijack_root_logger = False  # keep this process's format (CURIOSITY_LOG_FORMAT)
 
-    celery.worker_main(["worker", "--loglevel=INFO", f"--concurrency={concurrency}", "--pool=solo" if concurrency == 1
-                        else "--pool=prefork", "-Q", get_settings().worker_queue, "--without-gossip", "--without-mingle",
+    if quiet:
+        import warnings
+
+        from celery.exceptions import SecurityWarning
+
+        warnings.filterwarnings("ignore", category=SecurityWarning)
+    pool = "--pool=solo" if concurrency == 1 else "--pool=prefork"
+    celery.worker_main([*(["--quiet"] if quiet else []), "worker", "--loglevel=INFO", f"--concurrency={concurrency}", pool,
+                        "-Q", get_settings().worker_queue, "--without-gossip", "--without-mingle",
                         *(["--hostname", hostname] if hostname else [])])
 
 

@@ -63,7 +63,7 @@ class Supervised:
     def __init__(self, settings: Settings, n: int = 1):
         # each its own Celery node name: CURIOSITY_LOCAL_WORKERS may start several
         self.args = [sys.executable, "-m", "curiosity.cli", "worker", "--data-dir", str(settings.data_dir),
-                     "--hostname", f"worker-{n}-{os.getpid()}@%h"]
+                     "--hostname", f"worker-{n}-{os.getpid()}@%h", "--quiet"]
         self.proc = self._start()
 
     def _start(self) -> subprocess.Popen:

@@ -4,6 +4,7 @@ train and watch, jobs, models, keys made by the server, one-line errors with exi
 import json
 import os
 import re
+import signal
 import socket
 import subprocess
 import sys
@@ -288,12 +289,33 @@ def test_robot_bad_usage_is_exit_2(args, words):
 def test_no_noise_at_start(live, tmp_path):
     """What a person watches carries no library chatter: not gRPC's fork line or kombu's missing
     host from `curiosity serve` and its worker, not PyBullet's build time from each robot process."""
-    log = live.log_path.read_text()
+    import time
+
+    deadline = time.monotonic() + 120
+    while "ready." not in (log := live.log_path.read_text()) and time.monotonic() < deadline:
+        time.sleep(0.2)
     assert "ready." in log  # the worker came up and said so, into the same log
-    for noise in ("fork_posix", "skipping fork() handlers", "No hostname was supplied"):
+    for noise in ("fork_posix", "skipping fork() handlers", "No hostname was supplied", "SecurityWarning",
+                  "[tasks]"):  # the last two: Celery's warning about root and its banner
         assert noise not in log, noise
     out = subprocess.run([sys.executable, "-m", "curiosity.cli", "robot", "--server", live.url, "--key", ADMIN_KEY,
                           "--views", "2", "--workers", "2", "--seed", "5", "--spool", str(tmp_path / "spool")],
                          capture_output=True, text=True, timeout=300, env={**os.environ, "COLUMNS": "200"})
     assert out.returncode == 0, out.stderr[-3000:]
     assert "pybullet build time" not in out.stdout + out.stderr and "created 2" in out.stderr
+
+
+def test_sigterm_stops_serve_through_its_cleanup(tmp_path):
+    """SIGTERM (what a supervisor sends): requests finish, the store processes and the local
+    worker stop with the server, and it exits 0 without leaked-semaphore warnings."""
+    import psutil
+
+    srv = Server(tmp_path).start()
+    children = psutil.Process(srv.proc.pid).children(recursive=True)
+    assert len(children) >= 3, children  # two store processes and the worker
+    srv.proc.send_signal(signal.SIGTERM)
+    assert srv.proc.wait(30) == 0
+    gone, alive = psutil.wait_procs(children, timeout=10)
+    assert not alive, alive
+    log = srv.log_path.read_text()
+    assert "leaked semaphore" not in log and "Traceback" not in log, log[-2000:]
