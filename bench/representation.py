@@ -55,6 +55,10 @@ VARIANTS = {  # name -> config overrides of the preset; "random" is the untraine
     # all tasks, the paper's 18-bin grasp head with patches turned by any multiple of 10 degrees
     # (every grasp teaches every angle bin): the cpu preset's head before its turned one
     "all_turn10": paper_row(ALL, grasp_angles="bins", grasp_turn_deg=10),
+    # the preset with colour jitter on its augmented images (TrainConfig.colour_jitter): half and
+    # the whole of the colour-shift protocols' range
+    "colour_half": {"colour_jitter": 0.5},
+    "colour_full": {"colour_jitter": 1.0},
 }
 
 

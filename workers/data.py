@@ -179,10 +179,23 @@ def to_tensor(images: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(preprocess.normalize(images))
 
 
-def augment(images: np.ndarray, rng: np.random.Generator, min_scale: float = 0.75) -> np.ndarray:
+def shift_colour(image: np.ndarray, turn: float, saturation: float, brightness: float) -> np.ndarray:
+    """An RGB uint8 image with its hue turned by `turn` (OpenCV's units: 180 a full turn), its
+    saturation and brightness (HSV's value) multiplied."""
+    hsv = cv2.cvtColor(image, cv2.COLOR_RGB2HSV).astype(np.float32)
+    hsv[..., 0] = (hsv[..., 0] + turn) % 180
+    hsv[..., 1] = np.clip(hsv[..., 1] * saturation, 0, 255)
+    hsv[..., 2] = np.clip(hsv[..., 2] * brightness, 0, 255)
+    return cv2.cvtColor(hsv.round().astype(np.uint8), cv2.COLOR_HSV2RGB)
+
+
+def augment(images: np.ndarray, rng: np.random.Generator, min_scale: float = 0.75, colour: float = 0.0) -> np.ndarray:
     """Label-preserving changes for tasks whose label is the object itself (identity, poke): a random
     crop of at least `min_scale` of each side resized back, a horizontal flip, and a small change of
-    brightness and contrast (colour itself is kept: it is part of what an object looks like)."""
+    brightness and contrast. `colour` (TrainConfig.colour_jitter, 0-1) also turns each image's hue
+    by up to `colour` of a half turn either way and scales its saturation by 1 -/+ colour / 2: at 0
+    colour is kept as part of what an object looks like; above it, the two views of an identity
+    pair differ in colour as they do under another light, so colour alone stops telling objects."""
     n, h, w, _ = images.shape
     out = np.empty_like(images)
     for i in range(n):
@@ -193,6 +206,9 @@ def augment(images: np.ndarray, rng: np.random.Generator, min_scale: float = 0.7
         if rng.random() < 0.5:
             crop = crop[:, ::-1]
         gain, bias = rng.uniform(0.8, 1.2), rng.uniform(-20, 20)
+        if colour > 0:  # drawn only then: a config without it samples what it always did
+            crop = shift_colour(np.ascontiguousarray(crop), rng.uniform(-90, 90) * colour,
+                                rng.uniform(1 - colour / 2, 1 + colour / 2), 1.0)
         out[i] = np.clip(crop.astype(np.float32) * gain + bias, 0, 255).astype(np.uint8)
     return out
 
@@ -252,17 +268,19 @@ class Sampler:
     Identity walks through its groups (each position is one positive pair from one views record).
     Everything else random in a batch (which two views of a group, negative pairs, augmentation)
     comes from a generator seeded by (seed, stage, task, step, rank).
-    `augment_tasks`: tasks whose images are augmented (curiosity.workers.data.augment)."""
+    `augment_tasks`: tasks whose images are augmented (curiosity.workers.data.augment), with
+    `colour_jitter` on whole images (identity, poke, autoencoder; grasp patches are turned)."""
 
     def __init__(self, data: Examples, stats: dict, batch_size: int, seed: int,
                  augment_tasks: tuple[str, ...] = (), contrastive: bool = False, grasp_turn_deg: int = 90,
-                 grasp_turned: bool = False, poke: str = "line", rank: int = 0, world: int = 1):
+                 grasp_turned: bool = False, poke: str = "line", rank: int = 0, world: int = 1,
+                 colour_jitter: float = 0.0):
         from curiosity.service.jobs.presets import TASKS
 
         self.d, self.stats, self.bs, self.seed = data, stats, batch_size, seed
         self.augment_tasks, self.contrastive = tuple(augment_tasks), contrastive
         self.grasp_turn_deg, self.grasp_turned, self.poke = grasp_turn_deg, grasp_turned, poke
-        self.rank, self.world = rank, world
+        self.rank, self.world, self.colour_jitter = rank, world, colour_jitter
         self.task_no = {t: i for i, t in enumerate(TASKS)}
         self._perms: dict = {}  # (what, stage) -> (epoch, permutation): the walk's current epoch
         parts = data.ae_parts()
@@ -349,7 +367,7 @@ class Sampler:
         return self.d.images(self.ae_names[0], np.zeros(1, np.int64)).shape[1:]
 
     def _maybe_augment(self, task: str, images: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        return augment(images, rng) if task in self.augment_tasks else images
+        return augment(images, rng, colour=self.colour_jitter) if task in self.augment_tasks else images
 
     def identity_pairs(self, n: int, positive_share: float = 0.5, *, stage: int = 2, step: int = 0,
                        rng: np.random.Generator | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -33,7 +33,7 @@ from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import StandardScaler
 
 from curiosity.service.jobs.presets import TrainConfig, distills
-from curiosity.workers.data import EvalData, TrainingData, poke_target, standardise, to_tensor
+from curiosity.workers.data import EvalData, TrainingData, poke_target, shift_colour, standardise, to_tensor
 from curiosity.workers.network import CuriousNet, build_model
 
 KS = (1, 5, 10, 20)
@@ -209,16 +209,38 @@ def average_methods(results: list[dict]) -> dict:
     return res
 
 
+# The colour shift of the colour-shift protocols (the validation views' here, the transfer set's in
+# curiosity.workers.transfer): hue, saturation and brightness changed per image, by its own draw
+SHIFT_SEED = 29
+HUE_RANGE = 180  # OpenCV's hue units (a full turn): any hue may become any other
+SATURATION = (0.5, 1.5)
+BRIGHTNESS = (0.6, 1.4)
+
+
+def colour_shift(images: np.ndarray, seed: int = SHIFT_SEED) -> np.ndarray:
+    """Each image i with its own hue turn, saturation and brightness factors, drawn from (seed, i):
+    the same i gets the same shift whatever else is shifted with it."""
+    out = np.empty_like(images)
+    for i, img in enumerate(images):
+        rng = np.random.default_rng([seed, i])
+        out[i] = shift_colour(img, rng.uniform(0, HUE_RANGE), rng.uniform(*SATURATION), rng.uniform(*BRIGHTNESS))
+    return out
+
+
 def validation_retrieval(model: CuriousNet, validation: TrainingData) -> dict:
     """Instance retrieval on the validation objects' views (training-split objects held out of
-    training; each views interaction is one instance): what recipes and checkpoints are chosen on."""
+    training; each views interaction is one instance): what recipes and checkpoints are chosen on.
+    `_colour_shift` figures: the same with every view's colour shifted by its own draw (colour_shift),
+    what colour robustness (TrainConfig.colour_jitter) is chosen on."""
     if validation.identity_images is None or len(np.unique(validation.identity_groups)) < 2:
         return {}
     groups = validation.identity_groups
-    scores = query_scores(embed(model, validation.identity_images), groups, np.zeros_like(groups), ks=(1,))
-    inst = scores["instance"]
-    return {"instance_recall@1": float(np.nanmean(per_object(inst["recall@1"], groups, np.unique(groups)))),
-            "instance_mAP": float(np.nanmean(per_object(inst["mAP"], groups, np.unique(groups))))}
+    out = {}
+    for suffix, images in (("", validation.identity_images), ("_colour_shift", colour_shift(validation.identity_images))):
+        inst = query_scores(embed(model, images), groups, np.zeros_like(groups), ks=(1,))["instance"]
+        out |= {f"instance_recall@1{suffix}": float(np.nanmean(per_object(inst["recall@1"], groups, np.unique(groups)))),
+                f"instance_mAP{suffix}": float(np.nanmean(per_object(inst["mAP"], groups, np.unique(groups))))}
+    return out
 
 
 # ---------------------------------------------------------------- heads

@@ -153,7 +153,8 @@ def make_sampler(data: Examples, stats: dict, cfg: TrainConfig, rank: int = 0) -
     loss, this rank's slice of each global batch."""
     return Sampler(data, stats, cfg.batch_size, cfg.seed, augment_tasks=cfg.augment,
                    contrastive=cfg.identity_loss == "contrastive", grasp_turn_deg=cfg.grasp_turn_deg,
-                   grasp_turned=cfg.grasp_angles == "turned", poke=cfg.poke_target, rank=rank, world=cfg.workers)
+                   grasp_turned=cfg.grasp_angles == "turned", poke=cfg.poke_target, rank=rank, world=cfg.workers,
+                   colour_jitter=cfg.colour_jitter)
 
 
 class _Batches(torch.utils.data.Dataset):

@@ -29,7 +29,6 @@ from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from curiosity.service import preprocess
@@ -37,6 +36,7 @@ from curiosity.workers.evaluate import (
     RANDOM_SEEDS,
     bootstrap_mean,
     colour_histogram,
+    colour_shift,
     embed,
     per_object,
     probe_predictions,
@@ -47,10 +47,6 @@ from curiosity.workers.evaluate import (
 PROTOCOLS = ("as_rendered", "far_viewpoints", "colour_shift_varied", "colour_shift_plain")
 METRICS = ("recall@1", "recall@5", "mAP")
 FAR_DEG = 90.0
-SHIFT_SEED = 29
-HUE_RANGE = 180  # OpenCV's hue units (a full turn): any hue may become any other
-SATURATION = (0.5, 1.5)
-BRIGHTNESS = (0.6, 1.4)
 BASELINES = ("random_init", "colour_histogram", "thumbnail")
 UNSET = "CURIOSITY_TRANSFER_SET is not set: build one with `curiosity transfer build --out PATH` and name it there"
 
@@ -108,21 +104,6 @@ def _load(path: str, size: int, mtime_ns: int) -> TransferSet:
 
 
 # ---------------------------------------------------------------- images
-
-
-def colour_shift(images: np.ndarray, seed: int = SHIFT_SEED) -> np.ndarray:
-    """Each image i with its own hue turn, saturation and brightness factors, drawn from (seed, i):
-    the same i gets the same shift whatever else is shifted with it."""
-    out = np.empty_like(images)
-    for i, img in enumerate(images):
-        rng = np.random.default_rng([seed, i])
-        turn, sat, val = rng.uniform(0, HUE_RANGE), rng.uniform(*SATURATION), rng.uniform(*BRIGHTNESS)
-        hsv = cv2.cvtColor(img, cv2.COLOR_RGB2HSV).astype(np.float32)
-        hsv[..., 0] = (hsv[..., 0] + turn) % 180
-        hsv[..., 1] = np.clip(hsv[..., 1] * sat, 0, 255)
-        hsv[..., 2] = np.clip(hsv[..., 2] * val, 0, 255)
-        out[i] = cv2.cvtColor(hsv.round().astype(np.uint8), cv2.COLOR_HSV2RGB)
-    return out
 
 
 # which images each protocol queries (far_viewpoints uses the varied ones, with its own gallery)

@@ -75,6 +75,9 @@ class TrainConfig:
     identity_temperature: float = 0.1  # of the contrastive variant
     augment: tuple[str, ...] = ()  # tasks whose images are augmented in training (curiosity.workers.data.augment)
     grasp_turn_deg: int = 90  # a bins head's augmented patches turn by multiples of this (10: every angle bin)
+    colour_jitter: float = settable(
+        0.0, float, "Augmented whole images (identity, poke) also get their hue turned by up to this share of a half "
+        "turn either way and their saturation scaled by 1 -/+ half of it (0: colour kept; 1: any hue)", ge=0.0, le=1.0)
     # "bins": the paper's head, 18 classifiers, one per angle bin; "turned": one classifier for jaws
     # along the patch's horizontal, trained on patches turned that way, asked about an angle by
     # turning the input (docs/design.md, "Network")

@@ -80,6 +80,33 @@ def test_augment_keeps_shape_and_type_and_changes_pixels():
     assert np.array_equal(out, again)  # the sampler's generator decides: resumed runs stay identical
 
 
+def _hue_of(image: np.ndarray) -> float:
+    import cv2
+
+    return float(np.median(cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2HSV)[..., 0]))
+
+
+def test_colour_jitter_turns_each_images_hue_by_its_own_draw_and_is_off_at_zero():
+    """Two augmentations of one red image: without colour jitter both stay red (brightness and
+    contrast move, the hue does not); with it their hues differ, each by its own draw."""
+    red = np.zeros((2, 32, 32, 3), np.uint8)
+    red[..., 0] = 200
+    plain = augment(red, np.random.default_rng(3))
+    assert {_hue_of(im) for im in plain} == {0.0}
+    jittered = augment(red, np.random.default_rng(3), colour=1.0)
+    hues = [_hue_of(im) for im in jittered]
+    assert hues[0] != hues[1] and any(h != 0.0 for h in hues), hues
+    assert np.array_equal(jittered, augment(red, np.random.default_rng(3), colour=1.0))
+
+
+def test_colour_jitter_at_zero_draws_nothing_more():
+    """A config without colour jitter samples exactly what it did before the field existed."""
+    imgs = np.random.default_rng(0).integers(0, 255, (4, 24, 24, 3), dtype=np.uint8)
+    a, b = np.random.default_rng(5), np.random.default_rng(5)
+    augment(imgs, a), augment(imgs, b, colour=0.0)
+    assert a.random() == b.random()
+
+
 def _orientation_deg(img: np.ndarray) -> float:
     """The direction of the bright line in an image, counterclockwise from +u as seen on screen."""
     v, u = np.nonzero(img[..., 0] > 128)
