@@ -9,6 +9,7 @@ from curiosity.service.api.middleware import AuthFirst, BodyLimit, BodyTimeout, 
 from curiosity.service.api.routes import dashboard, docs, health, inference, interactions, jobs, keys, models
 from curiosity.service.config import Settings, get_settings
 from curiosity.service.interactions.group_commit import StorePool
+from curiosity.service.interactions.schema import RecordIn
 from curiosity.service.serving.model_server import ModelServer
 from curiosity.service.storage.blobs import BlobStore, make_blob_store
 from curiosity.service.storage.db import Database
@@ -23,6 +24,8 @@ def create_app(settings: Settings | None = None, db: Database | None = None, blo
         description=DESCRIPTION,
         docs_url=None,  # served by routes.docs, with local assets
         redoc_url=None,
+        generate_unique_id_function=lambda route: route.name,  # operationIds: the route functions' names
+        openapi_tags=TAGS,
     )
     app.state.settings = settings
     app.state.db = db or Database(settings)
@@ -51,18 +54,29 @@ def create_app(settings: Settings | None = None, db: Database | None = None, blo
     return app
 
 
+TAGS = [
+    {"name": "interactions", "description": "Ingest: robots' records and their images in, and read back"},
+    {"name": "jobs", "description": "Training, evaluation and analysis jobs run by the workers"},
+    {"name": "models", "description": "Trained models: their figures, artifacts and promotion"},
+    {"name": "inference", "description": "The promoted model: embeddings, nearest neighbours, grasp maps"},
+    {"name": "keys", "description": "API keys and their scopes (admin)"},
+    {"name": "health", "description": "Liveness, readiness, metrics and the problems this service answers: no key"},
+]
+
 DESCRIPTION = """Robots' interactions in; a learned visual representation out (Pinto et al., ECCV 2016).
 
 Every route but `/healthz`, `/readyz` and `/metrics` needs `Authorization: Bearer <key>` (the
-Authorize button). Every error is `application/problem+json`: `title`, `status`, `detail`, and
-`errors` naming each bad field. gRPC twins of ingest and inference: `proto/curiosity/v1/`."""
+Authorize button). Every error is `application/problem+json`: `type` (a path here that says
+what the problem means, `GET /problems`), `title`, `status`, `detail`, and `errors` naming each
+bad field. gRPC twins of ingest and inference: `proto/curiosity/v1/`."""
 
 
 def openapi(app: FastAPI) -> dict:
     """FastAPI's document, with the schemas that routes name by reference (Problem, the bodies
     they read themselves); built once."""
     if app.openapi_schema is None:
-        spec = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
-        spec = problems.add_schemas(spec, schemas.Problem, schemas.StudyJobIn, schemas.RetrieveQuery)
-        app.openapi_schema = problems.problems_only(spec)
+        spec = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes,
+                           tags=app.openapi_tags)
+        spec = problems.add_schemas(spec, schemas.Problem, schemas.StudyJobIn, schemas.RetrieveQuery, RecordIn)
+        app.openapi_schema = problems.every_answer(problems.problems_only(spec))
     return app.openapi_schema

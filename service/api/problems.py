@@ -11,11 +11,34 @@ from curiosity.service.errors import InternalError, ProblemError, TooManyRequest
 from curiosity.service.storage.faults import STORAGE_ERRORS, storage_problem
 
 PROBLEM = "application/problem+json"
+HTTP_TITLES = {400: "Bad request", 404: "Not found", 405: "Method not allowed", 413: "Payload too large"}
 log = logging.getLogger("curiosity.api")
 
 
+def type_uri(title: str) -> str:
+    """A problem's `type`: a path on this service that names it and answers what it means
+    (GET /problems/{slug}); RFC 9457 resolves it against the request's URL."""
+    return "/problems/" + title.lower().replace(" ", "-")
+
+
+def catalogue() -> dict[str, dict]:
+    """Every problem this service answers, by its type's slug: title, status and what it means."""
+    out = {}
+    pending = [ProblemError]
+    while pending:
+        cls = pending.pop()
+        pending.extend(cls.__subclasses__())
+        meaning = (cls.__doc__ or "").strip() or WHY.get(cls.status, cls.title)
+        out[type_uri(cls.title).rsplit("/", 1)[1]] = {"type": type_uri(cls.title), "title": cls.title,
+                                                       "status": cls.status, "meaning": " ".join(meaning.split())}
+    for status, title in HTTP_TITLES.items():  # Starlette's own (an unknown path, a wrong method)
+        out.setdefault(type_uri(title).rsplit("/", 1)[1], {"type": type_uri(title), "title": title, "status": status,
+                                                           "meaning": WHY.get(status, title)})
+    return dict(sorted(out.items()))
+
+
 def problem(status: int, title: str, detail: str, errors: list[dict] | None = None, headers=None) -> JSONResponse:
-    body = {"type": "about:blank", "title": title, "status": status, "detail": detail}
+    body = {"type": type_uri(title), "title": title, "status": status, "detail": detail}
     if errors:
         body["errors"] = errors
     return JSONResponse(body, status_code=status, media_type=PROBLEM, headers=headers)
@@ -62,8 +85,7 @@ def install(app: FastAPI) -> None:
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(_: Request, exc: StarletteHTTPException):
-        titles = {400: "Bad request", 404: "Not found", 405: "Method not allowed", 413: "Payload too large"}
-        return problem(exc.status_code, titles.get(exc.status_code, "Error"), str(exc.detail), headers=exc.headers)
+        return problem(exc.status_code, HTTP_TITLES.get(exc.status_code, "Error"), str(exc.detail), headers=exc.headers)
 
 
 # --- the OpenAPI side: which errors a route answers, documented as problem+json ---------------------
@@ -72,6 +94,7 @@ WHY = {
     401: "No key, or an unknown or revoked one (`Authorization: Bearer <key>`)",
     403: "The key lacks the scope this route needs",
     404: "No such resource",
+    408: "The request body did not arrive within CURIOSITY_BODY_TIMEOUT_S: the connection is closed",
     409: "Conflicts with what is stored",
     413: "The request body is over CURIOSITY_MAX_BODY_BYTES",
     415: "Not multipart/form-data",
@@ -79,6 +102,7 @@ WHY = {
     429: "This key has CURIOSITY_MAX_QUEUED_JOBS_PER_KEY jobs queued or running: try again after Retry-After",
     500: "An internal error (its cause is in the server's log)",
     503: "Not available now (no model promoted, its index being built, or a store process lost): try again",
+    507: "The database or the blob store is out of space: nothing of the request was stored",
 }
 
 
@@ -100,6 +124,23 @@ def add_schemas(spec: dict, *models) -> dict:
         schema = model.model_json_schema(ref_template="#/components/schemas/{model}")
         schemas.update(schema.pop("$defs", {}))
         schemas[model.__name__] = schema
+    return spec
+
+
+def every_answer(spec: dict) -> dict:
+    """The problems any route can answer whatever it does, documented on each operation: 500 on
+    all; 408 and 413 on those with a body (the body's own bounds); 507 on those that write."""
+    ref = {PROBLEM: {"schema": {"$ref": "#/components/schemas/Problem"}}}
+    for operations in spec.get("paths", {}).values():
+        for method, operation in operations.items():
+            statuses = [500]
+            if "requestBody" in operation:
+                statuses += [408, 413]
+            if method in ("post", "put", "patch", "delete"):
+                statuses.append(507)
+            answers = operation.setdefault("responses", {})
+            for status in statuses:
+                answers.setdefault(str(status), {"description": WHY[status], "content": ref})
     return spec
 
 

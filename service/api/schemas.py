@@ -29,11 +29,23 @@ class ProblemField(BaseModel):
 class Problem(BaseModel):
     """Every error, as application/problem+json (RFC 9457)."""
 
-    type: str = "about:blank"
+    type: str = Field(examples=["/problems/invalid-input"],
+                      description="A path here naming the problem; GET it for what the problem means")
     title: str = Field(examples=["Invalid input"])
     status: int = Field(examples=[422])
     detail: str = Field(examples=["record.grasp.theta_deg: must be in [0, 180)"])
     errors: list[ProblemField] | None = Field(None, description="One entry per bad field, where there are fields")
+
+
+class ProblemMeaning(BaseModel):
+    type: str = Field(examples=["/problems/invalid-input"])
+    title: str
+    status: int
+    meaning: str = Field(description="What the problem means and, where it helps, what to do")
+
+
+class ProblemList(BaseModel):
+    problems: list[ProblemMeaning]
 
 
 # --- health ---------------------------------------------------------------------------------------

@@ -6,15 +6,16 @@ import shutil
 from pathlib import Path
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, Header, Query, Request
+from fastapi import APIRouter, Query, Request
 from fastapi.responses import JSONResponse
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from sqlalchemy import text
 from starlette.concurrency import run_in_threadpool
 from starlette.responses import Response
 
-from curiosity.service.api.schemas import Health, Readiness
-from curiosity.service.errors import Unavailable
+from curiosity.service.api.problems import catalogue, errors
+from curiosity.service.api.schemas import Health, ProblemList, ProblemMeaning, Readiness
+from curiosity.service.errors import NotFound, Unavailable
 from curiosity.service.keys import authenticate
 from curiosity.service.storage.blobs import corrupt_seen
 from curiosity.service.version import __version__
@@ -104,12 +105,31 @@ async def readyz(request: Request, need: Annotated[Literal["ingest", "inference"
     return JSONResponse({"ready": ready, "ready_for": ready_for, "checks": checks}, status_code=200 if ready else 503)
 
 
-@router.get("/metrics", include_in_schema=False)
-def metrics(request: Request, authorization: Annotated[str | None, Header()] = None):
+@router.get("/metrics", summary="Prometheus metrics: requests, ingest, jobs, the served model",
+            response_class=Response, responses={
+                200: {"content": {CONTENT_TYPE_LATEST: {"schema": {"type": "string"}}},
+                      "description": "Prometheus' text format"},
+                **errors(401, s401="CURIOSITY_METRICS_REQUIRE_KEY is set and no valid key was sent")})
+def metrics(request: Request):
     """Open by default (a Prometheus scraper on a private network); any valid key when
     CURIOSITY_METRICS_REQUIRE_KEY is set."""
     state = request.app.state
     if state.settings.metrics_require_key:
         with state.db.read() as session:
-            authenticate(session, authorization, state.settings.admin_key)
+            authenticate(session, request.headers.get("authorization"), state.settings.admin_key)
     return Response(generate_latest(), media_type=CONTENT_TYPE_LATEST)
+
+
+@router.get("/problems", response_model=ProblemList,
+            summary="Every problem this service answers: its type, title, status and meaning")
+def list_problems():
+    return JSONResponse({"problems": list(catalogue().values())})
+
+
+@router.get("/problems/{slug}", response_model=ProblemMeaning,
+            summary="What one problem means (the `type` of an error answer)", responses=errors(404))
+def one_problem(slug: str):
+    known = catalogue()
+    if slug not in known:
+        raise NotFound(f"no problem {slug!r} (GET /problems lists them)", field="slug")
+    return JSONResponse(known[slug])

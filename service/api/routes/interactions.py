@@ -19,7 +19,7 @@ from curiosity.service.interactions.ingest import ImagePart, Submission
 router = APIRouter(tags=["interactions"])
 
 INGEST_EXAMPLE = (
-    'multipart/form-data: part `record` (JSON, see docs/design.md) and the image parts it names: `image` '
+    'a part `record` (JSON: the schema RecordIn of GET /openapi.json) and the image parts it names: `image` '
     '(grasp, poke), `image_before` and `image_after` (push), `view` two or more times (views).'
 )
 
@@ -29,7 +29,7 @@ async def read_submission(request: Request, max_images: int) -> Submission:
     image parts read."""
     content_type = request.headers.get("content-type", "")
     if not content_type.startswith("multipart/form-data"):
-        raise UnsupportedMediaType("POST /interactions takes multipart/form-data: " + INGEST_EXAMPLE)
+        raise UnsupportedMediaType("POST /interactions takes multipart/form-data with " + INGEST_EXAMPLE)
     form = await request.form(max_files=max_images + 1, max_fields=4, max_part_size=1024 * 1024)
     try:
         raw = None
@@ -58,7 +58,7 @@ def _file(description: str, many: bool = False) -> dict:
 # the body is read part by part (route above), so its schema is given here for /docs to send files
 INGEST_BODY = {"requestBody": {"required": True, "content": {"multipart/form-data": {
     "schema": {"type": "object", "required": ["record"], "properties": {
-        "record": {"type": "string", "description": "The record as JSON (docs/design.md, 'Interaction records'), e.g. "
+        "record": {"type": "string", "description": "The record as JSON (its schema: RecordIn), e.g. "
                    '{"id": "7d0f4a4e-3c1e-4a6b-9a43-0c9a1f7f5b11", "kind": "grasp", "robot_id": "arm-1", '
                    '"object_id": "obj-042", "captured_at": "2026-12-12T10:00:00Z", "meta": {}, '
                    '"grasp": {"u": 112, "v": 112, "theta_deg": 30.0, "success": true}}'},
@@ -77,7 +77,8 @@ INGEST_BODY = {"requestBody": {"required": True, "content": {"multipart/form-dat
     dependencies=[require("ingest")],
     response_model=IngestAnswer,
     summary="Store one interaction record with its images",
-    description=INGEST_EXAMPLE + " 201 for a new record, 200 for an exact replay, 409 for the same id with other content.",
+    description="multipart/form-data: " + INGEST_EXAMPLE
+    + " 201 for a new record, 200 for an exact replay, 409 for the same id with other content.",
     openapi_extra=INGEST_BODY,
     responses={200: {"model": IngestAnswer, "description": "An exact replay of a stored record: nothing written"},
                **errors(*AUTH, 409, 413, 415, 422, 503, s409="The same id with other content",

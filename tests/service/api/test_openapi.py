@@ -9,7 +9,7 @@ from tests.support import ADMIN_KEY, NO_WORKER, Server
 
 AUTH = {"Authorization": f"Bearer {ADMIN_KEY}"}
 PROBLEM = "application/problem+json"
-OPEN = {"/healthz", "/readyz"}  # and /metrics, which is not in the document
+OPEN = {"/healthz", "/readyz", "/metrics", "/problems", "/problems/{slug}"}
 
 
 @pytest.fixture(scope="module")
@@ -61,7 +61,7 @@ def test_every_route_has_a_summary_and_a_response_model(spec):
 
 
 def test_errors_are_documented_as_problems(spec):
-    assert set(spec["components"]["schemas"]["Problem"]["required"]) >= {"title", "status", "detail"}
+    assert set(spec["components"]["schemas"]["Problem"]["required"]) >= {"type", "title", "status", "detail"}
     assert "HTTPValidationError" not in spec["components"]["schemas"]
     for path, method, op in operations(spec):
         for status, answer in op["responses"].items():
@@ -108,10 +108,12 @@ def test_docs_and_redoc_assets_are_served_here(live):
         for page, assets in (("/docs", ["swagger-ui-bundle.js", "swagger-ui.css"]), ("/redoc", ["redoc.standalone.js"])):
             html = c.get(page).text
             assert "cdn" not in html.lower() and "fonts.googleapis" not in html
+            assert c.head(page).status_code == 200
             for name in assets:
                 assert f"/docs/assets/{name}" in html
                 r = c.get(f"/docs/assets/{name}")
                 assert r.status_code == 200 and len(r.content) > 10_000
+                assert "cdn.redoc.ly" not in r.text  # ReDoc's footer logo, served from its CDN, is left out
         assert c.get("/docs/assets/../../etc/passwd").status_code == 404
 
 
@@ -157,3 +159,40 @@ def test_requests_carry_an_id(live):
     with live.client() as c:
         assert c.get("/healthz", headers={"X-Request-ID": "abc-123"}).headers["x-request-id"] == "abc-123"
         assert len(c.get("/healthz").headers["x-request-id"]) == 32
+
+
+def test_operations_have_readable_ids_and_tags_that_say_their_area(spec):
+    ids = [op["operationId"] for _, _, op in operations(spec)]
+    assert len(ids) == len(set(ids)) and all(i.isidentifier() and not i.endswith(("_get", "_post")) for i in ids), ids
+    assert spec["paths"]["/interactions"]["post"]["operationId"] == "post_interaction"
+    described = {t["name"] for t in spec["tags"] if t.get("description")}
+    assert {tag for _, _, op in operations(spec) for tag in op["tags"]} <= described
+
+
+def test_what_any_route_can_answer_is_documented(spec):
+    """500 everywhere; the body's bounds (408, 413) where there is a body; 507 where it writes;
+    429 where a job starts; /metrics in Prometheus' text format."""
+    for path, method, op in operations(spec):
+        answers = set(op["responses"])
+        assert "500" in answers, (method, path)
+        if "requestBody" in op:
+            assert {"408", "413"} <= answers, (method, path)
+        if method in ("post", "delete"):
+            assert "507" in answers, (method, path)
+    assert "429" in spec["paths"]["/jobs/train"]["post"]["responses"]
+    assert list(spec["paths"]["/metrics"]["get"]["responses"]["200"]["content"])[0].startswith("text/plain")
+
+
+def test_a_problems_type_is_a_path_here_that_says_what_it_means(live):
+    with live.client() as c:
+        answer = c.post("/interactions", content=b"{}", headers={**AUTH, "Content-Type": "application/json"})
+        assert answer.status_code == 415
+        body = answer.json()
+        assert body["type"] == "/problems/unsupported-media-type"
+        assert body["detail"].count("multipart/form-data") == 1 and "docs/" not in body["detail"], body["detail"]
+        meaning = c.get(body["type"]).json()
+        assert (meaning["title"], meaning["status"]) == (body["title"], 415) and meaning["meaning"]
+        listed = {p["type"] for p in c.get("/problems").json()["problems"]}
+        assert {"/problems/invalid-input", "/problems/not-found", "/problems/insufficient-storage"} <= listed
+        missing = c.get("/problems/no-such-thing")
+        assert missing.status_code == 404 and missing.json()["type"] == "/problems/not-found"

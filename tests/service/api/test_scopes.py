@@ -10,7 +10,7 @@ from curiosity.service.config import Settings
 from tests.support import ADMIN_KEY
 
 ADMIN = {"Authorization": f"Bearer {ADMIN_KEY}"}
-OPEN = {("GET", "/healthz"), ("GET", "/readyz")}
+OPEN = {("GET", "/healthz"), ("GET", "/readyz"), ("GET", "/metrics"), ("GET", "/problems"), ("GET", "/problems/{slug}")}
 # the scopes (besides admin, which may call everything) that may call each route
 MAY = {
     ("POST", "/interactions"): {"ingest"},
