@@ -133,8 +133,10 @@ class InteractionPage(Read):
 class Stats(Read):
     counts: dict[str, int] = Field(description="Records per kind")
     total: int
-    robots: dict[str, int] = Field(description="Records per robot_id")
-    objects: dict[str, int] = Field(description="Records per object_id")
+    robots: dict[str, int] = Field(description="Records per robot_id, for the `top` robots with the most")
+    robots_total: int = Field(description="Robots that sent records")
+    objects: dict[str, int] = Field(description="Records per object_id, for the `top` objects with the most")
+    objects_total: int = Field(description="Objects with records")
     blobs: int = Field(description="Stored images")
 
 

@@ -182,8 +182,11 @@ pages.overview = {
       { ylabel: "records", xlabel: "robot", valueText: String, title: "records per robot" });
     else $("#robots-chart").replaceChildren(h("p", { class: "muted", text: "No records yet." }));
     const objects = Object.entries(stats.objects).sort((a, b) => b[1] - a[1]);
-    $("#objects-note").textContent = `${objects.length} objects`;
-    $("#objects-list").replaceChildren(...objects.slice(0, 60).map(([o, n]) => h("span", { class: "chip" }, o, h("b", { text: String(n) }))));
+    const total = stats.objects_total ?? objects.length, shown = objects.slice(0, 60);
+    $("#objects-note").textContent = `${total} objects` + (total > shown.length ? `, the ${shown.length} with the most records:` : "");
+    const more = total - shown.length;
+    $("#objects-list").replaceChildren(...shown.map(([o, n]) => h("span", { class: "chip" }, o, h("b", { text: String(n) }))),
+      ...(more > 0 ? [h("span", { class: "muted", text: `and ${more} more` })] : []));
     await this.timeline(stats.total);
   },
 

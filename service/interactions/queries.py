@@ -95,16 +95,26 @@ def get_interaction(session: Session, interaction_id: str) -> dict:
     return to_dict(row)
 
 
-def stats(session: Session) -> dict:
-    def grouped(column):
-        return {k: n for k, n in session.execute(select(column, func.count()).group_by(column)).all() if k is not None}
+def stats(session: Session, top: int = 50) -> dict:
+    """Records per kind, and per robot and per object for the `top` of each with the most records
+    (ties by id), with how many there are in all: a fleet's objects can be thousands."""
+    def grouped(column, limit: int | None = None):
+        query = select(column, func.count().label("n")).where(column.is_not(None)).group_by(column)
+        if limit is not None:
+            query = query.order_by(func.count().desc(), column).limit(limit)
+        return dict(session.execute(query).all())
+
+    def distinct(column) -> int:
+        return session.scalar(select(func.count(func.distinct(column))))
 
     counts = {kind: 0 for kind in KINDS} | grouped(Interaction.kind)
     return {
         "counts": counts,
         "total": sum(counts.values()),
-        "robots": grouped(Interaction.robot_id),
-        "objects": grouped(Interaction.object_id),
+        "robots": grouped(Interaction.robot_id, top),
+        "robots_total": distinct(Interaction.robot_id),
+        "objects": grouped(Interaction.object_id, top),
+        "objects_total": distinct(Interaction.object_id),
         "blobs": session.scalar(select(func.count()).select_from(Blob)),
     }
 

@@ -157,7 +157,8 @@ def get_blob(session: ReadSessionDep, blobs: BlobsDep, sha256: str):
 
 
 @router.get("/stats", dependencies=[require("ingest")], response_model=Stats,
-            summary="Counts of records per kind, robot and object", responses=errors(*AUTH))
-def get_stats(session: ReadSessionDep):
-    return queries.stats(session)
+            summary="Counts of records per kind, robot and object", responses=errors(*AUTH, 422))
+def get_stats(session: ReadSessionDep,
+              top: Annotated[int, Query(ge=1, le=10_000, description="Robots and objects listed, most records first")] = 50):
+    return queries.stats(session, top)
 

@@ -191,6 +191,11 @@ def test_listing_filters_and_cursor(server):
         stats = c.get("/stats", headers=AUTH).json()
         assert stats["robots"][robot] == 7 and stats["objects"][f"{robot}-obj-0"] == 3
         assert set(stats["counts"]) == {"grasp", "push", "poke", "views"}
+        # a fleet's objects can be thousands: the top ones with the most records, and how many in all
+        top = c.get("/stats", params={"top": 1}, headers=AUTH).json()
+        assert top["objects"] == {f"{robot}-obj-0": 3} and top["objects_total"] == stats["objects_total"] >= 3
+        assert len(top["robots"]) == 1 and top["robots_total"] == len(stats["robots"])
+        assert c.get("/stats", params={"top": 0}, headers=AUTH).status_code == 422
 
 
 def test_concurrent_identical_posts_make_one_record(server):

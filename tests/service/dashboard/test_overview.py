@@ -63,3 +63,18 @@ def test_overview_shows_counts_per_kind_robot_and_day_and_sample_images(page, se
     page.click("#sign-out")
     page.wait_for_selector("#page-login:not([hidden])")
     assert page.is_hidden("#page-overview") and page.evaluate("sessionStorage.getItem('curiosity.key')") is None
+
+
+def test_the_objects_list_says_how_many_it_leaves_out(page, server):
+    """A fleet with 160 objects: the chips of those with the most records, and how many more."""
+    def many_objects(route):
+        answer = route.fetch()
+        stats = answer.json() | {"objects": {f"obj-{i}": 200 - i for i in range(50)}, "objects_total": 160}
+        route.fulfill(response=answer, json=stats)
+
+    page.route("**/stats*", many_objects)
+    sign_in(page, server)
+    page.wait_for_selector("#objects-list .chip")
+    assert page.locator("#objects-list .chip").count() == 50
+    assert "and 110 more" in page.inner_text("#objects-list")
+    assert page.inner_text("#objects-note").startswith("160 objects")
