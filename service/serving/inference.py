@@ -13,7 +13,7 @@ from curiosity.service.errors import InvalidInput, PayloadTooLarge, ProblemError
 from curiosity.service.interactions.images import check_pixels, decode
 from curiosity.service.serving.gallery import FILTERS, gone, l2_normalize
 from curiosity.service.serving.model_server import ModelServer
-from curiosity.service.serving.overlay import overlay_png
+from curiosity.service.serving.overlay import heatmap_png, overlay_png
 from curiosity.service.storage.blobs import sha256_hex
 
 
@@ -141,7 +141,9 @@ def _answered(neighbor: dict) -> dict:
 
 
 @observed("graspmap")
-async def graspmap(models: ModelServer, image: bytes, *, png: bool = False):
+async def graspmap(models: ModelServer, image: bytes, *, picture: str | None = None):
+    """The grasp map of one image: its figures (a dict), or a PNG: `picture="overlay"` drawn over the
+    image for a person, `"heatmap"` the best angle's map alone at the image's own pixels."""
     _check_sizes(models, [image])
     engine = models.require_engine()
 
@@ -150,8 +152,10 @@ async def graspmap(models: ModelServer, image: bytes, *, png: bool = False):
         start = time.perf_counter()
         result = engine.graspmap(rgb)
         metrics.GRASPMAP_SECONDS.labels(metrics.size_bucket(rgb.shape[1], rgb.shape[0])).observe(time.perf_counter() - start)
-        if png:
+        if picture == "overlay":
             return overlay_png(rgb, result)
+        if picture == "heatmap":
+            return heatmap_png(result, rgb.shape[1], rgb.shape[0])
         # flat, row-major over `shape`: the layout of gRPC's GraspMapResponse
         return {**result, "probabilities": np.round(result["probabilities"], 5).ravel().tolist()}
 

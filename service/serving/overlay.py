@@ -146,6 +146,32 @@ def _legend(height: int, unit: float, theta_deg: float) -> tuple[np.ndarray, Leg
     return panel, legend
 
 
+def heatmap(result: dict, width: int, height: int) -> np.ndarray:
+    """The best angle's map at the input's own pixels, RGBA: each pixel the colour of the cell it
+    falls in (cell (i, j) is the stride-wide square around offset + stride * (j, i)), alpha
+    HEAT_ALPHA where the map covers the image and 0 in the margin it does not, so that a client
+    can lay it over the image it sent as it is."""
+    best = result["best"]
+    angle = result["angles_deg"].index(best["theta_deg"])
+    heat = np.asarray(result["probabilities"], np.float64).reshape(result["shape"])[angle]
+    stride, offset = result["stride"], result["offset"]
+    rows, cols = heat.shape
+    j = np.floor((np.arange(width) - offset) / stride + 0.5).astype(int)
+    i = np.floor((np.arange(height) - offset) / stride + 0.5).astype(int)
+    inside = (i[:, None] >= 0) & (i[:, None] < rows) & (j[None, :] >= 0) & (j[None, :] < cols)
+    cells = heat[np.clip(i, 0, rows - 1)][:, np.clip(j, 0, cols - 1)]
+    out = np.zeros((height, width, 4), np.uint8)
+    out[..., :3] = colour_of(cells)
+    out[..., 3] = np.where(inside, round(255 * HEAT_ALPHA), 0)
+    return out
+
+
+def heatmap_png(result: dict, width: int, height: int) -> bytes:
+    """`heatmap` as PNG bytes (BGRA, as OpenCV writes it: a PNG reader sees RGBA)."""
+    ok, png = cv2.imencode(".png", heatmap(result, width, height))
+    return png.tobytes()
+
+
 def overlay_png(image_rgb: np.ndarray, result: dict) -> bytes:
     """The overlay as PNG bytes."""
     out, _ = render(image_rgb, result)

@@ -112,14 +112,16 @@ async def post_retrieve(
                          "(i, j) is the pixel (offset + stride * j, offset + stride * i). `format=png`: the best "
                          "angle's map drawn over the image, with the best grasp, a colour bar (0 to 1) and the "
                          "margin the map does not cover hatched; small images are drawn at an integer multiple of "
-                         "their size.",
+                         "their size. `format=heatmap`: the best angle's map alone as an RGBA PNG of the image's own "
+                         "size, pixel for pixel, transparent where the map does not reach: to lay over the image.",
              openapi_extra=_images_body(many=False),
              responses={200: {"content": {"image/png": {"schema": {"type": "string", "format": "binary"}}},
-                              "description": "The map (JSON), or the overlay (format=png)"},
+                              "description": "The map (JSON), the overlay (format=png) or the aligned heatmap (format=heatmap)"},
                         **errors(*AUTH, 413, 415, 422, 503, s503=NOT_SERVED)})
-async def post_graspmap(request: Request, format: Annotated[str, Query(pattern="^(json|png)$")] = "json"):
+async def post_graspmap(request: Request, format: Annotated[str, Query(pattern="^(json|png|heatmap)$")] = "json"):
     (image,) = await read_images(request, 1)
-    result = await inference.graspmap(request.app.state.models, image, png=format == "png")
-    if format == "png":
+    picture = {"png": "overlay", "heatmap": "heatmap"}.get(format)
+    result = await inference.graspmap(request.app.state.models, image, picture=picture)
+    if picture is not None:
         return Response(result, media_type="image/png")
     return json_response(result)

@@ -163,6 +163,9 @@ def test_graspmap_json_and_overlay(served):
     overlay = cv2.imdecode(np.frombuffer(r.content, np.uint8), cv2.IMREAD_COLOR)
     # drawn at twice its size (the short side at least overlay.MIN_SIDE), its colour bar beside it
     assert overlay.shape[0] == 480 and overlay.shape[1] > 480 and overlay.shape[2] == 3
+    aligned = c.post("/graspmap?format=heatmap", files=images(scene), headers=AUTH)
+    assert aligned.status_code == 200 and aligned.headers["content-type"] == "image/png"
+    assert cv2.imdecode(np.frombuffer(aligned.content, np.uint8), cv2.IMREAD_UNCHANGED).shape == (240, 240, 4)
 
 
 @pytest.mark.parametrize("call,word", [

@@ -120,3 +120,21 @@ def test_a_map_that_covers_the_whole_image_has_no_margin():
     res = result(probs) | {"stride": 16.0, "offset": 8.0}
     _, legend = overlay.render(image, res)
     assert legend.covered == (0, 0, 64 * legend.scale, 64 * legend.scale)
+
+
+def test_the_heatmap_lies_on_the_input_pixel_for_pixel():
+    """format=heatmap: the image's own size; each covered pixel the colour of the cell around it,
+    at the overlay's weight; the margin the map does not reach transparent."""
+    probs = np.full((18, ROWS, COLS), 0.1)
+    probs[3, :, : COLS // 2] = 0.0
+    probs[3, :, COLS // 2 :] = 1.0
+    png = overlay.heatmap_png(result(probs), W, H)
+    rgba = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED)
+    assert rgba.shape == (H, W, 4)
+    alpha = rgba[..., 3]
+    # covered: cells' squares from offset - stride / 2 = 32 to 32 + 16 * cols = 160 (x), 32 .. 112 (y)
+    assert (alpha[32:112, 32:160] == round(255 * overlay.HEAT_ALPHA)).all()
+    assert (alpha[:32] == 0).all() and (alpha[112:] == 0).all() and (alpha[:, :32] == 0).all() and (alpha[:, 160:] == 0).all()
+    np.testing.assert_array_equal(rgba[60, 40, :3], overlay.colour_of(0.0))  # left half: p = 0
+    np.testing.assert_array_equal(rgba[60, 150, :3], overlay.colour_of(1.0))  # right half: p = 1
+    assert (rgba[60, 95, :3] == overlay.colour_of(0.0)).all() and (rgba[60, 96, :3] == overlay.colour_of(1.0)).all()
