@@ -138,6 +138,8 @@ class Stats(Read):
     objects: dict[str, int] = Field(description="Records per object_id, for the `top` objects with the most")
     objects_total: int = Field(description="Objects with records")
     blobs: int = Field(description="Stored images")
+    received_per_day: dict[str, dict[str, int]] = Field(
+        description="Records per day of arrival (UTC, YYYY-MM-DD) and kind, over the last 30 days")
 
 
 # --- jobs and studies -----------------------------------------------------------------------------

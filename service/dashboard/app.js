@@ -187,35 +187,20 @@ pages.overview = {
     const more = total - shown.length;
     $("#objects-list").replaceChildren(...shown.map(([o, n]) => h("span", { class: "chip" }, o, h("b", { text: String(n) }))),
       ...(more > 0 ? [h("span", { class: "muted", text: `and ${more} more` })] : []));
-    await this.timeline(stats.total);
+    await this.timeline(stats);
   },
 
-  async timeline(total) {
-    // per day from captured_at: the listing pages through the records (bounded: the newest
-    // 5,000 at most would need a counts route; here the first ones are drawn and the note says so)
-    const perDay = new Map(), items = [];
-    let cursor = null, pagesRead = 0;
-    do {
-      const q = new URLSearchParams({ limit: "500" });
-      if (cursor) q.set("cursor", cursor);
-      const page = await api(`/interactions?${q}`);
-      for (const it of page.items) {
-        const day = (it.captured_at || "").slice(0, 10);
-        const row = perDay.get(day) || {};
-        row[it.kind] = (row[it.kind] || 0) + 1;
-        perDay.set(day, row);
-      }
-      items.push(...page.items.slice(-40));
-      cursor = page.next_cursor;
-      pagesRead++;
-    } while (cursor && pagesRead < 10);
-    const counted = [...perDay.values()].reduce((a, r) => a + Object.values(r).reduce((x, y) => x + y, 0), 0);
-    $("#timeline-note").textContent = counted < total ? `(first ${counted} of ${total} records)` : "";
-    const days = [...perDay.keys()].sort();
-    if (days.length) Charts.stackedBars($("#timeline-chart"), days.map(d => ({ label: d, parts: perDay.get(d) })), ["grasp", "push", "poke", "views"],
-      { ylabel: "records", xlabel: "day captured (UTC)", title: "records per day and kind" });
-    else $("#timeline-chart").replaceChildren(h("p", { class: "muted", text: "No records yet." }));
-    // sample images: the latest records read, one image each
+  async timeline(stats) {
+    // per day of arrival, counted by the server (/stats): a robot's captured_at is its own clock,
+    // and a simulator's is one fixed day
+    const perDay = stats.received_per_day || {};
+    const days = Object.keys(perDay).sort();
+    $("#timeline-note").textContent = "(by day received, the last 30 days)";
+    if (days.length) Charts.stackedBars($("#timeline-chart"), days.map(d => ({ label: d, parts: perDay[d] })), ["grasp", "push", "poke", "views"],
+      { ylabel: "records", xlabel: "day received (UTC)", title: "records per day and kind" });
+    else $("#timeline-chart").replaceChildren(h("p", { class: "muted", text: "No records in the last 30 days." }));
+    const items = (await api("/interactions?limit=200")).items.slice(-40);
+    // sample images: a few records of the first page, one image each
     const samples = items.slice(-12).reverse().filter(it => it.images && it.images.length);
     $("#samples").replaceChildren(...samples.map(it => h("figure", { class: "thumb" },
       blobImg(it.images[0].sha256, `${it.kind} ${it.object_id || ""}`),

@@ -1,15 +1,15 @@
 """Reading stored interactions: listing with filters and a cursor, one record whole, counts."""
 
-from datetime import datetime
+from datetime import datetime, timedelta
 
-from sqlalchemy import func, select
+from sqlalchemy import extract, func, select
 from sqlalchemy.orm import Session
 
 from curiosity.service.errors import InvalidInput, NotFound
 from curiosity.service.interactions.schema import KINDS, as_utc
 from curiosity.service.storage.blobs import BlobStore
 from curiosity.service.storage.tables import Blob, Interaction
-from curiosity.service.timestamps import iso
+from curiosity.service.timestamps import iso, utcnow
 
 SEQ_MAX = 2**63 - 1  # the largest seq (and cursor) the database stores
 
@@ -95,9 +95,11 @@ def get_interaction(session: Session, interaction_id: str) -> dict:
     return to_dict(row)
 
 
-def stats(session: Session, top: int = 50) -> dict:
+def stats(session: Session, top: int = 50, days: int = 30) -> dict:
     """Records per kind, and per robot and per object for the `top` of each with the most records
-    (ties by id), with how many there are in all: a fleet's objects can be thousands."""
+    (ties by id), with how many there are in all: a fleet's objects can be thousands. Per day of
+    arrival (UTC) and kind over the last `days` days: when records came, whatever the robots'
+    clocks said (a simulator's captured_at is one fixed day)."""
     def grouped(column, limit: int | None = None):
         query = select(column, func.count().label("n")).where(column.is_not(None)).group_by(column)
         if limit is not None:
@@ -108,6 +110,12 @@ def stats(session: Session, top: int = 50) -> dict:
         return session.scalar(select(func.count(func.distinct(column))))
 
     counts = {kind: 0 for kind in KINDS} | grouped(Interaction.kind)
+    day = [extract(part, Interaction.received_at) for part in ("year", "month", "day")]
+    since = utcnow() - timedelta(days=days)
+    per_day: dict[str, dict[str, int]] = {}
+    for y, m, d, kind, n in session.execute(select(*day, Interaction.kind, func.count())
+                                             .where(Interaction.received_at >= since).group_by(*day, Interaction.kind)):
+        per_day.setdefault(f"{int(y):04d}-{int(m):02d}-{int(d):02d}", {})[kind] = n
     return {
         "counts": counts,
         "total": sum(counts.values()),
@@ -116,6 +124,7 @@ def stats(session: Session, top: int = 50) -> dict:
         "objects": grouped(Interaction.object_id, top),
         "objects_total": distinct(Interaction.object_id),
         "blobs": session.scalar(select(func.count()).select_from(Blob)),
+        "received_per_day": dict(sorted(per_day.items())),
     }
 
 

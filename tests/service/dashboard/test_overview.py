@@ -49,10 +49,14 @@ def test_overview_shows_counts_per_kind_robot_and_day_and_sample_images(page, se
         value = page.inner_text(f"#count-cards .count[data-kind={kind}] .value")
         assert int(value) == stats["counts"][kind] == server.counts[kind]
     assert int(page.inner_text("#count-cards .count[data-kind=total] .value")) == stats["total"]
-    # per robot: one bar for sim-1; per day: every record was captured on 2026-12-12
+    # per robot: one bar for sim-1; per day: by the day each record arrived (all today; the
+    # simulator's captured_at is one fixed day, 2026-12-12, whatever the day)
     assert page.locator("#robots-chart rect.bar[data-group=sim-1]").count() == 1
-    page.wait_for_selector("#timeline-chart rect.bar[data-group='2026-12-12']")
+    today = next(iter(stats["received_per_day"]))
+    assert list(stats["received_per_day"]) == [today] and sum(stats["received_per_day"][today].values()) == stats["total"]
+    page.wait_for_selector(f"#timeline-chart rect.bar[data-group='{today}']")
     assert page.locator("#timeline-chart rect.bar").count() == 4  # one stack of the four kinds
+    assert "received" in page.inner_text("#timeline-note")
     assert "eval-0" in page.inner_text("#objects-list")
     # sample images, fetched with the key and decoded
     page.wait_for_function("""() => { const imgs = [...document.querySelectorAll('#samples img')];
