@@ -583,6 +583,13 @@ const modelsPage = {
             "Hover a figure for its 95% interval (resampling whole objects)." });
     box.replaceChildren(table, note, this.verdicts(metrics));
     for (const level of ["instance", "category"]) {
+      const any = methods.some(m => KS.some(k => Format.finite((metrics[m][level] || {})[k])));
+      if (!any) {  // say why rather than draw empty axes
+        $(`#chart-${level}`).replaceChildren(h("p", { class: "muted", dataset: { empty: level }, text: level === "category"
+          ? "No category recall: no held-out category has two objects or more, so no query has another object of its category to find."
+          : "No instance recall: no held-out object has two views or more." }));
+        continue;
+      }
       Charts.groupedBars($(`#chart-${level}`), KS.map(k => ({ label: k.replace("recall", "R"),
         values: Object.fromEntries(methods.map(m => [label(m), (metrics[m][level] || {})[k]])),
         intervals: Object.fromEntries(methods.map(m => [label(m), intervalOf(m, [level, k])])) })),

@@ -204,3 +204,22 @@ def test_analysis_is_computed_by_a_job_and_shows_unit_grids(page, server, api, m
     page.wait_for_function("""() => [...document.querySelectorAll('#analysis-neighbors img')]
         .every(i => i.complete && i.naturalWidth > 0)""")
     shot(page, "analysis")
+
+
+def test_a_chart_with_no_figures_says_why(page, server, model_id):
+    """Held-out objects whose categories have one object each: no category recall can be computed,
+    and the chart says so instead of drawing empty axes."""
+    def no_categories(route):
+        answer = route.fetch()
+        model = answer.json()
+        for m in model["metrics"].values():
+            if isinstance(m, dict) and "category" in m:
+                m["category"] = {k: None for k in m["category"]}
+        route.fulfill(response=answer, json=model)
+
+    page.route(f"**/models/{model_id}", no_categories)
+    sign_in(page, server, hash_="#models")
+    page.wait_for_selector(f"#model-detail[data-model-id='{model_id}']:not([hidden])")
+    page.wait_for_selector("#chart-category [data-empty=category]")
+    assert "two objects or more" in page.inner_text("#chart-category")
+    assert page.locator("#chart-instance rect.bar").count() > 0
