@@ -82,3 +82,21 @@ def test_the_objects_list_says_how_many_it_leaves_out(page, server):
     assert page.locator("#objects-list .chip").count() == 50
     assert "and 110 more" in page.inner_text("#objects-list")
     assert page.inner_text("#objects-note").startswith("160 objects")
+
+
+def test_a_narrow_screen_shows_every_tab_without_overflowing(browser, server):
+    """A 420 px wide phone: the page is no wider than the screen, and every tab can be reached."""
+    context = browser.new_context(viewport={"width": 420, "height": 800})
+    try:
+        page = context.new_page()
+        sign_in(page, server)
+        page.wait_for_selector("#count-cards .count[data-kind=total]")
+        assert page.evaluate("document.documentElement.scrollWidth") <= 420
+        for tab in ("overview", "jobs", "models", "try", "analysis"):
+            box = page.locator(f"nav a[data-tab={tab}]").bounding_box()
+            assert box is not None and box["height"] > 0, tab
+        page.click("nav a[data-tab=jobs]")
+        page.wait_for_selector("#page-jobs:not([hidden])")
+        assert page.evaluate("document.documentElement.scrollWidth") <= 420
+    finally:
+        context.close()
