@@ -145,7 +145,7 @@ def test_the_model_page_shows_its_provenance(page, server, api, model_id):
 
 def test_try_it_shows_neighbours_and_the_grasp_overlay(page, server, api, served, tmp_path):
     query = tmp_path / "query.png"
-    query.write_bytes(shape_png(6, 7, size=160))  # larger than one grasp patch: a map of several positions
+    query.write_bytes(shape_png(6, 7, size=200))  # larger than one grasp patch: a map of several positions
     expected = api.post("/retrieve?k=6", files=[("image", ("q.png", query.read_bytes(), "image/png"))], headers=AUTH).json()
     grasp = api.post("/graspmap", files=[("image", ("q.png", query.read_bytes(), "image/png"))], headers=AUTH).json()
     sign_in(page, server, hash_="#try")
@@ -160,10 +160,13 @@ def test_try_it_shows_neighbours_and_the_grasp_overlay(page, server, api, served
     assert shas == [n["sha256"] for n in expected["neighbors"]] and 1 <= len(shas) <= 6
     scores = page.eval_on_selector_all("#try-neighbors figure", "fs => fs.map(f => Number(f.dataset.score))")
     assert scores == sorted(scores, reverse=True)
-    # the overlay: drawn at least at twice the query's 160 px, with its colour bar beside the image
+    # the overlay: drawn at twice the query's 200 px, with its colour bar beside the image
     size = page.eval_on_selector("#try-overlay-img", "i => i.complete && [i.naturalWidth, i.naturalHeight]")
-    assert size[1] == 2 * 160 and size[0] > 2 * 160, size
+    assert size[1] == 2 * 200 and size[0] > 2 * 200, size
     assert page.locator("#try-overlay-img").is_visible()
+    # shown at its own size (its legend drawn to be read at it), not shrunk to the query's height
+    shown = page.eval_on_selector("#try-overlay-img", "i => [i.clientWidth, i.clientHeight]")
+    assert shown == size, (shown, size)
     assert "colour bar" in page.inner_text("#try-overlay-key") and "not cover" in page.inner_text("#try-overlay-key")
     best = page.inner_text("#try-best")
     b = grasp["best"]
