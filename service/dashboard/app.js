@@ -541,6 +541,7 @@ const modelsPage = {
     this.renderStudy((m.metrics || {}).study);
     this.renderVerification(m.verification || {});
     this.renderHeads(m.metrics || {});
+    this.renderTransfer((m.metrics || {}).transfer);
     this.renderArtifacts(m.artifacts || {});
     this.renderProvenance(m);
   },
@@ -661,6 +662,43 @@ const modelsPage = {
           h("td", {}, check ? h("span", { class: val <= tol ? "ok" : "bad", text: val <= tol ? `✓ ≤ ${tol}` : `✗ > ${tol}` })
             : note ? h("span", { class: "muted small", text: note }) : ""));
       }))));
+  },
+
+  renderTransfer(transfer) {
+    // the transfer set's protocols (docs/transfer.md): reported, never chosen on
+    const box = $("#model-transfer");
+    if (!transfer || !transfer.available) {
+      box.replaceChildren(h("p", { class: "muted", id: "transfer-none",
+        text: transfer ? `Not measured: ${transfer.reason}` : "Not measured: this model was evaluated before the transfer set existed." }));
+      return;
+    }
+    const rows = [["as_rendered", "as rendered"], ["far_viewpoints", `far viewpoints (>= ${transfer.far_deg} degrees apart)`],
+                  ["colour_shift_varied", "colour shift, varied floors"], ["colour_shift_plain", "colour shift, plain floor"],
+                  ["probe", "category probe (accuracy)"]];
+    const metric = p => (p === "probe" ? "accuracy" : "recall@1");
+    const cell = (method, p) => {
+      const r = (transfer[method] || {})[p];
+      if (!r || !Format.finite(r[metric(p)])) return h("td", { text: "—", title: "not computed" });
+      const iv = (r.intervals || {})[metric(p)];
+      return h("td", { text: pct(r[metric(p)]), title: iv ? `95% interval ${pct(iv[0])} to ${pct(iv[1])}` : "" });
+    };
+    const versus = p => {
+      const d = (((transfer.comparisons || {}).random_init || {})[p] || {})[metric(p)];
+      if (!d || ![d.diff, d.low, d.high].every(Format.finite)) return h("td", { class: "muted", text: "not computed" });
+      const sign = x => (x >= 0 ? "+" : "") + (x * 100).toFixed(1);
+      const cls = { beats: "ok", loses: "bad", "inside the noise": "warn" }[d.verdict] || "";
+      return h("td", { class: cls, dataset: { verdict: d.verdict },
+                       text: `${sign(d.diff)} [${sign(d.low)}, ${sign(d.high)}] ${d.verdict}` });
+    };
+    const methods = ["ours", "random_init", "colour_histogram", "thumbnail"];
+    box.replaceChildren(
+      h("table", { class: "table", id: "transfer-table" },
+        h("thead", {}, h("tr", {}, h("th", { text: "protocol (R@1)" }), ...methods.map(m => h("th", { text: label(m) })),
+                                    h("th", { text: "ours vs random init (points, paired 95%)" }))),
+        h("tbody", {}, ...rows.filter(([p]) => transfer.ours && transfer.ours[p]).map(([p, name]) =>
+          h("tr", { dataset: { protocol: p } }, h("th", { text: name }), ...methods.map(m => cell(m, p)), versus(p))))),
+      h("p", { class: "muted small", text: `${transfer.objects} objects, ${transfer.images} images (${transfer.views_per_object} views each) ` +
+        "from outside the simulator; every view a query against all others. Reported, never chosen on (docs/transfer.md)." }));
   },
 
   renderHeads(metrics) {

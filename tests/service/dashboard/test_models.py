@@ -226,3 +226,41 @@ def test_a_chart_with_no_figures_says_why(page, server, model_id):
     page.wait_for_selector("#chart-category [data-empty=category]")
     assert "two objects or more" in page.inner_text("#chart-category")
     assert page.locator("#chart-instance rect.bar").count() > 0
+
+
+def test_the_model_page_shows_the_transfer_figures_or_why_there_are_none(page, server, model_id, tmp_path):
+    """metrics.transfer as a job computes it (a small set of coloured blobs): a row per protocol,
+    ours beside the baselines, and ours against random init in words; without a set, the reason."""
+    import json
+
+    from curiosity.service.jobs.presets import make_config
+    from curiosity.workers import transfer
+    from curiosity.workers.network import build_model
+    from tests.workers.conftest import TINY
+    from tests.workers.test_transfer import small_set
+
+    cfg = make_config("cpu", **TINY)
+    measured = json.loads(json.dumps(transfer.job_metrics(build_model(cfg, seed=7), cfg, small_set(tmp_path / "s.npz")),
+                                     allow_nan=True).replace("NaN", "null"))
+    shown = {"transfer": measured}
+
+    def with_transfer(route):
+        answer = route.fetch()
+        model = answer.json()
+        model["metrics"]["transfer"] = shown["transfer"]
+        route.fulfill(response=answer, json=model)
+
+    page.route(f"**/models/{model_id}", with_transfer)
+    sign_in(page, server, hash_="#models")
+    page.wait_for_selector("#transfer-table tbody tr")
+    protocols = page.eval_on_selector_all("#transfer-table tbody tr", "rs => rs.map(r => r.dataset.protocol)")
+    assert protocols == [*transfer.PROTOCOLS, "probe"]
+    row = page.locator("#transfer-table tr[data-protocol=as_rendered] td")
+    assert row.nth(0).inner_text() == f"{measured['ours']['as_rendered']['recall@1'] * 100:.1f}%"
+    verdict = measured["comparisons"]["random_init"]["as_rendered"]["recall@1"]["verdict"]
+    assert row.nth(4).get_attribute("data-verdict") == verdict and verdict in row.nth(4).inner_text()
+
+    shown["transfer"] = transfer.unavailable(transfer.UNSET)
+    page.reload()
+    page.wait_for_selector("#transfer-none")
+    assert "CURIOSITY_TRANSFER_SET is not set" in page.inner_text("#transfer-none")
