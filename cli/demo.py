@@ -328,7 +328,11 @@ def print_results(model: dict, result: dict, timings, total: float, report: Path
     best = result["graspmap"]["best"]
     console.print(f"graspmap best grasp: u={best['u']:.0f} v={best['v']:.0f} theta={best['theta_deg']:.0f} p={best['p']:.2f}")
     same = sum(n["object_id"] == result["query"]["object_id"] for n in result["neighbors"])
-    console.print(f"retrieval: {same} of the top {len(result['neighbors'])} are the query's object")
+    r1 = (((model.get("metrics") or {}).get("ours") or {}).get("instance") or {}).get("recall@1")
+    console.print(f"retrieval (the held-out view of lowest record id): {same} of the top {len(result['neighbors'])} "
+                  "are the query's object" + (f"; the model's held-out R@1 is {r1:.3f} (a query's nearest image is "
+                                              "its object that often)" if isinstance(r1, float) else ""),
+                  soft_wrap=True, highlight=False)
     times = Table(title=f"wall time: {total:.0f} s")
     times.add_column("step")
     times.add_column("seconds", justify="right")

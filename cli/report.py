@@ -370,6 +370,7 @@ def write_report(path: Path, stats, job, model, result, events: str, timings, *,
         f'{n["score"]:.3f}</figcaption></figure>' for n in result["neighbors"]
     )
     best = result["graspmap"]["best"]
+    same_object = sum(n["object_id"] == result["query"]["object_id"] for n in result["neighbors"])
     series, stage2 = loss_series(events)
     timing_rows = "".join(f"<tr><td>{html.escape(n)}</td><td>{s:.1f}</td></tr>" for n, s in timings)
     page = f"""<!doctype html><html><head><meta charset="utf-8"><title>Curiosity demo report</title>
@@ -389,8 +390,11 @@ Model <code>{model["id"]}</code> (preset {model["preset"]}).</p>
 {recall_svg(metrics, "instance")}
 {recall_svg(metrics, "category")}
 <h3>Heads on validation objects</h3>{heads_table(metrics)}
-<h2>Retrieval</h2><p>Query (held-out object {html.escape(str(result["query"]["object_id"]))}):</p>{_img(result["query_image"], 160)}
-<p>Nearest stored images (object, cosine):</p>{grid}
+<h2>Retrieval</h2><p>Query: the held-out view of lowest record id (object {html.escape(str(result["query"]["object_id"]))}),
+so two runs show the same one:</p>{_img(result["query_image"], 160)}
+<p>Nearest stored images (object, cosine): {same_object} of these {len(result["neighbors"])} are the query's object; over
+every held-out query the model's R@1 is {percent(ours.get("instance", {}).get("recall@1"))} (how often a query's nearest image
+is its own object), so one query's neighbours vary around that.</p>{grid}
 <h2>Grasp map</h2><p>Best grasp u = {best["u"]:.0f} px, v = {best["v"]:.0f} px, θ = {best["theta_deg"]:.0f}°, p = {best["p"]:.2f}.
 Colour: the probability that a grasp at the best angle succeeds there (the colour bar's scale, 0 to 1);
 hatched grey: the margin the map does not cover (a grasp centred there would need pixels outside the image).</p>

@@ -62,6 +62,10 @@ def test_demo_runs_end_to_end(first):
                         r"held-out objects: success ([\d.]+) \[", out.stderr)
     assert verdict, out.stderr[-3000:]
     assert "a random grasp on 12 held-out objects" in report
+    # the retrieval example: its query by a stated rule, its neighbours counted beside the model's R@1
+    assert re.search(r"retrieval \(the held-out view of lowest record id\): \d+ of the top \d+ are the query's "
+                     r"object; the model's held-out R@1 is [\d.]+", out.stderr), out.stderr[-2000:]
+    assert "the held-out view of lowest record id" in report and "of these" in report
 
 
 def test_a_second_run_prints_the_same_results(first, tmp_path):
