@@ -11,7 +11,7 @@ from curiosity.service.jobs.presets import FIELDS, PRESETS, TrainConfig, make_co
 # the stored form's keys, in order: a config stored by any version so far has these (less the
 # fields added later, see below)
 STORED_KEYS = ["input_size", "conv1_stride", "width", "init_std", "identity_margin", "identity_loss",
-               "identity_temperature", "augment", "grasp_turn_deg", "grasp_angles", "grasp_symmetric",
+               "identity_temperature", "augment", "grasp_turn_deg", "colour_jitter", "grasp_angles", "grasp_symmetric",
                "grasp_distill_steps", "ae_size", "poke_target", "grasp_patch_px", "tasks", "head_only", "batch_size",
                "stage1_iters", "stage2_cycles", "lr", "rmsprop_alpha", "rmsprop_eps", "weight_decay", "checkpoint_every",
                "seed", "threads", "workers", "preset"]
@@ -67,12 +67,13 @@ def test_a_config_stored_before_a_field_existed_reads_as_it_trained():
     head (asked once an angle) and poke target, whatever its preset says now."""
     old = {k: v for k, v in make_config("cpu").to_dict().items()
            if k not in ("augment", "identity_loss", "identity_temperature", "grasp_angles", "grasp_symmetric", "poke_target",
-                        "head_only", "workers", "grasp_distill_steps")}
+                        "head_only", "workers", "grasp_distill_steps", "colour_jitter")}
     cfg = TrainConfig.from_dict(old)
     assert (cfg.augment, cfg.identity_loss, cfg.identity_temperature) == ((), "cosine", 0.1)
     assert cfg.grasp_angles == "bins" and make_config("cpu").grasp_angles == "turned"
     assert cfg.grasp_symmetric is False
     assert cfg.poke_target == "line" and cfg.head_only == ()  # every task trained the root
+    assert cfg.colour_jitter == 0.0  # colour kept
     assert cfg.workers == 1  # one rank, as every job trained before data-parallel training
     assert cfg.grasp_distill_steps == 0  # its grasp head was served as it was
     assert cfg.preset == "cpu" and cfg.input_size == PRESETS["cpu"].input_size
