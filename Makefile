@@ -18,8 +18,8 @@ demo: install  ## the main job: the whole loop on the embedded default, with a r
 serve: install
 	$(VENV)/bin/curiosity serve
 
-test: install  ## the whole suite on two workers (a module's tests share a worker and its fixtures; the slowest modules first: tests/conftest.py)
-	$(PY) -m pytest -q -n 2 --dist loadfile --no-loadscope-reorder
+test: install  ## the whole suite on two workers (a module's tests share a worker and its fixtures)
+	$(PY) -m pytest -q -n 2 --dist loadfile
 
 test-quick: install  ## the tests that start no process: the edit loop
 	$(PY) -m pytest -q -m "not process"

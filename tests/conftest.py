@@ -142,21 +142,7 @@ PROCESS_MARKS = ("Server(", "subprocess", "LocalService", "start_s3_server", "br
                  "multiprocessing", "Popen", "run_robot", "topology")
 
 
-# the modules that take longest (make test's 30 slowest, summed by module), run first: `make test`
-# hands each module whole to one of two workers in collection order, and one that starts last
-# would run on alone while the other worker idles
-SLOW_FIRST = ("service/jobs/test_jobs.py", "service/jobs/test_ingest_during_jobs.py", "test_readme.py",
-              "workers/test_faults.py", "cli/test_demo.py", "test_topology.py", "service/jobs/test_curation.py",
-              "service/test_faults.py", "service/jobs/test_studies.py", "cli/test_loop.py")
-
-
-def _slow_rank(item) -> int:
-    path = item.path.as_posix()
-    return next((n for n, tail in enumerate(SLOW_FIRST) if path.endswith("tests/" + tail)), len(SLOW_FIRST))
-
-
 def pytest_collection_modifyitems(config, items):
-    items.sort(key=_slow_rank)  # stable: a module's tests keep their order
     sources: dict[str, bool] = {}
     for item in items:
         path = str(item.path)
