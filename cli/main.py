@@ -136,7 +136,7 @@ def serve(
                                                      help="gRPC port")] = None,
 ):
     """Serve REST and gRPC together (the embedded default needs no other server); every setting is
-    a CURIOSITY_ variable (README, "Settings")."""
+    a CURIOSITY_ variable (docs/settings.md)."""
     from curiosity.service.serve import run
 
     run(settings_with(data_dir, host=host, port=port, grpc_port=grpc_port))

@@ -18,7 +18,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def tour_blocks() -> list[tuple[str, str]]:
     readme = (ROOT / "README.md").read_text()
-    tour = readme[readme.index("## A tour"): readme.index("## What it does")]
+    tour = readme[readme.index("## A tour"): readme.index("## Further reading")]
     return re.findall(r"```(sh|python)\n(.*?)```", tour, flags=re.S)
 
 

@@ -32,7 +32,7 @@ BODY_KINDS = ("grasp", "push", "poke")
 Name = Annotated[str, StringConstraints(min_length=1, max_length=128, pattern=r"^[A-Za-z0-9][A-Za-z0-9._:-]*$")]
 
 
-# Physical ranges of every number a record carries (README and proto/curiosity/v1/ingest.proto say
+# Physical ranges of every number a record carries (docs/guarantees.md and proto/curiosity/v1/ingest.proto say
 # the same). Numbers are JSON numbers: a boolean or a string is refused, not converted.
 PIXELS_MAX = 65_535  # grasp u, v: pixels, and inside the image (checked against its size)
 METRES_MAX = 10.0  # push coordinates and height: metres in the robot frame, within +-10 m
