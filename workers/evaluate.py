@@ -235,11 +235,10 @@ def validation_retrieval(model: CuriousNet, validation: TrainingData) -> dict:
     if validation.identity_images is None or len(np.unique(validation.identity_groups)) < 2:
         return {}
     groups = validation.identity_groups
-    out = {}
+    objects, out = np.unique(groups), {}
     for suffix, images in (("", validation.identity_images), ("_colour_shift", colour_shift(validation.identity_images))):
         inst = query_scores(embed(model, images), groups, np.zeros_like(groups), ks=(1,))["instance"]
-        out |= {f"instance_recall@1{suffix}": float(np.nanmean(per_object(inst["recall@1"], groups, np.unique(groups)))),
-                f"instance_mAP{suffix}": float(np.nanmean(per_object(inst["mAP"], groups, np.unique(groups))))}
+        out |= {f"instance_{m}{suffix}": float(np.nanmean(per_object(inst[m], groups, objects))) for m in ("recall@1", "mAP")}
     return out
 
 

@@ -1,6 +1,7 @@
 """Every error as application/problem+json (RFC 9457), naming the problem and the field."""
 
 import logging
+from functools import lru_cache
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
@@ -15,25 +16,30 @@ HTTP_TITLES = {400: "Bad request", 404: "Not found", 405: "Method not allowed", 
 log = logging.getLogger("curiosity.api")
 
 
+def slug(title: str) -> str:
+    return title.lower().replace(" ", "-")
+
+
 def type_uri(title: str) -> str:
     """A problem's `type`: a path on this service that names it and answers what it means
     (GET /problems/{slug}); RFC 9457 resolves it against the request's URL."""
-    return "/problems/" + title.lower().replace(" ", "-")
+    return "/problems/" + slug(title)
 
 
+@lru_cache(maxsize=1)
 def catalogue() -> dict[str, dict]:
-    """Every problem this service answers, by its type's slug: title, status and what it means."""
-    out = {}
-    pending = [ProblemError]
+    """Every problem this service answers, by its slug: title, status and what it means (the
+    error classes and Starlette's own answers; built once)."""
+    def entry(title: str, status: int, meaning: str) -> dict:
+        return {"type": type_uri(title), "title": title, "status": status, "meaning": " ".join(meaning.split())}
+
+    out, pending = {}, [ProblemError]
     while pending:
         cls = pending.pop()
         pending.extend(cls.__subclasses__())
-        meaning = (cls.__doc__ or "").strip() or WHY.get(cls.status, cls.title)
-        out[type_uri(cls.title).rsplit("/", 1)[1]] = {"type": type_uri(cls.title), "title": cls.title,
-                                                       "status": cls.status, "meaning": " ".join(meaning.split())}
+        out[slug(cls.title)] = entry(cls.title, cls.status, (cls.__doc__ or "").strip() or WHY.get(cls.status, cls.title))
     for status, title in HTTP_TITLES.items():  # Starlette's own (an unknown path, a wrong method)
-        out.setdefault(type_uri(title).rsplit("/", 1)[1], {"type": type_uri(title), "title": title, "status": status,
-                                                           "meaning": WHY.get(status, title)})
+        out.setdefault(slug(title), entry(title, status, WHY.get(status, title)))
     return dict(sorted(out.items()))
 
 

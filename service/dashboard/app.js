@@ -199,9 +199,8 @@ pages.overview = {
     if (days.length) Charts.stackedBars($("#timeline-chart"), days.map(d => ({ label: d, parts: perDay[d] })), ["grasp", "push", "poke", "views"],
       { ylabel: "records", xlabel: "day received (UTC)", title: "records per day and kind" });
     else $("#timeline-chart").replaceChildren(h("p", { class: "muted", text: "No records in the last 30 days." }));
-    const items = (await api("/interactions?limit=200")).items.slice(-40);
-    // sample images: a few records of the first page, one image each
-    const samples = items.slice(-12).reverse().filter(it => it.images && it.images.length);
+    // sample images: the first records, one image each
+    const samples = (await api("/interactions?limit=12")).items.reverse().filter(it => it.images && it.images.length);
     $("#samples").replaceChildren(...samples.map(it => h("figure", { class: "thumb" },
       blobImg(it.images[0].sha256, `${it.kind} ${it.object_id || ""}`),
       h("figcaption", {}, h("b", { text: it.kind }), ` ${it.object_id || ""}`))));

@@ -49,11 +49,16 @@ def covered_box(result: dict, width: int, height: int) -> tuple[float, float, fl
     return max(0.0, x0), max(0.0, y0), min(float(width), x1), min(float(height), y1)
 
 
+def best_angle_map(result: dict) -> np.ndarray:
+    """(rows, cols): the probabilities at the best grasp's angle, the map both pictures draw."""
+    angle = result["angles_deg"].index(result["best"]["theta_deg"])
+    return np.asarray(result["probabilities"], np.float64).reshape(result["shape"])[angle]
+
+
 def render(image_rgb: np.ndarray, result: dict) -> tuple[np.ndarray, Legend]:
     """The overlay (BGR) and where its parts are."""
     best = result["best"]
-    angle = result["angles_deg"].index(best["theta_deg"])
-    heat = np.asarray(result["probabilities"], np.float64).reshape(result["shape"])[angle]
+    heat = best_angle_map(result)
     h, w = image_rgb.shape[:2]
     s = max(1, math.ceil(MIN_SIDE / min(h, w)))
     H, W = h * s, w * s
@@ -151,9 +156,7 @@ def heatmap(result: dict, width: int, height: int) -> np.ndarray:
     falls in (cell (i, j) is the stride-wide square around offset + stride * (j, i)), alpha
     HEAT_ALPHA where the map covers the image and 0 in the margin it does not, so that a client
     can lay it over the image it sent as it is."""
-    best = result["best"]
-    angle = result["angles_deg"].index(best["theta_deg"])
-    heat = np.asarray(result["probabilities"], np.float64).reshape(result["shape"])[angle]
+    heat = best_angle_map(result)
     stride, offset = result["stride"], result["offset"]
     rows, cols = heat.shape
     j = np.floor((np.arange(width) - offset) / stride + 0.5).astype(int)
