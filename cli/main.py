@@ -1,5 +1,5 @@
 """The `curiosity` command line: serve, worker, robot, demo, train, study, jobs, models, keys, db,
-blobs and records.
+blobs, records, export and import.
 
 An error is one line on stderr and an exit status, never a traceback: 1 when the server (or the
 local database) refused, 2 for a bad command line, 3 when the server cannot be reached
@@ -284,6 +284,55 @@ def worker(
     celery.worker_main([*(["--quiet"] if quiet else []), "worker", "--loglevel=INFO", f"--concurrency={concurrency}", pool,
                         "-Q", get_settings().worker_queue, "--without-gossip", "--without-mingle",
                         *(["--hostname", hostname] if hostname else [])])
+
+
+@app.command("export")
+def export_(
+    format: Annotated[str, typer.Option("--format", help="hf (parquet files `datasets` loads) or webdataset (tar shards)")],
+    out: Annotated[str, typer.Option("--out", help="A folder, or s3://bucket/prefix (on CURIOSITY_S3_ENDPOINT_URL)")],
+    kind: Annotated[Optional[list[str]], typer.Option("--kind", help="grasp, push, poke or views; repeat for several "
+                                                      "(default: every kind)")] = None,
+    robot: Annotated[Optional[str], typer.Option("--robot", help="Only this robot's records")] = None,
+    since: Annotated[Optional[str], typer.Option("--since", help="Only records captured at or after this time "
+                                                 "(ISO 8601 with its offset)")] = None,
+    split: Annotated[Optional[str], typer.Option("--split", help="train, validation or eval")] = None,
+    snapshot: Annotated[Optional[str], typer.Option("--snapshot", help="A training job's id: exactly the records its "
+                                                    "dataset snapshot holds (the same bytes every time)")] = None,
+    shard_mb: Annotated[float, typer.Option("--shard-mb", min=0.01, help="A file ends once it passes this size")] = 256,
+    license: Annotated[str, typer.Option("--license", help="The licence field of the dataset card")] = "other",
+    data_dir: DataDir = None,
+):
+    """Write the stored interactions in a standard format, with a dataset card: a table, then one
+    line of JSON (counts per kind and split, the files, the location)."""
+    from curiosity.cli.exchange import last_line, parse_since, run_export
+    from curiosity.service.exchange.records import KINDS, Selection
+
+    try:
+        sel = Selection(kinds=tuple(kind or KINDS), robot=robot, since=parse_since(since), split=split, snapshot=snapshot)
+    except ValueError as e:
+        fail(str(e), EXIT_USAGE)
+    summary = run_export(settings_with(data_dir), sel, format, out, shard_bytes=int(shard_mb * 1e6), license=license,
+                         console=_stderr())
+    typer.echo(last_line(summary))
+
+
+@app.command("import")
+def import_(
+    src: Annotated[str, typer.Argument(help="A folder an export wrote, or s3://bucket/prefix")],
+    format: Annotated[str, typer.Option("--format", help="hf or webdataset")],
+    server: Server = SERVER,
+    key: Key = "",
+    grpc: Annotated[Optional[str], typer.Option("--grpc", help="Send over the gRPC stream at host:port instead of REST")] = None,
+):
+    """Send an exported dataset's records to a server through the robots' ingest path (the same
+    checks, exactly once: a rerun imports nothing new); bad rows are named and the rest goes in.
+    A table, then one line of JSON. Exit status 1 when a row was not imported."""
+    from curiosity.cli.exchange import last_line, run_import
+
+    summary = run_import(src, format, get_settings(), server=server, key=key, grpc=grpc, console=_stderr())
+    typer.echo(last_line(summary))
+    if summary["bad"]:
+        raise typer.Exit(EXIT_REFUSED)
 
 
 @db_app.command("upgrade")

@@ -23,7 +23,6 @@ images. How a stored image becomes a network input is `prepare`, one function fo
 import hashlib
 import logging
 import os
-import zlib
 from collections import OrderedDict, defaultdict
 from collections.abc import Callable, Iterator
 
@@ -32,6 +31,7 @@ from sqlalchemy import bindparam, select
 from sqlalchemy.orm import Session
 
 from curiosity.service import preprocess
+from curiosity.service.interactions.splits import is_validation
 from curiosity.service.interactions.stored import Unreadable, read_image, skip_note
 from curiosity.service.jobs.presets import TrainConfig
 from curiosity.service.storage.blobs import BlobStore
@@ -40,7 +40,6 @@ from curiosity.workers.data import EvalData, Examples, TrainingData
 from curiosity.workers.usable import add_or_skip, unusable
 
 log = logging.getLogger("curiosity.worker")
-VALIDATION_SHARE = 10  # one object in ten is held out of training for the heads' validation metrics
 VALIDATION_MAX = 2000  # validation records per kind a streamed job keeps in memory (its heads' figures)
 
 
@@ -49,10 +48,6 @@ def prepare(img: np.ndarray, cfg: TrainConfig, grasp_at: tuple[float, float] | N
     if grasp_at is not None:
         return preprocess.crop_patch(img, grasp_at[0], grasp_at[1], cfg.grasp_patch_px, cfg.input_size)
     return preprocess.to_input(img, cfg.input_size)
-
-
-def is_validation(object_id: str | None) -> bool:
-    return object_id is not None and zlib.crc32(object_id.encode()) % VALIDATION_SHARE == 0
 
 
 def _stack(images: list[np.ndarray]) -> np.ndarray | None:

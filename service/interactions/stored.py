@@ -1,5 +1,5 @@
 """Reading a stored image back, for every consumer of stored images (the gallery and the index job,
-training, evaluation, analysis).
+training, evaluation, analysis, exports).
 
 An image was checked whole when its record was accepted, but its blob can still go missing (a file
 deleted by hand, a lost disk) or stop decoding (bytes overwritten, a decoder that refuses what an
@@ -22,13 +22,19 @@ class Unreadable(Exception):
         self.sha256 = sha256
 
 
+def read_bytes(blobs: BlobStore, sha256: str) -> bytes:
+    """The stored image's bytes, checked against their hash; Unreadable when its blob is missing
+    or holds other bytes."""
+    try:
+        return blobs.get(sha256)
+    except KeyError as e:  # missing, or (a store that checks what it reads) not the blob's bytes
+        raise Unreadable(sha256, f"cannot be read from the blob store ({_said(e)})") from None
+
+
 def read_image(blobs: BlobStore, sha256: str) -> np.ndarray:
     """The stored image, decoded (RGB uint8 HxWx3); Unreadable when its blob is missing or its
     bytes do not decode."""
-    try:
-        data = blobs.get(sha256)
-    except KeyError as e:  # missing, or (a store that checks what it reads) not the blob's bytes
-        raise Unreadable(sha256, f"cannot be read from the blob store ({_said(e)})") from None
+    data = read_bytes(blobs, sha256)
     try:
         return decode(data, stored=True)
     except InvalidInput:
