@@ -298,7 +298,8 @@ def export_(
     split: Annotated[Optional[str], typer.Option("--split", help="train, validation or eval")] = None,
     snapshot: Annotated[Optional[str], typer.Option("--snapshot", help="A training job's id: exactly the records its "
                                                     "dataset snapshot holds (the same bytes every time)")] = None,
-    shard_mb: Annotated[float, typer.Option("--shard-mb", min=0.01, help="A file ends once it passes this size")] = 256,
+    shard_mb: Annotated[Optional[float], typer.Option("--shard-mb", min=0.01, show_default="CURIOSITY_EXPORT_SHARD_MB, 64",
+                                                      help="A file ends once it passes this size (MB)")] = None,
     license: Annotated[str, typer.Option("--license", help="The licence field of the dataset card")] = "other",
     data_dir: DataDir = None,
 ):
@@ -311,8 +312,9 @@ def export_(
         sel = Selection(kinds=tuple(kind or KINDS), robot=robot, since=parse_since(since), split=split, snapshot=snapshot)
     except ValueError as e:
         fail(str(e), EXIT_USAGE)
-    summary = run_export(settings_with(data_dir), sel, format, out, shard_bytes=int(shard_mb * 1e6), license=license,
-                         console=_stderr())
+    settings = settings_with(data_dir)
+    summary = run_export(settings, sel, format, out, shard_bytes=int((shard_mb or settings.export_shard_mb) * 1e6),
+                         license=license, console=_stderr())
     typer.echo(last_line(summary))
 
 

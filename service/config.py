@@ -106,6 +106,11 @@ class Settings(BaseSettings):
     min_free_bytes: int = Field(
         256 * 1024 * 1024, description="/readyz is not ready when the data dir's file system has less free space")
     metrics_require_key: bool = Field(False, description="GET /metrics needs a key (any scope) when set")
+    export_shard_mb: float = Field(
+        64.0, gt=0, description="An export's file (parquet file, tar shard) ends once it passes this size; an export "
+        "job's download holds one file in memory")
+    mlflow_tracking_uri: str | None = Field(
+        None, description="Log every training job to this MLflow tracking store (the `tracking` extra); off when unset")
 
     def resolved_database_url(self) -> str:
         return self.database_url or f"sqlite:///{(self.data_dir / 'curiosity.db').resolve()}"

@@ -1,4 +1,4 @@
-"""Running one job: claim it, keep its lease, run its kind (train, evaluate, index, analysis), and
+"""Running one job: claim it, keep its lease, run its kind (train, evaluate, index, analysis, export), and
 finish it. Job rows are written through curiosity.service.jobs.lifecycle, so the job row always says where
 the job stands; model rows through curiosity.service.serving.registry."""
 
@@ -100,6 +100,7 @@ class JobRun:
     checkpoint: str | None  # blob key of the job's latest checkpoint (a resumed training job)
     rank: int = 0  # of a data-parallel training job (rank 0 writes checkpoints, events, the model row)
     unreadable: int = 0  # stored images this run found missing or undecodable (service/interactions/stored.py)
+    result: dict | None = None  # what the job made other than a model (the job row's result)
 
     def event(self, type_: str, data: dict) -> None:
         with self.db.session() as session:
@@ -182,7 +183,7 @@ def _run_job(job_id: str) -> str:
     if rank > 0:  # rank 0 ends the job
         return status
     with db.session() as session:
-        jobs.finish(session, job_id, worker, status, model_id=model_id, error=error)
+        jobs.finish(session, job_id, worker, status, model_id=model_id, error=error, result=run.result)
         if config.get("study_id"):  # the last job of a study to end writes its table
             from curiosity.workers.study import compile_if_complete
 
@@ -477,8 +478,36 @@ def _analysis(run: JobRun) -> str:
     return run.config["model_id"]
 
 
+def _export(run: JobRun) -> None:
+    """The selection in the format asked, each file a blob (BlobPlace); the summary, with the
+    files' keys, is the job's result (GET /exports/{id}, and each file's download)."""
+    from curiosity.service.exchange.export import export, total
+    from curiosity.service.exchange.places import BlobPlace
+    from curiosity.service.exchange.records import Selection
+
+    cfg, lease = run.config, run.lease
+    sel = Selection.from_dict(cfg["selection"])
+    place = BlobPlace(run.blobs)
+
+    def progress(done: int) -> None:
+        lease.update(progress=min(0.99, done / max(1, expected)))
+        if lease.canceled or lease.lost:
+            raise LeaseLost() if lease.lost else _canceled()
+
+    try:
+        with run.db.read() as session:  # one read transaction: what was committed when it began
+            expected = total(session, sel)
+            summary = export(session, run.blobs, sel, cfg["format"], place, shard_bytes=cfg["shard_bytes"],
+                             license=cfg.get("license", "other"), on_progress=progress)
+    finally:
+        place.close()
+    run.skipped(summary["skipped"], "records whose images cannot be read")
+    run.result = _jsonable(summary)
+    return None
+
+
 # every job kind (curiosity.service.jobs.lifecycle.KINDS) and what runs it
-RUNS = {"train": _train, "evaluate": _evaluate, "index": _index, "analysis": _analysis}
+RUNS = {"train": _train, "evaluate": _evaluate, "index": _index, "analysis": _analysis, "export": _export}
 
 
 def _jsonable(value):

@@ -6,7 +6,7 @@ from fastapi.openapi.utils import get_openapi
 from curiosity.service import metrics
 from curiosity.service.api import problems, schemas
 from curiosity.service.api.middleware import AuthFirst, BodyLimit, BodyTimeout, RequestTimer, SecurityHeaders
-from curiosity.service.api.routes import dashboard, docs, health, inference, interactions, jobs, keys, models
+from curiosity.service.api.routes import dashboard, docs, exports, health, inference, interactions, jobs, keys, models
 from curiosity.service.config import Settings, get_settings
 from curiosity.service.interactions.group_commit import StorePool
 from curiosity.service.interactions.schema import RecordIn
@@ -36,6 +36,7 @@ def create_app(settings: Settings | None = None, db: Database | None = None, blo
     app.include_router(health.router)
     app.include_router(interactions.router)
     app.include_router(jobs.router)
+    app.include_router(exports.router)
     app.include_router(dashboard.router)  # the dashboard at / (static files, service/dashboard/)
     app.include_router(models.router)
     app.include_router(inference.router)
@@ -57,6 +58,8 @@ def create_app(settings: Settings | None = None, db: Database | None = None, blo
 TAGS = [
     {"name": "interactions", "description": "Ingest: robots' records and their images in, and read back"},
     {"name": "jobs", "description": "Training, evaluation and analysis jobs run by the workers"},
+    {"name": "exports", "description": "The interaction dataset out as Hugging Face parquet or WebDataset shards, "
+                                       "made by a worker job and downloaded file by file"},
     {"name": "models", "description": "Trained models: their figures, artifacts and promotion"},
     {"name": "inference", "description": "The promoted model: embeddings, nearest neighbours, grasp maps"},
     {"name": "keys", "description": "API keys and their scopes (admin)"},

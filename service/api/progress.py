@@ -58,7 +58,8 @@ def describe(session: Session, job: Job) -> dict:
         return describe_ended(job.status)
     if job.kind != "train":
         return {"phase": {"evaluate": "evaluating on the held-out objects", "index": "building the retrieval index",
-                          "analysis": "analysing the units"}.get(job.kind, "running"), "step": None, "eta_s": None}
+                          "analysis": "analysing the units",
+                          "export": "exporting the records"}.get(job.kind, "running"), "step": None, "eta_s": None}
     evaluates = (job.config or {}).get("evaluate", True)
     share = TRAINING_SHARE if evaluates else 1.0
     first, last = _events(session, job.id)

@@ -154,7 +154,7 @@ class JobAccepted(Read):
 
 class JobRead(Read):
     id: str
-    kind: Literal["train", "evaluate", "index", "analysis"]
+    kind: Literal["train", "evaluate", "index", "analysis", "export"]
     status: JobStatus
     config: dict[str, Any]
     progress: float = Field(description="0 to 1")
@@ -168,6 +168,8 @@ class JobRead(Read):
     started_at: Timestamp | None
     finished_at: Timestamp | None
     heartbeat_at: Timestamp | None
+    result: dict[str, Any] | None = Field(None, description="What the job made other than a model: an export's "
+                                          "counts per kind and split, its files (name, size, sha256), its fingerprint")
     phase: str = Field(description="Where it is, in words: queued, loading the data, stage 1, stage 2, distilling the "
                                    "grasp map, evaluating on the held-out objects, exporting and verifying, or its end")
     step: list[int] | None = Field(description="[step, steps] of the stage being trained")

@@ -23,7 +23,7 @@ from curiosity.service.timestamps import iso, utcnow
 
 QUEUED, RUNNING, SUCCEEDED, FAILED, CANCELED = "queued", "running", "succeeded", "failed", "canceled"
 TERMINAL = (SUCCEEDED, FAILED, CANCELED)
-KINDS = ("train", "evaluate", "index", "analysis")  # what a job does (workers/runner.py runs each)
+KINDS = ("train", "evaluate", "index", "analysis", "export")  # what a job does (workers/runner.py runs each)
 Task = Literal[TASKS]
 
 
@@ -188,7 +188,7 @@ def to_dict(job: Job) -> dict:
         "progress": job.progress, "losses": job.losses, "model_id": job.model_id, "error": job.error,
         "snapshot": job.snapshot, "attempts": job.attempts, "cancel_requested": job.cancel_requested,
         "created_at": iso(job.created_at), "started_at": iso(job.started_at),
-        "finished_at": iso(job.finished_at), "heartbeat_at": iso(job.heartbeat_at),
+        "finished_at": iso(job.finished_at), "heartbeat_at": iso(job.heartbeat_at), "result": job.result,
     }
 
 
@@ -342,8 +342,10 @@ def add_event(session: Session, job_id: str, type_: str, data: dict) -> None:
 
 
 def finish(session: Session, job_id: str, worker: str, status: str, *, model_id: str | None = None,
-           error: str | None = None) -> bool:
+           error: str | None = None, result: dict | None = None) -> bool:
     values = dict(status=status, finished_at=utcnow(), error=error)
+    if result is not None:
+        values["result"] = result
     if status == SUCCEEDED:
         values["progress"] = 1.0
     if model_id:

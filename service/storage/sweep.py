@@ -58,8 +58,9 @@ def hold_blobs(session: Session, keys: Iterable[str], *, exclusive: bool = False
 
 
 def referenced(session: Session, keys: list[str] | None = None) -> set[str]:
-    """The blob keys that an image link, job checkpoint, model (checkpoint, artifacts, retrieval
-    index) or gallery addition refers to: all of them, or those among `keys`."""
+    """The blob keys that an image link, job checkpoint or result (an export's files), model
+    (checkpoint, artifacts, retrieval index) or gallery addition refers to: all of them, or those
+    among `keys`."""
 
     def among(column):
         query = select(column).where(column.is_not(None))
@@ -67,6 +68,8 @@ def referenced(session: Session, keys: list[str] | None = None) -> set[str]:
 
     found = set(session.scalars(among(InteractionImage.sha256).distinct()))
     found |= set(session.scalars(among(Job.checkpoint)))
+    for (result,) in session.execute(select(Job.result).where(Job.result.is_not(None))):  # an export's files
+        found |= {f["sha256"] for f in (result or {}).get("files", [])}
     for column in (GalleryAddition.vectors, GalleryAddition.rows):  # what API processes added to a gallery since
         found |= set(session.scalars(among(column)))
     for checkpoint, artifacts, gallery in session.execute(

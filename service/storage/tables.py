@@ -169,6 +169,8 @@ class Job(Base):
     rendezvous: Mapped[str | None] = mapped_column(String(128))  # host:port of rank 0's TCPStore (a data-parallel job)
     # stored images the job found missing or undecodable, whose records it left out (service/interactions/stored.py)
     unreadable: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
+    # what a job made other than a model: an export's summary, its files as blob keys (service/exchange)
+    result: Mapped[dict | None] = mapped_column(JSON)
 
 
 class JobRank(Base):
