@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 $(VENV)/.installed: pyproject.toml
 	python3 -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[train,robot,transfer,test]'
+	$(PY) -m pip install -q -e '.[train,robot,transfer,tracking,test]'
 	touch $@
 
 .PHONY: install demo serve test test-quick topology lint bench protos

@@ -39,6 +39,10 @@ RULES = [
     ("service/rpc/**/*.py", ("curiosity.service.api",)),
     # the store processes serve both transports: the gRPC form of a record is interactions/wire.py
     ("service/interactions/group_commit.py", ("curiosity.service.rpc", "curiosity.service.api")),
+    # the request path imports no format library: an export is written by a worker or the CLI
+    *[(f"service/{t}/**/*.py", ("pyarrow", "mlflow", "datasets", "webdataset", "curiosity.service.exchange.hf",
+                               "curiosity.service.exchange.wds", "curiosity.service.exchange.export"))
+      for t in ("api", "rpc")],
     # the robot talks to the service over the wire only
     ("robot/**/*.py", ("curiosity.service", "curiosity.workers", "curiosity.cli")),
     # the torch side never imports the transports or the entry points

@@ -543,6 +543,17 @@ const modelsPage = {
     this.renderTransfer((m.metrics || {}).transfer);
     this.renderArtifacts(m.artifacts || {});
     this.renderProvenance(m);
+    this.renderCard(m.id);
+  },
+
+  async renderCard(id) {
+    // GET /models/{id}/card needs the key, so the card is fetched and offered as an object URL
+    const text = await api(`/models/${id}/card`, { raw: true }).then(r => r.text());
+    $("#model-card").textContent = text;
+    const link = $("#model-card-download");
+    if (link.href.startsWith("blob:")) URL.revokeObjectURL(link.href);
+    link.href = URL.createObjectURL(new Blob([text], { type: "text/markdown" }));
+    link.download = `model-card-${id}.md`;
   },
 
   renderMetrics(metrics) {

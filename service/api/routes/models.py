@@ -7,13 +7,14 @@ from typing import Annotated
 from fastapi import APIRouter, Request, Response
 from fastapi.responses import JSONResponse
 
-from curiosity.service.api import verdicts
 from curiosity.service.api.deps import BlobsDep, ReadSessionDep, SessionDep, SettingsDep, require
 from curiosity.service.api.problems import AUTH, errors
 from curiosity.service.api.schemas import Analysis, JobAccepted, ModelList, ModelRead, Promoted
 from curiosity.service.jobs import lifecycle as jobs
 from curiosity.service.keys import Principal
-from curiosity.service.serving import registry
+from curiosity.service.serving import registry, verdicts
+from curiosity.service.serving.card import model_card
+from curiosity.service.storage.tables import Job
 
 router = APIRouter(tags=["models"])
 TrainKey = Annotated[Principal, require("train")]
@@ -48,6 +49,16 @@ def get_artifact(session: ReadSessionDep, blobs: BlobsDep, model_id: str, name: 
     key = registry.artifact_key(registry.get_model(session, model_id), name)
     return Response(blobs.get(key), media_type="application/octet-stream",
                     headers={"Content-Disposition": f'attachment; filename="{name}"'})
+
+
+@router.get("/models/{model_id}/card", dependencies=[require("infer", "train")], response_class=Response,
+            summary="A model's card in Markdown: its data, config, figures with intervals, baselines and known limits",
+            responses={200: {"description": "The card", "content": {"text/markdown": {"schema": {"type": "string"}}}},
+                       **errors(*AUTH, 404)})
+def get_card(session: ReadSessionDep, model_id: str):
+    model = registry.get_model(session, model_id)
+    job = session.get(Job, model.job_id) if model.job_id else None
+    return Response(model_card(model, job), media_type="text/markdown; charset=utf-8")
 
 
 @router.post("/models/{model_id}/promote", response_model=Promoted,

@@ -7,7 +7,7 @@ import time
 
 import pytest
 
-from curiosity.service.api.verdicts import said
+from curiosity.service.serving.verdicts import said
 from tests.service.dashboard.conftest import AUTH, TINY, shape_png, shot, sign_in, wait_job
 
 
@@ -264,3 +264,23 @@ def test_the_model_page_shows_the_transfer_figures_or_why_there_are_none(page, s
     page.reload()
     page.wait_for_selector("#transfer-none")
     assert "CURIOSITY_TRANSFER_SET is not set" in page.inner_text("#transfer-none")
+
+
+def test_the_model_card_says_its_data_figures_and_limits_and_downloads(page, server, api, model_id):
+    card = api.get(f"/models/{model_id}/card", headers=AUTH)
+    assert card.status_code == 200 and card.headers["content-type"].startswith("text/markdown")
+    model = api.get(f"/models/{model_id}", headers=AUTH).json()
+    text = card.text
+    assert text.startswith(f"# Model card: ours (`{model_id}`)")
+    for sentence in model["metrics"]["verdicts"].values():  # every baseline's verdict, intervals and all
+        assert f"- {sentence}" in text
+    assert model["provenance"]["dataset_fingerprint"] in text
+    assert f"curiosity export --snapshot {model['job_id']}" in text and "## Known limits" in text
+    assert api.get("/models/nothing/card", headers=AUTH).status_code == 404
+
+    sign_in(page, server, hash_="#models")
+    page.wait_for_selector(f"#model-detail[data-model-id='{model_id}']:not([hidden])")
+    page.wait_for_function("document.querySelector('#model-card').textContent.length > 0")
+    assert page.text_content("#model-card") == text
+    link = page.locator("#model-card-download")
+    assert link.get_attribute("href").startswith("blob:") and link.get_attribute("download") == f"model-card-{model_id}.md"
