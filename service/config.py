@@ -111,6 +111,7 @@ class Settings(BaseSettings):
         "job's download holds one file in memory")
     mlflow_tracking_uri: str | None = Field(
         None, description="Log every training job to this MLflow tracking store (the `tracking` extra); off when unset")
+    mlflow_experiment: str = Field("curiosity", description="The MLflow experiment training jobs are logged under")
 
     def resolved_database_url(self) -> str:
         return self.database_url or f"sqlite:///{(self.data_dir / 'curiosity.db').resolve()}"

@@ -323,7 +323,29 @@ def _train_rank(run: JobRun, cfg: TrainConfig, snapshot: dict) -> str | None:
                    loader_workers=settings.loader_workers)
     if lease.lost:
         raise LeaseLost()
-    return _record_model(run, cfg, result, validation, (fingerprint, len(seqs)), init_from) if rank == 0 else None
+    if rank > 0:
+        return None
+    model_id = _record_model(run, cfg, result, validation, (fingerprint, len(seqs)), init_from)
+    _track(run, model_id)
+    return model_id
+
+
+def _track(run: JobRun, model_id: str) -> None:
+    """The job and its model as an MLflow run, when a tracking store is set (workers/tracking.py).
+    The model is recorded already: a store that fails is said in the job's events, and the job
+    succeeds."""
+    settings = get_settings()
+    if not settings.mlflow_tracking_uri:
+        return
+    try:
+        from curiosity.workers.tracking import log_training
+
+        run_id = log_training(settings.mlflow_tracking_uri, settings.mlflow_experiment, run.db, run.blobs,
+                              run.job_id, model_id)
+        run.event("log", {"message": f"logged to MLflow as run {run_id}", "mlflow_run_id": run_id})
+    except Exception as e:
+        log.exception("job %s: logging to MLflow failed", run.job_id)
+        run.event("log", {"message": f"not logged to MLflow: {type(e).__name__}: {e}"})
 
 
 def fine_tune_start(source_checkpoint: bytes, cfg: TrainConfig, data) -> tuple[bytes, dict]:
