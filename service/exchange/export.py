@@ -9,7 +9,7 @@ from sqlalchemy.orm import Session
 
 from curiosity.service.exchange import hf, wds
 from curiosity.service.exchange.places import Place
-from curiosity.service.exchange.records import Fingerprint, Selection, check_snapshot, items
+from curiosity.service.exchange.records import Fingerprint, Selection, check_snapshot, items, query_of
 from curiosity.service.interactions.splits import SPLITS
 from curiosity.service.storage.blobs import BlobStore
 from curiosity.service.storage.tables import Job
@@ -56,9 +56,7 @@ def export(session: Session, blobs: BlobStore, sel: Selection, fmt: str, place: 
 def total(session: Session, sel: Selection) -> int:
     """How many records the selection names before the split and unreadable images are looked at
     (an upper bound, for progress)."""
-    from curiosity.service.exchange.records import _query
-
-    return sum(session.scalar(select(func.count()).select_from(_query(sel, k).order_by(None).subquery()))
+    return sum(session.scalar(select(func.count()).select_from(query_of(sel, k).order_by(None).subquery()))
                for k in sel.kinds)
 
 

@@ -21,8 +21,8 @@ from pathlib import Path
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from curiosity.service.exchange.places import Place
 from curiosity.service.exchange.records import BODY, DERIVED, Item
+from curiosity.service.exchange.shards import ShardedWriter
 
 ROW_GROUP_BYTES = 8 << 20
 IMAGE = pa.struct([("bytes", pa.binary()), ("path", pa.string())])
@@ -87,11 +87,14 @@ def _text(value) -> str | None:
 class _File:
     def __init__(self, stage: Path, name: str, kind: str):
         self.name, self.kind = name, kind
-        (stage / name).parent.mkdir(parents=True, exist_ok=True)
         # no statistics: images' min/max would double what a row group writes, and nothing filters on them
         self.writer = pq.ParquetWriter(stage / name, schema(kind), compression="zstd", write_statistics=False)
         self.rows: list[dict] = []
         self.buffered = self.written = 0
+
+    @property
+    def size(self) -> int:
+        return self.written + self.buffered
 
     def add(self, item: Item) -> None:
         self.rows.append(row(item))
@@ -110,39 +113,11 @@ class _File:
         self.writer.close()
 
 
-class HfWriter:
-    """Items of one kind at a time, in order; a file per (kind, split) until it passes shard_bytes."""
+class HfWriter(ShardedWriter):
+    format, suffix, digits = "hf", "parquet", 5
 
-    format = "hf"
-
-    def __init__(self, place: Place, shard_bytes: int):
-        self.place, self.shard_bytes = place, shard_bytes
-        self.open: dict[tuple[str, str], _File] = {}
-        self.numbers: dict[tuple[str, str], int] = {}
-
-    def add(self, item: Item) -> None:
-        key = (item.kind, item.split)
-        f = self.open.get(key)
-        if f is None:
-            n = self.numbers.get(key, 0)
-            self.numbers[key] = n + 1
-            f = self.open[key] = _File(self.place.stage, f"{item.kind}/{item.split}-{n:05d}.parquet", item.kind)
-        f.add(item)
-        if f.written + f.buffered >= self.shard_bytes:
-            self._end(key)
-
-    def _end(self, key: tuple[str, str]) -> None:
-        f = self.open.pop(key)
-        f.close()
-        self.place.publish(f.name)
-
-    def end_kind(self, kind: str) -> None:
-        for key in sorted(k for k in self.open if k[0] == kind):
-            self._end(key)
-
-    def close(self) -> None:
-        for key in sorted(self.open):
-            self._end(key)
+    def new_file(self, stage: Path, name: str, kind: str) -> _File:
+        return _File(stage, name, kind)
 
 
 def card_yaml(files: list[str]) -> list[str]:

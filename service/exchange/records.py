@@ -113,7 +113,7 @@ def wire_of(row: Interaction) -> dict:
     return wire
 
 
-def _query(sel: Selection, kind: str):
+def query_of(sel: Selection, kind: str):
     query = select(Interaction).where(Interaction.kind == kind)
     if sel.snapshot is not None:
         query = query.join(JobRecord, JobRecord.interaction_seq == Interaction.seq).where(JobRecord.job_id == sel.snapshot)
@@ -138,7 +138,7 @@ def check_snapshot(session: Session, sel: Selection) -> None:
 def items(session: Session, blobs: BlobStore, sel: Selection, kind: str, skipped: list[dict]) -> Iterator[Item]:
     """The selection's records of `kind`, by id, with their images; a record whose image is missing
     or unreadable is left out and named in `skipped`."""
-    query, after = _query(sel, kind), ""
+    query, after = query_of(sel, kind), ""
     while True:
         rows = list(session.scalars(query.where(Interaction.id > after).limit(PAGE)))
         if not rows:

@@ -15,8 +15,8 @@ import tarfile
 from datetime import datetime
 from pathlib import Path
 
-from curiosity.service.exchange.places import Place
 from curiosity.service.exchange.records import Item
+from curiosity.service.exchange.shards import ShardedWriter
 
 
 def files_of(item: Item) -> list[tuple[str, bytes]]:
@@ -32,7 +32,6 @@ def files_of(item: Item) -> list[tuple[str, bytes]]:
 class _Shard:
     def __init__(self, stage: Path, name: str):
         self.name = name
-        (stage / name).parent.mkdir(parents=True, exist_ok=True)
         self.tar = tarfile.open(stage / name, "w", format=tarfile.PAX_FORMAT)
         self.size = 0
 
@@ -48,39 +47,11 @@ class _Shard:
         self.tar.close()
 
 
-class WdsWriter:
-    """Items of one kind at a time, in order; a shard per (kind, split) until it passes shard_bytes."""
+class WdsWriter(ShardedWriter):
+    format, suffix, digits = "webdataset", "tar", 6
 
-    format = "webdataset"
-
-    def __init__(self, place: Place, shard_bytes: int):
-        self.place, self.shard_bytes = place, shard_bytes
-        self.open: dict[tuple[str, str], _Shard] = {}
-        self.numbers: dict[tuple[str, str], int] = {}
-
-    def add(self, item: Item) -> None:
-        key = (item.kind, item.split)
-        shard = self.open.get(key)
-        if shard is None:
-            n = self.numbers.get(key, 0)
-            self.numbers[key] = n + 1
-            shard = self.open[key] = _Shard(self.place.stage, f"{item.kind}/{item.split}-{n:06d}.tar")
-        shard.add(item)
-        if shard.size >= self.shard_bytes:
-            self._end(key)
-
-    def _end(self, key: tuple[str, str]) -> None:
-        shard = self.open.pop(key)
-        shard.close()
-        self.place.publish(shard.name)
-
-    def end_kind(self, kind: str) -> None:
-        for key in sorted(k for k in self.open if k[0] == kind):
-            self._end(key)
-
-    def close(self) -> None:
-        for key in sorted(self.open):
-            self._end(key)
+    def new_file(self, stage: Path, name: str, kind: str) -> _Shard:
+        return _Shard(stage, name)
 
 
 def read(path: Path):
