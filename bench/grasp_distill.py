@@ -94,7 +94,7 @@ def latency(model, cfg, a, settings: Settings) -> dict:
     return {"ms": ms, "ratio": round(ms["teacher"] / ms["student"], 1), "map_shape": list(maps["student"].shape),
             "passes": {"teacher": 72, "student": 1},
             "dense_map_mean_abs_diff": float(np.abs(maps["student"] - maps["teacher"]).mean()),
-            "student_meta": engines["student"].meta.get("grasp_distilled")}
+            "student_meta": engines["student"].meta.grasp_distilled}
 
 
 def main() -> None:

@@ -59,7 +59,7 @@ def run_preset(preset: str, head: str, a, settings: Settings) -> dict:
     export_s = time.perf_counter() - t0
     engine = Engine.from_bytes(f"bench-{preset}", files["embed.onnx"], files["grasp.onnx"], settings.onnx_threads)
     S, patch_px = cfg.input_size, cfg.grasp_patch_px
-    st = int(engine.meta["stride"])
+    st = int(engine.meta.stride)
     rgb = scene(a.seed, a.width, a.height)
     scale = S / patch_px
     net = preprocess.resize(rgb, (round(a.width * scale), round(a.height * scale)))  # as Engine.graspmap does

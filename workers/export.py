@@ -31,6 +31,7 @@ from torch import nn
 
 from curiosity.service import preprocess
 from curiosity.service.jobs.presets import TrainConfig, distills
+from curiosity.service.serving.model_meta import ModelMeta
 from curiosity.workers.network import CuriousNet, grasp_geometry
 
 OPSET = 17
@@ -74,7 +75,7 @@ def serves_student(model: CuriousNet, cfg: TrainConfig) -> bool:
     return distills(cfg) and "grasp_student" in model.heads
 
 
-def metadata(cfg: TrainConfig, meta: dict | None, student: bool = False) -> dict[str, str]:
+def metadata(cfg: TrainConfig, meta: dict | None, student: bool = False) -> ModelMeta:
     g = grasp_geometry(cfg)
     # what grasp.onnx answers: a distilled student is an 18-bin head, asked once
     angles = {"grasp_angles": "bins", "grasp_symmetric": False,
@@ -89,8 +90,7 @@ def metadata(cfg: TrainConfig, meta: dict | None, student: bool = False) -> dict
         "angles_deg": [10 * a for a in range(preprocess.ANGLE_BINS)], "grasp_patch_px": cfg.grasp_patch_px,
         **angles,
     }
-    base.update(meta or {})
-    return {k: v if isinstance(v, str) else json.dumps(v) for k, v in base.items()}
+    return ModelMeta.model_validate({**base, **(meta or {})})
 
 
 def _export(module, examples: tuple, buf, in_names: list[str], out_name: str, dynamic: dict) -> None:
@@ -100,13 +100,13 @@ def _export(module, examples: tuple, buf, in_names: list[str], out_name: str, dy
 
 
 def _to_onnx(module: nn.Module, examples: tuple, in_names: list[str], out_name: str, dynamic: dict,
-             meta: dict) -> bytes:
+             meta: ModelMeta) -> bytes:
     buf = io.BytesIO()
     with warnings.catch_warnings():  # tracing chatter about Python-side checks in torch's own layers
         warnings.simplefilter("ignore", torch.jit.TracerWarning)
         _export(module, examples, buf, in_names, out_name, dynamic)
     proto = onnx.load_from_string(buf.getvalue())
-    for k, v in meta.items():
+    for k, v in meta.to_props().items():
         proto.metadata_props.add(key=k, value=v)
     onnx.checker.check_model(proto, full_check=True)
     return proto.SerializeToString()
@@ -166,20 +166,20 @@ def export_models(model: CuriousNet, cfg: TrainConfig, meta: dict | None = None,
     S = cfg.input_size
     embed = _to_onnx(_Embed(model), (torch.zeros(2, 3, S, S),), ["images"], "fc7",
                      {"images": {0: "batch"}, "fc7": {0: "batch"}},
-                     {**md, "output": "fc7", "embed_dim": str(model.root.dims["fc7"])})
+                     md.model_copy(update={"output": "fc7", "embed_dim": model.root.dims["fc7"]}))
     image = torch.zeros(1, 3, S + 16, S + 32)
     dynamic = {"image": {0: "batch", 2: "height", 3: "width"}, "probabilities": {0: "batch", 2: "map_h", 3: "map_w"}}
     if student:  # the distilled head: one pass, every bin
         grasp = _to_onnx(_StudentMap(model), (image,), ["image"], "probabilities", dynamic,
-                         {**md, "output": "probabilities (N, 18, H', W')"})
+                         md.model_copy(update={"output": "probabilities (N, 18, H', W')"}))
     elif cfg.grasp_angles == "bins":
         grasp = _to_onnx(_GraspMap(model), (image,), ["image"], "probabilities", dynamic,
-                         {**md, "output": "probabilities (N, 18, H', W')"})
+                         md.model_copy(update={"output": "probabilities (N, 18, H', W')"}))
     else:  # which bins to answer: the engine asks for a few at a time on a large image (memory)
         grasp = _to_onnx(_GraspMap(model), (image, torch.arange(preprocess.ANGLE_BINS)), ["image", "bins"],
                          "probabilities", {**dynamic, "bins": {0: "angles"},
                                            "probabilities": {**dynamic["probabilities"], 1: "angles"}},
-                         {**md, "output": "probabilities (N, K, H', W') for the K angle bins of `bins` (int64)"})
+                         md.model_copy(update={"output": "probabilities (N, K, H', W') for the K angle bins of `bins` (int64)"}))
     figures = verify(model, cfg, embed, grasp)
     worst = max(figures["embed_ort_vs_torch"], figures["grasp_ort_vs_torch"], figures["grasp_dense_vs_patches"],
                 figures.get("grasp_some_bins_vs_all", 0.0))

@@ -4,7 +4,7 @@ The API process never imports torch: a model is its two verified ONNX files and 
 `Engine` is one loaded model; swapping the served model is replacing the engine a request takes
 at its start, so requests in flight finish on the model they began with."""
 
-import json
+
 from dataclasses import dataclass
 
 import numpy as np
@@ -13,6 +13,7 @@ import onnxruntime as ort
 from curiosity.service import preprocess
 from curiosity.service.errors import InvalidInput
 from curiosity.service.preprocess import ANGLE_BINS
+from curiosity.service.serving.model_meta import ModelMeta
 
 TOP_GRASPS = 5
 # A turned grasp head (docs/design.md, "Network") runs one network pass per angle bin it is asked
@@ -32,14 +33,8 @@ def _session(data: bytes, threads: int) -> ort.InferenceSession:
     return ort.InferenceSession(data, sess_options=options, providers=["CPUExecutionProvider"])
 
 
-def _meta(session: ort.InferenceSession) -> dict:
-    out = {}
-    for key, value in session.get_modelmeta().custom_metadata_map.items():
-        try:
-            out[key] = json.loads(value)
-        except ValueError:
-            out[key] = value
-    return out
+def _meta(session: ort.InferenceSession) -> ModelMeta:
+    return ModelMeta.from_props(session.get_modelmeta().custom_metadata_map)
 
 
 @dataclass
@@ -47,7 +42,7 @@ class Engine:
     model_id: str
     embed_session: ort.InferenceSession
     grasp_session: ort.InferenceSession
-    meta: dict
+    meta: ModelMeta
 
     @classmethod
     def from_bytes(cls, model_id: str, embed_onnx: bytes, grasp_onnx: bytes, threads: int = 0) -> "Engine":
@@ -56,11 +51,11 @@ class Engine:
 
     @property
     def input_size(self) -> int:
-        return int(self.meta["input_size"])
+        return self.meta.input_size
 
     @property
     def dim(self) -> int:
-        return int(self.meta["embed_dim"])
+        return int(self.meta.embed_dim)
 
     def prepare(self, image_rgb: np.ndarray) -> np.ndarray:
         """One image -> the embed network's input (3, S, S) float32, as in training."""
@@ -72,16 +67,16 @@ class Engine:
 
     def _grasp_probabilities(self, x: np.ndarray) -> np.ndarray:
         """(1, 3, H, W) normalized at network scale -> (18, H', W')."""
-        if self.meta.get("grasp_angles", "bins") == "bins":
+        if self.meta.grasp_angles == "bins":
             return self.grasp_session.run(None, {"image": x})[0][0]
-        passes = 4 if self.meta.get("grasp_symmetric", False) else 1
+        passes = 4 if self.meta.grasp_symmetric else 1
         per_run = max(1, min(ANGLE_BINS, TURNED_PIXELS_PER_RUN // (passes * x.shape[2] * x.shape[3])))
         runs = [np.arange(b, min(b + per_run, ANGLE_BINS)) for b in range(0, ANGLE_BINS, per_run)]
         return np.concatenate([self.grasp_session.run(None, {"image": x, "bins": bins})[0][0] for bins in runs])
 
     def graspmap(self, image_rgb: np.ndarray) -> dict:
         """The 18-angle success map over the whole image, in the request image's pixels."""
-        patch_px, size = float(self.meta["grasp_patch_px"]), self.input_size
+        patch_px, size = self.meta.grasp_patch_px, self.input_size
         scale = size / patch_px  # training crops patch_px source pixels to `size`
         h, w = image_rgb.shape[:2]
         if min(h, w) < patch_px:
@@ -89,8 +84,8 @@ class Engine:
         scaled = preprocess.resize(image_rgb, (round(w * scale), round(h * scale)))
         x = preprocess.normalize(scaled)[None]
         probs = self._grasp_probabilities(x)  # (18, H', W')
-        stride, offset = float(self.meta["stride"]) / scale, float(self.meta["offset"]) / scale
-        angles = [float(a) for a in self.meta["angles_deg"]]
+        stride, offset = self.meta.stride / scale, self.meta.offset / scale
+        angles = [float(a) for a in self.meta.angles_deg]
         flat = np.argsort(-probs, axis=None, kind="stable")[:TOP_GRASPS]  # ties: the first cell, as argmax
         top = []
         for a, i, j in zip(*np.unravel_index(flat, probs.shape)):

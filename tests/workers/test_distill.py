@@ -94,8 +94,8 @@ def test_the_export_serves_the_student_in_one_pass(distilled):
     proto = onnx.load_from_string(files["grasp.onnx"])
     assert [i.name for i in proto.graph.input] == ["image"]  # no bins to ask: every bin at once
     engine = Engine.from_bytes("m-1", files["embed.onnx"], files["grasp.onnx"])
-    assert engine.meta["grasp_angles"] == "bins" and engine.meta["grasp_symmetric"] is False
-    assert engine.meta["grasp_distilled"]["teacher"] == {"grasp_angles": "turned", "grasp_symmetric": True}
+    assert engine.meta.grasp_angles == "bins" and engine.meta.grasp_symmetric is False
+    assert engine.meta.grasp_distilled["teacher"] == {"grasp_angles": "turned", "grasp_symmetric": True}
     runs = []
     engine.grasp_session = _Counting(engine.grasp_session, runs)
     image = np.random.default_rng(0).integers(0, 256, (160, 214, 3), dtype=np.uint8)  # >= one 107 px grasp patch

@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from curiosity.service import preprocess
+from curiosity.service.serving.model_meta import ModelMeta
 from curiosity.workers.export import ExportVerificationError, export_models
 from curiosity.workers.network import build_model, grasp_geometry
 from tests.workers.conftest import GRASP_HEADS
@@ -38,6 +39,8 @@ def test_metadata(exported):
         assert int(meta["stride"]) == grasp_geometry(cfg)["stride"] == 8
         assert float(meta["offset"]) == (cfg.input_size - 1) / 2
         assert meta["grasp_angles"] == cfg.grasp_angles and json.loads(meta["grasp_symmetric"]) == cfg.grasp_symmetric
+        typed = ModelMeta.from_props(meta)  # what the engine reads: the same object the export wrote
+        assert typed.to_props() == meta and typed.input_size == cfg.input_size and typed.model_id == "m-1"
 
 
 def test_onnx_runs_at_other_sizes(exported):
