@@ -18,6 +18,10 @@ there starts from the next round (`--rounds` may grow). Rounds after 0 of anothe
 refused; round 0 is random whatever the policy, so a copy of a directory after round 0 can go on
 with each policy from the same first model.
 
+With `candidates`, each round's own model is measured on the held-out objects too, promoted or
+not (`candidate_success`, `candidate_ci`, `candidate_vs_random`): the learning curve of training
+on more grasps, apart from the promotion rule; the served model is restored after.
+
 Prints a table per round (the decision and its figures) and, as its last line, one JSON object:
 {"rounds": [{"round", "policy", "grasps_collected", "heldout_success", "heldout_ci", "grasp_auc",
 "vs_random" (the paired difference and ratio to the random sampler, cli/grasping.compare), ...}],
@@ -66,6 +70,7 @@ class LoopConfig:
     train: dict = field(default_factory=lambda: {"stage1_iters": 250, "stage2_cycles": 0})  # TrainJobIn fields
     seed: int = 0
     workers: int = 1  # simulation processes
+    candidates: bool = False  # also each round's own model on the held-out objects, promoted or not
 
     def resume_key(self) -> dict:
         """What rounds done in a data directory must share with this config to be gone on from
@@ -234,10 +239,38 @@ class Loop:
                 console.print(f"round {r} ({policy}, {n} grasps): model {model['id']} {verdict}: {why}; "
                               f"served model greedy on held-out objects {success.mean():.3f} [{lo:.3f}, {hi:.3f}], "
                               f"{ratio_text(rows[-1]['vs_random'])} random", highlight=False, soft_wrap=True)
+            if cfg.candidates:
+                self.candidates(c, state)
         lo, hi = bootstrap_ci(random)
         return {"rounds": rows[:cfg.rounds], "random_success": float(random.mean()), "random_ci": [lo, hi],
                 "heldout_grasps": cfg.heldout_grasps, "heldout_objects": len(random),
                 "seconds": round(time.perf_counter() - t0, 1)}
+
+
+    def candidates(self, c: httpx.Client, state: dict) -> None:
+        """Each round's own model greedy on the held-out objects, promoted or not: the learning
+        curve of training on more grasps, apart from the promotion rule. A round that was promoted
+        was measured so already; one that was not is served for the measurement, and the served
+        model is restored after."""
+        rows, random = state["rounds"][:self.cfg.rounds], np.array(state["random"])
+        try:
+            for row in rows:
+                if "candidate_success" in row:
+                    continue
+                if row["promoted"]:
+                    row.update(candidate_success=row["heldout_success"], candidate_ci=row["heldout_ci"],
+                               candidate_vs_random=row["vs_random"])
+                else:
+                    self.promote(c, row["model_id"])
+                    success = heldout_success("greedy", self.cfg.heldout_grasps, self.cfg.workers, self.url, self.key)
+                    row.update(candidate_success=float(success.mean()), candidate_ci=list(bootstrap_ci(success)),
+                               candidate_vs_random=compare(success, random))
+                    console.print(f"round {row['round']}'s own model (not promoted) greedy on held-out objects "
+                                  f"{success.mean():.3f}, {ratio_text(row['candidate_vs_random'])} random", highlight=False)
+                self.save_state(state)
+        finally:
+            if rows and self.served != rows[-1]["served"]:
+                self.promote(c, rows[-1]["served"])
 
 
 def _fig(x) -> str:
@@ -254,15 +287,18 @@ def print_table(result: dict) -> None:
                         "held-out objects (95% intervals "
                         f"resample objects); random sampler {_fig(result['random_success'])} "
                         f"[{_fig(result['random_ci'][0])}, {_fig(result['random_ci'][1])}]")
+    own = any("candidate_success" in row for row in result["rounds"])
     for col in ("round", "policy", "grasps", "val AUC", "source AUC", "promoted", "held-out success", "x random [95%]",
-                "s (collect/train/eval)"):
+                *(["its own model", "x random [95%]"] if own else []), "s (collect/train/eval)"):
         table.add_column(col, justify="right")
     for row in result["rounds"]:
         lo, hi = row["heldout_ci"]
         s = row["seconds"]
+        mine = [f"{_fig(row['candidate_success'])} [{_fig(row['candidate_ci'][0])}, {_fig(row['candidate_ci'][1])}]",
+                ratio_text(row["candidate_vs_random"])] if "candidate_success" in row else ["", ""] if own else []
         table.add_row(str(row["round"]), row["policy"], str(row["grasps_collected"]), _fig(row["grasp_auc"]),
                       _fig(row["source_auc"]), "yes" if row["promoted"] else "no",
-                      f"{_fig(row['heldout_success'])} [{_fig(lo)}, {_fig(hi)}]", ratio_text(row["vs_random"]),
+                      f"{_fig(row['heldout_success'])} [{_fig(lo)}, {_fig(hi)}]", ratio_text(row["vs_random"]), *mine,
                       f"{s['collect']:.0f}/{s['train_promote']:.0f}/{s['heldout']:.0f}")
     console.print(table)
 

@@ -184,6 +184,8 @@ def loop(
     seed: int = 0,
     workers: Annotated[int, typer.Option(min=1, help="Simulation processes")] = 1,
     small: Annotated[bool, typer.Option("--small", help="The tests' setting: about a minute, says nothing of learning")] = False,
+    candidates: Annotated[bool, typer.Option("--candidates", help="Also measure each round's own model on the held-out "
+                                             "objects, promoted or not (the served one is restored after)")] = False,
     port: int = 8000,
     grpc_port: Annotated[int, typer.Option("--grpc-port")] = 50051,
 ):
@@ -194,7 +196,8 @@ def loop(
 
     cfg = LoopConfig.small() if small else LoopConfig()
     for name, value in {"rounds": rounds, "grasps_per_round": grasps_per_round, "policy": policy, "explore": explore,
-                        "heldout_grasps": heldout_grasps, "seed": seed, "workers": workers}.items():
+                        "heldout_grasps": heldout_grasps, "seed": seed, "workers": workers,
+                        "candidates": candidates or None}.items():
         if value is not None:
             setattr(cfg, name, value)
     cfg.train = {**cfg.train, **{k: v for k, v in {"stage1_iters": stage1_iters, "stage2_cycles": stage2_cycles,

@@ -84,11 +84,22 @@ def test_the_small_setting_runs_end_to_end(tmp_path):
                         (second["model_id"],)).fetchone()[0]
     assert source == first["model_id"]  # and the provenance names it
 
-    # run again: both rounds are done, nothing is collected or trained again, the same figures
-    again = subprocess.run([sys.executable, "-m", "curiosity.cli", "loop", "--small", "--data-dir", str(tmp_path),
-                            "--port", str(free_port()), "--grpc-port", str(free_port())],
-                           capture_output=True, text=True, timeout=120)
+    # run again: both rounds are done, nothing is collected or trained again, the same figures; with
+    # --candidates each round's own model is measured too (a promoted one already was), and the
+    # served model is the same after
+    again = subprocess.run([sys.executable, "-m", "curiosity.cli", "loop", "--small", "--candidates", "--data-dir",
+                            str(tmp_path), "--port", str(free_port()), "--grpc-port", str(free_port())],
+                           capture_output=True, text=True, timeout=180)
     assert again.returncode == 0, again.stderr[-3000:]
     assert "2 round(s) done" in again.stderr
-    assert json.loads(again.stdout.strip().splitlines()[-1])["rounds"] == result["rounds"]
+    rounds = json.loads(again.stdout.strip().splitlines()[-1])["rounds"]
+    mine = ("candidate_success", "candidate_ci", "candidate_vs_random")
+    assert [{k: v for k, v in row.items() if k not in mine} for row in rounds] == result["rounds"]
+    for row in rounds:
+        lo, hi = row["candidate_ci"]
+        assert 0.0 <= lo <= row["candidate_success"] <= hi <= 1.0
+        if row["promoted"]:
+            assert row["candidate_success"] == row["heldout_success"]
     assert db.execute("SELECT count(*) FROM jobs WHERE kind = 'train'").fetchone()[0] == 2
+    served = db.execute("SELECT id FROM models WHERE promoted_at IS NOT NULL ORDER BY promoted_at DESC LIMIT 1").fetchone()[0]
+    assert served == rounds[-1]["served"]
