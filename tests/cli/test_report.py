@@ -170,6 +170,15 @@ def test_recall_bars_print_their_values_and_intervals():
             assert float(g.find("s:text", NS).get("y")) < to_y(hi)
 
 
+def test_a_bar_at_100_percent_keeps_its_label_inside_the_chart_and_clear_of_the_legend():
+    full = {"ours": method({"recall@1": 1.0, "recall@5": 1.0, "recall@10": 1.0, "recall@20": 1.0}, half=0.0)}
+    root = parse(report.recall_svg(full, "instance"))
+    legend_bottom = max(float(t.get("y")) for t in root.iterfind(".//s:g[@class='legend-entry']/s:text", NS))
+    for g in root.iterfind(".//s:g[@data-method='ours']", NS):
+        label = g.find("s:text", NS)
+        assert label.text == "100" and legend_bottom + 8 <= float(label.get("y")) < float(g.find("s:rect", NS).get("y"))
+
+
 def test_a_method_without_a_level_is_left_out_and_nothing_says_none():
     metrics = {"ours": METRICS["ours"], "random_init": {"n_runs": 3}}
     svg = report.recall_svg(metrics, "category")
