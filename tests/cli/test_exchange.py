@@ -101,8 +101,8 @@ def test_round_trip_gives_the_same_records_and_image_bytes(server, empty_server,
     into = ["--server", empty_server.url, "--key", ADMIN_KEY]
     loaded = summary_of(run(["import", first["hf"]["location"], "--format", "hf", *into], server_env(server)))
     assert sum(loaded["stored"].values()) == stored and loaded["bad"] == 0
-    again = summary_of(run(["import", first["webdataset"]["location"], "--format", "webdataset", *into],
-                           server_env(server)))
+    again = summary_of(run(["import", first["webdataset"]["location"], "--format", "webdataset", *into,
+                            "--grpc", empty_server.grpc_target], server_env(server)))  # over the gRPC stream
     assert again["stored"] == {} and sum(again["duplicate"].values()) == stored  # the same records, exactly once
 
     for fmt in ("hf", "webdataset"):
@@ -195,7 +195,9 @@ def test_bad_rows_are_named_and_the_rest_goes_in(server, empty_server, tmp_path)
 
 def test_memory_does_not_grow_with_the_dataset(server, tmp_path):
     """The export streams: a dataset five times larger takes little more memory, far less than
-    its extra bytes."""
+    its extra bytes (on the embedded default: the writers stream the same way to any place)."""
+    if server.env.get("CURIOSITY_BLOB_URL"):
+        pytest.skip("measured once, on the embedded default")
     with httpx.Client(base_url=server.url, timeout=60) as c:
         for robot, n in (("mem-small", 8), ("mem-large", 40)):
             for i in range(n):
