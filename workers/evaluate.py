@@ -332,6 +332,31 @@ def _auc(p: np.ndarray, y: np.ndarray) -> float:
     return float(roc_auc_score(y, p)) if 0 < y.sum() < len(y) else float("nan")
 
 
+def paired_auc_diff(p_a: np.ndarray, p_b: np.ndarray, y: np.ndarray, groups: np.ndarray | None,
+                    boot: int = BOOTSTRAP) -> dict:
+    """AUC(a) - AUC(b) on the same grasps, with its 95% interval from the same resamples of
+    objects (`groups`; grasps where those are unknown) for both, and the verdict."""
+    diffs = np.array([_auc(p_a[i], y[i]) - _auc(p_b[i], y[i]) for i in _grouped_draws(groups, len(y), boot)])
+    diffs = diffs[~np.isnan(diffs)]
+    a = (1 - CONFIDENCE) / 2
+    lo, hi = (float(np.quantile(diffs, a)), float(np.quantile(diffs, 1 - a))) if len(diffs) else (float("nan"),) * 2
+    return {"diff": _auc(p_a, y) - _auc(p_b, y), "low": lo, "high": hi, "verdict": verdict(lo, hi)}
+
+
+def against_source(model: CuriousNet, source: CuriousNet, tasks: TrainingData, boot: int = BOOTSTRAP) -> dict | None:
+    """A fine-tuned model's grasp head against the model it started from, on the same validation
+    grasps at their executed angles: the paired AUC difference (this one's minus the source's)
+    with its interval resampling objects. None without grasps of both outcomes."""
+    if tasks.grasp_patches is None or not len(tasks.grasp_patches):
+        return None
+    y, bins = np.asarray(tasks.grasp_success).astype(bool), np.asarray(tasks.grasp_bins)
+    if not 0 < y.sum() < len(y):
+        return None
+    mine, theirs = grasp_probabilities(model, tasks.grasp_patches, bins), grasp_probabilities(source, tasks.grasp_patches, bins)
+    return {**paired_auc_diff(mine, theirs, y, tasks.grasp_objects, boot), "n": int(len(y)),
+            "resampled": "objects" if tasks.grasp_objects is not None else "grasps"}
+
+
 AGREEMENT_PATCHES = 64  # grasps on which distilled_metrics compares the student's 18 angles with its teacher's
 
 
@@ -351,14 +376,9 @@ def distilled_metrics(model: CuriousNet, tasks: TrainingData, stats: dict, boot:
     pt, ps = grasp_probabilities(model, tasks.grasp_patches, bins), student[np.arange(len(y)), bins]
     few = slice(0, AGREEMENT_PATCHES)
     teacher, student = grasp_probabilities(model, tasks.grasp_patches[few]), student[few]
-    diffs = np.array([_auc(ps[i], y[i]) - _auc(pt[i], y[i])
-                      for i in _grouped_draws(tasks.grasp_objects, len(y), boot)])
-    diffs = diffs[~np.isnan(diffs)]
-    a = (1 - CONFIDENCE) / 2
-    lo, hi = (float(np.quantile(diffs, a)), float(np.quantile(diffs, 1 - a))) if len(diffs) else (float("nan"),) * 2
     off = np.abs(student.argmax(1) - teacher.argmax(1))
     return {"teacher": grasp_metrics(pt, y, prior), "student": grasp_metrics(ps, y, prior),
-            "auc_diff": {"diff": _auc(ps, y) - _auc(pt, y), "low": lo, "high": hi, "verdict": verdict(lo, hi)},
+            "auc_diff": paired_auc_diff(ps, pt, y, tasks.grasp_objects, boot),
             "map_mean_abs_diff": float(np.abs(student - teacher).mean()),
             "best_angle_same": float((off == 0).mean()),
             "best_angle_within_one_bin": float((np.minimum(off, student.shape[1] - off) <= 1).mean()),

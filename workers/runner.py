@@ -373,18 +373,19 @@ def fine_tune_start(source_checkpoint: bytes, cfg: TrainConfig, data) -> tuple[b
     return blob, {"weights_sha256": weights_sha256(source), "copied": len(taken), "fresh": sorted(set(own) - set(taken))}
 
 
-def _source_validation(run: JobRun, init_from: dict, validation) -> dict | None:
+def _source_validation(run: JobRun, init_from: dict, validation, model) -> tuple[dict, dict | None] | None:
     """The fine-tuned model's source on this job's validation records: the figures a promotion
-    compares the new model's with, on the same grasps."""
-    from curiosity.workers.evaluate import head_metrics
+    compares the new model's with, on the same grasps, and the paired AUC difference of the two
+    (workers/evaluate.against_source)."""
+    from curiosity.workers.evaluate import against_source, head_metrics
     from curiosity.workers.train import load_model
 
     if validation is None or not validation.counts()["grasp"]:
         return None
     with run.db.read() as session:
         source = registry.get_model(session, init_from["model_id"])
-    model, _, stats = load_model(run.blobs.get(source.checkpoint))
-    return head_metrics(model, validation, stats)
+    before, _, stats = load_model(run.blobs.get(source.checkpoint))
+    return head_metrics(before, validation, stats), against_source(model, before, validation)
 
 
 def _record_model(run: JobRun, cfg: TrainConfig, result, validation, dataset: tuple[str, int],
@@ -415,8 +416,8 @@ def _record_model(run: JobRun, cfg: TrainConfig, result, validation, dataset: tu
         run.skipped(skipped, "held-out records from evaluation")
         metrics.update(model_metrics(result.model, cfg, result.stats, ev, validation))
         metrics["transfer"] = transfer.job_metrics(result.model, cfg, get_settings().transfer_set)
-        if init_from is not None and (before := _source_validation(run, init_from, validation)) is not None:
-            metrics["init_from_model"]["validation_heads"] = before
+        if init_from is not None and (before := _source_validation(run, init_from, validation, result.model)) is not None:
+            metrics["init_from_model"]["validation_heads"], metrics["init_from_model"]["auc_diff"] = before
         run.lease.update(progress=0.95)
     files, verification = export_models(result.model, cfg, {"model_id": model_id, "job_id": run.job_id})
     artifacts = {name: run.put(blob) for name, blob in files.items()}

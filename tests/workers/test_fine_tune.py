@@ -32,3 +32,16 @@ def test_tensors_of_another_shape_stay_at_the_init(tiny_cfg, tiny_data):
     _, info = fine_tune_start(source.checkpoint, tiny_cfg.replace(**GRASP_HEADS["turned"]), tiny_data)
     assert info["fresh"] and all(name.startswith("heads.grasp") for name in info["fresh"])
     assert info["copied"] == len(source.model.state_dict()) - len(info["fresh"])
+
+
+def test_a_fine_tuned_head_is_compared_with_its_source_on_the_same_grasps(tiny_cfg, tiny_data):
+    """The paired AUC difference a promotion can read: a model against itself is 0, with an
+    interval of width 0; against another model, a difference and an interval of it."""
+    from curiosity.workers.evaluate import against_source
+
+    source, tuned = train(tiny_data, tiny_cfg), train(tiny_data, tiny_cfg.replace(seed=1))
+    same = against_source(source.model, source.model, tiny_data, boot=200)
+    assert (same["diff"], same["low"], same["high"], same["verdict"]) == (0.0, 0.0, 0.0, "inside the noise")
+    assert same["n"] == len(tiny_data.grasp_success) and same["resampled"] in ("objects", "grasps")
+    other = against_source(tuned.model, source.model, tiny_data, boot=200)
+    assert -1 <= other["low"] <= other["high"] <= 1 and -1 <= other["diff"] <= 1 and other["diff"] != 0
