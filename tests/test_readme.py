@@ -42,7 +42,7 @@ def test_the_tour_runs(tmp_path):
     script = as_script(tour_blocks(), free_port(), free_port())
     bin_dir = str(Path(sys.executable).parent)
     env = {k: v for k, v in os.environ.items() if not k.startswith("CURIOSITY_")}
-    env |= {"PATH": f"{bin_dir}:{env['PATH']}", "PYTHONPATH": str(ROOT)}
+    env |= {"PATH": f"{bin_dir}:{env['PATH']}"}  # what is installed, as a user has it (no checkout on the path)
     out = subprocess.run(["bash", "-c", script], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=1200)
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
     assert '"status":"created"' in out.stdout.replace(" ", "")
@@ -51,3 +51,5 @@ def test_the_tour_runs(tmp_path):
     assert "Problem" not in out.stdout and '"status":4' not in out.stdout.replace(" ", "")  # no error answered
     assert (tmp_path / "overlay.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert any((tmp_path / "samples").iterdir())
+    assert "# Model card:" in out.stdout
+    assert (tmp_path / "dataset" / "README.md").exists() and any((tmp_path / "dataset" / "grasp").glob("*.parquet"))
