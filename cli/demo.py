@@ -59,6 +59,8 @@ class Demo:
     key: str = field(default_factory=lambda: "demo-" + secrets.token_urlsafe(16))
     timings: list[tuple[str, float]] = field(default_factory=list)
     service: LocalService | None = None
+    transfer_objects: int | None = None  # objects of the transfer set rendered (None: all of them)
+    transfer_views: int = 16
 
     @property
     def url(self) -> str:
@@ -81,8 +83,27 @@ class Demo:
 
     # --- the steps ----------------------------------------------------------------------------------
 
-    def start_service(self) -> None:
-        self.service = LocalService(self.data_dir, port=self.port, grpc_port=self.grpc_port, admin_key=self.key,
+    def transfer_set(self) -> Path | None:
+        """The transfer set (household objects from outside the world, docs/transfer.md), rendered
+        into the data directory once, for the training job to measure the model on; None, and
+        why, where the `transfer` extra's object models are not installed."""
+        from curiosity.robot.sim.transfer import OBJECTS, AssetsMissing, build
+
+        path = self.data_dir / "transfer.npz"
+        if path.exists():
+            return path
+        names = list(OBJECTS)[: self.transfer_objects] if self.transfer_objects else None
+        try:
+            info = build(path, names, views=self.transfer_views, log=lambda line: None)
+        except (AssetsMissing, ImportError) as e:
+            console.print(f"no transfer figure: the transfer set cannot be rendered here ({e})", highlight=False)
+            return None
+        console.print(f"transfer set: {info['objects']} household objects x {info['views']} views ({info['seconds']:.0f} s)")
+        return path
+
+    def start_service(self, transfer: Path | None = None) -> None:
+        env = {"CURIOSITY_TRANSFER_SET": str(transfer)} if transfer else {}
+        self.service = LocalService(self.data_dir, env, port=self.port, grpc_port=self.grpc_port, admin_key=self.key,
                                     log_name="serve.log")
         try:
             self.service.start(timeout=90, ready="/readyz")
@@ -204,11 +225,15 @@ def run_demo(data_dir: Path, *, keep_serving: bool = False, port: int = 8000, gr
     demo = Demo(Path(data_dir).resolve(), port=port, grpc_port=grpc_port, train=train or {})
     for name in ("grasps", "pushes", "pokes", "views", "eval_objects"):
         setattr(demo, name, max(2, int(getattr(demo, name) * scale)))
+    if scale < 1:  # a small demo renders a few objects from a few viewpoints
+        demo.transfer_objects, demo.transfer_views = 6, 4
     started = time.perf_counter()
     ok = False
     try:
+        with demo.step("render the transfer set"):
+            transfer = demo.transfer_set()
         with demo.step("start the service"):
-            demo.start_service()
+            demo.start_service(transfer)
         with demo.step("robot: collect and send"):
             stats = demo.collect()
             console.print(f"stored: {stats['counts']}")
@@ -224,7 +249,8 @@ def run_demo(data_dir: Path, *, keep_serving: bool = False, port: int = 8000, gr
             events = c.get(f"/jobs/{job['id']}/events", timeout=60).text
         with demo.step("report"):
             report = write_report(demo.data_dir / "report.html", stats, job, model, result, events, demo.timings,
-                                  verdicts=[*verdict_lines(model["metrics"]), verdict_line(result["acted"])],
+                                  verdicts=[*verdict_lines(model["metrics"]), *transfer_lines(model["metrics"]),
+                                            verdict_line(result["acted"])],
                                   grasp=grasp_line(model["metrics"]))
         print_results(model, result, demo.timings, time.perf_counter() - started, report)
         ok = True
@@ -259,6 +285,28 @@ def verdict_lines(metrics: dict) -> list[str]:
                 continue
             word = {"beats": "BEATS", "loses": "LOSES TO", "inside the noise": "is NOT distinguishable from"}[d["verdict"]]
             lines.append(f"ours {word} {label} on {level} {metric}: {figure_text(d)} (paired, 95%)")
+    return lines
+
+
+TRANSFER_PROTOCOLS = {"as_rendered": "as rendered", "far_viewpoints": "from viewpoints far apart",
+                      "colour_shift_varied": "under a colour shift, varied floors",
+                      "colour_shift_plain": "under a colour shift, a plain floor"}
+
+
+def transfer_lines(metrics: dict) -> list[str]:
+    """Ours against the random-init root on the transfer set (objects from outside the world), one
+    line a protocol, a loss or a draw said as plainly as a win; or why there is no such figure."""
+    t = metrics.get("transfer") or {}
+    if not t.get("available"):
+        return [f"no transfer figure: {t.get('reason') or 'the model was not measured on a transfer set'}"]
+    lines = []
+    for protocol, words in TRANSFER_PROTOCOLS.items():
+        d = ((t.get("comparisons") or {}).get("random_init") or {}).get(protocol, {}).get("recall@1")
+        if d is None:
+            continue
+        word = {"beats": "BEATS", "loses": "LOSES TO", "inside the noise": "is NOT distinguishable from"}[d["verdict"]]
+        lines.append(f"ours {word} random-init root on {t['objects']} household objects from outside the world, "
+                     f"{words}: instance R@1 {figure_text(d)} (paired over objects, 95%)")
     return lines
 
 
@@ -339,4 +387,6 @@ def print_results(model: dict, result: dict, timings, total: float, report: Path
     for name, seconds in timings:
         times.add_row(name, f"{seconds:.1f}")
     console.print(times)
+    for line in transfer_lines(model.get("metrics") or {}):
+        console.print(line, soft_wrap=True, highlight=False)
     console.print(f"report: {report}")

@@ -58,6 +58,10 @@ def test_demo_runs_end_to_end(first):
         assert any(w + " " + baseline in out.stderr for w in ("BEATS", "LOSES TO", "NOT distinguishable from")), baseline
     # it ends by acting on its own map: each held-out object grasped once at the map's best, once at random
     assert "grasping 12 held-out objects once each" in out.stderr
+    # the model measured on objects from outside the world (a few of the transfer set's), in words
+    transfer = re.findall(r"ours (?:BEATS|LOSES TO|is NOT distinguishable from) random-init root on 6 household objects "
+                          r"from outside the world, [a-z ,]+: instance R@1 ", out.stderr)
+    assert len(transfer) == 4 and all(line in report for line in transfer), out.stderr[-3000:]
     verdict = re.search(r"the map's best grasp (BEATS|LOSES TO|is NOT distinguishable from) a random grasp on 12 "
                         r"held-out objects: success ([\d.]+) \[", out.stderr)
     assert verdict, out.stderr[-3000:]
