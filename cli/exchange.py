@@ -20,7 +20,7 @@ from rich.table import Table
 
 from curiosity.service.config import Settings
 from curiosity.service.exchange import hf, wds
-from curiosity.service.exchange.export import CARD, check_format, export, total
+from curiosity.service.exchange.export import check_format, export, total
 from curiosity.service.exchange.places import Source, place_for
 from curiosity.service.exchange.records import Selection
 from curiosity.service.storage.blobs import make_blob_store
@@ -133,5 +133,3 @@ def _import_file(client, rows, name: str, summary: ImportSummary) -> None:
 def last_line(summary: dict) -> str:
     return json.dumps(summary, default=str)
 
-
-__all__ = ["CARD", "parse_since", "run_export", "run_import", "last_line"]
