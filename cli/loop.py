@@ -20,7 +20,9 @@ with each policy from the same first model.
 
 With `candidates`, each round's own model is measured on the held-out objects too, promoted or
 not (`candidate_success`, `candidate_ci`, `candidate_vs_random`): the learning curve of training
-on more grasps, apart from the promotion rule; the served model is restored after.
+on more grasps, apart from the promotion rule; the served model is restored after. Every
+measurement keeps its per-object successes (`heldout_per_object`, `candidate_per_object`, in the
+held-out objects' order), so two loops' rounds compare object by object (the episodes are the same).
 
 Prints a table per round (the decision and its figures) and, as its last line, one JSON object:
 {"rounds": [{"round", "policy", "grasps_collected", "heldout_success", "heldout_ci", "grasp_auc",
@@ -227,7 +229,7 @@ class Loop:
                 lo, hi = bootstrap_ci(success)
                 rows.append({"round": r, "policy": policy, "grasps_collected": n,
                              "grasps_total": n + (rows[-1]["grasps_total"] if rows else 0),
-                             "heldout_success": float(success.mean()),
+                             "heldout_success": float(success.mean()), "heldout_per_object": success.tolist(),
                              "heldout_ci": [lo, hi], "vs_random": compare(success, random), "grasp_auc": auc,
                              "source_auc": source_auc, "model_id": model["id"],
                              "init_from_model": (metrics.get("init_from_model") or {}).get("model_id"),
@@ -255,18 +257,17 @@ class Loop:
         rows, random = state["rounds"][:self.cfg.rounds], np.array(state["random"])
         try:
             for row in rows:
-                if "candidate_success" in row:
+                if "candidate_per_object" in row:
                     continue
-                if row["promoted"]:
-                    row.update(candidate_success=row["heldout_success"], candidate_ci=row["heldout_ci"],
-                               candidate_vs_random=row["vs_random"])
-                else:
+                if row["promoted"] and "heldout_per_object" in row:
+                    success = np.array(row["heldout_per_object"])
+                else:  # not served when the round was measured (or measured before the arrays were kept)
                     self.promote(c, row["model_id"])
                     success = heldout_success("greedy", self.cfg.heldout_grasps, self.cfg.workers, self.url, self.key)
-                    row.update(candidate_success=float(success.mean()), candidate_ci=list(bootstrap_ci(success)),
-                               candidate_vs_random=compare(success, random))
-                    console.print(f"round {row['round']}'s own model (not promoted) greedy on held-out objects "
-                                  f"{success.mean():.3f}, {ratio_text(row['candidate_vs_random'])} random", highlight=False)
+                    console.print(f"round {row['round']}'s own model greedy on held-out objects {success.mean():.3f}, "
+                                  f"{ratio_text(compare(success, random))} random", highlight=False)
+                row.update(candidate_success=float(success.mean()), candidate_ci=list(bootstrap_ci(success)),
+                           candidate_vs_random=compare(success, random), candidate_per_object=success.tolist())
                 self.save_state(state)
         finally:
             if rows and self.served != rows[-1]["served"]:

@@ -93,11 +93,12 @@ def test_the_small_setting_runs_end_to_end(tmp_path):
     assert again.returncode == 0, again.stderr[-3000:]
     assert "2 round(s) done" in again.stderr
     rounds = json.loads(again.stdout.strip().splitlines()[-1])["rounds"]
-    mine = ("candidate_success", "candidate_ci", "candidate_vs_random")
+    mine = ("candidate_success", "candidate_ci", "candidate_vs_random", "candidate_per_object")
     assert [{k: v for k, v in row.items() if k not in mine} for row in rounds] == result["rounds"]
     for row in rounds:
         lo, hi = row["candidate_ci"]
         assert 0.0 <= lo <= row["candidate_success"] <= hi <= 1.0
+        assert len(row["candidate_per_object"]) == len(row["heldout_per_object"]) == result["heldout_objects"]
         if row["promoted"]:
             assert row["candidate_success"] == row["heldout_success"]
     assert db.execute("SELECT count(*) FROM jobs WHERE kind = 'train'").fetchone()[0] == 2
