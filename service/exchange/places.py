@@ -6,6 +6,7 @@ A file is written whole in a staging folder on local disk and then published: mo
 folder, uploaded, or stored as a blob under its sha256. A reader never sees half a file, and memory
 holds at most what a writer buffers (the staging folder takes the bytes)."""
 
+import hashlib
 import os
 import shutil
 import tempfile
@@ -36,8 +37,8 @@ class Place:
 
     location: str
 
-    def __init__(self):
-        self.stage = Path(tempfile.mkdtemp(prefix="curiosity-export-"))
+    def __init__(self, stage_in: Path | None = None):
+        self.stage = Path(tempfile.mkdtemp(prefix=".partial-" if stage_in else "curiosity-export-", dir=stage_in))
         self.files: list[dict] = []  # {"name", "size", "sha256"} in publishing order
 
     def publish(self, name: str) -> None:
@@ -57,8 +58,7 @@ class FolderPlace(Place):
         self.folder = Path(folder)
         self.folder.mkdir(parents=True, exist_ok=True)
         self.location = str(self.folder.resolve())
-        super().__init__()
-        self.stage = Path(tempfile.mkdtemp(prefix=".partial-", dir=self.folder))  # the same disk: a rename
+        super().__init__(stage_in=self.folder)  # the same disk: handing a file over is a rename
 
     def _hand_over(self, name: str, path: Path) -> None:
         target = self.folder / name
@@ -98,8 +98,6 @@ def place_for(out: str, settings: Settings) -> Place:
 
 
 def _file_sha256(path: Path) -> str:
-    import hashlib
-
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for chunk in iter(lambda: f.read(1 << 20), b""):
