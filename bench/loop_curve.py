@@ -69,9 +69,11 @@ def main() -> None:
     for policy, curve in figures["loops"].items():
         if policy == "random":
             continue
-        reached = next((p["grasps"] for p in curve if p["own"] >= final["own"]), None)
-        figures["loops"][policy] = {"curve": curve, "grasps_to_random_final": reached,
-                                    "share_of_random_grasps": None if reached is None else reached / final["grasps"]}
+        reached = next((p for p in curve if p["own"] >= final["own"]), None)
+        figures["loops"][policy] = {"curve": curve, "grasps_to_random_final": reached and reached["grasps"],
+                                    "share_of_random_grasps": reached and reached["grasps"] / final["grasps"],
+                                    # round 0 is random grasps in every loop: reaching it there says nothing of the policy
+                                    "reached_in_round_0": bool(reached and reached["round"] == 0)}
     figures["loops"]["random"] = {"curve": figures["loops"]["random"]}
     print(fmt_table(["policy", "round", "grasps so far", "promoted", "served", "own model [95%]", "own x sampler [95%]",
                      "own - random loop's, paired [95%]"], rows))
@@ -82,7 +84,9 @@ def main() -> None:
             share = f["share_of_random_grasps"]
             print(f"{policy}: its own model reaches the random loop's final {final['own']:.3f} at "
                   + ("no round" if share is None else f"{f['grasps_to_random_final']} grasps ({share:.0%} of random's "
-                                                         f"{final['grasps']})"))
+                                                         f"{final['grasps']})")
+                  + (": in round 0, random grasps in every loop, so this says nothing of the policy"
+                     if f["reached_in_round_0"] else ""))
     emit({"bench": "loop_curve", **figures})
 
 
