@@ -60,7 +60,9 @@ class Demo:
     timings: list[tuple[str, float]] = field(default_factory=list)
     service: LocalService | None = None
     transfer_objects: int | None = None  # objects of the transfer set rendered (None: all of them)
-    transfer_views: int = 16
+    # views an object: 8 keep the demo within its 10 minutes (16, the set's own, add ~2.5 minutes of
+    # rendering and measuring); the objects are the intervals' unit, and all 52 are kept
+    transfer_views: int = 8
 
     @property
     def url(self) -> str:
