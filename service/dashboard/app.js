@@ -548,7 +548,13 @@ const modelsPage = {
 
   async renderCard(id) {
     // GET /models/{id}/card needs the key, so the card is fetched and offered as an object URL
-    const text = await api(`/models/${id}/card`, { raw: true }).then(r => r.text());
+    let text;
+    try {
+      text = await api(`/models/${id}/card`, { raw: true }).then(r => r.text());
+    } catch (e) {
+      $("#model-card").textContent = `No card: ${e.message}`;
+      return;
+    }
     $("#model-card").textContent = text;
     const link = $("#model-card-download");
     if (link.href.startsWith("blob:")) URL.revokeObjectURL(link.href);
