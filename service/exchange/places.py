@@ -10,6 +10,7 @@ import hashlib
 import os
 import shutil
 import tempfile
+from abc import ABC, abstractmethod
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -32,7 +33,7 @@ def split_s3(url: str) -> tuple[str, str]:
     return bucket, prefix.strip("/")
 
 
-class Place:
+class Place(ABC):
     """A destination: `stage` is a local folder to write files in, `publish(name)` hands one over."""
 
     location: str
@@ -46,8 +47,9 @@ class Place:
         self.files.append({"name": name, "size": path.stat().st_size, "sha256": _file_sha256(path)})
         self._hand_over(name, path)
 
+    @abstractmethod
     def _hand_over(self, name: str, path: Path) -> None:
-        raise NotImplementedError
+        """Move, upload or store the finished file at `path` as `name`."""
 
     def close(self) -> None:
         shutil.rmtree(self.stage, ignore_errors=True)

@@ -2,6 +2,7 @@
 `<kind>/<split>-<n>.<suffix>`, that ends once it passes the shard size; each file handed to the
 place as it ends, so a writer holds one open file per split of the kind being written."""
 
+from abc import ABC, abstractmethod
 from pathlib import Path
 from typing import Protocol
 
@@ -20,7 +21,7 @@ class File(Protocol):
     def close(self) -> None: ...
 
 
-class ShardedWriter:
+class ShardedWriter(ABC):
     format: str
     suffix: str
     digits: int
@@ -30,8 +31,9 @@ class ShardedWriter:
         self.open: dict[tuple[str, str], File] = {}
         self.numbers: dict[tuple[str, str], int] = {}
 
+    @abstractmethod
     def new_file(self, stage: Path, name: str, kind: str) -> File:
-        raise NotImplementedError
+        """An open file of the layout at stage/name, for records of `kind`."""
 
     def add(self, item: Item) -> None:
         key = (item.kind, item.split)

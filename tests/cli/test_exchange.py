@@ -112,9 +112,11 @@ def test_round_trip_gives_the_same_records_and_image_bytes(server, empty_server,
         assert data_files(second) == data_files(first[fmt])  # byte for byte
 
 
+EMBEDDED_ONLY = pytest.mark.parametrize("backend_env", ["sqlite-local"], indirect=True)
+
+
+@EMBEDDED_ONLY  # the loaders read a folder: the embedded default's export
 def test_an_export_loads_with_datasets_and_webdataset(server, stored, tmp_path, blob_store):
-    if server.env.get("CURIOSITY_BLOB_URL"):
-        pytest.skip("the loaders read a folder: the embedded default's export")
     datasets = pytest.importorskip("datasets")
     webdataset = pytest.importorskip("webdataset")
     hf_dir, wds_dir = tmp_path / "hf", tmp_path / "wds"
@@ -193,11 +195,10 @@ def test_bad_rows_are_named_and_the_rest_goes_in(server, empty_server, tmp_path)
     assert "theta_deg" in done.stderr and "row 1" in done.stderr
 
 
+@EMBEDDED_ONLY  # the writers stream the same way to any place
 def test_memory_does_not_grow_with_the_dataset(server, tmp_path):
     """The export streams: a dataset five times larger takes little more memory, far less than
-    its extra bytes (on the embedded default: the writers stream the same way to any place)."""
-    if server.env.get("CURIOSITY_BLOB_URL"):
-        pytest.skip("measured once, on the embedded default")
+    its extra bytes."""
     with httpx.Client(base_url=server.url, timeout=60) as c:
         for robot, n in (("mem-small", 8), ("mem-large", 40)):
             for i in range(n):
