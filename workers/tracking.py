@@ -36,9 +36,7 @@ def figures(metrics: dict, path: list[str] | None = None) -> dict[str, float]:
         here = [*(path or []), str(key)]
         if key in SKIP:
             continue
-        if isinstance(value, bool):
-            out[metric_name(here)] = float(value)
-        elif isinstance(value, (int, float)):
+        if isinstance(value, (int, float)):  # a bool too, as 0 or 1
             out[metric_name(here)] = float(value)
         elif isinstance(value, dict):
             out |= figures(value, here)
