@@ -17,7 +17,7 @@ from pathlib import Path
 
 from sqlalchemy import select
 
-from curiosity.service.serving.card import model_card
+from curiosity.service.models.card import model_card
 from curiosity.service.storage.tables import Job, JobEvent, TrainedModel
 
 SKIP = ("per_object", "provenance", "skipped_tasks", "verdicts")  # lists per object, or not figures
@@ -60,8 +60,10 @@ def loss_series(events: list[dict]) -> list[tuple[str, float, int]]:
     return out
 
 
-def log_training(tracking_uri: str, experiment: str, db, blobs, job_id: str, model_id: str) -> str:
-    """The MLflow run of this job's model (made now, or found from an earlier call): its id."""
+def log_training(tracking_uri: str, experiment: str, db, blobs, job_id: str, model_id: str,
+                 artifact_location: str | None = None) -> str:
+    """The MLflow run of this job's model (made now, or found from an earlier call): its id. An
+    experiment made here keeps its artifacts at `artifact_location` (None: the store's default)."""
     import time
 
     from mlflow.entities import Metric, Param
@@ -69,7 +71,7 @@ def log_training(tracking_uri: str, experiment: str, db, blobs, job_id: str, mod
 
     client = MlflowClient(tracking_uri=tracking_uri)
     exp = client.get_experiment_by_name(experiment)
-    exp_id = exp.experiment_id if exp is not None else client.create_experiment(experiment)
+    exp_id = exp.experiment_id if exp is not None else client.create_experiment(experiment, artifact_location)
     found = client.search_runs([exp_id], filter_string=f"tags.`curiosity.model_id` = '{model_id}'", max_results=1)
     if found:
         return found[0].info.run_id
