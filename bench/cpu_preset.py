@@ -13,7 +13,8 @@ import time
 import numpy as np
 
 from curiosity.service.jobs.presets import make_config
-from curiosity.workers import evaluate, synthetic
+from curiosity.workers import evaluate
+from curiosity.workers.data import synthetic
 from curiosity.workers.train import train
 
 

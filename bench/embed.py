@@ -120,7 +120,7 @@ def main() -> None:
         sess = engine.embed_session  # the service's own session options (threads = settings.onnx_threads)
         name = sess.get_inputs()[0].name
         model, cfg, _ = load_model(sm.files["checkpoint.pt"])
-        inputs = np.stack([engine.prepare(decode(p)) for p in pngs])
+        inputs = np.stack([engine.network_input(decode(p)) for p in pngs])
         B = a.batch
         batches = [inputs[i : i + B] for i in range(0, len(inputs) - B + 1, B)] or [inputs[:B]]
         with torch.inference_mode():
@@ -135,15 +135,15 @@ def main() -> None:
 
         def bare_e2e_single():
             p = pngs[nxt() % len(pngs)]
-            sess.run(None, {name: engine.prepare(decode(p))[None]})
+            sess.run(None, {name: engine.network_input(decode(p))[None]})
 
         def bare_e2e_batched():
             k = nxt()
             chunk = [pngs[(k * B + j) % len(pngs)] for j in range(B)]
-            sess.run(None, {name: np.stack([engine.prepare(decode(p)) for p in chunk])})
+            sess.run(None, {name: np.stack([engine.network_input(decode(p)) for p in chunk])})
 
         def decode_only():
-            engine.prepare(decode(pngs[nxt() % len(pngs)]))
+            engine.network_input(decode(pngs[nxt() % len(pngs)]))
 
         def ort_single():
             i = nxt() % len(inputs)

@@ -81,7 +81,7 @@ def angle_set(split: str, n: int, seed: int, workers: int, cache: Path | None) -
     if path is not None and path.exists():
         return pickle.loads(path.read_bytes())
     from curiosity.robot.sim.objects import eval_objects, train_objects
-    from curiosity.workers.dataset import is_validation
+    from curiosity.workers.data.store import is_validation
 
     pool_ids = [o for o in train_objects() if is_validation(o)] if split == "validation" else list(eval_objects())
     objects = pool_ids[:n]
@@ -140,7 +140,7 @@ def ratio_interval(best: np.ndarray, random: np.ndarray, n: int = 2000) -> tuple
 def main() -> None:
     from sklearn.metrics import roc_auc_score
 
-    from curiosity.workers.dataset import training_data
+    from curiosity.workers.data.store import training_data
     from curiosity.workers.train import load_model, train
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)

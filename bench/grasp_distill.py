@@ -100,7 +100,7 @@ def latency(model, cfg, a, settings: Settings) -> dict:
 def main() -> None:
     from bench.grasp_angles import angle_set
     from bench.representation import collect, grasp_sets
-    from curiosity.workers.dataset import training_data
+    from curiosity.workers.data.store import training_data
     from curiosity.workers.evaluate import grasp_probabilities
     from curiosity.workers.train import train
 

@@ -7,7 +7,7 @@ model's (what the robot gets, after the promotion rule) and the round's own mode
 curve of training on more grasps). Every loop measures the same held-out episodes, so each policy
 is compared with the random sampler (the baseline of the same run) and with the `random` loop's
 same round, paired object by object. Last, for each map policy, the fewest grasps at which its own
-model reaches the random loop's final-round success (the issue's "<= 60% of random's grasps").
+model reaches the random loop's final-round success (the target: at most 60% of random's grasps).
 
     python bench/loop_curve.py random=DIR curious=DIR [greedy=DIR]
 
@@ -26,11 +26,15 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.common import emit, fmt_table  # noqa: E402
-from curiosity.cli.grasping import bootstrap_ci, compare  # noqa: E402
+from curiosity.robot.sim.trials import bootstrap_ci, compare  # noqa: E402
 
 
 def load(path: Path) -> dict:
-    state = json.loads((path / "loop.json").read_text())
+    """The finished loop of a data directory: its rounds and the random sampler's per-object figures."""
+    result = json.loads((path / "loop.json").read_text()).get("result")
+    if result is None:
+        raise SystemExit(f"{path}: its loop has not finished (run `curiosity loop` there again)")
+    state = {"rounds": result["rounds"], "random": result["random_per_object"]}
     missing = [r["round"] for r in state["rounds"] if "candidate_per_object" not in r]
     if missing:
         raise SystemExit(f"{path}: rounds {missing} have no per-object figures: run the loop again with --candidates")

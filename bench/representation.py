@@ -4,7 +4,7 @@ held-out objects, with intervals, the way the product does (workers/evaluate.py)
     python bench/representation.py --variants all,identity,random --seeds 0,1,2 [--cache DIR] [--transfer SET]
 
 Data: the simulated robot (curiosity.robot.sim) builds records in this process's pool; they become arrays
-through the job's own code (curiosity.workers.dataset.training_data / eval_data), so the figures are those a
+through the job's own code (curiosity.workers.data.store.training_data / eval_data), so the figures are those a
 training job would produce from the same records. Collected records are cached (--cache) so that
 variants and seeds share one data set.
 
@@ -180,7 +180,7 @@ def grasp_sets(n: int, seed: int, workers: int, cache: Path | None) -> dict[str,
     import multiprocessing as mp
 
     from curiosity.robot.sim.objects import eval_objects, train_objects
-    from curiosity.workers.dataset import is_validation
+    from curiosity.workers.data.store import is_validation
 
     path = cache / f"graspset-{seed}-{n}.pkl" if cache is not None else None
     if path is not None and path.exists():
@@ -256,7 +256,7 @@ def main() -> None:
                     help="a transfer set (curiosity transfer build): every variant and baseline also measured on it")
     a = ap.parse_args()
 
-    from curiosity.workers.dataset import eval_data, training_data
+    from curiosity.workers.data.store import eval_data, training_data
     from curiosity.workers.evaluate import (
         average_methods,
         compare,
@@ -319,7 +319,7 @@ def main() -> None:
             prior = grasp_prior(res.stats)
             if a.grasp_trials and "grasp" in cfg.tasks:
                 from curiosity.robot.sim.objects import eval_objects, train_objects
-                from curiosity.workers.dataset import is_validation
+                from curiosity.workers.data.store import is_validation
 
                 val_objects = [o for o in train_objects() if is_validation(o)][: a.grasp_trials]
                 r["heads"].update({f"val_trial_{k}": v for k, v in grasp_trial(res.model, cfg, val_objects, seed, prior).items()})

@@ -12,7 +12,7 @@ median step counts. Last line: one JSON object.
 
 With --workers N (N >= 2), data-parallel scaling instead: stage 2 (all four tasks) on 1 rank and
 on N ranks (processes, gloo on loopback, `--threads` each, `--batch` per rank), each from three
-sources: arrays in memory, the streaming loader (workers/dataset.py: StreamingData, what a job
+sources: arrays in memory, the streaming loader (workers/data/store.py: StreamingData, what a job
 trains on) reading a local blob directory, and the same reading S3 (moto_server on loopback).
 Per run: the median step, scaling efficiency (N-rank images/s over N times the 1-rank images/s
 of the same source, measured in the same run), seconds in all_reduce per step (`comm_s`: it
@@ -40,8 +40,8 @@ import numpy as np
 import torch
 
 from curiosity.service.jobs.presets import make_config
-from curiosity.workers import synthetic
-from curiosity.workers.data import poke_target, standardise, target_stats, to_tensor
+from curiosity.workers.data import synthetic
+from curiosity.workers.data.arrays import poke_target, standardise, target_stats, to_tensor
 from curiosity.workers.network import build_model
 from curiosity.workers.train import HEADED, rmsprop, stage1_params, task_loss, train
 
@@ -168,7 +168,7 @@ def _rank(rank: int, world: int, port: int, cfg_dict: dict, source, loader_worke
     import torch.distributed as dist
 
     from curiosity.service.jobs.presets import TrainConfig
-    from curiosity.workers.dataset import StreamingData
+    from curiosity.workers.data.store import StreamingData
 
     torch.set_num_threads(threads)
     cfg = TrainConfig.from_dict(cfg_dict)

@@ -22,13 +22,13 @@ from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from curiosity.cli.grasping import compare, heldout_success, verdict_line
 from curiosity.cli.local import LocalService
 from curiosity.cli.polling import wait_job
 from curiosity.cli.report import FIGURES, METHODS, MISSING, NAMES, head_figure, provenance_lines, sig, with_interval, write_report
 from curiosity.cli.watch import phase_text
+from curiosity.robot.sim.trials import compare, heldout_success, verdict_line
 from curiosity.service.jobs.lifecycle import SUCCEEDED
-from curiosity.service.serving.verdicts import NOT_COMPUTED, figure_text, marked, said
+from curiosity.service.models.verdicts import NOT_COMPUTED, figure_text, marked, said
 
 # a log file is as wide as a wide terminal: tables and verdicts are not cut at 80 columns
 console = Console(stderr=True, width=None if sys.stderr.isatty() else 200)

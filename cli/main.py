@@ -167,13 +167,13 @@ def demo(
 def loop(
     data_dir: Annotated[Path, typer.Option("--data-dir", help="Where the loop keeps everything")] = Path("./curiosity-loop"),
     rounds: Annotated[Optional[int], typer.Option(min=1, show_default="4 (--small: 2)")] = None,
-    grasps_per_round: Annotated[Optional[int], typer.Option("--grasps-per-round", min=1,
+    grasps_per_round: Annotated[Optional[int], typer.Option("--grasps-per-round", min=4,
                                                             show_default="300 (--small: 12)")] = None,
     policy: Annotated[Optional[str], typer.Option(help="Rounds after the first: greedy, curious (random: a control)",
                                                   show_default="curious (--small: greedy)")] = None,
     explore: Annotated[Optional[float], typer.Option(min=0.0, max=1.0, show_default="the policy's",
                                                      help="The policy's exploration share")] = None,
-    heldout_grasps: Annotated[Optional[int], typer.Option("--heldout-grasps", min=2, max=5000,
+    heldout_grasps: Annotated[Optional[int], typer.Option("--heldout-grasps", min=4, max=5000,
                                                           help="Grasp episodes on the 250 held-out objects, round robin",
                                                           show_default="300 (--small: 8)")] = None,
     stage1_iters: Annotated[Optional[int], typer.Option(show_default="250 (--small: 8)")] = None,
@@ -182,28 +182,30 @@ def loop(
     grasp_angles: Annotated[Optional[str], typer.Option(help="bins or turned",
                                                         show_default="the preset's (--small: bins)")] = None,
     seed: int = 0,
-    workers: Annotated[int, typer.Option(min=1, help="Simulation processes")] = 1,
     small: Annotated[bool, typer.Option("--small", help="The tests' setting: about a minute, says nothing of learning")] = False,
     candidates: Annotated[bool, typer.Option("--candidates", help="Also measure each round's own model on the held-out "
-                                             "objects, promoted or not (the served one is restored after)")] = False,
+                                             "objects, promoted or not")] = False,
     port: int = 8000,
     grpc_port: Annotated[int, typer.Option("--grpc-port")] = 50051,
 ):
-    """Rounds of collect (round 0 random, then the served model's policy via /graspmap), fine-tune
-    on everything so far (init_from_model), evaluate, promote only if validation grasp AUC did not
-    fall; held-out grasp success per round. A table, then one JSON line."""
-    from curiosity.cli.loop import LoopConfig, run_loop
+    """Rounds of collect (round 0 random, then the served model's policy via its grasp map),
+    fine-tune on everything so far (init_from_model), evaluate, promote only if validation grasp
+    AUC did not fall; held-out grasp success per round. A loop job (POST /jobs/loop) on a service
+    of its own in --data-dir. A table, then one JSON line."""
+    from curiosity.cli.loop import SMALL, run_loop
 
-    cfg = LoopConfig.small() if small else LoopConfig()
+    body = json.loads(json.dumps(SMALL)) if small else {}
     for name, value in {"rounds": rounds, "grasps_per_round": grasps_per_round, "policy": policy, "explore": explore,
-                        "heldout_grasps": heldout_grasps, "seed": seed, "workers": workers,
-                        "candidates": candidates or None}.items():
+                        "heldout_grasps": heldout_grasps, "seed": seed, "candidates": candidates or None}.items():
         if value is not None:
-            setattr(cfg, name, value)
-    cfg.train = {**cfg.train, **{k: v for k, v in {"stage1_iters": stage1_iters, "stage2_cycles": stage2_cycles,
-                                                   "batch_size": batch_size, "grasp_angles": grasp_angles}.items()
-                                 if v is not None}}
-    raise typer.Exit(run_loop(data_dir, cfg, port=port, grpc_port=grpc_port))
+            body[name] = value
+    train = {k: v for k, v in {"stage1_iters": stage1_iters, "stage2_cycles": stage2_cycles, "batch_size": batch_size,
+                               "grasp_angles": grasp_angles}.items() if v is not None}
+    if train:
+        from curiosity.service.jobs.loops import DEFAULT_TRAIN
+
+        body["train"] = {**body.get("train", DEFAULT_TRAIN), **train}
+    raise typer.Exit(run_loop(data_dir, body, port=port, grpc_port=grpc_port))
 
 
 @app.command()

@@ -12,6 +12,8 @@ import json
 import math
 from pathlib import Path
 
+from curiosity.cli.polling import sse_events
+
 MISSING = "—"
 METHODS = (("ours", "ours (trained)"), ("random_init", "random-init root"), ("colour_histogram", "colour histogram"),
            ("thumbnail", "8x8 thumbnail"))
@@ -241,11 +243,9 @@ def loss_series(events: str) -> tuple[dict[str, list[tuple[float, float]]], floa
     """A job's server-sent events -> ({task: [(progress, loss), ...]}, where stage 2 began)."""
     series: dict[str, list[tuple[float, float]]] = {}
     stage2 = None
-    for block in events.replace("\r\n", "\n").split("\n\n"):  # SSE lines may end in CRLF
-        lines = dict(line.split(": ", 1) for line in block.splitlines() if ": " in line)
-        if lines.get("event") != "progress":
+    for _, type_, point in sse_events(events.splitlines()):  # splitlines: SSE lines may end in CRLF
+        if type_ != "progress":
             continue
-        point = json.loads(lines["data"])
         if point.get("stage") == 2 and stage2 is None:
             stage2 = point["progress"]
         for task, value in point["losses"].items():

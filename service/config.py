@@ -112,6 +112,15 @@ class Settings(BaseSettings):
     mlflow_tracking_uri: str | None = Field(
         None, description="Log every training job to this MLflow tracking store (the `tracking` extra); off when unset")
     mlflow_experiment: str = Field("curiosity", description="The MLflow experiment training jobs are logged under")
+    mlflow_artifact_uri: str | None = Field(
+        None, description="Where an experiment the workers create keeps its runs' artifacts; default: an http(s) "
+        "tracking server's own store, else mlruns under data_dir (never the worker's working directory)")
+
+    def resolved_mlflow_artifact_uri(self) -> str | None:
+        uri = self.mlflow_tracking_uri or ""
+        if self.mlflow_artifact_uri or uri.startswith(("http://", "https://")):
+            return self.mlflow_artifact_uri
+        return (self.data_dir / "mlruns").resolve().as_uri()
 
     def resolved_database_url(self) -> str:
         return self.database_url or f"sqlite:///{(self.data_dir / 'curiosity.db').resolve()}"

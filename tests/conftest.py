@@ -142,6 +142,14 @@ PROCESS_MARKS = ("Server(", "subprocess", "LocalService", "start_s3_server", "br
                  "multiprocessing", "Popen", "run_robot", "topology")
 
 
+# the modules that take longest (minutes each, `make test`'s slowest-tests list), run first: xdist
+# hands modules out in this order, so the long ones overlap the rest instead of running alone at the end
+LONGEST_FIRST = ("tests/test_readme.py", "tests/service/jobs/test_jobs.py", "tests/cli/test_demo.py",
+                 "tests/service/jobs/test_ingest_during_jobs.py", "tests/workers/test_faults.py",
+                 "tests/test_topology.py", "tests/cli/test_loop.py", "tests/service/jobs/test_studies.py",
+                 "tests/cli/test_exchange.py", "tests/service/jobs/test_loop_job.py")
+
+
 def pytest_collection_modifyitems(config, items):
     sources: dict[str, bool] = {}
     for item in items:
@@ -150,3 +158,9 @@ def pytest_collection_modifyitems(config, items):
             sources[path] = any(mark in item.path.read_text() for mark in PROCESS_MARKS)
         if sources[path] or {"server", "backend_env", "browser", "live"} & set(item.fixturenames):
             item.add_marker(pytest.mark.process)
+    root = config.rootpath
+    missing = [name for name in LONGEST_FIRST if not (root / name).exists()]
+    if missing:
+        raise pytest.UsageError(f"tests/conftest.py LONGEST_FIRST names modules that are not there: {missing}")
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.relative_to(root).as_posix(), len(rank)))  # stable: the rest in order

@@ -139,7 +139,7 @@ def store_tiny_model(settings: Settings, seed: int = 0) -> str:
     import torch
 
     from curiosity.service.jobs.presets import make_config
-    from curiosity.service.serving import registry
+    from curiosity.service.models import registry
     from curiosity.service.storage.blobs import make_blob_store, sha256_hex
     from curiosity.service.storage.db import Database
     from curiosity.workers.export import export_models

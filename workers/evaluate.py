@@ -1,4 +1,4 @@
-"""Evaluation as in paper Section 4, on held-out objects (curiosity.workers.data.EvalData), built to decide.
+"""Evaluation as in paper Section 4, on held-out objects (curiosity.workers.data.arrays.EvalData), built to decide.
 
 - Retrieval with fc7 and cosine: every image is a query against every other image. Instance
   level: the other views of the query's object are the positives. Category level: the query's own
@@ -33,7 +33,7 @@ from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import StandardScaler
 
 from curiosity.service.jobs.presets import TrainConfig, distills
-from curiosity.workers.data import EvalData, TrainingData, poke_target, shift_colour, standardise, to_tensor
+from curiosity.workers.data.arrays import EvalData, TrainingData, poke_target, shift_colour, standardise, to_tensor
 from curiosity.workers.network import CuriousNet, build_model
 
 KS = (1, 5, 10, 20)
@@ -265,7 +265,7 @@ def grasp_probabilities(model: CuriousNet, patches: np.ndarray, bins: np.ndarray
 
 
 def grasp_prior(stats: dict) -> float:
-    """The training grasps' success rate stored with a model (curiosity.workers.data.target_stats); 0.5 for
+    """The training grasps' success rate stored with a model (curiosity.workers.data.arrays.target_stats); 0.5 for
     models stored before it was."""
     return float(stats.get("grasp_success_rate", 0.5))
 

@@ -32,7 +32,7 @@ from curiosity.service.jobs.presets import TrainConfig, distills
 from curiosity.service.preprocess import ANGLE_BINS
 
 BIN_DEG = 180 / ANGLE_BINS
-# the poke head's outputs for each TrainConfig.poke_target (curiosity.workers.data.poke_target)
+# the poke head's outputs for each TrainConfig.poke_target (curiosity.workers.data.arrays.poke_target)
 POKE_OUTPUTS = {"line": 2, "log_slope": 1}
 
 DEPTH = {"conv3": 0, "conv4": 1, "fc6": 2, "fc7": 3}
@@ -285,7 +285,7 @@ class CuriousNet(nn.Module):
         `cfg.grasp_symmetric`: the mean over that and its half turn and two mirror images. Parallel
         jaws grasp the same at theta and theta + 180, and a grasp's mirror image is the same grasp of
         the mirrored object (bin b of a mirror image is bin -b); training shows the head all four
-        (curiosity.workers.data.turn_to_bin0, turn_grasps), and asking all four evens out what it did not learn."""
+        (curiosity.workers.data.arrays.turn_to_bin0, turn_grasps), and asking all four evens out what it did not learn."""
         g = grasp_geometry(self.cfg)
         centre = _map_centre(images, g)
         ways = ((0.0, False), (180.0, False), (0.0, True), (180.0, True)) if self.cfg.grasp_symmetric else ((0.0, False),)

@@ -1,12 +1,11 @@
-"""Running one job: claim it, keep its lease, run its kind (train, evaluate, index, analysis, export), and
+"""Running one job: claim it, keep its lease, run its kind (train, evaluate, index, analysis, export, loop), and
 finish it. Job rows are written through curiosity.service.jobs.lifecycle, so the job row always says where
-the job stands; model rows through curiosity.service.serving.registry."""
+the job stands; model rows through curiosity.service.models.registry."""
 
 import json
 import logging
 import os
 import socket
-import threading
 import time
 import traceback
 import uuid
@@ -18,67 +17,15 @@ from curiosity.service.config import get_settings
 from curiosity.service.jobs import lifecycle as jobs
 from curiosity.service.jobs.broker import send_job
 from curiosity.service.jobs.presets import JOB_FIELDS, TrainConfig, make_config
-from curiosity.service.serving import registry
+from curiosity.service.models import registry
 from curiosity.service.storage.blobs import BlobStore, make_blob_store, sha256_hex
 from curiosity.service.storage.db import Database
 from curiosity.service.storage.faults import is_full
 from curiosity.service.storage.tables import TrainedModel
+from curiosity.workers.lease import Lease, LeaseLost
+from curiosity.workers.ranks import join_ranks
 
 log = logging.getLogger("curiosity.worker")
-
-
-class LeaseLost(Exception):
-    """Another worker holds the job now (this one was presumed dead): stop without writing."""
-
-
-class Lease:
-    """Heartbeats in a thread; the training loop reads `canceled` and `lost` (cheap, no I/O). Rank 0
-    of a job (every job has one) renews the job row's lease; rank r > 0 of a data-parallel job its
-    own row of job_ranks, which the last beat marks done when the rank ended well (`done`)."""
-
-    def __init__(self, db: Database, job_id: str, worker: str, interval_s: float, rank: int = 0):
-        self.db, self.job_id, self.worker, self.interval_s, self.rank = db, job_id, worker, interval_s, rank
-        self.canceled = self.lost = self.done = False
-        self.pending: dict = {}  # fields for the next heartbeat (progress, losses, checkpoint)
-        self._lock = threading.Lock()
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name=f"lease-{job_id[:8]}", daemon=True)
-
-    def __enter__(self):
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc):
-        self._stop.set()
-        self._thread.join()
-        if not self.lost:
-            self.beat()
-
-    def update(self, **fields) -> None:
-        with self._lock:
-            self.pending.update(fields)
-
-    def beat(self) -> None:
-        with self._lock:
-            fields, self.pending = self.pending, {}
-        with self.db.session() as session:
-            if self.rank == 0:
-                job = jobs.heartbeat(session, self.job_id, self.worker, **fields)
-            else:  # progress and checkpoints are rank 0's to write
-                job = jobs.rank_heartbeat(session, self.job_id, self.rank, self.worker, done=self.done)
-        if job is None:
-            self.lost = True
-        else:
-            self.canceled = job.cancel_requested
-
-    def _run(self) -> None:
-        while not self._stop.wait(self.interval_s):
-            try:
-                self.beat()
-            except Exception:  # a missed beat is retried at the next interval
-                log.exception("heartbeat failed for job %s", self.job_id)
-            if self.lost:
-                return
 
 
 @lru_cache
@@ -213,7 +160,7 @@ def _train(run: JobRun) -> str | None:
         with run.db.session() as session:
             snapshot = jobs.take_snapshot(session, run.job_id)
     if cfg.workers > 1:  # after the snapshot: the other ranks read it once rank 0 says where it is
-        _join(run, cfg.workers, get_settings())
+        join_ranks(run, cfg.workers, get_settings())
     try:
         return _train_rank(run, cfg, snapshot)
     finally:
@@ -223,60 +170,14 @@ def _train(run: JobRun) -> str | None:
             dist.destroy_process_group()
 
 
-def _join(run: JobRun, world: int, settings) -> None:
-    """The job's torch.distributed process group: rank 0 opens a TCPStore and writes its address
-    into the job row; the others wait for it there, connect, and read from the store which
-    checkpoint rank 0 resumes (so that every rank resumes the same one). Gloo: the loop runs on
-    the CPU. A rank missing after rank_wait_s fails the job saying so."""
-    from datetime import timedelta
-
-    import torch.distributed as dist
-
-    timeout = timedelta(seconds=settings.rank_wait_s)
-    if run.rank == 0:
-        host = settings.rank_address or _host_address()
-        store = dist.TCPStore(host, 0, world, True, timeout=timeout, wait_for_workers=False)
-        store.set("checkpoint", run.checkpoint or "")
-        with run.db.session() as session:
-            jobs.set_rendezvous(session, run.job_id, run.lease.worker, f"{host}:{store.port}")
-        run.event("log", {"message": f"rank 0 waits for {world - 1} more ranks at {host}:{store.port}"})
-    else:
-        deadline = time.monotonic() + settings.rank_wait_s
-        while True:
-            if run.lease.lost:
-                raise LeaseLost()
-            with run.db.read() as session:
-                address = jobs.get_job(session, run.job_id).rendezvous
-            if address:
-                break
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"rank {run.rank}: rank 0 gave no address within {settings.rank_wait_s:.0f} s")
-            time.sleep(0.2)
-        host, port = address.rsplit(":", 1)
-        store = dist.TCPStore(host, int(port), world, False, timeout=timeout)
-        run.checkpoint = store.get("checkpoint").decode() or None
-    try:
-        dist.init_process_group("gloo", store=store, rank=run.rank, world_size=world, timeout=timeout)
-    except RuntimeError as e:  # the store's barrier timed out
-        raise RuntimeError(f"workers: not all {world} ranks joined within {settings.rank_wait_s:.0f} s (a job of "
-                           f"{world} workers needs {world} worker processes free at once): {e}") from None
-
-
-def _host_address() -> str:
-    try:
-        return socket.gethostbyname(socket.gethostname())
-    except OSError:
-        return "127.0.0.1"
-
-
 def _train_rank(run: JobRun, cfg: TrainConfig, snapshot: dict) -> str | None:
     from functools import partial
 
-    from curiosity.workers.dataset import snapshot_order, stream_training_data
+    from curiosity.workers.data.store import snapshot_order, stream_training_data
     from curiosity.workers.train import train
 
     config, lease, rank = run.config, run.lease, run.rank
-    skipped: list[dict] = []  # records whose derived values or images cannot train (workers/usable.py)
+    skipped: list[dict] = []  # records whose derived values or images cannot train (workers/data/usable.py)
     settings = get_settings()
     log_ = run.event if rank == 0 else (lambda *a: None)  # events are rank 0's to write
     with run.db.read() as session:  # an index of the snapshot, read in pages; images come per batch
@@ -341,7 +242,7 @@ def _track(run: JobRun, model_id: str) -> None:
         from curiosity.workers.tracking import log_training
 
         run_id = log_training(settings.mlflow_tracking_uri, settings.mlflow_experiment, run.db, run.blobs,
-                              run.job_id, model_id)
+                              run.job_id, model_id, artifact_location=settings.resolved_mlflow_artifact_uri())
         run.event("log", {"message": f"logged to MLflow as run {run_id}", "mlflow_run_id": run_id})
     except Exception as e:
         log.exception("job %s: logging to MLflow failed", run.job_id)
@@ -356,7 +257,7 @@ def fine_tune_start(source_checkpoint: bytes, cfg: TrainConfig, data) -> tuple[b
     ({"weights_sha256", "copied", "fresh"}) goes to the model's provenance."""
     import torch
 
-    from curiosity.workers.data import target_stats
+    from curiosity.workers.data.arrays import target_stats
     from curiosity.workers.network import build_model
     from curiosity.workers.train import load_checkpoint, load_model, make_checkpoint, weights_sha256
 
@@ -394,7 +295,7 @@ def _record_model(run: JobRun, cfg: TrainConfig, result, validation, dataset: tu
     provenance (`dataset`: the snapshot's fingerprint and number of records; `init_from`: the model
     a fine-tuning job started from, whose validation figures on this job's records are stored beside)."""
     from curiosity.workers import transfer
-    from curiosity.workers.dataset import load_eval_data
+    from curiosity.workers.data.store import load_eval_data
     from curiosity.workers.evaluate import model_metrics
     from curiosity.workers.export import export_models
     from curiosity.workers.provenance import provenance
@@ -425,15 +326,15 @@ def _record_model(run: JobRun, cfg: TrainConfig, result, validation, dataset: tu
         registry.add_model(
             session, id=model_id, job_id=run.job_id, name=run.config.get("name", ""), preset=cfg.preset,
             config=result.config.to_dict(),  # as trained: with the threads it used
-            stats=_jsonable(result.stats), metrics=_jsonable(metrics), checkpoint=run.put(result.checkpoint),
-            artifacts=artifacts, verification=_jsonable(verification),
+            stats=jsonable(result.stats), metrics=jsonable(metrics), checkpoint=run.put(result.checkpoint),
+            artifacts=artifacts, verification=jsonable(verification),
         )
     return model_id
 
 
 def _evaluate(run: JobRun) -> str:
     from curiosity.workers import transfer
-    from curiosity.workers.dataset import load_eval_data
+    from curiosity.workers.data.store import load_eval_data
     from curiosity.workers.evaluate import model_metrics
     from curiosity.workers.train import load_model
 
@@ -448,7 +349,7 @@ def _evaluate(run: JobRun) -> str:
     metrics = {**model_row.metrics, **model_metrics(model, cfg, stats, ev),
                "transfer": transfer.job_metrics(model, cfg, get_settings().transfer_set)}
     with run.db.session() as session:
-        registry.update_model(session, model_row.id, metrics=_jsonable(metrics))
+        registry.update_model(session, model_row.id, metrics=jsonable(metrics))
     return model_row.id
 
 
@@ -462,8 +363,7 @@ def _index(run: JobRun) -> str:
     settings, lease = get_settings(), run.lease
     with run.db.read() as session:
         model = registry.get_model(session, run.config["model_id"])
-        engine = Engine.from_bytes(model.id, run.blobs.get(model.artifacts["embed.onnx"]),
-                                   run.blobs.get(model.artifacts["grasp.onnx"]))
+        engine = Engine.of_model(model.id, model.artifacts, run.blobs)
         last_seq = settled_seq(session, settle_s=settings.gallery_settle_s)  # the API processes add the rest
         rows = stored_images(session, up_to_seq=last_seq)
 
@@ -497,7 +397,7 @@ def _analysis(run: JobRun) -> str:
         result = analyse(session, run.blobs, model, progress=lambda p: run.lease.update(progress=p), skipped=skipped)
     run.skipped(skipped, "records whose images cannot be read")
     with run.db.session() as session:
-        registry.update_model(session, model.id, analysis=_jsonable(result))
+        registry.update_model(session, model.id, analysis=jsonable(result))
     return run.config["model_id"]
 
 
@@ -525,15 +425,22 @@ def _export(run: JobRun) -> None:
     finally:
         place.close()
     run.skipped(summary["skipped"], "records whose images cannot be read")
-    run.result = _jsonable(summary)
+    run.result = jsonable(summary)
     return None
 
 
 # every job kind (curiosity.service.jobs.lifecycle.KINDS) and what runs it
-RUNS = {"train": _train, "evaluate": _evaluate, "index": _index, "analysis": _analysis, "export": _export}
+def _loop(run: JobRun) -> None:
+    from curiosity.workers.loop import run_loop
+
+    run_loop(run)
 
 
-def _jsonable(value):
+RUNS = {"train": _train, "evaluate": _evaluate, "index": _index, "analysis": _analysis, "export": _export,
+        "loop": _loop}
+
+
+def jsonable(value):
     """numpy scalars and arrays inside metrics -> plain JSON values; NaN (a figure with nothing to
     measure, e.g. an object seen once) -> null, which every JSON column accepts."""
     import math

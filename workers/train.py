@@ -17,7 +17,7 @@ serves in one pass; the root and the teacher do not change.
 Pure function of (data, config, resume): no DB, no files; checkpoints are bytes.
 
 Batches: the run's sequence of (stage, task, step) is known before step one, and every batch is a
-pure function of it (curiosity.workers.data.Sampler), so a torch DataLoader makes them ahead, in
+pure function of it (curiosity.workers.data.arrays.Sampler), so a torch DataLoader makes them ahead, in
 `loader_workers` processes (0: in this process), in order; nothing about the loader is in a
 checkpoint. Data-parallel (`cfg.workers` ranks, a torch.distributed process group the caller
 initialised): each rank takes its slice of every global batch; gradients are averaged over the
@@ -47,7 +47,7 @@ import torch.nn.functional as F
 
 from curiosity.service.jobs.presets import TrainConfig, distills
 from curiosity.service.preprocess import ANGLE_BINS
-from curiosity.workers.data import Examples, Sampler, target_stats
+from curiosity.workers.data.arrays import Examples, Sampler, target_stats
 from curiosity.workers.network import BIN_DEG, CuriousNet, build_model, student_from_teacher, turn
 
 HEADED = ("grasp", "push", "poke", "autoencoder")  # identity's loss sits on the root's fc7

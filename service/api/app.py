@@ -3,13 +3,13 @@
 from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 
-from curiosity.service import metrics
 from curiosity.service.api import problems, schemas
 from curiosity.service.api.middleware import AuthFirst, BodyLimit, BodyTimeout, RequestTimer, SecurityHeaders
 from curiosity.service.api.routes import dashboard, docs, exports, health, inference, interactions, jobs, keys, models
 from curiosity.service.config import Settings, get_settings
 from curiosity.service.interactions.group_commit import StorePool
 from curiosity.service.interactions.schema import RecordIn
+from curiosity.service.jobs import collector
 from curiosity.service.serving.model_server import ModelServer
 from curiosity.service.storage.blobs import BlobStore, make_blob_store
 from curiosity.service.storage.db import Database
@@ -43,7 +43,7 @@ def create_app(settings: Settings | None = None, db: Database | None = None, blo
     app.include_router(keys.router)
     app.include_router(docs.router)
     app.openapi = lambda: openapi(app)
-    metrics.watch_jobs(app.state.db)
+    collector.watch_jobs(app.state.db)
 
     # outermost last: timing and headers see every answer; a key is checked before any body is read
     app.add_middleware(BodyLimit, max_bytes=settings.max_body_bytes)

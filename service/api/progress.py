@@ -56,6 +56,10 @@ def describe(session: Session, job: Job) -> dict:
     (None when not training, or too early to tell; evaluation and export come after it)."""
     if job.status in TERMINAL or job.status == QUEUED:
         return describe_ended(job.status)
+    if job.kind == "loop":  # its latest step, in words: "round 2 of 3: training from model ..."
+        last = session.scalar(select(JobEvent).where(JobEvent.job_id == job.id, JobEvent.type == "loop")
+                              .order_by(JobEvent.seq.desc()).limit(1))
+        return {"phase": last.data.get("phase", "running") if last else "running", "step": None, "eta_s": None}
     if job.kind != "train":
         return {"phase": {"evaluate": "evaluating on the held-out objects", "index": "building the retrieval index",
                           "analysis": "analysing the units",

@@ -154,7 +154,7 @@ class JobAccepted(Read):
 
 class JobRead(Read):
     id: str
-    kind: Literal["train", "evaluate", "index", "analysis", "export"]
+    kind: Literal["train", "evaluate", "index", "analysis", "export", "loop"]
     status: JobStatus
     config: dict[str, Any]
     progress: float = Field(description="0 to 1")
@@ -169,9 +169,11 @@ class JobRead(Read):
     finished_at: Timestamp | None
     heartbeat_at: Timestamp | None
     result: dict[str, Any] | None = Field(None, description="What the job made other than a model: an export's "
-                                          "counts per kind and split, its files (name, size, sha256), its fingerprint")
+                                          "counts per kind and split, its files (name, size, sha256), its fingerprint; "
+                                          "a loop's rounds and the random sampler's held-out success")
     phase: str = Field(description="Where it is, in words: queued, loading the data, stage 1, stage 2, distilling the "
-                                   "grasp map, evaluating on the held-out objects, exporting and verifying, or its end")
+                                   "grasp map, evaluating on the held-out objects, exporting and verifying, a loop's "
+                                   "round and step, or its end")
     step: list[int] | None = Field(description="[step, steps] of the stage being trained")
     eta_s: float | None = Field(description="Seconds to the last training step at the rate of the stage it trains "
                                             "(evaluation and export come after it); null when not training or too early "

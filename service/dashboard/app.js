@@ -270,25 +270,44 @@ const jobsPage = {
       h("td", {}, cancel));
   },
 
-  async submit(form) {
-    const fd = new FormData(form);
-    const body = { preset: fd.get("preset"), tasks: fd.getAll("task"), evaluate: form.elements.evaluate.checked };
-    for (const name of ["stage1_iters", "stage2_cycles", "batch_size", "seed", "grasp_distill_steps"]) {
+  // the form's filled number fields, by name; an empty field is left to the server's default
+  numbers(fd, names) {
+    const out = {};
+    for (const name of names) {
       const v = String(fd.get(name) || "").trim();
-      if (v !== "") body[name] = Number(v);
+      if (v !== "") out[name] = Number(v);
     }
     const name = String(fd.get("name") || "").trim();
-    if (name) body.name = name;
-    const button = $("#train-submit");
+    if (name) out.name = name;
+    return out;
+  },
+
+  async start(path, body, button) {
     button.disabled = true;
     try {
-      const { job_id } = await api("/jobs/train", { method: "POST", json: body });
+      const { job_id } = await api(path, { method: "POST", json: body });
       clearError();
       this.select(job_id);
       await this.refresh();
     } finally {
       button.disabled = false;
     }
+  },
+
+  async submit(form) {
+    const fd = new FormData(form);
+    const body = { preset: fd.get("preset"), tasks: fd.getAll("task"), evaluate: form.elements.evaluate.checked,
+                   ...this.numbers(fd, ["stage1_iters", "stage2_cycles", "batch_size", "seed", "grasp_distill_steps"]) };
+    await this.start("/jobs/train", body, $("#train-submit"));
+  },
+
+  async submitLoop(form) {
+    const fd = new FormData(form);
+    const body = { policy: fd.get("policy"), ...this.numbers(fd, ["rounds", "grasps_per_round", "heldout_grasps", "seed"]) };
+    const iters = String(fd.get("stage1_iters") || "").trim(), head = fd.get("grasp_angles");
+    if (iters !== "" || head) body.train = { stage1_iters: iters !== "" ? Number(iters) : 250, stage2_cycles: 0 };
+    if (head) body.train.grasp_angles = head;
+    await this.start("/jobs/loop", body, $("#loop-submit"));
   },
 
   async cancel(id) {
@@ -308,6 +327,8 @@ const jobsPage = {
     this.eta = null;
     this.step = null; // from the progress events, finer than the refreshes
     this.eventPhase = null;
+    this.rounds = []; // a loop's finished rounds: its `round` events, then its result
+    this.renderRounds();
     $("#job-detail-id").textContent = id;
     $("#job-detail-body").hidden = false;
     $("#job-log").textContent = "";
@@ -336,6 +357,11 @@ const jobsPage = {
     const error = $("#job-detail-error");
     error.hidden = !job.error;
     error.textContent = job.error ? `Error: ${job.error}` : "";
+    $("#job-losses").hidden = job.kind === "loop"; // a loop's rounds train in jobs of their own, listed below
+    if (job.kind === "loop" && job.result && Array.isArray(job.result.rounds)) {
+      this.rounds = job.result.rounds;
+      this.renderRounds(job.result);
+    }
     $("#job-detail-model").hidden = !job.model_id;
     if (job.model_id) {
       const a = $("#job-detail-model-link");
@@ -391,6 +417,10 @@ const jobsPage = {
       this.eventPhase = STAGE_PHASES[data.stage] || `stage ${data.stage}`;
       this.renderPhase();
       this.scheduleRender();
+    } else if (ev.event === "round") {
+      this.rounds = this.rounds.filter(r => r.round !== data.round).concat([data]).sort((a, b) => a.round - b.round);
+      this.renderRounds();
+      this.log(data.message || JSON.stringify(data));
     } else if (ev.event === "status") {
       const badge = $("#job-detail-status");
       badge.textContent = data.status;
@@ -400,6 +430,31 @@ const jobsPage = {
     } else {
       this.log(data.message ? `${data.message}${data.traceback ? "\n" + data.traceback : ""}` : JSON.stringify(data));
     }
+  },
+
+  renderRounds(result = null) {
+    // each round's served model greedy on the held-out objects beside the random sampler on the
+    // same episodes, with 95% intervals that resample objects (the job's `round` events, then its result)
+    const box = $("#loop-rounds");
+    box.hidden = !this.rounds.length;
+    if (!this.rounds.length) return;
+    const fig = v => (Number.isFinite(v) ? v.toFixed(3) : Format.MISSING);
+    const iv = ([lo, hi]) => `[${fig(lo)}, ${fig(hi)}]`;
+    const ratio = v => (Number.isFinite(v) ? v.toFixed(2) : Format.MISSING); // null where random's rate was 0
+    $("#loop-table tbody").replaceChildren(...this.rounds.map(r => h("tr", { dataset: { round: r.round } },
+      h("td", { text: String(r.round) }), h("td", { text: r.policy }), h("td", { text: String(r.grasps_collected) }),
+      h("td", { text: fig(r.grasp_auc) }),
+      h("td", { title: r.decision || "", text: r.promoted ? "new model" : "kept" }),
+      h("td", { class: "mono", text: `${fig(r.heldout_success)} ${iv(r.heldout_ci)}` }),
+      h("td", { class: "mono", text: `${ratio(r.vs_random.ratio)} [${r.vs_random.ratio_ci.map(ratio).join(", ")}] ${r.vs_random.verdict}` }),
+      h("td", {}, r.train_job_id ? h("a", { href: `#jobs/${r.train_job_id}`, class: "mono", text: short(r.train_job_id) }) : Format.MISSING))));
+    const random = r => (result ? [result.random_success, result.random_ci] : [r.vs_random.random_success, r.vs_random.random_ci]);
+    Charts.groupedBars($("#loop-chart"), this.rounds.map(r => ({
+      label: `round ${r.round} (${r.grasps_total ?? r.grasps_collected} grasps)`,
+      values: { "served model, greedy": r.heldout_success, "random sampler": random(r)[0] },
+      intervals: { "served model, greedy": r.heldout_ci, "random sampler": random(r)[1] },
+    })), ["served model, greedy", "random sampler"], { percent: true, max: 1, ylabel: "held-out grasp success",
+      title: "grasp success on held-out objects per round (95% intervals resample objects)", xlabel: "round (grasps collected so far)" });
   },
 
   renderPhase(status = this.job && this.job.status) {
@@ -1004,6 +1059,10 @@ document.addEventListener("DOMContentLoaded", () => {
   $("#train-form").addEventListener("submit", ev => {
     ev.preventDefault();
     jobsPage.submit(ev.target).catch(e => showError(e, "Starting the job"));
+  });
+  $("#loop-form").addEventListener("submit", ev => {
+    ev.preventDefault();
+    jobsPage.submitLoop(ev.target).catch(e => showError(e, "Starting the loop"));
   });
   $("#job-detail-cancel").addEventListener("click", () => jobsPage.selected && jobsPage.cancel(jobsPage.selected));
   $("#jobs-refresh").addEventListener("click", () => jobsPage.refresh().catch(e => showError(e, "Refreshing jobs")));

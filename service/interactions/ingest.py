@@ -63,10 +63,10 @@ class Submission:
     record: RecordIn | None
     images: list[ImagePart] = field(default_factory=list)
     error: ProblemError | None = None
-    digest: str = ""  # set by prepare(): what a replay must match
-    row: dict | None = None  # set by prepare(): the interactions row, derived fields included
+    digest: str = ""  # set by check_submission(): what a replay must match
+    row: dict | None = None  # set by check_submission(): the interactions row, derived fields included
     claimed_id: str = ""  # the id as sent, for answering a record that did not parse
-    record_json: str | bytes = ""  # the record as sent, when `record` is None: parsed by prepare()
+    record_json: str | bytes = ""  # the record as sent, when `record` is None: parsed by check_submission()
 
     @property
     def id(self) -> str:
@@ -89,7 +89,7 @@ def record_failed(sub: "Submission", exc: BaseException) -> InternalError:
                          field="record")
 
 
-def prepare(sub: Submission) -> Submission:
+def check_submission(sub: Submission) -> Submission:
     """Check the images against the record, hash everything and derive the row (CPU work: callers
     run it in parallel before the serial write). Sets `error` instead of raising, whatever the
     record holds, so a batch goes on."""
@@ -158,7 +158,7 @@ def ingest(db: Database, blobs: BlobStore, submissions: list[Submission]) -> lis
     """Store each valid, new submission; one outcome each, in order. Commits its own transaction."""
     outcomes: dict[int, Outcome] = {}
     valid = []
-    for i, sub in enumerate(map(prepare, submissions)):
+    for i, sub in enumerate(map(check_submission, submissions)):
         if sub.error is not None:
             outcomes[i] = Outcome(sub.id, INVALID, sub.error)
         else:

@@ -48,5 +48,5 @@ def _said(e: KeyError) -> str:
 
 def skip_note(record_id: str, kind: str, error: Unreadable) -> dict:
     """What a consumer says of a record it left out for an unreadable image (the form training's
-    skipped records take: workers/usable.py)."""
+    skipped records take: workers/data/usable.py)."""
     return {"id": record_id, "kind": kind, "reason": str(error), "image": error.sha256}

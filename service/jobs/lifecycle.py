@@ -17,13 +17,13 @@ from sqlalchemy.orm import Session
 from curiosity.service.config import Settings
 from curiosity.service.errors import Conflict, InvalidInput, NotFound, TooManyRequests, invalid
 from curiosity.service.jobs.broker import send_job
-from curiosity.service.jobs.presets import JOB_FIELDS, PRESETS, TASK_KINDS, TASKS
+from curiosity.service.jobs.presets import JOB_FIELDS, PRESETS, TASK_KINDS, TASKS, check_preset
 from curiosity.service.storage.tables import Interaction, Job, JobEvent, JobRank, JobRecord
 from curiosity.service.timestamps import iso, utcnow
 
 QUEUED, RUNNING, SUCCEEDED, FAILED, CANCELED = "queued", "running", "succeeded", "failed", "canceled"
 TERMINAL = (SUCCEEDED, FAILED, CANCELED)
-KINDS = ("train", "evaluate", "index", "analysis", "export")  # what a job does (workers/runner.py runs each)
+KINDS = ("train", "evaluate", "index", "analysis", "export", "loop")  # what a job does (workers/runner.py runs each)
 Task = Literal[TASKS]
 
 
@@ -106,8 +106,7 @@ def parse_train_config(session: Session, body: dict[str, Any]) -> dict[str, Any]
         spec = TrainJobIn.model_validate(body)
     except ValidationError as e:
         raise invalid(e, "body") from None
-    if spec.preset not in PRESETS:
-        raise InvalidInput(f"preset: unknown preset {spec.preset!r} (one of {', '.join(PRESETS)})", field="preset")
+    check_preset(spec.preset)
     tasks = spec.tasks or list(PRESETS[spec.preset].tasks)
     counts = training_counts(session)
     for task in tasks:

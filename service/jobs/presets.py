@@ -18,6 +18,7 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any, Literal
 
+from curiosity.service.errors import InvalidInput
 from curiosity.service.interactions.schema import KINDS
 
 # The task vocabulary, here once. The paper's four tasks train the shared root; the auto-encoder
@@ -73,7 +74,7 @@ class TrainConfig:
     identity_margin: float = 0.5  # of the cosine embedding loss
     identity_loss: str = "cosine"  # the paper's cosine embedding loss; "contrastive": InfoNCE over the batch
     identity_temperature: float = 0.1  # of the contrastive variant
-    augment: tuple[str, ...] = ()  # tasks whose images are augmented in training (curiosity.workers.data.augment)
+    augment: tuple[str, ...] = ()  # tasks whose images are augmented in training (curiosity.workers.data.arrays.augment)
     grasp_turn_deg: int = 90  # a bins head's augmented patches turn by multiples of this (10: every angle bin)
     colour_jitter: float = settable(
         0.0, float, "Augmented whole images (identity, poke) also get their hue turned by up to this share of a half "
@@ -97,7 +98,7 @@ class TrainConfig:
         0, int, "Steps that distil a turned grasp head into an 18-bin head after stage 2, the map then served in one "
         "pass (0: serve the turned head itself, 18 or 72 passes a map); the cpu preset's is 100", ge=0, le=100_000)
     ae_size: int = 32  # auto-encoder baseline target: the image resized to ae_size^2
-    # from a poke's fitted line (curiosity.workers.data.poke_target): "line", the paper's slope and intercept;
+    # from a poke's fitted line (curiosity.workers.data.arrays.poke_target): "line", the paper's slope and intercept;
     # "log_slope", the log of the slope alone, what the material sets (docs/design.md, "Training")
     poke_target: str = "line"
     # data
@@ -215,7 +216,7 @@ PRESETS: dict[str, TrainConfig] = {
         # poke trains its own head, on the log of the slope, and not the root: in this world its
         # gradient costs the representation (3 seeds, validation objects: R@1 0.667 without it
         # against 0.637 with it at the study preset, 0.588 against 0.514-0.532 at the demo's budget;
-        # docs/benchmarks.md, "Poke trains its head only"); the intercept is noise (curiosity.workers.data.poke_target)
+        # docs/benchmarks.md, "Poke trains its head only"); the intercept is noise (curiosity.workers.data.arrays.poke_target)
         head_only=("poke",),
         poke_target="log_slope",
         ae_size=24,
@@ -238,6 +239,12 @@ PRESETS["study"] = PRESETS["cpu"].replace(preset="study", stage1_iters=1000, sta
 def distills(cfg: TrainConfig) -> bool:
     """Whether training ends by distilling the grasp head into a one-pass 18-bin head (the one served)."""
     return cfg.grasp_angles == "turned" and cfg.grasp_distill_steps > 0
+
+
+def check_preset(preset: str) -> None:
+    """InvalidInput (422) naming `preset` when it is not one of PRESETS."""
+    if preset not in PRESETS:
+        raise InvalidInput(f"preset: unknown preset {preset!r} (one of {', '.join(PRESETS)})", field="preset")
 
 
 def make_config(preset: str = "cpu", **overrides: Any) -> TrainConfig:

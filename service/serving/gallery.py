@@ -263,7 +263,7 @@ def embed_images(engine: Engine, blobs: BlobStore, rows: list, *, batch: int = 6
             if r.seq in skipped:
                 continue
             try:
-                inputs.append(engine.prepare(read_image(blobs, r.sha256)))
+                inputs.append(engine.network_input(read_image(blobs, r.sha256)))
                 at.append(i)
             except Unreadable as e:
                 skipped[r.seq] = skip_note(r.id, r.kind, e)

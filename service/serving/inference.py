@@ -13,6 +13,7 @@ from curiosity.service.errors import InvalidInput, PayloadTooLarge, ProblemError
 from curiosity.service.interactions.images import check_pixels, decode
 from curiosity.service.serving.gallery import FILTERS, gone, l2_normalize
 from curiosity.service.serving.model_server import ModelServer
+from curiosity.service.serving.onnx_engine import answered
 from curiosity.service.serving.overlay import heatmap_png, overlay_png
 from curiosity.service.storage.blobs import sha256_hex
 
@@ -55,7 +56,7 @@ def _check_sizes(models: ModelServer, images: list[bytes]) -> None:
 
 
 def _decode_all(engine, images: list[bytes]) -> np.ndarray:
-    return np.stack([engine.prepare(decode(data, f)) for data, f in zip(images, _fields(images))])
+    return np.stack([engine.network_input(decode(data, f)) for data, f in zip(images, _fields(images))])
 
 
 @observed("embed")
@@ -156,7 +157,7 @@ async def graspmap(models: ModelServer, image: bytes, *, picture: str | None = N
             return overlay_png(rgb, result)
         if picture == "heatmap":
             return heatmap_png(result, rgb.shape[1], rgb.shape[0])
-        # flat, row-major over `shape`: the layout of gRPC's GraspMapResponse
-        return {**result, "probabilities": np.round(result["probabilities"], 5).ravel().tolist()}
+        out = answered(result)  # flat, row-major over `shape`: the layout of gRPC's GraspMapResponse
+        return {**out, "probabilities": out["probabilities"].tolist()}
 
     return await asyncio.to_thread(run)

@@ -21,7 +21,7 @@ from curiosity.service import metrics
 from curiosity.service.config import Settings
 from curiosity.service.errors import Unavailable
 from curiosity.service.jobs import lifecycle
-from curiosity.service.serving import registry
+from curiosity.service.models import registry
 from curiosity.service.serving.gallery import (
     Gallery,
     chained_additions,
@@ -109,8 +109,7 @@ class ModelServer:
                 last_good = last_indexed(session, row) if failure else None
                 fallback = (last_good.id, dict(last_good.artifacts), last_good.gallery) if last_good else None
             if self.engine is None or self.engine.model_id != model_id:
-                engine = Engine.from_bytes(model_id, self.blobs.get(artifacts["embed.onnx"]),
-                                           self.blobs.get(artifacts["grasp.onnx"]), self.settings.onnx_threads)
+                engine = Engine.of_model(model_id, artifacts, self.blobs, self.settings.onnx_threads)
                 self.index = None  # requests that hold the old engine and gallery finish on them
                 self.engine = engine
                 self.status = f"serving model {model_id}"
@@ -135,8 +134,7 @@ class ModelServer:
             self.fallback = None
         elif self.fallback is None or self.fallback[0].model_id != fallback[0]:
             model_id, artifacts, ref = fallback
-            engine = Engine.from_bytes(model_id, self.blobs.get(artifacts["embed.onnx"]),
-                                       self.blobs.get(artifacts["grasp.onnx"]), self.settings.onnx_threads)
+            engine = Engine.of_model(model_id, artifacts, self.blobs, self.settings.onnx_threads)
             self.fallback = (engine, Gallery.load(self.blobs, ref))
         if failure != self.index_failure:
             log.warning("%s; retrieval answers from %s", failure,

@@ -49,6 +49,11 @@ class Engine:
         embed = _session(embed_onnx, threads)
         return cls(model_id, embed, _session(grasp_onnx, threads), _meta(embed))
 
+    @classmethod
+    def of_model(cls, model_id: str, artifacts: dict, blobs, threads: int = 0) -> "Engine":
+        """The engine of a stored model: the two ONNX files its artifacts name, read from `blobs`."""
+        return cls.from_bytes(model_id, blobs.get(artifacts["embed.onnx"]), blobs.get(artifacts["grasp.onnx"]), threads)
+
     @property
     def input_size(self) -> int:
         return self.meta.input_size
@@ -57,7 +62,7 @@ class Engine:
     def dim(self) -> int:
         return int(self.meta.embed_dim)
 
-    def prepare(self, image_rgb: np.ndarray) -> np.ndarray:
+    def network_input(self, image_rgb: np.ndarray) -> np.ndarray:
         """One image -> the embed network's input (3, S, S) float32, as in training."""
         return preprocess.normalize(preprocess.to_input(image_rgb, self.input_size))
 
@@ -92,3 +97,9 @@ class Engine:
             top.append({"u": offset + stride * j, "v": offset + stride * i, "theta_deg": angles[a], "p": float(probs[a, i, j])})
         return {"model_id": self.model_id, "angles_deg": angles, "stride": stride, "offset": offset,
                 "shape": list(probs.shape), "probabilities": probs, "best": top[0], "top": top}
+
+
+def answered(result: dict) -> dict:
+    """A grasp map as `/graspmap` answers it (REST and gRPC): its probabilities rounded to 5 places
+    and flat, row-major over `shape`; a map policy that reads this chooses as a robot over the wire does."""
+    return {**result, "probabilities": np.round(result["probabilities"], 5).ravel()}

@@ -94,7 +94,7 @@ def test_models_show_says_what_a_model_is_a_function_of_and_whether_its_recipe_r
     """`models show` answers a model's provenance and says it in words, with its reproducibility
     check: models of its recipe stored beside it (here by hand) with its weights, then with others."""
     from curiosity.service.config import Settings
-    from curiosity.service.serving import registry
+    from curiosity.service.models import registry
     from curiosity.service.storage.db import Database
 
     env = as_client(live)
@@ -135,7 +135,7 @@ def test_models_show_prints_tables_and_verdicts_and_json_when_asked(live):
     verdicts in words (what could not be computed, and every loss), heads and verification; not
     the server's JSON, which --json prints."""
     from curiosity.service.config import Settings
-    from curiosity.service.serving import registry
+    from curiosity.service.models import registry
     from curiosity.service.storage.db import Database
     from tests.cli.test_verdicts import DEMO_LIKE, few_objects_metrics
 

@@ -1,5 +1,5 @@
-"""`curiosity loop`: the promotion rule, the bootstrap, and the small setting end to end (about 90 s
-on 2 shared cores: two rounds of 12 grasps, a short grasp-only training, 8 held-out objects)."""
+"""`curiosity loop`: the bootstrap, the setting a stopped loop goes on with, and the small setting
+end to end as loop jobs (two rounds of 12 grasps, a short grasp-only training, 8 held-out objects)."""
 
 import json
 import sqlite3
@@ -9,17 +9,9 @@ import sys
 import numpy as np
 import pytest
 
-from curiosity.cli.grasping import bootstrap_ci, compare
-from curiosity.cli.loop import STATE_FILE, Loop, LoopConfig, LoopFailed, promotion
+from curiosity.cli.loop import SMALL, LoopFailed, same_setting, setting
+from curiosity.robot.sim.trials import bootstrap_ci, compare
 from tests.support import free_port
-
-
-def test_a_round_whose_auc_fell_is_not_promoted():
-    assert promotion(0, None, None)[0]  # the first model: nothing is served yet
-    assert promotion(2, 0.71, 0.70)[0] and promotion(2, 0.70, 0.70)[0]  # did not fall
-    promoted, why = promotion(2, 0.69, 0.70)
-    assert not promoted and "fell" in why and "0.690 < 0.700" in why
-    assert not promotion(1, None, 0.7)[0] and not promotion(1, 0.7, None)[0]  # not measured: not shown not to fall
 
 
 def test_the_interval_resamples_objects():
@@ -43,27 +35,32 @@ def test_the_map_against_random_is_paired_over_the_same_objects():
 
 
 def test_a_stopped_loop_goes_on_only_with_its_own_setting(tmp_path):
-    cfg = LoopConfig.small(policy="curious")
-    done = {"round": 0, "policy": "random", "served": "m0"}
-    (tmp_path / STATE_FILE).write_text(json.dumps({"key": cfg.resume_key(), "rounds": [done], "random": [0.5]}))
-    assert Loop(tmp_path, cfg).load_state()["rounds"] == [done]  # round 0 is random for every policy
+    curious = setting(SMALL | {"policy": "curious"})
+    after_round_0 = {"job_id": "j", "key": curious.resume_key(), "policy": "greedy", "rounds_done": 1}
+    same_setting(after_round_0, curious, tmp_path)  # round 0 is random for every policy
     with pytest.raises(LoopFailed, match="another setting"):
-        Loop(tmp_path, LoopConfig.small(grasps_per_round=13)).load_state()
-    later = {"round": 1, "policy": "greedy", "served": "m1"}
-    (tmp_path / STATE_FILE).write_text(json.dumps({"key": cfg.resume_key(), "rounds": [done, later], "random": [0.5]}))
+        same_setting(after_round_0, setting(SMALL | {"grasps_per_round": 13}), tmp_path)
     with pytest.raises(LoopFailed, match="collected with greedy, not curious"):
-        Loop(tmp_path, cfg).load_state()
-    assert Loop(tmp_path / "new", cfg).load_state()["rounds"] == []
+        same_setting(after_round_0 | {"rounds_done": 2}, curious, tmp_path)
+    with pytest.raises(LoopFailed, match="policy"):
+        setting(SMALL | {"policy": "bold"})
 
 
-@pytest.mark.timeout(240)  # the small setting: ~90 s on 2 shared cores
-def test_the_small_setting_runs_end_to_end(tmp_path):
-    out = subprocess.run([sys.executable, "-m", "curiosity.cli", "loop", "--small", "--data-dir", str(tmp_path),
+def loop(tmp_path, *args: str) -> tuple[dict, str]:
+    out = subprocess.run([sys.executable, "-m", "curiosity.cli", "loop", "--small", *args, "--data-dir", str(tmp_path),
                           "--port", str(free_port()), "--grpc-port", str(free_port())],
                          capture_output=True, text=True, timeout=230)
     assert out.returncode == 0, out.stderr[-4000:]
-    result = json.loads(out.stdout.strip().splitlines()[-1])
+    return json.loads(out.stdout.strip().splitlines()[-1]), out.stderr
+
+
+@pytest.mark.timeout(400)  # the small setting: ~90 s on 2 shared cores, in three runs
+def test_the_small_setting_runs_end_to_end_and_goes_on_where_it_stopped(tmp_path):
+    first_run, _ = loop(tmp_path, "--rounds", "1")
+    result, stderr = loop(tmp_path)  # one more round: a loop job that goes on from the first one's
+    assert "1 round(s) done" in stderr
     first, second = result["rounds"]
+    assert first == first_run["rounds"][0]  # not collected or trained again
     assert (first["policy"], second["policy"]) == ("random", "greedy")
     assert first["grasps_collected"] == second["grasps_collected"] == 12
     assert first["promoted"] and first["init_from_model"] is None
@@ -73,26 +70,27 @@ def test_the_small_setting_runs_end_to_end(tmp_path):
         assert 0.0 <= lo <= row["heldout_success"] <= hi <= 1.0
         assert row["vs_random"]["random_success"] == result["random_success"]
     assert 0.0 <= result["random_ci"][0] <= result["random_success"] <= result["random_ci"][1] <= 1.0
-    assert "held-out success" in out.stderr and ("PROMOTED" in out.stderr or "not promoted" in out.stderr)
+    assert "held-out objects" in stderr and ("PROMOTED" in stderr or "not promoted" in stderr)
 
     db = sqlite3.connect(tmp_path / "curiosity.db")
-    # round 1's grasps were chosen by round 0's model through /graspmap, and say so
+    # round 1's grasps were chosen by round 0's model, asked for its grasp map, and say so
     rows = db.execute("SELECT json_extract(meta, '$.model_id'), json_extract(meta, '$.p') FROM interactions "
                       "WHERE json_extract(meta, '$.policy') = 'greedy'").fetchall()
     assert len(rows) == 12 and {m for m, _ in rows} == {first["model_id"]} and all(0 <= p <= 1 for _, p in rows)
     source = db.execute("SELECT json_extract(metrics, '$.provenance.init_from_model.model_id') FROM models WHERE id = ?",
                         (second["model_id"],)).fetchone()[0]
     assert source == first["model_id"]  # and the provenance names it
+    loops = db.execute("SELECT id, json_extract(config, '$.continue_from') FROM jobs WHERE kind = 'loop' "
+                       "ORDER BY created_at").fetchall()
+    assert [c for _, c in loops] == [None, first_run["job_id"]] and loops[1][0] == result["job_id"]
+    trained = db.execute("SELECT id, json_extract(config, '$.loop_id') FROM jobs WHERE kind = 'train' "
+                         "ORDER BY created_at").fetchall()
+    assert trained == [(first["train_job_id"], first_run["job_id"]), (second["train_job_id"], result["job_id"])]
 
-    # run again: both rounds are done, nothing is collected or trained again, the same figures; with
-    # --candidates each round's own model is measured too (a promoted one already was), and the
-    # served model is the same after
-    again = subprocess.run([sys.executable, "-m", "curiosity.cli", "loop", "--small", "--candidates", "--data-dir",
-                            str(tmp_path), "--port", str(free_port()), "--grpc-port", str(free_port())],
-                           capture_output=True, text=True, timeout=180)
-    assert again.returncode == 0, again.stderr[-3000:]
-    assert "2 round(s) done" in again.stderr
-    rounds = json.loads(again.stdout.strip().splitlines()[-1])["rounds"]
+    # with --candidates each round's own model is measured too (a promoted one already was): no
+    # round is collected or trained again, and the served model is the same after
+    again, _ = loop(tmp_path, "--candidates")
+    rounds = again["rounds"]
     mine = ("candidate_success", "candidate_ci", "candidate_vs_random", "candidate_per_object")
     assert [{k: v for k, v in row.items() if k not in mine} for row in rounds] == result["rounds"]
     for row in rounds:

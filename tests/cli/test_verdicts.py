@@ -8,7 +8,7 @@ import pytest
 
 from curiosity.cli import report
 from curiosity.cli.demo import verdict_lines
-from curiosity.service.serving import verdicts
+from curiosity.service.models import verdicts
 from curiosity.workers import evaluate
 
 

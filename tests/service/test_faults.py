@@ -198,16 +198,25 @@ def test_idle_connections_are_closed_by_their_timeouts_and_cost_bounded_memory(t
     """While a robot posts records: 300 TCP connections to the REST port and 50 to the gRPC port
     that send nothing are closed after CURIOSITY_HEADER_TIMEOUT_S (REST answers 408 first), and
     50 Ingest streams that send no record are ended DEADLINE_EXCEEDED after
-    CURIOSITY_GRPC_IDLE_TIMEOUT_S. Every record is stored; the server's memory grows by less than
-    64 KiB a connection while they are held. (bench/idle_connections.py: 2,000 and 200, timed.)"""
+    CURIOSITY_GRPC_IDLE_TIMEOUT_S. Every record is stored; once a first such wave has grown the
+    allocator's arenas and the gRPC thread pool, a second wave costs less than 64 KiB a connection
+    while it is held. (bench/idle_connections.py: 2,000 and 200, timed.)"""
     header_s, idle_s = 1.0, 2.0
     srv = Server(tmp_path, NO_WORKER | {"CURIOSITY_HEADER_TIMEOUT_S": str(header_s),
                                         "CURIOSITY_GRPC_IDLE_TIMEOUT_S": str(idle_s)}).start()
+
+    def idle_wave():
+        with ThreadPoolExecutor(3) as pool:
+            rest = pool.submit(lifetimes_of_idle_sockets, srv.port, 300, header_s + 10)
+            raw_grpc = pool.submit(lifetimes_of_idle_sockets, srv.grpc_port, 50, header_s + 10)
+            streams = pool.submit(asyncio.run, idle_streams(srv.grpc_target, 50, idle_s + 10))
+            return rest.result(), raw_grpc.result(), streams.result()
+
     try:
         with srv.client() as client:
             for k in range(5):  # the store processes warm
                 assert rest_post(client, *record("grasp", seed=k)).status_code == 201
-            before, peak, holding, statuses = server_rss(srv), [0], threading.Event(), []
+            peak, holding, statuses = [0], threading.Event(), []
 
             def robot():
                 with srv.client() as own:
@@ -217,19 +226,18 @@ def test_idle_connections_are_closed_by_their_timeouts_and_cost_bounded_memory(t
 
             sender = threading.Thread(target=robot)
             sender.start()
-            with ThreadPoolExecutor(3) as pool:
-                rest = pool.submit(lifetimes_of_idle_sockets, srv.port, 300, header_s + 10)
-                raw_grpc = pool.submit(lifetimes_of_idle_sockets, srv.grpc_port, 50, header_s + 10)
-                streams = pool.submit(asyncio.run, idle_streams(srv.grpc_target, 50, idle_s + 10))
-                rest, raw_grpc, streams = rest.result(), raw_grpc.result(), streams.result()
+            waves = [idle_wave()]
+            before = peak[0] = server_rss(srv)
+            waves.append(idle_wave())
             holding.set()
             sender.join()
             # the event loop's timers keep milliseconds from a time read at the start of each turn:
             # one may fire a few milliseconds before its delay is up as a client measures it
             early = 0.05
-            assert all(t is not None and header_s - early <= t < header_s + 3 for t in rest), sorted(rest, key=str)
-            assert all(t is not None and t < header_s + 3 for t in raw_grpc), sorted(raw_grpc, key=str)[-5:]
-            assert all(code == "DEADLINE_EXCEEDED" and idle_s - early <= t < idle_s + 3 for t, code in streams), streams[:5]
+            for rest, raw_grpc, streams in waves:
+                assert all(t is not None and header_s - early <= t < header_s + 3 for t in rest), sorted(rest, key=str)
+                assert all(t is not None and t < header_s + 3 for t in raw_grpc), sorted(raw_grpc, key=str)[-5:]
+                assert all(code == "DEADLINE_EXCEEDED" and idle_s - early <= t < idle_s + 3 for t, code in streams), streams[:5]
             assert peak[0] - before < 400 * (64 << 10), (before, peak[0])
             assert statuses and set(statuses) == {201}
             assert client.get("/stats", headers=AUTH).json()["total"] == 5 + len(statuses)

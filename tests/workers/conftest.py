@@ -3,7 +3,7 @@ import pytest
 import torch
 
 from curiosity.service.jobs.presets import make_config
-from curiosity.workers import synthetic
+from curiosity.workers.data import synthetic
 
 # the smallest valid input at conv1 stride 1; 1/16 widths (6, 16, 24, 24, 16 maps; fc 256); no
 # distillation stage (a grasp head is served as it is) unless a test asks for one (tests/workers/test_distill.py)

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from curiosity.service.jobs.presets import TrainConfig
-from curiosity.workers.data import Sampler, augment
-from curiosity.workers.dataset import eval_data, is_validation, training_data
+from curiosity.workers.data.arrays import Sampler, augment
+from curiosity.workers.data.store import eval_data, is_validation, training_data
 
 CFG = TrainConfig(input_size=57, grasp_patch_px=57)  # the two fields the dataset reads
 
@@ -130,7 +130,7 @@ def _line_patches() -> tuple[np.ndarray, np.ndarray]:
 
 @pytest.mark.parametrize("step_deg", [90, 10])
 def test_turned_grasp_patches_keep_their_angle_label_true(step_deg):
-    from curiosity.workers.data import turn_grasps
+    from curiosity.workers.data.arrays import turn_grasps
 
     patches, bins = _line_patches()
     assert np.allclose([_orientation_deg(p) for p in patches], [0, 30, 60, 100, 150], atol=1.5)
@@ -149,7 +149,7 @@ def test_turned_grasp_patches_keep_their_angle_label_true(step_deg):
 def test_a_turned_heads_patches_all_lie_along_bin_0(augment):
     """TrainConfig.grasp_angles "turned": each grasp patch is turned so that its jaws close along
     bin 0 (a half turn and a mirror, the augmentation, keep them there), and its label is bin 0."""
-    from curiosity.workers.data import to_tensor, turn_to_bin0
+    from curiosity.workers.data.arrays import to_tensor, turn_to_bin0
 
     patches, bins = _line_patches()
     x = turn_to_bin0(to_tensor(patches), bins, np.random.default_rng(0) if augment else None)

@@ -9,7 +9,7 @@ import torch
 from curiosity.service import preprocess
 from curiosity.service.jobs.presets import PRESETS, TrainConfig, distills, make_config
 from curiosity.service.serving.onnx_engine import Engine
-from curiosity.workers.data import to_tensor
+from curiosity.workers.data.arrays import to_tensor
 from curiosity.workers.evaluate import grasp_probabilities, model_metrics
 from curiosity.workers.export import export_models
 from curiosity.workers.network import build_model

@@ -3,7 +3,7 @@ import pytest
 import torch
 
 from curiosity.workers import evaluate
-from curiosity.workers.data import EvalData, target_stats
+from curiosity.workers.data.arrays import EvalData, target_stats
 from curiosity.workers.network import build_model
 
 
@@ -139,7 +139,7 @@ def test_thumbnail_ignores_brightness_offsets():
 
 
 def test_evaluate_model_and_baselines_same_protocol(tiny_cfg):
-    from curiosity.workers import synthetic
+    from curiosity.workers.data import synthetic
 
     objs = synthetic.make_objects(12, np.random.default_rng(3))
     ev = synthetic.make_eval_data(objs, 3, tiny_cfg.input_size, seed=2)

@@ -18,7 +18,7 @@ import time
 import pytest
 
 from curiosity.cli.polling import wait_until
-from curiosity.service.serving import registry
+from curiosity.service.models import registry
 from curiosity.service.storage.blobs import make_blob_store
 from tests.support import AUTH, NO_WORKER, Server, png, record, rest_post, settings_of, store_tiny_model, wait_for_file, wait_job
 

@@ -4,7 +4,7 @@ import torch
 from torch.testing import assert_close
 
 from curiosity.service.jobs.presets import make_config
-from curiosity.workers.data import to_tensor
+from curiosity.workers.data.arrays import to_tensor
 from curiosity.workers.network import LRN, build_model, grasp_geometry, spatial_sizes, turn
 from tests.workers.conftest import GRASP_HEADS
 
@@ -110,7 +110,7 @@ def test_dense_grasp_map_equals_patches(tiny_cfg, head):
 
 def test_a_turned_head_answers_an_angle_by_turning_the_patch(tiny_cfg):
     """Bin b is bin 0 of the patch turned by -10b degrees: bin 9 is bin 0 of the patch turned a
-    quarter clockwise (np.rot90 turns counterclockwise: curiosity.workers.data.turn_grasps' convention)."""
+    quarter clockwise (np.rot90 turns counterclockwise: curiosity.workers.data.arrays.turn_grasps' convention)."""
     m = build_model(tiny_cfg.replace(grasp_angles="turned", grasp_symmetric=False)).eval()
     assert m.heads["grasp"].fc3.out_channels == 2
     patches = torch.randn(2, 3, tiny_cfg.input_size, tiny_cfg.input_size)

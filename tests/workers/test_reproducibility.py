@@ -12,10 +12,10 @@ import pytest
 
 from curiosity.service.config import Settings
 from curiosity.service.jobs.presets import make_config
-from curiosity.service.serving import registry
+from curiosity.service.models import registry
 from curiosity.service.storage.blobs import LocalBlobStore
 from curiosity.service.storage.db import Database
-from curiosity.workers.dataset import eval_data, snapshot_order, stream_training_data
+from curiosity.workers.data.store import eval_data, snapshot_order, stream_training_data
 from curiosity.workers.export import export_models
 from curiosity.workers.provenance import provenance
 from curiosity.workers.train import train, weights_sha256

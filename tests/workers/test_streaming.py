@@ -19,7 +19,7 @@ from curiosity.service.jobs.presets import make_config
 from curiosity.service.storage.blobs import LocalBlobStore
 from curiosity.service.storage.db import Database
 from curiosity.service.storage.tables import Blob, Interaction, InteractionImage, Job, JobRecord, Object, Robot
-from curiosity.workers.dataset import is_validation, load_training_data, stream_training_data
+from curiosity.workers.data.store import is_validation, load_training_data, stream_training_data
 from curiosity.workers.train import train
 from tests.workers.conftest import TINY
 
@@ -121,7 +121,7 @@ from curiosity.service.jobs.presets import make_config
 from curiosity.service.storage.blobs import LocalBlobStore
 from curiosity.service.storage.db import Database
 from curiosity.service.config import Settings
-from curiosity.workers.dataset import is_validation, load_training_data, stream_training_data
+from curiosity.workers.data.store import is_validation, load_training_data, stream_training_data
 from curiosity.workers.train import train
 root, job_id, mode, cfg = sys.argv[1], sys.argv[2], sys.argv[3], json.loads(sys.argv[4])
 cfg = make_config("cpu", **cfg)

@@ -51,6 +51,8 @@ def test_a_training_job_appears_in_mlflow_with_its_metrics_and_artifacts(tmp_pat
 
     client = mlflow.tracking.MlflowClient(tracking_uri=uri)
     exp = client.get_experiment_by_name("lab")
+    # its artifacts under the data directory, not in the worker's working directory
+    assert exp.artifact_location == (tmp_path / "data" / "mlruns").resolve().as_uri()
     [run] = client.search_runs([exp.experiment_id])
     assert run.info.run_name == "tracked" and run.info.status == "FINISHED"
     assert run.data.tags["curiosity.job_id"] == job["id"] and run.data.tags["curiosity.model_id"] == model["id"]

@@ -7,7 +7,7 @@ import torch
 from torch.optim.optimizer import register_optimizer_step_post_hook
 
 from curiosity.service.jobs.presets import TrainConfig, make_config
-from curiosity.workers.data import MIN_POKE_SLOPE, poke_target, target_stats
+from curiosity.workers.data.arrays import MIN_POKE_SLOPE, poke_target, target_stats
 from curiosity.workers.network import build_model
 from curiosity.workers.train import TrainingCancelled, load_model, make_sampler, task_loss, train
 from tests.support import free_port

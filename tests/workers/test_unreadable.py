@@ -10,7 +10,7 @@ from curiosity.service.jobs.presets import make_config
 from curiosity.service.storage.blobs import LocalBlobStore
 from curiosity.service.storage.db import Database
 from curiosity.service.storage.tables import Interaction
-from curiosity.workers.dataset import eval_data, is_validation, stream_training_data, training_data
+from curiosity.workers.data.store import eval_data, is_validation, stream_training_data, training_data
 from tests.service.serving.test_gallery import is_reason, spoil
 from tests.workers.conftest import TINY
 from tests.workers.test_dataset import CFG, _records

@@ -16,10 +16,10 @@ from curiosity.service.api.problems import AUTH, errors
 from curiosity.service.api.schemas import JobAccepted, JobList, JobRead, StudyAccepted, StudyRead
 from curiosity.service.errors import Conflict, Forbidden, NotFound, Unauthorized
 from curiosity.service.jobs import lifecycle as jobs
-from curiosity.service.jobs import studies
+from curiosity.service.jobs import loops, studies
 from curiosity.service.jobs.presets import PAPER_TASKS
 from curiosity.service.keys import Principal
-from curiosity.service.serving import registry
+from curiosity.service.models import registry
 from curiosity.service.storage.tables import Job
 
 router = APIRouter(tags=["jobs"])
@@ -95,6 +95,19 @@ def get_study_table(session: ReadSessionDep, key: TrainKey, study_id: str,
     if format == "csv":
         return PlainTextResponse(study.csv, media_type="text/csv")
     return PlainTextResponse(study.markdown, media_type="text/markdown")
+
+
+@router.post("/jobs/loop", status_code=202, response_model=JobAccepted,
+             summary="Run rounds of the curiosity loop: grasp with the served model, fine-tune, serve only if better",
+             description="Round 0 collects random grasps in the simulator and trains the grasp task; each later round "
+                         "collects with the policy through the served model's grasp map, fine-tunes from it on every "
+                         "grasp so far (a training job per round) and promotes the new model only if its validation "
+                         "grasp AUC did not fall. Each round's figures are a `round` event and, at the end, the job's "
+                         "`result`. 422 names the field.",
+             responses=errors(*AUTH, 404, 413, 422, 429))
+def post_loop(session: SessionDep, settings: SettingsDep, key: TrainKey, body: loops.LoopJobIn = None):
+    config = loops.parse_loop_config(session, body.model_dump(exclude_unset=True) if body else {})
+    return _accepted(jobs.start_job(session, settings, kind="loop", config=config, owner=key.owner))
 
 
 @router.post("/jobs/evaluate", status_code=202, response_model=JobAccepted,

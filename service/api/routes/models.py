@@ -12,8 +12,8 @@ from curiosity.service.api.problems import AUTH, errors
 from curiosity.service.api.schemas import Analysis, JobAccepted, ModelList, ModelRead, Promoted
 from curiosity.service.jobs import lifecycle as jobs
 from curiosity.service.keys import Principal
-from curiosity.service.serving import registry, verdicts
-from curiosity.service.serving.card import model_card
+from curiosity.service.models import registry, verdicts
+from curiosity.service.models.card import model_card
 from curiosity.service.storage.tables import Job
 
 router = APIRouter(tags=["models"])

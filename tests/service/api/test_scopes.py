@@ -24,6 +24,7 @@ MAY = {
     ("POST", "/jobs/study"): {"train"},
     ("GET", "/studies/{study_id}"): {"train"},
     ("GET", "/studies/{study_id}/table"): {"train"},
+    ("POST", "/jobs/loop"): {"train"},
     ("POST", "/jobs/evaluate"): {"train"},
     ("GET", "/jobs"): {"train"},
     ("GET", "/jobs/{job_id}"): {"train"},

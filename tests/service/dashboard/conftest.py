@@ -21,7 +21,7 @@ TINY = {"stage1_iters": 3, "stage2_cycles": 3, "batch_size": 4, "grasp_distill_s
 def shape_png(n: int, view: int, size: int = 96) -> bytes:
     """A picture of object n from one viewpoint: a coloured shape on a table, so that thumbnails and
     crops show something a person can tell apart."""
-    from curiosity.workers import synthetic
+    from curiosity.workers.data import synthetic
 
     obj = synthetic.make_objects(n + 1, np.random.default_rng(0))[n]
     rng = np.random.default_rng(1000 * n + view)

@@ -105,3 +105,37 @@ def test_cancel_a_running_job(page, server, api):
     page.locator(f"#jobs-table tr[data-job-id='{job_id}'][data-status=canceled]").wait_for()
     assert page.is_hidden("#job-detail-cancel")
     shot(page, "jobs-canceled")
+
+
+def test_start_a_loop_from_the_form_watch_its_rounds_and_cancel_it(page, server, api):
+    sign_in(page, server, hash_="#jobs")
+    page.wait_for_selector("#page-jobs:not([hidden])")
+    for name, value in {"rounds": 20, "grasps_per_round": 8, "heldout_grasps": 6, "stage1_iters": 4, "seed": 1}.items():
+        page.fill(f"#loop-form input[name={name}]", str(value))
+    page.select_option("#loop-form select[name=policy]", "greedy")
+    page.select_option("#loop-form select[name=grasp_angles]", "bins")  # one pass a map, no distillation: quick
+    page.click("#loop-submit")
+    page.wait_for_selector("#job-detail-body:not([hidden])")
+    job_id = page.inner_text("#job-detail-id").strip()
+    config = api.get(f"/jobs/{job_id}", headers=AUTH).json()["config"]
+    assert (config["rounds"], config["grasps_per_round"], config["heldout_grasps"], config["policy"]) == (20, 8, 6, "greedy")
+    assert config["train"] == {"stage1_iters": 4, "stage2_cycles": 0, "grasp_angles": "bins"} and config["seed"] == 1
+
+    # round 0 ends: its row in the table and its bars (the served model and the random sampler,
+    # each with its interval) on the chart, from the job's `round` event
+    page.wait_for_selector("#loop-table tbody tr[data-round='0']", timeout=240_000)
+    row = page.inner_text("#loop-table tbody tr[data-round='0']")
+    assert "random" in row and "new model" in row and "[" in row
+    assert page.locator("#loop-chart rect.bar").count() == 2 and page.locator("#loop-chart path.errorbar").count() == 2
+    assert page.locator("#loop-chart").is_visible()
+    assert page.is_hidden("#job-losses")  # a loop's rounds train in jobs of their own, linked from their rows
+    link = page.get_attribute("#loop-table tbody tr[data-round='0'] a", "href")
+    assert link.startswith("#jobs/") and api.get(f"/jobs/{link.removeprefix('#jobs/')}", headers=AUTH).json()["kind"] == "train"
+    shot(page, "jobs-loop-round")
+
+    page.click("#job-detail-cancel")  # the loop, and the round's training job it runs
+    page.wait_for_selector("#job-detail-status.canceled", timeout=120_000)
+    assert api.get(f"/jobs/{job_id}", headers=AUTH).json()["status"] == "canceled"
+    children = [j for j in api.get("/jobs", headers=AUTH).json()["items"] if (j["config"] or {}).get("loop_id") == job_id]
+    assert children and all(j["status"] in ("succeeded", "canceled") for j in children)
+    assert page.locator("#loop-table tbody tr[data-round='0']").count() == 1  # what was done stays on the page

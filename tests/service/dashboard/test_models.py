@@ -7,7 +7,7 @@ import time
 
 import pytest
 
-from curiosity.service.serving.verdicts import said
+from curiosity.service.models.verdicts import said
 from tests.service.dashboard.conftest import AUTH, TINY, shape_png, shot, sign_in, wait_job
 
 

@@ -4,7 +4,7 @@ loses is named, and a figure never meant to be exact is not checked against the 
 
 import pytest
 
-from curiosity.service.serving import registry
+from curiosity.service.models import registry
 from curiosity.service.storage.db import Database
 from tests.cli.test_verdicts import DEMO_LIKE, few_objects_metrics
 from tests.service.dashboard.conftest import AUTH, shot, sign_in

@@ -8,7 +8,7 @@ import pytest
 from sqlalchemy import func, select
 
 from curiosity.service.config import Settings
-from curiosity.service.interactions.ingest import CREATED, INVALID, ImagePart, Submission, ingest, prepare
+from curiosity.service.interactions.ingest import CREATED, INVALID, ImagePart, Submission, check_submission, ingest
 from curiosity.service.storage.blobs import make_blob_store, sha256_hex
 from curiosity.service.storage.db import Database
 from curiosity.service.storage.tables import Blob, Interaction
@@ -32,7 +32,7 @@ def submission(seed: int, robot: str = "good-robot") -> Submission:
 
 def poison_at_insert(seed: int) -> Submission:
     """Passes every check; the database then refuses its row (an integer past 64 bits)."""
-    sub = prepare(submission(seed, "poison-robot"))
+    sub = check_submission(submission(seed, "poison-robot"))
     sub.row["angle_bin"] = 2**70
     return sub
 
@@ -41,7 +41,7 @@ def poison_at_check(seed: int) -> Submission:
     """Parsed, but hashing it raises (a value no JSON holds, as a bug in a check would let through)."""
     sub = submission(seed, "poison-robot")
     _, images = record("grasp", seed=seed)
-    sub.record = prepare(submission(seed)).record.model_copy(update={"meta": {"x": object()}})
+    sub.record = check_submission(submission(seed)).record.model_copy(update={"meta": {"x": object()}})
     sub.images = [ImagePart(r, png(seed=seed + 77)) for r, _ in images]
     return sub
 

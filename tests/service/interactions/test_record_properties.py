@@ -10,7 +10,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from curiosity.workers.usable import unusable
+from curiosity.workers.data.usable import unusable
 from tests.support import ACK_STATUS, ADMIN_KEY, grpc_stream, record, rest_post, to_proto
 
 AUTH = {"Authorization": f"Bearer {ADMIN_KEY}"}

@@ -5,20 +5,10 @@ from datetime import timedelta
 
 import pytest
 
-from curiosity.service.config import Settings
 from curiosity.service.errors import Conflict, NotFound
 from curiosity.service.jobs import lifecycle as jobs
-from curiosity.service.storage.db import Database
 from curiosity.service.storage.tables import Job, JobEvent, JobRank
 from curiosity.service.timestamps import utcnow
-
-
-@pytest.fixture
-def session(tmp_path):
-    db = Database(Settings(data_dir=tmp_path))
-    with db.session() as s:
-        yield s
-    db.dispose()
 
 
 def queued(session, workers: int = 1, kind: str = "train") -> str:

@@ -76,7 +76,7 @@ class CountingEngine:
     def __init__(self, model_id: str):
         self.model_id, self.embedded = model_id, 0
 
-    def prepare(self, rgb):
+    def network_input(self, rgb):
         import cv2
 
         return cv2.resize(rgb, (4, 4), interpolation=cv2.INTER_AREA).astype(np.float32).ravel()
@@ -219,7 +219,7 @@ def test_records_are_taken_in_once_settled(store):
 
 
 def test_the_orphan_sweep_keeps_every_gallery_and_addition(store):
-    from curiosity.service.serving import registry
+    from curiosity.service.models import registry
     from curiosity.service.storage.sweep import sweep_orphans
 
     db, blobs, settings, model_id = store
@@ -261,7 +261,7 @@ def is_reason(reason: str, sha: str, how: str) -> bool:
 def unreadable_in_gallery() -> float:
     from prometheus_client import REGISTRY
 
-    import curiosity.service.metrics  # noqa: F401  (registers the figure)
+    import curiosity.service.jobs.collector  # noqa: F401  (registers the figure, as the API app does)
 
     return REGISTRY.get_sample_value("curiosity_unreadable_images_total", {"stage": "gallery"})
 
@@ -295,7 +295,7 @@ def test_a_record_whose_image_is_missing_or_corrupt_is_left_out_of_the_index_and
     # each vector is its own row's image
     from curiosity.service.interactions.images import decode
 
-    expected = np.stack([engine.prepare(decode(blobs.get(r.sha256))) + 1.0 for r in kept])
+    expected = np.stack([engine.network_input(decode(blobs.get(r.sha256))) + 1.0 for r in kept])
     np.testing.assert_array_equal(vectors, expected)
 
 

@@ -14,7 +14,7 @@ import pytest
 
 from curiosity.v1 import inference_pb2 as pb
 from curiosity.v1 import inference_pb2_grpc as pbg
-from curiosity.workers import synthetic
+from curiosity.workers.data import synthetic
 from tests.service.jobs.test_jobs import FAST_LEASE
 from tests.support import ADMIN_KEY, Server, png, record, rest_post, wait_job
 

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from curiosity.workers.data import EvalData, TrainingData
+from curiosity.workers.data.arrays import EvalData, TrainingData
 
 SHAPES = ("disc", "square", "triangle", "bar", "cross", "ring")
 HARDNESS = (0.2, 1.0, 0.6, 1.4, 0.8, 0.4)  # poke slope per category

@@ -3,7 +3,7 @@ the intervals the evaluation stored) and what it does not do, in Markdown. Serve
 GET /models/{id}/card and logged with the model to an experiment tracker (workers/tracking.py);
 written from the model row and its training job alone, so every model has one."""
 
-from curiosity.service.serving import verdicts
+from curiosity.service.models import verdicts
 from curiosity.service.storage.tables import Job, TrainedModel
 from curiosity.service.timestamps import iso
 

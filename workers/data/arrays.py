@@ -28,7 +28,7 @@ class Examples(ABC):
     """What a Sampler draws from: the labels as small arrays in memory (grasp_bins, grasp_success,
     push_actions, poke_targets, identity_groups; None where a task has no data) and the images by
     index (`images(name, idx)`, RGB uint8 (len(idx), S, S, 3), name one of IMAGE_FIELDS or
-    "ae_images"). `TrainingData` holds the images as arrays; `curiosity.workers.dataset.StreamingData` fetches
+    "ae_images"). `TrainingData` holds the images as arrays; `curiosity.workers.data.store.StreamingData` fetches
     and decodes them from the blob store as they are asked for, so memory stays flat however large
     the snapshot."""
 
@@ -137,7 +137,7 @@ class EvalData:
     views: np.ndarray  # (N,) int view index within the object's images
     tasks: TrainingData | None = None  # held-out grasps / pushes / pokes for head metrics
     query_view: int = 0
-    fingerprint: str | None = None  # of the stored records it was made from (curiosity.workers.dataset.fingerprint)
+    fingerprint: str | None = None  # of the stored records it was made from (curiosity.workers.data.store.fingerprint)
 
 
 MIN_POKE_SLOPE = 0.01  # N/mm, under the softest material's (foam, ~1.2): a noisy fit's floor before the log
@@ -268,7 +268,7 @@ class Sampler:
     Identity walks through its groups (each position is one positive pair from one views record).
     Everything else random in a batch (which two views of a group, negative pairs, augmentation)
     comes from a generator seeded by (seed, stage, task, step, rank).
-    `augment_tasks`: tasks whose images are augmented (curiosity.workers.data.augment), with
+    `augment_tasks`: tasks whose images are augmented (curiosity.workers.data.arrays.augment), with
     `colour_jitter` on whole images (identity, poke, autoencoder; grasp patches are turned)."""
 
     def __init__(self, data: Examples, stats: dict, batch_size: int, seed: int,

@@ -37,18 +37,14 @@ def unusable(row) -> str | None:
 
 
 def add_or_skip(builder, row, skipped: list) -> None:
-    """builder.add(row), or nothing of it (the builder's lists as they were) and a note in
-    `skipped` saying why."""
+    """builder.add(row), or nothing of it and a note in `skipped` saying why (a builder's `add`
+    raises before it stores anything of a row it cannot read)."""
     reason = unusable(row)
     if reason is None:
-        sizes, groups = {k: len(v) for k, v in builder.lists.items()}, builder.groups
         try:
             builder.add(row)
             return
         except Exception as e:  # noqa: BLE001  (an image gone or no longer decoding, a value the crop refuses)
-            for name, values in builder.lists.items():
-                del values[sizes.get(name, 0):]
-            builder.groups = groups
             if isinstance(e, Unreadable):
                 skipped.append(skip_note(row.id, row.kind, e))
                 return

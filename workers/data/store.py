@@ -18,7 +18,7 @@ A training job does not hold its images: `stream_training_data` reads the snapsh
 (in id order) into a compact index (labels and image hashes, numpy arrays, about 100 bytes a
 record) and gives a `StreamingData`, whose images are fetched from the blob store and decoded when
 a batch asks for them, in the loader processes (workers/train.py), with a bounded cache of decoded
-images. How a stored image becomes a network input is `prepare`, one function for both paths."""
+images. How a stored image becomes a network input is `training_input`, one function for both paths."""
 
 import hashlib
 import logging
@@ -36,14 +36,14 @@ from curiosity.service.interactions.stored import Unreadable, read_image, skip_n
 from curiosity.service.jobs.presets import TrainConfig
 from curiosity.service.storage.blobs import BlobStore
 from curiosity.service.storage.tables import Interaction, JobRecord
-from curiosity.workers.data import EvalData, Examples, TrainingData
-from curiosity.workers.usable import add_or_skip, unusable
+from curiosity.workers.data.arrays import EvalData, Examples, TrainingData
+from curiosity.workers.data.usable import add_or_skip, unusable
 
 log = logging.getLogger("curiosity.worker")
 VALIDATION_MAX = 2000  # validation records per kind a streamed job keeps in memory (its heads' figures)
 
 
-def prepare(img: np.ndarray, cfg: TrainConfig, grasp_at: tuple[float, float] | None = None) -> np.ndarray:
+def training_input(img: np.ndarray, cfg: TrainConfig, grasp_at: tuple[float, float] | None = None) -> np.ndarray:
     """A decoded stored image as the network's input: the patch around a grasp point, or the whole image."""
     if grasp_at is not None:
         return preprocess.crop_patch(img, grasp_at[0], grasp_at[1], cfg.grasp_patch_px, cfg.input_size)
@@ -67,25 +67,28 @@ class _Builder:
         return read_image(self.blobs, sha)
 
     def add(self, row: Interaction) -> None:
-        L, shas = self.lists, [link.sha256 for link in row.images]
-        cfg = self.cfg
+        """The row's examples, every one made before any list grows: a row that cannot be read (an
+        image gone, a value the crop refuses) raises and leaves the builder as it was."""
+        shas, cfg = [link.sha256 for link in row.images], self.cfg
         if row.kind == "grasp":
-            L["grasp_patches"].append(prepare(self.image(shas[0]), cfg, (row.u, row.v)))
-            L["grasp_bins"].append(row.angle_bin)
-            L["grasp_success"].append(bool(row.success))
-            L["grasp_objects"].append(self.objects.setdefault(row.object_id or row.id, len(self.objects)))
+            new = {"grasp_patches": [training_input(self.image(shas[0]), cfg, (row.u, row.v))], "grasp_bins": [row.angle_bin],
+                   "grasp_success": [bool(row.success)],
+                   "grasp_objects": [self.objects.setdefault(row.object_id or row.id, len(self.objects))]}
         elif row.kind == "push":
-            before, after = (prepare(self.image(s), cfg) for s in shas)
-            L["push_before"].append(before)
-            L["push_after"].append(after)
-            L["push_actions"].append([row.x_start, row.y_start, row.x_final, row.y_final, row.z_height])
+            before, after = (training_input(self.image(s), cfg) for s in shas)
+            new = {"push_before": [before], "push_after": [after],
+                   "push_actions": [[row.x_start, row.y_start, row.x_final, row.y_final, row.z_height]]}
         elif row.kind == "poke":
-            L["poke_images"].append(prepare(self.image(shas[0]), cfg))
-            L["poke_targets"].append([row.poke_slope, row.poke_intercept])
+            new = {"poke_images": [training_input(self.image(shas[0]), cfg)],
+                   "poke_targets": [[row.poke_slope, row.poke_intercept]]}
         elif row.kind == "views":
-            L["identity_images"] += [prepare(self.image(s), cfg) for s in shas]
-            L["identity_groups"] += [self.groups] * len(shas)
+            images = [training_input(self.image(s), cfg) for s in shas]
+            new = {"identity_images": images, "identity_groups": [self.groups] * len(images)}
             self.groups += 1
+        else:
+            return
+        for name, values in new.items():
+            self.lists[name].extend(values)
 
     def build(self) -> TrainingData:
         L = self.lists
@@ -150,7 +153,7 @@ def _pages(session: Session, seqs: np.ndarray, page: int) -> Iterator[list]:
 def training_data(rows, blobs, cfg: TrainConfig, skipped: list | None = None) -> tuple[TrainingData, TrainingData]:
     """(train, validation) from training records (in any order: they are taken in the canonical
     one), split by object; records that cannot train are left out and noted in `skipped`
-    (workers/usable.py)."""
+    (workers/data/usable.py)."""
     train, val = _Builder(cfg, blobs), _Builder(cfg, blobs)
     for row in canonical(rows):
         # an unusable record is skipped and reported, never fatal
@@ -221,7 +224,7 @@ class StreamingData(Examples):
             return hit
         try:
             img = read_image(self._blobs(), self.keys[name][i].decode())
-            x = prepare(img, self.cfg, tuple(self.grasp_at[i]) if name == "grasp_patches" else None)
+            x = training_input(img, self.cfg, tuple(self.grasp_at[i]) if name == "grasp_patches" else None)
         except (Unreadable, OSError, ValueError) as e:  # gone or no longer decoding since the index was made
             # the index cannot lose it now (every batch is fixed ahead): a grey image, said in the log
             log.warning("record seq %s: its image %s cannot be read (%s); trained as grey", self.seqs[name][i],
@@ -343,7 +346,7 @@ def eval_data(rows, blobs, cfg: TrainConfig, skipped: list | None = None) -> Eva
     prepared = {}  # each record's images as network inputs
     for row in rows:
         try:
-            prepared[row.id] = [prepare(read_image(blobs, link.sha256), cfg) for link in row.images]
+            prepared[row.id] = [training_input(read_image(blobs, link.sha256), cfg) for link in row.images]
         except Unreadable as e:
             if skipped is not None:
                 skipped.append(skip_note(row.id, row.kind, e))

@@ -1,7 +1,8 @@
 """The served grasp map, acted on: one grasp episode per held-out object (the sim's eval split,
 never trained on) with the map's best grasp and with the random sampler, on the same episodes, and
-the comparison with intervals that resample objects. `curiosity loop` measures each round with it,
-`curiosity demo` ends with it."""
+the comparison with intervals that resample objects. A loop job measures each round with it (the
+map asked in the worker, curiosity.workers.loop), `curiosity demo` ends with it (the map asked
+over the wire)."""
 
 from __future__ import annotations
 
@@ -20,16 +21,21 @@ def bootstrap_ci(per_object: np.ndarray, seed: int = 0, n: int = BOOTSTRAP) -> t
     return float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
 
 
-def heldout_success(policy: str, n_grasps: int, workers: int, url: str | None = None, key: str = "") -> np.ndarray:
+def heldout_success(policy: str, n_grasps: int, workers: int, url: str | None = None, key: str = "",
+                    asking=None) -> np.ndarray:
     """Success of `n_grasps` grasp episodes on the held-out objects (round robin over the 250, so
     an object gets a second episode only past 250), as each object's mean, in object order:
     `random` the sampler, `greedy` the served model without exploration. The episodes are the
     same for every policy (one seed): the object, its pose and the aimed point differ only in the
-    grasp chosen, so two policies' arrays compare object by object."""
+    grasp chosen, so two policies' arrays compare object by object. The map is asked where
+    `asking` says (curiosity.robot.sim.collector.Asking), by default the server at `url`."""
     from curiosity.robot.sim.collector import Asking, Collector, SimConfig, Task
 
     cfg = SimConfig(seed=HELDOUT_SEED, robot_id="heldout", policy=policy, explore=0.0 if policy != "random" else None)
-    asking = Asking(url, key) if policy != "random" else None
+    if policy == "random":
+        asking = None
+    elif asking is None:
+        asking = Asking(url, key)
     outcomes: dict[str, list[float]] = {}
     with Collector(cfg, workers, asking) as collector:
         for r in collector.run([Task("heldout", i) for i in range(n_grasps)]):
@@ -67,3 +73,14 @@ def verdict_line(c: dict, who: str = "the map's best grasp") -> str:
     return (f"{who} {word} a random grasp on {c['n_objects']} held-out objects: success {c['success']:.3f} "
             f"[{lo:.3f}, {hi:.3f}] vs {c['random_success']:.3f} [{rlo:.3f}, {rhi:.3f}], difference "
             f"{c['diff']:+.3f} [{dlo:+.3f}, {dhi:+.3f}], {c['ratio']:.2f}x (paired over objects, 95%)")
+
+
+def _ratio(x) -> str:
+    return "—" if x is None or not np.isfinite(x) else f"{x:.2f}"
+
+
+def ratio_text(c: dict) -> str:
+    """`1.53 [1.25, 1.89] beats`: a `compare` ratio with its interval and verdict (an undefined end,
+    where random's resampled rate was 0, is a dash; JSON carries it as null)."""
+    lo, hi = c["ratio_ci"]
+    return f"{_ratio(c['ratio'])} [{_ratio(lo)}, {_ratio(hi)}] {c['verdict']}"
