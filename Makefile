@@ -29,6 +29,7 @@ topology: install  ## the production topology on this machine (also a test: pyte
 
 lint: install
 	$(VENV)/bin/ruff check cli service workers robot tests bench scripts
+	$(VENV)/bin/ruff format --check cli service workers robot tests bench scripts
 
 bench: install  ## the request paths' benchmarks, <= 10 minutes: one table, one JSON line of ratios
 	$(PY) bench/suite.py

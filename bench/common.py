@@ -24,7 +24,13 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 AUTH_KEY = "bench-admin-key"  # the server is started with it as its admin key
-TINY_TRAIN = {"stage1_iters": 3, "stage2_cycles": 2, "batch_size": 4, "evaluate": False, "grasp_distill_steps": 2}
+TINY_TRAIN = {
+    "stage1_iters": 3,
+    "stage2_cycles": 2,
+    "batch_size": 4,
+    "evaluate": False,
+    "grasp_distill_steps": 2,
+}
 
 
 def scene(k: int, width: int = 224, height: int | None = None) -> np.ndarray:
@@ -32,11 +38,15 @@ def scene(k: int, width: int = 224, height: int | None = None) -> np.ndarray:
     height = height or width
     rng = np.random.default_rng(k)
     y, x = np.mgrid[0:height, 0:width]
-    img = np.stack([(x * 0.3 * 224 / width + 60), (y * 0.25 * 224 / height + 80), np.full_like(x, 120.0)], -1)
+    img = np.stack(
+        [(x * 0.3 * 224 / width + 60), (y * 0.25 * 224 / height + 80), np.full_like(x, 120.0)], -1
+    )
     for _ in range(max(1, width * height // 40_000)):
         cx, cy = int(rng.integers(0, width)), int(rng.integers(0, height))
         r = int(rng.integers(max(6, width // 15), max(8, width // 6)))
-        cv2.rectangle(img, (cx - r, cy - r // 2), (cx + r, cy + r // 2), rng.integers(0, 255, 3).tolist(), -1)
+        cv2.rectangle(
+            img, (cx - r, cy - r // 2), (cx + r, cy + r // 2), rng.integers(0, 255, 3).tolist(), -1
+        )
     img += rng.normal(0, 4, img.shape)
     return np.clip(img, 0, 255).astype(np.uint8)
 
@@ -64,7 +74,9 @@ def emit(figures: dict) -> None:
 
 
 def fmt_table(header: list[str], rows: list[list]) -> str:
-    cells = [[str(h) for h in header]] + [[f"{c:.4g}" if isinstance(c, float) else str(c) for c in r] for r in rows]
+    cells = [[str(h) for h in header]] + [
+        [f"{c:.4g}" if isinstance(c, float) else str(c) for c in r] for r in rows
+    ]
     widths = [max(len(r[i]) for r in cells) for i in range(len(header))]
     lines = ["  ".join(c.rjust(w) for c, w in zip(r, widths)) for r in cells]
     lines.insert(1, "  ".join("-" * w for w in widths))
@@ -90,7 +102,10 @@ def sample_records(n: int) -> list:
             images = [Image("image_before", image(k)), Image("image_after", image(k + 10_000))]
             body = Push(0.1, -0.05, 0.0, 0.0, 0.02)
         elif kind == "poke":
-            images, body = [Image("image", image(k))], Poke(((0.0, 0.1), (0.001, 2.1), (0.002, 4.1)))
+            images, body = (
+                [Image("image", image(k))],
+                Poke(((0.0, 0.1), (0.001, 2.1), (0.002, 4.1))),
+            )
         else:
             images, body = [Image("view", image(k + j)) for j in range(3)], None
         out.append(Record(kind, "bench", images, body, object_id=f"obj-{k % 7:03d}"))
@@ -105,7 +120,9 @@ class ServedModel:
     def __init__(self, data_dir: Path, env: dict | None = None, train: dict | None = None):
         from curiosity.cli.local import LocalService
 
-        self.srv = LocalService(Path(data_dir), {"CURIOSITY_MODEL_REFRESH_S": "0.5", **(env or {})}, admin_key=AUTH_KEY)
+        self.srv = LocalService(
+            Path(data_dir), {"CURIOSITY_MODEL_REFRESH_S": "0.5", **(env or {})}, admin_key=AUTH_KEY
+        )
         self.train_body = {**TINY_TRAIN, **(train or {})}
         self.auth = {"Authorization": f"Bearer {AUTH_KEY}"}
 
@@ -123,7 +140,9 @@ class ServedModel:
                 assert rest.send(rec).status == "created", k
         finally:
             rest.close()
-        job_id = self.client.post("/jobs/train", json=self.train_body, headers=self.auth).json()["job_id"]
+        job_id = self.client.post("/jobs/train", json=self.train_body, headers=self.auth).json()[
+            "job_id"
+        ]
         job = self._wait(job_id)
         if job["status"] != "succeeded":
             raise RuntimeError(f"training job failed: {job}")
@@ -141,8 +160,12 @@ class ServedModel:
             time.sleep(0.2)
         else:
             raise TimeoutError(f"the promoted model is not served: {r.text}")
-        self.files = {name: self.client.get(f"/models/{self.model_id}/artifacts/{name}", headers=self.auth).content
-                      for name in ("embed.onnx", "grasp.onnx", "checkpoint.pt")}
+        self.files = {
+            name: self.client.get(
+                f"/models/{self.model_id}/artifacts/{name}", headers=self.auth
+            ).content
+            for name in ("embed.onnx", "grasp.onnx", "checkpoint.pt")
+        }
         self.setup_s = time.perf_counter() - t0
         return self
 
@@ -150,9 +173,26 @@ class ServedModel:
         """A real API key (`curiosity keys create`), as a client application would hold."""
         import subprocess
 
-        out = subprocess.run([sys.executable, "-m", "curiosity.cli", "keys", "create", "--scopes", scopes, "--name", "bench",
-                              "--data-dir", str(self.srv.data_dir)], capture_output=True, text=True, check=True,
-                             env={**os.environ, **self.srv.env}, cwd=ROOT)
+        out = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "curiosity.cli",
+                "keys",
+                "create",
+                "--scopes",
+                scopes,
+                "--name",
+                "bench",
+                "--data-dir",
+                str(self.srv.data_dir),
+            ],
+            capture_output=True,
+            text=True,
+            check=True,
+            env={**os.environ, **self.srv.env},
+            cwd=ROOT,
+        )
         return out.stdout.strip().splitlines()[-1].strip()
 
     def _wait(self, job_id: str, timeout: float = 300) -> dict:

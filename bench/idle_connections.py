@@ -50,8 +50,14 @@ IMAGE = encode_png(scene(0, 160, 120))  # one camera-like frame (content-address
 
 
 def make_record(robot: str) -> Record:
-    return Record("grasp", robot, [Image("image", IMAGE)], Grasp(80.0, 60.0, 30.0, True), object_id="obj-1",
-                  id=str(uuid.uuid4()))
+    return Record(
+        "grasp",
+        robot,
+        [Image("image", IMAGE)],
+        Grasp(80.0, 60.0, 30.0, True),
+        object_id="obj-1",
+        id=str(uuid.uuid4()),
+    )
 
 
 def raise_open_files(need: int) -> int:
@@ -127,7 +133,9 @@ class IdleStreams(threading.Thread):
         super().__init__(daemon=True)
         self.target, self.n = target, n
         self.opened = threading.Event()
-        self.ended: list[tuple[float, str]] = []  # (seconds open, status code) of streams the server ended
+        self.ended: list[
+            tuple[float, str]
+        ] = []  # (seconds open, status code) of streams the server ended
         self.loop = asyncio.new_event_loop()
         self.stopping: asyncio.Event | None = None
 
@@ -136,8 +144,11 @@ class IdleStreams(threading.Thread):
 
     async def _open(self):
         channel = grpc.aio.insecure_channel(self.target)
-        call = channel.stream_stream("/curiosity.v1.IngestService/Ingest", request_serializer=None,
-                                     response_deserializer=pb.Ack.FromString)(metadata=METADATA)
+        call = channel.stream_stream(
+            "/curiosity.v1.IngestService/Ingest",
+            request_serializer=None,
+            response_deserializer=pb.Ack.FromString,
+        )(metadata=METADATA)
         await call.wait_for_connection()
         return channel, call, time.monotonic()
 
@@ -145,8 +156,10 @@ class IdleStreams(threading.Thread):
         channel, call, since = first
         while True:
             ending = asyncio.ensure_future(call.code())
-            await asyncio.wait([ending, asyncio.ensure_future(self.stopping.wait())],
-                               return_when=asyncio.FIRST_COMPLETED)
+            await asyncio.wait(
+                [ending, asyncio.ensure_future(self.stopping.wait())],
+                return_when=asyncio.FIRST_COMPLETED,
+            )
             if self.stopping.is_set():
                 call.cancel()
                 await channel.close()
@@ -168,11 +181,15 @@ class IdleStreams(threading.Thread):
 
 def rest_robot(server: LocalService, n: int) -> list[float]:
     times = []
-    with httpx.Client(base_url=server.url, timeout=60, headers={"Authorization": f"Bearer {KEY}"}) as client:
+    with httpx.Client(
+        base_url=server.url, timeout=60, headers={"Authorization": f"Bearer {KEY}"}
+    ) as client:
         for _ in range(n):
             rec = make_record("rest-robot")
-            files = [("record", (None, json.dumps(rec.to_json()), "application/json")),
-                     ("image", ("i.png", IMAGE, "image/png"))]
+            files = [
+                ("record", (None, json.dumps(rec.to_json()), "application/json")),
+                ("image", ("i.png", IMAGE, "image/png")),
+            ]
             start = time.perf_counter()
             r = client.post("/interactions", files=files)
             times.append(time.perf_counter() - start)
@@ -192,8 +209,11 @@ def grpc_robot(server: LocalService, n: int) -> list[float]:
             yield make_record("grpc-robot").to_proto().SerializeToString()
 
     with grpc.insecure_channel(server.grpc_target) as channel:
-        call = channel.stream_stream("/curiosity.v1.IngestService/Ingest", request_serializer=None,
-                                     response_deserializer=pb.Ack.FromString)
+        call = channel.stream_stream(
+            "/curiosity.v1.IngestService/Ingest",
+            request_serializer=None,
+            response_deserializer=pb.Ack.FromString,
+        )
         for ack in call(records(), metadata=METADATA, timeout=600):
             times.append(time.perf_counter() - sent.get())
             assert ack.status == pb.Ack.CREATED, ack
@@ -205,8 +225,12 @@ def spread(seconds: list[float]) -> dict:
     """How many, and the least, median and most seconds (None when there are none)."""
     if not seconds:
         return {"count": 0, "min_s": None, "median_s": None, "max_s": None}
-    return {"count": len(seconds), "min_s": round(min(seconds), 2), "median_s": round(float(np.median(seconds)), 2),
-            "max_s": round(max(seconds), 2)}
+    return {
+        "count": len(seconds),
+        "min_s": round(min(seconds), 2),
+        "median_s": round(float(np.median(seconds)), 2),
+        "max_s": round(max(seconds), 2),
+    }
 
 
 def p(times: list[float], q: float) -> float:
@@ -247,7 +271,9 @@ def held_round(server: LocalService, args, figures: dict) -> dict[str, list[floa
     time.sleep(1)  # the server has accepted them all
     since, memory = time.monotonic(), PeakMemory(server)
     times = robots(server, args.records)
-    time.sleep(max(0.0, since + 1.5 * max(args.header_timeout, args.grpc_idle_timeout) - time.monotonic()))
+    time.sleep(
+        max(0.0, since + 1.5 * max(args.header_timeout, args.grpc_idle_timeout) - time.monotonic())
+    )
     figures["peak"].append(memory.stop())
     http.stopping.set()
     http.join(30)
@@ -266,15 +292,25 @@ def main() -> None:
     parser.add_argument("--grpc", type=int, default=200, help="idle gRPC streams held")
     parser.add_argument("--records", type=int, default=200, help="records each robot sends a round")
     parser.add_argument("--rounds", type=int, default=2, help="rounds of each kind, alternating")
-    parser.add_argument("--header-timeout", type=float, default=10.0, help="CURIOSITY_HEADER_TIMEOUT_S")
-    parser.add_argument("--grpc-idle-timeout", type=float, default=10.0, help="CURIOSITY_GRPC_IDLE_TIMEOUT_S")
+    parser.add_argument(
+        "--header-timeout", type=float, default=10.0, help="CURIOSITY_HEADER_TIMEOUT_S"
+    )
+    parser.add_argument(
+        "--grpc-idle-timeout", type=float, default=10.0, help="CURIOSITY_GRPC_IDLE_TIMEOUT_S"
+    )
     args = parser.parse_args()
     files = raise_open_files(2 * (args.http + args.grpc) + 1024)
-    results: dict[str, dict[str, list]] = {"quiet": {"rest": [], "grpc": []}, "held": {"rest": [], "grpc": []}}
+    results: dict[str, dict[str, list]] = {
+        "quiet": {"rest": [], "grpc": []},
+        "held": {"rest": [], "grpc": []},
+    }
     seen = {"before": [], "peak": [], "after": [], "lifetimes": [], "reset": 0, "stream_ends": []}
     with tempfile.TemporaryDirectory() as tmp:
-        env = {"CURIOSITY_START_WORKER": "false", "CURIOSITY_HEADER_TIMEOUT_S": str(args.header_timeout),
-               "CURIOSITY_GRPC_IDLE_TIMEOUT_S": str(args.grpc_idle_timeout)}
+        env = {
+            "CURIOSITY_START_WORKER": "false",
+            "CURIOSITY_HEADER_TIMEOUT_S": str(args.header_timeout),
+            "CURIOSITY_GRPC_IDLE_TIMEOUT_S": str(args.grpc_idle_timeout),
+        }
         server = LocalService(Path(tmp), env, admin_key=KEY).start(timeout=300)
         try:
             robots(server, 5)  # the store processes warm, before the clock
@@ -292,35 +328,83 @@ def main() -> None:
     def round_median(kind, transport, q):
         return median([p(times, q) for times in results[kind][transport]])
 
-    rows, figures = [], {"http_idle": args.http, "grpc_idle": args.grpc, "records_per_round": args.records,
-                         "rounds": args.rounds, "header_timeout_s": args.header_timeout,
-                         "grpc_idle_timeout_s": args.grpc_idle_timeout, "open_files_limit": files}
+    rows, figures = (
+        [],
+        {
+            "http_idle": args.http,
+            "grpc_idle": args.grpc,
+            "records_per_round": args.records,
+            "rounds": args.rounds,
+            "header_timeout_s": args.header_timeout,
+            "grpc_idle_timeout_s": args.grpc_idle_timeout,
+            "open_files_limit": files,
+        },
+    )
     for transport in ("rest", "grpc"):
         quiet99, held99 = round_median("quiet", transport, 99), round_median("held", transport, 99)
-        rows.append([transport, f"{round_median('quiet', transport, 50):.1f}", f"{quiet99:.1f}",
-                     f"{round_median('held', transport, 50):.1f}", f"{held99:.1f}", f"{held99 / quiet99:.2f}"])
-        figures[transport] = {"quiet_p50_ms": round(round_median("quiet", transport, 50), 2),
-                              "quiet_p99_ms": round(quiet99, 2),
-                              "held_p50_ms": round(round_median("held", transport, 50), 2),
-                              "held_p99_ms": round(held99, 2), "p99_ratio": round(held99 / quiet99, 3)}
-    mib = 2 ** 20
+        rows.append(
+            [
+                transport,
+                f"{round_median('quiet', transport, 50):.1f}",
+                f"{quiet99:.1f}",
+                f"{round_median('held', transport, 50):.1f}",
+                f"{held99:.1f}",
+                f"{held99 / quiet99:.2f}",
+            ]
+        )
+        figures[transport] = {
+            "quiet_p50_ms": round(round_median("quiet", transport, 50), 2),
+            "quiet_p99_ms": round(quiet99, 2),
+            "held_p50_ms": round(round_median("held", transport, 50), 2),
+            "held_p99_ms": round(held99, 2),
+            "p99_ratio": round(held99 / quiet99, 3),
+        }
+    mib = 2**20
     # per round: RSS rarely goes down (the allocator keeps what it had), so the bound is each
     # round's growth while held, and that no round starts higher than the last one ended
     grew = [peak - before for before, peak in zip(memory["before"], memory["peak"])]
     per_connection_kib = max(grew) / (args.http + args.grpc) / 1024
-    figures["memory_mib"] = {k: [round(v / mib, 1) for v in memory[k]] for k in ("before", "peak", "after")} | {
-        "most_growth_held": round(max(grew) / mib, 1), "per_idle_connection_kib": round(per_connection_kib, 1)}
+    figures["memory_mib"] = {
+        k: [round(v / mib, 1) for v in memory[k]] for k in ("before", "peak", "after")
+    } | {
+        "most_growth_held": round(max(grew) / mib, 1),
+        "per_idle_connection_kib": round(per_connection_kib, 1),
+    }
     figures["http_closed"] = spread(lifetimes) | {"reset": refused}
-    figures["grpc_ended"] = spread([t for t, _ in stream_ends]) | {"codes": sorted({c for _, c in stream_ends})}
-    print(fmt_table(["robot", "quiet p50 ms", "quiet p99 ms", "held p50 ms", "held p99 ms", "p99 held/quiet"], rows))
-    for k, (before, peak, after) in enumerate(zip(*(memory[k] for k in ("before", "peak", "after")))):
-        print(f"server memory, round {k + 1}: {before / mib:.0f} MiB before, {peak / mib:.0f} MiB peak with {args.http} "
-              f"idle HTTP connections and {args.grpc} idle gRPC streams, {after / mib:.0f} MiB after")
-    print(f"most growth while held: {max(grew) / mib:.1f} MiB, {per_connection_kib:.1f} KiB an idle connection")
-    for what, timeout, seen_ in (("idle HTTP connections closed", args.header_timeout, figures["http_closed"]),
-                                 ("idle gRPC streams ended", args.grpc_idle_timeout, figures["grpc_ended"])):
-        print(f"{what} by the server: {seen_['count']}, after {seen_['min_s']}-{seen_['max_s']} s "
-              f"(median {seen_['median_s']} s; timeout {timeout:g} s)")
+    figures["grpc_ended"] = spread([t for t, _ in stream_ends]) | {
+        "codes": sorted({c for _, c in stream_ends})
+    }
+    print(
+        fmt_table(
+            [
+                "robot",
+                "quiet p50 ms",
+                "quiet p99 ms",
+                "held p50 ms",
+                "held p99 ms",
+                "p99 held/quiet",
+            ],
+            rows,
+        )
+    )
+    for k, (before, peak, after) in enumerate(
+        zip(*(memory[k] for k in ("before", "peak", "after")))
+    ):
+        print(
+            f"server memory, round {k + 1}: {before / mib:.0f} MiB before, {peak / mib:.0f} MiB peak with {args.http} "
+            f"idle HTTP connections and {args.grpc} idle gRPC streams, {after / mib:.0f} MiB after"
+        )
+    print(
+        f"most growth while held: {max(grew) / mib:.1f} MiB, {per_connection_kib:.1f} KiB an idle connection"
+    )
+    for what, timeout, seen_ in (
+        ("idle HTTP connections closed", args.header_timeout, figures["http_closed"]),
+        ("idle gRPC streams ended", args.grpc_idle_timeout, figures["grpc_ended"]),
+    ):
+        print(
+            f"{what} by the server: {seen_['count']}, after {seen_['min_s']}-{seen_['max_s']} s "
+            f"(median {seen_['median_s']} s; timeout {timeout:g} s)"
+        )
     emit(figures)
 
 

@@ -37,7 +37,9 @@ def scene(k: int, size: int = 224) -> bytes:
     y, x = np.mgrid[0:size, 0:size]
     img = np.stack([(x * 0.3 + 60), (y * 0.25 + 80), np.full_like(x, 120.0)], -1)
     cx, cy, r = rng.integers(60, 164, 2).tolist() + [int(rng.integers(15, 40))]
-    cv2.rectangle(img, (cx - r, cy - r // 2), (cx + r, cy + r // 2), rng.integers(0, 255, 3).tolist(), -1)
+    cv2.rectangle(
+        img, (cx - r, cy - r // 2), (cx + r, cy + r // 2), rng.integers(0, 255, 3).tolist(), -1
+    )
     img += rng.normal(0, 4, img.shape)
     return cv2.imencode(".png", np.clip(img, 0, 255).astype(np.uint8))[1].tobytes()
 
@@ -45,9 +47,15 @@ def scene(k: int, size: int = 224) -> bytes:
 def records(n: int, offset: int) -> list[tuple[dict, list[tuple[str, bytes]]]]:
     out = []
     for k in range(offset, offset + n):
-        rec = {"id": str(uuid.UUID(int=k + 1)), "kind": "grasp", "robot_id": "bench", "object_id": f"obj-{k % 100}",
-               "captured_at": "2026-12-12T10:00:00Z", "meta": {},
-               "grasp": {"u": 112, "v": 112, "theta_deg": float(k % 180), "success": bool(k % 2)}}
+        rec = {
+            "id": str(uuid.UUID(int=k + 1)),
+            "kind": "grasp",
+            "robot_id": "bench",
+            "object_id": f"obj-{k % 100}",
+            "captured_at": "2026-12-12T10:00:00Z",
+            "meta": {},
+            "grasp": {"u": 112, "v": 112, "theta_deg": float(k % 180), "success": bool(k % 2)},
+        }
         out.append((rec, [("image", scene(k))]))
     return out
 
@@ -70,7 +78,10 @@ def bench_storage(batch, data_dir: Path) -> float:
     db, blobs = Database(settings), make_blob_store(settings)
     start = time.perf_counter()
     for i in range(0, len(batch), 64):
-        subs = [Submission(parse_record(r), [ImagePart(role, d) for role, d in imgs]) for r, imgs in batch[i : i + 64]]
+        subs = [
+            Submission(parse_record(r), [ImagePart(role, d) for role, d in imgs])
+            for r, imgs in batch[i : i + 64]
+        ]
         outcomes = ingest(db, blobs, subs)
         assert all(o.status == "created" for o in outcomes)
     elapsed = time.perf_counter() - start
@@ -83,14 +94,22 @@ BOUNDARY = "curiositybench"
 
 def raw_post(rec: dict, images: list[tuple[str, bytes]]) -> bytes:
     """A whole POST /interactions request, built before the clock starts."""
-    parts = [f'--{BOUNDARY}\r\nContent-Disposition: form-data; name="record"\r\n'
-             f"Content-Type: application/json\r\n\r\n{json.dumps(rec)}\r\n".encode()]
+    parts = [
+        f'--{BOUNDARY}\r\nContent-Disposition: form-data; name="record"\r\n'
+        f"Content-Type: application/json\r\n\r\n{json.dumps(rec)}\r\n".encode()
+    ]
     for role, data in images:
-        parts.append(f'--{BOUNDARY}\r\nContent-Disposition: form-data; name="{role}"; filename="{role}.png"\r\n'
-                     f"Content-Type: image/png\r\n\r\n".encode() + data + b"\r\n")
+        parts.append(
+            f'--{BOUNDARY}\r\nContent-Disposition: form-data; name="{role}"; filename="{role}.png"\r\n'
+            f"Content-Type: image/png\r\n\r\n".encode()
+            + data
+            + b"\r\n"
+        )
     body = b"".join(parts) + f"--{BOUNDARY}--\r\n".encode()
-    head = (f"POST /interactions HTTP/1.1\r\nHost: 127.0.0.1\r\nAuthorization: Bearer {ADMIN_KEY}\r\n"
-            f"Content-Type: multipart/form-data; boundary={BOUNDARY}\r\nContent-Length: {len(body)}\r\n\r\n")
+    head = (
+        f"POST /interactions HTTP/1.1\r\nHost: 127.0.0.1\r\nAuthorization: Bearer {ADMIN_KEY}\r\n"
+        f"Content-Type: multipart/form-data; boundary={BOUNDARY}\r\nContent-Length: {len(body)}\r\n\r\n"
+    )
     return head.encode() + body
 
 
@@ -105,8 +124,11 @@ def bench_rest(server: LocalService, batch, clients: int) -> float:
             for request in chunk:
                 writer.write(request)
                 head = await reader.readuntil(b"\r\n\r\n")
-                length = next(int(line.split(b":", 1)[1]) for line in head.split(b"\r\n")
-                              if line.lower().startswith(b"content-length:"))
+                length = next(
+                    int(line.split(b":", 1)[1])
+                    for line in head.split(b"\r\n")
+                    if line.lower().startswith(b"content-length:")
+                )
                 body = await reader.readexactly(length)
                 if not head.startswith(b"HTTP/1.1 201"):
                     raise RuntimeError(f"POST /interactions: {head[:40]!r} {body[:200]!r}")
@@ -125,15 +147,21 @@ def bench_grpc(server: LocalService, batch, streams: int) -> float:
     messages = [Record.from_json(r, imgs).to_proto().SerializeToString() for r, imgs in batch]
     chunks = [messages[i::streams] for i in range(streams)]
     results = []
-    threads = [threading.Thread(target=lambda c=c: results.append(raw_ingest(server.grpc_target, c, ADMIN_KEY)))
-               for c in chunks]
+    threads = [
+        threading.Thread(
+            target=lambda c=c: results.append(raw_ingest(server.grpc_target, c, ADMIN_KEY))
+        )
+        for c in chunks
+    ]
     start = time.perf_counter()
     for t in threads:
         t.start()
     for t in threads:
         t.join()
     elapsed = time.perf_counter() - start
-    assert sum(len(r) for r in results) == len(messages) and all(a.status == 1 for r in results for a in r)
+    assert sum(len(r) for r in results) == len(messages) and all(
+        a.status == 1 for r in results for a in r
+    )
     return elapsed
 
 
@@ -144,7 +172,9 @@ def main() -> None:
     n = args.records
     work = Path(tempfile.mkdtemp(prefix="curiosity-bench-"))
     names = ["storage", "rest4", "rest16", "rest64", "grpc1", "grpc2", "storage_after"]
-    print(f"preparing {len(names) * n} distinct records with 224x224 PNG images ...", file=sys.stderr)
+    print(
+        f"preparing {len(names) * n} distinct records with 224x224 PNG images ...", file=sys.stderr
+    )
     sets = {name: records(n, i * n) for i, name in enumerate(names)}
     rows = []
     try:
@@ -155,7 +185,9 @@ def main() -> None:
         try:
             for name, clients in (("rest4", 4), ("rest16", 16), ("rest64", 64)):
                 t = bench_rest(server, sets[name], clients)
-                rows.append((f"REST, {clients} concurrent clients", n / t, megabytes(sets[name]) / t))
+                rows.append(
+                    (f"REST, {clients} concurrent clients", n / t, megabytes(sets[name]) / t)
+                )
             for name, streams in (("grpc1", 1), ("grpc2", 2)):
                 t = bench_grpc(server, sets[name], streams)
                 rows.append((f"gRPC, {streams} stream(s)", n / t, megabytes(sets[name]) / t))
@@ -168,14 +200,24 @@ def main() -> None:
     # the baseline is the mean of a run before the server's and one after: load that comes and goes
     # on a shared machine then weighs on both sides alike
     before = rows[0]
-    rows[0] = ("storage layer, in-process (baseline)", (before[1] + after[0]) / 2, (before[2] + after[1]) / 2)
+    rows[0] = (
+        "storage layer, in-process (baseline)",
+        (before[1] + after[0]) / 2,
+        (before[2] + after[1]) / 2,
+    )
     print(f"baseline before the server's runs {before[1]:.0f} records/s, after {after[0]:.0f}")
     base = rows[0][1]
     print(f"\n{'path':40} {'records/s':>10} {'MB/s':>8} {'x baseline':>11}")
     for name, rps, mbs in rows:
         print(f"{name:40} {rps:10.0f} {mbs:8.1f} {rps / base:11.2f}")
-    figures = {"records": n, "image": "224x224 png", "mean_image_kb": round(megabytes(sets["storage"]) * 1000 / n, 1)}
-    for (_, rps, mbs), key in zip(rows, ["storage", "rest_4", "rest_16", "rest_64", "grpc_1", "grpc_2"]):
+    figures = {
+        "records": n,
+        "image": "224x224 png",
+        "mean_image_kb": round(megabytes(sets["storage"]) * 1000 / n, 1),
+    }
+    for (_, rps, mbs), key in zip(
+        rows, ["storage", "rest_4", "rest_16", "rest_64", "grpc_1", "grpc_2"]
+    ):
         figures[f"{key}_records_per_s"] = round(rps, 1)
         figures[f"{key}_mb_per_s"] = round(mbs, 2)
         figures[f"{key}_ratio"] = round(rps / base, 3)

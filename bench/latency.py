@@ -43,12 +43,24 @@ BOUNDARY = "benchlatency"
 
 def grasp_body(png: bytes) -> bytes:
     """A multipart POST /interactions body: a new grasp record (its own id) and its image."""
-    record = {"id": str(uuid.uuid4()), "kind": "grasp", "robot_id": "bench", "object_id": "obj-1",
-              "captured_at": "2026-01-01T00:00:00Z", "meta": {},
-              "grasp": {"u": 112, "v": 112, "theta_deg": 30.0, "success": True}}
-    return (f'--{BOUNDARY}\r\nContent-Disposition: form-data; name="record"\r\nContent-Type: application/json\r\n\r\n'
+    record = {
+        "id": str(uuid.uuid4()),
+        "kind": "grasp",
+        "robot_id": "bench",
+        "object_id": "obj-1",
+        "captured_at": "2026-01-01T00:00:00Z",
+        "meta": {},
+        "grasp": {"u": 112, "v": 112, "theta_deg": 30.0, "success": True},
+    }
+    return (
+        (
+            f'--{BOUNDARY}\r\nContent-Disposition: form-data; name="record"\r\nContent-Type: application/json\r\n\r\n'
             f'{json.dumps(record)}\r\n--{BOUNDARY}\r\nContent-Disposition: form-data; name="image"; filename="i.png"\r\n'
-            f"Content-Type: image/png\r\n\r\n").encode() + png + f"\r\n--{BOUNDARY}--\r\n".encode()
+            f"Content-Type: image/png\r\n\r\n"
+        ).encode()
+        + png
+        + f"\r\n--{BOUNDARY}--\r\n".encode()
+    )
 
 
 def request(route: str, png: bytes) -> tuple[str, str, list[tuple[bytes, bytes]], bytes]:
@@ -56,9 +68,16 @@ def request(route: str, png: bytes) -> tuple[str, str, list[tuple[bytes, bytes]]
     headers = [(b"host", b"127.0.0.1"), (b"authorization", f"Bearer {AUTH_KEY}".encode())]
     if route == "ingest":
         body = grasp_body(png)
-        return "POST", "/interactions", headers + [
-            (b"content-type", f"multipart/form-data; boundary={BOUNDARY}".encode()),
-            (b"content-length", str(len(body)).encode())], body
+        return (
+            "POST",
+            "/interactions",
+            headers
+            + [
+                (b"content-type", f"multipart/form-data; boundary={BOUNDARY}".encode()),
+                (b"content-length", str(len(body)).encode()),
+            ],
+            body,
+        )
     return "GET", {"healthz": "/healthz", "stats": "/stats"}[route], headers, b""
 
 
@@ -71,19 +90,25 @@ def quantiles(times: list[float]) -> dict:
 # ready bytes and reads the answer by its length (no HTTP library's own cost); in-process the ASGI
 # app called with a ready scope.
 
+
 async def over_wire(port: int, route: str, png: bytes, n: int) -> dict:
     reader, writer = await asyncio.open_connection("127.0.0.1", port)
     times = []
     try:
         for i in range(n + 5):
             method, path, headers, body = request(route, png)
-            raw = f"{method} {path} HTTP/1.1\r\n".encode() + b"".join(k + b": " + v + b"\r\n" for k, v in headers)
+            raw = f"{method} {path} HTTP/1.1\r\n".encode() + b"".join(
+                k + b": " + v + b"\r\n" for k, v in headers
+            )
             raw += b"\r\n" + body
             t0 = time.perf_counter()
             writer.write(raw)
             head = await reader.readuntil(b"\r\n\r\n")
-            length = next(int(line.split(b":", 1)[1]) for line in head.split(b"\r\n")
-                          if line.lower().startswith(b"content-length:"))
+            length = next(
+                int(line.split(b":", 1)[1])
+                for line in head.split(b"\r\n")
+                if line.lower().startswith(b"content-length:")
+            )
             await reader.readexactly(length)
             if i >= 5:  # the first few warm the connection and the route
                 times.append(time.perf_counter() - t0)
@@ -102,12 +127,16 @@ def httpx_wire(url: str, route: str, png: bytes, n: int) -> dict:
 
 async def httpx_in_process(app, route: str, png: bytes, n: int) -> dict:
     """The same client on httpx's ASGI transport: the client's own cost on both sides alike."""
-    async with httpx.AsyncClient(transport=httpx.ASGITransport(app=app), base_url="http://app") as client:
+    async with httpx.AsyncClient(
+        transport=httpx.ASGITransport(app=app), base_url="http://app"
+    ) as client:
         times = []
         for i in range(n + 5):
             method, path, headers, body = request(route, png)
             t0 = time.perf_counter()
-            r = await client.request(method, path, headers=[(k.decode(), v.decode()) for k, v in headers], content=body)
+            r = await client.request(
+                method, path, headers=[(k.decode(), v.decode()) for k, v in headers], content=body
+            )
             if i >= 5:
                 times.append(time.perf_counter() - t0)
             r.raise_for_status()
@@ -128,9 +157,20 @@ def _httpx_times(call, route: str, png: bytes, n: int) -> list[float]:
 
 async def asgi_call(app, method: str, path: str, headers: list, body: bytes) -> int:
     """One request straight into the ASGI app; its status."""
-    scope = {"type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": method, "scheme": "http",
-             "path": path, "raw_path": path.encode(), "query_string": b"", "root_path": "", "headers": headers,
-             "client": ("127.0.0.1", 1), "server": ("127.0.0.1", 80)}
+    scope = {
+        "type": "http",
+        "asgi": {"version": "3.0"},
+        "http_version": "1.1",
+        "method": method,
+        "scheme": "http",
+        "path": path,
+        "raw_path": path.encode(),
+        "query_string": b"",
+        "root_path": "",
+        "headers": headers,
+        "client": ("127.0.0.1", 1),
+        "server": ("127.0.0.1", 80),
+    }
     sent, status = [False], []
 
     async def receive():
@@ -161,49 +201,97 @@ async def in_process(app, route: str, png: bytes, n: int) -> dict:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--requests", type=int, default=200, help="per route per round")
     ap.add_argument("--rounds", type=int, default=3)
     a = ap.parse_args()
     png = encode_png(scene(0))
     runs: dict[str, list[dict]] = {}
     with tempfile.TemporaryDirectory(prefix="bench-latency-") as tmp:
-        srv = LocalService(Path(tmp) / "wire", env={"CURIOSITY_START_WORKER": "false"}, admin_key=AUTH_KEY).start()
+        srv = LocalService(
+            Path(tmp) / "wire", env={"CURIOSITY_START_WORKER": "false"}, admin_key=AUTH_KEY
+        ).start()
         # through the environment: the app's store processes read their settings from it
-        os.environ.update({"CURIOSITY_DATA_DIR": str(Path(tmp) / "inproc"), "CURIOSITY_ADMIN_KEY": AUTH_KEY,
-                           "CURIOSITY_START_WORKER": "false"})
+        os.environ.update(
+            {
+                "CURIOSITY_DATA_DIR": str(Path(tmp) / "inproc"),
+                "CURIOSITY_ADMIN_KEY": AUTH_KEY,
+                "CURIOSITY_START_WORKER": "false",
+            }
+        )
         settings = Settings()
         settings.data_dir.mkdir()
         upgrade(settings.resolved_database_url())
         app = create_app(settings)
-        loop = asyncio.new_event_loop()  # one loop for the app's life: its store pool's futures live on it
+        loop = (
+            asyncio.new_event_loop()
+        )  # one loop for the app's life: its store pool's futures live on it
         try:
             for _ in range(a.rounds):
                 for route in ROUTES:
-                    runs.setdefault(f"{route}_wire", []).append(asyncio.run(over_wire(srv.port, route, png, a.requests)))
+                    runs.setdefault(f"{route}_wire", []).append(
+                        asyncio.run(over_wire(srv.port, route, png, a.requests))
+                    )
                     runs.setdefault(f"{route}_inproc", []).append(
-                        loop.run_until_complete(in_process(app, route, png, a.requests)))
-                    runs.setdefault(f"{route}_httpx_wire", []).append(httpx_wire(srv.url, route, png, a.requests))
+                        loop.run_until_complete(in_process(app, route, png, a.requests))
+                    )
+                    runs.setdefault(f"{route}_httpx_wire", []).append(
+                        httpx_wire(srv.url, route, png, a.requests)
+                    )
                     runs.setdefault(f"{route}_httpx_inproc", []).append(
-                        loop.run_until_complete(httpx_in_process(app, route, png, a.requests)))
+                        loop.run_until_complete(httpx_in_process(app, route, png, a.requests))
+                    )
         finally:
             loop.close()
             app.state.store.close()
             app.state.db.dispose()
             srv.stop()
     fig = {k: {m: median([x[m] for x in v]) for m in v[0]} for k, v in runs.items()}
-    ratios = {f"{route}_wire_vs_inproc_p50": fig[f"{route}_httpx_wire"]["p50_ms"] / fig[f"{route}_httpx_inproc"]["p50_ms"]
-              for route in ROUTES}
-    rows = [[route, round(fig[f"{route}_httpx_wire"]["p50_ms"], 2), round(fig[f"{route}_httpx_wire"]["p99_ms"], 2),
-             round(fig[f"{route}_httpx_inproc"]["p50_ms"], 2), round(ratios[f"{route}_wire_vs_inproc_p50"], 2),
-             round(fig[f"{route}_wire"]["p50_ms"], 3), round(fig[f"{route}_inproc"]["p50_ms"], 3)]
-            for route in ROUTES]
-    print(fmt_table(["route", "httpx: wire p50 ms", "wire p99 ms", "in-process p50 ms", "wire / in-process",
-                     "lean: wire p50 ms", "in-process p50 ms"], rows))
-    emit({"bench": "latency", "requests": a.requests, "rounds": a.rounds,
-          "ms": {k: {m: round(x, 3) for m, x in v.items()} for k, v in fig.items()},
-          "ratios": {k: round(v, 3) for k, v in ratios.items()},
-          "targets_met": {"healthz_wire_le_2x_inproc": ratios["healthz_wire_vs_inproc_p50"] <= 2.0}})
+    ratios = {
+        f"{route}_wire_vs_inproc_p50": fig[f"{route}_httpx_wire"]["p50_ms"]
+        / fig[f"{route}_httpx_inproc"]["p50_ms"]
+        for route in ROUTES
+    }
+    rows = [
+        [
+            route,
+            round(fig[f"{route}_httpx_wire"]["p50_ms"], 2),
+            round(fig[f"{route}_httpx_wire"]["p99_ms"], 2),
+            round(fig[f"{route}_httpx_inproc"]["p50_ms"], 2),
+            round(ratios[f"{route}_wire_vs_inproc_p50"], 2),
+            round(fig[f"{route}_wire"]["p50_ms"], 3),
+            round(fig[f"{route}_inproc"]["p50_ms"], 3),
+        ]
+        for route in ROUTES
+    ]
+    print(
+        fmt_table(
+            [
+                "route",
+                "httpx: wire p50 ms",
+                "wire p99 ms",
+                "in-process p50 ms",
+                "wire / in-process",
+                "lean: wire p50 ms",
+                "in-process p50 ms",
+            ],
+            rows,
+        )
+    )
+    emit(
+        {
+            "bench": "latency",
+            "requests": a.requests,
+            "rounds": a.rounds,
+            "ms": {k: {m: round(x, 3) for m, x in v.items()} for k, v in fig.items()},
+            "ratios": {k: round(v, 3) for k, v in ratios.items()},
+            "targets_met": {
+                "healthz_wire_le_2x_inproc": ratios["healthz_wire_vs_inproc_p50"] <= 2.0
+            },
+        }
+    )
 
 
 if __name__ == "__main__":

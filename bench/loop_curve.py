@@ -37,7 +37,9 @@ def load(path: Path) -> dict:
     state = {"rounds": result["rounds"], "random": result["random_per_object"]}
     missing = [r["round"] for r in state["rounds"] if "candidate_per_object" not in r]
     if missing:
-        raise SystemExit(f"{path}: rounds {missing} have no per-object figures: run the loop again with --candidates")
+        raise SystemExit(
+            f"{path}: rounds {missing} have no per-object figures: run the loop again with --candidates"
+        )
     return state
 
 
@@ -49,48 +51,109 @@ def main() -> None:
     if "random" not in loops:
         raise SystemExit("give the random loop too (random=DIR): the curves are compared with it")
     sampler = np.array(loops["random"]["random"])
-    rows, figures = [], {"sampler_success": float(sampler.mean()), "sampler_ci": list(bootstrap_ci(sampler)), "loops": {}}
+    rows, figures = (
+        [],
+        {
+            "sampler_success": float(sampler.mean()),
+            "sampler_ci": list(bootstrap_ci(sampler)),
+            "loops": {},
+        },
+    )
     for policy, state in loops.items():
         curve = []
         for r, row in enumerate(state["rounds"]):
             own = np.array(row["candidate_per_object"])
-            served = np.array(row.get("heldout_per_object") or
-                              next(x["candidate_per_object"] for x in state["rounds"] if x["model_id"] == row["served"]))
-            base = np.array(loops["random"]["rounds"][r]["candidate_per_object"]) if r < len(loops["random"]["rounds"]) else None
+            served = np.array(
+                row.get("heldout_per_object")
+                or next(
+                    x["candidate_per_object"]
+                    for x in state["rounds"]
+                    if x["model_id"] == row["served"]
+                )
+            )
+            base = (
+                np.array(loops["random"]["rounds"][r]["candidate_per_object"])
+                if r < len(loops["random"]["rounds"])
+                else None
+            )
             vs_loop = compare(own, base) if base is not None and policy != "random" else None
-            point = {"round": r, "grasps": row["grasps_total"], "promoted": row["promoted"],
-                     "own": float(own.mean()), "own_ci": list(bootstrap_ci(own)), "served": float(served.mean()),
-                     "own_vs_sampler": compare(own, sampler), "own_vs_random_loop": vs_loop}
+            point = {
+                "round": r,
+                "grasps": row["grasps_total"],
+                "promoted": row["promoted"],
+                "own": float(own.mean()),
+                "own_ci": list(bootstrap_ci(own)),
+                "served": float(served.mean()),
+                "own_vs_sampler": compare(own, sampler),
+                "own_vs_random_loop": vs_loop,
+            }
             curve.append(point)
             c = point["own_vs_sampler"]
-            rows.append([policy, r, row["grasps_total"], "yes" if row["promoted"] else "no", f"{served.mean():.3f}",
-                         f"{own.mean():.3f} [{point['own_ci'][0]:.3f}, {point['own_ci'][1]:.3f}]",
-                         f"{c['ratio']:.2f} [{c['ratio_ci'][0]:.2f}, {c['ratio_ci'][1]:.2f}]",
-                         "" if vs_loop is None else f"{vs_loop['diff']:+.3f} [{vs_loop['diff_ci'][0]:+.3f}, "
-                                                    f"{vs_loop['diff_ci'][1]:+.3f}] {vs_loop['verdict']}"])
+            rows.append(
+                [
+                    policy,
+                    r,
+                    row["grasps_total"],
+                    "yes" if row["promoted"] else "no",
+                    f"{served.mean():.3f}",
+                    f"{own.mean():.3f} [{point['own_ci'][0]:.3f}, {point['own_ci'][1]:.3f}]",
+                    f"{c['ratio']:.2f} [{c['ratio_ci'][0]:.2f}, {c['ratio_ci'][1]:.2f}]",
+                    ""
+                    if vs_loop is None
+                    else f"{vs_loop['diff']:+.3f} [{vs_loop['diff_ci'][0]:+.3f}, "
+                    f"{vs_loop['diff_ci'][1]:+.3f}] {vs_loop['verdict']}",
+                ]
+            )
         figures["loops"][policy] = curve
     final = figures["loops"]["random"][-1]
     for policy, curve in figures["loops"].items():
         if policy == "random":
             continue
         reached = next((p for p in curve if p["own"] >= final["own"]), None)
-        figures["loops"][policy] = {"curve": curve, "grasps_to_random_final": reached and reached["grasps"],
-                                    "share_of_random_grasps": reached and reached["grasps"] / final["grasps"],
-                                    # round 0 is random grasps in every loop: reaching it there says nothing of the policy
-                                    "reached_in_round_0": bool(reached and reached["round"] == 0)}
+        figures["loops"][policy] = {
+            "curve": curve,
+            "grasps_to_random_final": reached and reached["grasps"],
+            "share_of_random_grasps": reached and reached["grasps"] / final["grasps"],
+            # round 0 is random grasps in every loop: reaching it there says nothing of the policy
+            "reached_in_round_0": bool(reached and reached["round"] == 0),
+        }
     figures["loops"]["random"] = {"curve": figures["loops"]["random"]}
-    print(fmt_table(["policy", "round", "grasps so far", "promoted", "served", "own model [95%]", "own x sampler [95%]",
-                     "own - random loop's, paired [95%]"], rows))
-    print(f"random sampler on the same episodes: {sampler.mean():.3f} [{figures['sampler_ci'][0]:.3f}, "
-          f"{figures['sampler_ci'][1]:.3f}]")
+    print(
+        fmt_table(
+            [
+                "policy",
+                "round",
+                "grasps so far",
+                "promoted",
+                "served",
+                "own model [95%]",
+                "own x sampler [95%]",
+                "own - random loop's, paired [95%]",
+            ],
+            rows,
+        )
+    )
+    print(
+        f"random sampler on the same episodes: {sampler.mean():.3f} [{figures['sampler_ci'][0]:.3f}, "
+        f"{figures['sampler_ci'][1]:.3f}]"
+    )
     for policy, f in figures["loops"].items():
         if policy != "random":
             share = f["share_of_random_grasps"]
-            print(f"{policy}: its own model reaches the random loop's final {final['own']:.3f} at "
-                  + ("no round" if share is None else f"{f['grasps_to_random_final']} grasps ({share:.0%} of random's "
-                                                         f"{final['grasps']})")
-                  + (": in round 0, random grasps in every loop, so this says nothing of the policy"
-                     if f["reached_in_round_0"] else ""))
+            print(
+                f"{policy}: its own model reaches the random loop's final {final['own']:.3f} at "
+                + (
+                    "no round"
+                    if share is None
+                    else f"{f['grasps_to_random_final']} grasps ({share:.0%} of random's "
+                    f"{final['grasps']})"
+                )
+                + (
+                    ": in round 0, random grasps in every loop, so this says nothing of the policy"
+                    if f["reached_in_round_0"]
+                    else ""
+                )
+            )
     emit({"bench": "loop_curve", **figures})
 
 

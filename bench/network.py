@@ -43,7 +43,9 @@ def cycle(model, cfg, batch: int) -> None:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--preset", default="cpu")
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--repeats", type=int, default=5)
@@ -53,9 +55,14 @@ def main() -> None:
     torch.set_num_threads(a.threads)
     cfg = make_config(a.preset)
     ours_lrn = network.LRN.forward
-    variants = {"torch": (torch_lrn, torch.contiguous_format), "band": (ours_lrn, torch.contiguous_format),
-                "ours": (ours_lrn, torch.channels_last)}
-    models = {name: build_model(cfg).train().to(memory_format=fmt) for name, (_, fmt) in variants.items()}
+    variants = {
+        "torch": (torch_lrn, torch.contiguous_format),
+        "band": (ours_lrn, torch.contiguous_format),
+        "ours": (ours_lrn, torch.channels_last),
+    }
+    models = {
+        name: build_model(cfg).train().to(memory_format=fmt) for name, (_, fmt) in variants.items()
+    }
     times: dict[str, list[float]] = {name: [] for name in variants}
     try:
         for r in range(a.repeats + 1):
@@ -70,14 +77,24 @@ def main() -> None:
         network.LRN.forward = ours_lrn
     med = {name: statistics.median(v) for name, v in times.items()}
     images = a.batch * 5  # grasp 1, push 2, poke 1, identity 1
-    print(f"{a.preset} preset, batch {a.batch}, {a.threads} threads, median of {a.repeats} x {a.steps} cycles")
+    print(
+        f"{a.preset} preset, batch {a.batch}, {a.threads} threads, median of {a.repeats} x {a.steps} cycles"
+    )
     print(f"{'variant':8} {'cycle s':>8} {'img/s':>7} {'vs torch':>9}")
     for name, s in med.items():
         print(f"{name:8} {s:8.3f} {images / s:7.1f} {med['torch'] / s:8.2f}x")
-    print(json.dumps({"preset": a.preset, "batch": a.batch, "threads": a.threads,
-                      "cycle_s": {k: round(v, 4) for k, v in med.items()},
-                      "speedup_band": round(med["torch"] / med["band"], 3),
-                      "speedup_ours": round(med["torch"] / med["ours"], 3)}))
+    print(
+        json.dumps(
+            {
+                "preset": a.preset,
+                "batch": a.batch,
+                "threads": a.threads,
+                "cycle_s": {k: round(v, 4) for k, v in med.items()},
+                "speedup_band": round(med["torch"] / med["band"], 3),
+                "speedup_ours": round(med["torch"] / med["ours"], 3),
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -65,14 +65,31 @@ VARIANTS = {  # name -> config overrides of the preset; "random" is the untraine
 def _row(record) -> tuple[SimpleNamespace, dict[str, bytes]]:
     """A robot record as the Interaction row the server would store (derived fields included)."""
     blobs = {hashlib.sha256(im.data).hexdigest(): im.data for im in record.images}
-    row = SimpleNamespace(id=record.id, kind=record.kind, object_id=record.object_id, meta=record.meta,
-                          images=[SimpleNamespace(sha256=hashlib.sha256(im.data).hexdigest()) for im in record.images])
+    row = SimpleNamespace(
+        id=record.id,
+        kind=record.kind,
+        object_id=record.object_id,
+        meta=record.meta,
+        images=[
+            SimpleNamespace(sha256=hashlib.sha256(im.data).hexdigest()) for im in record.images
+        ],
+    )
     b = record.body
     if record.kind == "grasp":
-        row.u, row.v, row.success, row.angle_bin = b.u, b.v, b.success, preprocess.angle_bin(b.theta_deg)
+        row.u, row.v, row.success, row.angle_bin = (
+            b.u,
+            b.v,
+            b.success,
+            preprocess.angle_bin(b.theta_deg),
+        )
     elif record.kind == "push":
         row.x_start, row.y_start, row.x_final, row.y_final, row.z_height = (
-            b.x_start, b.y_start, b.x_final, b.y_final, b.z_height)
+            b.x_start,
+            b.y_start,
+            b.x_final,
+            b.y_final,
+            b.z_height,
+        )
     elif record.kind == "poke":
         row.poke_slope, row.poke_intercept = fit_poke_line(list(b.series))
     return row, blobs
@@ -92,9 +109,13 @@ def collect(counts: dict[str, int], seed: int, workers: int, cache: Path | None)
     for kind, n in counts.items():
         have: list = []
         if cache is not None:
-            done = sorted((int(p.stem.rsplit("-", 1)[1]), p) for p in cache.glob(f"{kind}-{seed}-*.pkl"))
+            done = sorted(
+                (int(p.stem.rsplit("-", 1)[1]), p) for p in cache.glob(f"{kind}-{seed}-*.pkl")
+            )
             # the largest cache up to n, or failing that the smallest above it (its first n records)
-            usable = [(m, p) for m, p in done if m <= n][-1:] or [(m, p) for m, p in done if m > n][:1]
+            usable = [(m, p) for m, p in done if m <= n][-1:] or [(m, p) for m, p in done if m > n][
+                :1
+            ]
             if usable:
                 m, path = usable[0]
                 have, b = pickle.loads(path.read_bytes())
@@ -111,7 +132,9 @@ def collect(counts: dict[str, int], seed: int, workers: int, cache: Path | None)
             if cache is not None:
                 cache.mkdir(parents=True, exist_ok=True)
                 keep = {im.sha256 for r in have for im in r.images}
-                (cache / f"{kind}-{seed}-{n}.pkl").write_bytes(pickle.dumps((have, {k: blobs[k] for k in keep})))
+                (cache / f"{kind}-{seed}-{n}.pkl").write_bytes(
+                    pickle.dumps((have, {k: blobs[k] for k in keep}))
+                )
         rows += have[:n]
     rows.sort(key=lambda r: r.id)
     return rows, blobs
@@ -145,13 +168,23 @@ def grasp_trial(model, cfg: TrainConfig, object_ids, seed: int = 0, prior: float
             g = grasp(world, spec, np.random.default_rng([seed, i]))
             random_ok.append(g.success)
             p_executed.append(probabilities(g.image)[preprocess.angle_bin(g.theta_deg)])
-            chosen_ok.append(grasp(world, spec, np.random.default_rng([seed, i]), choose_theta=best_angle).success)
+            chosen_ok.append(
+                grasp(
+                    world, spec, np.random.default_rng([seed, i]), choose_theta=best_angle
+                ).success
+            )
     finally:
         world.close()
     r, c = float(np.mean(random_ok)), float(np.mean(chosen_ok))
     m = grasp_metrics(np.array(p_executed), np.array(random_ok), prior)
-    return {"objects": len(random_ok), "random_angle_success": r, "head_angle_success": c,
-            "ratio": c / r if r else float("inf"), "balanced_accuracy": m["grasp_balanced_accuracy"], "auc": m["grasp_auc"]}
+    return {
+        "objects": len(random_ok),
+        "random_angle_success": r,
+        "head_angle_success": c,
+        "ratio": c / r if r else float("inf"),
+        "balanced_accuracy": m["grasp_balanced_accuracy"],
+        "auc": m["grasp_auc"],
+    }
 
 
 _world = None
@@ -169,7 +202,11 @@ def _grasp_episode(task: tuple[str, int, str, int]) -> tuple:
     from curiosity.robot.sim.objects import get_object
 
     split, i, object_id, seed = task
-    g = grasp(_world, get_object(object_id), np.random.default_rng([seed, 0 if split == "validation" else 1, i]))
+    g = grasp(
+        _world,
+        get_object(object_id),
+        np.random.default_rng([seed, 0 if split == "validation" else 1, i]),
+    )
     return split, object_id, preprocess.angle_bin(g.theta_deg), bool(g.success), g.image
 
 
@@ -185,21 +222,33 @@ def grasp_sets(n: int, seed: int, workers: int, cache: Path | None) -> dict[str,
     path = cache / f"graspset-{seed}-{n}.pkl" if cache is not None else None
     if path is not None and path.exists():
         return pickle.loads(path.read_bytes())
-    objects = {"validation": [o for o in train_objects() if is_validation(o)], "held_out": list(eval_objects())}
-    tasks = [(split, i, ids[i % len(ids)], seed) for split, ids in objects.items() for i in range(n)]
+    objects = {
+        "validation": [o for o in train_objects() if is_validation(o)],
+        "held_out": list(eval_objects()),
+    }
+    tasks = [
+        (split, i, ids[i % len(ids)], seed) for split, ids in objects.items() for i in range(n)
+    ]
     with mp.get_context("spawn").Pool(workers, initializer=_init_grasp_world) as pool:
         episodes = pool.map(_grasp_episode, tasks, chunksize=8)
-    sets = {split: {"objects": np.array([e[1] for e in episodes if e[0] == split]),
-                    "bins": np.array([e[2] for e in episodes if e[0] == split]),
-                    "success": np.array([e[3] for e in episodes if e[0] == split]),
-                    "images": np.stack([e[4] for e in episodes if e[0] == split])} for split in objects}
+    sets = {
+        split: {
+            "objects": np.array([e[1] for e in episodes if e[0] == split]),
+            "bins": np.array([e[2] for e in episodes if e[0] == split]),
+            "success": np.array([e[3] for e in episodes if e[0] == split]),
+            "images": np.stack([e[4] for e in episodes if e[0] == split]),
+        }
+        for split in objects
+    }
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_bytes(pickle.dumps(sets))
     return sets
 
 
-def score_grasp_sets(model, cfg: TrainConfig, sets: dict[str, dict], prior: float = 0.5, boot: int = 500) -> dict:
+def score_grasp_sets(
+    model, cfg: TrainConfig, sets: dict[str, dict], prior: float = 0.5, boot: int = 500
+) -> dict:
     """The grasp head's AUC and balanced accuracy on each grasp set, with 95% intervals resampling
     objects (grasps of one object are not independent). `prior`: balanced accuracy's threshold
     (curiosity.workers.evaluate.grasp_metrics). Also each set's mean p (against its success rate: the head's
@@ -210,7 +259,12 @@ def score_grasp_sets(model, cfg: TrainConfig, sets: dict[str, dict], prior: floa
     out, probs = {}, {}
     for split, g in sets.items():
         h, w = g["images"].shape[1:3]
-        patches = np.stack([preprocess.crop_patch(im, w / 2, h / 2, cfg.grasp_patch_px, cfg.input_size) for im in g["images"]])
+        patches = np.stack(
+            [
+                preprocess.crop_patch(im, w / 2, h / 2, cfg.grasp_patch_px, cfg.input_size)
+                for im in g["images"]
+            ]
+        )
         p = probs[split] = grasp_probabilities(model, patches, g["bins"])
         m = grasp_metrics(p, g["success"], prior)
         groups = [np.flatnonzero(g["objects"] == o) for o in np.unique(g["objects"])]
@@ -219,27 +273,56 @@ def score_grasp_sets(model, cfg: TrainConfig, sets: dict[str, dict], prior: floa
             idx = np.concatenate([groups[j] for j in rng.integers(0, len(groups), len(groups))])
             d = grasp_metrics(p[idx], g["success"][idx], prior)
             draws.append((d["grasp_auc"], d["grasp_balanced_accuracy"]))
-        lo, hi = np.nanpercentile(np.array(draws, float), [2.5, 97.5], axis=0)  # a one-class draw: no AUC
-        out.update({f"{split}_grasp_auc": m["grasp_auc"], f"{split}_grasp_auc_low": float(lo[0]),
-                    f"{split}_grasp_auc_high": float(hi[0]), f"{split}_grasp_balanced": m["grasp_balanced_accuracy"],
-                    f"{split}_grasp_balanced_low": float(lo[1]), f"{split}_grasp_balanced_high": float(hi[1]),
-                    f"{split}_grasp_n": len(p), f"{split}_grasp_mean_p": float(p.mean())})
-    if "validation" in sets and "held_out" in sets:  # calibration aside: the threshold that validation grasps choose
+        lo, hi = np.nanpercentile(
+            np.array(draws, float), [2.5, 97.5], axis=0
+        )  # a one-class draw: no AUC
+        out.update(
+            {
+                f"{split}_grasp_auc": m["grasp_auc"],
+                f"{split}_grasp_auc_low": float(lo[0]),
+                f"{split}_grasp_auc_high": float(hi[0]),
+                f"{split}_grasp_balanced": m["grasp_balanced_accuracy"],
+                f"{split}_grasp_balanced_low": float(lo[1]),
+                f"{split}_grasp_balanced_high": float(hi[1]),
+                f"{split}_grasp_n": len(p),
+                f"{split}_grasp_mean_p": float(p.mean()),
+            }
+        )
+    if (
+        "validation" in sets and "held_out" in sets
+    ):  # calibration aside: the threshold that validation grasps choose
         y = sets["validation"]["success"].astype(bool)
         grid = np.linspace(0.01, 0.99, 99)
-        t = float(grid[np.argmax([grasp_metrics(probs["validation"], y, float(c))["grasp_balanced_accuracy"] for c in grid])])
+        t = float(
+            grid[
+                np.argmax(
+                    [
+                        grasp_metrics(probs["validation"], y, float(c))["grasp_balanced_accuracy"]
+                        for c in grid
+                    ]
+                )
+            ]
+        )
         out["validation_threshold"] = t
         out["held_out_grasp_balanced_at_validation_threshold"] = grasp_metrics(
-            probs["held_out"], sets["held_out"]["success"], t)["grasp_balanced_accuracy"]
+            probs["held_out"], sets["held_out"]["success"], t
+        )["grasp_balanced_accuracy"]
     return out
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--variants", default="all,identity,random")
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--preset", default="cpu")
-    ap.add_argument("--set", action="append", default=[], help="config override key=json, e.g. stage2_cycles=200")
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        help="config override key=json, e.g. stage2_cycles=200",
+    )
     ap.add_argument("--grasps", type=int, default=600)
     ap.add_argument("--pushes", type=int, default=300)
     ap.add_argument("--pokes", type=int, default=300)
@@ -248,12 +331,27 @@ def main() -> None:
     ap.add_argument("--data-seed", type=int, default=0)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--cache", type=Path, default=None)
-    ap.add_argument("--save", type=Path, default=None, help="keep each trained checkpoint here (reused when present)")
-    ap.add_argument("--grasp-trials", type=int, default=0, help="held-out objects for the grasp-choice trial")
-    ap.add_argument("--grasp-set", type=int, default=0,
-                    help="score the grasp head on this many fresh labelled grasps on validation and on held-out objects")
-    ap.add_argument("--transfer", type=Path, default=None,
-                    help="a transfer set (curiosity transfer build): every variant and baseline also measured on it")
+    ap.add_argument(
+        "--save",
+        type=Path,
+        default=None,
+        help="keep each trained checkpoint here (reused when present)",
+    )
+    ap.add_argument(
+        "--grasp-trials", type=int, default=0, help="held-out objects for the grasp-choice trial"
+    )
+    ap.add_argument(
+        "--grasp-set",
+        type=int,
+        default=0,
+        help="score the grasp head on this many fresh labelled grasps on validation and on held-out objects",
+    )
+    ap.add_argument(
+        "--transfer",
+        type=Path,
+        default=None,
+        help="a transfer set (curiosity transfer build): every variant and baseline also measured on it",
+    )
     a = ap.parse_args()
 
     from curiosity.workers.data.store import eval_data, training_data
@@ -272,15 +370,24 @@ def main() -> None:
     overrides = {k: json.loads(v) for k, v in (s.split("=", 1) for s in a.set)}
     cfg0 = make_config(a.preset, **overrides)
     t0 = time.perf_counter()
-    counts = {"grasp": a.grasps, "push": a.pushes, "poke": a.pokes, "views": a.views, "eval": a.eval_objects}
+    counts = {
+        "grasp": a.grasps,
+        "push": a.pushes,
+        "poke": a.pokes,
+        "views": a.views,
+        "eval": a.eval_objects,
+    }
     rows, blobs = collect(counts, a.data_seed, a.workers, a.cache)
     store = blobs  # a dict has the blob store's get(sha)
     held = [r for r in rows if r.meta.get("split") == "eval"]
     train_rows = [r for r in rows if r.meta.get("split") != "eval"]
     data, validation = training_data(train_rows, store, cfg0)
     ev = eval_data(held, store, cfg0)
-    print(f"data: {data.counts()} validation: {validation.counts()} held-out images {len(ev.images)} "
-          f"({time.perf_counter() - t0:.0f} s)", flush=True)
+    print(
+        f"data: {data.counts()} validation: {validation.counts()} held-out images {len(ev.images)} "
+        f"({time.perf_counter() - t0:.0f} s)",
+        flush=True,
+    )
     tset = timages = None
     if a.transfer is not None:
         from curiosity.workers import transfer
@@ -305,7 +412,9 @@ def main() -> None:
             saved = a.save / f"{name}.pt" if a.save else None
             if saved is not None and saved.exists():
                 model, _, stats = load_model(saved.read_bytes())
-                model.cfg = cfg  # the same training; asked as this run's config says (ASKING_FIELDS)
+                model.cfg = (
+                    cfg  # the same training; asked as this run's config says (ASKING_FIELDS)
+                )
                 res = SimpleNamespace(model=model, stats=stats)
             else:
                 res = train(data, cfg)
@@ -322,67 +431,134 @@ def main() -> None:
                 from curiosity.workers.data.store import is_validation
 
                 val_objects = [o for o in train_objects() if is_validation(o)][: a.grasp_trials]
-                r["heads"].update({f"val_trial_{k}": v for k, v in grasp_trial(res.model, cfg, val_objects, seed, prior).items()})
-                r["heads"].update({f"heldout_trial_{k}": v for k, v in
-                                   grasp_trial(res.model, cfg, eval_objects()[: a.grasp_trials], seed, prior).items()})
+                r["heads"].update(
+                    {
+                        f"val_trial_{k}": v
+                        for k, v in grasp_trial(res.model, cfg, val_objects, seed, prior).items()
+                    }
+                )
+                r["heads"].update(
+                    {
+                        f"heldout_trial_{k}": v
+                        for k, v in grasp_trial(
+                            res.model, cfg, eval_objects()[: a.grasp_trials], seed, prior
+                        ).items()
+                    }
+                )
             if a.grasp_set and "grasp" in cfg.tasks:
                 sets = grasp_sets(a.grasp_set, a.data_seed + 99, a.workers, a.cache)
                 r["heads"].update(score_grasp_sets(res.model, cfg, sets, prior))
             r["train_s"] = train_s
             if tset is not None:
                 transfer_runs.setdefault(variant, []).append(
-                    transfer.score_method(transfer.features_of(res.model, timages), tset))
+                    transfer.score_method(transfer.features_of(res.model, timages), tset)
+                )
             runs.setdefault(variant, []).append(r)
             heads = {k: round(v, 3) for k, v in r["heads"].items() if isinstance(v, float)}
-            print(f"{variant} seed {seed}: held-out inst R@1 {r['instance']['recall@1']:.3f} mAP "
-                  f"{r['instance']['mAP']:.3f} | validation {r['validation']} | heads {heads} | {r['train_s']:.0f} s",
-                  flush=True)
+            print(
+                f"{variant} seed {seed}: held-out inst R@1 {r['instance']['recall@1']:.3f} mAP "
+                f"{r['instance']['mAP']:.3f} | validation {r['validation']} | heads {heads} | {r['train_s']:.0f} s",
+                flush=True,
+            )
         results[variant] = average_methods(runs[variant])
-        results[variant]["validation"] = {k: float(np.mean([r["validation"][k] for r in runs[variant]]))
-                                          for k in runs[variant][0]["validation"]}
-        results[variant]["heads"] = {k: float(np.mean([r["heads"][k] for r in runs[variant]]))
-                                     for k in runs[variant][0]["heads"] if isinstance(runs[variant][0]["heads"][k], float)}
+        results[variant]["validation"] = {
+            k: float(np.mean([r["validation"][k] for r in runs[variant]]))
+            for k in runs[variant][0]["validation"]
+        }
+        results[variant]["heads"] = {
+            k: float(np.mean([r["heads"][k] for r in runs[variant]]))
+            for k in runs[variant][0]["heads"]
+            if isinstance(runs[variant][0]["heads"][k], float)
+        }
     base = evaluate_baselines(cfg0, ev)
     results.update(base)
-    print(f"\n{'method':14} {'inst R@1':>22} {'inst mAP':>22} {'cat mAP':>22} {'probe':>6}  vs random: inst R@1 / mAP")
+    print(
+        f"\n{'method':14} {'inst R@1':>22} {'inst mAP':>22} {'cat mAP':>22} {'probe':>6}  vs random: inst R@1 / mAP"
+    )
     for name, r in results.items():
-        cells = [f"{r[lv][m]:.3f} [{r['intervals'][lv][m][0]:.3f},{r['intervals'][lv][m][1]:.3f}]"
-                 for lv, m in (("instance", "recall@1"), ("instance", "mAP"), ("category", "mAP"))]
-        probe = "-" if r.get("linear_probe_accuracy") is None else f"{r['linear_probe_accuracy']:.3f}"
+        cells = [
+            f"{r[lv][m]:.3f} [{r['intervals'][lv][m][0]:.3f},{r['intervals'][lv][m][1]:.3f}]"
+            for lv, m in (("instance", "recall@1"), ("instance", "mAP"), ("category", "mAP"))
+        ]
+        probe = (
+            "-" if r.get("linear_probe_accuracy") is None else f"{r['linear_probe_accuracy']:.3f}"
+        )
         vs = ""
         if name != "random_init":
             c = compare(r, results["random_init"])
-            vs = "  ".join(f"{c['instance'][m]['diff']:+.3f} [{c['instance'][m]['low']:+.3f},{c['instance'][m]['high']:+.3f}] "
-                           f"{c['instance'][m]['verdict']}" for m in ("recall@1", "mAP"))
+            vs = "  ".join(
+                f"{c['instance'][m]['diff']:+.3f} [{c['instance'][m]['low']:+.3f},{c['instance'][m]['high']:+.3f}] "
+                f"{c['instance'][m]['verdict']}"
+                for m in ("recall@1", "mAP")
+            )
         print(f"{name:14} {cells[0]:>22} {cells[1]:>22} {cells[2]:>22} {probe:>6}  {vs}")
         for extra in ("validation", "heads"):
             if extra in r:
                 print(f"{'':14} {extra}: " + " ".join(f"{k} {v:.3f}" for k, v in r[extra].items()))
-    summary = {name: {"instance_R@1": r["instance"]["recall@1"], "instance_mAP": r["instance"]["mAP"],
-                      "category_mAP": r["category"]["mAP"], "intervals": r["intervals"],
-                      **({"validation": r["validation"]} if "validation" in r else {}),
-                      **({"heads": r["heads"]} if "heads" in r else {})} for name, r in results.items()}
-    summary["config"] = {k: getattr(cfg0, k) for k in ("preset", "stage1_iters", "stage2_cycles", "batch_size", "lr", "width")}
-    summary["comparisons"] = {n: compare(r, results["random_init"]) for n, r in results.items() if n != "random_init"}
-    refs = ("all", "identity", "autoencoder")  # the paper's ordering, top first: each trained variant
-    pairs = [(a, b) for a in runs for b in refs  # against every reference below it (any other: all three)
-             if b in results and a != b and (a not in refs or refs.index(a) < refs.index(b))]
+    summary = {
+        name: {
+            "instance_R@1": r["instance"]["recall@1"],
+            "instance_mAP": r["instance"]["mAP"],
+            "category_mAP": r["category"]["mAP"],
+            "intervals": r["intervals"],
+            **({"validation": r["validation"]} if "validation" in r else {}),
+            **({"heads": r["heads"]} if "heads" in r else {}),
+        }
+        for name, r in results.items()
+    }
+    summary["config"] = {
+        k: getattr(cfg0, k)
+        for k in ("preset", "stage1_iters", "stage2_cycles", "batch_size", "lr", "width")
+    }
+    summary["comparisons"] = {
+        n: compare(r, results["random_init"]) for n, r in results.items() if n != "random_init"
+    }
+    refs = (
+        "all",
+        "identity",
+        "autoencoder",
+    )  # the paper's ordering, top first: each trained variant
+    pairs = [
+        (a, b)
+        for a in runs
+        for b in refs  # against every reference below it (any other: all three)
+        if b in results and a != b and (a not in refs or refs.index(a) < refs.index(b))
+    ]
     for one, other in pairs:
         c = compare(results[one], results[other])
         summary["comparisons"][f"{one}_vs_{other}"] = c
-        print(f"{one} vs {other}: " + "  ".join(
+        print(
+            f"{one} vs {other}: "
+            + "  ".join(
                 f"{lv} {m} {c[lv][m]['diff']:+.3f} [{c[lv][m]['low']:+.3f}, {c[lv][m]['high']:+.3f}] {c[lv][m]['verdict']}"
-                for lv, m in (("instance", "recall@1"), ("instance", "mAP"), ("category", "mAP"))))
+                for lv, m in (("instance", "recall@1"), ("instance", "mAP"), ("category", "mAP"))
+            )
+        )
     if tset is not None:
-        methods = {**{v: transfer.average(rs) for v, rs in transfer_runs.items()}, **transfer.baselines(cfg0, tset, timages)}
-        print(f"\ntransfer set ({tset.n_objects} objects x {len(tset.object_ids) // tset.n_objects} views; "
-              f"far viewpoints >= {transfer.FAR_DEG:.0f} degrees apart):")
+        methods = {
+            **{v: transfer.average(rs) for v, rs in transfer_runs.items()},
+            **transfer.baselines(cfg0, tset, timages),
+        }
+        print(
+            f"\ntransfer set ({tset.n_objects} objects x {len(tset.object_ids) // tset.n_objects} views; "
+            f"far viewpoints >= {transfer.FAR_DEG:.0f} degrees apart):"
+        )
         print("\n".join(transfer.table(methods)))
-        figures = {name: {p: {m: r[p][m] for m in r[p]["per_object"]} | {"intervals": r[p]["intervals"]}
-                          for p in (*transfer.PROTOCOLS, "probe") if p in r} for name, r in methods.items()}
-        summary["transfer"] = {**{k: v for k, v in transfer.about(tset, a.transfer).items() if k != "source"},
-                               "methods": figures,
-                               "vs_random_init": {v: transfer.compare(methods[v], methods["random_init"]) for v in transfer_runs}}
+        figures = {
+            name: {
+                p: {m: r[p][m] for m in r[p]["per_object"]} | {"intervals": r[p]["intervals"]}
+                for p in (*transfer.PROTOCOLS, "probe")
+                if p in r
+            }
+            for name, r in methods.items()
+        }
+        summary["transfer"] = {
+            **{k: v for k, v in transfer.about(tset, a.transfer).items() if k != "source"},
+            "methods": figures,
+            "vs_random_init": {
+                v: transfer.compare(methods[v], methods["random_init"]) for v in transfer_runs
+            },
+        }
     print(json.dumps(summary, default=float))
 
 

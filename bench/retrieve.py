@@ -29,7 +29,9 @@ from curiosity.service.config import Settings
 from curiosity.service.serving.gallery import build_index
 
 
-def clustered(n: int, dim: int, centres: np.ndarray, spread: float, seed: int, chunk: int = 65536) -> np.ndarray:
+def clustered(
+    n: int, dim: int, centres: np.ndarray, spread: float, seed: int, chunk: int = 65536
+) -> np.ndarray:
     """(n, dim) float32 unit vectors, generated in chunks (no float64 temporaries)."""
     rng = np.random.default_rng(seed)
     out = np.empty((n, dim), np.float32)
@@ -79,7 +81,9 @@ def run_case(n: int, dim: int, a, settings: Settings) -> dict:
     threshold, nprobe = a.ann_threshold or settings.ann_threshold, a.nprobe or settings.ann_nprobe
     target = a.recall or settings.ann_recall
     if n < threshold:
-        raise SystemExit(f"{n} vectors is below ann_threshold {threshold}: build_index would not build an IVF")
+        raise SystemExit(
+            f"{n} vectors is below ann_threshold {threshold}: build_index would not build an IVF"
+        )
 
     # brute force: the exact index build_index makes below the threshold
     base_rss = rss_gb()
@@ -106,7 +110,9 @@ def run_case(n: int, dim: int, a, settings: Settings) -> dict:
     ivf_build_s, ivf_build_cpu = time.perf_counter() - t0, time.process_time() - c0
     ivf_mem = rss_gb() - base_rss
     ivf_kind = type(ivf).__name__
-    an = {t: [per_query(ivf, queries, a.k, t) for _ in range(2)] for t in THREADS}  # two passes each
+    an = {
+        t: [per_query(ivf, queries, a.k, t) for _ in range(2)] for t in THREADS
+    }  # two passes each
     ann_ids = an[DEFAULT_THREADS][0][1]
     t0 = time.perf_counter()
     ivf.search(queries, a.k)
@@ -121,10 +127,21 @@ def run_case(n: int, dim: int, a, settings: Settings) -> dict:
     bf_best, ann_best = min(bf_ms.values()), min(ann_ms.values())
     recall = recall_at_k(ann_ids, exact)
     return {
-        "n": n, "dim": dim, "clusters": clusters, "spread": a.spread, "k": a.k, "queries": a.queries,
-        "brute_queries": a.brute_queries, "index": ivf_kind, "nlist": nlist, "nprobe": tuned_nprobe,
-        "nprobe_tuned": not nprobe, "recall_target": target,
-        "brute_ms": round(bf_best, 3), "ann_ms": round(ann_best, 4), "speedup": round(bf_best / ann_best, 1),
+        "n": n,
+        "dim": dim,
+        "clusters": clusters,
+        "spread": a.spread,
+        "k": a.k,
+        "queries": a.queries,
+        "brute_queries": a.brute_queries,
+        "index": ivf_kind,
+        "nlist": nlist,
+        "nprobe": tuned_nprobe,
+        "nprobe_tuned": not nprobe,
+        "recall_target": target,
+        "brute_ms": round(bf_best, 3),
+        "ann_ms": round(ann_best, 4),
+        "speedup": round(bf_best / ann_best, 1),
         "brute_ms_by_omp_threads": {t: round(v, 3) for t, v in bf_ms.items()},
         "ann_ms_by_omp_threads": {t: round(v, 4) for t, v in ann_ms.items()},
         "speedup_at_default_threads": round(bf_ms[DEFAULT_THREADS] / ann_ms[DEFAULT_THREADS], 1),
@@ -132,24 +149,43 @@ def run_case(n: int, dim: int, a, settings: Settings) -> dict:
         "brute_recall_check": round(recall_at_k(bf_ids, exact[: a.brute_queries]), 4),
         "brute_batch_ms_per_query": round(exact_batch_s / a.queries * 1e3, 3),
         "ann_batch_ms_per_query": round(ann_batch_s / a.queries * 1e3, 4),
-        "gen_s": round(gen_s, 1), "flat_build_s": round(flat_build_s, 2), "ivf_build_s": round(ivf_build_s, 1),
-        "ivf_build_cpu_s": round(ivf_build_cpu, 1), "vectors_gb": round(n * dim * 4 / 1e9, 3),
-        "flat_rss_gb": round(flat_mem, 2), "ivf_rss_gb": round(ivf_mem, 2), "ivf_index_gb": round(index_gb, 3),
-        "targets_met": {"speedup_ge_100x": bf_best / ann_best >= 100, "recall_ge_0.95": recall >= 0.95},
+        "gen_s": round(gen_s, 1),
+        "flat_build_s": round(flat_build_s, 2),
+        "ivf_build_s": round(ivf_build_s, 1),
+        "ivf_build_cpu_s": round(ivf_build_cpu, 1),
+        "vectors_gb": round(n * dim * 4 / 1e9, 3),
+        "flat_rss_gb": round(flat_mem, 2),
+        "ivf_rss_gb": round(ivf_mem, 2),
+        "ivf_index_gb": round(index_gb, 3),
+        "targets_met": {
+            "speedup_ge_100x": bf_best / ann_best >= 100,
+            "recall_ge_0.95": recall >= 0.95,
+        },
     }
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--cases", default="1000000x512,100000x2048", help="comma-separated NxDIM")
     ap.add_argument("--paper", action="store_true", help="add 100000x4096 (paper fc7)")
     ap.add_argument("--k", type=int, default=10)
     ap.add_argument("--queries", type=int, default=200, help="ANN queries (recall, latency)")
-    ap.add_argument("--brute-queries", type=int, default=20, help="single brute-force queries timed")
+    ap.add_argument(
+        "--brute-queries", type=int, default=20, help="single brute-force queries timed"
+    )
     ap.add_argument("--clusters", type=int, default=0, help="0: n / 100")
     ap.add_argument("--spread", type=float, default=1.0, help="per-dimension noise around a centre")
-    ap.add_argument("--nprobe", type=int, default=0, help="0: the service setting (0 there: tuned at build)")
-    ap.add_argument("--recall", type=float, default=0.0, help="recall the tuning aims at; 0: the service setting")
+    ap.add_argument(
+        "--nprobe", type=int, default=0, help="0: the service setting (0 there: tuned at build)"
+    )
+    ap.add_argument(
+        "--recall",
+        type=float,
+        default=0.0,
+        help="recall the tuning aims at; 0: the service setting",
+    )
     ap.add_argument("--ann-threshold", type=int, default=0, help="0: the service setting")
     ap.add_argument("--seed", type=int, default=0)
     a = ap.parse_args()
@@ -162,21 +198,60 @@ def main() -> None:
     for n, dim in cases:
         r = run_case(n, dim, a, settings)
         results.append(r)
-        print(f"# {n}x{dim}: built IVF in {r['ivf_build_s']} s ({r['ivf_build_cpu_s']} CPU s), "
-              f"{r['ann_ms']} ms/query, recall {r['recall_at_k']}", flush=True)
-    header = ["case", "nlist", "nprobe", "brute ms", "ivf ms", "speedup", "brute ms/thr", "ivf ms/thr", f"recall@{a.k}",
-              "ivf build s", "flat build s", "index GB", "ivf RSS GB"]
-    rows = [[f"{r['n']}x{r['dim']}", r["nlist"], r["nprobe"], r["brute_ms"], r["ann_ms"], r["speedup"],
-             " ".join(f"{t}:{v}" for t, v in r["brute_ms_by_omp_threads"].items()),
-             " ".join(f"{t}:{v}" for t, v in r["ann_ms_by_omp_threads"].items()),
-             r["recall_at_k"], r["ivf_build_s"], r["flat_build_s"], r["ivf_index_gb"], r["ivf_rss_gb"]] for r in results]
+        print(
+            f"# {n}x{dim}: built IVF in {r['ivf_build_s']} s ({r['ivf_build_cpu_s']} CPU s), "
+            f"{r['ann_ms']} ms/query, recall {r['recall_at_k']}",
+            flush=True,
+        )
+    header = [
+        "case",
+        "nlist",
+        "nprobe",
+        "brute ms",
+        "ivf ms",
+        "speedup",
+        "brute ms/thr",
+        "ivf ms/thr",
+        f"recall@{a.k}",
+        "ivf build s",
+        "flat build s",
+        "index GB",
+        "ivf RSS GB",
+    ]
+    rows = [
+        [
+            f"{r['n']}x{r['dim']}",
+            r["nlist"],
+            r["nprobe"],
+            r["brute_ms"],
+            r["ann_ms"],
+            r["speedup"],
+            " ".join(f"{t}:{v}" for t, v in r["brute_ms_by_omp_threads"].items()),
+            " ".join(f"{t}:{v}" for t, v in r["ann_ms_by_omp_threads"].items()),
+            r["recall_at_k"],
+            r["ivf_build_s"],
+            r["flat_build_s"],
+            r["ivf_index_gb"],
+            r["ivf_rss_gb"],
+        ]
+        for r in results
+    ]
     print(fmt_table(header, rows))
-    print(f"faiss {faiss.__version__}, {faiss.omp_get_max_threads()} OpenMP threads; peak RSS {peak_rss_gb():.2f} GB; "
-          f"total {time.perf_counter() - t_start:.0f} s")
-    emit({"bench": "retrieve", "faiss": faiss.__version__, "omp_threads": faiss.omp_get_max_threads(),
-          "peak_rss_gb": round(peak_rss_gb(), 2), "total_s": round(time.perf_counter() - t_start, 1),
-          "cases": results,
-          "targets_met": all(all(r["targets_met"].values()) for r in results)})
+    print(
+        f"faiss {faiss.__version__}, {faiss.omp_get_max_threads()} OpenMP threads; peak RSS {peak_rss_gb():.2f} GB; "
+        f"total {time.perf_counter() - t_start:.0f} s"
+    )
+    emit(
+        {
+            "bench": "retrieve",
+            "faiss": faiss.__version__,
+            "omp_threads": faiss.omp_get_max_threads(),
+            "peak_rss_gb": round(peak_rss_gb(), 2),
+            "total_s": round(time.perf_counter() - t_start, 1),
+            "cases": results,
+            "targets_met": all(all(r["targets_met"].values()) for r in results),
+        }
+    )
 
 
 if __name__ == "__main__":

@@ -28,12 +28,20 @@ from curiosity.robot.records import Grasp, Image, Record  # noqa: E402
 from curiosity.v1 import ingest_pb2 as pb  # noqa: E402
 
 ADMIN_KEY = "bench-admin-key"
-IMAGES = [encode_png(scene(k, 160, 120)) for k in range(64)]  # camera-like frames, shared (content-addressed)
+IMAGES = [
+    encode_png(scene(k, 160, 120)) for k in range(64)
+]  # camera-like frames, shared (content-addressed)
 
 
 def make_record(robot: str, k: int) -> Record:
-    return Record("grasp", robot, [Image("image", IMAGES[k % len(IMAGES)])], Grasp(80.0, 60.0, float(k % 180), k % 2 == 0),
-                  object_id=f"obj-{k % 40}", id=str(uuid.uuid4()))
+    return Record(
+        "grasp",
+        robot,
+        [Image("image", IMAGES[k % len(IMAGES)])],
+        Grasp(80.0, 60.0, float(k % 180), k % 2 == 0),
+        object_id=f"obj-{k % 40}",
+        id=str(uuid.uuid4()),
+    )
 
 
 class Robot(threading.Thread):
@@ -53,7 +61,8 @@ class Robot(threading.Thread):
             while time.monotonic() < self.until:
                 rec = make_record(self.name, k)
                 files = [("record", (None, json.dumps(rec.to_json()), "application/json"))] + [
-                    (img.role, (f"{img.role}.png", img.data, "image/png")) for img in rec.images]
+                    (img.role, (f"{img.role}.png", img.data, "image/png")) for img in rec.images
+                ]
                 start = time.monotonic()
                 try:
                     status = client.post("/interactions", files=files, headers=headers).status_code
@@ -78,10 +87,15 @@ class Robot(threading.Thread):
                 k += 1
 
         with grpc.insecure_channel(self.server.grpc_target) as channel:
-            call = channel.stream_stream("/curiosity.v1.IngestService/Ingest", request_serializer=lambda b: b,
-                                         response_deserializer=pb.Ack.FromString)
+            call = channel.stream_stream(
+                "/curiosity.v1.IngestService/Ingest",
+                request_serializer=lambda b: b,
+                response_deserializer=pb.Ack.FromString,
+            )
             try:
-                for ack in call(records(), metadata=[("authorization", f"Bearer {ADMIN_KEY}")], timeout=600):
+                for ack in call(
+                    records(), metadata=[("authorization", f"Bearer {ADMIN_KEY}")], timeout=600
+                ):
                     self.latencies.append(time.monotonic() - sent.get())
                     self.answers[pb.Ack.Status.Name(ack.status).lower()] += 1
                     acked.set()
@@ -97,7 +111,9 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--robots", type=int, default=50)
     parser.add_argument("--seconds", type=float, default=60)
-    parser.add_argument("--database-url", default=None, help="PostgreSQL URL (default: the embedded SQLite)")
+    parser.add_argument(
+        "--database-url", default=None, help="PostgreSQL URL (default: the embedded SQLite)"
+    )
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         env = {"CURIOSITY_START_WORKER": "false"}
@@ -105,17 +121,30 @@ def main() -> None:
             env["CURIOSITY_DATABASE_URL"] = args.database_url
         server = LocalService(Path(tmp), env, admin_key=ADMIN_KEY).start(timeout=300)
         try:
-            warm = make_record("warm-up", 0)  # the store processes are started (and imported) before the clock
-            httpx.post(server.url + "/interactions", headers={"Authorization": f"Bearer {ADMIN_KEY}"}, timeout=120,
-                       files=[("record", (None, json.dumps(warm.to_json()), "application/json")),
-                              ("image", ("i.png", IMAGES[0], "image/png"))])
+            warm = make_record(
+                "warm-up", 0
+            )  # the store processes are started (and imported) before the clock
+            httpx.post(
+                server.url + "/interactions",
+                headers={"Authorization": f"Bearer {ADMIN_KEY}"},
+                timeout=120,
+                files=[
+                    ("record", (None, json.dumps(warm.to_json()), "application/json")),
+                    ("image", ("i.png", IMAGES[0], "image/png")),
+                ],
+            )
             until = time.monotonic() + args.seconds
-            robots = [Robot(server, f"load-{n}", "rest" if n % 2 == 0 else "grpc", until) for n in range(args.robots)]
+            robots = [
+                Robot(server, f"load-{n}", "rest" if n % 2 == 0 else "grpc", until)
+                for n in range(args.robots)
+            ]
             for robot in robots:
                 robot.start()
             for robot in robots:
                 robot.join()
-            stats = httpx.get(server.url + "/stats", headers={"Authorization": f"Bearer {ADMIN_KEY}"}, timeout=60).json()
+            stats = httpx.get(
+                server.url + "/stats", headers={"Authorization": f"Bearer {ADMIN_KEY}"}, timeout=60
+            ).json()
         finally:
             server.stop()
     rows, figures = [], {"robots": args.robots, "seconds": args.seconds}
@@ -123,17 +152,37 @@ def main() -> None:
         group = [r for r in robots if r.transport == transport]
         lat = [x for r in group for x in r.latencies]
         answers = sum((r.answers for r in group), Counter())
-        rows.append([transport, len(group), answers["created"], f"{answers['created'] / args.seconds:.0f}",
-                     f"{percentile(lat, 50):.0f}", f"{percentile(lat, 99):.0f}",
-                     ", ".join(f"{k} {v}" for k, v in answers.items() if k != "created") or "none"])
+        rows.append(
+            [
+                transport,
+                len(group),
+                answers["created"],
+                f"{answers['created'] / args.seconds:.0f}",
+                f"{percentile(lat, 50):.0f}",
+                f"{percentile(lat, 99):.0f}",
+                ", ".join(f"{k} {v}" for k, v in answers.items() if k != "created") or "none",
+            ]
+        )
         other = {k: v for k, v in answers.items() if k != "created"}
-        figures[transport] = {"created": answers["created"], "p50_ms": round(percentile(lat, 50), 1),
-                              "p99_ms": round(percentile(lat, 99), 1), "other_answers": other}
+        figures[transport] = {
+            "created": answers["created"],
+            "p50_ms": round(percentile(lat, 50), 1),
+            "p99_ms": round(percentile(lat, 99), 1),
+            "other_answers": other,
+        }
     acknowledged = sum(r.answers["created"] for r in robots)
     stored = sum(n for robot, n in stats["robots"].items() if robot.startswith("load-"))
-    figures.update(acknowledged=acknowledged, stored=stored, stored_equals_acknowledged=stored == acknowledged)
-    print(fmt_table(["transport", "robots", "created", "per s", "p50 ms", "p99 ms", "other answers"], rows))
-    print(f"stored rows {stored}, acknowledged records {acknowledged}: {'equal' if stored == acknowledged else 'DIFFERENT'}")
+    figures.update(
+        acknowledged=acknowledged, stored=stored, stored_equals_acknowledged=stored == acknowledged
+    )
+    print(
+        fmt_table(
+            ["transport", "robots", "created", "per s", "p50 ms", "p99 ms", "other answers"], rows
+        )
+    )
+    print(
+        f"stored rows {stored}, acknowledged records {acknowledged}: {'equal' if stored == acknowledged else 'DIFFERENT'}"
+    )
     emit(figures)
     if stored != acknowledged:
         raise SystemExit(1)

@@ -45,8 +45,12 @@ def run(script: str, args: list[str], limit: float) -> tuple[dict | None, str, f
     """(its last JSON object or None, "ok" or what went wrong, seconds)."""
     t0 = time.perf_counter()
     try:
-        done = subprocess.run([sys.executable, str(HERE / f"{script}.py"), *args], capture_output=True, text=True,
-                              timeout=limit)
+        done = subprocess.run(
+            [sys.executable, str(HERE / f"{script}.py"), *args],
+            capture_output=True,
+            text=True,
+            timeout=limit,
+        )
     except subprocess.TimeoutExpired:
         return None, f"ran past its {limit:.0f} s limit", time.perf_counter() - t0
     seconds = time.perf_counter() - t0
@@ -68,7 +72,9 @@ def ratios_of(script: str, figures: dict) -> dict[str, float]:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--only", default=",".join(RUNS))
     a = ap.parse_args()
     chosen = a.only.split(",")
@@ -87,15 +93,31 @@ def main() -> None:
         met = value is not None and (value >= target if sense == ">=" else value <= target)
         if not met:
             missed.append(f"{script}.{name}")
-        rows.append([script, name, "-" if value is None else f"{value:.3f}", f"{sense} {target:g}",
-                     "yes" if met else ("no" if value is not None else status[script])])
+        rows.append(
+            [
+                script,
+                name,
+                "-" if value is None else f"{value:.3f}",
+                f"{sense} {target:g}",
+                "yes" if met else ("no" if value is not None else status[script]),
+            ]
+        )
     for script in chosen:
         rows.append([script, "(seconds)", f"{seconds[script]:.0f}", "", status[script]])
     from common import fmt_table
 
     print(fmt_table(["script", "ratio", "value", "target", "met"], rows))
-    print(json.dumps({"bench": "suite", "ratios": ratios, "status": status,
-                      "seconds": {k: round(v) for k, v in seconds.items()}, "missed": missed}))
+    print(
+        json.dumps(
+            {
+                "bench": "suite",
+                "ratios": ratios,
+                "status": status,
+                "seconds": {k: round(v) for k, v in seconds.items()},
+                "missed": missed,
+            }
+        )
+    )
     sys.exit(1 if missed else 0)
 
 

@@ -55,12 +55,22 @@ def bare_loop(data, cfg, stage: int, steps: int) -> list[float]:
     stats = target_stats(data, cfg.poke_target)
     B, g = cfg.batch_size, torch.Generator().manual_seed(0)
     t = {  # everything already a float tensor in memory
-        "grasp": (to_tensor(data.grasp_patches), torch.from_numpy(data.grasp_bins).long(),
-                  torch.from_numpy(data.grasp_success.astype(np.int64))),
-        "push": (to_tensor(data.push_before), to_tensor(data.push_after),
-                 torch.from_numpy(standardise(data.push_actions, stats, "push"))),
-        "poke": (to_tensor(data.poke_images),
-                 torch.from_numpy(standardise(poke_target(data.poke_targets, cfg.poke_target), stats, "poke"))),
+        "grasp": (
+            to_tensor(data.grasp_patches),
+            torch.from_numpy(data.grasp_bins).long(),
+            torch.from_numpy(data.grasp_success.astype(np.int64)),
+        ),
+        "push": (
+            to_tensor(data.push_before),
+            to_tensor(data.push_after),
+            torch.from_numpy(standardise(data.push_actions, stats, "push")),
+        ),
+        "poke": (
+            to_tensor(data.poke_images),
+            torch.from_numpy(
+                standardise(poke_target(data.poke_targets, cfg.poke_target), stats, "poke")
+            ),
+        ),
         "identity": (to_tensor(data.identity_images),),
     }
     groups = data.identity_groups
@@ -111,8 +121,11 @@ def bare_loop(data, cfg, stage: int, steps: int) -> list[float]:
 def our_loop(data, cfg, stage: int, steps: int) -> tuple[list[float], float, float]:
     """(step end times, share of loop time assembling batches, whole call in seconds incl. setup and
     the final checkpoint) for the same work through curiosity.workers.train.train."""
-    c = cfg.replace(tasks=TASKS if stage == 2 else ["grasp"], stage1_iters=steps if stage == 1 else 0,
-                    stage2_cycles=steps if stage == 2 else 0)
+    c = cfg.replace(
+        tasks=TASKS if stage == 2 else ["grasp"],
+        stage1_iters=steps if stage == 1 else 0,
+        stage2_cycles=steps if stage == 2 else 0,
+    )
     data_s, ends = [], []
 
     def progress(info):
@@ -163,7 +176,9 @@ def stored_images(data, px: int, rng: np.random.Generator) -> tuple[dict, dict[s
     return index, blobs
 
 
-def _rank(rank: int, world: int, port: int, cfg_dict: dict, source, loader_workers: int, threads: int, out) -> None:
+def _rank(
+    rank: int, world: int, port: int, cfg_dict: dict, source, loader_workers: int, threads: int, out
+) -> None:
     """One rank of a run, a process of its own: (rank, per-step [end time, data_s, comm_s]) on `out`."""
     import torch.distributed as dist
 
@@ -181,8 +196,13 @@ def _rank(rank: int, world: int, port: int, cfg_dict: dict, source, loader_worke
         data = source
     steps = []
     try:
-        train(data, cfg, rank=rank, loader_workers=loader_workers,
-              on_progress=lambda i: steps.append((time.perf_counter(), i["data_s"], i["comm_s"])))
+        train(
+            data,
+            cfg,
+            rank=rank,
+            loader_workers=loader_workers,
+            on_progress=lambda i: steps.append((time.perf_counter(), i["data_s"], i["comm_s"])),
+        )
     finally:
         if world > 1:
             dist.destroy_process_group()
@@ -195,8 +215,22 @@ def run_ranks(world: int, cfg, source, loader_workers: int, threads: int) -> lis
 
     ctx = torch.multiprocessing.get_context("fork")  # the data and index go by fork, not by pickle
     out, port = ctx.Queue(), free_port()
-    procs = [ctx.Process(target=_rank, args=(r, world, port, cfg.replace(workers=world).to_dict(), source,
-                                             loader_workers, threads, out)) for r in range(world)]
+    procs = [
+        ctx.Process(
+            target=_rank,
+            args=(
+                r,
+                world,
+                port,
+                cfg.replace(workers=world).to_dict(),
+                source,
+                loader_workers,
+                threads,
+                out,
+            ),
+        )
+        for r in range(world)
+    ]
     for p in procs:
         p.start()
     got = dict(out.get(timeout=1800) for _ in procs)
@@ -213,7 +247,7 @@ def figures(ranks: list[list[tuple]]) -> dict:
     step, comm, wait = [], [], []
     for steps in ranks:
         ends = np.array([s[0] for s in steps])
-        d = np.diff(ends)[SKIP - 1:]  # step k's duration: end k - end k-1, from step SKIP+1 on
+        d = np.diff(ends)[SKIP - 1 :]  # step k's duration: end k - end k-1, from step SKIP+1 on
         data_s = np.array([s[1] for s in steps])[SKIP:]
         step.append(float(np.median(d)))
         comm.append(float(np.median([s[2] for s in steps][SKIP:])))
@@ -228,7 +262,13 @@ def start_s3(blobs: dict[str, bytes]):
     from curiosity.service.storage.blobs import S3BlobStore
 
     proc, url = start_s3_server()
-    os.environ.update({"AWS_ACCESS_KEY_ID": "bench", "AWS_SECRET_ACCESS_KEY": "bench", "AWS_DEFAULT_REGION": "us-east-1"})
+    os.environ.update(
+        {
+            "AWS_ACCESS_KEY_ID": "bench",
+            "AWS_SECRET_ACCESS_KEY": "bench",
+            "AWS_DEFAULT_REGION": "us-east-1",
+        }
+    )
     store = S3BlobStore("bench", "blobs", endpoint_url=url)
     store.client.create_bucket(Bucket="bench")
     store.put_many(blobs)
@@ -239,17 +279,30 @@ def scaling(a) -> None:
     from curiosity.service.storage.blobs import LocalBlobStore, S3BlobStore
 
     N = a.workers
-    cfg = make_config(a.preset).replace(tasks=TASKS, stage1_iters=0, stage2_cycles=a.steps + SKIP,
-                                        batch_size=a.batch, checkpoint_every=10**6, threads=a.threads)
+    cfg = make_config(a.preset).replace(
+        tasks=TASKS,
+        stage1_iters=0,
+        stage2_cycles=a.steps + SKIP,
+        batch_size=a.batch,
+        checkpoint_every=10**6,
+        threads=a.threads,
+    )
     rng = np.random.default_rng(0)
-    data = synthetic.make_training_data(synthetic.make_objects(24, rng), a.examples, cfg.input_size, seed=0)
+    data = synthetic.make_training_data(
+        synthetic.make_objects(24, rng), a.examples, cfg.input_size, seed=0
+    )
     index, blobs = stored_images(data, a.stored_px, rng)
     tmp = Path(tempfile.mkdtemp(prefix="bench-train-"))
     LocalBlobStore(tmp / "blobs", fsync=False).put_many(blobs)
     s3, bucket, endpoint = start_s3(blobs)
-    sources = {"memory": (data, 0),
-               "local": ((partial(LocalBlobStore, tmp / "blobs", fsync=False), index), a.loader_workers),
-               "s3": ((partial(S3BlobStore, bucket, "blobs", endpoint_url=endpoint), index), a.loader_workers)}
+    sources = {
+        "memory": (data, 0),
+        "local": ((partial(LocalBlobStore, tmp / "blobs", fsync=False), index), a.loader_workers),
+        "s3": (
+            (partial(S3BlobStore, bucket, "blobs", endpoint_url=endpoint), index),
+            a.loader_workers,
+        ),
+    }
     load = [round(x, 2) for x in os.getloadavg()]
     runs: dict[tuple[str, int], list[dict]] = {}
     t0 = time.perf_counter()
@@ -260,54 +313,102 @@ def scaling(a) -> None:
         for k in range(a.repeats):
             for name, world in order if k % 2 == 0 else order[::-1]:
                 source, lw = sources[name]
-                runs.setdefault((name, world), []).append(figures(run_ranks(world, cfg, source, lw, a.threads)))
+                runs.setdefault((name, world), []).append(
+                    figures(run_ranks(world, cfg, source, lw, a.threads))
+                )
     finally:
         s3.terminate()
         s3.wait()
         shutil.rmtree(tmp, ignore_errors=True)
     per_step = a.batch * sum(IMAGES.values())  # images a rank's stage-2 cycle takes
-    out = {"workers": N, "preset": a.preset, "batch_per_rank": a.batch, "threads_per_rank": a.threads,
-           "loader_workers": a.loader_workers, "steps": a.steps, "repeats": a.repeats, "examples": a.examples,
-           "stored_px": a.stored_px, "cores": os.cpu_count(), "loadavg_before": load,
-           "runs_wall_s": round(time.perf_counter() - t0, 1), "sources": {}}
-    print(f"stage 2 (all four tasks), {a.preset} preset, batch {a.batch} per rank, {a.threads} thread(s) a rank, "
-          f"{a.loader_workers} loader process(es) a streamed rank, cache off; {os.cpu_count()} cores, "
-          f"load average {load[0]} at the start")
-    print(f"{'source':>7} {'ranks':>5} {'step s':>7} {'img/s':>7} {'efficiency':>10} {'comm s/step':>11} {'data wait':>9}")
+    out = {
+        "workers": N,
+        "preset": a.preset,
+        "batch_per_rank": a.batch,
+        "threads_per_rank": a.threads,
+        "loader_workers": a.loader_workers,
+        "steps": a.steps,
+        "repeats": a.repeats,
+        "examples": a.examples,
+        "stored_px": a.stored_px,
+        "cores": os.cpu_count(),
+        "loadavg_before": load,
+        "runs_wall_s": round(time.perf_counter() - t0, 1),
+        "sources": {},
+    }
+    print(
+        f"stage 2 (all four tasks), {a.preset} preset, batch {a.batch} per rank, {a.threads} thread(s) a rank, "
+        f"{a.loader_workers} loader process(es) a streamed rank, cache off; {os.cpu_count()} cores, "
+        f"load average {load[0]} at the start"
+    )
+    print(
+        f"{'source':>7} {'ranks':>5} {'step s':>7} {'img/s':>7} {'efficiency':>10} {'comm s/step':>11} {'data wait':>9}"
+    )
     for name in sources:
-        med = {w: {k: float(np.median([r[k] for r in runs[(name, w)]])) for k in runs[(name, w)][0]} for w in (1, N)}
+        med = {
+            w: {k: float(np.median([r[k] for r in runs[(name, w)]])) for k in runs[(name, w)][0]}
+            for w in (1, N)
+        }
         ips = {w: w * per_step / med[w]["step_s"] for w in (1, N)}
         eff = ips[N] / (N * ips[1])
-        out["sources"][name] = {"efficiency": round(eff, 3), **{
-            f"ranks{w}": {"step_s": round(med[w]["step_s"], 3), "img_s": round(ips[w], 1),
-                          "comm_s_per_step": round(med[w]["comm_s"], 4),
-                          "data_wait_share": round(med[w]["data_wait_share"], 4)} for w in (1, N)}}
+        out["sources"][name] = {
+            "efficiency": round(eff, 3),
+            **{
+                f"ranks{w}": {
+                    "step_s": round(med[w]["step_s"], 3),
+                    "img_s": round(ips[w], 1),
+                    "comm_s_per_step": round(med[w]["comm_s"], 4),
+                    "data_wait_share": round(med[w]["data_wait_share"], 4),
+                }
+                for w in (1, N)
+            },
+        }
         for w in (1, N):
-            print(f"{name:>7} {w:>5} {med[w]['step_s']:>7.2f} {ips[w]:>7.1f} {'' if w == 1 else f'{eff:.0%}':>10} "
-                  f"{med[w]['comm_s']:>11.3f} {med[w]['data_wait_share']:>9.1%}")
-    wait_max = max(v[f"ranks{w}"]["data_wait_share"] for v in out["sources"].values() for w in (1, N))
+            print(
+                f"{name:>7} {w:>5} {med[w]['step_s']:>7.2f} {ips[w]:>7.1f} {'' if w == 1 else f'{eff:.0%}':>10} "
+                f"{med[w]['comm_s']:>11.3f} {med[w]['data_wait_share']:>9.1%}"
+            )
+    wait_max = max(
+        v[f"ranks{w}"]["data_wait_share"] for v in out["sources"].values() for w in (1, N)
+    )
     out["data_wait_share_max"] = wait_max
     out["data_wait_target_met"] = wait_max <= 0.05
     if os.cpu_count() < N * (a.threads + a.loader_workers):
-        print(f"note: {N} ranks x ({a.threads} thread(s) + {a.loader_workers} loader process(es)) on {os.cpu_count()} "
-              "cores: the ranks share the cores, so this measures data-parallel overhead (communication, "
-              "contention), not speed-up")
+        print(
+            f"note: {N} ranks x ({a.threads} thread(s) + {a.loader_workers} loader process(es)) on {os.cpu_count()} "
+            "cores: the ranks share the cores, so this measures data-parallel overhead (communication, "
+            "contention), not speed-up"
+        )
         out["measures"] = "overhead (fewer cores than the ranks use)"
     else:
         out["measures"] = "speed-up"
-    print(f"data wait share, worst run: {wait_max:.1%} (target <= 5%: {'met' if wait_max <= 0.05 else 'NOT met'})")
+    print(
+        f"data wait share, worst run: {wait_max:.1%} (target <= 5%: {'met' if wait_max <= 0.05 else 'NOT met'})"
+    )
     print(json.dumps(out))
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--preset", default="cpu")
-    ap.add_argument("--steps", type=int, default=None, help="measured steps a run (default: 8; 6 with --workers)")
+    ap.add_argument(
+        "--steps",
+        type=int,
+        default=None,
+        help="measured steps a run (default: 8; 6 with --workers)",
+    )
     ap.add_argument("--repeats", type=int, default=None, help="default: 3 (2 with --workers)")
-    ap.add_argument("--workers", type=int, default=1, help=">= 2: data-parallel scaling against 1 rank")
+    ap.add_argument(
+        "--workers", type=int, default=1, help=">= 2: data-parallel scaling against 1 rank"
+    )
     ap.add_argument("--batch", type=int, default=8, help="--workers: batch per rank")
     ap.add_argument("--threads", type=int, default=1, help="--workers: torch threads per rank")
-    ap.add_argument("--loader-workers", type=int, default=1, help="--workers: loader processes per streamed rank")
+    ap.add_argument(
+        "--loader-workers",
+        type=int,
+        default=1,
+        help="--workers: loader processes per streamed rank",
+    )
     ap.add_argument("--examples", type=int, default=256, help="--workers: examples per task")
     ap.add_argument("--stored-px", type=int, default=224, help="--workers: side of the stored PNGs")
     a = ap.parse_args()
@@ -317,16 +418,22 @@ def main() -> None:
     a.repeats, a.steps = a.repeats or 3, a.steps or 8
     cfg = make_config(a.preset)
     torch.set_num_threads(cfg.threads or torch.get_num_threads())
-    data = synthetic.make_training_data(synthetic.make_objects(24, np.random.default_rng(0)), 256,
-                                        cfg.input_size, seed=0)
+    data = synthetic.make_training_data(
+        synthetic.make_objects(24, np.random.default_rng(0)), 256, cfg.input_size, seed=0
+    )
     B = cfg.batch_size
     per_step = {1: B, 2: B * sum(IMAGES.values())}
-    rows, out = [], {"preset": a.preset, "batch_size": B, "threads": torch.get_num_threads(), "steps": a.steps}
+    rows, out = (
+        [],
+        {"preset": a.preset, "batch_size": B, "threads": torch.get_num_threads(), "steps": a.steps},
+    )
     for stage in (1, 2):
         our_loop(data, cfg, stage, 2)  # warm-up (allocator, kernels)
         bare_loop(data, cfg, stage, 2)
         ours, bare, waits, totals = [], [], [], []
-        for _ in range(a.repeats):  # per-step times (step 2 on) of alternating runs, timed the same way
+        for _ in range(
+            a.repeats
+        ):  # per-step times (step 2 on) of alternating runs, timed the same way
             e, w, total = our_loop(data, cfg, stage, a.steps)
             ours += np.diff(e).tolist()
             waits.append(w)
@@ -337,11 +444,17 @@ def main() -> None:
         ips_o, ips_b = n / float(np.median(ours)), n / float(np.median(bare))
         wait = float(np.median(waits))
         rows.append((stage, ips_o, ips_b, ips_b / ips_o - 1, wait))
-        out[f"stage{stage}"] = {"ours_img_s": round(ips_o, 1), "bare_img_s": round(ips_b, 1),
-                                "overhead": round(ips_b / ips_o - 1, 4), "data_wait_share": round(wait, 4),
-                                "ours_best_img_s": round(n / min(ours), 1), "bare_best_img_s": round(n / min(bare), 1),
-                                "ours_step_s": [round(x, 3) for x in ours], "bare_step_s": [round(x, 3) for x in bare],
-                                "ours_call_s_incl_setup": [round(x, 3) for x in totals]}
+        out[f"stage{stage}"] = {
+            "ours_img_s": round(ips_o, 1),
+            "bare_img_s": round(ips_b, 1),
+            "overhead": round(ips_b / ips_o - 1, 4),
+            "data_wait_share": round(wait, 4),
+            "ours_best_img_s": round(n / min(ours), 1),
+            "bare_best_img_s": round(n / min(bare), 1),
+            "ours_step_s": [round(x, 3) for x in ours],
+            "bare_step_s": [round(x, 3) for x in bare],
+            "ours_call_s_incl_setup": [round(x, 3) for x in totals],
+        }
     print(f"{'stage':>5} {'ours img/s':>11} {'bare img/s':>11} {'overhead':>9} {'data wait':>10}")
     for stage, o, b, ov, w in rows:
         print(f"{stage:>5} {o:>11.1f} {b:>11.1f} {ov:>8.1%} {w:>10.1%}")

@@ -8,7 +8,9 @@ import httpx
 import typer
 
 Server = Annotated[str, typer.Option("--server", envvar="CURIOSITY_SERVER", help="API base URL")]
-Key = Annotated[str, typer.Option("--key", envvar="CURIOSITY_KEY", help="API key", show_default=False)]
+Key = Annotated[
+    str, typer.Option("--key", envvar="CURIOSITY_KEY", help="API key", show_default=False)
+]
 SERVER = "http://127.0.0.1:8000"
 
 
@@ -32,16 +34,22 @@ class Unreachable(Exception):
 class Api:
     def __init__(self, server: str, key: str | None, timeout: float = 60):
         if not key:
-            raise typer.BadParameter("an API key is required: --key or CURIOSITY_KEY", param_hint="--key")
+            raise typer.BadParameter(
+                "an API key is required: --key or CURIOSITY_KEY", param_hint="--key"
+            )
         self.server = server.rstrip("/")
-        self.http = httpx.Client(base_url=self.server, headers={"Authorization": f"Bearer {key}"}, timeout=timeout)
+        self.http = httpx.Client(
+            base_url=self.server, headers={"Authorization": f"Bearer {key}"}, timeout=timeout
+        )
 
     def request(self, method: str, path: str, **kwargs) -> httpx.Response:
         try:
             r = self.http.request(method, path, **kwargs)
         except httpx.TransportError as e:
-            raise Unreachable(f"cannot reach {self.server}: {e or type(e).__name__} (is `curiosity serve` running? "
-                              "--server or CURIOSITY_SERVER)") from None
+            raise Unreachable(
+                f"cannot reach {self.server}: {e or type(e).__name__} (is `curiosity serve` running? "
+                "--server or CURIOSITY_SERVER)"
+            ) from None
         if r.status_code >= 400:
             raise ApiError(method, path, r)
         return r

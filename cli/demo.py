@@ -24,7 +24,17 @@ from rich.table import Table
 
 from curiosity.cli.local import LocalService
 from curiosity.cli.polling import wait_job
-from curiosity.cli.report import FIGURES, METHODS, MISSING, NAMES, head_figure, provenance_lines, sig, with_interval, write_report
+from curiosity.cli.report import (
+    FIGURES,
+    METHODS,
+    MISSING,
+    NAMES,
+    head_figure,
+    provenance_lines,
+    sig,
+    with_interval,
+    write_report,
+)
 from curiosity.cli.watch import phase_text
 from curiosity.robot.sim.trials import compare, heldout_success, verdict_line
 from curiosity.service.jobs.lifecycle import SUCCEEDED
@@ -98,39 +108,73 @@ class Demo:
         try:
             info = build(path, names, views=self.transfer_views, log=lambda line: None)
         except (AssetsMissing, ImportError) as e:
-            console.print(f"no transfer figure: the transfer set cannot be rendered here ({e})", highlight=False)
+            console.print(
+                f"no transfer figure: the transfer set cannot be rendered here ({e})",
+                highlight=False,
+            )
             return None
-        console.print(f"transfer set: {info['objects']} household objects x {info['views']} views ({info['seconds']:.0f} s)")
+        console.print(
+            f"transfer set: {info['objects']} household objects x {info['views']} views ({info['seconds']:.0f} s)"
+        )
         return path
 
     def start_service(self, transfer: Path | None = None) -> None:
         env = {"CURIOSITY_TRANSFER_SET": str(transfer)} if transfer else {}
-        self.service = LocalService(self.data_dir, env, port=self.port, grpc_port=self.grpc_port, admin_key=self.key,
-                                    log_name="serve.log")
+        self.service = LocalService(
+            self.data_dir,
+            env,
+            port=self.port,
+            grpc_port=self.grpc_port,
+            admin_key=self.key,
+            log_name="serve.log",
+        )
         try:
             self.service.start(timeout=90, ready="/readyz")
         except (RuntimeError, TimeoutError) as e:
             raise DemoFailed(str(e)) from None
-        console.print(f"service up at {self.url} (gRPC 127.0.0.1:{self.grpc_port}), data in {self.data_dir}")
+        console.print(
+            f"service up at {self.url} (gRPC 127.0.0.1:{self.grpc_port}), data in {self.data_dir}"
+        )
 
     def client(self) -> httpx.Client:
-        return httpx.Client(base_url=self.url, headers={"Authorization": f"Bearer {self.key}"}, timeout=120)
+        return httpx.Client(
+            base_url=self.url, headers={"Authorization": f"Bearer {self.key}"}, timeout=120
+        )
 
     def collect(self) -> dict:
         from curiosity.robot.cli import run_robot
 
-        summary = run_robot(self.url, self.key, grasps=self.grasps, pushes=self.pushes, pokes=self.pokes,
-                            views=self.views, eval_objects=self.eval_objects, workers=self.workers, seed=0,
-                            spool_dir=self.data_dir / "robot-spool", samples_dir=self.data_dir / "samples",
-                            console=console, check=False)
+        summary = run_robot(
+            self.url,
+            self.key,
+            grasps=self.grasps,
+            pushes=self.pushes,
+            pokes=self.pokes,
+            views=self.views,
+            eval_objects=self.eval_objects,
+            workers=self.workers,
+            seed=0,
+            spool_dir=self.data_dir / "robot-spool",
+            samples_dir=self.data_dir / "samples",
+            console=console,
+            check=False,
+        )
         if not summary.ok:
-            raise DemoFailed(f"the robot did not deliver everything: {summary.error or summary.undelivered}")
+            raise DemoFailed(
+                f"the robot did not deliver everything: {summary.error or summary.undelivered}"
+            )
         with self.client() as c:
             return c.get("/stats").json()
 
     def wait_job(self, c: httpx.Client, job_id: str, label: str) -> dict:
-        columns = [TextColumn(f"{label:12}"), BarColumn(), TextColumn("{task.percentage:>5.1f}%"),
-                   TextColumn("{task.fields[where]}"), TextColumn("{task.fields[losses]}"), TimeElapsedColumn()]
+        columns = [
+            TextColumn(f"{label:12}"),
+            BarColumn(),
+            TextColumn("{task.percentage:>5.1f}%"),
+            TextColumn("{task.fields[where]}"),
+            TextColumn("{task.fields[losses]}"),
+            TimeElapsedColumn(),
+        ]
         with Progress(*columns, console=console) as bar:
             task = bar.add_task(label, total=1.0, losses="", where="")
 
@@ -141,9 +185,14 @@ class Demo:
                 where = phase_text(job)
                 bar.update(task, completed=job["progress"], losses=losses, where=where)
                 # a log file sees no bar: a plain progress line every 15 s, and at each new phase, instead
-                if not console.is_terminal and (time.monotonic() - last_line[0] >= 15 or job.get("phase") != last_line[1]):
+                if not console.is_terminal and (
+                    time.monotonic() - last_line[0] >= 15 or job.get("phase") != last_line[1]
+                ):
                     last_line[:] = [time.monotonic(), job.get("phase")]
-                    console.print(f"{label}: {job['status']} {100 * job['progress']:.0f}% {where} {losses}", soft_wrap=True)
+                    console.print(
+                        f"{label}: {job['status']} {100 * job['progress']:.0f}% {where} {losses}",
+                        soft_wrap=True,
+                    )
 
             job = wait_job(c, job_id, on_poll=show)
         if job["status"] != SUCCEEDED:
@@ -151,7 +200,10 @@ class Demo:
         return job
 
     def train_model(self, c: httpx.Client) -> tuple[dict, dict]:
-        r = c.post("/jobs/train", json={"preset": "cpu", "evaluate": True, "name": "demo", **DEMO_TRAIN, **self.train})
+        r = c.post(
+            "/jobs/train",
+            json={"preset": "cpu", "evaluate": True, "name": "demo", **DEMO_TRAIN, **self.train},
+        )
         if r.status_code != 202:
             raise DemoFailed(f"POST /jobs/train: {r.status_code} {r.text}")
         job = self.wait_job(c, r.json()["job_id"], "training")
@@ -167,7 +219,9 @@ class Demo:
         deadline = time.monotonic() + 60
         while True:
             checks = c.get("/readyz").json()["checks"]
-            if checks["model"] == f"serving model {model_id}" and checks["retrieval"].startswith("ready"):
+            if checks["model"] == f"serving model {model_id}" and checks["retrieval"].startswith(
+                "ready"
+            ):
                 console.print(f"serving model {model_id}; retrieval {checks['retrieval']}")
                 return
             if time.monotonic() > deadline:
@@ -193,7 +247,9 @@ class Demo:
             raise DemoFailed("no held-out views were stored")
         query_sha = query["images"][0]["sha256"]
         image = c.get(f"/blobs/{query_sha}").content
-        r = c.post("/retrieve", params={"k": 10}, files=[("image", ("query.png", image, "image/png"))])
+        r = c.post(
+            "/retrieve", params={"k": 10}, files=[("image", ("query.png", image, "image/png"))]
+        )
         if r.status_code != 200:
             raise DemoFailed(f"/retrieve: {r.status_code} {r.text}")
         # the query is a stored image too: show what else the gallery holds
@@ -206,9 +262,15 @@ class Demo:
         if gmap.status_code != 200 or overlay.status_code != 200:
             raise DemoFailed(f"/graspmap: {gmap.status_code} {gmap.text[:300]}")
         thumbs = {n["sha256"]: c.get(f"/blobs/{n['sha256']}").content for n in neighbors}
-        return {"query": query, "query_image": image, "neighbors": neighbors, "thumbs": thumbs,
-                "grasp": grasp, "graspmap": {k: v for k, v in gmap.json().items() if k != "probabilities"},
-                "overlay": overlay.content}
+        return {
+            "query": query,
+            "query_image": image,
+            "neighbors": neighbors,
+            "thumbs": thumbs,
+            "grasp": grasp,
+            "graspmap": {k: v for k, v in gmap.json().items() if k != "probabilities"},
+            "overlay": overlay.content,
+        }
 
     def act_on_map(self) -> dict:
         """The robot grasps each held-out object once with the served map's best grasp (no
@@ -222,8 +284,15 @@ class Demo:
             self.service.stop(grace=30)
 
 
-def run_demo(data_dir: Path, *, keep_serving: bool = False, port: int = 8000, grpc_port: int = 50051,
-             scale: float = 1.0, train: dict | None = None) -> int:
+def run_demo(
+    data_dir: Path,
+    *,
+    keep_serving: bool = False,
+    port: int = 8000,
+    grpc_port: int = 50051,
+    scale: float = 1.0,
+    train: dict | None = None,
+) -> int:
     demo = Demo(Path(data_dir).resolve(), port=port, grpc_port=grpc_port, train=train or {})
     for name in ("grasps", "pushes", "pokes", "views", "eval_objects"):
         setattr(demo, name, max(2, int(getattr(demo, name) * scale)))
@@ -250,10 +319,21 @@ def run_demo(data_dir: Path, *, keep_serving: bool = False, port: int = 8000, gr
                 result["acted"] = demo.act_on_map()
             events = c.get(f"/jobs/{job['id']}/events", timeout=60).text
         with demo.step("report"):
-            report = write_report(demo.data_dir / "report.html", stats, job, model, result, events, demo.timings,
-                                  verdicts=[*verdict_lines(model["metrics"]), *transfer_lines(model["metrics"]),
-                                            verdict_line(result["acted"])],
-                                  grasp=grasp_line(model["metrics"]))
+            report = write_report(
+                demo.data_dir / "report.html",
+                stats,
+                job,
+                model,
+                result,
+                events,
+                demo.timings,
+                verdicts=[
+                    *verdict_lines(model["metrics"]),
+                    *transfer_lines(model["metrics"]),
+                    verdict_line(result["acted"]),
+                ],
+                grasp=grasp_line(model["metrics"]),
+            )
         print_results(model, result, demo.timings, time.perf_counter() - started, report)
         ok = True
     except DemoFailed as e:
@@ -262,7 +342,9 @@ def run_demo(data_dir: Path, *, keep_serving: bool = False, port: int = 8000, gr
         console.print_exception()
         console.print(f"[red bold]demo failed:[/] {type(e).__name__}: {e}")
     if keep_serving and ok:
-        console.print(f"\nserving at {demo.url} (dashboard at {demo.url}/), admin key: [bold]{demo.key}[/]; Ctrl-C stops")
+        console.print(
+            f"\nserving at {demo.url} (dashboard at {demo.url}/), admin key: [bold]{demo.key}[/]; Ctrl-C stops"
+        )
         try:
             demo.service.proc.wait()
         except KeyboardInterrupt:
@@ -285,14 +367,21 @@ def verdict_lines(metrics: dict) -> list[str]:
             if d["verdict"] == NOT_COMPUTED:
                 lines.append(f"ours vs {label} on {level} {metric}: NOT COMPUTED: {d['why']}")
                 continue
-            word = {"beats": "BEATS", "loses": "LOSES TO", "inside the noise": "is NOT distinguishable from"}[d["verdict"]]
+            word = {
+                "beats": "BEATS",
+                "loses": "LOSES TO",
+                "inside the noise": "is NOT distinguishable from",
+            }[d["verdict"]]
             lines.append(f"ours {word} {label} on {level} {metric}: {figure_text(d)} (paired, 95%)")
     return lines
 
 
-TRANSFER_PROTOCOLS = {"as_rendered": "as rendered", "far_viewpoints": "from viewpoints far apart",
-                      "colour_shift_varied": "under a colour shift, varied floors",
-                      "colour_shift_plain": "under a colour shift, a plain floor"}
+TRANSFER_PROTOCOLS = {
+    "as_rendered": "as rendered",
+    "far_viewpoints": "from viewpoints far apart",
+    "colour_shift_varied": "under a colour shift, varied floors",
+    "colour_shift_plain": "under a colour shift, a plain floor",
+}
 
 
 def transfer_lines(metrics: dict) -> list[str]:
@@ -300,15 +389,27 @@ def transfer_lines(metrics: dict) -> list[str]:
     line a protocol, a loss or a draw said as plainly as a win; or why there is no such figure."""
     t = metrics.get("transfer") or {}
     if not t.get("available"):
-        return [f"no transfer figure: {t.get('reason') or 'the model was not measured on a transfer set'}"]
+        return [
+            f"no transfer figure: {t.get('reason') or 'the model was not measured on a transfer set'}"
+        ]
     lines = []
     for protocol, words in TRANSFER_PROTOCOLS.items():
-        d = ((t.get("comparisons") or {}).get("random_init") or {}).get(protocol, {}).get("recall@1")
+        d = (
+            ((t.get("comparisons") or {}).get("random_init") or {})
+            .get(protocol, {})
+            .get("recall@1")
+        )
         if d is None:
             continue
-        word = {"beats": "BEATS", "loses": "LOSES TO", "inside the noise": "is NOT distinguishable from"}[d["verdict"]]
-        lines.append(f"ours {word} random-init root on {t['objects']} household objects from outside the world, "
-                     f"{words}: instance R@1 {figure_text(d)} (paired over objects, 95%)")
+        word = {
+            "beats": "BEATS",
+            "loses": "LOSES TO",
+            "inside the noise": "is NOT distinguishable from",
+        }[d["verdict"]]
+        lines.append(
+            f"ours {word} random-init root on {t['objects']} household objects from outside the world, "
+            f"{words}: instance R@1 {figure_text(d)} (paired over objects, 95%)"
+        )
     return lines
 
 
@@ -317,9 +418,11 @@ def grasp_line(metrics: dict) -> str | None:
     if h.get("grasp_balanced_accuracy") is None:
         return None
     word = "above" if h["grasp_balanced_accuracy"] > 0.5 else "NOT above"
-    return (f"grasp head on validation objects ({h['grasp_n']} grasps, {h['grasp_success_rate']:.0%} succeeded): "
-            f"balanced accuracy {h['grasp_balanced_accuracy']:.3f} ({word} 0.5, the majority class), "
-            f"AUC {h['grasp_auc']:.3f}, accuracy {h['grasp_accuracy']:.3f} vs majority {h['grasp_majority_baseline']:.3f}")
+    return (
+        f"grasp head on validation objects ({h['grasp_n']} grasps, {h['grasp_success_rate']:.0%} succeeded): "
+        f"balanced accuracy {h['grasp_balanced_accuracy']:.3f} ({word} 0.5, the majority class), "
+        f"AUC {h['grasp_auc']:.3f}, accuracy {h['grasp_accuracy']:.3f} vs majority {h['grasp_majority_baseline']:.3f}"
+    )
 
 
 def print_model(out: Console, model: dict, heads: bool = False) -> None:
@@ -329,28 +432,46 @@ def print_model(out: Console, model: dict, heads: bool = False) -> None:
     metrics = model.get("metrics") or {}
     ours = metrics.get("ours")
     if ours:
-        title = (f"held-out objects: {ours.get('n_objects')} objects, {ours.get('n_queries')} queries (every view); "
-                 "95% intervals resample objects")
+        title = (
+            f"held-out objects: {ours.get('n_objects')} objects, {ours.get('n_queries')} queries (every view); "
+            "95% intervals resample objects"
+        )
         table = Table(title=title)
         for col in ("method", *(f[2] for f in FIGURES), "probe acc"):
             table.add_column(col, justify="right", no_wrap=True)
         for key, label in METHODS:
             m = metrics.get(key)
             if m:
-                table.add_row(label, *(with_interval(m, lv, mt) for lv, mt, _ in FIGURES), sig(m.get("linear_probe_accuracy")))
+                table.add_row(
+                    label,
+                    *(with_interval(m, lv, mt) for lv, mt, _ in FIGURES),
+                    sig(m.get("linear_probe_accuracy")),
+                )
         out.print(table)
     else:
-        out.print("no evaluation on held-out objects (trained with evaluation off, or with no held-out views: "
-                  "records of meta split=eval)", soft_wrap=True, highlight=False)
+        out.print(
+            "no evaluation on held-out objects (trained with evaluation off, or with no held-out views: "
+            "records of meta split=eval)",
+            soft_wrap=True,
+            highlight=False,
+        )
     for line in provenance_lines(model):
-        out.print(line, style="bold red" if line.startswith("NOT") else None, soft_wrap=True, highlight=False)
+        out.print(
+            line,
+            style="bold red" if line.startswith("NOT") else None,
+            soft_wrap=True,
+            highlight=False,
+        )
     for line in verdict_lines(metrics):
         out.print(line, soft_wrap=True)
     if heads and metrics.get("validation_heads"):
         figures = Table(title="heads on validation objects", show_header=False)
         for key, value in metrics["validation_heads"].items():
             text, why = head_figure(key, value)
-            figures.add_row(NAMES.get(key, key.replace("_", " ")), text + (f" ({why})" if text == MISSING and why else ""))
+            figures.add_row(
+                NAMES.get(key, key.replace("_", " ")),
+                text + (f" ({why})" if text == MISSING and why else ""),
+            )
         out.print(figures)
     elif (line := grasp_line(metrics)) is not None:
         out.print(line, soft_wrap=True)
@@ -358,31 +479,55 @@ def print_model(out: Console, model: dict, heads: bool = False) -> None:
     if not v:
         out.print("export: no verification figures", highlight=False)
         return
-    turned = v.get("grasp_turned_bins_vs_patches_mean")  # a turned head: bin 0 exact, the rest read between cells
-    out.print(f"export verified: embed ORT vs torch {v.get('embed_ort_vs_torch', 0):.1e}, grasp ORT vs torch "
-              f"{v.get('grasp_ort_vs_torch', 0):.1e}, dense map vs patches {v.get('grasp_dense_vs_patches', 0):.1e}"
-              + ("" if turned is None else f" (bin 0; other bins, read between cells: mean {turned:.3f})"))
+    turned = v.get(
+        "grasp_turned_bins_vs_patches_mean"
+    )  # a turned head: bin 0 exact, the rest read between cells
+    out.print(
+        f"export verified: embed ORT vs torch {v.get('embed_ort_vs_torch', 0):.1e}, grasp ORT vs torch "
+        f"{v.get('grasp_ort_vs_torch', 0):.1e}, dense map vs patches {v.get('grasp_dense_vs_patches', 0):.1e}"
+        + ("" if turned is None else f" (bin 0; other bins, read between cells: mean {turned:.3f})")
+    )
 
 
 def print_results(model: dict, result: dict, timings, total: float, report: Path) -> None:
     print_model(console, model)
     acted = result["acted"]
-    grasps = Table(title=f"grasping {acted['n_objects']} held-out objects once each (the same episodes); "
-                         "95% intervals resample objects")
+    grasps = Table(
+        title=f"grasping {acted['n_objects']} held-out objects once each (the same episodes); "
+        "95% intervals resample objects"
+    )
     for col in ("grasp chosen by", "success", "95% interval"):
         grasps.add_column(col, justify="right")
-    grasps.add_row("the map's best (greedy)", f"{acted['success']:.3f}", "[{:.3f}, {:.3f}]".format(*acted["success_ci"]))
-    grasps.add_row("random (the sampler)", f"{acted['random_success']:.3f}", "[{:.3f}, {:.3f}]".format(*acted["random_ci"]))
+    grasps.add_row(
+        "the map's best (greedy)",
+        f"{acted['success']:.3f}",
+        "[{:.3f}, {:.3f}]".format(*acted["success_ci"]),
+    )
+    grasps.add_row(
+        "random (the sampler)",
+        f"{acted['random_success']:.3f}",
+        "[{:.3f}, {:.3f}]".format(*acted["random_ci"]),
+    )
     console.print(grasps)
     console.print(verdict_line(acted), soft_wrap=True, highlight=False)
     best = result["graspmap"]["best"]
-    console.print(f"graspmap best grasp: u={best['u']:.0f} v={best['v']:.0f} theta={best['theta_deg']:.0f} p={best['p']:.2f}")
+    console.print(
+        f"graspmap best grasp: u={best['u']:.0f} v={best['v']:.0f} theta={best['theta_deg']:.0f} p={best['p']:.2f}"
+    )
     same = sum(n["object_id"] == result["query"]["object_id"] for n in result["neighbors"])
     r1 = (((model.get("metrics") or {}).get("ours") or {}).get("instance") or {}).get("recall@1")
-    console.print(f"retrieval (the held-out view of lowest record id): {same} of the top {len(result['neighbors'])} "
-                  "are the query's object" + (f"; the model's held-out R@1 is {r1:.3f} (a query's nearest image is "
-                                              "its object that often)" if isinstance(r1, float) else ""),
-                  soft_wrap=True, highlight=False)
+    console.print(
+        f"retrieval (the held-out view of lowest record id): {same} of the top {len(result['neighbors'])} "
+        "are the query's object"
+        + (
+            f"; the model's held-out R@1 is {r1:.3f} (a query's nearest image is "
+            "its object that often)"
+            if isinstance(r1, float)
+            else ""
+        ),
+        soft_wrap=True,
+        highlight=False,
+    )
     times = Table(title=f"wall time: {total:.0f} s")
     times.add_column("step")
     times.add_column("seconds", justify="right")

@@ -31,21 +31,39 @@ def parse_since(text: str | None) -> datetime | None:
     return datetime.fromisoformat(text.replace("Z", "+00:00")) if text else None
 
 
-def run_export(settings: Settings, sel: Selection, fmt: str, out: str, *, shard_bytes: int, license: str,
-               console: Console) -> dict:
+def run_export(
+    settings: Settings,
+    sel: Selection,
+    fmt: str,
+    out: str,
+    *,
+    shard_bytes: int,
+    license: str,
+    console: Console,
+) -> dict:
     check_format(fmt)
     db, blobs = Database(settings), make_blob_store(settings)
     place = place_for(out, settings)
     try:
         with db.read() as session, Progress(console=console, transient=True) as progress:
             task = progress.add_task(f"exporting ({fmt})", total=total(session, sel))
-            summary = export(session, blobs, sel, fmt, place, shard_bytes=shard_bytes, license=license,
-                             on_progress=lambda n: progress.update(task, completed=n))
+            summary = export(
+                session,
+                blobs,
+                sel,
+                fmt,
+                place,
+                shard_bytes=shard_bytes,
+                license=license,
+                on_progress=lambda n: progress.update(task, completed=n),
+            )
     finally:
         place.close()
         db.dispose()
-    table = Table(title=f"exported {summary['records']} records to {summary['location']} ({fmt}, "
-                        f"{len(summary['files'])} files, {summary['bytes'] / 1e6:.1f} MB)")
+    table = Table(
+        title=f"exported {summary['records']} records to {summary['location']} ({fmt}, "
+        f"{len(summary['files'])} files, {summary['bytes'] / 1e6:.1f} MB)"
+    )
     for col in ("kind", "train", "validation", "eval"):
         table.add_column(col, justify="right")
     for kind, c in summary["counts"].items():
@@ -56,8 +74,10 @@ def run_export(settings: Settings, sel: Selection, fmt: str, out: str, *, shard_
     return summary
 
 
-READERS = {"hf": (".parquet", lambda path, name: hf.read(path, name.split("/")[0])),
-           "webdataset": (".tar", lambda path, name: wds.read(path))}
+READERS = {
+    "hf": (".parquet", lambda path, name: hf.read(path, name.split("/")[0])),
+    "webdataset": (".tar", lambda path, name: wds.read(path)),
+}
 
 
 @dataclass
@@ -70,12 +90,25 @@ class ImportSummary:
         what[kind] = what.get(kind, 0) + 1
 
     def to_dict(self, src: str) -> dict:
-        return {"source": src, "stored": self.stored, "duplicate": self.duplicate, "bad": len(self.bad),
-                "bad_rows": self.bad[:1000]}
+        return {
+            "source": src,
+            "stored": self.stored,
+            "duplicate": self.duplicate,
+            "bad": len(self.bad),
+            "bad_rows": self.bad[:1000],
+        }
 
 
-def run_import(src: str, fmt: str, settings: Settings, *, server: str, key: str, grpc: str | None,
-               console: Console) -> dict:
+def run_import(
+    src: str,
+    fmt: str,
+    settings: Settings,
+    *,
+    server: str,
+    key: str,
+    grpc: str | None,
+    console: Console,
+) -> dict:
     from curiosity.robot.client import Client
 
     check_format(fmt)
@@ -83,8 +116,10 @@ def run_import(src: str, fmt: str, settings: Settings, *, server: str, key: str,
     source = Source(src, settings)
     names = [n for n in source.names() if n.endswith(suffix)]
     summary = ImportSummary()
-    with Client(server, key, grpc_target=grpc, retry_for=120) as client, \
-            Progress(console=console, transient=True) as progress:
+    with (
+        Client(server, key, grpc_target=grpc, retry_for=120) as client,
+        Progress(console=console, transient=True) as progress,
+    ):
         task = progress.add_task(f"importing {len(names)} files", total=len(names))
         for name in names:
             with source.local(name) as path:
@@ -97,7 +132,11 @@ def run_import(src: str, fmt: str, settings: Settings, *, server: str, key: str,
         table.add_row(kind, str(summary.stored.get(kind, 0)), str(summary.duplicate.get(kind, 0)))
     console.print(table)
     for bad in summary.bad[:20]:
-        where = f"{bad['file']} row {bad['row']}" if bad["row"] is not None else f"{bad['file']} record {bad['id']}"
+        where = (
+            f"{bad['file']} row {bad['row']}"
+            if bad["row"] is not None
+            else f"{bad['file']} record {bad['id']}"
+        )
         console.print(f"not imported: {where}: {bad['reason']}", highlight=False)
     return summary.to_dict(src)
 
@@ -110,13 +149,20 @@ def _import_file(client, rows, name: str, summary: ImportSummary) -> None:
 
     def answered(ack) -> None:
         if not ack.delivered:  # invalid, or a conflict: another record under this id is stored
-            summary.bad.append({"file": name, "row": None, "id": ack.id, "reason": f"{ack.status}: {ack.reason}"})
+            summary.bad.append(
+                {"file": name, "row": None, "id": ack.id, "reason": f"{ack.status}: {ack.reason}"}
+            )
         else:
-            summary.count(summary.stored if ack.status == "created" else summary.duplicate, kinds.get(ack.id, "?"))
+            summary.count(
+                summary.stored if ack.status == "created" else summary.duplicate,
+                kinds.get(ack.id, "?"),
+            )
 
     for n, wire, images in rows:
         if isinstance(wire, Exception):
-            summary.bad.append({"file": name, "row": n, "id": None, "reason": f"not a record: {wire}"})
+            summary.bad.append(
+                {"file": name, "row": n, "id": None, "reason": f"not a record: {wire}"}
+            )
             continue
         try:
             record = Record.from_json(wire, images)
@@ -132,4 +178,3 @@ def _import_file(client, rows, name: str, summary: ImportSummary) -> None:
 
 def last_line(summary: dict) -> str:
     return json.dumps(summary, default=str)
-

@@ -28,8 +28,11 @@ def start_s3_server() -> tuple[subprocess.Popen, str]:
     if not Path(exe).exists():
         raise FileNotFoundError("moto_server is not installed (pip install 'moto[server]')")
     port = free_port()
-    proc = subprocess.Popen([exe, "-H", "127.0.0.1", "-p", str(port)], stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [exe, "-H", "127.0.0.1", "-p", str(port)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     url = f"http://127.0.0.1:{port}"
     for _ in range(300):
         try:
@@ -67,30 +70,58 @@ class LocalService:
 
     def command(self) -> list[str]:
         """The process to start: `curiosity serve` on this folder and these ports."""
-        return [sys.executable, "-m", "curiosity.cli", "serve", "--data-dir", str(self.data_dir),
-                "--port", str(self.port), "--grpc-port", str(self.grpc_port)]
+        return [
+            sys.executable,
+            "-m",
+            "curiosity.cli",
+            "serve",
+            "--data-dir",
+            str(self.data_dir),
+            "--port",
+            str(self.port),
+            "--grpc-port",
+            str(self.grpc_port),
+        ]
 
     def start(self, timeout: float = 180, ready: str = "/healthz") -> "LocalService":
         """Start it and wait until `ready` answers 200 and /healthz names this process (not another
         server that holds the port); RuntimeError (with the log's end) if it exits first,
         TimeoutError if it does not answer in time."""
         self.data_dir.mkdir(parents=True, exist_ok=True)
-        env = {**os.environ, **({"CURIOSITY_ADMIN_KEY": self.admin_key} if self.admin_key else {}), **self.env}
+        env = {
+            **os.environ,
+            **({"CURIOSITY_ADMIN_KEY": self.admin_key} if self.admin_key else {}),
+            **self.env,
+        }
         self.log = open(self.log_path, "ab")
-        self.proc = subprocess.Popen(self.command(), env=env, stdout=self.log, stderr=subprocess.STDOUT)
+        self.proc = subprocess.Popen(
+            self.command(), env=env, stdout=self.log, stderr=subprocess.STDOUT
+        )
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
-                raise RuntimeError(f"the service exited ({self.proc.returncode}): {self.log_path.read_text()[-3000:]}")
+                raise RuntimeError(
+                    f"the service exited ({self.proc.returncode}): {self.log_path.read_text()[-3000:]}"
+                )
             try:
-                ours = httpx.get(self.url + "/healthz", timeout=2).json().get("pid") == self.proc.pid
-                if ours and (ready == "/healthz" or httpx.get(self.url + ready, timeout=2).status_code == 200):
+                ours = (
+                    httpx.get(self.url + "/healthz", timeout=2).json().get("pid") == self.proc.pid
+                )
+                if ours and (
+                    ready == "/healthz" or httpx.get(self.url + ready, timeout=2).status_code == 200
+                ):
                     return self
-            except (httpx.HTTPError, ValueError, AttributeError):  # not up yet, or not a curiosity service
+            except (
+                httpx.HTTPError,
+                ValueError,
+                AttributeError,
+            ):  # not up yet, or not a curiosity service
                 pass
             time.sleep(0.1)
         self.stop()  # not left running behind the error
-        raise TimeoutError(f"the service did not answer {ready} in {timeout} s; see {self.log_path}")
+        raise TimeoutError(
+            f"the service did not answer {ready} in {timeout} s; see {self.log_path}"
+        )
 
     def kill(self) -> None:
         if self.proc and self.proc.poll() is None:

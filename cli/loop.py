@@ -37,9 +37,19 @@ console = Console(stderr=True, width=None if sys.stderr.isatty() else 200)
 STATE_FILE = "loop.json"  # the loop job of this data directory and its setting
 # the tests' setting: two rounds of 12 grasps, a short grasp-only training of the 18-bin head (one
 # pass a map), 8 held-out objects: about a minute and a half on 2 cores; it says nothing of learning
-SMALL = {"rounds": 2, "grasps_per_round": 12, "policy": "greedy", "heldout_grasps": 8,
-         "train": {"stage1_iters": 8, "stage2_cycles": 0, "batch_size": 8, "grasp_angles": "bins",
-                   "grasp_symmetric": False}}
+SMALL = {
+    "rounds": 2,
+    "grasps_per_round": 12,
+    "policy": "greedy",
+    "heldout_grasps": 8,
+    "train": {
+        "stage1_iters": 8,
+        "stage2_cycles": 0,
+        "batch_size": 8,
+        "grasp_angles": "bins",
+        "grasp_symmetric": False,
+    },
+}
 
 
 class LoopFailed(Exception):
@@ -50,16 +60,22 @@ def setting(body: dict) -> LoopJobIn:
     try:
         return LoopJobIn.model_validate(body)
     except ValidationError as e:
-        raise LoopFailed("; ".join(f"{'.'.join(map(str, err['loc']))}: {err['msg']}" for err in e.errors())) from None
+        raise LoopFailed(
+            "; ".join(f"{'.'.join(map(str, err['loc']))}: {err['msg']}" for err in e.errors())
+        ) from None
 
 
 def same_setting(state: dict, spec: LoopJobIn, data_dir: Path) -> None:
     """LoopFailed unless the loop recorded in `data_dir` can be gone on from with `spec`."""
     if state.get("key") != spec.resume_key():
-        raise LoopFailed(f"{data_dir} holds rounds of another setting ({state.get('key')}); use another --data-dir")
+        raise LoopFailed(
+            f"{data_dir} holds rounds of another setting ({state.get('key')}); use another --data-dir"
+        )
     if state.get("policy") != spec.policy and state.get("rounds_done", 0) > 1:
-        raise LoopFailed(f"the rounds in {data_dir} after round 0 collected with {state['policy']}, not "
-                         f"{spec.policy}; use another --data-dir")
+        raise LoopFailed(
+            f"the rounds in {data_dir} after round 0 collected with {state['policy']}, not "
+            f"{spec.policy}; use another --data-dir"
+        )
 
 
 class Loop:
@@ -79,24 +95,37 @@ class Loop:
         state = json.loads(self.state_path.read_text()) if self.state_path.exists() else None
         found = self.c.get(f"/jobs/{state['job_id']}") if state else None
         if found is not None and found.status_code == 404:
-            raise LoopFailed(f"{self.state_path} names loop job {state['job_id']}, which this data directory's "
-                             "database does not hold; use another --data-dir")
+            raise LoopFailed(
+                f"{self.state_path} names loop job {state['job_id']}, which this data directory's "
+                "database does not hold; use another --data-dir"
+            )
         if state is not None:
             job = found.json()
-            state["rounds_done"] = len((job.get("result") or {}).get("rounds", [])) or state.get("rounds_done", 0)
+            state["rounds_done"] = len((job.get("result") or {}).get("rounds", [])) or state.get(
+                "rounds_done", 0
+            )
             same_setting(state, self.spec, self.data_dir)
             if not ended(job) and job["config"]["rounds"] == self.spec.rounds:
-                console.print(f"loop job {job['id']} of {self.data_dir} is {job['status']}: watching it", highlight=False)
+                console.print(
+                    f"loop job {job['id']} of {self.data_dir} is {job['status']}: watching it",
+                    highlight=False,
+                )
                 return job["id"]
-            if job["status"] == "succeeded" and job["config"]["rounds"] >= self.spec.rounds and (
-                    job["config"]["candidates"] or not self.spec.candidates):
+            if (
+                job["status"] == "succeeded"
+                and job["config"]["rounds"] >= self.spec.rounds
+                and (job["config"]["candidates"] or not self.spec.candidates)
+            ):
                 return job["id"]
             if not ended(job):
                 self.c.post(f"/jobs/{job['id']}/cancel")
                 wait_until(lambda: self.c.get(f"/jobs/{job['id']}").json(), ended, interval=1.0)
             body["continue_from"] = job["id"]
-            console.print(f"{state['rounds_done']} round(s) done in {self.data_dir} (loop job {job['id']}, "
-                          f"{job['status']}): a loop job goes on from there", highlight=False)
+            console.print(
+                f"{state['rounds_done']} round(s) done in {self.data_dir} (loop job {job['id']}, "
+                f"{job['status']}): a loop job goes on from there",
+                highlight=False,
+            )
         r = self.c.post("/jobs/loop", json=body)
         if r.status_code != 202:
             raise LoopFailed(f"POST /jobs/loop: {r.status_code} {r.text}")
@@ -106,15 +135,25 @@ class Loop:
     def save(self, job_id: str, result: dict | None = None) -> None:
         """loop.json: the job, its setting, and once it has finished its result (bench/loop_curve.py reads it)."""
         tmp = self.state_path.with_suffix(".tmp")
-        tmp.write_text(json.dumps({"job_id": job_id, "key": self.spec.resume_key(), "policy": self.spec.policy,
-                                   "result": result}))
+        tmp.write_text(
+            json.dumps(
+                {
+                    "job_id": job_id,
+                    "key": self.spec.resume_key(),
+                    "policy": self.spec.policy,
+                    "result": result,
+                }
+            )
+        )
         os.replace(tmp, self.state_path)
 
     def watch(self, job_id: str) -> dict:
         """Print the job's steps and rounds (its `loop` and `round` events) until it ends; its row."""
         for _, type_, data in job_events(self.c, job_id):
             if type_ in ("loop", "round") or (type_ == "status" and data.get("error")):
-                console.print(data.get("message") or json.dumps(data), highlight=False, soft_wrap=True)
+                console.print(
+                    data.get("message") or json.dumps(data), highlight=False, soft_wrap=True
+                )
         return wait_until(lambda: self.c.get(f"/jobs/{job_id}").json(), ended, interval=0.5)
 
     def run(self) -> dict:
@@ -124,7 +163,7 @@ class Loop:
             raise LoopFailed(f"loop job {job_id} {job['status']}: {job['error']}")
         self.save(job_id, job["result"])
         result = dict(job["result"])
-        result["rounds"] = result["rounds"][:self.spec.rounds]
+        result["rounds"] = result["rounds"][: self.spec.rounds]
         result["job_id"] = job_id
         return result
 
@@ -134,37 +173,69 @@ def _fig(x) -> str:
 
 
 def print_table(result: dict) -> None:
-    table = Table(title=f"rounds: served model, greedy, {result['heldout_grasps']} grasps of {result['heldout_objects']} "
-                        "held-out objects (95% intervals "
-                        f"resample objects); random sampler {_fig(result['random_success'])} "
-                        f"[{_fig(result['random_ci'][0])}, {_fig(result['random_ci'][1])}]")
+    table = Table(
+        title=f"rounds: served model, greedy, {result['heldout_grasps']} grasps of {result['heldout_objects']} "
+        "held-out objects (95% intervals "
+        f"resample objects); random sampler {_fig(result['random_success'])} "
+        f"[{_fig(result['random_ci'][0])}, {_fig(result['random_ci'][1])}]"
+    )
     own = any("candidate_success" in row for row in result["rounds"])
-    for col in ("round", "policy", "grasps", "val AUC", "source AUC", "promoted", "held-out success", "x random [95%]",
-                *(["its own model", "x random [95%]"] if own else []), "s (collect/train/eval)"):
+    for col in (
+        "round",
+        "policy",
+        "grasps",
+        "val AUC",
+        "source AUC",
+        "promoted",
+        "held-out success",
+        "x random [95%]",
+        *(["its own model", "x random [95%]"] if own else []),
+        "s (collect/train/eval)",
+    ):
         table.add_column(col, justify="right")
     for row in result["rounds"]:
         lo, hi = row["heldout_ci"]
         s = row["seconds"]
-        mine = [f"{_fig(row['candidate_success'])} [{_fig(row['candidate_ci'][0])}, {_fig(row['candidate_ci'][1])}]",
-                ratio_text(row["candidate_vs_random"])] if "candidate_success" in row else ["", ""] if own else []
-        table.add_row(str(row["round"]), row["policy"], str(row["grasps_collected"]), _fig(row["grasp_auc"]),
-                      _fig(row["source_auc"]), "yes" if row["promoted"] else "no",
-                      f"{_fig(row['heldout_success'])} [{_fig(lo)}, {_fig(hi)}]", ratio_text(row["vs_random"]), *mine,
-                      f"{s['collect']:.0f}/{s['train_promote']:.0f}/{s['heldout']:.0f}")
+        mine = (
+            [
+                f"{_fig(row['candidate_success'])} [{_fig(row['candidate_ci'][0])}, {_fig(row['candidate_ci'][1])}]",
+                ratio_text(row["candidate_vs_random"]),
+            ]
+            if "candidate_success" in row
+            else ["", ""]
+            if own
+            else []
+        )
+        table.add_row(
+            str(row["round"]),
+            row["policy"],
+            str(row["grasps_collected"]),
+            _fig(row["grasp_auc"]),
+            _fig(row["source_auc"]),
+            "yes" if row["promoted"] else "no",
+            f"{_fig(row['heldout_success'])} [{_fig(lo)}, {_fig(hi)}]",
+            ratio_text(row["vs_random"]),
+            *mine,
+            f"{s['collect']:.0f}/{s['train_promote']:.0f}/{s['heldout']:.0f}",
+        )
     console.print(table)
 
 
 def run_loop(data_dir: Path, body: dict, *, port: int = 8000, grpc_port: int = 50051) -> int:
     data_dir = Path(data_dir).resolve()
     key = "loop-" + secrets.token_urlsafe(16)
-    service = LocalService(data_dir, port=port, grpc_port=grpc_port, admin_key=key, log_name="serve.log")
+    service = LocalService(
+        data_dir, port=port, grpc_port=grpc_port, admin_key=key, log_name="serve.log"
+    )
     try:
         spec = setting(body)
         try:
             service.start(timeout=120, ready="/readyz")
         except (RuntimeError, TimeoutError) as e:
             raise LoopFailed(str(e)) from None
-        with httpx.Client(base_url=service.url, headers={"Authorization": f"Bearer {key}"}, timeout=120) as c:
+        with httpx.Client(
+            base_url=service.url, headers={"Authorization": f"Bearer {key}"}, timeout=120
+        ) as c:
             result = Loop(data_dir, spec, c).run()
     except LoopFailed as e:
         console.print(f"[red bold]loop failed:[/] {e}")

@@ -16,8 +16,14 @@ def ended(job: dict) -> bool:
     return job["status"] in TERMINAL
 
 
-def wait_until(fetch: Callable[[], Any], done: Callable[[Any], bool], *, timeout: float | None = None,
-               interval: float = 0.5, on_poll: Callable[[Any], None] | None = None) -> Any:
+def wait_until(
+    fetch: Callable[[], Any],
+    done: Callable[[Any], bool],
+    *,
+    timeout: float | None = None,
+    interval: float = 0.5,
+    on_poll: Callable[[Any], None] | None = None,
+) -> Any:
     """Call `fetch` every `interval` seconds until `done` holds for what it returned; that value.
     TimeoutError after `timeout` seconds (None: wait for ever); `on_poll` sees every value."""
     deadline = None if timeout is None else time.monotonic() + timeout
@@ -32,8 +38,16 @@ def wait_until(fetch: Callable[[], Any], done: Callable[[Any], bool], *, timeout
         time.sleep(interval)
 
 
-def wait_job(client: httpx.Client, job_id: str, *, done: Callable[[dict], bool] = ended, timeout: float | None = None,
-             interval: float = 0.5, headers: dict | None = None, on_poll: Callable[[dict], None] | None = None) -> dict:
+def wait_job(
+    client: httpx.Client,
+    job_id: str,
+    *,
+    done: Callable[[dict], bool] = ended,
+    timeout: float | None = None,
+    interval: float = 0.5,
+    headers: dict | None = None,
+    on_poll: Callable[[dict], None] | None = None,
+) -> dict:
     """GET /jobs/{id} until `done` (by default: the job has ended); the job as last read."""
     fetch = lambda: client.get(f"/jobs/{job_id}", headers=headers).json()  # noqa: E731
     return wait_until(fetch, done, timeout=timeout, interval=interval, on_poll=on_poll)
@@ -49,17 +63,27 @@ def sse_events(lines: Iterable[str]) -> Iterator[tuple[int | None, str, dict]]:
                 block[name] = value.removeprefix(" ")
             continue
         if "data" in block:
-            yield (int(block["id"]) if "id" in block else None), block.get("event", "message"), json.loads(block["data"])
+            yield (
+                (int(block["id"]) if "id" in block else None),
+                block.get("event", "message"),
+                json.loads(block["data"]),
+            )
         block = {}
 
 
-def job_events(client: httpx.Client, job_id: str, after: int = 0) -> Iterator[tuple[int, str, dict]]:
+def job_events(
+    client: httpx.Client, job_id: str, after: int = 0
+) -> Iterator[tuple[int, str, dict]]:
     """(seq, type, data) of each of the job's events after `after`, as they happen, until it has
     ended (GET /jobs/{id}/events, server-sent events; a cut stream is picked up where it stopped)."""
     while True:
         try:
-            with client.stream("GET", f"/jobs/{job_id}/events", params={"after": after},
-                               timeout=httpx.Timeout(60.0)) as r:  # the server pings every 15 s
+            with client.stream(
+                "GET",
+                f"/jobs/{job_id}/events",
+                params={"after": after},
+                timeout=httpx.Timeout(60.0),
+            ) as r:  # the server pings every 15 s
                 r.raise_for_status()
                 for seq, type_, data in sse_events(r.iter_lines()):
                     after = seq if seq is not None else after

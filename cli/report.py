@@ -15,10 +15,19 @@ from pathlib import Path
 from curiosity.cli.polling import sse_events
 
 MISSING = "—"
-METHODS = (("ours", "ours (trained)"), ("random_init", "random-init root"), ("colour_histogram", "colour histogram"),
-           ("thumbnail", "8x8 thumbnail"))
-FIGURES = (("instance", "recall@1", "inst R@1"), ("instance", "recall@5", "inst R@5"), ("instance", "mAP", "inst mAP"),
-           ("category", "recall@1", "cat R@1"), ("category", "mAP", "cat mAP"))
+METHODS = (
+    ("ours", "ours (trained)"),
+    ("random_init", "random-init root"),
+    ("colour_histogram", "colour histogram"),
+    ("thumbnail", "8x8 thumbnail"),
+)
+FIGURES = (
+    ("instance", "recall@1", "inst R@1"),
+    ("instance", "recall@5", "inst R@5"),
+    ("instance", "mAP", "inst mAP"),
+    ("category", "recall@1", "cat R@1"),
+    ("category", "mAP", "cat mAP"),
+)
 KS = (1, 5, 10, 20)
 COLOURS = ("#2563eb", "#ea580c", "#16a34a", "#9333ea", "#dc2626", "#0891b2", "#ca8a04", "#4b5563")
 TASK_ORDER = ("grasp", "push", "poke", "identity", "autoencoder")
@@ -77,10 +86,16 @@ WHY = {
 
 
 NAMES = {
-    "grasp_n": "validation grasps", "grasp_success_rate": "grasps that succeeded", "grasp_accuracy": "grasp accuracy (p > 0.5)",
-    "grasp_majority_baseline": "majority-class accuracy", "grasp_balanced_accuracy": "grasp balanced accuracy",
-    "grasp_auc": "grasp AUC", "push_mse_std": "push MSE (standardised)", "push_rmse": "push RMSE",
-    "poke_mse_std": "poke MSE (standardised)", "poke_rmse": "poke line RMSE",
+    "grasp_n": "validation grasps",
+    "grasp_success_rate": "grasps that succeeded",
+    "grasp_accuracy": "grasp accuracy (p > 0.5)",
+    "grasp_majority_baseline": "majority-class accuracy",
+    "grasp_balanced_accuracy": "grasp balanced accuracy",
+    "grasp_auc": "grasp AUC",
+    "push_mse_std": "push MSE (standardised)",
+    "push_rmse": "push RMSE",
+    "poke_mse_std": "poke MSE (standardised)",
+    "poke_rmse": "poke line RMSE",
     "poke_log_slope_rmse": "poke log-slope RMSE",
 }
 
@@ -94,14 +109,25 @@ def head_figure(key: str, value) -> tuple[str, str]:
     if value is None or (not isinstance(value, list) and not finite(value)):
         return MISSING, why_missing(key)
     if key == "push_rmse":
-        return (", ".join(f"{part} {length(v)}" for part, v in zip(PUSH_PARTS, value)),
-                "root-mean-square error of the predicted push, per coordinate (robot frame)")
+        return (
+            ", ".join(f"{part} {length(v)}" for part, v in zip(PUSH_PARTS, value)),
+            "root-mean-square error of the predicted push, per coordinate (robot frame)",
+        )
     if key == "poke_rmse":
-        return (", ".join(f"{part} {sig(v)}" for part, v in zip(POKE_PARTS, value)),
-                "root-mean-square error of the fitted poke line, in the poke readings' own units")
+        return (
+            ", ".join(f"{part} {sig(v)}" for part, v in zip(POKE_PARTS, value)),
+            "root-mean-square error of the fitted poke line, in the poke readings' own units",
+        )
     if key.endswith("_mse_std"):
-        return sig(value), "mean squared error on standardised targets: 1 is what predicting the mean scores"
-    if key in ("grasp_accuracy", "grasp_balanced_accuracy", "grasp_majority_baseline", "grasp_success_rate"):
+        return sig(
+            value
+        ), "mean squared error on standardised targets: 1 is what predicting the mean scores"
+    if key in (
+        "grasp_accuracy",
+        "grasp_balanced_accuracy",
+        "grasp_majority_baseline",
+        "grasp_success_rate",
+    ):
         return percent(value), ""
     if key == "grasp_n" or isinstance(value, int):
         return str(value), ""
@@ -128,16 +154,22 @@ def provenance_lines(model: dict) -> list[str]:
     p = model.get("provenance")
     if not p:
         return ["provenance: not recorded (a model stored before provenance was)"]
-    lines = [f"provenance: dataset {p['dataset_fingerprint'][:16]} ({p['records']} records), seed {p['seed']}, "
-             f"{p['threads']} thread{'s' if p['threads'] != 1 else ''}, {p['workers']} rank{'s' if p['workers'] != 1 else ''}, "
-             f"code {p['code_version']}, torch {p['torch']}, onnxruntime {p['onnxruntime']}, cpu {p['cpu']}; "
-             f"weights {p['weights_sha256'][:16]}"]
+    lines = [
+        f"provenance: dataset {p['dataset_fingerprint'][:16]} ({p['records']} records), seed {p['seed']}, "
+        f"{p['threads']} thread{'s' if p['threads'] != 1 else ''}, {p['workers']} rank{'s' if p['workers'] != 1 else ''}, "
+        f"code {p['code_version']}, torch {p['torch']}, onnxruntime {p['onnxruntime']}, cpu {p['cpu']}; "
+        f"weights {p['weights_sha256'][:16]}"
+    ]
     check = model.get("reproducibility")
     if check:
-        lines.append({"unique": "reproducibility: no other model of this recipe",
-                      "reproduced": f"reproducibility: the same weights as {', '.join(check['same_weights'])}, of the same recipe",
-                      "differs": f"NOT REPRODUCIBLE: {', '.join(check['other_weights'])}, of the same recipe (dataset, "
-                                 "config, seed, threads, code and libraries), have other weights: a bug"}[check["status"]])
+        lines.append(
+            {
+                "unique": "reproducibility: no other model of this recipe",
+                "reproduced": f"reproducibility: the same weights as {', '.join(check['same_weights'])}, of the same recipe",
+                "differs": f"NOT REPRODUCIBLE: {', '.join(check['other_weights'])}, of the same recipe (dataset, "
+                "config, seed, threads, code and libraries), have other weights: a bug",
+            }[check["status"]]
+        )
     return lines
 
 
@@ -173,8 +205,16 @@ def log_ticks(lo: float, hi: float) -> list[float]:
 class Axis:
     """A value axis onto pixels [p0, p1] (p0 at the first tick), linear or logarithmic."""
 
-    def __init__(self, values: list[float], p0: float, p1: float, *, log: bool | None = None, zero: bool = True,
-                 ticks: list[float] | None = None):
+    def __init__(
+        self,
+        values: list[float],
+        p0: float,
+        p1: float,
+        *,
+        log: bool | None = None,
+        zero: bool = True,
+        ticks: list[float] | None = None,
+    ):
         positive = [v for v in values if finite(v) and v > 0]
         values = [v for v in values if finite(v)] or [0.0, 1.0]
         if log is None:
@@ -190,40 +230,84 @@ class Axis:
         return math.log10(v) if self.log else v
 
     def __call__(self, v: float) -> float:
-        return self.p0 + (self.p1 - self.p0) * (self._t(v) - self._t(self.lo)) / (self._t(self.hi) - self._t(self.lo))
+        return self.p0 + (self.p1 - self.p0) * (self._t(v) - self._t(self.lo)) / (
+            self._t(self.hi) - self._t(self.lo)
+        )
 
 
 # --- SVG ---------------------------------------------------------------------------------------------
 
 
 def el(tag: str, attrs: dict, text: str | None = None, children: str = "") -> str:
-    a = "".join(f' {k.replace("_", "-")}="{html.escape(str(v), quote=True)}"' for k, v in attrs.items() if v is not None)
+    a = "".join(
+        f' {k.replace("_", "-")}="{html.escape(str(v), quote=True)}"'
+        for k, v in attrs.items()
+        if v is not None
+    )
     inner = (html.escape(text) if text is not None else "") + children
     return f"<{tag}{a}>{inner}</{tag}>"
 
 
-STYLE = ("<style>text{font-family:sans-serif}.tick{font-size:11px;fill:#4b5563}.axis-label{font-size:12px;fill:#1f2937}"
-         ".legend{font-size:12px;fill:#1f2937}.value{font-size:10px;fill:#1f2937}.grid{stroke:#e5e7eb}"
-         ".frame{stroke:#6b7280;fill:none}.mark{stroke:#9ca3af;stroke-dasharray:4 3}.errorbar{stroke:#111827}"
-         ".title{font-size:13px;font-weight:600;fill:#1f2937}</style>")
+STYLE = (
+    "<style>text{font-family:sans-serif}.tick{font-size:11px;fill:#4b5563}.axis-label{font-size:12px;fill:#1f2937}"
+    ".legend{font-size:12px;fill:#1f2937}.value{font-size:10px;fill:#1f2937}.grid{stroke:#e5e7eb}"
+    ".frame{stroke:#6b7280;fill:none}.mark{stroke:#9ca3af;stroke-dasharray:4 3}.errorbar{stroke:#111827}"
+    ".title{font-size:13px;font-weight:600;fill:#1f2937}</style>"
+)
 
 
 def _svg(width: int, height: int, label: str, body: list[str]) -> str:
-    return el("svg", {"xmlns": "http://www.w3.org/2000/svg", "width": width, "height": height,
-                      "viewBox": f"0 0 {width} {height}", "role": "img", "aria-label": label},
-              children=STYLE + "".join(body))
+    return el(
+        "svg",
+        {
+            "xmlns": "http://www.w3.org/2000/svg",
+            "width": width,
+            "height": height,
+            "viewBox": f"0 0 {width} {height}",
+            "role": "img",
+            "aria-label": label,
+        },
+        children=STYLE + "".join(body),
+    )
 
 
 def _y_axis(ax: Axis, left: float, right: float, label: str, fmt=tick) -> list[str]:
     out = []
     for v in ax.ticks:
         y = ax(v)
-        out.append(el("line", {"class": "grid", "x1": left, "x2": right, "y1": f"{y:.1f}", "y2": f"{y:.1f}"}))
-        out.append(el("text", {"class": "tick", "x": left - 6, "y": f"{y + 4:.1f}", "text-anchor": "end",
-                               "data-value": repr(v)}, fmt(v)))
+        out.append(
+            el(
+                "line",
+                {"class": "grid", "x1": left, "x2": right, "y1": f"{y:.1f}", "y2": f"{y:.1f}"},
+            )
+        )
+        out.append(
+            el(
+                "text",
+                {
+                    "class": "tick",
+                    "x": left - 6,
+                    "y": f"{y + 4:.1f}",
+                    "text-anchor": "end",
+                    "data-value": repr(v),
+                },
+                fmt(v),
+            )
+        )
     mid = (ax.p0 + ax.p1) / 2
-    out.append(el("text", {"class": "axis-label", "x": 14, "y": f"{mid:.1f}", "text-anchor": "middle",
-                           "transform": f"rotate(-90 14 {mid:.1f})"}, label))
+    out.append(
+        el(
+            "text",
+            {
+                "class": "axis-label",
+                "x": 14,
+                "y": f"{mid:.1f}",
+                "text-anchor": "middle",
+                "transform": f"rotate(-90 14 {mid:.1f})",
+            },
+            label,
+        )
+    )
     return out
 
 
@@ -231,10 +315,29 @@ def _legend(names: list[str], x: float, y: float, line: bool) -> list[str]:
     out = []
     for i, name in enumerate(names):
         colour = COLOURS[i % len(COLOURS)]
-        swatch = (el("line", {"x1": x, "x2": x + 18, "y1": y - 4, "y2": y - 4, "stroke": colour, "stroke-width": 3}) if line
-                  else el("rect", {"x": x, "y": y - 10, "width": 12, "height": 12, "fill": colour}))
-        out.append(el("g", {"class": "legend-entry", "data-name": name},
-                      children=swatch + el("text", {"class": "legend", "x": x + (22 if line else 16), "y": y}, name)))
+        swatch = (
+            el(
+                "line",
+                {
+                    "x1": x,
+                    "x2": x + 18,
+                    "y1": y - 4,
+                    "y2": y - 4,
+                    "stroke": colour,
+                    "stroke-width": 3,
+                },
+            )
+            if line
+            else el("rect", {"x": x, "y": y - 10, "width": 12, "height": 12, "fill": colour})
+        )
+        out.append(
+            el(
+                "g",
+                {"class": "legend-entry", "data-name": name},
+                children=swatch
+                + el("text", {"class": "legend", "x": x + (22 if line else 16), "y": y}, name),
+            )
+        )
         x += (30 if line else 24) + 7 * len(name)
     return out
 
@@ -254,7 +357,9 @@ def loss_series(events: str) -> tuple[dict[str, list[tuple[float, float]]], floa
                 pts.pop()
             pts.append((point["progress"], value))
     order = {t: i for i, t in enumerate(TASK_ORDER)}
-    return dict(sorted(series.items(), key=lambda kv: (order.get(kv[0], len(order)), kv[0]))), stage2
+    return dict(
+        sorted(series.items(), key=lambda kv: (order.get(kv[0], len(order)), kv[0]))
+    ), stage2
 
 
 def loss_svg(series: dict[str, list[tuple[float, float]]], stage2: float | None = None) -> str:
@@ -269,29 +374,67 @@ def loss_svg(series: dict[str, list[tuple[float, float]]], stage2: float | None 
     xs = Axis([0.0, 1.0], L, W - R, log=False, ticks=[0.0, 0.25, 0.5, 0.75, 1.0])
     body = _y_axis(ys, L, W - R, "loss (log scale)" if ys.log else "loss")
     for v in xs.ticks:
-        body.append(el("text", {"class": "tick", "x": f"{xs(v):.1f}", "y": H - B + 16, "text-anchor": "middle",
-                                "data-value": repr(v)}, f"{100 * v:.0f}%"))
-    body.append(el("text", {"class": "axis-label", "x": (L + W - R) / 2, "y": H - 10, "text-anchor": "middle"},
-                   "training progress (share of all iterations, stage 1 then stage 2)"))
-    body.append(el("rect", {"class": "frame", "x": L, "y": T, "width": W - L - R, "height": H - T - B}))
+        body.append(
+            el(
+                "text",
+                {
+                    "class": "tick",
+                    "x": f"{xs(v):.1f}",
+                    "y": H - B + 16,
+                    "text-anchor": "middle",
+                    "data-value": repr(v),
+                },
+                f"{100 * v:.0f}%",
+            )
+        )
+    body.append(
+        el(
+            "text",
+            {"class": "axis-label", "x": (L + W - R) / 2, "y": H - 10, "text-anchor": "middle"},
+            "training progress (share of all iterations, stage 1 then stage 2)",
+        )
+    )
+    body.append(
+        el("rect", {"class": "frame", "x": L, "y": T, "width": W - L - R, "height": H - T - B})
+    )
     if stage2 is not None:
         x = xs(stage2)
-        body.append(el("line", {"class": "mark", "x1": f"{x:.1f}", "x2": f"{x:.1f}", "y1": T, "y2": H - B}))
-        body.append(el("text", {"class": "tick", "x": f"{x + 4:.1f}", "y": T + 14}, "stage 2 starts"))
+        body.append(
+            el("line", {"class": "mark", "x1": f"{x:.1f}", "x2": f"{x:.1f}", "y1": T, "y2": H - B})
+        )
+        body.append(
+            el("text", {"class": "tick", "x": f"{x + 4:.1f}", "y": T + 14}, "stage 2 starts")
+        )
     for i, (task, pts) in enumerate(series.items()):
         colour = COLOURS[i % len(COLOURS)]
         kept = [(x, v) for x, v in pts if finite(v) and (v > 0 or not ys.log)]
         points = " ".join(f"{xs(x):.1f},{ys(v):.1f}" for x, v in kept)
         last = f"{task}: last loss {sig(kept[-1][1])}" if kept else task
-        body.append(el("polyline", {"class": "loss", "data-task": task, "fill": "none", "stroke": colour,
-                                    "stroke-width": 2, "points": points}, children=el("title", {}, last)))
+        body.append(
+            el(
+                "polyline",
+                {
+                    "class": "loss",
+                    "data-task": task,
+                    "fill": "none",
+                    "stroke": colour,
+                    "stroke-width": 2,
+                    "points": points,
+                },
+                children=el("title", {}, last),
+            )
+        )
     body += _legend(list(series), L, 24, line=True)
     return _svg(W, H, "training loss per task", body)
 
 
 def recall_svg(metrics: dict, level: str) -> str:
     """recall@k of every method as grouped bars, each with its value and its 95% interval."""
-    methods = [(key, name) for key, name in METHODS if isinstance(metrics.get(key), dict) and level in metrics[key]]
+    methods = [
+        (key, name)
+        for key, name in METHODS
+        if isinstance(metrics.get(key), dict) and level in metrics[key]
+    ]
     if not methods:
         return "<p>No evaluation on held-out objects.</p>"
     W, H, L, R, T, B = 720, 320, 72, 20, 44, 50
@@ -310,24 +453,72 @@ def recall_svg(metrics: dict, level: str) -> str:
             interval = (metrics[key].get("intervals", {}).get(level) or {}).get(metric)
             has_interval = bool(interval) and all(finite(v) for v in interval)
             tip = f"{name} R@{k}: {percent(value)}" + (
-                f" (95% interval {percent(interval[0])} to {percent(interval[1])})" if has_interval else "")
-            parts = [el("rect", {"class": "bar", "x": f"{x + 1:.1f}", "y": f"{top:.1f}", "width": f"{bar_w - 2:.1f}",
-                                 "height": f"{ys(0.0) - top:.1f}", "fill": COLOURS[si % len(COLOURS)]},
-                        children=el("title", {}, tip))]
+                f" (95% interval {percent(interval[0])} to {percent(interval[1])})"
+                if has_interval
+                else ""
+            )
+            parts = [
+                el(
+                    "rect",
+                    {
+                        "class": "bar",
+                        "x": f"{x + 1:.1f}",
+                        "y": f"{top:.1f}",
+                        "width": f"{bar_w - 2:.1f}",
+                        "height": f"{ys(0.0) - top:.1f}",
+                        "fill": COLOURS[si % len(COLOURS)],
+                    },
+                    children=el("title", {}, tip),
+                )
+            ]
             label_y = top
             if has_interval:
                 cx, lo, hi = x + bar_w / 2, ys(interval[0]), ys(interval[1])
-                parts.append(el("path", {"class": "errorbar", "data-low": repr(interval[0]), "data-high": repr(interval[1]),
-                                         "d": f"M{cx - 4:.1f},{lo:.1f}H{cx + 4:.1f}M{cx:.1f},{lo:.1f}V{hi:.1f}"
-                                              f"M{cx - 4:.1f},{hi:.1f}H{cx + 4:.1f}"}))
+                parts.append(
+                    el(
+                        "path",
+                        {
+                            "class": "errorbar",
+                            "data-low": repr(interval[0]),
+                            "data-high": repr(interval[1]),
+                            "d": f"M{cx - 4:.1f},{lo:.1f}H{cx + 4:.1f}M{cx:.1f},{lo:.1f}V{hi:.1f}"
+                            f"M{cx - 4:.1f},{hi:.1f}H{cx + 4:.1f}",
+                        },
+                    )
+                )
                 label_y = min(top, hi)
-            parts.append(el("text", {"class": "value", "x": f"{x + bar_w / 2:.1f}", "y": f"{label_y - 4:.1f}",
-                                     "text-anchor": "middle"}, f"{100 * value:.0f}"))
+            parts.append(
+                el(
+                    "text",
+                    {
+                        "class": "value",
+                        "x": f"{x + bar_w / 2:.1f}",
+                        "y": f"{label_y - 4:.1f}",
+                        "text-anchor": "middle",
+                    },
+                    f"{100 * value:.0f}",
+                )
+            )
             body.append(el("g", {"data-method": key, "data-k": k}, children="".join(parts)))
-        body.append(el("text", {"class": "tick", "x": f"{L + (gi + 0.5) * group_w:.1f}", "y": H - B + 16,
-                                "text-anchor": "middle"}, f"R@{k}"))
-    body.append(el("text", {"class": "axis-label", "x": (L + W - R) / 2, "y": H - 10, "text-anchor": "middle"},
-                   "k: a query counts when one of its k nearest images is a positive (bars: value in %, whiskers: 95% interval)"))
+        body.append(
+            el(
+                "text",
+                {
+                    "class": "tick",
+                    "x": f"{L + (gi + 0.5) * group_w:.1f}",
+                    "y": H - B + 16,
+                    "text-anchor": "middle",
+                },
+                f"R@{k}",
+            )
+        )
+    body.append(
+        el(
+            "text",
+            {"class": "axis-label", "x": (L + W - R) / 2, "y": H - 10, "text-anchor": "middle"},
+            "k: a query counts when one of its k nearest images is a positive (bars: value in %, whiskers: 95% interval)",
+        )
+    )
     body.append(el("line", {"class": "frame", "x1": L, "x2": W - R, "y1": ys(0.0), "y2": ys(0.0)}))
     body += _legend([name for _, name in methods], L, 24, line=False)
     return _svg(W, H, f"{level} recall@k against the baselines", body)
@@ -342,32 +533,55 @@ def _img(data: bytes, width: int | None = 112, alt: str = "") -> str:
 
 
 def _cell(text: str, title: str = "") -> str:
-    return f'<td title="{html.escape(title)}">{html.escape(text)}</td>' if title else f"<td>{html.escape(text)}</td>"
+    return (
+        f'<td title="{html.escape(title)}">{html.escape(text)}</td>'
+        if title
+        else f"<td>{html.escape(text)}</td>"
+    )
 
 
 def heads_table(metrics: dict) -> str:
     heads = metrics.get("validation_heads") or {}
     if not heads:
         return "<p>No validation figures for the heads.</p>"
-    rows = "".join(f"<tr><th>{html.escape(NAMES.get(key, key.replace('_', ' ')))}</th>{_cell(*head_figure(key, value))}</tr>"
-                   for key, value in heads.items())
+    rows = "".join(
+        f"<tr><th>{html.escape(NAMES.get(key, key.replace('_', ' ')))}</th>{_cell(*head_figure(key, value))}</tr>"
+        for key, value in heads.items()
+    )
     return f'<table class="heads">{rows}</table>'
 
 
-def write_report(path: Path, stats, job, model, result, events: str, timings, *, verdicts: list[str],
-                 grasp: str | None) -> Path:
+def write_report(
+    path: Path,
+    stats,
+    job,
+    model,
+    result,
+    events: str,
+    timings,
+    *,
+    verdicts: list[str],
+    grasp: str | None,
+) -> Path:
     metrics = model["metrics"]
     rows = "".join(
-        f"<tr><td>{label}</td>" + "".join(_cell(with_interval(metrics[key], lv, mt)) for lv, mt, _ in FIGURES)
-        + (_cell(sig(metrics[key].get("linear_probe_accuracy"))) if finite(metrics[key].get("linear_probe_accuracy"))
-           else _cell(MISSING, why_missing("linear_probe_accuracy"))) + "</tr>"
-        for key, label in METHODS if key in metrics
+        f"<tr><td>{label}</td>"
+        + "".join(_cell(with_interval(metrics[key], lv, mt)) for lv, mt, _ in FIGURES)
+        + (
+            _cell(sig(metrics[key].get("linear_probe_accuracy")))
+            if finite(metrics[key].get("linear_probe_accuracy"))
+            else _cell(MISSING, why_missing("linear_probe_accuracy"))
+        )
+        + "</tr>"
+        for key, label in METHODS
+        if key in metrics
     )
     ours = metrics.get("ours", {})
     verdict_items = "".join(f"<li>{html.escape(line)}</li>" for line in verdicts)
     grid = "".join(
-        f'<figure>{_img(result["thumbs"][n["sha256"]])}<figcaption>{html.escape(str(n["object_id"]))}<br>'
-        f'{n["score"]:.3f}</figcaption></figure>' for n in result["neighbors"]
+        f"<figure>{_img(result['thumbs'][n['sha256']])}<figcaption>{html.escape(str(n['object_id']))}<br>"
+        f"{n['score']:.3f}</figcaption></figure>"
+        for n in result["neighbors"]
     )
     best = result["graspmap"]["best"]
     same_object = sum(n["object_id"] == result["query"]["object_id"] for n in result["neighbors"])

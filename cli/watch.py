@@ -13,7 +13,9 @@ from curiosity.cli.polling import ended, wait_until
 
 def losses_text(job: dict) -> str:
     losses = job.get("losses") or {}
-    return "  ".join(f"{task} {value:.4g}" for task, value in losses.items() if isinstance(value, (int, float)))
+    return "  ".join(
+        f"{task} {value:.4g}" for task, value in losses.items() if isinstance(value, (int, float))
+    )
 
 
 def duration(seconds: float) -> str:
@@ -40,18 +42,29 @@ def phase_text(job: dict) -> str:
     return phase + (f" ({', '.join(details)})" if details else "")
 
 
-def watch(api: Api, job_id: str, console: Console, interval: float = 1.0, every_s: float = 10.0) -> dict:
+def watch(
+    api: Api, job_id: str, console: Console, interval: float = 1.0, every_s: float = 10.0
+) -> dict:
     """Poll GET /jobs/{id} until the job ends; the job as last read."""
     fetch = lambda: api.get(f"/jobs/{job_id}")  # noqa: E731
     if console.is_terminal:
-        columns = (TextColumn("[bold]{task.description}"), BarColumn(), TextColumn("{task.percentage:>3.0f}%"),
-                   TimeElapsedColumn(), TextColumn("{task.fields[losses]}"))
+        columns = (
+            TextColumn("[bold]{task.description}"),
+            BarColumn(),
+            TextColumn("{task.percentage:>3.0f}%"),
+            TimeElapsedColumn(),
+            TextColumn("{task.fields[losses]}"),
+        )
         with Progress(*columns, console=console) as bars:
             bar = bars.add_task(f"job {job_id[:8]}", total=1.0, losses="")
 
             def show(job: dict) -> None:
-                bars.update(bar, completed=job["progress"],
-                            description=f"job {job_id[:8]} {phase_text(job) or job['status']}", losses=losses_text(job))
+                bars.update(
+                    bar,
+                    completed=job["progress"],
+                    description=f"job {job_id[:8]} {phase_text(job) or job['status']}",
+                    losses=losses_text(job),
+                )
 
             return wait_until(fetch, ended, interval=interval, on_poll=show)
     last = {"status": None, "phase": None, "at": 0.0}
@@ -61,8 +74,13 @@ def watch(api: Api, job_id: str, console: Console, interval: float = 1.0, every_
         changed = job["status"] != last["status"] or job.get("phase") != last["phase"]
         if changed or now - last["at"] >= every_s or ended(job):
             where = phase_text(job)
-            console.print(f"job {job_id} {job['status']} {100 * job['progress']:.0f}%" + (f" {where}" if where else "")
-                          + f"  {losses_text(job)}".rstrip(), soft_wrap=True, highlight=False)
+            console.print(
+                f"job {job_id} {job['status']} {100 * job['progress']:.0f}%"
+                + (f" {where}" if where else "")
+                + f"  {losses_text(job)}".rstrip(),
+                soft_wrap=True,
+                highlight=False,
+            )
             last.update(status=job["status"], phase=job.get("phase"), at=now)
 
     return wait_until(fetch, ended, interval=interval, on_poll=line)

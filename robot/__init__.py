@@ -8,6 +8,17 @@ from curiosity.robot.spool import Spool
 from curiosity.robot.transports import Ack, AuthError, TransientError
 
 __all__ = [
-    "Ack", "AuthError", "Client", "DeliveryError", "Grasp", "Image", "Poke", "Push", "Record", "RecordError",
-    "Spool", "TransientError", "stable_id",
+    "Ack",
+    "AuthError",
+    "Client",
+    "DeliveryError",
+    "Grasp",
+    "Image",
+    "Poke",
+    "Push",
+    "Record",
+    "RecordError",
+    "Spool",
+    "TransientError",
+    "stable_id",
 ]

@@ -34,7 +34,9 @@ SAMPLES_PER_KIND = 3
 @dataclass
 class RobotSummary:
     requested: dict[str, int]
-    delivered: dict[str, int] = field(default_factory=dict)  # this run's tasks acked created/duplicate
+    delivered: dict[str, int] = field(
+        default_factory=dict
+    )  # this run's tasks acked created/duplicate
     created: int = 0
     duplicate: int = 0
     rejected: list[tuple[str, str, str]] = field(default_factory=list)
@@ -59,8 +61,10 @@ class RobotSummary:
 
 class RobotDeliveryError(RuntimeError):
     def __init__(self, summary: RobotSummary):
-        super().__init__(f"{summary.undelivered} record(s) not delivered, {len(summary.rejected)} rejected"
-                         + (f": {summary.error}" if summary.error else ""))
+        super().__init__(
+            f"{summary.undelivered} record(s) not delivered, {len(summary.rejected)} rejected"
+            + (f": {summary.error}" if summary.error else "")
+        )
         self.summary = summary
 
 
@@ -74,13 +78,31 @@ def _tasks(counts: dict[str, int], eval_n: int) -> list[Task]:
     return tasks
 
 
-def run_robot(server: str, key: str, grpc: str | None = None, grasps: int = 0, pushes: int = 0, pokes: int = 0,
-              views: int = 0, seed: int = 0, workers: int = 1, eval_objects: int = 0,
-              spool_dir: str | Path | None = None, samples_dir: str | Path | None = None, *,
-              robot_id: str | None = None, image_size: int = 224,
-              retry_for: float = 60.0, check: bool = True, console: Console | None = None,
-              progress: bool = True, policy: str = "random", explore: float | None = None,
-              policy_server: str | None = None, policy_grpc: str | None = None) -> RobotSummary:
+def run_robot(
+    server: str,
+    key: str,
+    grpc: str | None = None,
+    grasps: int = 0,
+    pushes: int = 0,
+    pokes: int = 0,
+    views: int = 0,
+    seed: int = 0,
+    workers: int = 1,
+    eval_objects: int = 0,
+    spool_dir: str | Path | None = None,
+    samples_dir: str | Path | None = None,
+    *,
+    robot_id: str | None = None,
+    image_size: int = 224,
+    retry_for: float = 60.0,
+    check: bool = True,
+    console: Console | None = None,
+    progress: bool = True,
+    policy: str = "random",
+    explore: float | None = None,
+    policy_server: str | None = None,
+    policy_grpc: str | None = None,
+) -> RobotSummary:
     """Collects and delivers `grasps` grasp records, ... and the views of `eval_objects` held-out objects.
 
     `policy` (curiosity.robot.policy): how grasps are chosen. `greedy` and `curious` ask the grasp
@@ -93,19 +115,33 @@ def run_robot(server: str, key: str, grpc: str | None = None, grasps: int = 0, p
     """
     eval_n = eval_objects
     if eval_n > len(sim_objects.eval_objects()):
-        raise ValueError(f"eval_objects: at most {len(sim_objects.eval_objects())} held-out objects")
+        raise ValueError(
+            f"eval_objects: at most {len(sim_objects.eval_objects())} held-out objects"
+        )
     console = console or Console(stderr=True)
     counts = {"grasp": grasps, "push": pushes, "poke": pokes, "views": views}
-    cfg = SimConfig(seed=seed, robot_id=robot_id or f"sim-{seed}", width=image_size, height=image_size,
-                    policy=policy, explore=explore)
-    asking = Asking(policy_server or server, key, policy_grpc, retry_for) if policy in MAP_POLICIES else None
+    cfg = SimConfig(
+        seed=seed,
+        robot_id=robot_id or f"sim-{seed}",
+        width=image_size,
+        height=image_size,
+        policy=policy,
+        explore=explore,
+    )
+    asking = (
+        Asking(policy_server or server, key, policy_grpc, retry_for)
+        if policy in MAP_POLICIES
+        else None
+    )
     summary = RobotSummary(requested={**counts, "eval": eval_n})
     tmp = tempfile.TemporaryDirectory(prefix="curiosity-spool-") if spool_dir is None else None
     spool_path = Path(tmp.name if tmp else spool_dir)
     samples = Path(samples_dir) if samples_dir else None
     start = time.perf_counter()
     try:
-        with Client(server, key, grpc_target=grpc, spool_dir=spool_path, retry_for=retry_for) as client:
+        with Client(
+            server, key, grpc_target=grpc, spool_dir=spool_path, retry_for=retry_for
+        ) as client:
             _run(client, cfg, counts, eval_n, workers, samples, summary, console, progress, asking)
     finally:
         if tmp:
@@ -118,8 +154,18 @@ def run_robot(server: str, key: str, grpc: str | None = None, grasps: int = 0, p
     return summary
 
 
-def _run(client: Client, cfg: SimConfig, counts, eval_n, workers, samples, summary, console, show,
-         asking: Asking | None = None) -> None:
+def _run(
+    client: Client,
+    cfg: SimConfig,
+    counts,
+    eval_n,
+    workers,
+    samples,
+    summary,
+    console,
+    show,
+    asking: Asking | None = None,
+) -> None:
     all_tasks = _tasks(counts, eval_n)
     ids = {record_id(cfg, t): t for t in all_tasks}
     known = client.spool.known(ids)  # spooled or acked by an earlier run: not collected again
@@ -137,11 +183,23 @@ def _run(client: Client, cfg: SimConfig, counts, eval_n, workers, samples, summa
 
     totals = {k: n for k, n in counts.items()}
     totals["views"] += eval_n
-    progress = Progress(TextColumn("{task.description:>14}"), BarColumn(), MofNCompleteColumn(),
-                        TimeElapsedColumn(), console=console, disable=not show, transient=False)
-    bars = {k: progress.add_task(f"deliver {k}", total=totals[k], completed=delivered[k])
-            for k in totals if totals[k]}
-    collect_bar = progress.add_task("collect", total=len(all_tasks), completed=len(all_tasks) - len(todo))
+    progress = Progress(
+        TextColumn("{task.description:>14}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        console=console,
+        disable=not show,
+        transient=False,
+    )
+    bars = {
+        k: progress.add_task(f"deliver {k}", total=totals[k], completed=delivered[k])
+        for k in totals
+        if totals[k]
+    }
+    collect_bar = progress.add_task(
+        "collect", total=len(all_tasks), completed=len(all_tasks) - len(todo)
+    )
 
     def on_ack(ack) -> None:
         if ack.id in mine and ack.delivered:
@@ -202,7 +260,11 @@ def _save_sample(directory: Path, record, saved: dict[str, int]) -> None:
         return
     saved[kind] = saved.get(kind, 0) + 1
     directory.mkdir(parents=True, exist_ok=True)
-    label = f"-{'ok' if record.body.success else 'fail'}-{record.body.theta_deg:.0f}deg" if kind == "grasp" else ""
+    label = (
+        f"-{'ok' if record.body.success else 'fail'}-{record.body.theta_deg:.0f}deg"
+        if kind == "grasp"
+        else ""
+    )
     for n, im in enumerate(record.images):
         (directory / f"{kind}-{saved[kind]}{label}-{im.role}{n}.png").write_bytes(im.data)
 
@@ -218,8 +280,10 @@ def _print_summary(console: Console, s: RobotSummary) -> None:
         if req.get(k):
             table.add_row(k, str(req[k]), str(s.delivered.get(k, 0)), f"{rates.get(k, 0.0):.0f}")
     console.print(table)
-    console.print(f"created {s.created}, duplicate {s.duplicate}, retries {s.retries}, "
-                  f"rejected {len(s.rejected)}, undelivered {s.undelivered}")
+    console.print(
+        f"created {s.created}, duplicate {s.duplicate}, retries {s.retries}, "
+        f"rejected {len(s.rejected)}, undelivered {s.undelivered}"
+    )
     for rid, status, reason in s.rejected[:5]:
         console.print(f"[red]{status}[/red] {rid}: {reason}")
     if s.error:
@@ -232,44 +296,111 @@ robot_app = typer.Typer(help="The simulated robot: collect interactions in PyBul
 # a callback, not a command: mounted with add_typer(robot_app, name="robot") it runs as `curiosity robot ...`
 @robot_app.callback(invoke_without_command=True)
 def robot_command(
-    key: Annotated[str, typer.Option("--key", envvar="CURIOSITY_KEY", help="API key with the ingest scope")],
-    server: Annotated[Optional[str], typer.Option("--server", envvar="CURIOSITY_SERVER", show_default=False,
-                                                  help="API base URL, e.g. http://127.0.0.1:8000 (not needed with "
-                                                       "--grpc, unless a map policy asks it)")] = None,
-    grpc: Annotated[Optional[str], typer.Option("--grpc", help="HOST:PORT: send over the gRPC stream, not REST")] = None,
+    key: Annotated[
+        str, typer.Option("--key", envvar="CURIOSITY_KEY", help="API key with the ingest scope")
+    ],
+    server: Annotated[
+        Optional[str],
+        typer.Option(
+            "--server",
+            envvar="CURIOSITY_SERVER",
+            show_default=False,
+            help="API base URL, e.g. http://127.0.0.1:8000 (not needed with "
+            "--grpc, unless a map policy asks it)",
+        ),
+    ] = None,
+    grpc: Annotated[
+        Optional[str], typer.Option("--grpc", help="HOST:PORT: send over the gRPC stream, not REST")
+    ] = None,
     grasps: Annotated[int, typer.Option("--grasps", min=0)] = 0,
     pushes: Annotated[int, typer.Option("--pushes", min=0)] = 0,
     pokes: Annotated[int, typer.Option("--pokes", min=0)] = 0,
     views: Annotated[int, typer.Option("--views", min=0)] = 0,
     seed: Annotated[int, typer.Option("--seed", min=0)] = 0,
     workers: Annotated[int, typer.Option("--workers", min=1, help="simulation processes")] = 1,
-    eval_objects: Annotated[int, typer.Option("--eval-objects", min=0, help="also send views of N held-out objects")] = 0,
-    spool: Annotated[Optional[Path], typer.Option("--spool", help="spool directory (durable across restarts)")] = None,
-    samples: Annotated[Optional[Path], typer.Option("--samples", help="save a few sample images here")] = None,
-    robot_id: Annotated[Optional[str], typer.Option("--robot-id", help="default sim-<seed>")] = None,
+    eval_objects: Annotated[
+        int, typer.Option("--eval-objects", min=0, help="also send views of N held-out objects")
+    ] = 0,
+    spool: Annotated[
+        Optional[Path], typer.Option("--spool", help="spool directory (durable across restarts)")
+    ] = None,
+    samples: Annotated[
+        Optional[Path], typer.Option("--samples", help="save a few sample images here")
+    ] = None,
+    robot_id: Annotated[
+        Optional[str], typer.Option("--robot-id", help="default sim-<seed>")
+    ] = None,
     image_size: Annotated[int, typer.Option("--image-size", min=64, max=1024)] = 224,
-    policy: Annotated[str, typer.Option("--policy", help="How grasps are chosen: random (the sampler), greedy (the served "
-                                        "map's best, exploring a share), curious (where the map is least sure)")] = "random",
-    explore: Annotated[Optional[float], typer.Option("--explore", min=0.0, max=1.0, show_default="greedy 0.1, curious 0",
-                                                     help="Share of a map policy's grasps drawn at random")] = None,
-    policy_server: Annotated[Optional[str], typer.Option("--policy-server", show_default="--server",
-                                                         help="Whose /graspmap a map policy asks (the key needs infer)")] = None,
-    policy_grpc: Annotated[Optional[str], typer.Option("--policy-grpc", help="HOST:PORT: ask GraspMap over gRPC")] = None,
+    policy: Annotated[
+        str,
+        typer.Option(
+            "--policy",
+            help="How grasps are chosen: random (the sampler), greedy (the served "
+            "map's best, exploring a share), curious (where the map is least sure)",
+        ),
+    ] = "random",
+    explore: Annotated[
+        Optional[float],
+        typer.Option(
+            "--explore",
+            min=0.0,
+            max=1.0,
+            show_default="greedy 0.1, curious 0",
+            help="Share of a map policy's grasps drawn at random",
+        ),
+    ] = None,
+    policy_server: Annotated[
+        Optional[str],
+        typer.Option(
+            "--policy-server",
+            show_default="--server",
+            help="Whose /graspmap a map policy asks (the key needs infer)",
+        ),
+    ] = None,
+    policy_grpc: Annotated[
+        Optional[str], typer.Option("--policy-grpc", help="HOST:PORT: ask GraspMap over gRPC")
+    ] = None,
 ) -> None:
     """Collect and deliver N records of each kind (N = delivered records; discarded pokes are retried)."""
     if policy not in POLICIES:
-        raise typer.BadParameter(f"{policy!r} is not one of {', '.join(POLICIES)}", param_hint="--policy")
+        raise typer.BadParameter(
+            f"{policy!r} is not one of {', '.join(POLICIES)}", param_hint="--policy"
+        )
     if not any((grasps, pushes, pokes, views, eval_objects)):
-        raise typer.BadParameter("nothing to collect: give --grasps, --pushes, --pokes, --views or --eval-objects",
-                                 param_hint="counts")
+        raise typer.BadParameter(
+            "nothing to collect: give --grasps, --pushes, --pokes, --views or --eval-objects",
+            param_hint="counts",
+        )
     if server is None and grpc is None:
-        raise typer.BadParameter("where to send: --server URL (or CURIOSITY_SERVER), or --grpc HOST:PORT",
-                                 param_hint="--server")
+        raise typer.BadParameter(
+            "where to send: --server URL (or CURIOSITY_SERVER), or --grpc HOST:PORT",
+            param_hint="--server",
+        )
     if policy in MAP_POLICIES and (policy_server or server) is None and policy_grpc is None:
-        raise typer.BadParameter(f"--policy {policy} asks a grasp map: --policy-server URL, --server URL or "
-                                 "--policy-grpc HOST:PORT", param_hint="--policy-server")
-    summary = run_robot(server, key, grpc=grpc, grasps=grasps, pushes=pushes, pokes=pokes, views=views,
-                        seed=seed, workers=workers, eval_objects=eval_objects, spool_dir=spool,
-                        samples_dir=samples, robot_id=robot_id, image_size=image_size, check=False,
-                        policy=policy, explore=explore, policy_server=policy_server, policy_grpc=policy_grpc)
+        raise typer.BadParameter(
+            f"--policy {policy} asks a grasp map: --policy-server URL, --server URL or "
+            "--policy-grpc HOST:PORT",
+            param_hint="--policy-server",
+        )
+    summary = run_robot(
+        server,
+        key,
+        grpc=grpc,
+        grasps=grasps,
+        pushes=pushes,
+        pokes=pokes,
+        views=views,
+        seed=seed,
+        workers=workers,
+        eval_objects=eval_objects,
+        spool_dir=spool,
+        samples_dir=samples,
+        robot_id=robot_id,
+        image_size=image_size,
+        check=False,
+        policy=policy,
+        explore=explore,
+        policy_server=policy_server,
+        policy_grpc=policy_grpc,
+    )
     raise typer.Exit(summary.exit_code)

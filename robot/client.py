@@ -16,11 +16,24 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 
-from tenacity import RetryCallState, Retrying, retry_if_exception_type, stop_after_delay, wait_exponential_jitter
+from tenacity import (
+    RetryCallState,
+    Retrying,
+    retry_if_exception_type,
+    stop_after_delay,
+    wait_exponential_jitter,
+)
 
 from curiosity.robot.records import Record
 from curiosity.robot.spool import Spool
-from curiosity.robot.transports import Ack, AuthError, GraspMaps, GrpcTransport, RestTransport, TransientError
+from curiosity.robot.transports import (
+    Ack,
+    AuthError,
+    GraspMaps,
+    GrpcTransport,
+    RestTransport,
+    TransientError,
+)
 
 __all__ = ["Ack", "AuthError", "Client", "DeliveryError", "GraspMaps", "TransientError"]
 
@@ -30,9 +43,17 @@ class DeliveryError(Exception):
 
 
 class Client:
-    def __init__(self, url: str, key: str, grpc_target: str | None = None, spool_dir=None,
-                 retry_for: float = 60.0, batch_size: int = 32, timeout: float = 30.0,
-                 max_backoff: float = 5.0):
+    def __init__(
+        self,
+        url: str,
+        key: str,
+        grpc_target: str | None = None,
+        spool_dir=None,
+        retry_for: float = 60.0,
+        batch_size: int = 32,
+        timeout: float = 30.0,
+        max_backoff: float = 5.0,
+    ):
         self.url, self.grpc_target = url, grpc_target
         self.spool = Spool(spool_dir)
         self.retry_for, self.batch_size, self.max_backoff = retry_for, batch_size, max_backoff
@@ -73,7 +94,9 @@ class Client:
         status = self.spool.status(record.id)
         return Ack(record.id, status if status not in (None, "pending") else "duplicate")
 
-    def flush(self, on_ack: Callable[[Ack], None] | None = None, stop: Callable[[], bool] | None = None) -> list[Ack]:
+    def flush(
+        self, on_ack: Callable[[Ack], None] | None = None, stop: Callable[[], bool] | None = None
+    ) -> list[Ack]:
         """Delivers every pending record, oldest first. Raises DeliveryError when the server stays
         unreachable for `retry_for` seconds, AuthError on a refused key."""
         acks: list[Ack] = []
@@ -91,9 +114,13 @@ class Client:
             try:
                 for attempt in self._retrying():
                     with attempt:
-                        self._send_batch([r for r in batch if self.spool.status(r.id) == "pending"], record_ack)
+                        self._send_batch(
+                            [r for r in batch if self.spool.status(r.id) == "pending"], record_ack
+                        )
             except TransientError as e:
-                raise DeliveryError(f"{self.spool.pending_count()} record(s) not delivered: {e}") from e
+                raise DeliveryError(
+                    f"{self.spool.pending_count()} record(s) not delivered: {e}"
+                ) from e
         return acks
 
     def graspmap(self, image: bytes) -> dict:
@@ -128,6 +155,11 @@ class Client:
         def count(state: RetryCallState) -> None:
             self.retries += 1
 
-        return Retrying(retry=retry_if_exception_type(TransientError), wait=wait,
-                        stop=stop_after_delay(self.retry_for), reraise=True, before_sleep=count,
-                        sleep=time.sleep)
+        return Retrying(
+            retry=retry_if_exception_type(TransientError),
+            wait=wait,
+            stop=stop_after_delay(self.retry_for),
+            reraise=True,
+            before_sleep=count,
+            sleep=time.sleep,
+        )

@@ -70,14 +70,21 @@ def allowed_cells(answer: dict, mask: np.ndarray) -> np.ndarray:
     return np.asarray(mask, dtype=bool)[np.ix_(rows, cols)]
 
 
-def choose(policy: str, answer: dict, rng: np.random.Generator, allowed: np.ndarray | None = None,
-           explore: float | None = None) -> Pick:
+def choose(
+    policy: str,
+    answer: dict,
+    rng: np.random.Generator,
+    allowed: np.ndarray | None = None,
+    explore: float | None = None,
+) -> Pick:
     """The grasp `policy` tries, from the map `answer`, among the `allowed` cells ((rows, cols)
     bool; None: all). With no allowed cell every cell is a candidate (`Pick.on_object` False).
     One uniform draw from `rng` decides exploration whatever its share, then one more picks the
     cell when exploring."""
     if policy not in MAP_POLICIES:
-        raise ValueError(f"policy: {policy!r} reads no grasp map (map policies: {', '.join(MAP_POLICIES)})")
+        raise ValueError(
+            f"policy: {policy!r} reads no grasp map (map policies: {', '.join(MAP_POLICIES)})"
+        )
     share = DEFAULT_EXPLORE[policy] if explore is None else float(explore)
     if not 0.0 <= share <= 1.0:
         raise ValueError(f"explore: {share} is not a share in [0, 1]")
@@ -89,7 +96,9 @@ def choose(policy: str, answer: dict, rng: np.random.Generator, allowed: np.ndar
     on_object = bool(ok.any())
     if not on_object:
         ok = np.ones((rows, cols), bool)
-    candidates = np.flatnonzero(np.broadcast_to(ok, probs.shape))  # row-major over (angle, row, col)
+    candidates = np.flatnonzero(
+        np.broadcast_to(ok, probs.shape)
+    )  # row-major over (angle, row, col)
     explored = bool(rng.random() < share)
     if explored:
         flat = int(candidates[rng.integers(len(candidates))])
@@ -99,5 +108,14 @@ def choose(policy: str, answer: dict, rng: np.random.Generator, allowed: np.ndar
         flat = int(candidates[int(np.argmax(score))])  # argmax: the first of equals
     a, i, j = (int(x) for x in np.unravel_index(flat, probs.shape))
     us, vs = cell_centres(answer)
-    return Pick(u=float(us[j]), v=float(vs[i]), theta_deg=float(answer["angles_deg"][a]), p=float(probs[a, i, j]),
-                angle=a, row=i, col=j, explored=explored, on_object=on_object)
+    return Pick(
+        u=float(us[j]),
+        v=float(vs[i]),
+        theta_deg=float(answer["angles_deg"][a]),
+        p=float(probs[a, i, j]),
+        angle=a,
+        row=i,
+        col=j,
+        explored=explored,
+        on_object=on_object,
+    )

@@ -80,8 +80,11 @@ class Push:  # metres, robot frame
 
     def body(self) -> dict:
         return {
-            "x_start": self.x_start, "y_start": self.y_start,
-            "x_final": self.x_final, "y_final": self.y_final, "z_height": self.z_height,
+            "x_start": self.x_start,
+            "y_start": self.y_start,
+            "x_final": self.x_final,
+            "y_final": self.y_final,
+            "z_height": self.z_height,
         }
 
 
@@ -174,9 +177,14 @@ class Record:
         elif kind == "poke":
             body = Poke(tuple((float(t), float(r)) for t, r in data["poke"]["series"]))
         return cls(
-            kind=kind, robot_id=data["robot_id"], images=[Image(r, b) for r, b in images], body=body,
-            object_id=data.get("object_id"), meta=data.get("meta") or {},
-            captured_at=parse_iso(data["captured_at"]), id=data["id"],
+            kind=kind,
+            robot_id=data["robot_id"],
+            images=[Image(r, b) for r, b in images],
+            body=body,
+            object_id=data.get("object_id"),
+            meta=data.get("meta") or {},
+            captured_at=parse_iso(data["captured_at"]),
+            id=data["id"],
         )
 
     # -- gRPC form ----------------------------------------------------------------------------------
@@ -184,8 +192,12 @@ class Record:
         ts = Timestamp()
         ts.FromDatetime(self.captured_at.astimezone(timezone.utc).replace(tzinfo=None))
         msg = pb.Record(
-            id=self.id, robot_id=self.robot_id, captured_at=ts,
-            meta_json=json.dumps(self.meta, separators=(",", ":"), allow_nan=False) if self.meta else "",
+            id=self.id,
+            robot_id=self.robot_id,
+            captured_at=ts,
+            meta_json=json.dumps(self.meta, separators=(",", ":"), allow_nan=False)
+            if self.meta
+            else "",
             images=[pb.Image(role=im.role, data=im.data) for im in self.images],
         )
         if self.object_id is not None:
@@ -195,7 +207,9 @@ class Record:
         elif isinstance(self.body, Push):
             msg.push.CopyFrom(pb.Push(**self.body.body()))
         elif isinstance(self.body, Poke):
-            msg.poke.CopyFrom(pb.Poke(series=[pb.PokePoint(t=t, reading=r) for t, r in self.body.series]))
+            msg.poke.CopyFrom(
+                pb.Poke(series=[pb.PokePoint(t=t, reading=r) for t, r in self.body.series])
+            )
         else:
             msg.views.CopyFrom(pb.Views())
         return msg

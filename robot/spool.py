@@ -61,7 +61,9 @@ class Spool:
             self.path = Path(directory) / self.FILENAME
             target = str(self.path)
         self._lock = threading.Lock()
-        self._db = sqlite3.connect(target, check_same_thread=False, isolation_level=None, timeout=30)
+        self._db = sqlite3.connect(
+            target, check_same_thread=False, isolation_level=None, timeout=30
+        )
         with self._lock:
             if self.path is not None:
                 self._db.execute("PRAGMA journal_mode=WAL")
@@ -101,13 +103,22 @@ class Spool:
             raise ValueError(f"not a final status: {status!r}")
         with self._lock, self._db:
             self._db.execute("BEGIN IMMEDIATE")
-            row = self._db.execute("SELECT kind, record FROM pending WHERE id = ?", (record_id,)).fetchone()
+            row = self._db.execute(
+                "SELECT kind, record FROM pending WHERE id = ?", (record_id,)
+            ).fetchone()
             if row is None:
                 return  # acked before (a resent record's second ack)
             kind, text = row
             self._db.execute(
                 "INSERT OR REPLACE INTO done (id, kind, status, reason, record, acked_at) VALUES (?, ?, ?, ?, ?, ?)",
-                (record_id, kind, status, reason, text if status in REJECTED else None, time.time()),
+                (
+                    record_id,
+                    kind,
+                    status,
+                    reason,
+                    text if status in REJECTED else None,
+                    time.time(),
+                ),
             )
             self._db.execute("DELETE FROM pending WHERE id = ?", (record_id,))
             self._db.execute("DELETE FROM pending_images WHERE record_id = ?", (record_id,))
@@ -117,14 +128,17 @@ class Spool:
         """The oldest unacked records, with their spool sequence numbers."""
         with self._lock:
             rows = self._db.execute(
-                "SELECT seq, id, record FROM pending WHERE seq > ? ORDER BY seq LIMIT ?", (after_seq, limit)
+                "SELECT seq, id, record FROM pending WHERE seq > ? ORDER BY seq LIMIT ?",
+                (after_seq, limit),
             ).fetchall()
             out = []
             for seq, rid, text in rows:
                 images = self._db.execute(
                     "SELECT role, data FROM pending_images WHERE record_id = ? ORDER BY n", (rid,)
                 ).fetchall()
-                out.append((seq, Record.from_json(json.loads(text), [(r, bytes(d)) for r, d in images])))
+                out.append(
+                    (seq, Record.from_json(json.loads(text), [(r, bytes(d)) for r, d in images]))
+                )
             return out
 
     def pending_count(self) -> int:
@@ -145,18 +159,24 @@ class Spool:
         found: set[str] = set()
         with self._lock:
             for i in range(0, len(ids), 500):
-                chunk = ids[i:i + 500]
+                chunk = ids[i : i + 500]
                 marks = ",".join("?" * len(chunk))
                 for table in ("pending", "done"):
-                    found.update(r[0] for r in self._db.execute(
-                        f"SELECT id FROM {table} WHERE id IN ({marks})", chunk))
+                    found.update(
+                        r[0]
+                        for r in self._db.execute(
+                            f"SELECT id FROM {table} WHERE id IN ({marks})", chunk
+                        )
+                    )
         return found
 
     def done_counts(self) -> dict[str, dict[str, int]]:
         """{kind: {status: n}} over everything acked through this spool."""
         out: dict[str, dict[str, int]] = {}
         with self._lock:
-            for kind, status, n in self._db.execute("SELECT kind, status, COUNT(*) FROM done GROUP BY kind, status"):
+            for kind, status, n in self._db.execute(
+                "SELECT kind, status, COUNT(*) FROM done GROUP BY kind, status"
+            ):
                 out.setdefault(kind, {})[status] = n
         return out
 

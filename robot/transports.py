@@ -17,11 +17,21 @@ import curiosity.v1.ingest_pb2 as pb
 import curiosity.v1.ingest_pb2_grpc as pbg
 from curiosity.robot.records import Record
 
-_PB_STATUS = {pb.Ack.CREATED: "created", pb.Ack.DUPLICATE: "duplicate", pb.Ack.CONFLICT: "conflict",
-              pb.Ack.INVALID: "invalid"}
-_RETRY_CODES = {grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED, grpc.StatusCode.RESOURCE_EXHAUSTED,
-                grpc.StatusCode.ABORTED, grpc.StatusCode.INTERNAL, grpc.StatusCode.UNKNOWN,
-                grpc.StatusCode.CANCELLED}
+_PB_STATUS = {
+    pb.Ack.CREATED: "created",
+    pb.Ack.DUPLICATE: "duplicate",
+    pb.Ack.CONFLICT: "conflict",
+    pb.Ack.INVALID: "invalid",
+}
+_RETRY_CODES = {
+    grpc.StatusCode.UNAVAILABLE,
+    grpc.StatusCode.DEADLINE_EXCEEDED,
+    grpc.StatusCode.RESOURCE_EXHAUSTED,
+    grpc.StatusCode.ABORTED,
+    grpc.StatusCode.INTERNAL,
+    grpc.StatusCode.UNKNOWN,
+    grpc.StatusCode.CANCELLED,
+}
 _AUTH_CODES = {grpc.StatusCode.UNAUTHENTICATED, grpc.StatusCode.PERMISSION_DENIED}
 
 
@@ -52,8 +62,9 @@ def _content_type(data: bytes) -> str:
 
 class RestTransport:
     def __init__(self, url: str, key: str, timeout: float = 30.0):
-        self._http = httpx.Client(base_url=url.rstrip("/"), timeout=timeout,
-                                  headers={"Authorization": f"Bearer {key}"})
+        self._http = httpx.Client(
+            base_url=url.rstrip("/"), timeout=timeout, headers={"Authorization": f"Bearer {key}"}
+        )
 
     def close(self) -> None:
         self._http.close()
@@ -99,11 +110,20 @@ class GrpcTransport:
     """One IngestService.Ingest stream per batch: all records written, the send side closed, one ack read
     per record. A stream that breaks leaves the unacked rest to the caller's next attempt."""
 
-    def __init__(self, target: str, key: str, timeout: float = 120.0, max_message_bytes: int = 16 * 1024 * 1024):
-        self._channel = grpc.insecure_channel(target, options=[
-            ("grpc.max_send_message_length", max_message_bytes),
-            ("grpc.max_receive_message_length", max_message_bytes),
-        ])
+    def __init__(
+        self,
+        target: str,
+        key: str,
+        timeout: float = 120.0,
+        max_message_bytes: int = 16 * 1024 * 1024,
+    ):
+        self._channel = grpc.insecure_channel(
+            target,
+            options=[
+                ("grpc.max_send_message_length", max_message_bytes),
+                ("grpc.max_receive_message_length", max_message_bytes),
+            ],
+        )
         self._stub = pbg.IngestServiceStub(self._channel)
         self._metadata = (("authorization", f"Bearer {key}"),)
         self._timeout = timeout
@@ -116,8 +136,9 @@ class GrpcTransport:
             return
         by_index = [r.id for r in records]
         try:
-            stream = self._stub.Ingest((r.to_proto() for r in records), metadata=self._metadata,
-                                       timeout=self._timeout)
+            stream = self._stub.Ingest(
+                (r.to_proto() for r in records), metadata=self._metadata, timeout=self._timeout
+            )
             for ack in stream:
                 rid = ack.id or (by_index[ack.index] if 0 <= ack.index < len(by_index) else "")
                 status = _PB_STATUS.get(ack.status)
@@ -130,13 +151,22 @@ class GrpcTransport:
             raise err from e
 
 
-def raw_ingest(target: str, messages: Sequence[bytes], key: str, timeout: float = 300) -> list[pb.Ack]:
+def raw_ingest(
+    target: str, messages: Sequence[bytes], key: str, timeout: float = 300
+) -> list[pb.Ack]:
     """One ingest stream of records serialised beforehand (or of bytes that are no record), the
     server's acks as they came: for load tests and protocol tests, which must send bytes as given."""
-    with grpc.insecure_channel(target, options=[("grpc.max_send_message_length", 64 << 20)]) as channel:
-        ingest = channel.stream_stream("/curiosity.v1.IngestService/Ingest", request_serializer=None,
-                                       response_deserializer=pb.Ack.FromString)
-        return list(ingest(iter(messages), metadata=[("authorization", f"Bearer {key}")], timeout=timeout))
+    with grpc.insecure_channel(
+        target, options=[("grpc.max_send_message_length", 64 << 20)]
+    ) as channel:
+        ingest = channel.stream_stream(
+            "/curiosity.v1.IngestService/Ingest",
+            request_serializer=None,
+            response_deserializer=pb.Ack.FromString,
+        )
+        return list(
+            ingest(iter(messages), metadata=[("authorization", f"Bearer {key}")], timeout=timeout)
+        )
 
 
 class GraspMaps:
@@ -146,14 +176,31 @@ class GraspMaps:
     the `infer` scope. Faults worth retrying raise TransientError (503 while no model is served),
     a refused key AuthError, a refused image ValueError with the server's reason."""
 
-    def __init__(self, url: str | None, key: str, grpc_target: str | None = None, timeout: float = 120.0):
+    def __init__(
+        self, url: str | None, key: str, grpc_target: str | None = None, timeout: float = 120.0
+    ):
         if url is None and grpc_target is None:
             raise ValueError("GraspMaps: a server URL or a gRPC target is needed")
-        self._http = None if grpc_target else httpx.Client(base_url=url.rstrip("/"), timeout=timeout,
-                                                           headers={"Authorization": f"Bearer {key}"})
-        self._channel = grpc.insecure_channel(grpc_target, options=[
-            ("grpc.max_send_message_length", 16 << 20), ("grpc.max_receive_message_length", 64 << 20),
-        ]) if grpc_target else None
+        self._http = (
+            None
+            if grpc_target
+            else httpx.Client(
+                base_url=url.rstrip("/"),
+                timeout=timeout,
+                headers={"Authorization": f"Bearer {key}"},
+            )
+        )
+        self._channel = (
+            grpc.insecure_channel(
+                grpc_target,
+                options=[
+                    ("grpc.max_send_message_length", 16 << 20),
+                    ("grpc.max_receive_message_length", 64 << 20),
+                ],
+            )
+            if grpc_target
+            else None
+        )
         self._metadata = (("authorization", f"Bearer {key}"),)
         self._timeout = timeout
 
@@ -191,17 +238,27 @@ class GraspMaps:
         import curiosity.v1.inference_pb2_grpc as ipbg
 
         try:
-            m = ipbg.InferenceServiceStub(self._channel).GraspMap(ipb.GraspMapRequest(image=image),
-                                                                   metadata=self._metadata, timeout=self._timeout)
+            m = ipbg.InferenceServiceStub(self._channel).GraspMap(
+                ipb.GraspMapRequest(image=image), metadata=self._metadata, timeout=self._timeout
+            )
         except grpc.RpcError as e:
-            raise _rpc_error(e, "GraspMap ") or ValueError(f"GraspMap {e.code().name}: {e.details()}") from e
+            raise _rpc_error(e, "GraspMap ") or ValueError(
+                f"GraspMap {e.code().name}: {e.details()}"
+            ) from e
 
         def grasp(g) -> dict:
             return {"u": g.u, "v": g.v, "theta_deg": g.theta_deg, "p": g.p}
 
-        return {"model_id": m.model_id, "angles_deg": list(m.angles_deg), "stride": m.stride, "offset": m.offset,
-                "shape": list(m.shape), "probabilities": list(m.probabilities), "best": grasp(m.best),
-                "top": [grasp(g) for g in m.top]}
+        return {
+            "model_id": m.model_id,
+            "angles_deg": list(m.angles_deg),
+            "stride": m.stride,
+            "offset": m.offset,
+            "shape": list(m.shape),
+            "probabilities": list(m.probabilities),
+            "best": grasp(m.best),
+            "top": [grasp(g) for g in m.top],
+        }
 
 
 def _rpc_error(e: grpc.RpcError, what: str = "") -> Exception | None:
@@ -211,5 +268,7 @@ def _rpc_error(e: grpc.RpcError, what: str = "") -> Exception | None:
     if code in _AUTH_CODES:
         return AuthError(f"{code.name}: {e.details()}")
     if code in _RETRY_CODES or code is None:
-        return TransientError(f"{what}{code.name if code else 'RpcError'}: {e.details() if code else e}")
+        return TransientError(
+            f"{what}{code.name if code else 'RpcError'}: {e.details() if code else e}"
+        )
     return None

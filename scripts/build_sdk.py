@@ -22,12 +22,20 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 BASE = ("httpx", "grpcio", "protobuf", "tenacity")  # what a robot needs: nothing of the server's
-SIM = ("numpy", "pybullet", "opencv-python-headless", "typer", "rich")  # the simulated robot and its command
+SIM = (
+    "numpy",
+    "pybullet",
+    "opencv-python-headless",
+    "typer",
+    "rich",
+)  # the simulated robot and its command
 
 
 def requirement(name: str, project: dict) -> str:
     """The project's own requirement string for `name`, from its dependencies or any extra."""
-    every = project["dependencies"] + [r for reqs in project["optional-dependencies"].values() for r in reqs]
+    every = project["dependencies"] + [
+        r for reqs in project["optional-dependencies"].values() for r in reqs
+    ]
     for req in every:
         if re.split(r"[\s<>=!~;\[]", req, maxsplit=1)[0].lower() == name:
             return req
@@ -71,14 +79,29 @@ def build(out: Path) -> Path:
         (stage / "README.md").write_text((ROOT / "robot" / "README.md").read_text())
         for old in out.glob("curiosity_robot-*.whl"):
             old.unlink()
-        subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "-w", str(out),
-                        str(stage)], check=True)
+        subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "pip",
+                "wheel",
+                "-q",
+                "--no-deps",
+                "--no-build-isolation",
+                "-w",
+                str(out),
+                str(stage),
+            ],
+            check=True,
+        )
     (wheel,) = out.glob("curiosity_robot-*.whl")
     return wheel
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--out", type=Path, default=ROOT / "dist")
     print(build(ap.parse_args().out))
 

@@ -58,7 +58,9 @@ import httpx
 
 from curiosity.service.jobs.lifecycle import TERMINAL
 
-PG_ADMIN_URL = os.environ.get("CURIOSITY_TEST_POSTGRES_URL", "postgresql://postgres@127.0.0.1:5432/test")
+PG_ADMIN_URL = os.environ.get(
+    "CURIOSITY_TEST_POSTGRES_URL", "postgresql://postgres@127.0.0.1:5432/test"
+)
 REDIS_URL = os.environ.get("CURIOSITY_TEST_REDIS_URL", "redis://127.0.0.1:6379/0")
 
 # the services of docker-compose.yml that are not a Curiosity process, and what stands for each here
@@ -73,8 +75,16 @@ INFRASTRUCTURE = {
 ROBOT = {"grasps": 12, "pushes": 6, "pokes": 6, "views": 6}
 EVAL_OBJECTS = 4
 LATE = {"grasps": 3, "views": 2}  # sent after the index was built: what the galleries add
-TRAIN = {"preset": "cpu", "stage1_iters": 10, "stage2_cycles": 5, "batch_size": 8, "grasp_distill_steps": 10,
-         "evaluate": False, "name": "topology", "workers": 2}  # two ranks: one on each worker
+TRAIN = {
+    "preset": "cpu",
+    "stage1_iters": 10,
+    "stage2_cycles": 5,
+    "batch_size": 8,
+    "grasp_distill_steps": 10,
+    "evaluate": False,
+    "name": "topology",
+    "workers": 2,
+}  # two ranks: one on each worker
 
 
 def free_port() -> int:
@@ -121,16 +131,30 @@ class Process:
         self.log_path = root / "logs" / f"{self.name}.log"
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         Path(self.env.get("CURIOSITY_DATA_DIR", root)).mkdir(parents=True, exist_ok=True)
-        env = {k: v for k, v in os.environ.items() if not k.startswith(("CURIOSITY_", "AWS_", "FLOWER_"))}
+        env = {
+            k: v
+            for k, v in os.environ.items()
+            if not k.startswith(("CURIOSITY_", "AWS_", "FLOWER_"))
+        }
         with open(self.log_path, "ab") as log:
-            self.proc = subprocess.Popen([executable(self.command[0]), *self.command[1:]], env=env | self.env,
-                                         stdout=log, stderr=subprocess.STDOUT, cwd=root, start_new_session=True)
+            self.proc = subprocess.Popen(
+                [executable(self.command[0]), *self.command[1:]],
+                env=env | self.env,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                cwd=root,
+                start_new_session=True,
+            )
 
     def alive(self) -> bool:
         return self.proc is not None and self.proc.poll() is None
 
     def log_tail(self, chars: int = 3000) -> str:
-        return self.log_path.read_text(errors="replace")[-chars:] if self.log_path and self.log_path.exists() else ""
+        return (
+            self.log_path.read_text(errors="replace")[-chars:]
+            if self.log_path and self.log_path.exists()
+            else ""
+        )
 
     def stop(self, grace: float = 20) -> None:
         """SIGTERM (a worker: SIGQUIT, Celery's cold shutdown, which does not wait for a running
@@ -157,12 +181,16 @@ class Topology:
     before `start()`: `processes` is the plan (tests/test_compose.py reads it)."""
 
     root: Path
-    postgres: str = PG_ADMIN_URL  # a URL on the server; this run's database is created beside its database
+    postgres: str = (
+        PG_ADMIN_URL  # a URL on the server; this run's database is created beside its database
+    )
     redis: str = REDIS_URL
     apis: int = 2
     workers: int = 2
     flower: bool | None = None  # None: when the flower package is installed
-    settings: dict = field(default_factory=dict)  # more CURIOSITY_ settings for every Curiosity process
+    settings: dict = field(
+        default_factory=dict
+    )  # more CURIOSITY_ settings for every Curiosity process
     admin_key: str = field(default_factory=lambda: "topology-" + secrets.token_urlsafe(16))
     run_id: str = field(default_factory=lambda: uuid.uuid4().hex[:10])
 
@@ -212,22 +240,59 @@ class Topology:
 
     def api_process(self, n: int) -> Process:
         name = "api" if n == 1 else f"api-{n}"
-        return Process(name, "api" if n == 1 else "api-2", ["curiosity", "serve"], self.curiosity_env(
-            name, CURIOSITY_HOST="127.0.0.1", CURIOSITY_PORT=str(free_port()), CURIOSITY_GRPC_PORT=str(free_port()),
-            CURIOSITY_START_WORKER="false"))
+        return Process(
+            name,
+            "api" if n == 1 else "api-2",
+            ["curiosity", "serve"],
+            self.curiosity_env(
+                name,
+                CURIOSITY_HOST="127.0.0.1",
+                CURIOSITY_PORT=str(free_port()),
+                CURIOSITY_GRPC_PORT=str(free_port()),
+                CURIOSITY_START_WORKER="false",
+            ),
+        )
 
     def plan(self) -> list[Process]:
-        out = [Process("migrate", "migrate", ["curiosity", "db", "upgrade"], self.curiosity_env("migrate"), oneshot=True)]
+        out = [
+            Process(
+                "migrate",
+                "migrate",
+                ["curiosity", "db", "upgrade"],
+                self.curiosity_env("migrate"),
+                oneshot=True,
+            )
+        ]
         for n in range(1, self.workers + 1):
             name = f"worker-{n}"
-            out.append(Process(name, "worker", ["curiosity", "worker", "--hostname", f"{name}-{self.run_id}@%h"],
-                               self.curiosity_env(name, CURIOSITY_WORKER_PROBE_FILE=str(self.root / name / "alive"))))
+            out.append(
+                Process(
+                    name,
+                    "worker",
+                    ["curiosity", "worker", "--hostname", f"{name}-{self.run_id}@%h"],
+                    self.curiosity_env(
+                        name, CURIOSITY_WORKER_PROBE_FILE=str(self.root / name / "alive")
+                    ),
+                )
+            )
         out += [self.api_process(n) for n in range(1, self.apis + 1)]
         if self.flower:
             self.flower_port = free_port()
-            out.append(Process("flower", "flower", ["celery", "-A", "curiosity.workers.app", "flower",
-                                                    f"--port={self.flower_port}", "--address=127.0.0.1"],
-                               self.common_env("flower") | {"FLOWER_BASIC_AUTH": f"admin:{self.admin_key}"}))
+            out.append(
+                Process(
+                    "flower",
+                    "flower",
+                    [
+                        "celery",
+                        "-A",
+                        "curiosity.workers.app",
+                        "flower",
+                        f"--port={self.flower_port}",
+                        "--address=127.0.0.1",
+                    ],
+                    self.common_env("flower") | {"FLOWER_BASIC_AUTH": f"admin:{self.admin_key}"},
+                )
+            )
         return out
 
     def of(self, service: str) -> list[Process]:
@@ -292,7 +357,9 @@ class Topology:
                 return httpx.get(p.url + "/healthz", timeout=2).status_code == 200
             except httpx.HTTPError:
                 return False
-        if p.service == "worker":  # the probe file, touched from a thread (as compose's check reads it)
+        if (
+            p.service == "worker"
+        ):  # the probe file, touched from a thread (as compose's check reads it)
             probe = Path(p.env["CURIOSITY_WORKER_PROBE_FILE"])
             return probe.exists() and time.time() - probe.stat().st_mtime < 60
         if p.service == "flower":
@@ -311,8 +378,12 @@ class Topology:
         self.created.add("database")
 
     def _start_s3(self) -> None:
-        self.s3 = subprocess.Popen([executable("moto_server"), "-H", "127.0.0.1", "-p", str(self.s3_port)],
-                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+        self.s3 = subprocess.Popen(
+            [executable("moto_server"), "-H", "127.0.0.1", "-p", str(self.s3_port)],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            start_new_session=True,
+        )
         for _ in range(300):
             try:
                 httpx.get(self.s3_url, timeout=1)
@@ -326,8 +397,13 @@ class Topology:
     def _s3_client(self):
         import boto3
 
-        return boto3.client("s3", endpoint_url=self.s3_url, region_name="us-east-1", aws_access_key_id="topology",
-                            aws_secret_access_key="topology")
+        return boto3.client(
+            "s3",
+            endpoint_url=self.s3_url,
+            region_name="us-east-1",
+            aws_access_key_id="topology",
+            aws_secret_access_key="topology",
+        )
 
     def _create_bucket(self) -> None:
         self._s3_client().create_bucket(Bucket=self.bucket)
@@ -420,7 +496,9 @@ class Topology:
         try:
             r = self._redis()
             found = self.redis_leftovers()
-            self.redis_removed = {k: len(v) for k, v in found.items()}  # what there was, for the record
+            self.redis_removed = {
+                k: len(v) for k, v in found.items()
+            }  # what there was, for the record
             if found["keys"]:
                 r.delete(*found["keys"])
             for table, member in found["bindings"]:
@@ -438,10 +516,15 @@ class Topology:
         import psycopg
 
         with psycopg.connect(self.postgres, autocommit=True, connect_timeout=10) as conn:
-            database = conn.execute("SELECT 1 FROM pg_database WHERE datname = %s", (self.database,)).fetchone()
-        return {"database": database is not None,
-                "redis": any(self.redis_leftovers().values()),
-                "processes": any(p.alive() for p in self.processes) or (self.s3 is not None and self.s3.poll() is None)}
+            database = conn.execute(
+                "SELECT 1 FROM pg_database WHERE datname = %s", (self.database,)
+            ).fetchone()
+        return {
+            "database": database is not None,
+            "redis": any(self.redis_leftovers().values()),
+            "processes": any(p.alive() for p in self.processes)
+            or (self.s3 is not None and self.s3.poll() is None),
+        }
 
 
 # --- the loop, as a client ----------------------------------------------------------------------------
@@ -464,7 +547,11 @@ class Loop:
     figures: dict = field(default_factory=dict)
 
     def client(self, p: Process) -> httpx.Client:
-        return httpx.Client(base_url=p.url, headers={"Authorization": f"Bearer {self.topology.admin_key}"}, timeout=120)
+        return httpx.Client(
+            base_url=p.url,
+            headers={"Authorization": f"Bearer {self.topology.admin_key}"},
+            timeout=120,
+        )
 
     def step(self, name: str):
         loop = self
@@ -482,19 +569,37 @@ class Loop:
         return _Step()
 
 
-def robot(topology: Topology, name: str, api: Process, *, seed: int, grpc: bool = False, **counts: int) -> subprocess.Popen:
+def robot(
+    topology: Topology, name: str, api: Process, *, seed: int, grpc: bool = False, **counts: int
+) -> subprocess.Popen:
     """`curiosity robot` (the simulated robot and the SDK, a client of the wire only) sending to one
     API process, over REST or a gRPC stream; its output in logs/<name>.log."""
-    args = [executable("curiosity"), "robot", "--server", api.url, "--robot-id", name, "--seed", str(seed),
-            "--spool", str(topology.root / name / "spool"), "--image-size", "128"]
+    args = [
+        executable("curiosity"),
+        "robot",
+        "--server",
+        api.url,
+        "--robot-id",
+        name,
+        "--seed",
+        str(seed),
+        "--spool",
+        str(topology.root / name / "spool"),
+        "--image-size",
+        "128",
+    ]
     args += ["--grpc", api.grpc_target] if grpc else []
     for option, n in counts.items():
         args += [f"--{option.replace('_', '-')}", str(n)]
     log = topology.root / "logs" / f"{name}.log"
     log.parent.mkdir(parents=True, exist_ok=True)
-    env = {k: v for k, v in os.environ.items() if not k.startswith("CURIOSITY_")} | {"CURIOSITY_KEY": topology.admin_key}
+    env = {k: v for k, v in os.environ.items() if not k.startswith("CURIOSITY_")} | {
+        "CURIOSITY_KEY": topology.admin_key
+    }
     with open(log, "ab") as out:
-        return subprocess.Popen(args, env=env, stdout=out, stderr=subprocess.STDOUT, cwd=topology.root)
+        return subprocess.Popen(
+            args, env=env, stdout=out, stderr=subprocess.STDOUT, cwd=topology.root
+        )
 
 
 def _robots(loop: Loop, *robots: tuple[str, subprocess.Popen]) -> None:
@@ -520,9 +625,16 @@ def call(c: httpx.Client, method: str, path: str, tries: int = 4, **kwargs) -> h
 def _wait_job(c: httpx.Client, job_id: str, timeout: float = 900) -> dict:
     from curiosity.cli.polling import wait_until
 
-    job = wait_until(lambda: call(c, "GET", f"/jobs/{job_id}").json(), lambda j: j["status"] in TERMINAL,
-                     timeout=timeout, interval=0.5)
-    check(job["status"] == "succeeded", f"job {job_id} ({job.get('kind')}) {job['status']}: {job.get('error')}")
+    job = wait_until(
+        lambda: call(c, "GET", f"/jobs/{job_id}").json(),
+        lambda j: j["status"] in TERMINAL,
+        timeout=timeout,
+        interval=0.5,
+    )
+    check(
+        job["status"] == "succeeded",
+        f"job {job_id} ({job.get('kind')}) {job['status']}: {job.get('error')}",
+    )
     return job
 
 
@@ -532,30 +644,48 @@ def _rank_workers(loop: Loop, c: httpx.Client, job: dict) -> dict[int, str]:
     ran on a worker of its own, once."""
     import json
 
-    events = [json.loads(line[len("data: "):]) for line in call(c, "GET", f"/jobs/{job['id']}/events").text.splitlines()
-              if line.startswith("data: ")]
+    events = [
+        json.loads(line[len("data: ") :])
+        for line in call(c, "GET", f"/jobs/{job['id']}/events").text.splitlines()
+        if line.startswith("data: ")
+    ]
     held = [(0, e["worker"]) for e in events if e.get("status") == "running" and "worker" in e]
-    held += [(int(e["message"].split()[1]), e["worker"]) for e in events
-             if str(e.get("message", "")).startswith("rank ") and e["message"].endswith(" joined")]
+    held += [
+        (int(e["message"].split()[1]), e["worker"])
+        for e in events
+        if str(e.get("message", "")).startswith("rank ") and e["message"].endswith(" joined")
+    ]
     by_pid = {p.proc.pid: p.name for p in loop.topology.of("worker")}
     ranks = {rank: by_pid.get(int(worker.split(":")[1]), worker) for rank, worker in held}
     want = TRAIN["workers"]
-    check(job["config"]["workers"] == want and len(held) == want and sorted(ranks) == list(range(want))
-          and set(ranks.values()) == set(by_pid.values()), f"the ranks did not run one on each worker: {held}")
+    check(
+        job["config"]["workers"] == want
+        and len(held) == want
+        and sorted(ranks) == list(range(want))
+        and set(ranks.values()) == set(by_pid.values()),
+        f"the ranks did not run one on each worker: {held}",
+    )
     return ranks
 
 
 def _image_count(c: httpx.Client) -> int:
     n, cursor = 0, None
     while True:
-        page = call(c, "GET", "/interactions", params={"limit": 500, **({"cursor": cursor} if cursor else {})}).json()
+        page = call(
+            c,
+            "GET",
+            "/interactions",
+            params={"limit": 500, **({"cursor": cursor} if cursor else {})},
+        ).json()
         n += sum(len(r["images"]) for r in page["items"])
         cursor = page.get("next_cursor")
         if not cursor:
             return n
 
 
-def _wait_serving(loop: Loop, apis: list[Process], model_id: str, images: int, timeout: float = 120) -> None:
+def _wait_serving(
+    loop: Loop, apis: list[Process], model_id: str, images: int, timeout: float = 120
+) -> None:
     """Until every API process serves the model with a gallery of `images` images."""
     want = (f"serving model {model_id}", f"ready: {images} images")
     deadline = time.monotonic() + timeout
@@ -580,10 +710,17 @@ def _answers(loop: Loop, apis: list[Process], image: bytes, k: int = 10) -> list
             answers.append(r.json())
     first = answers[0]
     for p, other in zip(apis[1:], answers[1:]):
-        same = (other["model_id"] == first["model_id"]
-                and [n["interaction_id"] for n in other["neighbors"]] == [n["interaction_id"] for n in first["neighbors"]]
-                and [n["sha256"] for n in other["neighbors"]] == [n["sha256"] for n in first["neighbors"]]
-                and all(abs(x["score"] - y["score"]) <= 1e-5 for x, y in zip(first["neighbors"], other["neighbors"])))
+        same = (
+            other["model_id"] == first["model_id"]
+            and [n["interaction_id"] for n in other["neighbors"]]
+            == [n["interaction_id"] for n in first["neighbors"]]
+            and [n["sha256"] for n in other["neighbors"]]
+            == [n["sha256"] for n in first["neighbors"]]
+            and all(
+                abs(x["score"] - y["score"]) <= 1e-5
+                for x, y in zip(first["neighbors"], other["neighbors"])
+            )
+        )
         check(same, f"{p.name} answers /retrieve otherwise than {apis[0].name}: {other} != {first}")
     return first["neighbors"]
 
@@ -592,7 +729,9 @@ def _gallery_counts(loop: Loop, p: Process) -> dict[str, float]:
     """curiosity_gallery_added_images_total by source, from the process's /metrics."""
     with loop.client(p) as c:
         text = call(c, "GET", "/metrics").text
-    found = re.findall(r'^curiosity_gallery_added_images_total\{source="(\w+)"\} (\S+)$', text, re.M)
+    found = re.findall(
+        r'^curiosity_gallery_added_images_total\{source="(\w+)"\} (\S+)$', text, re.M
+    )
     return {"embedded": 0.0, "persisted": 0.0} | {source: float(v) for source, v in found}
 
 
@@ -602,18 +741,29 @@ def run_loop(topology: Topology, say=print) -> Loop:
     loop = Loop(topology, say)
     a, b = topology.api_processes[:2]
     with loop.step("robots: one over REST to api, one over a gRPC stream to api-2, at once"):
-        _robots(loop, ("arm-rest", robot(topology, "arm-rest", a, seed=0, eval_objects=EVAL_OBJECTS, **ROBOT)),
-                ("arm-grpc", robot(topology, "arm-grpc", b, seed=1, grpc=True, **ROBOT)))
+        _robots(
+            loop,
+            (
+                "arm-rest",
+                robot(topology, "arm-rest", a, seed=0, eval_objects=EVAL_OBJECTS, **ROBOT),
+            ),
+            ("arm-grpc", robot(topology, "arm-grpc", b, seed=1, grpc=True, **ROBOT)),
+        )
         with loop.client(a) as ca, loop.client(b) as cb:
             stats = call(ca, "GET", "/stats").json()["counts"]
-            check(call(cb, "GET", "/stats").json()["counts"] == stats, "the API processes count the records otherwise")
+            check(
+                call(cb, "GET", "/stats").json()["counts"] == stats,
+                "the API processes count the records otherwise",
+            )
             images = _image_count(ca)
         loop.figures["records"], loop.figures["images"] = stats, images
     with loop.client(a) as ca, loop.client(b) as cb:
         with loop.step("train (cpu preset, a few steps), 2 ranks: one on each worker"):
             r = ca.post("/jobs/train", json=TRAIN)
             check(r.status_code == 202, f"POST /jobs/train: {r.status_code} {r.text}")
-            job = _wait_job(cb, r.json()["job_id"])  # the job row is the same seen from either process
+            job = _wait_job(
+                cb, r.json()["job_id"]
+            )  # the job row is the same seen from either process
             model_id = job["model_id"]
             loop.figures["model"] = model_id
             loop.figures["ranks"] = _rank_workers(loop, cb, job)
@@ -624,36 +774,59 @@ def run_loop(topology: Topology, say=print) -> Loop:
                 _wait_job(ca, r.json()["index_job_id"])
             _wait_serving(loop, [a, b], model_id, images)
         with loop.step("/retrieve and /graspmap from both API processes"):
-            views = call(ca, "GET", "/interactions", params={"kind": "views", "limit": 500}).json()["items"]
+            views = call(ca, "GET", "/interactions", params={"kind": "views", "limit": 500}).json()[
+                "items"
+            ]
             held_out = [v for v in views if v["meta"].get("split") == "eval"]
             check(held_out, "no held-out views were stored")
             query = call(ca, "GET", f"/blobs/{held_out[0]['images'][0]['sha256']}").content
             neighbors = _answers(loop, [a, b], query)
             check(len(neighbors) == 10, f"/retrieve answered {len(neighbors)} neighbours")
-            grasp = call(ca, "GET", "/interactions", params={"kind": "grasp", "limit": 1}).json()["items"][0]
+            grasp = call(ca, "GET", "/interactions", params={"kind": "grasp", "limit": 1}).json()[
+                "items"
+            ][0]
             image = call(ca, "GET", f"/blobs/{grasp['images'][0]['sha256']}").content
             maps = []
             for c in (ca, cb):
-                r = call(c, "POST", "/graspmap", files=[("image", ("grasp.png", image, "image/png"))])
+                r = call(
+                    c, "POST", "/graspmap", files=[("image", ("grasp.png", image, "image/png"))]
+                )
                 check(r.status_code == 200, f"/graspmap: {r.status_code} {r.text[:300]}")
                 maps.append(r.json())
-            check(maps[0]["shape"] == maps[1]["shape"] and maps[0]["best"] == maps[1]["best"]
-                  and all(abs(x - y) <= 1e-5 for x, y in zip(maps[0]["probabilities"], maps[1]["probabilities"])),
-                  "the API processes answer /graspmap otherwise")
+            check(
+                maps[0]["shape"] == maps[1]["shape"]
+                and maps[0]["best"] == maps[1]["best"]
+                and all(
+                    abs(x - y) <= 1e-5
+                    for x, y in zip(maps[0]["probabilities"], maps[1]["probabilities"])
+                ),
+                "the API processes answer /graspmap otherwise",
+            )
             loop.figures["graspmap"] = {"shape": maps[0]["shape"], "best": maps[0]["best"]}
         with loop.step("records after the index: both galleries take them in"):
             _robots(loop, ("arm-late", robot(topology, "arm-late", b, seed=2, **LATE)))
             total = _image_count(ca)
             _wait_serving(loop, [a, b], model_id, total)
             added = total - images
-            new = call(ca, "GET", "/interactions", params={"robot_id": "arm-late", "kind": "grasp", "limit": 1}).json()
+            new = call(
+                ca,
+                "GET",
+                "/interactions",
+                params={"robot_id": "arm-late", "kind": "grasp", "limit": 1},
+            ).json()
             new = new["items"][0]
             new_image = call(ca, "GET", f"/blobs/{new['images'][0]['sha256']}").content
             top = _answers(loop, [a, b], new_image)[0]
-            check(top["interaction_id"] == new["id"], f"a new record is not its own image's nearest: {top}")
+            check(
+                top["interaction_id"] == new["id"],
+                f"a new record is not its own image's nearest: {top}",
+            )
             counts = {p.name: _gallery_counts(loop, p) for p in (a, b)}
             embedded = sum(c["embedded"] for c in counts.values())
-            check(embedded == added, f"{added} images arrived after the index; the API processes embedded {counts}")
+            check(
+                embedded == added,
+                f"{added} images arrived after the index; the API processes embedded {counts}",
+            )
             loop.figures["added after the index"] = {"images": added, "by process": counts}
     with loop.step("a third API process, started now, answers alike from the persisted gallery"):
         c3 = topology.add_api()
@@ -661,8 +834,10 @@ def run_loop(topology: Topology, say=print) -> Loop:
         _answers(loop, [a, b, c3], query)
         _answers(loop, [a, b, c3], new_image)
         counts = _gallery_counts(loop, c3)
-        check(counts == {"embedded": 0.0, "persisted": float(added)},
-              f"the third API process embedded what was persisted: {counts}")
+        check(
+            counts == {"embedded": 0.0, "persisted": float(added)},
+            f"the third API process embedded what was persisted: {counts}",
+        )
         loop.figures["third API process"] = counts
         c3.stop()
     return loop
@@ -670,12 +845,24 @@ def run_loop(topology: Topology, say=print) -> Loop:
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--postgres", default=PG_ADMIN_URL, help="a URL on the PostgreSQL server (its database is "
-                                                                 "only connected to, to create and drop this run's)")
-    parser.add_argument("--redis", default=REDIS_URL, help="the Redis broker URL (this run uses its own queue)")
-    parser.add_argument("--dir", type=Path, help="where the processes' data and logs go (default: a temporary "
-                                                 "directory, removed after a run that passed)")
-    parser.add_argument("--keep", action="store_true", help="leave the topology up after the loop, until Ctrl-C")
+    parser.add_argument(
+        "--postgres",
+        default=PG_ADMIN_URL,
+        help="a URL on the PostgreSQL server (its database is "
+        "only connected to, to create and drop this run's)",
+    )
+    parser.add_argument(
+        "--redis", default=REDIS_URL, help="the Redis broker URL (this run uses its own queue)"
+    )
+    parser.add_argument(
+        "--dir",
+        type=Path,
+        help="where the processes' data and logs go (default: a temporary "
+        "directory, removed after a run that passed)",
+    )
+    parser.add_argument(
+        "--keep", action="store_true", help="leave the topology up after the loop, until Ctrl-C"
+    )
     args = parser.parse_args(argv)
     root = args.dir or Path(tempfile.mkdtemp(prefix="curiosity-topology-"))
     started = time.perf_counter()
@@ -683,8 +870,11 @@ def main(argv=None) -> int:
     ok = False
     try:
         t = time.perf_counter()
-        print(f"-- start: {', '.join(p.name for p in topology.processes)}; "
-              f"{', '.join(f'{k} ({v})' for k, v in INFRASTRUCTURE.items())}", flush=True)
+        print(
+            f"-- start: {', '.join(p.name for p in topology.processes)}; "
+            f"{', '.join(f'{k} ({v})' for k, v in INFRASTRUCTURE.items())}",
+            flush=True,
+        )
         topology.start()
         start_s = time.perf_counter() - t
         print(f"   {start_s:.1f} s", flush=True)
@@ -697,8 +887,11 @@ def main(argv=None) -> int:
             print(f"  {seconds:7.1f} s  {name}")
         ok = True
         if args.keep:
-            print(f"\nup: {', '.join(f'{p.name} {p.url}' for p in topology.api_processes if p.alive())}; "
-                  f"admin key {topology.admin_key}; Ctrl-C stops it", flush=True)
+            print(
+                f"\nup: {', '.join(f'{p.name} {p.url}' for p in topology.api_processes if p.alive())}; "
+                f"admin key {topology.admin_key}; Ctrl-C stops it",
+                flush=True,
+            )
             try:
                 while True:
                     time.sleep(3600)
@@ -711,8 +904,11 @@ def main(argv=None) -> int:
         print(f"topology failed; logs in {root / 'logs'}", file=sys.stderr)
     finally:
         topology.stop()
-        print(f"stopped; removed: {topology.cleaned} (from Redis: {topology.redis_removed}); "
-              f"total {time.perf_counter() - started:.0f} s", flush=True)
+        print(
+            f"stopped; removed: {topology.cleaned} (from Redis: {topology.redis_removed}); "
+            f"total {time.perf_counter() - started:.0f} s",
+            flush=True,
+        )
     if ok and args.dir is None:
         shutil.rmtree(root, ignore_errors=True)
     return 0 if ok else 1

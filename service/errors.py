@@ -104,7 +104,9 @@ def _field_name(loc: tuple) -> str:
 
 def invalid(e: ValidationError, default_field: str = "record") -> InvalidInput:
     """A pydantic error as InvalidInput naming each bad field (the input is never echoed)."""
-    errors = [{"field": _field_name(err["loc"]) if err["loc"] else default_field, "message": err["msg"]}
-              for err in e.errors()]
+    errors = [
+        {"field": _field_name(err["loc"]) if err["loc"] else default_field, "message": err["msg"]}
+        for err in e.errors()
+    ]
     detail = "; ".join(f"{err['field']}: {err['message']}" for err in errors)
     return InvalidInput(detail, field=errors[0]["field"], errors=errors)

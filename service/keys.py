@@ -48,7 +48,10 @@ def parse_scopes(text: str) -> list[str]:
     scopes = sorted({s.strip() for s in text.split(",") if s.strip()})
     unknown = [s for s in scopes if s not in SCOPES]
     if unknown or not scopes:
-        raise InvalidInput(f"scopes: {', '.join(unknown) or 'none given'}; choose from {', '.join(SCOPES)}", field="scopes")
+        raise InvalidInput(
+            f"scopes: {', '.join(unknown) or 'none given'}; choose from {', '.join(SCOPES)}",
+            field="scopes",
+        )
     return scopes
 
 
@@ -56,15 +59,26 @@ def create_key(session: Session, *, scopes: list[str], name: str = "") -> tuple[
     """A new key; the secret is returned once and only its hash is kept."""
     prefix = secrets.token_hex(4)
     secret = f"cur_{prefix}_{secrets.token_urlsafe(32)}"
-    row = ApiKey(prefix=prefix, secret_hash=_hash(secret), scopes=",".join(parse_scopes(",".join(scopes))), name=name)
+    row = ApiKey(
+        prefix=prefix,
+        secret_hash=_hash(secret),
+        scopes=",".join(parse_scopes(",".join(scopes))),
+        name=name,
+    )
     session.add(row)
     session.commit()
     return row, secret
 
 
 def to_dict(row: ApiKey) -> dict:
-    return {"id": row.id, "prefix": row.prefix, "scopes": row.scopes.split(","), "name": row.name,
-            "created_at": iso(row.created_at), "revoked_at": iso(row.revoked_at)}
+    return {
+        "id": row.id,
+        "prefix": row.prefix,
+        "scopes": row.scopes.split(","),
+        "name": row.name,
+        "created_at": iso(row.created_at),
+        "revoked_at": iso(row.revoked_at),
+    }
 
 
 def list_keys(session: Session) -> list[ApiKey]:
@@ -127,7 +141,10 @@ class KeyCache:
         if entry is not None and now < entry[1] and not fresh:
             return entry
         with self.db.read() as session:
-            entry = (authenticate(session, authorization, self.admin_key), now + self.ttl_s)  # from before the read
+            entry = (
+                authenticate(session, authorization, self.admin_key),
+                now + self.ttl_s,
+            )  # from before the read
         with self._lock:
             if len(self._entries) >= self.size:
                 self._entries = {k: e for k, e in self._entries.items() if now < e[1]}

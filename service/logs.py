@@ -33,9 +33,18 @@ class ContextFilter(logging.Filter):
 
 class JsonFormatter(logging.Formatter):
     def format(self, record: logging.LogRecord) -> str:
-        out = {"time": time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(record.created)) + f".{int(record.msecs):03d}Z",
-               "level": record.levelname.lower(), "logger": record.name, "message": record.getMessage()}
-        out |= {name: getattr(record, name) for name in CONTEXT if getattr(record, name, None) is not None}
+        out = {
+            "time": time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(record.created))
+            + f".{int(record.msecs):03d}Z",
+            "level": record.levelname.lower(),
+            "logger": record.name,
+            "message": record.getMessage(),
+        }
+        out |= {
+            name: getattr(record, name)
+            for name in CONTEXT
+            if getattr(record, name, None) is not None
+        }
         if record.exc_info:
             out["exception"] = self.formatException(record.exc_info)
         return json.dumps(out, default=str)
@@ -47,7 +56,11 @@ class TextFormatter(logging.Formatter):
 
     def format(self, record: logging.LogRecord) -> str:
         line = super().format(record)
-        about = " ".join(f"{name}={getattr(record, name)}" for name in CONTEXT if getattr(record, name, None) is not None)
+        about = " ".join(
+            f"{name}={getattr(record, name)}"
+            for name in CONTEXT
+            if getattr(record, name, None) is not None
+        )
         return f"{line} [{about}]" if about else line
 
 

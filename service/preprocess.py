@@ -28,7 +28,9 @@ def resize(img: np.ndarray, size: int | tuple[int, int]) -> np.ndarray:
     return cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
 
 
-def crop_patch(img: np.ndarray, u: float, v: float, patch_px: int, out_size: int | None = None) -> np.ndarray:
+def crop_patch(
+    img: np.ndarray, u: float, v: float, patch_px: int, out_size: int | None = None
+) -> np.ndarray:
     """Square patch of patch_px pixels centred on (u, v) (column, row), edge-replicated past borders,
     resized to out_size. Centre convention: pixel (u, v) lands at index (patch_px - 1) / 2, the same
     convention as the dense grasp map's offset (export.py)."""

@@ -62,8 +62,17 @@ class Supervised:
 
     def __init__(self, settings: Settings, n: int = 1):
         # each its own Celery node name: CURIOSITY_LOCAL_WORKERS may start several
-        self.args = [sys.executable, "-m", "curiosity.cli", "worker", "--data-dir", str(settings.data_dir),
-                     "--hostname", f"worker-{n}-{os.getpid()}@%h", "--quiet"]
+        self.args = [
+            sys.executable,
+            "-m",
+            "curiosity.cli",
+            "worker",
+            "--data-dir",
+            str(settings.data_dir),
+            "--hostname",
+            f"worker-{n}-{os.getpid()}@%h",
+            "--quiet",
+        ]
         self.proc = self._start()
 
     def _start(self) -> subprocess.Popen:
@@ -98,7 +107,9 @@ def bind_rest(host: str, port: int) -> socket.socket:
     except OSError as e:
         sock.close()
         if e.errno == errno.EADDRINUSE:
-            raise PortInUse(f"REST port {host}:{port} is in use (choose another with --port or CURIOSITY_PORT)") from None
+            raise PortInUse(
+                f"REST port {host}:{port} is in use (choose another with --port or CURIOSITY_PORT)"
+            ) from None
         raise
     sock.set_inheritable(True)
     return sock
@@ -109,13 +120,17 @@ def check_free(host: str, port: int) -> None:
     line of C++ to stderr)."""
     if port == 0:
         return
-    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM) as probe:
+    with socket.socket(
+        socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM
+    ) as probe:
         try:
             probe.bind((host, port))
         except OSError as e:
             if e.errno == errno.EADDRINUSE:
-                raise PortInUse(f"gRPC port {host}:{port} is in use (choose another with --grpc-port or "
-                                "CURIOSITY_GRPC_PORT)") from None
+                raise PortInUse(
+                    f"gRPC port {host}:{port} is in use (choose another with --grpc-port or "
+                    "CURIOSITY_GRPC_PORT)"
+                ) from None
             raise
 
 
@@ -130,22 +145,37 @@ async def serve(settings: Settings) -> None:
     app = create_app(settings)
     state = app.state
     try:
-        grpc_server, grpc_port = build_server(state.db, state.store, state.models, settings, settings.host,
-                                              settings.grpc_port)
+        grpc_server, grpc_port = build_server(
+            state.db, state.store, state.models, settings, settings.host, settings.grpc_port
+        )
     except RuntimeError as e:  # grpc: "Failed to bind to address ..."
         rest_socket.close()
         state.store.close()
-        raise PortInUse(f"gRPC port {settings.host}:{settings.grpc_port} is in use (choose another with --grpc-port "
-                        f"or CURIOSITY_GRPC_PORT): {e}") from None
-    config = uvicorn.Config(app, log_level="warning", lifespan="off", access_log=False, log_config=None,
-                            http=timed_protocol(settings.header_timeout_s))
+        raise PortInUse(
+            f"gRPC port {settings.host}:{settings.grpc_port} is in use (choose another with --grpc-port "
+            f"or CURIOSITY_GRPC_PORT): {e}"
+        ) from None
+    config = uvicorn.Config(
+        app,
+        log_level="warning",
+        lifespan="off",
+        access_log=False,
+        log_config=None,
+        http=timed_protocol(settings.header_timeout_s),
+    )
     rest = uvicorn.Server(config)
     await grpc_server.start()
     await mark_serving(grpc_server)
-    workers = [Supervised(settings, n) for n in range(1, settings.local_workers + 1)] if settings.start_worker else []
+    workers = (
+        [Supervised(settings, n) for n in range(1, settings.local_workers + 1)]
+        if settings.start_worker
+        else []
+    )
     reaping = asyncio.create_task(reaper(state, settings, workers))
     serving = asyncio.create_task(state.models.run())
-    health = asyncio.create_task(follow_models(grpc_server, state.models, min(1.0, settings.model_refresh_s)))
+    health = asyncio.create_task(
+        follow_models(grpc_server, state.models, min(1.0, settings.model_refresh_s))
+    )
     # uvicorn answers SIGINT/SIGTERM by finishing the requests in flight, and then raises the
     # signal again under the handler it found: with the default one the process would die there,
     # before the cleanup below (store processes, workers, gRPC's grace). So it finds ours
@@ -156,10 +186,14 @@ async def serve(settings: Settings) -> None:
         while not rest.started and not rest_task.done():
             await asyncio.sleep(0.02)
         if rest.started:  # both ports bound and answering
-            print(f"curiosity: REST on http://{settings.host}:{settings.port}  gRPC on {settings.host}:{grpc_port}  "
-                  f"data in {settings.data_dir.resolve()}" + (
-                      f"  worker pid {', '.join(str(w.proc.pid) for w in workers)}" if workers else ""),
-                  flush=True)
+            print(
+                f"curiosity: REST on http://{settings.host}:{settings.port}  gRPC on {settings.host}:{grpc_port}  "
+                f"data in {settings.data_dir.resolve()}"
+                + (
+                    f"  worker pid {', '.join(str(w.proc.pid) for w in workers)}" if workers else ""
+                ),
+                flush=True,
+            )
         await rest_task
     finally:
         for task in (reaping, serving, health):

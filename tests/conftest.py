@@ -12,13 +12,26 @@ import pytest
 from curiosity.cli.local import start_s3_server
 from tests.support import NO_WORKER, Server
 
-PG_ADMIN_URL = os.environ.get("CURIOSITY_TEST_POSTGRES_URL", "postgresql://postgres@127.0.0.1:5432/test")
-S3_ENV = {"AWS_ACCESS_KEY_ID": "test", "AWS_SECRET_ACCESS_KEY": "test", "AWS_DEFAULT_REGION": "us-east-1"}
+PG_ADMIN_URL = os.environ.get(
+    "CURIOSITY_TEST_POSTGRES_URL", "postgresql://postgres@127.0.0.1:5432/test"
+)
+S3_ENV = {
+    "AWS_ACCESS_KEY_ID": "test",
+    "AWS_SECRET_ACCESS_KEY": "test",
+    "AWS_DEFAULT_REGION": "us-east-1",
+}
 
 
 CHROMIUM = "/usr/bin/chromium"
-BROWSER_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
-                "--disable-sync", "--no-first-run", "--disable-dev-shm-usage"]
+BROWSER_ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+    "--disable-dev-shm-usage",
+]
 
 
 @pytest.fixture(scope="session")
@@ -69,9 +82,13 @@ def s3_bucket(s3_endpoint):
     client = boto3.client("s3", endpoint_url=s3_endpoint, region_name="us-east-1")
     client.create_bucket(Bucket=name)
     yield name
-    for page in client.get_paginator("list_objects_v2").paginate(Bucket=name):  # pages of <= 1000, one call each
+    for page in client.get_paginator("list_objects_v2").paginate(
+        Bucket=name
+    ):  # pages of <= 1000, one call each
         if page.get("Contents"):
-            client.delete_objects(Bucket=name, Delete={"Objects": [{"Key": o["Key"]} for o in page["Contents"]]})
+            client.delete_objects(
+                Bucket=name, Delete={"Objects": [{"Key": o["Key"]} for o in page["Contents"]]}
+            )
     client.delete_bucket(Bucket=name)
 
 
@@ -84,10 +101,18 @@ def backend_env(request) -> dict:
     url = request.getfixturevalue("pg_database")
     bucket = request.getfixturevalue("s3_bucket")
     endpoint = request.getfixturevalue("s3_endpoint")
-    env = {"CURIOSITY_DATABASE_URL": url, "CURIOSITY_BLOB_URL": f"s3://{bucket}/blobs",
-           "CURIOSITY_S3_ENDPOINT_URL": endpoint, **S3_ENV}
-    subprocess.run([sys.executable, "-m", "curiosity.cli", "db", "upgrade"], env={**os.environ, **env}, check=True,
-                   capture_output=True)
+    env = {
+        "CURIOSITY_DATABASE_URL": url,
+        "CURIOSITY_BLOB_URL": f"s3://{bucket}/blobs",
+        "CURIOSITY_S3_ENDPOINT_URL": endpoint,
+        **S3_ENV,
+    }
+    subprocess.run(
+        [sys.executable, "-m", "curiosity.cli", "db", "upgrade"],
+        env={**os.environ, **env},
+        check=True,
+        capture_output=True,
+    )
     return env
 
 
@@ -95,8 +120,13 @@ def backend_env(request) -> dict:
 def server(tmp_path_factory, backend_env):
     """A live `curiosity serve` on the backend, with small limits so that limit tests stay quick.
     Shared by a module's tests: each makes records with fresh ids and compares counts."""
-    env = {"CURIOSITY_MAX_BODY_BYTES": str(4 << 20), "CURIOSITY_MAX_IMAGE_BYTES": str(2 << 20),
-           "CURIOSITY_GRPC_MAX_MESSAGE_BYTES": str(4 << 20), **NO_WORKER, **backend_env}
+    env = {
+        "CURIOSITY_MAX_BODY_BYTES": str(4 << 20),
+        "CURIOSITY_MAX_IMAGE_BYTES": str(2 << 20),
+        "CURIOSITY_GRPC_MAX_MESSAGE_BYTES": str(4 << 20),
+        **NO_WORKER,
+        **backend_env,
+    }
     srv = Server(tmp_path_factory.mktemp("serve"), env).start()
     yield srv
     srv.stop()
@@ -125,7 +155,9 @@ def tmpfs(tmp_path):
     def mount(size: int):
         path = tmp_path / f"mnt-{uuid.uuid4().hex[:6]}"
         path.mkdir()
-        done = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)], capture_output=True)
+        done = subprocess.run(
+            ["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)], capture_output=True
+        )
         if done.returncode != 0:
             pytest.skip(f"cannot mount a tmpfs here: {done.stderr.decode().strip()}")
         mounted.append(path)
@@ -138,16 +170,35 @@ def tmpfs(tmp_path):
 
 # what starts a process (a server, a worker, a browser, a database) in a test module's source: those
 # tests are `process` tests; `make test-quick` runs the others (the domain in-process) for the edit loop
-PROCESS_MARKS = ("Server(", "subprocess", "LocalService", "start_s3_server", "browser", "pg_database", "backend_env",
-                 "multiprocessing", "Popen", "run_robot", "topology")
+PROCESS_MARKS = (
+    "Server(",
+    "subprocess",
+    "LocalService",
+    "start_s3_server",
+    "browser",
+    "pg_database",
+    "backend_env",
+    "multiprocessing",
+    "Popen",
+    "run_robot",
+    "topology",
+)
 
 
 # the modules that take longest (minutes each, `make test`'s slowest-tests list), run first: xdist
 # hands modules out in this order, so the long ones overlap the rest instead of running alone at the end
-LONGEST_FIRST = ("tests/test_readme.py", "tests/service/jobs/test_jobs.py", "tests/cli/test_demo.py",
-                 "tests/service/jobs/test_ingest_during_jobs.py", "tests/workers/test_faults.py",
-                 "tests/test_topology.py", "tests/cli/test_loop.py", "tests/service/jobs/test_studies.py",
-                 "tests/cli/test_exchange.py", "tests/service/jobs/test_loop_job.py")
+LONGEST_FIRST = (
+    "tests/test_readme.py",
+    "tests/service/jobs/test_jobs.py",
+    "tests/cli/test_demo.py",
+    "tests/service/jobs/test_ingest_during_jobs.py",
+    "tests/workers/test_faults.py",
+    "tests/test_topology.py",
+    "tests/cli/test_loop.py",
+    "tests/service/jobs/test_studies.py",
+    "tests/cli/test_exchange.py",
+    "tests/service/jobs/test_loop_job.py",
+)
 
 
 def pytest_collection_modifyitems(config, items):
@@ -161,6 +212,10 @@ def pytest_collection_modifyitems(config, items):
     root = config.rootpath
     missing = [name for name in LONGEST_FIRST if not (root / name).exists()]
     if missing:
-        raise pytest.UsageError(f"tests/conftest.py LONGEST_FIRST names modules that are not there: {missing}")
+        raise pytest.UsageError(
+            f"tests/conftest.py LONGEST_FIRST names modules that are not there: {missing}"
+        )
     rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
-    items.sort(key=lambda item: rank.get(item.path.relative_to(root).as_posix(), len(rank)))  # stable: the rest in order
+    items.sort(
+        key=lambda item: rank.get(item.path.relative_to(root).as_posix(), len(rank))
+    )  # stable: the rest in order

@@ -32,12 +32,16 @@ NO_WORKER = {"CURIOSITY_START_WORKER": "false"}  # for servers whose tests run n
 
 def png(width: int = 64, height: int = 48, seed: int = 0) -> bytes:
     rng = np.random.default_rng(seed)
-    return cv2.imencode(".png", rng.integers(0, 255, (height, width, 3), dtype=np.uint8))[1].tobytes()
+    return cv2.imencode(".png", rng.integers(0, 255, (height, width, 3), dtype=np.uint8))[
+        1
+    ].tobytes()
 
 
 def jpeg(width: int = 64, height: int = 48, seed: int = 0) -> bytes:
     rng = np.random.default_rng(seed)
-    return cv2.imencode(".jpg", rng.integers(0, 255, (height, width, 3), dtype=np.uint8))[1].tobytes()
+    return cv2.imencode(".jpg", rng.integers(0, 255, (height, width, 3), dtype=np.uint8))[
+        1
+    ].tobytes()
 
 
 def record(kind: str = "grasp", seed: int = 0, **body) -> tuple[dict, list[tuple[str, bytes]]]:
@@ -54,7 +58,13 @@ def record(kind: str = "grasp", seed: int = 0, **body) -> tuple[dict, list[tuple
         rec["grasp"] = {"u": 32, "v": 24, "theta_deg": 30.0, "success": True} | body
         images = [("image", png(seed=seed))]
     elif kind == "push":
-        rec["push"] = {"x_start": 0.1, "y_start": -0.05, "x_final": 0.0, "y_final": 0.0, "z_height": 0.02} | body
+        rec["push"] = {
+            "x_start": 0.1,
+            "y_start": -0.05,
+            "x_final": 0.0,
+            "y_final": 0.0,
+            "z_height": 0.02,
+        } | body
         images = [("image_before", png(seed=seed)), ("image_after", png(seed=seed + 10_000))]
     elif kind == "poke":
         rec["poke"] = {"series": [[0.0, 0.1], [0.001, 2.1], [0.002, 4.1], [0.003, 6.1]]} | body
@@ -75,18 +85,24 @@ def multipart(rec: dict | str, images: list[tuple[str, bytes]]):
 
 
 def rest_post(client: httpx.Client, rec, images, key: str = ADMIN_KEY) -> httpx.Response:
-    return client.post("/interactions", files=multipart(rec, images), headers={"Authorization": f"Bearer {key}"})
+    return client.post(
+        "/interactions", files=multipart(rec, images), headers={"Authorization": f"Bearer {key}"}
+    )
 
 
 # --- gRPC ---------------------------------------------------------------------------------------
 
 
 def to_proto(rec: dict, images: list[tuple[str, bytes]]) -> pb.Record:
-    msg = pb.Record(id=rec["id"], robot_id=rec["robot_id"], meta_json=json.dumps(rec.get("meta", {})))
+    msg = pb.Record(
+        id=rec["id"], robot_id=rec["robot_id"], meta_json=json.dumps(rec.get("meta", {}))
+    )
     if rec.get("object_id") is not None:
         msg.object_id = rec["object_id"]
     ts = Timestamp()
-    ts.FromDatetime(datetime.fromisoformat(rec["captured_at"].replace("Z", "+00:00")).astimezone(timezone.utc))
+    ts.FromDatetime(
+        datetime.fromisoformat(rec["captured_at"].replace("Z", "+00:00")).astimezone(timezone.utc)
+    )
     msg.captured_at.CopyFrom(ts)
     kind = rec["kind"]
     if kind == "grasp":
@@ -94,24 +110,36 @@ def to_proto(rec: dict, images: list[tuple[str, bytes]]) -> pb.Record:
     elif kind == "push":
         msg.push.CopyFrom(pb.Push(**rec["push"]))
     elif kind == "poke":
-        msg.poke.CopyFrom(pb.Poke(series=[pb.PokePoint(t=t, reading=r) for t, r in rec["poke"]["series"]]))
+        msg.poke.CopyFrom(
+            pb.Poke(series=[pb.PokePoint(t=t, reading=r) for t, r in rec["poke"]["series"]])
+        )
     elif kind == "views":
         msg.views.CopyFrom(pb.Views())
     msg.images.extend(pb.Image(role=role, data=data) for role, data in images)
     return msg
 
 
-ACK_STATUS = {pb.Ack.CREATED: "created", pb.Ack.DUPLICATE: "duplicate", pb.Ack.CONFLICT: "conflict",
-              pb.Ack.INVALID: "invalid"}
+ACK_STATUS = {
+    pb.Ack.CREATED: "created",
+    pb.Ack.DUPLICATE: "duplicate",
+    pb.Ack.CONFLICT: "conflict",
+    pb.Ack.INVALID: "invalid",
+}
 
 
 def grpc_stream(target: str, messages, key: str = ADMIN_KEY) -> list[pb.Ack]:
-    with grpc.insecure_channel(target, options=[("grpc.max_send_message_length", 64 << 20)]) as channel:
+    with grpc.insecure_channel(
+        target, options=[("grpc.max_send_message_length", 64 << 20)]
+    ) as channel:
         stub = pbg.IngestServiceStub(channel)
-        return list(stub.Ingest(iter(messages), metadata=[("authorization", f"Bearer {key}")], timeout=120))
+        return list(
+            stub.Ingest(iter(messages), metadata=[("authorization", f"Bearer {key}")], timeout=120)
+        )
 
 
-def grpc_raw_stream(target: str, messages: list[bytes], key: str = ADMIN_KEY, timeout: float = 300) -> list[pb.Ack]:
+def grpc_raw_stream(
+    target: str, messages: list[bytes], key: str = ADMIN_KEY, timeout: float = 300
+) -> list[pb.Ack]:
     """One ingest stream of records serialised beforehand (or of bytes that are no record)."""
     return raw_ingest(target, messages, key, timeout)
 
@@ -129,7 +157,11 @@ class Server(LocalService):
 def settings_of(data_dir, env: dict) -> Settings:
     """The settings of a server started on `data_dir` with `env` (CURIOSITY_ variables), for a
     test to open its database or blob store itself."""
-    fields = {k.removeprefix("CURIOSITY_").lower(): v for k, v in env.items() if k.startswith("CURIOSITY_")}
+    fields = {
+        k.removeprefix("CURIOSITY_").lower(): v
+        for k, v in env.items()
+        if k.startswith("CURIOSITY_")
+    }
     return Settings(**{"data_dir": data_dir, **fields})
 
 
@@ -153,12 +185,21 @@ def store_tiny_model(settings: Settings, seed: int = 0) -> str:
     model_id = str(uuid.uuid4())
     files, verification = export_models(model, cfg, {"model_id": model_id, "job_id": "none"})
     checkpoint = make_checkpoint(model, {}, cfg, {}, 2, 0, [], {}, {})
-    make_blob_store(settings).put_many({sha256_hex(data): data for data in [*files.values(), checkpoint]})
+    make_blob_store(settings).put_many(
+        {sha256_hex(data): data for data in [*files.values(), checkpoint]}
+    )
     db = Database(settings.model_copy(update={"auto_migrate": False}))
     with db.session() as session:
-        registry.add_model(session, id=model_id, name=f"tiny-{seed}", preset="cpu", config=cfg.to_dict(),
-                           checkpoint=sha256_hex(checkpoint), verification=verification,
-                           artifacts={name: sha256_hex(data) for name, data in files.items()})
+        registry.add_model(
+            session,
+            id=model_id,
+            name=f"tiny-{seed}",
+            preset="cpu",
+            config=cfg.to_dict(),
+            checkpoint=sha256_hex(checkpoint),
+            verification=verification,
+            artifacts={name: sha256_hex(data) for name, data in files.items()},
+        )
     db.dispose()
     return model_id
 
@@ -168,9 +209,11 @@ def pause_at(target: str, marker) -> str:
     becomes a function that touches the file `marker` and sleeps, so that a test can kill -9 the
     process exactly there (`wait_for_file`, then SIGKILL)."""
     module, attribute = target.split(":")
-    return (f"import pathlib, time, {module} as _module\n"
-            f"def _paused(*args, **kwargs):\n    pathlib.Path({str(marker)!r}).touch()\n    time.sleep(3600)\n"
-            f"_module.{attribute} = _paused\n")
+    return (
+        f"import pathlib, time, {module} as _module\n"
+        f"def _paused(*args, **kwargs):\n    pathlib.Path({str(marker)!r}).touch()\n    time.sleep(3600)\n"
+        f"_module.{attribute} = _paused\n"
+    )
 
 
 def wait_for_file(path, proc, timeout: float = 240) -> None:
@@ -190,7 +233,12 @@ class HookedServer(Server):
 
     def command(self) -> list[str]:
         serve = super().command()[3:]  # after [python, -m, cli]
-        return [sys.executable, "-c", self.hook + "from curiosity.cli.main import app\napp()", *serve]
+        return [
+            sys.executable,
+            "-c",
+            self.hook + "from curiosity.cli.main import app\napp()",
+            *serve,
+        ]
 
 
 def wait_job(client: httpx.Client, job_id: str, done=ended, timeout: float = 240) -> dict:
@@ -229,7 +277,9 @@ class Proxy:
                 self._held.append(client)
                 continue
             if not self.up:
-                client.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))  # a reset
+                client.setsockopt(
+                    socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0)
+                )  # a reset
                 client.close()
                 continue
             try:

@@ -40,9 +40,21 @@ RULES = [
     # the store processes serve both transports: the gRPC form of a record is interactions/wire.py
     ("service/interactions/group_commit.py", ("curiosity.service.rpc", "curiosity.service.api")),
     # the request path imports no format library: an export is written by a worker or the CLI
-    *[(f"service/{t}/**/*.py", ("pyarrow", "mlflow", "datasets", "webdataset", "curiosity.service.exchange.hf",
-                               "curiosity.service.exchange.wds", "curiosity.service.exchange.export"))
-      for t in ("api", "rpc")],
+    *[
+        (
+            f"service/{t}/**/*.py",
+            (
+                "pyarrow",
+                "mlflow",
+                "datasets",
+                "webdataset",
+                "curiosity.service.exchange.hf",
+                "curiosity.service.exchange.wds",
+                "curiosity.service.exchange.export",
+            ),
+        )
+        for t in ("api", "rpc")
+    ],
     # the robot talks to the service over the wire only
     ("robot/**/*.py", ("curiosity.service", "curiosity.workers", "curiosity.cli")),
     # the torch side never imports the transports or the entry points
@@ -52,8 +64,20 @@ RULES = [
     # so do the scripts (the tests use them, not the other way round)
     ("scripts/**/*.py", ("tests",)),
     # one namespace: the folders are imported as curiosity.service, curiosity.workers, ... only
-    *[(f"{folder}/**/*.py", ("service", "workers", "cli", "robot"))
-      for folder in ("service", "workers", "cli", "robot", "tests", "bench", "scripts", "migrations", "proto")],
+    *[
+        (f"{folder}/**/*.py", ("service", "workers", "cli", "robot"))
+        for folder in (
+            "service",
+            "workers",
+            "cli",
+            "robot",
+            "tests",
+            "bench",
+            "scripts",
+            "migrations",
+            "proto",
+        )
+    ],
 ]
 
 
@@ -66,5 +90,12 @@ def test_import_direction(files, forbidden):
 def test_a_broken_rule_is_found(tmp_path):
     """The check itself: an import of each form, at any depth, is seen."""
     bad = tmp_path / "bad.py"
-    bad.write_text("import os\n\ndef f():\n    from curiosity.workers.train import train\n    import torch.nn\n")
-    assert [m for _, m in imports(bad)] == ["os", "curiosity.workers.train", "curiosity.workers.train.train", "torch.nn"]
+    bad.write_text(
+        "import os\n\ndef f():\n    from curiosity.workers.train import train\n    import torch.nn\n"
+    )
+    assert [m for _, m in imports(bad)] == [
+        "os",
+        "curiosity.workers.train",
+        "curiosity.workers.train.train",
+        "torch.nn",
+    ]

@@ -14,14 +14,29 @@ import pytest
 from tests.support import ADMIN_KEY, AUTH, NO_WORKER, Server
 
 ROOT = Path(__file__).resolve().parents[1]
-SERVER_ONLY = ("fastapi", "uvicorn", "sqlalchemy", "celery", "onnxruntime", "faiss", "torch", "cv2", "numpy", "boto3")
+SERVER_ONLY = (
+    "fastapi",
+    "uvicorn",
+    "sqlalchemy",
+    "celery",
+    "onnxruntime",
+    "faiss",
+    "torch",
+    "cv2",
+    "numpy",
+    "boto3",
+)
 
 
 @pytest.fixture(scope="module")
 def wheel(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("sdk")
-    done = subprocess.run([sys.executable, str(ROOT / "scripts" / "build_sdk.py"), "--out", str(out)],
-                          capture_output=True, text=True, timeout=300)
+    done = subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "build_sdk.py"), "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert done.returncode == 0, done.stderr[-3000:]
     return Path(done.stdout.strip().splitlines()[-1])
 
@@ -32,8 +47,12 @@ def sdk_python(wheel, tmp_path_factory) -> Path:
     venv = tmp_path_factory.mktemp("sdk-venv")
     subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, timeout=120)
     python = venv / "bin" / "python"
-    done = subprocess.run([str(python), "-m", "pip", "install", "-q", str(wheel)], capture_output=True, text=True,
-                          timeout=600)
+    done = subprocess.run(
+        [str(python), "-m", "pip", "install", "-q", str(wheel)],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert done.returncode == 0, done.stderr[-3000:]
     return python
 
@@ -41,13 +60,25 @@ def sdk_python(wheel, tmp_path_factory) -> Path:
 def test_the_wheel_holds_the_sdk_and_the_protos_only(wheel):
     names = [n for n in zipfile.ZipFile(wheel).namelist() if ".dist-info/" not in n]
     assert {n.split("/")[1] for n in names if n.count("/") >= 2} == {"robot", "v1"}
-    for module in ("curiosity/robot/client.py", "curiosity/robot/spool.py", "curiosity/robot/transports.py",
-                   "curiosity/robot/policy.py", "curiosity/v1/ingest_pb2_grpc.py", "curiosity/robot/sim/world.py"):
+    for module in (
+        "curiosity/robot/client.py",
+        "curiosity/robot/spool.py",
+        "curiosity/robot/transports.py",
+        "curiosity/robot/policy.py",
+        "curiosity/v1/ingest_pb2_grpc.py",
+        "curiosity/robot/sim/world.py",
+    ):
         assert module in names
-    metadata = zipfile.ZipFile(wheel).read(next(n for n in zipfile.ZipFile(wheel).namelist()
-                                                if n.endswith("METADATA"))).decode()
-    required = sorted(line.split(":", 1)[1].split(";")[0].strip().split(">")[0].split("=")[0]
-                      for line in metadata.splitlines() if line.startswith("Requires-Dist:") and "extra ==" not in line)
+    metadata = (
+        zipfile.ZipFile(wheel)
+        .read(next(n for n in zipfile.ZipFile(wheel).namelist() if n.endswith("METADATA")))
+        .decode()
+    )
+    required = sorted(
+        line.split(":", 1)[1].split(";")[0].strip().split(">")[0].split("=")[0]
+        for line in metadata.splitlines()
+        if line.startswith("Requires-Dist:") and "extra ==" not in line
+    )
     assert required == ["grpcio", "httpx", "protobuf", "tenacity"]
 
 
@@ -69,8 +100,13 @@ def test_a_fresh_environment_sends_records_with_the_sdk_alone(sdk_python, tmp_pa
             print(json.dumps({{"ids": ids, "server_packages": [m for m in {SERVER_ONLY!r}
                                                               if importlib.util.find_spec(m)]}}))
             """)
-        done = subprocess.run([str(sdk_python), "-c", script], capture_output=True, text=True, timeout=300,
-                              cwd=tmp_path)  # not the checkout: only what is installed
+        done = subprocess.run(
+            [str(sdk_python), "-c", script],
+            capture_output=True,
+            text=True,
+            timeout=300,
+            cwd=tmp_path,
+        )  # not the checkout: only what is installed
         assert done.returncode == 0, done.stderr[-3000:]
         out = json.loads(done.stdout.strip().splitlines()[-1])
         assert out["server_packages"] == []

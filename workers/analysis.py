@@ -41,8 +41,14 @@ def _maps(model, x: torch.Tensor) -> dict[str, torch.Tensor]:
     return {"conv4": conv4, "conv5": F.relu(model.root.conv5(conv4))}
 
 
-def analyse(session: Session, blobs: BlobStore, row: TrainedModel, limit: int = 400, progress=lambda p: None,
-            skipped: list | None = None) -> dict:
+def analyse(
+    session: Session,
+    blobs: BlobStore,
+    row: TrainedModel,
+    limit: int = 400,
+    progress=lambda p: None,
+    skipped: list | None = None,
+) -> dict:
     """Images that cannot be read are left out, their records noted in `skipped`."""
     model, cfg, _ = load_model(blobs.get(row.checkpoint))
     model.eval()
@@ -50,7 +56,9 @@ def analyse(session: Session, blobs: BlobStore, row: TrainedModel, limit: int = 
     found = session.execute(
         select(InteractionImage.sha256, Interaction.meta, Interaction.id, Interaction.kind)
         .join(Interaction, Interaction.seq == InteractionImage.interaction_seq)
-        .where(InteractionImage.role.in_(["view", "image_before", "image"])).order_by(Interaction.seq).limit(limit)
+        .where(InteractionImage.role.in_(["view", "image_before", "image"]))
+        .order_by(Interaction.seq)
+        .limit(limit)
     ).all()
     images, originals = [], []
     for r in found:
@@ -63,7 +71,9 @@ def analyse(session: Session, blobs: BlobStore, row: TrainedModel, limit: int = 
     if not images:
         raise ValueError("no stored images to analyse" + (" that can be read" if found else ""))
     shas = [r.sha256 for r in images]
-    batch = torch.from_numpy(preprocess.normalize(np.stack([preprocess.to_input(im, size) for im in originals])))
+    batch = torch.from_numpy(
+        preprocess.normalize(np.stack([preprocess.to_input(im, size) for im in originals]))
+    )
     maps = {"conv4": [], "conv5": []}
     for start in range(0, len(batch), 32):
         for layer, m in _maps(model, batch[start : start + 32]).items():
@@ -76,7 +86,9 @@ def analyse(session: Session, blobs: BlobStore, row: TrainedModel, limit: int = 
     for layer, m in maps.items():
         n, c, h, w = m.shape
         peak, where = m.flatten(2).max(2)  # (N, C): each unit's strongest response in each image
-        chosen = torch.argsort(peak.std(0), descending=True)[:UNITS_PER_LAYER]  # the most selective units
+        chosen = torch.argsort(peak.std(0), descending=True)[
+            :UNITS_PER_LAYER
+        ]  # the most selective units
         rf, jump = fields[layer]
         for unit in chosen.tolist():
             top = torch.argsort(peak[:, unit], descending=True)[:TOP_IMAGES].tolist()
@@ -85,20 +97,37 @@ def analyse(session: Session, blobs: BlobStore, row: TrainedModel, limit: int = 
                 y, x = divmod(int(where[i, unit]), w)
                 oh, ow = originals[i].shape[:2]
                 sx, sy = ow / size, oh / size  # the box in the stored image's pixels
-                box = [x * jump * sx, y * jump * sy, min(size, x * jump + rf) * sx, min(size, y * jump + rf) * sy]
-                entries.append({"sha256": shas[i], "box": [round(b, 1) for b in box], "activation": float(peak[i, unit])})
+                box = [
+                    x * jump * sx,
+                    y * jump * sy,
+                    min(size, x * jump + rf) * sx,
+                    min(size, y * jump + rf) * sy,
+                ]
+                entries.append(
+                    {
+                        "sha256": shas[i],
+                        "box": [round(b, 1) for b in box],
+                        "activation": float(peak[i, unit]),
+                    }
+                )
             units.append({"layer": layer, "unit": unit, "receptive_field": rf, "top": entries})
 
     # conv5 neighbours: queries are held-out views where there are any, else the first images
     feats = F.normalize(F.adaptive_max_pool2d(maps["conv5"], 2).flatten(1), dim=1)
     held_out = [i for i, r in enumerate(images) if (r.meta or {}).get("split") == "eval"]
-    queries = (held_out or list(range(len(shas))))[:: max(1, len(held_out or shas) // QUERIES)][:QUERIES]
+    queries = (held_out or list(range(len(shas))))[:: max(1, len(held_out or shas) // QUERIES)][
+        :QUERIES
+    ]
     neighbors = []
     for q in queries:
         scores = feats @ feats[q]
         scores[q] = -2.0  # not itself
         best = torch.argsort(scores, descending=True)[:NEIGHBORS].tolist()
-        neighbors.append({"query_sha256": shas[q],
-                          "neighbors": [{"sha256": shas[i], "score": float(scores[i])} for i in best]})
+        neighbors.append(
+            {
+                "query_sha256": shas[q],
+                "neighbors": [{"sha256": shas[i], "score": float(scores[i])} for i in best],
+            }
+        )
     progress(1.0)
     return {"units": units, "neighbors": neighbors, "images_considered": len(shas)}

@@ -33,12 +33,23 @@ from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import StandardScaler
 
 from curiosity.service.jobs.presets import TrainConfig, distills
-from curiosity.workers.data.arrays import EvalData, TrainingData, poke_target, shift_colour, standardise, to_tensor
+from curiosity.workers.data.arrays import (
+    EvalData,
+    TrainingData,
+    poke_target,
+    shift_colour,
+    standardise,
+    to_tensor,
+)
 from curiosity.workers.network import CuriousNet, build_model
 
 KS = (1, 5, 10, 20)
 LEVELS = ("instance", "category")
-HEADLINE = (("instance", "recall@1"), ("instance", "mAP"), ("category", "mAP"))  # what a verdict is about
+HEADLINE = (
+    ("instance", "recall@1"),
+    ("instance", "mAP"),
+    ("category", "mAP"),
+)  # what a verdict is about
 RANDOM_SEEDS = (1000, 1001, 1002)  # random-init baselines: never a training seed
 PROBE_DIMS = 128
 BOOTSTRAP = 2000
@@ -48,14 +59,20 @@ CONFIDENCE = 0.95
 @torch.no_grad()
 def embed(model: CuriousNet, images: np.ndarray, batch: int = 64, layer: str = "fc7") -> np.ndarray:
     model.eval()
-    return np.concatenate([model(to_tensor(images[i : i + batch]))[layer].numpy()
-                           for i in range(0, len(images), batch)])
+    return np.concatenate(
+        [
+            model(to_tensor(images[i : i + batch]))[layer].numpy()
+            for i in range(0, len(images), batch)
+        ]
+    )
 
 
 # ---------------------------------------------------------------- per-query scores
 
 
-def query_scores(features: np.ndarray, object_ids: np.ndarray, categories: np.ndarray, ks=KS) -> dict:
+def query_scores(
+    features: np.ndarray, object_ids: np.ndarray, categories: np.ndarray, ks=KS
+) -> dict:
     """{level: {"recall@k": (N,) 0/1, "mAP": (N,) AP}} with every image a query against the others.
     A query with no positive (an object seen once; a category of one object) scores NaN."""
     f = features.astype(np.float64)
@@ -64,8 +81,10 @@ def query_scores(features: np.ndarray, object_ids: np.ndarray, categories: np.nd
     same_obj = object_ids[:, None] == object_ids[None, :]
     same_cat = categories[:, None] == categories[None, :]
     out = {}
-    for level, positive, excluded in (("instance", same_obj, np.eye(len(f), dtype=bool)),
-                                      ("category", same_cat & ~same_obj, same_obj)):
+    for level, positive, excluded in (
+        ("instance", same_obj, np.eye(len(f), dtype=bool)),
+        ("category", same_cat & ~same_obj, same_obj),
+    ):
         s = np.where(excluded, -np.inf, sim)
         order = np.argsort(-s, axis=1, kind="stable")
         match = np.take_along_axis(positive & ~excluded, order, axis=1)
@@ -73,7 +92,9 @@ def query_scores(features: np.ndarray, object_ids: np.ndarray, categories: np.nd
         hits = np.cumsum(match, axis=1)
         ap = (match * hits / np.arange(1, match.shape[1] + 1)).sum(1) / np.maximum(n_pos, 1)
         none = n_pos == 0
-        scores = {f"recall@{k}": np.where(none, np.nan, match[:, :k].any(1).astype(float)) for k in ks}
+        scores = {
+            f"recall@{k}": np.where(none, np.nan, match[:, :k].any(1).astype(float)) for k in ks
+        }
         scores["mAP"] = np.where(none, np.nan, ap)
         out[level] = scores
     return out
@@ -93,7 +114,9 @@ def per_object(values: np.ndarray, object_ids: np.ndarray, objects: np.ndarray) 
 # ---------------------------------------------------------------- intervals
 
 
-def bootstrap_mean(values: np.ndarray, seed: int = 0, n: int = BOOTSTRAP) -> tuple[float, float, float]:
+def bootstrap_mean(
+    values: np.ndarray, seed: int = 0, n: int = BOOTSTRAP
+) -> tuple[float, float, float]:
     """(mean, low, high): the mean of per-object values and its percentile interval, resampling objects."""
     v = values[~np.isnan(values)]
     if not len(v):
@@ -131,7 +154,12 @@ def compare(a: dict, b: dict) -> dict:
 def summarise(per_query: dict, object_ids: np.ndarray, probe_correct: np.ndarray | None) -> dict:
     """Figures with intervals from per-query scores; the per-object scores are kept for comparisons."""
     objects = np.unique(object_ids)
-    res: dict = {"n_objects": int(len(objects)), "n_queries": int(len(object_ids)), "per_object": {}, "intervals": {}}
+    res: dict = {
+        "n_objects": int(len(objects)),
+        "n_queries": int(len(object_ids)),
+        "per_object": {},
+        "intervals": {},
+    }
     for level in LEVELS:
         res[level], res["intervals"][level], res["per_object"][level] = {}, {}, {}
         for metric, values in per_query[level].items():
@@ -152,22 +180,32 @@ def summarise(per_query: dict, object_ids: np.ndarray, probe_correct: np.ndarray
 # ---------------------------------------------------------------- linear probe
 
 
-def probe_predictions(features: np.ndarray, categories: np.ndarray, groups: np.ndarray, seed: int = 0) -> np.ndarray:
+def probe_predictions(
+    features: np.ndarray, categories: np.ndarray, groups: np.ndarray, seed: int = 0
+) -> np.ndarray:
     """Out-of-fold category predictions, folds holding out whole objects."""
     per_cat = [len(np.unique(groups[categories == c])) for c in np.unique(categories)]
     n_splits = min(5, min(per_cat))
     if n_splits < 2:
         raise ValueError("eval data: linear probe needs >= 2 objects per category")
     pred = np.empty_like(categories)
-    for tr, te in StratifiedGroupKFold(n_splits, shuffle=True, random_state=seed).split(features, categories, groups):
+    for tr, te in StratifiedGroupKFold(n_splits, shuffle=True, random_state=seed).split(
+        features, categories, groups
+    ):
         dims = min(PROBE_DIMS, len(tr) - 1, features.shape[1])
-        clf = make_pipeline(StandardScaler(), PCA(dims, whiten=True, random_state=seed), LogisticRegression(max_iter=500, C=0.1))
+        clf = make_pipeline(
+            StandardScaler(),
+            PCA(dims, whiten=True, random_state=seed),
+            LogisticRegression(max_iter=500, C=0.1),
+        )
         clf.fit(features[tr], categories[tr])
         pred[te] = clf.predict(features[te])
     return pred
 
 
-def linear_probe(features: np.ndarray, categories: np.ndarray, groups: np.ndarray, seed: int = 0) -> float:
+def linear_probe(
+    features: np.ndarray, categories: np.ndarray, groups: np.ndarray, seed: int = 0
+) -> float:
     return float((probe_predictions(features, categories, groups, seed) == categories).mean())
 
 
@@ -194,16 +232,32 @@ def average_methods(results: list[dict]) -> dict:
     averaged, then summarised with intervals like a single method; the spread of the runs' own
     figures is kept under "runs"."""
     objects_n = results[0]["n_objects"]
-    po = {level: {m: np.nanmean([r["per_object"][level][m] for r in results], axis=0)
-                  for m in results[0]["per_object"][level]} for level in LEVELS}
-    res: dict = {"n_objects": objects_n, "n_queries": results[0]["n_queries"], "n_runs": len(results),
-                 "per_object": {}, "intervals": {}}
+    po = {
+        level: {
+            m: np.nanmean([r["per_object"][level][m] for r in results], axis=0)
+            for m in results[0]["per_object"][level]
+        }
+        for level in LEVELS
+    }
+    res: dict = {
+        "n_objects": objects_n,
+        "n_queries": results[0]["n_queries"],
+        "n_runs": len(results),
+        "per_object": {},
+        "intervals": {},
+    }
     for level in LEVELS:
         res[level], res["intervals"][level], res["per_object"][level] = {}, {}, {}
         for m, v in po[level].items():
             mean, lo, hi = bootstrap_mean(v)
-            res[level][m], res["intervals"][level][m], res["per_object"][level][m] = mean, [lo, hi], v.tolist()
-    probes = [r["linear_probe_accuracy"] for r in results if r.get("linear_probe_accuracy") is not None]
+            res[level][m], res["intervals"][level][m], res["per_object"][level][m] = (
+                mean,
+                [lo, hi],
+                v.tolist(),
+            )
+    probes = [
+        r["linear_probe_accuracy"] for r in results if r.get("linear_probe_accuracy") is not None
+    ]
     res["linear_probe_accuracy"] = float(np.mean(probes)) if probes else None
     res["runs"] = [{level: {m: r[level][m] for m in r[level]} for level in LEVELS} for r in results]
     return res
@@ -223,7 +277,9 @@ def colour_shift(images: np.ndarray, seed: int = SHIFT_SEED) -> np.ndarray:
     out = np.empty_like(images)
     for i, img in enumerate(images):
         rng = np.random.default_rng([seed, i])
-        out[i] = shift_colour(img, rng.uniform(0, HUE_RANGE), rng.uniform(*SATURATION), rng.uniform(*BRIGHTNESS))
+        out[i] = shift_colour(
+            img, rng.uniform(0, HUE_RANGE), rng.uniform(*SATURATION), rng.uniform(*BRIGHTNESS)
+        )
     return out
 
 
@@ -236,9 +292,17 @@ def validation_retrieval(model: CuriousNet, validation: TrainingData) -> dict:
         return {}
     groups = validation.identity_groups
     objects, out = np.unique(groups), {}
-    for suffix, images in (("", validation.identity_images), ("_colour_shift", colour_shift(validation.identity_images))):
-        inst = query_scores(embed(model, images), groups, np.zeros_like(groups), ks=(1,))["instance"]
-        out |= {f"instance_{m}{suffix}": float(np.nanmean(per_object(inst[m], groups, objects))) for m in ("recall@1", "mAP")}
+    for suffix, images in (
+        ("", validation.identity_images),
+        ("_colour_shift", colour_shift(validation.identity_images)),
+    ):
+        inst = query_scores(embed(model, images), groups, np.zeros_like(groups), ks=(1,))[
+            "instance"
+        ]
+        out |= {
+            f"instance_{m}{suffix}": float(np.nanmean(per_object(inst[m], groups, objects)))
+            for m in ("recall@1", "mAP")
+        }
     return out
 
 
@@ -246,8 +310,13 @@ def validation_retrieval(model: CuriousNet, validation: TrainingData) -> dict:
 
 
 @torch.no_grad()
-def grasp_probabilities(model: CuriousNet, patches: np.ndarray, bins: np.ndarray | None = None,
-                        batch: int = 64, student: bool = False) -> np.ndarray:
+def grasp_probabilities(
+    model: CuriousNet,
+    patches: np.ndarray,
+    bins: np.ndarray | None = None,
+    batch: int = 64,
+    student: bool = False,
+) -> np.ndarray:
     """(N, 18) p(success) of each patch per angle bin, or (N,) at `bins` (one bin a patch: a turned
     head then turns each patch once instead of 18 times). `student`: the distilled head's, one pass."""
     model.eval()
@@ -260,7 +329,11 @@ def grasp_probabilities(model: CuriousNet, patches: np.ndarray, bins: np.ndarray
         elif bins is None:
             out.append(model.grasp_map(x)[:, :, 0, 0].numpy())
         else:
-            out.append(model.grasp_at(x, torch.from_numpy(np.asarray(bins[i : i + batch], np.int64))).numpy())
+            out.append(
+                model.grasp_at(
+                    x, torch.from_numpy(np.asarray(bins[i : i + batch], np.int64))
+                ).numpy()
+            )
     return np.concatenate(out)
 
 
@@ -278,8 +351,12 @@ def grasp_metrics(p_executed: np.ndarray, success: np.ndarray, prior: float = 0.
     success. AUC needs no threshold."""
     y = success.astype(bool)
     pred = p_executed > 0.5
-    out = {"grasp_accuracy": float((pred == y).mean()), "grasp_majority_baseline": float(max(y.mean(), 1 - y.mean())),
-           "grasp_n": int(len(y)), "grasp_success_rate": float(y.mean())}
+    out = {
+        "grasp_accuracy": float((pred == y).mean()),
+        "grasp_majority_baseline": float(max(y.mean(), 1 - y.mean())),
+        "grasp_n": int(len(y)),
+        "grasp_success_rate": float(y.mean()),
+    }
     if y.all() or not y.any():
         out["grasp_balanced_accuracy"] = out["grasp_auc"] = None
         return out
@@ -296,14 +373,27 @@ def head_metrics(model: CuriousNet, tasks: TrainingData, stats: dict, batch: int
     if tasks.grasp_patches is not None and len(tasks.grasp_patches):
         p = grasp_probabilities(model, tasks.grasp_patches, tasks.grasp_bins, batch)
         out.update(grasp_metrics(p, tasks.grasp_success, grasp_prior(stats)))
-    pokes = None if tasks.poke_targets is None else poke_target(np.asarray(tasks.poke_targets), model.cfg.poke_target)
-    for name, imgs, imgs2, target in (("push", tasks.push_before, tasks.push_after, tasks.push_actions),
-                                      ("poke", tasks.poke_images, None, pokes)):
+    pokes = (
+        None
+        if tasks.poke_targets is None
+        else poke_target(np.asarray(tasks.poke_targets), model.cfg.poke_target)
+    )
+    for name, imgs, imgs2, target in (
+        ("push", tasks.push_before, tasks.push_after, tasks.push_actions),
+        ("poke", tasks.poke_images, None, pokes),
+    ):
         if imgs is None or not len(imgs) or f"{name}_mean" not in stats:
             continue
-        pred = np.concatenate([model(to_tensor(imgs[i : i + batch]),
-                                     None if imgs2 is None else to_tensor(imgs2[i : i + batch]), task=name)[name].numpy()
-                               for i in range(0, len(imgs), batch)])
+        pred = np.concatenate(
+            [
+                model(
+                    to_tensor(imgs[i : i + batch]),
+                    None if imgs2 is None else to_tensor(imgs2[i : i + batch]),
+                    task=name,
+                )[name].numpy()
+                for i in range(0, len(imgs), batch)
+            ]
+        )
         z = standardise(target, stats, name)
         out[f"{name}_mse_std"] = float(((pred - z) ** 2).mean())  # 1.0 = predicting the mean
         raw = pred * np.asarray(stats[f"{name}_std"]) + np.asarray(stats[f"{name}_mean"])
@@ -332,18 +422,31 @@ def _auc(p: np.ndarray, y: np.ndarray) -> float:
     return float(roc_auc_score(y, p)) if 0 < y.sum() < len(y) else float("nan")
 
 
-def paired_auc_diff(p_a: np.ndarray, p_b: np.ndarray, y: np.ndarray, groups: np.ndarray | None,
-                    boot: int = BOOTSTRAP) -> dict:
+def paired_auc_diff(
+    p_a: np.ndarray,
+    p_b: np.ndarray,
+    y: np.ndarray,
+    groups: np.ndarray | None,
+    boot: int = BOOTSTRAP,
+) -> dict:
     """AUC(a) - AUC(b) on the same grasps, with its 95% interval from the same resamples of
     objects (`groups`; grasps where those are unknown) for both, and the verdict."""
-    diffs = np.array([_auc(p_a[i], y[i]) - _auc(p_b[i], y[i]) for i in _grouped_draws(groups, len(y), boot)])
+    diffs = np.array(
+        [_auc(p_a[i], y[i]) - _auc(p_b[i], y[i]) for i in _grouped_draws(groups, len(y), boot)]
+    )
     diffs = diffs[~np.isnan(diffs)]
     a = (1 - CONFIDENCE) / 2
-    lo, hi = (float(np.quantile(diffs, a)), float(np.quantile(diffs, 1 - a))) if len(diffs) else (float("nan"),) * 2
+    lo, hi = (
+        (float(np.quantile(diffs, a)), float(np.quantile(diffs, 1 - a)))
+        if len(diffs)
+        else (float("nan"),) * 2
+    )
     return {"diff": _auc(p_a, y) - _auc(p_b, y), "low": lo, "high": hi, "verdict": verdict(lo, hi)}
 
 
-def against_source(model: CuriousNet, source: CuriousNet, tasks: TrainingData, boot: int = BOOTSTRAP) -> dict | None:
+def against_source(
+    model: CuriousNet, source: CuriousNet, tasks: TrainingData, boot: int = BOOTSTRAP
+) -> dict | None:
     """A fine-tuned model's grasp head against the model it started from, on the same validation
     grasps at their executed angles: the paired AUC difference (this one's minus the source's)
     with its interval resampling objects. None without grasps of both outcomes."""
@@ -352,15 +455,25 @@ def against_source(model: CuriousNet, source: CuriousNet, tasks: TrainingData, b
     y, bins = np.asarray(tasks.grasp_success).astype(bool), np.asarray(tasks.grasp_bins)
     if not 0 < y.sum() < len(y):
         return None
-    mine, theirs = grasp_probabilities(model, tasks.grasp_patches, bins), grasp_probabilities(source, tasks.grasp_patches, bins)
-    return {**paired_auc_diff(mine, theirs, y, tasks.grasp_objects, boot), "n": int(len(y)),
-            "resampled": "objects" if tasks.grasp_objects is not None else "grasps"}
+    mine, theirs = (
+        grasp_probabilities(model, tasks.grasp_patches, bins),
+        grasp_probabilities(source, tasks.grasp_patches, bins),
+    )
+    return {
+        **paired_auc_diff(mine, theirs, y, tasks.grasp_objects, boot),
+        "n": int(len(y)),
+        "resampled": "objects" if tasks.grasp_objects is not None else "grasps",
+    }
 
 
-AGREEMENT_PATCHES = 64  # grasps on which distilled_metrics compares the student's 18 angles with its teacher's
+AGREEMENT_PATCHES = (
+    64  # grasps on which distilled_metrics compares the student's 18 angles with its teacher's
+)
 
 
-def distilled_metrics(model: CuriousNet, tasks: TrainingData, stats: dict, boot: int = BOOTSTRAP) -> dict | None:
+def distilled_metrics(
+    model: CuriousNet, tasks: TrainingData, stats: dict, boot: int = BOOTSTRAP
+) -> dict | None:
     """The served (distilled) grasp head beside its teacher on grasps no training saw: each one's
     figures at the executed angle (grasp_metrics), the paired difference of their AUCs with its 95%
     interval (resampling objects, `grasp_objects`, or grasps where those are unknown), and how alike
@@ -377,12 +490,16 @@ def distilled_metrics(model: CuriousNet, tasks: TrainingData, stats: dict, boot:
     few = slice(0, AGREEMENT_PATCHES)
     teacher, student = grasp_probabilities(model, tasks.grasp_patches[few]), student[few]
     off = np.abs(student.argmax(1) - teacher.argmax(1))
-    return {"teacher": grasp_metrics(pt, y, prior), "student": grasp_metrics(ps, y, prior),
-            "auc_diff": paired_auc_diff(ps, pt, y, tasks.grasp_objects, boot),
-            "map_mean_abs_diff": float(np.abs(student - teacher).mean()),
-            "best_angle_same": float((off == 0).mean()),
-            "best_angle_within_one_bin": float((np.minimum(off, student.shape[1] - off) <= 1).mean()),
-            "agreement_n": int(len(teacher)), "resampled": "objects" if tasks.grasp_objects is not None else "grasps"}
+    return {
+        "teacher": grasp_metrics(pt, y, prior),
+        "student": grasp_metrics(ps, y, prior),
+        "auc_diff": paired_auc_diff(ps, pt, y, tasks.grasp_objects, boot),
+        "map_mean_abs_diff": float(np.abs(student - teacher).mean()),
+        "best_angle_same": float((off == 0).mean()),
+        "best_angle_within_one_bin": float((np.minimum(off, student.shape[1] - off) <= 1).mean()),
+        "agreement_n": int(len(teacher)),
+        "resampled": "objects" if tasks.grasp_objects is not None else "grasps",
+    }
 
 
 # ---------------------------------------------------------------- descriptors without learning
@@ -399,7 +516,9 @@ def colour_histogram(images: np.ndarray, bins: int = 8) -> np.ndarray:
 def thumbnail(images: np.ndarray, size: int = 8) -> np.ndarray:
     """The image shrunk to size x size RGB, centred per image: what a network that only sees layout
     and colour would give."""
-    t = np.stack([cv2.resize(im, (size, size), interpolation=cv2.INTER_AREA) for im in images]).astype(np.float64)
+    t = np.stack(
+        [cv2.resize(im, (size, size), interpolation=cv2.INTER_AREA) for im in images]
+    ).astype(np.float64)
     t = t.reshape(len(images), -1)
     return t - t.mean(1, keepdims=True)
 
@@ -417,17 +536,24 @@ def evaluate_model(model: CuriousNet, ev: EvalData, stats: dict | None = None) -
 def evaluate_baselines(cfg: TrainConfig, ev: EvalData) -> dict:
     """The random-init root (RANDOM_SEEDS inits of the same config, averaged), the colour histogram
     and the 8x8 thumbnail."""
-    randoms = [evaluate_features(embed(build_model(cfg, seed=s), ev.images), ev) for s in RANDOM_SEEDS]
-    return {"random_init": average_methods(randoms),
-            "colour_histogram": evaluate_features(colour_histogram(ev.images), ev),
-            "thumbnail": evaluate_features(thumbnail(ev.images), ev)}
+    randoms = [
+        evaluate_features(embed(build_model(cfg, seed=s), ev.images), ev) for s in RANDOM_SEEDS
+    ]
+    return {
+        "random_init": average_methods(randoms),
+        "colour_histogram": evaluate_features(colour_histogram(ev.images), ev),
+        "thumbnail": evaluate_features(thumbnail(ev.images), ev),
+    }
 
 
 def comparisons(metrics: dict, method: str = "ours") -> dict:
     """Paired comparisons of `method` against every other method in `metrics` that has per-object scores."""
     ours = metrics[method]
-    return {name: compare(ours, other) for name, other in metrics.items()
-            if name != method and isinstance(other, dict) and "per_object" in other}
+    return {
+        name: compare(ours, other)
+        for name, other in metrics.items()
+        if name != method and isinstance(other, dict) and "per_object" in other
+    }
 
 
 def headline(comparison: dict, baseline_label: str) -> str:
@@ -438,12 +564,19 @@ def headline(comparison: dict, baseline_label: str) -> str:
         if c["verdict"] == "not computed":
             parts.append(f"{level} {metric}: not computed (too few held-out objects to resample)")
         else:
-            parts.append(f"{level} {metric} {c['diff']:+.3f} [{c['low']:+.3f}, {c['high']:+.3f}]: {c['verdict']}")
+            parts.append(
+                f"{level} {metric} {c['diff']:+.3f} [{c['low']:+.3f}, {c['high']:+.3f}]: {c['verdict']}"
+            )
     return f"against {baseline_label}: " + "; ".join(parts)
 
 
-def model_metrics(model: CuriousNet, cfg: TrainConfig, stats: dict, ev: EvalData | None,
-                  validation: TrainingData | None = None) -> dict:
+def model_metrics(
+    model: CuriousNet,
+    cfg: TrainConfig,
+    stats: dict,
+    ev: EvalData | None,
+    validation: TrainingData | None = None,
+) -> dict:
     """Everything a model row stores: ours and the baselines on the held-out objects with intervals,
     the paired comparisons and their verdicts in words, validation retrieval and heads; which
     held-out records the figures are of (`eval_fingerprint`)."""
@@ -454,8 +587,10 @@ def model_metrics(model: CuriousNet, cfg: TrainConfig, stats: dict, ev: EvalData
         metrics["ours"] = evaluate_model(model, ev, stats)
         metrics.update(evaluate_baselines(cfg, ev))
         metrics["comparisons"] = comparisons(metrics)
-        metrics["verdicts"] = {name: headline(c, BASELINE_LABELS.get(name, name))
-                               for name, c in metrics["comparisons"].items()}
+        metrics["verdicts"] = {
+            name: headline(c, BASELINE_LABELS.get(name, name))
+            for name, c in metrics["comparisons"].items()
+        }
     if validation is not None:
         counts = validation.counts()
         if counts["identity"]:
@@ -465,12 +600,21 @@ def model_metrics(model: CuriousNet, cfg: TrainConfig, stats: dict, ev: EvalData
     if "grasp_student" in model.heads and distills(cfg):
         # the head the export serves, beside the teacher whose figures are the rest of these metrics
         sets = {"validation": validation, "held_out": ev.tasks if ev is not None else None}
-        found = {name: distilled_metrics(model, tasks, stats) for name, tasks in sets.items() if tasks is not None}
-        metrics["grasp_distilled"] = {"teacher": {"grasp_angles": cfg.grasp_angles, "grasp_symmetric": cfg.grasp_symmetric},
-                                      "steps": cfg.grasp_distill_steps,
-                                      **{name: m for name, m in found.items() if m is not None}}
+        found = {
+            name: distilled_metrics(model, tasks, stats)
+            for name, tasks in sets.items()
+            if tasks is not None
+        }
+        metrics["grasp_distilled"] = {
+            "teacher": {"grasp_angles": cfg.grasp_angles, "grasp_symmetric": cfg.grasp_symmetric},
+            "steps": cfg.grasp_distill_steps,
+            **{name: m for name, m in found.items() if m is not None},
+        }
     return metrics
 
 
-BASELINE_LABELS = {"random_init": "the random-init root", "colour_histogram": "a colour histogram",
-                   "thumbnail": "an 8x8 thumbnail"}
+BASELINE_LABELS = {
+    "random_init": "the random-init root",
+    "colour_histogram": "a colour histogram",
+    "thumbnail": "an 8x8 thumbnail",
+}

@@ -21,7 +21,13 @@ class Lease:
     own row of job_ranks, which the last beat marks done when the rank ended well (`done`)."""
 
     def __init__(self, db: Database, job_id: str, worker: str, interval_s: float, rank: int = 0):
-        self.db, self.job_id, self.worker, self.interval_s, self.rank = db, job_id, worker, interval_s, rank
+        self.db, self.job_id, self.worker, self.interval_s, self.rank = (
+            db,
+            job_id,
+            worker,
+            interval_s,
+            rank,
+        )
         self.canceled = self.lost = self.done = False
         self.pending: dict = {}  # fields for the next heartbeat (progress, losses, checkpoint)
         self._lock = threading.Lock()
@@ -49,7 +55,9 @@ class Lease:
             if self.rank == 0:
                 job = jobs.heartbeat(session, self.job_id, self.worker, **fields)
             else:  # progress and checkpoints are rank 0's to write
-                job = jobs.rank_heartbeat(session, self.job_id, self.rank, self.worker, done=self.done)
+                job = jobs.rank_heartbeat(
+                    session, self.job_id, self.rank, self.worker, done=self.done
+                )
         if job is None:
             self.lost = True
         else:

@@ -82,15 +82,21 @@ class Loop:
                 source = jobs.get_job(session, self.spec.continue_from)
                 key = source.checkpoint
             if key is None:
-                raise RuntimeError(f"continue_from: loop job {self.spec.continue_from} finished no round to go on from")
+                raise RuntimeError(
+                    f"continue_from: loop job {self.spec.continue_from} finished no round to go on from"
+                )
         if key is None:
             return {"random": None, "rounds": [], "child": None}
         state = json.loads(run.blobs.get(key))
-        state["child"] = state["child"] if run.checkpoint else None  # another job's training is not this one's
+        state["child"] = (
+            state["child"] if run.checkpoint else None
+        )  # another job's training is not this one's
         for row in state["rounds"]:
             if row["round"] > 0 and row["policy"] != self.spec.policy:
-                raise RuntimeError(f"continue_from: round {row['round']} collected with {row['policy']}, not "
-                                   f"{self.spec.policy}")
+                raise RuntimeError(
+                    f"continue_from: round {row['round']} collected with {row['policy']}, not "
+                    f"{self.spec.policy}"
+                )
         return state
 
     def save(self) -> None:
@@ -103,8 +109,15 @@ class Loop:
         rounds = self.spec.rounds
         self.run.lease.update(progress=(r + sum(SHARES[:part]) + SHARES[part] * done) / rounds)
         if done == 0.0:
-            self.run.event("loop", {"round": r, "rounds": rounds, "phase": f"round {r} (rounds 0 to {rounds - 1}): {words}",
-                                    "message": f"round {r}: {words}"})
+            self.run.event(
+                "loop",
+                {
+                    "round": r,
+                    "rounds": rounds,
+                    "phase": f"round {r} (rounds 0 to {rounds - 1}): {words}",
+                    "message": f"round {r}: {words}",
+                },
+            )
 
     def check(self) -> None:
         if self.run.lease.lost:
@@ -118,17 +131,26 @@ class Loop:
         if model_id not in self.engines:
             with self.run.db.read() as session:
                 artifacts = dict(registry.get_model(session, model_id).artifacts)
-            self.engines[model_id] = Engine.of_model(model_id, artifacts, self.run.blobs, get_settings().onnx_threads)
+            self.engines[model_id] = Engine.of_model(
+                model_id, artifacts, self.run.blobs, get_settings().onnx_threads
+            )
         return self.engines[model_id]
 
     def collect(self, r: int, policy: str, served: str | None) -> int:
         """The round's grasps, stored; how many (new or already stored by an earlier attempt)."""
         spec = self.spec
-        cfg = SimConfig(seed=spec.seed * 1000 + r, robot_id=f"loop-{spec.seed}", policy=policy, explore=spec.explore)
+        cfg = SimConfig(
+            seed=spec.seed * 1000 + r,
+            robot_id=f"loop-{spec.seed}",
+            policy=policy,
+            explore=spec.explore,
+        )
         asking = EngineMaps(self.engine(served)) if policy != "random" else None
         stored, batch = 0, []
         with Collector(cfg, 1, asking) as collector:
-            for i, record in enumerate(collector.run([Task("grasp", i) for i in range(spec.grasps_per_round)])):
+            for i, record in enumerate(
+                collector.run([Task("grasp", i) for i in range(spec.grasps_per_round)])
+            ):
                 batch.append(record)
                 if len(batch) == CHUNK or i == spec.grasps_per_round - 1:
                     stored += self.store(batch)
@@ -137,13 +159,22 @@ class Loop:
         return stored
 
     def store(self, records: list[Record]) -> int:
-        subs = [Submission(record=None, record_json=rec.json_bytes(), claimed_id=rec.id,
-                           images=[ImagePart(im.role, im.data) for im in rec.images]) for rec in records]
+        subs = [
+            Submission(
+                record=None,
+                record_json=rec.json_bytes(),
+                claimed_id=rec.id,
+                images=[ImagePart(im.role, im.data) for im in rec.images],
+            )
+            for rec in records
+        ]
         outcomes = ingest(self.run.db, self.run.blobs, subs)
         bad = [o for o in outcomes if o.status not in (CREATED, DUPLICATE)]
         if bad:
-            raise RuntimeError(f"the simulated robot's record {bad[0].id} was refused: {bad[0].status}: "
-                               f"{bad[0].error.detail if bad[0].error else ''}")
+            raise RuntimeError(
+                f"the simulated robot's record {bad[0].id} was refused: {bad[0].status}: "
+                f"{bad[0].error.detail if bad[0].error else ''}"
+            )
         return len(outcomes)
 
     def child(self, kind: str, config: dict, session=None) -> str:
@@ -152,7 +183,9 @@ class Loop:
         if session is None:
             with self.run.db.session() as session:
                 return self.child(kind, config, session)
-        return jobs.create_job(session, kind=kind, config={**config, "loop_id": self.run.job_id}, owner=self.owner).id
+        return jobs.create_job(
+            session, kind=kind, config={**config, "loop_id": self.run.job_id}, owner=self.owner
+        ).id
 
     def run_child(self, job_id: str) -> dict:
         """Run the job here (or wait for the worker that holds it); its row once it ended. A cancel
@@ -169,7 +202,9 @@ class Loop:
                             pass
                     return
 
-        watcher = threading.Thread(target=pass_on_cancel, name=f"loop-cancel-{job_id[:8]}", daemon=True)
+        watcher = threading.Thread(
+            target=pass_on_cancel, name=f"loop-cancel-{job_id[:8]}", daemon=True
+        )
         watcher.start()
         try:
             runner.run_job(job_id)  # "skipped" when another worker holds it: wait for that one
@@ -189,8 +224,14 @@ class Loop:
         """The round's training job (created once: a resumed loop resumes it), run; its model's row."""
         spec, child = self.spec, self.state.get("child")
         if child is None or child["round"] != r:
-            body = {**spec.train, "preset": spec.preset, "tasks": ["grasp"], "seed": spec.seed, "evaluate": True,
-                    "name": f"{spec.name or 'loop'} round {r}"}
+            body = {
+                **spec.train,
+                "preset": spec.preset,
+                "tasks": ["grasp"],
+                "seed": spec.seed,
+                "evaluate": True,
+                "name": f"{spec.name or 'loop'} round {r}",
+            }
             if served is not None:
                 body["init_from_model"] = served
             with self.run.db.read() as session:
@@ -199,7 +240,9 @@ class Loop:
             self.save()
         job = self.run_child(child["job_id"])
         if job["status"] != jobs.SUCCEEDED:
-            raise RuntimeError(f"round {r}: training job {job['id']} {job['status']}: {job['error']}")
+            raise RuntimeError(
+                f"round {r}: training job {job['id']} {job['status']}: {job['error']}"
+            )
         with self.run.db.read() as session:
             return registry.to_dict(registry.get_model(session, job["model_id"]), None, full=True)
 
@@ -210,20 +253,28 @@ class Loop:
             if model.gallery:
                 session.commit()
                 return
-            index = self.child("index", {"model_id": model_id}, session)  # the promotion commits with it
+            index = self.child(
+                "index", {"model_id": model_id}, session
+            )  # the promotion commits with it
         job = self.run_child(index)
         if job["status"] != jobs.SUCCEEDED:
-            raise RuntimeError(f"the retrieval index of model {model_id} {job['status']}: {job['error']}")
+            raise RuntimeError(
+                f"the retrieval index of model {model_id} {job['status']}: {job['error']}"
+            )
 
     def heldout(self, model_id: str) -> np.ndarray:
-        return heldout_success("greedy", self.spec.heldout_grasps, 1, asking=EngineMaps(self.engine(model_id)))
+        return heldout_success(
+            "greedy", self.spec.heldout_grasps, 1, asking=EngineMaps(self.engine(model_id))
+        )
 
     # --- the loop ---------------------------------------------------------------------------------
 
     def go(self) -> dict:
         spec, state, t0 = self.spec, self.state, time.perf_counter()
         if state["random"] is None:
-            self.phase(0, 0, f"the random sampler on the held-out objects ({spec.heldout_grasps} grasps)")
+            self.phase(
+                0, 0, f"the random sampler on the held-out objects ({spec.heldout_grasps} grasps)"
+            )
             state["random"] = heldout_success("random", spec.heldout_grasps, 1).tolist()
             self.save()
         random = np.array(state["random"])
@@ -239,28 +290,53 @@ class Loop:
             model = self.train(r, served)
             metrics = model["metrics"] or {}
             auc = (metrics.get("validation_heads") or {}).get("grasp_auc")
-            source_auc = ((metrics.get("init_from_model") or {}).get("validation_heads") or {}).get("grasp_auc")
+            source_auc = ((metrics.get("init_from_model") or {}).get("validation_heads") or {}).get(
+                "grasp_auc"
+            )
             promoted, why = promotion(r, auc, source_auc)
             if promoted:
                 self.serve(model["id"])
                 served = model["id"]
             trained = time.perf_counter() - t - collected
-            self.phase(r, 2, f"the served model on the held-out objects ({spec.heldout_grasps} grasps)")
+            self.phase(
+                r, 2, f"the served model on the held-out objects ({spec.heldout_grasps} grasps)"
+            )
             success = self.heldout(served)
-            row = {"round": r, "policy": policy, "grasps_collected": n,
-                   "grasps_total": n + (rows[-1]["grasps_total"] if rows else 0),
-                   "heldout_success": float(success.mean()), "heldout_ci": list(bootstrap_ci(success)),
-                   "heldout_per_object": success.tolist(), "vs_random": compare(success, random), "grasp_auc": auc,
-                   "source_auc": source_auc, "model_id": model["id"], "train_job_id": self.state["child"]["job_id"],
-                   "init_from_model": (metrics.get("init_from_model") or {}).get("model_id"), "promoted": promoted,
-                   "served": served, "decision": why}
-            row["seconds"] = {"collect": round(collected, 1), "train_promote": round(trained, 1),
-                              "heldout": round(time.perf_counter() - t - collected - trained, 1)}
-            rows.append(runner.jsonable(row))  # an undefined ratio (random's rate 0) is null, as JSON has it
+            row = {
+                "round": r,
+                "policy": policy,
+                "grasps_collected": n,
+                "grasps_total": n + (rows[-1]["grasps_total"] if rows else 0),
+                "heldout_success": float(success.mean()),
+                "heldout_ci": list(bootstrap_ci(success)),
+                "heldout_per_object": success.tolist(),
+                "vs_random": compare(success, random),
+                "grasp_auc": auc,
+                "source_auc": source_auc,
+                "model_id": model["id"],
+                "train_job_id": self.state["child"]["job_id"],
+                "init_from_model": (metrics.get("init_from_model") or {}).get("model_id"),
+                "promoted": promoted,
+                "served": served,
+                "decision": why,
+            }
+            row["seconds"] = {
+                "collect": round(collected, 1),
+                "train_promote": round(trained, 1),
+                "heldout": round(time.perf_counter() - t - collected - trained, 1),
+            }
+            rows.append(
+                runner.jsonable(row)
+            )  # an undefined ratio (random's rate 0) is null, as JSON has it
             state["child"] = None
             self.save()
-            self.run.event("round", {**{k: v for k, v in rows[-1].items() if not k.endswith("per_object")},
-                                     "message": round_line(row)})
+            self.run.event(
+                "round",
+                {
+                    **{k: v for k, v in rows[-1].items() if not k.endswith("per_object")},
+                    "message": round_line(row),
+                },
+            )
         if spec.candidates:
             self.candidates(random)
         self.run.lease.update(progress=1.0)
@@ -268,38 +344,62 @@ class Loop:
         out["seconds"] = round(time.perf_counter() - t0, 1)
         return out
 
-
     def candidates(self, random: np.ndarray) -> None:
         """Each round's own model greedy on the held-out objects, promoted or not (rounds measured so
         already are left): the learning curve of training on more grasps, apart from the promotion rule."""
-        for row in self.state["rounds"][:self.spec.rounds]:
+        for row in self.state["rounds"][: self.spec.rounds]:
             if "candidate_per_object" in row:
                 continue
             self.phase(row["round"], 2, f"round {row['round']}'s own model on the held-out objects")
-            own = np.array(row["heldout_per_object"]) if row["promoted"] else self.heldout(row["model_id"])
-            row.update(runner.jsonable({"candidate_success": float(own.mean()), "candidate_ci": list(bootstrap_ci(own)),
-                                        "candidate_vs_random": compare(own, random),
-                                        "candidate_per_object": own.tolist()}))
+            own = (
+                np.array(row["heldout_per_object"])
+                if row["promoted"]
+                else self.heldout(row["model_id"])
+            )
+            row.update(
+                runner.jsonable(
+                    {
+                        "candidate_success": float(own.mean()),
+                        "candidate_ci": list(bootstrap_ci(own)),
+                        "candidate_vs_random": compare(own, random),
+                        "candidate_per_object": own.tolist(),
+                    }
+                )
+            )
             self.save()
-            self.run.event("log", {"message": f"round {row['round']}'s own model greedy on held-out objects "
-                                              f"{own.mean():.3f}, {ratio_text(row['candidate_vs_random'])} against random"})
+            self.run.event(
+                "log",
+                {
+                    "message": f"round {row['round']}'s own model greedy on held-out objects "
+                    f"{own.mean():.3f}, {ratio_text(row['candidate_vs_random'])} against random"
+                },
+            )
 
 
 def result(state: dict, spec: LoopJobIn) -> dict:
     """The job's result: every round's row, and the random sampler on the same held-out episodes."""
     random = np.array(state["random"])
-    return runner.jsonable({"rounds": state["rounds"][:spec.rounds], "random_success": float(random.mean()),
-                            "random_ci": list(bootstrap_ci(random)), "random_per_object": state["random"],
-                            "heldout_grasps": spec.heldout_grasps, "heldout_objects": len(random)})
+    return runner.jsonable(
+        {
+            "rounds": state["rounds"][: spec.rounds],
+            "random_success": float(random.mean()),
+            "random_ci": list(bootstrap_ci(random)),
+            "random_per_object": state["random"],
+            "heldout_grasps": spec.heldout_grasps,
+            "heldout_objects": len(random),
+        }
+    )
 
 
 def round_line(row: dict) -> str:
     """A finished round in words, as the loop's log says it."""
     lo, hi = row["heldout_ci"]
     verdict = "PROMOTED" if row["promoted"] else "not promoted"
-    return (f"round {row['round']} ({row['policy']}, {row['grasps_collected']} grasps): model {row['model_id']} "
-            f"{verdict}: {row['decision']}; served model greedy on held-out objects {row['heldout_success']:.3f} "
-            f"[{lo:.3f}, {hi:.3f}], {ratio_text(row['vs_random'])} against random")
+    return (
+        f"round {row['round']} ({row['policy']}, {row['grasps_collected']} grasps): model {row['model_id']} "
+        f"{verdict}: {row['decision']}; served model greedy on held-out objects {row['heldout_success']:.3f} "
+        f"[{lo:.3f}, {hi:.3f}], {ratio_text(row['vs_random'])} against random"
+    )
 
 
 def run_loop(run: runner.JobRun) -> None:

@@ -114,9 +114,13 @@ class LRN(nn.LocalResponseNorm):
         if key not in cache:
             # from numpy, so that an ONNX export that builds it carries it as one constant
             i = np.arange(channels)
-            lag = i[None, :] - i[:, None]  # window of i: i - size//2 .. i + (size-1)//2, as torch pads
+            lag = (
+                i[None, :] - i[:, None]
+            )  # window of i: i - size//2 .. i + (size-1)//2, as torch pads
             inside = (lag >= -(self.size // 2)) & (lag <= (self.size - 1) // 2)
-            band = torch.from_numpy(inside * (self.alpha / self.size)).to(device=x.device, dtype=x.dtype)
+            band = torch.from_numpy(inside * (self.alpha / self.size)).to(
+                device=x.device, dtype=x.dtype
+            )
             cache[key] = band[:, :, None, None]
         return cache[key]
 
@@ -221,8 +225,13 @@ class CuriousNet(nn.Module):
             }
         )
 
-    def forward(self, x: torch.Tensor, x2: torch.Tensor | None = None, task: str = "embed",
-                train_root: bool = True) -> dict:
+    def forward(
+        self,
+        x: torch.Tensor,
+        x2: torch.Tensor | None = None,
+        task: str = "embed",
+        train_root: bool = True,
+    ) -> dict:
         """Root features of x (and of x2 through the shared-weight twin) up to what `task` needs,
         plus the head's output under the task's name. task "embed" returns fc7 only.
         `train_root` False: the root's features carry no graph, so a loss trains the head alone."""
@@ -231,7 +240,9 @@ class CuriousNet(nn.Module):
             out = self.root(x, upto)
             out2 = self.root(x2, upto) if x2 is not None else None
         if task == "grasp":
-            out["grasp"] = self.heads["grasp"](out["conv4"]).flatten(3).squeeze(3)  # (B, 18 or 1, 2)
+            out["grasp"] = (
+                self.heads["grasp"](out["conv4"]).flatten(3).squeeze(3)
+            )  # (B, 18 or 1, 2)
         elif task == "push":
             out["push"] = self.heads["push"](out["conv3"], out2["conv3"])
         elif task == "poke":
@@ -264,12 +275,17 @@ class CuriousNet(nn.Module):
         mean over the jaws' four symmetries (`_turned_maps`), 4x the passes; a half turn or a mirror
         image about the map's centre takes cells onto cells, so for the 18-bin head it is exact."""
         if self.heads["grasp"].angles == ANGLE_BINS:
-            p = self._turned_maps(image, torch.zeros_like(image[:, 0, 0, 0])) if self.cfg.grasp_symmetric \
+            p = (
+                self._turned_maps(image, torch.zeros_like(image[:, 0, 0, 0]))
+                if self.cfg.grasp_symmetric
                 else self._grasp_p(image)
+            )
             return p if bins is None else p[:, bins]
         if bins is None:
             bins = torch.arange(ANGLE_BINS)
-        degs = (torch.zeros_like(image[:, 0, 0, :1]) - BIN_DEG * bins.to(image.dtype)).flatten()  # (B x K,)
+        degs = (
+            torch.zeros_like(image[:, 0, 0, :1]) - BIN_DEG * bins.to(image.dtype)
+        ).flatten()  # (B x K,)
         many = image[:, None].expand(-1, bins.shape[0], -1, -1, -1).flatten(0, 1)
         return self._turned_maps(many, degs)[:, 0].unflatten(0, (image.shape[0], -1))
 
@@ -288,15 +304,23 @@ class CuriousNet(nn.Module):
         (curiosity.workers.data.arrays.turn_to_bin0, turn_grasps), and asking all four evens out what it did not learn."""
         g = grasp_geometry(self.cfg)
         centre = _map_centre(images, g)
-        ways = ((0.0, False), (180.0, False), (0.0, True), (180.0, True)) if self.cfg.grasp_symmetric else ((0.0, False),)
+        ways = (
+            ((0.0, False), (180.0, False), (0.0, True), (180.0, True))
+            if self.cfg.grasp_symmetric
+            else ((0.0, False),)
+        )
         total = 0
         for extra, mirror in ways:
             d = degs + extra
             p = self._grasp_p(turn(images, d, centre, mirror))  # (N, A, H', W')
             a = p.shape[1]
-            p = _sample_turned_map(p.flatten(0, 1), images, d[:, None].expand(-1, a).flatten(), g, mirror)
+            p = _sample_turned_map(
+                p.flatten(0, 1), images, d[:, None].expand(-1, a).flatten(), g, mirror
+            )
             p = p.unflatten(0, (-1, a))
-            total = total + (p[:, (-torch.arange(a)) % a] if mirror else p)  # a turned head's one bin is bin 0
+            total = total + (
+                p[:, (-torch.arange(a)) % a] if mirror else p
+            )  # a turned head's one bin is bin 0
         return total / len(ways)
 
 
@@ -308,8 +332,12 @@ def _pixel_grid(image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return xs, ys
 
 
-def turn(images: torch.Tensor, deg: float | torch.Tensor, centre: tuple | None = None,
-         mirror: bool = False) -> torch.Tensor:
+def turn(
+    images: torch.Tensor,
+    deg: float | torch.Tensor,
+    centre: tuple | None = None,
+    mirror: bool = False,
+) -> torch.Tensor:
     """(B, C, H, W) turned counterclockwise on screen by `deg` (a number, or (B,) one per image)
     about `centre` ((x, y) pixels; None: each image's centre), bilinear, reflected past the borders;
     `mirror`: then mirrored left to right about the centre's column. Turning a grasp patch by d
@@ -325,7 +353,9 @@ def turn(images: torch.Tensor, deg: float | torch.Tensor, centre: tuple | None =
     sx, sy = cx + cos * dx - sin * dy, cy + sin * dx + cos * dy
     grid = torch.stack([(2 * sx + 1) / (xs[-1] + 1) - 1, (2 * sy + 1) / (ys[-1] + 1) - 1], -1)
     grid = grid.expand(images.shape[0], -1, -1, -1)
-    return F.grid_sample(images, grid, mode="bilinear", padding_mode="reflection", align_corners=False)
+    return F.grid_sample(
+        images, grid, mode="bilinear", padding_mode="reflection", align_corners=False
+    )
 
 
 def _map_cells(image: torch.Tensor, g: dict) -> tuple[torch.Tensor, torch.Tensor]:
@@ -334,7 +364,9 @@ def _map_cells(image: torch.Tensor, g: dict) -> tuple[torch.Tensor, torch.Tensor
     freeze at the example's."""
     xs, ys = _pixel_grid(image)
     last = g["patch"] - 1
-    return (xs[last :: g["stride"]] - last) / g["stride"], (ys[last :: g["stride"]] - last) / g["stride"]
+    return (xs[last :: g["stride"]] - last) / g["stride"], (ys[last :: g["stride"]] - last) / g[
+        "stride"
+    ]
 
 
 def _map_centre(image: torch.Tensor, g: dict) -> tuple[torch.Tensor, torch.Tensor]:
@@ -344,8 +376,9 @@ def _map_centre(image: torch.Tensor, g: dict) -> tuple[torch.Tensor, torch.Tenso
     return g["offset"] + g["stride"] * js[-1] / 2, g["offset"] + g["stride"] * is_[-1] / 2
 
 
-def _sample_turned_map(turned: torch.Tensor, image: torch.Tensor, deg: torch.Tensor, g: dict,
-                       mirrored: bool = False) -> torch.Tensor:
+def _sample_turned_map(
+    turned: torch.Tensor, image: torch.Tensor, deg: torch.Tensor, g: dict, mirrored: bool = False
+) -> torch.Tensor:
     """Maps (N, H', W') of an image turned by `deg` (N,) about the map's centre c (and `mirrored`,
     `turn`), each read at the unturned map's cells: the patch centred at q went to c + R(deg)(q - c)
     in the turned image (mirrored: column x of that to 2 cx - x)."""
@@ -358,9 +391,14 @@ def _sample_turned_map(turned: torch.Tensor, image: torch.Tensor, deg: torch.Ten
     if mirrored:
         px = 2 * cx - px
     py = cy - torch.sin(rad) * qx + torch.cos(rad) * qy
-    cj, ci = (px - g["offset"]) / g["stride"], (py - g["offset"]) / g["stride"]  # in turned map cells
+    cj, ci = (
+        (px - g["offset"]) / g["stride"],
+        (py - g["offset"]) / g["stride"],
+    )  # in turned map cells
     grid = torch.stack([(2 * cj + 1) / (js[-1] + 1) - 1, (2 * ci + 1) / (is_[-1] + 1) - 1], -1)
-    return F.grid_sample(turned[:, None], grid, mode="bilinear", padding_mode="border", align_corners=False)[:, 0]
+    return F.grid_sample(
+        turned[:, None], grid, mode="bilinear", padding_mode="border", align_corners=False
+    )[:, 0]
 
 
 def grasp_geometry(cfg: TrainConfig) -> dict[str, int]:
@@ -398,9 +436,13 @@ def build_model(cfg: TrainConfig, seed: int | None = None) -> CuriousNet:
     torch.manual_seed(cfg.seed if seed is None else seed)
     model = CuriousNet(cfg)
     init_gaussian(model, cfg.init_std)
-    if distills(cfg):  # added after every other draw, so a seed's other weights are what they were without it
+    if distills(
+        cfg
+    ):  # added after every other draw, so a seed's other weights are what they were without it
         model.heads["grasp_student"] = GraspHead(cfg, model.root.dims["conv4"], ANGLE_BINS)
-        init_gaussian(model.heads["grasp_student"], cfg.init_std)  # replaced from the teacher when distilling
+        init_gaussian(
+            model.heads["grasp_student"], cfg.init_std
+        )  # replaced from the teacher when distilling
     torch.random.set_rng_state(gen_state)  # building a model must not disturb the caller's RNG
     # conv weights stored channels-last: oneDNN's convolutions then run ~20% faster on CPU (inputs
     # stay NCHW tensors; values and state dicts are the same, only the layout in memory differs)

@@ -22,26 +22,51 @@ from curiosity.service.version import __version__
 def environment() -> dict:
     """The code and libraries that compute a model here, and the CPU's kernel family (oneDNN picks
     its kernels, and so the order of float sums, by the instructions the CPU has)."""
-    return {"code_version": __version__, "torch": torch.__version__, "onnxruntime": onnxruntime.__version__,
-            "numpy": np.__version__, "opencv": cv2.__version__, "cpu": torch.backends.cpu.get_cpu_capability()}
+    return {
+        "code_version": __version__,
+        "torch": torch.__version__,
+        "onnxruntime": onnxruntime.__version__,
+        "numpy": np.__version__,
+        "opencv": cv2.__version__,
+        "cpu": torch.backends.cpu.get_cpu_capability(),
+    }
 
 
-def provenance(cfg: TrainConfig, dataset_fingerprint: str, records: int, weights_sha256: str,
-               init_from: dict | None = None) -> dict:
+def provenance(
+    cfg: TrainConfig,
+    dataset_fingerprint: str,
+    records: int,
+    weights_sha256: str,
+    init_from: dict | None = None,
+) -> dict:
     """The model row's provenance: its inputs, its recipe (their hash) and its weights' hash. `cfg`
     as trained (curiosity.workers.train.TrainResult.config: its threads those the run used).
     `init_from`: the model a fine-tuning job started from ({"model_id", "weights_sha256"}), an
     input like the others: the same recipe from other weights is another recipe."""
     env = environment()
     config = cfg.to_dict()
-    recipe = {"dataset_fingerprint": dataset_fingerprint, "config": config,
-              **{k: v for k, v in env.items() if k != "onnxruntime"}}
+    recipe = {
+        "dataset_fingerprint": dataset_fingerprint,
+        "config": config,
+        **{k: v for k, v in env.items() if k != "onnxruntime"},
+    }
     if init_from is not None:
         recipe["init_from_model"] = init_from
-    return {"dataset_fingerprint": dataset_fingerprint, "records": records, "seed": cfg.seed, "threads": cfg.threads,
-            "workers": cfg.workers, **env, **({"init_from_model": init_from} if init_from is not None else {}),
-            "config_sha256": _sha256(config), "recipe": _sha256(recipe), "weights_sha256": weights_sha256}
+    return {
+        "dataset_fingerprint": dataset_fingerprint,
+        "records": records,
+        "seed": cfg.seed,
+        "threads": cfg.threads,
+        "workers": cfg.workers,
+        **env,
+        **({"init_from_model": init_from} if init_from is not None else {}),
+        "config_sha256": _sha256(config),
+        "recipe": _sha256(recipe),
+        "weights_sha256": weights_sha256,
+    }
 
 
 def _sha256(value) -> str:
-    return hashlib.sha256(json.dumps(value, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+    return hashlib.sha256(
+        json.dumps(value, sort_keys=True, separators=(",", ":")).encode()
+    ).hexdigest()

@@ -24,7 +24,9 @@ def join_ranks(run, world: int, settings) -> None:
         store.set("checkpoint", run.checkpoint or "")
         with run.db.session() as session:
             jobs.set_rendezvous(session, run.job_id, run.lease.worker, f"{host}:{store.port}")
-        run.event("log", {"message": f"rank 0 waits for {world - 1} more ranks at {host}:{store.port}"})
+        run.event(
+            "log", {"message": f"rank 0 waits for {world - 1} more ranks at {host}:{store.port}"}
+        )
     else:
         deadline = time.monotonic() + settings.rank_wait_s
         while True:
@@ -35,16 +37,22 @@ def join_ranks(run, world: int, settings) -> None:
             if address:
                 break
             if time.monotonic() > deadline:
-                raise RuntimeError(f"rank {run.rank}: rank 0 gave no address within {settings.rank_wait_s:.0f} s")
+                raise RuntimeError(
+                    f"rank {run.rank}: rank 0 gave no address within {settings.rank_wait_s:.0f} s"
+                )
             time.sleep(0.2)
         host, port = address.rsplit(":", 1)
         store = dist.TCPStore(host, int(port), world, False, timeout=timeout)
         run.checkpoint = store.get("checkpoint").decode() or None
     try:
-        dist.init_process_group("gloo", store=store, rank=run.rank, world_size=world, timeout=timeout)
+        dist.init_process_group(
+            "gloo", store=store, rank=run.rank, world_size=world, timeout=timeout
+        )
     except RuntimeError as e:  # the store's barrier timed out
-        raise RuntimeError(f"workers: not all {world} ranks joined within {settings.rank_wait_s:.0f} s (a job of "
-                           f"{world} workers needs {world} worker processes free at once): {e}") from None
+        raise RuntimeError(
+            f"workers: not all {world} ranks joined within {settings.rank_wait_s:.0f} s (a job of "
+            f"{world} workers needs {world} worker processes free at once): {e}"
+        ) from None
 
 
 def host_address() -> str:

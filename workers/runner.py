@@ -45,8 +45,12 @@ class JobRun:
     job_id: str
     config: dict
     checkpoint: str | None  # blob key of the job's latest checkpoint (a resumed training job)
-    rank: int = 0  # of a data-parallel training job (rank 0 writes checkpoints, events, the model row)
-    unreadable: int = 0  # stored images this run found missing or undecodable (service/interactions/stored.py)
+    rank: int = (
+        0  # of a data-parallel training job (rank 0 writes checkpoints, events, the model row)
+    )
+    unreadable: int = (
+        0  # stored images this run found missing or undecodable (service/interactions/stored.py)
+    )
     result: dict | None = None  # what the job made other than a model (the job row's result)
 
     def event(self, type_: str, data: dict) -> None:
@@ -58,8 +62,12 @@ class JobRun:
         those left out for an unreadable image in the job row (which /metrics reads)."""
         if not notes or self.rank > 0:  # events are rank 0's to write
             return
-        names = "; ".join(f"{s['id']} ({s['kind']}: {s['reason']})" for s in notes[:20]) + (" ..." if len(notes) > 20 else "")
-        self.event("log", {"message": f"skipped {len(notes)} {what}: {names}", "skipped": notes[:1000]})
+        names = "; ".join(f"{s['id']} ({s['kind']}: {s['reason']})" for s in notes[:20]) + (
+            " ..." if len(notes) > 20 else ""
+        )
+        self.event(
+            "log", {"message": f"skipped {len(notes)} {what}: {names}", "skipped": notes[:1000]}
+        )
         log.warning("job %s skipped %d %s: %s", self.job_id, len(notes), what, names)
         self.unreadable += sum(1 for s in notes if "image" in s)
         self.lease.update(unreadable=self.unreadable)
@@ -92,7 +100,9 @@ def _run_job(job_id: str) -> str:
     with db.session() as session:
         # the first delivery to claim a queued job is its rank 0; a data-parallel job's other
         # deliveries take its other ranks, one each
-        rank = 0 if jobs.claim(session, job_id, worker) else jobs.claim_rank(session, job_id, worker)
+        rank = (
+            0 if jobs.claim(session, job_id, worker) else jobs.claim_rank(session, job_id, worker)
+        )
         if rank is None:
             log.info("job %s is not queued and has no free rank: nothing to do", job_id)
             return "skipped"
@@ -109,12 +119,16 @@ def _run_job(job_id: str) -> str:
         except Exception as e:
             from curiosity.workers.train import RankLost, TrainingCancelled
 
-            if isinstance(e, RankLost):  # another rank died: all ranks again, from the last checkpoint
+            if isinstance(
+                e, RankLost
+            ):  # another rank died: all ranks again, from the last checkpoint
                 log.warning("job %s rank %s: %s", job_id, rank, e)
                 if rank == 0:
                     with db.session() as session:
                         if jobs.requeue(session, job_id, worker, f"a rank was lost ({e})"):
-                            send_job(settings, job_id, copies=jobs.ranks(jobs.get_job(session, job_id)))
+                            send_job(
+                                settings, job_id, copies=jobs.ranks(jobs.get_job(session, job_id))
+                            )
                 return "lost"
             if isinstance(e, TrainingCancelled):
                 status, error, model_id = jobs.CANCELED, None, None
@@ -130,7 +144,9 @@ def _run_job(job_id: str) -> str:
     if rank > 0:  # rank 0 ends the job
         return status
     with db.session() as session:
-        jobs.finish(session, job_id, worker, status, model_id=model_id, error=error, result=run.result)
+        jobs.finish(
+            session, job_id, worker, status, model_id=model_id, error=error, result=run.result
+        )
         if config.get("study_id"):  # the last job of a study to end writes its table
             from curiosity.workers.study import compile_if_complete
 
@@ -150,9 +166,12 @@ def _failure(e: Exception) -> str:
 def _train(run: JobRun) -> str | None:
     """A training job, or one rank of it (rank 0 records the model; the others return None)."""
     config = run.config
-    cfg = make_config(config.get("preset", "cpu"), **{name: config.get(name) for name in JOB_FIELDS},
-                      # the host's to choose, not the job's: N ranks on one host share its cores
-                      threads=get_settings().train_threads or None)
+    cfg = make_config(
+        config.get("preset", "cpu"),
+        **{name: config.get(name) for name in JOB_FIELDS},
+        # the host's to choose, not the job's: N ranks on one host share its cores
+        threads=get_settings().train_threads or None,
+    )
     # the snapshot is one short write transaction; the dataset is read in a read transaction, so
     # that ingest (which needs the write lock on SQLite) goes on while the job loads
     snapshot: dict = {}
@@ -177,15 +196,32 @@ def _train_rank(run: JobRun, cfg: TrainConfig, snapshot: dict) -> str | None:
     from curiosity.workers.train import train
 
     config, lease, rank = run.config, run.lease, run.rank
-    skipped: list[dict] = []  # records whose derived values or images cannot train (workers/data/usable.py)
+    skipped: list[
+        dict
+    ] = []  # records whose derived values or images cannot train (workers/data/usable.py)
     settings = get_settings()
     log_ = run.event if rank == 0 else (lambda *a: None)  # events are rank 0's to write
     with run.db.read() as session:  # an index of the snapshot, read in pages; images come per batch
-        data, validation = stream_training_data(session, run.job_id, cfg, partial(make_blob_store, settings), skipped,
-                                                page=settings.loader_page, cache_bytes=settings.loader_cache_mb << 20)
+        data, validation = stream_training_data(
+            session,
+            run.job_id,
+            cfg,
+            partial(make_blob_store, settings),
+            skipped,
+            page=settings.loader_page,
+            cache_bytes=settings.loader_cache_mb << 20,
+        )
         seqs, fingerprint = snapshot_order(session, run.job_id)  # the model's provenance
-    log_("log", {"message": "dataset loaded", "counts": data.counts(), "snapshot": snapshot.get("counts", {}),
-                 "skipped": len(skipped), "fingerprint": fingerprint})
+    log_(
+        "log",
+        {
+            "message": "dataset loaded",
+            "counts": data.counts(),
+            "snapshot": snapshot.get("counts", {}),
+            "skipped": len(skipped),
+            "fingerprint": fingerprint,
+        },
+    )
     run.skipped(skipped, "unusable records")
     resume = run.blobs.get(run.checkpoint) if run.checkpoint else None
     if resume is not None:
@@ -198,8 +234,14 @@ def _train_rank(run: JobRun, cfg: TrainConfig, snapshot: dict) -> str | None:
         init_from["model_id"] = source.id
         if resume is None:  # a resumed job goes on from its own checkpoint
             resume = start
-            log_("log", {"message": f"starting from model {source.id}: {init_from['copied']} tensors copied, "
-                                    f"{len(init_from['fresh'])} at their init", **init_from})
+            log_(
+                "log",
+                {
+                    "message": f"starting from model {source.id}: {init_from['copied']} tensors copied, "
+                    f"{len(init_from['fresh'])} at their init",
+                    **init_from,
+                },
+            )
     last_event = [0.0]
     latest: dict = {}
 
@@ -208,20 +250,34 @@ def _train_rank(run: JobRun, cfg: TrainConfig, snapshot: dict) -> str | None:
             raise LeaseLost()
         if rank > 0:
             return
-        latest.update(info["losses"])  # each task's last loss (the distillation stage reports its own alone)
-        lease.update(progress=info["progress"] * (0.9 if config.get("evaluate", True) else 1.0), losses=dict(latest))
+        latest.update(
+            info["losses"]
+        )  # each task's last loss (the distillation stage reports its own alone)
+        lease.update(
+            progress=info["progress"] * (0.9 if config.get("evaluate", True) else 1.0),
+            losses=dict(latest),
+        )
         now = time.monotonic()
         if now - last_event[0] >= 0.5:  # a point of the live loss curves, at most twice a second
             last_event[0] = now
-            run.event("progress", {k: info[k] for k in ("stage", "step", "steps", "progress", "losses")})
+            run.event(
+                "progress", {k: info[k] for k in ("stage", "step", "steps", "progress", "losses")}
+            )
 
     def on_checkpoint(blob: bytes, info: dict) -> None:
         lease.update(checkpoint=run.put(blob))
         lease.beat()  # the checkpoint is the job's from now on, even if the worker dies next
 
-    result = train(data, cfg, on_progress=on_progress, should_cancel=lambda: lease.canceled or lease.lost,
-                   on_checkpoint=on_checkpoint if rank == 0 else None, resume=resume, rank=rank,
-                   loader_workers=settings.loader_workers)
+    result = train(
+        data,
+        cfg,
+        on_progress=on_progress,
+        should_cancel=lambda: lease.canceled or lease.lost,
+        on_checkpoint=on_checkpoint if rank == 0 else None,
+        resume=resume,
+        rank=rank,
+        loader_workers=settings.loader_workers,
+    )
     if lease.lost:
         raise LeaseLost()
     if rank > 0:
@@ -241,8 +297,15 @@ def _track(run: JobRun, model_id: str) -> None:
     try:
         from curiosity.workers.tracking import log_training
 
-        run_id = log_training(settings.mlflow_tracking_uri, settings.mlflow_experiment, run.db, run.blobs,
-                              run.job_id, model_id, artifact_location=settings.resolved_mlflow_artifact_uri())
+        run_id = log_training(
+            settings.mlflow_tracking_uri,
+            settings.mlflow_experiment,
+            run.db,
+            run.blobs,
+            run.job_id,
+            model_id,
+            artifact_location=settings.resolved_mlflow_artifact_uri(),
+        )
         run.event("log", {"message": f"logged to MLflow as run {run_id}", "mlflow_run_id": run_id})
     except Exception as e:
         log.exception("job %s: logging to MLflow failed", run.job_id)
@@ -270,11 +333,19 @@ def fine_tune_start(source_checkpoint: bytes, cfg: TrainConfig, data) -> tuple[b
     model.load_state_dict(taken, strict=False)
     counts = data.counts()
     skipped = [t for t in cfg.tasks if counts[t] == 0]
-    blob = make_checkpoint(model, {}, cfg, target_stats(data, cfg.poke_target), 1, 0, skipped, [], counts)
-    return blob, {"weights_sha256": weights_sha256(source), "copied": len(taken), "fresh": sorted(set(own) - set(taken))}
+    blob = make_checkpoint(
+        model, {}, cfg, target_stats(data, cfg.poke_target), 1, 0, skipped, [], counts
+    )
+    return blob, {
+        "weights_sha256": weights_sha256(source),
+        "copied": len(taken),
+        "fresh": sorted(set(own) - set(taken)),
+    }
 
 
-def _source_validation(run: JobRun, init_from: dict, validation, model) -> tuple[dict, dict | None] | None:
+def _source_validation(
+    run: JobRun, init_from: dict, validation, model
+) -> tuple[dict, dict | None] | None:
     """The fine-tuned model's source on this job's validation records: the figures a promotion
     compares the new model's with, on the same grasps, and the paired AUC difference of the two
     (workers/evaluate.against_source)."""
@@ -289,8 +360,14 @@ def _source_validation(run: JobRun, init_from: dict, validation, model) -> tuple
     return head_metrics(before, validation, stats), against_source(model, before, validation)
 
 
-def _record_model(run: JobRun, cfg: TrainConfig, result, validation, dataset: tuple[str, int],
-                  init_from: dict | None = None) -> str:
+def _record_model(
+    run: JobRun,
+    cfg: TrainConfig,
+    result,
+    validation,
+    dataset: tuple[str, int],
+    init_from: dict | None = None,
+) -> str:
     """Evaluate (unless the job said not to), export and verify, and store the model row with its
     provenance (`dataset`: the snapshot's fingerprint and number of records; `init_from`: the model
     a fine-tuning job started from, whose validation figures on this job's records are stored beside)."""
@@ -305,9 +382,15 @@ def _record_model(run: JobRun, cfg: TrainConfig, result, validation, dataset: tu
     with run.db.session() as session:
         if session.get(TrainedModel, model_id) is not None:
             return model_id
-    source = None if init_from is None else {"model_id": init_from["model_id"], "weights_sha256": init_from["weights_sha256"]}
-    metrics: dict = {"skipped_tasks": result.skipped,
-                     "provenance": provenance(result.config, *dataset, weights_sha256(result.model), source)}
+    source = (
+        None
+        if init_from is None
+        else {"model_id": init_from["model_id"], "weights_sha256": init_from["weights_sha256"]}
+    )
+    metrics: dict = {
+        "skipped_tasks": result.skipped,
+        "provenance": provenance(result.config, *dataset, weights_sha256(result.model), source),
+    }
     if init_from is not None:
         metrics["init_from_model"] = dict(init_from)
     if run.config.get("evaluate", True):
@@ -317,17 +400,32 @@ def _record_model(run: JobRun, cfg: TrainConfig, result, validation, dataset: tu
         run.skipped(skipped, "held-out records from evaluation")
         metrics.update(model_metrics(result.model, cfg, result.stats, ev, validation))
         metrics["transfer"] = transfer.job_metrics(result.model, cfg, get_settings().transfer_set)
-        if init_from is not None and (before := _source_validation(run, init_from, validation, result.model)) is not None:
-            metrics["init_from_model"]["validation_heads"], metrics["init_from_model"]["auc_diff"] = before
+        if (
+            init_from is not None
+            and (before := _source_validation(run, init_from, validation, result.model)) is not None
+        ):
+            (
+                metrics["init_from_model"]["validation_heads"],
+                metrics["init_from_model"]["auc_diff"],
+            ) = before
         run.lease.update(progress=0.95)
-    files, verification = export_models(result.model, cfg, {"model_id": model_id, "job_id": run.job_id})
+    files, verification = export_models(
+        result.model, cfg, {"model_id": model_id, "job_id": run.job_id}
+    )
     artifacts = {name: run.put(blob) for name, blob in files.items()}
     with run.db.session() as session:
         registry.add_model(
-            session, id=model_id, job_id=run.job_id, name=run.config.get("name", ""), preset=cfg.preset,
+            session,
+            id=model_id,
+            job_id=run.job_id,
+            name=run.config.get("name", ""),
+            preset=cfg.preset,
             config=result.config.to_dict(),  # as trained: with the threads it used
-            stats=jsonable(result.stats), metrics=jsonable(metrics), checkpoint=run.put(result.checkpoint),
-            artifacts=artifacts, verification=jsonable(verification),
+            stats=jsonable(result.stats),
+            metrics=jsonable(metrics),
+            checkpoint=run.put(result.checkpoint),
+            artifacts=artifacts,
+            verification=jsonable(verification),
         )
     return model_id
 
@@ -346,8 +444,11 @@ def _evaluate(run: JobRun) -> str:
     run.skipped(skipped, "held-out records from evaluation")
     if ev is None:
         raise ValueError("no held-out objects to evaluate on: send views with meta.split = 'eval'")
-    metrics = {**model_row.metrics, **model_metrics(model, cfg, stats, ev),
-               "transfer": transfer.job_metrics(model, cfg, get_settings().transfer_set)}
+    metrics = {
+        **model_row.metrics,
+        **model_metrics(model, cfg, stats, ev),
+        "transfer": transfer.job_metrics(model, cfg, get_settings().transfer_set),
+    }
     with run.db.session() as session:
         registry.update_model(session, model_row.id, metrics=jsonable(metrics))
     return model_row.id
@@ -357,14 +458,23 @@ def _index(run: JobRun) -> str:
     """The model's retrieval gallery: every stored image embedded with the model's own embed.onnx
     (the very code that serves it, and that keeps it current in each API process), indexed, and
     persisted with the model. Records whose images cannot be read are left out and named."""
-    from curiosity.service.serving.gallery import Gallery, build_index, embed_images, l2_normalize, settled_seq, stored_images
+    from curiosity.service.serving.gallery import (
+        Gallery,
+        build_index,
+        embed_images,
+        l2_normalize,
+        settled_seq,
+        stored_images,
+    )
     from curiosity.service.serving.onnx_engine import Engine
 
     settings, lease = get_settings(), run.lease
     with run.db.read() as session:
         model = registry.get_model(session, run.config["model_id"])
         engine = Engine.of_model(model.id, model.artifacts, run.blobs)
-        last_seq = settled_seq(session, settle_s=settings.gallery_settle_s)  # the API processes add the rest
+        last_seq = settled_seq(
+            session, settle_s=settings.gallery_settle_s
+        )  # the API processes add the rest
         rows = stored_images(session, up_to_seq=last_seq)
 
     def on_batch(done: int) -> None:
@@ -374,8 +484,12 @@ def _index(run: JobRun) -> str:
 
     vectors, gallery_rows, skipped = embed_images(engine, run.blobs, rows, on_batch=on_batch)
     run.skipped(skipped, "records whose images cannot be read")
-    index = build_index(l2_normalize(vectors), ann_threshold=settings.ann_threshold, nprobe=settings.ann_nprobe,
-                        recall=settings.ann_recall)
+    index = build_index(
+        l2_normalize(vectors),
+        ann_threshold=settings.ann_threshold,
+        nprobe=settings.ann_nprobe,
+        recall=settings.ann_recall,
+    )
     ref = Gallery(index, gallery_rows, last_seq).save(run.blobs)
     with run.db.session() as session:
         registry.update_model(session, run.config["model_id"], gallery=ref)
@@ -394,7 +508,13 @@ def _analysis(run: JobRun) -> str:
     skipped: list[dict] = []
     with run.db.read() as session:
         model = registry.get_model(session, run.config["model_id"])
-        result = analyse(session, run.blobs, model, progress=lambda p: run.lease.update(progress=p), skipped=skipped)
+        result = analyse(
+            session,
+            run.blobs,
+            model,
+            progress=lambda p: run.lease.update(progress=p),
+            skipped=skipped,
+        )
     run.skipped(skipped, "records whose images cannot be read")
     with run.db.session() as session:
         registry.update_model(session, model.id, analysis=jsonable(result))
@@ -420,8 +540,16 @@ def _export(run: JobRun) -> None:
     try:
         with run.db.read() as session:  # one read transaction: what was committed when it began
             expected = total(session, sel)
-            summary = export(session, run.blobs, sel, cfg["format"], place, shard_bytes=cfg["shard_bytes"],
-                             license=cfg.get("license", "other"), on_progress=progress)
+            summary = export(
+                session,
+                run.blobs,
+                sel,
+                cfg["format"],
+                place,
+                shard_bytes=cfg["shard_bytes"],
+                license=cfg.get("license", "other"),
+                on_progress=progress,
+            )
     finally:
         place.close()
     run.skipped(summary["skipped"], "records whose images cannot be read")
@@ -436,8 +564,14 @@ def _loop(run: JobRun) -> None:
     run_loop(run)
 
 
-RUNS = {"train": _train, "evaluate": _evaluate, "index": _index, "analysis": _analysis, "export": _export,
-        "loop": _loop}
+RUNS = {
+    "train": _train,
+    "evaluate": _evaluate,
+    "index": _index,
+    "analysis": _analysis,
+    "export": _export,
+    "loop": _loop,
+}
 
 
 def jsonable(value):

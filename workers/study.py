@@ -18,28 +18,44 @@ from curiosity.service.jobs import studies
 from curiosity.service.storage.tables import Job, Study, TrainedModel
 from curiosity.workers.evaluate import HEADLINE, average_methods, compare
 
-BASELINES = {"random_init": "random-init root", "colour_histogram": "colour histogram", "thumbnail": "8x8 thumbnail"}
+BASELINES = {
+    "random_init": "random-init root",
+    "colour_histogram": "colour histogram",
+    "thumbnail": "8x8 thumbnail",
+}
 AGAINST_ALL = ("identity_only", "autoencoder")  # all tasks must beat these (the paper's ordering)
 
 
 def _fmt(value: float | None, interval=None) -> str | None:
     if value is None:
         return None
-    return f"{value:.3f}" if interval is None else f"{value:.3f} [{interval[0]:.3f}, {interval[1]:.3f}]"
+    return (
+        f"{value:.3f}"
+        if interval is None
+        else f"{value:.3f} [{interval[0]:.3f}, {interval[1]:.3f}]"
+    )
 
 
 def _row(label: str, m: dict, n_seeds: int | None = None) -> dict:
     row: dict = {"method": label, "seeds": n_seeds}
-    for level, metric in (("instance", "recall@1"), ("instance", "recall@5"), ("instance", "mAP"),
-                          ("category", "recall@1"), ("category", "mAP")):
+    for level, metric in (
+        ("instance", "recall@1"),
+        ("instance", "recall@5"),
+        ("instance", "mAP"),
+        ("category", "recall@1"),
+        ("category", "mAP"),
+    ):
         row[f"{level[:4]}_{metric}"] = _fmt(m[level][metric], m["intervals"][level][metric])
     row["linear_probe"] = _fmt(m.get("linear_probe_accuracy"))
     return row
 
 
 def _versus(c: dict) -> str:
-    return "; ".join(f"{level[:4]} {metric} {c[level][metric]['diff']:+.3f} [{c[level][metric]['low']:+.3f}, "
-                     f"{c[level][metric]['high']:+.3f}] {c[level][metric]['verdict']}" for level, metric in HEADLINE)
+    return "; ".join(
+        f"{level[:4]} {metric} {c[level][metric]['diff']:+.3f} [{c[level][metric]['low']:+.3f}, "
+        f"{c[level][metric]['high']:+.3f}] {c[level][metric]['verdict']}"
+        for level, metric in HEADLINE
+    )
 
 
 def compile_table(variants: dict[str, list[TrainedModel]]) -> dict:
@@ -51,8 +67,11 @@ def compile_table(variants: dict[str, list[TrainedModel]]) -> dict:
             continue
         merged[variant] = average_methods(ours)
         vh = [m.metrics.get("validation_heads", {}) for m in models]
-        heads[variant] = {k: float(np.mean([h[k] for h in vh])) for k in ("grasp_balanced_accuracy", "grasp_auc")
-                          if all(h.get(k) is not None for h in vh)}
+        heads[variant] = {
+            k: float(np.mean([h[k] for h in vh]))
+            for k in ("grasp_balanced_accuracy", "grasp_auc")
+            if all(h.get(k) is not None for h in vh)
+        }
         base_from = base_from or models[0]
     rows, comparisons = [], {}
     for variant, m in merged.items():
@@ -69,10 +88,17 @@ def compile_table(variants: dict[str, list[TrainedModel]]) -> dict:
     if base_from is not None:
         for key, label in BASELINES.items():
             if key in base_from.metrics:
-                rows.append(_row(label, base_from.metrics[key], base_from.metrics[key].get("n_runs")))
+                rows.append(
+                    _row(label, base_from.metrics[key], base_from.metrics[key].get("n_runs"))
+                )
     sentences = [f"{name}: {_versus(c)}" for name, c in comparisons.items()]
     n = next(iter(merged.values()), {})
-    return {"rows": rows, "comparisons": sentences, "n_objects": n.get("n_objects"), "n_queries": n.get("n_queries")}
+    return {
+        "rows": rows,
+        "comparisons": sentences,
+        "n_objects": n.get("n_objects"),
+        "n_queries": n.get("n_queries"),
+    }
 
 
 def compile_if_complete(session: Session, study_id: str) -> bool:
@@ -97,7 +123,13 @@ def compile_if_complete(session: Session, study_id: str) -> bool:
     study.markdown, study.csv = studies.to_markdown(table), studies.to_csv(table["rows"])
     for models in by_variant.values():
         for model in models:
-            model.metrics = {**model.metrics, "study": {"id": study.id, "rows": table["rows"],
-                                                        "comparisons": table["comparisons"]}}
+            model.metrics = {
+                **model.metrics,
+                "study": {
+                    "id": study.id,
+                    "rows": table["rows"],
+                    "comparisons": table["comparisons"],
+                },
+            }
     session.commit()
     return True

@@ -40,7 +40,11 @@ def figures(metrics: dict, path: list[str] | None = None) -> dict[str, float]:
             out[metric_name(here)] = float(value)
         elif isinstance(value, dict):
             out |= figures(value, here)
-        elif isinstance(value, list) and len(value) == 2 and all(isinstance(v, (int, float)) for v in value):
+        elif (
+            isinstance(value, list)
+            and len(value) == 2
+            and all(isinstance(v, (int, float)) for v in value)
+        ):
             out[metric_name([*here, "low"])], out[metric_name([*here, "high"])] = map(float, value)
     return out
 
@@ -60,8 +64,15 @@ def loss_series(events: list[dict]) -> list[tuple[str, float, int]]:
     return out
 
 
-def log_training(tracking_uri: str, experiment: str, db, blobs, job_id: str, model_id: str,
-                 artifact_location: str | None = None) -> str:
+def log_training(
+    tracking_uri: str,
+    experiment: str,
+    db,
+    blobs,
+    job_id: str,
+    model_id: str,
+    artifact_location: str | None = None,
+) -> str:
     """The MLflow run of this job's model (made now, or found from an earlier call): its id. An
     experiment made here keeps its artifacts at `artifact_location` (None: the store's default)."""
     import time
@@ -71,28 +82,49 @@ def log_training(tracking_uri: str, experiment: str, db, blobs, job_id: str, mod
 
     client = MlflowClient(tracking_uri=tracking_uri)
     exp = client.get_experiment_by_name(experiment)
-    exp_id = exp.experiment_id if exp is not None else client.create_experiment(experiment, artifact_location)
-    found = client.search_runs([exp_id], filter_string=f"tags.`curiosity.model_id` = '{model_id}'", max_results=1)
+    exp_id = (
+        exp.experiment_id
+        if exp is not None
+        else client.create_experiment(experiment, artifact_location)
+    )
+    found = client.search_runs(
+        [exp_id], filter_string=f"tags.`curiosity.model_id` = '{model_id}'", max_results=1
+    )
     if found:
         return found[0].info.run_id
     with db.read() as session:
         job, model = session.get(Job, job_id), session.get(TrainedModel, model_id)
-        events = [e.data for e in session.scalars(select(JobEvent).where(
-            JobEvent.job_id == job_id, JobEvent.type == "progress").order_by(JobEvent.seq))]
+        events = [
+            e.data
+            for e in session.scalars(
+                select(JobEvent)
+                .where(JobEvent.job_id == job_id, JobEvent.type == "progress")
+                .order_by(JobEvent.seq)
+            )
+        ]
         card = model_card(model, job)
-        config, metrics, artifacts, name = dict(model.config or {}), dict(model.metrics or {}), dict(model.artifacts), model.name
+        config, metrics, artifacts, name = (
+            dict(model.config or {}),
+            dict(model.metrics or {}),
+            dict(model.artifacts),
+            model.name,
+        )
         fingerprint = (metrics.get("provenance") or {}).get("dataset_fingerprint", "")
-    tags = {"curiosity.job_id": job_id, "curiosity.model_id": model_id, "curiosity.dataset_fingerprint": fingerprint,
-            "curiosity.preset": str(config.get("preset", ""))}
+    tags = {
+        "curiosity.job_id": job_id,
+        "curiosity.model_id": model_id,
+        "curiosity.dataset_fingerprint": fingerprint,
+        "curiosity.preset": str(config.get("preset", "")),
+    }
     run = client.create_run(exp_id, run_name=name or f"job {job_id[:8]}", tags=tags)
     run_id, now = run.info.run_id, int(time.time() * 1000)
     params = [Param(k, str(v)[:6000]) for k, v in sorted(config.items())]
     series = [Metric(k, v, now, step) for k, v, step in loss_series(events)]
     series += [Metric(k, v, now, 0) for k, v in sorted(figures(metrics).items())]
     for start in range(0, len(params), 100):
-        client.log_batch(run_id, params=params[start:start + 100])
+        client.log_batch(run_id, params=params[start : start + 100])
     for start in range(0, len(series), BATCH):
-        client.log_batch(run_id, metrics=series[start:start + BATCH])
+        client.log_batch(run_id, metrics=series[start : start + BATCH])
     with tempfile.TemporaryDirectory(prefix="curiosity-mlflow-") as tmp:
         (Path(tmp) / "model_card.md").write_text(card)
         for file, key in artifacts.items():

@@ -51,7 +51,9 @@ from curiosity.workers.data.arrays import Examples, Sampler, target_stats
 from curiosity.workers.network import BIN_DEG, CuriousNet, build_model, student_from_teacher, turn
 
 HEADED = ("grasp", "push", "poke", "autoencoder")  # identity's loss sits on the root's fc7
-CHECKPOINT_FORMAT = 2  # 2: batches a function of (stage, step), no sampler state; 1 loads, cannot resume
+CHECKPOINT_FORMAT = (
+    2  # 2: batches a function of (stage, step), no sampler state; 1 loads, cannot resume
+)
 
 
 class RankLost(Exception):
@@ -80,7 +82,9 @@ class TrainResult:
 def task_loss(model: CuriousNet, task: str, batch: dict, cfg: TrainConfig) -> torch.Tensor:
     x2 = batch.get("x2")
     out = model(batch["x"], x2, task=task, train_root=task not in cfg.head_only)
-    if task == "grasp":  # 18 binary classifiers (or a turned head's one); only the executed angle's is supervised
+    if (
+        task == "grasp"
+    ):  # 18 binary classifiers (or a turned head's one); only the executed angle's is supervised
         logits = out["grasp"][torch.arange(len(batch["bin"])), batch["bin"]]
         return F.cross_entropy(logits, batch["success"])
     if task in ("push", "poke"):
@@ -92,7 +96,9 @@ def task_loss(model: CuriousNet, task: str, batch: dict, cfg: TrainConfig) -> to
         target = torch.arange(len(a))
         return (F.cross_entropy(logits, target) + F.cross_entropy(logits.T, target)) / 2
     if task == "identity":  # the paper's loss
-        return F.cosine_embedding_loss(out["fc7"], out["fc7_2"], batch["y"], margin=cfg.identity_margin)
+        return F.cosine_embedding_loss(
+            out["fc7"], out["fc7_2"], batch["y"], margin=cfg.identity_margin
+        )
     if task == "autoencoder":
         target = F.adaptive_avg_pool2d(batch["x"], cfg.ae_size)
         return F.mse_loss(out["autoencoder"], target)
@@ -109,7 +115,11 @@ def orbit(patches: torch.Tensor) -> torch.Tensor:
     n = len(patches)
     deg = (BIN_DEG * torch.arange(TURNS, dtype=patches.dtype)).repeat(n)
     many = patches.repeat_interleave(TURNS, 0)
-    return torch.stack([turn(many, deg), turn(many, deg, mirror=True)], 1).unflatten(0, (n, TURNS)).transpose(1, 2)
+    return (
+        torch.stack([turn(many, deg), turn(many, deg, mirror=True)], 1)
+        .unflatten(0, (n, TURNS))
+        .transpose(1, 2)
+    )
 
 
 def orbit_targets(p0: torch.Tensor, symmetric: bool) -> torch.Tensor:
@@ -142,19 +152,35 @@ def distil_loss(model: CuriousNet, batch: dict, cfg: TrainConfig) -> torch.Tenso
     views = orbit(batch["plain"]).flatten(0, 2)  # (B x 72, 3, S, S)
     with torch.no_grad():
         conv4 = model.root(views, "conv4")["conv4"]
-        p0 = torch.softmax(model.heads["grasp"](conv4).flatten(3).squeeze(3), dim=2)[:, 0, 1]  # bin 0: jaws along x
-        targets = orbit_targets(p0.unflatten(0, (-1, 2, TURNS)), cfg.grasp_symmetric).flatten(0, 2)  # (B x 72, 18)
+        p0 = torch.softmax(model.heads["grasp"](conv4).flatten(3).squeeze(3), dim=2)[
+            :, 0, 1
+        ]  # bin 0: jaws along x
+        targets = orbit_targets(p0.unflatten(0, (-1, 2, TURNS)), cfg.grasp_symmetric).flatten(
+            0, 2
+        )  # (B x 72, 18)
     logits = model.heads["grasp_student"](conv4).flatten(3).squeeze(3)  # (B x 72, 18, 2)
-    return F.cross_entropy(logits.reshape(-1, 2), torch.stack([1 - targets, targets], -1).reshape(-1, 2))
+    return F.cross_entropy(
+        logits.reshape(-1, 2), torch.stack([1 - targets, targets], -1).reshape(-1, 2)
+    )
 
 
 def make_sampler(data: Examples, stats: dict, cfg: TrainConfig, rank: int = 0) -> Sampler:
     """The config's batches: its augmentation, all-positive identity batches for the contrastive
     loss, this rank's slice of each global batch."""
-    return Sampler(data, stats, cfg.batch_size, cfg.seed, augment_tasks=cfg.augment,
-                   contrastive=cfg.identity_loss == "contrastive", grasp_turn_deg=cfg.grasp_turn_deg,
-                   grasp_turned=cfg.grasp_angles == "turned", poke=cfg.poke_target, rank=rank, world=cfg.workers,
-                   colour_jitter=cfg.colour_jitter)
+    return Sampler(
+        data,
+        stats,
+        cfg.batch_size,
+        cfg.seed,
+        augment_tasks=cfg.augment,
+        contrastive=cfg.identity_loss == "contrastive",
+        grasp_turn_deg=cfg.grasp_turn_deg,
+        grasp_turned=cfg.grasp_angles == "turned",
+        poke=cfg.poke_target,
+        rank=rank,
+        world=cfg.workers,
+        colour_jitter=cfg.colour_jitter,
+    )
 
 
 class _Batches(torch.utils.data.Dataset):
@@ -174,10 +200,22 @@ class _Batches(torch.utils.data.Dataset):
 def batches(sampler: Sampler, plan: list, start: int, loader_workers: int = 0):
     """The plan's batches from item `start` on, in order; made ahead by `loader_workers` processes
     (each prefetches two), or in this process when 0."""
-    extra = {"prefetch_factor": 2, "multiprocessing_context": "fork",
-             "worker_init_fn": getattr(sampler.d, "worker_init", None)} if loader_workers else {}
-    return torch.utils.data.DataLoader(_Batches(sampler, plan), batch_size=None, sampler=range(start, len(plan)),
-                                       num_workers=loader_workers, **extra)
+    extra = (
+        {
+            "prefetch_factor": 2,
+            "multiprocessing_context": "fork",
+            "worker_init_fn": getattr(sampler.d, "worker_init", None),
+        }
+        if loader_workers
+        else {}
+    )
+    return torch.utils.data.DataLoader(
+        _Batches(sampler, plan),
+        batch_size=None,
+        sampler=range(start, len(plan)),
+        num_workers=loader_workers,
+        **extra,
+    )
 
 
 class _Ranks:
@@ -198,7 +236,7 @@ class _Ranks:
         flat /= self.world
         at = 0
         for g in grads:
-            g.copy_(flat[at: at + g.numel()].view_as(g))
+            g.copy_(flat[at : at + g.numel()].view_as(g))
             at += g.numel()
 
     def any(self, flag: bool) -> bool:
@@ -222,8 +260,13 @@ class _Ranks:
 
 
 def rmsprop(params, cfg: TrainConfig) -> torch.optim.RMSprop:
-    return torch.optim.RMSprop(list(params), lr=cfg.lr, alpha=cfg.rmsprop_alpha, eps=cfg.rmsprop_eps,
-                               weight_decay=cfg.weight_decay)
+    return torch.optim.RMSprop(
+        list(params),
+        lr=cfg.lr,
+        alpha=cfg.rmsprop_alpha,
+        eps=cfg.rmsprop_eps,
+        weight_decay=cfg.weight_decay,
+    )
 
 
 def stage1_params(model: CuriousNet):
@@ -232,7 +275,9 @@ def stage1_params(model: CuriousNet):
         yield from layer.parameters()
 
 
-def stage2_optimisers(model: CuriousNet, tasks: list[str], cfg: TrainConfig) -> dict[str, torch.optim.Optimizer]:
+def stage2_optimisers(
+    model: CuriousNet, tasks: list[str], cfg: TrainConfig
+) -> dict[str, torch.optim.Optimizer]:
     opts = {"root": rmsprop(model.root.parameters(), cfg)}
     opts.update({t: rmsprop(model.heads[t].parameters(), cfg) for t in tasks if t in HEADED})
     return opts
@@ -241,9 +286,16 @@ def stage2_optimisers(model: CuriousNet, tasks: list[str], cfg: TrainConfig) -> 
 def make_checkpoint(model, opts, cfg, stats, stage, step, skipped, history, counts) -> bytes:
     """The run's state as bytes: nothing of when or where it ran, so that the same run gives the same bytes."""
     state = {
-        "format": CHECKPOINT_FORMAT, "config": cfg.to_dict(), "stats": stats, "stage": stage, "step": step, "counts": counts,
-        "model": model.state_dict(), "optimisers": {k: o.state_dict() for k, o in opts.items()},
-        "skipped": skipped, "history": history,
+        "format": CHECKPOINT_FORMAT,
+        "config": cfg.to_dict(),
+        "stats": stats,
+        "stage": stage,
+        "step": step,
+        "counts": counts,
+        "model": model.state_dict(),
+        "optimisers": {k: o.state_dict() for k, o in opts.items()},
+        "skipped": skipped,
+        "history": history,
     }
     buf = io.BytesIO()
     torch.save(_interned(state), buf)
@@ -261,7 +313,9 @@ def _interned(value):
 
 
 def load_checkpoint(blob: bytes) -> dict:
-    state = torch.load(io.BytesIO(blob), map_location="cpu", weights_only=True)  # blobs are data, not code
+    state = torch.load(
+        io.BytesIO(blob), map_location="cpu", weights_only=True
+    )  # blobs are data, not code
     if state.get("format") not in (1, CHECKPOINT_FORMAT):  # format 1 (older models) still loads
         raise ValueError(f"checkpoint: unsupported format {state.get('format')!r}")
     return state
@@ -322,12 +376,18 @@ def train(
     Threads: cfg.threads (0: as many as torch has), or on resume those the run began with; the
     result's config (and every checkpoint's) says how many."""
     state = load_checkpoint(resume) if resume is not None else None
-    cfg = cfg.replace(threads=(state["config"].get("threads") if state else 0) or cfg.threads or torch.get_num_threads())
+    cfg = cfg.replace(
+        threads=(state["config"].get("threads") if state else 0)
+        or cfg.threads
+        or torch.get_num_threads()
+    )
     torch.set_num_threads(cfg.threads)
     data.validate(cfg.input_size)
     ranks = _Ranks(cfg.workers)
     if cfg.workers > 1 and not (dist.is_initialized() and dist.get_world_size() == cfg.workers):
-        raise ValueError(f"workers: {cfg.workers} ranks need an initialised process group of that size")
+        raise ValueError(
+            f"workers: {cfg.workers} ranks need an initialised process group of that size"
+        )
     counts = data.counts()
     tasks = [t for t in cfg.tasks if counts[t] > 0]
     skipped = [t for t in cfg.tasks if counts[t] == 0]
@@ -337,22 +397,34 @@ def train(
     model = build_model(cfg).train()  # the same init on every rank: it is seeded by cfg.seed
     n1 = cfg.stage1_iters if "grasp" in tasks else 0
     n2 = cfg.stage2_cycles
-    n3 = cfg.grasp_distill_steps if distills(cfg) and n1 else 0  # a teacher that never trained is not distilled
+    n3 = (
+        cfg.grasp_distill_steps if distills(cfg) and n1 else 0
+    )  # a teacher that never trained is not distilled
     stage, step, history, opt_state = 1, 0, [], None
 
     if state is not None:
         same = lambda c: {k: v for k, v in c.items() if k != "threads"}  # noqa: E731
         if state["format"] != CHECKPOINT_FORMAT:
-            raise ValueError(f"resume: the checkpoint is of format {state['format']}, made by an older version")
+            raise ValueError(
+                f"resume: the checkpoint is of format {state['format']}, made by an older version"
+            )
         if same(state["config"]) != same(cfg.to_dict()) or state.get("counts") != counts:
             raise ValueError("resume: the checkpoint was made with another config or dataset")
         model.load_state_dict(state["model"])
-        stats, stage, step, history = state["stats"], state["stage"], state["step"], state["history"]
+        stats, stage, step, history = (
+            state["stats"],
+            state["stage"],
+            state["step"],
+            state["history"],
+        )
         opt_state = state["optimisers"]
     sampler = make_sampler(data, stats, cfg, rank)
     # every batch of the run, in the order the loop takes them
-    plan = ([(1, "grasp", k) for k in range(n1)] + [(2, t, k) for k in range(n2) for t in tasks]
-            + [(3, "distill", k) for k in range(n3)])
+    plan = (
+        [(1, "grasp", k) for k in range(n1)]
+        + [(2, t, k) for k in range(n2) for t in tasks]
+        + [(3, "distill", k) for k in range(n3)]
+    )
     start = {1: step, 2: n1 + step * len(tasks), 3: n1 + n2 * len(tasks) + step}[stage]
     loader = [iter(batches(sampler, plan, start, loader_workers))]
     data_s = [0.0]  # time spent waiting for batches since the last report
@@ -370,15 +442,26 @@ def train(
         done = (step_ + sum(steps_of[s] for s in range(1, stage_))) / max(1, n1 + n2 + n3)
         comm = ranks.comm_s - comm_at[0]
         comm_at[0] = ranks.comm_s
-        info = {"stage": stage_, "step": step_, "steps": steps_of[stage_], "progress": done,
-                "losses": losses, "skipped": skipped, "data_s": data_s[0], "comm_s": comm}
+        info = {
+            "stage": stage_,
+            "step": step_,
+            "steps": steps_of[stage_],
+            "progress": done,
+            "losses": losses,
+            "skipped": skipped,
+            "data_s": data_s[0],
+            "comm_s": comm,
+        }
         history.append({"stage": stage_, "step": step_, "losses": losses})
         data_s[0] = 0.0
         if on_progress:
             on_progress(info)
         last = step_ == steps_of[stage_]
         if on_checkpoint and (step_ % cfg.checkpoint_every == 0 or last):
-            on_checkpoint(make_checkpoint(model, opts, cfg, stats, stage_, step_, skipped, history, counts), info)
+            on_checkpoint(
+                make_checkpoint(model, opts, cfg, stats, stage_, step_, skipped, history, counts),
+                info,
+            )
         final = last and stage_ == (3 if n3 else 2)  # the run is done: nothing left to cancel
         if ranks.any(bool(should_cancel and should_cancel())) and not final:
             raise TrainingCancelled(stage_, step_)
@@ -449,5 +532,7 @@ def train(
         loader.clear()  # its loader processes end with it (also when cancelled or failed)
 
     model.eval()
-    final = make_checkpoint(model, opts, cfg, stats, 3 if n3 else 2, n3 or n2, skipped, history, counts)
+    final = make_checkpoint(
+        model, opts, cfg, stats, 3 if n3 else 2, n3 or n2, skipped, history, counts
+    )
     return TrainResult(model, cfg, stats, skipped, history, final)

@@ -82,24 +82,41 @@ def load_transfer_set(path: Path) -> TransferSet:
     return _load(str(path), st.st_size, st.st_mtime_ns)
 
 
-@lru_cache(maxsize=2)  # a worker evaluates many models on one set: read it once (keyed by size and mtime)
+@lru_cache(
+    maxsize=2
+)  # a worker evaluates many models on one set: read it once (keyed by size and mtime)
 def _load(path: str, size: int, mtime_ns: int) -> TransferSet:
     try:
         raw = Path(path).read_bytes()
         with np.load(io.BytesIO(raw), allow_pickle=False) as d:
-            ts = TransferSet(varied=d["varied"], plain=d["plain"], object_ids=d["object_ids"], categories=d["categories"],
-                             shapes=d["shapes"], azimuth_deg=d["azimuth_deg"].astype(np.float64),
-                             object_names=tuple(str(s) for s in d["object_names"]),
-                             category_names=tuple(str(s) for s in d["category_names"]),
-                             meta=json.loads(str(d["meta"])), fingerprint=hashlib.sha256(raw).hexdigest())
+            ts = TransferSet(
+                varied=d["varied"],
+                plain=d["plain"],
+                object_ids=d["object_ids"],
+                categories=d["categories"],
+                shapes=d["shapes"],
+                azimuth_deg=d["azimuth_deg"].astype(np.float64),
+                object_names=tuple(str(s) for s in d["object_names"]),
+                category_names=tuple(str(s) for s in d["category_names"]),
+                meta=json.loads(str(d["meta"])),
+                fingerprint=hashlib.sha256(raw).hexdigest(),
+            )
     except (OSError, KeyError, ValueError) as e:
         raise TransferSetError(f"transfer set {path}: not a transfer set file ({e})") from e
     n = len(ts.object_ids)
-    if ts.varied.shape != ts.plain.shape or ts.varied.shape[0] != n or ts.varied.dtype != np.uint8 or \
-            any(len(a) != n for a in (ts.categories, ts.shapes, ts.azimuth_deg)):
-        raise TransferSetError(f"transfer set {path}: its arrays do not agree in length, shape or type")
+    if (
+        ts.varied.shape != ts.plain.shape
+        or ts.varied.shape[0] != n
+        or ts.varied.dtype != np.uint8
+        or any(len(a) != n for a in (ts.categories, ts.shapes, ts.azimuth_deg))
+    ):
+        raise TransferSetError(
+            f"transfer set {path}: its arrays do not agree in length, shape or type"
+        )
     if ts.n_objects < 2 or np.bincount(ts.object_ids).max() < 2:
-        raise TransferSetError(f"transfer set {path}: needs two or more objects with two or more views")
+        raise TransferSetError(
+            f"transfer set {path}: needs two or more objects with two or more views"
+        )
     return ts
 
 
@@ -107,17 +124,25 @@ def _load(path: str, size: int, mtime_ns: int) -> TransferSet:
 
 
 # which images each protocol queries (far_viewpoints uses the varied ones, with its own gallery)
-KIND_OF = {"as_rendered": "varied", "far_viewpoints": "varied", "colour_shift_varied": "varied_shifted",
-           "colour_shift_plain": "plain_shifted"}
+KIND_OF = {
+    "as_rendered": "varied",
+    "far_viewpoints": "varied",
+    "colour_shift_varied": "varied_shifted",
+    "colour_shift_plain": "plain_shifted",
+}
 
 
 def protocol_images(ts: TransferSet, input_size: int) -> dict[str, np.ndarray]:
     """The network inputs of each image kind: varied, varied_shifted, plain_shifted."""
+
     def prep(images):
         return np.stack([preprocess.to_input(im, input_size) for im in images])
 
-    return {"varied": prep(ts.varied), "varied_shifted": prep(colour_shift(ts.varied)),
-            "plain_shifted": prep(colour_shift(ts.plain))}
+    return {
+        "varied": prep(ts.varied),
+        "varied_shifted": prep(colour_shift(ts.varied)),
+        "plain_shifted": prep(colour_shift(ts.plain)),
+    }
 
 
 # ---------------------------------------------------------------- scores
@@ -135,15 +160,18 @@ def near_views(ts: TransferSet, far_deg: float = FAR_DEG) -> np.ndarray:
     return same & (azimuth_gap(ts.azimuth_deg[:, None], ts.azimuth_deg[None, :]) < far_deg)
 
 
-def instance_scores(features: np.ndarray, object_ids: np.ndarray, excluded: np.ndarray | None = None,
-                    ks=(1, 5)) -> dict[str, np.ndarray]:
+def instance_scores(
+    features: np.ndarray, object_ids: np.ndarray, excluded: np.ndarray | None = None, ks=(1, 5)
+) -> dict[str, np.ndarray]:
     """Per query: hit@k for ks and average precision, every image a query against the others minus
     `excluded` ((N, N) True: j is not in i's gallery; the query itself never is). NaN for a query
     with no positive left."""
     f = features.astype(np.float64)
     f /= np.maximum(np.linalg.norm(f, axis=1, keepdims=True), 1e-12)
     n = len(f)
-    out_of_gallery = np.eye(n, dtype=bool) if excluded is None else (excluded | np.eye(n, dtype=bool))
+    out_of_gallery = (
+        np.eye(n, dtype=bool) if excluded is None else (excluded | np.eye(n, dtype=bool))
+    )
     s = np.where(out_of_gallery, -np.inf, f @ f.T)
     order = np.argsort(-s, axis=1, kind="stable")
     positive = (object_ids[:, None] == object_ids[None, :]) & ~out_of_gallery
@@ -161,13 +189,21 @@ def _summary(per_object: dict[str, np.ndarray]) -> dict:
     res: dict = {"per_object": {}, "intervals": {}}
     for m, po in per_object.items():
         mean, lo, hi = bootstrap_mean(np.asarray(po, float))
-        res[m], res["intervals"][m], res["per_object"][m] = mean, [lo, hi], np.asarray(po, float).tolist()
+        res[m], res["intervals"][m], res["per_object"][m] = (
+            mean,
+            [lo, hi],
+            np.asarray(po, float).tolist(),
+        )
     return res
 
 
 def probe_categories(ts: TransferSet) -> list[int]:
     """Categories the probe can be asked about: those with two or more shapes (folds hold shapes out)."""
-    return [int(c) for c in np.unique(ts.categories) if len(np.unique(ts.shapes[ts.categories == c])) >= 2]
+    return [
+        int(c)
+        for c in np.unique(ts.categories)
+        if len(np.unique(ts.shapes[ts.categories == c])) >= 2
+    ]
 
 
 def score_method(features: dict[str, np.ndarray], ts: TransferSet, probe: bool = True) -> dict:
@@ -177,8 +213,14 @@ def score_method(features: dict[str, np.ndarray], ts: TransferSet, probe: bool =
     far = near_views(ts)
     res: dict = {}
     for protocol in PROTOCOLS:
-        scores = instance_scores(features[KIND_OF[protocol]], ts.object_ids, far if protocol == "far_viewpoints" else None)
-        res[protocol] = _summary({m: per_object(scores[m], ts.object_ids, objects) for m in METRICS})
+        scores = instance_scores(
+            features[KIND_OF[protocol]],
+            ts.object_ids,
+            far if protocol == "far_viewpoints" else None,
+        )
+        res[protocol] = _summary(
+            {m: per_object(scores[m], ts.object_ids, objects) for m in METRICS}
+        )
     cats = probe_categories(ts)
     if probe and len(cats) >= 2:
         mask = np.isin(ts.categories, cats)
@@ -203,11 +245,19 @@ def average(results: list[dict]) -> dict:
     for protocol in results[0]:
         if protocol in ("n_runs", "runs"):
             continue
-        per_object = {m: _nanmean([r[protocol]["per_object"][m] for r in results])
-                      for m in results[0][protocol]["per_object"]}
+        per_object = {
+            m: _nanmean([r[protocol]["per_object"][m] for r in results])
+            for m in results[0][protocol]["per_object"]
+        }
         out[protocol] = _summary(per_object)
-    out["runs"] = [{protocol: {m: r[protocol][m] for m in r[protocol]["per_object"]}
-                    for protocol in r if protocol not in ("n_runs", "runs")} for r in results]
+    out["runs"] = [
+        {
+            protocol: {m: r[protocol][m] for m in r[protocol]["per_object"]}
+            for protocol in r
+            if protocol not in ("n_runs", "runs")
+        }
+        for r in results
+    ]
     return out
 
 
@@ -215,7 +265,11 @@ def compare(a: dict, b: dict) -> dict:
     """a - b per protocol and metric, paired by object: {diff, low, high, verdict}."""
     out: dict = {}
     for protocol in a:
-        if protocol not in b or not isinstance(a[protocol], dict) or "per_object" not in a[protocol]:
+        if (
+            protocol not in b
+            or not isinstance(a[protocol], dict)
+            or "per_object" not in a[protocol]
+        ):
             continue
         out[protocol] = {}
         for m, va in a[protocol]["per_object"].items():
@@ -229,7 +283,9 @@ def features_of(model, images: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     return {kind: embed(model, x) for kind, x in images.items()}
 
 
-_RANDOM_SCORES: dict[str, dict] = {}  # a random root's figures, by its weights and the set: each is computed once
+_RANDOM_SCORES: dict[
+    str, dict
+] = {}  # a random root's figures, by its weights and the set: each is computed once
 
 
 def _random_scores(model, ts: TransferSet, images: dict[str, np.ndarray]) -> dict:
@@ -254,16 +310,25 @@ def baselines(cfg, ts: TransferSet, images: dict[str, np.ndarray] | None = None)
 
     images = protocol_images(ts, cfg.input_size) if images is None else images
     randoms = [_random_scores(build_model(cfg, seed=s), ts, images) for s in RANDOM_SEEDS]
-    return {"random_init": average(randoms),
-            "colour_histogram": score_method({k: colour_histogram(x) for k, x in images.items()}, ts),
-            "thumbnail": score_method({k: thumbnail(x) for k, x in images.items()}, ts)}
+    return {
+        "random_init": average(randoms),
+        "colour_histogram": score_method({k: colour_histogram(x) for k, x in images.items()}, ts),
+        "thumbnail": score_method({k: thumbnail(x) for k, x in images.items()}, ts),
+    }
 
 
 def about(ts: TransferSet, path: Path | str) -> dict:
-    return {"available": True, "path": str(path), "fingerprint": ts.fingerprint, "objects": ts.n_objects,
-            "images": int(len(ts.object_ids)), "views_per_object": int(np.bincount(ts.object_ids).max()),
-            "probe_categories": [ts.category_names[c] for c in probe_categories(ts)],
-            "far_deg": FAR_DEG, "source": ts.meta}
+    return {
+        "available": True,
+        "path": str(path),
+        "fingerprint": ts.fingerprint,
+        "objects": ts.n_objects,
+        "images": int(len(ts.object_ids)),
+        "views_per_object": int(np.bincount(ts.object_ids).max()),
+        "probe_categories": [ts.category_names[c] for c in probe_categories(ts)],
+        "far_deg": FAR_DEG,
+        "source": ts.meta,
+    }
 
 
 def evaluate(model, cfg, ts: TransferSet, path: Path | str = "") -> dict:
@@ -281,8 +346,12 @@ def evaluate(model, cfg, ts: TransferSet, path: Path | str = "") -> dict:
 
 def headline(comparison: dict) -> str:
     """One line: R@1 against a baseline in every protocol, and the probe."""
-    parts = [f"{p} R@1 {c['recall@1']['diff']:+.3f} [{c['recall@1']['low']:+.3f}, {c['recall@1']['high']:+.3f}] "
-             f"{c['recall@1']['verdict']}" for p, c in comparison.items() if p in PROTOCOLS]
+    parts = [
+        f"{p} R@1 {c['recall@1']['diff']:+.3f} [{c['recall@1']['low']:+.3f}, {c['recall@1']['high']:+.3f}] "
+        f"{c['recall@1']['verdict']}"
+        for p, c in comparison.items()
+        if p in PROTOCOLS
+    ]
     if "probe" in comparison:
         c = comparison["probe"]["accuracy"]
         parts.append(f"probe {c['diff']:+.3f} [{c['low']:+.3f}, {c['high']:+.3f}] {c['verdict']}")
@@ -315,11 +384,16 @@ def table(methods: dict[str, dict], reference: str = "random_init") -> list[str]
         for name, r in methods.items():
             if protocol not in r:
                 continue
-            cells = "  ".join(f"{m} {r[protocol][m]:.3f} [{r[protocol]['intervals'][m][0]:.3f}, "
-                              f"{r[protocol]['intervals'][m][1]:.3f}]" for m in metrics)
+            cells = "  ".join(
+                f"{m} {r[protocol][m]:.3f} [{r[protocol]['intervals'][m][0]:.3f}, "
+                f"{r[protocol]['intervals'][m][1]:.3f}]"
+                for m in metrics
+            )
             vs = ""
             if name != reference and reference in methods and protocol in methods[reference]:
-                c = compare({protocol: r[protocol]}, {protocol: methods[reference][protocol]})[protocol][metrics[0]]
+                c = compare({protocol: r[protocol]}, {protocol: methods[reference][protocol]})[
+                    protocol
+                ][metrics[0]]
                 vs = f"  vs {reference}: {c['diff']:+.3f} [{c['low']:+.3f}, {c['high']:+.3f}] {c['verdict']}"
             lines.append(f"  {name:18} {cells}{vs}")
     return lines

@@ -59,12 +59,20 @@ class View:
         return View((x, y, height), (x, y, 0.0), (0.0, 1.0, 0.0), fov)
 
     @staticmethod
-    def orbit(target: tuple[float, float, float], distance: float, azimuth: float, elevation: float,
-              fov_deg: float = 35.0) -> View:
+    def orbit(
+        target: tuple[float, float, float],
+        distance: float,
+        azimuth: float,
+        elevation: float,
+        fov_deg: float = 35.0,
+    ) -> View:
         """Looks at `target` from `distance` metres, azimuth and elevation in radians."""
         ce = math.cos(elevation)
-        eye = (target[0] + distance * ce * math.cos(azimuth), target[1] + distance * ce * math.sin(azimuth),
-               target[2] + distance * math.sin(elevation))
+        eye = (
+            target[0] + distance * ce * math.cos(azimuth),
+            target[1] + distance * ce * math.sin(azimuth),
+            target[2] + distance * math.sin(elevation),
+        )
         return View(eye, target, (0.0, 0.0, 1.0), fov_deg)
 
 
@@ -72,20 +80,36 @@ class Camera:
     def __init__(self, client: int, width: int = 224, height: int = 224):
         self.client, self.width, self.height = client, width, height
 
-    def render(self, view: View, light: Lighting, rng: np.random.Generator, segmentation: bool = False):
+    def render(
+        self, view: View, light: Lighting, rng: np.random.Generator, segmentation: bool = False
+    ):
         """An RGB uint8 image (H x W x 3) with the lighting's exposure, white balance and noise; with
         `segmentation`, (image, the body id each pixel shows (H x W int, -1 for none)): what a robot's
         object detection gives, from the same render."""
         vm = p.computeViewMatrix(view.eye, view.target, view.up, physicsClientId=self.client)
-        pm = p.computeProjectionMatrixFOV(view.fov_deg, self.width / self.height, 0.05, 3.0,
-                                          physicsClientId=self.client)
-        _, _, rgba, _, seg = p.getCameraImage(
-            self.width, self.height, vm, pm, renderer=p.ER_TINY_RENDERER,
-            lightDirection=light.direction, lightColor=light.color, lightAmbientCoeff=light.ambient,
-            lightDiffuseCoeff=light.diffuse, lightSpecularCoeff=light.specular, shadow=int(light.shadow),
-            flags=0 if segmentation else p.ER_NO_SEGMENTATION_MASK, physicsClientId=self.client,
+        pm = p.computeProjectionMatrixFOV(
+            view.fov_deg, self.width / self.height, 0.05, 3.0, physicsClientId=self.client
         )
-        rgb = np.asarray(rgba, dtype=np.uint8).reshape(self.height, self.width, 4)[:, :, :3].astype(np.float32)
+        _, _, rgba, _, seg = p.getCameraImage(
+            self.width,
+            self.height,
+            vm,
+            pm,
+            renderer=p.ER_TINY_RENDERER,
+            lightDirection=light.direction,
+            lightColor=light.color,
+            lightAmbientCoeff=light.ambient,
+            lightDiffuseCoeff=light.diffuse,
+            lightSpecularCoeff=light.specular,
+            shadow=int(light.shadow),
+            flags=0 if segmentation else p.ER_NO_SEGMENTATION_MASK,
+            physicsClientId=self.client,
+        )
+        rgb = (
+            np.asarray(rgba, dtype=np.uint8)
+            .reshape(self.height, self.width, 4)[:, :, :3]
+            .astype(np.float32)
+        )
         rgb *= np.asarray(light.tint, dtype=np.float32) * light.gain
         rgb += rng.standard_normal(rgb.shape, dtype=np.float32) * np.float32(light.noise)
         image = np.clip(rgb + 0.5, 0, 255).astype(np.uint8)
@@ -96,10 +120,14 @@ class Camera:
 
 def _top_down(view: View) -> None:
     if view.up != (0.0, 1.0, 0.0) or view.eye[:2] != view.target[:2]:
-        raise ValueError("a top-down view (View.top_down) is needed: image +u along +x, +v along -y")
+        raise ValueError(
+            "a top-down view (View.top_down) is needed: image +u along +x, +v along -y"
+        )
 
 
-def pixel_to_table(view: View, width: int, height: int, u: float, v: float, z: float = 0.0) -> tuple[float, float]:
+def pixel_to_table(
+    view: View, width: int, height: int, u: float, v: float, z: float = 0.0
+) -> tuple[float, float]:
     """The point (x, y) at height `z` that pixel (u, v) of a top-down view shows: the pinhole model
     PyBullet renders with (`fov_deg` vertical, aspect width / height). (u, v) as grasp records
     give them: (width / 2, height / 2) is the optical axis, the view's (x, y). At z > 0 (an
@@ -107,16 +135,23 @@ def pixel_to_table(view: View, width: int, height: int, u: float, v: float, z: f
     _top_down(view)
     half_h = (view.eye[2] - z) * math.tan(math.radians(view.fov_deg) / 2)
     half_w = half_h * width / height
-    return (view.eye[0] + (u - width / 2) / (width / 2) * half_w,
-            view.eye[1] - (v - height / 2) / (height / 2) * half_h)
+    return (
+        view.eye[0] + (u - width / 2) / (width / 2) * half_w,
+        view.eye[1] - (v - height / 2) / (height / 2) * half_h,
+    )
 
 
-def table_to_pixel(view: View, width: int, height: int, x: float, y: float, z: float = 0.0) -> tuple[float, float]:
+def table_to_pixel(
+    view: View, width: int, height: int, x: float, y: float, z: float = 0.0
+) -> tuple[float, float]:
     """The inverse of pixel_to_table: where the point (x, y, z) appears in the top-down view."""
     _top_down(view)
     half_h = (view.eye[2] - z) * math.tan(math.radians(view.fov_deg) / 2)
     half_w = half_h * width / height
-    return (width / 2 + (x - view.eye[0]) / half_w * (width / 2), height / 2 - (y - view.eye[1]) / half_h * (height / 2))
+    return (
+        width / 2 + (x - view.eye[0]) / half_w * (width / 2),
+        height / 2 - (y - view.eye[1]) / half_h * (height / 2),
+    )
 
 
 def png(rgb: np.ndarray) -> bytes:

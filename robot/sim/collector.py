@@ -72,7 +72,9 @@ class SimConfig:
 
     @property
     def explore_share(self) -> float:
-        return DEFAULT_EXPLORE.get(self.policy, 0.0) if self.explore is None else float(self.explore)
+        return (
+            DEFAULT_EXPLORE.get(self.policy, 0.0) if self.explore is None else float(self.explore)
+        )
 
 
 @dataclass(frozen=True)
@@ -111,17 +113,26 @@ def task_rng(cfg: SimConfig, task: Task) -> np.random.Generator:
 
 def record_id(cfg: SimConfig, task: Task) -> str:
     if cfg.policy != "random" and task.kind in POLICY_KINDS:
-        return stable_id("sim", cfg.robot_id, cfg.seed, task.kind, task.index, cfg.policy, cfg.explore_share)
+        return stable_id(
+            "sim", cfg.robot_id, cfg.seed, task.kind, task.index, cfg.policy, cfg.explore_share
+        )
     return stable_id("sim", cfg.robot_id, cfg.seed, task.kind, task.index)
 
 
 def _captured_at(cfg: SimConfig, task: Task) -> datetime:
-    return SIM_EPOCH + timedelta(days=cfg.seed % 3650, seconds=task.index,
-                                 milliseconds=100 * KIND_CODES[task.kind])
+    return SIM_EPOCH + timedelta(
+        days=cfg.seed % 3650, seconds=task.index, milliseconds=100 * KIND_CODES[task.kind]
+    )
 
 
-def _grasp(world: World, cfg: SimConfig, task: Task, spec, rng: np.random.Generator,
-           maps: Callable[[bytes], dict] | None) -> tuple:
+def _grasp(
+    world: World,
+    cfg: SimConfig,
+    task: Task,
+    spec,
+    rng: np.random.Generator,
+    maps: Callable[[bytes], dict] | None,
+) -> tuple:
     """One grasp episode by the config's policy: (GraspResult, what the record's meta adds)."""
     if cfg.policy not in MAP_POLICIES:
         return grasp(world, spec, rng), {}
@@ -132,15 +143,24 @@ def _grasp(world: World, cfg: SimConfig, task: Task, spec, rng: np.random.Genera
 
     def choose_grasp(image: np.ndarray, on_object: np.ndarray) -> tuple[float, float, float]:
         answer = maps(png(image))
-        pick = choose(cfg.policy, answer, policy_rng, allowed_cells(answer, on_object), cfg.explore_share)
-        told.update(policy=cfg.policy, model_id=answer["model_id"], p=round(pick.p, 5), explored=pick.explored,
-                    on_object=pick.on_object)
+        pick = choose(
+            cfg.policy, answer, policy_rng, allowed_cells(answer, on_object), cfg.explore_share
+        )
+        told.update(
+            policy=cfg.policy,
+            model_id=answer["model_id"],
+            p=round(pick.p, 5),
+            explored=pick.explored,
+            on_object=pick.on_object,
+        )
         return pick.u, pick.v, pick.theta_deg
 
     return grasp(world, spec, rng, choose_grasp=choose_grasp), told
 
 
-def collect(world: World, cfg: SimConfig, task: Task, maps: Callable[[bytes], dict] | None = None) -> Record:
+def collect(
+    world: World, cfg: SimConfig, task: Task, maps: Callable[[bytes], dict] | None = None
+) -> Record:
     """Runs episodes until one yields a record for the task (discarded pokes, dropped objects and
     drops whose physics diverged retry).
     `maps`: how a map policy asks for the grasp map of an image (Asking.connect)."""
@@ -150,15 +170,29 @@ def collect(world: World, cfg: SimConfig, task: Task, maps: Callable[[bytes], di
     if task.kind == "heldout":
         spec = get_object(eval_objects()[task.index % len(eval_objects())])
         g, told = _grasp(world, cfg, task, spec, rng, maps)
-        meta = {"split": "eval", "category": spec.category, "material": spec.material.name, "seed": cfg.seed,
-                "x": round(g.x, 5), "y": round(g.y, 5), **told}
+        meta = {
+            "split": "eval",
+            "category": spec.category,
+            "material": spec.material.name,
+            "seed": cfg.seed,
+            "x": round(g.x, 5),
+            "y": round(g.y, 5),
+            **told,
+        }
         body = Grasp(u=g.u, v=g.v, theta_deg=g.theta_deg, success=g.success)
         return _record(cfg, task, "grasp", spec, [Image("image", png(g.image))], body, meta)
     if task.kind == "eval":
         spec = get_object(eval_objects()[task.index % len(eval_objects())])
         images = [Image("view", png(im)) for im in eval_views(world, spec, rng, cfg.n_eval_views)]
-        return _record(cfg, task, "views", spec, images, None,
-                       {"split": "eval", "category": spec.category, "material": spec.material.name})
+        return _record(
+            cfg,
+            task,
+            "views",
+            spec,
+            images,
+            None,
+            {"split": "eval", "category": spec.category, "material": spec.material.name},
+        )
     for episode in range(1000):
         try:
             record = _episode(world, cfg, task, rng, maps, train, episode)
@@ -169,13 +203,19 @@ def collect(world: World, cfg: SimConfig, task: Task, maps: Callable[[bytes], di
     raise RuntimeError(f"{task}: no episode produced a record")
 
 
-def _episode(world: World, cfg: SimConfig, task: Task, rng: np.random.Generator, maps, train,
-             episode: int) -> Record | None:
+def _episode(
+    world: World, cfg: SimConfig, task: Task, rng: np.random.Generator, maps, train, episode: int
+) -> Record | None:
     """One episode of a training-split task on an object drawn from `rng`: its record, or None
     when it yields none (every poke discarded)."""
     spec = get_object(train[int(rng.integers(len(train)))])
-    meta = {"split": "train", "category": spec.category, "material": spec.material.name,
-            "seed": cfg.seed, "episode": episode}
+    meta = {
+        "split": "train",
+        "category": spec.category,
+        "material": spec.material.name,
+        "seed": cfg.seed,
+        "episode": episode,
+    }
     if task.kind == "grasp":
         g, told = _grasp(world, cfg, task, spec, rng, maps)
         body = Grasp(u=g.u, v=g.v, theta_deg=g.theta_deg, success=g.success)
@@ -183,8 +223,13 @@ def _episode(world: World, cfg: SimConfig, task: Task, rng: np.random.Generator,
         return _record(cfg, task, "grasp", spec, [Image("image", png(g.image))], body, meta)
     if task.kind == "push":
         r = push(world, spec, rng)
-        body = Push(x_start=round(r.x_start, 5), y_start=round(r.y_start, 5), x_final=round(r.x_final, 5),
-                    y_final=round(r.y_final, 5), z_height=round(r.z_height, 5))
+        body = Push(
+            x_start=round(r.x_start, 5),
+            y_start=round(r.y_start, 5),
+            x_final=round(r.x_final, 5),
+            y_final=round(r.y_final, 5),
+            z_height=round(r.z_height, 5),
+        )
         images = [Image("image_before", png(r.before)), Image("image_after", png(r.after))]
         return _record(cfg, task, "push", spec, images, body, meta)
     if task.kind == "poke":
@@ -194,7 +239,9 @@ def _episode(world: World, cfg: SimConfig, task: Task, rng: np.random.Generator,
             except PokeDiscarded:
                 continue
             meta.update(series_units=["mm", "N"], discarded=attempt)
-            return _record(cfg, task, "poke", spec, [Image("image", png(r.image))], Poke(tuple(r.series)), meta)
+            return _record(
+                cfg, task, "poke", spec, [Image("image", png(r.image))], Poke(tuple(r.series)), meta
+            )
         return None  # every poke was discarded: another object
     if task.kind == "views":
         images = [Image("view", png(im)) for im in table_views(world, spec, rng, cfg.n_views)]
@@ -203,8 +250,16 @@ def _episode(world: World, cfg: SimConfig, task: Task, rng: np.random.Generator,
 
 
 def _record(cfg, task, kind, spec, images, body, meta) -> Record:
-    return Record(kind=kind, robot_id=cfg.robot_id, images=images, body=body, object_id=spec.object_id,
-                  meta=meta, captured_at=_captured_at(cfg, task), id=record_id(cfg, task)).validate()
+    return Record(
+        kind=kind,
+        robot_id=cfg.robot_id,
+        images=images,
+        body=body,
+        object_id=spec.object_id,
+        meta=meta,
+        captured_at=_captured_at(cfg, task),
+        id=record_id(cfg, task),
+    ).validate()
 
 
 # -- worker processes --------------------------------------------------------------------------------
@@ -229,7 +284,9 @@ class Collector:
 
     def __init__(self, cfg: SimConfig, workers: int = 1, asking: Asking | None = None):
         if cfg.policy in MAP_POLICIES and asking is None:
-            raise ValueError(f"policy {cfg.policy}: a server to ask for grasp maps is needed (asking)")
+            raise ValueError(
+                f"policy {cfg.policy}: a server to ask for grasp maps is needed (asking)"
+            )
         self.cfg, self.workers, self.asking = cfg, max(1, workers), asking
         self._pool = None
         self._world = None
@@ -238,8 +295,12 @@ class Collector:
     def __enter__(self) -> Collector:
         if self.workers > 1:
             # spawn, not fork: the parent may already hold gRPC channels and sender threads
-            self._pool = ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"),
-                                             initializer=_init_worker, initargs=(self.cfg, self.asking))
+            self._pool = ProcessPoolExecutor(
+                self.workers,
+                mp_context=mp.get_context("spawn"),
+                initializer=_init_worker,
+                initargs=(self.cfg, self.asking),
+            )
         else:
             self._world = World(self.cfg.width, self.cfg.height)
             self._maps = self.asking.connect() if self.asking is not None else None

@@ -43,10 +43,18 @@ def object_centre(world: World, obj: Placed) -> np.ndarray:
     return (lo + hi) / 2
 
 
-def grasp(world: World, spec: ObjectSpec, rng: np.random.Generator, theta_deg: float | None = None,
-          offset_std: float = 0.025, theta_std_around_narrowest: float | None = None, render: bool = True,
-          lift_speed: float = 0.3, choose_theta: Callable[[np.ndarray], float] | None = None,
-          choose_grasp: Callable[[np.ndarray, np.ndarray], tuple[float, float, float]] | None = None) -> GraspResult:
+def grasp(
+    world: World,
+    spec: ObjectSpec,
+    rng: np.random.Generator,
+    theta_deg: float | None = None,
+    offset_std: float = 0.025,
+    theta_std_around_narrowest: float | None = None,
+    render: bool = True,
+    lift_speed: float = 0.3,
+    choose_theta: Callable[[np.ndarray], float] | None = None,
+    choose_grasp: Callable[[np.ndarray, np.ndarray], tuple[float, float, float]] | None = None,
+) -> GraspResult:
     """One grasp episode. Default: theta uniform, grasp point within a few centimetres of the
     object's centre (sd `offset_std` per axis, cut at 2.5 sd), as a robot aims at a detected blob:
     off-centre points that close on a chord or on nothing fail, which the grasp image shows.
@@ -84,7 +92,9 @@ def grasp(world: World, spec: ObjectSpec, rng: np.random.Generator, theta_deg: f
         image = world.render(view) if render or choose_theta else None
     if choose_theta is not None:
         theta_deg = choose_theta(image)
-    theta_deg = round(float(theta_deg) % 180.0, 3) % 180.0  # rounding 179.9996 gives 180: wrap again
+    theta_deg = (
+        round(float(theta_deg) % 180.0, 3) % 180.0
+    )  # rounding 179.9996 gives 180: wrap again
 
     gripper = Gripper(c)
     top = float(obj.aabb(c)[1][2])
@@ -99,7 +109,9 @@ def grasp(world: World, spec: ObjectSpec, rng: np.random.Generator, theta_deg: f
     gripper.move(world, [x, y, palm_z + LIFT], speed=lift_speed, settle=20)
     lowest = float(obj.aabb(c)[0][2])
     success = lowest > SUCCESS_CLEARANCE and all(gripper.touching(obj.body))
-    return GraspResult(image, u, v, theta_deg, bool(success), float(x), float(y), narrow, obj, gripper)
+    return GraspResult(
+        image, u, v, theta_deg, bool(success), float(x), float(y), narrow, obj, gripper
+    )
 
 
 def _close(world: World, gripper: Gripper, min_steps: int = 30, max_steps: int = 80) -> None:

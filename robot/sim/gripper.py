@@ -25,28 +25,45 @@ class Gripper:
         self.client, self.grip_force, self.move_force = client, grip_force, move_force
         c = client
         palm_c = p.createCollisionShape(p.GEOM_BOX, halfExtents=PALM_HALF, physicsClientId=c)
-        palm_v = p.createVisualShape(p.GEOM_BOX, halfExtents=PALM_HALF, rgbaColor=[0.25, 0.25, 0.28, 1],
-                                     physicsClientId=c)
+        palm_v = p.createVisualShape(
+            p.GEOM_BOX, halfExtents=PALM_HALF, rgbaColor=[0.25, 0.25, 0.28, 1], physicsClientId=c
+        )
         drop = [0, 0, -PALM_HALF[2] - FINGER_HALF[2]]
-        fing_c = p.createCollisionShape(p.GEOM_BOX, halfExtents=FINGER_HALF, collisionFramePosition=drop,
-                                        physicsClientId=c)
-        fing_v = p.createVisualShape(p.GEOM_BOX, halfExtents=FINGER_HALF, visualFramePosition=drop,
-                                     rgbaColor=[0.7, 0.7, 0.72, 1], physicsClientId=c)
+        fing_c = p.createCollisionShape(
+            p.GEOM_BOX, halfExtents=FINGER_HALF, collisionFramePosition=drop, physicsClientId=c
+        )
+        fing_v = p.createVisualShape(
+            p.GEOM_BOX,
+            halfExtents=FINGER_HALF,
+            visualFramePosition=drop,
+            rgbaColor=[0.7, 0.7, 0.72, 1],
+            physicsClientId=c,
+        )
         self.body = p.createMultiBody(
-            1.0, palm_c, palm_v, PARK,
-            linkMasses=[0.05, 0.05], linkCollisionShapeIndices=[fing_c, fing_c],
-            linkVisualShapeIndices=[fing_v, fing_v], linkPositions=[[0, 0, 0], [0, 0, 0]],
-            linkOrientations=[[0, 0, 0, 1]] * 2, linkInertialFramePositions=[drop, drop],
-            linkInertialFrameOrientations=[[0, 0, 0, 1]] * 2, linkParentIndices=[0, 0],
-            linkJointTypes=[p.JOINT_PRISMATIC] * 2, linkJointAxis=[[1, 0, 0], [-1, 0, 0]],
+            1.0,
+            palm_c,
+            palm_v,
+            PARK,
+            linkMasses=[0.05, 0.05],
+            linkCollisionShapeIndices=[fing_c, fing_c],
+            linkVisualShapeIndices=[fing_v, fing_v],
+            linkPositions=[[0, 0, 0], [0, 0, 0]],
+            linkOrientations=[[0, 0, 0, 1]] * 2,
+            linkInertialFramePositions=[drop, drop],
+            linkInertialFrameOrientations=[[0, 0, 0, 1]] * 2,
+            linkParentIndices=[0, 0],
+            linkJointTypes=[p.JOINT_PRISMATIC] * 2,
+            linkJointAxis=[[1, 0, 0], [-1, 0, 0]],
             physicsClientId=c,
         )
         for link in (0, 1):
-            p.changeDynamics(self.body, link, lateralFriction=1.2, spinningFriction=0.003,
-                             physicsClientId=c)
+            p.changeDynamics(
+                self.body, link, lateralFriction=1.2, spinningFriction=0.003, physicsClientId=c
+            )
         self.pos, self.yaw = np.asarray(PARK, dtype=float), 0.0
-        self.cid = p.createConstraint(self.body, -1, -1, -1, p.JOINT_FIXED, [0, 0, 0], [0, 0, 0], PARK,
-                                      physicsClientId=c)
+        self.cid = p.createConstraint(
+            self.body, -1, -1, -1, p.JOINT_FIXED, [0, 0, 0], [0, 0, 0], PARK, physicsClientId=c
+        )
         self.set_opening(MAX_OPENING, instant=True)
 
     # joint value = distance of a finger's centre from the palm centre
@@ -59,8 +76,15 @@ class Gripper:
         for j in (0, 1):
             if instant:
                 p.resetJointState(self.body, j, q, physicsClientId=self.client)
-            p.setJointMotorControl2(self.body, j, p.POSITION_CONTROL, targetPosition=q, force=self.grip_force,
-                                    maxVelocity=0.25, physicsClientId=self.client)
+            p.setJointMotorControl2(
+                self.body,
+                j,
+                p.POSITION_CONTROL,
+                targetPosition=q,
+                force=self.grip_force,
+                maxVelocity=0.25,
+                physicsClientId=self.client,
+            )
 
     def opening(self) -> float:
         q = [p.getJointState(self.body, j, physicsClientId=self.client)[0] for j in (0, 1)]
@@ -77,8 +101,15 @@ class Gripper:
     def park(self) -> None:
         self.teleport(PARK, 0.0)
 
-    def move(self, world, pos, yaw: float | None = None, speed: float = 0.4, spin_speed: float = 3.0,
-             settle: int = 0) -> None:
+    def move(
+        self,
+        world,
+        pos,
+        yaw: float | None = None,
+        speed: float = 0.4,
+        spin_speed: float = 3.0,
+        settle: int = 0,
+    ) -> None:
         """Moves the constraint target in a straight line at `speed` m/s, stepping the simulation."""
         pos = np.asarray(pos, dtype=float)
         yaw = self.yaw if yaw is None else yaw
@@ -94,7 +125,9 @@ class Gripper:
 
     def _hold(self) -> None:
         orn = p.getQuaternionFromEuler([0, 0, self.yaw])
-        p.changeConstraint(self.cid, self.pos.tolist(), orn, maxForce=self.move_force, physicsClientId=self.client)
+        p.changeConstraint(
+            self.cid, self.pos.tolist(), orn, maxForce=self.move_force, physicsClientId=self.client
+        )
 
     def touching(self, body: int) -> tuple[bool, bool]:
         """Whether each finger touches `body`."""

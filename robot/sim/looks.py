@@ -28,8 +28,14 @@ TABLE_STYLES = 48  # distinct table textures per process (each is also tinted pe
 
 # Base colours shared by many objects, so that colour alone does not tell objects apart.
 PALETTE = (
-    (0.80, 0.15, 0.12), (0.15, 0.55, 0.20), (0.15, 0.30, 0.75), (0.90, 0.80, 0.15),
-    (0.90, 0.45, 0.10), (0.50, 0.20, 0.60), (0.85, 0.85, 0.80), (0.45, 0.32, 0.20),
+    (0.80, 0.15, 0.12),
+    (0.15, 0.55, 0.20),
+    (0.15, 0.30, 0.75),
+    (0.90, 0.80, 0.15),
+    (0.90, 0.45, 0.10),
+    (0.50, 0.20, 0.60),
+    (0.85, 0.85, 0.80),
+    (0.45, 0.32, 0.20),
 )
 
 
@@ -86,7 +92,9 @@ def table_texture(index: int) -> np.ndarray:
     if kind == 0:  # plain
         t = np.zeros_like(x)
     elif kind == 1:  # wood planks
-        t = 0.5 + 0.5 * np.sin(2 * np.pi * rng.uniform(18, 60) * (s + 0.02 * np.sin(2 * np.pi * 5 * x)))
+        t = 0.5 + 0.5 * np.sin(
+            2 * np.pi * rng.uniform(18, 60) * (s + 0.02 * np.sin(2 * np.pi * 5 * x))
+        )
     elif kind == 2:  # tiles
         n = rng.integers(12, 36)
         t = (((x * n) % 1 < 0.06) | ((y * n) % 1 < 0.06)).astype(np.float32)
@@ -95,7 +103,9 @@ def table_texture(index: int) -> np.ndarray:
         t = ((np.floor(x * n) + np.floor(y * n)) % 2).astype(np.float32) * 0.6
     elif kind == 4:  # noise (stone)
         k = int(rng.integers(24, 120))
-        t = cv2.resize(rng.random((k, k)).astype(np.float32), (512, 512), interpolation=cv2.INTER_CUBIC)
+        t = cv2.resize(
+            rng.random((k, k)).astype(np.float32), (512, 512), interpolation=cv2.INTER_CUBIC
+        )
     else:  # stripes
         t = (np.sin(2 * np.pi * rng.uniform(9, 36) * s) > 0).astype(np.float32) * 0.7
     dark = rng.uniform(0.35, 0.75)

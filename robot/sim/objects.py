@@ -39,7 +39,6 @@ URDF_CATEGORY = "random_urdf"
 URDF_SCALE = 0.015  # the scale every random_urdfs file applies to its mesh
 
 
-
 def digest(text: str) -> int:
     return int(hashlib.sha256(text.encode()).hexdigest()[:8], 16)
 
@@ -106,9 +105,12 @@ def _make_family(family: str, rng: np.random.Generator) -> tuple[Part, ...]:
         r, hh, wall = u(0.026, 0.034), u(0.035, 0.05), 0.005
         n = 12
         ring = tuple(
-            Part("box", (wall / 2, r * math.tan(math.pi / n) + 0.001, hh),
-                 (r * math.cos(2 * math.pi * i / n), r * math.sin(2 * math.pi * i / n), 0.0),
-                 2 * math.pi * i / n)
+            Part(
+                "box",
+                (wall / 2, r * math.tan(math.pi / n) + 0.001, hh),
+                (r * math.cos(2 * math.pi * i / n), r * math.sin(2 * math.pi * i / n), 0.0),
+                2 * math.pi * i / n,
+            )
             for i in range(n)
         )
         bottom = Part("cylinder", (r, 0.006), (0.0, 0.0, -hh + 0.003))
@@ -129,8 +131,15 @@ def get_object(object_id: str) -> ObjectSpec:
         i = int(num)
         if not 0 <= i < N_RANDOM_URDFS:
             raise KeyError(object_id)
-        return ObjectSpec(object_id, URDF_CATEGORY, material, color, look, 0.1,
-                          urdf=f"random_urdfs/{i:03d}/{i:03d}.urdf")
+        return ObjectSpec(
+            object_id,
+            URDF_CATEGORY,
+            material,
+            color,
+            look,
+            0.1,
+            urdf=f"random_urdfs/{i:03d}/{i:03d}.urdf",
+        )
     if family not in FAMILIES or not 0 <= int(num) < FAMILY_SIZE:
         raise KeyError(object_id)
     parts = _make_family(family, _rng_for(object_id))
@@ -155,9 +164,15 @@ def _look(object_id: str, material: Material) -> Look:
     pattern, colours, (lo, hi) = _MATERIAL_LOOKS[material.name]
     colours = tuple(colours)
     base = np.array(PALETTE[colours[h % len(colours)]]) + rng.normal(0.0, 0.04, 3)
-    second = base * rng.uniform(0.45, 0.7) if pattern != "speckle" else np.array(PALETTE[int(rng.integers(8))])
+    second = (
+        base * rng.uniform(0.45, 0.7)
+        if pattern != "speckle"
+        else np.array(PALETTE[int(rng.integers(8))])
+    )
     clip = lambda c: tuple(float(v) for v in np.clip(c, 0.02, 0.98))  # noqa: E731
-    return Look(pattern, clip(base), clip(second), float(rng.uniform(lo, hi)), float(rng.uniform(0, 180)), h)
+    return Look(
+        pattern, clip(base), clip(second), float(rng.uniform(lo, hi)), float(rng.uniform(0, 180)), h
+    )
 
 
 def all_object_ids() -> list[str]:
@@ -198,7 +213,9 @@ def _parts_points(parts: tuple[Part, ...]) -> np.ndarray:
     for p in parts:
         if p.kind == "box":
             hx, hy, hz = p.dims
-            local = np.array([[sx * hx, sy * hy, sz * hz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
+            local = np.array(
+                [[sx * hx, sy * hy, sz * hz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]
+            )
         else:
             r = p.dims[0]
             hz = p.dims[1] / 2 if p.kind == "cylinder" else r

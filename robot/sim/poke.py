@@ -66,12 +66,14 @@ def poke(world: World, spec: ObjectSpec, rng: np.random.Generator) -> PokeResult
         raise PokeDiscarded("the probe would miss the object")
     surface = hit[3][2]
 
-    col = p.createCollisionShape(p.GEOM_CYLINDER, radius=PROBE_RADIUS, height=2 * PROBE_HALF_LENGTH,
-                                 physicsClientId=c)
+    col = p.createCollisionShape(
+        p.GEOM_CYLINDER, radius=PROBE_RADIUS, height=2 * PROBE_HALF_LENGTH, physicsClientId=c
+    )
     start = [xy[0], xy[1], surface + PROBE_HALF_LENGTH + 0.0003]
     probe = p.createMultiBody(0.05, col, -1, start, physicsClientId=c)
-    cid = p.createConstraint(probe, -1, -1, -1, p.JOINT_FIXED, [0, 0, 0], [0, 0, 0], start,
-                             physicsClientId=c)
+    cid = p.createConstraint(
+        probe, -1, -1, -1, p.JOINT_FIXED, [0, 0, 0], [0, 0, 0], start, physicsClientId=c
+    )
     pos0, orn0 = obj.pose(c)
     dz = SPEED / 240.0
     z = start[2]

@@ -46,7 +46,11 @@ def push(world: World, spec: ObjectSpec, rng: np.random.Generator) -> PushResult
 
     lo, hi = obj.aabb(c)
     centre = (lo + hi) / 2
-    towards = math.atan2(-centre[1], -centre[0]) if np.hypot(*centre[:2]) > 0.01 else rng.uniform(-math.pi, math.pi)
+    towards = (
+        math.atan2(-centre[1], -centre[0])
+        if np.hypot(*centre[:2]) > 0.01
+        else rng.uniform(-math.pi, math.pi)
+    )
     phi = float(rng.vonmises(towards, KAPPA))
     d = np.array([math.cos(phi), math.sin(phi)])
     proj = (obj.world_points(c)[:, :2] - centre[:2]) @ d
@@ -68,5 +72,6 @@ def push(world: World, spec: ObjectSpec, rng: np.random.Generator) -> PushResult
     after = world.render(view)
     lo1, hi1 = obj.aabb(c)
     moved = float(np.linalg.norm(((lo1 + hi1) / 2 - centre)[:2]))
-    return PushResult(before, after, float(start[0]), float(start[1]), float(final[0]), float(final[1]),
-                      z, moved)
+    return PushResult(
+        before, after, float(start[0]), float(start[1]), float(final[0]), float(final[1]), z, moved
+    )

@@ -21,8 +21,9 @@ def bootstrap_ci(per_object: np.ndarray, seed: int = 0, n: int = BOOTSTRAP) -> t
     return float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
 
 
-def heldout_success(policy: str, n_grasps: int, workers: int, url: str | None = None, key: str = "",
-                    asking=None) -> np.ndarray:
+def heldout_success(
+    policy: str, n_grasps: int, workers: int, url: str | None = None, key: str = "", asking=None
+) -> np.ndarray:
     """Success of `n_grasps` grasp episodes on the held-out objects (round robin over the 250, so
     an object gets a second episode only past 250), as each object's mean, in object order:
     `random` the sampler, `greedy` the served model without exploration. The episodes are the
@@ -31,7 +32,12 @@ def heldout_success(policy: str, n_grasps: int, workers: int, url: str | None = 
     `asking` says (curiosity.robot.sim.collector.Asking), by default the server at `url`."""
     from curiosity.robot.sim.collector import Asking, Collector, SimConfig, Task
 
-    cfg = SimConfig(seed=HELDOUT_SEED, robot_id="heldout", policy=policy, explore=0.0 if policy != "random" else None)
+    cfg = SimConfig(
+        seed=HELDOUT_SEED,
+        robot_id="heldout",
+        policy=policy,
+        explore=0.0 if policy != "random" else None,
+    )
     if policy == "random":
         asking = None
     elif asking is None:
@@ -48,7 +54,9 @@ def compare(ours: np.ndarray, random: np.ndarray, seed: int = 0, n: int = BOOTST
     intervals, the paired difference and the ratio of rates, each with a 95% interval resampling
     objects (the same resamples for both), and the verdict in words."""
     if ours.shape != random.shape or len(ours) == 0:
-        raise ValueError(f"compare: {len(ours)} and {len(random)} episodes are not the same objects")
+        raise ValueError(
+            f"compare: {len(ours)} and {len(random)} episodes are not the same objects"
+        )
     rng = np.random.default_rng(seed)
     picks = rng.integers(0, len(ours), (n, len(ours)))
     a, b = ours[picks].mean(1), random[picks].mean(1)
@@ -57,22 +65,35 @@ def compare(ours: np.ndarray, random: np.ndarray, seed: int = 0, n: int = BOOTST
         ratios = np.where(b > 0, a / b, np.inf)
     ratio = float(ours.mean() / random.mean()) if random.mean() > 0 else float("inf")
     verdict = "beats" if diff[0] > 0 else "loses" if diff[1] < 0 else "inside the noise"
-    return {"n_objects": int(len(ours)), "success": float(ours.mean()), "success_ci": list(bootstrap_ci(ours, seed, n)),
-            "random_success": float(random.mean()), "random_ci": list(bootstrap_ci(random, seed, n)),
-            "diff": float(ours.mean() - random.mean()), "diff_ci": [float(diff[0]), float(diff[1])],
-            "ratio": ratio, "ratio_ci": [float(np.percentile(ratios, 2.5)), float(np.percentile(ratios, 97.5))],
-            "verdict": verdict}
+    return {
+        "n_objects": int(len(ours)),
+        "success": float(ours.mean()),
+        "success_ci": list(bootstrap_ci(ours, seed, n)),
+        "random_success": float(random.mean()),
+        "random_ci": list(bootstrap_ci(random, seed, n)),
+        "diff": float(ours.mean() - random.mean()),
+        "diff_ci": [float(diff[0]), float(diff[1])],
+        "ratio": ratio,
+        "ratio_ci": [float(np.percentile(ratios, 2.5)), float(np.percentile(ratios, 97.5))],
+        "verdict": verdict,
+    }
 
 
 def verdict_line(c: dict, who: str = "the map's best grasp") -> str:
     """One line, as the demo's other verdicts: a loss or a draw said as plainly as a win."""
-    word = {"beats": "BEATS", "loses": "LOSES TO", "inside the noise": "is NOT distinguishable from"}[c["verdict"]]
+    word = {
+        "beats": "BEATS",
+        "loses": "LOSES TO",
+        "inside the noise": "is NOT distinguishable from",
+    }[c["verdict"]]
     lo, hi = c["success_ci"]
     rlo, rhi = c["random_ci"]
     dlo, dhi = c["diff_ci"]
-    return (f"{who} {word} a random grasp on {c['n_objects']} held-out objects: success {c['success']:.3f} "
-            f"[{lo:.3f}, {hi:.3f}] vs {c['random_success']:.3f} [{rlo:.3f}, {rhi:.3f}], difference "
-            f"{c['diff']:+.3f} [{dlo:+.3f}, {dhi:+.3f}], {c['ratio']:.2f}x (paired over objects, 95%)")
+    return (
+        f"{who} {word} a random grasp on {c['n_objects']} held-out objects: success {c['success']:.3f} "
+        f"[{lo:.3f}, {hi:.3f}] vs {c['random_success']:.3f} [{rlo:.3f}, {rhi:.3f}], difference "
+        f"{c['diff']:+.3f} [{dlo:+.3f}, {dhi:+.3f}], {c['ratio']:.2f}x (paired over objects, 95%)"
+    )
 
 
 def _ratio(x) -> str:

@@ -27,12 +27,16 @@ DISTRACTOR_RING = (0.11, 0.17)  # metres from the object: at the edges of the fr
 MOVE_EVERY = 2  # the robot moves the object after this many looks
 
 
-def eval_views(world: World, spec: ObjectSpec, rng: np.random.Generator, n_views: int = 10) -> list[np.ndarray]:
+def eval_views(
+    world: World, spec: ObjectSpec, rng: np.random.Generator, n_views: int = 10
+) -> list[np.ndarray]:
     """A held-out object on the table, seen `n_views` times."""
     return table_views(world, spec, rng, n_views)
 
 
-def table_views(world: World, spec: ObjectSpec, rng: np.random.Generator, n_views: int) -> list[np.ndarray]:
+def table_views(
+    world: World, spec: ObjectSpec, rng: np.random.Generator, n_views: int
+) -> list[np.ndarray]:
     """`n_views` looks at the object on the table; the object moves every MOVE_EVERY looks, the
     table top, light, distractors and viewpoint change at every look."""
     world.reset(rng)
@@ -47,11 +51,16 @@ def table_views(world: World, spec: ObjectSpec, rng: np.random.Generator, n_view
         lo, hi = obj.aabb(world.client)
         target = (lo + hi) / 2
         azimuth = rng.uniform(0, 2 * math.pi)  # where the camera stands, seen from the object
-        others = [_distractor(world, target, azimuth, rng) for _ in range(int(rng.integers(MAX_DISTRACTORS + 1)))]
+        others = [
+            _distractor(world, target, azimuth, rng)
+            for _ in range(int(rng.integers(MAX_DISTRACTORS + 1)))
+        ]
         world.restyle_table(rng)
         world.light = Lighting.sample(rng)
         elevation = math.radians(rng.uniform(25, 75))
-        images.append(world.render(View.orbit(tuple(target), rng.uniform(0.26, 0.36), azimuth, elevation)))
+        images.append(
+            world.render(View.orbit(tuple(target), rng.uniform(0.26, 0.36), azimuth, elevation))
+        )
     return images
 
 
@@ -63,7 +72,9 @@ def _distractor(world: World, target: np.ndarray, azimuth: float, rng: np.random
         spec = get_object(pool[int(rng.integers(len(pool)))])
         r, a = rng.uniform(*DISTRACTOR_RING), azimuth + rng.uniform(math.pi / 3, 5 * math.pi / 3)
         try:
-            return world.spawn(spec, xy=(target[0] + r * math.cos(a), target[1] + r * math.sin(a)), settle=False)
+            return world.spawn(
+                spec, xy=(target[0] + r * math.cos(a), target[1] + r * math.sin(a)), settle=False
+            )
         except DropDiverged:
             continue
     raise DropDiverged(f"no distractor could be dropped in {SPAWN_TRIES} tries")

@@ -100,11 +100,21 @@ class World:
     def restyle_table(self, rng: np.random.Generator) -> None:
         """Another table top (texture and colour): between views, so that only the object recurs."""
         index, rgba = table_style(rng)
-        p.changeVisualShape(self.table, -1, textureUniqueId=self.textures.table(index), rgbaColor=rgba,
-                            physicsClientId=self.client)
+        p.changeVisualShape(
+            self.table,
+            -1,
+            textureUniqueId=self.textures.table(index),
+            rgbaColor=rgba,
+            physicsClientId=self.client,
+        )
 
-    def spawn(self, spec: ObjectSpec, xy: tuple[float, float] | None = None, yaw: float | None = None,
-              settle: bool = True) -> Placed:
+    def spawn(
+        self,
+        spec: ObjectSpec,
+        xy: tuple[float, float] | None = None,
+        yaw: float | None = None,
+        settle: bool = True,
+    ) -> Placed:
         """Drops the object just above the table at (x, y) with yaw (random when not given).
 
         A drop whose settling makes the solver diverge (the pose turns NaN, and every later figure
@@ -132,17 +142,31 @@ class World:
         jitter = np.clip(rng.normal(0, 0.03, 3), -0.06, 0.06)
         if spec.urdf is not None:  # meshes without texture coordinates: the look's colour
             body = p.loadURDF(spec.urdf, [xy[0], xy[1], z], orn, physicsClientId=c)
-            p.changeVisualShape(body, -1, rgbaColor=[*np.clip(np.asarray(spec.color) + jitter, 0, 1), 1.0],
-                                physicsClientId=c)
+            p.changeVisualShape(
+                body,
+                -1,
+                rgbaColor=[*np.clip(np.asarray(spec.color) + jitter, 0, 1), 1.0],
+                physicsClientId=c,
+            )
         else:  # the texture carries the colours; the tint varies a little between episodes
             tint = [*np.clip(1.0 + jitter, 0, 1), 1.0]
             body = self._build(spec.parts, spec.mass, tint, [xy[0], xy[1], z], orn)
             tex = self.textures.look(spec.object_id, spec.look)
             for shape in range(len(spec.parts)):
-                p.changeVisualShape(body, -1, shapeIndex=shape, textureUniqueId=tex, physicsClientId=c)
+                p.changeVisualShape(
+                    body, -1, shapeIndex=shape, textureUniqueId=tex, physicsClientId=c
+                )
         m = spec.material
-        p.changeDynamics(body, -1, lateralFriction=m.friction, spinningFriction=0.001, rollingFriction=0.0005,
-                         contactStiffness=m.stiffness, contactDamping=m.damping, physicsClientId=c)
+        p.changeDynamics(
+            body,
+            -1,
+            lateralFriction=m.friction,
+            spinningFriction=0.001,
+            rollingFriction=0.0005,
+            contactStiffness=m.stiffness,
+            contactDamping=m.damping,
+            physicsClientId=c,
+        )
         placed = Placed(spec, body)
         if settle:
             self.settle(placed)
@@ -164,12 +188,25 @@ class World:
         lengths = [q.dims[1] if q.kind == "cylinder" else 0 for q in parts]
         poss = [list(q.pos) for q in parts]
         orns = [p.getQuaternionFromEuler([0, 0, q.yaw]) for q in parts]
-        col = p.createCollisionShapeArray(types, radii=radii, halfExtents=half, lengths=lengths,
-                                          collisionFramePositions=poss, collisionFrameOrientations=orns,
-                                          physicsClientId=c)
-        vis = p.createVisualShapeArray(types, radii=radii, halfExtents=half, lengths=lengths,
-                                       rgbaColors=[color] * len(parts), visualFramePositions=poss,
-                                       visualFrameOrientations=orns, physicsClientId=c)
+        col = p.createCollisionShapeArray(
+            types,
+            radii=radii,
+            halfExtents=half,
+            lengths=lengths,
+            collisionFramePositions=poss,
+            collisionFrameOrientations=orns,
+            physicsClientId=c,
+        )
+        vis = p.createVisualShapeArray(
+            types,
+            radii=radii,
+            halfExtents=half,
+            lengths=lengths,
+            rgbaColors=[color] * len(parts),
+            visualFramePositions=poss,
+            visualFrameOrientations=orns,
+            physicsClientId=c,
+        )
         return p.createMultiBody(mass, col, vis, pos, orn, physicsClientId=c)
 
     # -- images -------------------------------------------------------------------------------------

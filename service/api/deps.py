@@ -48,14 +48,19 @@ StoreDep = Annotated[StorePool, Depends(get_store)]
 
 # the OpenAPI security scheme (the Authorize button of /docs); the header itself is read below, so
 # that a malformed one is answered with what is wrong with it
-bearer = HTTPBearer(auto_error=False, scheme_name="bearer",
-                    description="An API key: `curiosity keys create`, POST /keys, or CURIOSITY_ADMIN_KEY")
+bearer = HTTPBearer(
+    auto_error=False,
+    scheme_name="bearer",
+    description="An API key: `curiosity keys create`, POST /keys, or CURIOSITY_ADMIN_KEY",
+)
 
 
 def read_principal(request: Request, session: Session) -> Principal:
     """The caller's key as the database has it now: Unauthorized if it is unknown or revoked. Every
     request reads it (no cache), so a revocation holds from the next request on, on any connection."""
-    return authenticate(session, request.headers.get("authorization"), request.app.state.settings.admin_key)
+    return authenticate(
+        session, request.headers.get("authorization"), request.app.state.settings.admin_key
+    )
 
 
 def _look_up(request: Request) -> Principal:
@@ -67,11 +72,17 @@ def require(*scopes: str):
     """A dependency that lets through a key with one of `scopes` (or admin): 401 without a key,
     403 without the scope."""
 
-    async def check(request: Request, _: Annotated[HTTPAuthorizationCredentials | None, Security(bearer)]) -> Principal:
+    async def check(
+        request: Request, _: Annotated[HTTPAuthorizationCredentials | None, Security(bearer)]
+    ) -> Principal:
         # found before the body was read (AuthFirst), or from the header alone, or looked up (a thread)
-        principal = (getattr(request.state, "principal", None)
-                     or without_lookup(request.headers.get("authorization"), request.app.state.settings.admin_key)
-                     or await run_in_threadpool(_look_up, request))
+        principal = (
+            getattr(request.state, "principal", None)
+            or without_lookup(
+                request.headers.get("authorization"), request.app.state.settings.admin_key
+            )
+            or await run_in_threadpool(_look_up, request)
+        )
         return principal.require(*scopes)
 
     return Depends(check)

@@ -31,8 +31,10 @@ async def _drain(headers: dict, receive: Receive, max_bytes: int, timeout_s: flo
     close"). A client that sent `Expect: 100-continue` has sent no body yet."""
     declared = headers.get(b"content-length")
     if headers.get(b"expect", b"").lower() == b"100-continue" or (
-            declared is not None and declared.isdigit() and int(declared) > max_bytes):
+        declared is not None and declared.isdigit() and int(declared) > max_bytes
+    ):
         return
+
     async def read() -> None:
         seen = 0
         while seen <= max_bytes:
@@ -71,21 +73,33 @@ class AuthFirst:
         headers = dict(scope["headers"])
         body = _has_body(headers)
         if sum(name == b"authorization" for name, _ in scope["headers"]) > 1:
-            response = problem(400, "Bad request", "more than one Authorization header: send one",
-                               headers={"Connection": "close"} if body else None)
+            response = problem(
+                400,
+                "Bad request",
+                "more than one Authorization header: send one",
+                headers={"Connection": "close"} if body else None,
+            )
         elif body and not scope["path"].startswith(PUBLIC_PATHS):
             value = headers.get(b"authorization")
             authorization = value.decode("latin-1") if value else None
             try:  # a key to look up costs a thread (the database); the admin key or a bad header not
-                principal = without_lookup(authorization, self.admin_key) or await run_in_threadpool(
-                    self._authenticate, authorization)
+                principal = without_lookup(
+                    authorization, self.admin_key
+                ) or await run_in_threadpool(self._authenticate, authorization)
             except Unauthorized as e:
-                response = problem(401, e.title, e.detail, headers={"WWW-Authenticate": "Bearer", "Connection": "close"})
+                response = problem(
+                    401,
+                    e.title,
+                    e.detail,
+                    headers={"WWW-Authenticate": "Bearer", "Connection": "close"},
+                )
             except STORAGE_ERRORS as e:  # the keys' database is down: 503 by name, the body unused
                 named = storage_problem(e)
                 if named is None:
                     raise
-                response = problem(named.status, named.title, named.detail, headers={"Connection": "close"})
+                response = problem(
+                    named.status, named.title, named.detail, headers={"Connection": "close"}
+                )
             else:
                 scope.setdefault("state", {})["principal"] = principal
                 return await self.app(scope, receive, send)
@@ -116,7 +130,9 @@ class BodyTimeout:
             try:
                 message = await asyncio.wait_for(receive(), max(0.0, deadline - loop.time()))
             except TimeoutError:
-                raise RequestTimeout(f"the request body did not arrive within {self.timeout_s:g} s") from None
+                raise RequestTimeout(
+                    f"the request body did not arrive within {self.timeout_s:g} s"
+                ) from None
             complete = message["type"] != "http.request" or not message.get("more_body", False)
             return message
 
@@ -124,10 +140,15 @@ class BodyTimeout:
 
 
 # The dashboard's page and scripts: only its own files, no inline script or style, never framed.
-DASHBOARD_CSP = ("default-src 'self'; script-src 'self'; style-src 'self'; img-src 'self' blob: data:; "
-                 "connect-src 'self'; object-src 'none'; base-uri 'none'; form-action 'self'; frame-ancestors 'none'")
-COMMON_HEADERS = [(b"x-frame-options", b"DENY"), (b"referrer-policy", b"no-referrer"),
-                  (b"x-content-type-options", b"nosniff")]
+DASHBOARD_CSP = (
+    "default-src 'self'; script-src 'self'; style-src 'self'; img-src 'self' blob: data:; "
+    "connect-src 'self'; object-src 'none'; base-uri 'none'; form-action 'self'; frame-ancestors 'none'"
+)
+COMMON_HEADERS = [
+    (b"x-frame-options", b"DENY"),
+    (b"referrer-policy", b"no-referrer"),
+    (b"x-content-type-options", b"nosniff"),
+]
 
 
 class SecurityHeaders:
@@ -148,7 +169,9 @@ class SecurityHeaders:
         async def with_headers(message: Message) -> None:
             if message["type"] == "http.response.start":
                 present = {name.lower() for name, _ in message.get("headers", [])}
-                message["headers"] = list(message.get("headers", [])) + [h for h in extra if h[0] not in present]
+                message["headers"] = list(message.get("headers", [])) + [
+                    h for h in extra if h[0] not in present
+                ]
             await send(message)
 
         await self.app(scope, receive, with_headers)
@@ -169,8 +192,11 @@ class BodyLimit:
         if declared is not None and declared.isdigit() and int(declared) > self.max_bytes:
             from curiosity.service.api.problems import problem
 
-            response = problem(413, "Payload too large",
-                               f"request body of {int(declared)} bytes is over the limit of {self.max_bytes}")
+            response = problem(
+                413,
+                "Payload too large",
+                f"request body of {int(declared)} bytes is over the limit of {self.max_bytes}",
+            )
             return await response(scope, receive, send)
         seen = 0
 
@@ -181,7 +207,9 @@ class BodyLimit:
                 seen += len(message.get("body", b""))
                 if seen > self.max_bytes:
                     # raised inside the route that reads the body; its handler answers 413
-                    raise PayloadTooLarge(f"request body is over the limit of {self.max_bytes} bytes")
+                    raise PayloadTooLarge(
+                        f"request body is over the limit of {self.max_bytes} bytes"
+                    )
             return message
 
         await self.app(scope, counting_receive, send)
@@ -225,5 +253,7 @@ class RequestTimer:
             route = getattr(scope.get("route"), "path", "unmatched")
             metrics.REQUESTS.labels(scope["method"], route, str(status)).observe(seconds)
             if self.access_log:
-                access.info("%s %s %s %.1f ms", scope["method"], scope["path"], status, 1000 * seconds)
+                access.info(
+                    "%s %s %s %.1f ms", scope["method"], scope["path"], status, 1000 * seconds
+                )
             logs.request_id.reset(token)

@@ -12,7 +12,12 @@ from curiosity.service.errors import InternalError, ProblemError, TooManyRequest
 from curiosity.service.storage.faults import STORAGE_ERRORS, storage_problem
 
 PROBLEM = "application/problem+json"
-HTTP_TITLES = {400: "Bad request", 404: "Not found", 405: "Method not allowed", 413: "Payload too large"}
+HTTP_TITLES = {
+    400: "Bad request",
+    404: "Not found",
+    405: "Method not allowed",
+    413: "Payload too large",
+}
 log = logging.getLogger("curiosity.api")
 
 
@@ -30,20 +35,30 @@ def type_uri(title: str) -> str:
 def catalogue() -> dict[str, dict]:
     """Every problem this service answers, by its slug: title, status and what it means (the
     error classes and Starlette's own answers; built once)."""
+
     def entry(title: str, status: int, meaning: str) -> dict:
-        return {"type": type_uri(title), "title": title, "status": status, "meaning": " ".join(meaning.split())}
+        return {
+            "type": type_uri(title),
+            "title": title,
+            "status": status,
+            "meaning": " ".join(meaning.split()),
+        }
 
     out, pending = {}, [ProblemError]
     while pending:
         cls = pending.pop()
         pending.extend(cls.__subclasses__())
-        out[slug(cls.title)] = entry(cls.title, cls.status, (cls.__doc__ or "").strip() or WHY.get(cls.status, cls.title))
+        out[slug(cls.title)] = entry(
+            cls.title, cls.status, (cls.__doc__ or "").strip() or WHY.get(cls.status, cls.title)
+        )
     for status, title in HTTP_TITLES.items():  # Starlette's own (an unknown path, a wrong method)
         out.setdefault(slug(title), entry(title, status, WHY.get(status, title)))
     return dict(sorted(out.items()))
 
 
-def problem(status: int, title: str, detail: str, errors: list[dict] | None = None, headers=None) -> JSONResponse:
+def problem(
+    status: int, title: str, detail: str, errors: list[dict] | None = None, headers=None
+) -> JSONResponse:
     body = {"type": type_uri(title), "title": title, "status": status, "detail": detail}
     if errors:
         body["errors"] = errors
@@ -91,7 +106,12 @@ def install(app: FastAPI) -> None:
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(_: Request, exc: StarletteHTTPException):
-        return problem(exc.status_code, HTTP_TITLES.get(exc.status_code, "Error"), str(exc.detail), headers=exc.headers)
+        return problem(
+            exc.status_code,
+            HTTP_TITLES.get(exc.status_code, "Error"),
+            str(exc.detail),
+            headers=exc.headers,
+        )
 
 
 # --- the OpenAPI side: which errors a route answers, documented as problem+json ---------------------
@@ -116,7 +136,10 @@ def errors(*statuses: int, **why: str) -> dict:
     """`responses=` for a route: each status answered as problem+json, with its reason (`why`
     overrides one, e.g. `s409="..."`)."""
     ref = {"$ref": "#/components/schemas/Problem"}
-    return {s: {"description": why.get(f"s{s}", WHY[s]), "content": {PROBLEM: {"schema": ref}}} for s in statuses}
+    return {
+        s: {"description": why.get(f"s{s}", WHY[s]), "content": {PROBLEM: {"schema": ref}}}
+        for s in statuses
+    }
 
 
 AUTH = (401, 403)  # every route behind a key

@@ -33,15 +33,30 @@ def _events(session: Session, job_id: str) -> tuple[JobEvent | None, JobEvent | 
     """The last progress event of the job's current attempt (since it last started running), and
     the first of the same stage in it: stages step at different rates (a distillation step costs
     several of stage 1's), so the rate is the current stage's."""
-    started = session.scalar(select(JobEvent.seq).where(JobEvent.job_id == job_id, JobEvent.type == "status",
-                                                        JobEvent.data["status"].as_string() == RUNNING)
-                             .order_by(JobEvent.seq.desc()).limit(1)) or 0
-    progress = select(JobEvent).where(JobEvent.job_id == job_id, JobEvent.type == "progress", JobEvent.seq > started)
+    started = (
+        session.scalar(
+            select(JobEvent.seq)
+            .where(
+                JobEvent.job_id == job_id,
+                JobEvent.type == "status",
+                JobEvent.data["status"].as_string() == RUNNING,
+            )
+            .order_by(JobEvent.seq.desc())
+            .limit(1)
+        )
+        or 0
+    )
+    progress = select(JobEvent).where(
+        JobEvent.job_id == job_id, JobEvent.type == "progress", JobEvent.seq > started
+    )
     last = session.scalar(progress.order_by(JobEvent.seq.desc()).limit(1))
     if last is None:
         return None, None
-    first = session.scalar(progress.where(JobEvent.data["stage"].as_integer() == last.data.get("stage"))
-                           .order_by(JobEvent.seq).limit(1))
+    first = session.scalar(
+        progress.where(JobEvent.data["stage"].as_integer() == last.data.get("stage"))
+        .order_by(JobEvent.seq)
+        .limit(1)
+    )
     return first or last, last
 
 
@@ -57,13 +72,28 @@ def describe(session: Session, job: Job) -> dict:
     if job.status in TERMINAL or job.status == QUEUED:
         return describe_ended(job.status)
     if job.kind == "loop":  # its latest step, in words: "round 2 of 3: training from model ..."
-        last = session.scalar(select(JobEvent).where(JobEvent.job_id == job.id, JobEvent.type == "loop")
-                              .order_by(JobEvent.seq.desc()).limit(1))
-        return {"phase": last.data.get("phase", "running") if last else "running", "step": None, "eta_s": None}
+        last = session.scalar(
+            select(JobEvent)
+            .where(JobEvent.job_id == job.id, JobEvent.type == "loop")
+            .order_by(JobEvent.seq.desc())
+            .limit(1)
+        )
+        return {
+            "phase": last.data.get("phase", "running") if last else "running",
+            "step": None,
+            "eta_s": None,
+        }
     if job.kind != "train":
-        return {"phase": {"evaluate": "evaluating on the held-out objects", "index": "building the retrieval index",
-                          "analysis": "analysing the units",
-                          "export": "exporting the records"}.get(job.kind, "running"), "step": None, "eta_s": None}
+        return {
+            "phase": {
+                "evaluate": "evaluating on the held-out objects",
+                "index": "building the retrieval index",
+                "analysis": "analysing the units",
+                "export": "exporting the records",
+            }.get(job.kind, "running"),
+            "step": None,
+            "eta_s": None,
+        }
     evaluates = (job.config or {}).get("evaluate", True)
     share = TRAINING_SHARE if evaluates else 1.0
     first, last = _events(session, job.id)
@@ -83,5 +113,8 @@ def describe(session: Session, job: Job) -> dict:
     if span >= MIN_SPAN_S and done > 0:
         since = (utcnow() - _aware(last.at)).total_seconds()
         eta = max(0.0, (1.0 - data.get("progress", 0)) * span / done - since)
-    return {"phase": STAGES.get(data.get("stage"), f"stage {data.get('stage')}"),
-            "step": [data.get("step"), data.get("steps")], "eta_s": eta}
+    return {
+        "phase": STAGES.get(data.get("stage"), f"stage {data.get('stage')}"),
+        "step": [data.get("step"), data.get("steps")],
+        "eta_s": eta,
+    }

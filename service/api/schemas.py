@@ -11,7 +11,9 @@ from pydantic import BaseModel, ConfigDict, Field, create_model
 
 from curiosity.service.jobs.lifecycle import settable_fields
 
-Timestamp = Annotated[str, Field(json_schema_extra={"format": "date-time"}, description="ISO 8601, UTC")]
+Timestamp = Annotated[
+    str, Field(json_schema_extra={"format": "date-time"}, description="ISO 8601, UTC")
+]
 
 
 class Read(BaseModel):
@@ -22,19 +24,25 @@ class Read(BaseModel):
 
 
 class ProblemField(BaseModel):
-    field: str = Field(description="The input that is wrong: a form part, a query parameter, `record.grasp.u`")
+    field: str = Field(
+        description="The input that is wrong: a form part, a query parameter, `record.grasp.u`"
+    )
     message: str
 
 
 class Problem(BaseModel):
     """Every error, as application/problem+json (RFC 9457)."""
 
-    type: str = Field(examples=["/problems/invalid-input"],
-                      description="A path here naming the problem; GET it for what the problem means")
+    type: str = Field(
+        examples=["/problems/invalid-input"],
+        description="A path here naming the problem; GET it for what the problem means",
+    )
     title: str = Field(examples=["Invalid input"])
     status: int = Field(examples=[422])
     detail: str = Field(examples=["record.grasp.theta_deg: must be in [0, 180)"])
-    errors: list[ProblemField] | None = Field(None, description="One entry per bad field, where there are fields")
+    errors: list[ProblemField] | None = Field(
+        None, description="One entry per bad field, where there are fields"
+    )
 
 
 class ProblemMeaning(BaseModel):
@@ -53,24 +61,36 @@ class ProblemList(BaseModel):
 
 class Health(Read):
     status: Literal["ok"]
-    service: Literal["curiosity"] = Field(description="What answers: a script waiting for its own `curiosity serve` "
-                                          "can tell it from another server on the port")
+    service: Literal["curiosity"] = Field(
+        description="What answers: a script waiting for its own `curiosity serve` "
+        "can tell it from another server on the port"
+    )
     version: str = Field(description="The service's version")
     pid: int = Field(description="The answering process's id: the one a script started, or another")
 
 
 class ReadyFor(Read):
-    ingest: bool = Field(description="Records are taken: the database, the blob store and the disk are ok")
-    inference: bool = Field(description="/embed and /graspmap answer: that, and a promoted model is loaded")
+    ingest: bool = Field(
+        description="Records are taken: the database, the blob store and the disk are ok"
+    )
+    inference: bool = Field(
+        description="/embed and /graspmap answer: that, and a promoted model is loaded"
+    )
     retrieval: bool = Field(description="/retrieve answers: that, and a retrieval index is loaded")
 
 
 class Readiness(Read):
-    ready: bool = Field(description="Ready for what `?for=` asks (by default ingest, which needs no model): "
-                                    "the status is 200 when true, 503 when not")
-    ready_for: ReadyFor = Field(description="Each kind of request, ready or not, whatever `?for=` asked")
-    checks: dict[str, str] = Field(description="database, blobs, disk: `ok` or why not; model, retrieval: what is "
-                                   "served; corrupt_blobs: those this process read (never served)")
+    ready: bool = Field(
+        description="Ready for what `?for=` asks (by default ingest, which needs no model): "
+        "the status is 200 when true, 503 when not"
+    )
+    ready_for: ReadyFor = Field(
+        description="Each kind of request, ready or not, whatever `?for=` asked"
+    )
+    checks: dict[str, str] = Field(
+        description="database, blobs, disk: `ok` or why not; model, retrieval: what is "
+        "served; corrupt_blobs: those this process read (never served)"
+    )
 
 
 # --- interactions ---------------------------------------------------------------------------------
@@ -99,7 +119,9 @@ class PushRead(Read):
 
 class PokeRead(Read):
     series: list[list[float]] = Field(description="[t, reading] pairs, t increasing")
-    slope: float | None = Field(description="Least-squares line through the series, derived by the server")
+    slope: float | None = Field(
+        description="Least-squares line through the series, derived by the server"
+    )
     intercept: float | None
 
 
@@ -127,19 +149,26 @@ class InteractionRead(Read):
 
 class InteractionPage(Read):
     items: list[InteractionRead]
-    next_cursor: str | None = Field(description="Pass as `cursor` for the next page; null on the last")
+    next_cursor: str | None = Field(
+        description="Pass as `cursor` for the next page; null on the last"
+    )
 
 
 class Stats(Read):
     counts: dict[str, int] = Field(description="Records per kind")
     total: int
-    robots: dict[str, int] = Field(description="Records per robot_id, for the `top` robots with the most")
+    robots: dict[str, int] = Field(
+        description="Records per robot_id, for the `top` robots with the most"
+    )
     robots_total: int = Field(description="Robots that sent records")
-    objects: dict[str, int] = Field(description="Records per object_id, for the `top` objects with the most")
+    objects: dict[str, int] = Field(
+        description="Records per object_id, for the `top` objects with the most"
+    )
     objects_total: int = Field(description="Objects with records")
     blobs: int = Field(description="Stored images")
     received_per_day: dict[str, dict[str, int]] = Field(
-        description="Records per day of arrival (UTC, YYYY-MM-DD) and kind, over the last 30 days")
+        description="Records per day of arrival (UTC, YYYY-MM-DD) and kind, over the last 30 days"
+    )
 
 
 # --- jobs and studies -----------------------------------------------------------------------------
@@ -161,23 +190,32 @@ class JobRead(Read):
     losses: dict[str, Any] = Field(description="Per task: the latest loss and its history")
     model_id: str | None
     error: str | None
-    snapshot: dict[str, Any] | None = Field(description="The records the job trains on, fixed when it starts")
+    snapshot: dict[str, Any] | None = Field(
+        description="The records the job trains on, fixed when it starts"
+    )
     attempts: int
     cancel_requested: bool
     created_at: Timestamp | None
     started_at: Timestamp | None
     finished_at: Timestamp | None
     heartbeat_at: Timestamp | None
-    result: dict[str, Any] | None = Field(None, description="What the job made other than a model: an export's "
-                                          "counts per kind and split, its files (name, size, sha256), its fingerprint; "
-                                          "a loop's rounds and the random sampler's held-out success")
-    phase: str = Field(description="Where it is, in words: queued, loading the data, stage 1, stage 2, distilling the "
-                                   "grasp map, evaluating on the held-out objects, exporting and verifying, a loop's "
-                                   "round and step, or its end")
+    result: dict[str, Any] | None = Field(
+        None,
+        description="What the job made other than a model: an export's "
+        "counts per kind and split, its files (name, size, sha256), its fingerprint; "
+        "a loop's rounds and the random sampler's held-out success",
+    )
+    phase: str = Field(
+        description="Where it is, in words: queued, loading the data, stage 1, stage 2, distilling the "
+        "grasp map, evaluating on the held-out objects, exporting and verifying, a loop's "
+        "round and step, or its end"
+    )
     step: list[int] | None = Field(description="[step, steps] of the stage being trained")
-    eta_s: float | None = Field(description="Seconds to the last training step at the rate of the stage it trains "
-                                            "(evaluation and export come after it); null when not training or too early "
-                                            "to tell")
+    eta_s: float | None = Field(
+        description="Seconds to the last training step at the rate of the stage it trains "
+        "(evaluation and export come after it); null when not training or too early "
+        "to tell"
+    )
 
 
 class JobList(Read):
@@ -190,11 +228,22 @@ class JobList(Read):
 StudyJobIn = create_model(
     "StudyJobIn",
     __doc__="POST /jobs/study: the training fields of POST /jobs/train (but tasks, head_only and seed), plus which "
-            "variants and seeds to run.",
+    "variants and seeds to run.",
     preset=(str, "cpu"),
-    variants=(list[str] | None, Field(None, description="Default all: all_tasks, identity_only, autoencoder, "
-                                                        "except_grasp, except_push, except_poke, except_identity")),
-    seeds=(list[int] | None, Field(None, description="Training seeds; every variant trains once per seed (default 0, 1, 2)")),
+    variants=(
+        list[str] | None,
+        Field(
+            None,
+            description="Default all: all_tasks, identity_only, autoencoder, "
+            "except_grasp, except_push, except_poke, except_identity",
+        ),
+    ),
+    seeds=(
+        list[int] | None,
+        Field(
+            None, description="Training seeds; every variant trains once per seed (default 0, 1, 2)"
+        ),
+    ),
     **settable_fields("tasks", "head_only", "seed"),
 )
 
@@ -216,7 +265,9 @@ class StudyRead(Read):
     config: dict[str, Any]
     jobs: dict[str, StudyJob]
     status: Literal["running", "done"]
-    table: dict[str, Any] | None = Field(description="The compiled comparison, once the last job has ended")
+    table: dict[str, Any] | None = Field(
+        description="The compiled comparison, once the last job has ended"
+    )
 
 
 # --- models ---------------------------------------------------------------------------------------
@@ -230,16 +281,28 @@ class ModelRead(Read):
     created_at: Timestamp | None
     promoted: bool = Field(description="This is the model being served")
     promoted_at: Timestamp | None
-    metrics: dict[str, Any] | None = Field(description="Evaluation on held-out objects, against the baselines")
-    verification: dict[str, Any] | None = Field(description="ONNX against torch and against patch-by-patch evaluation")
+    metrics: dict[str, Any] | None = Field(
+        description="Evaluation on held-out objects, against the baselines"
+    )
+    verification: dict[str, Any] | None = Field(
+        description="ONNX against torch and against patch-by-patch evaluation"
+    )
     gallery: dict[str, Any] | None = Field(description="The retrieval index, once built")
     config: dict[str, Any] | None = Field(None, description="GET /models/{id} only")
     stats: dict[str, Any] | None = Field(None, description="GET /models/{id} only")
-    artifacts: dict[str, dict[str, str]] | None = Field(None, description="GET /models/{id} only: name -> sha256")
-    provenance: dict[str, Any] | None = Field(None, description="What its weights are a function of: dataset "
-                                              "fingerprint, config, seed, threads, code and library versions, recipe")
-    reproducibility: dict[str, Any] | None = Field(None, description="GET /models/{id} only: the other models of its "
-                                                   "recipe and whether their weights are its own (\"differs\": a bug)")
+    artifacts: dict[str, dict[str, str]] | None = Field(
+        None, description="GET /models/{id} only: name -> sha256"
+    )
+    provenance: dict[str, Any] | None = Field(
+        None,
+        description="What its weights are a function of: dataset "
+        "fingerprint, config, seed, threads, code and library versions, recipe",
+    )
+    reproducibility: dict[str, Any] | None = Field(
+        None,
+        description="GET /models/{id} only: the other models of its "
+        'recipe and whether their weights are its own ("differs": a bug)',
+    )
 
 
 class ModelList(Read):
@@ -250,7 +313,9 @@ class ModelList(Read):
 class Promoted(Read):
     id: str
     promoted_at: Timestamp
-    index_job_id: str | None = Field(description="The job that builds this model's retrieval index, if it had none")
+    index_job_id: str | None = Field(
+        description="The job that builds this model's retrieval index, if it had none"
+    )
 
 
 class Analysis(Read):
@@ -273,10 +338,16 @@ class RetrieveQuery(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    embedding: list[float] = Field(description="An fc7 vector (POST /embed), of the served model's length")
+    embedding: list[float] = Field(
+        description="An fc7 vector (POST /embed), of the served model's length"
+    )
     k: int | None = Field(None, description="How many neighbours (default 10)")
-    exclude_interaction_id: str | None = Field(None, description="Leave out this interaction's images")
-    min_score: float | None = Field(None, description="Leave out neighbours with a lower cosine similarity")
+    exclude_interaction_id: str | None = Field(
+        None, description="Leave out this interaction's images"
+    )
+    min_score: float | None = Field(
+        None, description="Leave out neighbours with a lower cosine similarity"
+    )
     object_id: str | None = None
     kind: str | None = None
     robot_id: str | None = None
@@ -313,8 +384,10 @@ class GraspMapAnswer(Read):
     stride: float = Field(description="Pixels of the request image between map cells")
     offset: float = Field(description="Pixel position of cell (0, 0)")
     shape: list[int] = Field(description="[angles, rows, cols]")
-    probabilities: list[float] = Field(description="Success probability of each angle at each cell, row-major over "
-                                                   "`shape` (the same layout as gRPC's GraspMapResponse)")
+    probabilities: list[float] = Field(
+        description="Success probability of each angle at each cell, row-major over "
+        "`shape` (the same layout as gRPC's GraspMapResponse)"
+    )
     best: Grasp2D
     top: list[Grasp2D]
 

@@ -28,18 +28,47 @@ ROW_GROUP_BYTES = 8 << 20
 IMAGE = pa.struct([("bytes", pa.binary()), ("path", pa.string())])
 F64, STR = pa.float64(), pa.string()
 
-COMMON = [("id", STR), ("robot_id", STR), ("object_id", STR), ("captured_at", pa.timestamp("us", tz="UTC")),
-          ("split", STR), ("category", STR), ("material", STR), ("meta", STR)]
+COMMON = [
+    ("id", STR),
+    ("robot_id", STR),
+    ("object_id", STR),
+    ("captured_at", pa.timestamp("us", tz="UTC")),
+    ("split", STR),
+    ("category", STR),
+    ("material", STR),
+    ("meta", STR),
+]
 COLUMNS = {
-    "grasp": [("image", IMAGE), ("u", F64), ("v", F64), ("theta_deg", F64), ("success", pa.bool_()),
-              ("angle_bin", pa.int32())],
-    "push": [("image_before", IMAGE), ("image_after", IMAGE), ("x_start", F64), ("y_start", F64), ("x_final", F64),
-             ("y_final", F64), ("z_height", F64)],
-    "poke": [("image", IMAGE), ("poke_series", pa.list_(pa.list_(F64))), ("poke_slope", F64), ("poke_intercept", F64)],
+    "grasp": [
+        ("image", IMAGE),
+        ("u", F64),
+        ("v", F64),
+        ("theta_deg", F64),
+        ("success", pa.bool_()),
+        ("angle_bin", pa.int32()),
+    ],
+    "push": [
+        ("image_before", IMAGE),
+        ("image_after", IMAGE),
+        ("x_start", F64),
+        ("y_start", F64),
+        ("x_final", F64),
+        ("y_final", F64),
+        ("z_height", F64),
+    ],
+    "poke": [
+        ("image", IMAGE),
+        ("poke_series", pa.list_(pa.list_(F64))),
+        ("poke_slope", F64),
+        ("poke_intercept", F64),
+    ],
     "views": [("views", pa.list_(IMAGE))],
 }
-IMAGE_COLUMNS = {"grasp": {"image": "image"}, "poke": {"image": "image"},
-                 "push": {"image_before": "image_before", "image_after": "image_after"}}
+IMAGE_COLUMNS = {
+    "grasp": {"image": "image"},
+    "poke": {"image": "image"},
+    "push": {"image_before": "image_before", "image_after": "image_after"},
+}
 
 
 def _feature(t: pa.DataType) -> dict:
@@ -48,7 +77,12 @@ def _feature(t: pa.DataType) -> dict:
         return {"_type": "Image"}
     if pa.types.is_list(t):
         return {"feature": _feature(t.value_type), "_type": "List"}
-    names = {pa.float64(): "float64", pa.string(): "string", pa.bool_(): "bool", pa.int32(): "int32"}
+    names = {
+        pa.float64(): "float64",
+        pa.string(): "string",
+        pa.bool_(): "bool",
+        pa.int32(): "int32",
+    }
     dtype = names.get(t) or f"timestamp[{t.unit}, tz={t.tz}]"
     return {"dtype": dtype, "_type": "Value"}
 
@@ -61,10 +95,16 @@ def schema(kind: str) -> pa.Schema:
 
 def row(item: Item) -> dict:
     w, meta = item.wire, item.wire["meta"]
-    out = {"id": w["id"], "robot_id": w["robot_id"], "object_id": w["object_id"],
-           "captured_at": datetime.fromisoformat(w["captured_at"].replace("Z", "+00:00")),
-           "split": item.split, "category": _text(meta.get("category")), "material": _text(meta.get("material")),
-           "meta": json.dumps(meta, sort_keys=True, separators=(",", ":"))}
+    out = {
+        "id": w["id"],
+        "robot_id": w["robot_id"],
+        "object_id": w["object_id"],
+        "captured_at": datetime.fromisoformat(w["captured_at"].replace("Z", "+00:00")),
+        "split": item.split,
+        "category": _text(meta.get("category")),
+        "material": _text(meta.get("material")),
+        "meta": json.dumps(meta, sort_keys=True, separators=(",", ":")),
+    }
     if item.kind == "views":
         out["views"] = [{"bytes": im.data, "path": None} for im in item.images]
     else:
@@ -88,7 +128,9 @@ class _File:
     def __init__(self, stage: Path, name: str, kind: str):
         self.name, self.kind = name, kind
         # no statistics: images' min/max would double what a row group writes, and nothing filters on them
-        self.writer = pq.ParquetWriter(stage / name, schema(kind), compression="zstd", write_statistics=False)
+        self.writer = pq.ParquetWriter(
+            stage / name, schema(kind), compression="zstd", write_statistics=False
+        )
         self.rows: list[dict] = []
         self.buffered = self.written = 0
 
@@ -154,9 +196,16 @@ def read(path: Path, kind: str, batch_rows: int = 64):
 
 def wire_of_row(kind: str, r: dict) -> tuple[dict, list[tuple[str, bytes]]]:
     captured = r["captured_at"]
-    wire = {"id": r["id"], "kind": kind, "robot_id": r["robot_id"], "object_id": r["object_id"],
-            "captured_at": captured.strftime("%Y-%m-%dT%H:%M:%S.%fZ") if not isinstance(captured, str) else captured,
-            "meta": json.loads(r["meta"]) if r.get("meta") else {}}
+    wire = {
+        "id": r["id"],
+        "kind": kind,
+        "robot_id": r["robot_id"],
+        "object_id": r["object_id"],
+        "captured_at": captured.strftime("%Y-%m-%dT%H:%M:%S.%fZ")
+        if not isinstance(captured, str)
+        else captured,
+        "meta": json.loads(r["meta"]) if r.get("meta") else {},
+    }
     if kind == "views":
         return wire, [("view", v["bytes"]) for v in r["views"]]
     if kind == "poke":

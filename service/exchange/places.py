@@ -39,7 +39,9 @@ class Place(ABC):
     location: str
 
     def __init__(self, stage_in: Path | None = None):
-        self.stage = Path(tempfile.mkdtemp(prefix=".partial-" if stage_in else "curiosity-export-", dir=stage_in))
+        self.stage = Path(
+            tempfile.mkdtemp(prefix=".partial-" if stage_in else "curiosity-export-", dir=stage_in)
+        )
         self.files: list[dict] = []  # {"name", "size", "sha256"} in publishing order
 
     def publish(self, name: str) -> None:
@@ -77,7 +79,9 @@ class S3Place(Place):
 
     def _hand_over(self, name: str, path: Path) -> None:
         key = f"{self.prefix}/{name}" if self.prefix else name
-        self.client.upload_file(str(path), self.bucket, key)  # multipart from the file: memory stays flat
+        self.client.upload_file(
+            str(path), self.bucket, key
+        )  # multipart from the file: memory stays flat
         path.unlink()
 
 
@@ -124,11 +128,16 @@ class Source:
         """Every file's name relative to the source, sorted."""
         if self.src.startswith("s3://"):
             pages = self.client.get_paginator("list_objects_v2").paginate(
-                Bucket=self.bucket, Prefix=f"{self.prefix}/" if self.prefix else "")
+                Bucket=self.bucket, Prefix=f"{self.prefix}/" if self.prefix else ""
+            )
             keys = [o["Key"] for page in pages for o in page.get("Contents", [])]
-            return sorted(k[len(self.prefix) + 1:] if self.prefix else k for k in keys)
-        return sorted(str(p.relative_to(self.folder)) for p in self.folder.rglob("*")
-                      if p.is_file() and not any(part.startswith(".") for part in p.relative_to(self.folder).parts))
+            return sorted(k[len(self.prefix) + 1 :] if self.prefix else k for k in keys)
+        return sorted(
+            str(p.relative_to(self.folder))
+            for p in self.folder.rglob("*")
+            if p.is_file()
+            and not any(part.startswith(".") for part in p.relative_to(self.folder).parts)
+        )
 
     @contextmanager
     def local(self, name: str) -> Iterator[Path]:
@@ -137,5 +146,7 @@ class Source:
             return
         with tempfile.TemporaryDirectory(prefix="curiosity-import-") as tmp:
             path = Path(tmp) / Path(name).name
-            self.client.download_file(self.bucket, f"{self.prefix}/{name}" if self.prefix else name, str(path))
+            self.client.download_file(
+                self.bucket, f"{self.prefix}/{name}" if self.prefix else name, str(path)
+            )
             yield path

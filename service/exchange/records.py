@@ -26,10 +26,18 @@ PAGE = 200  # records a query reads at once (their images are read one record at
 EXTENSIONS = {"image/png": "png", "image/jpeg": "jpg"}
 
 # the body fields of each kind as the wire carries them, and what the server derives from them
-BODY = {"grasp": ("u", "v", "theta_deg", "success"),
-        "push": ("x_start", "y_start", "x_final", "y_final", "z_height"),
-        "poke": ("series",), "views": ()}
-DERIVED = {"grasp": ("angle_bin",), "poke": ("poke_slope", "poke_intercept"), "push": (), "views": ()}
+BODY = {
+    "grasp": ("u", "v", "theta_deg", "success"),
+    "push": ("x_start", "y_start", "x_final", "y_final", "z_height"),
+    "poke": ("series",),
+    "views": (),
+}
+DERIVED = {
+    "grasp": ("angle_bin",),
+    "poke": ("poke_slope", "poke_intercept"),
+    "push": (),
+    "views": (),
+}
 
 
 @dataclass(frozen=True)
@@ -46,21 +54,37 @@ class Selection:
     def __post_init__(self):
         for kind in self.kinds:
             if kind not in KINDS:
-                raise InvalidInput(f"kind: unknown kind {kind!r} (one of {', '.join(KINDS)})", field="kind")
+                raise InvalidInput(
+                    f"kind: unknown kind {kind!r} (one of {', '.join(KINDS)})", field="kind"
+                )
         if self.split is not None and self.split not in SPLITS:
-            raise InvalidInput(f"split: unknown split {self.split!r} (one of {', '.join(SPLITS)})", field="split")
+            raise InvalidInput(
+                f"split: unknown split {self.split!r} (one of {', '.join(SPLITS)})", field="split"
+            )
         if self.since is not None and self.since.tzinfo is None:
-            raise InvalidInput("since: give a time with its offset (e.g. 2026-01-01T00:00:00Z)", field="since")
+            raise InvalidInput(
+                "since: give a time with its offset (e.g. 2026-01-01T00:00:00Z)", field="since"
+            )
 
     def to_dict(self) -> dict:
-        return {"kinds": list(self.kinds), "robot": self.robot, "split": self.split, "snapshot": self.snapshot,
-                "since": self.since.isoformat() if self.since else None}
+        return {
+            "kinds": list(self.kinds),
+            "robot": self.robot,
+            "split": self.split,
+            "snapshot": self.snapshot,
+            "since": self.since.isoformat() if self.since else None,
+        }
 
     @classmethod
     def from_dict(cls, data: dict) -> "Selection":
         since = data.get("since")
-        return cls(kinds=tuple(data.get("kinds") or KINDS), robot=data.get("robot"), split=data.get("split"),
-                   snapshot=data.get("snapshot"), since=datetime.fromisoformat(since) if since else None)
+        return cls(
+            kinds=tuple(data.get("kinds") or KINDS),
+            robot=data.get("robot"),
+            split=data.get("split"),
+            snapshot=data.get("snapshot"),
+            since=datetime.fromisoformat(since) if since else None,
+        )
 
 
 @dataclass
@@ -100,14 +124,26 @@ class Item:
 
 def captured_iso(when: datetime) -> str:
     """The wire's time: UTC with a Z, to the microsecond (what the database stores)."""
-    when = when.replace(tzinfo=timezone.utc) if when.tzinfo is None else when.astimezone(timezone.utc)
+    when = (
+        when.replace(tzinfo=timezone.utc) if when.tzinfo is None else when.astimezone(timezone.utc)
+    )
     return when.strftime("%Y-%m-%dT%H:%M:%S.%fZ")
 
 
 def wire_of(row: Interaction) -> dict:
-    body = {"series": row.poke_series} if row.kind == "poke" else {f: getattr(row, f) for f in BODY[row.kind]}
-    wire = {"id": row.id, "kind": row.kind, "robot_id": row.robot_id, "object_id": row.object_id,
-            "captured_at": captured_iso(row.captured_at), "meta": row.meta or {}}
+    body = (
+        {"series": row.poke_series}
+        if row.kind == "poke"
+        else {f: getattr(row, f) for f in BODY[row.kind]}
+    )
+    wire = {
+        "id": row.id,
+        "kind": row.kind,
+        "robot_id": row.robot_id,
+        "object_id": row.object_id,
+        "captured_at": captured_iso(row.captured_at),
+        "meta": row.meta or {},
+    }
     if row.kind != "views":
         wire[row.kind] = body
     return wire
@@ -116,7 +152,9 @@ def wire_of(row: Interaction) -> dict:
 def query_of(sel: Selection, kind: str):
     query = select(Interaction).where(Interaction.kind == kind)
     if sel.snapshot is not None:
-        query = query.join(JobRecord, JobRecord.interaction_seq == Interaction.seq).where(JobRecord.job_id == sel.snapshot)
+        query = query.join(JobRecord, JobRecord.interaction_seq == Interaction.seq).where(
+            JobRecord.job_id == sel.snapshot
+        )
     else:
         query = query.where(Interaction.quarantined_at.is_(None))
     if sel.robot is not None:
@@ -132,10 +170,14 @@ def check_snapshot(session: Session, sel: Selection) -> None:
         return
     job = session.get(Job, sel.snapshot)
     if job is None or not job.snapshot:
-        raise NotFound(f"snapshot: no job with id {sel.snapshot} has fixed a dataset", field="snapshot")
+        raise NotFound(
+            f"snapshot: no job with id {sel.snapshot} has fixed a dataset", field="snapshot"
+        )
 
 
-def items(session: Session, blobs: BlobStore, sel: Selection, kind: str, skipped: list[dict]) -> Iterator[Item]:
+def items(
+    session: Session, blobs: BlobStore, sel: Selection, kind: str, skipped: list[dict]
+) -> Iterator[Item]:
     """The selection's records of `kind`, by id, with their images; a record whose image is missing
     or unreadable is left out and named in `skipped`."""
     query, after = query_of(sel, kind), ""
@@ -144,15 +186,27 @@ def items(session: Session, blobs: BlobStore, sel: Selection, kind: str, skipped
         if not rows:
             return
         after = rows[-1].id
-        types = dict(session.execute(select(Blob.sha256, Blob.content_type).where(
-            Blob.sha256.in_({link.sha256 for row in rows for link in row.images}))).all())
+        types = dict(
+            session.execute(
+                select(Blob.sha256, Blob.content_type).where(
+                    Blob.sha256.in_({link.sha256 for row in rows for link in row.images})
+                )
+            ).all()
+        )
         for row in rows:
             split = split_of(row.meta, row.object_id)
             if sel.split is not None and split != sel.split:
                 continue
             try:
-                images = [Image(link.role, link.sha256, types.get(link.sha256, ""), read_bytes(blobs, link.sha256))
-                          for link in row.images]
+                images = [
+                    Image(
+                        link.role,
+                        link.sha256,
+                        types.get(link.sha256, ""),
+                        read_bytes(blobs, link.sha256),
+                    )
+                    for link in row.images
+                ]
             except Unreadable as e:
                 skipped.append(skip_note(row.id, row.kind, e))
                 continue

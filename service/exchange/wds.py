@@ -21,12 +21,23 @@ from curiosity.service.exchange.shards import ShardedWriter
 
 def files_of(item: Item) -> list[tuple[str, bytes]]:
     """The sample's (member name, bytes), the JSON first."""
-    names = [f"{im.role}.{im.extension}" if item.kind != "views" else f"view_{i:02d}.{im.extension}"
-             for i, im in enumerate(item.images)]
-    doc = {**item.wire, "derived": item.derived, "split": item.split,
-           "images": [{"role": im.role, "file": name, "sha256": im.sha256} for im, name in zip(item.images, names)]}
+    names = [
+        f"{im.role}.{im.extension}" if item.kind != "views" else f"view_{i:02d}.{im.extension}"
+        for i, im in enumerate(item.images)
+    ]
+    doc = {
+        **item.wire,
+        "derived": item.derived,
+        "split": item.split,
+        "images": [
+            {"role": im.role, "file": name, "sha256": im.sha256}
+            for im, name in zip(item.images, names)
+        ],
+    }
     body = json.dumps(doc, sort_keys=True, separators=(",", ":")).encode()
-    return [(f"{item.id}.json", body)] + [(f"{item.id}.{name}", im.data) for im, name in zip(item.images, names)]
+    return [(f"{item.id}.json", body)] + [
+        (f"{item.id}.{name}", im.data) for im, name in zip(item.images, names)
+    ]
 
 
 class _Shard:
@@ -36,7 +47,9 @@ class _Shard:
         self.size = 0
 
     def add(self, item: Item) -> None:
-        mtime = int(datetime.fromisoformat(item.wire["captured_at"].replace("Z", "+00:00")).timestamp())
+        mtime = int(
+            datetime.fromisoformat(item.wire["captured_at"].replace("Z", "+00:00")).timestamp()
+        )
         for name, data in files_of(item):
             info = tarfile.TarInfo(name)
             info.size, info.mtime, info.mode = len(data), mtime, 0o644

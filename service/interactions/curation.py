@@ -23,7 +23,11 @@ def quarantine(session: Session, interaction_id: str, *, reason: str = "") -> di
     if row.quarantined_at is None:
         row.quarantined_at, row.quarantine_reason = utcnow(), reason[:256]
     session.commit()
-    return {"id": row.id, "quarantined_at": iso(row.quarantined_at), "reason": row.quarantine_reason or ""}
+    return {
+        "id": row.id,
+        "quarantined_at": iso(row.quarantined_at),
+        "reason": row.quarantine_reason or "",
+    }
 
 
 def delete_record(session: Session, interaction_id: str) -> dict:

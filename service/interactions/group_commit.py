@@ -66,8 +66,12 @@ def store_chunk(items: list[Submission | bytes]) -> list[Outcome]:
     except Exception as e:  # noqa: BLE001  (a failure of the chunk, not of a record: named, without its text)
         problem = storage_problem(e, "the record")
         if problem is None:
-            logging.getLogger("curiosity.ingest").exception("a chunk of %d records failed", len(items))
-            problem = Unavailable("the record could not be stored (an internal error, logged): send it again")
+            logging.getLogger("curiosity.ingest").exception(
+                "a chunk of %d records failed", len(items)
+            )
+            problem = Unavailable(
+                "the record could not be stored (an internal error, logged): send it again"
+            )
         raise problem from None
 
 
@@ -78,7 +82,10 @@ def _ready() -> bool:
 class StorePool:
     def __init__(self, settings: Settings, db, blobs):
         global _parts
-        self.processes, self.chunk_records = settings.ingest_processes, settings.ingest_batch_records
+        self.processes, self.chunk_records = (
+            settings.ingest_processes,
+            settings.ingest_batch_records,
+        )
         self.parallel = max(1, self.processes)  # chunks being stored at once
         if self.processes == 0:
             _parts = (db, blobs)
@@ -94,8 +101,12 @@ class StorePool:
         # spawn, not fork: this process runs gRPC's and the event loop's threads. A lock of their
         # own: one that a killed process held would stay taken
         context = multiprocessing.get_context("spawn")
-        executor = ProcessPoolExecutor(self.processes, mp_context=context, initializer=_start,
-                                       initargs=(context.Lock(), os.getpid()))
+        executor = ProcessPoolExecutor(
+            self.processes,
+            mp_context=context,
+            initializer=_start,
+            initargs=(context.Lock(), os.getpid()),
+        )
         for _ in range(self.processes):  # start them now, not on the first record
             executor.submit(_ready)
         return executor
@@ -123,7 +134,10 @@ class StorePool:
             self._send()
 
     def _send(self) -> None:
-        chunk, self._gathering = self._gathering[: self.chunk_records], self._gathering[self.chunk_records :]
+        chunk, self._gathering = (
+            self._gathering[: self.chunk_records],
+            self._gathering[self.chunk_records :],
+        )
         self._storing += 1
         try:
             sent = self._executor.submit(store_chunk, [item for item, _ in chunk])
@@ -155,4 +169,3 @@ class StorePool:
 
     def close(self) -> None:
         self._executor.shutdown(wait=True)
-

@@ -45,7 +45,15 @@ class ImageInfo:
 PNG_DEPTHS = {0: (1, 2, 4, 8, 16), 2: (8, 16), 3: (1, 2, 4, 8), 4: (8, 16), 6: (8, 16)}
 PNG_SAMPLES = {0: 1, 2: 3, 3: 1, 4: 2, 6: 4}
 # Adam7: (first column, first row, column step, row step) of each of the seven passes
-ADAM7 = [(0, 0, 8, 8), (4, 0, 8, 8), (0, 4, 4, 8), (2, 0, 4, 4), (0, 2, 2, 4), (1, 0, 2, 2), (0, 1, 1, 2)]
+ADAM7 = [
+    (0, 0, 8, 8),
+    (4, 0, 8, 8),
+    (0, 4, 4, 8),
+    (2, 0, 4, 4),
+    (0, 2, 2, 4),
+    (1, 0, 2, 2),
+    (0, 1, 1, 2),
+]
 # The decoder's rules (libpng as OpenCV drives it). Critical chunks (an upper-case first letter)
 # other than these fail; ancillary ones are skipped, but APNG's, from which OpenCV composes a frame
 # other than the image checked here, are refused.
@@ -68,7 +76,9 @@ def _png_size(data: bytes) -> tuple[int, int]:
     return width, height
 
 
-def _png_rows(width: int, height: int, depth: int, colour: int, interlaced: bool) -> list[tuple[int, int]]:
+def _png_rows(
+    width: int, height: int, depth: int, colour: int, interlaced: bool
+) -> list[tuple[int, int]]:
     """(rows, bytes per row including the filter byte) of each pass of the image data."""
     passes = ADAM7 if interlaced else [(0, 0, 1, 1)]
     out = []
@@ -93,7 +103,9 @@ def _png_chunks(data: bytes) -> list[tuple[bytes, memoryview]]:
             raise ValueError(f"truncated (in its {kind.decode('latin-1')!r} chunk)")
         if isal_zlib.crc32(view[i + 4 : end]) != struct.unpack_from(">I", data, end)[0]:
             raise ValueError(f"corrupt (CRC mismatch in its {kind.decode('latin-1')!r} chunk)")
-        if not kind.isalpha() or kind[2] & 0x20:  # four ASCII letters, the third (reserved) upper case
+        if (
+            not kind.isalpha() or kind[2] & 0x20
+        ):  # four ASCII letters, the third (reserved) upper case
             raise ValueError(f"corrupt (an invalid chunk type {kind.decode('latin-1')!r})")
         chunks.append((kind, view[i + 8 : end]))
         i = end + 4
@@ -124,8 +136,10 @@ def _check_png_chunks(chunks: list[tuple[bytes, memoryview]], colour: int, depth
         if at < first and kind == b"bKGD" and len(body) not in PNG_BKGD_LENGTHS:
             raise ValueError(f"corrupt (a bKGD chunk of {len(body)} bytes)")
         if at < first and len(body) > PNG_EARLY_MAX and kind not in PNG_EARLY_UNBOUNDED:
-            raise ValueError(f"corrupt (a {name!r} chunk of {len(body)} bytes before the image data, over the "
-                             f"decoder's limit of {PNG_EARLY_MAX})")
+            raise ValueError(
+                f"corrupt (a {name!r} chunk of {len(body)} bytes before the image data, over the "
+                f"decoder's limit of {PNG_EARLY_MAX})"
+            )
     palettes = [(at, len(body)) for at, (kind, body) in enumerate(chunks) if kind == b"PLTE"]
     if colour == 3:  # the palette: one, before the image data, of 1 to 256 RGB entries
         if not palettes:
@@ -136,7 +150,9 @@ def _check_png_chunks(chunks: list[tuple[bytes, memoryview]], colour: int, depth
         if at > first:
             raise ValueError("corrupt (its PLTE chunk comes after the image data)")
         if not 0 < size <= 768 or size % 3:
-            raise ValueError(f"corrupt (a palette of {size} bytes, where 1 to 256 RGB entries are required)")
+            raise ValueError(
+                f"corrupt (a palette of {size} bytes, where 1 to 256 RGB entries are required)"
+            )
     elif colour in (2, 6) and _takes_empty_palette(chunks[1:first], colour, depth):
         raise ValueError("corrupt (an empty PLTE chunk)")
     return first
@@ -162,12 +178,18 @@ def _check_png(data: bytes) -> list[bytes]:
     kind, header = chunks[0]
     if kind != b"IHDR" or len(header) != 13:
         raise ValueError("corrupt (no IHDR chunk first)")
-    width, height, depth, colour, compression, filtering, interlace = struct.unpack(">IIBBBBB", header)
+    width, height, depth, colour, compression, filtering, interlace = struct.unpack(
+        ">IIBBBBB", header
+    )
     if depth not in PNG_DEPTHS.get(colour, ()) or compression or filtering or interlace > 1:
-        raise ValueError(f"corrupt (invalid header: bit depth {depth}, colour type {colour}, compression "
-                         f"{compression}, filter {filtering}, interlace {interlace})")
+        raise ValueError(
+            f"corrupt (invalid header: bit depth {depth}, colour type {colour}, compression "
+            f"{compression}, filter {filtering}, interlace {interlace})"
+        )
     if max(width, height) > PNG_MAX_SIDE:
-        raise ValueError(f"{width}x{height}, over the decoder's limit of {PNG_MAX_SIDE} pixels a side")
+        raise ValueError(
+            f"{width}x{height}, over the decoder's limit of {PNG_MAX_SIDE} pixels a side"
+        )
     first = _check_png_chunks(chunks, colour, depth)
     stream = b"".join(body for kind, body in chunks[first:] if kind == b"IDAT")
     rows = _png_rows(width, height, depth, colour, bool(interlace))
@@ -176,17 +198,27 @@ def _check_png(data: bytes) -> list[bytes]:
     # back further than it, but only past its own row buffers, so where that can happen (image
     # data longer than the window) the decoder itself decides
     window = 1 << ((stream[0] >> 4) + 8)
-    if window < 32768 and sum(h * stride for h, stride in rows) > window and \
-            cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) is None:
-        raise ValueError("corrupt (its image data reaches back past the window its zlib stream declares)")
+    if (
+        window < 32768
+        and sum(h * stride for h, stride in rows) > window
+        and cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) is None
+    ):
+        raise ValueError(
+            "corrupt (its image data reaches back past the window its zlib stream declares)"
+        )
     return [kind for kind, _ in chunks]
 
 
 def _check_png_data(stream: bytes, rows: list[tuple[int, int]]) -> None:
     """The zlib stream inflates to exactly the rows' bytes, and each row has a valid filter type."""
     expected = sum(h * stride for h, stride in rows)
-    if len(stream) < 2 or (stream[0] << 8 | stream[1]) % 31 or stream[0] & 0x0F != 8 or stream[0] >> 4 > 7 \
-            or stream[1] & 0x20:
+    if (
+        len(stream) < 2
+        or (stream[0] << 8 | stream[1]) % 31
+        or stream[0] & 0x0F != 8
+        or stream[0] >> 4 > 7
+        or stream[1] & 0x20
+    ):
         raise ValueError("corrupt (its image data has an invalid zlib header)")
     inflater = isal_zlib.decompressobj()
     try:
@@ -196,7 +228,9 @@ def _check_png_data(stream: bytes, rows: list[tuple[int, int]]) -> None:
     if len(raw) > expected:
         raise ValueError(f"corrupt (more image data than the {expected} bytes its header implies)")
     if len(raw) < expected:
-        raise ValueError(f"corrupt (image data of {len(raw)} bytes where the header implies {expected})")
+        raise ValueError(
+            f"corrupt (image data of {len(raw)} bytes where the header implies {expected})"
+        )
     if not inflater.eof:
         raise ValueError("corrupt (its image data's zlib stream does not end)")
     if inflater.unused_data:
@@ -258,7 +292,13 @@ def _jpeg_size(data: bytes) -> tuple[int, int]:
 def check_pixels(data: bytes, field: str, max_pixels: int) -> int:
     """The image's pixels, read from its header alone, before anything is decoded (the rest is
     checked by `decode`); PayloadTooLarge (413) if they are more than `max_pixels`."""
-    read_size = _png_size if data.startswith(PNG_MAGIC) else _jpeg_size if data.startswith(JPEG_MAGIC) else None
+    read_size = (
+        _png_size
+        if data.startswith(PNG_MAGIC)
+        else _jpeg_size
+        if data.startswith(JPEG_MAGIC)
+        else None
+    )
     if read_size is None:
         raise InvalidInput(f"{field}: not a PNG or JPEG image", field=field)
     try:
@@ -266,8 +306,11 @@ def check_pixels(data: bytes, field: str, max_pixels: int) -> int:
     except (ValueError, struct.error) as e:
         raise InvalidInput(f"{field}: image is {e}", field=field) from None
     if width * height > max_pixels:
-        raise PayloadTooLarge(f"{field}: {width}x{height} = {width * height} pixels, over the limit of {max_pixels} "
-                              "for inference", field=field)
+        raise PayloadTooLarge(
+            f"{field}: {width}x{height} = {width * height} pixels, over the limit of {max_pixels} "
+            "for inference",
+            field=field,
+        )
     return width * height
 
 
@@ -316,10 +359,19 @@ def _check_upright(data: bytes, field: str, decoded: np.ndarray | None = None) -
     """Refuse an image that the decoder turns or mirrors by its EXIF orientation (checked only where
     the bytes may hold EXIF: a second decode)."""
     turned = _imdecode(data, field) if decoded is None else decoded
-    as_stored = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
-    if as_stored is None or turned.shape != as_stored.shape or not np.array_equal(turned, as_stored):
-        raise InvalidInput(f"{field}: its EXIF orientation turns or mirrors it: send the image upright "
-                           "(orientation 1, or none)", field=field)
+    as_stored = cv2.imdecode(
+        np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION
+    )
+    if (
+        as_stored is None
+        or turned.shape != as_stored.shape
+        or not np.array_equal(turned, as_stored)
+    ):
+        raise InvalidInput(
+            f"{field}: its EXIF orientation turns or mirrors it: send the image upright "
+            "(orientation 1, or none)",
+            field=field,
+        )
 
 
 def _imdecode(data: bytes, field: str) -> np.ndarray:
@@ -327,7 +379,9 @@ def _imdecode(data: bytes, field: str) -> np.ndarray:
     try:
         image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
     except cv2.error as e:
-        raise InvalidInput(f"{field}: image cannot be decoded ({str(e).strip().splitlines()[-1]})", field=field) from None
+        raise InvalidInput(
+            f"{field}: image cannot be decoded ({str(e).strip().splitlines()[-1]})", field=field
+        ) from None
     if image is None:
         raise InvalidInput(f"{field}: corrupt image (it does not decode)", field=field)
     return image

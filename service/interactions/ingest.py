@@ -64,9 +64,13 @@ class Submission:
     images: list[ImagePart] = field(default_factory=list)
     error: ProblemError | None = None
     digest: str = ""  # set by check_submission(): what a replay must match
-    row: dict | None = None  # set by check_submission(): the interactions row, derived fields included
+    row: dict | None = (
+        None  # set by check_submission(): the interactions row, derived fields included
+    )
     claimed_id: str = ""  # the id as sent, for answering a record that did not parse
-    record_json: str | bytes = ""  # the record as sent, when `record` is None: parsed by check_submission()
+    record_json: str | bytes = (
+        ""  # the record as sent, when `record` is None: parsed by check_submission()
+    )
 
     @property
     def id(self) -> str:
@@ -85,8 +89,10 @@ def record_failed(sub: "Submission", exc: BaseException) -> InternalError:
     """The answer for a record whose checks or insert raised what no check names: a 500 for that
     record alone (its chunk-mates go on); the cause goes to the log, never to the client."""
     log.error("record %s failed: %s", sub.id or "(no id)", type(exc).__name__, exc_info=exc)
-    return InternalError("record: it could not be stored (an internal error, logged); nothing of it was stored",
-                         field="record")
+    return InternalError(
+        "record: it could not be stored (an internal error, logged); nothing of it was stored",
+        field="record",
+    )
 
 
 def check_submission(sub: Submission) -> Submission:
@@ -123,12 +129,30 @@ def _insert_ignore(session: Session, table: Table, rows: list[dict]) -> None:
 
 def _interaction_row(record: RecordIn, digest: str) -> dict:
     row = dict.fromkeys(
-        ["u", "v", "theta_deg", "success", "angle_bin", "x_start", "y_start", "x_final", "y_final", "z_height",
-         "poke_series", "poke_slope", "poke_intercept"]
+        [
+            "u",
+            "v",
+            "theta_deg",
+            "success",
+            "angle_bin",
+            "x_start",
+            "y_start",
+            "x_final",
+            "y_final",
+            "z_height",
+            "poke_series",
+            "poke_slope",
+            "poke_intercept",
+        ]
     )
     row.update(
-        id=str(record.id), kind=record.kind, robot_id=record.robot_id, object_id=record.object_id,
-        captured_at=utc(record.captured_at), meta=record.meta, content_hash=digest,
+        id=str(record.id),
+        kind=record.kind,
+        robot_id=record.robot_id,
+        object_id=record.object_id,
+        captured_at=utc(record.captured_at),
+        meta=record.meta,
+        content_hash=digest,
     )
     if record.grasp:
         row.update(record.grasp.model_dump(), angle_bin=angle_bin(record.grasp.theta_deg))
@@ -136,14 +160,22 @@ def _interaction_row(record: RecordIn, digest: str) -> dict:
         row.update(record.push.model_dump())
     if record.poke:
         slope, intercept = fit_poke_line(record.poke.series)
-        row.update(poke_series=[list(p) for p in record.poke.series], poke_slope=slope, poke_intercept=intercept)
+        row.update(
+            poke_series=[list(p) for p in record.poke.series],
+            poke_slope=slope,
+            poke_intercept=intercept,
+        )
     return row
 
 
 def _stored_hashes(session: Session, ids: list[str]) -> dict[str, str]:
     if not ids:
         return {}
-    return dict(session.execute(select(Interaction.id, Interaction.content_hash).where(Interaction.id.in_(ids))).all())
+    return dict(
+        session.execute(
+            select(Interaction.id, Interaction.content_hash).where(Interaction.id.in_(ids))
+        ).all()
+    )
 
 
 def _replay(stored_hash: str, sub: Submission) -> Outcome:
@@ -151,7 +183,11 @@ def _replay(stored_hash: str, sub: Submission) -> Outcome:
     with the one text both transports answer."""
     if stored_hash == sub.digest:
         return Outcome(sub.id, DUPLICATE)
-    return Outcome(sub.id, CONFLICT, Conflict(f"id: interaction {sub.id} was stored before with other content", field="id"))
+    return Outcome(
+        sub.id,
+        CONFLICT,
+        Conflict(f"id: interaction {sub.id} was stored before with other content", field="id"),
+    )
 
 
 def ingest(db: Database, blobs: BlobStore, submissions: list[Submission]) -> list[Outcome]:
@@ -173,7 +209,9 @@ def ingest(db: Database, blobs: BlobStore, submissions: list[Submission]) -> lis
         for i, sub in valid:
             if sub.id in stored:
                 outcomes[i] = _replay(stored[sub.id], sub)
-            elif sub.id in seen:  # the same id twice in one batch: the later one is a replay of the first
+            elif (
+                sub.id in seen
+            ):  # the same id twice in one batch: the later one is a replay of the first
                 first = next(s for _, s in fresh if s.id == sub.id)
                 outcomes[i] = _replay(first.digest, sub)
             else:
@@ -188,7 +226,9 @@ def ingest(db: Database, blobs: BlobStore, submissions: list[Submission]) -> lis
             session.commit()
             created = [sub for i, sub in fresh if stored_now[i].status == CREATED]
             known.update(("robot", sub.record.robot_id) for sub in created)
-            known.update(("object", sub.record.object_id) for sub in created if sub.record.object_id)
+            known.update(
+                ("object", sub.record.object_id) for sub in created if sub.record.object_id
+            )
     result = [outcomes[i] for i in range(len(submissions))]
     for sub, outcome in zip(submissions, result):
         outcome.kind = sub.record.kind if sub.record else "unknown"
@@ -196,7 +236,9 @@ def ingest(db: Database, blobs: BlobStore, submissions: list[Submission]) -> lis
 
 
 @contextmanager
-def _written(db: Database, blobs: BlobStore, images: dict[str, bytes]) -> Iterator[tuple[Session, bool]]:
+def _written(
+    db: Database, blobs: BlobStore, images: dict[str, bytes]
+) -> Iterator[tuple[Session, bool]]:
     """`images` written, and a session whose transaction keeps the orphan sweep from them until it
     ends (curiosity.service.storage.sweep); with whether they must be checked again before the commit."""
     if db.url.startswith("sqlite"):
@@ -218,11 +260,16 @@ def _rewrite_swept(blobs: BlobStore, created: list[Submission]) -> None:
     items = {p.sha256: p.data for sub in created for p in sub.images}
     gone = blobs.missing(items)
     if gone:
-        log.warning("%d blob(s) were swept between their write and their record's commit: written again", len(gone))
+        log.warning(
+            "%d blob(s) were swept between their write and their record's commit: written again",
+            len(gone),
+        )
         blobs.put_many({key: items[key] for key in gone})
 
 
-def _store(session: Session, fresh: list[tuple[int, Submission]], known: set[tuple[str, str]]) -> dict[int, Outcome]:
+def _store(
+    session: Session, fresh: list[tuple[int, Submission]], known: set[tuple[str, str]]
+) -> dict[int, Outcome]:
     """Insert the batch's rows in a few statements. If that fails for a reason of its records (an
     id committed meanwhile by another writer, a value the database refuses), fall back to one
     savepoint per record: a raced id becomes a replay, a refused record fails alone, and its
@@ -242,7 +289,9 @@ def _store(session: Session, fresh: list[tuple[int, Submission]], known: set[tup
             outcomes[i] = Outcome(sub.id, CREATED)
         except IntegrityError as e:
             stored = _stored_hashes(session, [sub.id]).get(sub.id)
-            outcomes[i] = _replay(stored, sub) if stored else Outcome(sub.id, INVALID, record_failed(sub, e))
+            outcomes[i] = (
+                _replay(stored, sub) if stored else Outcome(sub.id, INVALID, record_failed(sub, e))
+            )
         except Exception as e:  # noqa: BLE001
             if is_storage_fault(e):
                 raise
@@ -257,9 +306,15 @@ def _insert_all(session: Session, subs: list[Submission], known: set[tuple[str, 
     _insert_ignore(session, Robot.__table__, [{"id": r} for _, r in sorted(robots)])
     _insert_ignore(session, Object.__table__, [{"id": o} for _, o in sorted(objects)])
     blob_rows = {
-        p.sha256: dict(sha256=p.sha256, size=len(p.data), content_type=p.info.content_type,
-                       width=p.info.width, height=p.info.height)
-        for s in subs for p in s.images
+        p.sha256: dict(
+            sha256=p.sha256,
+            size=len(p.data),
+            content_type=p.info.content_type,
+            width=p.info.width,
+            height=p.info.height,
+        )
+        for s in subs
+        for p in s.images
     }
     _insert_ignore(session, Blob.__table__, [blob_rows[k] for k in sorted(blob_rows)])
     _insert_records(session, subs)

@@ -27,16 +27,32 @@ def to_dict(row: Interaction, with_images: bool = True) -> dict:
     if row.quarantined_at is not None:
         out["quarantined_at"] = iso(row.quarantined_at)
     if row.kind == "grasp":
-        out["grasp"] = {"u": row.u, "v": row.v, "theta_deg": row.theta_deg, "success": row.success,
-                        "angle_bin": row.angle_bin}
+        out["grasp"] = {
+            "u": row.u,
+            "v": row.v,
+            "theta_deg": row.theta_deg,
+            "success": row.success,
+            "angle_bin": row.angle_bin,
+        }
     elif row.kind == "push":
-        out["push"] = {k: getattr(row, k) for k in ("x_start", "y_start", "x_final", "y_final", "z_height")}
+        out["push"] = {
+            k: getattr(row, k) for k in ("x_start", "y_start", "x_final", "y_final", "z_height")
+        }
     elif row.kind == "poke":
-        out["poke"] = {"series": row.poke_series, "slope": row.poke_slope, "intercept": row.poke_intercept}
+        out["poke"] = {
+            "series": row.poke_series,
+            "slope": row.poke_slope,
+            "intercept": row.poke_intercept,
+        }
     if with_images:
         out["images"] = [
-            {"role": link.role, "sha256": link.sha256, "width": link.blob.width, "height": link.blob.height,
-             "content_type": link.blob.content_type}
+            {
+                "role": link.role,
+                "sha256": link.sha256,
+                "width": link.blob.width,
+                "height": link.blob.height,
+                "content_type": link.blob.content_type,
+            }
             for link in row.images
         ]
     return out
@@ -46,7 +62,10 @@ def _as_utc(dt: datetime | None, field: str) -> datetime | None:
     if dt is None:
         return None
     if dt.tzinfo is None:
-        raise InvalidInput(f"{field}: a time filter needs a time zone (for example 2026-12-12T10:00:00Z)", field=field)
+        raise InvalidInput(
+            f"{field}: a time filter needs a time zone (for example 2026-12-12T10:00:00Z)",
+            field=field,
+        )
     try:
         return as_utc(dt, field)
     except ValueError as e:
@@ -69,11 +88,17 @@ def list_interactions(
         raise InvalidInput(f"kind: unknown kind {kind!r} (one of {', '.join(KINDS)})", field="kind")
     query = select(Interaction).order_by(Interaction.seq).limit(limit + 1)
     if cursor:
-        if not (cursor.isascii() and cursor.isdigit() and len(cursor) <= 19 and int(cursor) <= SEQ_MAX):
+        if not (
+            cursor.isascii() and cursor.isdigit() and len(cursor) <= 19 and int(cursor) <= SEQ_MAX
+        ):
             raise InvalidInput("cursor: not a cursor this server gave", field="cursor")
         after = int(cursor)
         query = query.where(Interaction.seq > after)
-    for column, value in ((Interaction.kind, kind), (Interaction.robot_id, robot_id), (Interaction.object_id, object_id)):
+    for column, value in (
+        (Interaction.kind, kind),
+        (Interaction.robot_id, robot_id),
+        (Interaction.object_id, object_id),
+    ):
         if value is not None:
             query = query.where(column == value)
     if (since := _as_utc(since, "since")) is not None:
@@ -100,6 +125,7 @@ def stats(session: Session, top: int = 50, days: int = 30) -> dict:
     (ties by id), with how many there are in all: a fleet's objects can be thousands. Per day of
     arrival (UTC) and kind over the last `days` days: when records came, whatever the robots'
     clocks said (a simulator's captured_at is one fixed day)."""
+
     def grouped(column, limit: int | None = None):
         query = select(column, func.count().label("n")).where(column.is_not(None)).group_by(column)
         if limit is not None:
@@ -113,8 +139,11 @@ def stats(session: Session, top: int = 50, days: int = 30) -> dict:
     day = [extract(part, Interaction.received_at) for part in ("year", "month", "day")]
     since = utcnow() - timedelta(days=days)
     per_day: dict[str, dict[str, int]] = {}
-    for y, m, d, kind, n in session.execute(select(*day, Interaction.kind, func.count())
-                                             .where(Interaction.received_at >= since).group_by(*day, Interaction.kind)):
+    for y, m, d, kind, n in session.execute(
+        select(*day, Interaction.kind, func.count())
+        .where(Interaction.received_at >= since)
+        .group_by(*day, Interaction.kind)
+    ):
         per_day.setdefault(f"{int(y):04d}-{int(m):02d}-{int(d):02d}", {})[kind] = n
     return {
         "counts": counts,

@@ -29,7 +29,9 @@ from curiosity.service.errors import InvalidInput, PayloadTooLarge, invalid
 KINDS = ("grasp", "push", "poke", "views")
 BODY_KINDS = ("grasp", "push", "poke")
 
-Name = Annotated[str, StringConstraints(min_length=1, max_length=128, pattern=r"^[A-Za-z0-9][A-Za-z0-9._:-]*$")]
+Name = Annotated[
+    str, StringConstraints(min_length=1, max_length=128, pattern=r"^[A-Za-z0-9][A-Za-z0-9._:-]*$")
+]
 
 
 # Physical ranges of every number a record carries (docs/guarantees.md and proto/curiosity/v1/ingest.proto say
@@ -40,7 +42,9 @@ POKE_T_MAX = 1e6  # poke t (time s or depth mm) and reading: within +-1e6
 POKE_READING_MAX = 1e6
 POKE_T_STEP_MIN = 1e-6  # consecutive poke times at least this far apart
 POKE_LINE_MAX = 1e15  # the fitted slope and intercept
-CAPTURED_MIN = datetime(1970, 1, 1, tzinfo=timezone.utc)  # captured_at in [1970, 2200), any valid offset
+CAPTURED_MIN = datetime(
+    1970, 1, 1, tzinfo=timezone.utc
+)  # captured_at in [1970, 2200), any valid offset
 CAPTURED_MAX = datetime(2200, 1, 1, tzinfo=timezone.utc)
 
 
@@ -71,7 +75,9 @@ class PushBody(StrictModel):
 
 
 class PokeBody(StrictModel):
-    series: list[tuple[Number(-POKE_T_MAX, POKE_T_MAX), Number(-POKE_READING_MAX, POKE_READING_MAX)]]
+    series: list[
+        tuple[Number(-POKE_T_MAX, POKE_T_MAX), Number(-POKE_READING_MAX, POKE_READING_MAX)]
+    ]
 
 
 def as_utc(value: datetime, field: str) -> datetime:
@@ -80,7 +86,9 @@ def as_utc(value: datetime, field: str) -> datetime:
     try:
         converted = value.astimezone(timezone.utc)
     except OverflowError:
-        raise ValueError(f"{field}: out of range (between {CAPTURED_MIN:%Y} and {CAPTURED_MAX:%Y})") from None
+        raise ValueError(
+            f"{field}: out of range (between {CAPTURED_MIN:%Y} and {CAPTURED_MAX:%Y})"
+        ) from None
     if not CAPTURED_MIN <= converted < CAPTURED_MAX:
         raise ValueError(f"{field}: out of range (between {CAPTURED_MIN:%Y} and {CAPTURED_MAX:%Y})")
     return converted
@@ -101,7 +109,9 @@ class RecordIn(StrictModel):
     @classmethod
     def _time_text(cls, value):
         if not isinstance(value, (str, datetime)):
-            raise ValueError("an RFC 3339 time with a time zone is required (for example 2026-12-12T10:00:00Z)")
+            raise ValueError(
+                "an RFC 3339 time with a time zone is required (for example 2026-12-12T10:00:00Z)"
+            )
         return value
 
     @field_validator("captured_at")
@@ -148,7 +158,9 @@ class _DuplicateKey(Exception):
 def _unique_keys(pairs: list[tuple[str, Any]]) -> dict:
     obj = dict(pairs)
     if len(obj) < len(pairs):
-        raise _DuplicateKey(next(key for key, n in Counter(key for key, _ in pairs).items() if n > 1))
+        raise _DuplicateKey(
+            next(key for key, n in Counter(key for key, _ in pairs).items() if n > 1)
+        )
     return obj
 
 
@@ -156,11 +168,17 @@ def loads_strict(text: str | bytes, field: str = "record") -> Any:
     """JSON without NaN, Infinity or numbers that overflow to infinity (1e400), and without a key
     twice in one object: which value is meant is not guessed (json and orjson keep the last)."""
     try:
-        return json.loads(text, parse_constant=_reject_constant, parse_float=_finite_float,
-                          object_pairs_hook=_unique_keys)
+        return json.loads(
+            text,
+            parse_constant=_reject_constant,
+            parse_float=_finite_float,
+            object_pairs_hook=_unique_keys,
+        )
     except _DuplicateKey as e:
-        raise InvalidInput(f"{field}: the key {str(e.args[0])[:64]!r} appears twice in one JSON object",
-                           field=field) from None
+        raise InvalidInput(
+            f"{field}: the key {str(e.args[0])[:64]!r} appears twice in one JSON object",
+            field=field,
+        ) from None
     except (ValueError, UnicodeDecodeError) as e:
         raise InvalidInput(f"{field}: not valid JSON ({e})", field=field) from None
     except RecursionError:
@@ -185,7 +203,10 @@ def parse_record(data: Any) -> RecordIn:
     if not isinstance(data, dict):
         raise InvalidInput("record: a JSON object is required", field="record")
     if "kind" in data and data["kind"] not in KINDS:
-        raise InvalidInput(f"kind: unknown kind {str(data['kind'])[:32]!r} (one of {', '.join(KINDS)})", field="kind")
+        raise InvalidInput(
+            f"kind: unknown kind {str(data['kind'])[:32]!r} (one of {', '.join(KINDS)})",
+            field="kind",
+        )
     try:
         record = RecordIn.model_validate(data)
     except ValidationError as e:
@@ -198,10 +219,14 @@ def _check_limits(record: RecordIn) -> None:
     settings = get_settings()
     depth = json_depth(record.meta)
     if depth > settings.max_meta_depth:
-        raise InvalidInput(f"meta: nested {depth} deep, over the limit of {settings.max_meta_depth}", field="meta")
+        raise InvalidInput(
+            f"meta: nested {depth} deep, over the limit of {settings.max_meta_depth}", field="meta"
+        )
     meta_bytes = len(json.dumps(record.meta, separators=(",", ":")))
     if meta_bytes > settings.max_meta_bytes:
-        raise PayloadTooLarge(f"meta: {meta_bytes} bytes, over the limit of {settings.max_meta_bytes}", field="meta")
+        raise PayloadTooLarge(
+            f"meta: {meta_bytes} bytes, over the limit of {settings.max_meta_bytes}", field="meta"
+        )
     if record.poke is not None:
         series = record.poke.series
         if not settings.min_poke_points <= len(series) <= settings.max_poke_points:
@@ -212,20 +237,31 @@ def _check_limits(record: RecordIn) -> None:
             )
         times = [t for t, _ in series]
         if any(b <= a for a, b in zip(times, times[1:])):
-            raise InvalidInput("poke.series: times (the first of each pair) must increase", field="poke.series")
+            raise InvalidInput(
+                "poke.series: times (the first of each pair) must increase", field="poke.series"
+            )
         if any(b - a < POKE_T_STEP_MIN for a, b in zip(times, times[1:])):
-            raise InvalidInput(f"poke.series: times must be at least {POKE_T_STEP_MIN:g} apart", field="poke.series")
+            raise InvalidInput(
+                f"poke.series: times must be at least {POKE_T_STEP_MIN:g} apart",
+                field="poke.series",
+            )
         slope, intercept = fit_poke_line(series)
         if not all(math.isfinite(x) and abs(x) <= POKE_LINE_MAX for x in (slope, intercept)):
-            raise InvalidInput(f"poke.series: its fitted line is out of range (slope and intercept within "
-                               f"+-{POKE_LINE_MAX:g})", field="poke.series")
+            raise InvalidInput(
+                f"poke.series: its fitted line is out of range (slope and intercept within "
+                f"+-{POKE_LINE_MAX:g})",
+                field="poke.series",
+            )
 
 
 def check_grasp_point(record: RecordIn, width: int, height: int) -> None:
     """A grasp's (u, v) is a pixel of its image."""
     g = record.grasp
     if g is not None and not (g.u < width and g.v < height):
-        raise InvalidInput(f"grasp.u, grasp.v: ({g.u:g}, {g.v:g}) is outside the {width}x{height} image", field="grasp")
+        raise InvalidInput(
+            f"grasp.u, grasp.v: ({g.u:g}, {g.v:g}) is outside the {width}x{height} image",
+            field="grasp",
+        )
 
 
 def check_images(record: RecordIn, roles: list[str]) -> None:
@@ -242,9 +278,14 @@ def check_images(record: RecordIn, roles: list[str]) -> None:
         count = roles.count(role)
         most = limit if most is None else most
         if count < fewest:
-            raise InvalidInput(f"{role}: a {record.kind} record needs {fewest} '{role}' image part(s), got {count}", field=role)
+            raise InvalidInput(
+                f"{role}: a {record.kind} record needs {fewest} '{role}' image part(s), got {count}",
+                field=role,
+            )
         if count > most:
-            raise InvalidInput(f"{role}: at most {most} '{role}' image part(s), got {count}", field=role)
+            raise InvalidInput(
+                f"{role}: at most {most} '{role}' image part(s), got {count}", field=role
+            )
 
 
 def fit_poke_line(series: list[tuple[float, float]]) -> tuple[float, float]:
@@ -260,5 +301,7 @@ def content_hash(record: RecordIn, image_hashes: list[tuple[str, str]]) -> str:
     """What a replay must match: the canonical record and its (role, sha256) images in order."""
     body = record.model_dump(mode="json")
     body["captured_at"] = record.captured_at.astimezone(timezone.utc).isoformat()
-    canonical = json.dumps({"record": body, "images": image_hashes}, sort_keys=True, separators=(",", ":"))
+    canonical = json.dumps(
+        {"record": body, "images": image_hashes}, sort_keys=True, separators=(",", ":")
+    )
     return hashlib.sha256(canonical.encode()).hexdigest()

@@ -21,9 +21,13 @@ def make_celery(settings: Settings) -> Celery:
         folder = settings.broker_folder()
         for sub in ("queue", "processed", "control"):
             (folder / sub).mkdir(parents=True, exist_ok=True)
-        options = {"data_folder_in": str(folder / "queue"), "data_folder_out": str(folder / "queue"),
-                   "processed_folder": str(folder / "processed"), "store_processed": False,
-                   "control_folder": str(folder / "control")}
+        options = {
+            "data_folder_in": str(folder / "queue"),
+            "data_folder_out": str(folder / "queue"),
+            "processed_folder": str(folder / "processed"),
+            "store_processed": False,
+            "control_folder": str(folder / "control"),
+        }
     app.conf.update(
         broker_url=url,
         broker_transport_options=options,

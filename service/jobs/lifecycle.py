@@ -21,16 +21,32 @@ from curiosity.service.jobs.presets import JOB_FIELDS, PRESETS, TASK_KINDS, TASK
 from curiosity.service.storage.tables import Interaction, Job, JobEvent, JobRank, JobRecord
 from curiosity.service.timestamps import iso, utcnow
 
-QUEUED, RUNNING, SUCCEEDED, FAILED, CANCELED = "queued", "running", "succeeded", "failed", "canceled"
+QUEUED, RUNNING, SUCCEEDED, FAILED, CANCELED = (
+    "queued",
+    "running",
+    "succeeded",
+    "failed",
+    "canceled",
+)
 TERMINAL = (SUCCEEDED, FAILED, CANCELED)
-KINDS = ("train", "evaluate", "index", "analysis", "export", "loop")  # what a job does (workers/runner.py runs each)
+KINDS = (
+    "train",
+    "evaluate",
+    "index",
+    "analysis",
+    "export",
+    "loop",
+)  # what a job does (workers/runner.py runs each)
 Task = Literal[TASKS]
 
 
 def settable_fields(*leave_out: str) -> dict[str, tuple]:
     """create_model's fields for the TrainConfig fields a job may set (presets.JOB_FIELDS), each optional."""
-    return {name: (spec.type | None, Field(None, description=spec.doc or None, **spec.bounds))
-            for name, spec in JOB_FIELDS.items() if name not in leave_out}
+    return {
+        name: (spec.type | None, Field(None, description=spec.doc or None, **spec.bounds))
+        for name, spec in JOB_FIELDS.items()
+        if name not in leave_out
+    }
 
 
 # POST /jobs/train: the TrainConfig fields a job may set (presets.JOB_FIELDS: types, bounds and docs
@@ -42,10 +58,16 @@ TrainJobIn = create_model(
     __doc__="POST /jobs/train. Every field is optional; the preset gives the rest.",
     preset=(str, Field("cpu", max_length=32)),
     **settable_fields(),
-    init_from_model=(str | None, Field(
-        None, max_length=36, description="Fine-tune: start from this stored model's weights (every tensor of the same "
-        "name and shape; fresh optimisers) instead of the Gaussian init. Its network (input_size, conv1_stride, width, "
-        "grasp_angles) must be this job's")),
+    init_from_model=(
+        str | None,
+        Field(
+            None,
+            max_length=36,
+            description="Fine-tune: start from this stored model's weights (every tensor of the same "
+            "name and shape; fresh optimisers) instead of the Gaussian init. Its network (input_size, conv1_stride, width, "
+            "grasp_angles) must be this job's",
+        ),
+    ),
     evaluate=(bool, True),
     name=(str, Field("", max_length=128)),
 )
@@ -64,21 +86,31 @@ class EvaluateJobIn(BaseModel):
 ACTIVE = (QUEUED, RUNNING)
 
 
-def check_queue_room(session: Session, owner: str, limit: int, adding: int = 1, what: str = "this job") -> None:
+def check_queue_room(
+    session: Session, owner: str, limit: int, adding: int = 1, what: str = "this job"
+) -> None:
     """429 (with Retry-After) when `owner` has so many jobs queued or running that `adding` more
     would pass `limit`. Call it in the transaction that then creates the jobs: on PostgreSQL it
     takes a lock per owner until that transaction ends (SQLite's write transactions are one at a
     time already), so two requests at once cannot both take the last room."""
     if session.get_bind().dialect.name == "postgresql":
-        session.execute(text("SELECT pg_advisory_xact_lock(hashtextextended(:owner, 0))"), {"owner": owner})
-    active = session.scalar(select(func.count()).select_from(Job).where(Job.owner == owner, Job.status.in_(ACTIVE)))
+        session.execute(
+            text("SELECT pg_advisory_xact_lock(hashtextextended(:owner, 0))"), {"owner": owner}
+        )
+    active = session.scalar(
+        select(func.count()).select_from(Job).where(Job.owner == owner, Job.status.in_(ACTIVE))
+    )
     if adding > limit:
-        raise TooManyRequests(f"{what} needs {adding} jobs, more than a key may have queued or running at once "
-                              f"(the limit is {limit} jobs a key): ask for fewer")
+        raise TooManyRequests(
+            f"{what} needs {adding} jobs, more than a key may have queued or running at once "
+            f"(the limit is {limit} jobs a key): ask for fewer"
+        )
     if active + adding > limit:
         needs = "" if adding == 1 else f" and {what} needs {adding}"
-        raise TooManyRequests(f"this key has {active} jobs queued or running{needs}; the limit is {limit} jobs a "
-                              "key: wait for one to end (or cancel one)")
+        raise TooManyRequests(
+            f"this key has {active} jobs queued or running{needs}; the limit is {limit} jobs a "
+            "key: wait for one to end (or cancel one)"
+        )
 
 
 def _is_eval():
@@ -112,7 +144,9 @@ def parse_train_config(session: Session, body: dict[str, Any]) -> dict[str, Any]
     for task in tasks:
         if sum(counts.get(kind, 0) for kind in TASK_KINDS[task]) == 0:
             kinds = " or ".join(TASK_KINDS[task])
-            raise InvalidInput(f"tasks: no {kinds} records to train the {task} task on", field="tasks")
+            raise InvalidInput(
+                f"tasks: no {kinds} records to train the {task} task on", field="tasks"
+            )
     config = spec.model_dump(exclude_none=True)
     config["tasks"] = tasks
     if spec.init_from_model is not None:
@@ -127,21 +161,33 @@ def _check_init_from(session: Session, spec: TrainJobIn) -> None:
 
     source = session.get(TrainedModel, spec.init_from_model)
     if source is None:
-        raise InvalidInput(f"init_from_model: no model with id {spec.init_from_model}", field="init_from_model")
+        raise InvalidInput(
+            f"init_from_model: no model with id {spec.init_from_model}", field="init_from_model"
+        )
     if not source.checkpoint:
-        raise InvalidInput(f"init_from_model: model {source.id} has no checkpoint to start from", field="init_from_model")
+        raise InvalidInput(
+            f"init_from_model: model {source.id} has no checkpoint to start from",
+            field="init_from_model",
+        )
     mine = make_config(spec.preset, grasp_angles=spec.grasp_angles)
     for name in NETWORK_FIELDS:
         theirs = (source.config or {}).get(name)
         if theirs != getattr(mine, name):
-            raise InvalidInput(f"init_from_model: model {source.id} has {name} {theirs!r}, this job {getattr(mine, name)!r}: "
-                               "a job fine-tunes a model of its own network only", field="init_from_model")
+            raise InvalidInput(
+                f"init_from_model: model {source.id} has {name} {theirs!r}, this job {getattr(mine, name)!r}: "
+                "a job fine-tunes a model of its own network only",
+                field="init_from_model",
+            )
 
 
-def create_job(session: Session, *, kind: str, config: dict, owner: str, commit: bool = True) -> Job:
+def create_job(
+    session: Session, *, kind: str, config: dict, owner: str, commit: bool = True
+) -> Job:
     """A queued job row of `owner` (Principal.owner) and its first event; committed unless `commit`
     is False (a study creates all its jobs in one transaction)."""
-    job = Job(id=str(uuid.uuid4()), kind=kind, status=QUEUED, config=config, sent_at=utcnow(), owner=owner)
+    job = Job(
+        id=str(uuid.uuid4()), kind=kind, status=QUEUED, config=config, sent_at=utcnow(), owner=owner
+    )
     session.add(job)
     session.add(JobEvent(job_id=job.id, type="status", data={"status": QUEUED}))
     if commit:
@@ -178,20 +224,34 @@ def owns(session: Session, owner: str | None, job_ids) -> bool:
     """Whether `owner` (Principal.jobs_of; None: an admin) may see every one of `job_ids`."""
     ids = set(job_ids)
     return owner is None or session.scalar(
-        select(func.count()).select_from(Job).where(Job.id.in_(ids), Job.owner == owner)) == len(ids)
+        select(func.count()).select_from(Job).where(Job.id.in_(ids), Job.owner == owner)
+    ) == len(ids)
 
 
 def to_dict(job: Job) -> dict:
     return {
-        "id": job.id, "kind": job.kind, "status": job.status, "config": job.config,
-        "progress": job.progress, "losses": job.losses, "model_id": job.model_id, "error": job.error,
-        "snapshot": job.snapshot, "attempts": job.attempts, "cancel_requested": job.cancel_requested,
-        "created_at": iso(job.created_at), "started_at": iso(job.started_at),
-        "finished_at": iso(job.finished_at), "heartbeat_at": iso(job.heartbeat_at), "result": job.result,
+        "id": job.id,
+        "kind": job.kind,
+        "status": job.status,
+        "config": job.config,
+        "progress": job.progress,
+        "losses": job.losses,
+        "model_id": job.model_id,
+        "error": job.error,
+        "snapshot": job.snapshot,
+        "attempts": job.attempts,
+        "cancel_requested": job.cancel_requested,
+        "created_at": iso(job.created_at),
+        "started_at": iso(job.started_at),
+        "finished_at": iso(job.finished_at),
+        "heartbeat_at": iso(job.heartbeat_at),
+        "result": job.result,
     }
 
 
-def list_jobs(session: Session, *, status: str | None = None, limit: int = 50, owner: str | None = None) -> list[dict]:
+def list_jobs(
+    session: Session, *, status: str | None = None, limit: int = 50, owner: str | None = None
+) -> list[dict]:
     """The newest jobs, `owner`'s only when given (Principal.jobs_of)."""
     query = select(Job).order_by(Job.created_at.desc()).limit(limit)
     if status:
@@ -208,7 +268,8 @@ def cancel(session: Session, job_id: str, owner: str | None = None) -> Job:
     if job.status in TERMINAL:
         raise Conflict(f"job {job_id} has already ended ({job.status})", field="id")
     ended = session.execute(
-        update(Job).where(Job.id == job_id, Job.status == QUEUED)
+        update(Job)
+        .where(Job.id == job_id, Job.status == QUEUED)
         .values(status=CANCELED, cancel_requested=True, finished_at=utcnow())
     ).rowcount
     if ended:
@@ -229,11 +290,18 @@ def claim(session: Session, job_id: str, worker: str) -> bool:
     claimed = session.execute(
         update(Job)
         .where(Job.id == job_id, Job.status == QUEUED, Job.cancel_requested.is_(False))
-        .values(status=RUNNING, worker=worker, heartbeat_at=now, started_at=func.coalesce(Job.started_at, now),
-                attempts=Job.attempts + 1)
+        .values(
+            status=RUNNING,
+            worker=worker,
+            heartbeat_at=now,
+            started_at=func.coalesce(Job.started_at, now),
+            attempts=Job.attempts + 1,
+        )
     ).rowcount
     if claimed:
-        session.add(JobEvent(job_id=job_id, type="status", data={"status": RUNNING, "worker": worker}))
+        session.add(
+            JobEvent(job_id=job_id, type="status", data={"status": RUNNING, "worker": worker})
+        )
         n = ranks(session.get(Job, job_id))
         if n > 1:  # this worker is rank 0; ranks 1..n-1 are free for the job's other messages
             session.execute(delete(JobRank).where(JobRank.job_id == job_id))
@@ -246,27 +314,46 @@ def claim(session: Session, job_id: str, worker: str) -> bool:
 def claim_rank(session: Session, job_id: str, worker: str) -> int | None:
     """A free rank (1..N-1) of a running data-parallel job, by a conditional update; None when
     every rank is taken, the job is not running, or it has one rank."""
-    free = session.scalars(select(JobRank.rank).join(Job, Job.id == JobRank.job_id).where(
-        JobRank.job_id == job_id, JobRank.status == "free", Job.status == RUNNING).order_by(JobRank.rank))
+    free = session.scalars(
+        select(JobRank.rank)
+        .join(Job, Job.id == JobRank.job_id)
+        .where(JobRank.job_id == job_id, JobRank.status == "free", Job.status == RUNNING)
+        .order_by(JobRank.rank)
+    )
     for rank in list(free):
         taken = session.execute(
-            update(JobRank).where(JobRank.job_id == job_id, JobRank.rank == rank, JobRank.status == "free")
+            update(JobRank)
+            .where(JobRank.job_id == job_id, JobRank.rank == rank, JobRank.status == "free")
             .values(status=RUNNING, worker=worker, heartbeat_at=utcnow())
         ).rowcount
         if taken:
-            session.add(JobEvent(job_id=job_id, type="log", data={"message": f"rank {rank} joined", "worker": worker}))
+            session.add(
+                JobEvent(
+                    job_id=job_id,
+                    type="log",
+                    data={"message": f"rank {rank} joined", "worker": worker},
+                )
+            )
             session.commit()
             return rank
     session.commit()
     return None
 
 
-def rank_heartbeat(session: Session, job_id: str, rank: int, worker: str, done: bool = False) -> Job | None:
+def rank_heartbeat(
+    session: Session, job_id: str, rank: int, worker: str, done: bool = False
+) -> Job | None:
     """Renew a rank's lease (or end it: `done`); None if lost (the job was re-queued): stop."""
     values = {"heartbeat_at": utcnow()} | ({"status": "done"} if done else {})
     renewed = session.execute(
-        update(JobRank).where(JobRank.job_id == job_id, JobRank.rank == rank, JobRank.worker == worker,
-                              JobRank.status == RUNNING).values(**values)
+        update(JobRank)
+        .where(
+            JobRank.job_id == job_id,
+            JobRank.rank == rank,
+            JobRank.worker == worker,
+            JobRank.status == RUNNING,
+        )
+        .values(**values)
     ).rowcount
     session.commit()
     job = session.get(Job, job_id) if renewed else None
@@ -275,8 +362,11 @@ def rank_heartbeat(session: Session, job_id: str, rank: int, worker: str, done: 
 
 def set_rendezvous(session: Session, job_id: str, worker: str, address: str) -> bool:
     """Rank 0 says where the other ranks find it (host:port of its TCPStore)."""
-    done = session.execute(update(Job).where(Job.id == job_id, Job.worker == worker, Job.status == RUNNING)
-                           .values(rendezvous=address)).rowcount
+    done = session.execute(
+        update(Job)
+        .where(Job.id == job_id, Job.worker == worker, Job.status == RUNNING)
+        .values(rendezvous=address)
+    ).rowcount
     session.commit()
     return bool(done)
 
@@ -284,19 +374,27 @@ def set_rendezvous(session: Session, job_id: str, worker: str, address: str) -> 
 def requeue(session: Session, job_id: str, worker: str, reason: str) -> bool:
     """Rank 0 gives its job back (another rank is gone): queued again, for all its ranks, to resume
     from the last checkpoint. The caller sends it again."""
-    done = session.execute(update(Job).where(Job.id == job_id, Job.worker == worker, Job.status == RUNNING)
-                           .values(status=QUEUED, worker=None, rendezvous=None, sent_at=utcnow())).rowcount
+    done = session.execute(
+        update(Job)
+        .where(Job.id == job_id, Job.worker == worker, Job.status == RUNNING)
+        .values(status=QUEUED, worker=None, rendezvous=None, sent_at=utcnow())
+    ).rowcount
     if done:
         session.execute(delete(JobRank).where(JobRank.job_id == job_id))
-        session.add(JobEvent(job_id=job_id, type="status", data={"status": QUEUED, "reason": reason}))
+        session.add(
+            JobEvent(job_id=job_id, type="status", data={"status": QUEUED, "reason": reason})
+        )
     session.commit()
     return bool(done)
 
 
 def fail(session: Session, job_id: str, error: str) -> bool:
     """A running job fails, whoever holds it (a rank other than 0 hit an error of its own)."""
-    done = session.execute(update(Job).where(Job.id == job_id, Job.status == RUNNING)
-                           .values(status=FAILED, finished_at=utcnow(), error=error)).rowcount
+    done = session.execute(
+        update(Job)
+        .where(Job.id == job_id, Job.status == RUNNING)
+        .values(status=FAILED, finished_at=utcnow(), error=error)
+    ).rowcount
     if done:
         session.add(JobEvent(job_id=job_id, type="status", data={"status": FAILED, "error": error}))
     session.commit()
@@ -316,10 +414,14 @@ def take_snapshot(session: Session, job_id: str) -> dict:
             select(func.cast(job_id, JobRecord.job_id.type), Interaction.seq).where(_trainable()),
         )
     )
-    counts = dict(session.execute(
-        select(Interaction.kind, func.count()).join(JobRecord, JobRecord.interaction_seq == Interaction.seq)
-        .where(JobRecord.job_id == job_id).group_by(Interaction.kind)
-    ).all())
+    counts = dict(
+        session.execute(
+            select(Interaction.kind, func.count())
+            .join(JobRecord, JobRecord.interaction_seq == Interaction.seq)
+            .where(JobRecord.job_id == job_id)
+            .group_by(Interaction.kind)
+        ).all()
+    )
     job.snapshot = {"counts": counts, "taken_at": utcnow().isoformat()}
     session.commit()
     return job.snapshot
@@ -328,7 +430,8 @@ def take_snapshot(session: Session, job_id: str) -> dict:
 def heartbeat(session: Session, job_id: str, worker: str, **fields) -> Job | None:
     """Renew the lease (and store progress); None if the lease is lost: the worker must stop."""
     renewed = session.execute(
-        update(Job).where(Job.id == job_id, Job.worker == worker, Job.status == RUNNING)
+        update(Job)
+        .where(Job.id == job_id, Job.worker == worker, Job.status == RUNNING)
         .values(heartbeat_at=utcnow(), **fields)
     ).rowcount
     session.commit()
@@ -340,8 +443,16 @@ def add_event(session: Session, job_id: str, type_: str, data: dict) -> None:
     session.commit()
 
 
-def finish(session: Session, job_id: str, worker: str, status: str, *, model_id: str | None = None,
-           error: str | None = None, result: dict | None = None) -> bool:
+def finish(
+    session: Session,
+    job_id: str,
+    worker: str,
+    status: str,
+    *,
+    model_id: str | None = None,
+    error: str | None = None,
+    result: dict | None = None,
+) -> bool:
     values = dict(status=status, finished_at=utcnow(), error=error)
     if result is not None:
         values["result"] = result
@@ -350,77 +461,133 @@ def finish(session: Session, job_id: str, worker: str, status: str, *, model_id:
     if model_id:
         values["model_id"] = model_id
     done = session.execute(
-        update(Job).where(Job.id == job_id, Job.worker == worker, Job.status == RUNNING).values(**values)
+        update(Job)
+        .where(Job.id == job_id, Job.worker == worker, Job.status == RUNNING)
+        .values(**values)
     ).rowcount
     if done:
-        session.add(JobEvent(job_id=job_id, type="status", data={"status": status, "model_id": model_id, "error": error}))
+        session.add(
+            JobEvent(
+                job_id=job_id,
+                type="status",
+                data={"status": status, "model_id": model_id, "error": error},
+            )
+        )
     session.commit()
     return bool(done)
 
 
-def reap(session: Session, *, lease_s: float, resend_s: float, now: datetime | None = None) -> list[str]:
+def reap(
+    session: Session, *, lease_s: float, resend_s: float, now: datetime | None = None
+) -> list[str]:
     """Re-queue running jobs whose heartbeat is stale, or one of whose ranks' is; the ids of jobs
     to (re)send to the broker, each once per message to send (N for a job of N ranks)."""
     now = now or utcnow()
     cutoff = now - timedelta(seconds=lease_s)
-    stale = list(session.scalars(select(Job.id).where(Job.status == RUNNING, Job.heartbeat_at < cutoff)))
-    stale_rank = list(session.scalars(
-        select(JobRank.job_id).join(Job, Job.id == JobRank.job_id)
-        .where(Job.status == RUNNING, JobRank.status == RUNNING, JobRank.heartbeat_at < cutoff).distinct()
-    ))
+    stale = list(
+        session.scalars(select(Job.id).where(Job.status == RUNNING, Job.heartbeat_at < cutoff))
+    )
+    stale_rank = list(
+        session.scalars(
+            select(JobRank.job_id)
+            .join(Job, Job.id == JobRank.job_id)
+            .where(Job.status == RUNNING, JobRank.status == RUNNING, JobRank.heartbeat_at < cutoff)
+            .distinct()
+        )
+    )
     stale = stale + [j for j in stale_rank if j not in stale]
     for job_id in stale:
         lost_rank = job_id in stale_rank
         requeued = session.execute(
-            update(Job).where(Job.id == job_id, Job.status == RUNNING,
-                              true() if lost_rank else Job.heartbeat_at < cutoff)
+            update(Job)
+            .where(
+                Job.id == job_id,
+                Job.status == RUNNING,
+                true() if lost_rank else Job.heartbeat_at < cutoff,
+            )
             .values(status=QUEUED, worker=None, rendezvous=None, sent_at=now)
         ).rowcount
         if requeued:
             session.execute(delete(JobRank).where(JobRank.job_id == job_id))
-            session.add(JobEvent(job_id=job_id, type="status", data={"status": QUEUED, "reason": "worker lost"}))
-    forgotten = list(session.scalars(
-        select(Job.id).where(Job.status == QUEUED, Job.sent_at < now - timedelta(seconds=resend_s))
-    ))
+            session.add(
+                JobEvent(
+                    job_id=job_id, type="status", data={"status": QUEUED, "reason": "worker lost"}
+                )
+            )
+    forgotten = list(
+        session.scalars(
+            select(Job.id).where(
+                Job.status == QUEUED, Job.sent_at < now - timedelta(seconds=resend_s)
+            )
+        )
+    )
     if forgotten:
         session.execute(update(Job).where(Job.id.in_(forgotten)).values(sent_at=now))
     session.commit()
-    return [job.id for job in session.scalars(select(Job).where(Job.id.in_(stale + forgotten)))
-            for _ in range(ranks(job))]
+    return [
+        job.id
+        for job in session.scalars(select(Job).where(Job.id.in_(stale + forgotten)))
+        for _ in range(ranks(job))
+    ]
 
 
 def latest_for_model(session: Session, kind: str, model_id: str) -> Job | None:
-    candidates = session.scalars(select(Job).where(Job.kind == kind).order_by(Job.created_at.desc()).limit(50))
+    candidates = session.scalars(
+        select(Job).where(Job.kind == kind).order_by(Job.created_at.desc()).limit(50)
+    )
     return next((j for j in candidates if j.config.get("model_id") == model_id), None)
 
 
 def events_after(session: Session, job_id: str, after: int = 0, limit: int = 500) -> list[JobEvent]:
-    return list(session.scalars(
-        select(JobEvent).where(JobEvent.job_id == job_id, JobEvent.seq > after).order_by(JobEvent.seq).limit(limit)
-    ))
-
-
+    return list(
+        session.scalars(
+            select(JobEvent)
+            .where(JobEvent.job_id == job_id, JobEvent.seq > after)
+            .order_by(JobEvent.seq)
+            .limit(limit)
+        )
+    )
 
 
 def job_figures(session: Session, recent: int = 10_000) -> tuple[dict, dict, dict, dict]:
     """For /metrics: jobs per (kind, status); the durations in seconds of the `recent` last ended
     jobs per (kind, status); each running training job's steps a second over its last two
     progress reports of one stage; the unreadable images all jobs of each kind found."""
-    counts = {(k, s): n for k, s, n in session.execute(select(Job.kind, Job.status, func.count()).group_by(Job.kind, Job.status))}
-    unreadable = {k: int(n or 0) for k, n in session.execute(select(Job.kind, func.sum(Job.unreadable)).group_by(Job.kind))}
+    counts = {
+        (k, s): n
+        for k, s, n in session.execute(
+            select(Job.kind, Job.status, func.count()).group_by(Job.kind, Job.status)
+        )
+    }
+    unreadable = {
+        k: int(n or 0)
+        for k, n in session.execute(select(Job.kind, func.sum(Job.unreadable)).group_by(Job.kind))
+    }
     durations: dict[tuple[str, str], list[float]] = {}
     ended = session.execute(
         select(Job.kind, Job.status, Job.started_at, Job.finished_at)
         .where(Job.status.in_(TERMINAL), Job.started_at.is_not(None), Job.finished_at.is_not(None))
-        .order_by(Job.finished_at.desc()).limit(recent))
+        .order_by(Job.finished_at.desc())
+        .limit(recent)
+    )
     for kind, status, started, finished in ended:
-        durations.setdefault((kind, status), []).append(max(0.0, (finished - started).total_seconds()))
+        durations.setdefault((kind, status), []).append(
+            max(0.0, (finished - started).total_seconds())
+        )
     speeds = {}
     for job_id in session.scalars(select(Job.id).where(Job.status == RUNNING, Job.kind == "train")):
-        last = list(session.scalars(select(JobEvent).where(JobEvent.job_id == job_id, JobEvent.type == "progress")
-                                    .order_by(JobEvent.seq.desc()).limit(2)))
+        last = list(
+            session.scalars(
+                select(JobEvent)
+                .where(JobEvent.job_id == job_id, JobEvent.type == "progress")
+                .order_by(JobEvent.seq.desc())
+                .limit(2)
+            )
+        )
         if len(last) == 2 and last[0].data.get("stage") == last[1].data.get("stage"):
             seconds = (last[0].at - last[1].at).total_seconds()
             if seconds > 0:
-                speeds[job_id] = (last[0].data.get("step", 0) - last[1].data.get("step", 0)) / seconds
+                speeds[job_id] = (
+                    last[0].data.get("step", 0) - last[1].data.get("step", 0)
+                ) / seconds
     return counts, durations, speeds, unreadable

@@ -25,14 +25,22 @@ from curiosity.service.interactions.schema import KINDS
 # is a baseline of the study. Which stored record kinds feed each task (the eval split never trains):
 PAPER_TASKS = ("grasp", "push", "poke", "identity")
 TASKS = (*PAPER_TASKS, "autoencoder")
-TASK_KINDS = {"grasp": ("grasp",), "push": ("push",), "poke": ("poke",), "identity": ("views",),
-              "autoencoder": KINDS}
+TASK_KINDS = {
+    "grasp": ("grasp",),
+    "push": ("push",),
+    "poke": ("poke",),
+    "identity": ("views",),
+    "autoencoder": KINDS,
+}
 AUGMENTABLE = ("grasp", "identity", "poke", "autoencoder")  # push actions are in the robot's frame
 HEAD_ONLY_ABLE = ("push", "poke")  # stage-2 tasks with a head of their own (TrainConfig.head_only)
 # fields that change how a trained model is asked, not what training does: a trained model may be
 # asked either way (a benchmark re-asks saved models with `TrainConfig.replace`)
 ASKING_FIELDS = ("grasp_symmetric",)
-GRASP_ANGLES = ("bins", "turned")  # how the grasp head answers for an angle (TrainConfig.grasp_angles)
+GRASP_ANGLES = (
+    "bins",
+    "turned",
+)  # how the grasp head answers for an angle (TrainConfig.grasp_angles)
 POKE_TARGETS = ("line", "log_slope")  # what the poke head regresses (TrainConfig.poke_target)
 
 
@@ -49,7 +57,9 @@ class JobField:
 
     type: Any
     doc: str = ""
-    bounds: dict = dataclasses.field(default_factory=dict)  # pydantic Field's ge, le, min_length, max_length
+    bounds: dict = dataclasses.field(
+        default_factory=dict
+    )  # pydantic Field's ge, le, min_length, max_length
 
 
 def settable(default: Any, type_: Any, doc: str = "", **bounds: Any) -> Any:
@@ -67,36 +77,60 @@ class TrainConfig:
     field (`validate`); `replace` gives a changed copy, checked the same way."""
 
     # network
-    input_size: int = 227  # side of the network's input in pixels; valid convs: conv4 7x7, 2x2 map into fc6
+    input_size: int = (
+        227  # side of the network's input in pixels; valid convs: conv4 7x7, 2x2 map into fc6
+    )
     conv1_stride: int = 4
     width: float = 1.0  # multiplies every conv/fc width (96, 256, 384, 384, 256, 4096, heads)
     init_std: float | None = None  # None: Gaussian N(0, 2/fan_in); a float: N(0, std^2) everywhere
     identity_margin: float = 0.5  # of the cosine embedding loss
-    identity_loss: str = "cosine"  # the paper's cosine embedding loss; "contrastive": InfoNCE over the batch
+    identity_loss: str = (
+        "cosine"  # the paper's cosine embedding loss; "contrastive": InfoNCE over the batch
+    )
     identity_temperature: float = 0.1  # of the contrastive variant
-    augment: tuple[str, ...] = ()  # tasks whose images are augmented in training (curiosity.workers.data.arrays.augment)
-    grasp_turn_deg: int = 90  # a bins head's augmented patches turn by multiples of this (10: every angle bin)
+    augment: tuple[
+        str, ...
+    ] = ()  # tasks whose images are augmented in training (curiosity.workers.data.arrays.augment)
+    grasp_turn_deg: int = (
+        90  # a bins head's augmented patches turn by multiples of this (10: every angle bin)
+    )
     colour_jitter: float = settable(
-        0.0, float, "Augmented whole images (identity, poke) also get their hue turned by up to this share of a half "
-        "turn either way and their saturation scaled by 1 -/+ half of it (0: colour kept; 1: any hue)", ge=0.0, le=1.0)
+        0.0,
+        float,
+        "Augmented whole images (identity, poke) also get their hue turned by up to this share of a half "
+        "turn either way and their saturation scaled by 1 -/+ half of it (0: colour kept; 1: any hue)",
+        ge=0.0,
+        le=1.0,
+    )
     # "bins": the paper's head, 18 classifiers, one per angle bin; "turned": one classifier for jaws
     # along the patch's horizontal, trained on patches turned that way, asked about an angle by
     # turning the input (docs/design.md, "Network")
     grasp_angles: str = settable(
-        "bins", Literal[GRASP_ANGLES], "The grasp head: 'bins', the paper's 18 classifiers (a dense map in one pass), "
-        "or 'turned', one classifier asked each angle by turning the image (learns the angle; 18 passes a map)")
+        "bins",
+        Literal[GRASP_ANGLES],
+        "The grasp head: 'bins', the paper's 18 classifiers (a dense map in one pass), "
+        "or 'turned', one classifier asked each angle by turning the image (learns the angle; 18 passes a map)",
+    )
     # the grasp head asked as the mean over the parallel jaws' four symmetries (the patch, its half
     # turn, its two mirror images): 4x the grasp passes (curiosity.workers.network.CuriousNet.grasp_at)
     grasp_symmetric: bool = settable(
-        False, bool, "Ask the grasp head as the mean over the parallel jaws' four symmetries (the patch, its half "
-        "turn, its two mirror images): 4x the passes a map; the cpu preset's is true")
+        False,
+        bool,
+        "Ask the grasp head as the mean over the parallel jaws' four symmetries (the patch, its half "
+        "turn, its two mirror images): 4x the passes a map; the cpu preset's is true",
+    )
     # a turned head's dense map costs 18 passes (72 asked four ways): after stage 2 this many steps
     # distil it (the teacher, asked as above) into an 18-bin head on the frozen root's conv4 (the
     # student), which the export serves in one pass; the teacher stays in the checkpoint and in the
     # figures (curiosity.workers.train.distil_loss, docs/design.md "Serving"). 0: off; a bins head is served as it is
     grasp_distill_steps: int = settable(
-        0, int, "Steps that distil a turned grasp head into an 18-bin head after stage 2, the map then served in one "
-        "pass (0: serve the turned head itself, 18 or 72 passes a map); the cpu preset's is 100", ge=0, le=100_000)
+        0,
+        int,
+        "Steps that distil a turned grasp head into an 18-bin head after stage 2, the map then served in one "
+        "pass (0: serve the turned head itself, 18 or 72 passes a map); the cpu preset's is 100",
+        ge=0,
+        le=100_000,
+    )
     ae_size: int = 32  # auto-encoder baseline target: the image resized to ae_size^2
     # from a poke's fitted line (curiosity.workers.data.arrays.poke_target): "line", the paper's slope and intercept;
     # "log_slope", the log of the slope alone, what the material sets (docs/design.md, "Training")
@@ -105,24 +139,42 @@ class TrainConfig:
     grasp_patch_px: int = 227  # patch cropped around (u, v) in source pixels, resized to input_size
     # training
     # trained in this order each stage-2 cycle (TASKS)
-    tasks: tuple[str, ...] = settable(PAPER_TASKS, list[Literal[TASKS]], "", min_length=1, max_length=len(TASKS))
+    tasks: tuple[str, ...] = settable(
+        PAPER_TASKS, list[Literal[TASKS]], "", min_length=1, max_length=len(TASKS)
+    )
     # tasks of `tasks` that train their own head on the root's features and send no gradient into
     # the root: the root learns from the others alone, exactly as if these were not tasks
     head_only: tuple[str, ...] = settable(
-        (), list[Literal[HEAD_ONLY_ABLE]], "Tasks that train their own head and send no gradient into the shared root "
-        "([] : every task trains the root, as in the paper; the cpu preset's is ['poke'])", max_length=len(HEAD_ONLY_ABLE))
+        (),
+        list[Literal[HEAD_ONLY_ABLE]],
+        "Tasks that train their own head and send no gradient into the shared root "
+        "([] : every task trains the root, as in the paper; the cpu preset's is ['poke'])",
+        max_length=len(HEAD_ONLY_ABLE),
+    )
     batch_size: int = settable(128, int, "", ge=1, le=512)
-    stage1_iters: int = settable(20_000, int, "", ge=0, le=100_000)  # grasp steps (stage 1 runs only when grasp is a task)
-    stage2_cycles: int = settable(20_000, int, "", ge=0, le=100_000)  # cycles of one batch of each task
+    stage1_iters: int = settable(
+        20_000, int, "", ge=0, le=100_000
+    )  # grasp steps (stage 1 runs only when grasp is a task)
+    stage2_cycles: int = settable(
+        20_000, int, "", ge=0, le=100_000
+    )  # cycles of one batch of each task
     lr: float = 1e-3  # RMSprop, every optimiser
     rmsprop_alpha: float = 0.9
     rmsprop_eps: float = 1e-6
     weight_decay: float = 5e-4
-    checkpoint_every: int = settable(1000, int, "Steps between checkpoints", ge=1, le=100_000)  # and one at each stage's end
+    checkpoint_every: int = settable(
+        1000, int, "Steps between checkpoints", ge=1, le=100_000
+    )  # and one at each stage's end
     seed: int = settable(0, int, "", ge=0, le=2**32 - 1)  # the network's init and the batch sampler
     threads: int = 0  # torch threads; 0: torch default
-    workers: int = settable(1, int, "Data-parallel ranks, one worker process each; each takes batch_size, so the "
-                            "global batch is workers x batch_size", ge=1, le=MAX_WORKERS)
+    workers: int = settable(
+        1,
+        int,
+        "Data-parallel ranks, one worker process each; each takes batch_size, so the "
+        "global batch is workers x batch_size",
+        ge=1,
+        le=MAX_WORKERS,
+    )
     preset: str = ""  # the preset it was made from ("" when built by hand)
 
     def __post_init__(self) -> None:
@@ -137,7 +189,10 @@ class TrainConfig:
 
     def to_dict(self) -> dict[str, Any]:
         """The stored form (model rows, checkpoints): a dict of every field, lists for tuples."""
-        return {f.name: list(v) if isinstance(v := getattr(self, f.name), tuple) else v for f in dataclasses.fields(self)}
+        return {
+            f.name: list(v) if isinstance(v := getattr(self, f.name), tuple) else v
+            for f in dataclasses.fields(self)
+        }
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
@@ -151,7 +206,9 @@ class TrainConfig:
 
 FIELDS = tuple(f.name for f in dataclasses.fields(TrainConfig))
 # what a training job's body may set, in TrainConfig's order (the rest come from the preset)
-JOB_FIELDS: dict[str, JobField] = {f.name: f.metadata["job"] for f in dataclasses.fields(TrainConfig) if "job" in f.metadata}
+JOB_FIELDS: dict[str, JobField] = {
+    f.name: f.metadata["job"] for f in dataclasses.fields(TrainConfig) if "job" in f.metadata
+}
 
 
 def validate(cfg: TrainConfig) -> None:
@@ -165,18 +222,28 @@ def validate(cfg: TrainConfig) -> None:
         raise ValueError("identity_temperature: must be > 0")
     bad = [t for t in cfg.augment if t not in AUGMENTABLE]
     if bad:
-        raise ValueError(f"augment: {bad} cannot be augmented (push actions are in the robot's frame); "
-                         "choose from grasp, identity, poke, autoencoder")
+        raise ValueError(
+            f"augment: {bad} cannot be augmented (push actions are in the robot's frame); "
+            "choose from grasp, identity, poke, autoencoder"
+        )
     if cfg.grasp_angles not in GRASP_ANGLES:
-        raise ValueError(f"grasp_angles: {cfg.grasp_angles!r} is not one of {', '.join(GRASP_ANGLES)}")
+        raise ValueError(
+            f"grasp_angles: {cfg.grasp_angles!r} is not one of {', '.join(GRASP_ANGLES)}"
+        )
     bad = [t for t in cfg.head_only if t not in HEAD_ONLY_ABLE]
     if bad:
-        raise ValueError(f"head_only: {bad} cannot train their head alone; choose from {', '.join(HEAD_ONLY_ABLE)}")
+        raise ValueError(
+            f"head_only: {bad} cannot train their head alone; choose from {', '.join(HEAD_ONLY_ABLE)}"
+        )
     if cfg.poke_target not in POKE_TARGETS:
-        raise ValueError(f"poke_target: {cfg.poke_target!r} is not one of {', '.join(POKE_TARGETS)}")
+        raise ValueError(
+            f"poke_target: {cfg.poke_target!r} is not one of {', '.join(POKE_TARGETS)}"
+        )
     if int(cfg.grasp_turn_deg) not in (10, 20, 30, 60, 90, 180):
-        raise ValueError("grasp_turn_deg: must turn the label by whole 10-degree bins and divide 360: "
-                         "one of 10, 20, 30, 60, 90, 180")
+        raise ValueError(
+            "grasp_turn_deg: must turn the label by whole 10-degree bins and divide 360: "
+            "one of 10, 20, 30, 60, 90, 180"
+        )
     for key in ("stage1_iters", "stage2_cycles", "grasp_distill_steps"):
         if int(getattr(cfg, key)) < 0:
             raise ValueError(f"{key}: must be >= 0")
@@ -233,7 +300,9 @@ PRESETS: dict[str, TrainConfig] = {
 # the figures' recipe: the cpu preset with 4x its steps, so that a variant trains within an hour: on 2
 # cores, 3,000 grasps, the preset's tasks train in 918 s, all four into the root in 857-907 s,
 # identity only in 202-410 s (docs/benchmarks.md)
-PRESETS["study"] = PRESETS["cpu"].replace(preset="study", stage1_iters=1000, stage2_cycles=500, checkpoint_every=250)
+PRESETS["study"] = PRESETS["cpu"].replace(
+    preset="study", stage1_iters=1000, stage2_cycles=500, checkpoint_every=250
+)
 
 
 def distills(cfg: TrainConfig) -> bool:
@@ -244,7 +313,9 @@ def distills(cfg: TrainConfig) -> bool:
 def check_preset(preset: str) -> None:
     """InvalidInput (422) naming `preset` when it is not one of PRESETS."""
     if preset not in PRESETS:
-        raise InvalidInput(f"preset: unknown preset {preset!r} (one of {', '.join(PRESETS)})", field="preset")
+        raise InvalidInput(
+            f"preset: unknown preset {preset!r} (one of {', '.join(PRESETS)})", field="preset"
+        )
 
 
 def make_config(preset: str = "cpu", **overrides: Any) -> TrainConfig:

@@ -35,31 +35,65 @@ def start_study(session: Session, settings: Settings, body: dict, owner: str) ->
     with nothing created; the study and all its jobs are stored in one transaction."""
     body = dict(body or {})
     variants = body.pop("variants", None) or list(VARIANTS)
-    unknown = [v for v in variants if v not in VARIANTS] if isinstance(variants, list) else [variants]
+    unknown = (
+        [v for v in variants if v not in VARIANTS] if isinstance(variants, list) else [variants]
+    )
     if unknown:
-        raise InvalidInput(f"variants: unknown {unknown} (known: {', '.join(VARIANTS)})", field="variants")
+        raise InvalidInput(
+            f"variants: unknown {unknown} (known: {', '.join(VARIANTS)})", field="variants"
+        )
     if "tasks" in body:
-        raise InvalidInput("tasks: a study chooses each variant's tasks; choose `variants` instead", field="tasks")
+        raise InvalidInput(
+            "tasks: a study chooses each variant's tasks; choose `variants` instead", field="tasks"
+        )
     if "head_only" in body:
-        raise InvalidInput("head_only: every task of a study's variant trains the root, as in the paper's table",
-                           field="head_only")
+        raise InvalidInput(
+            "head_only: every task of a study's variant trains the root, as in the paper's table",
+            field="head_only",
+        )
     if "seed" in body:
-        raise InvalidInput("seed: a study trains every variant once per seed; give `seeds` instead", field="seed")
+        raise InvalidInput(
+            "seed: a study trains every variant once per seed; give `seeds` instead", field="seed"
+        )
     seeds = body.pop("seeds", None)
     seeds = DEFAULT_SEEDS if seeds is None else seeds
-    if (not isinstance(seeds, list) or not 1 <= len(seeds) <= MAX_SEEDS or len(set(seeds)) != len(seeds)
-            or not all(type(s) is int and 0 <= s < 2**31 for s in seeds)):
+    if (
+        not isinstance(seeds, list)
+        or not 1 <= len(seeds) <= MAX_SEEDS
+        or len(set(seeds)) != len(seeds)
+        or not all(type(s) is int and 0 <= s < 2**31 for s in seeds)
+    ):
         raise InvalidInput(f"seeds: 1 to {MAX_SEEDS} distinct integers in [0, 2^31)", field="seeds")
     study_id = str(uuid.uuid4())
-    configs = {job_key(v, s): jobs.parse_train_config(session, {**body, "tasks": VARIANTS[v], "head_only": [],
-                                                                 "name": job_key(v, s),
-                                                                 "seed": s, "evaluate": True})
-               for v in variants for s in seeds}
-    jobs.check_queue_room(session, owner, settings.max_queued_jobs_per_key, adding=len(configs), what="this study")
-    created = [jobs.create_job(session, kind="train", config={**cfg, "study_id": study_id}, owner=owner, commit=False)
-               for cfg in configs.values()]
-    study = Study(id=study_id, config={**body, "variants": variants, "seeds": seeds},
-                  jobs={k: j.id for k, j in zip(configs, created)})
+    configs = {
+        job_key(v, s): jobs.parse_train_config(
+            session,
+            {
+                **body,
+                "tasks": VARIANTS[v],
+                "head_only": [],
+                "name": job_key(v, s),
+                "seed": s,
+                "evaluate": True,
+            },
+        )
+        for v in variants
+        for s in seeds
+    }
+    jobs.check_queue_room(
+        session, owner, settings.max_queued_jobs_per_key, adding=len(configs), what="this study"
+    )
+    created = [
+        jobs.create_job(
+            session, kind="train", config={**cfg, "study_id": study_id}, owner=owner, commit=False
+        )
+        for cfg in configs.values()
+    ]
+    study = Study(
+        id=study_id,
+        config={**body, "variants": variants, "seeds": seeds},
+        jobs={k: j.id for k, j in zip(configs, created)},
+    )
     session.add(study)
     session.commit()
     for job in created:
@@ -73,10 +107,16 @@ def get_study(session: Session, study_id: str) -> Study:
 
 def to_dict(session: Session, study: Study) -> dict:
     rows = {v: session.get(Job, job_id) for v, job_id in study.jobs.items()}
-    return {"id": study.id, "config": study.config,
-            "jobs": {v: {"id": j.id, "status": j.status, "progress": j.progress, "model_id": j.model_id}
-                     for v, j in rows.items()},
-            "status": "done" if study.table else "running", "table": study.table}
+    return {
+        "id": study.id,
+        "config": study.config,
+        "jobs": {
+            v: {"id": j.id, "status": j.status, "progress": j.progress, "model_id": j.model_id}
+            for v, j in rows.items()
+        },
+        "status": "done" if study.table else "running",
+        "table": study.table,
+    }
 
 
 def job_key(variant: str, seed: int) -> str:
@@ -105,8 +145,11 @@ def to_markdown(table: dict) -> str:
     lines = ["| " + " | ".join(names) + " |", "|" + "---|" * len(names)]
     lines += ["| " + " | ".join(_cell(row.get(n)) for n in names) + " |" for row in rows]
     if table.get("n_objects"):
-        lines += ["", f"{table['n_objects']} held-out objects, {table['n_queries']} queries (every view of each); "
-                      "intervals: 95%, resampling objects; [low, high] of a paired difference above 0 = beats."]
+        lines += [
+            "",
+            f"{table['n_objects']} held-out objects, {table['n_queries']} queries (every view of each); "
+            "intervals: 95%, resampling objects; [low, high] of a paired difference above 0 = beats.",
+        ]
     lines += [""] + [f"- {c}" for c in table.get("comparisons", [])]
     return "\n".join(lines) + "\n"
 

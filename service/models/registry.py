@@ -23,7 +23,10 @@ log = logging.getLogger("curiosity.registry")
 def promoted(session: Session) -> TrainedModel | None:
     """The served model: the one promoted last."""
     return session.scalar(
-        select(TrainedModel).where(TrainedModel.promoted_at.is_not(None)).order_by(TrainedModel.promoted_at.desc()).limit(1)
+        select(TrainedModel)
+        .where(TrainedModel.promoted_at.is_not(None))
+        .order_by(TrainedModel.promoted_at.desc())
+        .limit(1)
     )
 
 
@@ -33,9 +36,15 @@ def get_model(session: Session, model_id: str) -> TrainedModel:
 
 def to_dict(model: TrainedModel, served_id: str | None, full: bool = False) -> dict:
     out = {
-        "id": model.id, "job_id": model.job_id, "name": model.name, "preset": model.preset,
-        "created_at": iso(model.created_at), "promoted": model.id == served_id,
-        "promoted_at": iso(model.promoted_at), "verification": model.verification, "gallery": model.gallery or None,
+        "id": model.id,
+        "job_id": model.job_id,
+        "name": model.name,
+        "preset": model.preset,
+        "created_at": iso(model.created_at),
+        "promoted": model.id == served_id,
+        "promoted_at": iso(model.promoted_at),
+        "verification": model.verification,
+        "gallery": model.gallery or None,
         "metrics": {k: v for k, v in (model.metrics or {}).items() if k != "provenance"},
         "provenance": provenance(model),
     }
@@ -50,7 +59,9 @@ def describe(session: Session, model_id: str) -> dict:
     """GET /models/{id}: the model in full, with its reproducibility check."""
     model = get_model(session, model_id)
     served = promoted(session)
-    return to_dict(model, served.id if served else None, full=True) | {"reproducibility": reproducibility(session, model)}
+    return to_dict(model, served.id if served else None, full=True) | {
+        "reproducibility": reproducibility(session, model)
+    }
 
 
 def provenance(model: TrainedModel) -> dict | None:
@@ -66,12 +77,19 @@ def reproducibility(session: Session, model: TrainedModel) -> dict | None:
         return None
     recipe = TrainedModel.metrics[("provenance", "recipe")].as_string()
     weights = TrainedModel.metrics[("provenance", "weights_sha256")].as_string()
-    others = session.execute(select(TrainedModel.id, weights).where(recipe == mine["recipe"], TrainedModel.id != model.id)
-                             .order_by(TrainedModel.created_at, TrainedModel.id)).all()
+    others = session.execute(
+        select(TrainedModel.id, weights)
+        .where(recipe == mine["recipe"], TrainedModel.id != model.id)
+        .order_by(TrainedModel.created_at, TrainedModel.id)
+    ).all()
     same = [i for i, w in others if w == mine.get("weights_sha256")]
     differ = [i for i, w in others if w != mine.get("weights_sha256")]
-    return {"status": "differs" if differ else "reproduced" if same else "unique", "recipe": mine["recipe"],
-            "same_weights": same, "other_weights": differ}
+    return {
+        "status": "differs" if differ else "reproduced" if same else "unique",
+        "recipe": mine["recipe"],
+        "same_weights": same,
+        "other_weights": differ,
+    }
 
 
 def list_models(session: Session) -> dict:
@@ -93,9 +111,14 @@ def promote(session: Session, model_id: str, commit: bool = True) -> TrainedMode
 
 
 def artifact_key(model: TrainedModel, name: str) -> str:
-    key = model.artifacts.get(name) or ({"checkpoint.pt": model.checkpoint} if name == "checkpoint.pt" else {}).get(name)
+    key = model.artifacts.get(name) or (
+        {"checkpoint.pt": model.checkpoint} if name == "checkpoint.pt" else {}
+    ).get(name)
     if not key:
-        raise NotFound(f"model {model.id} has no artifact {name!r} (it has {', '.join(model.artifacts)})", field="name")
+        raise NotFound(
+            f"model {model.id} has no artifact {name!r} (it has {', '.join(model.artifacts)})",
+            field="name",
+        )
     return key
 
 
@@ -112,8 +135,13 @@ def add_model(session: Session, **fields) -> TrainedModel:
     session.commit()
     check = reproducibility(session, model)
     if check and check["status"] == "differs":
-        log.error("model %s: not reproducible: models %s of the same recipe %s (dataset, config, seed, threads, code "
-                  "and library versions) have other weights", model.id, ", ".join(check["other_weights"]), check["recipe"])
+        log.error(
+            "model %s: not reproducible: models %s of the same recipe %s (dataset, config, seed, threads, code "
+            "and library versions) have other weights",
+            model.id,
+            ", ".join(check["other_weights"]),
+            check["recipe"],
+        )
     return model
 
 

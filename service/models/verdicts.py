@@ -11,12 +11,19 @@ interval of width 0), is "not computed" here, with the reason in words."""
 import copy
 import math
 
-HEADLINE = (("instance", "recall@1"), ("instance", "mAP"), ("category", "mAP"))  # said for every baseline
+HEADLINE = (
+    ("instance", "recall@1"),
+    ("instance", "mAP"),
+    ("category", "mAP"),
+)  # said for every baseline
 LEVELS = ("instance", "category")
 NOT_COMPUTED = "not computed"
 MIN_OBJECTS = 2
-LABELS = {"random_init": "the random-init root", "colour_histogram": "a colour histogram",
-          "thumbnail": "an 8x8 thumbnail"}
+LABELS = {
+    "random_init": "the random-init root",
+    "colour_histogram": "a colour histogram",
+    "thumbnail": "an 8x8 thumbnail",
+}
 
 
 def finite(value) -> bool:
@@ -34,7 +41,9 @@ def _scored_by_both(metrics: dict, baseline: str, level: str, metric: str) -> in
     return sum(finite(a) and finite(b) for a, b in zip(ours, theirs))
 
 
-def why_not_computed(metrics: dict, baseline: str, level: str, metric: str, figure: dict) -> str | None:
+def why_not_computed(
+    metrics: dict, baseline: str, level: str, metric: str, figure: dict
+) -> str | None:
     """Why this paired difference has no interval, in words; None when it has one."""
     scored = _scored_by_both(metrics, baseline, level, metric)
     bounds = all(finite(figure.get(k)) for k in ("diff", "low", "high"))
@@ -44,11 +53,15 @@ def why_not_computed(metrics: dict, baseline: str, level: str, metric: str, figu
     of = f" of the {n} held-out objects" if isinstance(n, int) else ""
     if scored == 0 or (scored is None and not bounds):
         if level == "category":
-            return (f"no held-out category has two or more{of}: a category query needs another object of its "
-                    "category (evaluate on more held-out objects)")
+            return (
+                f"no held-out category has two or more{of}: a category query needs another object of its "
+                "category (evaluate on more held-out objects)"
+            )
         return f"no held-out object{of} has two or more views: an instance query needs another view of its object"
-    return (f"only {scored}{of} scored on {level} {metric}: a paired interval needs {MIN_OBJECTS} or more "
-            "(evaluate on more held-out objects)")
+    return (
+        f"only {scored}{of} scored on {level} {metric}: a paired interval needs {MIN_OBJECTS} or more "
+        "(evaluate on more held-out objects)"
+    )
 
 
 def marked(metrics: dict) -> dict:
@@ -74,18 +87,27 @@ def said(comparison: dict) -> list[tuple[str, str, dict]]:
     """(level, metric, figure) of what a comparison's verdict says: the headline figures whatever
     they show, then every other figure that loses (a win on one figure does not hide a loss on
     another)."""
-    out = [(level, metric, (comparison.get(level) or {})[metric]) for level, metric in HEADLINE
-           if metric in (comparison.get(level) or {})]
+    out = [
+        (level, metric, (comparison.get(level) or {})[metric])
+        for level, metric in HEADLINE
+        if metric in (comparison.get(level) or {})
+    ]
     for level in LEVELS:
         for metric, figure in (comparison.get(level) or {}).items():
-            if (level, metric) not in HEADLINE and isinstance(figure, dict) and figure.get("verdict") == "loses":
+            if (
+                (level, metric) not in HEADLINE
+                and isinstance(figure, dict)
+                and figure.get("verdict") == "loses"
+            ):
                 out.append((level, metric, figure))
     return out
 
 
 def figure_text(figure: dict) -> str:
     """`+0.012 [+0.001, +0.020]`, or `not computed: <why>`."""
-    if figure.get("verdict") == NOT_COMPUTED or not all(finite(figure.get(k)) for k in ("diff", "low", "high")):
+    if figure.get("verdict") == NOT_COMPUTED or not all(
+        finite(figure.get(k)) for k in ("diff", "low", "high")
+    ):
         return f"{NOT_COMPUTED}: {figure.get('why') or 'no paired interval'}"
     return f"{figure['diff']:+.3f} [{figure['low']:+.3f}, {figure['high']:+.3f}]"
 
@@ -95,5 +117,8 @@ def sentence(baseline: str, metrics: dict) -> str:
     parts = []
     for level, metric, figure in said(metrics["comparisons"][baseline]):
         text = figure_text(figure)
-        parts.append(f"{level} {metric} {text}" + ("" if figure.get("verdict") == NOT_COMPUTED else f": {figure['verdict']}"))
+        parts.append(
+            f"{level} {metric} {text}"
+            + ("" if figure.get("verdict") == NOT_COMPUTED else f": {figure['verdict']}")
+        )
     return f"against {LABELS.get(baseline, baseline)}: " + "; ".join(parts)

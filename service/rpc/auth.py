@@ -18,7 +18,9 @@ def authorization_of(context: grpc.aio.ServicerContext) -> str | None:
     has several, which REST refuses as well: which of them counts would be a guess."""
     values = [v for k, v in (context.invocation_metadata() or ()) if k == "authorization"]
     if len(values) > 1:
-        raise InvalidInput("more than one authorization metadata entry: send one", field="authorization")
+        raise InvalidInput(
+            "more than one authorization metadata entry: send one", field="authorization"
+        )
     return values[0] if values else None
 
 
@@ -31,8 +33,13 @@ def refusal(e: Exception) -> Refusal:
         return grpc.StatusCode.UNAUTHENTICATED, e.detail
     if isinstance(e, Forbidden):
         return grpc.StatusCode.PERMISSION_DENIED, e.detail
-    named = storage_problem(e) or Unavailable("keys cannot be checked now (an internal error, logged)")
-    return grpc.StatusCode.RESOURCE_EXHAUSTED if named.status == 507 else grpc.StatusCode.UNAVAILABLE, named.detail
+    named = storage_problem(e) or Unavailable(
+        "keys cannot be checked now (an internal error, logged)"
+    )
+    return (
+        grpc.StatusCode.RESOURCE_EXHAUSTED if named.status == 507 else grpc.StatusCode.UNAVAILABLE,
+        named.detail,
+    )
 
 
 async def authorize(context: grpc.aio.ServicerContext, db, settings, scope: str) -> Principal:
@@ -59,7 +66,9 @@ class StreamKey:
         if time.monotonic() < self.expires and not fresh:
             return None
         try:
-            principal, self.expires = await asyncio.to_thread(self.keys.lookup, authorization_of(self.context), fresh)
+            principal, self.expires = await asyncio.to_thread(
+                self.keys.lookup, authorization_of(self.context), fresh
+            )
             principal.require(self.scope)
         except Exception as e:  # noqa: BLE001  (each answered by its status)
             self.expires = float("-inf")

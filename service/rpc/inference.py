@@ -12,9 +12,14 @@ from curiosity.service.storage.faults import storage_problem
 from curiosity.v1 import inference_pb2 as pb
 from curiosity.v1 import inference_pb2_grpc as pbg
 
-CODES = {422: grpc.StatusCode.INVALID_ARGUMENT, 413: grpc.StatusCode.RESOURCE_EXHAUSTED,
-         404: grpc.StatusCode.NOT_FOUND, 503: grpc.StatusCode.UNAVAILABLE, 507: grpc.StatusCode.RESOURCE_EXHAUSTED,
-         500: grpc.StatusCode.INTERNAL}
+CODES = {
+    422: grpc.StatusCode.INVALID_ARGUMENT,
+    413: grpc.StatusCode.RESOURCE_EXHAUSTED,
+    404: grpc.StatusCode.NOT_FOUND,
+    503: grpc.StatusCode.UNAVAILABLE,
+    507: grpc.StatusCode.RESOURCE_EXHAUSTED,
+    500: grpc.StatusCode.INTERNAL,
+}
 
 
 log = logging.getLogger("curiosity.rpc")
@@ -45,10 +50,17 @@ class InferenceServicer(pbg.InferenceServiceServicer):
             if not request.images:
                 raise InvalidInput("images: at least one image is required", field="images")
             if len(request.images) > self.settings.embed_max_images:
-                raise InvalidInput(f"images: at most {self.settings.embed_max_images}", field="images")
-            out = await inference.embed(self.models, list(request.images), normalize=request.normalize)
-            return pb.EmbedResponse(model_id=out["model_id"], dim=out["dim"],
-                                    embeddings=[pb.Embedding(values=v) for v in out["embeddings"]])
+                raise InvalidInput(
+                    f"images: at most {self.settings.embed_max_images}", field="images"
+                )
+            out = await inference.embed(
+                self.models, list(request.images), normalize=request.normalize
+            )
+            return pb.EmbedResponse(
+                model_id=out["model_id"],
+                dim=out["dim"],
+                embeddings=[pb.Embedding(values=v) for v in out["embeddings"]],
+            )
 
         return await self._call(context, run)
 
@@ -57,19 +69,44 @@ class InferenceServicer(pbg.InferenceServiceServicer):
             which = request.WhichOneof("query")
             if which is None:
                 raise InvalidInput("query: send an image or an embedding", field="query")
-            query = {"image": request.image} if which == "image" else {"embedding": list(request.embedding.values)}
+            query = (
+                {"image": request.image}
+                if which == "image"
+                else {"embedding": list(request.embedding.values)}
+            )
             f = request.filter
             out = await inference.retrieve(
-                self.models, **query, k=request.k or 10, max_k=self.settings.max_k, exclude_self=request.exclude_self,
+                self.models,
+                **query,
+                k=request.k or 10,
+                max_k=self.settings.max_k,
+                exclude_self=request.exclude_self,
                 exclude_interaction_id=request.exclude_interaction_id or None,
                 min_score=request.min_score if request.HasField("min_score") else None,
-                filters={"object_id": f.object_id, "kind": f.kind, "robot_id": f.robot_id, "split": f.split,
-                         "category": f.category})
-            return pb.RetrieveResponse(model_id=out["model_id"], neighbors=[
-                pb.Neighbor(interaction_id=n["interaction_id"], object_id=n["object_id"] or "", sha256=n["sha256"],
-                            score=n["score"], kind=n.get("kind") or "", robot_id=n.get("robot_id") or "",
-                            split=n.get("split") or "", category=n.get("category") or "")
-                for n in out["neighbors"]])
+                filters={
+                    "object_id": f.object_id,
+                    "kind": f.kind,
+                    "robot_id": f.robot_id,
+                    "split": f.split,
+                    "category": f.category,
+                },
+            )
+            return pb.RetrieveResponse(
+                model_id=out["model_id"],
+                neighbors=[
+                    pb.Neighbor(
+                        interaction_id=n["interaction_id"],
+                        object_id=n["object_id"] or "",
+                        sha256=n["sha256"],
+                        score=n["score"],
+                        kind=n.get("kind") or "",
+                        robot_id=n.get("robot_id") or "",
+                        split=n.get("split") or "",
+                        category=n.get("category") or "",
+                    )
+                    for n in out["neighbors"]
+                ],
+            )
 
         return await self._call(context, run)
 
@@ -79,9 +116,14 @@ class InferenceServicer(pbg.InferenceServiceServicer):
                 raise InvalidInput("image: required", field="image")
             out = await inference.graspmap(self.models, request.image)
             return pb.GraspMapResponse(
-                model_id=out["model_id"], angles_deg=out["angles_deg"], stride=out["stride"], offset=out["offset"],
-                shape=out["shape"], probabilities=np.asarray(out["probabilities"], np.float32).ravel().tolist(),
-                best=_grasp(out["best"]), top=[_grasp(g) for g in out["top"]])
+                model_id=out["model_id"],
+                angles_deg=out["angles_deg"],
+                stride=out["stride"],
+                offset=out["offset"],
+                shape=out["shape"],
+                probabilities=np.asarray(out["probabilities"], np.float32).ravel().tolist(),
+                best=_grasp(out["best"]),
+                top=[_grasp(g) for g in out["top"]],
+            )
 
         return await self._call(context, run)
-

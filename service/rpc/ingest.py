@@ -33,16 +33,24 @@ class IngestServicer:
         self.keys = KeyCache(db, settings.admin_key, settings.key_cache_s)
 
     def handler(self) -> grpc.GenericRpcHandler:
-        method = grpc.stream_stream_rpc_method_handler(self.Ingest, response_serializer=pb.Ack.SerializeToString)
-        return grpc.method_handlers_generic_handler("curiosity.v1.IngestService", {"Ingest": method})
+        method = grpc.stream_stream_rpc_method_handler(
+            self.Ingest, response_serializer=pb.Ack.SerializeToString
+        )
+        return grpc.method_handlers_generic_handler(
+            "curiosity.v1.IngestService", {"Ingest": method}
+        )
 
     async def Ingest(self, request_iterator, context):
         key = StreamKey(context, self.keys, "ingest")
         if refused := await key.check(fresh=True):
             await context.abort(*refused)
         budget = self.settings.grpc_max_stream_bytes
-        window = asyncio.Semaphore(self.settings.grpc_stream_window)  # records read but not yet acked
-        pending: asyncio.Queue = asyncio.Queue()  # futures in order; then _END, or a (code, detail) to end with
+        window = asyncio.Semaphore(
+            self.settings.grpc_stream_window
+        )  # records read but not yet acked
+        pending: asyncio.Queue = (
+            asyncio.Queue()
+        )  # futures in order; then _END, or a (code, detail) to end with
 
         loop = asyncio.get_running_loop()
         last_read = [loop.time()]
@@ -54,8 +62,12 @@ class IngestServicer:
                     last_read[0] = loop.time()
                     used += len(raw)
                     if used > budget:
-                        pending.put_nowait((grpc.StatusCode.RESOURCE_EXHAUSTED,
-                                            f"stream is over its budget of {budget} bytes: open a new stream for the rest"))
+                        pending.put_nowait(
+                            (
+                                grpc.StatusCode.RESOURCE_EXHAUSTED,
+                                f"stream is over its budget of {budget} bytes: open a new stream for the rest",
+                            )
+                        )
                         return
                     await window.acquire()
                     # the key as of at most key_cache_s ago: a record read after a refusal is not stored
@@ -70,8 +82,12 @@ class IngestServicer:
             limit = self.settings.grpc_idle_timeout_s
             while (left := last_read[0] + limit - loop.time()) > 0:
                 await asyncio.sleep(left)
-            pending.put_nowait((grpc.StatusCode.DEADLINE_EXCEEDED,
-                                f"no record for {limit:g} s: stream ended (open a new one to send more)"))
+            pending.put_nowait(
+                (
+                    grpc.StatusCode.DEADLINE_EXCEEDED,
+                    f"no record for {limit:g} s: stream ended (open a new one to send more)",
+                )
+            )
 
         reader = asyncio.create_task(read())
         idle = asyncio.create_task(end_if_idle())
@@ -82,11 +98,19 @@ class IngestServicer:
                     await context.abort(*item)
                 try:
                     outcome = await item
-                except ProblemError as e:  # storage full or unavailable: the client resends what was not acked
-                    code = grpc.StatusCode.RESOURCE_EXHAUSTED if e.status == 507 else grpc.StatusCode.UNAVAILABLE
+                except (
+                    ProblemError
+                ) as e:  # storage full or unavailable: the client resends what was not acked
+                    code = (
+                        grpc.StatusCode.RESOURCE_EXHAUSTED
+                        if e.status == 507
+                        else grpc.StatusCode.UNAVAILABLE
+                    )
                     await context.abort(code, e.detail)
                 reason = outcome.error.detail if outcome.error else ""
-                yield pb.Ack(id=outcome.id, status=STATUS[outcome.status], reason=reason, index=index)
+                yield pb.Ack(
+                    id=outcome.id, status=STATUS[outcome.status], reason=reason, index=index
+                )
                 index += 1
                 window.release()
         finally:

@@ -15,7 +15,9 @@ from curiosity.service.rpc.ingest import IngestServicer
 from curiosity.v1 import inference_pb2, inference_pb2_grpc, ingest_pb2
 
 
-def build_server(db, store_pool, models, settings, host: str, port: int) -> tuple[grpc.aio.Server, int]:
+def build_server(
+    db, store_pool, models, settings, host: str, port: int
+) -> tuple[grpc.aio.Server, int]:
     """A started-to-be server bound to host:port (0 picks a free port); returns it and its port."""
     server = grpc.aio.server(
         interceptors=[Counted()],
@@ -27,18 +29,28 @@ def build_server(db, store_pool, models, settings, host: str, port: int) -> tupl
             # holds no call is closed (an idle Ingest stream is ended by the servicer)
             ("grpc.server_handshake_timeout_ms", int(settings.header_timeout_s * 1000)),
             ("grpc.max_connection_idle_ms", int(settings.grpc_idle_timeout_s * 1000)),
-        ]
+        ],
     )
     server.add_generic_rpc_handlers([IngestServicer(db, store_pool, settings).handler()])
-    inference_pb2_grpc.add_InferenceServiceServicer_to_server(InferenceServicer(db, models, settings), server)
+    inference_pb2_grpc.add_InferenceServiceServicer_to_server(
+        InferenceServicer(db, models, settings), server
+    )
     health = health_aio.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health, server)
-    names = [ingest_pb2.DESCRIPTOR.services_by_name["IngestService"].full_name,
-             inference_pb2.DESCRIPTOR.services_by_name["InferenceService"].full_name]
+    names = [
+        ingest_pb2.DESCRIPTOR.services_by_name["IngestService"].full_name,
+        inference_pb2.DESCRIPTOR.services_by_name["InferenceService"].full_name,
+    ]
     server.health = health  # set SERVING once started
     server.service_names = names
-    reflection.enable_server_reflection([*names, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name,
-                                         reflection.SERVICE_NAME], server)
+    reflection.enable_server_reflection(
+        [
+            *names,
+            health_pb2.DESCRIPTOR.services_by_name["Health"].full_name,
+            reflection.SERVICE_NAME,
+        ],
+        server,
+    )
     bound = server.add_insecure_port(f"{host}:{port}")
     return server, bound
 
@@ -51,8 +63,12 @@ async def mark_serving(server: grpc.aio.Server) -> None:
     promoted (`follow_models`), as /readyz reports it."""
     for name in ["", *server.service_names]:
         serving = name != INFERENCE
-        await server.health.set(name, health_pb2.HealthCheckResponse.SERVING if serving
-                                else health_pb2.HealthCheckResponse.NOT_SERVING)
+        await server.health.set(
+            name,
+            health_pb2.HealthCheckResponse.SERVING
+            if serving
+            else health_pb2.HealthCheckResponse.NOT_SERVING,
+        )
 
 
 async def follow_models(server: grpc.aio.Server, models, interval_s: float) -> None:
@@ -61,8 +77,12 @@ async def follow_models(server: grpc.aio.Server, models, interval_s: float) -> N
     while True:
         now = models.engine is not None
         if now != serving:
-            await server.health.set(INFERENCE, health_pb2.HealthCheckResponse.SERVING if now
-                                    else health_pb2.HealthCheckResponse.NOT_SERVING)
+            await server.health.set(
+                INFERENCE,
+                health_pb2.HealthCheckResponse.SERVING
+                if now
+                else health_pb2.HealthCheckResponse.NOT_SERVING,
+            )
             serving = now
         await asyncio.sleep(interval_s)
 

@@ -56,7 +56,9 @@ def l2_normalize(vectors: np.ndarray) -> np.ndarray:
     return v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-12)
 
 
-def build_index(vectors: np.ndarray, *, ann_threshold: int, nprobe: int = 0, recall: float = 0.95) -> faiss.Index:
+def build_index(
+    vectors: np.ndarray, *, ann_threshold: int, nprobe: int = 0, recall: float = 0.95
+) -> faiss.Index:
     """An index over L2-normalized `vectors`: exact below the threshold, IVF above it, searching
     `nprobe` lists (0: tuned for `recall`, see tune_nprobe)."""
     vectors = np.ascontiguousarray(vectors, dtype=np.float32)
@@ -69,7 +71,9 @@ def build_index(vectors: np.ndarray, *, ann_threshold: int, nprobe: int = 0, rec
     nlist = int(4 * np.sqrt(n))
     # The list centres are kept in float16: finding a query's lists scans all of them, most of a
     # query's time at fc7 sizes, and half the bytes made it 2-3x faster (100K x 4096).
-    quantizer = faiss.IndexScalarQuantizer(dim, faiss.ScalarQuantizer.QT_fp16, faiss.METRIC_INNER_PRODUCT)
+    quantizer = faiss.IndexScalarQuantizer(
+        dim, faiss.ScalarQuantizer.QT_fp16, faiss.METRIC_INNER_PRODUCT
+    )
     index = faiss.IndexIVFFlat(quantizer, dim, nlist, faiss.METRIC_INNER_PRODUCT)
     index.clustering_index = faiss.IndexFlatIP(dim)  # k-means itself in float32
     rng = np.random.default_rng(0)
@@ -77,14 +81,17 @@ def build_index(vectors: np.ndarray, *, ann_threshold: int, nprobe: int = 0, rec
     # the first assignment in one matrix product against the centres (a batch scan of float16
     # codes is slower); later additions go through the quantizer
     centres = quantizer.reconstruct_n(0, nlist)
-    lists = faiss.knn(vectors, centres, 1, metric=faiss.METRIC_INNER_PRODUCT)[1][:, 0].astype(np.int64)
+    lists = faiss.knn(vectors, centres, 1, metric=faiss.METRIC_INNER_PRODUCT)[1][:, 0].astype(
+        np.int64
+    )
     index.add_core(n, faiss.swig_ptr(vectors), None, faiss.swig_ptr(lists))
     index.nprobe = nprobe or tune_nprobe(index, vectors, recall)[0]
     return index
 
 
-def tune_nprobe(index: faiss.IndexIVF, vectors: np.ndarray, recall: float, k: int = 10,
-                queries: int = 200) -> tuple[int, float]:
+def tune_nprobe(
+    index: faiss.IndexIVF, vectors: np.ndarray, recall: float, k: int = 10, queries: int = 200
+) -> tuple[int, float]:
     """The fewest lists (a power of two) for which `queries` of the indexed vectors find `recall`
     of their exact top `k` (each query's own row left out), and the recall reached."""
     n = len(vectors)
@@ -115,11 +122,17 @@ class Gallery:
     """An index and, row by row, which stored image each vector is."""
 
     index: faiss.Index
-    rows: list[dict] = field(default_factory=list)  # {"interaction_id", "object_id", "sha256", "kind", ...}
+    rows: list[dict] = field(
+        default_factory=list
+    )  # {"interaction_id", "object_id", "sha256", "kind", ...}
     last_seq: int = 0  # the newest interaction whose images are in
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
-    _by_sha: dict[str, set[str]] = field(default_factory=dict, repr=False)  # image -> the interactions holding it
-    _gone: set[tuple] = field(default_factory=set, repr=False)  # row_key of rows whose record was deleted or quarantined
+    _by_sha: dict[str, set[str]] = field(
+        default_factory=dict, repr=False
+    )  # image -> the interactions holding it
+    _gone: set[tuple] = field(
+        default_factory=set, repr=False
+    )  # row_key of rows whose record was deleted or quarantined
 
     def __post_init__(self) -> None:
         self._index_rows(self.rows)
@@ -153,8 +166,14 @@ class Gallery:
                 self._index_rows(rows)
             self.last_seq = max(self.last_seq, last_seq)
 
-    def search(self, query: np.ndarray, k: int, *, keep: Callable[[dict], bool] | None = None,
-               min_score: float | None = None) -> list[dict]:
+    def search(
+        self,
+        query: np.ndarray,
+        k: int,
+        *,
+        keep: Callable[[dict], bool] | None = None,
+        min_score: float | None = None,
+    ) -> list[dict]:
         """The `k` nearest rows, best first, each with its cosine `score`; only rows that `keep`
         accepts, that score at least `min_score`, and that were not forgotten. With a filter (or
         forgotten rows) the index is searched for more rows, doubling, until `k` pass or the whole
@@ -173,7 +192,9 @@ class Gallery:
                     if i < 0 or (min_score is not None and s < min_score):
                         continue
                     row = self.rows[i]
-                    if (keep is None or keep(row)) and (not self._gone or row_key(row) not in self._gone):
+                    if (keep is None or keep(row)) and (
+                        not self._gone or row_key(row) not in self._gone
+                    ):
                         found.append({**row, "score": float(s)})
                 worst = scores[0][-1] if len(scores[0]) else -1.0
                 exhausted = fetch >= n or (min_score is not None and worst < min_score)
@@ -187,8 +208,13 @@ class Gallery:
         with self._lock:
             index_bytes = faiss.serialize_index(self.index).tobytes()
             rows_bytes = json.dumps({"rows": self.rows, "last_seq": self.last_seq}).encode()
-        ref = {"index": sha256_hex(index_bytes), "rows": sha256_hex(rows_bytes), "count": len(self.rows),
-               "last_seq": self.last_seq, "kind": type(self.index).__name__}
+        ref = {
+            "index": sha256_hex(index_bytes),
+            "rows": sha256_hex(rows_bytes),
+            "count": len(self.rows),
+            "last_seq": self.last_seq,
+            "kind": type(self.index).__name__,
+        }
         if isinstance(self.index, faiss.IndexIVF):
             ref |= {"nlist": self.index.nlist, "nprobe": self.index.nprobe}
         blobs.put_many({ref["index"]: index_bytes, ref["rows"]: rows_bytes})
@@ -205,8 +231,11 @@ def settled_seq(session: Session, *, settle_s: float, after_seq: int = 0) -> int
     """The newest seq up to which every visible record after `after_seq` was received at least
     `settle_s` ago: what a gallery may take in now without skipping a record that commits late."""
     cutoff = utcnow() - timedelta(seconds=settle_s)
-    young = session.scalar(select(func.min(Interaction.seq))
-                           .where(Interaction.seq > after_seq, Interaction.received_at > cutoff))
+    young = session.scalar(
+        select(func.min(Interaction.seq)).where(
+            Interaction.seq > after_seq, Interaction.received_at > cutoff
+        )
+    )
     if young is not None:
         return young - 1
     return session.scalar(select(func.max(Interaction.seq))) or 0
@@ -227,21 +256,32 @@ def gone(session: Session, rows: list[dict]) -> set[tuple]:
     live = session.execute(
         select(Interaction.id, Interaction.seq, InteractionImage.sha256)
         .join(InteractionImage, InteractionImage.interaction_seq == Interaction.seq)
-        .where(Interaction.id.in_(ids), Interaction.quarantined_at.is_(None))).all()
+        .where(Interaction.id.in_(ids), Interaction.quarantined_at.is_(None))
+    ).all()
     alive = {(i, seq, sha) for i, seq, sha in live} | {(i, None, sha) for i, _, sha in live}
     return {row_key(row) for row in rows} - alive
 
 
-def stored_images(session: Session, *, after_seq: int = 0, up_to_seq: int | None = None,
-                  limit: int | None = None) -> list:
+def stored_images(
+    session: Session, *, after_seq: int = 0, up_to_seq: int | None = None, limit: int | None = None
+) -> list:
     """(seq, id, object_id, sha256, kind, robot_id, meta) of every stored image of the records
     after `after_seq` (up to `up_to_seq`) that no admin quarantined, in arrival order and, within
     a record, in the order of its images."""
-    query = (select(Interaction.seq, Interaction.id, Interaction.object_id, InteractionImage.sha256,
-                    Interaction.kind, Interaction.robot_id, Interaction.meta)
-             .join(InteractionImage, InteractionImage.interaction_seq == Interaction.seq)
-             .where(Interaction.seq > after_seq, Interaction.quarantined_at.is_(None))
-             .order_by(Interaction.seq, InteractionImage.position))
+    query = (
+        select(
+            Interaction.seq,
+            Interaction.id,
+            Interaction.object_id,
+            InteractionImage.sha256,
+            Interaction.kind,
+            Interaction.robot_id,
+            Interaction.meta,
+        )
+        .join(InteractionImage, InteractionImage.interaction_seq == Interaction.seq)
+        .where(Interaction.seq > after_seq, Interaction.quarantined_at.is_(None))
+        .order_by(Interaction.seq, InteractionImage.position)
+    )
     if up_to_seq is not None:
         query = query.where(Interaction.seq <= up_to_seq)
     if limit is not None:
@@ -249,8 +289,14 @@ def stored_images(session: Session, *, after_seq: int = 0, up_to_seq: int | None
     return list(session.execute(query).all())
 
 
-def embed_images(engine: Engine, blobs: BlobStore, rows: list, *, batch: int = 64,
-                 on_batch: Callable[[int], None] | None = None) -> tuple[np.ndarray, list[dict], list[dict]]:
+def embed_images(
+    engine: Engine,
+    blobs: BlobStore,
+    rows: list,
+    *,
+    batch: int = 64,
+    on_batch: Callable[[int], None] | None = None,
+) -> tuple[np.ndarray, list[dict], list[dict]]:
     """fc7 of each row's image (decoded and prepared as in training, up to `batch` images an ONNX
     Runtime call), the gallery rows that name them, and a note (skip_note) for each record left
     out because one of its images cannot be read; `on_batch(done)` after each batch."""
@@ -279,8 +325,16 @@ def gallery_row(r) -> dict:
     """What a neighbour says about its image, what it can be filtered by, and (`seq`, not
     answered) which stored record it is."""
     meta = r.meta if isinstance(r.meta, dict) else {}
-    return {"interaction_id": r.id, "seq": r.seq, "object_id": r.object_id, "sha256": r.sha256, "kind": r.kind,
-            "robot_id": r.robot_id, "split": _text(meta.get("split")), "category": _text(meta.get("category"))}
+    return {
+        "interaction_id": r.id,
+        "seq": r.seq,
+        "object_id": r.object_id,
+        "sha256": r.sha256,
+        "kind": r.kind,
+        "robot_id": r.robot_id,
+        "split": _text(meta.get("split")),
+        "category": _text(meta.get("category")),
+    }
 
 
 def _text(value) -> str | None:
@@ -310,9 +364,11 @@ def get_addition(blobs: BlobStore, addition: GalleryAddition) -> tuple[np.ndarra
 def chained_additions(session: Session, model_id: str, last_seq: int) -> list[GalleryAddition]:
     """The additions that continue a gallery of `model_id` holding the records up to `last_seq`,
     in order: the one starting there, the one starting where that one ends, and so on."""
-    found = session.scalars(select(GalleryAddition).where(GalleryAddition.model_id == model_id,
-                                                          GalleryAddition.after_seq >= last_seq)
-                            .order_by(GalleryAddition.after_seq)).all()
+    found = session.scalars(
+        select(GalleryAddition)
+        .where(GalleryAddition.model_id == model_id, GalleryAddition.after_seq >= last_seq)
+        .order_by(GalleryAddition.after_seq)
+    ).all()
     chain = []
     for addition in found:
         if addition.after_seq == last_seq:
@@ -321,15 +377,24 @@ def chained_additions(session: Session, model_id: str, last_seq: int) -> list[Ga
     return chain
 
 
-def record_addition(session: Session, model_id: str, *, after_seq: int, last_seq: int, keys: dict) -> bool:
+def record_addition(
+    session: Session, model_id: str, *, after_seq: int, last_seq: int, keys: dict
+) -> bool:
     """Link an addition into the model's chain; False when another process linked one starting at
     `after_seq` first (then that one is what every process applies)."""
-    session.add(GalleryAddition(model_id=model_id, after_seq=after_seq, last_seq=last_seq, count=keys["count"],
-                                vectors=keys["vectors"], rows=keys["rows"]))
+    session.add(
+        GalleryAddition(
+            model_id=model_id,
+            after_seq=after_seq,
+            last_seq=last_seq,
+            count=keys["count"],
+            vectors=keys["vectors"],
+            rows=keys["rows"],
+        )
+    )
     try:
         session.commit()
     except IntegrityError:
         session.rollback()
         return False
     return True
-

@@ -40,6 +40,8 @@ def observed(endpoint: str):
         return timed
 
     return wrap
+
+
 def _fields(images: list[bytes]) -> list[str]:
     return ["image"] if len(images) == 1 else [f"image[{i}]" for i in range(len(images))]
 
@@ -48,15 +50,22 @@ def _check_sizes(models: ModelServer, images: list[bytes]) -> None:
     """Every image within the inference pixel limit, and all of them together within the request's,
     from their headers, before any is decoded."""
     settings = models.settings
-    total = sum(check_pixels(data, field, settings.max_inference_pixels) for data, field in zip(images, _fields(images)))
+    total = sum(
+        check_pixels(data, field, settings.max_inference_pixels)
+        for data, field in zip(images, _fields(images))
+    )
     if total > settings.max_request_pixels:
-        raise PayloadTooLarge(f"images: {len(images)} images of {total} pixels together, over the limit of "
-                              f"{settings.max_request_pixels} pixels a request: send them in several requests",
-                              field="images")
+        raise PayloadTooLarge(
+            f"images: {len(images)} images of {total} pixels together, over the limit of "
+            f"{settings.max_request_pixels} pixels a request: send them in several requests",
+            field="images",
+        )
 
 
 def _decode_all(engine, images: list[bytes]) -> np.ndarray:
-    return np.stack([engine.network_input(decode(data, f)) for data, f in zip(images, _fields(images))])
+    return np.stack(
+        [engine.network_input(decode(data, f)) for data, f in zip(images, _fields(images))]
+    )
 
 
 @observed("embed")
@@ -67,7 +76,12 @@ async def embed(models: ModelServer, images: list[bytes], *, normalize: bool = F
     vectors = await models.batcher.embed(engine, inputs)
     if normalize:
         vectors = l2_normalize(vectors)
-    return {"model_id": engine.model_id, "dim": engine.dim, "normalized": normalize, "embeddings": vectors.tolist()}
+    return {
+        "model_id": engine.model_id,
+        "dim": engine.dim,
+        "normalized": normalize,
+        "embeddings": vectors.tolist(),
+    }
 
 
 def _filters(filters: dict | None, exclude: set[str]):
@@ -76,37 +90,61 @@ def _filters(filters: dict | None, exclude: set[str]):
     wanted = {name: value for name, value in (filters or {}).items() if value not in (None, "")}
     unknown = set(wanted) - set(FILTERS)
     if unknown:
-        raise InvalidInput(f"{sorted(unknown)[0]}: not a retrieval filter (one of {', '.join(FILTERS)})",
-                           field=sorted(unknown)[0])
+        raise InvalidInput(
+            f"{sorted(unknown)[0]}: not a retrieval filter (one of {', '.join(FILTERS)})",
+            field=sorted(unknown)[0],
+        )
     if not wanted and not exclude:
         return None
-    return lambda row: (row["interaction_id"] not in exclude
-                        and all(row.get(name) == value for name, value in wanted.items()))
+    return lambda row: (
+        row["interaction_id"] not in exclude
+        and all(row.get(name) == value for name, value in wanted.items())
+    )
 
 
 @observed("retrieve")
-async def retrieve(models: ModelServer, *, image: bytes | None = None, embedding=None, k: int = 10, max_k: int = 100,
-                   exclude_self: bool = False, exclude_interaction_id: str | None = None,
-                   min_score: float | None = None, filters: dict | None = None) -> dict:
+async def retrieve(
+    models: ModelServer,
+    *,
+    image: bytes | None = None,
+    embedding=None,
+    k: int = 10,
+    max_k: int = 100,
+    exclude_self: bool = False,
+    exclude_interaction_id: str | None = None,
+    min_score: float | None = None,
+    filters: dict | None = None,
+) -> dict:
     """The `k` stored images nearest the query (an image or an fc7 vector), best first.
     `exclude_self`: leave out the interactions that stored the query image itself;
     `exclude_interaction_id`: leave out that interaction; `filters`: object_id, kind, robot_id,
     split, category (meta) equal to these; `min_score`: no neighbour below this cosine."""
     if not isinstance(k, int) or isinstance(k, bool) or not 1 <= k <= max_k:
         raise InvalidInput(f"k: between 1 and {max_k}", field="k")
-    if min_score is not None and (not isinstance(min_score, (int, float)) or isinstance(min_score, bool)
-                                  or not -1.0 <= min_score <= 1.0):
+    if min_score is not None and (
+        not isinstance(min_score, (int, float))
+        or isinstance(min_score, bool)
+        or not -1.0 <= min_score <= 1.0
+    ):
         raise InvalidInput("min_score: a cosine similarity in [-1, 1]", field="min_score")
     if exclude_self and image is None:
-        raise InvalidInput("exclude_self: only for an image query (give exclude_interaction_id instead)",
-                           field="exclude_self")
-    engine, gallery = models.retrieval()  # the query is embedded by the engine of the gallery it searches
+        raise InvalidInput(
+            "exclude_self: only for an image query (give exclude_interaction_id instead)",
+            field="exclude_self",
+        )
+    engine, gallery = (
+        models.retrieval()
+    )  # the query is embedded by the engine of the gallery it searches
     if embedding is not None:
-        if not isinstance(embedding, list) or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in embedding):
+        if not isinstance(embedding, list) or not all(
+            isinstance(x, (int, float)) and not isinstance(x, bool) for x in embedding
+        ):
             raise InvalidInput("embedding: a list of numbers", field="embedding")
         if len(embedding) != engine.dim:
-            raise InvalidInput(f"embedding: {len(embedding)} numbers; model {engine.model_id} embeds in {engine.dim}",
-                               field="embedding")
+            raise InvalidInput(
+                f"embedding: {len(embedding)} numbers; model {engine.model_id} embeds in {engine.dim}",
+                field="embedding",
+            )
         if not all(math.isfinite(x) for x in embedding):
             raise InvalidInput("embedding: not finite", field="embedding")
         query = np.asarray(embedding, np.float32)
@@ -124,7 +162,9 @@ async def retrieve(models: ModelServer, *, image: bytes | None = None, embedding
     return {"model_id": engine.model_id, "neighbors": [_answered(n) for n in neighbors]}
 
 
-def _search_live(models: ModelServer, gallery, query: np.ndarray, k: int, keep, min_score) -> list[dict]:
+def _search_live(
+    models: ModelServer, gallery, query: np.ndarray, k: int, keep, min_score
+) -> list[dict]:
     """The gallery's nearest rows whose records are still stored and not quarantined, checked in
     the database: rows of records deleted or quarantined since they went in are forgotten by the
     gallery and the search goes on past them (an index is never rebuilt for that)."""
@@ -152,12 +192,16 @@ async def graspmap(models: ModelServer, image: bytes, *, picture: str | None = N
         rgb = decode(image)
         start = time.perf_counter()
         result = engine.graspmap(rgb)
-        metrics.GRASPMAP_SECONDS.labels(metrics.size_bucket(rgb.shape[1], rgb.shape[0])).observe(time.perf_counter() - start)
+        metrics.GRASPMAP_SECONDS.labels(metrics.size_bucket(rgb.shape[1], rgb.shape[0])).observe(
+            time.perf_counter() - start
+        )
         if picture == "overlay":
             return overlay_png(rgb, result)
         if picture == "heatmap":
             return heatmap_png(result, rgb.shape[1], rgb.shape[0])
-        out = answered(result)  # flat, row-major over `shape`: the layout of gRPC's GraspMapResponse
+        out = answered(
+            result
+        )  # flat, row-major over `shape`: the layout of gRPC's GraspMapResponse
         return {**out, "probabilities": out["probabilities"].tolist()}
 
     return await asyncio.to_thread(run)

@@ -23,14 +23,19 @@ class ModelMeta(BaseModel):
     patch: int
     angles_deg: list[int | float]
     grasp_patch_px: int | float  # source pixels a grasp patch covers (scaled to input_size)
-    grasp_angles: str = "bins"  # what grasp.onnx answers: bins (18 outputs, one pass) or turned (a `bins` input)
+    grasp_angles: str = (
+        "bins"  # what grasp.onnx answers: bins (18 outputs, one pass) or turned (a `bins` input)
+    )
     grasp_symmetric: bool = False
     grasp_distilled: dict[str, Any] | None = None  # the teacher a distilled student learnt from
     embed_dim: int | None = None  # embed.onnx only
     output: str = ""
 
     def to_props(self) -> dict[str, str]:
-        return {k: v if isinstance(v, str) else json.dumps(v) for k, v in self.model_dump(exclude_none=True).items()}
+        return {
+            k: v if isinstance(v, str) else json.dumps(v)
+            for k, v in self.model_dump(exclude_none=True).items()
+        }
 
     @classmethod
     def from_props(cls, props: dict[str, str]) -> "ModelMeta":
@@ -40,7 +45,11 @@ class ModelMeta(BaseModel):
                 values[key] = json.loads(value)
             except ValueError:
                 values[key] = value
-        for key in ("preset", "grasp_angles", "output"):  # text that may look like JSON ("null", a number)
+        for key in (
+            "preset",
+            "grasp_angles",
+            "output",
+        ):  # text that may look like JSON ("null", a number)
             if key in props:
                 values[key] = props[key]
         return cls.model_validate(values)

@@ -47,7 +47,9 @@ class ModelServer:
         # last good index that answers retrieval while the served model's index job has failed
         self.index: tuple[Engine, Gallery] | None = None
         self.fallback: tuple[Engine, Gallery] | None = None
-        self.index_failure: str | None = None  # how the served model's last index job ended, when it failed
+        self.index_failure: str | None = (
+            None  # how the served model's last index job ended, when it failed
+        )
         self.status = "no model is promoted yet: POST /models/{id}/promote"
         self._lock = threading.Lock()  # one refresh at a time
         self.batcher = EmbedBatcher(settings.embed_max_batch, settings.embed_max_wait_ms / 1000)
@@ -63,7 +65,12 @@ class ModelServer:
 
     @property
     def retrieval_status(self) -> str:
-        engine, index, fallback, failure = self.engine, self.index, self.fallback, self.index_failure
+        engine, index, fallback, failure = (
+            self.engine,
+            self.index,
+            self.fallback,
+            self.index_failure,
+        )
         if engine is None:
             return "no model is served"
         if index is not None:
@@ -71,10 +78,14 @@ class ModelServer:
         if failure is None:
             return f"the index of model {engine.model_id} is being built"
         if fallback is not None:
-            return (f"{failure}; answering from the index of model {fallback[0].model_id} ({len(fallback[1])} images), "
-                    f"the last promoted before it, until promoting {engine.model_id} again builds its own")
-        return (f"{failure}, and no model promoted before it has an index to answer from: promote "
-                f"{engine.model_id} again to build its own")
+            return (
+                f"{failure}; answering from the index of model {fallback[0].model_id} ({len(fallback[1])} images), "
+                f"the last promoted before it, until promoting {engine.model_id} again builds its own"
+            )
+        return (
+            f"{failure}, and no model promoted before it has an index to answer from: promote "
+            f"{engine.model_id} again to build its own"
+        )
 
     def require_engine(self) -> Engine:
         engine = self.engine
@@ -85,13 +96,20 @@ class ModelServer:
     def retrieval(self) -> tuple[Engine, Gallery]:
         """The engine and gallery that answer retrieval: the served model's, or the last good
         index while the served model's index job has failed."""
-        engine, index, fallback, failure = self.engine, self.index, self.fallback, self.index_failure
+        engine, index, fallback, failure = (
+            self.engine,
+            self.index,
+            self.fallback,
+            self.index_failure,
+        )
         if index is not None:
             return index
         if engine is None:
             raise Unavailable(self.status)
         if failure is None:
-            raise Unavailable(f"the retrieval index of model {engine.model_id} is being built; try again shortly")
+            raise Unavailable(
+                f"the retrieval index of model {engine.model_id} is being built; try again shortly"
+            )
         if fallback is None:
             raise Unavailable(self.retrieval_status)
         return fallback
@@ -107,9 +125,15 @@ class ModelServer:
                 model_id, artifacts, gallery_ref = row.id, dict(row.artifacts), row.gallery
                 failure = None if gallery_ref else index_failure(session, model_id)
                 last_good = last_indexed(session, row) if failure else None
-                fallback = (last_good.id, dict(last_good.artifacts), last_good.gallery) if last_good else None
+                fallback = (
+                    (last_good.id, dict(last_good.artifacts), last_good.gallery)
+                    if last_good
+                    else None
+                )
             if self.engine is None or self.engine.model_id != model_id:
-                engine = Engine.of_model(model_id, artifacts, self.blobs, self.settings.onnx_threads)
+                engine = Engine.of_model(
+                    model_id, artifacts, self.blobs, self.settings.onnx_threads
+                )
                 self.index = None  # requests that hold the old engine and gallery finish on them
                 self.engine = engine
                 self.status = f"serving model {model_id}"
@@ -137,9 +161,12 @@ class ModelServer:
             engine = Engine.of_model(model_id, artifacts, self.blobs, self.settings.onnx_threads)
             self.fallback = (engine, Gallery.load(self.blobs, ref))
         if failure != self.index_failure:
-            log.warning("%s; retrieval answers from %s", failure,
-                        f"model {fallback[0]}'s index" if fallback else "no index (503)",
-                        extra={"model_id": self.engine.model_id})
+            log.warning(
+                "%s; retrieval answers from %s",
+                failure,
+                f"model {fallback[0]}'s index" if fallback else "no index (503)",
+                extra={"model_id": self.engine.model_id},
+            )
         self.index_failure = failure
 
     def _catch_up(self, engine: Engine, gallery: Gallery, limit: int = 256) -> None:
@@ -154,7 +181,11 @@ class ModelServer:
         after = gallery.last_seq
         with self.db.read() as session:
             horizon = settled_seq(session, settle_s=self.settings.gallery_settle_s, after_seq=after)
-            rows = stored_images(session, after_seq=after, up_to_seq=horizon, limit=limit) if horizon > after else []
+            rows = (
+                stored_images(session, after_seq=after, up_to_seq=horizon, limit=limit)
+                if horizon > after
+                else []
+            )
         if not rows:
             return
         if len(rows) == limit:  # whole records only, unless one fills the batch
@@ -164,17 +195,27 @@ class ModelServer:
         vectors, gallery_rows, skipped = embed_images(engine, self.blobs, rows, batch=len(rows))
         keys = put_addition(self.blobs, vectors, gallery_rows)
         with self.db.session() as session:
-            linked = record_addition(session, engine.model_id, after_seq=after, last_seq=rows[-1].seq, keys=keys)
+            linked = record_addition(
+                session, engine.model_id, after_seq=after, last_seq=rows[-1].seq, keys=keys
+            )
         if linked:
             gallery.add(vectors, gallery_rows, rows[-1].seq)
             metrics.GALLERY_ADDED.labels("embedded").inc(len(gallery_rows))
             metrics.count_unreadable_in_gallery(len(skipped))
             for note in skipped:
-                log.warning("gallery: record %s (%s) left out: %s", note["id"], note["kind"], note["reason"],
-                            extra={"model_id": engine.model_id})
+                log.warning(
+                    "gallery: record %s (%s) left out: %s",
+                    note["id"],
+                    note["kind"],
+                    note["reason"],
+                    extra={"model_id": engine.model_id},
+                )
         else:  # another process took in the same records first: its addition is applied next time
-            log.info("gallery addition after seq %d was linked by another process", after,
-                     extra={"model_id": engine.model_id})
+            log.info(
+                "gallery addition after seq %d was linked by another process",
+                after,
+                extra={"model_id": engine.model_id},
+            )
 
     def wake(self) -> None:
         """Refresh now rather than at the next poll (this process just promoted a model)."""
@@ -199,8 +240,11 @@ class ModelServer:
 def last_indexed(session, served: TrainedModel) -> TrainedModel | None:
     """The model promoted last before `served` that has a retrieval index: what retrieval answers
     from while `served` has none because its index job failed."""
-    earlier = session.scalars(select(TrainedModel).where(TrainedModel.promoted_at < served.promoted_at)
-                              .order_by(TrainedModel.promoted_at.desc()))
+    earlier = session.scalars(
+        select(TrainedModel)
+        .where(TrainedModel.promoted_at < served.promoted_at)
+        .order_by(TrainedModel.promoted_at.desc())
+    )
     return next((model for model in earlier if model.gallery), None)
 
 
@@ -261,7 +305,9 @@ class EmbedBatcher:
                 n += len(item[1])
             metrics.EMBED_BATCH.observe(n)
             try:
-                out = await asyncio.to_thread(engine.embed_inputs, np.concatenate([b[1] for b in batch]))
+                out = await asyncio.to_thread(
+                    engine.embed_inputs, np.concatenate([b[1] for b in batch])
+                )
             except Exception as e:
                 for *_, future in batch:
                     if not future.done():

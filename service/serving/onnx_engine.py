@@ -4,7 +4,6 @@ The API process never imports torch: a model is its two verified ONNX files and 
 `Engine` is one loaded model; swapping the served model is replacing the engine a request takes
 at its start, so requests in flight finish on the model they began with."""
 
-
 from dataclasses import dataclass
 
 import numpy as np
@@ -45,14 +44,21 @@ class Engine:
     meta: ModelMeta
 
     @classmethod
-    def from_bytes(cls, model_id: str, embed_onnx: bytes, grasp_onnx: bytes, threads: int = 0) -> "Engine":
+    def from_bytes(
+        cls, model_id: str, embed_onnx: bytes, grasp_onnx: bytes, threads: int = 0
+    ) -> "Engine":
         embed = _session(embed_onnx, threads)
         return cls(model_id, embed, _session(grasp_onnx, threads), _meta(embed))
 
     @classmethod
     def of_model(cls, model_id: str, artifacts: dict, blobs, threads: int = 0) -> "Engine":
         """The engine of a stored model: the two ONNX files its artifacts name, read from `blobs`."""
-        return cls.from_bytes(model_id, blobs.get(artifacts["embed.onnx"]), blobs.get(artifacts["grasp.onnx"]), threads)
+        return cls.from_bytes(
+            model_id,
+            blobs.get(artifacts["embed.onnx"]),
+            blobs.get(artifacts["grasp.onnx"]),
+            threads,
+        )
 
     @property
     def input_size(self) -> int:
@@ -75,9 +81,13 @@ class Engine:
         if self.meta.grasp_angles == "bins":
             return self.grasp_session.run(None, {"image": x})[0][0]
         passes = 4 if self.meta.grasp_symmetric else 1
-        per_run = max(1, min(ANGLE_BINS, TURNED_PIXELS_PER_RUN // (passes * x.shape[2] * x.shape[3])))
+        per_run = max(
+            1, min(ANGLE_BINS, TURNED_PIXELS_PER_RUN // (passes * x.shape[2] * x.shape[3]))
+        )
         runs = [np.arange(b, min(b + per_run, ANGLE_BINS)) for b in range(0, ANGLE_BINS, per_run)]
-        return np.concatenate([self.grasp_session.run(None, {"image": x, "bins": bins})[0][0] for bins in runs])
+        return np.concatenate(
+            [self.grasp_session.run(None, {"image": x, "bins": bins})[0][0] for bins in runs]
+        )
 
     def graspmap(self, image_rgb: np.ndarray) -> dict:
         """The 18-angle success map over the whole image, in the request image's pixels."""
@@ -85,18 +95,38 @@ class Engine:
         scale = size / patch_px  # training crops patch_px source pixels to `size`
         h, w = image_rgb.shape[:2]
         if min(h, w) < patch_px:
-            raise InvalidInput(f"image: {w}x{h} is smaller than one grasp patch ({int(patch_px)} px)", field="image")
+            raise InvalidInput(
+                f"image: {w}x{h} is smaller than one grasp patch ({int(patch_px)} px)",
+                field="image",
+            )
         scaled = preprocess.resize(image_rgb, (round(w * scale), round(h * scale)))
         x = preprocess.normalize(scaled)[None]
         probs = self._grasp_probabilities(x)  # (18, H', W')
         stride, offset = self.meta.stride / scale, self.meta.offset / scale
         angles = [float(a) for a in self.meta.angles_deg]
-        flat = np.argsort(-probs, axis=None, kind="stable")[:TOP_GRASPS]  # ties: the first cell, as argmax
+        flat = np.argsort(-probs, axis=None, kind="stable")[
+            :TOP_GRASPS
+        ]  # ties: the first cell, as argmax
         top = []
         for a, i, j in zip(*np.unravel_index(flat, probs.shape)):
-            top.append({"u": offset + stride * j, "v": offset + stride * i, "theta_deg": angles[a], "p": float(probs[a, i, j])})
-        return {"model_id": self.model_id, "angles_deg": angles, "stride": stride, "offset": offset,
-                "shape": list(probs.shape), "probabilities": probs, "best": top[0], "top": top}
+            top.append(
+                {
+                    "u": offset + stride * j,
+                    "v": offset + stride * i,
+                    "theta_deg": angles[a],
+                    "p": float(probs[a, i, j]),
+                }
+            )
+        return {
+            "model_id": self.model_id,
+            "angles_deg": angles,
+            "stride": stride,
+            "offset": offset,
+            "shape": list(probs.shape),
+            "probabilities": probs,
+            "best": top[0],
+            "top": top,
+        }
 
 
 def answered(result: dict) -> dict:

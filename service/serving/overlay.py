@@ -28,7 +28,9 @@ class Legend:
     scale: int  # output pixels per image pixel
     covered: tuple[int, int, int, int]  # x0, y0, x1, y1 (exclusive) of the region the map covers
     bar: tuple[int, int, int, int]  # the colour bar, p = 1 at its top row, 0 at its bottom row
-    ticks: list[tuple[float, str, tuple[int, int]]] = field(default_factory=list)  # (p, label, text origin)
+    ticks: list[tuple[float, str, tuple[int, int]]] = field(
+        default_factory=list
+    )  # (p, label, text origin)
     font_scale: float = 0.5
     thickness: int = 1
 
@@ -36,7 +38,9 @@ class Legend:
 def colour_of(p: np.ndarray | float) -> np.ndarray:
     """BGR colour(s) of probability p in [0, 1] under the overlay's colour map."""
     p = np.clip(np.asarray(p, np.float64), 0, 1)
-    return cv2.applyColorMap(np.round(p * 255).astype(np.uint8).reshape(-1, 1), COLORMAP).reshape(*p.shape, 3)
+    return cv2.applyColorMap(np.round(p * 255).astype(np.uint8).reshape(-1, 1), COLORMAP).reshape(
+        *p.shape, 3
+    )
 
 
 def covered_box(result: dict, width: int, height: int) -> tuple[float, float, float, float]:
@@ -81,19 +85,30 @@ def render(image_rgb: np.ndarray, result: dict) -> tuple[np.ndarray, Legend]:
         # the whole map, cell (i, j) a stride-wide square centred on its point, then cut to the image
         stride, offset = result["stride"], result["offset"]
         mx0, my0 = (offset - stride / 2) * s, (offset - stride / 2) * s
-        full_w, full_h = max(1, round(stride * s * heat.shape[1])), max(1, round(stride * s * heat.shape[0]))
+        full_w, full_h = (
+            max(1, round(stride * s * heat.shape[1])),
+            max(1, round(stride * s * heat.shape[0])),
+        )
         full = cv2.resize(heat.astype(np.float32), (full_w, full_h), interpolation=cv2.INTER_LINEAR)
         ox, oy = X0 - round(mx0), Y0 - round(my0)
         part = np.zeros((Y1 - Y0, X1 - X0), np.float32)
         src = full[oy : oy + Y1 - Y0, ox : ox + X1 - X0]
         part[: src.shape[0], : src.shape[1]] = src
         colour = colour_of(part).astype(np.uint8)
-        out[Y0:Y1, X0:X1] = cv2.addWeighted(bgr[Y0:Y1, X0:X1], 1 - HEAT_ALPHA, colour, HEAT_ALPHA, 0)
+        out[Y0:Y1, X0:X1] = cv2.addWeighted(
+            bgr[Y0:Y1, X0:X1], 1 - HEAT_ALPHA, colour, HEAT_ALPHA, 0
+        )
         t = max(1, round(unit))
         cv2.rectangle(out, (X0, Y0), (X1 - 1, Y1 - 1), INK, 3 * t)
         cv2.rectangle(out, (X0, Y0), (X1 - 1, Y1 - 1), PAPER, t)
-    _draw_gripper(out, best["u"] * s, best["v"] * s, best["theta_deg"], size=max(12, min(H, W) // 6),
-                  thickness=max(1, round(unit)))
+    _draw_gripper(
+        out,
+        best["u"] * s,
+        best["v"] * s,
+        best["theta_deg"],
+        size=max(12, min(H, W) // 6),
+        thickness=max(1, round(unit)),
+    )
 
     panel, legend = _legend(H, unit, best["theta_deg"])
     legend.scale, legend.covered = s, (X0, Y0, X1, Y1)
@@ -130,7 +145,13 @@ def _legend(height: int, unit: float, theta_deg: float) -> tuple[np.ndarray, Leg
     column = colour_of(np.linspace(1, 0, bar_bottom - bar_top))
     panel[bar_top:bar_bottom, pad : pad + bar_w] = column[:, None, :]
     cv2.rectangle(panel, (pad, bar_top), (pad + bar_w - 1, bar_bottom - 1), INK, 1)
-    legend = Legend(scale=1, covered=(0, 0, 0, 0), bar=(pad, bar_top, pad + bar_w, bar_bottom), font_scale=fs, thickness=th)
+    legend = Legend(
+        scale=1,
+        covered=(0, 0, 0, 0),
+        bar=(pad, bar_top, pad + bar_w, bar_bottom),
+        font_scale=fs,
+        thickness=th,
+    )
     for p, text in zip(TICKS, labels):
         ty = round(bar_bottom - 1 - p * (bar_bottom - 1 - bar_top))
         cv2.line(panel, (pad + bar_w, ty), (pad + bar_w + tick_len, ty), INK, th)
@@ -182,7 +203,9 @@ def overlay_png(image_rgb: np.ndarray, result: dict) -> bytes:
     return png.tobytes()
 
 
-def _draw_gripper(img: np.ndarray, u: float, v: float, theta_deg: float, size: int, thickness: int = 1) -> None:
+def _draw_gripper(
+    img: np.ndarray, u: float, v: float, theta_deg: float, size: int, thickness: int = 1
+) -> None:
     """Two jaws across the grasp axis, joined through the grasp point."""
     t = np.deg2rad(theta_deg)
     axis, across = np.array([np.cos(t), np.sin(t)]), np.array([-np.sin(t), np.cos(t)])
@@ -190,7 +213,19 @@ def _draw_gripper(img: np.ndarray, u: float, v: float, theta_deg: float, size: i
     for side in (-1, 1):
         jaw = centre + side * axis * size / 2
         a, b = jaw - across * size / 4, jaw + across * size / 4
-        cv2.line(img, tuple(np.round(a).astype(int)), tuple(np.round(b).astype(int)), (255, 255, 255), 3 * thickness)
+        cv2.line(
+            img,
+            tuple(np.round(a).astype(int)),
+            tuple(np.round(b).astype(int)),
+            (255, 255, 255),
+            3 * thickness,
+        )
     p, q = centre - axis * size / 2, centre + axis * size / 2
-    cv2.line(img, tuple(np.round(p).astype(int)), tuple(np.round(q).astype(int)), (255, 255, 255), thickness)
+    cv2.line(
+        img,
+        tuple(np.round(p).astype(int)),
+        tuple(np.round(q).astype(int)),
+        (255, 255, 255),
+        thickness,
+    )
     cv2.circle(img, (round(u), round(v)), 3 * thickness, (0, 0, 255), -1)

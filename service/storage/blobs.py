@@ -54,7 +54,9 @@ class CorruptBlob(KeyError):
 
 
 _seen_lock = threading.Lock()
-_corrupt_seen: dict[str, None] = {}  # corrupt blobs this process read, in order, until read intact again
+_corrupt_seen: dict[
+    str, None
+] = {}  # corrupt blobs this process read, in order, until read intact again
 
 
 def corrupt_seen() -> list[str]:
@@ -74,7 +76,9 @@ def verified(key: str, data: bytes) -> bytes:
     if sha256_hex(data) == key:
         _intact_again(key)
         return data
-    log.error("blob %s is corrupt: its %d bytes hash to %s; not served", key, len(data), sha256_hex(data))
+    log.error(
+        "blob %s is corrupt: its %d bytes hash to %s; not served", key, len(data), sha256_hex(data)
+    )
     metrics.CORRUPT_BLOBS.inc()
     with _seen_lock:
         _corrupt_seen[key] = None
@@ -188,7 +192,9 @@ class LocalBlobStore:
                 os.unlink(tmp)
 
     def put_many(self, items: dict[str, bytes]) -> set[str]:
-        written = {key: path for key, data in items.items() if (path := self._write(key, data)) is not None}
+        written = {
+            key: path for key, data in items.items() if (path := self._write(key, data)) is not None
+        }
         if written and self.fsync and not _syncfs(self.root):
             for path in written.values():
                 for target in (path, path.parent):
@@ -254,7 +260,13 @@ class S3BlobStore:
     already there is compared by its ETag (the MD5 of a single-part upload; the bytes are fetched
     only when it is not one) and put again, unconditionally, when it holds other bytes."""
 
-    def __init__(self, bucket: str, prefix: str = "", endpoint_url: str | None = None, region: str = "us-east-1"):
+    def __init__(
+        self,
+        bucket: str,
+        prefix: str = "",
+        endpoint_url: str | None = None,
+        region: str = "us-east-1",
+    ):
         import boto3
         from botocore.config import Config
 
@@ -265,13 +277,23 @@ class S3BlobStore:
             endpoint_url=endpoint_url,
             region_name=region,
             # an endpoint that does not answer at all fails a call in a minute or so, not in five
-            config=Config(retries={"max_attempts": 5, "mode": "standard"}, max_pool_connections=32,
-                          connect_timeout=5, read_timeout=30),
+            config=Config(
+                retries={"max_attempts": 5, "mode": "standard"},
+                max_pool_connections=32,
+                connect_timeout=5,
+                read_timeout=30,
+            ),
         )
         # readiness asks once and soon: the retries above would make a probe of a store that is
         # down take as long as a write's whole backoff (~15 s)
-        self._probe = boto3.client("s3", endpoint_url=endpoint_url, region_name=region, config=Config(
-            retries={"max_attempts": 1, "mode": "standard"}, connect_timeout=2, read_timeout=5))
+        self._probe = boto3.client(
+            "s3",
+            endpoint_url=endpoint_url,
+            region_name=region,
+            config=Config(
+                retries={"max_attempts": 1, "mode": "standard"}, connect_timeout=2, read_timeout=5
+            ),
+        )
 
     def _key(self, key: str) -> str:
         return self.prefix + key
@@ -302,10 +324,15 @@ class S3BlobStore:
         head = self._head(key)
         if head is None:
             try:
-                self.client.put_object(Bucket=self.bucket, Key=self._key(key), Body=data, IfNoneMatch="*")
+                self.client.put_object(
+                    Bucket=self.bucket, Key=self._key(key), Body=data, IfNoneMatch="*"
+                )
                 return True
             except ClientError as e:
-                if e.response.get("Error", {}).get("Code") not in ("PreconditionFailed", "ConditionalRequestConflict"):
+                if e.response.get("Error", {}).get("Code") not in (
+                    "PreconditionFailed",
+                    "ConditionalRequestConflict",
+                ):
                     raise
             head = self._head(key)  # another writer, just now
         if head is not None and self._holds(key, head, data):
@@ -352,13 +379,19 @@ class S3BlobStore:
     def delete_many(self, keys: list[str]) -> None:
         for start in range(0, len(keys), 1000):  # one request a thousand keys
             objects = [{"Key": self._key(k)} for k in keys[start : start + 1000]]
-            answer = self.client.delete_objects(Bucket=self.bucket, Delete={"Objects": objects, "Quiet": True})
+            answer = self.client.delete_objects(
+                Bucket=self.bucket, Delete={"Objects": objects, "Quiet": True}
+            )
             if answer.get("Errors"):
-                raise OSError(f"S3 did not delete {len(answer['Errors'])} blob(s): {answer['Errors'][0]}")
+                raise OSError(
+                    f"S3 did not delete {len(answer['Errors'])} blob(s): {answer['Errors'][0]}"
+                )
 
     def keys(self, older_than_s: float = 0.0) -> Iterator[str]:
         cutoff = time.time() - older_than_s
-        pages = self.client.get_paginator("list_objects_v2").paginate(Bucket=self.bucket, Prefix=self.prefix)
+        pages = self.client.get_paginator("list_objects_v2").paginate(
+            Bucket=self.bucket, Prefix=self.prefix
+        )
         for page in pages:
             for obj in page.get("Contents", []):
                 if obj["LastModified"].timestamp() <= cutoff:
@@ -376,5 +409,7 @@ def make_blob_store(settings: Settings) -> BlobStore:
     if url.scheme == "file":
         return LocalBlobStore(Path(url.path), fsync=settings.blob_fsync)
     if url.scheme == "s3":
-        return S3BlobStore(url.netloc, url.path, endpoint_url=settings.s3_endpoint_url, region=settings.s3_region)
+        return S3BlobStore(
+            url.netloc, url.path, endpoint_url=settings.s3_endpoint_url, region=settings.s3_region
+        )
     raise ValueError(f"blob_url: unsupported scheme {url.scheme!r} (use file:// or s3://)")

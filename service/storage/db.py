@@ -59,7 +59,9 @@ def make_engine(url: str, *, immediate: bool = False) -> Engine:
         @event.listens_for(engine, "checkout")
         def _reopen_if_writable(_dbapi_conn, record, _proxy):
             if record.info.get("read_only") and sqlite_writable(path):
-                raise DisconnectionError("opened while the file was read-only")  # the pool opens another
+                raise DisconnectionError(
+                    "opened while the file was read-only"
+                )  # the pool opens another
 
         @event.listens_for(engine, "handle_error")
         def _drop_read_only(ctx):
@@ -77,9 +79,19 @@ def make_engine(url: str, *, immediate: bool = False) -> Engine:
         url = "postgresql+psycopg://" + url.removeprefix("postgresql://")
     # a database host that does not answer fails a connection in seconds (libpq waits forever by
     # default), and a connection whose peer went silently away is found by keepalives, not hung on
-    return create_engine(url, pool_pre_ping=True, pool_size=10, max_overflow=20, connect_args={
-        "connect_timeout": 10, "keepalives": 1, "keepalives_idle": 30, "keepalives_interval": 10,
-        "keepalives_count": 3})
+    return create_engine(
+        url,
+        pool_pre_ping=True,
+        pool_size=10,
+        max_overflow=20,
+        connect_args={
+            "connect_timeout": 10,
+            "keepalives": 1,
+            "keepalives_idle": 30,
+            "keepalives_interval": 10,
+            "keepalives_count": 3,
+        },
+    )
 
 
 def get_or_404(session: Session, table: type[T], key: str, what: str, field: str = "id") -> T:
@@ -119,7 +131,11 @@ class Database:
         self.url = settings.resolved_database_url()
         # SQLite has one writer at a time and makes the others poll (sleeping 1, 2, 5, 10 ms ...):
         # processes that write often (the store processes) hand the turn over by a lock instead
-        self.write_lock = write_lock if write_lock is not None and self.url.startswith("sqlite") else nullcontext()
+        self.write_lock = (
+            write_lock
+            if write_lock is not None and self.url.startswith("sqlite")
+            else nullcontext()
+        )
         if settings.should_migrate():
             upgrade(self.url)
         self.engine = make_engine(self.url, immediate=True)

@@ -5,7 +5,13 @@ path: those go to the log."""
 import errno
 import logging
 
-from curiosity.service.errors import BlobCorrupt, BlobMissing, InsufficientStorage, ProblemError, Unavailable
+from curiosity.service.errors import (
+    BlobCorrupt,
+    BlobMissing,
+    InsufficientStorage,
+    ProblemError,
+    Unavailable,
+)
 from curiosity.service.storage.blobs import CorruptBlob, MissingBlob
 
 log = logging.getLogger("curiosity.storage")
@@ -41,7 +47,9 @@ def is_storage_fault(exc: BaseException) -> bool:
     for e in _chain(exc):
         if isinstance(e, (IntegrityError, DataError)):
             return False
-        if isinstance(e, (OSError, DBAPIError)) or type(e).__module__.startswith(("botocore", "boto3")):
+        if isinstance(e, (OSError, DBAPIError)) or type(e).__module__.startswith(
+            ("botocore", "boto3")
+        ):
             return True
         if type(e).__name__ == "OperationalError":  # sqlite3 / psycopg, unwrapped
             return True
@@ -62,11 +70,16 @@ STORAGE_ERRORS = _storage_errors()
 def _blob_problem(exc: CorruptBlob | MissingBlob) -> ProblemError:
     """A blob that is gone or wrong is no outage: it stays so until its bytes are sent again."""
     if isinstance(exc, CorruptBlob):
-        return BlobCorrupt(f"blob corrupt: the bytes stored as {exc.key} do not have that sha256, so they are "
-                           "not served; storing the same bytes again (a robot resending the image) repairs it",
-                           field="sha256")
-    return BlobMissing(f"blob missing: {exc.key} was stored but its bytes are gone from the blob store; "
-                       "storing the same bytes again (a robot resending the image) restores it", field="sha256")
+        return BlobCorrupt(
+            f"blob corrupt: the bytes stored as {exc.key} do not have that sha256, so they are "
+            "not served; storing the same bytes again (a robot resending the image) repairs it",
+            field="sha256",
+        )
+    return BlobMissing(
+        f"blob missing: {exc.key} was stored but its bytes are gone from the blob store; "
+        "storing the same bytes again (a robot resending the image) restores it",
+        field="sha256",
+    )
 
 
 def storage_problem(exc: BaseException, what: str | None = None) -> ProblemError | None:
@@ -74,7 +87,9 @@ def storage_problem(exc: BaseException, what: str | None = None) -> ProblemError
     corrupt; None if `exc` is none of these. `what`: what was not stored ("the record"), for a write."""
     if isinstance(exc, ProblemError):
         return exc
-    if isinstance(exc, (CorruptBlob, MissingBlob)):  # before the fault checks: it may carry an S3 error
+    if isinstance(
+        exc, (CorruptBlob, MissingBlob)
+    ):  # before the fault checks: it may carry an S3 error
         return _blob_problem(exc)
     then = f"{what} was not stored; send it again later" if what else "try again later"
     if is_full(exc):

@@ -33,11 +33,19 @@ from sqlalchemy import select, text
 from sqlalchemy.orm import Session
 
 from curiosity.service.storage.blobs import BlobStore
-from curiosity.service.storage.tables import Blob, GalleryAddition, InteractionImage, Job, TrainedModel
+from curiosity.service.storage.tables import (
+    Blob,
+    GalleryAddition,
+    InteractionImage,
+    Job,
+    TrainedModel,
+)
 
 log = logging.getLogger("curiosity.sweep")
 
-LOCK_SPACE = 0x626C6F62  # "blob": the first key of the two-key advisory locks (apart from one-key ones)
+LOCK_SPACE = (
+    0x626C6F62  # "blob": the first key of the two-key advisory locks (apart from one-key ones)
+)
 CHUNK = 500  # keys deleted in one transaction
 
 
@@ -53,8 +61,10 @@ def hold_blobs(session: Session, keys: Iterable[str], *, exclusive: bool = False
     buckets = sorted({bucket(k) for k in keys})
     if buckets:
         lock = "pg_advisory_xact_lock" if exclusive else "pg_advisory_xact_lock_shared"
-        session.execute(text(f"SELECT {lock}(:space, b) FROM unnest(CAST(:buckets AS int[])) AS b"),
-                        {"space": LOCK_SPACE, "buckets": buckets})
+        session.execute(
+            text(f"SELECT {lock}(:space, b) FROM unnest(CAST(:buckets AS int[])) AS b"),
+            {"space": LOCK_SPACE, "buckets": buckets},
+        )
 
 
 def referenced(session: Session, keys: list[str] | None = None) -> set[str]:
@@ -68,23 +78,36 @@ def referenced(session: Session, keys: list[str] | None = None) -> set[str]:
 
     found = set(session.scalars(among(InteractionImage.sha256).distinct()))
     found |= set(session.scalars(among(Job.checkpoint)))
-    for (result,) in session.execute(select(Job.result).where(Job.result.is_not(None))):  # an export's files
+    for (result,) in session.execute(
+        select(Job.result).where(Job.result.is_not(None))
+    ):  # an export's files
         found |= {f["sha256"] for f in (result or {}).get("files", [])}
-    for column in (GalleryAddition.vectors, GalleryAddition.rows):  # what API processes added to a gallery since
+    for column in (
+        GalleryAddition.vectors,
+        GalleryAddition.rows,
+    ):  # what API processes added to a gallery since
         found |= set(session.scalars(among(column)))
     for checkpoint, artifacts, gallery in session.execute(
-            select(TrainedModel.checkpoint, TrainedModel.artifacts, TrainedModel.gallery)):
+        select(TrainedModel.checkpoint, TrainedModel.artifacts, TrainedModel.gallery)
+    ):
         found |= {checkpoint, *(artifacts or {}).values()}
         if gallery:  # the retrieval index and its rows (curiosity.service.serving.gallery)
             found |= {gallery.get("index"), gallery.get("rows")}
     found.discard(None)
     return found if keys is None else found & set(keys)
 
+
 UNFINISHED_AGE_S = 600.0  # no write of a blob, a 56 MB checkpoint included, takes this long
 
 
-def sweep_orphans(session: Session, blobs: BlobStore, *, grace_s: float = 3600, dry_run: bool = False,
-                  before_delete: Callable[[list[str]], None] | None = None) -> list[str]:
+def sweep_orphans(
+    session: Session,
+    blobs: BlobStore,
+    *,
+    grace_s: float = 3600,
+    dry_run: bool = False,
+    before_delete: Callable[[list[str]], None] | None = None,
+) -> list[str]:
     """Remove blobs older than `grace_s` that nothing refers to, with their rows, and what writes
     cut short left as long ago; the keys removed (with `dry_run`, those it would remove).
     `session` is of `Database.session()`; each bucket's chunk is a transaction of its own.

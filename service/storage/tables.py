@@ -118,7 +118,9 @@ class InteractionImage(Base):
 
     __tablename__ = "interaction_images"
 
-    interaction_seq: Mapped[int] = mapped_column(SeqInt, ForeignKey("interactions.seq"), primary_key=True)
+    interaction_seq: Mapped[int] = mapped_column(
+        SeqInt, ForeignKey("interactions.seq"), primary_key=True
+    )
     position: Mapped[int] = mapped_column(Integer, primary_key=True)
     role: Mapped[str] = mapped_column(String(16))
     sha256: Mapped[str] = mapped_column(ForeignKey("blobs.sha256"), index=True)
@@ -148,13 +150,17 @@ class Job(Base):
     __table_args__ = (Index("ix_jobs_status_heartbeat", "status", "heartbeat_at"),)
 
     id: Mapped[str] = mapped_column(String(36), primary_key=True)
-    kind: Mapped[str] = mapped_column(String(16))  # train | evaluate | index | analysis (jobs.lifecycle.KINDS)
+    kind: Mapped[str] = mapped_column(
+        String(16)
+    )  # train | evaluate | index | analysis (jobs.lifecycle.KINDS)
     status: Mapped[str] = mapped_column(String(16), default="queued")
     config: Mapped[dict] = mapped_column(JSON)
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
     started_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
     finished_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
-    sent_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))  # last handed to the broker
+    sent_at: Mapped[datetime | None] = mapped_column(
+        DateTime(timezone=True)
+    )  # last handed to the broker
     heartbeat_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
     worker: Mapped[str | None] = mapped_column(String(128))  # who holds the lease
     attempts: Mapped[int] = mapped_column(Integer, default=0)
@@ -165,8 +171,12 @@ class Job(Base):
     checkpoint: Mapped[str | None] = mapped_column(String(64))  # blob key of the latest checkpoint
     model_id: Mapped[str | None] = mapped_column(String(36))
     error: Mapped[str | None] = mapped_column(Text)
-    owner: Mapped[str | None] = mapped_column(String(32), index=True)  # the key that started it ("key:<id>", "admin")
-    rendezvous: Mapped[str | None] = mapped_column(String(128))  # host:port of rank 0's TCPStore (a data-parallel job)
+    owner: Mapped[str | None] = mapped_column(
+        String(32), index=True
+    )  # the key that started it ("key:<id>", "admin")
+    rendezvous: Mapped[str | None] = mapped_column(
+        String(128)
+    )  # host:port of rank 0's TCPStore (a data-parallel job)
     # stored images the job found missing or undecodable, whose records it left out (service/interactions/stored.py)
     unreadable: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
     # what a job made other than a model: an export's summary, its files as blob keys (service/exchange)
@@ -193,7 +203,9 @@ class JobRecord(Base):
     __tablename__ = "job_records"
 
     job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"), primary_key=True)
-    interaction_seq: Mapped[int] = mapped_column(SeqInt, ForeignKey("interactions.seq"), primary_key=True)
+    interaction_seq: Mapped[int] = mapped_column(
+        SeqInt, ForeignKey("interactions.seq"), primary_key=True
+    )
 
 
 class JobEvent(Base):
@@ -216,15 +228,21 @@ class TrainedModel(Base):
     id: Mapped[str] = mapped_column(String(36), primary_key=True)
     job_id: Mapped[str | None] = mapped_column(ForeignKey("jobs.id"))
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
-    name: Mapped[str] = mapped_column(String(128), default="")  # e.g. "ours", "except grasp", "random init"
+    name: Mapped[str] = mapped_column(
+        String(128), default=""
+    )  # e.g. "ours", "except grasp", "random init"
     preset: Mapped[str] = mapped_column(String(32))
     config: Mapped[dict] = mapped_column(JSON)
     stats: Mapped[dict] = mapped_column(JSON, default=dict)  # target standardisation
     metrics: Mapped[dict] = mapped_column(JSON, default=dict)  # the evaluation tables
     checkpoint: Mapped[str | None] = mapped_column(String(64))  # blob key
-    artifacts: Mapped[dict] = mapped_column(JSON, default=dict)  # name -> blob key (embed.onnx, grasp.onnx)
+    artifacts: Mapped[dict] = mapped_column(
+        JSON, default=dict
+    )  # name -> blob key (embed.onnx, grasp.onnx)
     verification: Mapped[dict] = mapped_column(JSON, default=dict)
-    gallery: Mapped[dict | None] = mapped_column(JSON)  # the persisted retrieval index (curiosity.service.serving.gallery)
+    gallery: Mapped[dict | None] = mapped_column(
+        JSON
+    )  # the persisted retrieval index (curiosity.service.serving.gallery)
     analysis: Mapped[dict | None] = mapped_column(JSON)  # top units and neighbours (dashboard)
     promoted_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
 
@@ -259,6 +277,8 @@ class Study(Base):
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
     config: Mapped[dict] = mapped_column(JSON)
     jobs: Mapped[dict] = mapped_column(JSON)  # variant -> job id
-    table: Mapped[dict | None] = mapped_column(JSON)  # the compiled comparison, once every job has ended
+    table: Mapped[dict | None] = mapped_column(
+        JSON
+    )  # the compiled comparison, once every job has ended
     markdown: Mapped[str | None] = mapped_column(Text)
     csv: Mapped[str | None] = mapped_column(Text)

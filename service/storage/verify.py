@@ -13,7 +13,13 @@ from sqlalchemy.orm import Session
 
 from curiosity.service.storage.blobs import BlobStore, MissingBlob, sha256_hex
 from curiosity.service.storage.sweep import referenced
-from curiosity.service.storage.tables import GalleryAddition, Interaction, InteractionImage, Job, TrainedModel
+from curiosity.service.storage.tables import (
+    GalleryAddition,
+    Interaction,
+    InteractionImage,
+    Job,
+    TrainedModel,
+)
 
 MISSING, CORRUPT = "missing", "corrupt"
 
@@ -23,7 +29,9 @@ class Finding:
     key: str
     problem: str  # missing | corrupt
     records: list[str] = field(default_factory=list)  # ids of the records that name it
-    others: list[str] = field(default_factory=list)  # "model <id> (embed.onnx)", "job <id> (checkpoint)", ...
+    others: list[str] = field(
+        default_factory=list
+    )  # "model <id> (embed.onnx)", "job <id> (checkpoint)", ...
 
 
 def keys_to_check(session: Session, sample: int | None = None) -> tuple[list[str], int]:
@@ -41,7 +49,9 @@ def _problem(blobs: BlobStore, key: str) -> str | None:
         return MISSING
 
 
-def check(blobs: BlobStore, keys: list[str], on_checked: Callable[[], None] = lambda: None) -> dict[str, str]:
+def check(
+    blobs: BlobStore, keys: list[str], on_checked: Callable[[], None] = lambda: None
+) -> dict[str, str]:
     """The problem of each key that has one (missing or corrupt). A store that does not answer raises."""
     found = {}
     with ThreadPoolExecutor(8) as pool:
@@ -58,22 +68,36 @@ def findings(session: Session, problems: dict[str, str]) -> list[Finding]:
     keys = list(out)
     for start in range(0, len(keys), 500):
         chunk = keys[start : start + 500]
-        links = (select(InteractionImage.sha256, Interaction.id)
-                 .join(Interaction, Interaction.seq == InteractionImage.interaction_seq)
-                 .where(InteractionImage.sha256.in_(chunk)).order_by(Interaction.seq))
+        links = (
+            select(InteractionImage.sha256, Interaction.id)
+            .join(Interaction, Interaction.seq == InteractionImage.interaction_seq)
+            .where(InteractionImage.sha256.in_(chunk))
+            .order_by(Interaction.seq)
+        )
         for key, record_id in session.execute(links):
             out[key].records.append(record_id)
-        for key, job_id in session.execute(select(Job.checkpoint, Job.id).where(Job.checkpoint.in_(chunk))):
+        for key, job_id in session.execute(
+            select(Job.checkpoint, Job.id).where(Job.checkpoint.in_(chunk))
+        ):
             out[key].others.append(f"job {job_id} (checkpoint)")
         for model_id, vectors, rows in session.execute(
-                select(GalleryAddition.model_id, GalleryAddition.vectors, GalleryAddition.rows)
-                .where(or_(GalleryAddition.vectors.in_(chunk), GalleryAddition.rows.in_(chunk)))):
+            select(GalleryAddition.model_id, GalleryAddition.vectors, GalleryAddition.rows).where(
+                or_(GalleryAddition.vectors.in_(chunk), GalleryAddition.rows.in_(chunk))
+            )
+        ):
             for key in {vectors, rows} & set(chunk):
                 out[key].others.append(f"model {model_id} (gallery addition)")
     for model_id, checkpoint, artifacts, gallery in session.execute(
-            select(TrainedModel.id, TrainedModel.checkpoint, TrainedModel.artifacts, TrainedModel.gallery)):
-        named = {"checkpoint": checkpoint, **(artifacts or {}), "retrieval index": (gallery or {}).get("index"),
-                 "gallery rows": (gallery or {}).get("rows")}
+        select(
+            TrainedModel.id, TrainedModel.checkpoint, TrainedModel.artifacts, TrainedModel.gallery
+        )
+    ):
+        named = {
+            "checkpoint": checkpoint,
+            **(artifacts or {}),
+            "retrieval index": (gallery or {}).get("index"),
+            "gallery rows": (gallery or {}).get("rows"),
+        }
         for what, key in named.items():
             if key in out:
                 out[key].others.append(f"model {model_id} ({what})")
@@ -83,5 +107,11 @@ def findings(session: Session, problems: dict[str, str]) -> list[Finding]:
 def counts(checked: int, stored: int, found: list[Finding]) -> dict:
     """The summary: blobs the database names, read, intact, missing, corrupt; records naming a bad one."""
     missing = sum(f.problem == MISSING for f in found)
-    return {"stored": stored, "checked": checked, "intact": checked - len(found), "missing": missing,
-            "corrupt": len(found) - missing, "records": len({r for f in found for r in f.records})}
+    return {
+        "stored": stored,
+        "checked": checked,
+        "intact": checked - len(found),
+        "missing": missing,
+        "corrupt": len(found) - missing,
+        "records": len({r for f in found for r in f.records}),
+    }

@@ -21,7 +21,9 @@ CLI = [sys.executable, "-m", "curiosity.cli"]
 
 
 def run(args: list[str], env: dict, check: bool = True) -> subprocess.CompletedProcess:
-    done = subprocess.run([*CLI, *args], env={**os.environ, **env}, capture_output=True, text=True, timeout=240)
+    done = subprocess.run(
+        [*CLI, *args], env={**os.environ, **env}, capture_output=True, text=True, timeout=240
+    )
     if check:
         assert done.returncode == 0, done.stderr[-3000:]
     return done
@@ -82,7 +84,11 @@ def empty_server(tmp_path_factory, server):
 def out_for(server, tmp_path, name: str) -> str:
     """A folder on the embedded default, an S3 prefix beside the server's blobs on PostgreSQL + S3."""
     url = server.env.get("CURIOSITY_BLOB_URL")
-    return str(tmp_path / name) if url is None else f"{url.rsplit('/', 1)[0]}/exports-{uuid.uuid4().hex[:8]}/{name}"
+    return (
+        str(tmp_path / name)
+        if url is None
+        else f"{url.rsplit('/', 1)[0]}/exports-{uuid.uuid4().hex[:8]}/{name}"
+    )
 
 
 def data_files(summary: dict) -> dict[str, str]:
@@ -92,22 +98,56 @@ def data_files(summary: dict) -> dict[str, str]:
 
 def test_round_trip_gives_the_same_records_and_image_bytes(server, empty_server, stored, tmp_path):
     robot = ["--robot", "exchange-robot"]
-    first = {fmt: summary_of(run(["export", "--format", fmt, "--out", out_for(server, tmp_path, fmt), *robot],
-                                 server_env(server))) for fmt in ("hf", "webdataset")}
+    first = {
+        fmt: summary_of(
+            run(
+                ["export", "--format", fmt, "--out", out_for(server, tmp_path, fmt), *robot],
+                server_env(server),
+            )
+        )
+        for fmt in ("hf", "webdataset")
+    }
     assert first["hf"]["records"] == stored
     assert first["hf"]["counts"]["views"] == {"train": 4, "validation": 1, "eval": 2}
     assert first["hf"]["fingerprint"] == first["webdataset"]["fingerprint"]
 
     into = ["--server", empty_server.url, "--key", ADMIN_KEY]
-    loaded = summary_of(run(["import", first["hf"]["location"], "--format", "hf", *into], server_env(server)))
+    loaded = summary_of(
+        run(["import", first["hf"]["location"], "--format", "hf", *into], server_env(server))
+    )
     assert sum(loaded["stored"].values()) == stored and loaded["bad"] == 0
-    again = summary_of(run(["import", first["webdataset"]["location"], "--format", "webdataset", *into,
-                            "--grpc", empty_server.grpc_target], server_env(server)))  # over the gRPC stream
-    assert again["stored"] == {} and sum(again["duplicate"].values()) == stored  # the same records, exactly once
+    again = summary_of(
+        run(
+            [
+                "import",
+                first["webdataset"]["location"],
+                "--format",
+                "webdataset",
+                *into,
+                "--grpc",
+                empty_server.grpc_target,
+            ],
+            server_env(server),
+        )
+    )  # over the gRPC stream
+    assert (
+        again["stored"] == {} and sum(again["duplicate"].values()) == stored
+    )  # the same records, exactly once
 
     for fmt in ("hf", "webdataset"):
-        second = summary_of(run(["export", "--format", fmt, "--out", out_for(empty_server, tmp_path, f"{fmt}-2"),
-                                 *robot], server_env(empty_server)))
+        second = summary_of(
+            run(
+                [
+                    "export",
+                    "--format",
+                    fmt,
+                    "--out",
+                    out_for(empty_server, tmp_path, f"{fmt}-2"),
+                    *robot,
+                ],
+                server_env(empty_server),
+            )
+        )
         assert second["fingerprint"] == first[fmt]["fingerprint"]
         assert data_files(second) == data_files(first[fmt])  # byte for byte
 
@@ -120,8 +160,14 @@ def test_an_export_loads_with_datasets_and_webdataset(server, stored, tmp_path, 
     datasets = pytest.importorskip("datasets")
     webdataset = pytest.importorskip("webdataset")
     hf_dir, wds_dir = tmp_path / "hf", tmp_path / "wds"
-    run(["export", "--format", "hf", "--out", str(hf_dir), "--robot", "exchange-robot"], server_env(server))
-    run(["export", "--format", "webdataset", "--out", str(wds_dir), "--robot", "exchange-robot"], server_env(server))
+    run(
+        ["export", "--format", "hf", "--out", str(hf_dir), "--robot", "exchange-robot"],
+        server_env(server),
+    )
+    run(
+        ["export", "--format", "webdataset", "--out", str(wds_dir), "--robot", "exchange-robot"],
+        server_env(server),
+    )
 
     views = datasets.load_dataset(str(hf_dir), "views")  # the card's configs
     assert sorted(views) == ["eval", "train", "validation"]
@@ -134,7 +180,9 @@ def test_an_export_loads_with_datasets_and_webdataset(server, stored, tmp_path, 
     assert row["angle_bin"] == 3 and row["success"] is True and row["theta_deg"] == 30.0
     assert json.loads(row["meta"]) == {"episode": int(json.loads(row["meta"])["episode"])}
 
-    pushes = webdataset.WebDataset(sorted(str(p) for p in (wds_dir / "push").glob("*.tar")), shardshuffle=False)
+    pushes = webdataset.WebDataset(
+        sorted(str(p) for p in (wds_dir / "push").glob("*.tar")), shardshuffle=False
+    )
     samples = list(pushes)
     assert len(samples) == 5
     for s in samples:
@@ -157,14 +205,40 @@ def test_a_snapshot_exports_to_the_same_bytes_every_time(server, stored, tmp_pat
     with httpx.Client(base_url=server.url, timeout=30) as c:  # after the snapshot: not in it
         rec, images = record("grasp", seed=999)
         assert rest_post(c, rec, images).status_code in (200, 201)
-    runs = [summary_of(run(["export", "--format", "hf", "--snapshot", job_id, "--out",
-                            out_for(server, tmp_path, f"snap-{i}")], server_env(server))) for i in range(2)]
+    runs = [
+        summary_of(
+            run(
+                [
+                    "export",
+                    "--format",
+                    "hf",
+                    "--snapshot",
+                    job_id,
+                    "--out",
+                    out_for(server, tmp_path, f"snap-{i}"),
+                ],
+                server_env(server),
+            )
+        )
+        for i in range(2)
+    ]
     assert [f["sha256"] for f in runs[0]["files"]] == [f["sha256"] for f in runs[1]["files"]]
     assert rec["id"] not in json.dumps(runs[0])
     assert runs[0]["records"] == sum(sum(c.values()) for c in runs[0]["counts"].values())
 
-    missing = run(["export", "--format", "hf", "--snapshot", str(uuid.uuid4()), "--out", str(tmp_path / "none")],
-                  server_env(server), check=False)
+    missing = run(
+        [
+            "export",
+            "--format",
+            "hf",
+            "--snapshot",
+            str(uuid.uuid4()),
+            "--out",
+            str(tmp_path / "none"),
+        ],
+        server_env(server),
+        check=False,
+    )
     assert missing.returncode == 1 and "snapshot: no job with id" in missing.stderr
 
 
@@ -178,15 +252,41 @@ def test_bad_rows_are_named_and_the_rest_goes_in(server, empty_server, tmp_path)
     bad_angle["grasp"]["theta_deg"] = 200.0
     rows = []
     for rec in (good, bad_angle, no_image):
-        rows.append({"id": rec["id"], "robot_id": "importer", "object_id": rec["object_id"],
-                     "captured_at": datetime(2026, 12, 12, 10, tzinfo=timezone.utc), "split": "train",
-                     "category": None, "material": None, "meta": "{}", **rec["grasp"], "angle_bin": 0,
-                     "image": None if rec is no_image else {"bytes": png(seed=7), "path": None}})
+        rows.append(
+            {
+                "id": rec["id"],
+                "robot_id": "importer",
+                "object_id": rec["object_id"],
+                "captured_at": datetime(2026, 12, 12, 10, tzinfo=timezone.utc),
+                "split": "train",
+                "category": None,
+                "material": None,
+                "meta": "{}",
+                **rec["grasp"],
+                "angle_bin": 0,
+                "image": None if rec is no_image else {"bytes": png(seed=7), "path": None},
+            }
+        )
     (tmp_path / "ds" / "grasp").mkdir(parents=True)
-    pq.write_table(pa.Table.from_pylist(rows, schema=hf.schema("grasp")), tmp_path / "ds" / "grasp" / "train-00000.parquet")
+    pq.write_table(
+        pa.Table.from_pylist(rows, schema=hf.schema("grasp")),
+        tmp_path / "ds" / "grasp" / "train-00000.parquet",
+    )
 
-    done = run(["import", str(tmp_path / "ds"), "--format", "hf", "--server", empty_server.url, "--key", ADMIN_KEY],
-               server_env(server), check=False)
+    done = run(
+        [
+            "import",
+            str(tmp_path / "ds"),
+            "--format",
+            "hf",
+            "--server",
+            empty_server.url,
+            "--key",
+            ADMIN_KEY,
+        ],
+        server_env(server),
+        check=False,
+    )
     assert done.returncode == 1, done.stderr
     summary = summary_of(done)
     assert summary["stored"] == {"grasp": 1} and summary["bad"] == 2
@@ -204,15 +304,36 @@ def test_memory_does_not_grow_with_the_dataset(server, tmp_path):
             for i in range(n):
                 rec, _ = record("grasp", seed=i)
                 rec["robot_id"] = robot
-                assert rest_post(c, rec, [("image", noise_png(384, seed=hash((robot, i)) % 2**32))]).status_code in (200, 201)
+                assert rest_post(
+                    c, rec, [("image", noise_png(384, seed=hash((robot, i)) % 2**32))]
+                ).status_code in (200, 201)
     peaks, sizes = {}, {}
     for robot in ("mem-small", "mem-large"):
-        code = ("import resource, sys; from curiosity.cli.main import app\n"
-                "try:\n    app()\nexcept SystemExit:\n    pass\n"
-                "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, file=sys.stderr)")
-        done = subprocess.run([sys.executable, "-c", code, "export", "--format", "hf", "--robot", robot, "--shard-mb", "2",
-                               "--out", out_for(server, tmp_path, robot)], env={**os.environ, **server_env(server)},
-                              capture_output=True, text=True, timeout=240)
+        code = (
+            "import resource, sys; from curiosity.cli.main import app\n"
+            "try:\n    app()\nexcept SystemExit:\n    pass\n"
+            "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, file=sys.stderr)"
+        )
+        done = subprocess.run(
+            [
+                sys.executable,
+                "-c",
+                code,
+                "export",
+                "--format",
+                "hf",
+                "--robot",
+                robot,
+                "--shard-mb",
+                "2",
+                "--out",
+                out_for(server, tmp_path, robot),
+            ],
+            env={**os.environ, **server_env(server)},
+            capture_output=True,
+            text=True,
+            timeout=240,
+        )
         assert done.returncode == 0, done.stderr[-2000:]
         peaks[robot] = int(done.stderr.strip().splitlines()[-1]) * 1024
         sizes[robot] = summary_of(done)["bytes"]
@@ -235,13 +356,19 @@ def test_an_export_job_stores_its_files_for_download(tmp_path):
             r = c.post("/exports", json={"format": "hf", "snapshot": str(uuid.uuid4())})
             assert r.status_code == 404 and "snapshot" in r.json()["detail"]
             r = c.post("/exports", json={"format": "hf", "kinds": ["grasp", "views"]})
-            assert r.status_code == 202 and r.headers["location"] == f"/exports/{r.json()['job_id']}"
+            assert (
+                r.status_code == 202 and r.headers["location"] == f"/exports/{r.json()['job_id']}"
+            )
             job_id = r.json()["job_id"]
             from tests.support import wait_job
 
             assert wait_job(c, job_id)["status"] == "succeeded"
             job = c.get(f"/exports/{job_id}").json()
-            assert job["result"]["counts"]["grasp"]["train"] + job["result"]["counts"]["grasp"]["validation"] == 3
+            assert (
+                job["result"]["counts"]["grasp"]["train"]
+                + job["result"]["counts"]["grasp"]["validation"]
+                == 3
+            )
             folder = tmp_path / "downloaded"
             for f in job["result"]["files"]:
                 got = c.get(f"/exports/{job_id}/files/{f['name']}")
@@ -249,11 +376,16 @@ def test_an_export_job_stores_its_files_for_download(tmp_path):
                 (folder / f["name"]).parent.mkdir(parents=True, exist_ok=True)
                 (folder / f["name"]).write_bytes(got.content)
             assert c.get(f"/exports/{job_id}/files/nothing.tar").status_code == 404
-            assert len(datasets.load_dataset(str(folder), "grasp")["train"]) + \
-                len(datasets.load_dataset(str(folder), "grasp").get("validation", [])) == 3
+            assert (
+                len(datasets.load_dataset(str(folder), "grasp")["train"])
+                + len(datasets.load_dataset(str(folder), "grasp").get("validation", []))
+                == 3
+            )
 
-        swept = run(["blobs", "sweep", "--grace-s", "0", "--dry-run"], {"CURIOSITY_DATA_DIR": str(srv.data_dir)})
+        swept = run(
+            ["blobs", "sweep", "--grace-s", "0", "--dry-run"],
+            {"CURIOSITY_DATA_DIR": str(srv.data_dir)},
+        )
         assert swept.stdout.startswith("would remove 0 ")
     finally:
         srv.stop()
-

@@ -35,8 +35,14 @@ def delta(after: dict, before: dict) -> dict:
 
 
 def a_grasp(**over) -> Record:
-    fields = dict(kind="grasp", robot_id="sdk-test", images=[Image("image", png(seed=1))],
-                  body=Grasp(10, 12, 45.0, True), object_id="box-001", meta={"t": 1})
+    fields = dict(
+        kind="grasp",
+        robot_id="sdk-test",
+        images=[Image("image", png(seed=1))],
+        body=Grasp(10, 12, 45.0, True),
+        object_id="box-001",
+        meta={"t": 1},
+    )
     return Record(**{**fields, **over})
 
 
@@ -46,7 +52,9 @@ def test_acks_created_duplicate_conflict_invalid(live, transport):
     rec = a_grasp(id=str(uuid.uuid4()))
     with Client(live.url, ADMIN_KEY, grpc_target=grpc_target) as c:
         assert c.send(rec).status == "created"
-    with Client(live.url, ADMIN_KEY, grpc_target=grpc_target) as c:  # a fresh spool: the server dedups
+    with Client(
+        live.url, ADMIN_KEY, grpc_target=grpc_target
+    ) as c:  # a fresh spool: the server dedups
         assert c.send(rec).status == "duplicate"
         assert c.send(rec).status == "duplicate"  # known to this spool: answered without sending
     with Client(live.url, ADMIN_KEY, grpc_target=grpc_target) as c:
@@ -55,7 +63,10 @@ def test_acks_created_duplicate_conflict_invalid(live, transport):
         broken = a_grasp(images=[Image("image", png(seed=2)[:40])])  # a truncated PNG
         ack = c.send(broken)
         assert ack.status == "invalid" and ack.reason
-        assert c.spool.pending_count() == 0 and {r[1] for r in c.spool.rejected()} == {"conflict", "invalid"}
+        assert c.spool.pending_count() == 0 and {r[1] for r in c.spool.rejected()} == {
+            "conflict",
+            "invalid",
+        }
 
 
 @pytest.mark.parametrize("transport", ["rest", "grpc"])
@@ -71,15 +82,36 @@ def test_a_refused_key_is_not_retried(live, transport):
 @pytest.mark.parametrize("transport", ["rest", "grpc"])
 def test_robot_delivers_every_kind(live, transport, tmp_path):
     before = counts(live)
-    s = run_robot(live.url, ADMIN_KEY, grpc=live.grpc_target if transport == "grpc" else None, grasps=3,
-                  pushes=2, pokes=2, views=1, seed=100 + (transport == "grpc"), eval_objects=1,
-                  spool_dir=tmp_path / "spool", samples_dir=tmp_path / "samples", progress=False)
+    s = run_robot(
+        live.url,
+        ADMIN_KEY,
+        grpc=live.grpc_target if transport == "grpc" else None,
+        grasps=3,
+        pushes=2,
+        pokes=2,
+        views=1,
+        seed=100 + (transport == "grpc"),
+        eval_objects=1,
+        spool_dir=tmp_path / "spool",
+        samples_dir=tmp_path / "samples",
+        progress=False,
+    )
     assert s.ok and s.delivered == {"grasp": 3, "push": 2, "poke": 2, "views": 2} and s.created == 9
     assert delta(counts(live), before) == {"grasp": 3, "push": 2, "poke": 2, "views": 2}
     assert any(p.name.startswith("grasp-") for p in (tmp_path / "samples").iterdir())
     # the same run again: nothing collected, nothing sent twice
-    again = run_robot(live.url, ADMIN_KEY, grasps=3, pushes=2, pokes=2, views=1, seed=100 + (transport == "grpc"),
-                      eval_objects=1, spool_dir=tmp_path / "spool", progress=False)
+    again = run_robot(
+        live.url,
+        ADMIN_KEY,
+        grasps=3,
+        pushes=2,
+        pokes=2,
+        views=1,
+        seed=100 + (transport == "grpc"),
+        eval_objects=1,
+        spool_dir=tmp_path / "spool",
+        progress=False,
+    )
     assert again.ok and again.collected == {} and again.created == again.duplicate == 0
     assert delta(counts(live), before) == {"grasp": 3, "push": 2, "poke": 2, "views": 2}
 
@@ -90,8 +122,19 @@ def test_server_down_while_collecting_then_every_record_arrives_once(tmp_path):
     result = {}
 
     def robot():
-        result["s"] = run_robot(srv.url, ADMIN_KEY, grpc=srv.grpc_target, grasps=4, pushes=2, pokes=2, seed=7,
-                                spool_dir=tmp_path / "spool", progress=False, check=False, retry_for=90)
+        result["s"] = run_robot(
+            srv.url,
+            ADMIN_KEY,
+            grpc=srv.grpc_target,
+            grasps=4,
+            pushes=2,
+            pokes=2,
+            seed=7,
+            spool_dir=tmp_path / "spool",
+            progress=False,
+            check=False,
+            retry_for=90,
+        )
 
     thread = threading.Thread(target=robot)
     thread.start()
@@ -108,8 +151,23 @@ def test_server_down_while_collecting_then_every_record_arrives_once(tmp_path):
 
 def test_a_killed_robot_restarted_delivers_the_rest_exactly_once(live, tmp_path):
     before = counts(live)
-    args = [sys.executable, "-c", "from curiosity.robot.cli import robot_app; robot_app()", "--server", live.url,
-            "--key", ADMIN_KEY, "--grasps", "8", "--pushes", "4", "--seed", "9", "--spool", str(tmp_path / "spool")]
+    args = [
+        sys.executable,
+        "-c",
+        "from curiosity.robot.cli import robot_app; robot_app()",
+        "--server",
+        live.url,
+        "--key",
+        ADMIN_KEY,
+        "--grasps",
+        "8",
+        "--pushes",
+        "4",
+        "--seed",
+        "9",
+        "--spool",
+        str(tmp_path / "spool"),
+    ]
     env = {**os.environ, "COLUMNS": "100"}
     proc = subprocess.Popen(args, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 60

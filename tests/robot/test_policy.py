@@ -12,11 +12,19 @@ from curiosity.robot.policy import Pick, allowed_cells, cell_centres, choose
 from curiosity.robot.sim.camera import View, pixel_to_table, table_to_pixel
 
 
-def answer(probs: np.ndarray, stride: float = 16.0, offset: float = 53.0, model_id: str = "m-1") -> dict:
+def answer(
+    probs: np.ndarray, stride: float = 16.0, offset: float = 53.0, model_id: str = "m-1"
+) -> dict:
     """A map as /graspmap answers it: flat probabilities, row-major over shape."""
     a = probs.shape[0]
-    return {"model_id": model_id, "angles_deg": [10.0 * k for k in range(a)], "stride": stride, "offset": offset,
-            "shape": list(probs.shape), "probabilities": probs.ravel().tolist()}
+    return {
+        "model_id": model_id,
+        "angles_deg": [10.0 * k for k in range(a)],
+        "stride": stride,
+        "offset": offset,
+        "shape": list(probs.shape),
+        "probabilities": probs.ravel().tolist(),
+    }
 
 
 @pytest.fixture
@@ -44,11 +52,15 @@ def test_greedy_explores_its_share_uniformly_among_allowed_cells(probs):
     allowed = np.zeros(probs.shape[1:], bool)
     allowed[0, :3] = True
     rng = np.random.default_rng(2)
-    picks = [choose("greedy", answer(probs), rng, allowed) for _ in range(2000)]  # the default share: 0.1
+    picks = [
+        choose("greedy", answer(probs), rng, allowed) for _ in range(2000)
+    ]  # the default share: 0.1
     explored = [q for q in picks if q.explored]
     assert 0.08 < len(explored) / len(picks) < 0.12
     assert all(allowed[q.row, q.col] for q in picks)
-    assert len({(q.angle, q.col) for q in explored}) > 30  # spread over the 54 candidates, not stuck on one
+    assert (
+        len({(q.angle, q.col) for q in explored}) > 30
+    )  # spread over the 54 candidates, not stuck on one
     best = max(probs[a, 0, j] for a in range(18) for j in range(3))
     assert all(q.p == pytest.approx(best) for q in picks if not q.explored)
 
@@ -66,7 +78,9 @@ def test_curious_picks_the_grasp_nearest_even_odds(probs):
 
 
 def test_a_map_with_no_allowed_cell_takes_any_and_says_so(probs):
-    pick = choose("greedy", answer(probs), np.random.default_rng(1), np.zeros((6, 7), bool), explore=0.0)
+    pick = choose(
+        "greedy", answer(probs), np.random.default_rng(1), np.zeros((6, 7), bool), explore=0.0
+    )
     assert not pick.on_object and pick.p == pytest.approx(probs.max())
 
 
@@ -85,7 +99,11 @@ def test_allowed_cells_read_the_mask_at_each_cells_centre():
     assert us.tolist() == [5.0, 15.0, 25.0, 35.0] and vs.tolist() == [5.0, 15.0, 25.0]
     mask = np.zeros((40, 40), bool)
     mask[15, 25] = True
-    assert allowed_cells(a, mask).tolist() == [[False] * 4, [False, False, True, False], [False] * 4]
+    assert allowed_cells(a, mask).tolist() == [
+        [False] * 4,
+        [False, False, True, False],
+        [False] * 4,
+    ]
 
 
 def test_pixel_to_table_is_the_pinhole_model_pybullet_renders_with():
@@ -121,17 +139,26 @@ def world():
 
 
 def digest(record) -> str:
-    return hashlib.sha256(record.json_bytes() + b"".join(im.data for im in record.images)).hexdigest()
+    return hashlib.sha256(
+        record.json_bytes() + b"".join(im.data for im in record.images)
+    ).hexdigest()
 
 
 def test_the_random_policy_makes_the_records_it_always_made(world):
     from curiosity.robot.sim.collector import SimConfig, Task, collect
 
     # records of seed 3 as the sampler made them before policies existed: ids, bodies and bytes
-    before = ["4fbc4ec86c218dacb43cbc3e7bdf5017da74c6f50b3fda65c2499a89355e7c96",
-              "94fa3ba594c544dd02f7975a5d13589c1b8c0df2df33b6645cf2070071d508eb"]
-    records = [collect(world, SimConfig(seed=3, policy="random"), Task("grasp", i)) for i in range(2)]
-    assert [r.id for r in records] == ["74921607-6d98-599a-93ff-d67cffd06c34", "37ee58cd-b9bd-5b33-b1bd-8a38eb21ad30"]
+    before = [
+        "4fbc4ec86c218dacb43cbc3e7bdf5017da74c6f50b3fda65c2499a89355e7c96",
+        "94fa3ba594c544dd02f7975a5d13589c1b8c0df2df33b6645cf2070071d508eb",
+    ]
+    records = [
+        collect(world, SimConfig(seed=3, policy="random"), Task("grasp", i)) for i in range(2)
+    ]
+    assert [r.id for r in records] == [
+        "74921607-6d98-599a-93ff-d67cffd06c34",
+        "37ee58cd-b9bd-5b33-b1bd-8a38eb21ad30",
+    ]
     assert [digest(r) for r in records] == before
     assert "policy" not in records[0].meta  # a record without meta.policy is the random sampler's
 
@@ -155,7 +182,11 @@ def test_a_greedy_grasp_runs_where_the_map_points_on_the_object(world):
     assert record.meta["p"] == 0.9 and record.meta["on_object"] and not record.meta["explored"]
     assert (record.body.u, record.body.v, record.body.theta_deg) == (117.0, 117.0, 30.0)
     assert record.images[0].data == seen[0]  # the image the map was asked about is the record's
-    assert record.id == record_id(cfg, Task("grasp", 0)) != record_id(SimConfig(seed=3), Task("grasp", 0))
+    assert (
+        record.id
+        == record_id(cfg, Task("grasp", 0))
+        != record_id(SimConfig(seed=3), Task("grasp", 0))
+    )
 
     # the episode starts as the random sampler's (the same aim point), and the gripper goes to the
     # table point that the picked pixel shows at the object's top

@@ -36,21 +36,40 @@ def _success_rates(world, family, n, seed0=0):
     for k, oid in enumerate(ids):
         spec = objects.get_object(oid)
         narrow = _narrowest(world, spec, [seed0, k])
-        for offset, out in ((pick.uniform(-15, 15), near), (pick.choice([-1, 1]) * pick.uniform(75, 90), far)):
-            out.append(grasp(world, spec, np.random.default_rng([seed0, k]), theta_deg=(narrow + offset) % 180).success)
+        for offset, out in (
+            (pick.uniform(-15, 15), near),
+            (pick.choice([-1, 1]) * pick.uniform(75, 90), far),
+        ):
+            out.append(
+                grasp(
+                    world,
+                    spec,
+                    np.random.default_rng([seed0, k]),
+                    theta_deg=(narrow + offset) % 180,
+                ).success
+            )
     return float(np.mean(near)), float(np.mean(far))
 
 
 def test_grasp_success_depends_on_angle_for_elongated_boxes(world):
-    near, far = _success_rates(world, "bar", 12)  # near ones can still fail: the point is off-centre
+    near, far = _success_rates(
+        world, "bar", 12
+    )  # near ones can still fail: the point is off-centre
     assert near - far >= 0.4 and far <= 0.25, (near, far)
 
 
 def test_most_random_grasps_fail_as_a_robots_first_attempts_do(world):
     pool = objects.train_objects()
     rng = np.random.default_rng(11)
-    ok = [grasp(world, objects.get_object(pool[int(rng.integers(len(pool)))]), np.random.default_rng([11, k]),
-                render=False).success for k in range(80)]
+    ok = [
+        grasp(
+            world,
+            objects.get_object(pool[int(rng.integers(len(pool)))]),
+            np.random.default_rng([11, k]),
+            render=False,
+        ).success
+        for k in range(80)
+    ]
     assert 0.2 <= np.mean(ok) <= 0.55, np.mean(ok)
 
 
@@ -62,12 +81,19 @@ def test_grasp_success_depends_on_angle_for_random_urdfs(world):
 def test_poke_slopes_are_ordered_by_material(world):
     medians = []
     for material in MATERIALS:
-        ids = [i for i in objects.train_objects()
-               if i.startswith("box-") and objects.get_object(i).material == material][:4]
+        ids = [
+            i
+            for i in objects.train_objects()
+            if i.startswith("box-") and objects.get_object(i).material == material
+        ][:4]
         slopes = []
         for k, oid in enumerate(ids):
             try:
-                slopes.append(fit_line(poke(world, objects.get_object(oid), np.random.default_rng([7, k])).series)[0])
+                slopes.append(
+                    fit_line(
+                        poke(world, objects.get_object(oid), np.random.default_rng([7, k])).series
+                    )[0]
+                )
             except PokeDiscarded:
                 pass
         assert len(slopes) >= 2, material.name
@@ -130,21 +156,38 @@ def test_split_keeps_eval_objects_out_of_training(world):
     # fixed by the id alone: the same today as when the data was collected
     assert len(held) == 250 and objects.eval_objects()[:3] == ("box-024", "bar-017", "cylinder-029")
     assert objects.split_of("urdf-000") == "eval" and objects.split_of("urdf-001") == "train"
-    assert {objects.get_object(i).category for i in objects.eval_objects()[:8]} == {*objects.FAMILIES, objects.URDF_CATEGORY}
+    assert {objects.get_object(i).category for i in objects.eval_objects()[:8]} == {
+        *objects.FAMILIES,
+        objects.URDF_CATEGORY,
+    }
     cfg = SimConfig(seed=5)
     for i in range(12):
         r = collect(world, cfg, Task(KINDS[i % 3], i))  # grasp, push, poke
         assert r.object_id in train and r.meta["split"] == "train"
     ev = collect(world, SimConfig(seed=5, n_eval_views=4), Task("eval", 3))
     assert ev.kind == "views" and ev.object_id in held and len(ev.images) == 4
-    assert ev.meta == {"split": "eval", "category": objects.get_object(ev.object_id).category,
-                       "material": objects.get_object(ev.object_id).material.name}
+    assert ev.meta == {
+        "split": "eval",
+        "category": objects.get_object(ev.object_id).category,
+        "material": objects.get_object(ev.object_id).material.name,
+    }
 
 
-@pytest.mark.parametrize("kind,roles", [("grasp", ["image"]), ("push", ["image_before", "image_after"]),
-                                        ("poke", ["image"]), ("views", ["view"] * 6), ("eval", ["view"] * 3)])
+@pytest.mark.parametrize(
+    "kind,roles",
+    [
+        ("grasp", ["image"]),
+        ("push", ["image_before", "image_after"]),
+        ("poke", ["image"]),
+        ("views", ["view"] * 6),
+        ("eval", ["view"] * 3),
+    ],
+)
 def test_records_follow_the_wire_contract(world, kind, roles):
-    from curiosity.service.interactions.schema import check_images, parse_record  # the server's own schema
+    from curiosity.service.interactions.schema import (
+        check_images,
+        parse_record,
+    )  # the server's own schema
 
     r = collect(world, SimConfig(seed=2, width=160, height=128, n_eval_views=3), Task(kind, 0))
     doc = json.loads(r.json_bytes())
@@ -159,7 +202,9 @@ def test_records_follow_the_wire_contract(world, kind, roles):
         img = cv2.imdecode(np.frombuffer(im.data, np.uint8), cv2.IMREAD_COLOR)
         assert img.shape == (128, 160, 3) and im.data[:8] == b"\x89PNG\r\n\x1a\n"
     if kind == "grasp":
-        assert (doc["grasp"]["u"], doc["grasp"]["v"]) == (80, 64) and 0 <= doc["grasp"]["theta_deg"] < 180
+        assert (doc["grasp"]["u"], doc["grasp"]["v"]) == (80, 64) and 0 <= doc["grasp"][
+            "theta_deg"
+        ] < 180
     assert r.to_proto().WhichOneof("kind") == wire_kind
 
 
@@ -175,7 +220,9 @@ def test_an_objects_look_tells_its_material_but_not_the_instance():
     pattern_of = {}
     for s in specs:
         pattern_of.setdefault(s.material.name, set()).add(s.look.pattern)
-    assert all(len(p) == 1 for p in pattern_of.values()) and len({p.pop() for p in pattern_of.values()}) == len(MATERIALS)
+    assert all(len(p) == 1 for p in pattern_of.values()) and len(
+        {p.pop() for p in pattern_of.values()}
+    ) == len(MATERIALS)
     # colours are shared: many objects of a material have the same base colour
     colours = [np.argmin(np.abs(np.asarray(objects.PALETTE) - s.look.color).sum(1)) for s in specs]
     assert max(np.bincount(colours)) > len(specs) / 12
@@ -189,7 +236,9 @@ def test_views_share_the_object_and_nothing_else(world):
     from curiosity.robot.sim.views import table_views
 
     ims = table_views(world, objects.get_object("box-001"), np.random.default_rng(0), 6)
-    corners = np.array([np.concatenate([im[:12, :12].mean((0, 1)), im[-12:, -12:].mean((0, 1))]) for im in ims])
+    corners = np.array(
+        [np.concatenate([im[:12, :12].mean((0, 1)), im[-12:, -12:].mean((0, 1))]) for im in ims]
+    )
     spread = np.abs(corners[:, None] - corners[None]).mean(-1)[np.triu_indices(6, 1)]
     assert np.median(spread) > 15, spread  # grey levels: the tables differ
 
@@ -204,13 +253,17 @@ def test_a_drop_whose_physics_diverges_is_dropped_again(world):
 
     cfg = SimConfig(seed=1)
     rng = task_rng(cfg, Task("grasp", 107))
-    spec = objects.get_object(objects.train_objects()[int(rng.integers(len(objects.train_objects())))])
+    spec = objects.get_object(
+        objects.train_objects()[int(rng.integers(len(objects.train_objects())))]
+    )
     assert spec.object_id == "urdf-168"
     again = np.random.Generator(np.random.PCG64())
     again.bit_generator.state = rng.bit_generator.state
     world.reset(rng)
     first = world._drop(spec, None, None, True)  # the drop alone, as it was before the check
-    assert not np.isfinite(p.getBasePositionAndOrientation(first.body, physicsClientId=world.client)[0]).all()
+    assert not np.isfinite(
+        p.getBasePositionAndOrientation(first.body, physicsClientId=world.client)[0]
+    ).all()
     world.reset(again)
     with pytest.raises(DropDiverged, match="urdf-168"):
         world.spawn(spec)

@@ -13,8 +13,14 @@ PNG = b"\x89PNG\r\n\x1a\n" + b"\0" * 16
 
 
 def grasp_record(i: int = 0) -> Record:
-    return Record("grasp", "sim-test", [Image("image", PNG + bytes([i]))], Grasp(112, 112, 30.0, i % 2 == 0),
-                  object_id=f"box-{i:03d}", meta={"i": i})
+    return Record(
+        "grasp",
+        "sim-test",
+        [Image("image", PNG + bytes([i]))],
+        Grasp(112, 112, 30.0, i % 2 == 0),
+        object_id=f"box-{i:03d}",
+        meta={"i": i},
+    )
 
 
 def test_a_record_stays_until_acked_and_survives_reopening(tmp_path):
@@ -28,7 +34,9 @@ def test_a_record_stays_until_acked_and_survives_reopening(tmp_path):
         left = [r for _, r in spool.pending(10)]
         assert [r.id for r in left] == [records[i].id for i in (0, 2, 4)]
         assert left[0].to_json() == records[0].to_json() and left[0].images == records[0].images
-        assert spool.status(records[1].id) == "created" and spool.status(records[3].id) == "conflict"
+        assert (
+            spool.status(records[1].id) == "created" and spool.status(records[3].id) == "conflict"
+        )
         assert not spool.put(records[1])  # delivered before: never spooled (or sent) again
         assert spool.known([r.id for r in records] + [str(uuid.uuid4())]) == {r.id for r in records}
         assert spool.rejected() == [(records[3].id, "conflict", "other content")]
@@ -43,7 +51,9 @@ def test_invalid_records_never_reach_the_spool(tmp_path):
         Record("grasp", "r", [Image("image", PNG)], Grasp(1, 1, 180.0, True)),
         Record("grasp", "r", [Image("view", PNG)], Grasp(1, 1, 10.0, True)),
         Record("poke", "r", [Image("image", PNG)], Poke(((0.0, 1.0), (0.0, 2.0), (1.0, 3.0)))),
-        Record("poke", "r", [Image("image", PNG)], Poke(((0.0, 1.0), (1.0, float("nan")), (2.0, 3.0)))),
+        Record(
+            "poke", "r", [Image("image", PNG)], Poke(((0.0, 1.0), (1.0, float("nan")), (2.0, 3.0)))
+        ),
         Record("views", "r", [Image("view", PNG)]),
     ]
     for r in bad:
@@ -72,8 +82,14 @@ class FlakyStream:
 
 
 def test_a_broken_stream_resends_only_what_was_not_acked(tmp_path):
-    client = Client("http://unused", "k", grpc_target="127.0.0.1:9", spool_dir=tmp_path, batch_size=10,
-                    max_backoff=0.01)
+    client = Client(
+        "http://unused",
+        "k",
+        grpc_target="127.0.0.1:9",
+        spool_dir=tmp_path,
+        batch_size=10,
+        max_backoff=0.01,
+    )
     client._grpc.close()
     client._grpc = flaky = FlakyStream(breaks=2, ack_first=3)
     records = [grasp_record(i) for i in range(10)]

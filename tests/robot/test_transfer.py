@@ -12,7 +12,12 @@ from curiosity.robot.sim import transfer
 
 
 def write_msh(path, verts, faces, uv=None, normals=None):
-    nv, nn, nt, nf = len(verts), 0 if normals is None else len(normals), 0 if uv is None else len(uv), len(faces)
+    nv, nn, nt, nf = (
+        len(verts),
+        0 if normals is None else len(normals),
+        0 if uv is None else len(uv),
+        len(faces),
+    )
     blob = struct.pack("<4i", nv, nn, nt, nf) + np.asarray(verts, "<f4").tobytes()
     blob += b"" if normals is None else np.asarray(normals, "<f4").tobytes()
     blob += b"" if uv is None else np.asarray(uv, "<f4").tobytes()
@@ -30,7 +35,12 @@ def test_a_msh_mesh_reads_back_and_becomes_an_obj_with_mujocos_v_flipped_back(tm
     assert coords.tolist() == uv
     transfer.msh_to_obj(tmp_path / "m.msh", tmp_path / "m.obj")
     lines = (tmp_path / "m.obj").read_text().splitlines()
-    assert [line for line in lines if line.startswith("vt")] == ["vt 0 1", "vt 1 1", "vt 1 0.75", "vt 0 0.75"]
+    assert [line for line in lines if line.startswith("vt")] == [
+        "vt 0 1",
+        "vt 1 1",
+        "vt 1 0.75",
+        "vt 0 0.75",
+    ]
     assert [line for line in lines if line.startswith("f")] == ["f 1/1 2/2 3/3", "f 1/1 3/3 4/4"]
 
 
@@ -103,34 +113,65 @@ NAMES = ["butter", "green_butter", "red_ramekin"]
 
 def test_a_build_is_a_function_of_its_seed(assets, tmp_path):
     cache = tmp_path / "cache"
-    info = transfer.build(tmp_path / "a.npz", NAMES, views=2, size=64, seed=3, cache=cache, log=lambda _: None)
+    info = transfer.build(
+        tmp_path / "a.npz", NAMES, views=2, size=64, seed=3, cache=cache, log=lambda _: None
+    )
     assert info["images"] == 6 and info["objects"] == 3
-    transfer.build(tmp_path / "b.npz", NAMES, views=2, size=64, seed=3, cache=cache, log=lambda _: None)
-    transfer.build(tmp_path / "c.npz", NAMES, views=2, size=64, seed=4, cache=cache, log=lambda _: None)
+    transfer.build(
+        tmp_path / "b.npz", NAMES, views=2, size=64, seed=3, cache=cache, log=lambda _: None
+    )
+    transfer.build(
+        tmp_path / "c.npz", NAMES, views=2, size=64, seed=4, cache=cache, log=lambda _: None
+    )
     a, b, c = (np.load(tmp_path / f"{k}.npz") for k in "abc")
-    assert a["varied"].shape == (6, 64, 64, 3) and a["varied"].dtype == np.uint8 and a["plain"].shape == (6, 64, 64, 3)
+    assert (
+        a["varied"].shape == (6, 64, 64, 3)
+        and a["varied"].dtype == np.uint8
+        and a["plain"].shape == (6, 64, 64, 3)
+    )
     assert a["object_ids"].tolist() == [0, 0, 1, 1, 2, 2] and a["view"].tolist() == [0, 1] * 3
     assert [str(n) for n in a["object_names"]] == NAMES
     cats = [str(x) for x in a["category_names"]]
     assert [cats[i] for i in a["categories"]] == ["small box"] * 4 + ["ramekin"] * 2
-    assert a["shapes"][0] == a["shapes"][2] != a["shapes"][4]  # butter and its green variant: one shape
+    assert (
+        a["shapes"][0] == a["shapes"][2] != a["shapes"][4]
+    )  # butter and its green variant: one shape
     for key in ("varied", "plain", "azimuth_deg", "elevation_deg"):
         np.testing.assert_array_equal(a[key], b[key])
-    assert not np.array_equal(a["varied"], c["varied"]) and not np.array_equal(a["azimuth_deg"], c["azimuth_deg"])
+    assert not np.array_equal(a["varied"], c["varied"]) and not np.array_equal(
+        a["azimuth_deg"], c["azimuth_deg"]
+    )
     # two views of an object: spread around it, at least 60 degrees apart whatever the jitter
     gap = abs(float(a["azimuth_deg"][0]) - float(a["azimuth_deg"][1])) % 360
     assert min(gap, 360 - gap) >= 60
     meta = json.loads(str(a["meta"]))
-    assert meta["seed"] == 3 and meta["views"] == 2 and set(meta["versions"]) == set(transfer.DISTRIBUTIONS)
+    assert (
+        meta["seed"] == 3
+        and meta["views"] == 2
+        and set(meta["versions"]) == set(transfer.DISTRIBUTIONS)
+    )
 
 
 def test_the_plain_floor_is_the_same_view_on_another_floor(assets, tmp_path):
-    transfer.build(tmp_path / "s.npz", ["butter"], views=2, size=64, seed=0, cache=tmp_path / "cache", log=lambda _: None)
+    transfer.build(
+        tmp_path / "s.npz",
+        ["butter"],
+        views=2,
+        size=64,
+        seed=0,
+        cache=tmp_path / "cache",
+        log=lambda _: None,
+    )
     d = np.load(tmp_path / "s.npz")
     varied, plain = d["varied"].astype(int), d["plain"].astype(int)
-    centre = (slice(28, 36), slice(28, 36))  # the object, which is the same under the same light and camera
+    centre = (
+        slice(28, 36),
+        slice(28, 36),
+    )  # the object, which is the same under the same light and camera
     assert np.abs(varied[:, centre[0], centre[1]] - plain[:, centre[0], centre[1]]).mean() < 2
-    assert np.abs(varied[:, :6, :6] - plain[:, :6, :6]).mean() > 5  # and the floor around it is another
+    assert (
+        np.abs(varied[:, :6, :6] - plain[:, :6, :6]).mean() > 5
+    )  # and the floor around it is another
 
 
 def test_the_command_builds_a_set_and_refuses_an_unknown_object(assets, tmp_path, monkeypatch):
@@ -138,8 +179,21 @@ def test_the_command_builds_a_set_and_refuses_an_unknown_object(assets, tmp_path
 
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
     out = tmp_path / "t.npz"
-    r = CliRunner().invoke(app, ["transfer", "build", "--out", str(out), "--views", "2", "--size", "48",
-                                 "--objects", "red_ramekin"])
+    r = CliRunner().invoke(
+        app,
+        [
+            "transfer",
+            "build",
+            "--out",
+            str(out),
+            "--views",
+            "2",
+            "--size",
+            "48",
+            "--objects",
+            "red_ramekin",
+        ],
+    )
     assert r.exit_code == 0, r.output
     assert json.loads(r.stdout.strip().splitlines()[-1])["images"] == 2 and out.exists()
     assert (tmp_path / "xdg" / "curiosity" / "transfer-meshes").is_dir()

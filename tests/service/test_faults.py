@@ -33,14 +33,22 @@ from tests.support import (
 )
 
 # jobs re-sent and models followed within a second, so that recovery shows in seconds
-FAST = {"CURIOSITY_JOB_RESEND_S": "1", "CURIOSITY_REAPER_INTERVAL_S": "0.5", "CURIOSITY_MODEL_REFRESH_S": "0.3",
-        "CURIOSITY_GALLERY_SETTLE_S": "0", "CURIOSITY_LOADER_WORKERS": "0"}
+FAST = {
+    "CURIOSITY_JOB_RESEND_S": "1",
+    "CURIOSITY_REAPER_INTERVAL_S": "0.5",
+    "CURIOSITY_MODEL_REFRESH_S": "0.3",
+    "CURIOSITY_GALLERY_SETTLE_S": "0",
+    "CURIOSITY_LOADER_WORKERS": "0",
+}
 
 
 def immutable(path, on: bool) -> bool:
     """chattr +i / -i: read-only to every process, root's too (the tests run as root, whom a
     file's mode bits do not stop); False where the file system has no such flag."""
-    return subprocess.run(["chattr", "+i" if on else "-i", str(path)], capture_output=True).returncode == 0
+    return (
+        subprocess.run(["chattr", "+i" if on else "-i", str(path)], capture_output=True).returncode
+        == 0
+    )
 
 
 def test_a_read_only_sqlite_file_is_503_not_ready_and_recovers_when_writable(tmp_path):
@@ -57,18 +65,28 @@ def test_a_read_only_sqlite_file_is_503_not_ready_and_recovers_when_writable(tmp
             try:
                 for k in range(1, 7):
                     r = rest_post(client, *record("grasp", seed=k))
-                    assert r.status_code == 503 and r.headers["content-type"] == "application/problem+json", r.text
-                    assert "storage is unavailable" in r.json()["detail"] and str(tmp_path) not in r.text
+                    assert (
+                        r.status_code == 503
+                        and r.headers["content-type"] == "application/problem+json"
+                    ), r.text
+                    assert (
+                        "storage is unavailable" in r.json()["detail"]
+                        and str(tmp_path) not in r.text
+                    )
                 with pytest.raises(grpc.RpcError) as e:
                     grpc_stream(srv.grpc_target, [to_proto(*record("grasp", seed=7))])
                 assert e.value.code() == grpc.StatusCode.UNAVAILABLE
                 ready = client.get("/readyz")
-                assert ready.status_code == 503 and ready.json()["checks"]["database"] == "read-only", ready.text
+                assert (
+                    ready.status_code == 503 and ready.json()["checks"]["database"] == "read-only"
+                ), ready.text
                 assert client.get("/stats", headers=AUTH).json()["total"] == 1  # reads go on
                 assert len(client.get("/interactions", headers=AUTH).json()["items"]) == 1
             finally:
                 immutable(db_file, False)
-            statuses = [rest_post(client, *record("grasp", seed=10 + k)).status_code for k in range(6)]
+            statuses = [
+                rest_post(client, *record("grasp", seed=10 + k)).status_code for k in range(6)
+            ]
             assert statuses == [201] * 6
             acks = grpc_stream(srv.grpc_target, [to_proto(*record("grasp", seed=20))])
             assert [a.status for a in acks] == [1]  # CREATED
@@ -81,21 +99,26 @@ def test_a_read_only_sqlite_file_is_503_not_ready_and_recovers_when_writable(tmp
 
 # where a promote can be cut short: while its transaction is open (the model marked, its index job
 # not yet written), or once both are committed but before the job is handed to the broker
-PROMOTE_CUT = {"before the commit": "curiosity.service.jobs.lifecycle:create_job",
-               "after the commit, before the send": "curiosity.service.jobs.lifecycle:send_job"}
+PROMOTE_CUT = {
+    "before the commit": "curiosity.service.jobs.lifecycle:create_job",
+    "after the commit, before the send": "curiosity.service.jobs.lifecycle:send_job",
+}
 
 
 @pytest.mark.timeout(400)
 @pytest.mark.parametrize("cut", list(PROMOTE_CUT))
 def test_an_api_process_killed_mid_promote_leaves_the_model_promoted_with_its_index_or_not_at_all(
-        tmp_path, backend_env, cut):
+    tmp_path, backend_env, cut
+):
     """kill -9 of the API process at a point of POST /models/{id}/promote, then a restart (with a
     worker): either nothing of the promote remains, or the model is promoted and its index job is
     there, which the reaper sends again, so that it ends with its index. Never promoted without
     an index on its way."""
     env = FAST | backend_env
     marker = tmp_path / "paused"
-    srv = HookedServer(tmp_path, env | NO_WORKER, log_name="serve-cut.log", hook=pause_at(PROMOTE_CUT[cut], marker))
+    srv = HookedServer(
+        tmp_path, env | NO_WORKER, log_name="serve-cut.log", hook=pause_at(PROMOTE_CUT[cut], marker)
+    )
     srv.start()
     try:
         with srv.client() as client:
@@ -121,12 +144,17 @@ def test_an_api_process_killed_mid_promote_leaves_the_model_promoted_with_its_in
     try:
         with again.client() as client:
             promoted = client.get("/models", headers=AUTH).json()["promoted"] == model_id
-            index_jobs = [j for j in client.get("/jobs", headers=AUTH).json()["items"]
-                          if j["kind"] == "index" and j["config"]["model_id"] == model_id]
+            index_jobs = [
+                j
+                for j in client.get("/jobs", headers=AUTH).json()["items"]
+                if j["kind"] == "index" and j["config"]["model_id"] == model_id
+            ]
             assert promoted == bool(index_jobs), index_jobs  # never one without the other
             if cut == "before the commit":
                 assert not promoted
-                index_jobs = [client.post(f"/models/{model_id}/promote", headers=AUTH).json()["index_job_id"]]
+                index_jobs = [
+                    client.post(f"/models/{model_id}/promote", headers=AUTH).json()["index_job_id"]
+                ]
             else:
                 assert promoted and [j["status"] for j in index_jobs] == ["queued"]
                 index_jobs = [index_jobs[0]["id"]]
@@ -134,9 +162,17 @@ def test_an_api_process_killed_mid_promote_leaves_the_model_promoted_with_its_in
             model = client.get(f"/models/{model_id}", headers=AUTH).json()
             assert model["promoted"] and model["gallery"], model
             # the API process takes the index in within CURIOSITY_MODEL_REFRESH_S
-            r = wait_until(lambda: client.post("/retrieve", files={"image": ("q.png", png(seed=0), "image/png")},
-                                               headers=AUTH), lambda r: r.status_code != 503, timeout=30, interval=0.1)
-            assert r.status_code == 200 and r.json()["model_id"] == model_id and r.json()["neighbors"], r.text
+            r = wait_until(
+                lambda: client.post(
+                    "/retrieve", files={"image": ("q.png", png(seed=0), "image/png")}, headers=AUTH
+                ),
+                lambda r: r.status_code != 503,
+                timeout=30,
+                interval=0.1,
+            )
+            assert (
+                r.status_code == 200 and r.json()["model_id"] == model_id and r.json()["neighbors"]
+            ), r.text
     finally:
         again.stop()
 
@@ -144,7 +180,9 @@ def test_an_api_process_killed_mid_promote_leaves_the_model_promoted_with_its_in
 def server_rss(srv: Server) -> int:
     """Bytes resident in the API process and its store processes."""
     proc = psutil.Process(srv.proc.pid)
-    return proc.memory_info().rss + sum(child.memory_info().rss for child in proc.children(recursive=True))
+    return proc.memory_info().rss + sum(
+        child.memory_info().rss for child in proc.children(recursive=True)
+    )
 
 
 def lifetimes_of_idle_sockets(port: int, n: int, timeout: float) -> list[float]:
@@ -175,8 +213,12 @@ def lifetimes_of_idle_sockets(port: int, n: int, timeout: float) -> list[float]:
 async def idle_streams(target: str, n: int, timeout: float) -> list[tuple[float | None, str]]:
     """Open `n` Ingest streams (a channel each) that send no record; when and how the server ended each."""
     channels = [grpc.aio.insecure_channel(target) for _ in range(n)]
-    calls = [ch.stream_stream("/curiosity.v1.IngestService/Ingest")(metadata=[("authorization", AUTH["Authorization"])])
-             for ch in channels]
+    calls = [
+        ch.stream_stream("/curiosity.v1.IngestService/Ingest")(
+            metadata=[("authorization", AUTH["Authorization"])]
+        )
+        for ch in channels
+    ]
     opened = time.monotonic()
 
     async def ended(call):
@@ -202,8 +244,14 @@ def test_idle_connections_are_closed_by_their_timeouts_and_cost_bounded_memory(t
     allocator's arenas and the gRPC thread pool, a second wave costs less than 64 KiB a connection
     while it is held. (bench/idle_connections.py: 2,000 and 200, timed.)"""
     header_s, idle_s = 1.0, 2.0
-    srv = Server(tmp_path, NO_WORKER | {"CURIOSITY_HEADER_TIMEOUT_S": str(header_s),
-                                        "CURIOSITY_GRPC_IDLE_TIMEOUT_S": str(idle_s)}).start()
+    srv = Server(
+        tmp_path,
+        NO_WORKER
+        | {
+            "CURIOSITY_HEADER_TIMEOUT_S": str(header_s),
+            "CURIOSITY_GRPC_IDLE_TIMEOUT_S": str(idle_s),
+        },
+    ).start()
 
     def idle_wave():
         with ThreadPoolExecutor(3) as pool:
@@ -221,7 +269,9 @@ def test_idle_connections_are_closed_by_their_timeouts_and_cost_bounded_memory(t
             def robot():
                 with srv.client() as own:
                     while not holding.is_set():
-                        statuses.append(rest_post(own, *record("grasp", seed=5 + len(statuses))).status_code)
+                        statuses.append(
+                            rest_post(own, *record("grasp", seed=5 + len(statuses))).status_code
+                        )
                         peak[0] = max(peak[0], server_rss(srv))
 
             sender = threading.Thread(target=robot)
@@ -235,9 +285,16 @@ def test_idle_connections_are_closed_by_their_timeouts_and_cost_bounded_memory(t
             # one may fire a few milliseconds before its delay is up as a client measures it
             early = 0.05
             for rest, raw_grpc, streams in waves:
-                assert all(t is not None and header_s - early <= t < header_s + 3 for t in rest), sorted(rest, key=str)
-                assert all(t is not None and t < header_s + 3 for t in raw_grpc), sorted(raw_grpc, key=str)[-5:]
-                assert all(code == "DEADLINE_EXCEEDED" and idle_s - early <= t < idle_s + 3 for t, code in streams), streams[:5]
+                assert all(t is not None and header_s - early <= t < header_s + 3 for t in rest), (
+                    sorted(rest, key=str)
+                )
+                assert all(t is not None and t < header_s + 3 for t in raw_grpc), sorted(
+                    raw_grpc, key=str
+                )[-5:]
+                assert all(
+                    code == "DEADLINE_EXCEEDED" and idle_s - early <= t < idle_s + 3
+                    for t, code in streams
+                ), streams[:5]
             assert peak[0] - before < 400 * (64 << 10), (before, peak[0])
             assert statuses and set(statuses) == {201}
             assert client.get("/stats", headers=AUTH).json()["total"] == 5 + len(statuses)

@@ -15,12 +15,24 @@ def test_crop_patch_centre_convention_and_borders():
 
 
 def test_angle_bins():
-    assert [preprocess.angle_bin(t) for t in (0, 4.9, 5, 15, 25, 90, 174, 175.5, 179.9)] == [0, 0, 1, 2, 3, 9, 17, 0, 0]
+    assert [preprocess.angle_bin(t) for t in (0, 4.9, 5, 15, 25, 90, 174, 175.5, 179.9)] == [
+        0,
+        0,
+        1,
+        2,
+        3,
+        9,
+        17,
+        0,
+        0,
+    ]
 
 
 def test_normalize():
     x = np.full((2, 3, 4, 3), 255, np.uint8)
     y = preprocess.normalize(x)
     assert y.shape == (2, 3, 3, 4) and y.dtype == np.float32
-    np.testing.assert_allclose(y[0, :, 0, 0], (1 - np.array(preprocess.MEAN)) / np.array(preprocess.STD), rtol=1e-6)
+    np.testing.assert_allclose(
+        y[0, :, 0, 0], (1 - np.array(preprocess.MEAN)) / np.array(preprocess.STD), rtol=1e-6
+    )
     assert preprocess.normalize(x[0]).shape == (3, 3, 4)

@@ -36,11 +36,36 @@ def _records(object_ids):
 
     for oid in object_ids:
         meta = {"category": oid.split("-")[0]}
-        rows.append(SimpleNamespace(id=f"p-{oid}", kind="push", object_id=oid, meta=meta, images=images(2),
-                                    x_start=0.0, y_start=0.1, x_final=0.2, y_final=0.1, z_height=0.01))
-        rows.append(SimpleNamespace(id=f"v-{oid}", kind="views", object_id=oid, meta=meta, images=images(4)))
-        rows.append(SimpleNamespace(id=f"g-{oid}", kind="grasp", object_id=oid, meta=meta, images=images(1),
-                                    u=32, v=32, angle_bin=3, success=True))
+        rows.append(
+            SimpleNamespace(
+                id=f"p-{oid}",
+                kind="push",
+                object_id=oid,
+                meta=meta,
+                images=images(2),
+                x_start=0.0,
+                y_start=0.1,
+                x_final=0.2,
+                y_final=0.1,
+                z_height=0.01,
+            )
+        )
+        rows.append(
+            SimpleNamespace(id=f"v-{oid}", kind="views", object_id=oid, meta=meta, images=images(4))
+        )
+        rows.append(
+            SimpleNamespace(
+                id=f"g-{oid}",
+                kind="grasp",
+                object_id=oid,
+                meta=meta,
+                images=images(1),
+                u=32,
+                v=32,
+                angle_bin=3,
+                success=True,
+            )
+        )
     return rows, blobs
 
 
@@ -68,7 +93,10 @@ def test_eval_data_labels_every_view_by_object_and_category():
     rows, blobs = _records(["box-001", "box-002", "mug-001"])
     ev = eval_data([r for r in rows if r.kind == "views"], blobs, CFG)
     assert ev.images.shape == (12, 57, 57, 3)
-    assert ev.object_ids.tolist() == [0] * 4 + [1] * 4 + [2] * 4 and ev.categories.tolist() == [0] * 8 + [1] * 4
+    assert (
+        ev.object_ids.tolist() == [0] * 4 + [1] * 4 + [2] * 4
+        and ev.categories.tolist() == [0] * 8 + [1] * 4
+    )
     assert eval_data([], blobs, CFG) is None
 
 
@@ -77,7 +105,9 @@ def test_augment_keeps_shape_and_type_and_changes_pixels():
     out = augment(imgs, np.random.default_rng(1))
     assert out.shape == imgs.shape and out.dtype == np.uint8 and not np.array_equal(out, imgs)
     again = augment(imgs, np.random.default_rng(1))
-    assert np.array_equal(out, again)  # the sampler's generator decides: resumed runs stay identical
+    assert np.array_equal(
+        out, again
+    )  # the sampler's generator decides: resumed runs stay identical
 
 
 def _hue_of(image: np.ndarray) -> float:
@@ -111,7 +141,9 @@ def _orientation_deg(img: np.ndarray) -> float:
     """The direction of the bright line in an image, counterclockwise from +u as seen on screen."""
     v, u = np.nonzero(img[..., 0] > 128)
     x, y = u - u.mean(), -(v - v.mean())  # y up on screen
-    return float(np.degrees(0.5 * np.arctan2(2 * (x * y).mean(), (x * x).mean() - (y * y).mean())) % 180)
+    return float(
+        np.degrees(0.5 * np.arctan2(2 * (x * y).mean(), (x * x).mean() - (y * y).mean())) % 180
+    )
 
 
 def _line_patches() -> tuple[np.ndarray, np.ndarray]:
@@ -121,8 +153,13 @@ def _line_patches() -> tuple[np.ndarray, np.ndarray]:
         img = np.zeros((57, 57, 3), np.uint8)
         r = np.radians(theta)
         # inside the circle that turns never reflect into the corners (radius < 57 / 2 * (2 - sqrt 2))
-        cv2.line(img, (int(28 - 15 * np.cos(r)), int(28 + 15 * np.sin(r))),
-                 (int(28 + 15 * np.cos(r)), int(28 - 15 * np.sin(r))), (255, 255, 255), 3)
+        cv2.line(
+            img,
+            (int(28 - 15 * np.cos(r)), int(28 + 15 * np.sin(r))),
+            (int(28 + 15 * np.cos(r)), int(28 - 15 * np.sin(r))),
+            (255, 255, 255),
+            3,
+        )
         patches.append(img)
         bins.append(theta // 10)
     return np.stack(patches), np.array(bins)

@@ -16,25 +16,46 @@ from curiosity.workers.network import build_model
 from curiosity.workers.train import TURNS, load_model, orbit, orbit_targets, train
 from tests.workers.conftest import TINY
 
-DISTIL = {**TINY, "tasks": ["grasp"], "stage1_iters": 15, "stage2_cycles": 0, "grasp_distill_steps": 40,
-          "checkpoint_every": 20, "grasp_angles": "turned", "grasp_symmetric": True}
+DISTIL = {
+    **TINY,
+    "tasks": ["grasp"],
+    "stage1_iters": 15,
+    "stage2_cycles": 0,
+    "grasp_distill_steps": 40,
+    "checkpoint_every": 20,
+    "grasp_angles": "turned",
+    "grasp_symmetric": True,
+}
 
 
 @pytest.fixture(scope="module")
 def distilled(tiny_data):
     cfg = make_config("cpu", **DISTIL)
     checkpoints = []
-    result = train(tiny_data, cfg, on_checkpoint=lambda blob, info: checkpoints.append((info["stage"], info["step"], blob)))
+    result = train(
+        tiny_data,
+        cfg,
+        on_checkpoint=lambda blob, info: checkpoints.append((info["stage"], info["step"], blob)),
+    )
     return cfg, result, checkpoints
 
 
 def test_the_field_is_checked_and_on_in_the_cpu_preset():
-    assert PRESETS["cpu"].grasp_distill_steps > 0 and distills(PRESETS["cpu"]) and distills(PRESETS["study"])
+    assert (
+        PRESETS["cpu"].grasp_distill_steps > 0
+        and distills(PRESETS["cpu"])
+        and distills(PRESETS["study"])
+    )
     assert PRESETS["paper"].grasp_distill_steps == 0 and not distills(PRESETS["paper"])
-    assert not distills(make_config("cpu", grasp_angles="bins"))  # an 18-bin head is served as it is
+    assert not distills(
+        make_config("cpu", grasp_angles="bins")
+    )  # an 18-bin head is served as it is
     assert not distills(make_config("cpu", grasp_distill_steps=0))
-    for build in (lambda **kw: make_config("cpu", **kw), PRESETS["cpu"].replace,
-                  lambda **kw: TrainConfig.from_dict({**PRESETS["cpu"].to_dict(), **kw})):
+    for build in (
+        lambda **kw: make_config("cpu", **kw),
+        PRESETS["cpu"].replace,
+        lambda **kw: TrainConfig.from_dict({**PRESETS["cpu"].to_dict(), **kw}),
+    ):
         with pytest.raises(ValueError, match="^grasp_distill_steps: must be >= 0"):
             build(grasp_distill_steps=-1)
 
@@ -49,7 +70,9 @@ def test_the_orbit_holds_the_teachers_answers(tiny_cfg, tiny_data, symmetric):
     x = to_tensor(tiny_data.grasp_patches[:2])
     with torch.no_grad():
         views = orbit(x)  # (2, 2, 36, 3, S, S)
-        assert torch.allclose(views[:, 0, 0], x, atol=1e-5) and torch.allclose(views[:, 1, 0], x.flip(3), atol=1e-5)
+        assert torch.allclose(views[:, 0, 0], x, atol=1e-5) and torch.allclose(
+            views[:, 1, 0], x.flip(3), atol=1e-5
+        )
         p0 = model._grasp_p(views.flatten(0, 2))[:, 0, 0, 0].unflatten(0, (2, 2, TURNS))
         targets = orbit_targets(p0, symmetric)
         assert torch.allclose(targets[:, 0, 0], model.grasp_map(x)[:, :, 0, 0], atol=1e-5)
@@ -74,7 +97,11 @@ def test_the_teacher_is_the_run_without_distillation(distilled, tiny_data):
     cfg, result, _ = distilled
     plain = train(tiny_data, cfg.replace(grasp_distill_steps=0)).model.state_dict()
     state = result.model.state_dict()
-    assert set(state) - set(plain) == {k for k in state if k.startswith("heads.grasp_student.")} != set()
+    assert (
+        set(state) - set(plain)
+        == {k for k in state if k.startswith("heads.grasp_student.")}
+        != set()
+    )
     assert all(np.array_equal(plain[k].numpy(), state[k].numpy()) for k in plain)
     loaded = load_model(result.checkpoint)[0]
     assert all(np.array_equal(v.numpy(), loaded.state_dict()[k].numpy()) for k, v in state.items())
@@ -95,10 +122,15 @@ def test_the_export_serves_the_student_in_one_pass(distilled):
     assert [i.name for i in proto.graph.input] == ["image"]  # no bins to ask: every bin at once
     engine = Engine.from_bytes("m-1", files["embed.onnx"], files["grasp.onnx"])
     assert engine.meta.grasp_angles == "bins" and engine.meta.grasp_symmetric is False
-    assert engine.meta.grasp_distilled["teacher"] == {"grasp_angles": "turned", "grasp_symmetric": True}
+    assert engine.meta.grasp_distilled["teacher"] == {
+        "grasp_angles": "turned",
+        "grasp_symmetric": True,
+    }
     runs = []
     engine.grasp_session = _Counting(engine.grasp_session, runs)
-    image = np.random.default_rng(0).integers(0, 256, (160, 214, 3), dtype=np.uint8)  # >= one 107 px grasp patch
+    image = np.random.default_rng(0).integers(
+        0, 256, (160, 214, 3), dtype=np.uint8
+    )  # >= one 107 px grasp patch
     answer = engine.graspmap(image)
     assert len(runs) == 1 and answer["shape"][0] == 18
     x = preprocess.normalize(image[:80, :100])[None]  # at network scale
@@ -106,7 +138,9 @@ def test_the_export_serves_the_student_in_one_pass(distilled):
         want = result.model.student_map(torch.from_numpy(x))[0].numpy()
     assert np.abs(engine._grasp_probabilities(x) - want).max() <= 1e-4 and len(runs) == 2
     # the teacher is still in the checkpoint: exported without the stage, it is the turned graph
-    teacher = onnx.load_from_string(export_models(result.model, cfg.replace(grasp_distill_steps=0))[0]["grasp.onnx"])
+    teacher = onnx.load_from_string(
+        export_models(result.model, cfg.replace(grasp_distill_steps=0))[0]["grasp.onnx"]
+    )
     assert [i.name for i in teacher.graph.input] == ["image", "bins"]
 
 
@@ -128,12 +162,30 @@ def test_the_metrics_put_the_student_beside_its_teacher(distilled, tiny_data):
     finally:
         validation.grasp_objects = None
     d = metrics["grasp_distilled"]
-    assert d["teacher"] == {"grasp_angles": "turned", "grasp_symmetric": True} and d["steps"] == cfg.grasp_distill_steps
+    assert (
+        d["teacher"] == {"grasp_angles": "turned", "grasp_symmetric": True}
+        and d["steps"] == cfg.grasp_distill_steps
+    )
     v = d["validation"]
-    assert v["teacher"]["grasp_auc"] == pytest.approx(metrics["validation_heads"]["grasp_auc"], abs=1e-6)
-    assert v["auc_diff"]["low"] <= v["auc_diff"]["diff"] <= v["auc_diff"]["high"] and v["resampled"] == "objects"
-    assert v["auc_diff"]["diff"] == pytest.approx(v["student"]["grasp_auc"] - v["teacher"]["grasp_auc"])
-    assert 0 <= v["map_mean_abs_diff"] < 0.1 and 0 <= v["best_angle_same"] <= v["best_angle_within_one_bin"] <= 1
-    plain = model_metrics(train(tiny_data, cfg.replace(grasp_distill_steps=0)).model, cfg.replace(grasp_distill_steps=0),
-                          result.stats, None, tiny_data)
+    assert v["teacher"]["grasp_auc"] == pytest.approx(
+        metrics["validation_heads"]["grasp_auc"], abs=1e-6
+    )
+    assert (
+        v["auc_diff"]["low"] <= v["auc_diff"]["diff"] <= v["auc_diff"]["high"]
+        and v["resampled"] == "objects"
+    )
+    assert v["auc_diff"]["diff"] == pytest.approx(
+        v["student"]["grasp_auc"] - v["teacher"]["grasp_auc"]
+    )
+    assert (
+        0 <= v["map_mean_abs_diff"] < 0.1
+        and 0 <= v["best_angle_same"] <= v["best_angle_within_one_bin"] <= 1
+    )
+    plain = model_metrics(
+        train(tiny_data, cfg.replace(grasp_distill_steps=0)).model,
+        cfg.replace(grasp_distill_steps=0),
+        result.stats,
+        None,
+        tiny_data,
+    )
     assert "grasp_distilled" not in plain

@@ -10,9 +10,15 @@ from curiosity.workers.network import build_model
 def _retrieval_case():
     # 3 objects x 3 views; view 0 is the query. Categories: objects 0, 1 -> 0; object 2 -> 1.
     f = {
-        (0, 0): [1, 0, 0], (0, 1): [1, 0.3, 0], (0, 2): [0, 0, -1],
-        (1, 0): [0, 1, 0], (1, 1): [1, 0.1, 0], (1, 2): [0, 1, 0.05],
-        (2, 0): [0, 0, 1], (2, 1): [0, 0.1, 1], (2, 2): [0.2, 0, 1],
+        (0, 0): [1, 0, 0],
+        (0, 1): [1, 0.3, 0],
+        (0, 2): [0, 0, -1],
+        (1, 0): [0, 1, 0],
+        (1, 1): [1, 0.1, 0],
+        (1, 2): [0, 1, 0.05],
+        (2, 0): [0, 0, 1],
+        (2, 1): [0, 0.1, 1],
+        (2, 2): [0.2, 0, 1],
     }
     keys = sorted(f)
     feats = np.array([f[k] for k in keys], float)
@@ -31,11 +37,15 @@ def test_every_image_is_a_query_against_all_the_others():
     assert inst["mAP"][0] == pytest.approx((1 / 2 + 2 / 4) / 2)
     # category level leaves the query's own object out: (2, *) is the only object of its category
     cat = s["category"]
-    assert np.isnan(cat["mAP"][6:]).all() and cat["recall@1"][3] == 1  # (1, 0)'s nearest other is (0, 0)
+    assert (
+        np.isnan(cat["mAP"][6:]).all() and cat["recall@1"][3] == 1
+    )  # (1, 0)'s nearest other is (0, 0)
     # cosine: the scale of a vector does not matter
     noisy = feats + np.random.default_rng(0).normal(0, 0.01, feats.shape)  # no ties
-    np.testing.assert_allclose(evaluate.query_scores(noisy * np.arange(1, 10)[:, None], objs, cats)["instance"]["mAP"],
-                               evaluate.query_scores(noisy, objs, cats)["instance"]["mAP"])
+    np.testing.assert_allclose(
+        evaluate.query_scores(noisy * np.arange(1, 10)[:, None], objs, cats)["instance"]["mAP"],
+        evaluate.query_scores(noisy, objs, cats)["instance"]["mAP"],
+    )
 
 
 def test_intervals_resample_objects_and_paired_differences_decide():
@@ -43,7 +53,9 @@ def test_intervals_resample_objects_and_paired_differences_decide():
     good = rng.uniform(0.6, 0.9, 200)
     mean, lo, hi = evaluate.bootstrap_mean(good)
     assert lo < mean < hi and hi - lo < 0.05 and mean == pytest.approx(good.mean())
-    assert evaluate.bootstrap_mean(np.array([np.nan, 1.0, 1.0]))[0] == 1.0  # objects without a score drop out
+    assert (
+        evaluate.bootstrap_mean(np.array([np.nan, 1.0, 1.0]))[0] == 1.0
+    )  # objects without a score drop out
 
     def method(per_obj):
         return {"per_object": {level: {"mAP": per_obj} for level in evaluate.LEVELS}}
@@ -81,7 +93,9 @@ def test_colour_histogram():
 
 def test_head_metrics_known_answers(tiny_cfg, tiny_data):
     m = build_model(tiny_cfg.replace(poke_target="line"))  # the paper's poke line, two outputs
-    with torch.no_grad():  # grasp head says "success" for every angle; push/poke heads predict the mean
+    with (
+        torch.no_grad()
+    ):  # grasp head says "success" for every angle; push/poke heads predict the mean
         fc3 = m.heads["grasp"].fc3
         fc3.weight.zero_()
         fc3.bias.copy_(torch.tensor([0.0, 1.0]).repeat(m.heads["grasp"].angles))
@@ -106,10 +120,15 @@ def test_a_log_slope_poke_head_is_scored_on_the_log_of_the_slope(tiny_cfg, tiny_
         m.heads["poke"].fc2.bias.zero_()
     stats = target_stats(tiny_data, "log_slope")
     log_slope = np.log(tiny_data.poke_targets[:, 0])
-    assert stats["poke_mean"] == pytest.approx([log_slope.mean()]) and stats["poke_std"] == pytest.approx([log_slope.std()])
+    assert stats["poke_mean"] == pytest.approx([log_slope.mean()]) and stats[
+        "poke_std"
+    ] == pytest.approx([log_slope.std()])
     out = evaluate.head_metrics(m, tiny_data, stats)
     assert out["poke_mse_std"] == pytest.approx(1.0)
-    assert out["poke_log_slope_rmse"] == pytest.approx(log_slope.std(), rel=1e-5) and "poke_rmse" not in out
+    assert (
+        out["poke_log_slope_rmse"] == pytest.approx(log_slope.std(), rel=1e-5)
+        and "poke_rmse" not in out
+    )
 
 
 def test_grasp_metrics_balanced_accuracy_and_auc():
@@ -118,7 +137,9 @@ def test_grasp_metrics_balanced_accuracy_and_auc():
     m = evaluate.grasp_metrics(p, y)
     assert m["grasp_accuracy"] == 0.75 and m["grasp_majority_baseline"] == 0.75
     assert m["grasp_balanced_accuracy"] == pytest.approx((1 / 2 + 5 / 6) / 2)
-    assert m["grasp_auc"] == pytest.approx(11 / 12)  # one of 12 (positive, negative) pairs is out of order
+    assert m["grasp_auc"] == pytest.approx(
+        11 / 12
+    )  # one of 12 (positive, negative) pairs is out of order
     assert evaluate.grasp_metrics(p, np.ones(8))["grasp_auc"] is None  # one class: no AUC
 
 
@@ -128,7 +149,9 @@ def test_balanced_accuracy_calls_success_above_the_training_success_rate(tiny_da
     m = evaluate.grasp_metrics(p, y, prior=0.25)  # 0.4 is a success now, and so are 0.6 and 0.3
     assert m["grasp_balanced_accuracy"] == pytest.approx((2 / 2 + 4 / 6) / 2)
     assert m["grasp_accuracy"] == 0.75  # plain accuracy keeps 0.5, what maximises it
-    assert target_stats(tiny_data)["grasp_success_rate"] == pytest.approx(tiny_data.grasp_success.mean())
+    assert target_stats(tiny_data)["grasp_success_rate"] == pytest.approx(
+        tiny_data.grasp_success.mean()
+    )
 
 
 def test_thumbnail_ignores_brightness_offsets():
@@ -158,5 +181,11 @@ def test_evaluate_model_and_baselines_same_protocol(tiny_cfg):
             assert len(r["per_object"][level]["mAP"]) == 12
     ours = evaluate.evaluate_features(evaluate.embed(build_model(tiny_cfg), ev.images), ev)
     c = evaluate.comparisons({"ours": ours, **res})
-    assert set(c) == set(res) and c["random_init"]["instance"]["mAP"]["verdict"] in ("beats", "loses", "inside the noise")
-    assert evaluate.headline(c["random_init"], "random init").startswith("against random init: instance recall@1 ")
+    assert set(c) == set(res) and c["random_init"]["instance"]["mAP"]["verdict"] in (
+        "beats",
+        "loses",
+        "inside the noise",
+    )
+    assert evaluate.headline(c["random_init"], "random init").startswith(
+        "against random init: instance recall@1 "
+    )

@@ -20,15 +20,40 @@ import pytest
 from curiosity.cli.polling import wait_until
 from curiosity.service.models import registry
 from curiosity.service.storage.blobs import make_blob_store
-from tests.support import AUTH, NO_WORKER, Server, png, record, rest_post, settings_of, store_tiny_model, wait_for_file, wait_job
+from tests.support import (
+    AUTH,
+    NO_WORKER,
+    Server,
+    png,
+    record,
+    rest_post,
+    settings_of,
+    store_tiny_model,
+    wait_for_file,
+    wait_job,
+)
 
 # a lease of seconds, not minutes: long enough for a heartbeat to come through an export holding the
 # interpreter on a loaded machine
-FAST_LEASE = {"CURIOSITY_JOB_HEARTBEAT_S": "0.5", "CURIOSITY_JOB_LEASE_S": "8", "CURIOSITY_REAPER_INTERVAL_S": "0.5",
-              "CURIOSITY_MODEL_REFRESH_S": "0.3", "CURIOSITY_LOADER_WORKERS": "0", "CURIOSITY_TRAIN_THREADS": "1"}
+FAST_LEASE = {
+    "CURIOSITY_JOB_HEARTBEAT_S": "0.5",
+    "CURIOSITY_JOB_LEASE_S": "8",
+    "CURIOSITY_REAPER_INTERVAL_S": "0.5",
+    "CURIOSITY_MODEL_REFRESH_S": "0.3",
+    "CURIOSITY_LOADER_WORKERS": "0",
+    "CURIOSITY_TRAIN_THREADS": "1",
+}
 # checkpoints after stage 1's steps 2 and 4 and stage 2's step 2; then embed.onnx, grasp.onnx
-JOB = {"tasks": ["grasp"], "stage1_iters": 4, "stage2_cycles": 2, "checkpoint_every": 2, "batch_size": 2,
-       "evaluate": False, "grasp_angles": "bins", "grasp_symmetric": False}
+JOB = {
+    "tasks": ["grasp"],
+    "stage1_iters": 4,
+    "stage2_cycles": 2,
+    "checkpoint_every": 2,
+    "batch_size": 2,
+    "evaluate": False,
+    "grasp_angles": "bins",
+    "grasp_symmetric": False,
+}
 
 # the worker, cut at the second write of one kind: "checkpoint" (torch.save's zip) or "model" (an ONNX file)
 WORKER = """
@@ -72,8 +97,12 @@ def _no_worker_left():
 
 def worker(env: dict, job_id: str, cut: str = "", marker=None) -> subprocess.Popen:
     """An attempt at the job, as a worker makes one, in a process of its own (cut at `cut`: WORKER)."""
-    proc = subprocess.Popen([sys.executable, "-c", WORKER, job_id, cut, str(marker or "")], env={**os.environ, **env},
-                            stdout=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", WORKER, job_id, cut, str(marker or "")],
+        env={**os.environ, **env},
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     STARTED.append(proc)
     return proc
 
@@ -93,7 +122,9 @@ def kill_at(env: dict, job_id: str, cut: str, tmp_path, client) -> None:
 
 
 @pytest.mark.timeout(600)
-def test_a_worker_killed_writing_a_checkpoint_and_then_the_onnx_files_resumes_to_one_whole_model(tmp_path, backend_env):
+def test_a_worker_killed_writing_a_checkpoint_and_then_the_onnx_files_resumes_to_one_whole_model(
+    tmp_path, backend_env
+):
     env = FAST_LEASE | backend_env | {"CURIOSITY_DATA_DIR": str(tmp_path)}
     settings = settings_of(tmp_path, env)
     blobs = make_blob_store(settings)
@@ -106,38 +137,65 @@ def test_a_worker_killed_writing_a_checkpoint_and_then_the_onnx_files_resumes_to
             model_id = registry.model_id_for_job(job_id)
 
             kill_at(env, job_id, "checkpoint", tmp_path, client)
-            if hasattr(blobs, "tmp"):  # the cut write's half is there, in the store's temporary folder only
+            if hasattr(
+                blobs, "tmp"
+            ):  # the cut write's half is there, in the store's temporary folder only
                 assert len(list(blobs.tmp.iterdir())) == 1
-            kill_at(env, job_id, "model", tmp_path, client)  # embed.onnx stored whole, grasp.onnx half
+            kill_at(
+                env, job_id, "model", tmp_path, client
+            )  # embed.onnx stored whole, grasp.onnx half
             assert client.get(f"/models/{model_id}", headers=AUTH).status_code == 404
             assert client.post(f"/models/{model_id}/promote", headers=AUTH).status_code == 404
 
             last = worker(env, job_id)
             assert last.communicate(timeout=300)[0].strip() == "succeeded"
             job = client.get(f"/jobs/{job_id}", headers=AUTH).json()
-            assert job["status"] == "succeeded" and job["attempts"] == 3 and job["model_id"] == model_id, job
+            assert (
+                job["status"] == "succeeded"
+                and job["attempts"] == 3
+                and job["model_id"] == model_id
+            ), job
             events = client.get(f"/jobs/{job_id}/events", headers=AUTH, timeout=30).text
-            assert events.count("resuming from the last checkpoint") == 2 and events.count('"status": "succeeded"') == 1
-            models = [m["id"] for m in client.get("/models", headers=AUTH).json()["items"] if m["job_id"] == job_id]
+            assert (
+                events.count("resuming from the last checkpoint") == 2
+                and events.count('"status": "succeeded"') == 1
+            )
+            models = [
+                m["id"]
+                for m in client.get("/models", headers=AUTH).json()["items"]
+                if m["job_id"] == job_id
+            ]
             assert models == [model_id]
 
             # every stored blob is whole (get() checks its bytes against its key); the sweep takes
             # the halves the kills left and keeps what the model refers to; promoted, it is served
             for key in blobs.keys():
                 blobs.get(key)
-            if hasattr(blobs, "tmp"):  # the halves as an hour later: a younger one may be a write in progress
+            if hasattr(
+                blobs, "tmp"
+            ):  # the halves as an hour later: a younger one may be a write in progress
                 an_hour_ago = time.time() - 3600
                 for path in blobs.tmp.iterdir():
                     os.utime(path, (an_hour_ago, an_hour_ago))
-            subprocess.run([sys.executable, "-m", "curiosity.cli", "blobs", "sweep", "--grace-s", "0"], check=True,
-                           capture_output=True, env={**os.environ, **env})
+            subprocess.run(
+                [sys.executable, "-m", "curiosity.cli", "blobs", "sweep", "--grace-s", "0"],
+                check=True,
+                capture_output=True,
+                env={**os.environ, **env},
+            )
             if hasattr(blobs, "tmp"):
                 assert list(blobs.tmp.iterdir()) == []
             model = client.get(f"/models/{model_id}", headers=AUTH).json()
             assert blobs.missing(a["sha256"] for a in model["artifacts"].values()) == set()
             assert client.post(f"/models/{model_id}/promote", headers=AUTH).status_code == 200
-            r = wait_until(lambda: client.post("/embed", files={"image": ("a.png", png(seed=1), "image/png")},
-                                               headers=AUTH), lambda r: r.status_code != 503, timeout=30, interval=0.1)
+            r = wait_until(
+                lambda: client.post(
+                    "/embed", files={"image": ("a.png", png(seed=1), "image/png")}, headers=AUTH
+                ),
+                lambda r: r.status_code != 503,
+                timeout=30,
+                interval=0.1,
+            )
             assert r.status_code == 200 and r.json()["model_id"] == model_id, r.text
     finally:
         srv.stop()
@@ -168,8 +226,12 @@ def serving(client, env: dict, settings) -> dict:
     model_id = store_tiny_model(settings)
     index_job = client.post(f"/models/{model_id}/promote", headers=AUTH).json()["index_job_id"]
     assert worker(env, index_job).communicate(timeout=300)[0].strip() == "succeeded"
-    answer = wait_until(lambda: client.post("/retrieve", files=QUERY, headers=AUTH), lambda r: r.status_code != 503,
-                        timeout=30, interval=0.1)
+    answer = wait_until(
+        lambda: client.post("/retrieve", files=QUERY, headers=AUTH),
+        lambda r: r.status_code != 503,
+        timeout=30,
+        interval=0.1,
+    )
     assert answer.status_code == 200, answer.text
     return answer.json()
 
@@ -214,12 +276,18 @@ def nothing_corrupt(blobs, database=None) -> None:
 
 
 @pytest.mark.timeout(600)
-def test_a_blob_disk_that_fills_while_a_job_trains_fails_it_by_name_and_inference_goes_on(tmp_path, tmpfs):
+def test_a_blob_disk_that_fills_while_a_job_trains_fails_it_by_name_and_inference_goes_on(
+    tmp_path, tmpfs
+):
     """The blob folder on a 300 MB tmpfs (the database beside it, on a disk with room): the job's
     next checkpoint does not fit, and the job fails saying the disk is full."""
     full = tmpfs(300 << 20)
-    env = FAST_LEASE | {"CURIOSITY_DATA_DIR": str(tmp_path), "CURIOSITY_BLOB_URL": f"file://{full}",
-                        "CURIOSITY_MIN_FREE_BYTES": str(1 << 20), "CURIOSITY_GALLERY_SETTLE_S": "0"}
+    env = FAST_LEASE | {
+        "CURIOSITY_DATA_DIR": str(tmp_path),
+        "CURIOSITY_BLOB_URL": f"file://{full}",
+        "CURIOSITY_MIN_FREE_BYTES": str(1 << 20),
+        "CURIOSITY_GALLERY_SETTLE_S": "0",
+    }
     settings = settings_of(tmp_path, env)
     blobs = make_blob_store(settings)
     srv = Server(tmp_path, NO_WORKER | env).start()
@@ -238,15 +306,20 @@ def test_a_blob_disk_that_fills_while_a_job_trains_fails_it_by_name_and_inferenc
 
 
 @pytest.mark.timeout(600)
-def test_a_data_disk_that_fills_while_a_job_trains_fails_it_by_name_or_holds_it_until_freed(tmp_path, tmpfs):
+def test_a_data_disk_that_fills_while_a_job_trains_fails_it_by_name_or_holds_it_until_freed(
+    tmp_path, tmpfs
+):
     """The embedded default (SQLite, blobs, broker) on a 300 MB tmpfs. Whichever write meets the
     full disk first decides: a checkpoint's (its space given back), and the job fails by name; the
     database's, and its failure cannot be written either, so the job waits, its lease running
     out, until space is freed: the reaper re-queues it and the next worker resumes it from its
     last checkpoint (then it is canceled). Nothing corrupt either way."""
     data = tmpfs(300 << 20)
-    env = FAST_LEASE | {"CURIOSITY_DATA_DIR": str(data), "CURIOSITY_MIN_FREE_BYTES": str(1 << 20),
-                        "CURIOSITY_GALLERY_SETTLE_S": "0"}
+    env = FAST_LEASE | {
+        "CURIOSITY_DATA_DIR": str(data),
+        "CURIOSITY_MIN_FREE_BYTES": str(1 << 20),
+        "CURIOSITY_GALLERY_SETTLE_S": "0",
+    }
     settings = settings_of(data, env)
     blobs = make_blob_store(settings)
     srv = Server(data, NO_WORKER | env, log_name="../serve.log").start()
@@ -265,10 +338,14 @@ def test_a_data_disk_that_fills_while_a_job_trains_fails_it_by_name_or_holds_it_
             if held:  # re-queued once the reaper can write, and resumed by the next worker
                 wait_job(client, job["id"], lambda j: j["status"] == "queued", timeout=60)
                 resumed = worker(env, job["id"])
-                wait_job(client, job["id"], lambda j: j["status"] == "running" and j["attempts"] == 2)
+                wait_job(
+                    client, job["id"], lambda j: j["status"] == "running" and j["attempts"] == 2
+                )
                 assert client.post(f"/jobs/{job['id']}/cancel", headers=AUTH).status_code == 200
                 assert resumed.communicate(timeout=120)[0].strip() == "canceled"
-                events = client.get(f"/jobs/{job['id']}/events", headers=AUTH, timeout=30).text  # ended: it ends
+                events = client.get(
+                    f"/jobs/{job['id']}/events", headers=AUTH, timeout=30
+                ).text  # ended: it ends
                 assert "resuming from the last checkpoint" in events
     finally:
         srv.stop()

@@ -16,7 +16,10 @@ def _inputs():
 @pytest.mark.parametrize("size", [5, 4])  # AlexNet's window, and one that is not centred
 def test_lrn_is_torchs_formula_and_gradient(size):
     x = (3 * torch.randn(2, 11, 6, 6, dtype=torch.double)).requires_grad_()
-    ours, torchs = LRN(size, alpha=1e-4, beta=0.75, k=2.0), torch.nn.LocalResponseNorm(size, 1e-4, 0.75, 2.0)
+    ours, torchs = (
+        LRN(size, alpha=1e-4, beta=0.75, k=2.0),
+        torch.nn.LocalResponseNorm(size, 1e-4, 0.75, 2.0),
+    )
     g = torch.randn(2, 11, 6, 6, dtype=torch.double)
     (want,) = torch.autograd.grad((torchs(x) * g).sum(), x)
     (got,) = torch.autograd.grad((ours(x) * g).sum(), x)
@@ -36,18 +39,60 @@ def test_golden_forward(tiny_cfg):
         push = m(x, x.flip(0), task="push")["push"]
         poke = m(x, task="poke")["poke"]
     assert fc7.shape == (2, 256) and grasp.shape == (2, 18, 2)
-    assert_close(fc7[:, :6], torch.tensor([[5.933060646057129, 0.0, 0.0, 0.0, 0.0, 3.5238077640533447],
-                                          [6.09224796295166, 0.0, 0.0, 0.0, 0.0, 3.74346923828125]]))
+    assert_close(
+        fc7[:, :6],
+        torch.tensor(
+            [
+                [5.933060646057129, 0.0, 0.0, 0.0, 0.0, 3.5238077640533447],
+                [6.09224796295166, 0.0, 0.0, 0.0, 0.0, 3.74346923828125],
+            ]
+        ),
+    )
     assert_close(fc7.sum(1), torch.tensor([564.7578125, 549.8565063476562]))
-    assert_close(grasp[:, :3], torch.tensor(
-        [[[-5.503320217132568, -2.772690773010254], [-4.690468788146973, -0.42392635345458984],
-          [-2.823875904083252, -0.9916812181472778]],
-         [[-5.731410026550293, -3.2223081588745117], [-4.645637035369873, -0.49137628078460693],
-          [-3.020026683807373, -1.0381224155426025]]]))
-    assert_close(push, torch.tensor(
-        [[-0.9119176268577576, -0.14129036664962769, 0.3661179542541504, -0.8244069814682007, 0.22428196668624878],
-         [-1.207714319229126, 0.29619669914245605, 0.7448437213897705, -0.43839484453201294, -0.04544898867607117]]))
-    assert_close(poke, torch.tensor([[5.9456400871276855, 5.881411552429199], [5.821768283843994, 5.657626628875732]]))
+    assert_close(
+        grasp[:, :3],
+        torch.tensor(
+            [
+                [
+                    [-5.503320217132568, -2.772690773010254],
+                    [-4.690468788146973, -0.42392635345458984],
+                    [-2.823875904083252, -0.9916812181472778],
+                ],
+                [
+                    [-5.731410026550293, -3.2223081588745117],
+                    [-4.645637035369873, -0.49137628078460693],
+                    [-3.020026683807373, -1.0381224155426025],
+                ],
+            ]
+        ),
+    )
+    assert_close(
+        push,
+        torch.tensor(
+            [
+                [
+                    -0.9119176268577576,
+                    -0.14129036664962769,
+                    0.3661179542541504,
+                    -0.8244069814682007,
+                    0.22428196668624878,
+                ],
+                [
+                    -1.207714319229126,
+                    0.29619669914245605,
+                    0.7448437213897705,
+                    -0.43839484453201294,
+                    -0.04544898867607117,
+                ],
+            ]
+        ),
+    )
+    assert_close(
+        poke,
+        torch.tensor(
+            [[5.9456400871276855, 5.881411552429199], [5.821768283843994, 5.657626628875732]]
+        ),
+    )
 
 
 def test_build_is_seeded_and_leaves_global_rng_alone(tiny_cfg):
@@ -62,17 +107,45 @@ def test_build_is_seeded_and_leaves_global_rng_alone(tiny_cfg):
 def test_paper_preset_is_designs_network():
     cfg = make_config("paper")
     s = spatial_sizes(227, 4)
-    assert (s["conv4"], s["pool5"], s["conv3"]) == (7, 2, 9)  # docs/design.md "Network": conv4 7x7, 2x2 into fc6
+    assert (s["conv4"], s["pool5"], s["conv3"]) == (
+        7,
+        2,
+        9,
+    )  # docs/design.md "Network": conv4 7x7, 2x2 into fc6
     m = build_model(cfg)
     r = m.root
-    assert [c.out_channels for c in (r.conv1, r.conv2, r.conv3, r.conv4, r.conv5)] == [96, 256, 384, 384, 256]
-    assert [c.kernel_size[0] for c in (r.conv1, r.conv2, r.conv3, r.conv4, r.conv5)] == [11, 5, 3, 3, 3]
-    assert r.conv1.stride == (4, 4) and all(c.padding == (0, 0) for c in (r.conv1, r.conv2, r.conv3))
+    assert [c.out_channels for c in (r.conv1, r.conv2, r.conv3, r.conv4, r.conv5)] == [
+        96,
+        256,
+        384,
+        384,
+        256,
+    ]
+    assert [c.kernel_size[0] for c in (r.conv1, r.conv2, r.conv3, r.conv4, r.conv5)] == [
+        11,
+        5,
+        3,
+        3,
+        3,
+    ]
+    assert r.conv1.stride == (4, 4) and all(
+        c.padding == (0, 0) for c in (r.conv1, r.conv2, r.conv3)
+    )
     assert (r.fc6.in_features, r.fc6.out_features, r.fc7.out_features) == (256 * 2 * 2, 4096, 4096)
     g = m.heads["grasp"]
-    assert (g.conv1.out_channels, g.fc1.out_channels, g.fc2.out_channels, g.fc3.out_channels) == (256, 4096, 1024, 36)
+    assert (g.conv1.out_channels, g.fc1.out_channels, g.fc2.out_channels, g.fc3.out_channels) == (
+        256,
+        4096,
+        1024,
+        36,
+    )
     p = m.heads["push"]
-    assert (p.conv1.out_channels, p.fc1.in_features, p.fc1.out_features, p.fc2.out_features) == (48, 96 * 7 * 7, 1024, 5)
+    assert (p.conv1.out_channels, p.fc1.in_features, p.fc1.out_features, p.fc2.out_features) == (
+        48,
+        96 * 7 * 7,
+        1024,
+        5,
+    )
     k = m.heads["poke"]
     assert (k.fc1.in_features, k.fc1.out_features, k.fc2.out_features) == (4096, 512, 2)
     assert grasp_geometry(cfg) == {"stride": 32, "offset": 113.0, "patch": 227}
@@ -103,9 +176,14 @@ def test_dense_grasp_map_equals_patches(tiny_cfg, head):
             for j in range(3):
                 patch = img[:, :, st * i : st * i + P, st * j : st * j + P]
                 p = m.grasp_map(patch)[:, :, 0, 0]
-                assert_close(dense[:, exact, i, j], p[:, exact], atol=5e-5, rtol=0)  # turning by 0: float rounding
+                assert_close(
+                    dense[:, exact, i, j], p[:, exact], atol=5e-5, rtol=0
+                )  # turning by 0: float rounding
         if head == "bins":  # a patch's own map is the head's output
-            assert_close(m.grasp_map(patch)[:, :, 0, 0], torch.softmax(m(patch, task="grasp")["grasp"], 2)[:, :, 1])
+            assert_close(
+                m.grasp_map(patch)[:, :, 0, 0],
+                torch.softmax(m(patch, task="grasp")["grasp"], 2)[:, :, 1],
+            )
 
 
 def test_a_turned_head_answers_an_angle_by_turning_the_patch(tiny_cfg):
@@ -136,9 +214,15 @@ def test_a_symmetric_head_is_the_mean_over_the_jaws_symmetries(tiny_cfg, angles)
     x = torch.randn(3, 3, tiny_cfg.input_size, tiny_cfg.input_size)
     bins, mirrored = torch.tensor([0, 4, 13]), torch.tensor([0, 14, 5])  # -b mod 18
     with torch.no_grad():
-        want = (plain.grasp_at(x, bins) + plain.grasp_at(x.rot90(2, (2, 3)), bins)
-                + plain.grasp_at(x.flip(3), mirrored) + plain.grasp_at(x.flip(2), mirrored)) / 4
+        want = (
+            plain.grasp_at(x, bins)
+            + plain.grasp_at(x.rot90(2, (2, 3)), bins)
+            + plain.grasp_at(x.flip(3), mirrored)
+            + plain.grasp_at(x.flip(2), mirrored)
+        ) / 4
         assert_close(sym.grasp_at(x, bins), want, atol=1e-6, rtol=0)
         assert_close(sym.grasp_at(x.rot90(2, (2, 3)), bins), want, atol=1e-6, rtol=0)
         assert_close(sym.grasp_at(x.flip(3), mirrored), want, atol=1e-6, rtol=0)
-        assert not torch.allclose(plain.grasp_at(x, bins), want, atol=1e-4)  # the plain head is not symmetric
+        assert not torch.allclose(
+            plain.grasp_at(x, bins), want, atol=1e-4
+        )  # the plain head is not symmetric

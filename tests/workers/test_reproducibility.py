@@ -25,8 +25,11 @@ from tests.workers.test_dataset import _records
 from tests.workers.test_streaming import make_snapshot
 
 # every random draw on: augmentation of every task that has one, identity's pairs, the auto-encoder
-CFG = make_config("cpu", **TINY).replace(tasks=("grasp", "push", "poke", "identity", "autoencoder"),
-                                         augment=("grasp", "poke", "identity", "autoencoder"), stage2_cycles=4)
+CFG = make_config("cpu", **TINY).replace(
+    tasks=("grasp", "push", "poke", "identity", "autoencoder"),
+    augment=("grasp", "poke", "identity", "autoencoder"),
+    stage2_cycles=4,
+)
 COUNTS = {"views": 16, "grasps": 12, "pushes": 8, "pokes": 8}
 
 
@@ -35,7 +38,9 @@ def _job(root, **kw):
     settings, job_id = make_snapshot(root, **COUNTS, **kw)
     db = Database(settings)
     with db.read() as s:
-        data, _ = stream_training_data(s, job_id, CFG, lambda: LocalBlobStore(root / "blobs"), page=5)
+        data, _ = stream_training_data(
+            s, job_id, CFG, lambda: LocalBlobStore(root / "blobs"), page=5
+        )
         _, fingerprint = snapshot_order(s, job_id)
     db.dispose()
     result = train(data, CFG)
@@ -45,11 +50,15 @@ def _job(root, **kw):
 
 def test_the_same_records_in_another_arrival_order_train_to_the_same_bytes(tmp_path):
     fp_a, checkpoint_a, files_a = _job(tmp_path / "a")
-    fp_b, checkpoint_b, files_b = _job(tmp_path / "b", arrival=1)  # the same records, stored in a shuffled order
+    fp_b, checkpoint_b, files_b = _job(
+        tmp_path / "b", arrival=1
+    )  # the same records, stored in a shuffled order
     assert fp_a == fp_b
     assert checkpoint_a == checkpoint_b
     assert files_a == files_b  # embed.onnx and grasp.onnx, byte for byte
-    fp_c, checkpoint_c, _ = _job(tmp_path / "c", seed=1)  # other records: another fingerprint, another model
+    fp_c, checkpoint_c, _ = _job(
+        tmp_path / "c", seed=1
+    )  # other records: another fingerprint, another model
     assert fp_c != fp_a and checkpoint_c != checkpoint_a
 
 
@@ -58,7 +67,9 @@ def test_held_out_objects_are_numbered_whatever_order_their_records_came_in():
     views = [r for r in rows if r.kind == "views"]
     a, b = eval_data(views, blobs, CFG), eval_data(views[::-1], blobs, CFG)
     for name in ("images", "object_ids", "categories", "views"):
-        assert np.array_equal(getattr(a, name), getattr(b, name)), name  # the bootstrap draws objects by number
+        assert np.array_equal(getattr(a, name), getattr(b, name)), (
+            name
+        )  # the bootstrap draws objects by number
 
 
 def test_a_resumed_run_keeps_the_thread_count_it_began_with(tiny_data):
@@ -74,8 +85,13 @@ def test_a_resumed_run_keeps_the_thread_count_it_began_with(tiny_data):
 
 def _model(session, model_id: str, weights: str, fingerprint: str = "f" * 64) -> None:
     cfg = make_config("cpu", **TINY)
-    registry.add_model(session, id=model_id, preset="cpu", config=cfg.to_dict(),
-                       metrics={"provenance": provenance(cfg, fingerprint, 40, weights)})
+    registry.add_model(
+        session,
+        id=model_id,
+        preset="cpu",
+        config=cfg.to_dict(),
+        metrics={"provenance": provenance(cfg, fingerprint, 40, weights)},
+    )
 
 
 @pytest.fixture(params=["sqlite", "postgres"])
@@ -85,7 +101,11 @@ def db(request, tmp_path):
     if request.param == "postgres":
         with psycopg.connect(PG_ADMIN_URL, autocommit=True) as conn:
             conn.execute(f'CREATE DATABASE "{name}"')
-    url = f"sqlite:///{tmp_path}/curiosity.db" if request.param == "sqlite" else f"{PG_ADMIN_URL.rsplit('/', 1)[0]}/{name}"
+    url = (
+        f"sqlite:///{tmp_path}/curiosity.db"
+        if request.param == "sqlite"
+        else f"{PG_ADMIN_URL.rsplit('/', 1)[0]}/{name}"
+    )
     database = Database(Settings(data_dir=tmp_path, database_url=url, auto_migrate=True))
     yield database
     database.dispose()
@@ -106,11 +126,20 @@ def test_models_of_one_recipe_with_other_weights_are_flagged(db, caplog):
         assert "m-4: not reproducible" in caplog.text and "m-1, m-2" in caplog.text
         shown = {m: registry.describe(s, m) for m in ("m-1", "m-3", "m-4")}
     assert shown["m-1"]["reproducibility"] | {"recipe": None} == {
-        "status": "differs", "recipe": None, "same_weights": ["m-2"], "other_weights": ["m-4"]}
+        "status": "differs",
+        "recipe": None,
+        "same_weights": ["m-2"],
+        "other_weights": ["m-4"],
+    }
     assert shown["m-3"]["reproducibility"]["status"] == "unique"
     assert shown["m-4"]["reproducibility"]["other_weights"] == ["m-1", "m-2"]
     p = shown["m-4"]["provenance"]
-    assert p["dataset_fingerprint"] == "f" * 64 and p["seed"] == 0 and p["threads"] == 1 and p["weights_sha256"] == "b" * 64
+    assert (
+        p["dataset_fingerprint"] == "f" * 64
+        and p["seed"] == 0
+        and p["threads"] == 1
+        and p["weights_sha256"] == "b" * 64
+    )
     assert {"code_version", "torch", "onnxruntime", "config_sha256", "recipe"} <= set(p)
     assert "provenance" not in shown["m-4"]["metrics"]  # its own field, not an evaluation figure
 
@@ -142,14 +171,24 @@ def _train_one(srv) -> tuple[dict, dict]:
     from tests.support import AUTH, wait_job
 
     with srv.client() as c:
-        r = c.post("/jobs/train", json={"stage1_iters": 2, "stage2_cycles": 2, "batch_size": 4, "grasp_distill_steps": 2,
-                                         "evaluate": False},
-                   headers=AUTH)
+        r = c.post(
+            "/jobs/train",
+            json={
+                "stage1_iters": 2,
+                "stage2_cycles": 2,
+                "batch_size": 4,
+                "grasp_distill_steps": 2,
+                "evaluate": False,
+            },
+            headers=AUTH,
+        )
         job = wait_job(c, r.json()["job_id"])
         assert job["status"] == "succeeded", job["error"]
         model = c.get(f"/models/{job['model_id']}", headers=AUTH).json()
-        return model, {name: c.get(f"/models/{model['id']}/artifacts/{name}", headers=AUTH).content
-                       for name in ("checkpoint.pt", "embed.onnx", "grasp.onnx")}
+        return model, {
+            name: c.get(f"/models/{model['id']}/artifacts/{name}", headers=AUTH).content
+            for name in ("checkpoint.pt", "embed.onnx", "grasp.onnx")
+        }
 
 
 def test_records_sent_over_rest_and_over_grpc_in_other_orders_train_to_the_same_model(tmp_path):
@@ -168,7 +207,10 @@ def test_records_sent_over_rest_and_over_grpc_in_other_orders_train_to_the_same_
             list(pool.map(Server.start, services))
             with services[0].client() as c:
                 assert all(rest_post(c, rec, images).status_code == 201 for rec, images in records)
-            acks = grpc_stream(services[1].grpc_target, [to_proto(rec, images) for rec, images in reversed(records)])
+            acks = grpc_stream(
+                services[1].grpc_target,
+                [to_proto(rec, images) for rec, images in reversed(records)],
+            )
             assert [a.status for a in acks] == [pb.Ack.CREATED] * len(records)
             models = list(pool.map(_train_one, services))
         finally:

@@ -22,8 +22,16 @@ def _cfg(tiny_cfg, **kw):
 def test_stage2_root_steps_once_on_the_mean_of_the_task_gradients(tiny_cfg, tiny_data):
     eps = 1e-3  # comparable to the gradients, so a sum instead of a mean would show in the step
     # the paper's semantics: every task trains the root (the cpu preset trains poke head-only)
-    cfg = _cfg(tiny_cfg, tasks=TASKS, head_only=(), poke_target="line", stage1_iters=0, stage2_cycles=1,
-               weight_decay=0.0, rmsprop_eps=eps)
+    cfg = _cfg(
+        tiny_cfg,
+        tasks=TASKS,
+        head_only=(),
+        poke_target="line",
+        stage1_iters=0,
+        stage2_cycles=1,
+        weight_decay=0.0,
+        rmsprop_eps=eps,
+    )
     lr, alpha = cfg.lr, cfg.rmsprop_alpha
     # Reproduce the cycle's batches and each task's gradient independently.
     m0 = build_model(cfg)
@@ -50,7 +58,9 @@ def test_stage2_root_steps_once_on_the_mean_of_the_task_gradients(tiny_cfg, tiny
     summed = rms_step(root[0].detach(), mean[0] * len(TASKS))
     assert (summed - got_root[0]).abs().max() > 1e-4
     for t in ("grasp", "push", "poke"):  # each head: one step on its own task's gradient only
-        for p0, g, p in zip(m0.heads[t].parameters(), per_task[t][1], res.model.heads[t].parameters()):
+        for p0, g, p in zip(
+            m0.heads[t].parameters(), per_task[t][1], res.model.heads[t].parameters()
+        ):
             torch.testing.assert_close(p, rms_step(p0.detach(), g), rtol=1e-5, atol=1e-6)
 
 
@@ -73,13 +83,23 @@ def test_two_ranks_of_batch_b_step_as_one_rank_of_batch_2b(tiny_cfg, tiny_data, 
     global batch, heads step on the mean of their task's gradient over the ranks, the root on the
     mean over the tasks, then over the ranks. (Identity is left out: its negative pairs are drawn
     per rank, and the contrastive loss's negatives are a rank's own batch.)"""
-    one = _cfg(tiny_cfg, tasks=["grasp", "push", "poke"], stage1_iters=2, stage2_cycles=2, batch_size=8,
-               weight_decay=0.0, augment=(),  # augmentation draws per rank
-               rmsprop_eps=1e-3)  # comparable to the gradients: RMSprop's steps on near-zero ones are not chaotic
+    one = _cfg(
+        tiny_cfg,
+        tasks=["grasp", "push", "poke"],
+        stage1_iters=2,
+        stage2_cycles=2,
+        batch_size=8,
+        weight_decay=0.0,
+        augment=(),  # augmentation draws per rank
+        rmsprop_eps=1e-3,
+    )  # comparable to the gradients: RMSprop's steps on near-zero ones are not chaotic
     two = one.replace(batch_size=4, workers=2)
     single = train(tiny_data, one).model.state_dict()
     ctx, port = torch.multiprocessing.get_context("fork"), free_port()
-    ranks = [ctx.Process(target=_rank, args=(r, port, two.to_dict(), tiny_data, str(tmp_path / "m"))) for r in (0, 1)]
+    ranks = [
+        ctx.Process(target=_rank, args=(r, port, two.to_dict(), tiny_data, str(tmp_path / "m")))
+        for r in (0, 1)
+    ]
     for p in ranks:
         p.start()
     for p in ranks:
@@ -102,7 +122,11 @@ def test_stage2_each_head_steps_once_per_cycle_then_the_root(tiny_cfg, tiny_data
         res = train(tiny_data, cfg)
     finally:
         handle.remove()
-    owner = {id(p): name for name, mod in [("root", res.model.root), *res.model.heads.items()] for p in mod.parameters()}
+    owner = {
+        id(p): name
+        for name, mod in [("root", res.model.root), *res.model.heads.items()]
+        for p in mod.parameters()
+    }
     names = [owner[id(o.param_groups[0]["params"][0])] for o in seen]
     stage1, stage2 = names[:2], names[2:]
     assert stage1 == ["root", "root"]  # stage 1: one optimiser over conv1-4 + grasp head
@@ -143,8 +167,18 @@ def test_bad_config_names_the_field():
 def test_loss_goes_down(tiny_cfg, tiny_data, task):
     n1, n2 = (40, 0) if task == "grasp" else (0, 40)
     # quarter turns: with the preset's 10-degree turns 40 steps on 12 toy objects are too few to fit
-    res = train(tiny_data, _cfg(tiny_cfg, tasks=[task], head_only=(), stage1_iters=n1, stage2_cycles=n2,
-                                batch_size=16, grasp_turn_deg=90))
+    res = train(
+        tiny_data,
+        _cfg(
+            tiny_cfg,
+            tasks=[task],
+            head_only=(),
+            stage1_iters=n1,
+            stage2_cycles=n2,
+            batch_size=16,
+            grasp_turn_deg=90,
+        ),
+    )
     losses = [h["losses"][task] for h in res.history]
     assert np.mean(losses[-8:]) < 0.8 * np.mean(losses[:8]), losses
 
@@ -159,8 +193,13 @@ def test_cancel_then_resume_equals_an_uninterrupted_run(tiny_cfg, tiny_data):
         return progress[-1]["stage"] == stop_at["stage"] and progress[-1]["step"] == stop_at["step"]
 
     with pytest.raises(TrainingCancelled):
-        train(tiny_data, cfg, on_progress=progress.append, should_cancel=cancel,
-              on_checkpoint=lambda b, info: ckpts.append((b, info)))
+        train(
+            tiny_data,
+            cfg,
+            on_progress=progress.append,
+            should_cancel=cancel,
+            on_checkpoint=lambda b, info: ckpts.append((b, info)),
+        )
     assert [(i["stage"], i["step"]) for _, i in ckpts] == [(1, 1), (1, 2), (1, 3), (2, 1)]
     for blob, _ in (ckpts[-1], ckpts[1]):  # resume mid stage 2 and mid stage 1
         resumed = train(tiny_data, cfg, resume=blob)
@@ -179,22 +218,44 @@ def test_a_log_slope_poke_target_trains_on_the_log_of_the_slope_and_reloads(tiny
     cfg = tiny_cfg.replace(tasks=("poke",), poke_target="log_slope")
     res = train(tiny_data, cfg)
     model, cfg2, stats = load_model(res.checkpoint)
-    assert cfg2.poke_target == "log_slope" and len(stats["poke_mean"]) == len(stats["poke_std"]) == 1
+    assert (
+        cfg2.poke_target == "log_slope" and len(stats["poke_mean"]) == len(stats["poke_std"]) == 1
+    )
     batch = make_sampler(tiny_data, stats, cfg).batch("poke")
-    assert batch["y"].shape == (cfg.batch_size, 1) and model(batch["x"], task="poke")["poke"].shape == (cfg.batch_size, 1)
+    assert batch["y"].shape == (cfg.batch_size, 1) and model(batch["x"], task="poke")[
+        "poke"
+    ].shape == (cfg.batch_size, 1)
     # a fit whose slope came out at or below zero (a noisy poke) is floored before the log
-    np.testing.assert_allclose(poke_target(np.array([[-0.5, 1.0], [2.0, 0.0]]), "log_slope"),
-                               [[np.log(MIN_POKE_SLOPE)], [np.log(2.0)]])
+    np.testing.assert_allclose(
+        poke_target(np.array([[-0.5, 1.0], [2.0, 0.0]]), "log_slope"),
+        [[np.log(MIN_POKE_SLOPE)], [np.log(2.0)]],
+    )
 
 
-def test_a_head_only_task_trains_its_head_and_leaves_the_root_as_if_it_were_not_a_task(tiny_cfg, tiny_data):
+def test_a_head_only_task_trains_its_head_and_leaves_the_root_as_if_it_were_not_a_task(
+    tiny_cfg, tiny_data
+):
     without = train(tiny_data, tiny_cfg.replace(tasks=("grasp", "push", "identity")))
-    head_only = train(tiny_data, tiny_cfg.replace(tasks=("grasp", "push", "poke", "identity"), head_only=("poke",)))
-    for (name, a), b in zip(without.model.root.state_dict().items(), head_only.model.root.state_dict().values()):
+    head_only = train(
+        tiny_data,
+        tiny_cfg.replace(tasks=("grasp", "push", "poke", "identity"), head_only=("poke",)),
+    )
+    for (name, a), b in zip(
+        without.model.root.state_dict().items(), head_only.model.root.state_dict().values()
+    ):
         assert torch.equal(a, b), name
-    assert torch.equal(without.model.heads["grasp"].fc3.weight, head_only.model.heads["grasp"].fc3.weight)
+    assert torch.equal(
+        without.model.heads["grasp"].fc3.weight, head_only.model.heads["grasp"].fc3.weight
+    )
     untrained = build_model(tiny_cfg).heads["poke"].fc2.weight
-    assert not torch.equal(head_only.model.heads["poke"].fc2.weight, untrained)  # the poke head did learn
-    assert [set(h["losses"]) for h in head_only.history if h["stage"] == 2][0] == {"grasp", "push", "poke", "identity"}
+    assert not torch.equal(
+        head_only.model.heads["poke"].fc2.weight, untrained
+    )  # the poke head did learn
+    assert [set(h["losses"]) for h in head_only.history if h["stage"] == 2][0] == {
+        "grasp",
+        "push",
+        "poke",
+        "identity",
+    }
     with pytest.raises(ValueError, match="^head_only: "):
         tiny_cfg.replace(head_only=("identity",))  # identity has no head of its own

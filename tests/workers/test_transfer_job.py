@@ -26,7 +26,9 @@ def runner_env(monkeypatch, tmp_path):
     runner._parts.cache_clear()
 
 
-def test_a_job_measures_its_model_on_the_configured_transfer_set_and_says_why_not_without_one(tmp_path, runner_env):
+def test_a_job_measures_its_model_on_the_configured_transfer_set_and_says_why_not_without_one(
+    tmp_path, runner_env
+):
     path = small_set(tmp_path / "set.npz")
     srv = Server(tmp_path, {"CURIOSITY_START_WORKER": "false"}).start()
     try:
@@ -38,7 +40,9 @@ def test_a_job_measures_its_model_on_the_configured_transfer_set_and_says_why_no
             model_id = client.get(f"/jobs/{train}", headers=AUTH).json()["model_id"]
             trained = client.get(f"/models/{model_id}", headers=AUTH).json()["metrics"]
             # the same model evaluated again by a worker without a set
-            again = client.post("/jobs/evaluate", json={"model_id": model_id}, headers=AUTH).json()["job_id"]
+            again = client.post("/jobs/evaluate", json={"model_id": model_id}, headers=AUTH).json()[
+                "job_id"
+            ]
             runner = runner_env(CURIOSITY_TRANSFER_SET=None)
             assert runner.run_job(again) == "succeeded"
             evaluated = client.get(f"/models/{model_id}", headers=AUTH).json()["metrics"]
@@ -47,8 +51,24 @@ def test_a_job_measures_its_model_on_the_configured_transfer_set_and_says_why_no
     t = trained["transfer"]
     assert t["available"] and t["objects"] == 6 and t["path"] == str(path)
     assert {"ours", "random_init", "colour_histogram", "thumbnail"} <= set(t)
-    assert set(t["ours"]) >= {"as_rendered", "far_viewpoints", "colour_shift_varied", "colour_shift_plain", "probe"}
-    assert t["comparisons"]["random_init"]["as_rendered"]["recall@1"]["verdict"] in ("beats", "loses", "inside the noise")
+    assert set(t["ours"]) >= {
+        "as_rendered",
+        "far_viewpoints",
+        "colour_shift_varied",
+        "colour_shift_plain",
+        "probe",
+    }
+    assert t["comparisons"]["random_init"]["as_rendered"]["recall@1"]["verdict"] in (
+        "beats",
+        "loses",
+        "inside the noise",
+    )
     assert trained["ours"]["instance"]  # the world's held-out figures are there as before
-    assert set(evaluated["transfer"]) == {"available", "reason"} and evaluated["transfer"]["available"] is False
-    assert "CURIOSITY_TRANSFER_SET" in evaluated["transfer"]["reason"] and evaluated["ours"]["instance"]
+    assert (
+        set(evaluated["transfer"]) == {"available", "reason"}
+        and evaluated["transfer"]["available"] is False
+    )
+    assert (
+        "CURIOSITY_TRANSFER_SET" in evaluated["transfer"]["reason"]
+        and evaluated["ours"]["instance"]
+    )

@@ -10,7 +10,12 @@ from curiosity.service.jobs.presets import make_config
 from curiosity.service.storage.blobs import LocalBlobStore
 from curiosity.service.storage.db import Database
 from curiosity.service.storage.tables import Interaction
-from curiosity.workers.data.store import eval_data, is_validation, stream_training_data, training_data
+from curiosity.workers.data.store import (
+    eval_data,
+    is_validation,
+    stream_training_data,
+    training_data,
+)
 from tests.service.serving.test_gallery import is_reason, spoil
 from tests.workers.conftest import TINY
 from tests.workers.test_dataset import CFG, _records
@@ -26,8 +31,11 @@ def test_a_streamed_snapshot_leaves_out_records_whose_images_cannot_be_read(tmp_
         views = [r for r in training if r.kind == "views"]
         grasps = [r for r in training if r.kind == "grasp"]
         held = next(r for r in rows if is_validation(r.object_id))
-        bad = {views[0].id: (views[0].images[1].sha256, "corrupt"), grasps[0].id: (grasps[0].images[0].sha256, "missing"),
-               held.id: (held.images[0].sha256, "corrupt")}  # a validation record too
+        bad = {
+            views[0].id: (views[0].images[1].sha256, "corrupt"),
+            grasps[0].id: (grasps[0].images[0].sha256, "missing"),
+            held.id: (held.images[0].sha256, "corrupt"),
+        }  # a validation record too
     for sha, how in bad.values():
         spoil(store, sha, how)
     cfg = make_config("cpu", **TINY)
@@ -35,8 +43,13 @@ def test_a_streamed_snapshot_leaves_out_records_whose_images_cannot_be_read(tmp_
     with db.read() as session:
         data, _ = stream_training_data(session, job_id, cfg, lambda: store, skipped, page=7)
     assert sorted(s["id"] for s in skipped) == sorted(bad)
-    assert all(is_reason(s["reason"], *bad[s["id"]]) and s["image"] == bad[s["id"]][0] for s in skipped)
-    assert data.n("identity_images") == 2 * (len(views) - 1) and data.n("grasp_patches") == len(grasps) - 1
+    assert all(
+        is_reason(s["reason"], *bad[s["id"]]) and s["image"] == bad[s["id"]][0] for s in skipped
+    )
+    assert (
+        data.n("identity_images") == 2 * (len(views) - 1)
+        and data.n("grasp_patches") == len(grasps) - 1
+    )
 
     # gone after the index was made (every batch is fixed ahead): that image trains as grey
     later = views[1].images[0].sha256

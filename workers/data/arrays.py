@@ -53,7 +53,9 @@ class Examples(ABC):
         """Usable examples per task (identity: images in groups of two or more)."""
         ident = 0
         if self.identity_groups is not None and len(self.identity_groups):
-            _, inverse, sizes = np.unique(self.identity_groups, return_inverse=True, return_counts=True)
+            _, inverse, sizes = np.unique(
+                self.identity_groups, return_inverse=True, return_counts=True
+            )
             ident = int((sizes[inverse] >= 2).sum()) if len(sizes) >= 2 else 0
         return {
             "grasp": self.n("grasp_patches"),
@@ -69,8 +71,12 @@ class Examples(ABC):
             a = getattr(self, name)
             if a is not None and not np.isfinite(a).all():
                 raise ValueError(f"{name}: non-finite values")
-        if self.grasp_bins is not None and len(self.grasp_bins) and not (
-            (self.grasp_bins >= 0).all() and (self.grasp_bins < preprocess.ANGLE_BINS).all()
+        if (
+            self.grasp_bins is not None
+            and len(self.grasp_bins)
+            and not (
+                (self.grasp_bins >= 0).all() and (self.grasp_bins < preprocess.ANGLE_BINS).all()
+            )
         ):
             raise ValueError("grasp_bins: outside [0, 18)")
 
@@ -82,7 +88,9 @@ class TrainingData(Examples):
     grasp_patches: np.ndarray | None = None  # (N, S, S, 3) uint8, centred on the grasp point
     grasp_bins: np.ndarray | None = None  # (N,) int, executed angle's bin in [0, 18)
     grasp_success: np.ndarray | None = None  # (N,) bool / 0-1
-    grasp_objects: np.ndarray | None = None  # (N,) int: the object of each grasp (intervals resample objects)
+    grasp_objects: np.ndarray | None = (
+        None  # (N,) int: the object of each grasp (intervals resample objects)
+    )
     push_before: np.ndarray | None = None  # (N, S, S, 3) uint8
     push_after: np.ndarray | None = None  # (N, S, S, 3) uint8
     push_actions: np.ndarray | None = None  # (N, 5) x_start, y_start, x_final, y_final, z_height
@@ -90,7 +98,9 @@ class TrainingData(Examples):
     poke_targets: np.ndarray | None = None  # (N, 2) slope, intercept of the tactile line fit
     identity_images: np.ndarray | None = None  # (M, S, S, 3) uint8: views and push before/after
     identity_groups: np.ndarray | None = None  # (M,) int: same value = same interaction (positives)
-    ae_images: np.ndarray | None = None  # (K, S, S, 3) auto-encoder baseline; None: all images above
+    ae_images: np.ndarray | None = (
+        None  # (K, S, S, 3) auto-encoder baseline; None: all images above
+    )
 
     def n(self, name: str) -> int:
         a = getattr(self, name)
@@ -100,22 +110,37 @@ class TrainingData(Examples):
         return getattr(self, name)[idx]
 
     def all_images(self) -> np.ndarray:
-        parts = [a for a in (self.grasp_patches, self.push_before, self.push_after, self.poke_images,
-                             self.identity_images) if a is not None and len(a)]
+        parts = [
+            a
+            for a in (
+                self.grasp_patches,
+                self.push_before,
+                self.push_after,
+                self.poke_images,
+                self.identity_images,
+            )
+            if a is not None and len(a)
+        ]
         return np.concatenate(parts) if parts else np.zeros((0, 1, 1, 3), np.uint8)
 
     def validate(self, input_size: int) -> None:
         """Shapes and dtypes agree; raises ValueError naming the field."""
         if self.grasp_objects is not None and self.n("grasp_patches") != len(self.grasp_objects):
             raise ValueError("grasp_objects: must have one object a grasp patch")
-        pairs = {"grasp_patches": ("grasp_bins", "grasp_success"), "push_before": ("push_after", "push_actions"),
-                 "poke_images": ("poke_targets",), "identity_images": ("identity_groups",)}
+        pairs = {
+            "grasp_patches": ("grasp_bins", "grasp_success"),
+            "push_before": ("push_after", "push_actions"),
+            "poke_images": ("poke_targets",),
+            "identity_images": ("identity_groups",),
+        }
         for f in fields(self):
             a = getattr(self, f.name)
             if a is None:
                 continue
             if a.ndim == 4 and (a.dtype != np.uint8 or a.shape[1:] != (input_size, input_size, 3)):
-                raise ValueError(f"{f.name}: want uint8 (N, {input_size}, {input_size}, 3), got {a.dtype} {a.shape}")
+                raise ValueError(
+                    f"{f.name}: want uint8 (N, {input_size}, {input_size}, 3), got {a.dtype} {a.shape}"
+                )
             if a.dtype.kind == "f" and not np.isfinite(a).all():
                 raise ValueError(f"{f.name}: non-finite values")
         for main, rest in pairs.items():
@@ -137,10 +162,14 @@ class EvalData:
     views: np.ndarray  # (N,) int view index within the object's images
     tasks: TrainingData | None = None  # held-out grasps / pushes / pokes for head metrics
     query_view: int = 0
-    fingerprint: str | None = None  # of the stored records it was made from (curiosity.workers.data.store.fingerprint)
+    fingerprint: str | None = (
+        None  # of the stored records it was made from (curiosity.workers.data.store.fingerprint)
+    )
 
 
-MIN_POKE_SLOPE = 0.01  # N/mm, under the softest material's (foam, ~1.2): a noisy fit's floor before the log
+MIN_POKE_SLOPE = (
+    0.01  # N/mm, under the softest material's (foam, ~1.2): a noisy fit's floor before the log
+)
 
 
 def poke_target(lines: np.ndarray, how: str) -> np.ndarray:
@@ -171,7 +200,9 @@ def target_stats(data: TrainingData, poke: str = "line") -> dict:
 
 
 def standardise(arr: np.ndarray, stats: dict, name: str) -> np.ndarray:
-    return ((arr - np.asarray(stats[f"{name}_mean"])) / np.asarray(stats[f"{name}_std"])).astype(np.float32)
+    return ((arr - np.asarray(stats[f"{name}_mean"])) / np.asarray(stats[f"{name}_std"])).astype(
+        np.float32
+    )
 
 
 def to_tensor(images: np.ndarray) -> torch.Tensor:
@@ -179,7 +210,9 @@ def to_tensor(images: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(preprocess.normalize(images))
 
 
-def shift_colour(image: np.ndarray, turn: float, saturation: float, brightness: float) -> np.ndarray:
+def shift_colour(
+    image: np.ndarray, turn: float, saturation: float, brightness: float
+) -> np.ndarray:
     """An RGB uint8 image with its hue turned by `turn` (OpenCV's units: 180 a full turn), its
     saturation and brightness (HSV's value) multiplied."""
     hsv = cv2.cvtColor(image, cv2.COLOR_RGB2HSV).astype(np.float32)
@@ -189,7 +222,9 @@ def shift_colour(image: np.ndarray, turn: float, saturation: float, brightness: 
     return cv2.cvtColor(hsv.round().astype(np.uint8), cv2.COLOR_HSV2RGB)
 
 
-def augment(images: np.ndarray, rng: np.random.Generator, min_scale: float = 0.75, colour: float = 0.0) -> np.ndarray:
+def augment(
+    images: np.ndarray, rng: np.random.Generator, min_scale: float = 0.75, colour: float = 0.0
+) -> np.ndarray:
     """Label-preserving changes for tasks whose label is the object itself (identity, poke): a random
     crop of at least `min_scale` of each side resized back, a horizontal flip, and a small change of
     brightness and contrast. `colour` (TrainConfig.colour_jitter, 0-1) also turns each image's hue
@@ -202,13 +237,19 @@ def augment(images: np.ndarray, rng: np.random.Generator, min_scale: float = 0.7
         s = rng.uniform(min_scale, 1.0)
         ch, cw = max(8, int(h * s)), max(8, int(w * s))
         y, x = int(rng.integers(0, h - ch + 1)), int(rng.integers(0, w - cw + 1))
-        crop = preprocess.resize(images[i, y : y + ch, x : x + cw], (w, h)) if s < 1.0 else images[i]
+        crop = (
+            preprocess.resize(images[i, y : y + ch, x : x + cw], (w, h)) if s < 1.0 else images[i]
+        )
         if rng.random() < 0.5:
             crop = crop[:, ::-1]
         gain, bias = rng.uniform(0.8, 1.2), rng.uniform(-20, 20)
         if colour > 0:  # drawn only then: a config without it samples what it always did
-            crop = shift_colour(np.ascontiguousarray(crop), rng.uniform(-90, 90) * colour,
-                                rng.uniform(1 - colour / 2, 1 + colour / 2), 1.0)
+            crop = shift_colour(
+                np.ascontiguousarray(crop),
+                rng.uniform(-90, 90) * colour,
+                rng.uniform(1 - colour / 2, 1 + colour / 2),
+                1.0,
+            )
         out[i] = np.clip(crop.astype(np.float32) * gain + bias, 0, 255).astype(np.uint8)
     return out
 
@@ -220,13 +261,18 @@ def _turned_patch(img: np.ndarray, deg: int, mirror: bool) -> np.ndarray:
         img = np.rot90(img, deg // 90)
     else:
         h, w = img.shape[:2]
-        m = cv2.getRotationMatrix2D(((w - 1) / 2, (h - 1) / 2), deg, 1.0)  # positive: counterclockwise
-        img = cv2.warpAffine(img, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT_101)
+        m = cv2.getRotationMatrix2D(
+            ((w - 1) / 2, (h - 1) / 2), deg, 1.0
+        )  # positive: counterclockwise
+        img = cv2.warpAffine(
+            img, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT_101
+        )
     return img[:, ::-1] if mirror else img
 
 
-def turn_grasps(patches: np.ndarray, bins: np.ndarray, rng: np.random.Generator,
-                step_deg: int = 90) -> tuple[np.ndarray, np.ndarray]:
+def turn_grasps(
+    patches: np.ndarray, bins: np.ndarray, rng: np.random.Generator, step_deg: int = 90
+) -> tuple[np.ndarray, np.ndarray]:
     """Grasp patches turned by a random multiple of `step_deg` and mirrored half the time, with the
     angle label turned with them (the patch is centred on the grasp point, so the point stays):
     turning counterclockwise on screen by d degrees adds d / 10 bins, a mirror image maps theta to
@@ -237,11 +283,16 @@ def turn_grasps(patches: np.ndarray, bins: np.ndarray, rng: np.random.Generator,
     for k in range(len(patches)):
         deg, mirror = int(rng.integers(360 // step_deg)) * step_deg, bool(rng.random() < 0.5)
         b = (bins[k] + deg // per_bin) % preprocess.ANGLE_BINS
-        out[k], new[k] = _turned_patch(patches[k], deg, mirror), (-b) % preprocess.ANGLE_BINS if mirror else b
+        out[k], new[k] = (
+            _turned_patch(patches[k], deg, mirror),
+            (-b) % preprocess.ANGLE_BINS if mirror else b,
+        )
     return out, new
 
 
-def turn_to_bin0(x: torch.Tensor, bins: np.ndarray, rng: np.random.Generator | None = None) -> torch.Tensor:
+def turn_to_bin0(
+    x: torch.Tensor, bins: np.ndarray, rng: np.random.Generator | None = None
+) -> torch.Tensor:
     """Grasp patches (B, 3, S, S) for a turned head (TrainConfig.grasp_angles): each turned so that
     its jaws lie along bin 0, as the network turns an image to ask about an angle
     (curiosity.workers.network.turn); with `rng` (augmentation) also half-turned and mirrored at random,
@@ -271,10 +322,21 @@ class Sampler:
     `augment_tasks`: tasks whose images are augmented (curiosity.workers.data.arrays.augment), with
     `colour_jitter` on whole images (identity, poke, autoencoder; grasp patches are turned)."""
 
-    def __init__(self, data: Examples, stats: dict, batch_size: int, seed: int,
-                 augment_tasks: tuple[str, ...] = (), contrastive: bool = False, grasp_turn_deg: int = 90,
-                 grasp_turned: bool = False, poke: str = "line", rank: int = 0, world: int = 1,
-                 colour_jitter: float = 0.0):
+    def __init__(
+        self,
+        data: Examples,
+        stats: dict,
+        batch_size: int,
+        seed: int,
+        augment_tasks: tuple[str, ...] = (),
+        contrastive: bool = False,
+        grasp_turn_deg: int = 90,
+        grasp_turned: bool = False,
+        poke: str = "line",
+        rank: int = 0,
+        world: int = 1,
+        colour_jitter: float = 0.0,
+    ):
         from curiosity.service.jobs.presets import TASKS
 
         self.d, self.stats, self.bs, self.seed = data, stats, batch_size, seed
@@ -323,7 +385,9 @@ class Sampler:
 
     def batch(self, task: str, stage: int = 2, step: int = 0) -> dict[str, torch.Tensor]:
         d, bs, rng = self.d, self.bs, self.rng("grasp" if task == "distill" else task, stage, step)
-        if task == "distill":  # the teacher's training patches, for its student (curiosity.workers.train.distil_loss)
+        if (
+            task == "distill"
+        ):  # the teacher's training patches, for its student (curiosity.workers.train.distil_loss)
             i = self.walk("grasp", d.n("grasp_patches"), stage, step, DISTIL_PATCHES)
             return {"plain": to_tensor(d.images("grasp_patches", i))}
         if task == "grasp":
@@ -336,22 +400,36 @@ class Sampler:
                 if task in self.augment_tasks:
                     patches, bins = turn_grasps(patches, bins, rng, self.grasp_turn_deg)
                 x = to_tensor(patches)
-            return {"x": x, "bin": torch.from_numpy(bins),
-                    "success": torch.from_numpy(np.asarray(d.grasp_success)[i].astype(np.int64))}
+            return {
+                "x": x,
+                "bin": torch.from_numpy(bins),
+                "success": torch.from_numpy(np.asarray(d.grasp_success)[i].astype(np.int64)),
+            }
         if task == "push":
             i = self.walk(task, d.n("push_before"), stage, step, bs)
-            return {"x": to_tensor(d.images("push_before", i)), "x2": to_tensor(d.images("push_after", i)),
-                    "y": torch.from_numpy(standardise(d.push_actions[i], self.stats, "push"))}
+            return {
+                "x": to_tensor(d.images("push_before", i)),
+                "x2": to_tensor(d.images("push_after", i)),
+                "y": torch.from_numpy(standardise(d.push_actions[i], self.stats, "push")),
+            }
         if task == "poke":
             i = self.walk(task, d.n("poke_images"), stage, step, bs)
-            return {"x": to_tensor(self._maybe_augment(task, d.images("poke_images", i), rng)),
-                    "y": torch.from_numpy(standardise(poke_target(d.poke_targets[i], self.poke), self.stats, "poke"))}
+            return {
+                "x": to_tensor(self._maybe_augment(task, d.images("poke_images", i), rng)),
+                "y": torch.from_numpy(
+                    standardise(poke_target(d.poke_targets[i], self.poke), self.stats, "poke")
+                ),
+            }
         if task == "identity":
             # the contrastive variant takes every other pair of its batch as negatives: all positives here
-            a, b, y = self.identity_pairs(bs, 1.0 if self.contrastive else 0.5, stage=stage, step=step, rng=rng)
-            return {"x": to_tensor(self._maybe_augment(task, d.images("identity_images", a), rng)),
-                    "x2": to_tensor(self._maybe_augment(task, d.images("identity_images", b), rng)),
-                    "y": torch.from_numpy(y)}
+            a, b, y = self.identity_pairs(
+                bs, 1.0 if self.contrastive else 0.5, stage=stage, step=step, rng=rng
+            )
+            return {
+                "x": to_tensor(self._maybe_augment(task, d.images("identity_images", a), rng)),
+                "x2": to_tensor(self._maybe_augment(task, d.images("identity_images", b), rng)),
+                "y": torch.from_numpy(y),
+            }
         if task == "autoencoder":
             i = self.walk(task, int(self.ae_ends[-1]), stage, step, bs)
             part = np.searchsorted(self.ae_ends, i, side="right")
@@ -367,18 +445,35 @@ class Sampler:
         return self.d.images(self.ae_names[0], np.zeros(1, np.int64)).shape[1:]
 
     def _maybe_augment(self, task: str, images: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        return augment(images, rng, colour=self.colour_jitter) if task in self.augment_tasks else images
+        return (
+            augment(images, rng, colour=self.colour_jitter)
+            if task in self.augment_tasks
+            else images
+        )
 
-    def identity_pairs(self, n: int, positive_share: float = 0.5, *, stage: int = 2, step: int = 0,
-                       rng: np.random.Generator | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def identity_pairs(
+        self,
+        n: int,
+        positive_share: float = 0.5,
+        *,
+        stage: int = 2,
+        step: int = 0,
+        rng: np.random.Generator | None = None,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Positives (two images of one interaction, its group from the walk), then negatives
         (images of different interactions); half and half by default (the paper's pairs)."""
         rng = rng or self.rng("identity", stage, step)
         n_pos = int(round(n * positive_share))
-        g = self.walk("identity", len(self.group_starts), stage, step, n_pos) if n_pos else np.zeros(0, np.int64)
+        g = (
+            self.walk("identity", len(self.group_starts), stage, step, n_pos)
+            if n_pos
+            else np.zeros(0, np.int64)
+        )
         sizes, starts = self.group_sizes[g], self.group_starts[g]
         first = rng.integers(0, sizes) if n_pos else np.zeros(0, np.int64)
-        second = (first + 1 + rng.integers(0, sizes - 1)) % sizes if n_pos else first  # another member
+        second = (
+            (first + 1 + rng.integers(0, sizes - 1)) % sizes if n_pos else first
+        )  # another member
         a, b = self.group_order[starts + first], self.group_order[starts + second]
         m = len(self.group_of)
         na, nb = rng.integers(0, m, size=n - n_pos), rng.integers(0, m, size=n - n_pos)

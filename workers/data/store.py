@@ -40,13 +40,19 @@ from curiosity.workers.data.arrays import EvalData, Examples, TrainingData
 from curiosity.workers.data.usable import add_or_skip, unusable
 
 log = logging.getLogger("curiosity.worker")
-VALIDATION_MAX = 2000  # validation records per kind a streamed job keeps in memory (its heads' figures)
+VALIDATION_MAX = (
+    2000  # validation records per kind a streamed job keeps in memory (its heads' figures)
+)
 
 
-def training_input(img: np.ndarray, cfg: TrainConfig, grasp_at: tuple[float, float] | None = None) -> np.ndarray:
+def training_input(
+    img: np.ndarray, cfg: TrainConfig, grasp_at: tuple[float, float] | None = None
+) -> np.ndarray:
     """A decoded stored image as the network's input: the patch around a grasp point, or the whole image."""
     if grasp_at is not None:
-        return preprocess.crop_patch(img, grasp_at[0], grasp_at[1], cfg.grasp_patch_px, cfg.input_size)
+        return preprocess.crop_patch(
+            img, grasp_at[0], grasp_at[1], cfg.grasp_patch_px, cfg.input_size
+        )
     return preprocess.to_input(img, cfg.input_size)
 
 
@@ -71,16 +77,28 @@ class _Builder:
         image gone, a value the crop refuses) raises and leaves the builder as it was."""
         shas, cfg = [link.sha256 for link in row.images], self.cfg
         if row.kind == "grasp":
-            new = {"grasp_patches": [training_input(self.image(shas[0]), cfg, (row.u, row.v))], "grasp_bins": [row.angle_bin],
-                   "grasp_success": [bool(row.success)],
-                   "grasp_objects": [self.objects.setdefault(row.object_id or row.id, len(self.objects))]}
+            new = {
+                "grasp_patches": [training_input(self.image(shas[0]), cfg, (row.u, row.v))],
+                "grasp_bins": [row.angle_bin],
+                "grasp_success": [bool(row.success)],
+                "grasp_objects": [
+                    self.objects.setdefault(row.object_id or row.id, len(self.objects))
+                ],
+            }
         elif row.kind == "push":
             before, after = (training_input(self.image(s), cfg) for s in shas)
-            new = {"push_before": [before], "push_after": [after],
-                   "push_actions": [[row.x_start, row.y_start, row.x_final, row.y_final, row.z_height]]}
+            new = {
+                "push_before": [before],
+                "push_after": [after],
+                "push_actions": [
+                    [row.x_start, row.y_start, row.x_final, row.y_final, row.z_height]
+                ],
+            }
         elif row.kind == "poke":
-            new = {"poke_images": [training_input(self.image(shas[0]), cfg)],
-                   "poke_targets": [[row.poke_slope, row.poke_intercept]]}
+            new = {
+                "poke_images": [training_input(self.image(shas[0]), cfg)],
+                "poke_targets": [[row.poke_slope, row.poke_intercept]],
+            }
         elif row.kind == "views":
             images = [training_input(self.image(s), cfg) for s in shas]
             new = {"identity_images": images, "identity_groups": [self.groups] * len(images)}
@@ -93,17 +111,36 @@ class _Builder:
     def build(self) -> TrainingData:
         L = self.lists
         arrays = {}
-        for name in ("grasp_patches", "push_before", "push_after", "poke_images", "identity_images"):
+        for name in (
+            "grasp_patches",
+            "push_before",
+            "push_after",
+            "poke_images",
+            "identity_images",
+        ):
             arrays[name] = _stack(L[name])
         arrays["grasp_bins"] = np.array(L["grasp_bins"], np.int64) if L["grasp_bins"] else None
         arrays["grasp_success"] = np.array(L["grasp_success"], bool) if L["grasp_success"] else None
-        arrays["grasp_objects"] = np.array(L["grasp_objects"], np.int64) if L["grasp_objects"] else None
-        arrays["push_actions"] = np.array(L["push_actions"], np.float32) if L["push_actions"] else None
-        arrays["poke_targets"] = np.array(L["poke_targets"], np.float32) if L["poke_targets"] else None
-        arrays["identity_groups"] = np.array(L["identity_groups"], np.int64) if L["identity_groups"] else None
+        arrays["grasp_objects"] = (
+            np.array(L["grasp_objects"], np.int64) if L["grasp_objects"] else None
+        )
+        arrays["push_actions"] = (
+            np.array(L["push_actions"], np.float32) if L["push_actions"] else None
+        )
+        arrays["poke_targets"] = (
+            np.array(L["poke_targets"], np.float32) if L["poke_targets"] else None
+        )
+        arrays["identity_groups"] = (
+            np.array(L["identity_groups"], np.int64) if L["identity_groups"] else None
+        )
         # the auto-encoder baseline sees every stored image once
-        arrays["ae_images"] = _stack(L["grasp_patches"] + L["push_before"] + L["push_after"] + L["poke_images"]
-                                     + L["identity_images"])
+        arrays["ae_images"] = _stack(
+            L["grasp_patches"]
+            + L["push_before"]
+            + L["push_after"]
+            + L["poke_images"]
+            + L["identity_images"]
+        )
         return TrainingData(**arrays)
 
 
@@ -128,8 +165,10 @@ def snapshot_order(session: Session, job_id: str) -> tuple[np.ndarray, str]:
     seqs, ids, hashes = [np.zeros(0, np.int64)], [np.zeros(0, "S1")], [np.zeros(0, "S64")]
     result = session.execute(
         select(Interaction.seq, Interaction.id, Interaction.content_hash)
-        .join(JobRecord, JobRecord.interaction_seq == Interaction.seq).where(JobRecord.job_id == job_id)
-        .execution_options(yield_per=65536))
+        .join(JobRecord, JobRecord.interaction_seq == Interaction.seq)
+        .where(JobRecord.job_id == job_id)
+        .execution_options(yield_per=65536)
+    )
     for part in result.partitions():
         seqs.append(np.array([r[0] for r in part], np.int64))
         ids.append(np.array([r[1].encode() for r in part], "S"))
@@ -141,31 +180,40 @@ def snapshot_order(session: Session, job_id: str) -> tuple[np.ndarray, str]:
 def _pages(session: Session, seqs: np.ndarray, page: int) -> Iterator[list]:
     """The records of `seqs`, `page` at a time, in that order; each page's rows let go before the next."""
     for start in range(0, len(seqs), page):
-        chunk = seqs[start:start + page].tolist()
+        chunk = seqs[start : start + page].tolist()
         at = {seq: k for k, seq in enumerate(chunk)}
         # the seqs inline (ints): a page may be larger than SQLite's limit on bound parameters
-        seqs_in = Interaction.seq.in_(bindparam("seqs", chunk, expanding=True, literal_execute=True))
+        seqs_in = Interaction.seq.in_(
+            bindparam("seqs", chunk, expanding=True, literal_execute=True)
+        )
         rows = session.scalars(select(Interaction).where(seqs_in)).all()
         yield sorted(rows, key=lambda row: at[row.seq])
         session.expunge_all()  # memory stays flat however many pages
 
 
-def training_data(rows, blobs, cfg: TrainConfig, skipped: list | None = None) -> tuple[TrainingData, TrainingData]:
+def training_data(
+    rows, blobs, cfg: TrainConfig, skipped: list | None = None
+) -> tuple[TrainingData, TrainingData]:
     """(train, validation) from training records (in any order: they are taken in the canonical
     one), split by object; records that cannot train are left out and noted in `skipped`
     (workers/data/usable.py)."""
     train, val = _Builder(cfg, blobs), _Builder(cfg, blobs)
     for row in canonical(rows):
         # an unusable record is skipped and reported, never fatal
-        add_or_skip(val if is_validation(row.object_id) else train, row, [] if skipped is None else skipped)
+        add_or_skip(
+            val if is_validation(row.object_id) else train, row, [] if skipped is None else skipped
+        )
     return train.build(), val.build()
 
 
-def load_training_data(session: Session, blobs: BlobStore, job_id: str, cfg: TrainConfig,
-                       skipped: list | None = None) -> tuple[TrainingData, TrainingData]:
+def load_training_data(
+    session: Session, blobs: BlobStore, job_id: str, cfg: TrainConfig, skipped: list | None = None
+) -> tuple[TrainingData, TrainingData]:
     """(train, validation) from the records the job's snapshot holds."""
     rows = session.scalars(
-        select(Interaction).join(JobRecord, JobRecord.interaction_seq == Interaction.seq).where(JobRecord.job_id == job_id)
+        select(Interaction)
+        .join(JobRecord, JobRecord.interaction_seq == Interaction.seq)
+        .where(JobRecord.job_id == job_id)
     )
     return training_data(rows, blobs, cfg, skipped)
 
@@ -176,13 +224,29 @@ class StreamingData(Examples):
     `blob_store` makes this process's blob store: each loader process makes its own (an S3
     client must not cross a fork)."""
 
-    def __init__(self, cfg: TrainConfig, blob_store: Callable[[], BlobStore], index: dict[str, np.ndarray],
-                 cache_bytes: int = 256 << 20):
+    def __init__(
+        self,
+        cfg: TrainConfig,
+        blob_store: Callable[[], BlobStore],
+        index: dict[str, np.ndarray],
+        cache_bytes: int = 256 << 20,
+    ):
         self.cfg, self.blob_store, self.cache_bytes = cfg, blob_store, cache_bytes
-        self.keys = {name: index[name] for name in ("grasp_patches", "push_before", "push_after", "poke_images",
-                                                    "identity_images") if name in index}  # sha256, S64
+        self.keys = {
+            name: index[name]
+            for name in (
+                "grasp_patches",
+                "push_before",
+                "push_after",
+                "poke_images",
+                "identity_images",
+            )
+            if name in index
+        }  # sha256, S64
         self.grasp_at = index.get("grasp_at")  # (N, 2) float32 u, v
-        self.seqs = {name: index[f"{name}_seq"] for name in self.keys}  # the record of each image (logs)
+        self.seqs = {
+            name: index[f"{name}_seq"] for name in self.keys
+        }  # the record of each image (logs)
         self.grasp_bins, self.grasp_success = index.get("grasp_bins"), index.get("grasp_success")
         self.push_actions, self.poke_targets = index.get("push_actions"), index.get("poke_targets")
         self.identity_groups = index.get("identity_groups")
@@ -196,7 +260,9 @@ class StreamingData(Examples):
 
     def validate(self, input_size: int) -> None:
         if input_size != self.cfg.input_size:
-            raise ValueError(f"input_size: the index was made for {self.cfg.input_size}, not {input_size}")
+            raise ValueError(
+                f"input_size: the index was made for {self.cfg.input_size}, not {input_size}"
+            )
         self.validate_labels()
 
     def worker_init(self, worker_id: int) -> None:
@@ -224,11 +290,21 @@ class StreamingData(Examples):
             return hit
         try:
             img = read_image(self._blobs(), self.keys[name][i].decode())
-            x = training_input(img, self.cfg, tuple(self.grasp_at[i]) if name == "grasp_patches" else None)
-        except (Unreadable, OSError, ValueError) as e:  # gone or no longer decoding since the index was made
+            x = training_input(
+                img, self.cfg, tuple(self.grasp_at[i]) if name == "grasp_patches" else None
+            )
+        except (
+            Unreadable,
+            OSError,
+            ValueError,
+        ) as e:  # gone or no longer decoding since the index was made
             # the index cannot lose it now (every batch is fixed ahead): a grey image, said in the log
-            log.warning("record seq %s: its image %s cannot be read (%s); trained as grey", self.seqs[name][i],
-                        name, type(e).__name__)
+            log.warning(
+                "record seq %s: its image %s cannot be read (%s); trained as grey",
+                self.seqs[name][i],
+                name,
+                type(e).__name__,
+            )
             x = np.full((self.cfg.input_size,) * 2 + (3,), 128, np.uint8)
         self.fetched += 1
         if x.nbytes <= self.cache_bytes:
@@ -261,7 +337,9 @@ class _Index:
                 for name, sha in zip(("push_before", "push_after"), shas):
                     cols[name].append(sha)
                     cols[f"{name}_seq"].append(row.seq)
-                cols["push_actions"].append((row.x_start, row.y_start, row.x_final, row.y_final, row.z_height))
+                cols["push_actions"].append(
+                    (row.x_start, row.y_start, row.x_final, row.y_final, row.z_height)
+                )
             elif row.kind == "poke":
                 cols["poke_images"].append(shas[0])
                 cols["poke_images_seq"].append(row.seq)
@@ -271,8 +349,14 @@ class _Index:
                 cols["identity_images_seq"] += [row.seq] * len(shas)
                 cols["identity_groups"] += [self.groups] * len(shas)
                 self.groups += 1
-        types = {"grasp_at": np.float32, "grasp_bins": np.int64, "grasp_success": bool, "push_actions": np.float32,
-                 "poke_targets": np.float32, "identity_groups": np.int64}
+        types = {
+            "grasp_at": np.float32,
+            "grasp_bins": np.int64,
+            "grasp_success": bool,
+            "push_actions": np.float32,
+            "poke_targets": np.float32,
+            "identity_groups": np.int64,
+        }
         for name, values in cols.items():
             dtype = types.get(name, np.int64 if name.endswith("_seq") else "S64")
             self.chunks[name].append(np.array(values, dtype))
@@ -281,9 +365,16 @@ class _Index:
         return {name: np.concatenate(parts) for name, parts in self.chunks.items()}
 
 
-def stream_training_data(session: Session, job_id: str, cfg: TrainConfig, blob_store: Callable[[], BlobStore],
-                         skipped: list | None = None, *, page: int = 1000,
-                         cache_bytes: int = 256 << 20) -> tuple[StreamingData, TrainingData]:
+def stream_training_data(
+    session: Session,
+    job_id: str,
+    cfg: TrainConfig,
+    blob_store: Callable[[], BlobStore],
+    skipped: list | None = None,
+    *,
+    page: int = 1000,
+    cache_bytes: int = 256 << 20,
+) -> tuple[StreamingData, TrainingData]:
     """(train, validation) from the job's snapshot in canonical order, read `page` records at a
     time: the training split as a StreamingData, the validation split (one object in ten, at most
     VALIDATION_MAX records a kind) in memory. Records whose derived values cannot train are left
@@ -321,12 +412,16 @@ def _unreadable(store: BlobStore, row: Interaction) -> dict | None:
     return None
 
 
-def load_eval_data(session: Session, blobs: BlobStore, cfg: TrainConfig, skipped: list | None = None) -> EvalData | None:
+def load_eval_data(
+    session: Session, blobs: BlobStore, cfg: TrainConfig, skipped: list | None = None
+) -> EvalData | None:
     """The held-out objects' views (meta.split == "eval"), each labelled by object and category;
     its `fingerprint` names the records. Records whose images cannot be read are left out, noted
     in `skipped`."""
     rows = session.scalars(
-        select(Interaction).where(Interaction.kind == "views", Interaction.meta["split"].as_string() == "eval")
+        select(Interaction).where(
+            Interaction.kind == "views", Interaction.meta["split"].as_string() == "eval"
+        )
     ).all()
     notes: list[dict] = []
     ev = eval_data(rows, blobs, cfg, notes)
@@ -335,8 +430,10 @@ def load_eval_data(session: Session, blobs: BlobStore, cfg: TrainConfig, skipped
     left_out = {note["id"] for note in notes}
     rows = [r for r in rows if r.id not in left_out]
     if ev is not None:
-        ev.fingerprint = fingerprint(np.array([r.id.encode() for r in rows], "S"),
-                                     np.array([r.content_hash.encode() for r in rows], "S64"))
+        ev.fingerprint = fingerprint(
+            np.array([r.id.encode() for r in rows], "S"),
+            np.array([r.content_hash.encode() for r in rows], "S64"),
+        )
     return ev
 
 
@@ -346,7 +443,9 @@ def eval_data(rows, blobs, cfg: TrainConfig, skipped: list | None = None) -> Eva
     prepared = {}  # each record's images as network inputs
     for row in rows:
         try:
-            prepared[row.id] = [training_input(read_image(blobs, link.sha256), cfg) for link in row.images]
+            prepared[row.id] = [
+                training_input(read_image(blobs, link.sha256), cfg) for link in row.images
+            ]
         except Unreadable as e:
             if skipped is not None:
                 skipped.append(skip_note(row.id, row.kind, e))
@@ -357,14 +456,22 @@ def eval_data(rows, blobs, cfg: TrainConfig, skipped: list | None = None) -> Eva
     object_index: dict[str, int] = {}
     category_index: dict[str, int] = {}
     per_object: dict[int, int] = defaultdict(int)
-    for row in canonical(rows):  # object numbers, and so the bootstrap's draws, do not follow arrival
+    for row in canonical(
+        rows
+    ):  # object numbers, and so the bootstrap's draws, do not follow arrival
         obj = object_index.setdefault(row.object_id or row.id, len(object_index))
-        cat = category_index.setdefault(str(row.meta.get("category", "unknown")), len(category_index))
+        cat = category_index.setdefault(
+            str(row.meta.get("category", "unknown")), len(category_index)
+        )
         for img in prepared[row.id]:
             images.append(img)
             objects.append(obj)
             categories.append(cat)
             views.append(per_object[obj])
             per_object[obj] += 1
-    return EvalData(images=np.stack(images), object_ids=np.array(objects), categories=np.array(categories),
-                    views=np.array(views))
+    return EvalData(
+        images=np.stack(images),
+        object_ids=np.array(objects),
+        categories=np.array(categories),
+        views=np.array(views),
+    )

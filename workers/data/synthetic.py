@@ -29,8 +29,14 @@ class Obj:
 
 
 def make_objects(n: int, rng: np.random.Generator) -> list[Obj]:
-    return [Obj(i % len(SHAPES), tuple(int(c) for c in rng.integers(40, 256, 3)), float(rng.uniform(1.0, 1.6)))
-            for i in range(n)]
+    return [
+        Obj(
+            i % len(SHAPES),
+            tuple(int(c) for c in rng.integers(40, 256, 3)),
+            float(rng.uniform(1.0, 1.6)),
+        )
+        for i in range(n)
+    ]
 
 
 def _outline(obj: Obj, r: float) -> np.ndarray:
@@ -47,8 +53,22 @@ def _outline(obj: Obj, r: float) -> np.ndarray:
     if shape == "bar":
         return np.array([[-1.6, -0.35], [1.6, -0.35], [1.6, 0.35], [-1.6, 0.35]]) * r * obj.aspect
     a, b = 1.2 * r, 0.35 * r  # cross
-    return np.array([[-a, -b], [-b, -b], [-b, -a], [b, -a], [b, -b], [a, -b], [a, b], [b, b], [b, a],
-                     [-b, a], [-b, b], [-a, b]])
+    return np.array(
+        [
+            [-a, -b],
+            [-b, -b],
+            [-b, -a],
+            [b, -a],
+            [b, -b],
+            [a, -b],
+            [a, b],
+            [b, b],
+            [b, a],
+            [-b, a],
+            [-b, b],
+            [-a, b],
+        ]
+    )
 
 
 def _rot(angle_deg: float) -> np.ndarray:
@@ -56,7 +76,9 @@ def _rot(angle_deg: float) -> np.ndarray:
     return np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]])
 
 
-def render(obj: Obj, size: int, centre, angle: float, r: float, rng: np.random.Generator) -> np.ndarray:
+def render(
+    obj: Obj, size: int, centre, angle: float, r: float, rng: np.random.Generator
+) -> np.ndarray:
     base = rng.uniform(90, 150)
     img = np.clip(rng.normal(base, 12, (size, size, 3)), 0, 255).astype(np.uint8)
     pts = (_outline(obj, r) @ _rot(angle).T + np.asarray(centre)).astype(np.int32)
@@ -64,7 +86,9 @@ def render(obj: Obj, size: int, centre, angle: float, r: float, rng: np.random.G
     colour = tuple(int(min(255, c * light)) for c in obj.colour)
     cv2.fillPoly(img, [pts], colour, lineType=cv2.LINE_AA)
     if SHAPES[obj.category] == "ring":
-        cv2.circle(img, tuple(int(c) for c in centre), int(r * 0.5), (int(base),) * 3, -1, cv2.LINE_AA)
+        cv2.circle(
+            img, tuple(int(c) for c in centre), int(r * 0.5), (int(base),) * 3, -1, cv2.LINE_AA
+        )
     return img
 
 
@@ -84,7 +108,11 @@ def make_training_data(objects: list[Obj], n: int, size: int, seed: int = 0) -> 
     g_img, g_bin, g_ok = [], [], []
     for _ in range(n):
         o, r, ang = pick(), S * rng.uniform(0.12, 0.2), rng.uniform(0, 180)
-        off = rng.normal(0, S * 0.05, 2) if rng.random() < 0.8 else rng.uniform(0.3, 0.45, 2) * S * rng.choice([-1, 1], 2)
+        off = (
+            rng.normal(0, S * 0.05, 2)
+            if rng.random() < 0.8
+            else rng.uniform(0.3, 0.45, 2) * S * rng.choice([-1, 1], 2)
+        )
         b = int(rng.integers(18))
         ok = np.linalg.norm(off) < S * 0.12 and extent_across(o, r, ang, b * 10.0) < S * 0.36
         g_img.append(render(o, S, (c + off[0], c + off[1]), ang, r, rng))
@@ -111,18 +139,28 @@ def make_training_data(objects: list[Obj], n: int, size: int, seed: int = 0) -> 
             v_img.append(_view(o, S, rng))
             v_grp.append(g)
     return TrainingData(
-        grasp_patches=np.stack(g_img), grasp_bins=np.array(g_bin), grasp_success=np.array(g_ok),
-        push_before=np.stack(p_a), push_after=np.stack(p_b), push_actions=np.array(p_act, np.float64),
-        poke_images=np.stack(k_img), poke_targets=np.array(k_y, np.float64),
-        identity_images=np.stack(v_img), identity_groups=np.array(v_grp),
+        grasp_patches=np.stack(g_img),
+        grasp_bins=np.array(g_bin),
+        grasp_success=np.array(g_ok),
+        push_before=np.stack(p_a),
+        push_after=np.stack(p_b),
+        push_actions=np.array(p_act, np.float64),
+        poke_images=np.stack(k_img),
+        poke_targets=np.array(k_y, np.float64),
+        identity_images=np.stack(v_img),
+        identity_groups=np.array(v_grp),
     )
 
 
 def _view(o: Obj, S: int, rng: np.random.Generator) -> np.ndarray:
-    return render(o, S, rng.uniform(0.35, 0.65, 2) * S, rng.uniform(0, 180), S * rng.uniform(0.13, 0.2), rng)
+    return render(
+        o, S, rng.uniform(0.35, 0.65, 2) * S, rng.uniform(0, 180), S * rng.uniform(0.13, 0.2), rng
+    )
 
 
-def make_eval_data(objects: list[Obj], views: int, size: int, seed: int = 1, tasks_n: int = 0) -> EvalData:
+def make_eval_data(
+    objects: list[Obj], views: int, size: int, seed: int = 1, tasks_n: int = 0
+) -> EvalData:
     """`views` images of every object; optionally held-out task examples of the same objects."""
     rng = np.random.default_rng(seed)
     imgs, ids, cats, vs = [], [], [], []

@@ -8,12 +8,29 @@ import math
 from curiosity.service.interactions.schema import METRES_MAX, PIXELS_MAX, POKE_LINE_MAX
 from curiosity.service.interactions.stored import Unreadable, skip_note
 
-UNREADABLE = "its images cannot be read"  # the reason when reading them fails otherwise (an I/O error)
-IMAGES = {"grasp": 1, "poke": 1, "push": 2, "views": 2}  # fewest image links a record of each kind has
+UNREADABLE = (
+    "its images cannot be read"  # the reason when reading them fails otherwise (an I/O error)
+)
+IMAGES = {
+    "grasp": 1,
+    "poke": 1,
+    "push": 2,
+    "views": 2,
+}  # fewest image links a record of each kind has
 RANGES = {
-    "grasp": {"u": (0, PIXELS_MAX), "v": (0, PIXELS_MAX), "angle_bin": (0, 17)},  # the fields training reads
-    "push": {k: (-METRES_MAX, METRES_MAX) for k in ("x_start", "y_start", "x_final", "y_final", "z_height")},
-    "poke": {"poke_slope": (-POKE_LINE_MAX, POKE_LINE_MAX), "poke_intercept": (-POKE_LINE_MAX, POKE_LINE_MAX)},
+    "grasp": {
+        "u": (0, PIXELS_MAX),
+        "v": (0, PIXELS_MAX),
+        "angle_bin": (0, 17),
+    },  # the fields training reads
+    "push": {
+        k: (-METRES_MAX, METRES_MAX)
+        for k in ("x_start", "y_start", "x_final", "y_final", "z_height")
+    },
+    "poke": {
+        "poke_slope": (-POKE_LINE_MAX, POKE_LINE_MAX),
+        "poke_intercept": (-POKE_LINE_MAX, POKE_LINE_MAX),
+    },
     "views": {},
 }
 
@@ -30,8 +47,14 @@ def unusable(row) -> str | None:
             return f"{name} is out of range ({value!r})"
     if len(row.images) < IMAGES[row.kind]:
         return "images are missing"
-    blob = getattr(row.images[0], "blob", None)  # the stored image's size (rows from elsewhere may lack it)
-    if row.kind == "grasp" and blob is not None and not (row.u < blob.width and row.v < blob.height):
+    blob = getattr(
+        row.images[0], "blob", None
+    )  # the stored image's size (rows from elsewhere may lack it)
+    if (
+        row.kind == "grasp"
+        and blob is not None
+        and not (row.u < blob.width and row.v < blob.height)
+    ):
         return "the grasp point is outside its image"
     return None
 

@@ -12,10 +12,17 @@ from fastapi.responses import FileResponse, RedirectResponse
 from curiosity.service.errors import NotFound
 
 DASHBOARD_DIR = Path(__file__).resolve().parents[2] / "dashboard"
-MEDIA_TYPES = {".html": "text/html; charset=utf-8", ".css": "text/css; charset=utf-8",
-               ".js": "text/javascript; charset=utf-8", ".svg": "image/svg+xml", ".png": "image/png",
-               ".ico": "image/x-icon"}
-ASSETS = {p.name: p for p in sorted(DASHBOARD_DIR.iterdir()) if p.is_file() and p.suffix in MEDIA_TYPES}
+MEDIA_TYPES = {
+    ".html": "text/html; charset=utf-8",
+    ".css": "text/css; charset=utf-8",
+    ".js": "text/javascript; charset=utf-8",
+    ".svg": "image/svg+xml",
+    ".png": "image/png",
+    ".ico": "image/x-icon",
+}
+ASSETS = {
+    p.name: p for p in sorted(DASHBOARD_DIR.iterdir()) if p.is_file() and p.suffix in MEDIA_TYPES
+}
 # the page and its scripts change with the release: let the browser revalidate every time
 HEADERS = {"Cache-Control": "no-cache", "X-Content-Type-Options": "nosniff"}
 

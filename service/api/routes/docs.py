@@ -11,26 +11,37 @@ from fastapi.responses import FileResponse, Response
 from curiosity.service.errors import NotFound
 
 ASSET_DIR = files("fastapi_offline") / "static"
-ASSETS = {"swagger-ui-bundle.js": "text/javascript; charset=utf-8", "swagger-ui.css": "text/css; charset=utf-8",
-          "redoc.standalone.js": "text/javascript; charset=utf-8", "favicon.png": "image/png"}
+ASSETS = {
+    "swagger-ui-bundle.js": "text/javascript; charset=utf-8",
+    "swagger-ui.css": "text/css; charset=utf-8",
+    "redoc.standalone.js": "text/javascript; charset=utf-8",
+    "favicon.png": "image/png",
+}
 
 router = APIRouter(include_in_schema=False)
 
 
 @router.api_route("/docs", methods=["GET", "HEAD"])
 def swagger(request: Request):
-    return get_swagger_ui_html(openapi_url="/openapi.json", title=f"{request.app.title} - Swagger UI",
-                               swagger_js_url="/docs/assets/swagger-ui-bundle.js",
-                               swagger_css_url="/docs/assets/swagger-ui.css",
-                               swagger_favicon_url="/docs/assets/favicon.png",
-                               swagger_ui_parameters={"persistAuthorization": True})
+    return get_swagger_ui_html(
+        openapi_url="/openapi.json",
+        title=f"{request.app.title} - Swagger UI",
+        swagger_js_url="/docs/assets/swagger-ui-bundle.js",
+        swagger_css_url="/docs/assets/swagger-ui.css",
+        swagger_favicon_url="/docs/assets/favicon.png",
+        swagger_ui_parameters={"persistAuthorization": True},
+    )
 
 
 @router.api_route("/redoc", methods=["GET", "HEAD"])
 def redoc(request: Request):
-    return get_redoc_html(openapi_url="/openapi.json", title=f"{request.app.title} - ReDoc",
-                          redoc_js_url="/docs/assets/redoc.standalone.js", redoc_favicon_url="/docs/assets/favicon.png",
-                          with_google_fonts=False)
+    return get_redoc_html(
+        openapi_url="/openapi.json",
+        title=f"{request.app.title} - ReDoc",
+        redoc_js_url="/docs/assets/redoc.standalone.js",
+        redoc_favicon_url="/docs/assets/favicon.png",
+        with_google_fonts=False,
+    )
 
 
 # ReDoc's "API docs by Redocly" link carries a logo from Redocly's CDN: an empty image instead, so

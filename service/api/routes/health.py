@@ -25,7 +25,9 @@ log = logging.getLogger("curiosity.health")
 router = APIRouter(tags=["health"])
 
 
-@router.get("/healthz", response_model=Health, summary="Liveness: the process answers (no key needed)")
+@router.get(
+    "/healthz", response_model=Health, summary="Liveness: the process answers (no key needed)"
+)
 async def healthz():  # async: a sync route pays a thread-pool hop, most of its cost
     return {"status": "ok", "service": "curiosity", "version": __version__, "pid": os.getpid()}
 
@@ -47,7 +49,11 @@ def corrupt_blobs() -> str:
     seen = corrupt_seen()
     if not seen:
         return "none seen"
-    return f"{len(seen)} seen, not served: " + ", ".join(seen[-5:]) + (", ..." if len(seen) > 5 else "")
+    return (
+        f"{len(seen)} seen, not served: "
+        + ", ".join(seen[-5:])
+        + (", ..." if len(seen) > 5 else "")
+    )
 
 
 def check_ready(state) -> dict[str, str]:
@@ -73,21 +79,38 @@ def check_ready(state) -> dict[str, str]:
     except OSError:
         free = 0
     if free is not None:
-        checks["disk"] = "ok" if free >= least else f"{free // 2**20} MiB free, under the {least // 2**20} MiB needed"
+        checks["disk"] = (
+            "ok"
+            if free >= least
+            else f"{free // 2**20} MiB free, under the {least // 2**20} MiB needed"
+        )
     return checks
 
 
-@router.get("/readyz", response_model=Readiness, summary="Readiness: for ingest (the default), inference or retrieval "
-            "(no key needed)",
-            description="`ready` is for what `?for=` names; 503 with the same body when it is not. The default, "
-                        "`ingest`, needs the database, the blob store and disk space, and no model: a fresh deployment "
-                        "takes records before any model exists, so a load balancer in front of robots sends them here "
-                        "from the start. `inference` (/embed, /graspmap) needs a promoted model loaded as well, and "
-                        "`retrieval` (/retrieve) its index: point the health check of a pool that serves "
-                        "applications at `/readyz?for=inference` or `?for=retrieval`. `ready_for` says all three.",
-            responses={503: {"model": Readiness, "description": "Not ready for what `?for=` names: `checks` says why"}})
-async def readyz(request: Request, need: Annotated[Literal["ingest", "inference", "retrieval"], Query(
-        alias="for", description="What the caller needs ready")] = "ingest"):
+@router.get(
+    "/readyz",
+    response_model=Readiness,
+    summary="Readiness: for ingest (the default), inference or retrieval (no key needed)",
+    description="`ready` is for what `?for=` names; 503 with the same body when it is not. The default, "
+    "`ingest`, needs the database, the blob store and disk space, and no model: a fresh deployment "
+    "takes records before any model exists, so a load balancer in front of robots sends them here "
+    "from the start. `inference` (/embed, /graspmap) needs a promoted model loaded as well, and "
+    "`retrieval` (/retrieve) its index: point the health check of a pool that serves "
+    "applications at `/readyz?for=inference` or `?for=retrieval`. `ready_for` says all three.",
+    responses={
+        503: {
+            "model": Readiness,
+            "description": "Not ready for what `?for=` names: `checks` says why",
+        }
+    },
+)
+async def readyz(
+    request: Request,
+    need: Annotated[
+        Literal["ingest", "inference", "retrieval"],
+        Query(alias="for", description="What the caller needs ready"),
+    ] = "ingest",
+):
     checks = await run_in_threadpool(check_ready, request.app.state)
     ingest = all(v == "ok" for v in checks.values())
     models = request.app.state.models
@@ -99,17 +122,30 @@ async def readyz(request: Request, need: Annotated[Literal["ingest", "inference"
         answers_retrieval = True
     except Unavailable:
         answers_retrieval = False
-    ready_for = {"ingest": ingest, "inference": ingest and models.engine is not None,
-                 "retrieval": ingest and answers_retrieval}
+    ready_for = {
+        "ingest": ingest,
+        "inference": ingest and models.engine is not None,
+        "retrieval": ingest and answers_retrieval,
+    }
     ready = ready_for[need]
-    return JSONResponse({"ready": ready, "ready_for": ready_for, "checks": checks}, status_code=200 if ready else 503)
+    return JSONResponse(
+        {"ready": ready, "ready_for": ready_for, "checks": checks},
+        status_code=200 if ready else 503,
+    )
 
 
-@router.get("/metrics", summary="Prometheus metrics: requests, ingest, jobs, the served model",
-            response_class=Response, responses={
-                200: {"content": {CONTENT_TYPE_LATEST: {"schema": {"type": "string"}}},
-                      "description": "Prometheus' text format"},
-                **errors(401, s401="CURIOSITY_METRICS_REQUIRE_KEY is set and no valid key was sent")})
+@router.get(
+    "/metrics",
+    summary="Prometheus metrics: requests, ingest, jobs, the served model",
+    response_class=Response,
+    responses={
+        200: {
+            "content": {CONTENT_TYPE_LATEST: {"schema": {"type": "string"}}},
+            "description": "Prometheus' text format",
+        },
+        **errors(401, s401="CURIOSITY_METRICS_REQUIRE_KEY is set and no valid key was sent"),
+    },
+)
 def metrics(request: Request):
     """Open by default (a Prometheus scraper on a private network); any valid key when
     CURIOSITY_METRICS_REQUIRE_KEY is set."""
@@ -120,14 +156,21 @@ def metrics(request: Request):
     return Response(generate_latest(), media_type=CONTENT_TYPE_LATEST)
 
 
-@router.get("/problems", response_model=ProblemList,
-            summary="Every problem this service answers: its type, title, status and meaning")
+@router.get(
+    "/problems",
+    response_model=ProblemList,
+    summary="Every problem this service answers: its type, title, status and meaning",
+)
 def list_problems():
     return JSONResponse({"problems": list(catalogue().values())})
 
 
-@router.get("/problems/{slug}", response_model=ProblemMeaning,
-            summary="What one problem means (the `type` of an error answer)", responses=errors(404))
+@router.get(
+    "/problems/{slug}",
+    response_model=ProblemMeaning,
+    summary="What one problem means (the `type` of an error answer)",
+    responses=errors(404),
+)
 def one_problem(slug: str):
     known = catalogue()
     if slug not in known:

@@ -13,21 +13,35 @@ from curiosity.service.api.schemas import KeyCreated, KeyIn, KeyList, KeyRead
 router = APIRouter(tags=["keys"], dependencies=[require("admin")])
 
 
-@router.post("/keys", status_code=201, response_model=KeyCreated, summary="Create a key (its secret is answered once)",
-             responses=errors(*AUTH, 422))
+@router.post(
+    "/keys",
+    status_code=201,
+    response_model=KeyCreated,
+    summary="Create a key (its secret is answered once)",
+    responses=errors(*AUTH, 422),
+)
 def post_key(session: SessionDep, body: KeyIn):
     row, secret = keys.create_key(session, scopes=list(body.scopes), name=body.name)
     return {**keys.to_dict(row), "secret": secret}
 
 
-@router.get("/keys", response_model=KeyList, summary="Every key: id, prefix, scopes, name, created, revoked",
-            responses=errors(*AUTH))
+@router.get(
+    "/keys",
+    response_model=KeyList,
+    summary="Every key: id, prefix, scopes, name, created, revoked",
+    responses=errors(*AUTH),
+)
 def get_keys(session: ReadSessionDep):
     return {"items": [keys.to_dict(row) for row in keys.list_keys(session)]}
 
 
-@router.delete("/keys/{key_id}", response_model=KeyRead,
-               summary="Revoke a key: refused from the next REST request on, on open gRPC streams within CURIOSITY_KEY_CACHE_S",
-               responses=errors(*AUTH, 404, 422))
-def delete_key(session: SessionDep, key_id: Annotated[int, Path(ge=1, le=2**63 - 1)]):  # what the database stores
+@router.delete(
+    "/keys/{key_id}",
+    response_model=KeyRead,
+    summary="Revoke a key: refused from the next REST request on, on open gRPC streams within CURIOSITY_KEY_CACHE_S",
+    responses=errors(*AUTH, 404, 422),
+)
+def delete_key(
+    session: SessionDep, key_id: Annotated[int, Path(ge=1, le=2**63 - 1)]
+):  # what the database stores
     return keys.to_dict(keys.revoke_key(session, key_id=key_id))

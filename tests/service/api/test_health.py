@@ -12,15 +12,21 @@ from tests.support import AUTH, NO_WORKER, Server, settings_of, store_tiny_model
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
-    srv = Server(tmp_path_factory.mktemp("health"), NO_WORKER | {"CURIOSITY_MODEL_REFRESH_S": "0.5"}).start()
+    srv = Server(
+        tmp_path_factory.mktemp("health"), NO_WORKER | {"CURIOSITY_MODEL_REFRESH_S": "0.5"}
+    ).start()
     yield srv
     srv.stop()
 
 
 def test_healthz_names_the_service_and_the_process(server):
     with server.client() as c:
-        assert c.get("/healthz").json() == {"status": "ok", "service": "curiosity", "version": __version__,
-                                            "pid": server.proc.pid}
+        assert c.get("/healthz").json() == {
+            "status": "ok",
+            "service": "curiosity",
+            "version": __version__,
+            "pid": server.proc.pid,
+        }
 
 
 def readyz(c, need: str | None = None):

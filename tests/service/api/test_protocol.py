@@ -15,7 +15,13 @@ from curiosity.service.serve import bind_rest
 
 
 async def plain_app(scope, receive, send):
-    await send({"type": "http.response.start", "status": 200, "headers": [(b"content-type", b"text/plain")]})
+    await send(
+        {
+            "type": "http.response.start",
+            "status": 200,
+            "headers": [(b"content-type", b"text/plain")],
+        }
+    )
     await send({"type": "http.response.body", "body": b"ok"})
 
 
@@ -26,10 +32,18 @@ def nodelay_of_accepted(listening: socket.socket) -> list[int]:
     class Recording(timed_protocol(5.0)):
         def connection_made(self, transport) -> None:
             super().connection_made(transport)
-            seen.append(transport.get_extra_info("socket").getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY))
+            seen.append(
+                transport.get_extra_info("socket").getsockopt(
+                    socket.IPPROTO_TCP, socket.TCP_NODELAY
+                )
+            )
 
-    server = uvicorn.Server(uvicorn.Config(plain_app, lifespan="off", log_config=None, http=Recording))
-    thread = threading.Thread(target=lambda: asyncio.run(server.serve(sockets=[listening])), daemon=True)
+    server = uvicorn.Server(
+        uvicorn.Config(plain_app, lifespan="off", log_config=None, http=Recording)
+    )
+    thread = threading.Thread(
+        target=lambda: asyncio.run(server.serve(sockets=[listening])), daemon=True
+    )
     thread.start()
     try:
         while not server.started:

@@ -17,14 +17,21 @@ AUTH = {"Authorization": f"Bearer {ADMIN_KEY}"}
 
 def cli(server, *args) -> str:
     env = {**os.environ, **server.env}
-    out = subprocess.run([sys.executable, "-m", "curiosity.cli", *args, "--data-dir", str(server.data_dir)],
-                         env=env, capture_output=True, text=True, check=True)
+    out = subprocess.run(
+        [sys.executable, "-m", "curiosity.cli", *args, "--data-dir", str(server.data_dir)],
+        env=env,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     return out.stdout.strip().splitlines()[-1] if out.stdout.strip() else ""
 
 
 def test_body_over_the_limit_is_413(server):
     rec, _ = record("views", seed=1)
-    big = [("view", png(1024, 1024, seed=s)) for s in range(3)]  # ~9 MB of noise, over the 4 MB limit
+    big = [
+        ("view", png(1024, 1024, seed=s)) for s in range(3)
+    ]  # ~9 MB of noise, over the 4 MB limit
     before = server.client().get("/stats", headers=AUTH).json()
     with server.client() as c:
         r = rest_post(c, rec, big)
@@ -61,7 +68,9 @@ def test_an_upload_without_a_key_gets_its_401_whole(server):
     # Answered before the upload is used, but not before it has arrived: a server that closes a
     # socket with request bytes unread resets it, and the reset can eat the answer (seen in CI).
     rec, _ = record("views", seed=2)
-    upload = multipart(rec, [("view", png(900, 600, seed=s)) for s in range(2)])  # ~3 MB, under the 4 MB limit
+    upload = multipart(
+        rec, [("view", png(900, 600, seed=s)) for s in range(2)]
+    )  # ~3 MB, under the 4 MB limit
     before = server.client().get("/stats", headers=AUTH).json()
     for _ in range(15):
         with server.client() as c:
@@ -86,9 +95,21 @@ def test_keys_and_scopes(server):
 
         robot = cli(server, "keys", "create", "--scopes", "ingest", "--name", "robot 7")
         assert rest_post(c, rec, images, key=robot).status_code == 201
-        listing = subprocess.run([sys.executable, "-m", "curiosity.cli", "keys", "list", "--data-dir",
-                                  str(server.data_dir)], env={**os.environ, **server.env}, capture_output=True,
-                                 text=True, check=True).stdout
+        listing = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "curiosity.cli",
+                "keys",
+                "list",
+                "--data-dir",
+                str(server.data_dir),
+            ],
+            env={**os.environ, **server.env},
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout
         assert "robot 7" in listing and robot not in listing  # only hashes are kept
         key_id = [line.split("\t")[0] for line in listing.splitlines() if "robot 7" in line][0]
         cli(server, "keys", "revoke", key_id)
@@ -103,7 +124,9 @@ def test_keys_and_scopes(server):
 
 def new_key(server, *scopes: str) -> dict:
     with server.client() as admin:
-        r = admin.post("/keys", json={"scopes": list(scopes), "name": "revoked while connected"}, headers=AUTH)
+        r = admin.post(
+            "/keys", json={"scopes": list(scopes), "name": "revoked while connected"}, headers=AUTH
+        )
     assert r.status_code == 201, r.text
     return r.json()
 
@@ -126,7 +149,9 @@ def test_a_key_revoked_while_its_connection_is_open_is_refused_on_the_next_reque
         revoke(server, key)
         r = robot.get("/stats", headers=bearer)
         assert r.status_code == 401 and "revoked" in r.json()["detail"]
-        assert r.extensions["network_stream"].get_extra_info("client_addr") == connection  # the same connection
+        assert (
+            r.extensions["network_stream"].get_extra_info("client_addr") == connection
+        )  # the same connection
         rec, images = record("grasp", seed=9101)
         assert rest_post(robot, rec, images, key=key["secret"]).status_code == 401
     assert server.client().get(f"/interactions/{rec['id']}", headers=AUTH).status_code == 404
@@ -140,12 +165,18 @@ def test_an_event_stream_ends_when_its_key_is_revoked(server):
     key = new_key(server, "train")
     bearer = {"Authorization": f"Bearer {key['secret']}"}
     with server.client() as c:
-        job = c.post("/jobs/train", json={"tasks": ["grasp"], "stage1_iters": 1}, headers=bearer).json()["job_id"]
+        job = c.post(
+            "/jobs/train", json={"tasks": ["grasp"], "stage1_iters": 1}, headers=bearer
+        ).json()["job_id"]
         revoked_at = []
         threading.Timer(1.0, lambda: revoked_at.append(revoke(server, key))).start()
-        with c.stream("GET", f"/jobs/{job}/events", headers=bearer, timeout=httpx.Timeout(30, read=5)) as events:
+        with c.stream(
+            "GET", f"/jobs/{job}/events", headers=bearer, timeout=httpx.Timeout(30, read=5)
+        ) as events:
             assert events.status_code == 200
-            lines = list(events.iter_lines())  # no worker: the job stays queued, the stream would go on
+            lines = list(
+                events.iter_lines()
+            )  # no worker: the job stays queued, the stream would go on
         ended = time.monotonic() - revoked_at[0]
         assert "event: status" in lines and ended < 1.5, ended
         assert c.get(f"/jobs/{job}", headers=bearer).status_code == 401
@@ -166,8 +197,11 @@ def test_listing_filters_and_cursor(server):
 
         seen, cursor = [], None
         while True:
-            page = c.get("/interactions", params={"robot_id": robot, "limit": 3, **({"cursor": cursor} if cursor else {})},
-                         headers=AUTH).json()
+            page = c.get(
+                "/interactions",
+                params={"robot_id": robot, "limit": 3, **({"cursor": cursor} if cursor else {})},
+                headers=AUTH,
+            ).json()
             seen += [item["id"] for item in page["items"]]
             cursor = page["next_cursor"]
             if cursor is None:
@@ -175,7 +209,12 @@ def test_listing_filters_and_cursor(server):
         assert seen == ids
 
         def ids_for(**params):
-            return [i["id"] for i in c.get("/interactions", params={"robot_id": robot, **params}, headers=AUTH).json()["items"]]
+            return [
+                i["id"]
+                for i in c.get(
+                    "/interactions", params={"robot_id": robot, **params}, headers=AUTH
+                ).json()["items"]
+            ]
 
         assert ids_for(kind="push") == ids[1::2]
         assert ids_for(object_id=f"{robot}-obj-0") == ids[0::3]
@@ -184,7 +223,9 @@ def test_listing_filters_and_cursor(server):
         assert c.get("/interactions", params={"limit": 0}, headers=AUTH).status_code == 422
         assert c.get("/interactions", params={"limit": 100_000}, headers=AUTH).status_code == 422
         assert c.get("/interactions", params={"cursor": "abc"}, headers=AUTH).status_code == 422
-        assert c.get("/interactions", params={"since": "yesterday"}, headers=AUTH).status_code == 422
+        assert (
+            c.get("/interactions", params={"since": "yesterday"}, headers=AUTH).status_code == 422
+        )
         assert c.get("/interactions/not-there", headers=AUTH).status_code == 404
         assert c.get("/blobs/" + "0" * 64, headers=AUTH).status_code == 404
 
@@ -193,7 +234,10 @@ def test_listing_filters_and_cursor(server):
         assert set(stats["counts"]) == {"grasp", "push", "poke", "views"}
         # a fleet's objects can be thousands: the top ones with the most records, and how many in all
         top = c.get("/stats", params={"top": 1}, headers=AUTH).json()
-        assert top["objects"] == {f"{robot}-obj-0": 3} and top["objects_total"] == stats["objects_total"] >= 3
+        assert (
+            top["objects"] == {f"{robot}-obj-0": 3}
+            and top["objects_total"] == stats["objects_total"] >= 3
+        )
         assert len(top["robots"]) == 1 and top["robots_total"] == len(stats["robots"])
         assert c.get("/stats", params={"top": 0}, headers=AUTH).status_code == 422
 
@@ -214,7 +258,9 @@ def test_concurrent_identical_posts_make_one_record(server):
 
 def test_openapi_documents_the_routes(server):
     spec = server.client().get("/openapi.json").json()
-    assert {"/interactions", "/interactions/{interaction_id}", "/blobs/{sha256}", "/stats"} <= set(spec["paths"])
+    assert {"/interactions", "/interactions/{interaction_id}", "/blobs/{sha256}", "/stats"} <= set(
+        spec["paths"]
+    )
 
 
 @pytest.mark.parametrize("path", ["/nowhere"])

@@ -10,7 +10,13 @@ from curiosity.service.config import Settings
 from tests.support import ADMIN_KEY
 
 ADMIN = {"Authorization": f"Bearer {ADMIN_KEY}"}
-OPEN = {("GET", "/healthz"), ("GET", "/readyz"), ("GET", "/metrics"), ("GET", "/problems"), ("GET", "/problems/{slug}")}
+OPEN = {
+    ("GET", "/healthz"),
+    ("GET", "/readyz"),
+    ("GET", "/metrics"),
+    ("GET", "/problems"),
+    ("GET", "/problems/{slug}"),
+}
 # the scopes (besides admin, which may call everything) that may call each route
 MAY = {
     ("POST", "/interactions"): {"ingest"},
@@ -52,8 +58,12 @@ SCOPES = ("ingest", "infer", "train")
 
 @pytest.fixture(scope="module")
 def client(tmp_path_factory):
-    settings = Settings(data_dir=tmp_path_factory.mktemp("scopes"), admin_key=ADMIN_KEY, ingest_processes=0,
-                        start_worker=False)
+    settings = Settings(
+        data_dir=tmp_path_factory.mktemp("scopes"),
+        admin_key=ADMIN_KEY,
+        ingest_processes=0,
+        start_worker=False,
+    )
     app = create_app(settings)
     with TestClient(app) as c:
         c.keys = {}
@@ -67,13 +77,20 @@ def client(tmp_path_factory):
 
 
 def routes(client) -> set[tuple[str, str]]:
-    return {(method.upper(), path) for path, ops in client.app.openapi()["paths"].items() for method in ops}
+    return {
+        (method.upper(), path)
+        for path, ops in client.app.openapi()["paths"].items()
+        for method in ops
+    }
 
 
 def call(client, method: str, path: str, headers: dict | None):
     url = path.replace("{sha256}", "0" * 64)
     for name in ("interaction_id", "study_id", "job_id", "model_id", "key_id", "name"):
-        url = url.replace("{" + name + "}", "00000000-0000-0000-0000-000000000000" if name != "name" else "embed.onnx")
+        url = url.replace(
+            "{" + name + "}",
+            "00000000-0000-0000-0000-000000000000" if name != "name" else "embed.onnx",
+        )
     return client.request(method, url, headers=headers or {})
 
 
@@ -90,5 +107,8 @@ def test_a_key_passes_only_with_a_scope_the_route_takes(client, route):
         if scope in MAY[route]:
             assert r.status_code not in (401, 403), (scope, r.status_code, r.text)
         else:
-            assert r.status_code == 403 and repr(sorted(MAY[route] or {"admin"})[0]) in r.json()["detail"], (scope, r.text)
+            assert (
+                r.status_code == 403
+                and repr(sorted(MAY[route] or {"admin"})[0]) in r.json()["detail"]
+            ), (scope, r.text)
     assert call(client, method, path, ADMIN).status_code not in (401, 403)

@@ -25,8 +25,14 @@ def shape_png(n: int, view: int, size: int = 96) -> bytes:
 
     obj = synthetic.make_objects(n + 1, np.random.default_rng(0))[n]
     rng = np.random.default_rng(1000 * n + view)
-    img = synthetic.render(obj, size, (size / 2 + rng.uniform(-8, 8), size / 2 + rng.uniform(-8, 8)),
-                           float(rng.uniform(0, 180)), size / 4, rng)
+    img = synthetic.render(
+        obj,
+        size,
+        (size / 2 + rng.uniform(-8, 8), size / 2 + rng.uniform(-8, 8)),
+        float(rng.uniform(0, 180)),
+        size / 4,
+        rng,
+    )
     return cv2.imencode(".png", img)[1].tobytes()
 
 
@@ -40,7 +46,10 @@ def seed_records(client: httpx.Client, n: int = 24, eval_objects: int = 4) -> di
         if kind == "views":
             images = [("view", shape_png(k % 6, 10 * k + v)) for v in range(3)]
         elif kind == "push":
-            images = [("image_before", shape_png(k % 6, 50 + k)), ("image_after", shape_png(k % 6, 60 + k))]
+            images = [
+                ("image_before", shape_png(k % 6, 50 + k)),
+                ("image_after", shape_png(k % 6, 60 + k)),
+            ]
         else:
             images = [("image", shape_png(k % 6, 50 + k))]
         assert rest_post(client, rec, images).status_code == 201
@@ -48,7 +57,10 @@ def seed_records(client: httpx.Client, n: int = 24, eval_objects: int = 4) -> di
     for k in range(eval_objects):
         rec, _ = record("views", seed=500 + k)
         rec["object_id"], rec["meta"] = f"eval-{k}", {"split": "eval", "category": "ab"[k % 2]}
-        assert rest_post(client, rec, [("view", shape_png(6 + k, v)) for v in range(3)]).status_code == 201
+        assert (
+            rest_post(client, rec, [("view", shape_png(6 + k, v)) for v in range(3)]).status_code
+            == 201
+        )
         counts["views"] += 1
     return counts
 

@@ -19,7 +19,15 @@ def fill_form(page, **fields):
 def test_start_a_job_from_the_form_and_watch_it(page, server, api):
     sign_in(page, server, hash_="#jobs")
     page.wait_for_selector("#page-jobs:not([hidden])")
-    fill_form(page, stage1_iters=8, stage2_cycles=8, batch_size=4, seed=3, grasp_distill_steps=2, name="from the form")
+    fill_form(
+        page,
+        stage1_iters=8,
+        stage2_cycles=8,
+        batch_size=4,
+        seed=3,
+        grasp_distill_steps=2,
+        name="from the form",
+    )
     page.evaluate(RECORD_PROGRESS)
     page.click("#train-submit")
     page.wait_for_selector("#job-detail-body:not([hidden])")
@@ -27,9 +35,20 @@ def test_start_a_job_from_the_form_and_watch_it(page, server, api):
     # the job the server holds is the one the form described
     job = api.get(f"/jobs/{job_id}", headers=AUTH).json()
     config = job["config"]
-    assert (config["stage1_iters"], config["stage2_cycles"], config["grasp_distill_steps"]) == (8, 8, 2)
-    assert job["config"]["batch_size"] == 4 and job["config"]["seed"] == 3 and job["config"]["name"] == "from the form"
-    assert sorted(job["config"]["tasks"]) == ["grasp", "identity", "poke", "push"] and job["config"]["evaluate"] is True
+    assert (config["stage1_iters"], config["stage2_cycles"], config["grasp_distill_steps"]) == (
+        8,
+        8,
+        2,
+    )
+    assert (
+        job["config"]["batch_size"] == 4
+        and job["config"]["seed"] == 3
+        and job["config"]["name"] == "from the form"
+    )
+    assert (
+        sorted(job["config"]["tasks"]) == ["grasp", "identity", "poke", "push"]
+        and job["config"]["evaluate"] is True
+    )
 
     # a loss curve appears while it runs (stage 1 trains the grasp task alone)
     page.wait_for_selector(".loss-chart polyline[data-task=grasp]", timeout=120_000)
@@ -41,16 +60,30 @@ def test_start_a_job_from_the_form_and_watch_it(page, server, api):
     assert any(0 < v < 1 for v in seen), f"the bar jumped from 0 to 1: {seen}"
 
     # one chart, every task its line (with as many points as the events it got) and its legend entry
-    tasks = ("grasp", "push", "poke", "identity", "distill")  # distill: the grasp map taught to the served head
-    assert page.locator(".loss-chart svg").count() == 1 and page.locator(".loss-chart svg").is_visible()
+    tasks = (
+        "grasp",
+        "push",
+        "poke",
+        "identity",
+        "distill",
+    )  # distill: the grasp map taught to the served head
+    assert (
+        page.locator(".loss-chart svg").count() == 1
+        and page.locator(".loss-chart svg").is_visible()
+    )
     for task in tasks:
         line = page.locator(f".loss-chart polyline[data-task={task}]")
         assert line.count() == 1, task
         assert int(line.get_attribute("data-points")) >= 1
     assert int(page.get_attribute(".loss-chart polyline[data-task=grasp]", "data-points")) >= 2
-    assert page.locator(".loss-chart polyline[data-task=grasp]").get_attribute("points").count(",") >= 2
+    assert (
+        page.locator(".loss-chart polyline[data-task=grasp]").get_attribute("points").count(",")
+        >= 2
+    )
     assert page.locator(".loss-chart polyline[data-task=grasp]").is_visible()
-    legend = page.eval_on_selector_all(".loss-chart .legend-entry", "gs => gs.map(g => g.dataset.name)")
+    legend = page.eval_on_selector_all(
+        ".loss-chart .legend-entry", "gs => gs.map(g => g.dataset.name)"
+    )
     assert legend == list(tasks)
     # labelled axes with values on their ticks; the loss axis logarithmic exactly when it says so
     scale = page.get_attribute(".loss-chart svg", "data-scale")
@@ -59,7 +92,9 @@ def test_start_a_job_from_the_form_and_watch_it(page, server, api):
     assert page.text_content(".loss-chart .x-label").startswith("training progress")
     x_ticks = page.eval_on_selector_all(".loss-chart .x-tick", "ns => ns.map(n => n.textContent)")
     assert x_ticks == ["0%", "25%", "50%", "75%", "100%"]
-    ticks = page.eval_on_selector_all(".loss-chart .y-tick", "ns => ns.map(n => Number(n.dataset.value))")
+    ticks = page.eval_on_selector_all(
+        ".loss-chart .y-tick", "ns => ns.map(n => Number(n.dataset.value))"
+    )
     assert len(ticks) >= 3 and ticks == sorted(ticks)
     losses = [v for pts in page.evaluate("jobsPage.losses").values() for _, v in pts]
     assert ticks[0] <= min(losses) and max(losses) <= ticks[-1]  # the axis covers every loss drawn
@@ -69,7 +104,9 @@ def test_start_a_job_from_the_form_and_watch_it(page, server, api):
     job = api.get(f"/jobs/{job_id}", headers=AUTH).json()
     assert page.inner_text("#job-detail-model-link") == job["model_id"]
     row = page.locator(f"#jobs-table tr[data-job-id='{job_id}'][data-status=succeeded]")
-    row.wait_for(timeout=5_000)  # the list follows the stream's status event at once, not at its next poll
+    row.wait_for(
+        timeout=5_000
+    )  # the list follows the stream's status event at once, not at its next poll
     assert "100%" in row.inner_text()
     assert "dataset loaded" in page.text_content("#job-log")
     shot(page, "jobs-succeeded")
@@ -83,8 +120,12 @@ def test_a_bad_config_shows_the_problem_and_names_the_field(page, server, api):
         box.uncheck()
     page.click("#train-submit")
     page.wait_for_selector("#error:not([hidden])")
-    assert "Starting the job" in page.inner_text("#error-title") and "422" in page.inner_text("#error-title")
-    assert page.inner_text("#error-detail").startswith("tasks: ")  # the problem's detail, naming the field
+    assert "Starting the job" in page.inner_text("#error-title") and "422" in page.inner_text(
+        "#error-title"
+    )
+    assert page.inner_text("#error-detail").startswith(
+        "tasks: "
+    )  # the problem's detail, naming the field
     shot(page, "jobs-422")
     assert len(api.get("/jobs", headers=AUTH).json()["items"]) == before
 
@@ -101,7 +142,11 @@ def test_cancel_a_running_job(page, server, api):
     page.click("#job-detail-cancel")
     page.wait_for_selector("#job-detail-status.canceled", timeout=60_000)
     job = api.get(f"/jobs/{job_id}", headers=AUTH).json()
-    assert job["status"] == "canceled" and job["model_id"] is None and job["config"]["evaluate"] is False
+    assert (
+        job["status"] == "canceled"
+        and job["model_id"] is None
+        and job["config"]["evaluate"] is False
+    )
     page.locator(f"#jobs-table tr[data-job-id='{job_id}'][data-status=canceled]").wait_for()
     assert page.is_hidden("#job-detail-cancel")
     shot(page, "jobs-canceled")
@@ -110,32 +155,62 @@ def test_cancel_a_running_job(page, server, api):
 def test_start_a_loop_from_the_form_watch_its_rounds_and_cancel_it(page, server, api):
     sign_in(page, server, hash_="#jobs")
     page.wait_for_selector("#page-jobs:not([hidden])")
-    for name, value in {"rounds": 20, "grasps_per_round": 8, "heldout_grasps": 6, "stage1_iters": 4, "seed": 1}.items():
+    for name, value in {
+        "rounds": 20,
+        "grasps_per_round": 8,
+        "heldout_grasps": 6,
+        "stage1_iters": 4,
+        "seed": 1,
+    }.items():
         page.fill(f"#loop-form input[name={name}]", str(value))
     page.select_option("#loop-form select[name=policy]", "greedy")
-    page.select_option("#loop-form select[name=grasp_angles]", "bins")  # one pass a map, no distillation: quick
+    page.select_option(
+        "#loop-form select[name=grasp_angles]", "bins"
+    )  # one pass a map, no distillation: quick
     page.click("#loop-submit")
     page.wait_for_selector("#job-detail-body:not([hidden])")
     job_id = page.inner_text("#job-detail-id").strip()
     config = api.get(f"/jobs/{job_id}", headers=AUTH).json()["config"]
-    assert (config["rounds"], config["grasps_per_round"], config["heldout_grasps"], config["policy"]) == (20, 8, 6, "greedy")
-    assert config["train"] == {"stage1_iters": 4, "stage2_cycles": 0, "grasp_angles": "bins"} and config["seed"] == 1
+    assert (
+        config["rounds"],
+        config["grasps_per_round"],
+        config["heldout_grasps"],
+        config["policy"],
+    ) == (20, 8, 6, "greedy")
+    assert (
+        config["train"] == {"stage1_iters": 4, "stage2_cycles": 0, "grasp_angles": "bins"}
+        and config["seed"] == 1
+    )
 
     # round 0 ends: its row in the table and its bars (the served model and the random sampler,
     # each with its interval) on the chart, from the job's `round` event
     page.wait_for_selector("#loop-table tbody tr[data-round='0']", timeout=240_000)
     row = page.inner_text("#loop-table tbody tr[data-round='0']")
     assert "random" in row and "new model" in row and "[" in row
-    assert page.locator("#loop-chart rect.bar").count() == 2 and page.locator("#loop-chart path.errorbar").count() == 2
+    assert (
+        page.locator("#loop-chart rect.bar").count() == 2
+        and page.locator("#loop-chart path.errorbar").count() == 2
+    )
     assert page.locator("#loop-chart").is_visible()
-    assert page.is_hidden("#job-losses")  # a loop's rounds train in jobs of their own, linked from their rows
+    assert page.is_hidden(
+        "#job-losses"
+    )  # a loop's rounds train in jobs of their own, linked from their rows
     link = page.get_attribute("#loop-table tbody tr[data-round='0'] a", "href")
-    assert link.startswith("#jobs/") and api.get(f"/jobs/{link.removeprefix('#jobs/')}", headers=AUTH).json()["kind"] == "train"
+    assert (
+        link.startswith("#jobs/")
+        and api.get(f"/jobs/{link.removeprefix('#jobs/')}", headers=AUTH).json()["kind"] == "train"
+    )
     shot(page, "jobs-loop-round")
 
     page.click("#job-detail-cancel")  # the loop, and the round's training job it runs
     page.wait_for_selector("#job-detail-status.canceled", timeout=120_000)
     assert api.get(f"/jobs/{job_id}", headers=AUTH).json()["status"] == "canceled"
-    children = [j for j in api.get("/jobs", headers=AUTH).json()["items"] if (j["config"] or {}).get("loop_id") == job_id]
+    children = [
+        j
+        for j in api.get("/jobs", headers=AUTH).json()["items"]
+        if (j["config"] or {}).get("loop_id") == job_id
+    ]
     assert children and all(j["status"] in ("succeeded", "canceled") for j in children)
-    assert page.locator("#loop-table tbody tr[data-round='0']").count() == 1  # what was done stays on the page
+    assert (
+        page.locator("#loop-table tbody tr[data-round='0']").count() == 1
+    )  # what was done stays on the page

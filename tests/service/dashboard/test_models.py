@@ -32,7 +32,11 @@ def served(server, api, model_id):
             assert wait_job(api, job["id"])["status"] == "succeeded", job
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline:
-        r = api.post("/retrieve?k=3", files=[("image", ("q.png", shape_png(6, 1), "image/png"))], headers=AUTH)
+        r = api.post(
+            "/retrieve?k=3",
+            files=[("image", ("q.png", shape_png(6, 1), "image/png"))],
+            headers=AUTH,
+        )
         if r.status_code == 200 and r.json()["model_id"] == model_id:
             return model_id
         time.sleep(0.3)
@@ -49,7 +53,9 @@ def test_models_page_shows_the_tables_and_charts_and_promotes(page, server, api,
     # the table: a row per features (ours first), values as the API has them
     rows = page.locator("#metrics-table tbody tr")
     methods = [rows.nth(i).get_attribute("data-method") for i in range(rows.count())]
-    assert methods[0] == "ours" and set(methods) == {k for k, v in metrics.items() if isinstance(v, dict) and "instance" in v}
+    assert methods[0] == "ours" and set(methods) == {
+        k for k, v in metrics.items() if isinstance(v, dict) and "instance" in v
+    }
     ours = page.locator("#metrics-table tr[data-method=ours] td")
     assert ours.count() == 11  # R@1, 5, 10, 20, mAP per level, then the probe
     assert ours.nth(0).inner_text() == f"{metrics['ours']['instance']['recall@1'] * 100:.1f}%"
@@ -68,8 +74,14 @@ def test_models_page_shows_the_tables_and_charts_and_promotes(page, server, api,
     first = metrics["comparisons"]["random_init"]["instance"]["recall@1"]
     item = page.locator("#model-verdicts li[data-baseline=random_init]").first
     assert item.get_attribute("data-verdict") == first["verdict"]
-    assert item.inner_text().startswith("ours " + {"beats": "beats", "loses": "loses to",
-                                                   "inside the noise": "is not distinguishable from"}[first["verdict"]])
+    assert item.inner_text().startswith(
+        "ours "
+        + {
+            "beats": "beats",
+            "loses": "loses to",
+            "inside the noise": "is not distinguishable from",
+        }[first["verdict"]]
+    )
     # recall@k against the baselines as bar charts: 4 k values x each method, each bar with its value
     # printed above it and its 95% interval as a whisker, labelled axes, a legend of the methods
     names = [m.replace("_", " ") for m in methods]
@@ -83,12 +95,17 @@ def test_models_page_shows_the_tables_and_charts_and_promotes(page, server, api,
         assert ticks == ["0%", "20%", "40%", "60%", "80%", "100%"]
         x_ticks = page.eval_on_selector_all(f"{chart} .x-tick", "ns => ns.map(n => n.textContent)")
         assert x_ticks == ["R@1", "R@5", "R@10", "R@20"]
-        assert page.eval_on_selector_all(f"{chart} .legend-entry", "gs => gs.map(g => g.dataset.name)") == names
+        assert (
+            page.eval_on_selector_all(f"{chart} .legend-entry", "gs => gs.map(g => g.dataset.name)")
+            == names
+        )
         for m, name in zip(methods, names):
             for k in (1, 5, 10, 20):
                 sel = f"[data-series='{name}'][data-group='R@{k}']"
                 value = metrics[m][level][f"recall@{k}"]
-                assert page.text_content(f"{chart} text.value{sel}") == str(math.floor(value * 100 + 0.5))
+                assert page.text_content(f"{chart} text.value{sel}") == str(
+                    math.floor(value * 100 + 0.5)
+                )
                 lo, hi = metrics[m]["intervals"][level][f"recall@{k}"]
                 whisker = page.locator(f"{chart} path.errorbar{sel}")
                 assert whisker.count() == 1
@@ -111,8 +128,13 @@ def test_models_page_shows_the_tables_and_charts_and_promotes(page, server, api,
     verification = page.inner_text("#verification-table")
     for figure in ("embed ort vs torch", "grasp ort vs torch", "grasp dense vs patches"):
         assert figure in verification
-    assert page.locator("#verification-table .ok").count() >= 3 and page.locator("#verification-table .bad").count() == 0
-    assert "embed.onnx" in page.inner_text("#model-artifacts") and "grasp.onnx" in page.inner_text("#model-artifacts")
+    assert (
+        page.locator("#verification-table .ok").count() >= 3
+        and page.locator("#verification-table .bad").count() == 0
+    )
+    assert "embed.onnx" in page.inner_text("#model-artifacts") and "grasp.onnx" in page.inner_text(
+        "#model-artifacts"
+    )
     shot(page, "models")
 
     assert api.get("/models", headers=AUTH).json()["promoted"] is None
@@ -132,9 +154,16 @@ def test_the_model_page_shows_its_provenance(page, server, api, model_id):
     page.wait_for_selector(f"#model-detail[data-model-id='{model_id}']:not([hidden])")
     cell = lambda field: page.locator(f"#provenance-table tr[data-field='{field}'] td")  # noqa: E731
     assert cell("dataset fingerprint").inner_text() == p["dataset_fingerprint"]
-    for field, key in (("records", "records"), ("seed", "seed"), ("threads", "threads"), ("code version", "code_version"),
-                       ("torch", "torch"), ("ONNX Runtime", "onnxruntime"), ("weights", "weights_sha256"),
-                       ("recipe", "recipe")):
+    for field, key in (
+        ("records", "records"),
+        ("seed", "seed"),
+        ("threads", "threads"),
+        ("code version", "code_version"),
+        ("torch", "torch"),
+        ("ONNX Runtime", "onnxruntime"),
+        ("weights", "weights_sha256"),
+        ("recipe", "recipe"),
+    ):
         assert cell(field).inner_text() == str(p[key]), field
     assert f"seed={model['config']['seed']}" in cell("config").get_attribute("title")
     status = model["reproducibility"]["status"]
@@ -145,9 +174,15 @@ def test_the_model_page_shows_its_provenance(page, server, api, model_id):
 
 def test_try_it_shows_neighbours_and_the_grasp_overlay(page, server, api, served, tmp_path):
     query = tmp_path / "query.png"
-    query.write_bytes(shape_png(6, 7, size=200))  # larger than one grasp patch: a map of several positions
-    expected = api.post("/retrieve?k=6", files=[("image", ("q.png", query.read_bytes(), "image/png"))], headers=AUTH).json()
-    grasp = api.post("/graspmap", files=[("image", ("q.png", query.read_bytes(), "image/png"))], headers=AUTH).json()
+    query.write_bytes(
+        shape_png(6, 7, size=200)
+    )  # larger than one grasp patch: a map of several positions
+    expected = api.post(
+        "/retrieve?k=6", files=[("image", ("q.png", query.read_bytes(), "image/png"))], headers=AUTH
+    ).json()
+    grasp = api.post(
+        "/graspmap", files=[("image", ("q.png", query.read_bytes(), "image/png"))], headers=AUTH
+    ).json()
     sign_in(page, server, hash_="#try")
     page.wait_for_selector("#page-try:not([hidden])")
     page.set_input_files("#try-file", str(query))
@@ -156,21 +191,32 @@ def test_try_it_shows_neighbours_and_the_grasp_overlay(page, server, api, served
     page.wait_for_selector("#try-overlay-img")
     page.wait_for_function("""() => { const imgs = [...document.querySelectorAll('#try-neighbors img')];
         return imgs.length > 0 && imgs.every(i => i.complete && i.naturalWidth > 0); }""")
-    shas = page.eval_on_selector_all("#try-neighbors img", "imgs => imgs.map(i => i.dataset.sha256)")
+    shas = page.eval_on_selector_all(
+        "#try-neighbors img", "imgs => imgs.map(i => i.dataset.sha256)"
+    )
     assert shas == [n["sha256"] for n in expected["neighbors"]] and 1 <= len(shas) <= 6
-    scores = page.eval_on_selector_all("#try-neighbors figure", "fs => fs.map(f => Number(f.dataset.score))")
+    scores = page.eval_on_selector_all(
+        "#try-neighbors figure", "fs => fs.map(f => Number(f.dataset.score))"
+    )
     assert scores == sorted(scores, reverse=True)
     # the overlay: drawn at twice the query's 200 px, with its colour bar beside the image
-    size = page.eval_on_selector("#try-overlay-img", "i => i.complete && [i.naturalWidth, i.naturalHeight]")
+    size = page.eval_on_selector(
+        "#try-overlay-img", "i => i.complete && [i.naturalWidth, i.naturalHeight]"
+    )
     assert size[1] == 2 * 200 and size[0] > 2 * 200, size
     assert page.locator("#try-overlay-img").is_visible()
     # shown at its own size (its legend drawn to be read at it), not shrunk to the query's height
     shown = page.eval_on_selector("#try-overlay-img", "i => [i.clientWidth, i.clientHeight]")
     assert shown == size, (shown, size)
-    assert "colour bar" in page.inner_text("#try-overlay-key") and "not cover" in page.inner_text("#try-overlay-key")
+    assert "colour bar" in page.inner_text("#try-overlay-key") and "not cover" in page.inner_text(
+        "#try-overlay-key"
+    )
     best = page.inner_text("#try-best")
     b = grasp["best"]
-    assert f"u = {b['u']:.1f} px, v = {b['v']:.1f} px, θ = {b['theta_deg']:g}°, p = {b['p']:.3f}" in best
+    assert (
+        f"u = {b['u']:.1f} px, v = {b['v']:.1f} px, θ = {b['theta_deg']:g}°, p = {b['p']:.3f}"
+        in best
+    )
     assert served[:8] in page.inner_text("#try-model")
     shot(page, "try-it")
 
@@ -180,9 +226,13 @@ def test_analysis_is_computed_by_a_job_and_shows_unit_grids(page, server, api, m
     page.wait_for_selector("#analysis-status[data-status]")
     assert page.get_attribute("#analysis-status", "data-status") in ("missing", "ready")
     page.click("#analysis-compute")
-    page.wait_for_selector("#analysis-status:is([data-status=ready], [data-status=failed])", timeout=150_000)
+    page.wait_for_selector(
+        "#analysis-status:is([data-status=ready], [data-status=failed])", timeout=150_000
+    )
     analysis = api.get(f"/models/{model_id}/analysis", headers=AUTH).json()
-    assert page.get_attribute("#analysis-status", "data-status") == "ready", page.inner_text("#analysis-job")
+    assert page.get_attribute("#analysis-status", "data-status") == "ready", page.inner_text(
+        "#analysis-job"
+    )
     assert analysis["status"] == "ready"
     for layer in ("conv4", "conv5"):
         units = [u for u in analysis["units"] if u["layer"] == layer]
@@ -212,6 +262,7 @@ def test_analysis_is_computed_by_a_job_and_shows_unit_grids(page, server, api, m
 def test_a_chart_with_no_figures_says_why(page, server, model_id):
     """Held-out objects whose categories have one object each: no category recall can be computed,
     and the chart says so instead of drawing empty axes."""
+
     def no_categories(route):
         answer = route.fetch()
         model = answer.json()
@@ -228,7 +279,9 @@ def test_a_chart_with_no_figures_says_why(page, server, model_id):
     assert page.locator("#chart-instance rect.bar").count() > 0
 
 
-def test_the_model_page_shows_the_transfer_figures_or_why_there_are_none(page, server, model_id, tmp_path):
+def test_the_model_page_shows_the_transfer_figures_or_why_there_are_none(
+    page, server, model_id, tmp_path
+):
     """metrics.transfer as a job computes it (a small set of coloured blobs): a row per protocol,
     ours beside the baselines, and ours against random init in words; without a set, the reason."""
     import json
@@ -240,8 +293,12 @@ def test_the_model_page_shows_the_transfer_figures_or_why_there_are_none(page, s
     from tests.workers.test_transfer import small_set
 
     cfg = make_config("cpu", **TINY)
-    measured = json.loads(json.dumps(transfer.job_metrics(build_model(cfg, seed=7), cfg, small_set(tmp_path / "s.npz")),
-                                     allow_nan=True).replace("NaN", "null"))
+    measured = json.loads(
+        json.dumps(
+            transfer.job_metrics(build_model(cfg, seed=7), cfg, small_set(tmp_path / "s.npz")),
+            allow_nan=True,
+        ).replace("NaN", "null")
+    )
     shown = {"transfer": measured}
 
     def with_transfer(route):
@@ -253,12 +310,16 @@ def test_the_model_page_shows_the_transfer_figures_or_why_there_are_none(page, s
     page.route(f"**/models/{model_id}", with_transfer)
     sign_in(page, server, hash_="#models")
     page.wait_for_selector("#transfer-table tbody tr")
-    protocols = page.eval_on_selector_all("#transfer-table tbody tr", "rs => rs.map(r => r.dataset.protocol)")
+    protocols = page.eval_on_selector_all(
+        "#transfer-table tbody tr", "rs => rs.map(r => r.dataset.protocol)"
+    )
     assert protocols == [*transfer.PROTOCOLS, "probe"]
     row = page.locator("#transfer-table tr[data-protocol=as_rendered] td")
     assert row.nth(0).inner_text() == f"{measured['ours']['as_rendered']['recall@1'] * 100:.1f}%"
     verdict = measured["comparisons"]["random_init"]["as_rendered"]["recall@1"]["verdict"]
-    assert row.nth(4).get_attribute("data-verdict") == verdict and verdict in row.nth(4).inner_text()
+    assert (
+        row.nth(4).get_attribute("data-verdict") == verdict and verdict in row.nth(4).inner_text()
+    )
 
     shown["transfer"] = transfer.unavailable(transfer.UNSET)
     page.reload()
@@ -272,7 +333,9 @@ def test_the_model_card_says_its_data_figures_and_limits_and_downloads(page, ser
     model = api.get(f"/models/{model_id}", headers=AUTH).json()
     text = card.text
     assert text.startswith(f"# Model card: ours (`{model_id}`)")
-    for sentence in model["metrics"]["verdicts"].values():  # every baseline's verdict, intervals and all
+    for sentence in model["metrics"][
+        "verdicts"
+    ].values():  # every baseline's verdict, intervals and all
         assert f"- {sentence}" in text
     assert model["provenance"]["dataset_fingerprint"] in text
     assert f"curiosity export --snapshot {model['job_id']}" in text and "## Known limits" in text
@@ -283,4 +346,7 @@ def test_the_model_card_says_its_data_figures_and_limits_and_downloads(page, ser
     page.wait_for_function("document.querySelector('#model-card').textContent.length > 0")
     assert page.text_content("#model-card") == text
     link = page.locator("#model-card-download")
-    assert link.get_attribute("href").startswith("blob:") and link.get_attribute("download") == f"model-card-{model_id}.md"
+    assert (
+        link.get_attribute("href").startswith("blob:")
+        and link.get_attribute("download") == f"model-card-{model_id}.md"
+    )

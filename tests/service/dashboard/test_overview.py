@@ -9,11 +9,19 @@ def test_static_files_are_served_without_a_key_and_nothing_else_is(server):
     r = httpx.get(server.url + "/")
     assert r.status_code == 200 and r.headers["content-type"].startswith("text/html")
     assert '<script src="/dashboard/app.js"' in r.text
-    for name, kind in (("app.js", "text/javascript"), ("charts.js", "text/javascript"), ("app.css", "text/css"),
-                       ("favicon.svg", "image/svg+xml")):
+    for name, kind in (
+        ("app.js", "text/javascript"),
+        ("charts.js", "text/javascript"),
+        ("app.css", "text/css"),
+        ("favicon.svg", "image/svg+xml"),
+    ):
         r = httpx.get(f"{server.url}/dashboard/{name}")
         assert r.status_code == 200 and r.headers["content-type"].startswith(kind), name
-    for bad in ("/dashboard/nope.js", "/dashboard/..%2Fapi%2Fapp.py", "/dashboard/%2e%2e%2fconfig.py"):
+    for bad in (
+        "/dashboard/nope.js",
+        "/dashboard/..%2Fapi%2Fapp.py",
+        "/dashboard/%2e%2e%2fconfig.py",
+    ):
         r = httpx.get(server.url + bad)
         assert r.status_code == 404 and r.headers["content-type"] == "application/problem+json", bad
     assert httpx.get(server.url + "/stats").status_code == 401  # the data still needs a key
@@ -27,7 +35,9 @@ def test_no_key_no_data(page, server):
     page.wait_for_selector("#page-login:not([hidden])")
     assert page.is_hidden("#tabs") and page.is_hidden("#page-jobs")
     page.wait_for_timeout(500)
-    assert [u for u in calls if not u.endswith("favicon.ico")] == []  # not one API call without a key
+    assert [
+        u for u in calls if not u.endswith("favicon.ico")
+    ] == []  # not one API call without a key
     shot(page, "login")
 
 
@@ -53,7 +63,10 @@ def test_overview_shows_counts_per_kind_robot_and_day_and_sample_images(page, se
     # simulator's captured_at is one fixed day, 2026-12-12, whatever the day)
     assert page.locator("#robots-chart rect.bar[data-group=sim-1]").count() == 1
     today = next(iter(stats["received_per_day"]))
-    assert list(stats["received_per_day"]) == [today] and sum(stats["received_per_day"][today].values()) == stats["total"]
+    assert (
+        list(stats["received_per_day"]) == [today]
+        and sum(stats["received_per_day"][today].values()) == stats["total"]
+    )
     page.wait_for_selector(f"#timeline-chart rect.bar[data-group='{today}']")
     assert page.locator("#timeline-chart rect.bar").count() == 4  # one stack of the four kinds
     assert "received" in page.inner_text("#timeline-note")
@@ -66,14 +79,21 @@ def test_overview_shows_counts_per_kind_robot_and_day_and_sample_images(page, se
     assert page.evaluate("sessionStorage.getItem('curiosity.key')") == "test-admin-key"
     page.click("#sign-out")
     page.wait_for_selector("#page-login:not([hidden])")
-    assert page.is_hidden("#page-overview") and page.evaluate("sessionStorage.getItem('curiosity.key')") is None
+    assert (
+        page.is_hidden("#page-overview")
+        and page.evaluate("sessionStorage.getItem('curiosity.key')") is None
+    )
 
 
 def test_the_objects_list_says_how_many_it_leaves_out(page, server):
     """A fleet with 160 objects: the chips of those with the most records, and how many more."""
+
     def many_objects(route):
         answer = route.fetch()
-        stats = answer.json() | {"objects": {f"obj-{i}": 200 - i for i in range(50)}, "objects_total": 160}
+        stats = answer.json() | {
+            "objects": {f"obj-{i}": 200 - i for i in range(50)},
+            "objects_total": 160,
+        }
         route.fulfill(response=answer, json=stats)
 
     page.route("**/stats*", many_objects)

@@ -4,11 +4,21 @@ without a worker; their index jobs run in this process (tests/service/serving/te
 
 from curiosity.service.config import Settings
 from tests.service.dashboard.conftest import shot, sign_in
-from tests.service.serving.test_unreadable_images import FAST, promote_and_index, retrieval_says, run_here  # noqa: F401
+from tests.service.serving.test_unreadable_images import (  # noqa: F401 (run_here: a fixture)
+    FAST,
+    promote_and_index,
+    retrieval_says,
+    run_here,
+)
 from tests.support import Server, record, rest_post, store_tiny_model
 
 
-def test_the_models_page_says_how_the_served_models_index_job_failed(browser, tmp_path, run_here, monkeypatch):  # noqa: F811
+def test_the_models_page_says_how_the_served_models_index_job_failed(
+    browser,
+    tmp_path,
+    run_here,  # noqa: F811
+    monkeypatch,
+):
     from curiosity.service.serving import gallery
 
     srv = Server(tmp_path, FAST).start()
@@ -16,8 +26,14 @@ def test_the_models_page_says_how_the_served_models_index_job_failed(browser, tm
     try:
         with srv.client() as c:
             for k in range(4):
-                assert rest_post(c, *record(["grasp", "views", "push", "poke"][k], seed=k)).status_code == 201
-            a, b = store_tiny_model(Settings(data_dir=tmp_path), 1), store_tiny_model(Settings(data_dir=tmp_path), 2)
+                assert (
+                    rest_post(c, *record(["grasp", "views", "push", "poke"][k], seed=k)).status_code
+                    == 201
+                )
+            a, b = (
+                store_tiny_model(Settings(data_dir=tmp_path), 1),
+                store_tiny_model(Settings(data_dir=tmp_path), 2),
+            )
             promote_and_index(c, run_here, a)
             ready = retrieval_says(c, lambda t: t.startswith("ready"))
             page = context.new_page()
@@ -27,7 +43,11 @@ def test_the_models_page_says_how_the_served_models_index_job_failed(browser, tm
             assert page.inner_text("#model-retrieval") == f"Retrieval: {ready}"
 
             with monkeypatch.context() as m:
-                m.setattr(gallery, "build_index", lambda *a, **k: (_ for _ in ()).throw(RuntimeError("disk full")))
+                m.setattr(
+                    gallery,
+                    "build_index",
+                    lambda *a, **k: (_ for _ in ()).throw(RuntimeError("disk full")),
+                )
                 promote_and_index(c, run_here, b)
             said = retrieval_says(c, lambda t: "failed" in t)
         page.goto(f"{srv.url}/#models/{b}")

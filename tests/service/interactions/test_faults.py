@@ -16,9 +16,15 @@ N = 5000
 
 
 def tiny_grasp(k: int):
-    rec = {"id": f"00000000-0000-4000-8000-{k:012d}", "kind": "grasp", "robot_id": "sim-kill",
-           "object_id": f"obj-{k % 50}", "captured_at": "2026-12-12T10:00:00Z", "meta": {},
-           "grasp": {"u": 8, "v": 8, "theta_deg": float(k % 180), "success": k % 3 == 0}}
+    rec = {
+        "id": f"00000000-0000-4000-8000-{k:012d}",
+        "kind": "grasp",
+        "robot_id": "sim-kill",
+        "object_id": f"obj-{k % 50}",
+        "captured_at": "2026-12-12T10:00:00Z",
+        "meta": {},
+        "grasp": {"u": 8, "v": 8, "theta_deg": float(k % 180), "success": k % 3 == 0},
+    }
     return to_proto(rec, [("image", png(16, 16, seed=k))])
 
 
@@ -27,7 +33,9 @@ def stream_until_broken(target: str, messages, acked: set[str], on_ack=None) -> 
     with grpc.insecure_channel(target) as channel:
         stub = pbg.IngestServiceStub(channel)
         try:
-            for ack in stub.Ingest(iter(messages), metadata=[("authorization", f"Bearer {ADMIN_KEY}")], timeout=300):
+            for ack in stub.Ingest(
+                iter(messages), metadata=[("authorization", f"Bearer {ADMIN_KEY}")], timeout=300
+            ):
                 assert ACK_STATUS[ack.status] in ("created", "duplicate"), ack.reason
                 acked.add(ack.id)
                 if on_ack:
@@ -56,14 +64,18 @@ def test_kill_9_mid_stream_loses_nothing_and_stores_nothing_twice(tmp_path):
         rest = [m for m in messages if m.id not in acked]
         assert stream_until_broken(srv.grpc_target, rest, acked)
         assert len(acked) == N
-        stats = httpx.get(srv.url + "/stats", headers={"Authorization": f"Bearer {ADMIN_KEY}"}).json()
+        stats = httpx.get(
+            srv.url + "/stats", headers={"Authorization": f"Bearer {ADMIN_KEY}"}
+        ).json()
         assert stats["counts"]["grasp"] == N and stats["robots"] == {"sim-kill": N}
     finally:
         srv.stop()
 
 
 def store_processes(srv: Server) -> list[psutil.Process]:
-    return [p for p in psutil.Process(srv.proc.pid).children() if "spawn_main" in " ".join(p.cmdline())]
+    return [
+        p for p in psutil.Process(srv.proc.pid).children() if "spawn_main" in " ".join(p.cmdline())
+    ]
 
 
 def test_a_killed_store_process_is_replaced_and_loses_nothing(tmp_path):
@@ -80,14 +92,18 @@ def test_a_killed_store_process_is_replaced_and_loses_nothing(tmp_path):
                 killed.append(victim.pid)
                 victim.kill()
 
-        assert not stream_until_broken(srv.grpc_target, messages, acked, kill_a_store_process)  # UNAVAILABLE
+        assert not stream_until_broken(
+            srv.grpc_target, messages, acked, kill_a_store_process
+        )  # UNAVAILABLE
         assert killed and n // 3 <= len(acked) < n
         for _ in range(3):  # the client resends what was not acked, on a new stream
             if len(acked) == n:
                 break
             stream_until_broken(srv.grpc_target, [m for m in messages if m.id not in acked], acked)
         assert len(acked) == n
-        with httpx.Client(base_url=srv.url, headers={"Authorization": f"Bearer {ADMIN_KEY}"}) as http:
+        with httpx.Client(
+            base_url=srv.url, headers={"Authorization": f"Bearer {ADMIN_KEY}"}
+        ) as http:
             assert http.get("/stats").json()["counts"]["grasp"] == n
             rec, images = record("grasp", seed=4242)
             assert rest_post(http, rec, images).status_code == 201  # REST goes on too
@@ -114,8 +130,23 @@ def test_sweep_removes_only_orphan_blobs(tmp_path):
     for key in (sha256_hex(orphan), kept):
         os.utime(store._path(key), (past, past))
 
-    run = lambda *a: subprocess.run([sys.executable, "-m", "curiosity.cli", "blobs", "sweep", "--data-dir", str(tmp_path), *a],  # noqa: E731
-                                    capture_output=True, text=True, check=True).stdout
+    run = lambda *a: (
+        subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "curiosity.cli",
+                "blobs",
+                "sweep",
+                "--data-dir",
+                str(tmp_path),
+                *a,
+            ],  # noqa: E731
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout
+    )
     assert "would remove 1" in run("--dry-run") and store.exists(sha256_hex(orphan))
     assert "removed 1" in run()
     assert not store.exists(sha256_hex(orphan)) and store.exists(kept)

@@ -18,19 +18,31 @@ def chunk(kind: bytes, body: bytes) -> bytes:
     return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
 
 
-def build_png(width, height, depth=8, colour=2, interlace=0, rows=None, palette=None, filter_type=0) -> bytes:
+def build_png(
+    width, height, depth=8, colour=2, interlace=0, rows=None, palette=None, filter_type=0
+) -> bytes:
     """A PNG assembled by hand (for the layouts OpenCV cannot write: interlaced, palette), with
     rows of mid-grey unless `rows` gives the raw image data."""
     samples = {0: 1, 2: 3, 3: 1, 4: 2, 6: 4}[colour]
     if rows is None:
-        passes = [(0, 0, 8, 8), (4, 0, 8, 8), (0, 4, 4, 8), (2, 0, 4, 4), (0, 2, 2, 4), (1, 0, 2, 2), (0, 1, 1, 2)]
+        passes = [
+            (0, 0, 8, 8),
+            (4, 0, 8, 8),
+            (0, 4, 4, 8),
+            (2, 0, 4, 4),
+            (0, 2, 2, 4),
+            (1, 0, 2, 2),
+            (0, 1, 1, 2),
+        ]
         raw = bytearray()
         for x0, y0, dx, dy in passes if interlace else [(0, 0, 1, 1)]:
             w, h = (width - x0 + dx - 1) // dx, (height - y0 + dy - 1) // dy
             if w > 0 and h > 0:
                 raw += (bytes([filter_type]) + bytes([0x55]) * ((w * samples * depth + 7) // 8)) * h
         rows = bytes(raw)
-    out = b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, depth, colour, 0, 0, interlace))
+    out = b"\x89PNG\r\n\x1a\n" + chunk(
+        b"IHDR", struct.pack(">IIBBBBB", width, height, depth, colour, 0, 0, interlace)
+    )
     if colour == 3:
         out += chunk(b"PLTE", palette if palette is not None else bytes(range(48)))
     return out + chunk(b"IDAT", zlib.compress(rows)) + chunk(b"IEND", b"")
@@ -49,10 +61,18 @@ def refusal(data: bytes) -> str:
 
 
 VALID = {
-    "colour 8-bit": cv2.imencode(".png", np.random.default_rng(1).integers(0, 255, (31, 17, 3), np.uint8))[1].tobytes(),
-    "grey 8-bit": cv2.imencode(".png", np.random.default_rng(2).integers(0, 255, (5, 9), np.uint8))[1].tobytes(),
-    "rgba 8-bit": cv2.imencode(".png", np.random.default_rng(3).integers(0, 255, (8, 8, 4), np.uint8))[1].tobytes(),
-    "colour 16-bit": cv2.imencode(".png", np.random.default_rng(4).integers(0, 65535, (6, 7, 3), np.uint16))[1].tobytes(),
+    "colour 8-bit": cv2.imencode(
+        ".png", np.random.default_rng(1).integers(0, 255, (31, 17, 3), np.uint8)
+    )[1].tobytes(),
+    "grey 8-bit": cv2.imencode(".png", np.random.default_rng(2).integers(0, 255, (5, 9), np.uint8))[
+        1
+    ].tobytes(),
+    "rgba 8-bit": cv2.imencode(
+        ".png", np.random.default_rng(3).integers(0, 255, (8, 8, 4), np.uint8)
+    )[1].tobytes(),
+    "colour 16-bit": cv2.imencode(
+        ".png", np.random.default_rng(4).integers(0, 65535, (6, 7, 3), np.uint16)
+    )[1].tobytes(),
     "one pixel": cv2.imencode(".png", np.zeros((1, 1, 3), np.uint8))[1].tobytes(),
     "interlaced": build_png(13, 11, interlace=1),
     "interlaced 1x1": build_png(1, 1, interlace=1),
@@ -78,13 +98,19 @@ def test_each_kind_of_damage_is_named():
     flipped[60] ^= 0x01
     assert "CRC mismatch in its 'IDAT' chunk" in refusal(bytes(flipped))
     assert "after the IEND" in refusal(good + b"trailing")
-    assert "where the header implies" in refusal(build_png(8, 8, rows=b"\0" * 10))  # too little data
+    assert "where the header implies" in refusal(
+        build_png(8, 8, rows=b"\0" * 10)
+    )  # too little data
     assert "more image data than" in refusal(build_png(2, 2, rows=b"\0" * 100))  # too much
     assert "filter type" in refusal(build_png(4, 4, filter_type=5))
     header = b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", 4, 4, 8, 2, 0, 0, 0))
-    assert "does not inflate" in refusal(header + chunk(b"IDAT", b"\x78\x9c garbage") + chunk(b"IEND", b""))
+    assert "does not inflate" in refusal(
+        header + chunk(b"IDAT", b"\x78\x9c garbage") + chunk(b"IEND", b"")
+    )
     assert "invalid header" in refusal(build_png(4, 4, depth=3))
-    assert "PLTE" in refusal(build_png(4, 4, depth=8, colour=3).replace(chunk(b"PLTE", bytes(range(48))), b""))
+    assert "PLTE" in refusal(
+        build_png(4, 4, depth=8, colour=3).replace(chunk(b"PLTE", bytes(range(48))), b"")
+    )
     assert "no image data" in refusal(header + chunk(b"IEND", b""))
 
 
@@ -92,7 +118,10 @@ def test_whatever_is_accepted_decodes():
     """Random damage (bit flips with and without a repaired CRC, cuts, spliced bytes): the check
     never accepts what libpng cannot decode to the header's size."""
     rng = random.Random(7)
-    originals = [png(24, 16, seed=s) for s in range(4)] + [VALID["interlaced"], VALID["palette 4-bit"]]
+    originals = [png(24, 16, seed=s) for s in range(4)] + [
+        VALID["interlaced"],
+        VALID["palette 4-bit"],
+    ]
     accepted = refused = 0
     for trial in range(600):
         data = bytearray(rng.choice(originals))
@@ -108,7 +137,9 @@ def test_whatever_is_accepted_decodes():
             for _ in range(rng.randint(1, 3)):
                 if n:
                     data[start + 8 + rng.randrange(n)] ^= 1 << rng.randrange(8)
-            data[start + 8 + n : start + 12 + n] = struct.pack(">I", zlib.crc32(bytes(data[start + 4 : start + 8 + n])))
+            data[start + 8 + n : start + 12 + n] = struct.pack(
+                ">I", zlib.crc32(bytes(data[start + 4 : start + 8 + n]))
+            )
         elif how == 1:
             data[rng.randrange(len(data))] ^= 1 << rng.randrange(8)
         else:
@@ -119,7 +150,9 @@ def test_whatever_is_accepted_decodes():
             refused += 1
             continue
         accepted += 1
-        assert decodes(bytes(data)) == (info.width, info.height), f"trial {trial}: accepted but does not decode"
+        assert decodes(bytes(data)) == (info.width, info.height), (
+            f"trial {trial}: accepted but does not decode"
+        )
     assert refused > 300 and accepted > 0  # both sides of the property were exercised
 
 
@@ -134,7 +167,9 @@ def test_the_one_decoder_gives_rgb_and_refuses_garbage(stored):
             decode(bad, stored=stored)
 
 
-def png_of(*chunks: bytes, width=4, height=3, depth=8, colour=2, interlace=0, rows=None, wbits=15) -> bytes:
+def png_of(
+    *chunks: bytes, width=4, height=3, depth=8, colour=2, interlace=0, rows=None, wbits=15
+) -> bytes:
     """A PNG of the given chunks around its header and image data: b"IDAT" where the data goes."""
     whole = build_png(width, height, depth, colour, interlace, rows, palette=b"")
     data = whole[whole.index(b"IDAT") - 4 : whole.index(b"IEND") - 4]
@@ -144,7 +179,12 @@ def png_of(*chunks: bytes, width=4, height=3, depth=8, colour=2, interlace=0, ro
         compressor = zlib.compressobj(9, zlib.DEFLATED, wbits)
         data = chunk(b"IDAT", compressor.compress(raw) + compressor.flush())
     header = chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, depth, colour, 0, 0, interlace))
-    return b"\x89PNG\r\n\x1a\n" + header + b"".join(data if c == b"IDAT" else c for c in chunks) + chunk(b"IEND", b"")
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + header
+        + b"".join(data if c == b"IDAT" else c for c in chunks)
+        + chunk(b"IEND", b"")
+    )
 
 
 def palette(entries: int) -> bytes:
@@ -158,12 +198,19 @@ def exif_orientation(orientation: int) -> bytes:
 def far_back(window_bits: int) -> bytes:
     """A zlib stream of rows that repeat ten rows (3,010 bytes) back, its header declaring the window
     of `window_bits`."""
-    rows = [b"\0" + bytes(np.random.default_rng(i).integers(0, 256, 100 * 3, np.uint8)) for i in range(10)]
+    rows = [
+        b"\0" + bytes(np.random.default_rng(i).integers(0, 256, 100 * 3, np.uint8))
+        for i in range(10)
+    ]
     stream = bytearray(zlib.compress(b"".join(rows) * 4, 9))
     stream[0] = (window_bits - 8) << 4 | 8
     stream[1] = (31 - (stream[0] << 8) % 31) % 31
-    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", 100, 40, 8, 2, 0, 0, 0)) + \
-        chunk(b"IDAT", bytes(stream)) + chunk(b"IEND", b"")
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", struct.pack(">IIBBBBB", 100, 40, 8, 2, 0, 0, 0))
+        + chunk(b"IDAT", bytes(stream))
+        + chunk(b"IEND", b"")
+    )
 
 
 # What libpng (as OpenCV drives it) refuses, and the check with it, by name.
@@ -180,7 +227,9 @@ DECODER_REFUSES = {
     "invalid chunk type 'ab1d'": png_of(chunk(b"ab1d", b"x"), b"IDAT"),
     "a bKGD chunk of 3 bytes": png_of(chunk(b"bKGD", b"\0" * 3), b"IDAT"),
     "over the decoder's limit of 7999988": png_of(chunk(b"zzZz", bytes(7_999_989)), b"IDAT"),
-    "over the decoder's limit of 1000000 pixels a side": png_of(b"IDAT", width=1_000_001, height=1, depth=1, colour=0),
+    "over the decoder's limit of 1000000 pixels a side": png_of(
+        b"IDAT", width=1_000_001, height=1, depth=1, colour=0
+    ),
     "reaches back past the window": far_back(10),
     "animated (its 'fcTL' chunk)": png_of(chunk(b"fcTL", bytes(24) + b"\3\0"), b"IDAT"),
 }
@@ -190,7 +239,9 @@ CHECK_REFUSES = {
     "CRC mismatch in its 'tEXt' chunk": png_of(chunk(b"tEXt", b"k\0v")[:-1] + b"\0", b"IDAT"),
     "data after the IEND chunk": png_of(b"IDAT") + b"\0",
     "data after the end of its image data's zlib stream": png_of(b"IDAT", chunk(b"IDAT", b"junk")),
-    "IDAT chunks are not consecutive": png_of(b"IDAT", chunk(b"tEXt", b"k\0v"), chunk(b"IDAT", b"")),
+    "IDAT chunks are not consecutive": png_of(
+        b"IDAT", chunk(b"tEXt", b"k\0v"), chunk(b"IDAT", b"")
+    ),
     "animated (its 'acTL' chunk)": png_of(chunk(b"acTL", struct.pack(">II", 1, 0)), b"IDAT"),
     "EXIF orientation turns or mirrors it": png_of(exif_orientation(6), b"IDAT"),
 }
@@ -201,11 +252,15 @@ BOTH_ACCEPT = {
     "a palette in a grey image (ignored)": png_of(chunk(b"PLTE", b"abcd"), b"IDAT", colour=0),
     "an invalid suggested palette (ignored)": png_of(chunk(b"PLTE", b"abcd"), b"IDAT"),
     "an empty suggested palette after the image data": png_of(b"IDAT", chunk(b"PLTE", b"")),
-    "an empty suggested palette after a tRNS (dropped)": png_of(chunk(b"tRNS", bytes(6)), chunk(b"PLTE", b""), b"IDAT"),
+    "an empty suggested palette after a tRNS (dropped)": png_of(
+        chunk(b"tRNS", bytes(6)), chunk(b"PLTE", b""), b"IDAT"
+    ),
     "a tRNS of another size": png_of(chunk(b"tRNS", b"\0" * 5), b"IDAT"),
     "a bKGD of 3 bytes after the image data": png_of(b"IDAT", chunk(b"bKGD", b"\0" * 3)),
     "unknown ancillary chunks": png_of(chunk(b"zzZz", b"x"), b"IDAT", chunk(b"abCd", b"")),
-    "a large tEXt before the image data": png_of(chunk(b"tEXt", b"k\0" + bytes(7_999_990)), b"IDAT"),
+    "a large tEXt before the image data": png_of(
+        chunk(b"tEXt", b"k\0" + bytes(7_999_990)), b"IDAT"
+    ),
     "an EXIF orientation that keeps it upright": png_of(exif_orientation(1), b"IDAT"),
     "a small window, kept to": png_of(b"IDAT", width=40, height=30, wbits=9),
     "a stream reaching 3,010 bytes back in a window of 4 KiB": far_back(12),

@@ -27,7 +27,11 @@ def store(tmp_path):
 
 def submission(rec: dict, images) -> Submission:
     """As the REST transport hands a record over: its JSON text still to parse, and its parts."""
-    return Submission(record=None, record_json=json.dumps(rec), images=[ImagePart(role, data) for role, data in images])
+    return Submission(
+        record=None,
+        record_json=json.dumps(rec),
+        images=[ImagePart(role, data) for role, data in images],
+    )
 
 
 def statuses(store, *records) -> list[str]:
@@ -48,20 +52,29 @@ def test_each_record_gets_its_own_outcome_in_order(store):
     assert stored(store) == 2
 
 
-def test_an_id_committed_by_another_writer_meanwhile_is_a_replay_and_the_rest_go_in(store, monkeypatch):
+def test_an_id_committed_by_another_writer_meanwhile_is_a_replay_and_the_rest_go_in(
+    store, monkeypatch
+):
     raced, other = record("grasp", seed=1), record("grasp", seed=2)
     assert statuses(store, raced, other) == ["created", "created"]
     real = ingest_module._stored_hashes
     calls = []
 
-    def not_yet_seen(session, ids):  # the first look misses what the other writer commits just after it
+    def not_yet_seen(
+        session, ids
+    ):  # the first look misses what the other writer commits just after it
         calls.append(ids)
         return {} if len(calls) == 1 else real(session, ids)
 
     monkeypatch.setattr(ingest_module, "_stored_hashes", not_yet_seen)
     fresh = [record("poke", seed=s) for s in (3, 4)]
     conflicting = ({**other[0], "meta": {"episode": 7}}, other[1])
-    assert statuses(store, fresh[0], raced, conflicting, fresh[1]) == ["created", "duplicate", "conflict", "created"]
+    assert statuses(store, fresh[0], raced, conflicting, fresh[1]) == [
+        "created",
+        "duplicate",
+        "conflict",
+        "created",
+    ]
     assert len(calls) > 1 and stored(store) == 4  # it fell back to one savepoint a record
 
 
@@ -75,9 +88,15 @@ def test_a_record_the_database_refuses_fails_alone(store, monkeypatch):
         real(session, subs)
 
     monkeypatch.setattr(ingest_module, "_insert_records", refusing)
-    outcomes = ingest(*store, [submission(*r) for r in (record("grasp", seed=6), refused, record("grasp", seed=7))])
+    outcomes = ingest(
+        *store,
+        [submission(*r) for r in (record("grasp", seed=6), refused, record("grasp", seed=7))],
+    )
     assert [o.status for o in outcomes] == ["created", "invalid", "created"]
-    assert "nothing of it was stored" in outcomes[1].error.detail and "refuses" not in outcomes[1].error.detail
+    assert (
+        "nothing of it was stored" in outcomes[1].error.detail
+        and "refuses" not in outcomes[1].error.detail
+    )
     assert stored(store) == 2
 
 

@@ -14,20 +14,38 @@ from curiosity.workers.data.usable import unusable
 from tests.support import ACK_STATUS, ADMIN_KEY, grpc_stream, record, rest_post, to_proto
 
 AUTH = {"Authorization": f"Bearer {ADMIN_KEY}"}
-EXAMPLES = settings(max_examples=60, deadline=None, derandomize=True,
-                    suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+EXAMPLES = settings(
+    max_examples=60,
+    deadline=None,
+    derandomize=True,
+    suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow],
+)
 
-floats = st.one_of(st.floats(), st.floats(-1e3, 1e3), st.sampled_from([0.0, 5e-324, -0.0, 1e292, 65535.5, 10.0, -10.0]))
-json_numbers = st.one_of(floats, st.integers(-(10**30), 10**30), st.booleans(), st.just("12"), st.none())
+floats = st.one_of(
+    st.floats(),
+    st.floats(-1e3, 1e3),
+    st.sampled_from([0.0, 5e-324, -0.0, 1e292, 65535.5, 10.0, -10.0]),
+)
+json_numbers = st.one_of(
+    floats, st.integers(-(10**30), 10**30), st.booleans(), st.just("12"), st.none()
+)
 offsets = st.integers(-23 * 60 - 59, 23 * 60 + 59).map(lambda m: timezone(timedelta(minutes=m)))
 times = st.one_of(
     st.datetimes(timezones=offsets).map(datetime.isoformat),
-    st.datetimes(min_value=datetime(1960, 1, 1), max_value=datetime(2300, 1, 1), timezones=offsets).map(datetime.isoformat),
-    st.sampled_from(["0001-01-01T00:00:00+01:00", "9999-12-31T23:59:59-01:00", "2026-12-12T10:00:00", "soon"]),
+    st.datetimes(
+        min_value=datetime(1960, 1, 1), max_value=datetime(2300, 1, 1), timezones=offsets
+    ).map(datetime.isoformat),
+    st.sampled_from(
+        ["0001-01-01T00:00:00+01:00", "9999-12-31T23:59:59-01:00", "2026-12-12T10:00:00", "soon"]
+    ),
 )
-meta = st.recursive(st.none() | st.booleans() | st.floats(-1e6, 1e6) | st.text(max_size=4),
-                    lambda inner: st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=3), inner, max_size=3),
-                    max_leaves=30)
+meta = st.recursive(
+    st.none() | st.booleans() | st.floats(-1e6, 1e6) | st.text(max_size=4),
+    lambda inner: (
+        st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=3), inner, max_size=3)
+    ),
+    max_leaves=30,
+)
 series_points = st.lists(st.tuples(floats, floats), max_size=8)
 
 
@@ -36,9 +54,13 @@ def rest_records(draw):
     kind = draw(st.sampled_from(["grasp", "push", "poke", "views"]))
     rec, images = record(kind, seed=draw(st.integers(0, 10**6)))
     rec["captured_at"] = draw(st.one_of(st.just(rec["captured_at"]), times))
-    rec["meta"] = draw(st.one_of(st.just({}), st.dictionaries(st.text(max_size=4), meta, max_size=4)))
+    rec["meta"] = draw(
+        st.one_of(st.just({}), st.dictionaries(st.text(max_size=4), meta, max_size=4))
+    )
     if kind == "grasp":
-        rec["grasp"] = {k: draw(st.one_of(st.just(v), json_numbers)) for k, v in rec["grasp"].items()}
+        rec["grasp"] = {
+            k: draw(st.one_of(st.just(v), json_numbers)) for k, v in rec["grasp"].items()
+        }
     elif kind == "push":
         rec["push"] = {k: draw(st.one_of(st.just(v), json_numbers)) for k, v in rec["push"].items()}
     elif kind == "poke":
@@ -71,8 +93,11 @@ def grpc_records(draw):
 def trainable(stored: dict) -> str | None:
     """Why the stored record could not train (None: it can)."""
     body = stored.get(stored["kind"]) or {}
-    row = SimpleNamespace(kind=stored["kind"], **body,
-                          images=[SimpleNamespace(blob=SimpleNamespace(**i)) for i in stored["images"]])
+    row = SimpleNamespace(
+        kind=stored["kind"],
+        **body,
+        images=[SimpleNamespace(blob=SimpleNamespace(**i)) for i in stored["images"]],
+    )
     if stored["kind"] == "poke":
         row.poke_slope, row.poke_intercept = body["slope"], body["intercept"]
     return unusable(row)
@@ -103,9 +128,16 @@ def test_rest_records(server):
             if r.status_code >= 400:
                 assert r.headers["content-type"] == "application/problem+json"
             body = rec.get(rec["kind"], {})
-            if any((type(v) is not bool) if k == "success" else isinstance(v, (bool, str)) for k, v in body.items()):
-                assert r.status_code == 422, r.text  # a boolean is no number, a number or a string no boolean
-            check_stored_or_refused(client, rec["id"], r.status_code == 201, r.json().get("detail", ""), seen)
+            if any(
+                (type(v) is not bool) if k == "success" else isinstance(v, (bool, str))
+                for k, v in body.items()
+            ):
+                assert r.status_code == 422, (
+                    r.text
+                )  # a boolean is no number, a number or a string no boolean
+            check_stored_or_refused(
+                client, rec["id"], r.status_code == 201, r.json().get("detail", ""), seen
+            )
 
         check()
     assert seen.get(True) and seen.get(False), seen  # both outcomes were reached

@@ -20,7 +20,9 @@ SEED_RECORDS = {"sqlite-local": 2000, "postgres-s3": 600}
 
 def camera_record(k: int) -> bytes:
     rec, images = record(["grasp", "push", "poke", "views"][k % 4], seed=k)
-    return to_proto(rec, [(role, png(320, 240, seed=k * 7 + n)) for n, (role, _) in enumerate(images)]).SerializeToString()
+    return to_proto(
+        rec, [(role, png(320, 240, seed=k * 7 + n)) for n, (role, _) in enumerate(images)]
+    ).SerializeToString()
 
 
 class Ingest(threading.Thread):
@@ -34,7 +36,9 @@ class Ingest(threading.Thread):
         with self.server.client() as client:
             k = 0
             while not self.stop.is_set():
-                rec, images = record(["grasp", "push", "poke", "views"][k % 4], seed=100_000 * self.robot + k)
+                rec, images = record(
+                    ["grasp", "push", "poke", "views"][k % 4], seed=100_000 * self.robot + k
+                )
                 rec["robot_id"] = f"during-{self.robot}"
                 start = time.time()
                 status = rest_post(client, rec, images).status_code
@@ -58,17 +62,24 @@ def test_ingest_goes_on_while_a_training_job_loads_its_dataset(tmp_path, request
         time.sleep(6)  # ingest alone: the latency to compare with
         with srv.client() as client:
             posted = time.time()
-            r = client.post("/jobs/train", json={"stage1_iters": 1, "stage2_cycles": 1, "batch_size": 4,
-                                                 "evaluate": False}, headers=AUTH)
+            r = client.post(
+                "/jobs/train",
+                json={"stage1_iters": 1, "stage2_cycles": 1, "batch_size": 4, "evaluate": False},
+                headers=AUTH,
+            )
             assert r.status_code == 202, r.text
             job_id = r.json()["job_id"]
-            with client.stream("GET", f"/jobs/{job_id}/events", headers=AUTH, timeout=300) as events:
+            with client.stream(
+                "GET", f"/jobs/{job_id}/events", headers=AUTH, timeout=300
+            ) as events:
                 for line in events.iter_lines():
                     if line.startswith("data:") and "dataset loaded" in line:
                         counts = json.loads(line[5:])["counts"]
                         break
             loaded = time.time()
-            started = datetime.fromisoformat(client.get(f"/jobs/{job_id}", headers=AUTH).json()["started_at"]).timestamp()
+            started = datetime.fromisoformat(
+                client.get(f"/jobs/{job_id}", headers=AUTH).json()["started_at"]
+            ).timestamp()
         time.sleep(1)
         for robot in robots:
             robot.stop.set()
@@ -78,13 +89,21 @@ def test_ingest_goes_on_while_a_training_job_loads_its_dataset(tmp_path, request
     calls = [c for robot in robots for c in robot.calls]
     assert sum(counts.values()) > n_seed / 2  # it did load the records
     before = [end - start for start, end, _ in calls if end < posted]
-    during = [end - start for start, end, _ in calls if start < loaded and end > started]  # claimed -> loaded
+    during = [
+        end - start for start, end, _ in calls if start < loaded and end > started
+    ]  # claimed -> loaded
     assert [s for _, _, s in calls if s >= 500] == []
     assert all(s == 201 for _, _, s in calls)
     assert len(before) > 20 and len(during) >= 5, (len(before), len(during), loaded - posted)
-    print(f"load {loaded - started:.1f} s; ingest p99 before {p99(before) * 1000:.0f} ms, "
-          f"during {p99(during) * 1000:.0f} ms ({len(during)} requests)")
+    print(
+        f"load {loaded - started:.1f} s; ingest p99 before {p99(before) * 1000:.0f} ms, "
+        f"during {p99(during) * 1000:.0f} ms ({len(during)} requests)"
+    )
     # a writer the job blocked would wait for the whole load (seconds); sharing 2 cores with the
     # job's decoding, and with whatever else runs, can triple a p99 of ~100 ms without any lock
     # (measured under load: 387 ms against 101 during a 5.8 s load), so either bound will do
-    assert p99(during) <= max(3 * p99(before), 0.2 * (loaded - started)), (p99(before), p99(during), loaded - started)
+    assert p99(during) <= max(3 * p99(before), 0.2 * (loaded - started)), (
+        p99(before),
+        p99(during),
+        loaded - started,
+    )

@@ -16,7 +16,11 @@ import pytest
 from tests.support import AUTH, Server, record, rest_post, wait_job
 
 TINY = {"stage1_iters": 3, "stage2_cycles": 2, "batch_size": 4, "grasp_distill_steps": 2}
-FAST_LEASE = {"CURIOSITY_JOB_HEARTBEAT_S": "0.5", "CURIOSITY_JOB_LEASE_S": "4", "CURIOSITY_REAPER_INTERVAL_S": "1"}
+FAST_LEASE = {
+    "CURIOSITY_JOB_HEARTBEAT_S": "0.5",
+    "CURIOSITY_JOB_LEASE_S": "4",
+    "CURIOSITY_REAPER_INTERVAL_S": "1",
+}
 
 
 def seed_records(client: httpx.Client, n: int = 24, eval_objects: int = 4) -> None:
@@ -30,14 +34,21 @@ def seed_records(client: httpx.Client, n: int = 24, eval_objects: int = 4) -> No
 
 
 def worker_pids(server: Server) -> list[int]:
-    return [p.pid for p in psutil.Process(server.proc.pid).children(recursive=True) if "worker" in " ".join(p.cmdline())]
+    return [
+        p.pid
+        for p in psutil.Process(server.proc.pid).children(recursive=True)
+        if "worker" in " ".join(p.cmdline())
+    ]
 
 
 @pytest.fixture(params=["embedded", "redis"])
 def served(request, tmp_path):
     env = dict(FAST_LEASE)
     if request.param == "redis":
-        env |= {"CURIOSITY_BROKER_URL": "redis://127.0.0.1:6379/0", "CURIOSITY_WORKER_QUEUE": f"test-{uuid.uuid4().hex[:10]}"}
+        env |= {
+            "CURIOSITY_BROKER_URL": "redis://127.0.0.1:6379/0",
+            "CURIOSITY_WORKER_QUEUE": f"test-{uuid.uuid4().hex[:10]}",
+        }
     srv = Server(tmp_path, env).start()
     with srv.client() as client:
         seed_records(client)
@@ -51,22 +62,46 @@ def test_train_job_end_to_end(served):
     assert r.status_code == 202
     job = wait_job(client, r.json()["job_id"])
     assert job["status"] == "succeeded", job["error"]
-    assert job["progress"] == 1.0 and set(job["losses"]) == {"grasp", "push", "poke", "identity", "distill"}
-    assert job["snapshot"]["counts"] == {"grasp": 6, "push": 6, "poke": 6, "views": 6}  # the eval split is not in it
+    assert job["progress"] == 1.0 and set(job["losses"]) == {
+        "grasp",
+        "push",
+        "poke",
+        "identity",
+        "distill",
+    }
+    assert job["snapshot"]["counts"] == {
+        "grasp": 6,
+        "push": 6,
+        "poke": 6,
+        "views": 6,
+    }  # the eval split is not in it
     assert job["model_id"]
 
     events = client.get(f"/jobs/{job['id']}/events", headers=AUTH, timeout=30).text
-    assert "event: progress" in events and '"losses"' in events and '"status": "succeeded"' in events
+    assert (
+        "event: progress" in events and '"losses"' in events and '"status": "succeeded"' in events
+    )
     config = client.get(f"/models/{job['model_id']}", headers=AUTH).json()["config"]
-    assert (config["preset"], config["grasp_angles"], config["grasp_symmetric"], config["head_only"]) == (
-        "cpu", "turned", True, ["poke"])
+    assert (
+        config["preset"],
+        config["grasp_angles"],
+        config["grasp_symmetric"],
+        config["head_only"],
+    ) == ("cpu", "turned", True, ["poke"])
 
     # what a job asks for is what trains: the paper's 18-bin head asked once, every task into the root
-    r = client.post("/jobs/train", json={**TINY, "grasp_angles": "bins", "grasp_symmetric": False, "head_only": []},
-                    headers=AUTH)
+    r = client.post(
+        "/jobs/train",
+        json={**TINY, "grasp_angles": "bins", "grasp_symmetric": False, "head_only": []},
+        headers=AUTH,
+    )
     job = wait_job(client, r.json()["job_id"])
     config = client.get(f"/models/{job['model_id']}", headers=AUTH).json()["config"]
-    assert (config["grasp_angles"], config["grasp_symmetric"], config["head_only"]) == ("bins", False, [])
+    assert (config["grasp_angles"], config["grasp_symmetric"], config["head_only"]) == (
+        "bins",
+        False,
+        [],
+    )
 
 
 def test_bad_configs_are_422_naming_the_field(tmp_path):
@@ -76,10 +111,18 @@ def test_bad_configs_are_422_naming_the_field(tmp_path):
             for k in range(2):
                 rec, images = record("grasp", seed=k)
                 rest_post(client, rec, images)
-            cases = [({"tasks": ["grasp", "lick"]}, "tasks"), ({"stage1_iters": -1}, "stage1_iters"),
-                     ({"preset": "huge"}, "preset"), ({"tasks": ["push"]}, "push"), ({"colour": 1}, "colour"),
-                     ({"batch_size": 0}, "batch_size"), ({"tasks": []}, "tasks"), ({"workers": 9}, "workers"),
-                     ({"workers": 0}, "workers"), ({"workers": "2"}, "workers")]
+            cases = [
+                ({"tasks": ["grasp", "lick"]}, "tasks"),
+                ({"stage1_iters": -1}, "stage1_iters"),
+                ({"preset": "huge"}, "preset"),
+                ({"tasks": ["push"]}, "push"),
+                ({"colour": 1}, "colour"),
+                ({"batch_size": 0}, "batch_size"),
+                ({"tasks": []}, "tasks"),
+                ({"workers": 9}, "workers"),
+                ({"workers": 0}, "workers"),
+                ({"workers": "2"}, "workers"),
+            ]
             for body, word in cases:
                 r = client.post("/jobs/train", json=body, headers=AUTH)
                 assert r.status_code == 422 and word in r.json()["detail"], (body, r.text)
@@ -97,7 +140,9 @@ def test_cancel_before_start_and_mid_run(tmp_path):
         with srv.client() as client:
             seed_records(client, eval_objects=0)
             queued = client.post("/jobs/train", json=TINY, headers=AUTH).json()["job_id"]
-            assert client.post(f"/jobs/{queued}/cancel", headers=AUTH).json()["status"] == "canceled"
+            assert (
+                client.post(f"/jobs/{queued}/cancel", headers=AUTH).json()["status"] == "canceled"
+            )
             assert client.post(f"/jobs/{queued}/cancel", headers=AUTH).status_code == 409
     finally:
         srv.stop()
@@ -105,8 +150,12 @@ def test_cancel_before_start_and_mid_run(tmp_path):
     srv = Server(tmp_path, FAST_LEASE, port=srv.port, grpc_port=srv.grpc_port).start()
     try:
         with srv.client() as client:
-            long = client.post("/jobs/train", json={"stage1_iters": 100_000, "batch_size": 4}, headers=AUTH).json()
-            wait_job(client, long["job_id"], lambda j: j["status"] == "running" and j["progress"] > 0)
+            long = client.post(
+                "/jobs/train", json={"stage1_iters": 100_000, "batch_size": 4}, headers=AUTH
+            ).json()
+            wait_job(
+                client, long["job_id"], lambda j: j["status"] == "running" and j["progress"] > 0
+            )
             client.post(f"/jobs/{long['job_id']}/cancel", headers=AUTH)
             job = wait_job(client, long["job_id"], timeout=60)
             assert job["status"] == "canceled" and job["model_id"] is None
@@ -120,10 +169,18 @@ def test_killed_worker_resumes_from_its_checkpoint_and_finishes_once(tmp_path):
     try:
         with srv.client() as client:
             seed_records(client)
-            body = {"stage1_iters": 40, "stage2_cycles": 16, "batch_size": 4, "checkpoint_every": 5, "grasp_distill_steps": 2,
-                    "evaluate": False}
+            body = {
+                "stage1_iters": 40,
+                "stage2_cycles": 16,
+                "batch_size": 4,
+                "checkpoint_every": 5,
+                "grasp_distill_steps": 2,
+                "evaluate": False,
+            }
             job_id = client.post("/jobs/train", json=body, headers=AUTH).json()["job_id"]
-            job = wait_job(client, job_id, lambda j: j["status"] == "running" and j["progress"] > 0.15)
+            job = wait_job(
+                client, job_id, lambda j: j["status"] == "running" and j["progress"] > 0.15
+            )
             assert job["status"] == "running"
             for pid in worker_pids(srv):
                 os.kill(pid, signal.SIGKILL)
@@ -141,7 +198,9 @@ def test_a_duplicate_delivery_runs_nothing(tmp_path, monkeypatch):
     try:
         with srv.client() as client:
             seed_records(client, eval_objects=0)
-            job_id = client.post("/jobs/train", json=TINY | {"evaluate": False}, headers=AUTH).json()["job_id"]
+            job_id = client.post(
+                "/jobs/train", json=TINY | {"evaluate": False}, headers=AUTH
+            ).json()["job_id"]
         monkeypatch.setenv("CURIOSITY_DATA_DIR", str(tmp_path))
         from curiosity.service.config import get_settings
         from curiosity.workers import runner
@@ -162,18 +221,31 @@ def test_a_duplicate_delivery_runs_nothing(tmp_path, monkeypatch):
 # Two ranks on two worker processes of `curiosity serve`, sized to take seconds: one torch thread
 # a rank (2 ranks on 2 cores), batches of 2, checkpoints every 2 steps; the kill comes once a
 # checkpoint is stored (progress >= 0.25 of 16 steps), with over half the steps still to run.
-RANKS = FAST_LEASE | {"CURIOSITY_LOCAL_WORKERS": "2", "CURIOSITY_RANK_ADDRESS": "127.0.0.1",
-                      "CURIOSITY_LOADER_WORKERS": "0", "CURIOSITY_TRAIN_THREADS": "1", "CURIOSITY_RANK_WAIT_S": "60"}
-TWO_RANKS = {"stage1_iters": 12, "stage2_cycles": 4, "batch_size": 2, "checkpoint_every": 2, "evaluate": False,
-             "grasp_distill_steps": 2,
-             "workers": 2}
+RANKS = FAST_LEASE | {
+    "CURIOSITY_LOCAL_WORKERS": "2",
+    "CURIOSITY_RANK_ADDRESS": "127.0.0.1",
+    "CURIOSITY_LOADER_WORKERS": "0",
+    "CURIOSITY_TRAIN_THREADS": "1",
+    "CURIOSITY_RANK_WAIT_S": "60",
+}
+TWO_RANKS = {
+    "stage1_iters": 12,
+    "stage2_cycles": 4,
+    "batch_size": 2,
+    "checkpoint_every": 2,
+    "evaluate": False,
+    "grasp_distill_steps": 2,
+    "workers": 2,
+}
 
 
 def rank_pids(srv: Server, job_id: str, database_url: str | None) -> dict[int, int]:
     """The pid of the worker process holding each rank (workers are named host:pid:tag): rank 0
     holds the job row, the others their job_ranks rows."""
-    query = ("SELECT 0, worker FROM jobs WHERE id = {p} UNION ALL "
-             "SELECT rank, worker FROM job_ranks WHERE job_id = {p} AND status = 'running'")
+    query = (
+        "SELECT 0, worker FROM jobs WHERE id = {p} UNION ALL "
+        "SELECT rank, worker FROM job_ranks WHERE job_id = {p} AND status = 'running'"
+    )
     if database_url is None:
         with sqlite3.connect(srv.data_dir / "curiosity.db") as db:
             rows = db.execute(query.format(p="?"), (job_id, job_id)).fetchall()
@@ -183,9 +255,14 @@ def rank_pids(srv: Server, job_id: str, database_url: str | None) -> dict[int, i
     return {rank: int(worker.split(":")[1]) for rank, worker in rows}
 
 
-@pytest.mark.parametrize("backend, killed", [("sqlite", 1), ("sqlite", 0), ("postgres", 1)],
-                         ids=["sqlite-rank1", "sqlite-rank0", "postgres-rank1"])
-def test_a_two_rank_job_survives_a_killed_rank_and_records_one_model(tmp_path, request, backend, killed):
+@pytest.mark.parametrize(
+    "backend, killed",
+    [("sqlite", 1), ("sqlite", 0), ("postgres", 1)],
+    ids=["sqlite-rank1", "sqlite-rank0", "postgres-rank1"],
+)
+def test_a_two_rank_job_survives_a_killed_rank_and_records_one_model(
+    tmp_path, request, backend, killed
+):
     """workers: 2 over two worker processes (`curiosity serve` with CURIOSITY_LOCAL_WORKERS=2):
     kill -9 the worker holding one rank mid-job. Rank 1 killed: rank 0 sees its peer gone and
     gives the job back at once. Rank 0 killed: rank 1 sees its peer gone and stops; the reaper
@@ -194,23 +271,35 @@ def test_a_two_rank_job_survives_a_killed_rank_and_records_one_model(tmp_path, r
     success."""
     database_url = request.getfixturevalue("pg_database") if backend == "postgres" else None
     if database_url:  # migrated as in production (serve migrates SQLite alone)
-        subprocess.run([sys.executable, "-m", "curiosity.cli", "db", "upgrade"], check=True, capture_output=True,
-                       env={**os.environ, "CURIOSITY_DATABASE_URL": database_url})
-    srv = Server(tmp_path, RANKS | ({"CURIOSITY_DATABASE_URL": database_url} if database_url else {})).start()
+        subprocess.run(
+            [sys.executable, "-m", "curiosity.cli", "db", "upgrade"],
+            check=True,
+            capture_output=True,
+            env={**os.environ, "CURIOSITY_DATABASE_URL": database_url},
+        )
+    srv = Server(
+        tmp_path, RANKS | ({"CURIOSITY_DATABASE_URL": database_url} if database_url else {})
+    ).start()
     try:
         with srv.client() as client:
             seed_records(client)
             job_id = client.post("/jobs/train", json=TWO_RANKS, headers=AUTH).json()["job_id"]
-            job = wait_job(client, job_id, lambda j: j["status"] == "running" and j["progress"] >= 0.25)
+            job = wait_job(
+                client, job_id, lambda j: j["status"] == "running" and j["progress"] >= 0.25
+            )
             assert job["config"]["workers"] == 2 and job["progress"] < 0.6, job
             pids = rank_pids(srv, job_id, database_url)
-            assert sorted(pids) == [0, 1] and set(pids.values()) == set(worker_pids(srv))  # one rank a worker
+            assert sorted(pids) == [0, 1] and set(pids.values()) == set(
+                worker_pids(srv)
+            )  # one rank a worker
             os.kill(pids[killed], signal.SIGKILL)
             job = wait_job(client, job_id, timeout=120)
             events = client.get(f"/jobs/{job_id}/events", headers=AUTH, timeout=30).text
             assert job["status"] == "succeeded" and job["attempts"] == 2, events[-3000:]
             # who gave the job back: rank 0 at once, or the reaper on rank 0's stale heartbeat
-            assert ("a rank was lost" if killed == 1 else '"reason": "worker lost"') in events, events[-3000:]
+            assert ("a rank was lost" if killed == 1 else '"reason": "worker lost"') in events, (
+                events[-3000:]
+            )
             assert "resuming from the last checkpoint" in events
             assert events.count("rank 1 joined") == 2 and events.count('"status": "succeeded"') == 1
             models = client.get("/models", headers=AUTH).json()["items"]
@@ -223,20 +312,38 @@ def test_a_two_rank_job_fails_saying_why_when_its_second_rank_never_comes(tmp_pa
     """workers: 2 with one worker process: rank 0 waits CURIOSITY_RANK_WAIT_S for rank 1 (whose
     message waits behind it in the queue), then the job fails saying what it needs; the second
     delivery, when the worker is free, finds nothing to do."""
-    srv = Server(tmp_path, FAST_LEASE | {"CURIOSITY_RANK_WAIT_S": "3", "CURIOSITY_TRAIN_THREADS": "1",
-                                         "CURIOSITY_RANK_ADDRESS": "127.0.0.1"}).start()
+    srv = Server(
+        tmp_path,
+        FAST_LEASE
+        | {
+            "CURIOSITY_RANK_WAIT_S": "3",
+            "CURIOSITY_TRAIN_THREADS": "1",
+            "CURIOSITY_RANK_ADDRESS": "127.0.0.1",
+        },
+    ).start()
     try:
         with srv.client() as client:
             seed_records(client, eval_objects=0)
             job_id = client.post("/jobs/train", json=TWO_RANKS, headers=AUTH).json()["job_id"]
             job = wait_job(client, job_id, timeout=120)
             assert job["status"] == "failed" and job["attempts"] == 1, job
-            assert "not all 2 ranks joined within 3 s" in job["error"] and "2 worker processes" in job["error"], job
-            assert "rank 1 joined" not in client.get(f"/jobs/{job_id}/events", headers=AUTH, timeout=30).text
+            assert (
+                "not all 2 ranks joined within 3 s" in job["error"]
+                and "2 worker processes" in job["error"]
+            ), job
+            assert (
+                "rank 1 joined"
+                not in client.get(f"/jobs/{job_id}/events", headers=AUTH, timeout=30).text
+            )
         # the worker, free again, takes rank 1's message and skips it: the job stays failed, tried once
         from curiosity.cli.polling import wait_until
 
-        wait_until(srv.log_path.read_text, lambda log: "has no free rank: nothing to do" in log, timeout=60, interval=0.3)
+        wait_until(
+            srv.log_path.read_text,
+            lambda log: "has no free rank: nothing to do" in log,
+            timeout=60,
+            interval=0.3,
+        )
         with srv.client() as client:
             job = client.get(f"/jobs/{job_id}", headers=AUTH).json()
             assert job["status"] == "failed" and job["attempts"] == 1, job

@@ -21,8 +21,12 @@ def test_a_loop_whose_worker_is_killed_mid_round_goes_on_at_that_round(tmp_path)
             r = client.post("/jobs/loop", json=SMALL | {"name": "killed"}, headers=AUTH)
             assert r.status_code == 202, r.text
             job_id = r.json()["job_id"]
-            job = wait_job(client, job_id, lambda j: ended(j) or j["phase"].startswith("round 1 (rounds 0 to 1): training"),
-                           timeout=300)
+            job = wait_job(
+                client,
+                job_id,
+                lambda j: ended(j) or j["phase"].startswith("round 1 (rounds 0 to 1): training"),
+                timeout=300,
+            )
             assert job["status"] == "running", job
             for pid in worker_pids(srv):  # while round 1's training job runs in it
                 os.kill(pid, signal.SIGKILL)
@@ -38,8 +42,12 @@ def test_a_loop_whose_worker_is_killed_mid_round_goes_on_at_that_round(tmp_path)
             assert served == second["served"]
         db = sqlite3.connect(tmp_path / "curiosity.db")
         kinds = dict(db.execute("SELECT kind, count(*) FROM jobs GROUP BY kind").fetchall())
-        assert kinds["train"] == 2 and kinds["loop"] == 1  # round 1's training job resumed, not made again
+        assert (
+            kinds["train"] == 2 and kinds["loop"] == 1
+        )  # round 1's training job resumed, not made again
         grasps = db.execute("SELECT count(*) FROM interactions WHERE kind = 'grasp'").fetchone()[0]
-        assert grasps == 24  # round 1's grasps collected again after the kill: duplicates, not new records
+        assert (
+            grasps == 24
+        )  # round 1's grasps collected again after the kill: duplicates, not new records
     finally:
         srv.stop()

@@ -10,11 +10,38 @@ from curiosity.service.jobs.presets import FIELDS, PRESETS, TrainConfig, make_co
 
 # the stored form's keys, in order: a config stored by any version so far has these (less the
 # fields added later, see below)
-STORED_KEYS = ["input_size", "conv1_stride", "width", "init_std", "identity_margin", "identity_loss",
-               "identity_temperature", "augment", "grasp_turn_deg", "colour_jitter", "grasp_angles", "grasp_symmetric",
-               "grasp_distill_steps", "ae_size", "poke_target", "grasp_patch_px", "tasks", "head_only", "batch_size",
-               "stage1_iters", "stage2_cycles", "lr", "rmsprop_alpha", "rmsprop_eps", "weight_decay", "checkpoint_every",
-               "seed", "threads", "workers", "preset"]
+STORED_KEYS = [
+    "input_size",
+    "conv1_stride",
+    "width",
+    "init_std",
+    "identity_margin",
+    "identity_loss",
+    "identity_temperature",
+    "augment",
+    "grasp_turn_deg",
+    "colour_jitter",
+    "grasp_angles",
+    "grasp_symmetric",
+    "grasp_distill_steps",
+    "ae_size",
+    "poke_target",
+    "grasp_patch_px",
+    "tasks",
+    "head_only",
+    "batch_size",
+    "stage1_iters",
+    "stage2_cycles",
+    "lr",
+    "rmsprop_alpha",
+    "rmsprop_eps",
+    "weight_decay",
+    "checkpoint_every",
+    "seed",
+    "threads",
+    "workers",
+    "preset",
+]
 
 
 def test_make_config_is_the_preset_plus_overrides():
@@ -26,14 +53,25 @@ def test_make_config_is_the_preset_plus_overrides():
 
 
 def test_bad_values_are_refused_naming_the_field_however_the_config_is_built():
-    for build in (lambda **kw: make_config("cpu", **kw), PRESETS["cpu"].replace,
-                  lambda **kw: TrainConfig.from_dict({**PRESETS["cpu"].to_dict(), **kw})):
-        for change, field in [({"tasks": ["grasp", "juggle"]}, "tasks"), ({"tasks": []}, "tasks"),
-                              ({"stage1_iters": -1}, "stage1_iters"), ({"checkpoint_every": 0}, "checkpoint_every"),
-                              ({"width": 0}, "width"), ({"identity_loss": "l2"}, "identity_loss"),
-                              ({"identity_temperature": 0}, "identity_temperature"), ({"augment": ["push"]}, "augment"),
-                              ({"workers": 0}, "workers"), ({"workers": 9}, "workers"),
-                              ({"poke_target": "slope"}, "poke_target"), ({"head_only": ["identity"]}, "head_only")]:
+    for build in (
+        lambda **kw: make_config("cpu", **kw),
+        PRESETS["cpu"].replace,
+        lambda **kw: TrainConfig.from_dict({**PRESETS["cpu"].to_dict(), **kw}),
+    ):
+        for change, field in [
+            ({"tasks": ["grasp", "juggle"]}, "tasks"),
+            ({"tasks": []}, "tasks"),
+            ({"stage1_iters": -1}, "stage1_iters"),
+            ({"checkpoint_every": 0}, "checkpoint_every"),
+            ({"width": 0}, "width"),
+            ({"identity_loss": "l2"}, "identity_loss"),
+            ({"identity_temperature": 0}, "identity_temperature"),
+            ({"augment": ["push"]}, "augment"),
+            ({"workers": 0}, "workers"),
+            ({"workers": 9}, "workers"),
+            ({"poke_target": "slope"}, "poke_target"),
+            ({"head_only": ["identity"]}, "head_only"),
+        ]:
             with pytest.raises(ValueError, match=f"^{field}: "):
                 build(**change)
     with pytest.raises(ValueError, match="^colour: unknown config field"):
@@ -48,7 +86,11 @@ def test_a_config_never_changes_once_built():
     cfg = make_config("cpu")
     with pytest.raises(dataclasses.FrozenInstanceError):
         cfg.lr = 1.0
-    assert isinstance(cfg.tasks, tuple) and isinstance(cfg.augment, tuple) and isinstance(cfg.head_only, tuple)
+    assert (
+        isinstance(cfg.tasks, tuple)
+        and isinstance(cfg.augment, tuple)
+        and isinstance(cfg.head_only, tuple)
+    )
     assert hash(cfg) == hash(make_config("cpu"))
 
 
@@ -57,7 +99,9 @@ def test_the_stored_form_is_a_plain_dict_of_every_field_and_reads_back():
         cfg = make_config(name, tasks=["grasp", "identity"])
         stored = cfg.to_dict()
         assert list(stored) == STORED_KEYS == list(FIELDS)
-        assert type(stored["tasks"]) is list and type(stored["augment"]) is list  # JSON arrays, as always
+        assert (
+            type(stored["tasks"]) is list and type(stored["augment"]) is list
+        )  # JSON arrays, as always
         assert TrainConfig.from_dict(json.loads(json.dumps(stored))) == cfg
 
 
@@ -65,9 +109,23 @@ def test_a_config_stored_before_a_field_existed_reads_as_it_trained():
     """augment, identity_loss, identity_temperature, grasp_angles, grasp_symmetric, poke_target, head_only and
     workers came later: without them a run had no augmentation, the paper's cosine loss, the paper's 18-bin grasp
     head (asked once an angle) and poke target, whatever its preset says now."""
-    old = {k: v for k, v in make_config("cpu").to_dict().items()
-           if k not in ("augment", "identity_loss", "identity_temperature", "grasp_angles", "grasp_symmetric", "poke_target",
-                        "head_only", "workers", "grasp_distill_steps", "colour_jitter")}
+    old = {
+        k: v
+        for k, v in make_config("cpu").to_dict().items()
+        if k
+        not in (
+            "augment",
+            "identity_loss",
+            "identity_temperature",
+            "grasp_angles",
+            "grasp_symmetric",
+            "poke_target",
+            "head_only",
+            "workers",
+            "grasp_distill_steps",
+            "colour_jitter",
+        )
+    }
     cfg = TrainConfig.from_dict(old)
     assert (cfg.augment, cfg.identity_loss, cfg.identity_temperature) == ((), "cosine", 0.1)
     assert cfg.grasp_angles == "bins" and make_config("cpu").grasp_angles == "turned"

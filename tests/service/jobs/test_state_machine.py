@@ -27,7 +27,9 @@ def statuses(session, job_id: str) -> list[str]:
 def test_claim_takes_the_lease_once_and_counts_the_attempt(session):
     job_id = queued(session)
     assert jobs.claim(session, job_id, "w1")
-    assert not jobs.claim(session, job_id, "w2")  # the second message of the same job finds it running
+    assert not jobs.claim(
+        session, job_id, "w2"
+    )  # the second message of the same job finds it running
     job = session.get(Job, job_id)
     assert (job.status, job.worker, job.attempts) == (jobs.RUNNING, "w1", 1)
     assert statuses(session, job_id) == [jobs.QUEUED, jobs.RUNNING]
@@ -76,13 +78,17 @@ def test_the_reaper_requeues_a_stale_lease_and_the_old_worker_loses_it(session):
     assert jobs.heartbeat(session, job_id, "w1") is None  # the lost worker must stop
     assert jobs.claim(session, job_id, "w2")
     assert session.get(Job, job_id).attempts == 2
-    assert [e.data.get("reason") for e in jobs.events_after(session, job_id) if e.type == "status"][2] == "worker lost"
+    assert [e.data.get("reason") for e in jobs.events_after(session, job_id) if e.type == "status"][
+        2
+    ] == "worker lost"
 
 
 def test_the_reaper_resends_a_queued_job_whose_message_was_lost(session):
     job_id = queued(session)
     assert jobs.reap(session, lease_s=60, resend_s=30, now=utcnow()) == []
-    assert jobs.reap(session, lease_s=60, resend_s=30, now=utcnow() + timedelta(seconds=31)) == [job_id]
+    assert jobs.reap(session, lease_s=60, resend_s=30, now=utcnow() + timedelta(seconds=31)) == [
+        job_id
+    ]
     # sent again now: not once more on the next sweep
     assert jobs.reap(session, lease_s=60, resend_s=30, now=utcnow() + timedelta(seconds=40)) == []
 
@@ -98,7 +104,9 @@ def test_ranks_are_claimed_each_once_and_a_lost_rank_requeues_the_whole_job(sess
     session.query(JobRank).filter_by(job_id=job_id, rank=1).update({"heartbeat_at": later})
     session.query(Job).filter_by(id=job_id).update({"heartbeat_at": later})
     session.commit()
-    assert jobs.reap(session, lease_s=60, resend_s=3600, now=later) == [job_id] * 3  # one message a rank
+    assert (
+        jobs.reap(session, lease_s=60, resend_s=3600, now=later) == [job_id] * 3
+    )  # one message a rank
     assert status(session, job_id) == jobs.QUEUED
     assert session.query(JobRank).filter_by(job_id=job_id).count() == 0
     assert jobs.rank_heartbeat(session, job_id, 1, "w1") is None
@@ -122,7 +130,10 @@ def test_fail_ends_a_running_job_whoever_holds_it(session):
     assert not jobs.fail(session, job_id, "not running yet")
     jobs.claim(session, job_id, "w1")
     assert jobs.fail(session, job_id, "rank 1: out of memory")
-    assert (status(session, job_id), session.get(Job, job_id).error) == (jobs.FAILED, "rank 1: out of memory")
+    assert (status(session, job_id), session.get(Job, job_id).error) == (
+        jobs.FAILED,
+        "rank 1: out of memory",
+    )
 
 
 def test_a_job_of_another_key_is_not_found(session):

@@ -16,7 +16,17 @@ from curiosity.service.storage.db import Database
 from curiosity.service.storage.tables import ApiKey
 from curiosity.v1 import ingest_pb2 as pb
 from curiosity.v1 import ingest_pb2_grpc as pbg
-from tests.support import ACK_STATUS, ADMIN_KEY, NO_WORKER, Server, grpc_raw_stream, grpc_stream, png, record, to_proto
+from tests.support import (
+    ACK_STATUS,
+    ADMIN_KEY,
+    NO_WORKER,
+    Server,
+    grpc_raw_stream,
+    grpc_stream,
+    png,
+    record,
+    to_proto,
+)
 
 
 def test_keys(server):
@@ -39,8 +49,13 @@ def test_two_authorization_entries_are_refused_not_guessed(server):
     with grpc.insecure_channel(server.grpc_target) as channel:
         with pytest.raises(grpc.RpcError) as e:
             list(pbg.IngestServiceStub(channel).Ingest(iter([msg]), metadata=metadata, timeout=10))
-    assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "more than one authorization" in e.value.details()
-    stored = httpx.get(f"{server.url}/interactions/{msg.id}", headers={"Authorization": f"Bearer {ADMIN_KEY}"})
+    assert (
+        e.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+        and "more than one authorization" in e.value.details()
+    )
+    stored = httpx.get(
+        f"{server.url}/interactions/{msg.id}", headers={"Authorization": f"Bearer {ADMIN_KEY}"}
+    )
     assert stored.status_code == 404
 
 
@@ -49,7 +64,9 @@ def test_a_key_revoked_while_its_stream_is_open_is_refused_within_the_bound(serv
     CURIOSITY_KEY_CACHE_S after the revocation is stored, the stream is aborted UNAUTHENTICATED
     (once what it read before is acked), and a record is stored exactly when it was acked."""
     bound = Settings.model_fields["key_cache_s"].default  # the server runs with the default
-    admin = httpx.Client(base_url=server.url, headers={"Authorization": f"Bearer {ADMIN_KEY}"}, timeout=30)
+    admin = httpx.Client(
+        base_url=server.url, headers={"Authorization": f"Bearer {ADMIN_KEY}"}, timeout=30
+    )
     key = admin.post("/keys", json={"scopes": ["ingest"], "name": "robot on a stream"}).json()
     robot = f"robot-{uuid.uuid4().hex[:8]}"
     records = []
@@ -71,7 +88,8 @@ def test_a_key_revoked_while_its_stream_is_open_is_refused_within_the_bound(serv
     acks = []
     with grpc.insecure_channel(server.grpc_target) as channel:
         stream = pbg.IngestServiceStub(channel).Ingest(
-            send(), metadata=[("authorization", f"Bearer {key['secret']}")], timeout=60)
+            send(), metadata=[("authorization", f"Bearer {key['secret']}")], timeout=60
+        )
         with pytest.raises(grpc.RpcError) as e:
             for ack in stream:
                 acks.append(ack)
@@ -80,7 +98,12 @@ def test_a_key_revoked_while_its_stream_is_open_is_refused_within_the_bound(serv
     last = max(sent_at[a.id] for a in acks) - revoked_at
     assert last < bound + 0.5, last  # half a second for a loaded machine
     assert len(sent_at) < len(records)  # the refusal ended the stream while records still came
-    stored = {r["id"] for r in admin.get("/interactions", params={"robot_id": robot, "limit": 500}).json()["items"]}
+    stored = {
+        r["id"]
+        for r in admin.get("/interactions", params={"robot_id": robot, "limit": 500}).json()[
+            "items"
+        ]
+    }
     assert stored == {a.id for a in acks}  # nothing the stream read after the refusal was stored
     with pytest.raises(grpc.RpcError) as e:  # and a new stream is refused at once
         grpc_stream(server.grpc_target, records[-1:], key=key["secret"])
@@ -112,7 +135,9 @@ def test_the_key_cache_reads_a_key_again_once_its_time_is_up(tmp_path):
 
 def test_message_over_the_limit_is_resource_exhausted(server):
     rec, _ = record("views", seed=12)
-    big = [("view", png(1024, 1024, seed=s)) for s in range(3)]  # ~9 MB, over the 4 MB message limit
+    big = [
+        ("view", png(1024, 1024, seed=s)) for s in range(3)
+    ]  # ~9 MB, over the 4 MB message limit
     with pytest.raises(grpc.RpcError) as e:
         grpc_stream(server.grpc_target, [to_proto(rec, big)])
     assert e.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
@@ -132,7 +157,9 @@ def test_stream_over_its_byte_budget(tmp_path):
             with pytest.raises(grpc.RpcError) as e:
                 for ack in stream:
                     acks.append(ack)
-        assert e.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED and "budget" in e.value.details()
+        assert (
+            e.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED and "budget" in e.value.details()
+        )
         assert 0 < len(acks) < 40 and all(ACK_STATUS[a.status] == "created" for a in acks)
         # what was acked is stored; a new stream takes the rest
         rest = grpc_stream(srv.grpc_target, messages[len(acks) : len(acks) + 10])
@@ -144,7 +171,9 @@ def test_stream_over_its_byte_budget(tmp_path):
 def test_bytes_that_are_no_record_are_acked_invalid(server):
     """The API process hands records on unparsed: one that is not a Record is refused alone."""
     good = to_proto(*record("grasp", seed=13))
-    acks = grpc_raw_stream(server.grpc_target, [b"\xff\xffnot a record", good.SerializeToString()], timeout=30)
+    acks = grpc_raw_stream(
+        server.grpc_target, [b"\xff\xffnot a record", good.SerializeToString()], timeout=30
+    )
     assert [ACK_STATUS[a.status] for a in acks] == ["invalid", "created"]
     assert "not a curiosity.v1.Record" in acks[0].reason and acks[1].id == good.id
 
@@ -159,10 +188,19 @@ def test_stream_outcomes_and_metrics_with_and_without_store_processes(tmp_path, 
         twin.push.z_height = 0.5  # the same id with other content
         bad = to_proto(*record("grasp", seed=299, theta_deg=200.0))
         acks = grpc_stream(srv.grpc_target, messages + [messages[0], twin, bad])
-        assert [a.index for a in acks] == list(range(153)) and [a.id for a in acks[:150]] == [m.id for m in messages]
-        assert [ACK_STATUS[a.status] for a in acks[-4:]] == ["created", "duplicate", "conflict", "invalid"]
+        assert [a.index for a in acks] == list(range(153)) and [a.id for a in acks[:150]] == [
+            m.id for m in messages
+        ]
+        assert [ACK_STATUS[a.status] for a in acks[-4:]] == [
+            "created",
+            "duplicate",
+            "conflict",
+            "invalid",
+        ]
         assert "theta_deg" in acks[-1].reason
-        with httpx.Client(base_url=srv.url, headers={"Authorization": f"Bearer {ADMIN_KEY}"}) as http:
+        with httpx.Client(
+            base_url=srv.url, headers={"Authorization": f"Bearer {ADMIN_KEY}"}
+        ) as http:
             assert http.get("/stats").json()["counts"]["push"] == 150
             metrics = http.get("/metrics").text
         assert 'curiosity_records_total{kind="push",status="created"} 150.0' in metrics
@@ -178,6 +216,8 @@ def test_health_and_reflection(server):
             reply = health.Check(health_pb2.HealthCheckRequest(service=name), timeout=5)
             assert reply.status == health_pb2.HealthCheckResponse.SERVING
         reflect = reflection_pb2_grpc.ServerReflectionStub(channel)
-        (reply,) = reflect.ServerReflectionInfo(iter([reflection_pb2.ServerReflectionRequest(list_services="")]))
+        (reply,) = reflect.ServerReflectionInfo(
+            iter([reflection_pb2.ServerReflectionRequest(list_services="")])
+        )
         names = {s.name for s in reply.list_services_response.service}
     assert {"curiosity.v1.IngestService", "grpc.health.v1.Health"} <= names

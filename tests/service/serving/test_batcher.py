@@ -33,7 +33,9 @@ def one_image(value: float) -> np.ndarray:
     return np.full((1, 3), value, dtype=np.float32)
 
 
-async def embed_while_first_runs(batcher: EmbedBatcher, engine: SlowEngine, behind: int) -> list[np.ndarray]:
+async def embed_while_first_runs(
+    batcher: EmbedBatcher, engine: SlowEngine, behind: int
+) -> list[np.ndarray]:
     first = asyncio.create_task(batcher.embed(engine, one_image(0)))
     while batcher._queue is None or not batcher._queue.empty():
         await asyncio.sleep(0.01)  # until the first call has taken its request and runs
@@ -45,9 +47,18 @@ async def embed_while_first_runs(batcher: EmbedBatcher, engine: SlowEngine, behi
 
 def test_requests_queued_behind_a_call_share_the_next_one_without_a_wait():
     engine = SlowEngine()
-    answers = run(embed_while_first_runs(EmbedBatcher(max_batch=8, max_wait_s=0.0), engine, behind=5))
+    answers = run(
+        embed_while_first_runs(EmbedBatcher(max_batch=8, max_wait_s=0.0), engine, behind=5)
+    )
     assert engine.calls == [1, 5]
-    assert [float(a[0, 0]) for a in answers] == [0, 2, 4, 6, 8, 10]  # each request gets its own rows
+    assert [float(a[0, 0]) for a in answers] == [
+        0,
+        2,
+        4,
+        6,
+        8,
+        10,
+    ]  # each request gets its own rows
 
 
 def test_a_batch_stops_at_max_batch_images():
@@ -61,7 +72,9 @@ def test_a_lone_request_runs_at_once():
     engine.release.set()
 
     async def lone():
-        return await asyncio.wait_for(EmbedBatcher(max_batch=8, max_wait_s=0.0).embed(engine, one_image(3)), 5)
+        return await asyncio.wait_for(
+            EmbedBatcher(max_batch=8, max_wait_s=0.0).embed(engine, one_image(3)), 5
+        )
 
     assert float(run(lone())[0, 0]) == 6
     assert engine.calls == [1]

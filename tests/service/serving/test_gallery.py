@@ -14,7 +14,10 @@ from curiosity.service.serving.gallery import Gallery, build_index, l2_normalize
 def clustered(n: int, dim: int, clusters: int, spread: float, seed: int) -> np.ndarray:
     rng = np.random.default_rng(seed)
     centres = np.random.default_rng(99).standard_normal((clusters, dim)).astype(np.float32)
-    return l2_normalize(centres[rng.integers(0, clusters, n)] + spread * rng.standard_normal((n, dim)).astype(np.float32))
+    return l2_normalize(
+        centres[rng.integers(0, clusters, n)]
+        + spread * rng.standard_normal((n, dim)).astype(np.float32)
+    )
 
 
 def recall(index, queries, base, k=10) -> float:
@@ -54,14 +57,20 @@ def test_the_tuned_nprobe_persists(tmp_path):
 
     x = clustered(12_000, 16, 100, 0.5, 5)
     index = build_index(x, ann_threshold=10_000)
-    gallery = Gallery(index, [{"interaction_id": str(i), "object_id": "o", "sha256": "s"} for i in range(len(x))], 7)
+    gallery = Gallery(
+        index,
+        [{"interaction_id": str(i), "object_id": "o", "sha256": "s"} for i in range(len(x))],
+        7,
+    )
     ref = gallery.save(LocalBlobStore(tmp_path))
     assert ref["nprobe"] == index.nprobe and ref["nlist"] == index.nlist
     loaded = Gallery.load(LocalBlobStore(tmp_path), ref)
     assert loaded.index.nprobe == index.nprobe and len(loaded) == len(x) and loaded.last_seq == 7
     # records that arrive later are added to the loaded index and found
     new = clustered(3, 16, 100, 0.5, 6)
-    loaded.add(new, [{"interaction_id": f"new-{i}", "object_id": "o", "sha256": "s"} for i in range(3)], 8)
+    loaded.add(
+        new, [{"interaction_id": f"new-{i}", "object_id": "o", "sha256": "s"} for i in range(3)], 8
+    )
     assert [loaded.search(v, 1)[0]["interaction_id"] for v in new] == ["new-0", "new-1", "new-2"]
 
 
@@ -100,9 +109,18 @@ def store(request, tmp_path):
     if request.param == "postgres":
         with psycopg.connect(PG_ADMIN_URL, autocommit=True) as conn:
             conn.execute(f'CREATE DATABASE "{name}"')
-    url = f"sqlite:///{tmp_path}/curiosity.db" if request.param == "sqlite" else f"{PG_ADMIN_URL.rsplit('/', 1)[0]}/{name}"
-    settings = Settings(data_dir=tmp_path, database_url=url, auto_migrate=True, blob_url=f"file://{tmp_path}/blobs",
-                        gallery_settle_s=0)
+    url = (
+        f"sqlite:///{tmp_path}/curiosity.db"
+        if request.param == "sqlite"
+        else f"{PG_ADMIN_URL.rsplit('/', 1)[0]}/{name}"
+    )
+    settings = Settings(
+        data_dir=tmp_path,
+        database_url=url,
+        auto_migrate=True,
+        blob_url=f"file://{tmp_path}/blobs",
+        gallery_settle_s=0,
+    )
     db, model_id = Database(settings), str(uuid.uuid4())
     with db.session() as session:
         session.add(TrainedModel(id=model_id, preset="cpu", config={}))
@@ -121,7 +139,13 @@ def send(db, blobs, seeds) -> None:
     subs = []
     for seed in seeds:
         rec, images = record(["grasp", "views", "push", "poke"][seed % 4], seed=seed)
-        subs.append(Submission(record=None, record_json=json.dumps(rec), images=[ImagePart(r, d) for r, d in images]))
+        subs.append(
+            Submission(
+                record=None,
+                record_json=json.dumps(rec),
+                images=[ImagePart(r, d) for r, d in images],
+            )
+        )
     assert {o.status for o in ingest(db, blobs, subs)} == {CREATED}
 
 
@@ -133,7 +157,9 @@ def index_now(db, blobs, engine) -> dict:
         last = settled_seq(session, settle_s=0)
         rows = stored_images(session, up_to_seq=last)
     vectors, gallery_rows, _ = embed_images(engine, blobs, rows)
-    return Gallery(build_index(l2_normalize(vectors), ann_threshold=10_000), gallery_rows, last).save(blobs)
+    return Gallery(
+        build_index(l2_normalize(vectors), ann_threshold=10_000), gallery_rows, last
+    ).save(blobs)
 
 
 def process(db, blobs, settings, model_id, ref):
@@ -144,7 +170,10 @@ def process(db, blobs, settings, model_id, ref):
 
 
 def answers(gallery: Gallery, queries: np.ndarray) -> list:
-    return [[(n["interaction_id"], n["sha256"], round(n["score"], 6)) for n in gallery.search(q, 5)] for q in queries]
+    return [
+        [(n["interaction_id"], n["sha256"], round(n["score"], 6)) for n in gallery.search(q, 5)]
+        for q in queries
+    ]
 
 
 def test_what_one_process_adds_every_other_applies_without_embedding(store):
@@ -158,7 +187,11 @@ def test_what_one_process_adds_every_other_applies_without_embedding(store):
     assert engine_a.embedded == 8 and len(gallery_a) == ref["count"] + 8
     server_b, engine_b, gallery_b = process(db, blobs, settings, model_id, ref)
     server_b._catch_up(engine_b, gallery_b)
-    assert engine_b.embedded == 0 and gallery_b.rows == gallery_a.rows and gallery_b.last_seq == gallery_a.last_seq
+    assert (
+        engine_b.embedded == 0
+        and gallery_b.rows == gallery_a.rows
+        and gallery_b.last_seq == gallery_a.last_seq
+    )
 
     send(db, blobs, range(200, 203))  # 6 images; now the other one takes them in first
     server_b._catch_up(engine_b, gallery_b)
@@ -171,8 +204,10 @@ def test_what_one_process_adds_every_other_applies_without_embedding(store):
     assert engine_c.embedded == 0 and gallery_c.rows == gallery_a.rows
     queries = np.random.default_rng(0).standard_normal((6, CountingEngine.dim)).astype(np.float32)
     assert answers(gallery_c, queries) == answers(gallery_a, queries) == answers(gallery_b, queries)
-    np.testing.assert_array_equal(gallery_c.index.reconstruct_n(0, len(gallery_c)),
-                                  gallery_a.index.reconstruct_n(0, len(gallery_a)))
+    np.testing.assert_array_equal(
+        gallery_c.index.reconstruct_n(0, len(gallery_c)),
+        gallery_a.index.reconstruct_n(0, len(gallery_a)),
+    )
 
 
 def test_two_processes_embedding_the_same_records_at_once_end_alike(store, monkeypatch):
@@ -191,7 +226,9 @@ def test_two_processes_embedding_the_same_records_at_once_end_alike(store, monke
         server_a._catch_up(engine_a, gallery_a)
         before = list(gallery_b.rows)
         server_b._catch_up(engine_b, gallery_b)
-    assert engine_b.embedded == engine_a.embedded == 4 and gallery_b.rows == before  # lost: nothing added
+    assert (
+        engine_b.embedded == engine_a.embedded == 4 and gallery_b.rows == before
+    )  # lost: nothing added
     server_b._catch_up(engine_b, gallery_b)
     assert engine_b.embedded == 4 and gallery_b.rows == gallery_a.rows
 
@@ -210,10 +247,14 @@ def test_records_are_taken_in_once_settled(store):
     with db.session() as session:
         seqs = list(session.scalars(select(Interaction.seq).order_by(Interaction.seq)))
         session.execute(update(Interaction).values(received_at=utcnow().replace(year=2020)))
-        session.execute(update(Interaction).where(Interaction.seq == seqs[1]).values(received_at=utcnow()))
+        session.execute(
+            update(Interaction).where(Interaction.seq == seqs[1]).values(received_at=utcnow())
+        )
         session.commit()
     with db.read() as session:
-        assert settled_seq(session, settle_s=60) == seqs[0]  # not past the young one, though the third is old
+        assert (
+            settled_seq(session, settle_s=60) == seqs[0]
+        )  # not past the young one, though the third is old
         assert settled_seq(session, settle_s=60, after_seq=seqs[1]) == seqs[2]
         assert settled_seq(session, settle_s=0) == seqs[2]
 
@@ -233,7 +274,9 @@ def test_the_orphan_sweep_keeps_every_gallery_and_addition(store):
     orphan = blobs.put("ab" * 32, b"written before a record that never committed")
     with db.session() as session:
         assert sweep_orphans(session, blobs, grace_s=0) == ["ab" * 32] and orphan
-    server_b, engine_b, gallery_b = process(db, blobs, settings, model_id, ref)  # all of it still loads
+    server_b, engine_b, gallery_b = process(
+        db, blobs, settings, model_id, ref
+    )  # all of it still loads
     server_b._catch_up(engine_b, gallery_b)
     assert engine_b.embedded == 0 and gallery_b.rows == gallery.rows
 
@@ -278,9 +321,13 @@ def test_a_record_whose_image_is_missing_or_corrupt_is_left_out_of_the_index_and
     spoil(blobs, lost.sha256, "missing")
     spoil(blobs, corrupt.sha256, "corrupt")
     engine = CountingEngine(model_id)
-    vectors, gallery_rows, skipped = embed_images(engine, blobs, rows, batch=2)  # the record split over batches
+    vectors, gallery_rows, skipped = embed_images(
+        engine, blobs, rows, batch=2
+    )  # the record split over batches
 
-    named: dict[str, str] = {}  # every record holding a spoiled image (records can share one), named once
+    named: dict[
+        str, str
+    ] = {}  # every record holding a spoiled image (records can share one), named once
     for r in rows:
         if r.sha256 in (lost.sha256, corrupt.sha256):
             named.setdefault(r.id, r.sha256)
@@ -290,7 +337,9 @@ def test_a_record_whose_image_is_missing_or_corrupt_is_left_out_of_the_index_and
     assert is_reason(reasons[lost.sha256], lost.sha256, "missing")
     assert is_reason(reasons[corrupt.sha256], corrupt.sha256, "corrupt")
     kept = [r for r in rows if r.id not in named]  # the views record's other two views go too
-    assert [(g["interaction_id"], g["sha256"]) for g in gallery_rows] == [(r.id, r.sha256) for r in kept]
+    assert [(g["interaction_id"], g["sha256"]) for g in gallery_rows] == [
+        (r.id, r.sha256) for r in kept
+    ]
     assert 0 < len(kept) <= len(rows) - 4 and vectors.shape == (len(kept), engine.dim)
     # each vector is its own row's image
     from curiosity.service.interactions.images import decode
@@ -322,11 +371,16 @@ def test_an_unreadable_image_never_stops_the_gallery_additions(store, caplog):
     assert bad.id not in ids and {r.id for r in new} - {bad.id} <= ids
     assert gallery_a.last_seq == new[-1].seq and unreadable_in_gallery() == counted + 1
     (line,) = [r.getMessage() for r in caplog.records if bad.id in r.getMessage()]
-    assert line.startswith(f"gallery: record {bad.id} (push) left out: ") and is_reason(line.split("left out: ")[1],
-                                                                                       bad.sha256, "corrupt")
+    assert line.startswith(f"gallery: record {bad.id} (push) left out: ") and is_reason(
+        line.split("left out: ")[1], bad.sha256, "corrupt"
+    )
     server_b, engine_b, gallery_b = process(db, blobs, settings, model_id, ref)
     server_b._catch_up(engine_b, gallery_b)  # applies what a took in, tries nothing again
-    assert engine_b.embedded == 0 and gallery_b.rows == gallery_a.rows and unreadable_in_gallery() == counted + 1
+    assert (
+        engine_b.embedded == 0
+        and gallery_b.rows == gallery_a.rows
+        and unreadable_in_gallery() == counted + 1
+    )
 
     send(db, blobs, [20])  # a grasp whose only image is gone: an addition of nothing
     with db.read() as session:
@@ -336,7 +390,10 @@ def test_an_unreadable_image_never_stops_the_gallery_additions(store, caplog):
     size = len(gallery_a)
     assert gallery_a.last_seq == gone_row.seq and size == len(gallery_b)
     send(db, blobs, [24])  # and what comes after it goes in as ever (a grasp: one image)
-    for server, engine, gallery in ((server_a, engine_a, gallery_a), (server_b, engine_b, gallery_b)):
+    for server, engine, gallery in (
+        (server_a, engine_a, gallery_a),
+        (server_b, engine_b, gallery_b),
+    ):
         server._catch_up(engine, gallery)
     assert gallery_b.rows == gallery_a.rows and len(gallery_a) == size + 1
     assert engine_b.embedded == 0 and unreadable_in_gallery() == counted + 2

@@ -19,13 +19,25 @@ from tests.service.jobs.test_jobs import FAST_LEASE
 from tests.support import ADMIN_KEY, Server, png, record, rest_post, wait_job
 
 AUTH = {"Authorization": f"Bearer {ADMIN_KEY}"}
-TINY = {"stage1_iters": 3, "stage2_cycles": 2, "batch_size": 4, "evaluate": False, "grasp_distill_steps": 2}
+TINY = {
+    "stage1_iters": 3,
+    "stage2_cycles": 2,
+    "batch_size": 4,
+    "evaluate": False,
+    "grasp_distill_steps": 2,
+}
 
 
 def view_png(obj, seed: int, size: int = 160) -> bytes:
     rng = np.random.default_rng(seed)
-    img = synthetic.render(obj, size, (size / 2 + rng.uniform(-8, 8), size / 2 + rng.uniform(-8, 8)),
-                           float(rng.uniform(0, 180)), size / 4, rng)
+    img = synthetic.render(
+        obj,
+        size,
+        (size / 2 + rng.uniform(-8, 8), size / 2 + rng.uniform(-8, 8)),
+        float(rng.uniform(0, 180)),
+        size / 4,
+        rng,
+    )
     return cv2.imencode(".png", img)[1].tobytes()
 
 
@@ -35,7 +47,9 @@ def images(*datas):
 
 @pytest.fixture(scope="module")
 def served(tmp_path_factory):
-    srv = Server(tmp_path_factory.mktemp("infer"), FAST_LEASE | {"CURIOSITY_MODEL_REFRESH_S": "0.5"}).start()
+    srv = Server(
+        tmp_path_factory.mktemp("infer"), FAST_LEASE | {"CURIOSITY_MODEL_REFRESH_S": "0.5"}
+    ).start()
     objects = synthetic.make_objects(6, np.random.default_rng(0))
     with srv.client() as c:
         for k in range(12):
@@ -44,14 +58,26 @@ def served(tmp_path_factory):
         for n, obj in enumerate(objects):  # four views of each object
             rec, _ = record("views", seed=100 + n)
             rec["object_id"] = f"shape-{n}"
-            rec["meta"] |= {"category": "odd" if n % 2 else "even", **({"split": "eval"} if n >= 4 else {})}
-            assert rest_post(c, rec, [("view", view_png(obj, 10 * n + v)) for v in range(4)]).status_code == 201
-        assert c.post("/embed", files=images(png()), headers=AUTH).status_code == 503  # nothing promoted yet
+            rec["meta"] |= {
+                "category": "odd" if n % 2 else "even",
+                **({"split": "eval"} if n >= 4 else {}),
+            }
+            assert (
+                rest_post(
+                    c, rec, [("view", view_png(obj, 10 * n + v)) for v in range(4)]
+                ).status_code
+                == 201
+            )
+        assert (
+            c.post("/embed", files=images(png()), headers=AUTH).status_code == 503
+        )  # nothing promoted yet
         assert "no model is promoted" in c.get("/readyz").json()["checks"]["model"]
         assert inference_health(srv) == "NOT_SERVING"  # as /readyz says
         model_ids = []
         for seed in (0, 1):
-            job = wait_job(c, c.post("/jobs/train", json=TINY | {"seed": seed}, headers=AUTH).json()["job_id"])
+            job = wait_job(
+                c, c.post("/jobs/train", json=TINY | {"seed": seed}, headers=AUTH).json()["job_id"]
+            )
             assert job["status"] == "succeeded", job["error"]
             model_ids.append(job["model_id"])
         promote(c, model_ids[0])
@@ -64,7 +90,8 @@ def inference_health(srv) -> str:
 
     with grpc.insecure_channel(srv.grpc_target) as channel:
         answer = health_pb2_grpc.HealthStub(channel).Check(
-            health_pb2.HealthCheckRequest(service="curiosity.v1.InferenceService"), timeout=10)
+            health_pb2.HealthCheckRequest(service="curiosity.v1.InferenceService"), timeout=10
+        )
     return health_pb2.HealthCheckResponse.ServingStatus.Name(answer.status)
 
 
@@ -88,7 +115,11 @@ def test_registry_lists_models_with_their_verification(served):
     assert listing["promoted"] == a and {m["id"] for m in listing["items"]} == {a, b}
     model = c.get(f"/models/{a}", headers=AUTH).json()
     v = model["verification"]
-    assert v["embed_ort_vs_torch"] <= 1e-4 and v["grasp_ort_vs_torch"] <= 1e-4 and v["grasp_dense_vs_patches"] <= 1e-4
+    assert (
+        v["embed_ort_vs_torch"] <= 1e-4
+        and v["grasp_ort_vs_torch"] <= 1e-4
+        and v["grasp_dense_vs_patches"] <= 1e-4
+    )
     assert set(model["artifacts"]) == {"embed.onnx", "grasp.onnx"}
     onnx_bytes = c.get(f"/models/{a}/artifacts/embed.onnx", headers=AUTH).content
     import onnx
@@ -101,11 +132,16 @@ def test_registry_lists_models_with_their_verification(served):
 def test_embed_batches_and_returns_each_caller_its_own_vectors(served):
     srv, c, _, objects = served
     datas = [view_png(objects[i % 6], 1000 + i) for i in range(12)]
-    alone = [np.array(c.post("/embed", files=images(d), headers=AUTH).json()["embeddings"][0]) for d in datas]
+    alone = [
+        np.array(c.post("/embed", files=images(d), headers=AUTH).json()["embeddings"][0])
+        for d in datas
+    ]
 
     def call(d):
         with srv.client() as client:
-            return np.array(client.post("/embed", files=images(d), headers=AUTH).json()["embeddings"][0])
+            return np.array(
+                client.post("/embed", files=images(d), headers=AUTH).json()["embeddings"][0]
+            )
 
     with ThreadPoolExecutor(12) as pool:
         together = list(pool.map(call, datas))
@@ -120,7 +156,9 @@ def test_retrieval_finds_the_other_views_of_the_object(served):
     srv, c, _, objects = served
     hits = 0
     for n, obj in enumerate(objects):
-        neighbors = c.post("/retrieve?k=4", files=images(view_png(obj, 5000 + n)), headers=AUTH).json()["neighbors"]
+        neighbors = c.post(
+            "/retrieve?k=4", files=images(view_png(obj, 5000 + n)), headers=AUTH
+        ).json()["neighbors"]
         assert len(neighbors) == 4 and neighbors[0]["score"] >= neighbors[-1]["score"]
         hits += sum(nb["object_id"] == f"shape-{n}" for nb in neighbors)
     assert hits >= 0.6 * 4 * len(objects)  # most of each object's four stored views come back
@@ -149,13 +187,20 @@ def test_graspmap_json_and_overlay(served):
     # the cpu preset's turned head is served as its distilled 18-bin student: one pass a map
     grasp_onnx = c.get(f"/models/{out['model_id']}/artifacts/grasp.onnx", headers=AUTH).content
     meta = {p.key: p.value for p in onnx.load_from_string(grasp_onnx).metadata_props}
-    assert meta["grasp_angles"] == "bins" and json.loads(meta["grasp_distilled"])["teacher"]["grasp_angles"] == "turned"
-    probs = np.array(out["probabilities"]).reshape(out["shape"])  # flat, row-major over shape (as on gRPC)
+    assert (
+        meta["grasp_angles"] == "bins"
+        and json.loads(meta["grasp_distilled"])["teacher"]["grasp_angles"] == "turned"
+    )
+    probs = np.array(out["probabilities"]).reshape(
+        out["shape"]
+    )  # flat, row-major over shape (as on gRPC)
     assert probs.size == np.prod(out["shape"]) and ((0 <= probs) & (probs <= 1)).all()
     assert out["best"]["p"] == pytest.approx(probs.max(), abs=1e-4)
     # the answer's probabilities are rounded to 5 decimals: the best grasp is one of the cells that round to the max
-    best = {(out["angles_deg"][a], out["offset"] + out["stride"] * j, out["offset"] + out["stride"] * i)
-            for a, i, j in zip(*np.nonzero(probs == probs.max()))}
+    best = {
+        (out["angles_deg"][a], out["offset"] + out["stride"] * j, out["offset"] + out["stride"] * i)
+        for a, i, j in zip(*np.nonzero(probs == probs.max()))
+    }
     assert (out["best"]["theta_deg"], out["best"]["u"], out["best"]["v"]) in best
 
     r = c.post("/graspmap?format=png", files=images(scene), headers=AUTH)
@@ -165,19 +210,37 @@ def test_graspmap_json_and_overlay(served):
     assert overlay.shape[0] == 480 and overlay.shape[1] > 480 and overlay.shape[2] == 3
     aligned = c.post("/graspmap?format=heatmap", files=images(scene), headers=AUTH)
     assert aligned.status_code == 200 and aligned.headers["content-type"] == "image/png"
-    assert cv2.imdecode(np.frombuffer(aligned.content, np.uint8), cv2.IMREAD_UNCHANGED).shape == (240, 240, 4)
+    assert cv2.imdecode(np.frombuffer(aligned.content, np.uint8), cv2.IMREAD_UNCHANGED).shape == (
+        240,
+        240,
+        4,
+    )
 
 
-@pytest.mark.parametrize("call,word", [
-    (lambda c: c.post("/embed", files=images(b"not an image at all"), headers=AUTH), "PNG or JPEG"),
-    (lambda c: c.post("/graspmap", files=images(png(64, 48)), headers=AUTH), "smaller than one grasp patch"),
-    (lambda c: c.post("/retrieve?k=0", files=images(png()), headers=AUTH), "k"),
-    (lambda c: c.post("/retrieve?k=5000", files=images(png()), headers=AUTH), "k"),
-    (lambda c: c.post("/retrieve", json={"embedding": [0.5] * 7}, headers=AUTH), "embedding"),
-    (lambda c: c.post("/retrieve", json={"embedding": "x"}, headers=AUTH), "embedding"),
-    (lambda c: c.post("/graspmap?format=gif", files=images(png()), headers=AUTH), "format"),
-    (lambda c: c.post("/embed", files=[("picture", ("a.png", png(), "image/png"))], headers=AUTH), "picture"),
-])
+@pytest.mark.parametrize(
+    "call,word",
+    [
+        (
+            lambda c: c.post("/embed", files=images(b"not an image at all"), headers=AUTH),
+            "PNG or JPEG",
+        ),
+        (
+            lambda c: c.post("/graspmap", files=images(png(64, 48)), headers=AUTH),
+            "smaller than one grasp patch",
+        ),
+        (lambda c: c.post("/retrieve?k=0", files=images(png()), headers=AUTH), "k"),
+        (lambda c: c.post("/retrieve?k=5000", files=images(png()), headers=AUTH), "k"),
+        (lambda c: c.post("/retrieve", json={"embedding": [0.5] * 7}, headers=AUTH), "embedding"),
+        (lambda c: c.post("/retrieve", json={"embedding": "x"}, headers=AUTH), "embedding"),
+        (lambda c: c.post("/graspmap?format=gif", files=images(png()), headers=AUTH), "format"),
+        (
+            lambda c: c.post(
+                "/embed", files=[("picture", ("a.png", png(), "image/png"))], headers=AUTH
+            ),
+            "picture",
+        ),
+    ],
+)
 def test_bad_input_is_a_named_4xx(served, call, word):
     r = call(served[1])
     assert 400 <= r.status_code < 500 and r.headers["content-type"] == "application/problem+json"
@@ -189,7 +252,9 @@ def test_retrieve_by_embedding_matches_retrieve_by_image(served):
     data = view_png(objects[0], 9000)
     vector = c.post("/embed", files=images(data), headers=AUTH).json()["embeddings"][0]
     by_image = c.post("/retrieve?k=5", files=images(data), headers=AUTH).json()["neighbors"]
-    by_vector = c.post("/retrieve", json={"embedding": vector, "k": 5}, headers=AUTH).json()["neighbors"]
+    by_vector = c.post("/retrieve", json={"embedding": vector, "k": 5}, headers=AUTH).json()[
+        "neighbors"
+    ]
     assert [n["sha256"] for n in by_image] == [n["sha256"] for n in by_vector]
 
 
@@ -203,8 +268,14 @@ def test_rest_and_grpc_give_the_same_answers(served):
         g_near = stub.Retrieve(pb.RetrieveRequest(image=data, k=5), metadata=md, timeout=30)
         g_map = stub.GraspMap(pb.GraspMapRequest(image=data), metadata=md, timeout=30)
         with pytest.raises(grpc.RpcError) as e:
-            stub.Retrieve(pb.RetrieveRequest(embedding=pb.Embedding(values=[1.0, 2.0])), metadata=md, timeout=30)
-        assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "embedding" in e.value.details()
+            stub.Retrieve(
+                pb.RetrieveRequest(embedding=pb.Embedding(values=[1.0, 2.0])),
+                metadata=md,
+                timeout=30,
+            )
+        assert (
+            e.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "embedding" in e.value.details()
+        )
         with pytest.raises(grpc.RpcError) as e:
             stub.Embed(pb.EmbedRequest(images=[data]), timeout=30)
         assert e.value.code() == grpc.StatusCode.UNAUTHENTICATED
@@ -212,13 +283,23 @@ def test_rest_and_grpc_give_the_same_answers(served):
     r_near = c.post("/retrieve?k=5", files=images(data), headers=AUTH).json()
     r_map = c.post("/graspmap", files=images(data), headers=AUTH).json()
     assert g_embed.model_id == r_embed["model_id"] == a and g_embed.dim == r_embed["dim"]
-    np.testing.assert_allclose(g_embed.embeddings[0].values, r_embed["embeddings"][0], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(
+        g_embed.embeddings[0].values, r_embed["embeddings"][0], rtol=1e-5, atol=1e-6
+    )
     assert [n.sha256 for n in g_near.neighbors] == [n["sha256"] for n in r_near["neighbors"]]
     assert list(g_map.shape) == r_map["shape"]
-    assert list(g_map.shape) == r_map["shape"] and len(g_map.probabilities) == len(r_map["probabilities"])
-    np.testing.assert_allclose(np.array(g_map.probabilities), np.array(r_map["probabilities"]), atol=1e-4)
+    assert list(g_map.shape) == r_map["shape"] and len(g_map.probabilities) == len(
+        r_map["probabilities"]
+    )
+    np.testing.assert_allclose(
+        np.array(g_map.probabilities), np.array(r_map["probabilities"]), atol=1e-4
+    )
     best = r_map["best"]
-    assert (g_map.best.u, g_map.best.v, g_map.best.theta_deg) == (best["u"], best["v"], best["theta_deg"])
+    assert (g_map.best.u, g_map.best.v, g_map.best.theta_deg) == (
+        best["u"],
+        best["v"],
+        best["theta_deg"],
+    )
 
 
 def test_promote_while_requests_are_in_flight(served):
@@ -272,11 +353,17 @@ def test_grpc_health_serves_inference_once_a_model_is_promoted(served):
 
 def test_retrieval_options_exclude_self_filters_and_a_threshold(served):
     srv, c, _, objects = served
-    stored = c.get("/interactions", params={"object_id": "shape-2"}, headers=AUTH).json()["items"][0]
+    stored = c.get("/interactions", params={"object_id": "shape-2"}, headers=AUTH).json()["items"][
+        0
+    ]
     own = stored["images"][0]["sha256"]
     image = c.get(f"/blobs/{own}", headers=AUTH).content
-    retrieve = lambda **params: c.post("/retrieve", params={"k": 8, **params}, files=images(image),  # noqa: E731
-                                       headers=AUTH).json()["neighbors"]
+    retrieve = lambda **params: c.post(
+        "/retrieve",
+        params={"k": 8, **params},
+        files=images(image),  # noqa: E731
+        headers=AUTH,
+    ).json()["neighbors"]
     assert retrieve()[0]["sha256"] == own and retrieve()[0]["interaction_id"] == stored["id"]
     others = retrieve(exclude_self="true")
     assert others and all(n["interaction_id"] != stored["id"] for n in others)
@@ -285,37 +372,65 @@ def test_retrieval_options_exclude_self_filters_and_a_threshold(served):
     assert {n["kind"] for n in retrieve(kind="views")} == {"views"}
     assert {n["category"] for n in retrieve(category="odd")} == {"odd"}
     evals = retrieve(split="eval", k=20)
-    assert len(evals) == 8 and {n["object_id"] for n in evals} == {"shape-4", "shape-5"}  # 2 objects x 4 views
+    assert len(evals) == 8 and {n["object_id"] for n in evals} == {
+        "shape-4",
+        "shape-5",
+    }  # 2 objects x 4 views
     assert retrieve(robot_id="nobody") == []
     scores = [n["score"] for n in retrieve(k=20)]
     cut = sorted(scores)[len(scores) // 2]
     assert [n["score"] for n in retrieve(k=20, min_score=cut)] == [s for s in scores if s >= cut]
 
     vector = c.post("/embed", files=images(image), headers=AUTH).json()["embeddings"][0]
-    by_vector = c.post("/retrieve", json={"embedding": vector, "k": 5, "exclude_interaction_id": stored["id"],
-                                          "kind": "views"}, headers=AUTH).json()["neighbors"]
-    assert by_vector and all(n["interaction_id"] != stored["id"] and n["kind"] == "views" for n in by_vector)
+    by_vector = c.post(
+        "/retrieve",
+        json={"embedding": vector, "k": 5, "exclude_interaction_id": stored["id"], "kind": "views"},
+        headers=AUTH,
+    ).json()["neighbors"]
+    assert by_vector and all(
+        n["interaction_id"] != stored["id"] and n["kind"] == "views" for n in by_vector
+    )
     bad = c.post("/retrieve", json={"embedding": vector, "colour": "red"}, headers=AUTH)
     assert bad.status_code == 422 and "colour" in bad.json()["detail"]
 
     with grpc.insecure_channel(srv.grpc_target) as channel:
         stub = pbg.InferenceServiceStub(channel)
         md = [("authorization", f"Bearer {ADMIN_KEY}")]
-        g = stub.Retrieve(pb.RetrieveRequest(image=image, k=8, exclude_self=True,
-                                             filter=pb.RetrieveFilter(category="even")), metadata=md, timeout=30)
+        g = stub.Retrieve(
+            pb.RetrieveRequest(
+                image=image, k=8, exclude_self=True, filter=pb.RetrieveFilter(category="even")
+            ),
+            metadata=md,
+            timeout=30,
+        )
     rest = retrieve(exclude_self="true", category="even")
     assert [n.sha256 for n in g.neighbors] == [n["sha256"] for n in rest] and rest
-    assert {n.category for n in g.neighbors} == {"even"} and {n.kind for n in g.neighbors} == {"views"}
+    assert {n.category for n in g.neighbors} == {"even"} and {n.kind for n in g.neighbors} == {
+        "views"
+    }
 
 
 def test_metrics_after_jobs_and_requests(served):
     srv, c, _, objects = served
     served_id = c.get("/models", headers=AUTH).json()["promoted"]
-    assert c.post("/embed", files=images(view_png(objects[0], 99), view_png(objects[1], 98)), headers=AUTH).status_code == 200
+    assert (
+        c.post(
+            "/embed", files=images(view_png(objects[0], 99), view_png(objects[1], 98)), headers=AUTH
+        ).status_code
+        == 200
+    )
     with grpc.insecure_channel(srv.grpc_target) as channel:
-        pbg.InferenceServiceStub(channel).Embed(pb.EmbedRequest(images=[view_png(objects[0], 97)]),
-                                                metadata=[("authorization", f"Bearer {ADMIN_KEY}")], timeout=30)
-    assert c.post("/graspmap", files=images(view_png(objects[3], 5, size=240)), headers=AUTH).status_code == 200
+        pbg.InferenceServiceStub(channel).Embed(
+            pb.EmbedRequest(images=[view_png(objects[0], 97)]),
+            metadata=[("authorization", f"Bearer {ADMIN_KEY}")],
+            timeout=30,
+        )
+    assert (
+        c.post(
+            "/graspmap", files=images(view_png(objects[3], 5, size=240)), headers=AUTH
+        ).status_code
+        == 200
+    )
     text = c.get("/metrics").text
 
     def value(line_start: str) -> float:
@@ -327,15 +442,31 @@ def test_metrics_after_jobs_and_requests(served):
     assert value('curiosity_job_duration_seconds_count{kind="train",status="succeeded"}') == 2
     assert value('curiosity_job_duration_seconds_sum{kind="train",status="succeeded"}') > 0
     assert value('curiosity_jobs{kind="index",status="succeeded"}') >= 1
-    assert value('curiosity_inference_seconds_count{endpoint="embed",outcome="ok"}') >= 2  # REST and gRPC
+    assert (
+        value('curiosity_inference_seconds_count{endpoint="embed",outcome="ok"}') >= 2
+    )  # REST and gRPC
     assert value('curiosity_inference_seconds_count{endpoint="retrieve",outcome="ok"}') >= 1
-    assert value("curiosity_embed_batch_images_count") >= 1 and value("curiosity_embed_batch_images_sum") >= 3
-    assert value("curiosity_gallery_images") > 0 and value("curiosity_gallery_search_seconds_count") >= 1
+    assert (
+        value("curiosity_embed_batch_images_count") >= 1
+        and value("curiosity_embed_batch_images_sum") >= 3
+    )
+    assert (
+        value("curiosity_gallery_images") > 0
+        and value("curiosity_gallery_search_seconds_count") >= 1
+    )
     assert value(f'curiosity_served_model_info{{model_id="{served_id}"}}') == 1
     # a grasp map's latency by image size: 240x240 is within 320x240's pixels
     assert value('curiosity_graspmap_seconds_count{size="320x240"}') >= 1
-    assert value('curiosity_grpc_requests_total{code="OK",method="/curiosity.v1.InferenceService/Embed"}') >= 1
-    assert 'curiosity_training_steps_per_second' in text and "curiosity_store_process_restarts_total" in text
+    assert (
+        value(
+            'curiosity_grpc_requests_total{code="OK",method="/curiosity.v1.InferenceService/Embed"}'
+        )
+        >= 1
+    )
+    assert (
+        "curiosity_training_steps_per_second" in text
+        and "curiosity_store_process_restarts_total" in text
+    )
 
 
 def test_deleted_and_quarantined_records_are_never_retrieved(served):
@@ -343,7 +474,9 @@ def test_deleted_and_quarantined_records_are_never_retrieved(served):
     promotion, or the images this process added since) are never answered again, by image, by
     vector, with a filter, over REST and gRPC, and the index is not rebuilt for it."""
     srv, c, _, objects = served
-    built = c.get("/interactions", params={"kind": "grasp", "limit": 2}, headers=AUTH).json()["items"]  # the first
+    built = c.get("/interactions", params={"kind": "grasp", "limit": 2}, headers=AUTH).json()[
+        "items"
+    ]  # the first
     added = []
     for n in range(2):
         rec, _ = record("grasp", seed=515_000 + n)
@@ -355,9 +488,15 @@ def test_deleted_and_quarantined_records_are_never_retrieved(served):
         sha = c.get(f"/interactions/{rid}", headers=AUTH).json()["images"][0]["sha256"]
         image_of[rid] = c.get(f"/blobs/{sha}", headers=AUTH).content
     deadline = time.monotonic() + 30
-    while True:  # every one of them is answered first for its own image (the two new ones once added)
-        tops = {rid: c.post("/retrieve?k=1", files=images(image_of[rid]), headers=AUTH).json()["neighbors"][0]
-                for rid in records}
+    while (
+        True
+    ):  # every one of them is answered first for its own image (the two new ones once added)
+        tops = {
+            rid: c.post("/retrieve?k=1", files=images(image_of[rid]), headers=AUTH).json()[
+                "neighbors"
+            ][0]
+            for rid in records
+        }
         if all(tops[rid]["interaction_id"] == rid for rid in records):
             break
         assert time.monotonic() < deadline, tops
@@ -365,7 +504,12 @@ def test_deleted_and_quarantined_records_are_never_retrieved(served):
     index_jobs = c.get("/jobs", params={"limit": 500}, headers=AUTH).json()["items"]
     quarantined, deleted = {records[0], records[2]}, {records[1], records[3]}
     for rid in quarantined:
-        assert c.post(f"/interactions/{rid}/quarantine", json={"reason": "test"}, headers=AUTH).status_code == 200
+        assert (
+            c.post(
+                f"/interactions/{rid}/quarantine", json={"reason": "test"}, headers=AUTH
+            ).status_code
+            == 200
+        )
     for rid in deleted:
         assert c.delete(f"/interactions/{rid}", headers=AUTH).status_code == 200
     md = [("authorization", f"Bearer {ADMIN_KEY}")]
@@ -373,25 +517,54 @@ def test_deleted_and_quarantined_records_are_never_retrieved(served):
         stub = pbg.InferenceServiceStub(channel)
         for rid in records:
             data = image_of[rid]
-            by_image = c.post("/retrieve?k=10", files=images(data), headers=AUTH).json()["neighbors"]
-            by_kind = c.post("/retrieve?k=10&kind=grasp", files=images(data), headers=AUTH).json()["neighbors"]
+            by_image = c.post("/retrieve?k=10", files=images(data), headers=AUTH).json()[
+                "neighbors"
+            ]
+            by_kind = c.post("/retrieve?k=10&kind=grasp", files=images(data), headers=AUTH).json()[
+                "neighbors"
+            ]
             vector = c.post("/embed", files=images(data), headers=AUTH).json()["embeddings"][0]
-            by_vector = c.post("/retrieve", json={"embedding": vector, "k": 10}, headers=AUTH).json()["neighbors"]
-            g = stub.Retrieve(pb.RetrieveRequest(image=data, k=10), metadata=md, timeout=30).neighbors
-            g_kind = stub.Retrieve(pb.RetrieveRequest(image=data, k=10, filter=pb.RetrieveFilter(kind="grasp")),
-                                   metadata=md, timeout=30).neighbors
+            by_vector = c.post(
+                "/retrieve", json={"embedding": vector, "k": 10}, headers=AUTH
+            ).json()["neighbors"]
+            g = stub.Retrieve(
+                pb.RetrieveRequest(image=data, k=10), metadata=md, timeout=30
+            ).neighbors
+            g_kind = stub.Retrieve(
+                pb.RetrieveRequest(image=data, k=10, filter=pb.RetrieveFilter(kind="grasp")),
+                metadata=md,
+                timeout=30,
+            ).neighbors
             gone = set(records)
             for answer in (by_image, by_vector, g):
-                ids = [n["interaction_id"] if isinstance(n, dict) else n.interaction_id for n in answer]
+                ids = [
+                    n["interaction_id"] if isinstance(n, dict) else n.interaction_id for n in answer
+                ]
                 assert len(ids) == 10 and not set(ids) & gone, (rid, ids)
             for answer in (by_kind, g_kind):
-                ids = [n["interaction_id"] if isinstance(n, dict) else n.interaction_id for n in answer]
+                ids = [
+                    n["interaction_id"] if isinstance(n, dict) else n.interaction_id for n in answer
+                ]
                 kinds = {n["kind"] if isinstance(n, dict) else n.kind for n in answer}
                 assert ids and kinds == {"grasp"} and not set(ids) & gone, (rid, ids)
-            assert all(set(n) <= {"interaction_id", "object_id", "sha256", "score", "kind", "robot_id", "split",
-                                  "category"} for n in by_image)  # nothing internal answered
+            assert all(
+                set(n)
+                <= {
+                    "interaction_id",
+                    "object_id",
+                    "sha256",
+                    "score",
+                    "kind",
+                    "robot_id",
+                    "split",
+                    "category",
+                }
+                for n in by_image
+            )  # nothing internal answered
             assert [n["sha256"] for n in by_image] == [n.sha256 for n in g]
-    assert c.get("/jobs", params={"limit": 500}, headers=AUTH).json()["items"] == index_jobs  # no job rebuilt it
+    assert (
+        c.get("/jobs", params={"limit": 500}, headers=AUTH).json()["items"] == index_jobs
+    )  # no job rebuilt it
 
 
 def test_sweep_keeps_the_models_retrieval_index(served):

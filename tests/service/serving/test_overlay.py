@@ -16,9 +16,21 @@ ROWS, COLS = 5, 8  # covered: x 32 .. 160, y 32 .. 112 (image pixels)
 def result(probs: np.ndarray) -> dict:
     a, i, j = np.unravel_index(probs.argmax(), probs.shape)
     angles = [10.0 * k for k in range(18)]
-    best = {"u": OFFSET + STRIDE * j, "v": OFFSET + STRIDE * i, "theta_deg": angles[a], "p": float(probs.max())}
-    return {"angles_deg": angles, "stride": STRIDE, "offset": OFFSET, "shape": list(probs.shape),
-            "probabilities": probs, "best": best, "top": [best]}
+    best = {
+        "u": OFFSET + STRIDE * j,
+        "v": OFFSET + STRIDE * i,
+        "theta_deg": angles[a],
+        "p": float(probs.max()),
+    }
+    return {
+        "angles_deg": angles,
+        "stride": STRIDE,
+        "offset": OFFSET,
+        "shape": list(probs.shape),
+        "probabilities": probs,
+        "best": best,
+        "top": [best],
+    }
 
 
 @pytest.fixture
@@ -74,7 +86,16 @@ def test_the_colour_bar_has_its_tick_labels_drawn(drawn):
         box = out[y - th - 1 : y + base, x : x + tw + 1]
         # the label's own glyphs, drawn on white where the panel has them
         expected = np.full_like(box, 255)
-        cv2.putText(expected, label, (0, th + 1), overlay.FONT, legend.font_scale, overlay.INK, legend.thickness, cv2.LINE_AA)
+        cv2.putText(
+            expected,
+            label,
+            (0, th + 1),
+            overlay.FONT,
+            legend.font_scale,
+            overlay.INK,
+            legend.thickness,
+            cv2.LINE_AA,
+        )
         assert (box < 128).any(axis=-1).sum() >= 5, label  # ink, not an empty panel
         assert np.abs(box.astype(int) - expected.astype(int)).max() <= 1, label
         assert x > x1  # right of the bar
@@ -84,8 +105,13 @@ def test_the_uncovered_margin_is_hatched_grey_and_the_map_is_framed(drawn):
     _, out, legend = drawn
     X0, Y0, X1, Y1 = legend.covered
     assert (X0, Y0, X1, Y1) == (64, 64, 320, 224)  # the covered box in image pixels, times 2
-    margin = np.concatenate([out[:Y0 - 4, : 2 * W].reshape(-1, 3), out[Y1 + 4 : 2 * H, : 2 * W].reshape(-1, 3),
-                             out[Y0:Y1, : X0 - 4].reshape(-1, 3)])
+    margin = np.concatenate(
+        [
+            out[: Y0 - 4, : 2 * W].reshape(-1, 3),
+            out[Y1 + 4 : 2 * H, : 2 * W].reshape(-1, 3),
+            out[Y0:Y1, : X0 - 4].reshape(-1, 3),
+        ]
+    )
     # grey (the red image loses its colour), not the colour of p = 0
     assert np.percentile(saturation(margin), 99) <= 12
     zero = overlay.colour_of(0.0).astype(int)
@@ -134,7 +160,14 @@ def test_the_heatmap_lies_on_the_input_pixel_for_pixel():
     alpha = rgba[..., 3]
     # covered: cells' squares from offset - stride / 2 = 32 to 32 + 16 * cols = 160 (x), 32 .. 112 (y)
     assert (alpha[32:112, 32:160] == round(255 * overlay.HEAT_ALPHA)).all()
-    assert (alpha[:32] == 0).all() and (alpha[112:] == 0).all() and (alpha[:, :32] == 0).all() and (alpha[:, 160:] == 0).all()
+    assert (
+        (alpha[:32] == 0).all()
+        and (alpha[112:] == 0).all()
+        and (alpha[:, :32] == 0).all()
+        and (alpha[:, 160:] == 0).all()
+    )
     np.testing.assert_array_equal(rgba[60, 40, :3], overlay.colour_of(0.0))  # left half: p = 0
     np.testing.assert_array_equal(rgba[60, 150, :3], overlay.colour_of(1.0))  # right half: p = 1
-    assert (rgba[60, 95, :3] == overlay.colour_of(0.0)).all() and (rgba[60, 96, :3] == overlay.colour_of(1.0)).all()
+    assert (rgba[60, 95, :3] == overlay.colour_of(0.0)).all() and (
+        rgba[60, 96, :3] == overlay.colour_of(1.0)
+    ).all()

@@ -51,7 +51,9 @@ def promote_and_index(client, run_job, model_id: str) -> str:
     return index_job
 
 
-def test_a_served_model_with_unreadable_images_still_indexes_and_answers(tmp_path, run_here, monkeypatch):
+def test_a_served_model_with_unreadable_images_still_indexes_and_answers(
+    tmp_path, run_here, monkeypatch
+):
     srv = Server(tmp_path, FAST).start()
     try:
         with srv.client() as c:
@@ -60,7 +62,10 @@ def test_a_served_model_with_unreadable_images_still_indexes_and_answers(tmp_pat
                 rec, images = record(["grasp", "views", "push", "poke"][k % 4], seed=100 * k)
                 assert rest_post(c, rec, images).status_code == 201
                 sent.append((rec, [sha256_hex(data) for _, data in images]))
-            a, b = store_tiny_model(Settings(data_dir=tmp_path), 1), store_tiny_model(Settings(data_dir=tmp_path), 2)
+            a, b = (
+                store_tiny_model(Settings(data_dir=tmp_path), 1),
+                store_tiny_model(Settings(data_dir=tmp_path), 2),
+            )
             (lost, lost_shas), (broken, broken_shas) = sent[0], sent[1]  # a grasp, a views record
             spoil(LocalBlobStore(tmp_path / "blobs"), lost_shas[0], "missing")
             spoil(LocalBlobStore(tmp_path / "blobs"), broken_shas[1], "corrupt")
@@ -70,12 +75,20 @@ def test_a_served_model_with_unreadable_images_still_indexes_and_answers(tmp_pat
             from curiosity.service.serving import gallery
 
             with monkeypatch.context() as m:
-                m.setattr(gallery, "build_index", lambda *a, **k: (_ for _ in ()).throw(RuntimeError("out of memory")))
+                m.setattr(
+                    gallery,
+                    "build_index",
+                    lambda *a, **k: (_ for _ in ()).throw(RuntimeError("out of memory")),
+                )
                 failed = promote_and_index(c, run_here, a)
             said = retrieval_says(c, lambda t: "failed" in t)
-            assert said == (f"the index job {failed} of model {a} failed (RuntimeError: out of memory), and no model "
-                            f"promoted before it has an index to answer from: promote {a} again to build its own")
-            r = c.post("/retrieve", files={"image": ("q.png", png(seed=5), "image/png")}, headers=AUTH)
+            assert said == (
+                f"the index job {failed} of model {a} failed (RuntimeError: out of memory), and no model "
+                f"promoted before it has an index to answer from: promote {a} again to build its own"
+            )
+            r = c.post(
+                "/retrieve", files={"image": ("q.png", png(seed=5), "image/png")}, headers=AUTH
+            )
             assert r.status_code == 503 and r.json()["detail"] == said
 
             # promoted again: indexed without the two records whose images cannot be read
@@ -87,23 +100,39 @@ def test_a_served_model_with_unreadable_images_still_indexes_and_answers(tmp_pat
             assert f"{lost['id']} (grasp: its image {lost_shas[0][:12]} " in events
             assert f"{broken['id']} (views: its image {broken_shas[1][:12]} " in events
             metrics = c.get("/metrics").text
-            assert 'curiosity_unreadable_images_total{stage="index"} 4.0' in metrics  # both of a's index jobs met them
+            assert (
+                'curiosity_unreadable_images_total{stage="index"} 4.0' in metrics
+            )  # both of a's index jobs met them
             query = {"image": ("q.png", png(seed=300), "image/png")}  # the push's own image
             r = c.post("/retrieve?k=100", files=query, headers=AUTH).json()
             assert r["model_id"] == a and len(r["neighbors"]) == readable
-            assert {n["interaction_id"] for n in r["neighbors"]} == {rec["id"] for rec, _ in sent[2:]}
+            assert {n["interaction_id"] for n in r["neighbors"]} == {
+                rec["id"] for rec, _ in sent[2:]
+            }
 
             # the next model's index job fails: /readyz says so, and retrieval answers from a's
             with monkeypatch.context() as m:
-                m.setattr(gallery, "build_index", lambda *a, **k: (_ for _ in ()).throw(RuntimeError("disk full")))
+                m.setattr(
+                    gallery,
+                    "build_index",
+                    lambda *a, **k: (_ for _ in ()).throw(RuntimeError("disk full")),
+                )
                 failed = promote_and_index(c, run_here, b)
             said = retrieval_says(c, lambda t: "failed" in t)
-            assert said == (f"the index job {failed} of model {b} failed (RuntimeError: disk full); answering from "
-                            f"the index of model {a} ({readable} images), the last promoted before it, until "
-                            f"promoting {b} again builds its own")
+            assert said == (
+                f"the index job {failed} of model {b} failed (RuntimeError: disk full); answering from "
+                f"the index of model {a} ({readable} images), the last promoted before it, until "
+                f"promoting {b} again builds its own"
+            )
             r = c.post("/retrieve?k=3", files=query, headers=AUTH).json()
-            assert r["model_id"] == a and len(r["neighbors"]) == 3 and r["neighbors"][0]["score"] > 0.999
-            assert c.post("/embed", files=query, headers=AUTH).json()["model_id"] == b  # b is what is served
+            assert (
+                r["model_id"] == a
+                and len(r["neighbors"]) == 3
+                and r["neighbors"][0]["score"] > 0.999
+            )
+            assert (
+                c.post("/embed", files=query, headers=AUTH).json()["model_id"] == b
+            )  # b is what is served
 
             promote_and_index(c, run_here, b)
             assert retrieval_says(c, lambda t: t.startswith("ready")) == f"ready: {readable} images"

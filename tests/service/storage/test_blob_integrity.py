@@ -35,7 +35,9 @@ def corrupt(store, key: str) -> None:
 
 
 def corrupt_reads(client) -> float:
-    found = re.search(r"^curiosity_corrupt_blob_reads_total (\S+)$", client.get("/metrics").text, re.M)
+    found = re.search(
+        r"^curiosity_corrupt_blob_reads_total (\S+)$", client.get("/metrics").text, re.M
+    )
     return float(found.group(1)) if found else 0.0
 
 
@@ -55,14 +57,18 @@ def test_a_corrupt_blob_is_never_served_and_the_robot_resending_repairs_it(serve
         ready = c.get("/readyz").json()
         assert ready["ready"] and key in ready["checks"]["corrupt_blobs"]  # reported, not required
 
-        assert rest_post(c, rec, images).status_code == 200  # the robot resends the record: a replay
+        assert (
+            rest_post(c, rec, images).status_code == 200
+        )  # the robot resends the record: a replay
         assert blob_store.read(key) == images[0][1]
         r = c.get(f"/blobs/{key}", headers=AUTH)
         assert r.status_code == 200 and r.content == images[0][1]
         assert key not in c.get("/readyz").json()["checks"]["corrupt_blobs"]
 
 
-def test_a_missing_blob_is_404_blob_missing_and_a_record_with_its_image_restores_it(server, blob_store):
+def test_a_missing_blob_is_404_blob_missing_and_a_record_with_its_image_restores_it(
+    server, blob_store
+):
     rec, images = record("push", seed=7002)
     key = sha(images[0][1])
     with server.client() as c:
@@ -95,11 +101,15 @@ def own_environment(monkeypatch):
 def verify(server, *args: str) -> tuple[int, str, dict]:
     """`curiosity blobs verify` on the server's database and blob store: exit status, what it
     printed, its last line read as JSON."""
-    result = CliRunner().invoke(app, ["blobs", "verify", "--data-dir", str(server.data_dir), *args], env=server.env)
+    result = CliRunner().invoke(
+        app, ["blobs", "verify", "--data-dir", str(server.data_dir), *args], env=server.env
+    )
     return result.exit_code, result.stdout, json.loads(result.stdout.strip().splitlines()[-1])
 
 
-def test_blobs_verify_finds_corrupt_and_missing_blobs_and_the_records_naming_them(server, blob_store, own_environment):
+def test_blobs_verify_finds_corrupt_and_missing_blobs_and_the_records_naming_them(
+    server, blob_store, own_environment
+):
     sent = [record("grasp", seed=7100 + k) for k in range(3)]
     keys = [sha(images[0][1]) for _, images in sent]
     with server.client() as c:

@@ -2,7 +2,14 @@
 
 import pytest
 
-from curiosity.service.storage.blobs import CorruptBlob, LocalBlobStore, MissingBlob, S3BlobStore, corrupt_seen, sha256_hex
+from curiosity.service.storage.blobs import (
+    CorruptBlob,
+    LocalBlobStore,
+    MissingBlob,
+    S3BlobStore,
+    corrupt_seen,
+    sha256_hex,
+)
 
 
 @pytest.fixture(params=["local", "s3"])
@@ -60,7 +67,9 @@ def test_a_read_is_checked_against_the_key_and_the_right_bytes_repair_it(store):
     assert store.missing([key, other]) == {key, other}
     with pytest.raises(MissingBlob):
         store.get(key)
-    assert store.put(key, data) is True and store.get(key) == data  # and a missing one is written again
+    assert (
+        store.put(key, data) is True and store.get(key) == data
+    )  # and a missing one is written again
 
 
 def test_an_s3_etag_that_is_no_md5_is_checked_by_the_bytes(s3_bucket, s3_endpoint):

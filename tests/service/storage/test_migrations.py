@@ -18,7 +18,11 @@ ROOT = Path(__file__).resolve().parents[3]
 
 @pytest.mark.parametrize("dialect", ["sqlite", "postgresql"])
 def test_migrations_match_models(dialect, tmp_path, request):
-    url = f"sqlite:///{tmp_path / 'm.db'}" if dialect == "sqlite" else request.getfixturevalue("pg_database")
+    url = (
+        f"sqlite:///{tmp_path / 'm.db'}"
+        if dialect == "sqlite"
+        else request.getfixturevalue("pg_database")
+    )
     upgrade(url)
     engine = make_engine(url)
     with engine.connect() as conn:
@@ -28,9 +32,14 @@ def test_migrations_match_models(dialect, tmp_path, request):
 
 
 def test_generated_grpc_code_is_current(tmp_path):
-    subprocess.run([sys.executable, str(ROOT / "proto" / "generate.py"), str(tmp_path)], check=True,
-                   capture_output=True)
+    subprocess.run(
+        [sys.executable, str(ROOT / "proto" / "generate.py"), str(tmp_path)],
+        check=True,
+        capture_output=True,
+    )
     generated = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*_pb2*.py*"))
     assert generated, "protoc produced nothing"
     for rel in generated:
-        assert filecmp.cmp(tmp_path / rel, ROOT / "proto" / rel, shallow=False), f"{rel} is stale: run proto/generate.py"
+        assert filecmp.cmp(tmp_path / rel, ROOT / "proto" / rel, shallow=False), (
+            f"{rel} is stale: run proto/generate.py"
+        )

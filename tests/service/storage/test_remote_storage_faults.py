@@ -15,7 +15,17 @@ import pytest
 
 from tests.conftest import S3_ENV
 from tests.service.interactions.test_faults import stream_until_broken, tiny_grasp
-from tests.support import ADMIN_KEY, NO_WORKER, Proxy, Server, grpc_stream, png, record, rest_post, to_proto
+from tests.support import (
+    ADMIN_KEY,
+    NO_WORKER,
+    Proxy,
+    Server,
+    grpc_stream,
+    png,
+    record,
+    rest_post,
+    to_proto,
+)
 
 AUTH = {"Authorization": f"Bearer {ADMIN_KEY}"}
 pytestmark = pytest.mark.timeout(900)
@@ -26,13 +36,20 @@ def remote(tmp_path_factory, pg_database, s3_bucket, s3_endpoint):
     """A server on PostgreSQL and S3, each reached through a proxy the tests can cut."""
     pg, s3 = urlparse(pg_database), urlparse(s3_endpoint)
     pg_proxy, s3_proxy = Proxy(pg.hostname, pg.port or 5432), Proxy(s3.hostname, s3.port)
-    direct = {"CURIOSITY_DATABASE_URL": pg_database, "CURIOSITY_BLOB_URL": f"s3://{s3_bucket}/blobs",
-              "CURIOSITY_S3_ENDPOINT_URL": s3_endpoint, **S3_ENV}
+    direct = {
+        "CURIOSITY_DATABASE_URL": pg_database,
+        "CURIOSITY_BLOB_URL": f"s3://{s3_bucket}/blobs",
+        "CURIOSITY_S3_ENDPOINT_URL": s3_endpoint,
+        **S3_ENV,
+    }
     from curiosity.service.storage.db import upgrade
 
     upgrade(pg_database)  # what `curiosity db upgrade` runs
-    proxied = {**direct, "CURIOSITY_DATABASE_URL": pg_database.replace(f":{pg.port or 5432}/", f":{pg_proxy.port}/"),
-               "CURIOSITY_S3_ENDPOINT_URL": f"http://127.0.0.1:{s3_proxy.port}"}
+    proxied = {
+        **direct,
+        "CURIOSITY_DATABASE_URL": pg_database.replace(f":{pg.port or 5432}/", f":{pg_proxy.port}/"),
+        "CURIOSITY_S3_ENDPOINT_URL": f"http://127.0.0.1:{s3_proxy.port}",
+    }
     assert proxied["CURIOSITY_DATABASE_URL"] != pg_database
     srv = Server(tmp_path_factory.mktemp("remote"), {**NO_WORKER, **proxied}).start()
     srv.pg_proxy, srv.s3_proxy, srv.direct = pg_proxy, s3_proxy, direct
@@ -53,20 +70,26 @@ def remote_blobs(remote):
 
 
 def client(remote) -> httpx.Client:
-    return httpx.Client(base_url=remote.url, timeout=300)  # a write to an S3 that is down takes its retries
+    return httpx.Client(
+        base_url=remote.url, timeout=300
+    )  # a write to an S3 that is down takes its retries
 
 
 def stored(remote, interaction_id: str) -> int:
     """Rows of this record in the database, read past the proxy."""
     with psycopg.connect(remote.direct["CURIOSITY_DATABASE_URL"]) as conn:
-        return conn.execute("SELECT count(*) FROM interactions WHERE id = %s", (interaction_id,)).fetchone()[0]
+        return conn.execute(
+            "SELECT count(*) FROM interactions WHERE id = %s", (interaction_id,)
+        ).fetchone()[0]
 
 
 def links(remote) -> list[tuple[str, str]]:
     """(interaction id, sha256) of every stored image link."""
     with psycopg.connect(remote.direct["CURIOSITY_DATABASE_URL"]) as conn:
-        return conn.execute("SELECT i.id, l.sha256 FROM interactions i JOIN interaction_images l "
-                            "ON l.interaction_seq = i.seq").fetchall()
+        return conn.execute(
+            "SELECT i.id, l.sha256 FROM interactions i JOIN interaction_images l "
+            "ON l.interaction_seq = i.seq"
+        ).fetchall()
 
 
 def sweep(remote, dry_run: bool = False) -> list[str]:
@@ -77,8 +100,12 @@ def sweep(remote, dry_run: bool = False) -> list[str]:
     from curiosity.service.storage.sweep import sweep_orphans
 
     env = remote.direct
-    settings = Settings(database_url=env["CURIOSITY_DATABASE_URL"], blob_url=env["CURIOSITY_BLOB_URL"],
-                        s3_endpoint_url=env["CURIOSITY_S3_ENDPOINT_URL"], auto_migrate=False)
+    settings = Settings(
+        database_url=env["CURIOSITY_DATABASE_URL"],
+        blob_url=env["CURIOSITY_BLOB_URL"],
+        s3_endpoint_url=env["CURIOSITY_S3_ENDPOINT_URL"],
+        auto_migrate=False,
+    )
     db = Database(settings)
     try:
         with db.session() as session:
@@ -88,8 +115,18 @@ def sweep(remote, dry_run: bool = False) -> list[str]:
 
 
 def no_leak(remote, text: str) -> None:
-    for word in ("Traceback", "Errno", "OperationalError", "psycopg", "botocore", "Connection", "127.0.0.1",
-                 str(remote.pg_proxy.port), str(remote.s3_proxy.port), "s3://"):
+    for word in (
+        "Traceback",
+        "Errno",
+        "OperationalError",
+        "psycopg",
+        "botocore",
+        "Connection",
+        "127.0.0.1",
+        str(remote.pg_proxy.port),
+        str(remote.s3_proxy.port),
+        "s3://",
+    ):
         assert word not in text, (word, text)
 
 
@@ -114,7 +151,9 @@ def client_port(r: httpx.Response) -> int:
 def test_the_database_down_is_503_and_the_record_is_taken_when_it_is_back(remote, remote_blobs):
     with client(remote) as c:
         assert rest_post(c, *record("grasp", seed=1)).status_code == 201
-        key = c.post("/keys", json={"scopes": ["ingest"], "name": "robot"}, headers=AUTH).json()["secret"]
+        key = c.post("/keys", json={"scopes": ["ingest"], "name": "robot"}, headers=AUTH).json()[
+            "secret"
+        ]
         rec, images = record("push", seed=2)
         # sent while the database is down and never again: nothing of them is stored, not even their
         # images (the transaction that holds them against the sweep comes before their write)
@@ -136,7 +175,9 @@ def test_the_database_down_is_503_and_the_record_is_taken_when_it_is_back(remote
                 r = c.get(f"/interactions/{rec['id']}", headers={"Authorization": f"Bearer {key}"})
                 assert_unavailable(remote, r)
                 assert client_port(r) == port
-            assert_unavailable(remote, rest_post(c, *record("grasp", seed=4), key=key))  # a key the database keeps
+            assert_unavailable(
+                remote, rest_post(c, *record("grasp", seed=4), key=key)
+            )  # a key the database keeps
             with pytest.raises(grpc.RpcError) as e:
                 grpc_stream(remote.grpc_target, [to_proto(grpc_rec, grpc_images)])
             assert e.value.code() == grpc.StatusCode.UNAVAILABLE
@@ -148,7 +189,9 @@ def test_the_database_down_is_503_and_the_record_is_taken_when_it_is_back(remote
         finally:
             remote.pg_proxy.restore()
         wait_ready(remote)
-        r = rest_post(c, rec, images)  # the client resends: taken now, and new (nothing was half-stored)
+        r = rest_post(
+            c, rec, images
+        )  # the client resends: taken now, and new (nothing was half-stored)
         assert r.status_code == 201 and r.json()["status"] == "created", r.text
         got = c.get(f"/interactions/{rec['id']}", headers={"Authorization": f"Bearer {key}"}).json()
         assert [i["role"] for i in got["images"]] == ["image_before", "image_after"]
@@ -159,9 +202,13 @@ def test_the_database_down_is_503_and_the_record_is_taken_when_it_is_back(remote
 
     orphans = {sha256_hex(data) for _, data in orphan_images + grpc_images}
     assert not any(remote_blobs.exists(sha) for sha in orphans)
-    for _, data in orphan_images + grpc_images:  # as if a store process died between their write and its commit
+    for _, data in (
+        orphan_images + grpc_images
+    ):  # as if a store process died between their write and its commit
         remote_blobs.put(sha256_hex(data), data)
-    assert set(sweep(remote, dry_run=True)) == orphans  # what `curiosity blobs sweep --grace-s 0` runs
+    assert (
+        set(sweep(remote, dry_run=True)) == orphans
+    )  # what `curiosity blobs sweep --grace-s 0` runs
     assert all(remote_blobs.exists(sha) for sha in orphans)
     assert set(sweep(remote)) == orphans
     assert not any(remote_blobs.exists(sha) for sha in orphans)
@@ -194,7 +241,9 @@ def test_a_database_connection_dropped_mid_stream_loses_nothing(remote, remote_b
             remote.pg_proxy.cut()
 
     try:
-        assert not stream_until_broken(remote.grpc_target, messages, acked, cut_midway)  # UNAVAILABLE
+        assert not stream_until_broken(
+            remote.grpc_target, messages, acked, cut_midway
+        )  # UNAVAILABLE
     finally:
         remote.pg_proxy.restore()
     assert n // 3 <= len(acked) < n
@@ -210,7 +259,9 @@ def test_a_database_connection_dropped_mid_stream_loses_nothing(remote, remote_b
     assert len(mine) == n and all(remote_blobs.exists(sha) for sha in mine)
 
 
-def test_the_blob_store_down_is_503_with_no_row_and_the_record_is_taken_when_it_is_back(remote, remote_blobs):
+def test_the_blob_store_down_is_503_with_no_row_and_the_record_is_taken_when_it_is_back(
+    remote, remote_blobs
+):
     with client(remote) as c:
         rec, images = record("poke", seed=6)
         images = [("image", png(64, 48, seed=60_606))]
@@ -218,12 +269,16 @@ def test_the_blob_store_down_is_503_with_no_row_and_the_record_is_taken_when_it_
         try:
             r = rest_post(c, rec, images)
             assert_unavailable(remote, r)
-            assert stored(remote, rec["id"]) == 0  # no row for a record whose blobs were not written
+            assert (
+                stored(remote, rec["id"]) == 0
+            )  # no row for a record whose blobs were not written
             with pytest.raises(grpc.RpcError) as e:
                 grpc_stream(remote.grpc_target, [to_proto(*record("grasp", seed=7))])
             assert e.value.code() == grpc.StatusCode.UNAVAILABLE
             no_leak(remote, e.value.details())
-            sha = c.get("/interactions", params={"limit": 1}, headers=AUTH).json()["items"][0]["images"][0]["sha256"]
+            sha = c.get("/interactions", params={"limit": 1}, headers=AUTH).json()["items"][0][
+                "images"
+            ][0]["sha256"]
             r = c.get(f"/blobs/{sha}", headers=AUTH)  # reading an image needs the store too
             assert_unavailable(remote, r)
             start = time.monotonic()

@@ -8,7 +8,16 @@ import grpc
 import httpx
 import pytest
 
-from tests.support import ADMIN_KEY, NO_WORKER, Server, grpc_stream, png, record, rest_post, to_proto
+from tests.support import (
+    ADMIN_KEY,
+    NO_WORKER,
+    Server,
+    grpc_stream,
+    png,
+    record,
+    rest_post,
+    to_proto,
+)
 
 AUTH = {"Authorization": f"Bearer {ADMIN_KEY}"}
 
@@ -21,7 +30,9 @@ def no_leak(text: str, *paths) -> None:
 
 def test_a_full_disk_is_507_on_both_transports(tmp_path, tmpfs):
     data = tmpfs(6 << 20)  # the SQLite file and the blobs, on 6 MB
-    srv = Server(data, {**NO_WORKER, "CURIOSITY_MIN_FREE_BYTES": str(1 << 20)}, log_name="../serve.log").start()
+    srv = Server(
+        data, {**NO_WORKER, "CURIOSITY_MIN_FREE_BYTES": str(1 << 20)}, log_name="../serve.log"
+    ).start()
     try:
         with httpx.Client(base_url=srv.url, timeout=60) as client:  # one connection, kept
             statuses = []
@@ -31,10 +42,17 @@ def test_a_full_disk_is_507_on_both_transports(tmp_path, tmpfs):
                 statuses.append(r.status_code)
                 if r.status_code == 507:
                     break
-            assert statuses[0] == 201 and statuses[-1] == 507 and set(statuses) <= {201, 507}, statuses
-            assert r.headers["content-type"] == "application/problem+json" and "full" in r.json()["detail"]
+            assert statuses[0] == 201 and statuses[-1] == 507 and set(statuses) <= {201, 507}, (
+                statuses
+            )
+            assert (
+                r.headers["content-type"] == "application/problem+json"
+                and "full" in r.json()["detail"]
+            )
             no_leak(r.text, data)
-            assert client.get("/stats", headers=AUTH).status_code == 200  # the same connection goes on
+            assert (
+                client.get("/stats", headers=AUTH).status_code == 200
+            )  # the same connection goes on
             ready = client.get("/readyz")
             assert ready.status_code == 503 and ready.json()["checks"]["disk"] != "ok"
             no_leak(ready.text, data)
@@ -55,7 +73,9 @@ def test_a_read_only_blob_folder_is_503_on_both_transports(tmp_path, tmpfs):
             assert rest_post(client, *record("grasp", seed=1)).status_code == 201
             subprocess.run(["mount", "-o", "remount,ro", str(blobs)], check=True)
             r = rest_post(client, *record("grasp", seed=2))
-            assert r.status_code == 503 and r.headers["content-type"] == "application/problem+json", r.text
+            assert (
+                r.status_code == 503 and r.headers["content-type"] == "application/problem+json"
+            ), r.text
             assert "unavailable" in r.json()["detail"]
             no_leak(r.text, blobs)
             assert client.get("/stats", headers=AUTH).json()["total"] == 1

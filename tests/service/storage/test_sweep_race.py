@@ -26,9 +26,12 @@ pytestmark = pytest.mark.timeout(120)
 @pytest.fixture(scope="module")
 def parts(backend_env, tmp_path_factory):
     """A database and blob store of the backend, used in this process as a store process does."""
-    settings = Settings(data_dir=tmp_path_factory.mktemp("data"), database_url=backend_env.get("CURIOSITY_DATABASE_URL"),
-                        blob_url=backend_env.get("CURIOSITY_BLOB_URL"),
-                        s3_endpoint_url=backend_env.get("CURIOSITY_S3_ENDPOINT_URL"))
+    settings = Settings(
+        data_dir=tmp_path_factory.mktemp("data"),
+        database_url=backend_env.get("CURIOSITY_DATABASE_URL"),
+        blob_url=backend_env.get("CURIOSITY_BLOB_URL"),
+        s3_endpoint_url=backend_env.get("CURIOSITY_S3_ENDPOINT_URL"),
+    )
     db = Database(settings)  # SQLite is migrated here, PostgreSQL was by `curiosity db upgrade`
     yield db, make_blob_store(settings)
     db.dispose()
@@ -37,7 +40,11 @@ def parts(backend_env, tmp_path_factory):
 def send(db, blobs, seed: int) -> tuple[str, str]:
     """A new grasp record whose image is png(seed=seed), through ingest(): (its id, its status)."""
     rec, images = record("grasp", seed=seed)
-    (outcome,) = ingest(db, blobs, [Submission(None, [ImagePart(r, d) for r, d in images], record_json=json.dumps(rec))])
+    (outcome,) = ingest(
+        db,
+        blobs,
+        [Submission(None, [ImagePart(r, d) for r, d in images], record_json=json.dumps(rec))],
+    )
     return rec["id"], outcome.status
 
 
@@ -85,7 +92,9 @@ class SweptAfterWrite:
     def put_many(self, items: dict[str, bytes]) -> set[str]:
         written = self.blobs.put_many(items)
         if self.sweeper is None:
-            self.sweeper = threading.Thread(target=lambda: self.removed.extend(sweep(self.db, self.blobs)))
+            self.sweeper = threading.Thread(
+                target=lambda: self.removed.extend(sweep(self.db, self.blobs))
+            )
             self.sweeper.start()
             self.sweeper.join(1.0)
             self.waited = self.sweeper.is_alive()
@@ -101,7 +110,9 @@ def test_a_sweep_between_a_records_blob_write_and_its_commit_does_not_lose_its_i
     racing = SweptAfterWrite(db, blobs)
     assert send(db, racing, seed=2)[1] == CREATED
     racing.sweeper.join(30)
-    if db.url.startswith("sqlite"):  # the lock is taken after the write: the sweep removed x, the commit wrote it again
+    if db.url.startswith(
+        "sqlite"
+    ):  # the lock is taken after the write: the sweep removed x, the commit wrote it again
         assert not racing.waited and x in racing.removed
     else:  # the lock is held from before the write: the sweep waited for the commit, and kept x
         assert racing.waited and x not in racing.removed
@@ -143,7 +154,9 @@ def test_robots_and_sweeps_flat_out_for_seconds_lose_no_acknowledged_image(parts
         t.start()
     time.sleep(3)  # and on until it did race, often (a loaded machine runs fewer rounds)
     deadline = time.monotonic() + 30
-    while (len(removed) < 5 or len(sent) < 20) and not stop.is_set() and time.monotonic() < deadline:
+    while (
+        (len(removed) < 5 or len(sent) < 20) and not stop.is_set() and time.monotonic() < deadline
+    ):
         time.sleep(0.1)
     stop.set()
     for t in threads:
