@@ -59,6 +59,10 @@ VARIANTS = {  # name -> config overrides of the preset; "random" is the untraine
     # the whole of the colour-shift protocols' range
     "colour_half": {"colour_jitter": 0.5},
     "colour_full": {"colour_jitter": 1.0},
+    # the preset with a share of its augmented whole images turned grey (TrainConfig.grayscale):
+    # SimCLR's 0.2, and half, where most identity pairs match a colour view to a grey one
+    "grey_20": {"grayscale": 0.2},
+    "grey_50": {"grayscale": 0.5},
 }
 
 

@@ -83,10 +83,15 @@ class Supervised:
             log.warning("worker exited with %s; starting another", self.proc.returncode)
             self.proc = self._start()
 
-    def stop(self) -> None:
+    def terminate(self) -> None:
+        """Ask for a warm shutdown (Celery's: its loop notices within ~2 s when idle)."""
         self.proc.terminate()
+
+    def stop(self, grace: float = 5) -> None:
+        """Wait `grace` seconds after `terminate`, then kill: a job still running is resumed from
+        its checkpoint by the next worker."""
         try:
-            self.proc.wait(5)
+            self.proc.wait(grace)
         except subprocess.TimeoutExpired:
             self.proc.kill()
             self.proc.wait()
@@ -198,6 +203,8 @@ async def serve(settings: Settings) -> None:
     finally:
         for task in (reaping, serving, health):
             task.cancel()
+        for worker in workers:  # all told at once: their shutdowns overlap gRPC's grace and each other
+            worker.terminate()
         await grpc_server.stop(grace=5)
         state.store.close()
         for worker in workers:

@@ -180,6 +180,7 @@ def make_sampler(data: Examples, stats: dict, cfg: TrainConfig, rank: int = 0) -
         rank=rank,
         world=cfg.workers,
         colour_jitter=cfg.colour_jitter,
+        grayscale=cfg.grayscale,
     )
 
 

@@ -27,6 +27,9 @@ def make_celery(settings: Settings) -> Celery:
             "processed_folder": str(folder / "processed"),
             "store_processed": False,
             "control_folder": str(folder / "control"),
+            # a folder is polled: every 0.1 s instead of kombu's 1 s, so that a job starts within
+            # 0.1 s of its POST and a worker told to stop notices sooner (a listdir costs ~20 us)
+            "polling_interval": 0.1,
         }
     app.conf.update(
         broker_url=url,
@@ -38,6 +41,8 @@ def make_celery(settings: Settings) -> Celery:
         worker_prefetch_multiplier=1,  # a worker holds one job at a time
         task_ignore_result=True,  # results live in the job and model rows
         worker_hijack_root_logger=False,
+        # the worker's timer thread sleeps at most this long: its stop waits for it (1 s by default)
+        worker_timer_precision=0.1,
         task_serializer="json",
         accept_content=["json"],
     )

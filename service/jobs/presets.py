@@ -102,6 +102,14 @@ class TrainConfig:
         ge=0.0,
         le=1.0,
     )
+    grayscale: float = settable(
+        0.0,
+        float,
+        "The share of augmented whole images (identity, poke) turned grey, each by its own draw: an "
+        "identity pair then often matches a colour view to a grey one (0: colour always kept)",
+        ge=0.0,
+        le=1.0,
+    )
     # "bins": the paper's head, 18 classifiers, one per angle bin; "turned": one classifier for jaws
     # along the patch's horizontal, trained on patches turned that way, asked about an angle by
     # turning the input (docs/design.md, "Network")

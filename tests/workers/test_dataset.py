@@ -130,11 +130,30 @@ def test_colour_jitter_turns_each_images_hue_by_its_own_draw_and_is_off_at_zero(
 
 
 def test_colour_jitter_at_zero_draws_nothing_more():
-    """A config without colour jitter samples exactly what it did before the field existed."""
+    """A config without colour jitter or greyscale samples exactly what it did before the fields
+    existed."""
     imgs = np.random.default_rng(0).integers(0, 255, (4, 24, 24, 3), dtype=np.uint8)
     a, b = np.random.default_rng(5), np.random.default_rng(5)
-    augment(imgs, a), augment(imgs, b, colour=0.0)
+    augment(imgs, a), augment(imgs, b, colour=0.0, grey=0.0)
     assert a.random() == b.random()
+
+
+def test_grayscale_turns_a_share_of_the_images_grey_each_by_its_own_draw():
+    """At 1 every image comes out grey (its three channels equal); at 0.5 some do and some keep
+    their colour; the same generator gives the same images."""
+    red = np.zeros((16, 24, 24, 3), np.uint8)
+    red[..., 0] = 200
+
+    def grey(im):
+        return bool(
+            np.array_equal(im[..., 0], im[..., 1]) and np.array_equal(im[..., 1], im[..., 2])
+        )
+
+    assert all(grey(im) for im in augment(red, np.random.default_rng(1), grey=1.0))
+    half = augment(red, np.random.default_rng(1), grey=0.5)
+    assert 0 < sum(grey(im) for im in half) < len(half)
+    assert not any(grey(im) for im in augment(red, np.random.default_rng(1)))
+    assert np.array_equal(half, augment(red, np.random.default_rng(1), grey=0.5))
 
 
 def _orientation_deg(img: np.ndarray) -> float:

@@ -223,14 +223,20 @@ def shift_colour(
 
 
 def augment(
-    images: np.ndarray, rng: np.random.Generator, min_scale: float = 0.75, colour: float = 0.0
+    images: np.ndarray,
+    rng: np.random.Generator,
+    min_scale: float = 0.75,
+    colour: float = 0.0,
+    grey: float = 0.0,
 ) -> np.ndarray:
     """Label-preserving changes for tasks whose label is the object itself (identity, poke): a random
     crop of at least `min_scale` of each side resized back, a horizontal flip, and a small change of
     brightness and contrast. `colour` (TrainConfig.colour_jitter, 0-1) also turns each image's hue
     by up to `colour` of a half turn either way and scales its saturation by 1 -/+ colour / 2: at 0
     colour is kept as part of what an object looks like; above it, the two views of an identity
-    pair differ in colour as they do under another light, so colour alone stops telling objects."""
+    pair differ in colour as they do under another light, so colour alone stops telling objects.
+    `grey` (TrainConfig.grayscale, 0-1) is the chance that an image is turned grey (its luma in all
+    three channels): a pair of a colour view and a grey one is matched only by what both keep."""
     n, h, w, _ = images.shape
     out = np.empty_like(images)
     for i in range(n):
@@ -249,6 +255,10 @@ def augment(
                 rng.uniform(-90, 90) * colour,
                 rng.uniform(1 - colour / 2, 1 + colour / 2),
                 1.0,
+            )
+        if grey > 0 and rng.random() < grey:  # drawn only then, as the colour jitter
+            crop = cv2.cvtColor(
+                cv2.cvtColor(np.ascontiguousarray(crop), cv2.COLOR_RGB2GRAY), cv2.COLOR_GRAY2RGB
             )
         out[i] = np.clip(crop.astype(np.float32) * gain + bias, 0, 255).astype(np.uint8)
     return out
@@ -320,7 +330,8 @@ class Sampler:
     Everything else random in a batch (which two views of a group, negative pairs, augmentation)
     comes from a generator seeded by (seed, stage, task, step, rank).
     `augment_tasks`: tasks whose images are augmented (curiosity.workers.data.arrays.augment), with
-    `colour_jitter` on whole images (identity, poke, autoencoder; grasp patches are turned)."""
+    `colour_jitter` and `grayscale` on whole images (identity, poke, autoencoder; grasp patches are
+    turned)."""
 
     def __init__(
         self,
@@ -336,6 +347,7 @@ class Sampler:
         rank: int = 0,
         world: int = 1,
         colour_jitter: float = 0.0,
+        grayscale: float = 0.0,
     ):
         from curiosity.service.jobs.presets import TASKS
 
@@ -343,6 +355,7 @@ class Sampler:
         self.augment_tasks, self.contrastive = tuple(augment_tasks), contrastive
         self.grasp_turn_deg, self.grasp_turned, self.poke = grasp_turn_deg, grasp_turned, poke
         self.rank, self.world, self.colour_jitter = rank, world, colour_jitter
+        self.grayscale = grayscale
         self.task_no = {t: i for i, t in enumerate(TASKS)}
         self._perms: dict = {}  # (what, stage) -> (epoch, permutation): the walk's current epoch
         parts = data.ae_parts()
@@ -446,7 +459,7 @@ class Sampler:
 
     def _maybe_augment(self, task: str, images: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         return (
-            augment(images, rng, colour=self.colour_jitter)
+            augment(images, rng, colour=self.colour_jitter, grey=self.grayscale)
             if task in self.augment_tasks
             else images
         )
