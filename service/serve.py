@@ -203,7 +203,9 @@ async def serve(settings: Settings) -> None:
     finally:
         for task in (reaping, serving, health):
             task.cancel()
-        for worker in workers:  # all told at once: their shutdowns overlap gRPC's grace and each other
+        for (
+            worker
+        ) in workers:  # all told at once: their shutdowns overlap gRPC's grace and each other
             worker.terminate()
         await grpc_server.stop(grace=5)
         state.store.close()
