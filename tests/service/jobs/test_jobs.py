@@ -255,10 +255,13 @@ def rank_pids(srv: Server, job_id: str, database_url: str | None) -> dict[int, i
     return {rank: int(worker.split(":")[1]) for rank, worker in rows}
 
 
+# each way a rank is lost once, each on one database: rank 0's (the reaper re-queues the job on its
+# stale heartbeat, as it does on PostgreSQL in tests/workers/test_faults.py) on SQLite, rank 1's
+# (rank 0 gives the job back) on PostgreSQL
 @pytest.mark.parametrize(
     "backend, killed",
-    [("sqlite", 1), ("sqlite", 0), ("postgres", 1)],
-    ids=["sqlite-rank1", "sqlite-rank0", "postgres-rank1"],
+    [("sqlite", 0), ("postgres", 1)],
+    ids=["sqlite-rank0", "postgres-rank1"],
 )
 def test_a_two_rank_job_survives_a_killed_rank_and_records_one_model(
     tmp_path, request, backend, killed
