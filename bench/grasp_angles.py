@@ -1,8 +1,10 @@
 """Does the grasp head know which angle to grasp at? Every held-out object's episode at all 18 angle
 bins, same pose and grasp point, against the head's 18 outputs for that one image.
 
-    python bench/grasp_angles.py [--grasps 600] [--variants bins,turned] [--seeds 0,1,2] [--objects 150]
-    python bench/grasp_angles.py --models NAME=a.pt,b.pt,c.pt [--models ...]   # score saved checkpoints
+    python bench/grasp_angles.py [--grasps 600] [--variants bins,turned] [--seeds 0,1,2]
+        [--objects 150]
+    # score saved checkpoints
+    python bench/grasp_angles.py --models NAME=a.pt,b.pt,c.pt [--models ...]
 
 The grasp image is taken before the jaws turn, so one image answers for all 18 angles; the physics
 labels each. What is measured, per model (training: grasp only, stage 1 of the preset, on the
@@ -69,7 +71,8 @@ def _init() -> None:
 
 
 def _object_episodes(args: tuple[int, str, int]) -> tuple:
-    """One object: the grasp image and the outcome at each bin's centre angle, same pose and point."""
+    """One object: the grasp image and the outcome at each bin's centre angle,
+    same pose and point."""
     from curiosity.robot.sim.grasp import grasp
     from curiosity.robot.sim.objects import get_object
 
@@ -90,7 +93,8 @@ def _object_episodes(args: tuple[int, str, int]) -> tuple:
 
 
 def angle_set(split: str, n: int, seed: int, workers: int, cache: Path | None) -> dict:
-    """n objects of a split ("validation": training-split objects held out of training; "held_out")."""
+    """n objects of a split ("validation": training-split objects held out of
+    training; "held_out")."""
     path = cache / f"angleset-{split}-{seed}-{n}.pkl" if cache is not None else None
     if path is not None and path.exists():
         return pickle.loads(path.read_bytes())
@@ -118,7 +122,8 @@ def angle_set(split: str, n: int, seed: int, workers: int, cache: Path | None) -
 
 
 def head_logits(model, patches: np.ndarray) -> np.ndarray:
-    """(N, 18) log-odds of success per angle bin (curiosity.workers.evaluate.grasp_probabilities)."""
+    """(N, 18) log-odds of success per angle bin
+    (curiosity.workers.evaluate.grasp_probabilities)."""
     from curiosity.workers.evaluate import grasp_probabilities
 
     p = np.clip(grasp_probabilities(model, patches), 1e-6, 1 - 1e-6)
@@ -186,7 +191,10 @@ def main() -> None:
         "--set",
         action="append",
         default=[],
-        help="config override key=json for every variant (--models: how they are asked, grasp_symmetric=true)",
+        help=(
+            "config override key=json for every variant (--models: how they are asked, "
+            "grasp_symmetric=true)"
+        ),
     )
     ap.add_argument("--grasps", type=int, default=600)
     ap.add_argument(
@@ -201,7 +209,10 @@ def main() -> None:
         "--models",
         action="append",
         default=[],
-        help="NAME=ckpt.pt,ckpt.pt: score these checkpoints (one a seed) instead of training variants",
+        help=(
+            "NAME=ckpt.pt,ckpt.pt: score these checkpoints (one a seed) instead of "
+            "training variants"
+        ),
     )
     a = ap.parse_args()
 
@@ -214,7 +225,8 @@ def main() -> None:
         succ = aset["success"]
         print(
             f"{split}: {len(succ)} objects x {BINS} angles, {succ.mean():.0%} succeed, "
-            f"{np.mean((succ.sum(1) > 0) & (succ.sum(1) < BINS)):.0%} of objects have both outcomes",
+            f"{np.mean((succ.sum(1) > 0) & (succ.sum(1) < BINS)):.0%} of objects have "
+            "both outcomes",
             flush=True,
         )
     print(f"angle sets ready ({time.perf_counter() - t0:.0f} s)", flush=True)
@@ -314,8 +326,8 @@ def main() -> None:
     for split in SPLITS:
         print(f"\n{split} objects ({len(sets[split]['success'])})")
         print(
-            f"{'model':18} {'AUC (all angles)':>16} {'angle AUC within objects':>26} {'best / random angle':>24} "
-            f"{'modulation':>10}"
+            f"{'model':18} {'AUC (all angles)':>16} {'angle AUC within objects':>26} "
+            f"{'best / random angle':>24} {'modulation':>10}"
         )
         for r in (r for r in table if r["split"] == split):
             print(

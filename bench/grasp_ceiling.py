@@ -1,4 +1,5 @@
-"""How predictable is a grasp's outcome in the simulated world at all? An upper bound for the grasp head.
+"""How predictable is a grasp's outcome in the simulated world at all? An upper
+bound for the grasp head.
 
     python bench/grasp_ceiling.py [--grasps 2000] [--angle-objects 96] [--workers 2]
 
@@ -92,7 +93,8 @@ ANGLES = 12
 
 
 def angles_episode(args: tuple[int, str, int]) -> tuple[str, list[bool], bool]:
-    """One held-out object's episode at ANGLES angles and at its narrowest direction, same pose and point."""
+    """One held-out object's episode at ANGLES angles and at its narrowest direction,
+    same pose and point."""
     from curiosity.robot.sim.grasp import grasp
     from curiosity.robot.sim.objects import get_object
 
@@ -224,7 +226,8 @@ def main() -> None:
             f"{r['balanced_accuracy']:>7.3f} ±{r['balanced_accuracy_sd']:.3f}"
         )
     print(
-        "(test: grasps on a quarter of the objects, never trained on; ± is the sd over object splits)"
+        "(test: grasps on a quarter of the objects, never trained on; ± is the sd over "
+        "object splits)"
     )
 
     at = np.array([r[1] for r in angled], float)
@@ -235,7 +238,8 @@ def main() -> None:
         f"best_of_{ANGLES}": float(at.max(1).mean()),
     }
     print(
-        f"\nthe same episode at {ANGLES} angles on {len(angled)} held-out objects: success rate (x a random angle)"
+        f"\nthe same episode at {ANGLES} angles on {len(angled)} held-out objects: success rate (x "
+        "a random angle)"
     )
     for k in ("random_angle", "narrowest", f"best_of_{ANGLES}"):
         print(f"  {k:16} {choice[k]:.3f} ({choice[k] / choice['random_angle']:.2f}x)")

@@ -1,13 +1,15 @@
-"""The served grasp map: the distilled 18-bin student (one pass) against its teacher, the turned head
-asked four ways (72 passes), from the same training run.
+"""The served grasp map: the distilled 18-bin student (one pass) against its teacher, the turned
+head asked four ways (72 passes), from the same training run.
 
-    python bench/grasp_distill.py --quick                      # a small setting: minutes
-    python bench/grasp_distill.py --seeds 0,1,2 --cache DIR    # the cpu preset's stage 1 and distillation
+    # a small setting: minutes
+    python bench/grasp_distill.py --quick
+    # the cpu preset's stage 1 and distillation
+    python bench/grasp_distill.py --seeds 0,1,2 --cache DIR
 
 Per seed: stage 1 of the preset on the simulated robot's random-angle grasps (grasp only, as
-bench/grasp_angles.py trains), then the preset's distillation stage (TrainConfig.grasp_distill_steps,
-curiosity.workers.train); wall time of each. Both heads are then scored on the same held-out objects
-(never trained on):
+bench/grasp_angles.py trains), then the preset's distillation stage
+(TrainConfig.grasp_distill_steps, curiosity.workers.train); wall time of each. Both heads are then
+scored on the same held-out objects (never trained on):
 - AUC: fresh random-angle grasp episodes on held-out objects (bench/representation.py grasp_sets),
   each head's p at the executed angle.
 - Best angle / random angle: each held-out object grasped at all 18 angle bins from one pose and
@@ -88,7 +90,8 @@ def interval(draws: list[float]) -> list[float]:
 
 
 def latency(model, cfg, a, settings: Settings) -> dict:
-    """ms of Engine.graspmap on one 640x480 image: the four-way teacher and the distilled student."""
+    """ms of Engine.graspmap on one 640x480 image: the four-way teacher and
+    the distilled student."""
     from curiosity.workers.export import export_models
 
     engines = {}
@@ -164,8 +167,9 @@ def main() -> None:
     gset = grasp_sets(n_set, 99, a.workers, a.cache)["held_out"]
     aset = angle_set("held_out", n_objects, 99, a.workers, a.cache)
     print(
-        f"data ready: {grasps} grasps, {len(gset['success'])} held-out episodes, {len(aset['success'])} held-out objects "
-        f"x 18 angles ({time.perf_counter() - t_all:.0f} s)",
+        f"data ready: {grasps} grasps, {len(gset['success'])} held-out episodes, "
+        f"{len(aset['success'])} held-out objects x 18 angles "
+        f"({time.perf_counter() - t_all:.0f} s)",
         flush=True,
     )
 
@@ -215,8 +219,9 @@ def main() -> None:
             }
         )
         print(
-            f"seed {seed}: stage 1 {runs[-1]['stage1_s']} s, distillation {runs[-1]['distill_s']} s, "
-            f"AUC teacher {runs[-1]['teacher_auc']:.3f} student {runs[-1]['student_auc']:.3f}",
+            f"seed {seed}: stage 1 {runs[-1]['stage1_s']} s, distillation "
+            f"{runs[-1]['distill_s']} s, AUC teacher {runs[-1]['teacher_auc']:.3f} student "
+            f"{runs[-1]['student_auc']:.3f}",
             flush=True,
         )
 
@@ -286,13 +291,15 @@ def main() -> None:
             "held-out AUC",
             f"{point_auc['teacher']:.3f}",
             f"{point_auc['student']:.3f}",
-            f"{figures['auc']['diff']:+.3f} [{figures['auc']['interval'][0]:+.3f}, {figures['auc']['interval'][1]:+.3f}]",
+            f"{figures['auc']['diff']:+.3f} [{figures['auc']['interval'][0]:+.3f}, "
+            f"{figures['auc']['interval'][1]:+.3f}]",
         ],
         [
             "best / random angle",
             f"{point_best['teacher']:.3f}x",
             f"{point_best['student']:.3f}x",
-            f"{figures['best_vs_random']['diff']:+.3f} [{figures['best_vs_random']['interval'][0]:+.3f}, "
+            f"{figures['best_vs_random']['diff']:+.3f} "
+            f"[{figures['best_vs_random']['interval'][0]:+.3f}, "
             f"{figures['best_vs_random']['interval'][1]:+.3f}]",
         ],
         [
@@ -314,8 +321,8 @@ def main() -> None:
         )
     )
     print(
-        f"angle sets: mean |p_student - p_teacher| {agree_abs:.3f}, same best angle {agree_best:.0%}; "
-        f"{len(per_seed)} seed(s), wall {wall:.0f} s"
+        f"angle sets: mean |p_student - p_teacher| {agree_abs:.3f}, same best angle "
+        f"{agree_best:.0%}; {len(per_seed)} seed(s), wall {wall:.0f} s"
     )
     targets = {
         "student_le_500ms": lat["ms"]["student"] <= 500,

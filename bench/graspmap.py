@@ -1,11 +1,11 @@
 """The dense grasp map against the patch-by-patch loop at the same positions, on a 640x480 image.
 
 Per preset and grasp head (`--heads`: `bins`, the paper's 18-bin head; `turned`: 18 turned passes,
-exact at bin 0 only, curiosity.workers.network.CuriousNet.grasp_map; `symmetric`: that head asked as the mean
-over the jaws' four symmetries, 72 passes, the cpu preset's): a randomly initialised network
-(curiosity.workers.network.build_model) exported and verified by curiosity.workers.export.export_models (the path
-every training job takes). Dense: the service's Engine.graspmap (resize to network scale,
-normalize, one grasp.onnx run, the top grasps).
+exact at bin 0 only, curiosity.workers.network.CuriousNet.grasp_map; `symmetric`: that head asked as
+the mean over the jaws' four symmetries, 72 passes, the cpu preset's): a randomly initialised
+network (curiosity.workers.network.build_model) exported and verified by
+curiosity.workers.export.export_models (the path every training job takes). Dense: the service's
+Engine.graspmap (resize to network scale, normalize, one grasp.onnx run, the top grasps).
 Patch loop: the same image normalized once, the patch at every map position cropped and run in
 batches of `--patch-batch` (as a fair loop would), once with ONNX Runtime (grasp.onnx on
 patch-sized inputs: a 1x1 map each) and once with torch eager (the network's own map of each patch).
@@ -127,7 +127,8 @@ def run_preset(preset: str, head: str, a, settings: Settings) -> dict:
     t = {k: median(v) for k, v in times.items()}
     dense_map = outs["dense_ort"]
     assert dense_map.shape == (18, H, W), (dense_map.shape, H, W)
-    # a turned head's map is exact at bin 0; its other bins are read between cells (curiosity.workers.network)
+    # a turned head's map is exact at bin 0; its other bins are read between cells
+    # (curiosity.workers.network)
     exact = slice(None) if angles == "bins" else slice(0, 1)
     diff = {
         f"dense_vs_{k}": float(np.abs(dense_map - outs[k])[exact].max()) if k in outs else None
@@ -205,7 +206,8 @@ def main() -> None:
             r = run_preset(preset, head, a, settings)
             results.append(r)
             print(
-                f"# {preset} {head}: dense {r['ms']['dense_ort']} ms, speedup {r['speedup_vs_best_loop']}x",
+                f"# {preset} {head}: dense {r['ms']['dense_ort']} ms, speedup "
+                f"{r['speedup_vs_best_loop']}x",
                 flush=True,
             )
     rows = [
@@ -260,14 +262,16 @@ def main() -> None:
             if (preset, "bins") in by and (preset, head) in by:
                 ratios[f"{preset}_{head}_vs_bins"] = round(by[preset, head] / by[preset, "bins"], 2)
                 print(
-                    f"{preset}: the {head} head's dense map takes {ratios[f'{preset}_{head}_vs_bins']:.1f}x the 18-bin head's"
+                    f"{preset}: the {head} head's dense map takes "
+                    f"{ratios[f'{preset}_{head}_vs_bins']:.1f}x the 18-bin head's"
                 )
         if (preset, "turned") in by and (preset, "symmetric") in by:
             ratios[f"{preset}_symmetric_vs_turned"] = round(
                 by[preset, "symmetric"] / by[preset, "turned"], 2
             )
             print(
-                f"{preset}: asked four ways, the turned head's map takes {ratios[f'{preset}_symmetric_vs_turned']:.1f}x"
+                f"{preset}: asked four ways, the turned head's map takes "
+                f"{ratios[f'{preset}_symmetric_vs_turned']:.1f}x"
             )
     emit(
         {

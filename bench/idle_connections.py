@@ -391,11 +391,13 @@ def main() -> None:
         zip(*(memory[k] for k in ("before", "peak", "after")))
     ):
         print(
-            f"server memory, round {k + 1}: {before / mib:.0f} MiB before, {peak / mib:.0f} MiB peak with {args.http} "
-            f"idle HTTP connections and {args.grpc} idle gRPC streams, {after / mib:.0f} MiB after"
+            f"server memory, round {k + 1}: {before / mib:.0f} MiB before, {peak / mib:.0f} MiB "
+            f"peak with {args.http} idle HTTP connections and {args.grpc} idle gRPC streams, "
+            f"{after / mib:.0f} MiB after"
         )
     print(
-        f"most growth while held: {max(grew) / mib:.1f} MiB, {per_connection_kib:.1f} KiB an idle connection"
+        f"most growth while held: {max(grew) / mib:.1f} MiB, {per_connection_kib:.1f} KiB an "
+        "idle connection"
     )
     for what, timeout, seen_ in (
         ("idle HTTP connections closed", args.header_timeout, figures["http_closed"]),

@@ -100,7 +100,8 @@ def raw_post(rec: dict, images: list[tuple[str, bytes]]) -> bytes:
     ]
     for role, data in images:
         parts.append(
-            f'--{BOUNDARY}\r\nContent-Disposition: form-data; name="{role}"; filename="{role}.png"\r\n'
+            f'--{BOUNDARY}\r\nContent-Disposition: form-data; name="{role}"; '
+            f'filename="{role}.png"\r\n'
             f"Content-Type: image/png\r\n\r\n".encode()
             + data
             + b"\r\n"
@@ -108,7 +109,8 @@ def raw_post(rec: dict, images: list[tuple[str, bytes]]) -> bytes:
     body = b"".join(parts) + f"--{BOUNDARY}--\r\n".encode()
     head = (
         f"POST /interactions HTTP/1.1\r\nHost: 127.0.0.1\r\nAuthorization: Bearer {ADMIN_KEY}\r\n"
-        f"Content-Type: multipart/form-data; boundary={BOUNDARY}\r\nContent-Length: {len(body)}\r\n\r\n"
+        f"Content-Type: multipart/form-data; boundary={BOUNDARY}\r\n"
+        f"Content-Length: {len(body)}\r\n\r\n"
     )
     return head.encode() + body
 

@@ -3,8 +3,9 @@
 One keep-alive client, one request at a time (no concurrency to hide a fixed cost behind):
 - wire: a live `curiosity serve` (embedded default, no worker) over loopback, from a client that
   writes ready request bytes and reads each answer by its length;
-- in-process: the same FastAPI app (curiosity.service.api.app.create_app, its own data directory) called as
-  an ASGI app with a ready scope: every middleware, route and answer, no socket, no HTTP parsing.
+- in-process: the same FastAPI app (curiosity.service.api.app.create_app, its own data directory)
+  called as an ASGI app with a ready scope: every middleware, route and answer, no
+  socket, no HTTP parsing.
 Two clients: httpx (a user's client; its own cost is on both sides alike, and the ratio between
 them is the figure guarded), and a lean pair (below) that shows the service's own cost.
 Routes: `GET /healthz` (does nothing), `GET /stats` (one read of the database), `POST
@@ -28,7 +29,9 @@ from pathlib import Path
 
 import httpx
 import numpy as np
-from common import AUTH_KEY, emit, encode_png, fmt_table, median, scene  # noqa: E402  (puts the repo on sys.path)
+
+# puts the repo on sys.path
+from common import AUTH_KEY, emit, encode_png, fmt_table, median, scene  # noqa: E402
 
 from curiosity.cli.local import LocalService
 from curiosity.service.api.app import create_app
@@ -54,8 +57,9 @@ def grasp_body(png: bytes) -> bytes:
     }
     return (
         (
-            f'--{BOUNDARY}\r\nContent-Disposition: form-data; name="record"\r\nContent-Type: application/json\r\n\r\n'
-            f'{json.dumps(record)}\r\n--{BOUNDARY}\r\nContent-Disposition: form-data; name="image"; filename="i.png"\r\n'
+            f'--{BOUNDARY}\r\nContent-Disposition: form-data; name="record"\r\n'
+            f"Content-Type: application/json\r\n\r\n{json.dumps(record)}\r\n--{BOUNDARY}\r\n"
+            'Content-Disposition: form-data; name="image"; filename="i.png"\r\n'
             f"Content-Type: image/png\r\n\r\n"
         ).encode()
         + png

@@ -30,7 +30,8 @@ from curiosity.robot.sim.trials import bootstrap_ci, compare  # noqa: E402
 
 
 def load(path: Path) -> dict:
-    """The finished loop of a data directory: its rounds and the random sampler's per-object figures."""
+    """The finished loop of a data directory: its rounds and the random
+    sampler's per-object figures."""
     result = json.loads((path / "loop.json").read_text()).get("result")
     if result is None:
         raise SystemExit(f"{path}: its loop has not finished (run `curiosity loop` there again)")
@@ -38,7 +39,8 @@ def load(path: Path) -> dict:
     missing = [r["round"] for r in state["rounds"] if "candidate_per_object" not in r]
     if missing:
         raise SystemExit(
-            f"{path}: rounds {missing} have no per-object figures: run the loop again with --candidates"
+            f"{path}: rounds {missing} have no per-object figures: run the loop again with "
+            "--candidates"
         )
     return state
 
@@ -134,8 +136,8 @@ def main() -> None:
         )
     )
     print(
-        f"random sampler on the same episodes: {sampler.mean():.3f} [{figures['sampler_ci'][0]:.3f}, "
-        f"{figures['sampler_ci'][1]:.3f}]"
+        "random sampler on the same episodes: "
+        f"{sampler.mean():.3f} [{figures['sampler_ci'][0]:.3f}, {figures['sampler_ci'][1]:.3f}]"
     )
     for policy, f in figures["loops"].items():
         if policy != "random":

@@ -33,7 +33,8 @@ def torch_lrn(self, x):
 
 
 def cycle(model, cfg, batch: int) -> None:
-    """Forward and backward of each task once (the losses' shapes, not their values, matter here)."""
+    """Forward and backward of each task once (the losses' shapes, not their
+    values, matter here)."""
     side = cfg.input_size
     x, x2 = torch.randn(batch, 3, side, side), torch.randn(batch, 3, side, side)
     model.zero_grad(set_to_none=True)
@@ -78,7 +79,8 @@ def main() -> None:
     med = {name: statistics.median(v) for name, v in times.items()}
     images = a.batch * 5  # grasp 1, push 2, poke 1, identity 1
     print(
-        f"{a.preset} preset, batch {a.batch}, {a.threads} threads, median of {a.repeats} x {a.steps} cycles"
+        f"{a.preset} preset, batch {a.batch}, {a.threads} threads, median of {a.repeats} x "
+        f"{a.steps} cycles"
     )
     print(f"{'variant':8} {'cycle s':>8} {'img/s':>7} {'vs torch':>9}")
     for name, s in med.items():

@@ -1,18 +1,20 @@
-"""Does robot training beat random weights? Trains recipes with several seeds and measures them on the
-held-out objects, with intervals, the way the product does (workers/evaluate.py), without a server.
+"""Does robot training beat random weights? Trains recipes with several seeds and measures them on
+the held-out objects, with intervals, the way the product does (workers/evaluate.py), without a
+server.
 
-    python bench/representation.py --variants all,identity,random --seeds 0,1,2 [--cache DIR] [--transfer SET]
+    python bench/representation.py --variants all,identity,random --seeds 0,1,2 [--cache DIR]
+        [--transfer SET]
 
-Data: the simulated robot (curiosity.robot.sim) builds records in this process's pool; they become arrays
-through the job's own code (curiosity.workers.data.store.training_data / eval_data), so the figures are those a
-training job would produce from the same records. Collected records are cached (--cache) so that
-variants and seeds share one data set.
+Data: the simulated robot (curiosity.robot.sim) builds records in this process's pool; they become
+arrays through the job's own code (curiosity.workers.data.store.training_data / eval_data), so the
+figures are those a training job would produce from the same records. Collected records are cached
+(--cache) so that variants and seeds share one data set.
 
 Choosing (recipes, checkpoints) happens on the validation objects (views of training-split objects
 held out of training); the held-out (eval) objects are only reported. The table prints both, and the
 last line is one JSON object of the figures. With --transfer (a set from `curiosity transfer build`)
-every variant and baseline is also measured on the transfer set's protocols (curiosity.workers.transfer),
-which are reported, never chosen on.
+every variant and baseline is also measured on the transfer set's protocols
+(curiosity.workers.transfer), which are reported, never chosen on.
 """
 
 from __future__ import annotations
@@ -251,9 +253,9 @@ def score_grasp_sets(
 ) -> dict:
     """The grasp head's AUC and balanced accuracy on each grasp set, with 95% intervals resampling
     objects (grasps of one object are not independent). `prior`: balanced accuracy's threshold
-    (curiosity.workers.evaluate.grasp_metrics). Also each set's mean p (against its success rate: the head's
-    calibration) and held-out balanced accuracy at the threshold that best splits the validation
-    set (chosen on validation objects only)."""
+    (curiosity.workers.evaluate.grasp_metrics). Also each set's mean p (against its success rate:
+    the head's calibration) and held-out balanced accuracy at the threshold that best splits the
+    validation set (chosen on validation objects only)."""
     from curiosity.workers.evaluate import grasp_metrics, grasp_probabilities
 
     out, probs = {}, {}
@@ -344,13 +346,19 @@ def main() -> None:
         "--grasp-set",
         type=int,
         default=0,
-        help="score the grasp head on this many fresh labelled grasps on validation and on held-out objects",
+        help=(
+            "score the grasp head on this many fresh labelled grasps on validation and on "
+            "held-out objects"
+        ),
     )
     ap.add_argument(
         "--transfer",
         type=Path,
         default=None,
-        help="a transfer set (curiosity transfer build): every variant and baseline also measured on it",
+        help=(
+            "a transfer set (curiosity transfer build): every variant and baseline also "
+            "measured on it"
+        ),
     )
     a = ap.parse_args()
 
@@ -457,7 +465,8 @@ def main() -> None:
             heads = {k: round(v, 3) for k, v in r["heads"].items() if isinstance(v, float)}
             print(
                 f"{variant} seed {seed}: held-out inst R@1 {r['instance']['recall@1']:.3f} mAP "
-                f"{r['instance']['mAP']:.3f} | validation {r['validation']} | heads {heads} | {r['train_s']:.0f} s",
+                f"{r['instance']['mAP']:.3f} | validation {r['validation']} | heads {heads} | "
+                f"{r['train_s']:.0f} s",
                 flush=True,
             )
         results[variant] = average_methods(runs[variant])
@@ -473,7 +482,8 @@ def main() -> None:
     base = evaluate_baselines(cfg0, ev)
     results.update(base)
     print(
-        f"\n{'method':14} {'inst R@1':>22} {'inst mAP':>22} {'cat mAP':>22} {'probe':>6}  vs random: inst R@1 / mAP"
+        f"\n{'method':14} {'inst R@1':>22} {'inst mAP':>22} {'cat mAP':>22} {'probe':>6}  vs "
+        "random: inst R@1 / mAP"
     )
     for name, r in results.items():
         cells = [
@@ -487,7 +497,8 @@ def main() -> None:
         if name != "random_init":
             c = compare(r, results["random_init"])
             vs = "  ".join(
-                f"{c['instance'][m]['diff']:+.3f} [{c['instance'][m]['low']:+.3f},{c['instance'][m]['high']:+.3f}] "
+                f"{c['instance'][m]['diff']:+.3f} "
+                f"[{c['instance'][m]['low']:+.3f},{c['instance'][m]['high']:+.3f}] "
                 f"{c['instance'][m]['verdict']}"
                 for m in ("recall@1", "mAP")
             )
@@ -530,7 +541,8 @@ def main() -> None:
         print(
             f"{one} vs {other}: "
             + "  ".join(
-                f"{lv} {m} {c[lv][m]['diff']:+.3f} [{c[lv][m]['low']:+.3f}, {c[lv][m]['high']:+.3f}] {c[lv][m]['verdict']}"
+                f"{lv} {m} {c[lv][m]['diff']:+.3f} [{c[lv][m]['low']:+.3f}, "
+                f"{c[lv][m]['high']:+.3f}] {c[lv][m]['verdict']}"
                 for lv, m in (("instance", "recall@1"), ("instance", "mAP"), ("category", "mAP"))
             )
         )
@@ -540,8 +552,9 @@ def main() -> None:
             **transfer.baselines(cfg0, tset, timages),
         }
         print(
-            f"\ntransfer set ({tset.n_objects} objects x {len(tset.object_ids) // tset.n_objects} views; "
-            f"far viewpoints >= {transfer.FAR_DEG:.0f} degrees apart):"
+            f"\ntransfer set ({tset.n_objects} objects x "
+            f"{len(tset.object_ids) // tset.n_objects} views; far viewpoints >= "
+            f"{transfer.FAR_DEG:.0f} degrees apart):"
         )
         print("\n".join(transfer.table(methods)))
         figures = {

@@ -1,5 +1,6 @@
-"""Retrieval top-k: curiosity.service.serving.gallery.build_index's ANN (IVF) index against brute force (the exact
-inner-product index it builds below `ann_threshold`), on synthetic clustered unit vectors.
+"""Retrieval top-k: curiosity.service.serving.gallery.build_index's ANN (IVF) index against brute
+force (the exact inner-product index it builds below `ann_threshold`), on synthetic
+clustered unit vectors.
 
 Data: `clusters` random centres (N(0, 1) per dimension); each vector is a centre plus N(0, spread^2)
 noise per dimension, L2-normalized (spread 1: a member's cosine to another member of its cluster
@@ -7,8 +8,8 @@ noise per dimension, L2-normalized (spread 1: a member's cosine to another membe
 not in the gallery. Exact answers come from the flat index. Latency is per single query (what
 /retrieve does), median over the queries; brute force on fewer queries (it is slow). Settings
 (threshold, nprobe, recall) are the service's defaults unless overridden: by default nprobe is
-tuned at build on the gallery's own vectors (curiosity.service.serving.gallery.tune_nprobe), so the recall
-reported here, on fresh queries, checks that tuning too.
+tuned at build on the gallery's own vectors (curiosity.service.serving.gallery.tune_nprobe), so the
+recall reported here, on fresh queries, checks that tuning too.
 
     python bench/retrieve.py                   # 1M x 512 and 100K x 2048 (cpu preset fc7)
     python bench/retrieve.py --paper           # also 100K x 4096 (paper preset fc7)
@@ -23,7 +24,9 @@ import time
 
 import faiss
 import numpy as np
-from common import emit, fmt_table, median, peak_rss_gb, rss_gb  # noqa: E402  (puts the repo on sys.path)
+
+# puts the repo on sys.path
+from common import emit, fmt_table, median, peak_rss_gb, rss_gb  # noqa: E402
 
 from curiosity.service.config import Settings
 from curiosity.service.serving.gallery import build_index
@@ -238,8 +241,8 @@ def main() -> None:
     ]
     print(fmt_table(header, rows))
     print(
-        f"faiss {faiss.__version__}, {faiss.omp_get_max_threads()} OpenMP threads; peak RSS {peak_rss_gb():.2f} GB; "
-        f"total {time.perf_counter() - t_start:.0f} s"
+        f"faiss {faiss.__version__}, {faiss.omp_get_max_threads()} OpenMP threads; peak RSS "
+        f"{peak_rss_gb():.2f} GB; total {time.perf_counter() - t_start:.0f} s"
     )
     emit(
         {

@@ -37,7 +37,8 @@ from curiosity.robot.records import KINDS  # noqa: E402
 
 
 def sim_rate(kind: str, n: int, workers: int, seed: int) -> tuple[float, float]:
-    """(per wall-clock minute per worker, per CPU minute of this process: only meaningful in-process)."""
+    """(per wall-clock minute per worker, per CPU minute of this process: only
+    meaningful in-process)."""
     from curiosity.robot.sim.collector import Collector, SimConfig, Task
 
     with Collector(SimConfig(seed=seed), workers) as c:
@@ -110,7 +111,8 @@ def train_and_serve(url: str, key: str, grasps: int, seed: int, train: dict) -> 
 
 
 def policy_times(n: int, url: str, key: str, grpc: str | None, seed: int) -> dict:
-    """Per policy: seconds per grasp attempt (mean over n, after one warm-up) and seconds of it in /graspmap."""
+    """Per policy: seconds per grasp attempt (mean over n, after one warm-up) and
+    seconds of it in /graspmap."""
     from curiosity.robot.policy import POLICIES
     from curiosity.robot.sim.collector import Asking, SimConfig, Task, collect
     from curiosity.robot.sim.world import World
@@ -178,14 +180,15 @@ def policies_main(args) -> None:
     base = times["random"]["attempt_s"]
     head = (model or {}).get("config", {})
     print(
-        f"seconds per grasp attempt (n={args.n} each, the same episodes; {os.cpu_count()} cores; /graspmap over "
-        f"{'gRPC' if grpc else 'REST'}; served head: {head.get('grasp_angles', '?')}"
+        f"seconds per grasp attempt (n={args.n} each, the same episodes; {os.cpu_count()} cores; "
+        f"/graspmap over {'gRPC' if grpc else 'REST'}; served head: {head.get('grasp_angles', '?')}"
         f"{', asked four ways' if head.get('grasp_symmetric') else ''})"
     )
     print(f"{'policy':>8} {'s/attempt':>10} {'x random':>9} {'in map':>8} {'success':>8}")
     for policy, row in times.items():
         print(
-            f"{policy:>8} {row['attempt_s']:10.3f} {row['attempt_s'] / base:9.2f} {row['ask_s']:8.3f} {row['success']:8.2f}"
+            f"{policy:>8} {row['attempt_s']:10.3f} {row['attempt_s'] / base:9.2f} "
+            f"{row['ask_s']:8.3f} {row['success']:8.2f}"
         )
     print(
         json.dumps(

@@ -181,7 +181,8 @@ def main() -> None:
         )
     )
     print(
-        f"stored rows {stored}, acknowledged records {acknowledged}: {'equal' if stored == acknowledged else 'DIFFERENT'}"
+        f"stored rows {stored}, acknowledged records {acknowledged}: "
+        f"{'equal' if stored == acknowledged else 'DIFFERENT'}"
     )
     emit(figures)
     if stored != acknowledged:

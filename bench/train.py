@@ -1,5 +1,6 @@
-"""Training-loop overhead: curiosity.workers.train.train against a bare PyTorch loop over the same network,
-batch size and in-memory data, in one run, for stage 1 (grasp) and stage 2 (all four tasks).
+"""Training-loop overhead: curiosity.workers.train.train against a bare PyTorch loop over the same
+network, batch size and in-memory data, in one run, for stage 1 (grasp) and
+stage 2 (all four tasks).
 
 The bare loop is the least a hand-written loop must do: data pre-normalized as float tensors,
 random indices, forward, loss, backward, step (stage 2: heads after their backward, the root
@@ -21,7 +22,8 @@ includes waiting for the slower rank) and the share of step time spent waiting f
 time it is drawn. On a machine with fewer cores than N x threads + loader processes this
 measures overhead (communication, contention), not speed-up.
 
-    python bench/train.py --workers 2 [--steps 6] [--batch 8] [--repeats 2] [--threads 1] [--examples 256]
+    python bench/train.py --workers 2 [--steps 6] [--batch 8] [--repeats 2] [--threads 1]
+        [--examples 256]
 """
 
 from __future__ import annotations
@@ -138,9 +140,10 @@ def our_loop(data, cfg, stage: int, steps: int) -> tuple[list[float], float, flo
     return ends, sum(data_s[1:]) / (ends[-1] - ends[0]), total
 
 
-# ---------------------------------------------------------------- --workers N: data-parallel scaling
+# --------------------------------------------------------------- --workers N: data-parallel scaling
 
-SKIP = 2  # steps left out of each run's figures: the loader's start, the first all_reduces' connections
+# steps left out of each run's figures: the loader's start, the first all_reduces' connections
+SKIP = 2
 
 
 def stored_images(data, px: int, rng: np.random.Generator) -> tuple[dict, dict[str, bytes]]:
@@ -179,7 +182,8 @@ def stored_images(data, px: int, rng: np.random.Generator) -> tuple[dict, dict[s
 def _rank(
     rank: int, world: int, port: int, cfg_dict: dict, source, loader_workers: int, threads: int, out
 ) -> None:
-    """One rank of a run, a process of its own: (rank, per-step [end time, data_s, comm_s]) on `out`."""
+    """One rank of a run, a process of its own: (rank, per-step [end time,
+    data_s, comm_s]) on `out`."""
     import torch.distributed as dist
 
     from curiosity.service.jobs.presets import TrainConfig
@@ -256,8 +260,8 @@ def figures(ranks: list[list[tuple]]) -> dict:
 
 
 def start_s3(blobs: dict[str, bytes]):
-    """moto_server on a free loopback port (curiosity.cli.local.start_s3_server, as the tests start it), a bucket holding
-    the blobs; (process, bucket, endpoint)."""
+    """moto_server on a free loopback port (curiosity.cli.local.start_s3_server, as the tests start
+    it), a bucket holding the blobs; (process, bucket, endpoint)."""
     from curiosity.cli.local import start_s3_server
     from curiosity.service.storage.blobs import S3BlobStore
 
@@ -337,12 +341,13 @@ def scaling(a) -> None:
         "sources": {},
     }
     print(
-        f"stage 2 (all four tasks), {a.preset} preset, batch {a.batch} per rank, {a.threads} thread(s) a rank, "
-        f"{a.loader_workers} loader process(es) a streamed rank, cache off; {os.cpu_count()} cores, "
-        f"load average {load[0]} at the start"
+        f"stage 2 (all four tasks), {a.preset} preset, batch {a.batch} per rank, "
+        f"{a.threads} thread(s) a rank, {a.loader_workers} loader process(es) a streamed rank, "
+        f"cache off; {os.cpu_count()} cores, load average {load[0]} at the start"
     )
     print(
-        f"{'source':>7} {'ranks':>5} {'step s':>7} {'img/s':>7} {'efficiency':>10} {'comm s/step':>11} {'data wait':>9}"
+        f"{'source':>7} {'ranks':>5} {'step s':>7} {'img/s':>7} {'efficiency':>10} "
+        f"{'comm s/step':>11} {'data wait':>9}"
     )
     for name in sources:
         med = {
@@ -365,8 +370,9 @@ def scaling(a) -> None:
         }
         for w in (1, N):
             print(
-                f"{name:>7} {w:>5} {med[w]['step_s']:>7.2f} {ips[w]:>7.1f} {'' if w == 1 else f'{eff:.0%}':>10} "
-                f"{med[w]['comm_s']:>11.3f} {med[w]['data_wait_share']:>9.1%}"
+                f"{name:>7} {w:>5} {med[w]['step_s']:>7.2f} {ips[w]:>7.1f} "
+                f"{'' if w == 1 else f'{eff:.0%}':>10} {med[w]['comm_s']:>11.3f} "
+                f"{med[w]['data_wait_share']:>9.1%}"
             )
     wait_max = max(
         v[f"ranks{w}"]["data_wait_share"] for v in out["sources"].values() for w in (1, N)
@@ -375,15 +381,16 @@ def scaling(a) -> None:
     out["data_wait_target_met"] = wait_max <= 0.05
     if os.cpu_count() < N * (a.threads + a.loader_workers):
         print(
-            f"note: {N} ranks x ({a.threads} thread(s) + {a.loader_workers} loader process(es)) on {os.cpu_count()} "
-            "cores: the ranks share the cores, so this measures data-parallel overhead (communication, "
-            "contention), not speed-up"
+            f"note: {N} ranks x ({a.threads} thread(s) + {a.loader_workers} loader process(es)) on "
+            f"{os.cpu_count()} cores: the ranks share the cores, so this measures data-parallel "
+            "overhead (communication, contention), not speed-up"
         )
         out["measures"] = "overhead (fewer cores than the ranks use)"
     else:
         out["measures"] = "speed-up"
     print(
-        f"data wait share, worst run: {wait_max:.1%} (target <= 5%: {'met' if wait_max <= 0.05 else 'NOT met'})"
+        f"data wait share, worst run: {wait_max:.1%} (target <= 5%: "
+        f"{'met' if wait_max <= 0.05 else 'NOT met'})"
     )
     print(json.dumps(out))
 

@@ -47,8 +47,8 @@ class Api:
             r = self.http.request(method, path, **kwargs)
         except httpx.TransportError as e:
             raise Unreachable(
-                f"cannot reach {self.server}: {e or type(e).__name__} (is `curiosity serve` running? "
-                "--server or CURIOSITY_SERVER)"
+                f"cannot reach {self.server}: {e or type(e).__name__} (is `curiosity serve` "
+                "running? --server or CURIOSITY_SERVER)"
             ) from None
         if r.status_code >= 400:
             raise ApiError(method, path, r)

@@ -4,7 +4,8 @@ Start the service; the simulated robot collects on training objects and on held-
 objects and sends everything over the wire; train the `cpu` preset (at the demo's budget,
 DEMO_TRAIN) with evaluation against the random-init and colour-histogram baselines; promote (the
 worker exports, verifies and indexes); then call /retrieve and /graspmap as any client would. A
-results table at the end and an HTML report in the data directory. Every step goes through the public API.
+results table at the end and an HTML report in the data directory. Every step goes
+through the public API.
 
 The robot's records are a function of their seed, not of the order its parallel workers send them
 in, and the model a function of the records (docs/design.md, "Reproducibility"); the demo's own
@@ -93,7 +94,7 @@ class Demo:
 
         return _Step()
 
-    # --- the steps ----------------------------------------------------------------------------------
+    # --- the steps --------------------------------------------------------------------------------
 
     def transfer_set(self) -> Path | None:
         """The transfer set (household objects from outside the world, docs/transfer.md), rendered
@@ -114,7 +115,8 @@ class Demo:
             )
             return None
         console.print(
-            f"transfer set: {info['objects']} household objects x {info['views']} views ({info['seconds']:.0f} s)"
+            f"transfer set: {info['objects']} household objects x {info['views']} views "
+            f"({info['seconds']:.0f} s)"
         )
         return path
 
@@ -184,7 +186,8 @@ class Demo:
                 losses = " ".join(f"{k} {v:.3f}" for k, v in (job.get("losses") or {}).items())
                 where = phase_text(job)
                 bar.update(task, completed=job["progress"], losses=losses, where=where)
-                # a log file sees no bar: a plain progress line every 15 s, and at each new phase, instead
+                # a log file sees no bar: a plain progress line every 15 s, and at
+                # each new phase, instead
                 if not console.is_terminal and (
                     time.monotonic() - last_line[0] >= 15 or job.get("phase") != last_line[1]
                 ):
@@ -343,7 +346,8 @@ def run_demo(
         console.print(f"[red bold]demo failed:[/] {type(e).__name__}: {e}")
     if keep_serving and ok:
         console.print(
-            f"\nserving at {demo.url} (dashboard at {demo.url}/), admin key: [bold]{demo.key}[/]; Ctrl-C stops"
+            f"\nserving at {demo.url} (dashboard at {demo.url}/), admin key: [bold]{demo.key}[/]; "
+            "Ctrl-C stops"
         )
         try:
             demo.service.proc.wait()
@@ -353,7 +357,7 @@ def run_demo(
     return 0 if ok else 1
 
 
-# --- output ------------------------------------------------------------------------------------------
+# --- output ---------------------------------------------------------------------------------------
 
 
 def verdict_lines(metrics: dict) -> list[str]:
@@ -390,7 +394,8 @@ def transfer_lines(metrics: dict) -> list[str]:
     t = metrics.get("transfer") or {}
     if not t.get("available"):
         return [
-            f"no transfer figure: {t.get('reason') or 'the model was not measured on a transfer set'}"
+            "no transfer figure: "
+            f"{t.get('reason') or 'the model was not measured on a transfer set'}"
         ]
     lines = []
     for protocol, words in TRANSFER_PROTOCOLS.items():
@@ -407,8 +412,8 @@ def transfer_lines(metrics: dict) -> list[str]:
             "inside the noise": "is NOT distinguishable from",
         }[d["verdict"]]
         lines.append(
-            f"ours {word} random-init root on {t['objects']} household objects from outside the world, "
-            f"{words}: instance R@1 {figure_text(d)} (paired over objects, 95%)"
+            f"ours {word} random-init root on {t['objects']} household objects from outside the "
+            f"world, {words}: instance R@1 {figure_text(d)} (paired over objects, 95%)"
         )
     return lines
 
@@ -419,9 +424,11 @@ def grasp_line(metrics: dict) -> str | None:
         return None
     word = "above" if h["grasp_balanced_accuracy"] > 0.5 else "NOT above"
     return (
-        f"grasp head on validation objects ({h['grasp_n']} grasps, {h['grasp_success_rate']:.0%} succeeded): "
-        f"balanced accuracy {h['grasp_balanced_accuracy']:.3f} ({word} 0.5, the majority class), "
-        f"AUC {h['grasp_auc']:.3f}, accuracy {h['grasp_accuracy']:.3f} vs majority {h['grasp_majority_baseline']:.3f}"
+        f"grasp head on validation objects ({h['grasp_n']} grasps, "
+        f"{h['grasp_success_rate']:.0%} succeeded): balanced accuracy "
+        f"{h['grasp_balanced_accuracy']:.3f} ({word} 0.5, the majority class), AUC "
+        f"{h['grasp_auc']:.3f}, accuracy {h['grasp_accuracy']:.3f} vs majority "
+        f"{h['grasp_majority_baseline']:.3f}"
     )
 
 
@@ -433,8 +440,8 @@ def print_model(out: Console, model: dict, heads: bool = False) -> None:
     ours = metrics.get("ours")
     if ours:
         title = (
-            f"held-out objects: {ours.get('n_objects')} objects, {ours.get('n_queries')} queries (every view); "
-            "95% intervals resample objects"
+            f"held-out objects: {ours.get('n_objects')} objects, {ours.get('n_queries')} queries "
+            "(every view); 95% intervals resample objects"
         )
         table = Table(title=title)
         for col in ("method", *(f[2] for f in FIGURES), "probe acc"):
@@ -450,8 +457,8 @@ def print_model(out: Console, model: dict, heads: bool = False) -> None:
         out.print(table)
     else:
         out.print(
-            "no evaluation on held-out objects (trained with evaluation off, or with no held-out views: "
-            "records of meta split=eval)",
+            "no evaluation on held-out objects (trained with evaluation off, or with no held-out "
+            "views: records of meta split=eval)",
             soft_wrap=True,
             highlight=False,
         )
@@ -483,8 +490,9 @@ def print_model(out: Console, model: dict, heads: bool = False) -> None:
         "grasp_turned_bins_vs_patches_mean"
     )  # a turned head: bin 0 exact, the rest read between cells
     out.print(
-        f"export verified: embed ORT vs torch {v.get('embed_ort_vs_torch', 0):.1e}, grasp ORT vs torch "
-        f"{v.get('grasp_ort_vs_torch', 0):.1e}, dense map vs patches {v.get('grasp_dense_vs_patches', 0):.1e}"
+        f"export verified: embed ORT vs torch {v.get('embed_ort_vs_torch', 0):.1e}, grasp ORT vs "
+        f"torch {v.get('grasp_ort_vs_torch', 0):.1e}, dense map vs patches "
+        f"{v.get('grasp_dense_vs_patches', 0):.1e}"
         + ("" if turned is None else f" (bin 0; other bins, read between cells: mean {turned:.3f})")
     )
 
@@ -512,13 +520,14 @@ def print_results(model: dict, result: dict, timings, total: float, report: Path
     console.print(verdict_line(acted), soft_wrap=True, highlight=False)
     best = result["graspmap"]["best"]
     console.print(
-        f"graspmap best grasp: u={best['u']:.0f} v={best['v']:.0f} theta={best['theta_deg']:.0f} p={best['p']:.2f}"
+        "graspmap best grasp: "
+        f"u={best['u']:.0f} v={best['v']:.0f} theta={best['theta_deg']:.0f} p={best['p']:.2f}"
     )
     same = sum(n["object_id"] == result["query"]["object_id"] for n in result["neighbors"])
     r1 = (((model.get("metrics") or {}).get("ours") or {}).get("instance") or {}).get("recall@1")
     console.print(
-        f"retrieval (the held-out view of lowest record id): {same} of the top {len(result['neighbors'])} "
-        "are the query's object"
+        f"retrieval (the held-out view of lowest record id): {same} of the top "
+        f"{len(result['neighbors'])} are the query's object"
         + (
             f"; the model's held-out R@1 is {r1:.3f} (a query's nearest image is "
             "its object that often)"

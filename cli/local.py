@@ -20,8 +20,8 @@ def free_port() -> int:
 
 
 def start_s3_server() -> tuple[subprocess.Popen, str]:
-    """moto's S3-compatible server as a process on a free loopback port, once it answers: (process, url).
-    FileNotFoundError when moto_server is neither on PATH nor beside this Python."""
+    """moto's S3-compatible server as a process on a free loopback port, once it answers: (process,
+    url). FileNotFoundError when moto_server is neither on PATH nor beside this Python."""
     import shutil
 
     exe = shutil.which("moto_server") or str(Path(sys.executable).parent / "moto_server")
@@ -101,7 +101,8 @@ class LocalService:
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
                 raise RuntimeError(
-                    f"the service exited ({self.proc.returncode}): {self.log_path.read_text()[-3000:]}"
+                    f"the service exited ({self.proc.returncode}): "
+                    f"{self.log_path.read_text()[-3000:]}"
                 )
             try:
                 ours = (

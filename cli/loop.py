@@ -69,7 +69,8 @@ def same_setting(state: dict, spec: LoopJobIn, data_dir: Path) -> None:
     """LoopFailed unless the loop recorded in `data_dir` can be gone on from with `spec`."""
     if state.get("key") != spec.resume_key():
         raise LoopFailed(
-            f"{data_dir} holds rounds of another setting ({state.get('key')}); use another --data-dir"
+            f"{data_dir} holds rounds of another setting ({state.get('key')}); use "
+            "another --data-dir"
         )
     if state.get("policy") != spec.policy and state.get("rounds_done", 0) > 1:
         raise LoopFailed(
@@ -133,7 +134,8 @@ class Loop:
         return r.json()["job_id"]
 
     def save(self, job_id: str, result: dict | None = None) -> None:
-        """loop.json: the job, its setting, and once it has finished its result (bench/loop_curve.py reads it)."""
+        """loop.json: the job, its setting, and once it has finished its result
+        (bench/loop_curve.py reads it)."""
         tmp = self.state_path.with_suffix(".tmp")
         tmp.write_text(
             json.dumps(
@@ -148,7 +150,8 @@ class Loop:
         os.replace(tmp, self.state_path)
 
     def watch(self, job_id: str) -> dict:
-        """Print the job's steps and rounds (its `loop` and `round` events) until it ends; its row."""
+        """Print the job's steps and rounds (its `loop` and `round` events)
+        until it ends; its row."""
         for _, type_, data in job_events(self.c, job_id):
             if type_ in ("loop", "round") or (type_ == "status" and data.get("error")):
                 console.print(
@@ -174,8 +177,8 @@ def _fig(x) -> str:
 
 def print_table(result: dict) -> None:
     table = Table(
-        title=f"rounds: served model, greedy, {result['heldout_grasps']} grasps of {result['heldout_objects']} "
-        "held-out objects (95% intervals "
+        title=f"rounds: served model, greedy, {result['heldout_grasps']} grasps of "
+        f"{result['heldout_objects']} held-out objects (95% intervals "
         f"resample objects); random sampler {_fig(result['random_success'])} "
         f"[{_fig(result['random_ci'][0])}, {_fig(result['random_ci'][1])}]"
     )
@@ -198,7 +201,8 @@ def print_table(result: dict) -> None:
         s = row["seconds"]
         mine = (
             [
-                f"{_fig(row['candidate_success'])} [{_fig(row['candidate_ci'][0])}, {_fig(row['candidate_ci'][1])}]",
+                f"{_fig(row['candidate_success'])} [{_fig(row['candidate_ci'][0])}, "
+                f"{_fig(row['candidate_ci'][1])}]",
                 ratio_text(row["candidate_vs_random"]),
             ]
             if "candidate_success" in row

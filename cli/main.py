@@ -52,7 +52,8 @@ class OneLineErrors(TyperGroup):
             if get_settings().log_level.upper() == "DEBUG":
                 raise
             fail(
-                f"unexpected error: {type(e).__name__}: {e} (CURIOSITY_LOG_LEVEL=DEBUG shows where)",
+                f"unexpected error: {type(e).__name__}: {e} (CURIOSITY_LOG_LEVEL=DEBUG "
+                "shows where)",
                 EXIT_REFUSED,
             )
 
@@ -78,7 +79,8 @@ db_app = typer_app("Database schema migrations.")
 blobs_app = typer_app("Blob store maintenance.")
 records_app = typer_app("Put stored records right: quarantine or delete one (as an admin).")
 transfer_app = typer_app(
-    "The transfer set: household objects from outside the world, for the evaluation (docs/transfer.md)."
+    "The transfer set: household objects from outside the world, for the evaluation "
+    "(docs/transfer.md)."
 )
 app.add_typer(keys_app, name="keys")
 app.add_typer(jobs_app, name="jobs")
@@ -134,7 +136,10 @@ def robot(ctx: typer.Context):
 def _preset_help() -> str:
     from curiosity.service.jobs.presets import PRESETS
 
-    return f"Training preset: {', '.join(PRESETS)} (service/jobs/presets.py; cpu is sized for a few CPU cores)"
+    return (
+        f"Training preset: {', '.join(PRESETS)} (service/jobs/presets.py; cpu is sized for a "
+        "few CPU cores)"
+    )
 
 
 Preset = Annotated[str, typer.Option("--preset", help=_preset_help())]
@@ -188,7 +193,12 @@ def serve(
     run(settings_with(data_dir, host=host, port=port, grpc_port=grpc_port))
 
 
-@app.command()
+@app.command(
+    help=(
+        "The whole loop on one machine: serve, robot, train, evaluate, export, promote, index, "
+        "query."
+    )
+)
 def demo(
     data_dir: Annotated[
         Path, typer.Option("--data-dir", help="Where the demo keeps everything")
@@ -214,7 +224,6 @@ def demo(
         ),
     ] = None,
 ):
-    """The whole loop on one machine: serve, robot, train, evaluate, export, promote, index, query."""
     from curiosity.cli.demo import run_demo
 
     train = {
@@ -591,7 +600,10 @@ def _where(settings: Settings) -> str:
 
     url = settings.resolved_database_url()
     if url.startswith("sqlite"):
-        return f"the data directory {settings.data_dir.resolve()} (its database {url.removeprefix('sqlite:///')})"
+        return (
+            f"the data directory {settings.data_dir.resolve()} (its database "
+            f"{url.removeprefix('sqlite:///')})"
+        )
     return f"the database {make_url(url).render_as_string(hide_password=True)}"
 
 
@@ -640,8 +652,9 @@ def _key_server(ctx: typer.Context, server: str | None, data_dir: Path | None) -
         and not settings.data_dir.exists()
     ):
         fail(
-            f"no data directory at {settings.data_dir.resolve()}: give --server URL (or CURIOSITY_SERVER) for a "
-            "running server, or --data-dir DIR for the server's data directory (a new one is made there)",
+            f"no data directory at {settings.data_dir.resolve()}: give --server URL (or "
+            "CURIOSITY_SERVER) for a running server, or --data-dir DIR for the server's data "
+            "directory (a new one is made there)",
             EXIT_USAGE,
         )
     return None
@@ -649,8 +662,8 @@ def _key_server(ctx: typer.Context, server: str | None, data_dir: Path | None) -
 
 def _key_line(row: dict) -> str:
     return (
-        f"{row['id']}\t{row['prefix']}\t{','.join(row['scopes'])}\t{row['name']}\t{row['created_at']}\t"
-        f"{row['revoked_at'] or '-'}"
+        f"{row['id']}\t{row['prefix']}\t{','.join(row['scopes'])}\t{row['name']}\t"
+        f"{row['created_at']}\t{row['revoked_at'] or '-'}"
     )
 
 
@@ -677,8 +690,8 @@ def keys_create(
         with Api(server, key) as api:
             row = api.post("/keys", json={"scopes": wanted, "name": name})
         typer.echo(
-            f"key {row['id']} ({row['prefix']}) scopes={','.join(row['scopes'])} name={row['name']!r} "
-            f"on {server}",
+            f"key {row['id']} ({row['prefix']}) "
+            f"scopes={','.join(row['scopes'])} name={row['name']!r} on {server}",
             err=True,
         )
         typer.echo(row["secret"])
@@ -688,9 +701,13 @@ def keys_create(
     with _database(data_dir).session() as session:
         row, secret = keys.create_key(session, scopes=wanted, name=name)
         typer.echo(
-            f"key {row.id} ({row.prefix}) scopes={row.scopes} name={row.name!r} written to {_where(settings)}"
+            f"key {row.id} ({row.prefix}) scopes={row.scopes} name={row.name!r} written to "
+            f"{_where(settings)}"
             + ("" if existed else " (created now)")
-            + "; only a server using this database accepts it (--server URL makes it on a running one)",
+            + (
+                "; only a server using this database accepts it (--server URL makes it on a "
+                "running one)"
+            ),
             err=True,
         )
     typer.echo(secret)
@@ -733,7 +750,7 @@ def keys_revoke(
     typer.echo(f"key {key_id} revoked")
 
 
-# --- jobs, training and models on a running server -------------------------------------------------
+# --- jobs, training and models on a running server ------------------------------------------------
 
 Json = Annotated[bool, typer.Option("--json", help="Print the server's JSON")]
 
@@ -853,8 +870,8 @@ def train(
     grasp_distill_steps: Annotated[
         Optional[int],
         typer.Option(
-            help="Steps distilling a turned grasp head into the served one-pass map; 0 serves the turned head "
-            "(default: the preset's)"
+            help="Steps distilling a turned grasp head into the served one-pass map; 0 serves the "
+            "turned head (default: the preset's)"
         ),
     ] = None,
     seed: Annotated[Optional[int], typer.Option(help="Default: the preset's")] = None,
@@ -1018,9 +1035,14 @@ def records_quarantine(
     typer.echo(f"quarantined {out['id']} at {out['quarantined_at']}")
 
 
-@records_app.command("delete")
+@records_app.command(
+    "delete",
+    help=(
+        "Delete a record and its image links; `curiosity blobs sweep` then removes images nothing "
+        "else uses."
+    ),
+)
 def records_delete(interaction_id: str, data_dir: DataDir = None):
-    """Delete a record and its image links; `curiosity blobs sweep` then removes images nothing else uses."""
     from curiosity.service.errors import NotFound
     from curiosity.service.interactions.curation import delete_record
 
@@ -1030,7 +1052,8 @@ def records_delete(interaction_id: str, data_dir: DataDir = None):
     except NotFound as e:
         raise typer.Exit(f"curiosity: {e.detail}") from None
     typer.echo(
-        f"deleted {out['id']} ({len(out['images'])} image links; run `curiosity blobs sweep` to reclaim them)"
+        f"deleted {out['id']} ({len(out['images'])} image links; run `curiosity blobs sweep` to "
+        "reclaim them)"
     )
 
 

@@ -54,7 +54,8 @@ def wait_job(
 
 
 def sse_events(lines: Iterable[str]) -> Iterator[tuple[int | None, str, dict]]:
-    """(id, event, data) of each server-sent event in `lines` (comments, the server's pings, skipped)."""
+    """(id, event, data) of each server-sent event in `lines` (comments, the
+    server's pings, skipped)."""
     block: dict[str, str] = {}
     for line in itertools.chain(lines, [""]):  # a last block with no blank line after it ends too
         if line:
@@ -75,7 +76,8 @@ def job_events(
     client: httpx.Client, job_id: str, after: int = 0
 ) -> Iterator[tuple[int, str, dict]]:
     """(seq, type, data) of each of the job's events after `after`, as they happen, until it has
-    ended (GET /jobs/{id}/events, server-sent events; a cut stream is picked up where it stopped)."""
+    ended (GET /jobs/{id}/events, server-sent events; a cut stream is picked
+    up where it stopped)."""
     while True:
         try:
             with client.stream(

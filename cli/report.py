@@ -36,7 +36,7 @@ PUSH_PARTS = ("x start", "y start", "x final", "y final", "z height")
 POKE_PARTS = ("slope", "intercept")
 
 
-# --- numbers ---------------------------------------------------------------------------------------
+# --- numbers --------------------------------------------------------------------------------------
 
 
 def finite(value) -> bool:
@@ -44,7 +44,8 @@ def finite(value) -> bool:
 
 
 def sig(value, digits: int = 3) -> str:
-    """`value` to `digits` significant figures: 0.123456789 -> 0.123, 1234.56 -> 1235, 1.5e-7 -> 1.50e-7."""
+    """`value` to `digits` significant figures: 0.123456789 -> 0.123, 1234.56 ->
+    1235, 1.5e-7 -> 1.50e-7."""
     if not finite(value):
         return MISSING
     if value == 0:
@@ -79,8 +80,13 @@ def length(metres) -> str:
 
 # why a figure can be missing, said where it is missing
 WHY = {
-    "linear_probe_accuracy": "no linear probe: it needs two or more categories with two or more held-out objects each",
-    "grasp_balanced_accuracy": "every validation grasp had the same outcome: balanced accuracy needs successes and failures",
+    "linear_probe_accuracy": (
+        "no linear probe: it needs two or more categories with two or more held-out objects each"
+    ),
+    "grasp_balanced_accuracy": (
+        "every validation grasp had the same outcome: balanced accuracy "
+        "needs successes and failures"
+    ),
     "grasp_auc": "every validation grasp had the same outcome: AUC needs successes and failures",
 }
 
@@ -146,7 +152,7 @@ def with_interval(m: dict, level: str, metric: str) -> str:
     return f"{value:.3f} [{interval[0]:.3f}, {interval[1]:.3f}]"
 
 
-# --- axes --------------------------------------------------------------------------------------------
+# --- axes -----------------------------------------------------------------------------------------
 
 
 def provenance_lines(model: dict) -> list[str]:
@@ -155,19 +161,24 @@ def provenance_lines(model: dict) -> list[str]:
     if not p:
         return ["provenance: not recorded (a model stored before provenance was)"]
     lines = [
-        f"provenance: dataset {p['dataset_fingerprint'][:16]} ({p['records']} records), seed {p['seed']}, "
-        f"{p['threads']} thread{'s' if p['threads'] != 1 else ''}, {p['workers']} rank{'s' if p['workers'] != 1 else ''}, "
-        f"code {p['code_version']}, torch {p['torch']}, onnxruntime {p['onnxruntime']}, cpu {p['cpu']}; "
-        f"weights {p['weights_sha256'][:16]}"
+        f"provenance: dataset {p['dataset_fingerprint'][:16]} ({p['records']} records), seed "
+        f"{p['seed']}, {p['threads']} thread{'s' if p['threads'] != 1 else ''}, "
+        f"{p['workers']} rank{'s' if p['workers'] != 1 else ''}, code {p['code_version']}, torch "
+        f"{p['torch']}, onnxruntime {p['onnxruntime']}, cpu {p['cpu']}; weights "
+        f"{p['weights_sha256'][:16]}"
     ]
     check = model.get("reproducibility")
     if check:
         lines.append(
             {
                 "unique": "reproducibility: no other model of this recipe",
-                "reproduced": f"reproducibility: the same weights as {', '.join(check['same_weights'])}, of the same recipe",
-                "differs": f"NOT REPRODUCIBLE: {', '.join(check['other_weights'])}, of the same recipe (dataset, "
-                "config, seed, threads, code and libraries), have other weights: a bug",
+                "reproduced": (
+                    "reproducibility: the same weights as "
+                    f"{', '.join(check['same_weights'])}, of the same recipe"
+                ),
+                "differs": f"NOT REPRODUCIBLE: {', '.join(check['other_weights'])}, of the same "
+                "recipe (dataset, config, seed, threads, code and libraries), have other "
+                "weights: a bug",
             }[check["status"]]
         )
     return lines
@@ -235,7 +246,7 @@ class Axis:
         )
 
 
-# --- SVG ---------------------------------------------------------------------------------------------
+# --- SVG ------------------------------------------------------------------------------------------
 
 
 def el(tag: str, attrs: dict, text: str | None = None, children: str = "") -> str:
@@ -249,10 +260,11 @@ def el(tag: str, attrs: dict, text: str | None = None, children: str = "") -> st
 
 
 STYLE = (
-    "<style>text{font-family:sans-serif}.tick{font-size:11px;fill:#4b5563}.axis-label{font-size:12px;fill:#1f2937}"
+    "<style>text{font-family:sans-serif}.tick{font-size:11px;fill:#4b5563}"
+    ".axis-label{font-size:12px;fill:#1f2937}"
     ".legend{font-size:12px;fill:#1f2937}.value{font-size:10px;fill:#1f2937}.grid{stroke:#e5e7eb}"
-    ".frame{stroke:#6b7280;fill:none}.mark{stroke:#9ca3af;stroke-dasharray:4 3}.errorbar{stroke:#111827}"
-    ".title{font-size:13px;font-weight:600;fill:#1f2937}</style>"
+    ".frame{stroke:#6b7280;fill:none}.mark{stroke:#9ca3af;stroke-dasharray:4 3}"
+    ".errorbar{stroke:#111827}.title{font-size:13px;font-weight:600;fill:#1f2937}</style>"
 )
 
 
@@ -363,7 +375,8 @@ def loss_series(events: str) -> tuple[dict[str, list[tuple[float, float]]], floa
 
 
 def loss_svg(series: dict[str, list[tuple[float, float]]], stage2: float | None = None) -> str:
-    """One line per task over training progress; the loss axis logarithmic when losses span a decade."""
+    """One line per task over training progress; the loss axis logarithmic when
+    losses span a decade."""
     if not any(series.values()):
         return "<p>No loss was reported.</p>"
     W, H, L, R, T, B = 720, 320, 72, 20, 44, 50
@@ -516,7 +529,8 @@ def recall_svg(metrics: dict, level: str) -> str:
         el(
             "text",
             {"class": "axis-label", "x": (L + W - R) / 2, "y": H - 10, "text-anchor": "middle"},
-            "k: a query counts when one of its k nearest images is a positive (bars: value in %, whiskers: 95% interval)",
+            "k: a query counts when one of its k nearest images is a positive (bars: value in %, "
+            "whiskers: 95% interval)",
         )
     )
     body.append(el("line", {"class": "frame", "x1": L, "x2": W - R, "y1": ys(0.0), "y2": ys(0.0)}))
@@ -524,12 +538,15 @@ def recall_svg(metrics: dict, level: str) -> str:
     return _svg(W, H, f"{level} recall@k against the baselines", body)
 
 
-# --- the page ----------------------------------------------------------------------------------------
+# --- the page -------------------------------------------------------------------------------------
 
 
 def _img(data: bytes, width: int | None = 112, alt: str = "") -> str:
     size = f' width="{width}"' if width else ""
-    return f'<img{size} alt="{html.escape(alt)}" src="data:image/png;base64,{base64.b64encode(data).decode()}">'
+    return (
+        f'<img{size} alt="{html.escape(alt)}" '
+        f'src="data:image/png;base64,{base64.b64encode(data).decode()}">'
+    )
 
 
 def _cell(text: str, title: str = "") -> str:
@@ -545,7 +562,8 @@ def heads_table(metrics: dict) -> str:
     if not heads:
         return "<p>No validation figures for the heads.</p>"
     rows = "".join(
-        f"<tr><th>{html.escape(NAMES.get(key, key.replace('_', ' ')))}</th>{_cell(*head_figure(key, value))}</tr>"
+        f"<tr><th>{html.escape(NAMES.get(key, key.replace('_', ' ')))}</th>"
+        f"{_cell(*head_figure(key, value))}</tr>"
         for key, value in heads.items()
     )
     return f'<table class="heads">{rows}</table>'
@@ -579,7 +597,8 @@ def write_report(
     ours = metrics.get("ours", {})
     verdict_items = "".join(f"<li>{html.escape(line)}</li>" for line in verdicts)
     grid = "".join(
-        f"<figure>{_img(result['thumbs'][n['sha256']])}<figcaption>{html.escape(str(n['object_id']))}<br>"
+        f"<figure>{_img(result['thumbs'][n['sha256']])}"
+        f"<figcaption>{html.escape(str(n['object_id']))}<br>"
         f"{n['score']:.3f}</figcaption></figure>"
         for n in result["neighbors"]
     )

@@ -103,7 +103,8 @@ def run_robot(
     policy_server: str | None = None,
     policy_grpc: str | None = None,
 ) -> RobotSummary:
-    """Collects and delivers `grasps` grasp records, ... and the views of `eval_objects` held-out objects.
+    """Collects and delivers `grasps` grasp records, ... and the views of
+    `eval_objects` held-out objects.
 
     `policy` (curiosity.robot.policy): how grasps are chosen. `greedy` and `curious` ask the grasp
     map of `policy_server` (default `server`; over gRPC at `policy_grpc` when given) for each grasp
@@ -293,7 +294,8 @@ def _print_summary(console: Console, s: RobotSummary) -> None:
 robot_app = typer.Typer(help="The simulated robot: collect interactions in PyBullet and send them.")
 
 
-# a callback, not a command: mounted with add_typer(robot_app, name="robot") it runs as `curiosity robot ...`
+# a callback, not a command: mounted with add_typer(robot_app, name="robot") it runs as
+# `curiosity robot ...`
 @robot_app.callback(invoke_without_command=True)
 def robot_command(
     key: Annotated[
@@ -361,7 +363,8 @@ def robot_command(
         Optional[str], typer.Option("--policy-grpc", help="HOST:PORT: ask GraspMap over gRPC")
     ] = None,
 ) -> None:
-    """Collect and deliver N records of each kind (N = delivered records; discarded pokes are retried)."""
+    """Collect and deliver N records of each kind (N = delivered records;
+    discarded pokes are retried)."""
     if policy not in POLICIES:
         raise typer.BadParameter(
             f"{policy!r} is not one of {', '.join(POLICIES)}", param_hint="--policy"

@@ -79,9 +79,10 @@ class Client:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    # -- API ----------------------------------------------------------------------------------------
+    # -- API ---------------------------------------------------------------------------------------
     def submit(self, record: Record) -> bool:
-        """Checks the record and spools it; False when this spool already holds or delivered its id."""
+        """Checks the record and spools it; False when this spool already holds
+        or delivered its id."""
         return self.spool.put(record.validate())
 
     def send(self, record: Record) -> Ack:
@@ -133,7 +134,7 @@ class Client:
                 return self._maps.ask(image)
         raise AssertionError("unreachable")
 
-    # -- internals ----------------------------------------------------------------------------------
+    # -- internals ---------------------------------------------------------------------------------
     def _send_batch(self, batch: list[Record], record_ack: Callable[[Ack], None]) -> None:
         if self._grpc is not None:
             self._grpc.send_batch(batch, record_ack)

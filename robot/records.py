@@ -1,8 +1,9 @@
 """Interaction records as a robot builds them, and their two wire forms (REST JSON, gRPC message).
 
-The shapes follow docs/design.md "Interaction records": a record JSON with `id`, `kind`, `robot_id`, `object_id`,
-`captured_at`, `meta` and the kind's body, plus images named by role. The client checks what it can
-before a record is spooled, so a record the server would reject never waits in the spool.
+The shapes follow docs/design.md "Interaction records": a record JSON with `id`, `kind`, `robot_id`,
+`object_id`, `captured_at`, `meta` and the kind's body, plus images named by role. The client checks
+what it can before a record is spooled, so a record the server would reject
+never waits in the spool.
 """
 
 from __future__ import annotations
@@ -28,8 +29,8 @@ IMAGE_ROLES: dict[str, dict[str, tuple[int, int | None]]] = {
     "views": {"view": (2, None)},
 }
 
-# Ids of records built from a (namespace, key) pair: the same key always gives the same id, so a robot
-# that re-collects after a restart re-sends the same record (a duplicate), never a new one.
+# Ids of records built from a (namespace, key) pair: the same key always gives the same id, so a
+# robot that re-collects after a restart re-sends the same record (a duplicate), never a new one.
 ID_NAMESPACE = uuid.UUID("6a1f3c52-94b1-4c2e-9a57-3d0f1c8e2b71")
 
 
@@ -112,7 +113,7 @@ class Record:
     captured_at: datetime = field(default_factory=lambda: datetime.now(timezone.utc))
     id: str = field(default_factory=lambda: str(uuid.uuid4()))
 
-    # -- checks -------------------------------------------------------------------------------------
+    # -- checks ------------------------------------------------------------------------------------
     def validate(self) -> Record:
         if self.kind not in KINDS:
             raise RecordError(f"kind: unknown kind {self.kind!r}")
@@ -151,7 +152,7 @@ class Record:
         json.dumps(self.meta, allow_nan=False)  # raises on NaN or non-JSON values
         return self
 
-    # -- REST form ----------------------------------------------------------------------------------
+    # -- REST form ---------------------------------------------------------------------------------
     def to_json(self) -> dict:
         out = {
             "id": self.id,
@@ -187,7 +188,7 @@ class Record:
             id=data["id"],
         )
 
-    # -- gRPC form ----------------------------------------------------------------------------------
+    # -- gRPC form ---------------------------------------------------------------------------------
     def to_proto(self) -> pb.Record:
         ts = Timestamp()
         ts.FromDatetime(self.captured_at.astimezone(timezone.utc).replace(tzinfo=None))

@@ -1,4 +1,5 @@
-"""A durable outbox: a record is written here before it is sent and leaves only when the server acks it.
+"""A durable outbox: a record is written here before it is sent and leaves only
+when the server acks it.
 
 One SQLite file in a directory. `pending` holds whole records (JSON and images) in the order they
 were put; an ack moves the record's id into `done` with its status and drops its images. So after
@@ -80,9 +81,10 @@ class Spool:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    # -- writing ------------------------------------------------------------------------------------
+    # -- writing -----------------------------------------------------------------------------------
     def put(self, record: Record) -> bool:
-        """Stores the record for sending; False (and nothing changes) when its id is already known."""
+        """Stores the record for sending; False (and nothing changes) when its
+        id is already known."""
         with self._lock, self._db:
             self._db.execute("BEGIN IMMEDIATE")
             if self._known(record.id):
@@ -98,7 +100,8 @@ class Spool:
             return True
 
     def ack(self, record_id: str, status: str, reason: str = "") -> None:
-        """The server answered for this record: it leaves `pending` (delivered or rejected for good)."""
+        """The server answered for this record: it leaves `pending` (delivered
+        or rejected for good)."""
         if status not in DELIVERED + REJECTED:
             raise ValueError(f"not a final status: {status!r}")
         with self._lock, self._db:
@@ -110,7 +113,8 @@ class Spool:
                 return  # acked before (a resent record's second ack)
             kind, text = row
             self._db.execute(
-                "INSERT OR REPLACE INTO done (id, kind, status, reason, record, acked_at) VALUES (?, ?, ?, ?, ?, ?)",
+                "INSERT OR REPLACE INTO done (id, kind, status, reason, record, acked_at) VALUES "
+                "(?, ?, ?, ?, ?, ?)",
                 (
                     record_id,
                     kind,
@@ -123,7 +127,7 @@ class Spool:
             self._db.execute("DELETE FROM pending WHERE id = ?", (record_id,))
             self._db.execute("DELETE FROM pending_images WHERE record_id = ?", (record_id,))
 
-    # -- reading ------------------------------------------------------------------------------------
+    # -- reading -----------------------------------------------------------------------------------
     def pending(self, limit: int = 64, after_seq: int = 0) -> list[tuple[int, Record]]:
         """The oldest unacked records, with their spool sequence numbers."""
         with self._lock:
@@ -184,7 +188,8 @@ class Spool:
         """(id, status, reason) of records the server refused for good."""
         with self._lock:
             return self._db.execute(
-                "SELECT id, status, reason FROM done WHERE status IN ('conflict', 'invalid') ORDER BY acked_at"
+                "SELECT id, status, reason FROM done WHERE status IN ('conflict', 'invalid') "
+                "ORDER BY acked_at"
             ).fetchall()
 
     def _known(self, record_id: str) -> bool:

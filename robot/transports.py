@@ -1,4 +1,5 @@
-"""The two ways a record reaches the server: REST (one multipart POST each) and a gRPC ingest stream.
+"""The two ways a record reaches the server: REST (one multipart POST each) and
+a gRPC ingest stream.
 
 Both turn the server's answer into an `Ack` with a status: created, duplicate (delivered), conflict,
 invalid (refused for good). Faults worth retrying (connection errors, timeouts, 429, 5xx, gRPC
@@ -107,8 +108,8 @@ def _retry_after(r: httpx.Response) -> float | None:
 
 
 class GrpcTransport:
-    """One IngestService.Ingest stream per batch: all records written, the send side closed, one ack read
-    per record. A stream that breaks leaves the unacked rest to the caller's next attempt."""
+    """One IngestService.Ingest stream per batch: all records written, the send side closed, one ack
+    read per record. A stream that breaks leaves the unacked rest to the caller's next attempt."""
 
     def __init__(
         self,
@@ -155,7 +156,8 @@ def raw_ingest(
     target: str, messages: Sequence[bytes], key: str, timeout: float = 300
 ) -> list[pb.Ack]:
     """One ingest stream of records serialised beforehand (or of bytes that are no record), the
-    server's acks as they came: for load tests and protocol tests, which must send bytes as given."""
+    server's acks as they came: for load tests and protocol tests, which must
+    send bytes as given."""
     with grpc.insecure_channel(
         target, options=[("grpc.max_send_message_length", 64 << 20)]
     ) as channel:
@@ -262,8 +264,8 @@ class GraspMaps:
 
 
 def _rpc_error(e: grpc.RpcError, what: str = "") -> Exception | None:
-    """The robot's error for a failed call: AuthError (a refused key), TransientError (worth a retry),
-    or None (the caller's own)."""
+    """The robot's error for a failed call: AuthError (a refused key), TransientError (worth a
+    retry), or None (the caller's own)."""
     code = e.code() if hasattr(e, "code") else None
     if code in _AUTH_CODES:
         return AuthError(f"{code.name}: {e.details()}")

@@ -21,6 +21,8 @@ import tomllib
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+# the distribution's one-line description
+SUMMARY = "The robot side of Curiosity: records, a spool, REST and gRPC delivery, grasp policies"
 BASE = ("httpx", "grpcio", "protobuf", "tenacity")  # what a robot needs: nothing of the server's
 SIM = (
     "numpy",
@@ -52,7 +54,7 @@ build-backend = "setuptools.build_meta"
 [project]
 name = "curiosity-robot"
 version = "{project["version"]}"
-description = "The robot side of Curiosity: records, a spool, REST and gRPC delivery, grasp policies"
+description = "{SUMMARY}"
 requires-python = "{project["requires-python"]}"
 dependencies = [{base}]
 

@@ -7,7 +7,8 @@ processes, the demo's loop against them as a client, then everything stopped and
 | docker-compose.yml | here |
 |---|---|
 | postgres | a new database on the machine's PostgreSQL server (`--postgres`), dropped at the end |
-| redis | the machine's Redis (`--redis`), this run's own queue (CURIOSITY_WORKER_QUEUE); the run's traces deleted at the end |
+| redis | the machine's Redis (`--redis`), this run's own queue (CURIOSITY_WORKER_QUEUE); |
+| | the run's traces deleted at the end |
 | minio | `moto_server` (the moto[server] package): an S3 server on a free port |
 | createbucket | a new bucket, emptied and removed at the end |
 | migrate | `curiosity db upgrade`, once, before any API process or worker starts |
@@ -20,12 +21,12 @@ Every process gets the settings that docker-compose.yml gives its service, under
 ports, this run's database, bucket and queue.
 
 The loop (`run_loop`): two simulated robots, one over REST to `api` and one over a gRPC stream to
-`api-2`; a training job (the cpu preset, a few steps; evaluation is the demo's to show); promote; the index job;
-/retrieve and /graspmap from both API processes, which must answer alike; more records, which
-both galleries take in (each embedded once, by one of them); then a third API process, started
-after all that, which must answer alike too, from the persisted gallery, having embedded nothing.
-The training job is data-parallel over both workers (`workers: 2`: rank 0 on one, rank 1 on the
-other, gloo on loopback).
+`api-2`; a training job (the cpu preset, a few steps; evaluation is the demo's to show); promote;
+the index job; /retrieve and /graspmap from both API processes, which must answer alike; more
+records, which both galleries take in (each embedded once, by one of them); then a third API
+process, started after all that, which must answer alike too, from the persisted gallery, having
+embedded nothing. The training job is data-parallel over both workers (`workers: 2`: rank 0 on one,
+rank 1 on the other, gloo on loopback).
 
 What a run leaves in Redis (`redis_leftovers`): keys named after the run (its queue, the queue's
 binding tables, its workers' pidbox queues), members of kombu's global binding tables that name
@@ -527,7 +528,7 @@ class Topology:
         }
 
 
-# --- the loop, as a client ----------------------------------------------------------------------------
+# --- the loop, as a client ------------------------------------------------------------------------
 
 
 class LoopFailed(AssertionError):
@@ -888,7 +889,8 @@ def main(argv=None) -> int:
         ok = True
         if args.keep:
             print(
-                f"\nup: {', '.join(f'{p.name} {p.url}' for p in topology.api_processes if p.alive())}; "
+                "\nup: "
+                f"{', '.join(f'{p.name} {p.url}' for p in topology.api_processes if p.alive())}; "
                 f"admin key {topology.admin_key}; Ctrl-C stops it",
                 flush=True,
             )

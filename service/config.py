@@ -33,8 +33,8 @@ class Settings(BaseSettings):
     key_cache_s: float = Field(
         2.0,
         ge=0,
-        description="An open gRPC stream re-reads its key this often: a revoked key or a changed scope "
-        "is refused on it within this time (REST reads the key on every request)",
+        description="An open gRPC stream re-reads its key this often: a revoked key or a changed "
+        "scope is refused on it within this time (REST reads the key on every request)",
     )
     auto_migrate: bool | None = Field(
         None, description="Apply migrations at start; default on for SQLite"
@@ -42,7 +42,9 @@ class Settings(BaseSettings):
 
     broker_url: str | None = Field(
         None,
-        description="Celery broker: redis://host:6379/0 in production; default a folder under data_dir",
+        description=(
+            "Celery broker: redis://host:6379/0 in production; default a folder under data_dir"
+        ),
     )
     worker_queue: str = Field("curiosity", description="Celery queue the training jobs go to")
     job_heartbeat_s: float = Field(
@@ -65,7 +67,9 @@ class Settings(BaseSettings):
         1,
         ge=0,
         le=16,
-        description="Processes that fetch and decode a training job's images (0: in the training process)",
+        description=(
+            "Processes that fetch and decode a training job's images (0: in the training process)"
+        ),
     )
     loader_cache_mb: int = Field(
         256, ge=0, description="Decoded training images kept per job, across its loader processes"
@@ -77,15 +81,18 @@ class Settings(BaseSettings):
     )
     rank_address: str | None = Field(
         None,
-        description="Address the other ranks of a data-parallel job reach this worker at (default: its host name)",
+        description=(
+            "Address the other ranks of a data-parallel job reach this worker at "
+            "(default: its host name)"
+        ),
     )
     rank_wait_s: float = Field(
         120.0, description="How long rank 0 waits for every rank of a data-parallel job to join"
     )
     transfer_set: Path | None = Field(
         None,
-        description="A transfer set built by `curiosity transfer build`: every evaluated model is also measured on "
-        "it (metrics.transfer); unset, the evaluation skips it",
+        description="A transfer set built by `curiosity transfer build`: every evaluated model is "
+        "also measured on it (metrics.transfer); unset, the evaluation skips it",
     )
     train_threads: int = Field(
         0,
@@ -105,7 +112,9 @@ class Settings(BaseSettings):
     embed_max_wait_ms: float = Field(
         0.0,
         ge=0,
-        description="Longest an /embed batch waits for more requests; 0: runs with those already waiting",
+        description=(
+            "Longest an /embed batch waits for more requests; 0: runs with those already waiting"
+        ),
     )
     max_k: int = Field(100, description="Largest k of /retrieve")
     ann_threshold: int = Field(
@@ -119,7 +128,10 @@ class Settings(BaseSettings):
     )
     gallery_settle_s: float = Field(
         2.0,
-        description="The gallery takes in records received at least this long ago (one that commits late is not skipped)",
+        description=(
+            "The gallery takes in records received at least this long ago (one that "
+            "commits late is not skipped)"
+        ),
     )
 
     host: str = "127.0.0.1"
@@ -138,7 +150,10 @@ class Settings(BaseSettings):
     )
     worker_probe_file: Path | None = Field(
         None,
-        description="A worker touches this file every worker_probe_s, also while a job trains (health checks)",
+        description=(
+            "A worker touches this file every worker_probe_s, also while a job trains "
+            "(health checks)"
+        ),
     )
     worker_probe_s: float = Field(
         10.0, description="How often the worker touches worker_probe_file"
@@ -180,11 +195,16 @@ class Settings(BaseSettings):
     )
     max_request_pixels: int = Field(
         16 * 1920 * 1080,
-        description="Most pixels of all the images of one /embed request together (413 before decoding)",
+        description=(
+            "Most pixels of all the images of one /embed request together (413 before decoding)"
+        ),
     )
     max_queued_jobs_per_key: int = Field(
         32,
-        description="Jobs a key may have queued or running at once, a study's each (429 past it; a default study is 21)",
+        description=(
+            "Jobs a key may have queued or running at once, a study's each (429 past it; "
+            "a default study is 21)"
+        ),
     )
     header_timeout_s: float = Field(
         10.0, description="A connection that takes longer to send a request's headers is closed"
@@ -195,8 +215,8 @@ class Settings(BaseSettings):
     grpc_idle_timeout_s: float = Field(
         120.0,
         gt=0,
-        description="An Ingest stream that sends no record this long is ended (DEADLINE_EXCEEDED), and "
-        "a gRPC connection with no call this long is closed",
+        description="An Ingest stream that sends no record this long is ended (DEADLINE_EXCEEDED), "
+        "and a gRPC connection with no call this long is closed",
     )
     min_free_bytes: int = Field(
         256 * 1024 * 1024,
@@ -208,20 +228,24 @@ class Settings(BaseSettings):
     export_shard_mb: float = Field(
         64.0,
         gt=0,
-        description="An export's file (parquet file, tar shard) ends once it passes this size; an export "
-        "job's download holds one file in memory",
+        description="An export's file (parquet file, tar shard) ends once it passes this size; an "
+        "export job's download holds one file in memory",
     )
     mlflow_tracking_uri: str | None = Field(
         None,
-        description="Log every training job to this MLflow tracking store (the `tracking` extra); off when unset",
+        description=(
+            "Log every training job to this MLflow tracking store (the `tracking` extra); "
+            "off when unset"
+        ),
     )
     mlflow_experiment: str = Field(
         "curiosity", description="The MLflow experiment training jobs are logged under"
     )
     mlflow_artifact_uri: str | None = Field(
         None,
-        description="Where an experiment the workers create keeps its runs' artifacts; default: an http(s) "
-        "tracking server's own store, else mlruns under data_dir (never the worker's working directory)",
+        description="Where an experiment the workers create keeps its runs' artifacts; default: an "
+        "http(s) tracking server's own store, else mlruns under data_dir (never the worker's "
+        "working directory)",
     )
 
     def resolved_mlflow_artifact_uri(self) -> str | None:
@@ -237,7 +261,8 @@ class Settings(BaseSettings):
         return self.blob_url or f"file://{(self.data_dir / 'blobs').resolve()}"
 
     def resolved_broker_url(self) -> str:
-        # a host for kombu to read (the folder transport uses none): without one it warns at every connection
+        # a host for kombu to read (the folder transport uses none): without one it
+        # warns at every connection
         return self.broker_url or "filesystem://localhost/"
 
     def broker_folder(self):

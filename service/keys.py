@@ -134,7 +134,8 @@ class KeyCache:
 
     def lookup(self, authorization: str | None, fresh: bool = False) -> tuple[Principal, float]:
         """The principal behind an Authorization value and the time.monotonic() until which it
-        holds (read from the database now when `fresh`); Unauthorized as `authenticate` raises it."""
+        holds (read from the database now when `fresh`); Unauthorized as
+        `authenticate` raises it."""
         digest, now = _hash(authorization or ""), time.monotonic()
         with self._lock:
             entry = self._entries.get(digest)

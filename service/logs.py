@@ -65,7 +65,8 @@ class TextFormatter(logging.Formatter):
 
 
 def configure(log_format: str = "text", level: str = "INFO") -> None:
-    """One handler on the root logger, for this process; uvicorn's and Celery's loggers go through it."""
+    """One handler on the root logger, for this process; uvicorn's and Celery's
+    loggers go through it."""
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(JsonFormatter() if log_format == "json" else TextFormatter())
     handler.addFilter(ContextFilter())

@@ -31,9 +31,9 @@ def resize(img: np.ndarray, size: int | tuple[int, int]) -> np.ndarray:
 def crop_patch(
     img: np.ndarray, u: float, v: float, patch_px: int, out_size: int | None = None
 ) -> np.ndarray:
-    """Square patch of patch_px pixels centred on (u, v) (column, row), edge-replicated past borders,
-    resized to out_size. Centre convention: pixel (u, v) lands at index (patch_px - 1) / 2, the same
-    convention as the dense grasp map's offset (export.py)."""
+    """Square patch of patch_px pixels centred on (u, v) (column, row), edge-replicated past
+    borders, resized to out_size. Centre convention: pixel (u, v) lands at index (patch_px - 1) / 2,
+    the same convention as the dense grasp map's offset (export.py)."""
     x0 = math.floor(u - (patch_px - 1) / 2 + 0.5)
     y0 = math.floor(v - (patch_px - 1) / 2 + 0.5)
     pad = max(0, -x0, -y0, x0 + patch_px - img.shape[1], y0 + patch_px - img.shape[0])
@@ -45,8 +45,8 @@ def crop_patch(
 
 
 def angle_bin(theta_deg: float) -> int:
-    """docs/design.md: bin = round(theta / 10) mod 18, halves rounded up (5 deg -> bin 1; Python's round
-    would send 5 to 0 and 15 to 2)."""
+    """docs/design.md: bin = round(theta / 10) mod 18, halves rounded up (5 deg -> bin 1; Python's
+    round would send 5 to 0 and 15 to 2)."""
     return math.floor(theta_deg / 10.0 + 0.5) % ANGLE_BINS
 
 

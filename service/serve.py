@@ -1,6 +1,7 @@
 """`curiosity serve`: REST (uvicorn) and gRPC in one process, one event loop, one set of parts;
-beside them the reaper, the store processes of gRPC streams (curiosity.service.interactions.group_commit) and one worker
-process (torch lives there, never in this process)."""
+beside them the reaper, the store processes of gRPC streams
+(curiosity.service.interactions.group_commit) and one worker process (torch lives there,
+never in this process)."""
 
 import asyncio
 import ctypes
@@ -98,7 +99,8 @@ class PortInUse(Exception):
 
 def bind_rest(host: str, port: int) -> socket.socket:
     """The REST socket, bound before anything starts, so that a taken port is one clear error.
-    (TCP by name, so that asyncio treats it as TCP; curiosity.service.api.protocol sets TCP_NODELAY.)"""
+    (TCP by name, so that asyncio treats it as TCP; curiosity.service.api.protocol sets
+    TCP_NODELAY.)"""
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
     sock = socket.socket(family, socket.SOCK_STREAM, socket.IPPROTO_TCP)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -152,8 +154,8 @@ async def serve(settings: Settings) -> None:
         rest_socket.close()
         state.store.close()
         raise PortInUse(
-            f"gRPC port {settings.host}:{settings.grpc_port} is in use (choose another with --grpc-port "
-            f"or CURIOSITY_GRPC_PORT): {e}"
+            f"gRPC port {settings.host}:{settings.grpc_port} is in use (choose another with "
+            f"--grpc-port or CURIOSITY_GRPC_PORT): {e}"
         ) from None
     config = uvicorn.Config(
         app,
@@ -187,8 +189,8 @@ async def serve(settings: Settings) -> None:
             await asyncio.sleep(0.02)
         if rest.started:  # both ports bound and answering
             print(
-                f"curiosity: REST on http://{settings.host}:{settings.port}  gRPC on {settings.host}:{grpc_port}  "
-                f"data in {settings.data_dir.resolve()}"
+                f"curiosity: REST on http://{settings.host}:{settings.port}  gRPC on "
+                f"{settings.host}:{grpc_port}  data in {settings.data_dir.resolve()}"
                 + (
                     f"  worker pid {', '.join(str(w.proc.pid) for w in workers)}" if workers else ""
                 ),

@@ -169,7 +169,8 @@ def tmpfs(tmp_path):
 
 
 # what starts a process (a server, a worker, a browser, a database) in a test module's source: those
-# tests are `process` tests; `make test-quick` runs the others (the domain in-process) for the edit loop
+# tests are `process` tests; `make test-quick` runs the others (the domain
+# in-process) for the edit loop
 PROCESS_MARKS = (
     "Server(",
     "subprocess",
@@ -186,7 +187,8 @@ PROCESS_MARKS = (
 
 
 # the modules that take longest (minutes each, `make test`'s slowest-tests list), run first: xdist
-# hands modules out in this order, so the long ones overlap the rest instead of running alone at the end
+# hands modules out in this order, so the long ones overlap the rest instead of
+# running alone at the end
 LONGEST_FIRST = (
     "tests/test_readme.py",
     "tests/service/jobs/test_jobs.py",

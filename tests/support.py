@@ -1,4 +1,5 @@
-"""Test helpers: images, record factories, a live `curiosity serve` process, and the two transports."""
+"""Test helpers: images, record factories, a live `curiosity serve` process,
+and the two transports."""
 
 import json
 import socket
@@ -211,13 +212,14 @@ def pause_at(target: str, marker) -> str:
     module, attribute = target.split(":")
     return (
         f"import pathlib, time, {module} as _module\n"
-        f"def _paused(*args, **kwargs):\n    pathlib.Path({str(marker)!r}).touch()\n    time.sleep(3600)\n"
-        f"_module.{attribute} = _paused\n"
+        f"def _paused(*args, **kwargs):\n    pathlib.Path({str(marker)!r}).touch()\n"
+        f"    time.sleep(3600)\n_module.{attribute} = _paused\n"
     )
 
 
 def wait_for_file(path, proc, timeout: float = 240) -> None:
-    """Until `path` exists; AssertionError if the process `proc` (a Popen) exits first or it takes too long."""
+    """Until `path` exists; AssertionError if the process `proc` (a Popen) exits first
+    or it takes too long."""
     deadline = time.monotonic() + timeout
     while not Path(path).exists():
         assert proc.poll() is None, f"the process exited ({proc.returncode}) before reaching {path}"

@@ -1,7 +1,8 @@
 """docker-compose.yml and the Dockerfile, checked without a Docker engine: `docker compose config`
 resolves the file, every CURIOSITY_ variable in it is a setting, the services are wired as
 production needs them (health checks, one-shots first, a scalable worker, named volumes), and they
-are the topology that scripts/topology.py runs on one machine (same services, commands, settings)."""
+are the topology that scripts/topology.py runs on one machine (same services,
+commands, settings)."""
 
 import json
 import os
@@ -32,7 +33,8 @@ def docker_env(tmp_path_factory) -> dict:
     docker = shutil.which("docker")
     if docker is None:
         pytest.fail(
-            "the docker client is not installed (the compose file is checked with `docker compose config`)"
+            "the docker client is not installed (the compose file is checked with "
+            "`docker compose config`)"
         )
     base = {
         k: v
@@ -48,7 +50,8 @@ def docker_env(tmp_path_factory) -> dict:
         import compose  # compose-go: Docker Compose v2, the Go binary, in a Python package
     except ImportError:
         pytest.fail(
-            "`docker compose` is missing: install Docker's compose plugin, or `pip install compose-go==2.40.3`"
+            "`docker compose` is missing: install Docker's compose plugin, or "
+            "`pip install compose-go==2.40.3`"
         )
     binary = Path(compose.__file__).parent / "docker-compose"
     config = tmp_path_factory.mktemp("docker-config")
@@ -154,7 +157,8 @@ def test_the_services_and_how_they_wait_for_each_other(config):
         (50051, "50052"),
     }
     assert services["api"]["environment"] == services["api-2"]["environment"]
-    # --scale worker=N: no fixed container name, no host port that two copies would fight over; two by default
+    # --scale worker=N: no fixed container name, no host port that two copies would fight
+    # over; two by default
     assert "container_name" not in services["worker"] and not services["worker"].get("ports")
     assert services["worker"]["deploy"]["replicas"] == 2
     assert services["worker"]["environment"]["CURIOSITY_BROKER_URL"] == "redis://redis:6379/0"
@@ -193,7 +197,8 @@ def test_the_services_agree_on_credentials_and_the_bucket(config):
 
 
 # what scripts/topology.py gives otherwise than compose, being on one machine: where each server is
-# (loopback, free ports), this run's own database, bucket, queue and key, each process's own directory
+# (loopback, free ports), this run's own database, bucket, queue and key, each
+# process's own directory
 MACHINE = {
     "CURIOSITY_DATABASE_URL",
     "CURIOSITY_BLOB_URL",

@@ -32,7 +32,8 @@ def broken(files: str, forbidden: tuple[str, ...]) -> list[str]:
 
 
 RULES = [
-    # the library never imports the torch side, the robot, or the entry points; it enqueues by task name
+    # the library never imports the torch side, the robot, or the entry points; it
+    # enqueues by task name
     ("service/**/*.py", ("curiosity.workers", "curiosity.robot", "curiosity.cli", "torch")),
     # the two transports are thin over the same domain functions and never reach into each other
     ("service/api/**/*.py", ("curiosity.service.rpc",)),
@@ -91,7 +92,8 @@ def test_a_broken_rule_is_found(tmp_path):
     """The check itself: an import of each form, at any depth, is seen."""
     bad = tmp_path / "bad.py"
     bad.write_text(
-        "import os\n\ndef f():\n    from curiosity.workers.train import train\n    import torch.nn\n"
+        "import os\n\ndef f():\n    from curiosity.workers.train import train\n"
+        "    import torch.nn\n"
     )
     assert [m for _, m in imports(bad)] == [
         "os",

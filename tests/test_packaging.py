@@ -1,5 +1,6 @@
-"""What `pip install` puts into site-packages: one top-level package, `curiosity`, holding every folder
-of the tree (pyproject.toml's package-dir mapping), with the dashboard's static files beside its code."""
+"""What `pip install` puts into site-packages: one top-level package, `curiosity`, holding every
+folder of the tree (pyproject.toml's package-dir mapping), with the dashboard's static
+files beside its code."""
 
 import subprocess
 import sys
@@ -56,7 +57,8 @@ def test_every_folder_is_installed_under_the_namespace(wheel_files):
         "curiosity/service/dashboard/app.js",
     ):
         assert module in wheel_files
-    # every module of the tree is in the wheel: a new subpackage missing from pyproject.toml fails here
+    # every module of the tree is in the wheel: a new subpackage missing from
+    # pyproject.toml fails here
     for folder in ("service", "workers", "cli", "robot"):
         for path in (ROOT / folder).rglob("*.py"):
             assert f"curiosity/{path.relative_to(ROOT).as_posix()}" in wheel_files, path

@@ -26,7 +26,8 @@ def as_script(blocks, port: int, grpc_port: int) -> str:
     lines = [
         "set -euo pipefail",
         "trap 'kill $(jobs -p) 2>/dev/null; wait' EXIT",
-        f"export CURIOSITY_PORT={port} CURIOSITY_GRPC_PORT={grpc_port} CURIOSITY_SERVER=http://127.0.0.1:{port}",
+        f"export CURIOSITY_PORT={port} CURIOSITY_GRPC_PORT={grpc_port} "
+        f"CURIOSITY_SERVER=http://127.0.0.1:{port}",
     ]
     for lang, text in blocks:
         text = text.replace("127.0.0.1:8000", f"127.0.0.1:{port}").replace(

@@ -43,7 +43,8 @@ def wheel(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def sdk_python(wheel, tmp_path_factory) -> Path:
-    """A fresh virtual environment with the SDK's wheel and what pip resolves for it, nothing else."""
+    """A fresh virtual environment with the SDK's wheel and what pip resolves
+    for it, nothing else."""
     venv = tmp_path_factory.mktemp("sdk-venv")
     subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, timeout=120)
     python = venv / "bin" / "python"
@@ -92,8 +93,10 @@ def test_a_fresh_environment_sends_records_with_the_sdk_alone(sdk_python, tmp_pa
             png = bytes.fromhex({(ROOT / "docs" / "examples" / "grasp.png").read_bytes().hex()!r})
             ids = []
             for grpc_target in (None, {srv.grpc_target!r}):
-                with Client({srv.url!r}, {ADMIN_KEY!r}, grpc_target=grpc_target, spool_dir=tempfile.mkdtemp()) as c:
-                    rec = Record("grasp", "sdk-arm", [Image("image", png)], Grasp(64, 64, 30.0, True), object_id="mug")
+                with Client({srv.url!r}, {ADMIN_KEY!r}, grpc_target=grpc_target, \
+spool_dir=tempfile.mkdtemp()) as c:
+                    rec = Record("grasp", "sdk-arm", [Image("image", png)], \
+Grasp(64, 64, 30.0, True), object_id="mug")
                     c.submit(rec)
                     c.flush()
                     ids.append(rec.id)

@@ -22,7 +22,8 @@ NEIGHBORS = 5
 
 
 def receptive_fields(cfg: TrainConfig) -> dict[str, tuple[int, int]]:
-    """(receptive field side, stride) in input pixels of conv4 and conv5 (all convolutions valid)."""
+    """(receptive field side, stride) in input pixels of conv4 and conv5 (all
+    convolutions valid)."""
     rf, jump = 11, cfg.conv1_stride
     rf, jump = rf + 2 * jump, jump * 2  # pool1
     rf += 4 * jump  # conv2

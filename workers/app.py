@@ -1,4 +1,5 @@
-"""The one Celery app of the workers: `celery -A curiosity.workers.app worker`, or `curiosity worker`."""
+"""The one Celery app of the workers: `celery -A curiosity.workers.app worker`,
+or `curiosity worker`."""
 
 from curiosity.service.config import get_settings
 from curiosity.service.jobs.broker import make_celery

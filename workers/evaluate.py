@@ -1,4 +1,5 @@
-"""Evaluation as in paper Section 4, on held-out objects (curiosity.workers.data.arrays.EvalData), built to decide.
+"""Evaluation as in paper Section 4, on held-out objects (curiosity.workers.data.arrays.EvalData),
+built to decide.
 
 - Retrieval with fc7 and cosine: every image is a query against every other image. Instance
   level: the other views of the query's object are the positives. Category level: the query's own
@@ -117,7 +118,8 @@ def per_object(values: np.ndarray, object_ids: np.ndarray, objects: np.ndarray) 
 def bootstrap_mean(
     values: np.ndarray, seed: int = 0, n: int = BOOTSTRAP
 ) -> tuple[float, float, float]:
-    """(mean, low, high): the mean of per-object values and its percentile interval, resampling objects."""
+    """(mean, low, high): the mean of per-object values and its percentile
+    interval, resampling objects."""
     v = values[~np.isnan(values)]
     if not len(v):
         return float("nan"), float("nan"), float("nan")
@@ -140,7 +142,8 @@ def verdict(low: float, high: float) -> str:
 
 
 def compare(a: dict, b: dict) -> dict:
-    """Paired differences a - b over the objects both scored: {level: {metric: {diff, low, high, verdict}}}."""
+    """Paired differences a - b over the objects both scored: {level: {metric: {diff,
+    low, high, verdict}}}."""
     out = {}
     for level in LEVELS:
         out[level] = {}
@@ -152,7 +155,8 @@ def compare(a: dict, b: dict) -> dict:
 
 
 def summarise(per_query: dict, object_ids: np.ndarray, probe_correct: np.ndarray | None) -> dict:
-    """Figures with intervals from per-query scores; the per-object scores are kept for comparisons."""
+    """Figures with intervals from per-query scores; the per-object scores are
+    kept for comparisons."""
     objects = np.unique(object_ids)
     res: dict = {
         "n_objects": int(len(objects)),
@@ -286,8 +290,8 @@ def colour_shift(images: np.ndarray, seed: int = SHIFT_SEED) -> np.ndarray:
 def validation_retrieval(model: CuriousNet, validation: TrainingData) -> dict:
     """Instance retrieval on the validation objects' views (training-split objects held out of
     training; each views interaction is one instance): what recipes and checkpoints are chosen on.
-    `_colour_shift` figures: the same with every view's colour shifted by its own draw (colour_shift),
-    what colour robustness (TrainConfig.colour_jitter) is chosen on."""
+    `_colour_shift` figures: the same with every view's colour shifted by its own draw
+    (colour_shift), what colour robustness (TrainConfig.colour_jitter) is chosen on."""
     if validation.identity_images is None or len(np.unique(validation.identity_groups)) < 2:
         return {}
     groups = validation.identity_groups
@@ -318,7 +322,8 @@ def grasp_probabilities(
     student: bool = False,
 ) -> np.ndarray:
     """(N, 18) p(success) of each patch per angle bin, or (N,) at `bins` (one bin a patch: a turned
-    head then turns each patch once instead of 18 times). `student`: the distilled head's, one pass."""
+    head then turns each patch once instead of 18 times). `student`: the
+    distilled head's, one pass."""
     model.eval()
     out = []
     for i in range(0, len(patches), batch):
@@ -338,8 +343,8 @@ def grasp_probabilities(
 
 
 def grasp_prior(stats: dict) -> float:
-    """The training grasps' success rate stored with a model (curiosity.workers.data.arrays.target_stats); 0.5 for
-    models stored before it was."""
+    """The training grasps' success rate stored with a model
+    (curiosity.workers.data.arrays.target_stats); 0.5 for models stored before it was."""
     return float(stats.get("grasp_success_rate", 0.5))
 
 
@@ -547,7 +552,8 @@ def evaluate_baselines(cfg: TrainConfig, ev: EvalData) -> dict:
 
 
 def comparisons(metrics: dict, method: str = "ours") -> dict:
-    """Paired comparisons of `method` against every other method in `metrics` that has per-object scores."""
+    """Paired comparisons of `method` against every other method in `metrics` that
+    has per-object scores."""
     ours = metrics[method]
     return {
         name: compare(ours, other)
@@ -565,7 +571,8 @@ def headline(comparison: dict, baseline_label: str) -> str:
             parts.append(f"{level} {metric}: not computed (too few held-out objects to resample)")
         else:
             parts.append(
-                f"{level} {metric} {c['diff']:+.3f} [{c['low']:+.3f}, {c['high']:+.3f}]: {c['verdict']}"
+                f"{level} {metric} {c['diff']:+.3f} [{c['low']:+.3f}, {c['high']:+.3f}]: "
+                f"{c['verdict']}"
             )
     return f"against {baseline_label}: " + "; ".join(parts)
 

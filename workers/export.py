@@ -1,6 +1,8 @@
 """Verified ONNX export: embed.onnx (images -> fc7) and grasp.onnx (image -> dense 18-angle map).
 
-    files, report = export_models(model, cfg, meta={"model_id": ..., "job_id": ..., "dataset_snapshot": ...})
+    files, report = export_models(
+        model, cfg, meta={"model_id": ..., "job_id": ..., "dataset_snapshot": ...}
+    )
 
 Both take float32 NCHW RGB normalized by service/preprocess.normalize ((x/255 - MEAN) / STD).
 - embed.onnx: input "images" (N, 3, S, S), S = input_size, dynamic N -> "fc7" (N, D), ReLU'd, not
@@ -14,7 +16,8 @@ Both take float32 NCHW RGB normalized by service/preprocess.normalize ((x/255 - 
 Verification at export (raises ExportVerificationError with the figures): ONNX Runtime vs torch
 within `tol`, and the dense map vs patch-by-patch torch evaluation at the same positions (every bin
 of the paper's head; bin 0 of a turned head, whose other bins are read between cells of a turned
-image's map, curiosity.workers.network.CuriousNet.grasp_map: their mean difference is reported, not gated).
+image's map, curiosity.workers.network.CuriousNet.grasp_map: their mean difference is
+reported, not gated).
 """
 
 from __future__ import annotations
@@ -161,7 +164,8 @@ def _session(blob: bytes) -> ort.InferenceSession:
 def verify(
     model: CuriousNet, cfg: TrainConfig, embed_blob: bytes, grasp_blob: bytes, seed: int = 0
 ) -> dict:
-    """Figures: max abs differences (ORT vs torch; dense vs patch-by-patch) of the map grasp.onnx serves."""
+    """Figures: max abs differences (ORT vs torch; dense vs patch-by-patch) of the
+    map grasp.onnx serves."""
     model.eval()
     S, g = cfg.input_size, grasp_geometry(cfg)
     rng = np.random.default_rng(seed)

@@ -74,7 +74,8 @@ class Loop:
     # --- state ------------------------------------------------------------------------------------
 
     def load_state(self) -> dict:
-        """The job's own checkpoint (a resumed job), else the rounds of `continue_from`, else none."""
+        """The job's own checkpoint (a resumed job), else the rounds of
+        `continue_from`, else none."""
         run = self.run
         key = run.checkpoint
         if key is None and self.spec.continue_from:
@@ -83,7 +84,8 @@ class Loop:
                 key = source.checkpoint
             if key is None:
                 raise RuntimeError(
-                    f"continue_from: loop job {self.spec.continue_from} finished no round to go on from"
+                    f"continue_from: loop job {self.spec.continue_from} finished no round "
+                    "to go on from"
                 )
         if key is None:
             return {"random": None, "rounds": [], "child": None}
@@ -221,7 +223,8 @@ class Loop:
         return job
 
     def train(self, r: int, served: str | None) -> dict:
-        """The round's training job (created once: a resumed loop resumes it), run; its model's row."""
+        """The round's training job (created once: a resumed loop resumes it),
+        run; its model's row."""
         spec, child = self.spec, self.state.get("child")
         if child is None or child["round"] != r:
             body = {
@@ -345,8 +348,9 @@ class Loop:
         return out
 
     def candidates(self, random: np.ndarray) -> None:
-        """Each round's own model greedy on the held-out objects, promoted or not (rounds measured so
-        already are left): the learning curve of training on more grasps, apart from the promotion rule."""
+        """Each round's own model greedy on the held-out objects, promoted or not (rounds measured
+        so already are left): the learning curve of training on more grasps, apart
+        from the promotion rule."""
         for row in self.state["rounds"][: self.spec.rounds]:
             if "candidate_per_object" in row:
                 continue
@@ -396,9 +400,10 @@ def round_line(row: dict) -> str:
     lo, hi = row["heldout_ci"]
     verdict = "PROMOTED" if row["promoted"] else "not promoted"
     return (
-        f"round {row['round']} ({row['policy']}, {row['grasps_collected']} grasps): model {row['model_id']} "
-        f"{verdict}: {row['decision']}; served model greedy on held-out objects {row['heldout_success']:.3f} "
-        f"[{lo:.3f}, {hi:.3f}], {ratio_text(row['vs_random'])} against random"
+        f"round {row['round']} ({row['policy']}, {row['grasps_collected']} grasps): model "
+        f"{row['model_id']} {verdict}: {row['decision']}; served model greedy on held-out objects "
+        f"{row['heldout_success']:.3f} [{lo:.3f}, {hi:.3f}], "
+        f"{ratio_text(row['vs_random'])} against random"
     )
 
 

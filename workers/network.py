@@ -8,8 +8,8 @@ heads: grasp (conv4): conv 256x3x3 ReLU pool3/2 -> fc 4096 -> fc 1024 -> fc 18x2
        push (conv3 of both images): conv 48x3x3 each, concat 96 -> fc 1024 -> fc 5
        poke (fc6): fc 512 -> fc 2 (cfg.poke_target "line": slope, intercept) or fc 1 ("log_slope")
        grasp_student (only where cfg distils a turned head, `distills`): the "bins" head's layout on
-       conv4, trained after stage 2 to answer what the turned head answers (curiosity.workers.train),
-       the map the export serves in one pass
+       conv4, trained after stage 2 to answer what the turned head answers
+       (curiosity.workers.train), the map the export serves in one pass
        identity: no parameters; cosine embedding loss on fc7 of two images
        autoencoder (baseline only, fc7): fc -> 3 x ae_size x ae_size thumbnail
 
@@ -32,7 +32,8 @@ from curiosity.service.jobs.presets import TrainConfig, distills
 from curiosity.service.preprocess import ANGLE_BINS
 
 BIN_DEG = 180 / ANGLE_BINS
-# the poke head's outputs for each TrainConfig.poke_target (curiosity.workers.data.arrays.poke_target)
+# the poke head's outputs for each TrainConfig.poke_target
+# (curiosity.workers.data.arrays.poke_target)
 POKE_OUTPUTS = {"line": 2, "log_slope": 1}
 
 DEPTH = {"conv3": 0, "conv4": 1, "fc6": 2, "fc7": 3}
@@ -82,7 +83,8 @@ class _BandLRN(torch.autograd.Function):
         x, d, inv, band = ctx.saved_tensors
         gx = gy * inv
         gd = (gx * x).div_(d).mul_(-ctx.beta)  # dL/dd
-        # d_i sums x_j^2 over j in i's window: dL/d(x_j^2) sums dL/dd_i over the i whose window holds j
+        # d_i sums x_j^2 over j in i's window: dL/d(x_j^2) sums dL/dd_i over the i
+        # whose window holds j
         gx.addcmul_(F.conv2d(gd, band.transpose(0, 1)), x, value=2.0)
         return gx, None, None, None
 
@@ -299,9 +301,10 @@ class CuriousNet(nn.Module):
         """The head's maps (N, A, H', W') of `images` (N, 3, H, W) turned by `degs` (N,) about the
         map's centre, each read back at the unturned image's cells (`_sample_turned_map`).
         `cfg.grasp_symmetric`: the mean over that and its half turn and two mirror images. Parallel
-        jaws grasp the same at theta and theta + 180, and a grasp's mirror image is the same grasp of
-        the mirrored object (bin b of a mirror image is bin -b); training shows the head all four
-        (curiosity.workers.data.arrays.turn_to_bin0, turn_grasps), and asking all four evens out what it did not learn."""
+        jaws grasp the same at theta and theta + 180, and a grasp's mirror image is the same grasp
+        of the mirrored object (bin b of a mirror image is bin -b); training shows the head all four
+        (curiosity.workers.data.arrays.turn_to_bin0, turn_grasps), and asking all four evens out
+        what it did not learn."""
         g = grasp_geometry(self.cfg)
         centre = _map_centre(images, g)
         ways = (
@@ -359,9 +362,9 @@ def turn(
 
 
 def _map_cells(image: torch.Tensor, g: dict) -> tuple[torch.Tensor, torch.Tensor]:
-    """The dense map's column and row indices (W',), (H',) from the image's pixels (cell j: the patch
-    ending at column S - 1 + stride j), not from the map's own shape, which an ONNX export would
-    freeze at the example's."""
+    """The dense map's column and row indices (W',), (H',) from the image's pixels (cell j: the
+    patch ending at column S - 1 + stride j), not from the map's own shape, which an ONNX export
+    would freeze at the example's."""
     xs, ys = _pixel_grid(image)
     last = g["patch"] - 1
     return (xs[last :: g["stride"]] - last) / g["stride"], (ys[last :: g["stride"]] - last) / g[

@@ -4,8 +4,8 @@ Training is a pure function of its recipe: the dataset (its fingerprint: the sna
 ids and content hashes), the config (the seed in it), the torch thread count, and the code and
 libraries that compute it on this kind of CPU. `recipe` hashes exactly those, so two models of
 one recipe must have the same weights (`weights_sha256`); the registry flags them when they do
-not (curiosity.service.models.registry.reproducibility). ONNX Runtime's version is recorded too: it does
-not change the weights, only how the exported files are verified and served."""
+not (curiosity.service.models.registry.reproducibility). ONNX Runtime's version is recorded too: it
+does not change the weights, only how the exported files are verified and served."""
 
 import hashlib
 import json

@@ -1,6 +1,6 @@
-"""Running one job: claim it, keep its lease, run its kind (train, evaluate, index, analysis, export, loop), and
-finish it. Job rows are written through curiosity.service.jobs.lifecycle, so the job row always says where
-the job stands; model rows through curiosity.service.models.registry."""
+"""Running one job: claim it, keep its lease, run its kind (train, evaluate, index, analysis,
+export, loop), and finish it. Job rows are written through curiosity.service.jobs.lifecycle, so the
+job row always says where the job stands; model rows through curiosity.service.models.registry."""
 
 import json
 import logging
@@ -30,7 +30,8 @@ log = logging.getLogger("curiosity.worker")
 
 @lru_cache
 def _parts() -> tuple[Database, BlobStore]:
-    """One database engine and blob store per worker process (migrations run once, at the first job)."""
+    """One database engine and blob store per worker process (migrations run
+    once, at the first job)."""
     settings = get_settings()
     return Database(settings), make_blob_store(settings)
 
@@ -157,9 +158,13 @@ def _run_job(job_id: str) -> str:
 def _failure(e: Exception) -> str:
     """What a failed job's row says. A full disk by name, without its path or errno (those are in
     the log and the job's traceback event); where the database is on that disk too, this is never
-    written, and the reaper re-queues the job once it can be (it resumes from its last checkpoint)."""
+    written, and the reaper re-queues the job once it can be (it resumes from
+    its last checkpoint)."""
     if is_full(e):
-        return "storage is full: the job could not store its checkpoint or model; free space and start it again"
+        return (
+            "storage is full: the job could not store its checkpoint or model; free space and "
+            "start it again"
+        )
     return f"{type(e).__name__}: {e}"
 
 
@@ -237,8 +242,8 @@ def _train_rank(run: JobRun, cfg: TrainConfig, snapshot: dict) -> str | None:
             log_(
                 "log",
                 {
-                    "message": f"starting from model {source.id}: {init_from['copied']} tensors copied, "
-                    f"{len(init_from['fresh'])} at their init",
+                    "message": f"starting from model {source.id}: {init_from['copied']} tensors "
+                    f"copied, {len(init_from['fresh'])} at their init",
                     **init_from,
                 },
             )
@@ -370,7 +375,8 @@ def _record_model(
 ) -> str:
     """Evaluate (unless the job said not to), export and verify, and store the model row with its
     provenance (`dataset`: the snapshot's fingerprint and number of records; `init_from`: the model
-    a fine-tuning job started from, whose validation figures on this job's records are stored beside)."""
+    a fine-tuning job started from, whose validation figures on this job's
+    records are stored beside)."""
     from curiosity.workers import transfer
     from curiosity.workers.data.store import load_eval_data
     from curiosity.workers.evaluate import model_metrics

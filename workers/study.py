@@ -1,11 +1,12 @@
-"""A study's table (the paper's Tables 1-3 on our world), compiled by the worker whose job ends last.
+"""A study's table (the paper's Tables 1-3 on our world), compiled by the worker
+whose job ends last.
 
 Each variant ran once per training seed. A variant's figures average its seeds' per-object scores
-(curiosity.workers.evaluate.average_methods), so its interval covers objects, and the runs' own spread is
-kept; the random-init root is itself the mean of several inits. Every variant is compared, paired on
-the same held-out images, with the random-init root, and "all tasks" with identity only and the
-auto-encoder (the paper's ordering); each comparison says in words whether it beats, loses or is
-inside the noise.
+(curiosity.workers.evaluate.average_methods), so its interval covers objects, and the runs' own
+spread is kept; the random-init root is itself the mean of several inits. Every variant is compared,
+paired on the same held-out images, with the random-init root, and "all tasks" with identity only
+and the auto-encoder (the paper's ordering); each comparison says in words whether it beats, loses
+or is inside the noise.
 """
 
 from __future__ import annotations

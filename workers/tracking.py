@@ -1,15 +1,15 @@
-"""Training jobs in an MLflow tracking store, beside a lab's other runs (CURIOSITY_MLFLOW_TRACKING_URI;
-the `tracking` extra, mlflow-skinny; off when unset).
+"""Training jobs in an MLflow tracking store, beside a lab's other runs
+(CURIOSITY_MLFLOW_TRACKING_URI; the `tracking` extra, mlflow-skinny; off when unset).
 
-Each training job that records a model becomes one run of the experiment CURIOSITY_MLFLOW_EXPERIMENT:
-its config as params; the per-task losses as metrics over the job's steps (its progress events,
-which survive a resumed job; stage 2's steps follow stage 1's); every figure of the evaluation as
-a metric (recall@k, mAP, the probe, the heads' validation figures, each comparison's difference
-and its interval's ends as `.low` / `.high`); the ONNX files and the model card as artifacts;
-tags for the job, the model and the dataset snapshot's fingerprint. A run is looked up by its
-model's tag first, so a job that runs again after recording its model logs nothing twice.
-Logging is the job's last step: if the store cannot be reached the job still succeeds, and says
-so in its events."""
+Each training job that records a model becomes one run of the experiment
+CURIOSITY_MLFLOW_EXPERIMENT: its config as params; the per-task losses as metrics over the job's
+steps (its progress events, which survive a resumed job; stage 2's steps follow stage 1's); every
+figure of the evaluation as a metric (recall@k, mAP, the probe, the heads' validation figures, each
+comparison's difference and its interval's ends as `.low` / `.high`); the ONNX files and the model
+card as artifacts; tags for the job, the model and the dataset snapshot's fingerprint. A run is
+looked up by its model's tag first, so a job that runs again after recording its model logs nothing
+twice. Logging is the job's last step: if the store cannot be reached the job still succeeds, and
+says so in its events."""
 
 import re
 import tempfile

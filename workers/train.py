@@ -17,8 +17,8 @@ serves in one pass; the root and the teacher do not change.
 Pure function of (data, config, resume): no DB, no files; checkpoints are bytes.
 
 Batches: the run's sequence of (stage, task, step) is known before step one, and every batch is a
-pure function of it (curiosity.workers.data.arrays.Sampler), so a torch DataLoader makes them ahead, in
-`loader_workers` processes (0: in this process), in order; nothing about the loader is in a
+pure function of it (curiosity.workers.data.arrays.Sampler), so a torch DataLoader makes them ahead,
+in `loader_workers` processes (0: in this process), in order; nothing about the loader is in a
 checkpoint. Data-parallel (`cfg.workers` ranks, a torch.distributed process group the caller
 initialised): each rank takes its slice of every global batch; gradients are averaged over the
 ranks by an explicit all_reduce where the single-rank loop steps (a head's after its task's
@@ -125,9 +125,9 @@ def orbit(patches: torch.Tensor) -> torch.Tensor:
 def orbit_targets(p0: torch.Tensor, symmetric: bool) -> torch.Tensor:
     """The teacher's bin-0 probabilities of each patch's orbit, p0 (B, 2, 36) (mirrored, turned by
     10j) -> (B, 2, 36, 18): its answer for each view at each bin, asked as the teacher is
-    (`symmetric`: the mean over the jaws' four symmetries, CuriousNet._turned_maps). The teacher asks
-    bin b of view (mirror m, turn k) by turning it by e = -10b (and e + 180) and mirroring it or not
-    (m'): with M a mirror and R a turn, M R_e M = R_-e, so that view is the orbit's
+    (`symmetric`: the mean over the jaws' four symmetries, CuriousNet._turned_maps). The teacher
+    asks bin b of view (mirror m, turn k) by turning it by e = -10b (and e + 180) and mirroring it
+    or not (m'): with M a mirror and R a turn, M R_e M = R_-e, so that view is the orbit's
     (turn k + e / 10, mirror m') when m = 0, and (turn k - e / 10, mirror 1 - m') when m = 1."""
     k = torch.arange(TURNS)[:, None]
     b = torch.arange(ANGLE_BINS)[None, :]
@@ -240,7 +240,8 @@ class _Ranks:
             at += g.numel()
 
     def any(self, flag: bool) -> bool:
-        """True on every rank when it is True on any (cancel, a lost lease: all ranks stop together)."""
+        """True on every rank when it is True on any (cancel, a lost lease: all
+        ranks stop together)."""
         if self.world == 1:
             return flag
         t = torch.tensor([int(flag)])
@@ -284,7 +285,8 @@ def stage2_optimisers(
 
 
 def make_checkpoint(model, opts, cfg, stats, stage, step, skipped, history, counts) -> bytes:
-    """The run's state as bytes: nothing of when or where it ran, so that the same run gives the same bytes."""
+    """The run's state as bytes: nothing of when or where it ran, so that the same run
+    gives the same bytes."""
     state = {
         "format": CHECKPOINT_FORMAT,
         "config": cfg.to_dict(),
@@ -304,7 +306,8 @@ def make_checkpoint(model, opts, cfg, stats, stage, step, skipped, history, coun
 
 def _interned(value):
     """Every string in a state interned: pickle writes a string once per object, so equal strings
-    made apart (a resumed run's loaded keys, this run's own) would give other bytes for the same state."""
+    made apart (a resumed run's loaded keys, this run's own) would give other
+    bytes for the same state."""
     if isinstance(value, dict):
         return {_interned(k): _interned(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
@@ -483,7 +486,8 @@ def train(
                 report(1, step, {"grasp": loss.item()}, opts)
             stage, step, opt_state = 2, 0, None  # stage 2 starts with fresh optimisers
 
-        # Stage 2: one batch per task per cycle; heads step after their backward, the root once per cycle.
+        # Stage 2: one batch per task per cycle; heads step after their backward, the
+        # root once per cycle.
         opts = stage2_optimisers(model, tasks, cfg)
         if stage == 2 and opt_state:
             for k, o in opts.items():

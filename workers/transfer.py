@@ -48,7 +48,10 @@ PROTOCOLS = ("as_rendered", "far_viewpoints", "colour_shift_varied", "colour_shi
 METRICS = ("recall@1", "recall@5", "mAP")
 FAR_DEG = 90.0
 BASELINES = ("random_init", "colour_histogram", "thumbnail")
-UNSET = "CURIOSITY_TRANSFER_SET is not set: build one with `curiosity transfer build --out PATH` and name it there"
+UNSET = (
+    "CURIOSITY_TRANSFER_SET is not set: build one with `curiosity transfer build --out PATH` "
+    "and name it there"
+)
 
 
 class TransferSetError(ValueError):
@@ -198,7 +201,8 @@ def _summary(per_object: dict[str, np.ndarray]) -> dict:
 
 
 def probe_categories(ts: TransferSet) -> list[int]:
-    """Categories the probe can be asked about: those with two or more shapes (folds hold shapes out)."""
+    """Categories the probe can be asked about: those with two or more shapes
+    (folds hold shapes out)."""
     return [
         int(c)
         for c in np.unique(ts.categories)
@@ -347,8 +351,8 @@ def evaluate(model, cfg, ts: TransferSet, path: Path | str = "") -> dict:
 def headline(comparison: dict) -> str:
     """One line: R@1 against a baseline in every protocol, and the probe."""
     parts = [
-        f"{p} R@1 {c['recall@1']['diff']:+.3f} [{c['recall@1']['low']:+.3f}, {c['recall@1']['high']:+.3f}] "
-        f"{c['recall@1']['verdict']}"
+        f"{p} R@1 {c['recall@1']['diff']:+.3f} [{c['recall@1']['low']:+.3f}, "
+        f"{c['recall@1']['high']:+.3f}] {c['recall@1']['verdict']}"
         for p, c in comparison.items()
         if p in PROTOCOLS
     ]
@@ -394,6 +398,9 @@ def table(methods: dict[str, dict], reference: str = "random_init") -> list[str]
                 c = compare({protocol: r[protocol]}, {protocol: methods[reference][protocol]})[
                     protocol
                 ][metrics[0]]
-                vs = f"  vs {reference}: {c['diff']:+.3f} [{c['low']:+.3f}, {c['high']:+.3f}] {c['verdict']}"
+                vs = (
+                    f"  vs {reference}: {c['diff']:+.3f} [{c['low']:+.3f}, {c['high']:+.3f}] "
+                    f"{c['verdict']}"
+                )
             lines.append(f"  {name:18} {cells}{vs}")
     return lines

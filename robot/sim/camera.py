@@ -1,4 +1,5 @@
-"""Cameras and images: PyBullet's CPU renderer (ER_TINY_RENDERER), per-episode lighting, sensor noise, PNG.
+"""Cameras and images: PyBullet's CPU renderer (ER_TINY_RENDERER), per-episode
+lighting, sensor noise, PNG.
 
 Top-down cameras look straight down with image +u along robot +x and image +v along robot -y (an
 ordinary, non-mirrored view from above), so an angle measured counterclockwise from +x in the robot
@@ -17,7 +18,8 @@ import pybullet as p
 
 @dataclass(frozen=True)
 class Lighting:
-    """What changes between episodes so that objects are not recognised by their pixels' colour alone."""
+    """What changes between episodes so that objects are not recognised by their
+    pixels' colour alone."""
 
     direction: tuple[float, float, float]
     color: tuple[float, float, float]
@@ -54,7 +56,8 @@ class View:
 
     @staticmethod
     def top_down(x: float, y: float, span: float, height: float = 0.5) -> View:
-        """Looks down on (x, y) from `height` metres; the image spans `span` metres at table level."""
+        """Looks down on (x, y) from `height` metres; the image spans `span`
+        metres at table level."""
         fov = math.degrees(2 * math.atan(span / 2 / height))
         return View((x, y, height), (x, y, 0.0), (0.0, 1.0, 0.0), fov)
 
@@ -83,9 +86,9 @@ class Camera:
     def render(
         self, view: View, light: Lighting, rng: np.random.Generator, segmentation: bool = False
     ):
-        """An RGB uint8 image (H x W x 3) with the lighting's exposure, white balance and noise; with
-        `segmentation`, (image, the body id each pixel shows (H x W int, -1 for none)): what a robot's
-        object detection gives, from the same render."""
+        """An RGB uint8 image (H x W x 3) with the lighting's exposure, white balance and noise;
+        with `segmentation`, (image, the body id each pixel shows (H x W int, -1 for none)): what a
+        robot's object detection gives, from the same render."""
         vm = p.computeViewMatrix(view.eye, view.target, view.up, physicsClientId=self.client)
         pm = p.computeProjectionMatrixFOV(
             view.fov_deg, self.width / self.height, 0.05, 3.0, physicsClientId=self.client

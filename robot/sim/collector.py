@@ -1,10 +1,10 @@
 """Turns numbered tasks into finished records, in this process or in a pool of worker processes.
 
-A task is (kind, index). Everything about it comes from a random stream seeded by (seed, kind, index),
-and every episode starts from a reset world, so record i of a kind is the same whichever process
-builds it and whatever it built before. Its id is derived the same way, and its `captured_at` is a
-simulated clock (SIM_EPOCH + seed days + index seconds), so a re-collected record is byte-identical:
-a robot that restarts and collects again sends duplicates, never conflicts.
+A task is (kind, index). Everything about it comes from a random stream seeded by (seed, kind,
+index), and every episode starts from a reset world, so record i of a kind is the same whichever
+process builds it and whatever it built before. Its id is derived the same way, and its
+`captured_at` is a simulated clock (SIM_EPOCH + seed days + index seconds), so a re-collected record
+is byte-identical: a robot that restarts and collects again sends duplicates, never conflicts.
 
 Kinds: grasp, push, poke, views (training objects only), eval (views of held-out objects) and
 heldout (a grasp of a held-out object, to measure a policy: meta split "eval", never trained on).
@@ -262,7 +262,7 @@ def _record(cfg, task, kind, spec, images, body, meta) -> Record:
     ).validate()
 
 
-# -- worker processes --------------------------------------------------------------------------------
+# -- worker processes ------------------------------------------------------------------------------
 _world: World | None = None
 _cfg: SimConfig | None = None
 _maps: Callable[[bytes], dict] | None = None

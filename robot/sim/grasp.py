@@ -1,4 +1,5 @@
-"""Planar grasps (paper 3.1): a top-down grasp at (x, y, theta) near the object, labelled by the physics.
+"""Planar grasps (paper 3.1): a top-down grasp at (x, y, theta) near the object,
+labelled by the physics.
 
 The image is a top-down view centred on the grasp point, taken before the gripper moves in, so the
 grasp point is the image centre (u, v) = (W / 2, H / 2). theta_deg is the direction along which the
@@ -115,7 +116,8 @@ def grasp(
 
 
 def _close(world: World, gripper: Gripper, min_steps: int = 30, max_steps: int = 80) -> None:
-    """Steps until the jaws stop closing (on the object or on each other), then lets the grip build up."""
+    """Steps until the jaws stop closing (on the object or on each other), then
+    lets the grip build up."""
     world.step(min_steps - 10)
     last = gripper.opening()
     for _ in range(min_steps - 10, max_steps - 10, 10):

@@ -110,7 +110,8 @@ class Gripper:
         spin_speed: float = 3.0,
         settle: int = 0,
     ) -> None:
-        """Moves the constraint target in a straight line at `speed` m/s, stepping the simulation."""
+        """Moves the constraint target in a straight line at `speed` m/s,
+        stepping the simulation."""
         pos = np.asarray(pos, dtype=float)
         yaw = self.yaw if yaw is None else yaw
         dist, turn = float(np.linalg.norm(pos - self.pos)), abs(yaw - self.yaw)

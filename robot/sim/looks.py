@@ -83,7 +83,8 @@ def render_look(look: Look) -> np.ndarray:
 
 
 def table_texture(index: int) -> np.ndarray:
-    """The index-th table texture (RGB float 0..1, near white so the per-view tint sets its colour)."""
+    """The index-th table texture (RGB float 0..1, near white so the per-view
+    tint sets its colour)."""
     rng = np.random.default_rng([7, index])
     x, y = _grid(512)
     kind = index % 6
@@ -129,7 +130,8 @@ def texture_file(name: str, make) -> str:
 
 
 class Textures:
-    """Textures loaded into one PyBullet client; `resetSimulation` forgets them, so `clear` after it."""
+    """Textures loaded into one PyBullet client; `resetSimulation` forgets them,
+    so `clear` after it."""
 
     def __init__(self, client: int):
         self.client = client

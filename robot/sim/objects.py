@@ -1,4 +1,5 @@
-"""The object catalogue: every object the simulated robot can meet, its category, material and split.
+"""The object catalogue: every object the simulated robot can meet, its
+category, material and split.
 
 Two sources:
 - pybullet_data's `random_urdfs` (ids `urdf-000` .. `urdf-999`, category `random_urdf`): irregular
@@ -9,9 +10,10 @@ Two sources:
   cylinders, spheres, L and T shapes and mugs, built from primitives; the family is the category.
 
 Everything about an object (shape, size, material, look, split) is a pure function of its id, so
-every process and every run agrees on it. The look follows the material (curiosity.robot.sim.looks), so what
-a poke feels is visible; sizes are drawn so that many objects fit the 6 cm jaw only across their
-narrow side (a grasp's angle matters) and some not at all (a robot's first attempts mostly fail).
+every process and every run agrees on it. The look follows the material (curiosity.robot.sim.looks),
+so what a poke feels is visible; sizes are drawn so that many objects fit the 6 cm jaw only across
+their narrow side (a grasp's angle matters) and some not at all (a robot's first
+attempts mostly fail).
 
 The split is fixed by the id alone: an object is held out for evaluation when the first 8 hex digits
 of sha256(object_id) are 0 modulo 10 (about 10% of each family). Training episodes only ever draw
@@ -49,8 +51,8 @@ def split_of(object_id: str) -> str:
 
 @dataclass(frozen=True)
 class Part:
-    """A primitive in the object's frame. kind: box (dims = half extents), cylinder (radius, height),
-    sphere (radius)."""
+    """A primitive in the object's frame. kind: box (dims = half extents), cylinder (radius,
+    height), sphere (radius)."""
 
     kind: str
     dims: tuple[float, ...]
@@ -74,7 +76,8 @@ class ObjectSpec:
         return split_of(self.object_id)
 
     def local_points(self) -> np.ndarray:
-        """Points on the object's outline in its own frame (N x 3): what its footprint is made of."""
+        """Points on the object's outline in its own frame (N x 3): what its
+        footprint is made of."""
         if self.urdf is not None:
             return _obj_vertices(self.urdf)
         return _parts_points(self.parts)

@@ -2,9 +2,9 @@
 
 The reading is the normal force (N) the probe's contacts report, sampled every physics step against
 the probe's depth (mm) below the point of first contact: a tactile series whose slope follows the
-object's material (curiosity.robot.sim.materials). The probe moves slowly (quasi-static), so the reading is
-dominated by stiffness, not by damping. The object must stay put: a poke during which it slides or
-tilts is discarded, and the caller retries at another point.
+object's material (curiosity.robot.sim.materials). The probe moves slowly (quasi-static), so the
+reading is dominated by stiffness, not by damping. The object must stay put: a poke during which it
+slides or tilts is discarded, and the caller retries at another point.
 """
 
 from __future__ import annotations

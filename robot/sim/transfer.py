@@ -96,7 +96,8 @@ OBJECTS: dict[str, tuple[str, str, str]] = {
     # LIBERO's own models (MIT)
     "libero_mug": ("custom_objects", "mug", "libero_mug"),
     "libero_mug_yellow": ("custom_objects", "mug", "libero_mug"),
-    # LIBERO's articulated fixtures, rendered closed (the package's MIT licence; it names no other source)
+    # LIBERO's articulated fixtures, rendered closed (the package's MIT licence; it
+    # names no other source)
     "microwave": ("articulated_objects", "microwave", "microwave"),
     "short_fridge": ("articulated_objects", "fridge", "short_fridge"),
     "wooden_cabinet": ("articulated_objects", "cabinet", "drawer_cabinet"),
@@ -637,7 +638,8 @@ class Renderer:
 
 
 def _kelvin_rgb(k: float) -> np.ndarray:
-    """The colour of a black body at k kelvin, 0..1 (Tanner Helland's fit), normalised to its maximum."""
+    """The colour of a black body at k kelvin, 0..1 (Tanner Helland's fit),
+    normalised to its maximum."""
     t = k / 100
     r = 255.0 if t <= 66 else 329.698727446 * (t - 60) ** -0.1332047592
     g = (

@@ -90,9 +90,10 @@ def verdict_line(c: dict, who: str = "the map's best grasp") -> str:
     rlo, rhi = c["random_ci"]
     dlo, dhi = c["diff_ci"]
     return (
-        f"{who} {word} a random grasp on {c['n_objects']} held-out objects: success {c['success']:.3f} "
-        f"[{lo:.3f}, {hi:.3f}] vs {c['random_success']:.3f} [{rlo:.3f}, {rhi:.3f}], difference "
-        f"{c['diff']:+.3f} [{dlo:+.3f}, {dhi:+.3f}], {c['ratio']:.2f}x (paired over objects, 95%)"
+        f"{who} {word} a random grasp on {c['n_objects']} held-out objects: success "
+        f"{c['success']:.3f} [{lo:.3f}, {hi:.3f}] vs {c['random_success']:.3f} [{rlo:.3f}, "
+        f"{rhi:.3f}], difference {c['diff']:+.3f} [{dlo:+.3f}, {dhi:+.3f}], {c['ratio']:.2f}x "
+        "(paired over objects, 95%)"
     )
 
 

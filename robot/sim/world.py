@@ -82,7 +82,7 @@ class World:
         for _ in range(n):
             p.stepSimulation(physicsClientId=self.client)
 
-    # -- episodes -----------------------------------------------------------------------------------
+    # -- episodes ----------------------------------------------------------------------------------
     def reset(self, rng: np.random.Generator) -> None:
         c = self.client
         p.resetSimulation(physicsClientId=c)
@@ -209,7 +209,8 @@ class World:
         )
         return p.createMultiBody(mass, col, vis, pos, orn, physicsClientId=c)
 
-    # -- images -------------------------------------------------------------------------------------
+    # -- images ------------------------------------------------------------------------------------
     def render(self, view, segmentation: bool = False):
-        """The episode's image of `view`; with `segmentation`, (image, body id per pixel) (Camera.render)."""
+        """The episode's image of `view`; with `segmentation`, (image, body id per
+        pixel) (Camera.render)."""
         return self.camera.render(view, self.light, self.rng, segmentation)

@@ -103,7 +103,8 @@ TAGS = [
     },
 ]
 
-DESCRIPTION = """Robots' interactions in; a learned visual representation out (Pinto et al., ECCV 2016).
+DESCRIPTION = """\
+Robots' interactions in; a learned visual representation out (Pinto et al., ECCV 2016).
 
 Every route but `/healthz`, `/readyz` and `/metrics` needs `Authorization: Bearer <key>` (the
 Authorize button). Every error is `application/problem+json`: `type` (a path here that says

@@ -57,7 +57,8 @@ bearer = HTTPBearer(
 
 def read_principal(request: Request, session: Session) -> Principal:
     """The caller's key as the database has it now: Unauthorized if it is unknown or revoked. Every
-    request reads it (no cache), so a revocation holds from the next request on, on any connection."""
+    request reads it (no cache), so a revocation holds from the next request
+    on, on any connection."""
     return authenticate(
         session, request.headers.get("authorization"), request.app.state.settings.admin_key
     )
@@ -75,7 +76,8 @@ def require(*scopes: str):
     async def check(
         request: Request, _: Annotated[HTTPAuthorizationCredentials | None, Security(bearer)]
     ) -> Principal:
-        # found before the body was read (AuthFirst), or from the header alone, or looked up (a thread)
+        # found before the body was read (AuthFirst), or from the header alone, or
+        # looked up (a thread)
         principal = (
             getattr(request.state, "principal", None)
             or without_lookup(

@@ -25,9 +25,9 @@ def _has_body(headers: dict) -> bool:
 
 
 async def _drain(headers: dict, receive: Receive, max_bytes: int, timeout_s: float) -> None:
-    """Read and drop a request's body, as far as the bounds on any body allow, before an early answer
-    (401, 503): a server that closes a socket with request bytes unread sends a TCP reset, which
-    can destroy the answer in the client's buffers before it is read (HTTP servers' "lingering
+    """Read and drop a request's body, as far as the bounds on any body allow, before an early
+    answer (401, 503): a server that closes a socket with request bytes unread sends a TCP reset,
+    which can destroy the answer in the client's buffers before it is read (HTTP servers' "lingering
     close"). A client that sent `Expect: 100-continue` has sent no body yet."""
     declared = headers.get(b"content-length")
     if headers.get(b"expect", b"").lower() == b"100-continue" or (
@@ -82,7 +82,8 @@ class AuthFirst:
         elif body and not scope["path"].startswith(PUBLIC_PATHS):
             value = headers.get(b"authorization")
             authorization = value.decode("latin-1") if value else None
-            try:  # a key to look up costs a thread (the database); the admin key or a bad header not
+            # a key to look up costs a thread (the database); the admin key or a bad header not
+            try:
                 principal = without_lookup(
                     authorization, self.admin_key
                 ) or await run_in_threadpool(self._authenticate, authorization)
@@ -142,7 +143,8 @@ class BodyTimeout:
 # The dashboard's page and scripts: only its own files, no inline script or style, never framed.
 DASHBOARD_CSP = (
     "default-src 'self'; script-src 'self'; style-src 'self'; img-src 'self' blob: data:; "
-    "connect-src 'self'; object-src 'none'; base-uri 'none'; form-action 'self'; frame-ancestors 'none'"
+    "connect-src 'self'; object-src 'none'; base-uri 'none'; form-action 'self'; "
+    "frame-ancestors 'none'"
 )
 COMMON_HEADERS = [
     (b"x-frame-options", b"DENY"),
@@ -153,7 +155,8 @@ COMMON_HEADERS = [
 
 class SecurityHeaders:
     """Every answer: not to be framed, no referrer, no type sniffing; the dashboard's also its
-    Content-Security-Policy (/docs loads Swagger UI from a CDN with an inline script, so not there)."""
+    Content-Security-Policy (/docs loads Swagger UI from a CDN with an inline
+    script, so not there)."""
 
     def __init__(self, app: ASGIApp):
         self.app = app

@@ -84,7 +84,8 @@ def install(app: FastAPI) -> None:
         return problem(exc.status, exc.title, exc.detail, exc.errors, headers)
 
     async def _unexpected(_: Request, exc: Exception):
-        # a storage fault is a 507 or a 503 by name; anything else a 500 problem, its cause in the log
+        # a storage fault is a 507 or a 503 by name; anything else a 500 problem,
+        # its cause in the log
         named = storage_problem(exc)
         if named is None:
             log.error("unexpected %s", type(exc).__name__, exc_info=exc)
@@ -114,20 +115,28 @@ def install(app: FastAPI) -> None:
         )
 
 
-# --- the OpenAPI side: which errors a route answers, documented as problem+json ---------------------
+# --- the OpenAPI side: which errors a route answers, documented as problem+json -------------------
 
 WHY = {
     401: "No key, or an unknown or revoked one (`Authorization: Bearer <key>`)",
     403: "The key lacks the scope this route needs",
     404: "No such resource",
-    408: "The request body did not arrive within CURIOSITY_BODY_TIMEOUT_S: the connection is closed",
+    408: (
+        "The request body did not arrive within CURIOSITY_BODY_TIMEOUT_S: the connection is closed"
+    ),
     409: "Conflicts with what is stored",
     413: "The request body is over CURIOSITY_MAX_BODY_BYTES",
     415: "Not multipart/form-data",
     422: "Invalid input; `errors` names each bad field",
-    429: "This key has CURIOSITY_MAX_QUEUED_JOBS_PER_KEY jobs queued or running: try again after Retry-After",
+    429: (
+        "This key has CURIOSITY_MAX_QUEUED_JOBS_PER_KEY jobs queued or running: try again "
+        "after Retry-After"
+    ),
     500: "An internal error (its cause is in the server's log)",
-    503: "Not available now (no model promoted, its index being built, or a store process lost): try again",
+    503: (
+        "Not available now (no model promoted, its index being built, or a store process "
+        "lost): try again"
+    ),
     507: "The database or the blob store is out of space: nothing of the request was stored",
 }
 

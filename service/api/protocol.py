@@ -6,7 +6,8 @@ new connection that sends nothing). Such a connection is answered 408 and closed
 Every connection gets TCP_NODELAY: an answer goes out in two writes (headers, then body), and
 without it the second waits for the client's delayed ACK of the first, ~40 ms on every request.
 asyncio sets it only when the listening socket was made with IPPROTO_TCP by name, which a socket
-bound by hand (`curiosity.service.serve.bind_rest`, uvicorn's own `--fd`/`--uds` paths) need not be."""
+bound by hand (`curiosity.service.serve.bind_rest`, uvicorn's own `--fd`/`--uds` paths) need not
+be."""
 
 import socket
 

@@ -206,8 +206,8 @@ class JobRead(Read):
         "a loop's rounds and the random sampler's held-out success",
     )
     phase: str = Field(
-        description="Where it is, in words: queued, loading the data, stage 1, stage 2, distilling the "
-        "grasp map, evaluating on the held-out objects, exporting and verifying, a loop's "
+        description="Where it is, in words: queued, loading the data, stage 1, stage 2, distilling "
+        "the grasp map, evaluating on the held-out objects, exporting and verifying, a loop's "
         "round and step, or its end"
     )
     step: list[int] | None = Field(description="[step, steps] of the stage being trained")
@@ -227,8 +227,8 @@ class JobList(Read):
 # curiosity.service.jobs.studies, as POST /jobs/train checks it, per variant.
 StudyJobIn = create_model(
     "StudyJobIn",
-    __doc__="POST /jobs/study: the training fields of POST /jobs/train (but tasks, head_only and seed), plus which "
-    "variants and seeds to run.",
+    __doc__="POST /jobs/study: the training fields of POST /jobs/train (but tasks, head_only and "
+    "seed), plus which variants and seeds to run.",
     preset=(str, "cpu"),
     variants=(
         list[str] | None,
@@ -428,7 +428,10 @@ class QuarantineRead(Read):
 
 
 class DeletedRead(Read):
-    """A deleted record; `images` are the blobs it linked (`curiosity blobs sweep` removes unreferenced ones)."""
+    __doc__ = (
+        "A deleted record; `images` are the blobs it linked (`curiosity blobs sweep` removes "
+        "unreferenced ones)."
+    )
 
     id: str
     deleted: bool

@@ -94,7 +94,8 @@ def card(session: Session, summary: dict, files: list[str], license: str) -> str
     if sel["snapshot"]:
         job = session.get(Job, sel["snapshot"])
         source = (
-            f"the dataset snapshot of training job `{job.id}` (fixed at {job.snapshot.get('taken_at')}, "
+            f"the dataset snapshot of training job `{job.id}` (fixed at "
+            f"{job.snapshot.get('taken_at')}, "
             f"{sum(job.snapshot.get('counts', {}).values())} records)"
         )
     else:
@@ -120,13 +121,14 @@ def card(session: Session, summary: dict, files: list[str], license: str) -> str
         "",
         "# Curiosity interaction dataset",
         "",
-        "Interaction records of robots that grasp, push, poke and look at objects, as a Curiosity service "
-        'stored them (the record format: docs/design.md of the Curiosity project, "Interaction records").',
+        "Interaction records of robots that grasp, push, poke and look at objects, as a Curiosity "
+        "service stored them (the record format: docs/design.md of the Curiosity project, "
+        '"Interaction records").',
         "",
         f"- Source: {source}.",
         f"- Kinds: {', '.join(sel['kinds'])}; other filters: {filters}.",
-        f"- Records: {summary['records']}; fingerprint (sha256 over the records and their image hashes, in "
-        f"this order): `{summary['fingerprint']}`.",
+        f"- Records: {summary['records']}; fingerprint (sha256 over the records and their image "
+        f"hashes, in this order): `{summary['fingerprint']}`.",
         f"- Left out (an image could not be read): {len(summary['skipped'])}.",
         f"- Licence: `{license}` (set by whoever exported it; `other` when none was given).",
         "",
@@ -142,28 +144,32 @@ def card(session: Session, summary: dict, files: list[str], license: str) -> str
     lines += [
         "",
         'Splits: `eval` are the held-out objects (a robot marks them, meta.split = "eval"; never '
-        "training data); `validation` one training object in ten by a hash of its id; `train` the rest.",
+        "training data); `validation` one training object in ten by a hash of its id; "
+        "`train` the rest.",
         "",
         "## Layout",
         "",
     ]
     if summary["format"] == "hf":
         lines += [
-            '`<kind>/<split>-<nnnnn>.parquet`. Load a kind with `datasets.load_dataset("<this folder>", '
-            '"grasp")` or `datasets.load_dataset("parquet", data_dir="<this folder>/grasp")`.',
+            "`<kind>/<split>-<nnnnn>.parquet`. Load a kind with "
+            '`datasets.load_dataset("<this folder>", "grasp")` or '
+            '`datasets.load_dataset("parquet", data_dir="<this folder>/grasp")`.',
             "",
             "| kind | columns |",
             "|---|---|",
         ]
         lines += [
-            f"| {kind} | {', '.join(f'`{n}` ({_type(t)})' for n, t in hf.COMMON + hf.COLUMNS[kind])} |"
+            f"| {kind} | "
+            f"{', '.join(f'`{n}` ({_type(t)})' for n, t in hf.COMMON + hf.COLUMNS[kind])} |"
             for kind in summary["counts"]
         ]
     else:
         lines += [
-            "`<kind>/<split>-<nnnnnn>.tar`, one sample per record: `<id>.json` (the record, with `derived`, "
-            "`split` and `images`, the sample's image files in order) and `<id>.<role>.<png|jpg>` "
-            "(views: `<id>.view_<nn>.<ext>`). Read with `webdataset.WebDataset(urls)`."
+            "`<kind>/<split>-<nnnnnn>.tar`, one sample per record: `<id>.json` (the record, with "
+            "`derived`, `split` and `images`, the sample's image files in order) and "
+            "`<id>.<role>.<png|jpg>` (views: `<id>.view_<nn>.<ext>`). Read with "
+            "`webdataset.WebDataset(urls)`."
         ]
     return "\n".join(lines) + "\n"
 

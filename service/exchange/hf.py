@@ -127,7 +127,8 @@ def _text(value) -> str | None:
 class _File:
     def __init__(self, stage: Path, name: str, kind: str):
         self.name, self.kind = name, kind
-        # no statistics: images' min/max would double what a row group writes, and nothing filters on them
+        # no statistics: images' min/max would double what a row group writes, and
+        # nothing filters on them
         self.writer = pq.ParquetWriter(
             stage / name, schema(kind), compression="zstd", write_statistics=False
         )

@@ -34,7 +34,8 @@ def split_s3(url: str) -> tuple[str, str]:
 
 
 class Place(ABC):
-    """A destination: `stage` is a local folder to write files in, `publish(name)` hands one over."""
+    """A destination: `stage` is a local folder to write files in,
+    `publish(name)` hands one over."""
 
     location: str
 

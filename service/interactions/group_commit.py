@@ -5,10 +5,11 @@ checking the images, hashing and the inserts take most of a record's CPU: in the
 they would share one interpreter lock with the event loop, and every transport would then use
 about one core however many the machine has. So records are gathered, from concurrent REST
 requests and gRPC streams alike, into chunks that store processes take in turn: each process
-opens its own engine and blob store and stores a chunk with `curiosity.service.interactions.ingest.ingest()` in one
-transaction. While the processes are busy the next chunk gathers, so a busy service commits up
-to `ingest_batch_records` records at a time and a quiet one each record at once. With
-`ingest_processes = 0` threads of the API process do the same (for a machine with one core)."""
+opens its own engine and blob store and stores a chunk with
+`curiosity.service.interactions.ingest.ingest()` in one transaction. While the processes are busy
+the next chunk gathers, so a busy service commits up to `ingest_batch_records` records at a time and
+a quiet one each record at once. With `ingest_processes = 0` threads of the API process do the same
+(for a machine with one core)."""
 
 import asyncio
 import ctypes
@@ -47,7 +48,8 @@ def _start(write_lock, parent: int) -> None:
     # the prctl; a process left waiting on its queue's lock would stay forever, so it also looks
     threading.Thread(target=_watch_parent, args=(parent,), daemon=True, name="parent-watch").start()
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the API process decides when to stop
-    from curiosity.service.interactions import wire  # noqa: F401  (imported now, not by the first chunk)
+    # imported now, not by the first chunk
+    from curiosity.service.interactions import wire  # noqa: F401
     from curiosity.service.storage.blobs import make_blob_store
     from curiosity.service.storage.db import Database
 
@@ -63,7 +65,8 @@ def store_chunk(items: list[Submission | bytes]) -> list[Outcome]:
     submissions = [from_wire(item) if isinstance(item, bytes) else item for item in items]
     try:
         return ingest(db, blobs, submissions)
-    except Exception as e:  # noqa: BLE001  (a failure of the chunk, not of a record: named, without its text)
+    except Exception as e:  # noqa: BLE001
+        # a failure of the chunk, not of a record: named, without its text
         problem = storage_problem(e, "the record")
         if problem is None:
             logging.getLogger("curiosity.ingest").exception(

@@ -3,8 +3,8 @@
 For a batch: check every record and image, write the new blobs (create-once, content-addressed;
 a blob already there is rewritten only if it holds other bytes) and make them durable with one
 barrier, then one transaction for the records and their links. The blobs are held against the
-orphan sweep from their write to the commit (`curiosity.service.storage.sweep`: why): on PostgreSQL by a
-lock taken before the write, on SQLite by the write lock and a check that each blob is still
+orphan sweep from their write to the commit (`curiosity.service.storage.sweep`: why): on PostgreSQL
+by a lock taken before the write, on SQLite by the write lock and a check that each blob is still
 there before the commit. A record is committed whole or not at all; a crash before the
 commit leaves only unreferenced blobs, which `curiosity blobs sweep` removes (as it does the
 images of a conflicting resend). An exact replay writes no row: its blobs are there already (or
@@ -240,7 +240,8 @@ def _written(
     db: Database, blobs: BlobStore, images: dict[str, bytes]
 ) -> Iterator[tuple[Session, bool]]:
     """`images` written, and a session whose transaction keeps the orphan sweep from them until it
-    ends (curiosity.service.storage.sweep); with whether they must be checked again before the commit."""
+    ends (curiosity.service.storage.sweep); with whether they must be checked
+    again before the commit."""
     if db.url.startswith("sqlite"):
         # the lock is SQLite's write lock, taken after the writes so that store processes write
         # blobs side by side: a sweep may remove one before it, so the commit checks them

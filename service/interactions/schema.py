@@ -34,8 +34,9 @@ Name = Annotated[
 ]
 
 
-# Physical ranges of every number a record carries (docs/guarantees.md and proto/curiosity/v1/ingest.proto say
-# the same). Numbers are JSON numbers: a boolean or a string is refused, not converted.
+# Physical ranges of every number a record carries (docs/guarantees.md and
+# proto/curiosity/v1/ingest.proto say the same). Numbers are JSON numbers: a boolean or a string is
+# refused, not converted.
 PIXELS_MAX = 65_535  # grasp u, v: pixels, and inside the image (checked against its size)
 METRES_MAX = 10.0  # push coordinates and height: metres in the robot frame, within +-10 m
 POKE_T_MAX = 1e6  # poke t (time s or depth mm) and reading: within +-1e6
@@ -131,7 +132,8 @@ class RecordIn(StrictModel):
         return self
 
 
-# Image parts each kind takes: role -> (fewest, most); `None` for the most means the settings' bound.
+# Image parts each kind takes: role -> (fewest, most); `None` for the most means
+# the settings' bound.
 IMAGE_ROLES: dict[str, dict[str, tuple[int, int | None]]] = {
     "grasp": {"image": (1, 1)},
     "poke": {"image": (1, 1)},
@@ -270,7 +272,8 @@ def check_images(record: RecordIn, roles: list[str]) -> None:
     for role in roles:
         if role not in expected:
             raise InvalidInput(
-                f"{role}: unexpected image part for a {record.kind} record (it takes {', '.join(expected)})",
+                f"{role}: unexpected image part for a {record.kind} record (it takes "
+                f"{', '.join(expected)})",
                 field=role,
             )
     limit = get_settings().max_images_per_record
@@ -279,7 +282,8 @@ def check_images(record: RecordIn, roles: list[str]) -> None:
         most = limit if most is None else most
         if count < fewest:
             raise InvalidInput(
-                f"{role}: a {record.kind} record needs {fewest} '{role}' image part(s), got {count}",
+                f"{role}: a {record.kind} record needs {fewest} '{role}' image "
+                f"part(s), got {count}",
                 field=role,
             )
         if count > most:

@@ -1,7 +1,8 @@
 """The Celery client side: how the API (and the reaper) hand a job to the workers, by task name.
 
 One configuration for both ends (workers/app.py builds its app from it). The broker only carries
-job ids: the job table is the record of what must run (docs/design.md, "Jobs survive their workers")."""
+job ids: the job table is the record of what must run (docs/design.md, "Jobs
+survive their workers")."""
 
 from functools import lru_cache
 

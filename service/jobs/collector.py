@@ -41,7 +41,8 @@ class JobCollector:
         unreadable = CounterMetricFamily(
             "curiosity_unreadable_images",
             "Stored images found missing or undecodable, whose records were left out "
-            "and named, by stage: gallery (this process's additions) or the job kind (all jobs, from the job rows)",
+            "and named, by stage: gallery (this process's additions) or the job kind (all jobs, "
+            "from the job rows)",
             labels=["stage"],
         )
         unreadable.add_metric(["gallery"], metrics.gallery_unreadable())

@@ -41,7 +41,8 @@ Task = Literal[TASKS]
 
 
 def settable_fields(*leave_out: str) -> dict[str, tuple]:
-    """create_model's fields for the TrainConfig fields a job may set (presets.JOB_FIELDS), each optional."""
+    """create_model's fields for the TrainConfig fields a job may set
+    (presets.JOB_FIELDS), each optional."""
     return {
         name: (spec.type | None, Field(None, description=spec.doc or None, **spec.bounds))
         for name, spec in JOB_FIELDS.items()
@@ -50,8 +51,8 @@ def settable_fields(*leave_out: str) -> dict[str, tuple]:
 
 
 # POST /jobs/train: the TrainConfig fields a job may set (presets.JOB_FIELDS: types, bounds and docs
-# written once, beside the field), and what only a job has. Every field is optional; the preset gives
-# the rest. Strict: an integer is a JSON integer (not "300", not 3e2, not true).
+# written once, beside the field), and what only a job has. Every field is optional; the preset
+# gives the rest. Strict: an integer is a JSON integer (not "300", not 3e2, not true).
 TrainJobIn = create_model(
     "TrainJobIn",
     __config__=ConfigDict(extra="forbid", allow_inf_nan=False, strict=True),
@@ -63,9 +64,9 @@ TrainJobIn = create_model(
         Field(
             None,
             max_length=36,
-            description="Fine-tune: start from this stored model's weights (every tensor of the same "
-            "name and shape; fresh optimisers) instead of the Gaussian init. Its network (input_size, conv1_stride, width, "
-            "grasp_angles) must be this job's",
+            description="Fine-tune: start from this stored model's weights (every tensor of the "
+            "same name and shape; fresh optimisers) instead of the Gaussian init. Its network "
+            "(input_size, conv1_stride, width, grasp_angles) must be this job's",
         ),
     ),
     evaluate=(bool, True),
@@ -155,7 +156,8 @@ def parse_train_config(session: Session, body: dict[str, Any]) -> dict[str, Any]
 
 
 def _check_init_from(session: Session, spec: TrainJobIn) -> None:
-    """422 naming init_from_model when the model is not stored, has no checkpoint, or is of another network."""
+    """422 naming init_from_model when the model is not stored, has no checkpoint, or
+    is of another network."""
     from curiosity.service.jobs.presets import make_config
     from curiosity.service.storage.tables import TrainedModel
 
@@ -174,8 +176,8 @@ def _check_init_from(session: Session, spec: TrainJobIn) -> None:
         theirs = (source.config or {}).get(name)
         if theirs != getattr(mine, name):
             raise InvalidInput(
-                f"init_from_model: model {source.id} has {name} {theirs!r}, this job {getattr(mine, name)!r}: "
-                "a job fine-tunes a model of its own network only",
+                f"init_from_model: model {source.id} has {name} {theirs!r}, this job "
+                f"{getattr(mine, name)!r}: a job fine-tunes a model of its own network only",
                 field="init_from_model",
             )
 

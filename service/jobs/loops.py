@@ -38,8 +38,8 @@ class LoopJobIn(BaseModel):
     )
     policy: Literal["curious", "greedy", "random"] = Field(
         "curious",
-        description="How rounds after the first choose grasps from the served map: curious (the prediction "
-        "nearest 0.5), greedy (the highest), random (the sampler: a control)",
+        description="How rounds after the first choose grasps from the served map: curious (the "
+        "prediction nearest 0.5), greedy (the highest), random (the sampler: a control)",
     )
     explore: float | None = Field(
         None,
@@ -66,15 +66,16 @@ class LoopJobIn(BaseModel):
     train: dict[str, Any] = Field(
         default_factory=lambda: dict(DEFAULT_TRAIN),
         description=(
-            "Fields of POST /jobs/train for every round's training job (its tasks are grasp alone; the loop sets "
-            "init_from_model, seed and preset)"
+            "Fields of POST /jobs/train for every round's training job (its tasks are grasp alone; "
+            "the loop sets init_from_model, seed and preset)"
         ),
     )
     continue_from: str | None = Field(
         None,
         max_length=36,
         description=(
-            "A loop job of the same setting whose finished rounds this one goes on from (more rounds, or after it failed)"
+            "A loop job of the same setting whose finished rounds this one goes on from (more "
+            "rounds, or after it failed)"
         ),
     )
     name: str = Field("", max_length=128)
@@ -129,7 +130,8 @@ def _check_continue_from(session: Session, spec: LoopJobIn) -> None:
         )
     if source.status in ACTIVE:
         raise InvalidInput(
-            f"continue_from: loop job {source.id} is {source.status}: cancel it or wait for its end",
+            f"continue_from: loop job {source.id} is {source.status}: cancel it or "
+            "wait for its end",
             field="continue_from",
         )
     theirs = LoopJobIn.model_validate(source.config)
@@ -140,7 +142,8 @@ def _check_continue_from(session: Session, spec: LoopJobIn) -> None:
         )
     if theirs.policy != spec.policy and theirs.rounds > 1:
         raise InvalidInput(
-            f"continue_from: loop job {source.id} collected with {theirs.policy}, not {spec.policy}",
+            f"continue_from: loop job {source.id} collected with {theirs.policy}, not "
+            f"{spec.policy}",
             field="continue_from",
         )
 
@@ -155,11 +158,13 @@ def promotion(round_: int, auc: float | None, source_auc: float | None) -> tuple
     if auc is None or source_auc is None:
         return (
             False,
-            "validation AUC undefined (too few validation grasps, or all of one outcome): kept the served model",
+            "validation AUC undefined (too few validation grasps, or all of one outcome): kept "
+            "the served model",
         )
     if auc >= source_auc:
         return True, f"validation AUC {auc:.3f} >= {source_auc:.3f} (its source's, same grasps)"
     return (
         False,
-        f"validation AUC fell: {auc:.3f} < {source_auc:.3f} (its source's, same grasps): kept the served model",
+        f"validation AUC fell: {auc:.3f} < {source_auc:.3f} (its source's, same grasps): kept the "
+        "served model",
     )

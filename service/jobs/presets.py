@@ -22,7 +22,8 @@ from curiosity.service.errors import InvalidInput
 from curiosity.service.interactions.schema import KINDS
 
 # The task vocabulary, here once. The paper's four tasks train the shared root; the auto-encoder
-# is a baseline of the study. Which stored record kinds feed each task (the eval split never trains):
+# is a baseline of the study. Which stored record kinds feed each task (the eval
+# split never trains):
 PAPER_TASKS = ("grasp", "push", "poke", "identity")
 TASKS = (*PAPER_TASKS, "autoencoder")
 TASK_KINDS = {
@@ -72,9 +73,10 @@ class TrainConfig:
     """One training run's network, data and recipe: every field, its type and meaning, here once.
 
     The defaults are the `paper` preset. A field added later defaults to what training did before
-    it existed (identity_loss, augment, grasp_angles, poke_target, head_only, ...), so that a config stored without it
-    (`from_dict`) means what it meant then. Built checked: a bad value raises ValueError naming the
-    field (`validate`); `replace` gives a changed copy, checked the same way."""
+    it existed (identity_loss, augment, grasp_angles, poke_target, head_only, ...), so that a config
+    stored without it (`from_dict`) means what it meant then. Built checked: a bad value raises
+    ValueError naming the field (`validate`); `replace` gives a changed copy,
+    checked the same way."""
 
     # network
     input_size: int = (
@@ -97,8 +99,9 @@ class TrainConfig:
     colour_jitter: float = settable(
         0.0,
         float,
-        "Augmented whole images (identity, poke) also get their hue turned by up to this share of a half "
-        "turn either way and their saturation scaled by 1 -/+ half of it (0: colour kept; 1: any hue)",
+        "Augmented whole images (identity, poke) also get their hue turned by up to this share of "
+        "a half turn either way and their saturation scaled by 1 -/+ half of it (0: colour "
+        "kept; 1: any hue)",
         ge=0.0,
         le=1.0,
     )
@@ -109,31 +112,36 @@ class TrainConfig:
         "bins",
         Literal[GRASP_ANGLES],
         "The grasp head: 'bins', the paper's 18 classifiers (a dense map in one pass), "
-        "or 'turned', one classifier asked each angle by turning the image (learns the angle; 18 passes a map)",
+        "or 'turned', one classifier asked each angle by turning the image (learns the angle; 18 "
+        "passes a map)",
     )
     # the grasp head asked as the mean over the parallel jaws' four symmetries (the patch, its half
-    # turn, its two mirror images): 4x the grasp passes (curiosity.workers.network.CuriousNet.grasp_at)
+    # turn, its two mirror images): 4x the grasp passes
+    # (curiosity.workers.network.CuriousNet.grasp_at)
     grasp_symmetric: bool = settable(
         False,
         bool,
-        "Ask the grasp head as the mean over the parallel jaws' four symmetries (the patch, its half "
-        "turn, its two mirror images): 4x the passes a map; the cpu preset's is true",
+        "Ask the grasp head as the mean over the parallel jaws' four symmetries (the patch, its "
+        "half turn, its two mirror images): 4x the passes a map; the cpu preset's is true",
     )
     # a turned head's dense map costs 18 passes (72 asked four ways): after stage 2 this many steps
     # distil it (the teacher, asked as above) into an 18-bin head on the frozen root's conv4 (the
     # student), which the export serves in one pass; the teacher stays in the checkpoint and in the
-    # figures (curiosity.workers.train.distil_loss, docs/design.md "Serving"). 0: off; a bins head is served as it is
+    # figures (curiosity.workers.train.distil_loss, docs/design.md "Serving"). 0: off; a bins
+    # head is served as it is
     grasp_distill_steps: int = settable(
         0,
         int,
-        "Steps that distil a turned grasp head into an 18-bin head after stage 2, the map then served in one "
-        "pass (0: serve the turned head itself, 18 or 72 passes a map); the cpu preset's is 100",
+        "Steps that distil a turned grasp head into an 18-bin head after stage 2, the map then "
+        "served in one pass (0: serve the turned head itself, 18 or 72 passes a map); the cpu "
+        "preset's is 100",
         ge=0,
         le=100_000,
     )
     ae_size: int = 32  # auto-encoder baseline target: the image resized to ae_size^2
-    # from a poke's fitted line (curiosity.workers.data.arrays.poke_target): "line", the paper's slope and intercept;
-    # "log_slope", the log of the slope alone, what the material sets (docs/design.md, "Training")
+    # from a poke's fitted line (curiosity.workers.data.arrays.poke_target): "line", the paper's
+    # slope and intercept; "log_slope", the log of the slope alone, what the material sets
+    # (docs/design.md, "Training")
     poke_target: str = "line"
     # data
     grasp_patch_px: int = 227  # patch cropped around (u, v) in source pixels, resized to input_size
@@ -233,7 +241,8 @@ def validate(cfg: TrainConfig) -> None:
     bad = [t for t in cfg.head_only if t not in HEAD_ONLY_ABLE]
     if bad:
         raise ValueError(
-            f"head_only: {bad} cannot train their head alone; choose from {', '.join(HEAD_ONLY_ABLE)}"
+            f"head_only: {bad} cannot train their head alone; choose from "
+            f"{', '.join(HEAD_ONLY_ABLE)}"
         )
     if cfg.poke_target not in POKE_TARGETS:
         raise ValueError(
@@ -270,20 +279,24 @@ PRESETS: dict[str, TrainConfig] = {
         identity_loss="contrastive",
         augment=("identity", "grasp", "poke"),
         # one classifier for every angle, the input turned to it: the 18-bin head learnt no angle at
-        # all here (bench/grasp_angles.py, 3 seeds, validation objects: angle AUC within objects 0.495
-        # with 10-degree turns against 0.572 turned, best angle 0.97x a random one against 1.02x)
+        # all here (bench/grasp_angles.py, 3 seeds, validation objects: angle AUC within objects
+        # 0.495 with 10-degree turns against 0.572 turned, best angle 0.97x a
+        # random one against 1.02x)
         grasp_angles="turned",
-        grasp_turn_deg=10,  # what a bins head trained from this preset turns by: every grasp teaches every bin
-        # asked as the mean over the jaws' symmetries (3 seeds at the study preset, validation objects:
-        # docs/benchmarks.md, "The grasp head asked four ways")
+        # what a bins head trained from this preset turns by: every grasp teaches every bin
+        grasp_turn_deg=10,
+        # asked as the mean over the jaws' symmetries (3 seeds at the study preset, validation
+        # objects: docs/benchmarks.md, "The grasp head asked four ways")
         grasp_symmetric=True,
-        # the served map: the four-way turned head distilled into one pass (100x faster on a 640x480 image;
-        # agreement on held-out grasps, the best angle not kept: docs/benchmarks.md, "The distilled grasp map")
+        # the served map: the four-way turned head distilled into one pass (100x faster on a 640x480
+        # image; agreement on held-out grasps, the best angle not kept: docs/benchmarks.md, "The
+        # distilled grasp map")
         grasp_distill_steps=100,
         # poke trains its own head, on the log of the slope, and not the root: in this world its
         # gradient costs the representation (3 seeds, validation objects: R@1 0.667 without it
         # against 0.637 with it at the study preset, 0.588 against 0.514-0.532 at the demo's budget;
-        # docs/benchmarks.md, "Poke trains its head only"); the intercept is noise (curiosity.workers.data.arrays.poke_target)
+        # docs/benchmarks.md, "Poke trains its head only"); the intercept is noise
+        # (curiosity.workers.data.arrays.poke_target)
         head_only=("poke",),
         poke_target="log_slope",
         ae_size=24,
@@ -297,8 +310,8 @@ PRESETS: dict[str, TrainConfig] = {
         threads=2,
     ),
 }
-# the figures' recipe: the cpu preset with 4x its steps, so that a variant trains within an hour: on 2
-# cores, 3,000 grasps, the preset's tasks train in 918 s, all four into the root in 857-907 s,
+# the figures' recipe: the cpu preset with 4x its steps, so that a variant trains within an hour: on
+# 2 cores, 3,000 grasps, the preset's tasks train in 918 s, all four into the root in 857-907 s,
 # identity only in 202-410 s (docs/benchmarks.md)
 PRESETS["study"] = PRESETS["cpu"].replace(
     preset="study", stage1_iters=1000, stage2_cycles=500, checkpoint_every=250
@@ -306,7 +319,8 @@ PRESETS["study"] = PRESETS["cpu"].replace(
 
 
 def distills(cfg: TrainConfig) -> bool:
-    """Whether training ends by distilling the grasp head into a one-pass 18-bin head (the one served)."""
+    """Whether training ends by distilling the grasp head into a one-pass 18-bin
+    head (the one served)."""
     return cfg.grasp_angles == "turned" and cfg.grasp_distill_steps > 0
 
 
@@ -319,7 +333,8 @@ def check_preset(preset: str) -> None:
 
 
 def make_config(preset: str = "cpu", **overrides: Any) -> TrainConfig:
-    """Preset plus overrides; None overrides mean 'use the preset'. Raises ValueError naming the field."""
+    """Preset plus overrides; None overrides mean 'use the preset'. Raises
+    ValueError naming the field."""
     if preset not in PRESETS:
         raise ValueError(f"preset: unknown preset {preset!r} (known: {sorted(PRESETS)})")
     changes = {}

@@ -147,8 +147,9 @@ def to_markdown(table: dict) -> str:
     if table.get("n_objects"):
         lines += [
             "",
-            f"{table['n_objects']} held-out objects, {table['n_queries']} queries (every view of each); "
-            "intervals: 95%, resampling objects; [low, high] of a paired difference above 0 = beats.",
+            f"{table['n_objects']} held-out objects, {table['n_queries']} queries (every view of "
+            "each); intervals: 95%, resampling objects; [low, high] of a paired difference "
+            "above 0 = beats.",
         ]
     lines += [""] + [f"- {c}" for c in table.get("comparisons", [])]
     return "\n".join(lines) + "\n"

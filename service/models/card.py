@@ -21,12 +21,12 @@ CONFIG_SHOWN = (
     "colour_jitter",
 )
 LIMITS = [
-    "Trained on a simulated robot's interactions (PyBullet objects on a randomised table); figures on other "
-    "images are the transfer figures below, where a transfer set was configured.",
-    "Retrieval features carry colour: under a change of the light's colour the gain over random weights shrinks "
-    '(docs/benchmarks.md, "Transfer: household objects from outside the world").',
-    "Figures are measured on held-out objects the model never trained on, one training run: a figure inside its "
-    "interval's noise is no evidence either way.",
+    "Trained on a simulated robot's interactions (PyBullet objects on a randomised table); figures "
+    "on other images are the transfer figures below, where a transfer set was configured.",
+    "Retrieval features carry colour: under a change of the light's colour the gain over random "
+    'weights shrinks (docs/benchmarks.md, "Transfer: household objects from outside the world").',
+    "Figures are measured on held-out objects the model never trained on, one training run: a "
+    "figure inside its interval's noise is no evidence either way.",
 ]
 
 
@@ -46,9 +46,10 @@ def model_card(model: TrainedModel, job: Job | None) -> str:
         f"- Training job: `{model.job_id}`."
         if model.job_id
         else "- No training job (stored directly).",
-        "- Network: an AlexNet-style root shared by a grasp head (conv4), a siamese push head (conv3), a poke head "
-        "(fc6) and an identity embedding (fc7), after Pinto et al., ECCV 2016; served as two ONNX files "
-        "(embed.onnx: fc7 features; grasp.onnx: the dense grasp map).",
+        "- Network: an AlexNet-style root shared by a grasp head (conv4), a siamese push head "
+        "(conv3), a poke head (fc6) and an identity embedding (fc7), after Pinto et al., ECCV "
+        "2016; served as two ONNX files (embed.onnx: fc7 features; grasp.onnx: the "
+        "dense grasp map).",
         "",
         "## Data",
         "",
@@ -61,8 +62,9 @@ def model_card(model: TrainedModel, job: Job | None) -> str:
         )
     if prov:
         lines.append(
-            f"- Dataset fingerprint `{prov.get('dataset_fingerprint')}` ({prov.get('records')} records); "
-            f"export it with `curiosity export --snapshot {model.job_id}`."
+            f"- Dataset fingerprint `{prov.get('dataset_fingerprint')}` "
+            f"({prov.get('records')} records); export it with "
+            f"`curiosity export --snapshot {model.job_id}`."
         )
     if (init := metrics.get("init_from_model")) and init.get("model_id"):
         lines.append(f"- Fine-tuned from model `{init['model_id']}`.")
@@ -72,26 +74,28 @@ def model_card(model: TrainedModel, job: Job | None) -> str:
     said = metrics.get("verdicts") or {}
     if said:
         lines += [
-            "Paired differences against each baseline on the held-out objects, 95% intervals resampling "
-            "objects:",
+            "Paired differences against each baseline on the held-out objects, 95% intervals "
+            "resampling objects:",
             "",
         ]
         lines += [f"- {sentence}" for sentence in said.values()]
     else:
         lines.append(
-            "- Not evaluated on held-out objects (the job ran without evaluation, or there were none)."
+            "- Not evaluated on held-out objects (the job ran without evaluation, or "
+            "there were none)."
         )
     heads = metrics.get("validation_heads") or {}
     if "grasp_auc" in heads:
         lines.append(
-            f"- Grasp head on {heads.get('grasp_n')} validation grasps: AUC {_fig(heads.get('grasp_auc'))}, "
-            f"balanced accuracy {_fig(heads.get('grasp_balanced_accuracy'))}."
+            f"- Grasp head on {heads.get('grasp_n')} validation grasps: AUC "
+            f"{_fig(heads.get('grasp_auc'))}, balanced accuracy "
+            f"{_fig(heads.get('grasp_balanced_accuracy'))}."
         )
     transfer = metrics.get("transfer") or {}
     if transfer.get("available"):
         lines.append(
-            "- Transfer: evaluated on the configured transfer set (objects from outside the simulator); "
-            "its tables are in the model's metrics (`transfer`)."
+            "- Transfer: evaluated on the configured transfer set (objects from outside the "
+            "simulator); its tables are in the model's metrics (`transfer`)."
         )
     elif transfer:
         lines.append(f"- Transfer: no figure ({transfer.get('reason')}).")

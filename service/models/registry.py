@@ -136,8 +136,8 @@ def add_model(session: Session, **fields) -> TrainedModel:
     check = reproducibility(session, model)
     if check and check["status"] == "differs":
         log.error(
-            "model %s: not reproducible: models %s of the same recipe %s (dataset, config, seed, threads, code "
-            "and library versions) have other weights",
+            "model %s: not reproducible: models %s of the same recipe %s (dataset, config, seed, "
+            "threads, code and library versions) have other weights",
             model.id,
             ", ".join(check["other_weights"]),
             check["recipe"],

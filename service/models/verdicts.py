@@ -54,13 +54,16 @@ def why_not_computed(
     if scored == 0 or (scored is None and not bounds):
         if level == "category":
             return (
-                f"no held-out category has two or more{of}: a category query needs another object of its "
-                "category (evaluate on more held-out objects)"
+                f"no held-out category has two or more{of}: a category query needs another object "
+                "of its category (evaluate on more held-out objects)"
             )
-        return f"no held-out object{of} has two or more views: an instance query needs another view of its object"
+        return (
+            f"no held-out object{of} has two or more views: an instance query needs another "
+            "view of its object"
+        )
     return (
-        f"only {scored}{of} scored on {level} {metric}: a paired interval needs {MIN_OBJECTS} or more "
-        "(evaluate on more held-out objects)"
+        f"only {scored}{of} scored on {level} {metric}: a paired interval needs {MIN_OBJECTS} or "
+        "more (evaluate on more held-out objects)"
     )
 
 
@@ -113,7 +116,8 @@ def figure_text(figure: dict) -> str:
 
 
 def sentence(baseline: str, metrics: dict) -> str:
-    """One sentence per baseline: `against the random-init root: instance recall@1 +0.012 [...]: beats; ...`."""
+    """One sentence per baseline: `against the random-init root: instance recall@1
+    +0.012 [...]: beats; ...`."""
     parts = []
     for level, metric, figure in said(metrics["comparisons"][baseline]):
         text = figure_text(figure)

@@ -1,8 +1,8 @@
 """IngestService: a bidirectional stream of records in and one ack per record out, in order.
 
 The API process does not parse the records: it hands the bytes to the store processes
-(curiosity.service.interactions.group_commit), which check and store them in chunks shared with every other
-stream and REST request. An ack is sent only once its record is committed; a client that
+(curiosity.service.interactions.group_commit), which check and store them in chunks shared with
+every other stream and REST request. An ack is sent only once its record is committed; a client that
 reconnects resends what was not acked and gets `duplicate` for any record that was committed
 before its ack was lost."""
 
@@ -65,12 +65,14 @@ class IngestServicer:
                         pending.put_nowait(
                             (
                                 grpc.StatusCode.RESOURCE_EXHAUSTED,
-                                f"stream is over its budget of {budget} bytes: open a new stream for the rest",
+                                f"stream is over its budget of {budget} bytes: open a new stream "
+                                "for the rest",
                             )
                         )
                         return
                     await window.acquire()
-                    # the key as of at most key_cache_s ago: a record read after a refusal is not stored
+                    # the key as of at most key_cache_s ago: a record read after a
+                    # refusal is not stored
                     if refused := await key.check():
                         pending.put_nowait(refused)
                         return

@@ -10,8 +10,8 @@ top 10. The index and its row -> image table persist in the blob store.
 What goes in is the same everywhere: `stored_images` lists the stored images in arrival order and
 `embed_images` embeds them with the served model's own engine (the index job builds a gallery from
 all of them, an API process extends it with those that arrived since). A record one of whose
-images cannot be read back (its blob missing, its bytes not decoding: service/interactions/stored.py)
-is left out whole and named, and the gallery goes on past it.
+images cannot be read back (its blob missing, its bytes not decoding:
+service/interactions/stored.py) is left out whole and named, and the gallery goes on past it.
 
 What an API process adds after the index was built persists too, as a chain of additions (a table
 row each, `GalleryAddition`, with its vectors and rows in the blob store): every process applies
@@ -341,7 +341,7 @@ def _text(value) -> str | None:
     return None if value is None else str(value)
 
 
-# --- additions since the index was built: persisted, chained, shared by every API process ----------
+# --- additions since the index was built: persisted, chained, shared by every API process ---------
 
 
 def put_addition(blobs: BlobStore, vectors: np.ndarray, rows: list[dict]) -> dict:

@@ -142,7 +142,8 @@ async def retrieve(
             raise InvalidInput("embedding: a list of numbers", field="embedding")
         if len(embedding) != engine.dim:
             raise InvalidInput(
-                f"embedding: {len(embedding)} numbers; model {engine.model_id} embeds in {engine.dim}",
+                f"embedding: {len(embedding)} numbers; model {engine.model_id} embeds in "
+                f"{engine.dim}",
                 field="embedding",
             )
         if not all(math.isfinite(x) for x in embedding):
@@ -183,8 +184,8 @@ def _answered(neighbor: dict) -> dict:
 
 @observed("graspmap")
 async def graspmap(models: ModelServer, image: bytes, *, picture: str | None = None):
-    """The grasp map of one image: its figures (a dict), or a PNG: `picture="overlay"` drawn over the
-    image for a person, `"heatmap"` the best angle's map alone at the image's own pixels."""
+    """The grasp map of one image: its figures (a dict), or a PNG: `picture="overlay"` drawn over
+    the image for a person, `"heatmap"` the best angle's map alone at the image's own pixels."""
     _check_sizes(models, [image])
     engine = models.require_engine()
 

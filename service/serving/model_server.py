@@ -79,8 +79,9 @@ class ModelServer:
             return f"the index of model {engine.model_id} is being built"
         if fallback is not None:
             return (
-                f"{failure}; answering from the index of model {fallback[0].model_id} ({len(fallback[1])} images), "
-                f"the last promoted before it, until promoting {engine.model_id} again builds its own"
+                f"{failure}; answering from the index of model "
+                f"{fallback[0].model_id} ({len(fallback[1])} images), the last promoted before it, "
+                f"until promoting {engine.model_id} again builds its own"
             )
         return (
             f"{failure}, and no model promoted before it has an index to answer from: promote "
@@ -277,7 +278,8 @@ class EmbedBatcher:
         return await future
 
     async def _next(self, remaining: float):
-        """The next queued request: at once if one waits, else within `remaining` s; None if none."""
+        """The next queued request: at once if one waits, else within
+        `remaining` s; None if none."""
         if not self._queue.empty():
             return self._queue.get_nowait()
         if remaining <= 0:

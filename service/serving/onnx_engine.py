@@ -52,7 +52,8 @@ class Engine:
 
     @classmethod
     def of_model(cls, model_id: str, artifacts: dict, blobs, threads: int = 0) -> "Engine":
-        """The engine of a stored model: the two ONNX files its artifacts name, read from `blobs`."""
+        """The engine of a stored model: the two ONNX files its artifacts
+        name, read from `blobs`."""
         return cls.from_bytes(
             model_id,
             blobs.get(artifacts["embed.onnx"]),
@@ -131,5 +132,6 @@ class Engine:
 
 def answered(result: dict) -> dict:
     """A grasp map as `/graspmap` answers it (REST and gRPC): its probabilities rounded to 5 places
-    and flat, row-major over `shape`; a map policy that reads this chooses as a robot over the wire does."""
+    and flat, row-major over `shape`; a map policy that reads this chooses as a
+    robot over the wire does."""
     return {**result, "probabilities": np.round(result["probabilities"], 5).ravel()}

@@ -82,7 +82,8 @@ def render(image_rgb: np.ndarray, result: dict) -> tuple[np.ndarray, Legend]:
     cx0, cy0, cx1, cy1 = covered_box(result, w, h)
     X0, Y0, X1, Y1 = (round(v * s) for v in (cx0, cy0, cx1, cy1))
     if X1 > X0 and Y1 > Y0:
-        # the whole map, cell (i, j) a stride-wide square centred on its point, then cut to the image
+        # the whole map, cell (i, j) a stride-wide square centred on its point,
+        # then cut to the image
         stride, offset = result["stride"], result["offset"]
         mx0, my0 = (offset - stride / 2) * s, (offset - stride / 2) * s
         full_w, full_h = (

@@ -1,1 +1,2 @@
-"""Storage: engines and sessions (db), the ORM rows (tables), the blob store (blobs), orphan sweep."""
+"""Storage: engines and sessions (db), the ORM rows (tables), the blob store
+(blobs), orphan sweep."""

@@ -95,7 +95,8 @@ def make_engine(url: str, *, immediate: bool = False) -> Engine:
 
 
 def get_or_404(session: Session, table: type[T], key: str, what: str, field: str = "id") -> T:
-    """The row of `table` whose primary key is `key`; NotFound ("no <what> with id <key>") if none."""
+    """The row of `table` whose primary key is `key`; NotFound ("no <what>
+    with id <key>") if none."""
     row = session.get(table, key)
     if row is None:
         raise NotFound(f"no {what} with id {key}", field=field)

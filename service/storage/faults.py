@@ -83,8 +83,9 @@ def _blob_problem(exc: CorruptBlob | MissingBlob) -> ProblemError:
 
 
 def storage_problem(exc: BaseException, what: str | None = None) -> ProblemError | None:
-    """The named 507/503 for a storage fault (logged with its cause), the 404/500 of a blob missing or
-    corrupt; None if `exc` is none of these. `what`: what was not stored ("the record"), for a write."""
+    """The named 507/503 for a storage fault (logged with its cause), the 404/500 of a blob missing
+    or corrupt; None if `exc` is none of these. `what`: what was not stored ("the
+    record"), for a write."""
     if isinstance(exc, ProblemError):
         return exc
     if isinstance(

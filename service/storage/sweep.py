@@ -18,10 +18,10 @@ commit. On PostgreSQL the lock is a transaction-scoped advisory lock, which inge
 writes the blobs (the write finds what is there); the sweep's reference check is a statement of
 its own after its lock is granted, so READ COMMITTED shows it every commit before. On SQLite it is
 the database's write lock, which every write transaction takes at its start (BEGIN IMMEDIATE,
-`curiosity.service.storage.db`) and ingest takes after the writes, so that store processes write blobs side
-by side; under it ingest checks that each blob is still stored (a stat) and writes again any that
-a sweep removed since. Ingest takes its shared locks in ascending order and the sweep holds one
-bucket at a time, so they cannot deadlock. Blobs that no record names (model
+`curiosity.service.storage.db`) and ingest takes after the writes, so that store processes write
+blobs side by side; under it ingest checks that each blob is still stored (a stat) and writes again
+any that a sweep removed since. Ingest takes its shared locks in ascending order and the sweep holds
+one bucket at a time, so they cannot deadlock. Blobs that no record names (model
 files, checkpoints, gallery blobs) are written under new keys and referred to within seconds; the
 grace period keeps them."""
 
@@ -55,7 +55,8 @@ def bucket(key: str) -> int:
 
 def hold_blobs(session: Session, keys: Iterable[str], *, exclusive: bool = False) -> None:
     """Hold the lock of the buckets of `keys` until the session's transaction ends: shared to
-    write and link blobs, exclusive to delete them. On SQLite a write transaction holds it already."""
+    write and link blobs, exclusive to delete them. On SQLite a write
+    transaction holds it already."""
     if session.get_bind().dialect.name != "postgresql":
         return
     buckets = sorted({bucket(k) for k in keys})

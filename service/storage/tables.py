@@ -104,7 +104,8 @@ class Interaction(Base):
     poke_series: Mapped[list | None] = mapped_column(JSON)
     poke_slope: Mapped[float | None] = mapped_column(Float)
     poke_intercept: Mapped[float | None] = mapped_column(Float)
-    # set by an admin (POST /interactions/{id}/quarantine): the record stays, but no later snapshot holds it
+    # set by an admin (POST /interactions/{id}/quarantine): the record stays, but no
+    # later snapshot holds it
     quarantined_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
     quarantine_reason: Mapped[str | None] = mapped_column(String(256))
 
@@ -143,8 +144,9 @@ class ApiKey(Base):
 
 
 class Job(Base):
-    """A job a worker runs (training, evaluation, indexing, analysis). This row, not the broker, is the record of what must run:
-    a worker claims it by a conditional update, heartbeats while it runs, and checkpoints."""
+    """A job a worker runs (training, evaluation, indexing, analysis). This row, not the broker, is
+    the record of what must run: a worker claims it by a conditional update, heartbeats while it
+    runs, and checkpoints."""
 
     __tablename__ = "jobs"
     __table_args__ = (Index("ix_jobs_status_heartbeat", "status", "heartbeat_at"),)
@@ -177,9 +179,11 @@ class Job(Base):
     rendezvous: Mapped[str | None] = mapped_column(
         String(128)
     )  # host:port of rank 0's TCPStore (a data-parallel job)
-    # stored images the job found missing or undecodable, whose records it left out (service/interactions/stored.py)
+    # stored images the job found missing or undecodable, whose records it left out
+    # (service/interactions/stored.py)
     unreadable: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
-    # what a job made other than a model: an export's summary, its files as blob keys (service/exchange)
+    # what a job made other than a model: an export's summary, its files as blob
+    # keys (service/exchange)
     result: Mapped[dict | None] = mapped_column(JSON)
 
 
@@ -252,7 +256,8 @@ class GalleryAddition(Base):
     process keeping it current): the records in (after_seq, last_seq], their vectors and gallery
     rows in the blob store. Additions chain (each starts where the one before ended; one per start,
     by the unique constraint), so every API process, and one started later, applies the same
-    vectors in the same order instead of embedding them again (curiosity.service.serving.gallery)."""
+    vectors in the same order instead of embedding them again
+    (curiosity.service.serving.gallery)."""
 
     __tablename__ = "gallery_additions"
     __table_args__ = (UniqueConstraint("model_id", "after_seq"),)

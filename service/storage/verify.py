@@ -35,7 +35,8 @@ class Finding:
 
 
 def keys_to_check(session: Session, sample: int | None = None) -> tuple[list[str], int]:
-    """The keys to read (all the database names, or `sample` of them at random) and how many it names."""
+    """The keys to read (all the database names, or `sample` of them at random)
+    and how many it names."""
     keys = sorted(referenced(session))
     if sample is not None and sample < len(keys):
         return sorted(random.sample(keys, sample)), len(keys)
@@ -52,7 +53,8 @@ def _problem(blobs: BlobStore, key: str) -> str | None:
 def check(
     blobs: BlobStore, keys: list[str], on_checked: Callable[[], None] = lambda: None
 ) -> dict[str, str]:
-    """The problem of each key that has one (missing or corrupt). A store that does not answer raises."""
+    """The problem of each key that has one (missing or corrupt). A store that
+    does not answer raises."""
     found = {}
     with ThreadPoolExecutor(8) as pool:
         for key, problem in zip(keys, pool.map(lambda k: _problem(blobs, k), keys)):
@@ -105,7 +107,8 @@ def findings(session: Session, problems: dict[str, str]) -> list[Finding]:
 
 
 def counts(checked: int, stored: int, found: list[Finding]) -> dict:
-    """The summary: blobs the database names, read, intact, missing, corrupt; records naming a bad one."""
+    """The summary: blobs the database names, read, intact, missing, corrupt;
+    records naming a bad one."""
     missing = sum(f.problem == MISSING for f in found)
     return {
         "stored": stored,

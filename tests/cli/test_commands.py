@@ -119,7 +119,8 @@ def test_train_watches_the_job_then_models_list_show_and_promote(live):
 
 def test_models_show_says_what_a_model_is_a_function_of_and_whether_its_recipe_reproduces(live):
     """`models show` answers a model's provenance and says it in words, with its reproducibility
-    check: models of its recipe stored beside it (here by hand) with its weights, then with others."""
+    check: models of its recipe stored beside it (here by hand) with its
+    weights, then with others."""
     from curiosity.service.config import Settings
     from curiosity.service.models import registry
     from curiosity.service.storage.db import Database
@@ -226,8 +227,8 @@ def test_models_show_prints_tables_and_verdicts_and_json_when_asked(live):
         and "random-init root" in out
     )
     assert (
-        "ours vs random-init root on category mAP: NOT COMPUTED: no held-out category has two or more of the 3 "
-        "held-out objects"
+        "ours vs random-init root on category mAP: NOT COMPUTED: no held-out category has two or "
+        "more of the 3 held-out objects"
     ) in out
     assert (
         "ours LOSES TO 8x8 thumbnail on category recall@1: -0.029 [-0.054, -0.005] (paired, 95%)"
@@ -298,7 +299,8 @@ def test_keys_go_to_the_server_that_curiosity_server_names(live, tmp_path, monke
             == 200
         )
     assert "robot-env" in run("keys", "list", env=as_client(live)).output
-    # --data-dir on the command line comes before the environment's server: that directory's database
+    # --data-dir on the command line comes before the environment's server: that
+    # directory's database
     local = run(
         "keys",
         "create",
@@ -449,7 +451,8 @@ def test_robot_bad_usage_is_exit_2(args, words):
 
 def test_no_noise_at_start(live, tmp_path):
     """What a person watches carries no library chatter: not gRPC's fork line or kombu's missing
-    host from `curiosity serve` and its worker, not PyBullet's build time from each robot process."""
+    host from `curiosity serve` and its worker, not PyBullet's build time
+    from each robot process."""
     import time
 
     deadline = time.monotonic() + 120

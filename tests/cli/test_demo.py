@@ -73,7 +73,8 @@ def test_demo_runs_end_to_end(first):
         "<polyline",
     ):
         assert part in report
-    # plots a person can read: labelled axes, a legend, bar values and intervals (tests/cli/test_report.py has the rest)
+    # plots a person can read: labelled axes, a legend, bar values and intervals
+    # (tests/cli/test_report.py has the rest)
     for part in (
         "training progress",
         'class="legend-entry" data-name="grasp"',
@@ -96,12 +97,13 @@ def test_demo_runs_end_to_end(first):
             w + " " + baseline in out.stderr
             for w in ("BEATS", "LOSES TO", "NOT distinguishable from")
         ), baseline
-    # it ends by acting on its own map: each held-out object grasped once at the map's best, once at random
+    # it ends by acting on its own map: each held-out object grasped once at the map's
+    # best, once at random
     assert "grasping 12 held-out objects once each" in out.stderr
     # the model measured on objects from outside the world (a few of the transfer set's), in words
     transfer = re.findall(
-        r"ours (?:BEATS|LOSES TO|is NOT distinguishable from) random-init root on 6 household objects "
-        r"from outside the world, [a-z ,]+: instance R@1 ",
+        r"ours (?:BEATS|LOSES TO|is NOT distinguishable from) random-init root on 6 household "
+        r"objects from outside the world, [a-z ,]+: instance R@1 ",
         out.stderr,
     )
     assert len(transfer) == 4 and all(line in report for line in transfer), out.stderr[-3000:]
@@ -112,7 +114,8 @@ def test_demo_runs_end_to_end(first):
     )
     assert verdict, out.stderr[-3000:]
     assert "a random grasp on 12 held-out objects" in report
-    # the retrieval example: its query by a stated rule, its neighbours counted beside the model's R@1
+    # the retrieval example: its query by a stated rule, its neighbours counted
+    # beside the model's R@1
     assert re.search(
         r"retrieval \(the held-out view of lowest record id\): \d+ of the top \d+ are the query's "
         r"object; the model's held-out R@1 is [\d.]+",

@@ -63,7 +63,8 @@ def stored(server):
 
 @pytest.fixture(scope="module")
 def empty_server(tmp_path_factory, server):
-    """A second server on the same kind of backend, with nothing stored: where an export goes back in."""
+    """A second server on the same kind of backend, with nothing stored: where an
+    export goes back in."""
     env = dict(server.env)
     name = None
     if "CURIOSITY_DATABASE_URL" in env:
@@ -82,7 +83,8 @@ def empty_server(tmp_path_factory, server):
 
 
 def out_for(server, tmp_path, name: str) -> str:
-    """A folder on the embedded default, an S3 prefix beside the server's blobs on PostgreSQL + S3."""
+    """A folder on the embedded default, an S3 prefix beside the server's
+    blobs on PostgreSQL + S3."""
     url = server.env.get("CURIOSITY_BLOB_URL")
     return (
         str(tmp_path / name)

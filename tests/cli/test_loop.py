@@ -1,5 +1,6 @@
 """`curiosity loop`: the bootstrap, the setting a stopped loop goes on with, and the small setting
-end to end as loop jobs (two rounds of 12 grasps, a short grasp-only training, 8 held-out objects)."""
+end to end as loop jobs (two rounds of 12 grasps, a short grasp-only training,
+8 held-out objects)."""
 
 import json
 import sqlite3
@@ -109,7 +110,8 @@ def test_the_small_setting_runs_end_to_end_and_goes_on_where_it_stopped(tmp_path
         and all(0 <= p <= 1 for _, p in rows)
     )
     source = db.execute(
-        "SELECT json_extract(metrics, '$.provenance.init_from_model.model_id') FROM models WHERE id = ?",
+        "SELECT json_extract(metrics, '$.provenance.init_from_model.model_id') FROM models "
+        "WHERE id = ?",
         (second["model_id"],),
     ).fetchone()[0]
     assert source == first["model_id"]  # and the provenance names it

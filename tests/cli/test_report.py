@@ -157,7 +157,10 @@ def test_loss_plot_is_linear_when_losses_are_alike():
 
 def test_loss_series_are_read_from_the_job_events():
     def event(stage, progress, losses):
-        return f'event: progress\r\ndata: {{"stage": {stage}, "progress": {progress}, "losses": {losses}}}\r\n\r\n'
+        return (
+            f'event: progress\r\ndata: {{"stage": {stage}, "progress": {progress}, "losses": '
+            f"{losses}}}\r\n\r\n"
+        )
 
     events = (
         event(1, 0.1, '{"grasp": 0.7}')

@@ -40,8 +40,8 @@ def test_a_comparison_that_cannot_be_computed_says_so_and_why():
     assert len(lines) == 3
     category = [line for line in lines if "category mAP" in line]
     assert category == [
-        "ours vs random-init root on category mAP: NOT COMPUTED: no held-out category has two or more "
-        "of the 3 held-out objects: a category query needs another object of its category "
+        "ours vs random-init root on category mAP: NOT COMPUTED: no held-out category has two or "
+        "more of the 3 held-out objects: a category query needs another object of its category "
         "(evaluate on more held-out objects)"
     ]
     assert not any("nan" in line.lower() or "None" in line for line in lines)

@@ -1,4 +1,5 @@
-"""The SDK and the simulated robot against a live `curiosity serve` (REST and gRPC, SQLite backend)."""
+"""The SDK and the simulated robot against a live `curiosity serve` (REST and
+gRPC, SQLite backend)."""
 
 import os
 import signal

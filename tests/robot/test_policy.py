@@ -1,5 +1,5 @@
-"""Grasp policies read off a grasp map (curiosity.robot.policy), the camera model that turns a picked
-pixel into a point on the table, and the simulated robot trying a policy's grasp."""
+"""Grasp policies read off a grasp map (curiosity.robot.policy), the camera model that turns a
+picked pixel into a point on the table, and the simulated robot trying a policy's grasp."""
 
 import hashlib
 import math

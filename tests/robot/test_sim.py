@@ -1,4 +1,5 @@
-"""The simulator's physics and data: grasp labels depend on the angle, pokes on the material, runs on the seed."""
+"""The simulator's physics and data: grasp labels depend on the angle, pokes on the
+material, runs on the seed."""
 
 import json
 
@@ -113,7 +114,8 @@ def test_a_poke_in_which_the_object_moves_is_discarded(world, monkeypatch):
     spec = objects.get_object("box-001")
     kept = poke(world, spec, np.random.default_rng(3))  # the same press, within the bounds
     assert kept.series
-    # the object always shifts a little under a soft press: with no slack at all it must be discarded
+    # the object always shifts a little under a soft press: with no slack at all
+    # it must be discarded
     monkeypatch.setattr(poke_module, "MAX_SLIP", 0.0)
     monkeypatch.setattr(poke_module, "MAX_TILT_DEG", 0.0)
     with pytest.raises(PokeDiscarded, match="slipped or tilted"):

@@ -62,7 +62,8 @@ MODEL = """<mujoco model="thing">
     <material name="glass" rgba="1 1 1 0.2"/>
     <mesh file="visual/body.msh" name="body" scale="2 2 2"/>
   </asset>
-  <default><default class="knob"><geom type="box" group="1" rgba="0 0 1 1" size="0.1 0.1 0.1"/></default></default>
+  <default><default class="knob"><geom type="box" group="1" rgba="0 0 1 1" size="0.1 0.1 0.1"/>\
+</default></default>
   <worldbody>
     <body pos="0 0 1">
       <geom type="mesh" mesh="body" group="1" material="printed"/>
@@ -87,7 +88,8 @@ def test_a_model_is_its_visual_geoms_placed_through_its_bodies(tmp_path):
     mesh, knob = parts
     assert mesh.mesh == tmp_path / "visual" / "body.msh" and mesh.scale.tolist() == [2, 2, 2]
     assert mesh.texture == tmp_path / "tex.png" and mesh.position.tolist() == [0, 0, 1]
-    # the knob: its class's size and colour, 1 along the door's x, which is turned 90 degrees about z
+    # the knob: its class's size and colour, 1 along the door's x, which is
+    # turned 90 degrees about z
     assert knob.rgba == (0, 0, 1, 1) and knob.size.tolist() == [0.1, 0.1, 0.1]
     np.testing.assert_allclose(knob.position, [1, 1, 1], atol=1e-6)
 

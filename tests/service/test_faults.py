@@ -211,7 +211,8 @@ def lifetimes_of_idle_sockets(port: int, n: int, timeout: float) -> list[float]:
 
 
 async def idle_streams(target: str, n: int, timeout: float) -> list[tuple[float | None, str]]:
-    """Open `n` Ingest streams (a channel each) that send no record; when and how the server ended each."""
+    """Open `n` Ingest streams (a channel each) that send no record; when and how
+    the server ended each."""
     channels = [grpc.aio.insecure_channel(target) for _ in range(n)]
     calls = [
         ch.stream_stream("/curiosity.v1.IngestService/Ingest")(

@@ -1,4 +1,5 @@
-"""Pixels as the network sees them: crops, angle bins, normalization (training and serving alike)."""
+"""Pixels as the network sees them: crops, angle bins, normalization
+(training and serving alike)."""
 
 import numpy as np
 

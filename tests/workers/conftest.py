@@ -6,7 +6,8 @@ from curiosity.service.jobs.presets import make_config
 from curiosity.workers.data import synthetic
 
 # the smallest valid input at conv1 stride 1; 1/16 widths (6, 16, 24, 24, 16 maps; fc 256); no
-# distillation stage (a grasp head is served as it is) unless a test asks for one (tests/workers/test_distill.py)
+# distillation stage (a grasp head is served as it is) unless a test asks for one
+# (tests/workers/test_distill.py)
 TINY = {
     "input_size": 57,
     "conv1_stride": 1,

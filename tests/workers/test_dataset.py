@@ -152,7 +152,8 @@ def _line_patches() -> tuple[np.ndarray, np.ndarray]:
     for theta in (0, 30, 60, 100, 150):
         img = np.zeros((57, 57, 3), np.uint8)
         r = np.radians(theta)
-        # inside the circle that turns never reflect into the corners (radius < 57 / 2 * (2 - sqrt 2))
+        # inside the circle that turns never reflect into the corners (radius <
+        # 57 / 2 * (2 - sqrt 2))
         cv2.line(
             img,
             (int(28 - 15 * np.cos(r)), int(28 + 15 * np.sin(r))),

@@ -1,5 +1,6 @@
 """The served grasp map of a turned head: its four-way answers distilled into an 18-bin head (the
-student) after stage 2, exported as the one-pass graph the engine serves (TrainConfig.grasp_distill_steps)."""
+student) after stage 2, exported as the one-pass graph the engine serves
+(TrainConfig.grasp_distill_steps)."""
 
 import numpy as np
 import onnx

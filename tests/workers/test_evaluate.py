@@ -33,7 +33,8 @@ def test_every_image_is_a_query_against_all_the_others():
     # (0, 0) and (0, 1) both find (1, 1) first; (1, 1) finds object 0's views first
     assert inst["recall@1"].tolist() == [0, 0, 1, 1, 0, 1, 1, 1, 1]
     assert inst["recall@2"][:2].tolist() == [1, 1]
-    # AP of (0, 0): ranking (1, 1), (0, 1), (2, 2), then (0, 2) first of the ties at 0: (1/2 + 2/4) / 2
+    # AP of (0, 0): ranking (1, 1), (0, 1), (2, 2), then (0, 2) first of the ties
+    # at 0: (1/2 + 2/4) / 2
     assert inst["mAP"][0] == pytest.approx((1 / 2 + 2 / 4) / 2)
     # category level leaves the query's own object out: (2, *) is the only object of its category
     cat = s["category"]

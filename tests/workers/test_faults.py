@@ -4,9 +4,10 @@ no partial file is ever stored under a key, listed, promoted or served. On SQLit
 and on PostgreSQL + S3.
 
 The server runs without a worker; the test runs each attempt of the job itself, as a worker runs
-it (`curiosity.workers.runner.run_job`), in a process it starts with a hook: the hook lets the chosen write
-begin (on a blob folder, half the bytes in the store's temporary file, as a write cut short
-leaves them; S3 shows nothing of a PUT until it is whole), says so, and waits to be killed there."""
+it (`curiosity.workers.runner.run_job`), in a process it starts with a hook: the hook lets the
+chosen write begin (on a blob folder, half the bytes in the store's temporary file, as a write cut
+short leaves them; S3 shows nothing of a PUT until it is whole), says so, and
+waits to be killed there."""
 
 import os
 import signal
@@ -55,7 +56,8 @@ JOB = {
     "grasp_symmetric": False,
 }
 
-# the worker, cut at the second write of one kind: "checkpoint" (torch.save's zip) or "model" (an ONNX file)
+# the worker, cut at the second write of one kind: "checkpoint" (torch.save's zip) or
+# "model" (an ONNX file)
 WORKER = """
 import os, pathlib, sys, tempfile, time
 from curiosity.workers import runner
@@ -68,7 +70,8 @@ def cut_short(self, blob):
     kind = "checkpoint" if blob[:4] == b"PK\\x03\\x04" else "model"
     writes[kind] += 1
     if kind == cut and writes[kind] == 2:
-        if hasattr(self.blobs, "tmp"):  # a blob folder writes a temporary file, then links it into place
+        if hasattr(self.blobs, "tmp"):  # a blob folder writes a temporary file, then links it \
+into place
             fd, _ = tempfile.mkstemp(dir=self.blobs.tmp)
             os.write(fd, blob[: len(blob) // 2])
             os.fsync(fd)
@@ -96,7 +99,8 @@ def _no_worker_left():
 
 
 def worker(env: dict, job_id: str, cut: str = "", marker=None) -> subprocess.Popen:
-    """An attempt at the job, as a worker makes one, in a process of its own (cut at `cut`: WORKER)."""
+    """An attempt at the job, as a worker makes one, in a process of its own
+    (cut at `cut`: WORKER)."""
     proc = subprocess.Popen(
         [sys.executable, "-c", WORKER, job_id, cut, str(marker or "")],
         env={**os.environ, **env},
@@ -255,7 +259,8 @@ def failed_by_name(job: dict, folder, said: str) -> None:
 
 
 def still_serving(client, retrieved: dict) -> None:
-    """Ingest is 507 (named, no path); inference answers as before; /readyz says the disk is short."""
+    """Ingest is 507 (named, no path); inference answers as before; /readyz
+    says the disk is short."""
     r = rest_post(client, *record("grasp", seed=100))
     assert r.status_code == 507 and r.json()["detail"].startswith("storage is full"), r.text
     assert "/" not in r.json()["detail"]

@@ -38,7 +38,8 @@ def test_a_fine_tuning_run_starts_from_the_source_weights(tiny_cfg, tiny_data):
 
 
 def test_tensors_of_another_shape_stay_at_the_init(tiny_cfg, tiny_data):
-    """A bins head (18 outputs) has no tensor a turned head (one) can take: the root is copied, the head is not."""
+    """A bins head (18 outputs) has no tensor a turned head (one) can take: the root is
+    copied, the head is not."""
     bins = tiny_cfg.replace(**GRASP_HEADS["bins"], stage1_iters=1, stage2_cycles=0)
     source = train(tiny_data, bins)
     _, info = fine_tune_start(

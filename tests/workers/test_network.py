@@ -30,7 +30,8 @@ def test_lrn_is_torchs_formula_and_gradient(size):
 def test_golden_forward(tiny_cfg):
     """Values recorded from this implementation (seed 0); a change to layers, init or
     preprocessing shows up here."""
-    # recorded with the paper's heads: their shapes move the whole init stream (construction draws first)
+    # recorded with the paper's heads: their shapes move the whole init stream
+    # (construction draws first)
     m = build_model(tiny_cfg.replace(grasp_angles="bins", poke_target="line"), seed=0).eval()
     x = _inputs()
     with torch.no_grad():
@@ -188,7 +189,8 @@ def test_dense_grasp_map_equals_patches(tiny_cfg, head):
 
 def test_a_turned_head_answers_an_angle_by_turning_the_patch(tiny_cfg):
     """Bin b is bin 0 of the patch turned by -10b degrees: bin 9 is bin 0 of the patch turned a
-    quarter clockwise (np.rot90 turns counterclockwise: curiosity.workers.data.arrays.turn_grasps' convention)."""
+    quarter clockwise (np.rot90 turns counterclockwise: curiosity.workers.data.arrays.turn_grasps'
+    convention)."""
     m = build_model(tiny_cfg.replace(grasp_angles="turned", grasp_symmetric=False)).eval()
     assert m.heads["grasp"].fc3.out_channels == 2
     patches = torch.randn(2, 3, tiny_cfg.input_size, tiny_cfg.input_size)
@@ -204,10 +206,10 @@ def test_a_turned_head_answers_an_angle_by_turning_the_patch(tiny_cfg):
 
 @pytest.mark.parametrize("angles", ["turned", "bins"])
 def test_a_symmetric_head_is_the_mean_over_the_jaws_symmetries(tiny_cfg, angles):
-    """Parallel jaws grasp the same at theta and theta + 180 degrees, and the mirror image of a grasp
-    is a grasp of the mirrored object: asked at bin b, the symmetric head answers the plain head's
-    mean over the patch and its half turn at bin b and its two mirror images at bin -b; so a half
-    turn or a mirror image of the patch changes nothing."""
+    """Parallel jaws grasp the same at theta and theta + 180 degrees, and the mirror image of a
+    grasp is a grasp of the mirrored object: asked at bin b, the symmetric head answers the plain
+    head's mean over the patch and its half turn at bin b and its two mirror images at bin -b; so a
+    half turn or a mirror image of the patch changes nothing."""
     plain = build_model(tiny_cfg.replace(grasp_angles=angles, grasp_symmetric=False)).eval()
     sym = build_model(tiny_cfg.replace(grasp_angles=angles, grasp_symmetric=True)).eval()
     sym.load_state_dict(plain.state_dict())

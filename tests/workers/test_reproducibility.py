@@ -34,7 +34,8 @@ COUNTS = {"views": 16, "grasps": 12, "pushes": 8, "pokes": 8}
 
 
 def _job(root, **kw):
-    """A snapshot's fingerprint and what a training job makes of it: checkpoint bytes, ONNX files."""
+    """A snapshot's fingerprint and what a training job makes of it:
+    checkpoint bytes, ONNX files."""
     settings, job_id = make_snapshot(root, **COUNTS, **kw)
     db = Database(settings)
     with db.read() as s:

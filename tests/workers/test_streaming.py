@@ -223,11 +223,11 @@ def _peaks(root: Path, job_id: str, mode: str, cfg: dict) -> dict:
 
 def test_memory_stays_flat_when_the_snapshot_is_several_times_the_budget(tmp_path):
     """The same training on a snapshot of 40 views records and on one of 800: 1,600 images (64 px
-    stored, cheap to make) at 227 px, 247 MB as the network's inputs, nearly four times the budget of 64 MB. Streamed, the
-    training process and its loader process each peak less than the budget above what the small
-    snapshot costs (the fixed cost of torch, the model, the loader); the arrays path, on the same
-    snapshot, peaks at twice the inputs above it (identity's arrays and the auto-encoder's): so the
-    test can fail."""
+    stored, cheap to make) at 227 px, 247 MB as the network's inputs, nearly four times the budget
+    of 64 MB. Streamed, the training process and its loader process each peak less than the budget
+    above what the small snapshot costs (the fixed cost of torch, the model, the loader); the arrays
+    path, on the same snapshot, peaks at twice the inputs above it (identity's arrays and the
+    auto-encoder's): so the test can fail."""
     budget = 64 << 20
     cfg = {
         **TINY,

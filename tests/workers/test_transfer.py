@@ -181,7 +181,8 @@ def test_instance_scores_rank_the_gallery_without_the_excluded_views():
 
 
 def small_set(path, n_objects=6, views=4, size=32, seed=0):
-    """A file as `curiosity transfer build` writes one, of coloured blobs: two categories of three shapes."""
+    """A file as `curiosity transfer build` writes one, of coloured blobs: two
+    categories of three shapes."""
     rng = np.random.default_rng(seed)
     images = []
     for i in range(n_objects):

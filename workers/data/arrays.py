@@ -28,9 +28,9 @@ class Examples(ABC):
     """What a Sampler draws from: the labels as small arrays in memory (grasp_bins, grasp_success,
     push_actions, poke_targets, identity_groups; None where a task has no data) and the images by
     index (`images(name, idx)`, RGB uint8 (len(idx), S, S, 3), name one of IMAGE_FIELDS or
-    "ae_images"). `TrainingData` holds the images as arrays; `curiosity.workers.data.store.StreamingData` fetches
-    and decodes them from the blob store as they are asked for, so memory stays flat however large
-    the snapshot."""
+    "ae_images"). `TrainingData` holds the images as arrays;
+    `curiosity.workers.data.store.StreamingData` fetches and decodes them from the blob store as
+    they are asked for, so memory stays flat however large the snapshot."""
 
     grasp_bins = grasp_success = push_actions = poke_targets = identity_groups = None
     ae_images = None
@@ -44,7 +44,8 @@ class Examples(ABC):
         """The images of `name` at `idx`."""
 
     def ae_parts(self) -> list[tuple[str, int]]:
-        """The auto-encoder's pool as (field, size) parts: ae_images when given, else every image."""
+        """The auto-encoder's pool as (field, size) parts: ae_images when
+        given, else every image."""
         if self.n("ae_images"):
             return [("ae_images", self.n("ae_images"))]
         return [(name, self.n(name)) for name in IMAGE_FIELDS if self.n(name)]
@@ -83,7 +84,8 @@ class Examples(ABC):
 
 @dataclass
 class TrainingData(Examples):
-    """Examples held in memory as arrays: tests, benchmarks, experiments and the validation split."""
+    """Examples held in memory as arrays: tests, benchmarks, experiments and
+    the validation split."""
 
     grasp_patches: np.ndarray | None = None  # (N, S, S, 3) uint8, centred on the grasp point
     grasp_bins: np.ndarray | None = None  # (N,) int, executed angle's bin in [0, 18)
@@ -139,7 +141,8 @@ class TrainingData(Examples):
                 continue
             if a.ndim == 4 and (a.dtype != np.uint8 or a.shape[1:] != (input_size, input_size, 3)):
                 raise ValueError(
-                    f"{f.name}: want uint8 (N, {input_size}, {input_size}, 3), got {a.dtype} {a.shape}"
+                    f"{f.name}: want uint8 (N, {input_size}, {input_size}, 3), got "
+                    f"{a.dtype} {a.shape}"
                 )
             if a.dtype.kind == "f" and not np.isfinite(a).all():
                 raise ValueError(f"{f.name}: non-finite values")
@@ -154,7 +157,8 @@ class TrainingData(Examples):
 
 @dataclass
 class EvalData:
-    """Held-out objects. Retrieval queries are images with view == query_view, the gallery the rest."""
+    """Held-out objects. Retrieval queries are images with view == query_view,
+    the gallery the rest."""
 
     images: np.ndarray  # (N, S, S, 3) uint8
     object_ids: np.ndarray  # (N,) int instance label
@@ -225,12 +229,13 @@ def shift_colour(
 def augment(
     images: np.ndarray, rng: np.random.Generator, min_scale: float = 0.75, colour: float = 0.0
 ) -> np.ndarray:
-    """Label-preserving changes for tasks whose label is the object itself (identity, poke): a random
-    crop of at least `min_scale` of each side resized back, a horizontal flip, and a small change of
-    brightness and contrast. `colour` (TrainConfig.colour_jitter, 0-1) also turns each image's hue
-    by up to `colour` of a half turn either way and scales its saturation by 1 -/+ colour / 2: at 0
-    colour is kept as part of what an object looks like; above it, the two views of an identity
-    pair differ in colour as they do under another light, so colour alone stops telling objects."""
+    """Label-preserving changes for tasks whose label is the object itself (identity, poke): a
+    random crop of at least `min_scale` of each side resized back, a horizontal flip, and a small
+    change of brightness and contrast. `colour` (TrainConfig.colour_jitter, 0-1) also turns each
+    image's hue by up to `colour` of a half turn either way and scales its saturation by 1 -/+
+    colour / 2: at 0 colour is kept as part of what an object looks like; above it, the two views of
+    an identity pair differ in colour as they do under another light, so colour alone
+    stops telling objects."""
     n, h, w, _ = images.shape
     out = np.empty_like(images)
     for i in range(n):
@@ -295,8 +300,8 @@ def turn_to_bin0(
 ) -> torch.Tensor:
     """Grasp patches (B, 3, S, S) for a turned head (TrainConfig.grasp_angles): each turned so that
     its jaws lie along bin 0, as the network turns an image to ask about an angle
-    (curiosity.workers.network.turn); with `rng` (augmentation) also half-turned and mirrored at random,
-    which both keep bin 0."""
+    (curiosity.workers.network.turn); with `rng` (augmentation) also half-turned and mirrored at
+    random, which both keep bin 0."""
     deg = -BIN_DEG * bins
     if rng is not None:
         deg = deg + 180.0 * rng.integers(2, size=len(bins))
@@ -421,7 +426,8 @@ class Sampler:
                 ),
             }
         if task == "identity":
-            # the contrastive variant takes every other pair of its batch as negatives: all positives here
+            # the contrastive variant takes every other pair of its batch as
+            # negatives: all positives here
             a, b, y = self.identity_pairs(
                 bs, 1.0 if self.contrastive else 0.5, stage=stage, step=step, rng=rng
             )

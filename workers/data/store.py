@@ -18,7 +18,8 @@ A training job does not hold its images: `stream_training_data` reads the snapsh
 (in id order) into a compact index (labels and image hashes, numpy arrays, about 100 bytes a
 record) and gives a `StreamingData`, whose images are fetched from the blob store and decoded when
 a batch asks for them, in the loader processes (workers/train.py), with a bounded cache of decoded
-images. How a stored image becomes a network input is `training_input`, one function for both paths."""
+images. How a stored image becomes a network input is `training_input`, one
+function for both paths."""
 
 import hashlib
 import logging
@@ -48,7 +49,8 @@ VALIDATION_MAX = (
 def training_input(
     img: np.ndarray, cfg: TrainConfig, grasp_at: tuple[float, float] | None = None
 ) -> np.ndarray:
-    """A decoded stored image as the network's input: the patch around a grasp point, or the whole image."""
+    """A decoded stored image as the network's input: the patch around a grasp
+    point, or the whole image."""
     if grasp_at is not None:
         return preprocess.crop_patch(
             img, grasp_at[0], grasp_at[1], cfg.grasp_patch_px, cfg.input_size
@@ -145,13 +147,15 @@ class _Builder:
 
 
 def canonical(rows) -> list:
-    """Records in the canonical order, by id: the order they arrived in plays no part in training."""
+    """Records in the canonical order, by id: the order they arrived in plays
+    no part in training."""
     return sorted(rows, key=lambda row: row.id)
 
 
 def fingerprint(ids: np.ndarray, content_hashes: np.ndarray) -> str:
     """What a set of records is: sha256 over their "id content_hash" lines in id order (bytes
-    arrays in any order, as stored). The same records give the same fingerprint however they arrived."""
+    arrays in any order, as stored). The same records give the same fingerprint
+    however they arrived."""
     order = np.argsort(ids, kind="stable")
     h = hashlib.sha256()
     for i, c in zip(ids[order].tolist(), content_hashes[order].tolist()):
@@ -178,7 +182,8 @@ def snapshot_order(session: Session, job_id: str) -> tuple[np.ndarray, str]:
 
 
 def _pages(session: Session, seqs: np.ndarray, page: int) -> Iterator[list]:
-    """The records of `seqs`, `page` at a time, in that order; each page's rows let go before the next."""
+    """The records of `seqs`, `page` at a time, in that order; each page's rows
+    let go before the next."""
     for start in range(0, len(seqs), page):
         chunk = seqs[start : start + page].tolist()
         at = {seq: k for k, seq in enumerate(chunk)}
@@ -298,7 +303,8 @@ class StreamingData(Examples):
             OSError,
             ValueError,
         ) as e:  # gone or no longer decoding since the index was made
-            # the index cannot lose it now (every batch is fixed ahead): a grey image, said in the log
+            # the index cannot lose it now (every batch is fixed ahead): a grey
+            # image, said in the log
             log.warning(
                 "record seq %s: its image %s cannot be read (%s); trained as grey",
                 self.seqs[name][i],
@@ -393,7 +399,8 @@ def stream_training_data(
             elif (reason := unusable(row)) is not None:
                 skipped.append({"id": row.id, "kind": row.kind, "reason": reason})
             elif (note := _unreadable(store, row)) is not None:
-                # an image gone or no longer decoding: skipped here, like the arrays path, not trained as grey later
+                # an image gone or no longer decoding: skipped here, like the arrays path, not
+                # trained as grey later
                 skipped.append(note)
             else:
                 usable.append(row)

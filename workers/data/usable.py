@@ -67,7 +67,8 @@ def add_or_skip(builder, row, skipped: list) -> None:
         try:
             builder.add(row)
             return
-        except Exception as e:  # noqa: BLE001  (an image gone or no longer decoding, a value the crop refuses)
+        except Exception as e:  # noqa: BLE001
+            # an image gone or no longer decoding, a value the crop refuses
             if isinstance(e, Unreadable):
                 skipped.append(skip_note(row.id, row.kind, e))
                 return

@@ -58,8 +58,8 @@ class ExportIn(BaseModel):
     status_code=202,
     response_model=JobAccepted,
     summary="Export the stored interactions (a worker job)",
-    description="The records the filters name, as Hugging Face parquet files or WebDataset tar shards with a "
-    "dataset card. Watch GET /exports/{id}; its result lists the files to download.",
+    description="The records the filters name, as Hugging Face parquet files or WebDataset tar "
+    "shards with a dataset card. Watch GET /exports/{id}; its result lists the files to download.",
     responses=errors(
         *AUTH, 404, 413, 422, 429, s404="The snapshot names no job that fixed a dataset"
     ),

@@ -33,7 +33,8 @@ async def healthz():  # async: a sync route pays a thread-pool hop, most of its 
 
 
 def _local_paths(state) -> list[Path]:
-    """The folders on this machine that records are written to: the SQLite file's, the blob folder."""
+    """The folders on this machine that records are written to: the SQLite
+    file's, the blob folder."""
     paths = []
     if state.db.url.startswith("sqlite:///"):
         paths.append(Path(state.db.url.removeprefix("sqlite:///")).parent)
@@ -91,11 +92,11 @@ def check_ready(state) -> dict[str, str]:
     "/readyz",
     response_model=Readiness,
     summary="Readiness: for ingest (the default), inference or retrieval (no key needed)",
-    description="`ready` is for what `?for=` names; 503 with the same body when it is not. The default, "
-    "`ingest`, needs the database, the blob store and disk space, and no model: a fresh deployment "
-    "takes records before any model exists, so a load balancer in front of robots sends them here "
-    "from the start. `inference` (/embed, /graspmap) needs a promoted model loaded as well, and "
-    "`retrieval` (/retrieve) its index: point the health check of a pool that serves "
+    description="`ready` is for what `?for=` names; 503 with the same body when it is not. The "
+    "default, `ingest`, needs the database, the blob store and disk space, and no model: a fresh "
+    "deployment takes records before any model exists, so a load balancer in front of robots sends "
+    "them here from the start. `inference` (/embed, /graspmap) needs a promoted model loaded as "
+    "well, and `retrieval` (/retrieve) its index: point the health check of a pool that serves "
     "applications at `/readyz?for=inference` or `?for=retrieval`. `ready_for` says all three.",
     responses={
         503: {

@@ -67,8 +67,8 @@ NOT_SERVED = "No model is promoted yet, or (retrieve) its index is being built"
     dependencies=[require("infer")],
     response_model=EmbedAnswer,
     summary="Images -> fc7 embeddings of the promoted model",
-    description="One vector per `image` part, in order; `normalize=true` scales each to unit length. "
-    "Concurrent requests share ONNX Runtime calls.",
+    description="One vector per `image` part, in order; `normalize=true` scales each to unit "
+    "length. Concurrent requests share ONNX Runtime calls.",
     openapi_extra=_images_body(many=True),
     responses=errors(*AUTH, 413, 415, 422, 503, s503=NOT_SERVED),
 )
@@ -166,9 +166,9 @@ async def post_retrieve(
     dependencies=[require("infer")],
     response_model=GraspMapAnswer,
     summary="An image -> its 18-angle graspability map and the best grasps",
-    description="`probabilities` is flat, row-major over `shape` [angles, rows, cols] (as on gRPC); cell "
-    "(i, j) is the pixel (offset + stride * j, offset + stride * i). `format=png`: the best "
-    "angle's map drawn over the image, with the best grasp, a colour bar (0 to 1) and the "
+    description="`probabilities` is flat, row-major over `shape` [angles, rows, cols] (as on "
+    "gRPC); cell (i, j) is the pixel (offset + stride * j, offset + stride * i). `format=png`: the "
+    "best angle's map drawn over the image, with the best grasp, a colour bar (0 to 1) and the "
     "margin the map does not cover hatched; small images are drawn at an integer multiple of "
     "their size. `format=heatmap`: the best angle's map alone as an RGBA PNG of the image's own "
     "size, pixel for pixel, transparent where the map does not reach: to lay over the image.",
@@ -176,7 +176,9 @@ async def post_retrieve(
     responses={
         200: {
             "content": {"image/png": {"schema": {"type": "string", "format": "binary"}}},
-            "description": "The map (JSON), the overlay (format=png) or the aligned heatmap (format=heatmap)",
+            "description": (
+                "The map (JSON), the overlay (format=png) or the aligned heatmap (format=heatmap)"
+            ),
         },
         **errors(*AUTH, 413, 415, 422, 503, s503=NOT_SERVED),
     },

@@ -33,8 +33,9 @@ from curiosity.service.interactions.ingest import ImagePart, Submission
 router = APIRouter(tags=["interactions"])
 
 INGEST_EXAMPLE = (
-    "a part `record` (JSON: the schema RecordIn of GET /openapi.json) and the image parts it names: `image` "
-    "(grasp, poke), `image_before` and `image_after` (push), `view` two or more times (views)."
+    "a part `record` (JSON: the schema RecordIn of GET /openapi.json) and the image parts it "
+    "names: `image` (grasp, poke), `image_before` and `image_after` (push), `view` two or more "
+    "times (views)."
 )
 
 
@@ -88,9 +89,10 @@ INGEST_BODY = {
                         "record": {
                             "type": "string",
                             "description": "The record as JSON (its schema: RecordIn), e.g. "
-                            '{"id": "7d0f4a4e-3c1e-4a6b-9a43-0c9a1f7f5b11", "kind": "grasp", "robot_id": "arm-1", '
-                            '"object_id": "obj-042", "captured_at": "2026-12-12T10:00:00Z", "meta": {}, '
-                            '"grasp": {"u": 112, "v": 112, "theta_deg": 30.0, "success": true}}',
+                            '{"id": "7d0f4a4e-3c1e-4a6b-9a43-0c9a1f7f5b11", "kind": "grasp", '
+                            '"robot_id": "arm-1", "object_id": "obj-042", "captured_at": '
+                            '"2026-12-12T10:00:00Z", "meta": {}, "grasp": {"u": 112, "v": 112, '
+                            '"theta_deg": 30.0, "success": true}}',
                         },
                         "image": _file("grasp, poke: the image (PNG or JPEG)"),
                         "image_before": _file("push: before"),
@@ -207,7 +209,10 @@ def post_quarantine(session: SessionDep, interaction_id: str, body: QuarantineIn
     "/interactions/{interaction_id}",
     dependencies=[require("admin")],
     response_model=DeletedRead,
-    summary="Remove a record and its image links (admin); `curiosity blobs sweep` then removes its images",
+    summary=(
+        "Remove a record and its image links (admin); `curiosity blobs sweep` then "
+        "removes its images"
+    ),
     responses=errors(*AUTH, 404, 422),
 )
 def delete_interaction(session: SessionDep, interaction_id: str):
@@ -237,7 +242,8 @@ def delete_interaction(session: SessionDep, interaction_id: str):
     },
 )
 def get_blob(session: ReadSessionDep, blobs: BlobsDep, sha256: str):
-    # checked against its name as it is read (curiosity.service.storage.blobs): never corrupt bytes cached as immutable
+    # checked against its name as it is read (curiosity.service.storage.blobs): never corrupt
+    # bytes cached as immutable
     data, content_type = queries.read_blob(
         session, blobs, sha256
     )  # the type found when it was ingested

@@ -57,8 +57,8 @@ TrainKey = Annotated[Principal, require("train")]
     status_code=202,
     response_model=JobAccepted,
     summary="Train a model on the stored interactions",
-    description="Every field is optional: the preset gives the rest. 422 names the field, or the task "
-    "that has no records to learn from. Watch the job with GET /jobs/{id} or its events.",
+    description="Every field is optional: the preset gives the rest. 422 names the field, or the "
+    "task that has no records to learn from. Watch the job with GET /jobs/{id} or its events.",
     responses=errors(*AUTH, 413, 422, 429),
 )
 def post_train(
@@ -89,8 +89,9 @@ STUDY_BODY = {
     status_code=202,
     response_model=StudyAccepted,
     summary="Run the paper's comparison",
-    description="One training job per variant (all tasks, identity only, auto-encoder, each 'except one "
-    "task') and seed, compiled into one table when the last ends (GET /studies/{id}/table).",
+    description="One training job per variant (all tasks, identity only, auto-encoder, each "
+    "'except one task') and seed, compiled into one table when the last ends (GET "
+    "/studies/{id}/table).",
     openapi_extra=STUDY_BODY,
     responses=errors(*AUTH, 413, 422, 429),
 )
@@ -163,12 +164,15 @@ def get_study_table(
     "/jobs/loop",
     status_code=202,
     response_model=JobAccepted,
-    summary="Run rounds of the curiosity loop: grasp with the served model, fine-tune, serve only if better",
-    description="Round 0 collects random grasps in the simulator and trains the grasp task; each later round "
-    "collects with the policy through the served model's grasp map, fine-tunes from it on every "
-    "grasp so far (a training job per round) and promotes the new model only if its validation "
-    "grasp AUC did not fall. Each round's figures are a `round` event and, at the end, the job's "
-    "`result`. 422 names the field.",
+    summary=(
+        "Run rounds of the curiosity loop: grasp with the served model, fine-tune, serve "
+        "only if better"
+    ),
+    description="Round 0 collects random grasps in the simulator and trains the grasp task; each "
+    "later round collects with the policy through the served model's grasp map, fine-tunes from it "
+    "on every grasp so far (a training job per round) and promotes the new model only if its "
+    "validation grasp AUC did not fall. Each round's figures are a `round` event and, at the end, "
+    "the job's `result`. 422 names the field.",
     responses=errors(*AUTH, 404, 413, 422, 429),
 )
 def post_loop(
@@ -245,8 +249,8 @@ def post_cancel(session: SessionDep, key: TrainKey, job_id: str):
     dependencies=[require("train")],
     response_class=EventSourceResponse,
     summary="A job's live events (server-sent events)",
-    description="Status changes, progress, per-task losses and log lines as they happen; `after` resumes "
-    "after an event id. The stream ends when the job has ended, or when its key is revoked "
+    description="Status changes, progress, per-task losses and log lines as they happen; `after` "
+    "resumes after an event id. The stream ends when the job has ended, or when its key is revoked "
     "(read again at each poll, every half second).",
     responses={
         200: {

@@ -38,7 +38,10 @@ def get_keys(session: ReadSessionDep):
 @router.delete(
     "/keys/{key_id}",
     response_model=KeyRead,
-    summary="Revoke a key: refused from the next REST request on, on open gRPC streams within CURIOSITY_KEY_CACHE_S",
+    summary=(
+        "Revoke a key: refused from the next REST request on, on open gRPC streams within "
+        "CURIOSITY_KEY_CACHE_S"
+    ),
     responses=errors(*AUTH, 404, 422),
 )
 def delete_key(

@@ -40,7 +40,10 @@ def get_models(session: ReadSessionDep):
     dependencies=[require("infer", "train")],
     response_model=ModelRead,
     response_model_exclude_unset=True,
-    summary="A model: its evaluation against the baselines, its verification, config, artifacts and provenance",
+    summary=(
+        "A model: its evaluation against the baselines, its verification, config, artifacts "
+        "and provenance"
+    ),
     responses=errors(*AUTH, 404),
 )
 def get_model(session: ReadSessionDep, model_id: str):
@@ -78,7 +81,10 @@ def get_artifact(session: ReadSessionDep, blobs: BlobsDep, model_id: str, name: 
     "/models/{model_id}/card",
     dependencies=[require("infer", "train")],
     response_class=Response,
-    summary="A model's card in Markdown: its data, config, figures with intervals, baselines and known limits",
+    summary=(
+        "A model's card in Markdown: its data, config, figures with intervals, baselines and "
+        "known limits"
+    ),
     responses={
         200: {
             "description": "The card",
@@ -97,9 +103,10 @@ def get_card(session: ReadSessionDep, model_id: str):
     "/models/{model_id}/promote",
     response_model=Promoted,
     summary="Serve this model from every API process",
-    description="Every API process serves it within CURIOSITY_MODEL_REFRESH_S; if it has no retrieval "
-    "index yet, a worker builds one (`index_job_id`, the promoting key's job) and /retrieve "
-    "answers 503 until then. 429 (nothing promoted) if that job would pass the key's limit.",
+    description="Every API process serves it within CURIOSITY_MODEL_REFRESH_S; if it has no "
+    "retrieval index yet, a worker builds one (`index_job_id`, the promoting key's job) and "
+    "/retrieve answers 503 until then. 429 (nothing promoted) if that job would pass the "
+    "key's limit.",
     responses=errors(*AUTH, 404, 429, s404="No such model, or it has no exported ONNX files"),
 )
 async def post_promote(

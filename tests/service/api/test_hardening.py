@@ -23,7 +23,7 @@ PROBLEM = "application/problem+json"
 def big_png(width: int, height: int) -> bytes:
     """A small PNG (a few KB) whose header says width x height: what the size check reads."""
     ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
-    chunk = lambda t, d: struct.pack(">I", len(d)) + t + d + struct.pack(">I", zlib.crc32(t + d))  # noqa: E731
+    chunk = lambda t, d: struct.pack(">I", len(d)) + t + d + struct.pack(">I", zlib.crc32(t + d))
     return (
         b"\x89PNG\r\n\x1a\n"
         + chunk(b"IHDR", ihdr)
@@ -361,7 +361,7 @@ def test_metrics_can_require_a_key(tmp_path):
         srv.stop()
 
 
-# --- point 6: readiness sees free space -------------------------------------------------------------
+# --- point 6: readiness sees free space -----------------------------------------------------------
 
 
 def test_readyz_is_not_ready_under_the_free_space_threshold(tmp_path):

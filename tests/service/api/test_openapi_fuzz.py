@@ -65,7 +65,8 @@ def test_no_answer_is_a_server_error(live, mode):
             )
             try:
                 case.validate_response(response, checks=checks)
-            except Exception as e:  # noqa: BLE001  (collected: one report of every operation that fails)
+            except Exception as e:  # noqa: BLE001
+                # collected: one report of every operation that fails
                 failures.append(f"{case.operation.label}: {response.status_code} {str(e)[:300]}")
 
         try:

@@ -139,7 +139,8 @@ def revoke(server, key: dict) -> float:
 
 def test_a_key_revoked_while_its_connection_is_open_is_refused_on_the_next_request(server):
     """REST reads the key on every request, not once a connection: on a keep-alive connection the
-    request after the revocation is 401 (a GET, then an upload, which is refused before its body)."""
+    request after the revocation is 401 (a GET, then an upload, which is
+    refused before its body)."""
     key = new_key(server, "ingest")
     bearer = {"Authorization": f"Bearer {key['secret']}"}
     with server.client() as robot:
@@ -232,7 +233,8 @@ def test_listing_filters_and_cursor(server):
         stats = c.get("/stats", headers=AUTH).json()
         assert stats["robots"][robot] == 7 and stats["objects"][f"{robot}-obj-0"] == 3
         assert set(stats["counts"]) == {"grasp", "push", "poke", "views"}
-        # a fleet's objects can be thousands: the top ones with the most records, and how many in all
+        # a fleet's objects can be thousands: the top ones with the most
+        # records, and how many in all
         top = c.get("/stats", params={"top": 1}, headers=AUTH).json()
         assert (
             top["objects"] == {f"{robot}-obj-0": 3}

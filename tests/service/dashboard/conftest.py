@@ -10,10 +10,12 @@ import httpx
 import numpy as np
 import pytest
 
-from tests.support import ADMIN_KEY, AUTH, Server, record, rest_post, wait_job  # noqa: F401  (AUTH, wait_job: for the tests)
+# AUTH, wait_job: for the tests
+from tests.support import ADMIN_KEY, AUTH, Server, record, rest_post, wait_job  # noqa: F401
 
 ARTIFACTS = Path(__file__).resolve().parents[3] / "test-artifacts" / "dashboard"
-# a promoted model is picked up within half a second (the default job heartbeat stays: no test here kills a worker)
+# a promoted model is picked up within half a second (the default job heartbeat stays: no test
+# here kills a worker)
 SERVE_ENV = {"CURIOSITY_MODEL_REFRESH_S": "0.5"}
 TINY = {"stage1_iters": 3, "stage2_cycles": 3, "batch_size": 4, "grasp_distill_steps": 2}
 

@@ -50,7 +50,8 @@ def y_ticks(pg) -> dict[str, float]:
 
 def test_loss_chart_is_one_chart_with_a_line_per_task_on_a_log_axis(blank):
     blank.evaluate(
-        "s => Charts.lossChart(document.getElementById('c'), s, { marks: [{ x: 0.5, label: 'stage 2' }] })",
+        "s => Charts.lossChart(document.getElementById('c'), s, { marks: [{ x: 0.5, label: "
+        "'stage 2' }] })",
         SPREAD,
     )
     blank.screenshot(path=str(ARTIFACTS / "chart-loss-log.png"))
@@ -83,7 +84,8 @@ def test_loss_chart_is_one_chart_with_a_line_per_task_on_a_log_axis(blank):
 
 def test_loss_chart_is_linear_when_the_losses_are_alike(blank):
     blank.evaluate(
-        "() => Charts.lossChart(document.getElementById('c'), { grasp: [[0, 0.7], [0.5, 0.6], [1, 0.52]] })"
+        "() => Charts.lossChart(document.getElementById('c'), { grasp: [[0, 0.7], [0.5, 0.6], "
+        "[1, 0.52]] })"
     )
     assert blank.get_attribute("#c svg", "data-scale") == "linear"
     assert texts(blank, "#c .y-label") == ["loss"]
@@ -106,8 +108,9 @@ BARS = [
 
 def test_bars_carry_their_values_and_intervals(blank):
     blank.evaluate(
-        """b => Charts.groupedBars(document.getElementById('c'), b, ['ours', 'colour histogram'],
-                          { percent: true, max: 1, ylabel: 'instance recall@k (%)', xlabel: 'k' })""",
+        "b => Charts.groupedBars(document.getElementById('c'), b, ['ours', 'colour histogram'],\n"
+        "                          { percent: true, max: 1, ylabel: 'instance recall@k (%)', "
+        "xlabel: 'k' })",
         BARS,
     )
     blank.screenshot(path=str(ARTIFACTS / "chart-bars.png"))

@@ -96,7 +96,8 @@ JOB = {
 
 def events() -> str:
     out = [
-        f"id: {n}\nevent: progress\ndata: {json.dumps({'stage': s, 'step': n, 'steps': 5, 'progress': x, 'losses': ls})}\n\n"
+        f"id: {n}\nevent: progress\ndata: "
+        f"{json.dumps({'stage': s, 'step': n, 'steps': 5, 'progress': x, 'losses': ls})}\n\n"
         for n, (s, x, ls) in enumerate(LOSSES, 1)
     ]
     return "".join(out) + 'id: 9\nevent: status\ndata: {"status": "succeeded"}\n\n'

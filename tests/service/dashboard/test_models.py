@@ -82,8 +82,9 @@ def test_models_page_shows_the_tables_and_charts_and_promotes(page, server, api,
             "inside the noise": "is not distinguishable from",
         }[first["verdict"]]
     )
-    # recall@k against the baselines as bar charts: 4 k values x each method, each bar with its value
-    # printed above it and its 95% interval as a whisker, labelled axes, a legend of the methods
+    # recall@k against the baselines as bar charts: 4 k values x each method, each bar with its
+    # value printed above it and its 95% interval as a whisker, labelled axes, a
+    # legend of the methods
     names = [m.replace("_", " ") for m in methods]
     for level in ("instance", "category"):
         chart = f"#chart-{level}"
@@ -116,7 +117,8 @@ def test_models_page_shows_the_tables_and_charts_and_promotes(page, server, api,
     heads = metrics.get("validation_heads", {})
     if heads.get("push_rmse"):
         parts = page.inner_text("#heads-table tr[data-figure=push_rmse] td").split(", ")
-        figure = r"[xyz] (start|final|height) -?[\d.]+(e-?\d+)? (mm|m)"  # a coordinate, 3 figures, its unit
+        # a coordinate, 3 figures, its unit
+        figure = r"[xyz] (start|final|height) -?[\d.]+(e-?\d+)? (mm|m)"
         assert len(parts) == 5 and all(re.fullmatch(figure, p) for p in parts), parts
     for key, value in heads.items():
         cell = page.locator(f"#heads-table tr[data-figure={key}] td")
@@ -147,12 +149,13 @@ def test_models_page_shows_the_tables_and_charts_and_promotes(page, server, api,
 
 
 def test_the_model_page_shows_its_provenance(page, server, api, model_id):
-    """What the weights are a function of, as the API has it, and whether models of its recipe agree."""
+    """What the weights are a function of, as the API has it, and whether models
+    of its recipe agree."""
     model = api.get(f"/models/{model_id}", headers=AUTH).json()
     p = model["provenance"]
     sign_in(page, server, hash_=f"#models/{model_id}")
     page.wait_for_selector(f"#model-detail[data-model-id='{model_id}']:not([hidden])")
-    cell = lambda field: page.locator(f"#provenance-table tr[data-field='{field}'] td")  # noqa: E731
+    cell = lambda field: page.locator(f"#provenance-table tr[data-field='{field}'] td")
     assert cell("dataset fingerprint").inner_text() == p["dataset_fingerprint"]
     for field, key in (
         ("records", "records"),
@@ -189,8 +192,10 @@ def test_try_it_shows_neighbours_and_the_grasp_overlay(page, server, api, served
     page.fill("#try-k", "6")
     page.click("#try-form button[type=submit]")
     page.wait_for_selector("#try-overlay-img")
-    page.wait_for_function("""() => { const imgs = [...document.querySelectorAll('#try-neighbors img')];
-        return imgs.length > 0 && imgs.every(i => i.complete && i.naturalWidth > 0); }""")
+    page.wait_for_function(
+        "() => { const imgs = [...document.querySelectorAll('#try-neighbors img')];\n"
+        "        return imgs.length > 0 && imgs.every(i => i.complete && i.naturalWidth > 0); }"
+    )
     shas = page.eval_on_selector_all(
         "#try-neighbors img", "imgs => imgs.map(i => i.dataset.sha256)"
     )
@@ -246,12 +251,16 @@ def test_analysis_is_computed_by_a_job_and_shows_unit_grids(page, server, api, m
     page.wait_for_function("""() => { const c = [...document.querySelectorAll('canvas.tile')];
         return c.length > 0 && c.every(x => x.dataset.drawn === '1'); }""")
     # the receptive field is outlined in yellow: the pixels along the top edge of its rectangle
-    yellow = page.evaluate("""() => [...document.querySelectorAll('canvas.tile')].map(c => {
-        const [x, y, w] = JSON.parse(c.dataset.rect), ctx = c.getContext('2d');
-        const xs = [...Array(Math.max(1, w - 4)).keys()].map(i => x + 2 + i).filter(v => v >= 0 && v < c.width);
-        const hits = xs.filter(v => { const [r, g, b] = ctx.getImageData(v, Math.max(0, y), 1, 1).data;
-                                       return r > 200 && g > 160 && b < 90; });
-        return xs.length ? hits.length / xs.length : 0; })""")
+    yellow = page.evaluate(
+        "() => [...document.querySelectorAll('canvas.tile')].map(c => {\n"
+        "        const [x, y, w] = JSON.parse(c.dataset.rect), ctx = c.getContext('2d');\n"
+        "        const xs = [...Array(Math.max(1, w - 4)).keys()].map(i => x + 2 + i)"
+        ".filter(v => v >= 0 && v < c.width);\n"
+        "        const hits = xs.filter(v => { "
+        "const [r, g, b] = ctx.getImageData(v, Math.max(0, y), 1, 1).data;\n"
+        "                                       return r > 200 && g > 160 && b < 90; });\n"
+        "        return xs.length ? hits.length / xs.length : 0; })"
+    )
     assert yellow and min(yellow) > 0.8, yellow
     assert page.locator("#analysis-neighbors .nn-row").count() == len(analysis["neighbors"]) > 0
     page.wait_for_function("""() => [...document.querySelectorAll('#analysis-neighbors img')]

@@ -81,7 +81,8 @@ def test_a_job_says_its_phase_and_time_left_through_the_api_the_cli_and_the_dash
     sign_in(page, server, hash_=f"#jobs/{job_id}")
     stage = page.locator("#job-detail-stage")
     page.wait_for_function(
-        "() => document.querySelector('#job-detail-stage').textContent.startsWith('stage 1 · step 30 of 100')"
+        "() => document.querySelector('#job-detail-stage').textContent"
+        ".startsWith('stage 1 · step 30 of 100')"
     )
     assert re.fullmatch(
         r"stage 1 · step 30 of 100 · about \d+ s of training left", stage.inner_text()
@@ -96,7 +97,8 @@ def test_a_job_says_its_phase_and_time_left_through_the_api_the_cli_and_the_dash
         db, job_id, 2, 3, 5, 0.8
     )  # the dashboard follows the events: stage 2 as soon as it is reported
     page.wait_for_function(
-        "() => document.querySelector('#job-detail-stage').textContent.startsWith('stage 2 · step 3 of 5')"
+        "() => document.querySelector('#job-detail-stage').textContent"
+        ".startsWith('stage 2 · step 3 of 5')"
     )
     assert read()["phase"] == "stage 2" and read()["step"] == [3, 5]
     assert (

@@ -1,6 +1,7 @@
 """The models page says, for the served model, what /readyz says of retrieval: ready, or how its
 index job failed and which model's index answers meanwhile (in red). Two tiny models on a server
-without a worker; their index jobs run in this process (tests/service/serving/test_unreadable_images.py)."""
+without a worker; their index jobs run in this process
+(tests/service/serving/test_unreadable_images.py)."""
 
 from curiosity.service.config import Settings
 from tests.service.dashboard.conftest import shot, sign_in

@@ -85,7 +85,8 @@ def test_the_model_page_says_it_and_names_every_loss(page, server, small_model):
     )
     beats = page.locator("#model-verdicts li[data-baseline=thumbnail][data-figure='category mAP']")
     assert beats.get_attribute("data-verdict") == "beats"
-    # the verification: the gated figures checked, the turned head's other bins shown and not checked
+    # the verification: the gated figures checked, the turned head's other bins
+    # shown and not checked
     table = page.locator("#verification-table")
     assert table.locator("tr[data-figure=grasp_dense_vs_patches] .ok").count() == 1
     turned = table.locator("tr[data-figure=grasp_turned_bins_vs_patches_mean]")

@@ -1,7 +1,7 @@
 """The ingest image check against the decoder every consumer uses (cv2.imdecode, IMREAD_COLOR, as
-`curiosity.service.interactions.images.decode` calls it), over structural mutations of PNGs and JPEGs:
-chunk and marker order, repeats, unknown and invalid chunks, palettes, bit depths, colour types,
-interlace, zlib headers and windows, truncation, trailing data, EXIF orientation.
+`curiosity.service.interactions.images.decode` calls it), over structural mutations of PNGs and
+JPEGs: chunk and marker order, repeats, unknown and invalid chunks, palettes, bit depths, colour
+types, interlace, zlib headers and windows, truncation, trailing data, EXIF orientation.
 
 - Whatever the check accepts, the decoder decodes to the header's size, not turned.
 - Whatever the decoder decodes, the check accepts, but for damage the decoder only tolerates,
@@ -66,7 +66,8 @@ def turned(data: bytes) -> bool:
 
 @contextmanager
 def c_stderr():
-    """What C code (libjpeg's warnings) writes to stderr inside the block: a list, filled at exit."""
+    """What C code (libjpeg's warnings) writes to stderr inside the block: a
+    list, filled at exit."""
     out: list[str] = []
     with tempfile.TemporaryFile() as f:
         saved = os.dup(2)
@@ -191,7 +192,8 @@ def exif(orientation: int) -> bytes:
 lengths = st.one_of(
     st.integers(0, 8), st.sampled_from([13, 26, 48, 255, 256, 257, 300, 765, 768, 771, 900])
 )
-EXTRA_CHUNKS = {  # a chunk of each kind to insert, its data's strategy (Hypothesis favours the first)
+# a chunk of each kind to insert, its data's strategy (Hypothesis favours the first)
+EXTRA_CHUNKS = {
     b"tEXt": st.sampled_from([b"Comment\0robot", b"", b"no separator"]),
     b"eXIf": st.one_of(st.integers(0, 9).map(exif), st.binary(max_size=12)),
     b"PLTE": lengths.map(lambda n: (bytes(range(256)) * 4)[:n]),
@@ -440,7 +442,8 @@ def jpegs(draw) -> bytes:
 
 def ignored_from(data: bytes, why: str) -> bool:
     """Whether the decoder reads no further than where the check stopped (the byte it names, or
-    the end when it finds the data truncated): the same image from the bytes before it, ended there."""
+    the end when it finds the data truncated): the same image from the bytes
+    before it, ended there."""
     at = re.search(r"at byte (\d+)", why)
     stop = int(at.group(1)) if at else len(data) if "truncated" in why else None
     if stop is None:

@@ -196,8 +196,8 @@ def exif_orientation(orientation: int) -> bytes:
 
 
 def far_back(window_bits: int) -> bytes:
-    """A zlib stream of rows that repeat ten rows (3,010 bytes) back, its header declaring the window
-    of `window_bits`."""
+    """A zlib stream of rows that repeat ten rows (3,010 bytes) back, its header declaring the
+    window of `window_bits`."""
     rows = [
         b"\0" + bytes(np.random.default_rng(i).integers(0, 256, 100 * 3, np.uint8))
         for i in range(10)

@@ -95,7 +95,7 @@ def test_derived_fields(server, transport):
 def _bomb_png(width=100_000, height=100_000) -> bytes:
     """A PNG whose header claims 10^10 pixels (a decompression bomb's shape), refused unread."""
     ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
-    chunk = lambda t, d: struct.pack(">I", len(d)) + t + d + struct.pack(">I", zlib.crc32(t + d))  # noqa: E731
+    chunk = lambda t, d: struct.pack(">I", len(d)) + t + d + struct.pack(">I", zlib.crc32(t + d))
     return (
         b"\x89PNG\r\n\x1a\n"
         + chunk(b"IHDR", ihdr)

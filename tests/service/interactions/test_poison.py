@@ -53,7 +53,8 @@ def poison_at_insert(seed: int) -> Submission:
 
 
 def poison_at_check(seed: int) -> Submission:
-    """Parsed, but hashing it raises (a value no JSON holds, as a bug in a check would let through)."""
+    """Parsed, but hashing it raises (a value no JSON holds, as a bug in a
+    check would let through)."""
     sub = submission(seed, "poison-robot")
     _, images = record("grasp", seed=seed)
     sub.record = check_submission(submission(seed)).record.model_copy(
@@ -92,7 +93,8 @@ def test_poison_among_valid_records_fails_alone(parts):
             == 0
         )
 
-    # sent again (as a client retrying would), the valid ones are replays and the poison fails alone again
+    # sent again (as a client retrying would), the valid ones are replays and the
+    # poison fails alone again
     resent = Submission(record=None, record_json=valid[0].record_json, images=valid[0].images)
     again = ingest(db, blobs, [resent, poison_at_insert(9100)])
     assert [o.status for o in again] == ["duplicate", INVALID]

@@ -67,8 +67,8 @@ def test_unusable_records_are_skipped_and_quarantined_or_deleted_ones_are_in_no_
             assert "skipped 2 unusable records" in events
             assert f"{bad_poke} (poke: poke_slope is out of range" in events
             assert (
-                f"{lost_grasp} (grasp: its image {lost_image[:12]} cannot be read from the blob store"
-                in events
+                f"{lost_grasp} (grasp: its image {lost_image[:12]} cannot be read from "
+                "the blob store" in events
             )
 
             assert "quarantined" in cli(

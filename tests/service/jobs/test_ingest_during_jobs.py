@@ -26,7 +26,8 @@ def camera_record(k: int) -> bytes:
 
 
 class Ingest(threading.Thread):
-    """One robot sending records one by one as fast as it gets answers: (start, end, status) each."""
+    """One robot sending records one by one as fast as it gets answers:
+    (start, end, status) each."""
 
     def __init__(self, server: Server, robot: int):
         super().__init__(daemon=True)

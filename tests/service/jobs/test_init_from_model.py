@@ -1,5 +1,6 @@
-"""POST /jobs/train with init_from_model: a stored model of the job's own network, or a 422 naming it
-(the run starting from its weights: tests/workers/test_fine_tune.py; a job doing it: tests/cli/test_loop.py)."""
+"""POST /jobs/train with init_from_model: a stored model of the job's own network, or a 422 naming
+it (the run starting from its weights: tests/workers/test_fine_tune.py; a job doing it:
+tests/cli/test_loop.py)."""
 
 from tests.support import AUTH, NO_WORKER, Server, record, rest_post, settings_of, store_tiny_model
 

@@ -89,7 +89,8 @@ def test_train_job_end_to_end(served):
         config["head_only"],
     ) == ("cpu", "turned", True, ["poke"])
 
-    # what a job asks for is what trains: the paper's 18-bin head asked once, every task into the root
+    # what a job asks for is what trains: the paper's 18-bin head asked once,
+    # every task into the root
     r = client.post(
         "/jobs/train",
         json={**TINY, "grasp_angles": "bins", "grasp_symmetric": False, "head_only": []},
@@ -335,7 +336,8 @@ def test_a_two_rank_job_fails_saying_why_when_its_second_rank_never_comes(tmp_pa
                 "rank 1 joined"
                 not in client.get(f"/jobs/{job_id}/events", headers=AUTH, timeout=30).text
             )
-        # the worker, free again, takes rank 1's message and skips it: the job stays failed, tried once
+        # the worker, free again, takes rank 1's message and skips it: the job
+        # stays failed, tried once
         from curiosity.cli.polling import wait_until
 
         wait_until(

@@ -151,7 +151,8 @@ def test_a_key_sees_watches_and_cancels_only_its_own_jobs(app):
         app.post(f"/jobs/{job_a}/cancel", headers=ADMIN).json()["status"] == "canceled"
     )  # an admin's reach is all
 
-    # an infer key has no jobs, starts none, promotes nothing; models are shared: it and every train key read them
+    # an infer key has no jobs, starts none, promotes nothing; models are shared: it and
+    # every train key read them
     for r in (
         app.get("/jobs", headers=infer),
         app.get(f"/jobs/{job_a}", headers=infer),

@@ -106,9 +106,10 @@ def test_the_stored_form_is_a_plain_dict_of_every_field_and_reads_back():
 
 
 def test_a_config_stored_before_a_field_existed_reads_as_it_trained():
-    """augment, identity_loss, identity_temperature, grasp_angles, grasp_symmetric, poke_target, head_only and
-    workers came later: without them a run had no augmentation, the paper's cosine loss, the paper's 18-bin grasp
-    head (asked once an angle) and poke target, whatever its preset says now."""
+    """augment, identity_loss, identity_temperature, grasp_angles, grasp_symmetric, poke_target,
+    head_only and workers came later: without them a run had no augmentation, the paper's cosine
+    loss, the paper's 18-bin grasp head (asked once an angle) and poke target, whatever
+    its preset says now."""
     old = {
         k: v
         for k, v in make_config("cpu").to_dict().items()

@@ -1,5 +1,6 @@
 """The job state machine, called directly on an in-process SQLite database: every transition a
-worker, a rank, the reaper and a user can make, and the ones they must not. No process, no broker."""
+worker, a rank, the reaper and a user can make, and the ones they must not.
+No process, no broker."""
 
 from datetime import timedelta
 

@@ -113,7 +113,8 @@ def test_a_key_revoked_while_its_stream_is_open_is_refused_within_the_bound(serv
 
 def test_the_key_cache_reads_a_key_again_once_its_time_is_up(tmp_path):
     """What an open stream checks its key against: within `ttl_s` of a read the principal comes from
-    memory; after it, from the database, so a changed scope or a revocation shows; `fresh` reads now."""
+    memory; after it, from the database, so a changed scope or a revocation
+    shows; `fresh` reads now."""
     db = Database(Settings(data_dir=tmp_path))
     with db.session() as session:
         row, secret = create_key(session, scopes=["ingest"])

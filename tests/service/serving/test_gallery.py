@@ -74,7 +74,7 @@ def test_the_tuned_nprobe_persists(tmp_path):
     assert [loaded.search(v, 1)[0]["interaction_id"] for v in new] == ["new-0", "new-1", "new-2"]
 
 
-# --- additions since the index was built: persisted, so that every API process holds the same ------
+# --- additions since the index was built: persisted, so that every API process holds the same ---
 
 
 class CountingEngine:
@@ -105,7 +105,8 @@ def store(request, tmp_path):
     from curiosity.service.storage.tables import TrainedModel
     from tests.conftest import PG_ADMIN_URL
 
-    name = f"curiosity_test_{uuid.uuid4().hex[:12]}"  # a database of this test's own (its blobs are too)
+    # a database of this test's own (its blobs are too)
+    name = f"curiosity_test_{uuid.uuid4().hex[:12]}"
     if request.param == "postgres":
         with psycopg.connect(PG_ADMIN_URL, autocommit=True) as conn:
             conn.execute(f'CREATE DATABASE "{name}"')
@@ -304,7 +305,8 @@ def is_reason(reason: str, sha: str, how: str) -> bool:
 def unreadable_in_gallery() -> float:
     from prometheus_client import REGISTRY
 
-    import curiosity.service.jobs.collector  # noqa: F401  (registers the figure, as the API app does)
+    # registers the figure, as the API app does
+    import curiosity.service.jobs.collector  # noqa: F401
 
     return REGISTRY.get_sample_value("curiosity_unreadable_images_total", {"stage": "gallery"})
 

@@ -196,7 +196,8 @@ def test_graspmap_json_and_overlay(served):
     )  # flat, row-major over shape (as on gRPC)
     assert probs.size == np.prod(out["shape"]) and ((0 <= probs) & (probs <= 1)).all()
     assert out["best"]["p"] == pytest.approx(probs.max(), abs=1e-4)
-    # the answer's probabilities are rounded to 5 decimals: the best grasp is one of the cells that round to the max
+    # the answer's probabilities are rounded to 5 decimals: the best grasp is one of the cells
+    # that round to the max
     best = {
         (out["angles_deg"][a], out["offset"] + out["stride"] * j, out["offset"] + out["stride"] * i)
         for a, i, j in zip(*np.nonzero(probs == probs.max()))

@@ -158,7 +158,8 @@ def test_the_heatmap_lies_on_the_input_pixel_for_pixel():
     rgba = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED)
     assert rgba.shape == (H, W, 4)
     alpha = rgba[..., 3]
-    # covered: cells' squares from offset - stride / 2 = 32 to 32 + 16 * cols = 160 (x), 32 .. 112 (y)
+    # covered: cells' squares from offset - stride / 2 = 32 to 32 + 16 * cols =
+    # 160 (x), 32 .. 112 (y)
     assert (alpha[32:112, 32:160] == round(255 * overlay.HEAT_ALPHA)).all()
     assert (
         (alpha[:32] == 0).all()

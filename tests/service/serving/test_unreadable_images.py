@@ -4,8 +4,9 @@ names each record it left out, and /metrics counts them. An index job that fails
 /readyz with its error, and retrieval answers from the last good index meanwhile, or says
 precisely why it cannot.
 
-A live `curiosity serve` without a worker; its jobs run in this process (curiosity.workers.runner.run_job,
-as a worker would run them), on two tiny models made here, so the test takes seconds."""
+A live `curiosity serve` without a worker; its jobs run in this process
+(curiosity.workers.runner.run_job, as a worker would run them), on two tiny models made here, so
+the test takes seconds."""
 
 import time
 
@@ -71,7 +72,8 @@ def test_a_served_model_with_unreadable_images_still_indexes_and_answers(
             spoil(LocalBlobStore(tmp_path / "blobs"), broken_shas[1], "corrupt")
             readable = sum(len(shas) for _, shas in sent[2:])
 
-            # the first index job fails for another reason: nothing earlier to answer from, and it says so
+            # the first index job fails for another reason: nothing earlier to answer
+            # from, and it says so
             from curiosity.service.serving import gallery
 
             with monkeypatch.context() as m:
@@ -83,8 +85,9 @@ def test_a_served_model_with_unreadable_images_still_indexes_and_answers(
                 failed = promote_and_index(c, run_here, a)
             said = retrieval_says(c, lambda t: "failed" in t)
             assert said == (
-                f"the index job {failed} of model {a} failed (RuntimeError: out of memory), and no model "
-                f"promoted before it has an index to answer from: promote {a} again to build its own"
+                f"the index job {failed} of model {a} failed (RuntimeError: out of memory), and no "
+                f"model promoted before it has an index to answer from: promote {a} again to "
+                "build its own"
             )
             r = c.post(
                 "/retrieve", files={"image": ("q.png", png(seed=5), "image/png")}, headers=AUTH
@@ -120,9 +123,9 @@ def test_a_served_model_with_unreadable_images_still_indexes_and_answers(
                 failed = promote_and_index(c, run_here, b)
             said = retrieval_says(c, lambda t: "failed" in t)
             assert said == (
-                f"the index job {failed} of model {b} failed (RuntimeError: disk full); answering from "
-                f"the index of model {a} ({readable} images), the last promoted before it, until "
-                f"promoting {b} again builds its own"
+                f"the index job {failed} of model {b} failed (RuntimeError: disk full); answering "
+                f"from the index of model {a} ({readable} images), the last promoted before it, "
+                f"until promoting {b} again builds its own"
             )
             r = c.post("/retrieve?k=3", files=query, headers=AUTH).json()
             assert (
