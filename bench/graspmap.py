@@ -111,9 +111,8 @@ def run_preset(preset: str, head: str, a, settings: Settings) -> dict:
     }
     outs = {}
     loops = head not in a.dense_only.split(",")
-    if (
-        angles == "turned"
-    ):  # its loops run 18 turned passes a patch: once each, for the figures, untimed
+    # its loops run 18 turned passes a patch: once each, for the figures, untimed
+    if angles == "turned":
         outs = {"loop_ort": loop_ort(), "loop_torch": loop_torch()} if loops else {}
         phases = {k: v for k, v in phases.items() if k.startswith("dense")}
     if not loops:

@@ -294,9 +294,8 @@ def score_grasp_sets(
                 f"{split}_grasp_mean_p": float(p.mean()),
             }
         )
-    if (
-        "validation" in sets and "held_out" in sets
-    ):  # calibration aside: the threshold that validation grasps choose
+    # calibration aside: the threshold that validation grasps choose
+    if "validation" in sets and "held_out" in sets:
         y = sets["validation"]["success"].astype(bool)
         grid = np.linspace(0.01, 0.99, 99)
         t = float(
@@ -424,9 +423,8 @@ def main() -> None:
             saved = a.save / f"{name}.pt" if a.save else None
             if saved is not None and saved.exists():
                 model, _, stats = load_model(saved.read_bytes())
-                model.cfg = (
-                    cfg  # the same training; asked as this run's config says (ASKING_FIELDS)
-                )
+                # the same training; asked as this run's config says (ASKING_FIELDS)
+                model.cfg = cfg
                 res = SimpleNamespace(model=model, stats=stats)
             else:
                 res = train(data, cfg)

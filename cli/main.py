@@ -447,9 +447,8 @@ def worker(
         start_probe(settings.worker_probe_file, settings.worker_probe_s)
     from curiosity.workers.app import app as celery
 
-    celery.conf.worker_hijack_root_logger = (
-        False  # keep this process's format (CURIOSITY_LOG_FORMAT)
-    )
+    # keep this process's format (CURIOSITY_LOG_FORMAT)
+    celery.conf.worker_hijack_root_logger = False
 
     if quiet:
         import warnings
@@ -995,9 +994,8 @@ def models_promote(
         answer = api.post(f"/models/{model_id}/promote")
         if answer["index_job_id"] and wait:
             _watch(api, answer["index_job_id"])
-        if (
-            wait
-        ):  # and until this API process serves it, its retrieval index loaded (/readyz says so)
+        # and until this API process serves it, its retrieval index loaded (/readyz says so)
+        if wait:
             from curiosity.cli.polling import wait_until
 
             def serving(checks: dict) -> bool:

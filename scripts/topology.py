@@ -182,9 +182,8 @@ class Topology:
     before `start()`: `processes` is the plan (tests/test_compose.py reads it)."""
 
     root: Path
-    postgres: str = (
-        PG_ADMIN_URL  # a URL on the server; this run's database is created beside its database
-    )
+    # a URL on the server; this run's database is created beside its database
+    postgres: str = PG_ADMIN_URL
     redis: str = REDIS_URL
     apis: int = 2
     workers: int = 2
@@ -358,9 +357,8 @@ class Topology:
                 return httpx.get(p.url + "/healthz", timeout=2).status_code == 200
             except httpx.HTTPError:
                 return False
-        if (
-            p.service == "worker"
-        ):  # the probe file, touched from a thread (as compose's check reads it)
+        # the probe file, touched from a thread (as compose's check reads it)
+        if p.service == "worker":
             probe = Path(p.env["CURIOSITY_WORKER_PROBE_FILE"])
             return probe.exists() and time.time() - probe.stat().st_mtime < 60
         if p.service == "flower":

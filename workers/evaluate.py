@@ -471,9 +471,8 @@ def against_source(
     }
 
 
-AGREEMENT_PATCHES = (
-    64  # grasps on which distilled_metrics compares the student's 18 angles with its teacher's
-)
+# grasps on which distilled_metrics compares the student's 18 angles with its teacher's
+AGREEMENT_PATCHES = 64
 
 
 def distilled_metrics(

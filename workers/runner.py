@@ -46,12 +46,10 @@ class JobRun:
     job_id: str
     config: dict
     checkpoint: str | None  # blob key of the job's latest checkpoint (a resumed training job)
-    rank: int = (
-        0  # of a data-parallel training job (rank 0 writes checkpoints, events, the model row)
-    )
-    unreadable: int = (
-        0  # stored images this run found missing or undecodable (service/interactions/stored.py)
-    )
+    # of a data-parallel training job (rank 0 writes checkpoints, events, the model row)
+    rank: int = 0
+    # stored images this run found missing or undecodable (service/interactions/stored.py)
+    unreadable: int = 0
     result: dict | None = None  # what the job made other than a model (the job row's result)
 
     def event(self, type_: str, data: dict) -> None:

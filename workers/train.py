@@ -51,9 +51,8 @@ from curiosity.workers.data.arrays import Examples, Sampler, target_stats
 from curiosity.workers.network import BIN_DEG, CuriousNet, build_model, student_from_teacher, turn
 
 HEADED = ("grasp", "push", "poke", "autoencoder")  # identity's loss sits on the root's fc7
-CHECKPOINT_FORMAT = (
-    2  # 2: batches a function of (stage, step), no sampler state; 1 loads, cannot resume
-)
+# 2: batches a function of (stage, step), no sampler state; 1 loads, cannot resume
+CHECKPOINT_FORMAT = 2
 
 
 class RankLost(Exception):
@@ -82,9 +81,8 @@ class TrainResult:
 def task_loss(model: CuriousNet, task: str, batch: dict, cfg: TrainConfig) -> torch.Tensor:
     x2 = batch.get("x2")
     out = model(batch["x"], x2, task=task, train_root=task not in cfg.head_only)
-    if (
-        task == "grasp"
-    ):  # 18 binary classifiers (or a turned head's one); only the executed angle's is supervised
+    # 18 binary classifiers (or a turned head's one); only the executed angle's is supervised
+    if task == "grasp":
         logits = out["grasp"][torch.arange(len(batch["bin"])), batch["bin"]]
         return F.cross_entropy(logits, batch["success"])
     if task in ("push", "poke"):

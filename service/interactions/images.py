@@ -103,9 +103,8 @@ def _png_chunks(data: bytes) -> list[tuple[bytes, memoryview]]:
             raise ValueError(f"truncated (in its {kind.decode('latin-1')!r} chunk)")
         if isal_zlib.crc32(view[i + 4 : end]) != struct.unpack_from(">I", data, end)[0]:
             raise ValueError(f"corrupt (CRC mismatch in its {kind.decode('latin-1')!r} chunk)")
-        if (
-            not kind.isalpha() or kind[2] & 0x20
-        ):  # four ASCII letters, the third (reserved) upper case
+        # four ASCII letters, the third (reserved) upper case
+        if not kind.isalpha() or kind[2] & 0x20:
             raise ValueError(f"corrupt (an invalid chunk type {kind.decode('latin-1')!r})")
         chunks.append((kind, view[i + 8 : end]))
         i = end + 4

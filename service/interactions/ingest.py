@@ -64,9 +64,8 @@ class Submission:
     images: list[ImagePart] = field(default_factory=list)
     error: ProblemError | None = None
     digest: str = ""  # set by check_submission(): what a replay must match
-    row: dict | None = (
-        None  # set by check_submission(): the interactions row, derived fields included
-    )
+    # set by check_submission(): the interactions row, derived fields included
+    row: dict | None = None
     claimed_id: str = ""  # the id as sent, for answering a record that did not parse
     record_json: str | bytes = (
         ""  # the record as sent, when `record` is None: parsed by check_submission()
@@ -209,9 +208,8 @@ def ingest(db: Database, blobs: BlobStore, submissions: list[Submission]) -> lis
         for i, sub in valid:
             if sub.id in stored:
                 outcomes[i] = _replay(stored[sub.id], sub)
-            elif (
-                sub.id in seen
-            ):  # the same id twice in one batch: the later one is a replay of the first
+            # the same id twice in one batch: the later one is a replay of the first
+            elif sub.id in seen:
                 first = next(s for _, s in fresh if s.id == sub.id)
                 outcomes[i] = _replay(first.digest, sub)
             else:

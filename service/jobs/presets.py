@@ -79,9 +79,8 @@ class TrainConfig:
     checked the same way."""
 
     # network
-    input_size: int = (
-        227  # side of the network's input in pixels; valid convs: conv4 7x7, 2x2 map into fc6
-    )
+    # side of the network's input in pixels; valid convs: conv4 7x7, 2x2 map into fc6
+    input_size: int = 227
     conv1_stride: int = 4
     width: float = 1.0  # multiplies every conv/fc width (96, 256, 384, 384, 256, 4096, heads)
     init_std: float | None = None  # None: Gaussian N(0, 2/fan_in); a float: N(0, std^2) everywhere
@@ -93,9 +92,8 @@ class TrainConfig:
     augment: tuple[
         str, ...
     ] = ()  # tasks whose images are augmented in training (curiosity.workers.data.arrays.augment)
-    grasp_turn_deg: int = (
-        90  # a bins head's augmented patches turn by multiples of this (10: every angle bin)
-    )
+    # a bins head's augmented patches turn by multiples of this (10: every angle bin)
+    grasp_turn_deg: int = 90
     colour_jitter: float = settable(
         0.0,
         float,

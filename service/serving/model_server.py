@@ -47,9 +47,8 @@ class ModelServer:
         # last good index that answers retrieval while the served model's index job has failed
         self.index: tuple[Engine, Gallery] | None = None
         self.fallback: tuple[Engine, Gallery] | None = None
-        self.index_failure: str | None = (
-            None  # how the served model's last index job ended, when it failed
-        )
+        # how the served model's last index job ended, when it failed
+        self.index_failure: str | None = None
         self.status = "no model is promoted yet: POST /models/{id}/promote"
         self._lock = threading.Lock()  # one refresh at a time
         self.batcher = EmbedBatcher(settings.embed_max_batch, settings.embed_max_wait_ms / 1000)

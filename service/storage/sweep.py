@@ -43,9 +43,8 @@ from curiosity.service.storage.tables import (
 
 log = logging.getLogger("curiosity.sweep")
 
-LOCK_SPACE = (
-    0x626C6F62  # "blob": the first key of the two-key advisory locks (apart from one-key ones)
-)
+# "blob": the first key of the two-key advisory locks (apart from one-key ones)
+LOCK_SPACE = 0x626C6F62
 CHUNK = 500  # keys deleted in one transaction
 
 

@@ -90,9 +90,8 @@ class TrainingData(Examples):
     grasp_patches: np.ndarray | None = None  # (N, S, S, 3) uint8, centred on the grasp point
     grasp_bins: np.ndarray | None = None  # (N,) int, executed angle's bin in [0, 18)
     grasp_success: np.ndarray | None = None  # (N,) bool / 0-1
-    grasp_objects: np.ndarray | None = (
-        None  # (N,) int: the object of each grasp (intervals resample objects)
-    )
+    # (N,) int: the object of each grasp (intervals resample objects)
+    grasp_objects: np.ndarray | None = None
     push_before: np.ndarray | None = None  # (N, S, S, 3) uint8
     push_after: np.ndarray | None = None  # (N, S, S, 3) uint8
     push_actions: np.ndarray | None = None  # (N, 5) x_start, y_start, x_final, y_final, z_height
@@ -100,9 +99,8 @@ class TrainingData(Examples):
     poke_targets: np.ndarray | None = None  # (N, 2) slope, intercept of the tactile line fit
     identity_images: np.ndarray | None = None  # (M, S, S, 3) uint8: views and push before/after
     identity_groups: np.ndarray | None = None  # (M,) int: same value = same interaction (positives)
-    ae_images: np.ndarray | None = (
-        None  # (K, S, S, 3) auto-encoder baseline; None: all images above
-    )
+    # (K, S, S, 3) auto-encoder baseline; None: all images above
+    ae_images: np.ndarray | None = None
 
     def n(self, name: str) -> int:
         a = getattr(self, name)
@@ -166,14 +164,12 @@ class EvalData:
     views: np.ndarray  # (N,) int view index within the object's images
     tasks: TrainingData | None = None  # held-out grasps / pushes / pokes for head metrics
     query_view: int = 0
-    fingerprint: str | None = (
-        None  # of the stored records it was made from (curiosity.workers.data.store.fingerprint)
-    )
+    # of the stored records it was made from (curiosity.workers.data.store.fingerprint)
+    fingerprint: str | None = None
 
 
-MIN_POKE_SLOPE = (
-    0.01  # N/mm, under the softest material's (foam, ~1.2): a noisy fit's floor before the log
-)
+# N/mm, under the softest material's (foam, ~1.2): a noisy fit's floor before the log
+MIN_POKE_SLOPE = 0.01
 
 
 def poke_target(lines: np.ndarray, how: str) -> np.ndarray:
@@ -403,9 +399,8 @@ class Sampler:
 
     def batch(self, task: str, stage: int = 2, step: int = 0) -> dict[str, torch.Tensor]:
         d, bs, rng = self.d, self.bs, self.rng("grasp" if task == "distill" else task, stage, step)
-        if (
-            task == "distill"
-        ):  # the teacher's training patches, for its student (curiosity.workers.train.distil_loss)
+        # the teacher's training patches, for its student (curiosity.workers.train.distil_loss)
+        if task == "distill":
             i = self.walk("grasp", d.n("grasp_patches"), stage, step, DISTIL_PATCHES)
             return {"plain": to_tensor(d.images("grasp_patches", i))}
         if task == "grasp":

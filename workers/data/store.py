@@ -41,9 +41,8 @@ from curiosity.workers.data.arrays import EvalData, Examples, TrainingData
 from curiosity.workers.data.usable import add_or_skip, unusable
 
 log = logging.getLogger("curiosity.worker")
-VALIDATION_MAX = (
-    2000  # validation records per kind a streamed job keeps in memory (its heads' figures)
-)
+# validation records per kind a streamed job keeps in memory (its heads' figures)
+VALIDATION_MAX = 2000
 
 
 def training_input(

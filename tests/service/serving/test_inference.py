@@ -489,9 +489,8 @@ def test_deleted_and_quarantined_records_are_never_retrieved(served):
         sha = c.get(f"/interactions/{rid}", headers=AUTH).json()["images"][0]["sha256"]
         image_of[rid] = c.get(f"/blobs/{sha}", headers=AUTH).content
     deadline = time.monotonic() + 30
-    while (
-        True
-    ):  # every one of them is answered first for its own image (the two new ones once added)
+    # every one of them is answered first for its own image (the two new ones once added)
+    while True:
         tops = {
             rid: c.post("/retrieve?k=1", files=images(image_of[rid]), headers=AUTH).json()[
                 "neighbors"
