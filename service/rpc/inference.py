@@ -7,7 +7,7 @@ import numpy as np
 
 from curiosity.service.errors import InternalError, InvalidInput, ProblemError
 from curiosity.service.rpc.auth import authorize
-from curiosity.service.serving import inference
+from curiosity.service.serving import answers
 from curiosity.service.storage.faults import storage_problem
 from curiosity.v1 import inference_pb2 as pb
 from curiosity.v1 import inference_pb2_grpc as pbg
@@ -53,7 +53,7 @@ class InferenceServicer(pbg.InferenceServiceServicer):
                 raise InvalidInput(
                     f"images: at most {self.settings.embed_max_images}", field="images"
                 )
-            out = await inference.embed(
+            out = await answers.embed(
                 self.models, list(request.images), normalize=request.normalize
             )
             return pb.EmbedResponse(
@@ -75,7 +75,7 @@ class InferenceServicer(pbg.InferenceServiceServicer):
                 else {"embedding": list(request.embedding.values)}
             )
             f = request.filter
-            out = await inference.retrieve(
+            out = await answers.retrieve(
                 self.models,
                 **query,
                 k=request.k or 10,
@@ -114,7 +114,7 @@ class InferenceServicer(pbg.InferenceServiceServicer):
         async def run():
             if not request.image:
                 raise InvalidInput("image: required", field="image")
-            out = await inference.graspmap(self.models, request.image)
+            out = await answers.graspmap(self.models, request.image)
             return pb.GraspMapResponse(
                 model_id=out["model_id"],
                 angles_deg=out["angles_deg"],

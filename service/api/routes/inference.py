@@ -11,7 +11,7 @@ from curiosity.service.api.deps import SettingsDep, require
 from curiosity.service.api.problems import AUTH, errors
 from curiosity.service.api.schemas import EmbedAnswer, GraspMapAnswer, RetrieveAnswer, RetrieveQuery
 from curiosity.service.errors import InvalidInput, UnsupportedMediaType
-from curiosity.service.serving import inference
+from curiosity.service.serving import answers
 
 router = APIRouter(tags=["inference"])
 
@@ -74,9 +74,7 @@ NOT_SERVED = "No model is promoted yet, or (retrieve) its index is being built"
 )
 async def post_embed(request: Request, settings: SettingsDep, normalize: bool = False):
     images = await read_images(request, settings.embed_max_images)
-    return json_response(
-        await inference.embed(request.app.state.models, images, normalize=normalize)
-    )
+    return json_response(await answers.embed(request.app.state.models, images, normalize=normalize))
 
 
 @router.post(
@@ -150,7 +148,7 @@ async def post_retrieve(
     else:
         (image,) = await read_images(request, 1)
         query = {"image": image}
-    result = await inference.retrieve(
+    result = await answers.retrieve(
         request.app.state.models,
         **query,
         k=10 if k is None else k,
@@ -188,7 +186,7 @@ async def post_graspmap(
 ):
     (image,) = await read_images(request, 1)
     picture = {"png": "overlay", "heatmap": "heatmap"}.get(format)
-    result = await inference.graspmap(request.app.state.models, image, picture=picture)
+    result = await answers.graspmap(request.app.state.models, image, picture=picture)
     if picture is not None:
         return Response(result, media_type="image/png")
     return json_response(result)
