@@ -27,9 +27,10 @@ test-quick: install  ## the tests that start no process: the edit loop
 topology: install  ## the production topology on this machine (also a test: pytest -m topology)
 	$(PY) scripts/topology.py
 
-lint: install
+lint: install  ## ruff (lint rules and format) over the tree; mypy on the torch-free packages
 	$(VENV)/bin/ruff check cli service workers robot tests bench scripts
 	$(VENV)/bin/ruff format --check cli service workers robot tests bench scripts
+	$(PY) scripts/typecheck.py
 
 bench: install  ## the request paths' benchmarks, <= 10 minutes: one table, one JSON line of ratios
 	$(PY) bench/suite.py

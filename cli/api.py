@@ -32,7 +32,7 @@ class Unreachable(Exception):
 
 
 class Api:
-    def __init__(self, server: str, key: str | None, timeout: float = 60):
+    def __init__(self, server: str, key: str | None, timeout: float | None = 60):
         if not key:
             raise typer.BadParameter(
                 "an API key is required: --key or CURIOSITY_KEY", param_hint="--key"

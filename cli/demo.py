@@ -17,6 +17,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import httpx
 from rich.console import Console
@@ -180,7 +181,7 @@ class Demo:
         with Progress(*columns, console=console) as bar:
             task = bar.add_task(label, total=1.0, losses="", where="")
 
-            last_line = [0.0, None]
+            last_line: list[Any] = [0.0, None]  # when the last plain line was, and its phase
 
             def show(job: dict) -> None:
                 losses = " ".join(f"{k} {v:.3f}" for k, v in (job.get("losses") or {}).items())
@@ -235,7 +236,8 @@ class Demo:
     def first(c: httpx.Client, kind: str, where=lambda record: True) -> dict | None:
         """The record of `kind` of lowest id that `where` takes: not the first to arrive, which
         depends on how the robot's workers raced."""
-        records, params = [], {"kind": kind, "limit": 500}
+        records: list[dict] = []
+        params: dict[str, str | int] = {"kind": kind, "limit": 500}
         while True:
             page = c.get("/interactions", params=params).json()
             records += [r for r in page["items"] if where(r)]
@@ -258,6 +260,8 @@ class Demo:
         # the query is a stored image too: show what else the gallery holds
         neighbors = [n for n in r.json()["neighbors"] if n["sha256"] != query_sha][:9]
         grasp = self.first(c, "grasp")
+        if grasp is None:
+            raise DemoFailed("no grasp records were stored")
         grasp_image = c.get(f"/blobs/{grasp['images'][0]['sha256']}").content
         files = [("image", ("grasp.png", grasp_image, "image/png"))]
         gmap = c.post("/graspmap", files=files)
@@ -349,6 +353,7 @@ def run_demo(
             f"\nserving at {demo.url} (dashboard at {demo.url}/), admin key: [bold]{demo.key}[/]; "
             "Ctrl-C stops"
         )
+        assert demo.service is not None and demo.service.proc is not None  # it served the demo
         try:
             demo.service.proc.wait()
         except KeyboardInterrupt:
@@ -480,8 +485,8 @@ def print_model(out: Console, model: dict, heads: bool = False) -> None:
                 text + (f" ({why})" if text == MISSING and why else ""),
             )
         out.print(figures)
-    elif (line := grasp_line(metrics)) is not None:
-        out.print(line, soft_wrap=True)
+    elif (grasp := grasp_line(metrics)) is not None:
+        out.print(grasp, soft_wrap=True)
     v = model.get("verification") or {}
     if not v:
         out.print("export: no verification figures", highlight=False)

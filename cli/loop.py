@@ -95,12 +95,13 @@ class Loop:
         body = self.spec.model_dump(exclude={"continue_from"})
         state = json.loads(self.state_path.read_text()) if self.state_path.exists() else None
         found = self.c.get(f"/jobs/{state['job_id']}") if state else None
-        if found is not None and found.status_code == 404:
+        if state is not None and found is not None and found.status_code == 404:
             raise LoopFailed(
                 f"{self.state_path} names loop job {state['job_id']}, which this data directory's "
                 "database does not hold; use another --data-dir"
             )
         if state is not None:
+            assert found is not None  # asked for the recorded job
             job = found.json()
             state["rounds_done"] = len((job.get("result") or {}).get("rounds", [])) or state.get(
                 "rounds_done", 0

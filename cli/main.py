@@ -9,7 +9,7 @@ import json
 import os
 import sys
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated, Any, Optional
 
 import typer
 from typer.core import TyperGroup
@@ -32,7 +32,7 @@ os.environ.setdefault("GRPC_VERBOSITY", "ERROR")
 class OneLineErrors(TyperGroup):
     """Every command's errors as `curiosity: <what>` and an exit status."""
 
-    def invoke(self, ctx: typer.Context):
+    def invoke(self, ctx: typer.Context):  # type: ignore[override]  # Typer passes its own Context
         from curiosity.service.serve import PortInUse
 
         try:
@@ -127,9 +127,9 @@ def robot(ctx: typer.Context):
     try:
         from curiosity.robot.cli import robot_app  # imported on use: PyBullet is the `robot` extra
     except ImportError as e:
-        raise typer.Exit(
-            f"curiosity robot needs the robot extra (pip install 'curiosity[robot]'): {e}"
-        ) from None
+        needs = f"curiosity robot needs the robot extra (pip install 'curiosity[robot]'): {e}"
+        # typer.Exit hands a message to sys.exit, which prints it (typed: an exit code)
+        raise typer.Exit(needs) from None  # type: ignore[arg-type]
     robot_app(args=ctx.args, prog_name="curiosity robot")
 
 
@@ -364,7 +364,7 @@ def study(
 
     from curiosity.cli.polling import wait_until
 
-    body = {
+    body: dict[str, Any] = {
         k: v
         for k, v in {
             "preset": preset,
@@ -891,7 +891,7 @@ def train(
 ):
     """Train a model (POST /jobs/train) and watch it: progress and per-task losses. Prints the
     model id (or, with --no-wait, the job id) as the last line."""
-    body = {
+    body: dict[str, Any] = {
         k: v
         for k, v in {
             "preset": preset,
@@ -1031,7 +1031,8 @@ def records_quarantine(
         with _database(data_dir).session() as session:
             out = quarantine(session, interaction_id, reason=reason)
     except NotFound as e:
-        raise typer.Exit(f"curiosity: {e.detail}") from None
+        # typer.Exit hands a message to sys.exit, which prints it (typed: an exit code)
+        raise typer.Exit(f"curiosity: {e.detail}") from None  # type: ignore[arg-type]
     typer.echo(f"quarantined {out['id']} at {out['quarantined_at']}")
 
 
@@ -1050,7 +1051,8 @@ def records_delete(interaction_id: str, data_dir: DataDir = None):
         with _database(data_dir).session() as session:
             out = delete_record(session, interaction_id)
     except NotFound as e:
-        raise typer.Exit(f"curiosity: {e.detail}") from None
+        # typer.Exit hands a message to sys.exit, which prints it (typed: an exit code)
+        raise typer.Exit(f"curiosity: {e.detail}") from None  # type: ignore[arg-type]
     typer.echo(
         f"deleted {out['id']} ({len(out['images'])} image links; run `curiosity blobs sweep` to "
         "reclaim them)"

@@ -463,7 +463,7 @@ def recall_svg(metrics: dict, level: str) -> str:
             if not finite(value):
                 continue
             x, top = x0 + si * bar_w, ys(value)
-            interval = (metrics[key].get("intervals", {}).get(level) or {}).get(metric)
+            interval = (metrics[key].get("intervals", {}).get(level) or {}).get(metric) or []
             has_interval = bool(interval) and all(finite(v) for v in interval)
             tip = f"{name} R@{k}: {percent(value)}" + (
                 f" (95% interval {percent(interval[0])} to {percent(interval[1])})"

@@ -3,6 +3,7 @@ training step and the per-task losses on a terminal; a line every few seconds (a
 of status or phase) when the output is a log file."""
 
 import time
+from typing import Any
 
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
@@ -67,7 +68,7 @@ def watch(
                 )
 
             return wait_until(fetch, ended, interval=interval, on_poll=show)
-    last = {"status": None, "phase": None, "at": 0.0}
+    last: dict[str, Any] = {"status": None, "phase": None, "at": 0.0}
 
     def line(job: dict) -> None:
         now = time.monotonic()

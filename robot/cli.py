@@ -79,7 +79,7 @@ def _tasks(counts: dict[str, int], eval_n: int) -> list[Task]:
 
 
 def run_robot(
-    server: str,
+    server: str | None,
     key: str,
     grpc: str | None = None,
     grasps: int = 0,
@@ -135,8 +135,11 @@ def run_robot(
         else None
     )
     summary = RobotSummary(requested={**counts, "eval": eval_n})
-    tmp = tempfile.TemporaryDirectory(prefix="curiosity-spool-") if spool_dir is None else None
-    spool_path = Path(tmp.name if tmp else spool_dir)
+    tmp = None
+    if spool_dir is None:
+        tmp = tempfile.TemporaryDirectory(prefix="curiosity-spool-")
+        spool_dir = tmp.name
+    spool_path = Path(spool_dir)
     samples = Path(samples_dir) if samples_dir else None
     start = time.perf_counter()
     try:

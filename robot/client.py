@@ -45,7 +45,7 @@ class DeliveryError(Exception):
 class Client:
     def __init__(
         self,
-        url: str,
+        url: str | None,
         key: str,
         grpc_target: str | None = None,
         spool_dir=None,
@@ -57,7 +57,11 @@ class Client:
         self.url, self.grpc_target = url, grpc_target
         self.spool = Spool(spool_dir)
         self.retry_for, self.batch_size, self.max_backoff = retry_for, batch_size, max_backoff
-        self._rest = RestTransport(url, key, timeout) if grpc_target is None else None
+        if url is None and grpc_target is None:
+            raise ValueError("Client: a server URL or a gRPC target is needed")
+        self._rest = (
+            RestTransport(url, key, timeout) if url is not None and grpc_target is None else None
+        )
         self._grpc = GrpcTransport(grpc_target, key) if grpc_target is not None else None
         self.retries = 0  # transient failures seen (for reports)
         self._maps: GraspMaps | None = None  # made on first use: most robots only send
@@ -142,6 +146,7 @@ class Client:
             if missing:  # the stream ended early: resend the rest
                 raise TransientError(f"stream closed with {len(missing)} record(s) unacked")
         else:
+            assert self._rest is not None  # no gRPC target: REST
             for record in batch:
                 record_ack(self._rest.send(record))
 

@@ -161,13 +161,13 @@ def raw_ingest(
     with grpc.insecure_channel(
         target, options=[("grpc.max_send_message_length", 64 << 20)]
     ) as channel:
-        ingest = channel.stream_stream(
+        ingest: grpc.StreamStreamMultiCallable[bytes, pb.Ack] = channel.stream_stream(
             "/curiosity.v1.IngestService/Ingest",
             request_serializer=None,
             response_deserializer=pb.Ack.FromString,
         )
         return list(
-            ingest(iter(messages), metadata=[("authorization", f"Bearer {key}")], timeout=timeout)
+            ingest(iter(messages), metadata=(("authorization", f"Bearer {key}"),), timeout=timeout)
         )
 
 
@@ -183,15 +183,14 @@ class GraspMaps:
     ):
         if url is None and grpc_target is None:
             raise ValueError("GraspMaps: a server URL or a gRPC target is needed")
-        self._http = (
-            None
-            if grpc_target
-            else httpx.Client(
+        self._http: httpx.Client | None = None
+        if not grpc_target:
+            assert url is not None  # refused above, unless grpc_target is ""
+            self._http = httpx.Client(
                 base_url=url.rstrip("/"),
                 timeout=timeout,
                 headers={"Authorization": f"Bearer {key}"},
             )
-        )
         self._channel = (
             grpc.insecure_channel(
                 grpc_target,
@@ -223,6 +222,7 @@ class GraspMaps:
 
     def _ask_rest(self, image: bytes) -> dict:
         ctype = _content_type(image)
+        assert self._http is not None  # no gRPC channel: REST
         try:
             r = self._http.post("/graspmap", files=[("image", ("image", image, ctype))])
         except httpx.TransportError as e:

@@ -114,6 +114,7 @@ def authenticate(session: Session, authorization: str | None, admin_key: str | N
     known = without_lookup(authorization, admin_key)
     if known is not None:
         return known
+    assert authorization, "without_lookup refuses a missing header"
     token = authorization.partition(" ")[2].strip()
     row = session.scalar(select(ApiKey).where(ApiKey.secret_hash == _hash(token)))
     if row is None or row.revoked_at is not None:

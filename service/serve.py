@@ -147,7 +147,7 @@ async def serve(settings: Settings) -> None:
     app = create_app(settings)
     state = app.state
     try:
-        grpc_server, grpc_port = build_server(
+        grpc_server, grpc_port, grpc_health = build_server(
             state.db, state.store, state.models, settings, settings.host, settings.grpc_port
         )
     except RuntimeError as e:  # grpc: "Failed to bind to address ..."
@@ -167,7 +167,7 @@ async def serve(settings: Settings) -> None:
     )
     rest = uvicorn.Server(config)
     await grpc_server.start()
-    await mark_serving(grpc_server)
+    await mark_serving(grpc_health)
     workers = (
         [Supervised(settings, n) for n in range(1, settings.local_workers + 1)]
         if settings.start_worker
@@ -176,7 +176,7 @@ async def serve(settings: Settings) -> None:
     reaping = asyncio.create_task(reaper(state, settings, workers))
     serving = asyncio.create_task(state.models.run())
     health = asyncio.create_task(
-        follow_models(grpc_server, state.models, min(1.0, settings.model_refresh_s))
+        follow_models(grpc_health, state.models, min(1.0, settings.model_refresh_s))
     )
     # uvicorn answers SIGINT/SIGTERM by finishing the requests in flight, and then raises the
     # signal again under the handler it found: with the default one the process would die there,

@@ -1,6 +1,7 @@
 """Times as the service stores and writes them: aware UTC, RFC 3339 with a Z."""
 
 from datetime import datetime, timezone
+from typing import overload
 
 
 def utcnow() -> datetime:
@@ -12,6 +13,10 @@ def utc(dt: datetime) -> datetime:
     return dt.replace(tzinfo=timezone.utc) if dt.tzinfo is None else dt.astimezone(timezone.utc)
 
 
+@overload
+def iso(dt: datetime) -> str: ...
+@overload
+def iso(dt: None) -> None: ...
 def iso(dt: datetime | None) -> str | None:
     """How every answer writes a time: RFC 3339 in UTC with a Z."""
     return utc(dt).isoformat().replace("+00:00", "Z") if dt else None

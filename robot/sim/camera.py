@@ -16,6 +16,12 @@ import numpy as np
 import pybullet as p
 
 
+def rgb(values) -> tuple[float, float, float]:
+    """Three numbers (an RGB colour, a white balance) as floats."""
+    r, g, b = (float(v) for v in values)
+    return r, g, b
+
+
 @dataclass(frozen=True)
 class Lighting:
     """What changes between episodes so that objects are not recognised by their
@@ -36,13 +42,13 @@ class Lighting:
         az, el = rng.uniform(0, 2 * math.pi), rng.uniform(0.35, 1.4)
         return Lighting(
             direction=(math.cos(az) * math.cos(el), math.sin(az) * math.cos(el), math.sin(el)),
-            color=tuple(float(c) for c in rng.uniform(0.85, 1.0, 3)),
+            color=rgb(rng.uniform(0.85, 1.0, 3)),
             ambient=float(rng.uniform(0.35, 0.65)),
             diffuse=float(rng.uniform(0.35, 0.7)),
             specular=float(rng.uniform(0.0, 0.3)),
             shadow=bool(rng.random() < 0.5),
             gain=float(rng.uniform(0.8, 1.2)),
-            tint=tuple(float(c) for c in rng.uniform(0.9, 1.1, 3)),
+            tint=rgb(rng.uniform(0.9, 1.1, 3)),
             noise=float(rng.uniform(0.5, 3.0)),
         )
 

@@ -24,9 +24,10 @@ import multiprocessing as mp
 import time
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from datetime import datetime, timedelta, timezone
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -39,6 +40,9 @@ from curiosity.robot.sim.poke import PokeDiscarded, poke
 from curiosity.robot.sim.push import push
 from curiosity.robot.sim.views import eval_views, table_views
 from curiosity.robot.sim.world import DropDiverged, World
+
+if TYPE_CHECKING:
+    from curiosity.robot.transports import GraspMaps
 
 KIND_CODES = {"grasp": 1, "push": 2, "poke": 3, "views": 4, "eval": 5, "heldout": 6}
 POLICY_KINDS = ("grasp", "heldout")  # the tasks a grasp policy chooses for
@@ -87,24 +91,34 @@ class Asking:
     grpc_target: str | None = None
     retry_for: float = 60.0
 
-    def connect(self) -> Callable[[bytes], dict]:
-        from curiosity.robot.transports import GraspMaps, TransientError
+    def connect(self) -> Maps:
+        from curiosity.robot.transports import GraspMaps
 
-        maps = GraspMaps(self.url, self.key, self.grpc_target)
+        return Maps(GraspMaps(self.url, self.key, self.grpc_target), self.retry_for)
 
-        def ask(image: bytes) -> dict:
-            deadline, delay = time.monotonic() + self.retry_for, 0.1
-            while True:
-                try:
-                    return maps.ask(image)
-                except TransientError:
-                    if time.monotonic() > deadline:
-                        raise
-                    time.sleep(delay)
-                    delay = min(2 * delay, 5.0)
 
-        ask.close = maps.close  # type: ignore[attr-defined]
-        return ask
+class Maps:
+    """Asking's connection: called with an image, its grasp map, asked again while the server
+    does not answer for at most `retry_for` s; `close` ends it."""
+
+    def __init__(self, maps: GraspMaps, retry_for: float):
+        self._maps, self.retry_for = maps, retry_for
+
+    def __call__(self, image: bytes) -> dict:
+        from curiosity.robot.transports import TransientError
+
+        deadline, delay = time.monotonic() + self.retry_for, 0.1
+        while True:
+            try:
+                return self._maps.ask(image)
+            except TransientError:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(delay)
+                delay = min(2 * delay, 5.0)
+
+    def close(self) -> None:
+        self._maps.close()
 
 
 def task_rng(cfg: SimConfig, task: Task) -> np.random.Generator:
@@ -222,26 +236,28 @@ def _episode(
         meta.update(x=round(g.x, 5), y=round(g.y, 5), **told)
         return _record(cfg, task, "grasp", spec, [Image("image", png(g.image))], body, meta)
     if task.kind == "push":
-        r = push(world, spec, rng)
-        body = Push(
-            x_start=round(r.x_start, 5),
-            y_start=round(r.y_start, 5),
-            x_final=round(r.x_final, 5),
-            y_final=round(r.y_final, 5),
-            z_height=round(r.z_height, 5),
+        pushed = push(world, spec, rng)
+        moved = Push(
+            x_start=round(pushed.x_start, 5),
+            y_start=round(pushed.y_start, 5),
+            x_final=round(pushed.x_final, 5),
+            y_final=round(pushed.y_final, 5),
+            z_height=round(pushed.z_height, 5),
         )
-        images = [Image("image_before", png(r.before)), Image("image_after", png(r.after))]
-        return _record(cfg, task, "push", spec, images, body, meta)
+        images = [
+            Image("image_before", png(pushed.before)),
+            Image("image_after", png(pushed.after)),
+        ]
+        return _record(cfg, task, "push", spec, images, moved, meta)
     if task.kind == "poke":
         for attempt in range(POKES_PER_OBJECT):
             try:
-                r = poke(world, spec, rng)
+                poked = poke(world, spec, rng)
             except PokeDiscarded:
                 continue
             meta.update(series_units=["mm", "N"], discarded=attempt)
-            return _record(
-                cfg, task, "poke", spec, [Image("image", png(r.image))], Poke(tuple(r.series)), meta
-            )
+            images = [Image("image", png(poked.image))]
+            return _record(cfg, task, "poke", spec, images, Poke(tuple(poked.series)), meta)
         return None  # every poke was discarded: another object
     if task.kind == "views":
         images = [Image("view", png(im)) for im in table_views(world, spec, rng, cfg.n_views)]
@@ -265,7 +281,7 @@ def _record(cfg, task, kind, spec, images, body, meta) -> Record:
 # -- worker processes ------------------------------------------------------------------------------
 _world: World | None = None
 _cfg: SimConfig | None = None
-_maps: Callable[[bytes], dict] | None = None
+_maps: Maps | None = None
 
 
 def _init_worker(cfg: SimConfig, asking: Asking | None = None) -> None:
@@ -275,6 +291,7 @@ def _init_worker(cfg: SimConfig, asking: Asking | None = None) -> None:
 
 
 def _run(task: Task) -> Record:
+    assert _world is not None and _cfg is not None  # _init_worker set them in this process
     return collect(_world, _cfg, task, _maps)
 
 
@@ -288,9 +305,9 @@ class Collector:
                 f"policy {cfg.policy}: a server to ask for grasp maps is needed (asking)"
             )
         self.cfg, self.workers, self.asking = cfg, max(1, workers), asking
-        self._pool = None
-        self._world = None
-        self._maps = None
+        self._pool: ProcessPoolExecutor | None = None
+        self._world: World | None = None
+        self._maps: Maps | None = None
 
     def __enter__(self) -> Collector:
         if self.workers > 1:
@@ -317,10 +334,12 @@ class Collector:
     def run(self, tasks: Iterable[Task]) -> Iterator[Record]:
         """Records in completion order (not task order) when there are several workers."""
         if self._pool is None:
+            assert self._world is not None, "run() inside `with Collector(...)`"
             for task in tasks:
                 yield collect(self._world, self.cfg, task, self._maps)
             return
-        todo, running = deque(tasks), set()
+        todo = deque(tasks)
+        running: set[Future[Record]] = set()
         while todo or running:
             # a few tasks ahead per worker: enough to keep them busy, few enough to stop promptly
             while todo and len(running) < 3 * self.workers:

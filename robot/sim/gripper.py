@@ -132,7 +132,8 @@ class Gripper:
 
     def touching(self, body: int) -> tuple[bool, bool]:
         """Whether each finger touches `body`."""
-        return tuple(
+        first, second = (
             len(p.getContactPoints(self.body, body, linkIndexA=j, physicsClientId=self.client)) > 0
             for j in (0, 1)
         )
+        return first, second

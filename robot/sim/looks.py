@@ -155,6 +155,6 @@ class Textures:
 def table_style(rng: np.random.Generator) -> tuple[int, tuple[float, float, float, float]]:
     """(texture index, RGBA tint) of a table for one view."""
     hue = rng.uniform(0, 180)
-    hsv = np.uint8([[[hue, rng.uniform(20, 160), rng.uniform(110, 235)]]])
-    rgb = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)[0, 0] / 255.0
-    return int(rng.integers(TABLE_STYLES)), (*map(float, rgb), 1.0)
+    hsv = np.array([[[hue, rng.uniform(20, 160), rng.uniform(110, 235)]]], np.uint8)
+    r, g, b = map(float, cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)[0, 0] / 255.0)
+    return int(rng.integers(TABLE_STYLES)), (r, g, b, 1.0)

@@ -172,7 +172,11 @@ def _look(object_id: str, material: Material) -> Look:
         if pattern != "speckle"
         else np.array(PALETTE[int(rng.integers(8))])
     )
-    clip = lambda c: tuple(float(v) for v in np.clip(c, 0.02, 0.98))  # noqa: E731
+
+    def clip(c) -> tuple[float, float, float]:
+        r, g, b = (float(v) for v in np.clip(c, 0.02, 0.98))
+        return r, g, b
+
     return Look(
         pattern, clip(base), clip(second), float(rng.uniform(lo, hi)), float(rng.uniform(0, 180)), h
     )

@@ -202,6 +202,16 @@ def _floats(text: str | None, default: tuple[float, ...]) -> np.ndarray:
     return np.array([float(v) for v in text.split()] if text else default, dtype=float)
 
 
+def _rgb(values) -> tuple[float, float, float]:
+    r, g, b = (float(v) for v in values)
+    return r, g, b
+
+
+def _rgba(values) -> tuple[float, float, float, float]:
+    r, g, b, a = (float(v) for v in values)
+    return r, g, b, a
+
+
 def _quat_wxyz_matrix(q: np.ndarray) -> np.ndarray:
     w, x, y, z = q / np.linalg.norm(q)
     return np.array(
@@ -269,17 +279,17 @@ def read_object(xml_path: Path) -> list[Part]:
     meshdir = base / (compiler.get("meshdir", "") if compiler is not None else "")
     texdir = base / (compiler.get("texturedir", "") if compiler is not None else "")
     meshes = {
-        m.get("name") or Path(m.get("file")).stem: (
-            meshdir / m.get("file"),
+        m.get("name") or Path(mesh_file).stem: (
+            meshdir / mesh_file,
             _floats(m.get("scale"), (1, 1, 1)),
         )
         for m in root.iter("mesh")
-        if m.get("file")
+        if (mesh_file := m.get("file"))
     }
     textures = {
-        t.get("name"): texdir / t.get("file")
+        name: texdir / texture_file
         for t in root.iter("texture")
-        if t.get("file") and t.get("name")
+        if (texture_file := t.get("file")) and (name := t.get("name"))
     }
     materials = {m.get("name"): m for m in root.iter("material")}
 
@@ -324,7 +334,7 @@ def read_object(xml_path: Path) -> list[Part]:
                 kind,
                 rot @ grot,
                 pos + rot @ gpos,
-                tuple(float(c) for c in rgba),
+                _rgba(rgba),
                 texture=texture,
                 size=_floats(attrs.get("size"), (0.0, 0.0, 0.0)),
             )
@@ -429,7 +439,9 @@ class Cache:
             cv2.imwrite(str(tmp), img)
             tmp.replace(dst)
         img = cv2.imread(str(dst), cv2.IMREAD_COLOR)
-        return dst, tuple(float(c) / 255 for c in img.reshape(-1, 3).mean(0)[::-1])
+        if img is None:
+            raise ValueError(f"{dst}: not an image")
+        return dst, _rgb(c / 255 for c in img.reshape(-1, 3).mean(0)[::-1])
 
 
 def _has_uv(path: Path) -> bool:
@@ -444,18 +456,20 @@ def _has_uv(path: Path) -> bool:
 def _points(part: Part, cache: Cache) -> np.ndarray:
     """Points of a part in the object's frame (for its extent)."""
     if part.kind == "mesh":
-        if part.mesh.suffix.lower() == ".msh":
-            v = read_msh(part.mesh)[0].astype(float)
-        elif part.mesh.suffix.lower() == ".obj":
+        mesh = part.mesh
+        assert mesh is not None, "a mesh part names its file"
+        if mesh.suffix.lower() == ".msh":
+            v = read_msh(mesh)[0].astype(float)
+        elif mesh.suffix.lower() == ".obj":
             v = np.array(
                 [
                     [float(x) for x in line.split()[1:4]]
-                    for line in part.mesh.read_text().splitlines()
+                    for line in mesh.read_text().splitlines()
                     if line.startswith("v ")
                 ]
             )
         else:
-            v = _stl_vertices(part.mesh)
+            v = _stl_vertices(mesh)
         local = v * part.scale
     else:
         s = part.size
@@ -540,6 +554,7 @@ class Renderer:
             }
             tex = None
             if q.kind == "mesh":
+                assert q.mesh is not None, "a mesh part names its file"
                 uv = _has_uv(q.mesh)
                 shape = p.createVisualShape(
                     p.GEOM_MESH,
@@ -691,7 +706,9 @@ def view_specs(rng: np.random.Generator, n_views: int, n_floor_textures: int) ->
             "specular": float(rng.uniform(0.0, 0.4)),
             "shadow": bool(rng.random() < 0.5),
         }
-        hsv = np.uint8([[[rng.uniform(0, 180), rng.uniform(0, 140), rng.uniform(120, 245)]]])
+        hsv = np.array(
+            [[[rng.uniform(0, 180), rng.uniform(0, 140), rng.uniform(120, 245)]]], np.uint8
+        )
         tint = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)[0, 0] / 255.0
         out.append(
             ViewSpec(
@@ -700,11 +717,11 @@ def view_specs(rng: np.random.Generator, n_views: int, n_floor_textures: int) ->
                 distance=float(rng.uniform(2.2, 4.0)),
                 fov_deg=float(rng.uniform(30, 45)),
                 light=light,
-                white_balance=tuple(float(c) for c in rng.uniform(0.85, 1.15, 3)),
+                white_balance=_rgb(rng.uniform(0.85, 1.15, 3)),
                 gain=float(rng.uniform(0.75, 1.25)),
                 noise=float(rng.uniform(0.5, 3.0)),
                 floor_texture=int(rng.integers(n_floor_textures)),
-                floor_rgba=(*map(float, tint), 1.0),
+                floor_rgba=_rgba((*tint, 1.0)),
                 plain_grey=float(rng.uniform(0.45, 0.6)),
             )
         )

@@ -30,6 +30,7 @@ def heldout_success(
     same for every policy (one seed): the object, its pose and the aimed point differ only in the
     grasp chosen, so two policies' arrays compare object by object. The map is asked where
     `asking` says (curiosity.robot.sim.collector.Asking), by default the server at `url`."""
+    from curiosity.robot.records import Grasp
     from curiosity.robot.sim.collector import Asking, Collector, SimConfig, Task
 
     cfg = SimConfig(
@@ -45,6 +46,7 @@ def heldout_success(
     outcomes: dict[str, list[float]] = {}
     with Collector(cfg, workers, asking) as collector:
         for r in collector.run([Task("heldout", i) for i in range(n_grasps)]):
+            assert r.object_id is not None and isinstance(r.body, Grasp)  # a held-out grasp
             outcomes.setdefault(r.object_id, []).append(float(r.body.success))
     return np.array([np.mean(outcomes[k]) for k in sorted(outcomes)])
 

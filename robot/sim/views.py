@@ -20,7 +20,7 @@ import pybullet as p
 
 from curiosity.robot.sim.camera import Lighting, View
 from curiosity.robot.sim.objects import ObjectSpec, get_object, train_objects
-from curiosity.robot.sim.world import SPAWN_TRIES, DropDiverged, World
+from curiosity.robot.sim.world import SPAWN_TRIES, DropDiverged, Placed, World
 
 MAX_DISTRACTORS = 2
 DISTRACTOR_RING = (0.11, 0.17)  # metres from the object: at the edges of the frame, never on it
@@ -40,7 +40,9 @@ def table_views(
     """`n_views` looks at the object on the table; the object moves every MOVE_EVERY looks, the
     table top, light, distractors and viewpoint change at every look."""
     world.reset(rng)
-    obj, others, images = None, [], []
+    obj: Placed | None = None
+    others: list[Placed] = []
+    images: list[np.ndarray] = []
     for k in range(n_views):
         for other in others:
             p.removeBody(other.body, physicsClientId=world.client)
@@ -48,6 +50,7 @@ def table_views(
             if obj is not None:
                 p.removeBody(obj.body, physicsClientId=world.client)
             obj = world.spawn(spec, xy=(rng.uniform(-0.05, 0.05), rng.uniform(-0.05, 0.05)))
+        assert obj is not None  # spawned at k = 0
         lo, hi = obj.aabb(world.client)
         target = (lo + hi) / 2
         azimuth = rng.uniform(0, 2 * math.pi)  # where the camera stands, seen from the object

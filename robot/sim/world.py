@@ -133,6 +133,7 @@ class World:
 
     def _drop(self, spec: ObjectSpec, xy, yaw, settle: bool) -> Placed:
         c, rng = self.client, self.rng
+        assert rng is not None, "reset() starts the episode first"
         if xy is None:
             r, a = WORKSPACE_RADIUS * math.sqrt(rng.random()), rng.uniform(0, 2 * math.pi)
             xy = (r * math.cos(a), r * math.sin(a))
@@ -213,4 +214,5 @@ class World:
     def render(self, view, segmentation: bool = False):
         """The episode's image of `view`; with `segmentation`, (image, body id per
         pixel) (Camera.render)."""
+        assert self.light is not None and self.rng is not None, "reset() starts the episode first"
         return self.camera.render(view, self.light, self.rng, segmentation)

@@ -62,7 +62,7 @@ def create_app(
     app.include_router(inference.router)
     app.include_router(keys.router)
     app.include_router(docs.router)
-    app.openapi = lambda: openapi(app)
+    app.openapi = lambda: openapi(app)  # type: ignore[method-assign]  # FastAPI's way to extend it
     collector.watch_jobs(app.state.db)
 
     # outermost last: timing and headers see every answer; a key is checked before any body is read

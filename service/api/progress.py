@@ -104,7 +104,7 @@ def describe(session: Session, job: Job) -> dict:
         return {"phase": "evaluating on the held-out objects", "step": None, "eta_s": None}
     if not evaluates and ((job.progress or 0) >= 1.0 - 1e-9 or trained):
         return {"phase": "exporting and verifying", "step": None, "eta_s": None}
-    if last is None:
+    if first is None or last is None:  # no progress event yet (both or neither)
         return {"phase": "loading the data", "step": None, "eta_s": None}
     data = last.data
     eta = None
@@ -114,7 +114,7 @@ def describe(session: Session, job: Job) -> dict:
         since = (utcnow() - _aware(last.at)).total_seconds()
         eta = max(0.0, (1.0 - data.get("progress", 0)) * span / done - since)
     return {
-        "phase": STAGES.get(data.get("stage"), f"stage {data.get('stage')}"),
+        "phase": STAGES.get(data.get("stage", 0), f"stage {data.get('stage')}"),
         "step": [data.get("step"), data.get("steps")],
         "eta_s": eta,
     }

@@ -50,7 +50,8 @@ def export(
     check_snapshot(session, sel)
     writer = FORMATS[fmt](place, shard_bytes)
     counts: dict[str, dict[str, int]] = defaultdict(lambda: dict.fromkeys(SPLITS, 0))
-    fingerprint, skipped = Fingerprint(), []
+    fingerprint = Fingerprint()
+    skipped: list[dict] = []
     for kind in sel.kinds:
         for item in items(session, blobs, sel, kind, skipped):
             writer.add(item)
@@ -92,7 +93,7 @@ def card(session: Session, summary: dict, files: list[str], license: str) -> str
     then what it holds and where it came from. Nothing in it depends on when it was written."""
     sel = summary["selection"]
     if sel["snapshot"]:
-        job = session.get(Job, sel["snapshot"])
+        job = session.get_one(Job, sel["snapshot"])
         source = (
             f"the dataset snapshot of training job `{job.id}` (fixed at "
             f"{job.snapshot.get('taken_at')}, "

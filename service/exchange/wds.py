@@ -81,7 +81,9 @@ def read(path: Path):
                 yield n, *_sample(members)
                 n, members = n + 1, {}
             key = this
-            members[info.name.split(".", 1)[1]] = tar.extractfile(info).read()
+            file = tar.extractfile(info)
+            assert file is not None  # a regular file (isfile above) always has its bytes
+            members[info.name.split(".", 1)[1]] = file.read()
         if members:
             yield n, *_sample(members)
 

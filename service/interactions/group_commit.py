@@ -21,6 +21,7 @@ import threading
 import time
 from concurrent.futures import Executor, ProcessPoolExecutor, ThreadPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
+from typing import TYPE_CHECKING
 
 from curiosity.service import metrics
 from curiosity.service.config import Settings, get_settings
@@ -28,7 +29,12 @@ from curiosity.service.errors import Unavailable
 from curiosity.service.interactions.ingest import Outcome, Submission, ingest
 from curiosity.service.storage.faults import storage_problem
 
-_parts = None  # (Database, BlobStore) that this process stores with
+if TYPE_CHECKING:
+    from curiosity.service.storage.blobs import BlobStore
+    from curiosity.service.storage.db import Database
+
+# what this process stores with: (Database, BlobStore)
+_parts: "tuple[Database, BlobStore] | None" = None
 
 
 def _watch_parent(parent: int) -> None:
@@ -61,6 +67,7 @@ def store_chunk(items: list[Submission | bytes]) -> list[Outcome]:
     """Check and store submissions and serialised `curiosity.v1.Record`s; an outcome each."""
     from curiosity.service.interactions.wire import from_wire
 
+    assert _parts is not None, "set by _start in a store process (by StorePool for threads)"
     db, blobs = _parts
     submissions = [from_wire(item) if isinstance(item, bytes) else item for item in items]
     try:

@@ -223,7 +223,7 @@ def _check_png_data(stream: bytes, rows: list[tuple[int, int]]) -> None:
     inflater = isal_zlib.decompressobj()
     try:
         raw = inflater.decompress(stream, expected + 1)
-    except isal_zlib.error:
+    except isal_zlib.error:  # type: ignore[misc]  # isal's stub types the class as an instance
         raise ValueError("corrupt (its image data does not inflate)") from None
     if len(raw) > expected:
         raise ValueError(f"corrupt (more image data than the {expected} bytes its header implies)")

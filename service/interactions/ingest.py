@@ -54,6 +54,12 @@ class ImagePart:
     info: ImageInfo | None = None
     sha256: str = ""
 
+    @property
+    def inspected(self) -> ImageInfo:
+        """`info`, which every image of a submission that check_submission() passed has."""
+        assert self.info is not None, "an image part of a checked submission has its info"
+        return self.info
+
 
 @dataclass
 class Submission:
@@ -75,6 +81,12 @@ class Submission:
     @property
     def id(self) -> str:
         return str(self.record.id) if self.record else self.claimed_id
+
+    @property
+    def parsed(self) -> RecordIn:
+        """`record`, which a submission that check_submission() passed has."""
+        assert self.record is not None, "a checked submission has its record"
+        return self.record
 
 
 @dataclass
@@ -111,7 +123,8 @@ def check_submission(sub: Submission) -> Submission:
             part.info = inspect_image(part.data, part.role if n == 1 else f"{part.role}[{n - 1}]")
             part.sha256 = sha256_hex(part.data)
         if sub.record.grasp is not None:
-            check_grasp_point(sub.record, sub.images[0].info.width, sub.images[0].info.height)
+            first = sub.images[0].inspected
+            check_grasp_point(sub.record, first.width, first.height)
         sub.digest = content_hash(sub.record, [(p.role, p.sha256) for p in sub.images])
         sub.row = _interaction_row(sub.record, sub.digest)
     except ProblemError as e:
@@ -205,7 +218,8 @@ def ingest(db: Database, blobs: BlobStore, submissions: list[Submission]) -> lis
     images = {p.sha256: p.data for _, sub in valid for p in sub.images}
     with _written(db, blobs, images) as (session, recheck):
         stored = _stored_hashes(session, [sub.id for _, sub in valid])
-        fresh, seen = [], set()
+        fresh: list[tuple[int, Submission]] = []
+        seen: set[str] = set()
         for i, sub in valid:
             if sub.id in stored:
                 outcomes[i] = _replay(stored[sub.id], sub)
@@ -225,9 +239,9 @@ def ingest(db: Database, blobs: BlobStore, submissions: list[Submission]) -> lis
             outcomes |= stored_now
             session.commit()
             created = [sub for i, sub in fresh if stored_now[i].status == CREATED]
-            known.update(("robot", sub.record.robot_id) for sub in created)
+            known.update(("robot", sub.parsed.robot_id) for sub in created)
             known.update(
-                ("object", sub.record.object_id) for sub in created if sub.record.object_id
+                ("object", sub.parsed.object_id) for sub in created if sub.parsed.object_id
             )
     result = [outcomes[i] for i in range(len(submissions))]
     for sub, outcome in zip(submissions, result):
@@ -302,17 +316,17 @@ def _store(
 
 def _insert_all(session: Session, subs: list[Submission], known: set[tuple[str, str]]) -> None:
     """The robot, object and blob rows the records need (unless known), then the records."""
-    robots = {("robot", s.record.robot_id) for s in subs} - known
-    objects = {("object", s.record.object_id) for s in subs if s.record.object_id} - known
+    robots = {("robot", s.parsed.robot_id) for s in subs} - known
+    objects = {("object", s.parsed.object_id) for s in subs if s.parsed.object_id} - known
     _insert_ignore(session, Robot.__table__, [{"id": r} for _, r in sorted(robots)])
     _insert_ignore(session, Object.__table__, [{"id": o} for _, o in sorted(objects)])
     blob_rows = {
         p.sha256: dict(
             sha256=p.sha256,
             size=len(p.data),
-            content_type=p.info.content_type,
-            width=p.info.width,
-            height=p.info.height,
+            content_type=p.inspected.content_type,
+            width=p.inspected.width,
+            height=p.inspected.height,
         )
         for s in subs
         for p in s.images
@@ -322,7 +336,7 @@ def _insert_all(session: Session, subs: list[Submission], known: set[tuple[str, 
 
 
 def _insert_records(session: Session, subs: list[Submission]) -> None:
-    rows = [s.row if s.row is not None else _interaction_row(s.record, s.digest) for s in subs]
+    rows = [s.row if s.row is not None else _interaction_row(s.parsed, s.digest) for s in subs]
     insert = Interaction.__table__.insert().returning(Interaction.seq, sort_by_parameter_order=True)
     seqs = session.execute(insert, rows).scalars().all()
     links = [

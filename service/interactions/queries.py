@@ -1,6 +1,7 @@
 """Reading stored interactions: listing with filters and a cursor, one record whole, counts."""
 
 from datetime import datetime, timedelta
+from typing import Any
 
 from sqlalchemy import extract, func, select
 from sqlalchemy.orm import Session
@@ -15,7 +16,7 @@ SEQ_MAX = 2**63 - 1  # the largest seq (and cursor) the database stores
 
 
 def to_dict(row: Interaction, with_images: bool = True) -> dict:
-    out = {
+    out: dict[str, Any] = {
         "id": row.id,
         "kind": row.kind,
         "robot_id": row.robot_id,
@@ -133,14 +134,16 @@ def stats(session: Session, top: int = 50, days: int = 30) -> dict:
         return dict(session.execute(query).all())
 
     def distinct(column) -> int:
-        return session.scalar(select(func.count(func.distinct(column))))
+        return session.execute(select(func.count(func.distinct(column)))).scalar_one()
 
     counts = {kind: 0 for kind in KINDS} | grouped(Interaction.kind)
-    day = [extract(part, Interaction.received_at) for part in ("year", "month", "day")]
+    year, month, dom = day = [
+        extract(part, Interaction.received_at) for part in ("year", "month", "day")
+    ]
     since = utcnow() - timedelta(days=days)
     per_day: dict[str, dict[str, int]] = {}
     for y, m, d, kind, n in session.execute(
-        select(*day, Interaction.kind, func.count())
+        select(year, month, dom, Interaction.kind, func.count())
         .where(Interaction.received_at >= since)
         .group_by(*day, Interaction.kind)
     ):

@@ -6,7 +6,7 @@ import math
 import warnings
 from collections import Counter
 from datetime import datetime, timezone
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, get_args
 from uuid import UUID
 
 import numpy as np
@@ -26,7 +26,8 @@ from curiosity.service.config import get_settings
 from curiosity.service.errors import InvalidInput, PayloadTooLarge, invalid
 
 # The record kinds, here once; grasp, push and poke records carry a body object of that name.
-KINDS = ("grasp", "push", "poke", "views")
+Kind = Literal["grasp", "push", "poke", "views"]
+KINDS: tuple[str, ...] = get_args(Kind)
 BODY_KINDS = ("grasp", "push", "poke")
 
 Name = Annotated[
@@ -49,8 +50,12 @@ CAPTURED_MIN = datetime(
 CAPTURED_MAX = datetime(2200, 1, 1, tzinfo=timezone.utc)
 
 
-def Number(ge: float, le: float | None = None, lt: float | None = None):
-    return Annotated[float, Strict(), Field(ge=ge, le=le, lt=lt)]
+# a JSON number within the range
+Pixels = Annotated[float, Strict(), Field(ge=0, le=PIXELS_MAX)]
+Degrees = Annotated[float, Strict(), Field(ge=0, lt=180)]
+Metres = Annotated[float, Strict(), Field(ge=-METRES_MAX, le=METRES_MAX)]
+PokeT = Annotated[float, Strict(), Field(ge=-POKE_T_MAX, le=POKE_T_MAX)]
+PokeReading = Annotated[float, Strict(), Field(ge=-POKE_READING_MAX, le=POKE_READING_MAX)]
 
 
 class StrictModel(BaseModel):
@@ -58,13 +63,10 @@ class StrictModel(BaseModel):
 
 
 class GraspBody(StrictModel):
-    u: Number(0, PIXELS_MAX)
-    v: Number(0, PIXELS_MAX)
-    theta_deg: Number(0, lt=180)
+    u: Pixels
+    v: Pixels
+    theta_deg: Degrees
     success: Annotated[bool, Strict()]
-
-
-Metres = Number(-METRES_MAX, METRES_MAX)
 
 
 class PushBody(StrictModel):
@@ -76,9 +78,7 @@ class PushBody(StrictModel):
 
 
 class PokeBody(StrictModel):
-    series: list[
-        tuple[Number(-POKE_T_MAX, POKE_T_MAX), Number(-POKE_READING_MAX, POKE_READING_MAX)]
-    ]
+    series: list[tuple[PokeT, PokeReading]]
 
 
 def as_utc(value: datetime, field: str) -> datetime:
@@ -97,7 +97,7 @@ def as_utc(value: datetime, field: str) -> datetime:
 
 class RecordIn(StrictModel):
     id: UUID
-    kind: Literal[KINDS]
+    kind: Kind
     robot_id: Name
     object_id: Name | None = None
     captured_at: AwareDatetime

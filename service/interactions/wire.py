@@ -67,8 +67,9 @@ def to_submission(msg: pb.Record) -> Submission:
 def unknown_field(msg: Message, path: str = "record") -> tuple[str, int] | None:
     """Where `msg` or a message in it holds a field its schema does not (the parser keeps those
     aside, unread), and that field's number: ("record.grasp", 9); None if nowhere."""
-    for field in UnknownFieldSet(msg):
-        return path, field.field_number
+    fields = UnknownFieldSet(msg)
+    if len(fields):
+        return path, fields[0].field_number
     for descriptor, value in msg.ListFields():
         if descriptor.message_type is not None:
             items = value if descriptor.is_repeated else [value]
@@ -90,7 +91,9 @@ def from_wire(raw: bytes) -> Submission:
     size = msg.ByteSize()
     msg.DiscardUnknownFields()
     if msg.ByteSize() != size:  # it held fields not in curiosity.v1: refused, as REST refuses them
-        where, number = unknown_field(pb.Record.FromString(raw))
+        found = unknown_field(pb.Record.FromString(raw))
+        assert found is not None, "what DiscardUnknownFields dropped is an unknown field"
+        where, number = found
         return Submission(
             record=None,
             claimed_id=msg.id,

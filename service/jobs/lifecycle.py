@@ -8,16 +8,17 @@ counts it, and only that key (or an admin) sees, watches and cancels it."""
 
 import uuid
 from datetime import datetime, timedelta
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, cast
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model
-from sqlalchemy import delete, func, insert, select, text, true, update
+from sqlalchemy import CursorResult, Executable, delete, func, insert, select, text, true, update
+from sqlalchemy import cast as sql_cast
 from sqlalchemy.orm import Session
 
 from curiosity.service.config import Settings
 from curiosity.service.errors import Conflict, InvalidInput, NotFound, TooManyRequests, invalid
 from curiosity.service.jobs.broker import send_job
-from curiosity.service.jobs.presets import JOB_FIELDS, PRESETS, TASK_KINDS, TASKS, check_preset
+from curiosity.service.jobs.presets import JOB_FIELDS, PRESETS, TASK_KINDS, check_preset
 from curiosity.service.storage.tables import Interaction, Job, JobEvent, JobRank, JobRecord
 from curiosity.service.timestamps import iso, utcnow
 
@@ -37,10 +38,9 @@ KINDS = (
     "export",
     "loop",
 )  # what a job does (workers/runner.py runs each)
-Task = Literal[TASKS]
 
 
-def settable_fields(*leave_out: str) -> dict[str, tuple]:
+def settable_fields(*leave_out: str) -> dict[str, Any]:
     """create_model's fields for the TrainConfig fields a job may set
     (presets.JOB_FIELDS), each optional."""
     return {
@@ -53,25 +53,36 @@ def settable_fields(*leave_out: str) -> dict[str, tuple]:
 # POST /jobs/train: the TrainConfig fields a job may set (presets.JOB_FIELDS: types, bounds and docs
 # written once, beside the field), and what only a job has. Every field is optional; the preset
 # gives the rest. Strict: an integer is a JSON integer (not "300", not 3e2, not true).
-TrainJobIn = create_model(
-    "TrainJobIn",
-    __config__=ConfigDict(extra="forbid", allow_inf_nan=False, strict=True),
-    __doc__="POST /jobs/train. Every field is optional; the preset gives the rest.",
-    preset=(str, Field("cpu", max_length=32)),
-    **settable_fields(),
-    init_from_model=(
-        str | None,
-        Field(
-            None,
-            max_length=36,
-            description="Fine-tune: start from this stored model's weights (every tensor of the "
-            "same name and shape; fresh optimisers) instead of the Gaussian init. Its network "
-            "(input_size, conv1_stride, width, grasp_angles) must be this job's",
+if TYPE_CHECKING:
+
+    class TrainJobIn(BaseModel):
+        """What a type checker sees of the model built below: the fields read by name here."""
+
+        preset: str
+        tasks: list[str] | None
+        grasp_angles: str | None
+        init_from_model: str | None
+
+else:
+    TrainJobIn = create_model(
+        "TrainJobIn",
+        __config__=ConfigDict(extra="forbid", allow_inf_nan=False, strict=True),
+        __doc__="POST /jobs/train. Every field is optional; the preset gives the rest.",
+        preset=(str, Field("cpu", max_length=32)),
+        **settable_fields(),
+        init_from_model=(
+            str | None,
+            Field(
+                None,
+                max_length=36,
+                description="Fine-tune: start from this stored model's weights (every tensor of "
+                "the same name and shape; fresh optimisers) instead of the Gaussian init. Its "
+                "network (input_size, conv1_stride, width, grasp_angles) must be this job's",
+            ),
         ),
-    ),
-    evaluate=(bool, True),
-    name=(str, Field("", max_length=128)),
-)
+        evaluate=(bool, True),
+        name=(str, Field("", max_length=128)),
+    )
 
 
 # the fields that shape a network's weights: a job fine-tunes a model only of the same ones
@@ -98,9 +109,9 @@ def check_queue_room(
         session.execute(
             text("SELECT pg_advisory_xact_lock(hashtextextended(:owner, 0))"), {"owner": owner}
         )
-    active = session.scalar(
+    active = session.execute(
         select(func.count()).select_from(Job).where(Job.owner == owner, Job.status.in_(ACTIVE))
-    )
+    ).scalar_one()
     if adding > limit:
         raise TooManyRequests(
             f"{what} needs {adding} jobs, more than a key may have queued or running at once "
@@ -208,6 +219,12 @@ def start_job(session: Session, settings: Settings, *, kind: str, config: dict, 
     return job
 
 
+def _changed(session: Session, statement: Executable) -> int:
+    """How many rows an UPDATE or DELETE changed (Session.execute is typed to give any Result;
+    for these it is a CursorResult)."""
+    return cast(CursorResult, session.execute(statement)).rowcount
+
+
 def ranks(job: Job) -> int:
     """How many workers a job takes at once: its data-parallel ranks (1 for every other job)."""
     return int((job.config or {}).get("workers") or 1) if job.kind == "train" else 1
@@ -269,11 +286,12 @@ def cancel(session: Session, job_id: str, owner: str | None = None) -> Job:
     job = get_job(session, job_id, owner)
     if job.status in TERMINAL:
         raise Conflict(f"job {job_id} has already ended ({job.status})", field="id")
-    ended = session.execute(
+    ended = _changed(
+        session,
         update(Job)
         .where(Job.id == job_id, Job.status == QUEUED)
-        .values(status=CANCELED, cancel_requested=True, finished_at=utcnow())
-    ).rowcount
+        .values(status=CANCELED, cancel_requested=True, finished_at=utcnow()),
+    )
     if ended:
         session.add(JobEvent(job_id=job_id, type="status", data={"status": CANCELED}))
     else:
@@ -289,7 +307,8 @@ def cancel(session: Session, job_id: str, owner: str | None = None) -> Job:
 def claim(session: Session, job_id: str, worker: str) -> bool:
     """Take the job's lease if it is queued; False if another worker has it or it has ended."""
     now = utcnow()
-    claimed = session.execute(
+    claimed = _changed(
+        session,
         update(Job)
         .where(Job.id == job_id, Job.status == QUEUED, Job.cancel_requested.is_(False))
         .values(
@@ -298,13 +317,13 @@ def claim(session: Session, job_id: str, worker: str) -> bool:
             heartbeat_at=now,
             started_at=func.coalesce(Job.started_at, now),
             attempts=Job.attempts + 1,
-        )
-    ).rowcount
+        ),
+    )
     if claimed:
         session.add(
             JobEvent(job_id=job_id, type="status", data={"status": RUNNING, "worker": worker})
         )
-        n = ranks(session.get(Job, job_id))
+        n = ranks(session.get_one(Job, job_id))
         if n > 1:  # this worker is rank 0; ranks 1..n-1 are free for the job's other messages
             session.execute(delete(JobRank).where(JobRank.job_id == job_id))
             session.execute(update(Job).where(Job.id == job_id).values(rendezvous=None))
@@ -323,11 +342,12 @@ def claim_rank(session: Session, job_id: str, worker: str) -> int | None:
         .order_by(JobRank.rank)
     )
     for rank in list(free):
-        taken = session.execute(
+        taken = _changed(
+            session,
             update(JobRank)
             .where(JobRank.job_id == job_id, JobRank.rank == rank, JobRank.status == "free")
-            .values(status=RUNNING, worker=worker, heartbeat_at=utcnow())
-        ).rowcount
+            .values(status=RUNNING, worker=worker, heartbeat_at=utcnow()),
+        )
         if taken:
             session.add(
                 JobEvent(
@@ -347,7 +367,8 @@ def rank_heartbeat(
 ) -> Job | None:
     """Renew a rank's lease (or end it: `done`); None if lost (the job was re-queued): stop."""
     values = {"heartbeat_at": utcnow()} | ({"status": "done"} if done else {})
-    renewed = session.execute(
+    renewed = _changed(
+        session,
         update(JobRank)
         .where(
             JobRank.job_id == job_id,
@@ -355,8 +376,8 @@ def rank_heartbeat(
             JobRank.worker == worker,
             JobRank.status == RUNNING,
         )
-        .values(**values)
-    ).rowcount
+        .values(**values),
+    )
     session.commit()
     job = session.get(Job, job_id) if renewed else None
     return job if job is not None and job.status == RUNNING else None
@@ -364,11 +385,12 @@ def rank_heartbeat(
 
 def set_rendezvous(session: Session, job_id: str, worker: str, address: str) -> bool:
     """Rank 0 says where the other ranks find it (host:port of its TCPStore)."""
-    done = session.execute(
+    done = _changed(
+        session,
         update(Job)
         .where(Job.id == job_id, Job.worker == worker, Job.status == RUNNING)
-        .values(rendezvous=address)
-    ).rowcount
+        .values(rendezvous=address),
+    )
     session.commit()
     return bool(done)
 
@@ -376,11 +398,12 @@ def set_rendezvous(session: Session, job_id: str, worker: str, address: str) -> 
 def requeue(session: Session, job_id: str, worker: str, reason: str) -> bool:
     """Rank 0 gives its job back (another rank is gone): queued again, for all its ranks, to resume
     from the last checkpoint. The caller sends it again."""
-    done = session.execute(
+    done = _changed(
+        session,
         update(Job)
         .where(Job.id == job_id, Job.worker == worker, Job.status == RUNNING)
-        .values(status=QUEUED, worker=None, rendezvous=None, sent_at=utcnow())
-    ).rowcount
+        .values(status=QUEUED, worker=None, rendezvous=None, sent_at=utcnow()),
+    )
     if done:
         session.execute(delete(JobRank).where(JobRank.job_id == job_id))
         session.add(
@@ -392,11 +415,12 @@ def requeue(session: Session, job_id: str, worker: str, reason: str) -> bool:
 
 def fail(session: Session, job_id: str, error: str) -> bool:
     """A running job fails, whoever holds it (a rank other than 0 hit an error of its own)."""
-    done = session.execute(
+    done = _changed(
+        session,
         update(Job)
         .where(Job.id == job_id, Job.status == RUNNING)
-        .values(status=FAILED, finished_at=utcnow(), error=error)
-    ).rowcount
+        .values(status=FAILED, finished_at=utcnow(), error=error),
+    )
     if done:
         session.add(JobEvent(job_id=job_id, type="status", data={"status": FAILED, "error": error}))
     session.commit()
@@ -413,7 +437,7 @@ def take_snapshot(session: Session, job_id: str) -> dict:
     session.execute(
         insert(JobRecord).from_select(
             ["job_id", "interaction_seq"],
-            select(func.cast(job_id, JobRecord.job_id.type), Interaction.seq).where(_trainable()),
+            select(sql_cast(job_id, JobRecord.job_id.type), Interaction.seq).where(_trainable()),
         )
     )
     counts = dict(
@@ -431,11 +455,12 @@ def take_snapshot(session: Session, job_id: str) -> dict:
 
 def heartbeat(session: Session, job_id: str, worker: str, **fields) -> Job | None:
     """Renew the lease (and store progress); None if the lease is lost: the worker must stop."""
-    renewed = session.execute(
+    renewed = _changed(
+        session,
         update(Job)
         .where(Job.id == job_id, Job.worker == worker, Job.status == RUNNING)
-        .values(heartbeat_at=utcnow(), **fields)
-    ).rowcount
+        .values(heartbeat_at=utcnow(), **fields),
+    )
     session.commit()
     return session.get(Job, job_id) if renewed else None
 
@@ -462,11 +487,12 @@ def finish(
         values["progress"] = 1.0
     if model_id:
         values["model_id"] = model_id
-    done = session.execute(
+    done = _changed(
+        session,
         update(Job)
         .where(Job.id == job_id, Job.worker == worker, Job.status == RUNNING)
-        .values(**values)
-    ).rowcount
+        .values(**values),
+    )
     if done:
         session.add(
             JobEvent(
@@ -500,15 +526,16 @@ def reap(
     stale = stale + [j for j in stale_rank if j not in stale]
     for job_id in stale:
         lost_rank = job_id in stale_rank
-        requeued = session.execute(
+        requeued = _changed(
+            session,
             update(Job)
             .where(
                 Job.id == job_id,
                 Job.status == RUNNING,
                 true() if lost_rank else Job.heartbeat_at < cutoff,
             )
-            .values(status=QUEUED, worker=None, rendezvous=None, sent_at=now)
-        ).rowcount
+            .values(status=QUEUED, worker=None, rendezvous=None, sent_at=now),
+        )
         if requeued:
             session.execute(delete(JobRank).where(JobRank.job_id == job_id))
             session.add(
@@ -573,6 +600,7 @@ def job_figures(session: Session, recent: int = 10_000) -> tuple[dict, dict, dic
         .limit(recent)
     )
     for kind, status, started, finished in ended:
+        assert started is not None and finished is not None  # the query asks for both
         durations.setdefault((kind, status), []).append(
             max(0.0, (finished - started).total_seconds())
         )

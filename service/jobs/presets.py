@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 from curiosity.service.errors import InvalidInput
 from curiosity.service.interactions.schema import KINDS
@@ -24,8 +24,10 @@ from curiosity.service.interactions.schema import KINDS
 # The task vocabulary, here once. The paper's four tasks train the shared root; the auto-encoder
 # is a baseline of the study. Which stored record kinds feed each task (the eval
 # split never trains):
-PAPER_TASKS = ("grasp", "push", "poke", "identity")
-TASKS = (*PAPER_TASKS, "autoencoder")
+PaperTask = Literal["grasp", "push", "poke", "identity"]
+Task = Literal[PaperTask, "autoencoder"]
+PAPER_TASKS: tuple[str, ...] = get_args(PaperTask)
+TASKS: tuple[str, ...] = get_args(Task)
 TASK_KINDS = {
     "grasp": ("grasp",),
     "push": ("push",),
@@ -34,14 +36,15 @@ TASK_KINDS = {
     "autoencoder": KINDS,
 }
 AUGMENTABLE = ("grasp", "identity", "poke", "autoencoder")  # push actions are in the robot's frame
-HEAD_ONLY_ABLE = ("push", "poke")  # stage-2 tasks with a head of their own (TrainConfig.head_only)
+# stage-2 tasks with a head of their own (TrainConfig.head_only)
+HeadOnlyTask = Literal["push", "poke"]
+HEAD_ONLY_ABLE: tuple[str, ...] = get_args(HeadOnlyTask)
 # fields that change how a trained model is asked, not what training does: a trained model may be
 # asked either way (a benchmark re-asks saved models with `TrainConfig.replace`)
 ASKING_FIELDS = ("grasp_symmetric",)
-GRASP_ANGLES = (
-    "bins",
-    "turned",
-)  # how the grasp head answers for an angle (TrainConfig.grasp_angles)
+# how the grasp head answers for an angle (TrainConfig.grasp_angles)
+GraspAngles = Literal["bins", "turned"]
+GRASP_ANGLES: tuple[str, ...] = get_args(GraspAngles)
 POKE_TARGETS = ("line", "log_slope")  # what the poke head regresses (TrainConfig.poke_target)
 
 
@@ -110,7 +113,7 @@ class TrainConfig:
     # turning the input (docs/design.md, "Network")
     grasp_angles: str = settable(
         "bins",
-        Literal[GRASP_ANGLES],
+        GraspAngles,
         "The grasp head: 'bins', the paper's 18 classifiers (a dense map in one pass), "
         "or 'turned', one classifier asked each angle by turning the image (learns the angle; 18 "
         "passes a map)",
@@ -148,13 +151,13 @@ class TrainConfig:
     # training
     # trained in this order each stage-2 cycle (TASKS)
     tasks: tuple[str, ...] = settable(
-        PAPER_TASKS, list[Literal[TASKS]], "", min_length=1, max_length=len(TASKS)
+        PAPER_TASKS, list[Task], "", min_length=1, max_length=len(TASKS)
     )
     # tasks of `tasks` that train their own head on the root's features and send no gradient into
     # the root: the root learns from the others alone, exactly as if these were not tasks
     head_only: tuple[str, ...] = settable(
         (),
-        list[Literal[HEAD_ONLY_ABLE]],
+        list[HeadOnlyTask],
         "Tasks that train their own head and send no gradient into the shared root "
         "([] : every task trains the root, as in the paper; the cpu preset's is ['poke'])",
         max_length=len(HEAD_ONLY_ABLE),

@@ -106,7 +106,7 @@ def get_study(session: Session, study_id: str) -> Study:
 
 
 def to_dict(session: Session, study: Study) -> dict:
-    rows = {v: session.get(Job, job_id) for v, job_id in study.jobs.items()}
+    rows = {v: session.get_one(Job, job_id) for v, job_id in study.jobs.items()}
     return {
         "id": study.id,
         "config": study.config,

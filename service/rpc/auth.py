@@ -3,6 +3,7 @@ stream's key re-checked as its records come (StreamKey)."""
 
 import asyncio
 import time
+from typing import cast
 
 import grpc
 
@@ -16,7 +17,9 @@ Refusal = tuple[grpc.StatusCode, str]  # what a call is aborted with
 def authorization_of(context: grpc.aio.ServicerContext) -> str | None:
     """The call's one `authorization` metadata value (None without one); InvalidInput when it
     has several, which REST refuses as well: which of them counts would be a guess."""
-    values = [v for k, v in (context.invocation_metadata() or ()) if k == "authorization"]
+    # a key without the -bin suffix has its value as text
+    metadata = context.invocation_metadata() or ()
+    values = [cast(str, v) for k, v in metadata if k == "authorization"]
     if len(values) > 1:
         raise InvalidInput(
             "more than one authorization metadata entry: send one", field="authorization"

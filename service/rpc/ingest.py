@@ -7,6 +7,7 @@ reconnects resends what was not acked and gets `duplicate` for any record that w
 before its ack was lost."""
 
 import asyncio
+from collections.abc import AsyncIterator
 
 import grpc
 
@@ -33,14 +34,16 @@ class IngestServicer:
         self.keys = KeyCache(db, settings.admin_key, settings.key_cache_s)
 
     def handler(self) -> grpc.GenericRpcHandler:
-        method = grpc.stream_stream_rpc_method_handler(
+        method: grpc.RpcMethodHandler[bytes, pb.Ack] = grpc.stream_stream_rpc_method_handler(
             self.Ingest, response_serializer=pb.Ack.SerializeToString
         )
         return grpc.method_handlers_generic_handler(
             "curiosity.v1.IngestService", {"Ingest": method}
         )
 
-    async def Ingest(self, request_iterator, context):
+    async def Ingest(
+        self, request_iterator: AsyncIterator[bytes], context: grpc.aio.ServicerContext
+    ) -> AsyncIterator[pb.Ack]:
         key = StreamKey(context, self.keys, "ingest")
         if refused := await key.check(fresh=True):
             await context.abort(*refused)

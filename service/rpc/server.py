@@ -14,11 +14,18 @@ from curiosity.service.rpc.inference import InferenceServicer
 from curiosity.service.rpc.ingest import IngestServicer
 from curiosity.v1 import inference_pb2, inference_pb2_grpc, ingest_pb2
 
+# the services the health service reports on, beside the server as a whole ("")
+SERVICE_NAMES = [
+    ingest_pb2.DESCRIPTOR.services_by_name["IngestService"].full_name,
+    inference_pb2.DESCRIPTOR.services_by_name["InferenceService"].full_name,
+]
+
 
 def build_server(
     db, store_pool, models, settings, host: str, port: int
-) -> tuple[grpc.aio.Server, int]:
-    """A started-to-be server bound to host:port (0 picks a free port); returns it and its port."""
+) -> tuple[grpc.aio.Server, int, health_aio.HealthServicer]:
+    """A started-to-be server bound to host:port (0 picks a free port); returns it, its port and
+    its health service (mark_serving, follow_models)."""
     server = grpc.aio.server(
         interceptors=[Counted()],
         options=[
@@ -37,33 +44,27 @@ def build_server(
     )
     health = health_aio.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health, server)
-    names = [
-        ingest_pb2.DESCRIPTOR.services_by_name["IngestService"].full_name,
-        inference_pb2.DESCRIPTOR.services_by_name["InferenceService"].full_name,
-    ]
-    server.health = health  # set SERVING once started
-    server.service_names = names
     reflection.enable_server_reflection(
         [
-            *names,
+            *SERVICE_NAMES,
             health_pb2.DESCRIPTOR.services_by_name["Health"].full_name,
             reflection.SERVICE_NAME,
         ],
         server,
     )
     bound = server.add_insecure_port(f"{host}:{port}")
-    return server, bound
+    return server, bound, health  # the health service says SERVING once started
 
 
 INFERENCE = "curiosity.v1.InferenceService"
 
 
-async def mark_serving(server: grpc.aio.Server) -> None:
+async def mark_serving(health: health_aio.HealthServicer) -> None:
     """The server and IngestService serve once started; InferenceService only once a model is
     promoted (`follow_models`), as /readyz reports it."""
-    for name in ["", *server.service_names]:
+    for name in ["", *SERVICE_NAMES]:
         serving = name != INFERENCE
-        await server.health.set(
+        await health.set(
             name,
             health_pb2.HealthCheckResponse.SERVING
             if serving
@@ -71,13 +72,13 @@ async def mark_serving(server: grpc.aio.Server) -> None:
         )
 
 
-async def follow_models(server: grpc.aio.Server, models, interval_s: float) -> None:
+async def follow_models(health: health_aio.HealthServicer, models, interval_s: float) -> None:
     """Keep InferenceService's health in step with whether this process serves a model."""
     serving = None
     while True:
         now = models.engine is not None
         if now != serving:
-            await server.health.set(
+            await health.set(
                 INFERENCE,
                 health_pb2.HealthCheckResponse.SERVING
                 if now

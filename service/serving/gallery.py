@@ -33,7 +33,7 @@ import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import timedelta
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import faiss
 import numpy as np
@@ -64,10 +64,10 @@ def build_index(
     vectors = np.ascontiguousarray(vectors, dtype=np.float32)
     n, dim = vectors.shape
     if n < ann_threshold:
-        index = faiss.IndexFlatIP(dim)
+        flat = faiss.IndexFlatIP(dim)
         if n:
-            index.add(vectors)
-        return index
+            flat.add(vectors)
+        return flat
     nlist = int(4 * np.sqrt(n))
     # The list centres are kept in float16: finding a query's lists scans all of them, most of a
     # query's time at fc7 sizes, and half the bytes made it 2-3x faster (100K x 4096).
@@ -208,7 +208,7 @@ class Gallery:
         with self._lock:
             index_bytes = faiss.serialize_index(self.index).tobytes()
             rows_bytes = json.dumps({"rows": self.rows, "last_seq": self.last_seq}).encode()
-        ref = {
+        ref: dict[str, Any] = {
             "index": sha256_hex(index_bytes),
             "rows": sha256_hex(rows_bytes),
             "count": len(self.rows),
@@ -348,7 +348,11 @@ def put_addition(blobs: BlobStore, vectors: np.ndarray, rows: list[dict]) -> dic
     """Store an addition's vectors (float32, as embedded) and rows; their blob keys and count."""
     vector_bytes = np.ascontiguousarray(vectors, dtype="<f4").tobytes()
     rows_bytes = json.dumps(rows).encode()
-    keys = {"vectors": sha256_hex(vector_bytes), "rows": sha256_hex(rows_bytes), "count": len(rows)}
+    keys: dict[str, Any] = {
+        "vectors": sha256_hex(vector_bytes),
+        "rows": sha256_hex(rows_bytes),
+        "count": len(rows),
+    }
     blobs.put_many({keys["vectors"]: vector_bytes, keys["rows"]: rows_bytes})
     return keys
 

@@ -150,10 +150,15 @@ async def retrieve(
             raise InvalidInput("embedding: not finite", field="embedding")
         query = np.asarray(embedding, np.float32)
     else:
+        assert image is not None, "a query is an image or an embedding"
         _check_sizes(models, [image])
         inputs = await asyncio.to_thread(_decode_all, engine, [image])
         query = (await models.batcher.embed(engine, inputs))[0]
-    exclude = gallery.interactions_with(sha256_hex(image)) if exclude_self else set()
+    exclude = (
+        gallery.interactions_with(sha256_hex(image))
+        if exclude_self and image is not None  # exclude_self is refused without an image
+        else set()
+    )
     if exclude_interaction_id:
         exclude.add(exclude_interaction_id)
     keep = _filters(filters, exclude)

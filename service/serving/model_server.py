@@ -162,6 +162,7 @@ class ModelServer:
             engine = Engine.of_model(model_id, artifacts, self.blobs, self.settings.onnx_threads)
             self.fallback = (engine, Gallery.load(self.blobs, ref))
         if failure != self.index_failure:
+            assert self.engine is not None  # refresh() serves one before it falls back
             log.warning(
                 "%s; retrieval answers from %s",
                 failure,
@@ -176,9 +177,9 @@ class ModelServer:
         with self.db.read() as session:
             chain = chained_additions(session, engine.model_id, gallery.last_seq)
         for addition in chain:
-            vectors, rows = get_addition(self.blobs, addition)
-            gallery.add(vectors, rows, addition.last_seq)
-            metrics.GALLERY_ADDED.labels("persisted").inc(len(rows))
+            vectors, added = get_addition(self.blobs, addition)
+            gallery.add(vectors, added, addition.last_seq)
+            metrics.GALLERY_ADDED.labels("persisted").inc(len(added))
         after = gallery.last_seq
         with self.db.read() as session:
             horizon = settled_seq(session, settle_s=self.settings.gallery_settle_s, after_seq=after)
@@ -280,19 +281,23 @@ class EmbedBatcher:
     async def _next(self, remaining: float):
         """The next queued request: at once if one waits, else within
         `remaining` s; None if none."""
-        if not self._queue.empty():
-            return self._queue.get_nowait()
+        queue = self._queue
+        assert queue is not None  # embed() made it before it started _run
+        if not queue.empty():
+            return queue.get_nowait()
         if remaining <= 0:
             return None
         try:
-            return await asyncio.wait_for(self._queue.get(), remaining)
+            return await asyncio.wait_for(queue.get(), remaining)
         except TimeoutError:
             return None
 
     async def _run(self) -> None:
+        queue = self._queue
+        assert queue is not None  # embed() made it before it started this
         held = None
         while True:
-            first = held or await self._queue.get()
+            first = held or await queue.get()
             held = None
             engine, batch, n = first[0], [first], len(first[1])
             deadline = time.monotonic() + self.max_wait_s

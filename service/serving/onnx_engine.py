@@ -67,6 +67,7 @@ class Engine:
 
     @property
     def dim(self) -> int:
+        assert self.meta.embed_dim is not None, "the engine's metadata is embed.onnx's"
         return int(self.meta.embed_dim)
 
     def network_input(self, image_rgb: np.ndarray) -> np.ndarray:

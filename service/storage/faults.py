@@ -4,6 +4,7 @@ path: those go to the log."""
 
 import errno
 import logging
+from collections.abc import Iterator
 
 from curiosity.service.errors import (
     BlobCorrupt,
@@ -20,7 +21,7 @@ FULL_ERRNOS = {errno.ENOSPC, errno.EDQUOT}
 PG_DISK_FULL = "53100"  # insufficient_resources / disk_full
 
 
-def _chain(exc: BaseException):
+def _chain(exc: BaseException | None) -> Iterator[BaseException]:
     seen = set()
     while exc is not None and id(exc) not in seen:
         seen.add(id(exc))

@@ -125,8 +125,8 @@ def sweep_orphans(
     if unfinished := blobs.remove_unfinished(age):
         log.info("removed %d unfinished write(s) older than %g s", unfinished, age)
     removed = []
-    for _, keys in groupby(candidates, key=bucket):
-        keys = list(keys)
+    for _, group in groupby(candidates, key=bucket):
+        keys = list(group)
         for start in range(0, len(keys), CHUNK):
             removed += _remove(session, blobs, keys[start : start + CHUNK], before_delete)
     return removed

@@ -1,6 +1,7 @@
 """The database schema: SQLAlchemy 2 models. Alembic revisions under migrations/ follow these."""
 
 from datetime import datetime
+from typing import ClassVar
 
 from sqlalchemy import (
     JSON,
@@ -13,6 +14,7 @@ from sqlalchemy import (
     Integer,
     MetaData,
     String,
+    Table,
     Text,
     UniqueConstraint,
 )
@@ -36,6 +38,8 @@ SeqInt = BigInteger().with_variant(Integer, "sqlite")
 
 class Base(DeclarativeBase):
     metadata = MetaData(naming_convention=NAMING)
+    # every row class here is mapped to a Table (DeclarativeBase types it as any FromClause)
+    __table__: ClassVar[Table]
 
 
 class Robot(Base):

@@ -78,10 +78,11 @@ def findings(session: Session, problems: dict[str, str]) -> list[Finding]:
         )
         for key, record_id in session.execute(links):
             out[key].records.append(record_id)
-        for key, job_id in session.execute(
+        for checkpoint, job_id in session.execute(
             select(Job.checkpoint, Job.id).where(Job.checkpoint.in_(chunk))
         ):
-            out[key].others.append(f"job {job_id} (checkpoint)")
+            assert checkpoint is not None  # one of `chunk`
+            out[checkpoint].others.append(f"job {job_id} (checkpoint)")
         for model_id, vectors, rows in session.execute(
             select(GalleryAddition.model_id, GalleryAddition.vectors, GalleryAddition.rows).where(
                 or_(GalleryAddition.vectors.in_(chunk), GalleryAddition.rows.in_(chunk))

@@ -14,7 +14,7 @@ from curiosity.service.api.problems import AUTH, errors
 from curiosity.service.api.schemas import JobAccepted, JobRead
 from curiosity.service.errors import Conflict, NotFound
 from curiosity.service.exchange.records import Selection, check_snapshot
-from curiosity.service.interactions.schema import KINDS
+from curiosity.service.interactions.schema import KINDS, Kind
 from curiosity.service.jobs import lifecycle as jobs
 from curiosity.service.keys import Principal
 
@@ -33,9 +33,7 @@ class ExportIn(BaseModel):
     format: Literal["hf", "webdataset"] = Field(
         description="hf: parquet files `datasets` loads; webdataset: tar shards"
     )
-    kinds: list[Literal[KINDS]] | None = Field(
-        None, min_length=1, description="Default: every kind"
-    )
+    kinds: list[Kind] | None = Field(None, min_length=1, description="Default: every kind")
     robot: str | None = Field(None, max_length=128, description="Only this robot's records")
     since: AwareDatetime | None = Field(
         None, description="Only records captured at or after this time"

@@ -65,9 +65,10 @@ def post_train(
     session: SessionDep,
     settings: SettingsDep,
     key: TrainKey,
+    # an optional body: `| None` would put null in the body's OpenAPI schema
     body: Annotated[
         jobs.TrainJobIn, Body(openapi_examples={"cpu": {"value": TRAIN_EXAMPLE}})
-    ] = None,
+    ] = None,  # type: ignore[assignment]
 ):
     config = jobs.parse_train_config(session, body.model_dump(exclude_unset=True) if body else {})
     return _accepted(
@@ -176,7 +177,11 @@ def get_study_table(
     responses=errors(*AUTH, 404, 413, 422, 429),
 )
 def post_loop(
-    session: SessionDep, settings: SettingsDep, key: TrainKey, body: loops.LoopJobIn = None
+    session: SessionDep,
+    settings: SettingsDep,
+    key: TrainKey,
+    # an optional body: `| None` would put null in the body's OpenAPI schema
+    body: loops.LoopJobIn = None,  # type: ignore[assignment]
 ):
     config = loops.parse_loop_config(session, body.model_dump(exclude_unset=True) if body else {})
     return _accepted(jobs.start_job(session, settings, kind="loop", config=config, owner=key.owner))
@@ -215,7 +220,7 @@ def get_jobs(
     items = jobs.list_jobs(session, status=status, limit=limit, owner=key.jobs_of)
     for item in items:  # only a running job's phase reads its events
         item.update(
-            progress_of.describe(session, session.get(Job, item["id"]))
+            progress_of.describe(session, session.get_one(Job, item["id"]))
             if item["status"] == jobs.RUNNING
             else progress_of.describe_ended(item["status"])
         )
