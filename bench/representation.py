@@ -108,15 +108,19 @@ def changed_fields(cfg) -> dict:
     return {k: v for k, v in cfg.to_dict().items() if v != default[k] and k not in ASKING_FIELDS}
 
 
-def collect(counts: dict[str, int], seed: int, workers: int, cache: Path | None):
-    """Rows and blobs for `counts` records per kind; each kind is cached apart, and a larger count
-    re-uses a smaller one's records (record i of a kind is the same for a seed whatever else)."""
+def collect(
+    counts: dict[str, int], seed: int, workers: int, cache: Path | None, light: str = "mild"
+):
+    """Rows and blobs for `counts` records per kind, in a world whose light is drawn as `light`
+    says (SimConfig.light); each kind is cached apart, and a larger count re-uses a smaller one's
+    records (record i of a kind is the same for a seed whatever else)."""
     rows, blobs = [], {}
     for kind, n in counts.items():
         have: list = []
+        name = kind if light == "mild" else f"{kind}.{light}"  # the cache file's
         if cache is not None:
             done = sorted(
-                (int(p.stem.rsplit("-", 1)[1]), p) for p in cache.glob(f"{kind}-{seed}-*.pkl")
+                (int(p.stem.rsplit("-", 1)[1]), p) for p in cache.glob(f"{name}-{seed}-*.pkl")
             )
             # the largest cache up to n, or failing that the smallest above it (its first n records)
             usable = [(m, p) for m, p in done if m <= n][-1:] or [(m, p) for m, p in done if m > n][
@@ -129,7 +133,7 @@ def collect(counts: dict[str, int], seed: int, workers: int, cache: Path | None)
         if len(have) < n:
             tasks = [Task(kind, i) for i in range(len(have), n)]
             new_blobs = {}
-            with Collector(SimConfig(seed=seed), workers) as c:
+            with Collector(SimConfig(seed=seed, light=light), workers) as c:
                 for record in c.run(tasks):
                     row, b = _row(record)
                     have.append(row)
@@ -138,7 +142,7 @@ def collect(counts: dict[str, int], seed: int, workers: int, cache: Path | None)
             if cache is not None:
                 cache.mkdir(parents=True, exist_ok=True)
                 keep = {im.sha256 for r in have for im in r.images}
-                (cache / f"{kind}-{seed}-{n}.pkl").write_bytes(
+                (cache / f"{name}-{seed}-{n}.pkl").write_bytes(
                     pickle.dumps((have, {k: blobs[k] for k in keep}))
                 )
         rows += have[:n]
@@ -334,6 +338,12 @@ def main() -> None:
     ap.add_argument("--views", type=int, default=200)
     ap.add_argument("--eval-objects", type=int, default=250)
     ap.add_argument("--data-seed", type=int, default=0)
+    ap.add_argument(
+        "--light",
+        default="mild",
+        choices=["mild", "kelvin"],
+        help="how the world draws each look's light colour (SimConfig.light)",
+    )
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--cache", type=Path, default=None)
     ap.add_argument(
@@ -388,7 +398,7 @@ def main() -> None:
         "views": a.views,
         "eval": a.eval_objects,
     }
-    rows, blobs = collect(counts, a.data_seed, a.workers, a.cache)
+    rows, blobs = collect(counts, a.data_seed, a.workers, a.cache, a.light)
     store = blobs  # a dict has the blob store's get(sha)
     held = [r for r in rows if r.meta.get("split") == "eval"]
     train_rows = [r for r in rows if r.meta.get("split") != "eval"]
@@ -418,7 +428,8 @@ def main() -> None:
             t = time.perf_counter()
             # other config or data: another model; fields at their defaults are left out, so that a
             # field added later does not orphan the models saved before it
-            key = json.dumps([changed_fields(cfg), counts, a.data_seed], sort_keys=True)
+            world = [a.data_seed] if a.light == "mild" else [a.data_seed, a.light]
+            key = json.dumps([changed_fields(cfg), counts, *world], sort_keys=True)
             name = f"{variant}-seed{seed}-" + hashlib.sha256(key.encode()).hexdigest()[:10]
             saved = a.save / f"{name}.pt" if a.save else None
             if saved is not None and saved.exists():

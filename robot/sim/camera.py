@@ -22,6 +22,32 @@ def rgb(values) -> tuple[float, float, float]:
     return r, g, b
 
 
+# How the light's colour is drawn (SimConfig.light): "mild", each channel 0.85-1 and a white
+# balance of 0.9-1.1 (a white lamp); "kelvin", a black body of 3,000-7,000 K (warm bulb to
+# daylight) and a white balance of 0.85-1.15, so that two looks at an object differ in light
+# colour as two rooms or two cameras do. The transfer set's views go further (2,500-9,000 K).
+LIGHTS = ("mild", "kelvin")
+
+
+def kelvin_rgb(k: float) -> np.ndarray:
+    """The colour of a black body at k kelvin, 0..1 (Tanner Helland's fit),
+    normalised to its maximum."""
+    t = k / 100
+    r = 255.0 if t <= 66 else 329.698727446 * (t - 60) ** -0.1332047592
+    g = (
+        99.4708025861 * math.log(t) - 161.1195681661
+        if t <= 66
+        else 288.1221695283 * (t - 60) ** -0.0755148492
+    )
+    b = (
+        255.0
+        if t >= 66
+        else (0.0 if t <= 19 else 138.5177312231 * math.log(t - 10) - 305.0447927307)
+    )
+    rgb = np.clip([r, g, b], 1, 255)
+    return rgb / rgb.max()
+
+
 @dataclass(frozen=True)
 class Lighting:
     """What changes between episodes so that objects are not recognised by their
@@ -38,17 +64,21 @@ class Lighting:
     noise: float  # sensor noise, grey levels (std)
 
     @staticmethod
-    def sample(rng: np.random.Generator) -> Lighting:
+    def sample(rng: np.random.Generator, light: str = "mild") -> Lighting:
         az, el = rng.uniform(0, 2 * math.pi), rng.uniform(0.35, 1.4)
+        if light == "kelvin":
+            color, balance = kelvin_rgb(rng.uniform(3000, 7000)), (0.85, 1.15)
+        else:
+            color, balance = rng.uniform(0.85, 1.0, 3), (0.9, 1.1)
         return Lighting(
             direction=(math.cos(az) * math.cos(el), math.sin(az) * math.cos(el), math.sin(el)),
-            color=rgb(rng.uniform(0.85, 1.0, 3)),
+            color=rgb(color),
             ambient=float(rng.uniform(0.35, 0.65)),
             diffuse=float(rng.uniform(0.35, 0.7)),
             specular=float(rng.uniform(0.0, 0.3)),
             shadow=bool(rng.random() < 0.5),
             gain=float(rng.uniform(0.8, 1.2)),
-            tint=rgb(rng.uniform(0.9, 1.1, 3)),
+            tint=rgb(rng.uniform(*balance, 3)),
             noise=float(rng.uniform(0.5, 3.0)),
         )
 

@@ -33,7 +33,7 @@ import numpy as np
 
 from curiosity.robot.policy import DEFAULT_EXPLORE, MAP_POLICIES, POLICIES, allowed_cells, choose
 from curiosity.robot.records import Grasp, Image, Poke, Push, Record, stable_id
-from curiosity.robot.sim.camera import png
+from curiosity.robot.sim.camera import LIGHTS, png
 from curiosity.robot.sim.grasp import grasp
 from curiosity.robot.sim.objects import eval_objects, get_object, train_objects
 from curiosity.robot.sim.poke import PokeDiscarded, poke
@@ -67,10 +67,13 @@ class SimConfig:
     n_eval_views: int = 6
     policy: str = "random"  # curiosity.robot.policy.POLICIES
     explore: float | None = None  # the map policies' exploration share (None: the policy's default)
+    light: str = "mild"  # how each look's light colour is drawn (curiosity.robot.sim.camera.LIGHTS)
 
     def __post_init__(self) -> None:
         if self.policy not in POLICIES:
             raise ValueError(f"policy: {self.policy!r} is not one of {', '.join(POLICIES)}")
+        if self.light not in LIGHTS:
+            raise ValueError(f"light: {self.light!r} is not one of {', '.join(LIGHTS)}")
         if self.explore is not None and not 0.0 <= self.explore <= 1.0:
             raise ValueError(f"explore: {self.explore} is not a share in [0, 1]")
 
@@ -286,7 +289,7 @@ _maps: Maps | None = None
 
 def _init_worker(cfg: SimConfig, asking: Asking | None = None) -> None:
     global _world, _cfg, _maps
-    _world, _cfg = World(cfg.width, cfg.height), cfg
+    _world, _cfg = World(cfg.width, cfg.height, cfg.light), cfg
     _maps = asking.connect() if asking is not None else None
 
 
@@ -319,7 +322,7 @@ class Collector:
                 initargs=(self.cfg, self.asking),
             )
         else:
-            self._world = World(self.cfg.width, self.cfg.height)
+            self._world = World(self.cfg.width, self.cfg.height, self.cfg.light)
             self._maps = self.asking.connect() if self.asking is not None else None
         return self
 

@@ -59,7 +59,7 @@ def table_views(
             for _ in range(int(rng.integers(MAX_DISTRACTORS + 1)))
         ]
         world.restyle_table(rng)
-        world.light = Lighting.sample(rng)
+        world.light = Lighting.sample(rng, world.light_kind)
         elevation = math.radians(rng.uniform(25, 75))
         images.append(
             world.render(View.orbit(tuple(target), rng.uniform(0.26, 0.36), azimuth, elevation))

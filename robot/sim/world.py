@@ -65,12 +65,13 @@ class DropDiverged(RuntimeError):
 
 
 class World:
-    def __init__(self, width: int = 224, height: int = 224):
+    def __init__(self, width: int = 224, height: int = 224, light: str = "mild"):
         self.client = p.connect(p.DIRECT)
         p.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=self.client)
         self.camera = Camera(self.client, width, height)
         self.textures = Textures(self.client)
         self.light: Lighting | None = None
+        self.light_kind = light  # how each look's light is drawn (camera.LIGHTS)
         self.rng: np.random.Generator | None = None
         self.table = -1
 
@@ -90,7 +91,7 @@ class World:
         p.setGravity(0, 0, -9.81, physicsClientId=c)
         p.setPhysicsEngineParameter(fixedTimeStep=DT, numSolverIterations=50, physicsClientId=c)
         self.rng = rng
-        self.light = Lighting.sample(rng)
+        self.light = Lighting.sample(rng, self.light_kind)
         col = p.createCollisionShape(p.GEOM_BOX, halfExtents=[0.6, 0.6, 0.02], physicsClientId=c)
         vis = p.createVisualShape(p.GEOM_BOX, halfExtents=[0.6, 0.6, 0.02], physicsClientId=c)
         self.table = p.createMultiBody(0, col, vis, [0, 0, -0.02], physicsClientId=c)
