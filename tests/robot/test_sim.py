@@ -9,6 +9,7 @@ import pytest
 
 from curiosity.robot.records import KINDS
 from curiosity.robot.sim import objects
+from curiosity.robot.sim.camera import Lighting
 from curiosity.robot.sim.collector import SimConfig, Task, collect
 from curiosity.robot.sim.grasp import grasp
 from curiosity.robot.sim.materials import MATERIALS
@@ -279,3 +280,18 @@ def test_a_held_out_object_whose_distractor_diverges_is_still_viewed(world):
     diverges): another distractor is drawn, and the views are made."""
     record = collect(world, SimConfig(seed=0), Task("eval", 212))
     assert record.kind == "views" and len(record.images) == SimConfig().n_eval_views
+
+
+def test_a_kelvin_world_lights_each_look_from_warm_to_cool_and_mild_stays_near_white():
+    """SimConfig.light: "kelvin" draws a black body of 3,000-7,000 K (red over blue ~2.3 at
+    3,000 K, ~0.95 at 7,000 K) and a wider white balance; "mild", the default, keeps every channel
+    within 0.85-1. An unknown kind is refused by name."""
+    rng = np.random.default_rng(0)
+    mild = [Lighting.sample(rng) for _ in range(200)]
+    kelvin = [Lighting.sample(rng, "kelvin") for _ in range(200)]
+    assert all(0.85 <= c <= 1.0 for light in mild for c in light.color)
+    warmth = [light.color[0] / light.color[2] for light in kelvin]
+    assert min(warmth) < 1.2 and max(warmth) > 1.8, (min(warmth), max(warmth))
+    assert max(max(light.tint) for light in kelvin) > 1.1 > max(max(x.tint) for x in mild)
+    with pytest.raises(ValueError, match="light: 'disco'"):
+        SimConfig(light="disco")
