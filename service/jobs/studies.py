@@ -35,8 +35,10 @@ def start_study(session: Session, settings: Settings, body: dict, owner: str) ->
     with nothing created; the study and all its jobs are stored in one transaction."""
     body = dict(body or {})
     variants = body.pop("variants", None) or list(VARIANTS)
-    unknown = (
-        [v for v in variants if v not in VARIANTS] if isinstance(variants, list) else [variants]
+    unknown = (  # a name that is not a string is unknown too (a dict cannot even be looked up)
+        [v for v in variants if not isinstance(v, str) or v not in VARIANTS]
+        if isinstance(variants, list)
+        else [variants]
     )
     if unknown:
         raise InvalidInput(
@@ -60,8 +62,8 @@ def start_study(session: Session, settings: Settings, body: dict, owner: str) ->
     if (
         not isinstance(seeds, list)
         or not 1 <= len(seeds) <= MAX_SEEDS
-        or len(set(seeds)) != len(seeds)
         or not all(type(s) is int and 0 <= s < 2**31 for s in seeds)
+        or len(set(seeds)) != len(seeds)
     ):
         raise InvalidInput(f"seeds: 1 to {MAX_SEEDS} distinct integers in [0, 2^31)", field="seeds")
     study_id = str(uuid.uuid4())
