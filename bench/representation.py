@@ -61,6 +61,8 @@ VARIANTS = {  # name -> config overrides of the preset; "random" is the untraine
     # the whole of the colour-shift protocols' range
     "colour_half": {"colour_jitter": 0.5},
     "colour_full": {"colour_jitter": 1.0},
+    # the whole range on one view of each identity pair only: the other as the camera saw it
+    "colour_one": {"colour_jitter": 1.0, "colour_pairs": "one"},
     # the preset with a share of its augmented whole images turned grey (TrainConfig.grayscale):
     # SimCLR's 0.2, and half, where most identity pairs match a colour view to a grey one
     "grey_20": {"grayscale": 0.2},

@@ -46,6 +46,9 @@ ASKING_FIELDS = ("grasp_symmetric",)
 GraspAngles = Literal["bins", "turned"]
 GRASP_ANGLES: tuple[str, ...] = get_args(GraspAngles)
 POKE_TARGETS = ("line", "log_slope")  # what the poke head regresses (TrainConfig.poke_target)
+# which views of an identity pair get colour jitter (TrainConfig.colour_pairs)
+ColourPairs = Literal["both", "one"]
+COLOUR_PAIRS: tuple[str, ...] = get_args(ColourPairs)
 
 
 MAX_WORKERS = 8  # ranks of one data-parallel job
@@ -105,6 +108,12 @@ class TrainConfig:
         "kept; 1: any hue)",
         ge=0.0,
         le=1.0,
+    )
+    colour_pairs: ColourPairs = settable(
+        "both",
+        ColourPairs,
+        "Which views of an identity pair get colour_jitter: 'both', each by its own draw, or "
+        "'one', the second alone (the first keeps its colour, as the camera saw it)",
     )
     grayscale: float = settable(
         0.0,
@@ -242,6 +251,10 @@ def validate(cfg: TrainConfig) -> None:
         raise ValueError(
             f"augment: {bad} cannot be augmented (push actions are in the robot's frame); "
             "choose from grasp, identity, poke, autoencoder"
+        )
+    if cfg.colour_pairs not in COLOUR_PAIRS:
+        raise ValueError(
+            f"colour_pairs: {cfg.colour_pairs!r} is not one of {', '.join(COLOUR_PAIRS)}"
         )
     if cfg.grasp_angles not in GRASP_ANGLES:
         raise ValueError(

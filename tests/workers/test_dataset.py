@@ -6,6 +6,7 @@ from types import SimpleNamespace
 import cv2
 import numpy as np
 import pytest
+import torch
 
 from curiosity.service.jobs.presets import TrainConfig
 from curiosity.workers.data.arrays import Sampler, augment
@@ -87,6 +88,37 @@ def test_identity_positives_are_views_of_one_interaction_only():
     a, b, y = sampler.identity_pairs(16, stage=2, step=0)
     same = train.identity_groups[a] == train.identity_groups[b]
     assert (same == (y == 1)).all() and y.sum() == 0 and (a != b).all()
+
+
+def test_colour_pairs_one_jitters_the_second_view_of_a_pair_alone():
+    """colour_pairs "one": an identity batch's first views keep the colours the camera saw (only
+    crop, flip, brightness and contrast change); its second views get the colour jitter, as
+    "both" gives it to each. Same seed, same batch either way but for the first view's colour."""
+    objects = [f"box-{i:03d}" for i in range(12)]
+    train, _ = training_data(*_records(objects), CFG)
+
+    def batch(pairs):
+        sampler = Sampler(
+            train,
+            {},
+            8,
+            seed=0,
+            augment_tasks=("identity",),
+            contrastive=True,
+            colour_jitter=1.0,
+            colour_pairs=pairs,
+        )
+        return sampler.batch("identity", stage=2, step=0)
+
+    def hue_turned(x, plain):  # any image whose colours differ from the plain run's
+        return [not torch.allclose(a, b, atol=1e-4) for a, b in zip(x, plain)]
+
+    plain = Sampler(train, {}, 8, seed=0, augment_tasks=("identity",), contrastive=True)
+    plain = plain.batch("identity", stage=2, step=0)
+    one, both = batch("one"), batch("both")
+    assert not any(hue_turned(one["x"], plain["x"]))
+    assert any(hue_turned(both["x"], plain["x"]))
+    assert any(hue_turned(one["x2"], plain["x2"]))
 
 
 def test_eval_data_labels_every_view_by_object_and_category():

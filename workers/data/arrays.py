@@ -349,6 +349,7 @@ class Sampler:
         world: int = 1,
         colour_jitter: float = 0.0,
         grayscale: float = 0.0,
+        colour_pairs: str = "both",
     ):
         from curiosity.service.jobs.presets import TASKS
 
@@ -356,7 +357,7 @@ class Sampler:
         self.augment_tasks, self.contrastive = tuple(augment_tasks), contrastive
         self.grasp_turn_deg, self.grasp_turned, self.poke = grasp_turn_deg, grasp_turned, poke
         self.rank, self.world, self.colour_jitter = rank, world, colour_jitter
-        self.grayscale = grayscale
+        self.grayscale, self.colour_pairs = grayscale, colour_pairs
         self.task_no = {t: i for i, t in enumerate(TASKS)}
         self._perms: dict = {}  # (what, stage) -> (epoch, permutation): the walk's current epoch
         parts = data.ae_parts()
@@ -439,8 +440,13 @@ class Sampler:
             a, b, y = self.identity_pairs(
                 bs, 1.0 if self.contrastive else 0.5, stage=stage, step=step, rng=rng
             )
+            # colour_pairs "one": the first view keeps its colour, so a pair is a view as the
+            # camera saw it and one whose colour turned
+            first = 0.0 if self.colour_pairs == "one" else self.colour_jitter
             return {
-                "x": to_tensor(self._maybe_augment(task, d.images("identity_images", a), rng)),
+                "x": to_tensor(
+                    self._maybe_augment(task, d.images("identity_images", a), rng, first)
+                ),
                 "x2": to_tensor(self._maybe_augment(task, d.images("identity_images", b), rng)),
                 "y": torch.from_numpy(y),
             }
@@ -458,9 +464,13 @@ class Sampler:
     def _shape(self) -> tuple[int, ...]:
         return self.d.images(self.ae_names[0], np.zeros(1, np.int64)).shape[1:]
 
-    def _maybe_augment(self, task: str, images: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    def _maybe_augment(
+        self, task: str, images: np.ndarray, rng: np.random.Generator, colour: float | None = None
+    ) -> np.ndarray:
+        """`images` augmented if `task` is, with `colour` (default: colour_jitter)."""
+        colour = self.colour_jitter if colour is None else colour
         return (
-            augment(images, rng, colour=self.colour_jitter, grey=self.grayscale)
+            augment(images, rng, colour=colour, grey=self.grayscale)
             if task in self.augment_tasks
             else images
         )

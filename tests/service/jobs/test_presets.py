@@ -21,6 +21,7 @@ STORED_KEYS = [
     "augment",
     "grasp_turn_deg",
     "colour_jitter",
+    "colour_pairs",
     "grayscale",
     "grasp_angles",
     "grasp_symmetric",
@@ -126,6 +127,7 @@ def test_a_config_stored_before_a_field_existed_reads_as_it_trained():
             "workers",
             "grasp_distill_steps",
             "colour_jitter",
+            "colour_pairs",
             "grayscale",
         )
     }
@@ -135,6 +137,7 @@ def test_a_config_stored_before_a_field_existed_reads_as_it_trained():
     assert cfg.grasp_symmetric is False
     assert cfg.poke_target == "line" and cfg.head_only == ()  # every task trained the root
     assert cfg.colour_jitter == 0.0 and cfg.grayscale == 0.0  # colour kept
+    assert cfg.colour_pairs == "both"
     assert cfg.workers == 1  # one rank, as every job trained before data-parallel training
     assert cfg.grasp_distill_steps == 0  # its grasp head was served as it was
     assert cfg.preset == "cpu" and cfg.input_size == PRESETS["cpu"].input_size
