@@ -93,10 +93,14 @@ def test_a_fresh_environment_sends_records_with_the_sdk_alone(sdk_python, tmp_pa
             png = bytes.fromhex({(ROOT / "docs" / "examples" / "grasp.png").read_bytes().hex()!r})
             ids = []
             for grpc_target in (None, {srv.grpc_target!r}):
-                with Client({srv.url!r}, {ADMIN_KEY!r}, grpc_target=grpc_target, \
-spool_dir=tempfile.mkdtemp()) as c:
-                    rec = Record("grasp", "sdk-arm", [Image("image", png)], \
-Grasp(64, 64, 30.0, True), object_id="mug")
+                with Client(
+                    {srv.url!r}, {ADMIN_KEY!r}, grpc_target=grpc_target,
+                    spool_dir=tempfile.mkdtemp(),
+                ) as c:
+                    rec = Record(
+                        "grasp", "sdk-arm", [Image("image", png)], Grasp(64, 64, 30.0, True),
+                        object_id="mug",
+                    )
                     c.submit(rec)
                     c.flush()
                     ids.append(rec.id)

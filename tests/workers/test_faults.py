@@ -70,8 +70,8 @@ def cut_short(self, blob):
     kind = "checkpoint" if blob[:4] == b"PK\\x03\\x04" else "model"
     writes[kind] += 1
     if kind == cut and writes[kind] == 2:
-        if hasattr(self.blobs, "tmp"):  # a blob folder writes a temporary file, then links it \
-into place
+        # a blob folder writes a temporary file, then links it into place
+        if hasattr(self.blobs, "tmp"):
             fd, _ = tempfile.mkstemp(dir=self.blobs.tmp)
             os.write(fd, blob[: len(blob) // 2])
             os.fsync(fd)
