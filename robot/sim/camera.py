@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Literal, get_args
 
 import cv2
 import numpy as np
@@ -26,7 +27,8 @@ def rgb(values) -> tuple[float, float, float]:
 # balance of 0.9-1.1 (a white lamp); "kelvin", a black body of 3,000-7,000 K (warm bulb to
 # daylight) and a white balance of 0.85-1.15, so that two looks at an object differ in light
 # colour as two rooms or two cameras do. The transfer set's views go further (2,500-9,000 K).
-LIGHTS = ("mild", "kelvin")
+Light = Literal["mild", "kelvin"]
+LIGHTS: tuple[str, ...] = get_args(Light)
 
 
 def kelvin_rgb(k: float) -> np.ndarray:
@@ -44,8 +46,8 @@ def kelvin_rgb(k: float) -> np.ndarray:
         if t >= 66
         else (0.0 if t <= 19 else 138.5177312231 * math.log(t - 10) - 305.0447927307)
     )
-    rgb = np.clip([r, g, b], 1, 255)
-    return rgb / rgb.max()
+    c = np.clip([r, g, b], 1, 255)
+    return c / c.max()
 
 
 @dataclass(frozen=True)
@@ -64,7 +66,7 @@ class Lighting:
     noise: float  # sensor noise, grey levels (std)
 
     @staticmethod
-    def sample(rng: np.random.Generator, light: str = "mild") -> Lighting:
+    def sample(rng: np.random.Generator, light: Light = "mild") -> Lighting:
         az, el = rng.uniform(0, 2 * math.pi), rng.uniform(0.35, 1.4)
         if light == "kelvin":
             color, balance = kelvin_rgb(rng.uniform(3000, 7000)), (0.85, 1.15)

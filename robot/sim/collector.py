@@ -33,7 +33,7 @@ import numpy as np
 
 from curiosity.robot.policy import DEFAULT_EXPLORE, MAP_POLICIES, POLICIES, allowed_cells, choose
 from curiosity.robot.records import Grasp, Image, Poke, Push, Record, stable_id
-from curiosity.robot.sim.camera import LIGHTS, png
+from curiosity.robot.sim.camera import LIGHTS, Light, png
 from curiosity.robot.sim.grasp import grasp
 from curiosity.robot.sim.objects import eval_objects, get_object, train_objects
 from curiosity.robot.sim.poke import PokeDiscarded, poke
@@ -67,7 +67,9 @@ class SimConfig:
     n_eval_views: int = 6
     policy: str = "random"  # curiosity.robot.policy.POLICIES
     explore: float | None = None  # the map policies' exploration share (None: the policy's default)
-    light: str = "mild"  # how each look's light colour is drawn (curiosity.robot.sim.camera.LIGHTS)
+    light: Light = (
+        "mild"  # how each look's light colour is drawn (curiosity.robot.sim.camera.LIGHTS)
+    )
 
     def __post_init__(self) -> None:
         if self.policy not in POLICIES:

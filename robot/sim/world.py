@@ -16,7 +16,7 @@ import numpy as np
 import pybullet as p
 import pybullet_data
 
-from curiosity.robot.sim.camera import Camera, Lighting
+from curiosity.robot.sim.camera import Camera, Light, Lighting
 from curiosity.robot.sim.looks import Textures, table_style
 from curiosity.robot.sim.objects import ObjectSpec, Part
 
@@ -65,7 +65,7 @@ class DropDiverged(RuntimeError):
 
 
 class World:
-    def __init__(self, width: int = 224, height: int = 224, light: str = "mild"):
+    def __init__(self, width: int = 224, height: int = 224, light: Light = "mild"):
         self.client = p.connect(p.DIRECT)
         p.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=self.client)
         self.camera = Camera(self.client, width, height)

@@ -110,15 +110,15 @@ def test_colour_pairs_one_jitters_the_second_view_of_a_pair_alone():
         )
         return sampler.batch("identity", stage=2, step=0)
 
-    def hue_turned(x, plain):  # any image whose colours differ from the plain run's
+    def changed(x, plain):  # per image: does it differ from the plain run's?
         return [not torch.allclose(a, b, atol=1e-4) for a, b in zip(x, plain)]
 
     plain = Sampler(train, {}, 8, seed=0, augment_tasks=("identity",), contrastive=True)
     plain = plain.batch("identity", stage=2, step=0)
     one, both = batch("one"), batch("both")
-    assert not any(hue_turned(one["x"], plain["x"]))
-    assert any(hue_turned(both["x"], plain["x"]))
-    assert any(hue_turned(one["x2"], plain["x2"]))
+    assert not any(changed(one["x"], plain["x"]))
+    assert any(changed(both["x"], plain["x"]))
+    assert any(changed(one["x2"], plain["x2"]))
 
 
 def test_eval_data_labels_every_view_by_object_and_category():
