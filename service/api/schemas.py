@@ -1,19 +1,19 @@
 """What the REST routes answer, as pydantic models: each route declares one (`response_model=`), so
 the OpenAPI document at /openapi.json is the contract and /docs tells the truth.
 
-The domain functions answer plain dicts; a route's model checks and documents them. `Read` keeps
+The domain functions answer plain dicts; a route's model checks and documents them. A shape that
+the domain writes for more than REST (a job, a model: the CLI, the events and the workers read
+them too) is declared once in its domain module (JobView, ModelView) and extended here. `Read` keeps
 any field the model does not name (a figure added to a model's metrics, say) rather than dropping
 it, and routes answer with `exclude_unset`, so a dict goes out with exactly its own keys."""
 
-from typing import Annotated, Any, Literal
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, create_model
 
-from curiosity.service.jobs.lifecycle import settable_fields
-
-Timestamp = Annotated[
-    str, Field(json_schema_extra={"format": "date-time"}, description="ISO 8601, UTC")
-]
+from curiosity.service.jobs.lifecycle import JobStatus, JobView, settable_fields
+from curiosity.service.models.registry import ModelView
+from curiosity.service.timestamps import Timestamp
 
 
 class Read(BaseModel):
@@ -173,38 +173,17 @@ class Stats(Read):
 
 # --- jobs and studies -----------------------------------------------------------------------------
 
-JobStatus = Literal["queued", "running", "succeeded", "failed", "canceled"]
-
 
 class JobAccepted(Read):
     job_id: str
     status: JobStatus = "queued"
 
 
-class JobRead(Read):
-    id: str
-    kind: Literal["train", "evaluate", "index", "analysis", "export", "loop"]
-    status: JobStatus
-    config: dict[str, Any]
-    progress: float = Field(description="0 to 1")
-    losses: dict[str, Any] = Field(description="Per task: the latest loss and its history")
-    model_id: str | None
-    error: str | None
-    snapshot: dict[str, Any] | None = Field(
-        description="The records the job trains on, fixed when it starts"
-    )
-    attempts: int
-    cancel_requested: bool
-    created_at: Timestamp | None
-    started_at: Timestamp | None
-    finished_at: Timestamp | None
-    heartbeat_at: Timestamp | None
-    result: dict[str, Any] | None = Field(
-        None,
-        description="What the job made other than a model: an export's "
-        "counts per kind and split, its files (name, size, sha256), its fingerprint; "
-        "a loop's rounds and the random sampler's held-out success",
-    )
+class JobRead(JobView):
+    """A job: what it runs, its state and losses, and where it is in words."""
+
+    model_config = Read.model_config
+
     phase: str = Field(
         description="Where it is, in words: queued, loading the data, stage 1, stage 2, distilling "
         "the grasp map, evaluating on the held-out objects, exporting and verifying, a loop's "
@@ -273,36 +252,10 @@ class StudyRead(Read):
 # --- models ---------------------------------------------------------------------------------------
 
 
-class ModelRead(Read):
-    id: str
-    job_id: str | None
-    name: str | None
-    preset: str | None
-    created_at: Timestamp | None
-    promoted: bool = Field(description="This is the model being served")
-    promoted_at: Timestamp | None
-    metrics: dict[str, Any] | None = Field(
-        description="Evaluation on held-out objects, against the baselines"
-    )
-    verification: dict[str, Any] | None = Field(
-        description="ONNX against torch and against patch-by-patch evaluation"
-    )
-    gallery: dict[str, Any] | None = Field(description="The retrieval index, once built")
-    config: dict[str, Any] | None = Field(None, description="GET /models/{id} only")
-    stats: dict[str, Any] | None = Field(None, description="GET /models/{id} only")
-    artifacts: dict[str, dict[str, str]] | None = Field(
-        None, description="GET /models/{id} only: name -> sha256"
-    )
-    provenance: dict[str, Any] | None = Field(
-        None,
-        description="What its weights are a function of: dataset "
-        "fingerprint, config, seed, threads, code and library versions, recipe",
-    )
-    reproducibility: dict[str, Any] | None = Field(
-        None,
-        description="GET /models/{id} only: the other models of its "
-        'recipe and whether their weights are its own ("differs": a bug)',
-    )
+class ModelRead(ModelView):
+    """A trained model: its evaluation, verification, retrieval index and provenance."""
+
+    model_config = Read.model_config
 
 
 class ModelList(Read):

@@ -8,7 +8,7 @@ counts it, and only that key (or an admin) sees, watches and cancels it."""
 
 import uuid
 from datetime import datetime, timedelta
-from typing import TYPE_CHECKING, Any, cast
+from typing import TYPE_CHECKING, Any, Literal, cast, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, create_model
 from sqlalchemy import CursorResult, Executable, delete, func, insert, select, text, true, update
@@ -20,24 +20,14 @@ from curiosity.service.errors import Conflict, InvalidInput, NotFound, TooManyRe
 from curiosity.service.jobs.broker import send_job
 from curiosity.service.jobs.presets import JOB_FIELDS, PRESETS, TASK_KINDS, check_preset
 from curiosity.service.storage.tables import Interaction, Job, JobEvent, JobRank, JobRecord
-from curiosity.service.timestamps import iso, utcnow
+from curiosity.service.timestamps import Timestamp, utcnow
 
-QUEUED, RUNNING, SUCCEEDED, FAILED, CANCELED = (
-    "queued",
-    "running",
-    "succeeded",
-    "failed",
-    "canceled",
-)
+JobStatus = Literal["queued", "running", "succeeded", "failed", "canceled"]
+QUEUED, RUNNING, SUCCEEDED, FAILED, CANCELED = get_args(JobStatus)
 TERMINAL = (SUCCEEDED, FAILED, CANCELED)
-KINDS = (
-    "train",
-    "evaluate",
-    "index",
-    "analysis",
-    "export",
-    "loop",
-)  # what a job does (workers/runner.py runs each)
+# what a job does (workers/runner.py runs each)
+JobKind = Literal["train", "evaluate", "index", "analysis", "export", "loop"]
+KINDS = get_args(JobKind)
 
 
 def settable_fields(*leave_out: str) -> dict[str, Any]:
@@ -247,25 +237,38 @@ def owns(session: Session, owner: str | None, job_ids) -> bool:
     ) == len(ids)
 
 
+class JobView(BaseModel):
+    """A job as every answer shows it: REST, the events, the CLI and the loop read this."""
+
+    model_config = ConfigDict(from_attributes=True)
+
+    id: str
+    kind: JobKind
+    status: JobStatus
+    config: dict[str, Any]
+    progress: float = Field(description="0 to 1")
+    losses: dict[str, Any] = Field(description="Per task: the latest loss and its history")
+    model_id: str | None
+    error: str | None
+    snapshot: dict[str, Any] | None = Field(
+        description="The records the job trains on, fixed when it starts"
+    )
+    attempts: int
+    cancel_requested: bool
+    created_at: Timestamp | None
+    started_at: Timestamp | None
+    finished_at: Timestamp | None
+    heartbeat_at: Timestamp | None
+    result: dict[str, Any] | None = Field(
+        None,
+        description="What the job made other than a model: an export's "
+        "counts per kind and split, its files (name, size, sha256), its fingerprint; "
+        "a loop's rounds and the random sampler's held-out success",
+    )
+
+
 def to_dict(job: Job) -> dict:
-    return {
-        "id": job.id,
-        "kind": job.kind,
-        "status": job.status,
-        "config": job.config,
-        "progress": job.progress,
-        "losses": job.losses,
-        "model_id": job.model_id,
-        "error": job.error,
-        "snapshot": job.snapshot,
-        "attempts": job.attempts,
-        "cancel_requested": job.cancel_requested,
-        "created_at": iso(job.created_at),
-        "started_at": iso(job.started_at),
-        "finished_at": iso(job.finished_at),
-        "heartbeat_at": iso(job.heartbeat_at),
-        "result": job.result,
-    }
+    return JobView.model_validate(job).model_dump()
 
 
 def list_jobs(

@@ -8,14 +8,16 @@ recipe must have the same weights, and `reproducibility` says whether they do.""
 
 import logging
 import uuid
+from typing import Any
 
+from pydantic import BaseModel, ConfigDict, Field
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from curiosity.service.errors import NotFound
 from curiosity.service.storage.db import get_or_404
 from curiosity.service.storage.tables import TrainedModel
-from curiosity.service.timestamps import iso, utcnow
+from curiosity.service.timestamps import Timestamp, utcnow
 
 log = logging.getLogger("curiosity.registry")
 
@@ -34,25 +36,62 @@ def get_model(session: Session, model_id: str) -> TrainedModel:
     return get_or_404(session, TrainedModel, model_id, "model", field="model_id")
 
 
+class ModelView(BaseModel):
+    """A model as every answer shows it; `config`, `stats`, `artifacts` and `reproducibility` are
+    set only for one model in full (GET /models/{id}), and answers leave out what is unset."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    id: str
+    job_id: str | None
+    name: str | None
+    preset: str | None
+    created_at: Timestamp | None
+    promoted: bool = Field(description="This is the model being served")
+    promoted_at: Timestamp | None
+    metrics: dict[str, Any] | None = Field(
+        description="Evaluation on held-out objects, against the baselines"
+    )
+    verification: dict[str, Any] | None = Field(
+        description="ONNX against torch and against patch-by-patch evaluation"
+    )
+    gallery: dict[str, Any] | None = Field(description="The retrieval index, once built")
+    config: dict[str, Any] | None = Field(None, description="GET /models/{id} only")
+    stats: dict[str, Any] | None = Field(None, description="GET /models/{id} only")
+    artifacts: dict[str, dict[str, str]] | None = Field(
+        None, description="GET /models/{id} only: name -> sha256"
+    )
+    provenance: dict[str, Any] | None = Field(
+        None,
+        description="What its weights are a function of: dataset "
+        "fingerprint, config, seed, threads, code and library versions, recipe",
+    )
+    reproducibility: dict[str, Any] | None = Field(
+        None,
+        description="GET /models/{id} only: the other models of its "
+        'recipe and whether their weights are its own ("differs": a bug)',
+    )
+
+
 def to_dict(model: TrainedModel, served_id: str | None, full: bool = False) -> dict:
-    out = {
-        "id": model.id,
-        "job_id": model.job_id,
-        "name": model.name,
-        "preset": model.preset,
-        "created_at": iso(model.created_at),
-        "promoted": model.id == served_id,
-        "promoted_at": iso(model.promoted_at),
-        "verification": model.verification,
-        "gallery": model.gallery or None,
-        "metrics": {k: v for k, v in (model.metrics or {}).items() if k != "provenance"},
-        "provenance": provenance(model),
-    }
+    view = ModelView(
+        id=model.id,
+        job_id=model.job_id,
+        name=model.name,
+        preset=model.preset,
+        created_at=model.created_at,
+        promoted=model.id == served_id,
+        promoted_at=model.promoted_at,
+        verification=model.verification,
+        gallery=model.gallery or None,
+        metrics={k: v for k, v in (model.metrics or {}).items() if k != "provenance"},
+        provenance=provenance(model),
+    )
     if full:
-        out["config"] = model.config
-        out["stats"] = model.stats
-        out["artifacts"] = {name: {"sha256": key} for name, key in model.artifacts.items()}
-    return out
+        view.config = model.config
+        view.stats = model.stats
+        view.artifacts = {name: {"sha256": key} for name, key in model.artifacts.items()}
+    return view.model_dump(exclude_unset=True)
 
 
 def describe(session: Session, model_id: str) -> dict:
