@@ -6,6 +6,7 @@ import logging
 
 from prometheus_client import REGISTRY
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, HistogramMetricFamily
+from prometheus_client.utils import floatToGoString
 
 from curiosity.service import metrics
 from curiosity.service.jobs import lifecycle
@@ -71,7 +72,10 @@ class JobCollector:
             labels=["kind", "status"],
         )
         for (kind, status), seconds in sorted(durations.items()):
-            buckets = [[str(b), sum(1 for s in seconds if s <= b)] for b in self.DURATION_BUCKETS]
+            buckets = [
+                (floatToGoString(b), float(sum(s <= b for s in seconds)))
+                for b in self.DURATION_BUCKETS
+            ]  # the last bucket's bound written +Inf, as the exposition format has it
             duration.add_metric([kind, status], buckets, sum(seconds))
         steps = GaugeMetricFamily(
             "curiosity_training_steps_per_second",

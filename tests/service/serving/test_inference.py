@@ -441,6 +441,8 @@ def test_metrics_after_jobs_and_requests(served):
 
     assert value('curiosity_jobs{kind="train",status="succeeded"}') == 2
     assert value('curiosity_job_duration_seconds_count{kind="train",status="succeeded"}') == 2
+    bound = 'curiosity_job_duration_seconds_bucket{kind="train",le="+Inf",status="succeeded"}'
+    assert value(bound) == 2
     assert value('curiosity_job_duration_seconds_sum{kind="train",status="succeeded"}') > 0
     assert value('curiosity_jobs{kind="index",status="succeeded"}') >= 1
     assert (
