@@ -200,6 +200,7 @@ LONGEST_FIRST = (
     "tests/service/jobs/test_studies.py",
     "tests/cli/test_exchange.py",
     "tests/service/jobs/test_loop_job.py",
+    "tests/service/jobs/test_ranks.py",
 )
 
 

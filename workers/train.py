@@ -339,11 +339,22 @@ def deterministic():
     """torch's deterministic kernels while training (a kernel without one raises instead of
     running). On the CPU, where the loop runs, they are what torch runs anyway."""
     was = torch.are_deterministic_algorithms_enabled()
-    torch.use_deterministic_algorithms(True)
+    _set_deterministic(True)
     try:
         yield
     finally:
-        torch.use_deterministic_algorithms(was)
+        _set_deterministic(was)
+
+
+def _set_deterministic(mode: bool) -> None:
+    # torch.use_deterministic_algorithms also sets an option of torch's compiler, and so imports it
+    # (1.5 s of CPU on a worker's first job, and its memory); the loop runs eager, where only the
+    # kernels' flag counts. The public call where torch no longer has the flag's own.
+    set_flag = getattr(torch._C, "_set_deterministic_algorithms", None)
+    if set_flag is None:
+        torch.use_deterministic_algorithms(mode)
+    else:
+        set_flag(mode, warn_only=False)
 
 
 def load_model(blob: bytes) -> tuple[CuriousNet, TrainConfig, dict]:

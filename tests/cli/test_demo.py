@@ -1,5 +1,8 @@
-"""`curiosity demo` runs the whole loop and leaves a report (small counts, a short training); a
-second run prints the same results."""
+"""`curiosity demo` runs the whole loop and leaves a report (small counts, a short training). That
+a second run prints the same results follows from what tests/robot/test_sim.py (records are a
+function of their seed, whichever worker process builds them) and
+tests/workers/test_reproducibility.py (records in any order, over either transport, train to the
+same model) check, in a fraction of a second demo's time."""
 
 import re
 import subprocess
@@ -89,6 +92,7 @@ def test_demo_runs_end_to_end(first):
     text = re.sub(r"data:image/png;base64,[A-Za-z0-9+/=]+", "", report)  # the images' bytes aside
     assert not re.search(r"\b(None|nan|NaN)\b", text)
     assert "95% intervals resample objects" in out.stderr and "wall time" in out.stderr
+    assert "provenance: dataset " in results(out)  # what the model is a function of
     # progress lines in a log, where no bar shows
     assert re.search(r"training: (queued|running|succeeded) \d+%", out.stderr), out.stderr[-2000:]
     # a verdict in words for every baseline, whichever way it goes
@@ -122,11 +126,3 @@ def test_demo_runs_end_to_end(first):
         out.stderr,
     ), out.stderr[-2000:]
     assert "the held-out view of lowest record id" in report and "of these" in report
-
-
-def test_a_second_run_prints_the_same_results(first, tmp_path):
-    """The robot's records are a function of their seed and the model of the records, whatever order
-    the robot's two workers sent them in: the same table, dataset fingerprint and weights."""
-    again = run_demo(tmp_path)
-    assert "provenance: dataset " in results(again)
-    assert results(again) == results(first[1])

@@ -15,7 +15,7 @@ from tests.support import AUTH, Server, grpc_raw_stream, png, record, rest_post,
 
 pytestmark = pytest.mark.timeout(600)
 # camera-sized images: loading the dataset takes seconds on 2 cores (from S3 too, with fewer)
-SEED_RECORDS = {"sqlite-local": 2000, "postgres-s3": 600}
+SEED_RECORDS = {"sqlite-local": 800, "postgres-s3": 120}
 
 
 def camera_record(k: int) -> bytes:
