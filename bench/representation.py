@@ -67,6 +67,7 @@ VARIANTS = {  # name -> config overrides of the preset; "random" is the untraine
     # SimCLR's 0.2, and half, where most identity pairs match a colour view to a grey one
     "grey_20": {"grayscale": 0.2},
     "grey_50": {"grayscale": 0.5},
+    "blur_50": {"blur": 0.5},
 }
 
 

@@ -179,6 +179,7 @@ def make_sampler(data: Examples, stats: dict, cfg: TrainConfig, rank: int = 0) -
         world=cfg.workers,
         colour_jitter=cfg.colour_jitter,
         grayscale=cfg.grayscale,
+        blur=cfg.blur,
         colour_pairs=cfg.colour_pairs,
     )
 

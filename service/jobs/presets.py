@@ -123,6 +123,14 @@ class TrainConfig:
         ge=0.0,
         le=1.0,
     )
+    blur: float = settable(
+        0.0,
+        float,
+        "The share of augmented whole images (identity, poke) blurred by a Gaussian of sigma "
+        "0.1-2.0 px at 224 px wide, scaled to the image, each by its own draw (0: never)",
+        ge=0.0,
+        le=1.0,
+    )
     # "bins": the paper's head, 18 classifiers, one per angle bin; "turned": one classifier for jaws
     # along the patch's horizontal, trained on patches turned that way, asked about an angle by
     # turning the input (docs/design.md, "Network")

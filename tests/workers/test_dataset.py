@@ -166,7 +166,7 @@ def test_colour_jitter_at_zero_draws_nothing_more():
     existed."""
     imgs = np.random.default_rng(0).integers(0, 255, (4, 24, 24, 3), dtype=np.uint8)
     a, b = np.random.default_rng(5), np.random.default_rng(5)
-    augment(imgs, a), augment(imgs, b, colour=0.0, grey=0.0)
+    augment(imgs, a), augment(imgs, b, colour=0.0, grey=0.0, blur=0.0)
     assert a.random() == b.random()
 
 
@@ -186,6 +186,28 @@ def test_grayscale_turns_a_share_of_the_images_grey_each_by_its_own_draw():
     assert 0 < sum(grey(im) for im in half) < len(half)
     assert not any(grey(im) for im in augment(red, np.random.default_rng(1)))
     assert np.array_equal(half, augment(red, np.random.default_rng(1), grey=0.5))
+
+
+def test_blur_softens_a_share_of_the_images_each_by_its_own_draw():
+    """A fine checkerboard's sharpness (its Laplacian's spread over its own, which brightness and
+    contrast do not move) falls at 1, in some images at 0.5 and in none at 0; the same generator
+    gives the same images."""
+    board = 64 + 128 * np.kron(np.indices((56, 56)).sum(0) % 2, np.ones((4, 4)))
+    images = np.repeat(board[None, ..., None].astype(np.uint8), 16, axis=0).repeat(3, axis=3)
+
+    def sharp(batch):
+        grey = batch[..., 0].astype(np.float32)
+        return np.array([cv2.Laplacian(im, cv2.CV_32F).std() / im.std() for im in grey])
+
+    def augmented(blur):
+        return augment(images, np.random.default_rng(2), min_scale=1.0, blur=blur)
+
+    plain = sharp(augmented(0.0))
+    assert sharp(augmented(1.0)).mean() < 0.8 * plain.mean()
+    assert np.allclose(plain, plain[0], rtol=1e-3)  # brightness and contrast alone: unmoved
+    softened = int((sharp(augmented(0.5)) < 0.95 * plain.min()).sum())
+    assert 0 < softened < len(images)
+    assert np.array_equal(augmented(0.5), augmented(0.5))
 
 
 def _orientation_deg(img: np.ndarray) -> float:

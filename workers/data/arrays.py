@@ -228,6 +228,7 @@ def augment(
     min_scale: float = 0.75,
     colour: float = 0.0,
     grey: float = 0.0,
+    blur: float = 0.0,
 ) -> np.ndarray:
     """Label-preserving changes for tasks whose label is the object itself (identity, poke): a
     random crop of at least `min_scale` of each side resized back, a horizontal flip, and a small
@@ -237,7 +238,9 @@ def augment(
     an identity pair differ in colour as they do under another light, so colour alone stops telling
     objects. `grey` (TrainConfig.grayscale, 0-1) is the chance that an image is turned grey (its
     luma in all three channels): a pair of a colour view and a grey one is matched only by what
-    both keep."""
+    both keep. `blur` (TrainConfig.blur, 0-1) is the chance that an image is blurred by a Gaussian
+    of sigma 0.1-2.0 px at 224 px wide, scaled to the image (SimCLR's range): texture and edges
+    then differ between the views, as they do at another distance or focus."""
     n, h, w, _ = images.shape
     out = np.empty_like(images)
     for i in range(n):
@@ -261,6 +264,9 @@ def augment(
             crop = cv2.cvtColor(
                 cv2.cvtColor(np.ascontiguousarray(crop), cv2.COLOR_RGB2GRAY), cv2.COLOR_GRAY2RGB
             )
+        if blur > 0 and rng.random() < blur:  # drawn only then, as the colour jitter
+            sigma = rng.uniform(0.1, 2.0) * w / 224
+            crop = cv2.GaussianBlur(np.ascontiguousarray(crop), (0, 0), sigma)
         out[i] = np.clip(crop.astype(np.float32) * gain + bias, 0, 255).astype(np.uint8)
     return out
 
@@ -331,8 +337,8 @@ class Sampler:
     Everything else random in a batch (which two views of a group, negative pairs, augmentation)
     comes from a generator seeded by (seed, stage, task, step, rank).
     `augment_tasks`: tasks whose images are augmented (curiosity.workers.data.arrays.augment), with
-    `colour_jitter` and `grayscale` on whole images (identity, poke, autoencoder; grasp patches are
-    turned)."""
+    `colour_jitter`, `grayscale` and `blur` on whole images (identity, poke, autoencoder; grasp
+    patches are turned)."""
 
     def __init__(
         self,
@@ -350,6 +356,7 @@ class Sampler:
         colour_jitter: float = 0.0,
         grayscale: float = 0.0,
         colour_pairs: str = "both",
+        blur: float = 0.0,
     ):
         from curiosity.service.jobs.presets import TASKS
 
@@ -357,7 +364,7 @@ class Sampler:
         self.augment_tasks, self.contrastive = tuple(augment_tasks), contrastive
         self.grasp_turn_deg, self.grasp_turned, self.poke = grasp_turn_deg, grasp_turned, poke
         self.rank, self.world, self.colour_jitter = rank, world, colour_jitter
-        self.grayscale, self.colour_pairs = grayscale, colour_pairs
+        self.grayscale, self.colour_pairs, self.blur = grayscale, colour_pairs, blur
         self.task_no = {t: i for i, t in enumerate(TASKS)}
         self._perms: dict = {}  # (what, stage) -> (epoch, permutation): the walk's current epoch
         parts = data.ae_parts()
@@ -470,7 +477,7 @@ class Sampler:
         """`images` augmented if `task` is, with `colour` (default: colour_jitter)."""
         colour = self.colour_jitter if colour is None else colour
         return (
-            augment(images, rng, colour=colour, grey=self.grayscale)
+            augment(images, rng, colour=colour, grey=self.grayscale, blur=self.blur)
             if task in self.augment_tasks
             else images
         )

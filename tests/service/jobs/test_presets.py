@@ -23,6 +23,7 @@ STORED_KEYS = [
     "colour_jitter",
     "colour_pairs",
     "grayscale",
+    "blur",
     "grasp_angles",
     "grasp_symmetric",
     "grasp_distill_steps",
@@ -129,6 +130,7 @@ def test_a_config_stored_before_a_field_existed_reads_as_it_trained():
             "colour_jitter",
             "colour_pairs",
             "grayscale",
+            "blur",
         )
     }
     cfg = TrainConfig.from_dict(old)
@@ -136,7 +138,7 @@ def test_a_config_stored_before_a_field_existed_reads_as_it_trained():
     assert cfg.grasp_angles == "bins" and make_config("cpu").grasp_angles == "turned"
     assert cfg.grasp_symmetric is False
     assert cfg.poke_target == "line" and cfg.head_only == ()  # every task trained the root
-    assert cfg.colour_jitter == 0.0 and cfg.grayscale == 0.0  # colour kept
+    assert cfg.colour_jitter == 0.0 and cfg.grayscale == 0.0 and cfg.blur == 0.0  # looks kept
     assert cfg.colour_pairs == "both"
     assert cfg.workers == 1  # one rank, as every job trained before data-parallel training
     assert cfg.grasp_distill_steps == 0  # its grasp head was served as it was
