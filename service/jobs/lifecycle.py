@@ -238,7 +238,8 @@ def owns(session: Session, owner: str | None, job_ids) -> bool:
 
 
 class JobView(BaseModel):
-    """A job as every answer shows it: REST, the events, the CLI and the loop read this."""
+    """A job as every answer shows it: the REST routes (and so the CLI and the dashboard) and the
+    loop job, which reads its rounds' training jobs through it."""
 
     model_config = ConfigDict(from_attributes=True)
 
