@@ -67,9 +67,8 @@ class SimConfig:
     n_eval_views: int = 6
     policy: str = "random"  # curiosity.robot.policy.POLICIES
     explore: float | None = None  # the map policies' exploration share (None: the policy's default)
-    light: Light = (
-        "mild"  # how each look's light colour is drawn (curiosity.robot.sim.camera.LIGHTS)
-    )
+    # how each look's light colour is drawn (curiosity.robot.sim.camera.LIGHTS)
+    light: Light = "mild"
 
     def __post_init__(self) -> None:
         if self.policy not in POLICIES:

@@ -2,8 +2,8 @@
 the OpenAPI document at /openapi.json is the contract and /docs tells the truth.
 
 The domain functions answer plain dicts; a route's model checks and documents them. A shape that
-the domain writes for more than REST (a job, a model: the CLI, the events and the workers read
-them too) is declared once in its domain module (JobView, ModelView) and extended here. `Read` keeps
+the domain also reads outside REST (a job, which the loop job reads; a model) is declared once in
+its domain module (JobView, ModelView) and extended here. `Read` keeps
 any field the model does not name (a figure added to a model's metrics, say) rather than dropping
 it, and routes answer with `exclude_unset`, so a dict goes out with exactly its own keys."""
 

@@ -72,10 +72,11 @@ class JobCollector:
             labels=["kind", "status"],
         )
         for (kind, status), seconds in sorted(durations.items()):
+            # bounds written as Prometheus' own histograms write them (the last one +Inf)
             buckets = [
                 (floatToGoString(b), float(sum(s <= b for s in seconds)))
                 for b in self.DURATION_BUCKETS
-            ]  # the last bucket's bound written +Inf, as the exposition format has it
+            ]
             duration.add_metric([kind, status], buckets, sum(seconds))
         steps = GaugeMetricFamily(
             "curiosity_training_steps_per_second",

@@ -74,6 +74,15 @@ class ModelView(BaseModel):
 
 
 def to_dict(model: TrainedModel, served_id: str | None, full: bool = False) -> dict:
+    in_full = (
+        {
+            "config": model.config,
+            "stats": model.stats,
+            "artifacts": {name: {"sha256": key} for name, key in model.artifacts.items()},
+        }
+        if full
+        else {}
+    )
     view = ModelView(
         id=model.id,
         job_id=model.job_id,
@@ -86,11 +95,8 @@ def to_dict(model: TrainedModel, served_id: str | None, full: bool = False) -> d
         gallery=model.gallery or None,
         metrics={k: v for k, v in (model.metrics or {}).items() if k != "provenance"},
         provenance=provenance(model),
+        **in_full,
     )
-    if full:
-        view.config = model.config
-        view.stats = model.stats
-        view.artifacts = {name: {"sha256": key} for name, key in model.artifacts.items()}
     return view.model_dump(exclude_unset=True)
 
 
