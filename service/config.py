@@ -33,8 +33,9 @@ class Settings(BaseSettings):
     key_cache_s: float = Field(
         2.0,
         ge=0,
-        description="An open gRPC stream re-reads its key this often: a revoked key or a changed "
-        "scope is refused on it within this time (REST reads the key on every request)",
+        description="A key is read from the database again at most this long after its last "
+        "read (REST, gRPC calls, open gRPC streams): a key revoked past the server is refused "
+        "within this time, one revoked through it at once; 0 reads every key every time",
     )
     auto_migrate: bool | None = Field(
         None, description="Apply migrations at start; default on for SQLite"

@@ -1,4 +1,5 @@
-"""API keys: created with scopes, stored as hashes, checked on every request, revoked by id."""
+"""API keys: created with scopes, stored as hashes, checked on every request (through a short
+cache), revoked by id."""
 
 import hashlib
 import hmac
@@ -123,15 +124,32 @@ def authenticate(session: Session, authorization: str | None, admin_key: str | N
 
 
 class KeyCache:
-    """Principals by key, each read from the database at most `ttl_s` seconds ago: what an open
-    gRPC stream re-checks its key against, so that a revoked key or a changed scope is refused on
-    it within `ttl_s` without a database read per record. Only keys that were let in are kept
-    (at most `size`), so unknown keys cannot fill it."""
+    """Principals by key, each read from the database at most `ttl_s` seconds ago: what a process
+    checks callers against (REST requests, gRPC calls, each record of an open gRPC stream), so that
+    a caller whose key was read less than `ttl_s` ago pays no database read and no thread. A key
+    revoked or changed elsewhere is refused within `ttl_s`; one revoked through this process at
+    once (`forget`). Only keys that were let in are kept (at most `size`), so unknown keys cannot
+    fill it; `ttl_s` 0 reads every key every time."""
 
     def __init__(self, db, admin_key: str | None, ttl_s: float, size: int = 4096):
         self.db, self.admin_key, self.ttl_s, self.size = db, admin_key, ttl_s, size
         self._entries: dict[str, tuple[Principal, float]] = {}
         self._lock = threading.Lock()  # lookups run in worker threads
+        self._forgotten = 0  # forget() calls: a read begun before one is not kept
+
+    def cached(self, authorization: str | None) -> Principal | None:
+        """The principal behind an Authorization value if it was read less than `ttl_s` ago, else
+        None: no I/O, so an event loop may ask."""
+        digest = _hash(authorization or "")
+        with self._lock:
+            entry = self._entries.get(digest)
+        return entry[0] if entry is not None and time.monotonic() < entry[1] else None
+
+    def forget(self, key_id: int) -> None:
+        """Drop what is held of key `key_id` (it was just revoked): its next use reads it again."""
+        with self._lock:
+            self._entries = {k: e for k, e in self._entries.items() if e[0].key_id != key_id}
+            self._forgotten += 1
 
     def lookup(self, authorization: str | None, fresh: bool = False) -> tuple[Principal, float]:
         """The principal behind an Authorization value and the time.monotonic() until which it
@@ -139,7 +157,7 @@ class KeyCache:
         `authenticate` raises it."""
         digest, now = _hash(authorization or ""), time.monotonic()
         with self._lock:
-            entry = self._entries.get(digest)
+            entry, forgotten = self._entries.get(digest), self._forgotten
         if entry is not None and now < entry[1] and not fresh:
             return entry
         with self.db.read() as session:
@@ -148,6 +166,8 @@ class KeyCache:
                 now + self.ttl_s,
             )  # from before the read
         with self._lock:
+            if forgotten != self._forgotten:  # a revocation may have committed after the read
+                return entry
             if len(self._entries) >= self.size:
                 self._entries = {k: e for k, e in self._entries.items() if now < e[1]}
                 while len(self._entries) >= self.size:

@@ -153,7 +153,13 @@ async def serve(settings: Settings) -> None:
     state = app.state
     try:
         grpc_server, grpc_port, grpc_health = build_server(
-            state.db, state.store, state.models, settings, settings.host, settings.grpc_port
+            state.db,
+            state.store,
+            state.models,
+            state.keys,
+            settings,
+            settings.host,
+            settings.grpc_port,
         )
     except RuntimeError as e:  # grpc: "Failed to bind to address ..."
         rest_socket.close()

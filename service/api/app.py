@@ -26,6 +26,7 @@ from curiosity.service.config import Settings, get_settings
 from curiosity.service.interactions.group_commit import StorePool
 from curiosity.service.interactions.schema import RecordIn
 from curiosity.service.jobs import collector
+from curiosity.service.keys import KeyCache
 from curiosity.service.serving.model_server import ModelServer
 from curiosity.service.storage.blobs import BlobStore, make_blob_store
 from curiosity.service.storage.db import Database
@@ -52,6 +53,7 @@ def create_app(
     app.state.blobs = blobs or make_blob_store(settings)
     app.state.store = StorePool(settings, app.state.db, app.state.blobs)
     app.state.models = ModelServer(app.state.db, app.state.blobs, settings)
+    app.state.keys = KeyCache(app.state.db, settings.admin_key, settings.key_cache_s)
     problems.install(app)
     app.include_router(health.router)
     app.include_router(interactions.router)
@@ -70,7 +72,7 @@ def create_app(
     app.add_middleware(BodyTimeout, timeout_s=settings.body_timeout_s)
     app.add_middleware(
         AuthFirst,
-        db=app.state.db,
+        keys=app.state.keys,
         admin_key=settings.admin_key,
         max_bytes=settings.max_body_bytes,
         timeout_s=settings.body_timeout_s,

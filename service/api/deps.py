@@ -56,17 +56,15 @@ bearer = HTTPBearer(
 
 
 def read_principal(request: Request, session: Session) -> Principal:
-    """The caller's key as the database has it now: Unauthorized if it is unknown or revoked. Every
-    request reads it (no cache), so a revocation holds from the next request
-    on, on any connection."""
+    """The caller's key as the database has it now, not as the process's key cache holds it:
+    Unauthorized if it is unknown or revoked."""
     return authenticate(
         session, request.headers.get("authorization"), request.app.state.settings.admin_key
     )
 
 
 def _look_up(request: Request) -> Principal:
-    with request.app.state.db.read() as session:
-        return read_principal(request, session)
+    return request.app.state.keys.lookup(request.headers.get("authorization"))[0]
 
 
 def require(*scopes: str):
@@ -76,13 +74,13 @@ def require(*scopes: str):
     async def check(
         request: Request, _: Annotated[HTTPAuthorizationCredentials | None, Security(bearer)]
     ) -> Principal:
-        # found before the body was read (AuthFirst), or from the header alone, or
-        # looked up (a thread)
+        # found before the body was read (AuthFirst), or from the header alone, or in the key
+        # cache, or looked up (a thread)
+        authorization = request.headers.get("authorization")
         principal = (
             getattr(request.state, "principal", None)
-            or without_lookup(
-                request.headers.get("authorization"), request.app.state.settings.admin_key
-            )
+            or without_lookup(authorization, request.app.state.settings.admin_key)
+            or request.app.state.keys.cached(authorization)
             or await run_in_threadpool(_look_up, request)
         )
         return principal.require(*scopes)

@@ -12,7 +12,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from curiosity.service import logs, metrics
 from curiosity.service.errors import PayloadTooLarge, RequestTimeout, Unauthorized
-from curiosity.service.keys import authenticate, without_lookup
+from curiosity.service.keys import KeyCache, Principal, without_lookup
 from curiosity.service.storage.faults import STORAGE_ERRORS, storage_problem
 
 # paths any caller may send a body to without a key (none of them reads one)
@@ -57,13 +57,14 @@ class AuthFirst:
     check does not look the key up again. A request with more than one Authorization header is
     answered 400, on every route: which one is meant is not guessed (a header mapping keeps one)."""
 
-    def __init__(self, app: ASGIApp, db, admin_key: str | None, max_bytes: int, timeout_s: float):
-        self.app, self.db, self.admin_key = app, db, admin_key
+    def __init__(
+        self, app: ASGIApp, keys: KeyCache, admin_key: str | None, max_bytes: int, timeout_s: float
+    ):
+        self.app, self.keys, self.admin_key = app, keys, admin_key
         self.max_bytes, self.timeout_s = max_bytes, timeout_s
 
-    def _authenticate(self, authorization: str | None):
-        with self.db.read() as session:
-            return authenticate(session, authorization, self.admin_key)
+    def _look_up(self, authorization: str | None) -> Principal:
+        return self.keys.lookup(authorization)[0]
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -82,11 +83,14 @@ class AuthFirst:
         elif body and not scope["path"].startswith(PUBLIC_PATHS):
             value = headers.get(b"authorization")
             authorization = value.decode("latin-1") if value else None
-            # a key to look up costs a thread (the database); the admin key or a bad header not
+            # a key to look up costs a thread (the database); the admin key, a bad header or a key
+            # read less than the cache's time ago not
             try:
-                principal = without_lookup(
-                    authorization, self.admin_key
-                ) or await run_in_threadpool(self._authenticate, authorization)
+                principal = (
+                    without_lookup(authorization, self.admin_key)
+                    or self.keys.cached(authorization)
+                    or await run_in_threadpool(self._look_up, authorization)
+                )
             except Unauthorized as e:
                 response = problem(
                     401,

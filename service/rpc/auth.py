@@ -8,7 +8,7 @@ from typing import cast
 import grpc
 
 from curiosity.service.errors import Forbidden, InvalidInput, Unauthorized, Unavailable
-from curiosity.service.keys import KeyCache, Principal, authenticate
+from curiosity.service.keys import KeyCache, Principal
 from curiosity.service.storage.faults import storage_problem
 
 Refusal = tuple[grpc.StatusCode, str]  # what a call is aborted with
@@ -45,13 +45,15 @@ def refusal(e: Exception) -> Refusal:
     )
 
 
-async def authorize(context: grpc.aio.ServicerContext, db, settings, scope: str) -> Principal:
-    def check(authorization: str | None) -> Principal:
-        with db.read() as session:
-            return authenticate(session, authorization, settings.admin_key).require(scope)
-
+async def authorize(context: grpc.aio.ServicerContext, keys: KeyCache, scope: str) -> Principal:
+    """The call's principal with `scope`, from the process's key cache or read (a thread); the
+    call is aborted with the refusal's status otherwise."""
+    authorization = authorization_of(context)
     try:
-        return await asyncio.to_thread(check, authorization_of(context))
+        principal = (
+            keys.cached(authorization) or (await asyncio.to_thread(keys.lookup, authorization))[0]
+        )
+        return principal.require(scope)
     except Exception as e:  # noqa: BLE001  (each answered by its status)
         await context.abort(*refusal(e))
 

@@ -30,11 +30,11 @@ def _grasp(g: dict) -> pb.Grasp2D:
 
 
 class InferenceServicer(pbg.InferenceServiceServicer):
-    def __init__(self, db, models, settings):
-        self.db, self.models, self.settings = db, models, settings
+    def __init__(self, keys, models, settings):
+        self.keys, self.models, self.settings = keys, models, settings
 
     async def _call(self, context, fn):
-        await authorize(context, self.db, self.settings, "infer")
+        await authorize(context, self.keys, "infer")
         try:
             return await fn()
         except ProblemError as e:

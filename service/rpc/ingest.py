@@ -29,9 +29,8 @@ _END = object()
 class IngestServicer:
     """`Ingest` takes serialised records (bytes): see `handler()`."""
 
-    def __init__(self, db, store_pool, settings):
-        self.db, self.pool, self.settings = db, store_pool, settings
-        self.keys = KeyCache(db, settings.admin_key, settings.key_cache_s)
+    def __init__(self, db, store_pool, keys: KeyCache, settings):
+        self.db, self.pool, self.keys, self.settings = db, store_pool, keys, settings
 
     def handler(self) -> grpc.GenericRpcHandler:
         method: grpc.RpcMethodHandler[bytes, pb.Ack] = grpc.stream_stream_rpc_method_handler(

@@ -22,10 +22,11 @@ SERVICE_NAMES = [
 
 
 def build_server(
-    db, store_pool, models, settings, host: str, port: int
+    db, store_pool, models, keys, settings, host: str, port: int
 ) -> tuple[grpc.aio.Server, int, health_aio.HealthServicer]:
     """A started-to-be server bound to host:port (0 picks a free port); returns it, its port and
-    its health service (mark_serving, follow_models)."""
+    its health service (mark_serving, follow_models). `keys` is the process's KeyCache, which
+    the REST app checks callers against too."""
     server = grpc.aio.server(
         interceptors=[Counted()],
         options=[
@@ -38,9 +39,9 @@ def build_server(
             ("grpc.max_connection_idle_ms", int(settings.grpc_idle_timeout_s * 1000)),
         ],
     )
-    server.add_generic_rpc_handlers([IngestServicer(db, store_pool, settings).handler()])
+    server.add_generic_rpc_handlers([IngestServicer(db, store_pool, keys, settings).handler()])
     inference_pb2_grpc.add_InferenceServiceServicer_to_server(
-        InferenceServicer(db, models, settings), server
+        InferenceServicer(keys, models, settings), server
     )
     health = health_aio.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health, server)

@@ -3,7 +3,7 @@ that keys are made by the server that checks them."""
 
 from typing import Annotated
 
-from fastapi import APIRouter, Path
+from fastapi import APIRouter, Path, Request
 
 from curiosity.service import keys
 from curiosity.service.api.deps import ReadSessionDep, SessionDep, require
@@ -39,12 +39,14 @@ def get_keys(session: ReadSessionDep):
     "/keys/{key_id}",
     response_model=KeyRead,
     summary=(
-        "Revoke a key: refused from the next REST request on, on open gRPC streams within "
-        "CURIOSITY_KEY_CACHE_S"
+        "Revoke a key: refused by this server from the next request on, by other processes "
+        "within CURIOSITY_KEY_CACHE_S"
     ),
     responses=errors(*AUTH, 404, 422),
 )
 def delete_key(
-    session: SessionDep, key_id: Annotated[int, Path(ge=1, le=2**63 - 1)]
+    request: Request, session: SessionDep, key_id: Annotated[int, Path(ge=1, le=2**63 - 1)]
 ):  # what the database stores
-    return keys.to_dict(keys.revoke_key(session, key_id=key_id))
+    row = keys.revoke_key(session, key_id=key_id)  # committed
+    request.app.state.keys.forget(key_id)
+    return keys.to_dict(row)

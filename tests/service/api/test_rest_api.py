@@ -10,6 +10,7 @@ from concurrent.futures import ThreadPoolExecutor
 import httpx
 import pytest
 
+from curiosity.service.config import Settings
 from tests.support import ADMIN_KEY, multipart, png, record, rest_post
 
 AUTH = {"Authorization": f"Bearer {ADMIN_KEY}"}
@@ -112,7 +113,10 @@ def test_keys_and_scopes(server):
         ).stdout
         assert "robot 7" in listing and robot not in listing  # only hashes are kept
         key_id = [line.split("\t")[0] for line in listing.splitlines() if "robot 7" in line][0]
+        # revoked in the database, past the server: refused once the server's key cache has read
+        # the key again (at most CURIOSITY_KEY_CACHE_S after its last read)
         cli(server, "keys", "revoke", key_id)
+        time.sleep(Settings.model_fields["key_cache_s"].default)
         assert rest_post(c, record("grasp", seed=9002)[0], images, key=robot).status_code == 401
 
         # health and metrics need no key
@@ -138,9 +142,9 @@ def revoke(server, key: dict) -> float:
 
 
 def test_a_key_revoked_while_its_connection_is_open_is_refused_on_the_next_request(server):
-    """REST reads the key on every request, not once a connection: on a keep-alive connection the
-    request after the revocation is 401 (a GET, then an upload, which is
-    refused before its body)."""
+    """A key revoked through the server is refused from its next request on, even on a keep-alive
+    connection and although the key was read a moment before: a GET, then an upload, which is
+    refused before its body."""
     key = new_key(server, "ingest")
     bearer = {"Authorization": f"Bearer {key['secret']}"}
     with server.client() as robot:
