@@ -7,13 +7,15 @@ import secrets
 import threading
 import time
 from dataclasses import dataclass
+from typing import Annotated
 
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from curiosity.service.errors import Forbidden, InvalidInput, NotFound, Unauthorized
 from curiosity.service.storage.tables import ApiKey
-from curiosity.service.timestamps import iso, utcnow
+from curiosity.service.timestamps import Timestamp, utcnow
 
 SCOPES = ("ingest", "train", "infer", "admin")
 
@@ -71,15 +73,29 @@ def create_key(session: Session, *, scopes: list[str], name: str = "") -> tuple[
     return row, secret
 
 
+def _split(scopes):
+    """The stored column (comma-separated) as a list."""
+    return scopes.split(",") if isinstance(scopes, str) else scopes
+
+
+class KeyView(BaseModel):
+    """A key as every answer shows it, never its secret: the REST routes and the CLI's listing."""
+
+    model_config = ConfigDict(from_attributes=True)
+
+    id: int
+    prefix: str = Field(description="The key's first characters after `cur_`, to tell keys apart")
+    # stored as one comma-separated column
+    scopes: Annotated[
+        list[str], BeforeValidator(lambda v: v.split(",") if isinstance(v, str) else v)
+    ]
+    name: str
+    created_at: Timestamp
+    revoked_at: Timestamp | None
+
+
 def to_dict(row: ApiKey) -> dict:
-    return {
-        "id": row.id,
-        "prefix": row.prefix,
-        "scopes": row.scopes.split(","),
-        "name": row.name,
-        "created_at": iso(row.created_at),
-        "revoked_at": iso(row.revoked_at),
-    }
+    return KeyView.model_validate(row).model_dump()
 
 
 def list_keys(session: Session) -> list[ApiKey]:

@@ -2,16 +2,18 @@
 the OpenAPI document at /openapi.json is the contract and /docs tells the truth.
 
 The domain functions answer plain dicts; a route's model checks and documents them. A shape that
-the domain also reads outside REST (a job, which the loop job reads; a model) is declared once in
-its domain module (JobView, ModelView) and extended here. `Read` keeps
-any field the model does not name (a figure added to a model's metrics, say) rather than dropping
-it, and routes answer with `exclude_unset`, so a dict goes out with exactly its own keys."""
+the domain also reads outside REST (a job, which the loop job reads; a model; a key, which the CLI
+lists) is declared once in its domain module (JobView, ModelView, KeyView) and extended here.
+`Read` keeps any field the model does not name (a figure added to a model's metrics, say) rather
+than dropping it, and routes answer with `exclude_unset`, so a dict goes out with exactly its own
+keys."""
 
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, create_model
 
 from curiosity.service.jobs.lifecycle import JobStatus, JobView, settable_fields
+from curiosity.service.keys import KeyView
 from curiosity.service.models.registry import ModelView
 from curiosity.service.timestamps import Timestamp
 
@@ -355,13 +357,8 @@ class KeyIn(BaseModel):
     name: str = Field("", max_length=128, description="Who or what the key is for")
 
 
-class KeyRead(Read):
-    id: int
-    prefix: str = Field(description="The key's first characters after `cur_`, to tell keys apart")
-    scopes: list[str]
-    name: str
-    created_at: Timestamp
-    revoked_at: Timestamp | None
+class KeyRead(KeyView):
+    model_config = Read.model_config
 
 
 class KeyCreated(KeyRead):
