@@ -12,7 +12,10 @@ figures are those a training job would produce from the same records. Collected 
 
 Choosing (recipes, checkpoints) happens on the validation objects (views of training-split objects
 held out of training); the held-out (eval) objects are only reported. The table prints both, and the
-last line is one JSON object of the figures. With --transfer (a set from `curiosity transfer build`)
+last line is one JSON object of the figures. Every trained variant is also paired with one of them
+on the validation objects (--validation-against, the preset by default): per seed and object, the
+difference of R@1 and mAP, averaged over the seeds, with an interval that resamples objects: what
+a recipe change is decided by. With --transfer (a set from `curiosity transfer build`)
 every variant and baseline is also measured on the transfer set's protocols
 (curiosity.workers.transfer), which are reported, never chosen on.
 """
@@ -376,6 +379,14 @@ def main() -> None:
             "measured on it"
         ),
     )
+    ap.add_argument(
+        "--validation-against",
+        default="preset",
+        help=(
+            "a trained variant that every other is paired with on the validation objects: per "
+            "seed and object, the difference of R@1 and mAP, averaged over seeds"
+        ),
+    )
     a = ap.parse_args()
 
     from curiosity.workers.data.store import eval_data, training_data
@@ -387,7 +398,7 @@ def main() -> None:
         evaluate_features,
         grasp_prior,
         head_metrics,
-        validation_retrieval,
+        validation_per_object,
     )
     from curiosity.workers.train import load_model, train
 
@@ -447,7 +458,10 @@ def main() -> None:
                     saved.write_bytes(res.checkpoint)
             train_s = time.perf_counter() - t
             r = evaluate_features(embed(res.model, ev.images), ev)
-            r["validation"] = validation_retrieval(res.model, validation)
+            r["validation_per_object"] = validation_per_object(res.model, validation)
+            r["validation"] = {
+                k: float(np.nanmean(v)) for k, v in r["validation_per_object"].items()
+            }
             r["heads"] = head_metrics(res.model, validation, res.stats)
             prior = grasp_prior(res.stats)
             if a.grasp_trials and "grasp" in cfg.tasks:
@@ -562,6 +576,20 @@ def main() -> None:
                 for lv, m in (("instance", "recall@1"), ("instance", "mAP"), ("category", "mAP"))
             )
         )
+    if a.validation_against in runs:
+        summary["validation_comparisons"] = {}
+        print(f"\nvalidation, paired by seed and object against {a.validation_against}:")
+        for v in runs:
+            if v != a.validation_against:
+                c = validation_paired(runs[v], runs[a.validation_against])
+                summary["validation_comparisons"][f"{v}_vs_{a.validation_against}"] = c
+                print(
+                    f"{v}: "
+                    + "  ".join(
+                        f"{k} {x['diff']:+.3f} [{x['low']:+.3f}, {x['high']:+.3f}] {x['verdict']}"
+                        for k, x in c.items()
+                    )
+                )
     if tset is not None:
         methods = {
             **{v: transfer.average(rs) for v, rs in transfer_runs.items()},
@@ -589,6 +617,24 @@ def main() -> None:
             },
         }
     print(json.dumps(summary, default=float))
+
+
+def validation_paired(runs: list[dict], reference: list[dict]) -> dict:
+    """Each validation figure of one variant minus the reference's: per object within each seed
+    (the same seed's data order and init), averaged over the seeds both ran, with an interval
+    that resamples objects."""
+    from curiosity.workers.evaluate import bootstrap_mean, verdict
+
+    out = {}
+    for k in reference[0]["validation_per_object"]:
+        per_seed = [
+            np.asarray(r["validation_per_object"][k]) - np.asarray(ref["validation_per_object"][k])
+            for r, ref in zip(runs, reference)
+        ]
+        d = np.nanmean(per_seed, axis=0)
+        mean, low, high = bootstrap_mean(d)
+        out[k] = {"diff": mean, "low": low, "high": high, "verdict": verdict(low, high)}
+    return out
 
 
 if __name__ == "__main__":

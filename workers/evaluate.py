@@ -287,11 +287,12 @@ def colour_shift(images: np.ndarray, seed: int = SHIFT_SEED) -> np.ndarray:
     return out
 
 
-def validation_retrieval(model: CuriousNet, validation: TrainingData) -> dict:
+def validation_per_object(model: CuriousNet, validation: TrainingData) -> dict[str, np.ndarray]:
     """Instance retrieval on the validation objects' views (training-split objects held out of
-    training; each views interaction is one instance): what recipes and checkpoints are chosen on.
-    `_colour_shift` figures: the same with every view's colour shifted by its own draw
-    (colour_shift), what colour robustness (TrainConfig.colour_jitter) is chosen on."""
+    training; each views interaction is one instance), per validation object: what recipes and
+    checkpoints are chosen on, and what two recipes are paired by. `_colour_shift` figures: the
+    same with every view's colour shifted by its own draw (colour_shift), what colour robustness
+    (TrainConfig.colour_jitter) is chosen on."""
     if validation.identity_images is None or len(np.unique(validation.identity_groups)) < 2:
         return {}
     groups = validation.identity_groups
@@ -304,10 +305,15 @@ def validation_retrieval(model: CuriousNet, validation: TrainingData) -> dict:
             "instance"
         ]
         out |= {
-            f"instance_{m}{suffix}": float(np.nanmean(per_object(inst[m], groups, objects)))
+            f"instance_{m}{suffix}": per_object(inst[m], groups, objects)
             for m in ("recall@1", "mAP")
         }
     return out
+
+
+def validation_retrieval(model: CuriousNet, validation: TrainingData) -> dict:
+    """The means over validation objects of `validation_per_object`."""
+    return {k: float(np.nanmean(v)) for k, v in validation_per_object(model, validation).items()}
 
 
 # ---------------------------------------------------------------- heads

@@ -190,3 +190,20 @@ def test_evaluate_model_and_baselines_same_protocol(tiny_cfg):
     assert evaluate.headline(c["random_init"], "random init").startswith(
         "against random init: instance recall@1 "
     )
+
+
+def test_validation_figures_are_per_object_and_their_means(tiny_cfg, tiny_data):
+    """What recipes are paired by (bench/representation.py --validation-against): one value an
+    object for each figure, as the views are and colour-shifted; what a job stores is their mean."""
+    model = build_model(tiny_cfg)
+    per_object = evaluate.validation_per_object(model, tiny_data)
+    objects = len(np.unique(tiny_data.identity_groups))
+    assert set(per_object) == {
+        "instance_recall@1",
+        "instance_mAP",
+        "instance_recall@1_colour_shift",
+        "instance_mAP_colour_shift",
+    }
+    assert all(v.shape == (objects,) and ((0 <= v) & (v <= 1)).all() for v in per_object.values())
+    means = evaluate.validation_retrieval(model, tiny_data)
+    assert means == pytest.approx({k: v.mean() for k, v in per_object.items()})
