@@ -85,10 +85,7 @@ class KeyView(BaseModel):
 
     id: int
     prefix: str = Field(description="The key's first characters after `cur_`, to tell keys apart")
-    # stored as one comma-separated column
-    scopes: Annotated[
-        list[str], BeforeValidator(lambda v: v.split(",") if isinstance(v, str) else v)
-    ]
+    scopes: Annotated[list[str], BeforeValidator(_split)]
     name: str
     created_at: Timestamp
     revoked_at: Timestamp | None
