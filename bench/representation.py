@@ -398,6 +398,7 @@ def main() -> None:
         evaluate_features,
         grasp_prior,
         head_metrics,
+        validation_means,
         validation_per_object,
     )
     from curiosity.workers.train import load_model, train
@@ -459,9 +460,7 @@ def main() -> None:
             train_s = time.perf_counter() - t
             r = evaluate_features(embed(res.model, ev.images), ev)
             r["validation_per_object"] = validation_per_object(res.model, validation)
-            r["validation"] = {
-                k: float(np.nanmean(v)) for k, v in r["validation_per_object"].items()
-            }
+            r["validation"] = validation_means(r["validation_per_object"])
             r["heads"] = head_metrics(res.model, validation, res.stats)
             prior = grasp_prior(res.stats)
             if a.grasp_trials and "grasp" in cfg.tasks:
@@ -620,21 +619,20 @@ def main() -> None:
 
 
 def validation_paired(runs: list[dict], reference: list[dict]) -> dict:
-    """Each validation figure of one variant minus the reference's: per object within each seed
-    (the same seed's data order and init), averaged over the seeds both ran, with an interval
-    that resamples objects."""
-    from curiosity.workers.evaluate import bootstrap_mean, verdict
+    """Each validation figure of one variant minus the reference's, paired by object over the
+    seeds both ran (each seed's per-object figures averaged; the same validation objects in
+    every run), with an interval that resamples objects."""
+    from curiosity.workers.evaluate import paired_difference
 
-    out = {}
-    for k in reference[0]["validation_per_object"]:
-        per_seed = [
-            np.asarray(r["validation_per_object"][k]) - np.asarray(ref["validation_per_object"][k])
-            for r, ref in zip(runs, reference)
-        ]
-        d = np.nanmean(per_seed, axis=0)
-        mean, low, high = bootstrap_mean(d)
-        out[k] = {"diff": mean, "low": low, "high": high, "verdict": verdict(low, high)}
-    return out
+    n = min(len(runs), len(reference))
+
+    def seeds_mean(rs: list[dict], k: str) -> np.ndarray:
+        return np.nanmean([r["validation_per_object"][k] for r in rs[:n]], axis=0)
+
+    return {
+        k: paired_difference(seeds_mean(runs, k), seeds_mean(reference, k))
+        for k in reference[0]["validation_per_object"]
+    }
 
 
 if __name__ == "__main__":

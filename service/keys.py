@@ -150,13 +150,16 @@ class KeyCache:
         self._lock = threading.Lock()  # lookups run in worker threads
         self._forgotten = 0  # forget() calls: a read begun before one is not kept
 
+    def _held(self, digest: str, now: float) -> tuple[Principal, float] | None:
+        with self._lock:
+            entry = self._entries.get(digest)
+        return entry if entry is not None and now < entry[1] else None
+
     def cached(self, authorization: str | None) -> Principal | None:
         """The principal behind an Authorization value if it was read less than `ttl_s` ago, else
         None: no I/O, so an event loop may ask."""
-        digest = _hash(authorization or "")
-        with self._lock:
-            entry = self._entries.get(digest)
-        return entry[0] if entry is not None and time.monotonic() < entry[1] else None
+        entry = self._held(_hash(authorization or ""), time.monotonic())
+        return entry[0] if entry is not None else None
 
     def forget(self, key_id: int) -> None:
         """Drop what is held of key `key_id` (it was just revoked): its next use reads it again."""
@@ -169,9 +172,8 @@ class KeyCache:
         holds (read from the database now when `fresh`); Unauthorized as
         `authenticate` raises it."""
         digest, now = _hash(authorization or ""), time.monotonic()
-        with self._lock:
-            entry, forgotten = self._entries.get(digest), self._forgotten
-        if entry is not None and now < entry[1] and not fresh:
+        forgotten = self._forgotten  # before the read
+        if not fresh and (entry := self._held(digest, now)) is not None:
             return entry
         with self.db.read() as session:
             entry = (

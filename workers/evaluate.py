@@ -141,17 +141,23 @@ def verdict(low: float, high: float) -> str:
     return "inside the noise"
 
 
+def paired_difference(a, b) -> dict:
+    """Per-object values a - b (objects in the same order; NaN where either has none): the mean
+    difference, its interval resampling objects, and its verdict."""
+    mean, lo, hi = bootstrap_mean(np.asarray(a, float) - np.asarray(b, float))
+    return {"diff": mean, "low": lo, "high": hi, "verdict": verdict(lo, hi)}
+
+
 def compare(a: dict, b: dict) -> dict:
     """Paired differences a - b over the objects both scored: {level: {metric: {diff,
     low, high, verdict}}}."""
-    out = {}
-    for level in LEVELS:
-        out[level] = {}
-        for metric, va in a["per_object"][level].items():
-            d = np.asarray(va, float) - np.asarray(b["per_object"][level][metric], float)
-            mean, lo, hi = bootstrap_mean(d)
-            out[level][metric] = {"diff": mean, "low": lo, "high": hi, "verdict": verdict(lo, hi)}
-    return out
+    return {
+        level: {
+            metric: paired_difference(va, b["per_object"][level][metric])
+            for metric, va in a["per_object"][level].items()
+        }
+        for level in LEVELS
+    }
 
 
 def summarise(per_query: dict, object_ids: np.ndarray, probe_correct: np.ndarray | None) -> dict:
@@ -311,9 +317,14 @@ def validation_per_object(model: CuriousNet, validation: TrainingData) -> dict[s
     return out
 
 
+def validation_means(per_object: dict[str, np.ndarray]) -> dict:
+    """`validation_per_object`'s figures as their means over the validation objects."""
+    return {k: float(np.nanmean(v)) for k, v in per_object.items()}
+
+
 def validation_retrieval(model: CuriousNet, validation: TrainingData) -> dict:
-    """The means over validation objects of `validation_per_object`."""
-    return {k: float(np.nanmean(v)) for k, v in validation_per_object(model, validation).items()}
+    """What a job stores: the means of `validation_per_object`."""
+    return validation_means(validation_per_object(model, validation))
 
 
 # ---------------------------------------------------------------- heads

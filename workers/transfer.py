@@ -38,10 +38,10 @@ from curiosity.workers.evaluate import (
     colour_histogram,
     colour_shift,
     embed,
+    paired_difference,
     per_object,
     probe_predictions,
     thumbnail,
-    verdict,
 )
 
 PROTOCOLS = ("as_rendered", "far_viewpoints", "colour_shift_varied", "colour_shift_plain")
@@ -277,9 +277,7 @@ def compare(a: dict, b: dict) -> dict:
             continue
         out[protocol] = {}
         for m, va in a[protocol]["per_object"].items():
-            d = np.asarray(va, float) - np.asarray(b[protocol]["per_object"][m], float)
-            mean, lo, hi = bootstrap_mean(d)
-            out[protocol][m] = {"diff": mean, "low": lo, "high": hi, "verdict": verdict(lo, hi)}
+            out[protocol][m] = paired_difference(va, b[protocol]["per_object"][m])
     return out
 
 

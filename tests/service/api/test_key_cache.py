@@ -4,7 +4,7 @@ revoked in the database past the server is refused once that time is up, one rev
 server at once."""
 
 import time
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 
 import pytest
 from fastapi.testclient import TestClient
@@ -22,24 +22,22 @@ TTL_S = 0.5
 
 @pytest.fixture
 def make_client(tmp_path):
-    apps = []
+    with ExitStack() as opened:
 
-    def make(ttl_s: float) -> TestClient:
-        settings = Settings(
-            data_dir=tmp_path / f"ttl{ttl_s}",
-            admin_key=ADMIN_KEY,
-            ingest_processes=0,
-            start_worker=False,
-            key_cache_s=ttl_s,
-        )
-        app = create_app(settings)
-        apps.append(app)
-        return TestClient(app).__enter__()
+        def make(ttl_s: float) -> TestClient:
+            settings = Settings(
+                data_dir=tmp_path / f"ttl{ttl_s}",
+                admin_key=ADMIN_KEY,
+                ingest_processes=0,
+                start_worker=False,
+                key_cache_s=ttl_s,
+            )
+            app = create_app(settings)
+            opened.callback(app.state.db.dispose)
+            opened.callback(app.state.store.close)
+            return opened.enter_context(TestClient(app))  # its lifespan ends first
 
-    yield make
-    for app in apps:
-        app.state.store.close()
-        app.state.db.dispose()
+        yield make
 
 
 def new_key(client: TestClient) -> tuple[int, dict]:
