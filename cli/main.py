@@ -5,6 +5,8 @@ An error is one line on stderr and an exit status, never a traceback: 1 when the
 local database) refused, 2 for a bad command line, 3 when the server cannot be reached
 (CURIOSITY_LOG_LEVEL=DEBUG shows the traceback of an unexpected error)."""
 
+import atexit
+import gc
 import json
 import os
 import sys
@@ -27,6 +29,12 @@ EXIT_REFUSED, EXIT_USAGE, EXIT_UNREACHABLE = 1, 2, 3
 # process while gRPC's threads run; its errors still show (and a GRPC_VERBOSITY set
 # by the person wins). Before anything imports grpc: the core reads it once.
 os.environ.setdefault("GRPC_VERBOSITY", "ERROR")
+
+# Every command's objects are left to the OS at exit: the interpreter's teardown would otherwise
+# walk the heap the imports made, most of a second for `serve` and `worker` (a second before the
+# port and the job are free again; docs/benchmarks.md, "Process start and stop"). Everything that
+# must be flushed or closed is, before (explicitly, and by the exit handlers that still run)
+atexit.register(gc.freeze)
 
 
 class OneLineErrors(TyperGroup):

@@ -13,6 +13,7 @@ a quiet one each record at once. With `ingest_processes = 0` threads of the API 
 
 import asyncio
 import ctypes
+import gc
 import logging
 import multiprocessing
 import os
@@ -61,6 +62,9 @@ def _start(write_lock, parent: int) -> None:
 
     settings = get_settings().model_copy(update={"auto_migrate": False})  # the API process migrated
     _parts = (Database(settings, write_lock), make_blob_store(settings))
+    # what the imports made lives as long as the process: out of every collection, and out of
+    # the teardown's walk of the heap when the pool shuts down (half a second a process)
+    gc.freeze()
 
 
 def store_chunk(items: list[Submission | bytes]) -> list[Outcome]:

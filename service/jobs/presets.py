@@ -346,6 +346,20 @@ PRESETS: dict[str, TrainConfig] = {
 PRESETS["study"] = PRESETS["cpu"].replace(
     preset="study", stage1_iters=1000, stage2_cycles=500, checkpoint_every=250
 )
+# the cpu preset's recipe on the smallest network that is still the same network (1/16 widths, 57
+# px at conv1 stride 1) for a few steps: every stage, the export and the served maps in seconds, to
+# see a deployment's whole path work; what it learns is noise
+PRESETS["tiny"] = PRESETS["cpu"].replace(
+    preset="tiny",
+    input_size=57,
+    conv1_stride=1,
+    width=1 / 16,
+    batch_size=8,
+    stage1_iters=20,
+    stage2_cycles=10,
+    grasp_distill_steps=10,
+    checkpoint_every=10,
+)
 
 
 def distills(cfg: TrainConfig) -> bool:

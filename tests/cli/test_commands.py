@@ -70,6 +70,8 @@ def test_train_watches_the_job_then_models_list_show_and_promote(live):
     env = as_client(live)
     result = run(
         "train",
+        "--preset",
+        "tiny",
         "--stage1-iters",
         str(TINY["stage1_iters"]),
         "--stage2-cycles",
@@ -128,6 +130,8 @@ def test_models_show_says_what_a_model_is_a_function_of_and_whether_its_recipe_r
     env = as_client(live)
     trained = run(
         "train",
+        "--preset",
+        "tiny",
         "--stage1-iters",
         "2",
         "--stage2-cycles",

@@ -46,6 +46,7 @@ FAST_LEASE = {
 }
 # checkpoints after stage 1's steps 2 and 4 and stage 2's step 2; then embed.onnx, grasp.onnx
 JOB = {
+    "preset": "tiny",
     "tasks": ["grasp"],
     "stage1_iters": 4,
     "stage2_cycles": 2,
@@ -220,7 +221,8 @@ def fill(folder) -> None:
 
 
 QUERY = {"image": ("q.png", png(128, 128), "image/png")}  # a grasp patch (107 px) fits in it
-LONG_JOB = JOB | {"stage1_iters": 1000, "checkpoint_every": 3}  # a 56 MB checkpoint every 3 steps
+# the cpu preset's network: a 56 MB checkpoint every 3 steps
+LONG_JOB = JOB | {"preset": "cpu", "stage1_iters": 1000, "checkpoint_every": 3}
 
 
 def serving(client, env: dict, settings) -> dict:

@@ -175,6 +175,7 @@ def _train_one(srv) -> tuple[dict, dict]:
         r = c.post(
             "/jobs/train",
             json={
+                "preset": "tiny",
                 "stage1_iters": 2,
                 "stage2_cycles": 2,
                 "batch_size": 4,

@@ -85,7 +85,7 @@ def test_a_training_job_appears_in_mlflow_with_its_metrics_and_artifacts(tmp_pat
     assert (
         run.data.tags["curiosity.dataset_fingerprint"] == model["provenance"]["dataset_fingerprint"]
     )
-    assert run.data.params["preset"] == "cpu" and run.data.params["stage1_iters"] == "3"
+    assert run.data.params["preset"] == "tiny" and run.data.params["stage1_iters"] == "3"
     ours = model["metrics"]["ours"]["instance"]["recall@1"]
     assert run.data.metrics["ours.instance.recall_at_1"] == pytest.approx(ours)
     diff = model["metrics"]["comparisons"]["random_init"]["instance"]["recall@1"]

@@ -17,7 +17,13 @@ ARTIFACTS = Path(__file__).resolve().parents[3] / "test-artifacts" / "dashboard"
 # a promoted model is picked up within half a second (the default job heartbeat stays: no test
 # here kills a worker)
 SERVE_ENV = {"CURIOSITY_MODEL_REFRESH_S": "0.5"}
-TINY = {"stage1_iters": 3, "stage2_cycles": 3, "batch_size": 4, "grasp_distill_steps": 2}
+TINY = {
+    "preset": "tiny",
+    "stage1_iters": 3,
+    "stage2_cycles": 3,
+    "batch_size": 4,
+    "grasp_distill_steps": 2,
+}
 
 
 def shape_png(n: int, view: int, size: int = 96) -> bytes:

@@ -13,7 +13,8 @@ from tests.service.dashboard.conftest import AUTH, TINY, shape_png, shot, sign_i
 
 @pytest.fixture(scope="module")
 def model_id(server, api):
-    r = api.post("/jobs/train", json=TINY | {"name": "ours"}, headers=AUTH)
+    # the cpu preset's network: its units' receptive fields fit inside the crops the page draws
+    r = api.post("/jobs/train", json=TINY | {"name": "ours", "preset": "cpu"}, headers=AUTH)
     assert r.status_code == 202, r.text
     job = wait_job(api, r.json()["job_id"])
     assert job["status"] == "succeeded", job["error"]

@@ -65,7 +65,13 @@ def test_ingest_goes_on_while_a_training_job_loads_its_dataset(tmp_path, request
             posted = time.time()
             r = client.post(
                 "/jobs/train",
-                json={"stage1_iters": 1, "stage2_cycles": 1, "batch_size": 4, "evaluate": False},
+                json={
+                    "preset": "tiny",
+                    "stage1_iters": 1,
+                    "stage2_cycles": 1,
+                    "batch_size": 4,
+                    "evaluate": False,
+                },
                 headers=AUTH,
             )
             assert r.status_code == 202, r.text

@@ -11,7 +11,13 @@ import pytest
 
 from tests.support import AUTH, Server, record, rest_post, wait_job
 
-TINY = {"stage1_iters": 3, "stage2_cycles": 2, "batch_size": 4, "grasp_distill_steps": 2}
+TINY = {
+    "preset": "tiny",
+    "stage1_iters": 3,
+    "stage2_cycles": 2,
+    "batch_size": 4,
+    "grasp_distill_steps": 2,
+}
 FAST_LEASE = {
     "CURIOSITY_JOB_HEARTBEAT_S": "0.5",
     "CURIOSITY_JOB_LEASE_S": "4",
@@ -83,7 +89,7 @@ def test_train_job_end_to_end(served, request):
         config["grasp_angles"],
         config["grasp_symmetric"],
         config["head_only"],
-    ) == ("cpu", "turned", True, ["poke"])
+    ) == ("tiny", "turned", True, ["poke"])  # the cpu preset's recipe
 
     if request.node.callspec.params["served"] != "embedded":
         return  # the broker carries a job's body as it is: one broker shows what follows

@@ -12,6 +12,7 @@ def test_study_compiles_the_comparison_and_analysis_finds_units(tmp_path):
         with srv.client() as c:
             seed_records(c, n=24, eval_objects=6)
             body = {
+                "preset": "tiny",
                 "stage1_iters": 2,
                 "stage2_cycles": 2,
                 "batch_size": 4,

@@ -20,6 +20,7 @@ from tests.support import ADMIN_KEY, Server, png, record, rest_post, wait_job
 
 AUTH = {"Authorization": f"Bearer {ADMIN_KEY}"}
 TINY = {
+    "preset": "tiny",
     "stage1_iters": 3,
     "stage2_cycles": 2,
     "batch_size": 4,
@@ -125,7 +126,7 @@ def test_registry_lists_models_with_their_verification(served):
     import onnx
 
     meta = {p.key: p.value for p in onnx.load_from_string(onnx_bytes).metadata_props}
-    assert meta["model_id"] == a and meta["preset"] == "cpu" and "normalisation" in meta
+    assert meta["model_id"] == a and meta["preset"] == "tiny" and "normalisation" in meta
     assert c.get(f"/models/{a}/artifacts/nope", headers=AUTH).status_code == 404
 
 
@@ -184,7 +185,8 @@ def test_graspmap_json_and_overlay(served):
     scene = view_png(objects[3], 77, size=240)
     out = c.post("/graspmap", files=images(scene), headers=AUTH).json()
     assert out["shape"][0] == 18 and out["angles_deg"] == [10.0 * a for a in range(18)]
-    # the cpu preset's turned head is served as its distilled 18-bin student: one pass a map
+    # the cpu recipe's turned head (the tiny preset's too) is served as its distilled 18-bin
+    # student: one pass a map
     grasp_onnx = c.get(f"/models/{out['model_id']}/artifacts/grasp.onnx", headers=AUTH).content
     meta = {p.key: p.value for p in onnx.load_from_string(grasp_onnx).metadata_props}
     assert (
@@ -296,10 +298,9 @@ def test_rest_and_grpc_give_the_same_answers(served):
         np.array(g_map.probabilities), np.array(r_map["probabilities"]), atol=1e-4
     )
     best = r_map["best"]
-    assert (g_map.best.u, g_map.best.v, g_map.best.theta_deg) == (
-        best["u"],
-        best["v"],
-        best["theta_deg"],
+    # the wire's pixel coordinates are 32-bit floats, REST's JSON numbers 64-bit
+    assert (g_map.best.u, g_map.best.v, g_map.best.theta_deg) == pytest.approx(
+        (best["u"], best["v"], best["theta_deg"]), rel=1e-6
     )
 
 
