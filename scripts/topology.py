@@ -21,11 +21,11 @@ Every process gets the settings that docker-compose.yml gives its service, under
 ports, this run's database, bucket and queue.
 
 The loop (`run_loop`): two simulated robots, one over REST to `api` and one over a gRPC stream to
-`api-2`; a training job (the cpu preset, a few steps; evaluation is the demo's to show); promote;
-the index job; /retrieve and /graspmap from both API processes, which must answer alike; more
-records, which both galleries take in (each embedded once, by one of them); then a third API
-process, started after all that, which must answer alike too, from the persisted gallery, having
-embedded nothing. The training job is data-parallel over both workers (`workers: 2`: rank 0 on one,
+`api-2`; a training job (the tiny preset: the path, not the figures, which are the demo's to
+show); promote; the index job; /retrieve and /graspmap from both API processes, which must answer
+alike; more records, which both galleries take in (each embedded once, by one of them); then a
+third API process, started after all that, which must answer alike too, from the persisted
+gallery, having embedded nothing. The training job is data-parallel over both workers (`workers: 2`: rank 0 on one,
 rank 1 on the other, gloo on loopback).
 
 What a run leaves in Redis (`redis_leftovers`): keys named after the run (its queue, the queue's
@@ -77,11 +77,7 @@ ROBOT = {"grasps": 12, "pushes": 6, "pokes": 6, "views": 6}
 EVAL_OBJECTS = 4
 LATE = {"grasps": 3, "views": 2}  # sent after the index was built: what the galleries add
 TRAIN = {
-    "preset": "cpu",
-    "stage1_iters": 10,
-    "stage2_cycles": 5,
-    "batch_size": 8,
-    "grasp_distill_steps": 10,
+    "preset": "tiny",
     "evaluate": False,
     "name": "topology",
     "workers": 2,
