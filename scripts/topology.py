@@ -25,8 +25,8 @@ The loop (`run_loop`): two simulated robots, one over REST to `api` and one over
 show); promote; the index job; /retrieve and /graspmap from both API processes, which must answer
 alike; more records, which both galleries take in (each embedded once, by one of them); then a
 third API process, started after all that, which must answer alike too, from the persisted
-gallery, having embedded nothing. The training job is data-parallel over both workers (`workers: 2`: rank 0 on one,
-rank 1 on the other, gloo on loopback).
+gallery, having embedded nothing. The training job is data-parallel over both workers
+(`workers: 2`: rank 0 on one, rank 1 on the other, gloo on loopback).
 
 What a run leaves in Redis (`redis_leftovers`): keys named after the run (its queue, the queue's
 binding tables, its workers' pidbox queues), members of kombu's global binding tables that name
