@@ -31,9 +31,9 @@ EXIT_REFUSED, EXIT_USAGE, EXIT_UNREACHABLE = 1, 2, 3
 os.environ.setdefault("GRPC_VERBOSITY", "ERROR")
 
 # Every command's objects are left to the OS at exit: the interpreter's teardown would otherwise
-# walk the heap the imports made, most of a second for `serve` and `worker` (a second before the
-# port and the job are free again; docs/benchmarks.md, "Process start and stop"). Everything that
-# must be flushed or closed is, before (explicitly, and by the exit handlers that still run)
+# walk the whole heap the imports made, most of a second for `serve` and `worker` before the port
+# is free again. What must be flushed or closed is, before: explicitly, and by the exit handlers,
+# which still run
 atexit.register(gc.freeze)
 
 
