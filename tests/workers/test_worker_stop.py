@@ -30,6 +30,7 @@ def test_an_idle_worker_starts_its_shutdown_where_the_signal_finds_it(celerys_ha
 
 def test_a_worker_running_a_job_lets_it_finish(celerys_handler):
     _stop_at_once_when_idle()
+
     class Request:  # what Celery holds for a task in flight (a weak set of them)
         pass
 
