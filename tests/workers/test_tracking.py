@@ -62,7 +62,10 @@ def test_a_training_job_appears_in_mlflow_with_its_metrics_and_artifacts(tmp_pat
     try:
         with srv.client() as c:
             seed_records(c)
-            r = c.post("/jobs/train", json=TINY | {"name": "tracked"}, headers=AUTH)
+            # the cpu preset's network: seconds of training, so that its losses come as several
+            # progress events (at most two a second); the tiny one can finish within one
+            body = TINY | {"name": "tracked", "preset": "cpu"}
+            r = c.post("/jobs/train", json=body, headers=AUTH)
             job = wait_job(c, r.json()["job_id"])
             assert job["status"] == "succeeded", job["error"]
             model = c.get(f"/models/{job['model_id']}", headers=AUTH).json()
@@ -85,7 +88,7 @@ def test_a_training_job_appears_in_mlflow_with_its_metrics_and_artifacts(tmp_pat
     assert (
         run.data.tags["curiosity.dataset_fingerprint"] == model["provenance"]["dataset_fingerprint"]
     )
-    assert run.data.params["preset"] == "tiny" and run.data.params["stage1_iters"] == "3"
+    assert run.data.params["preset"] == "cpu" and run.data.params["stage1_iters"] == "3"
     ours = model["metrics"]["ours"]["instance"]["recall@1"]
     assert run.data.metrics["ours.instance.recall_at_1"] == pytest.approx(ours)
     diff = model["metrics"]["comparisons"]["random_init"]["instance"]["recall@1"]
