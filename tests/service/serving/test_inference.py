@@ -15,18 +15,11 @@ import pytest
 from curiosity.v1 import inference_pb2 as pb
 from curiosity.v1 import inference_pb2_grpc as pbg
 from curiosity.workers.data import synthetic
-from tests.service.jobs.test_jobs import FAST_LEASE
+from tests.service.jobs.test_jobs import FAST_LEASE, TINY
 from tests.support import ADMIN_KEY, Server, png, record, rest_post, wait_job
 
 AUTH = {"Authorization": f"Bearer {ADMIN_KEY}"}
-TINY = {
-    "preset": "tiny",
-    "stage1_iters": 3,
-    "stage2_cycles": 2,
-    "batch_size": 4,
-    "evaluate": False,
-    "grasp_distill_steps": 2,
-}
+TRAIN = TINY | {"evaluate": False}  # models to serve: their figures are not what is tried here
 
 
 def view_png(obj, seed: int, size: int = 160) -> bytes:
@@ -77,7 +70,7 @@ def served(tmp_path_factory):
         model_ids = []
         for seed in (0, 1):
             job = wait_job(
-                c, c.post("/jobs/train", json=TINY | {"seed": seed}, headers=AUTH).json()["job_id"]
+                c, c.post("/jobs/train", json=TRAIN | {"seed": seed}, headers=AUTH).json()["job_id"]
             )
             assert job["status"] == "succeeded", job["error"]
             model_ids.append(job["model_id"])
